@@ -1,0 +1,1 @@
+"""Concrete models stated in CasADi-compatible form, each with its parameter file."""

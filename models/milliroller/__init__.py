@@ -1,0 +1,238 @@
+"""The magnetic milli-roller of Micheal et al., RA-L 2022, stated once for every backend.
+
+Frame: origin at the actuator magnet's centre, z toward the roller; the roller's
+centre moves in the plane z = z_r on a surface with unit normal N = +z (pointing
+from the surface into the fluid). State x = (p_x, p_y) in m. Inputs u = (m_a, Ω̂):
+the actuator dipole (A·m²) and the unit rotation axis of the actuator magnet.
+Output y: the roller's field at each Hall sensor, eq. (16), sensor-major
+(B_s0_x, B_s0_y, B_s0_z, B_s1_x, ...), sensor index = row·cols + col, col along +x,
+row along +y. Every deviation from the printed equations is in ``docs/model.md``.
+"""
+
+from pathlib import Path
+
+import numpy as np
+
+from workbench.errors import ParameterError, received
+from workbench.model import ExtraSpec, ModelDefinition, ParameterSpec, Signal, StructureSpec
+
+HERE = Path(__file__).parent
+
+STATES = (
+    Signal("p_x", "m", "roller centre, x"),
+    Signal("p_y", "m", "roller centre, y"),
+)
+
+INPUTS = (
+    Signal("m_a_x", "A*m^2", "actuator dipole, x"),
+    Signal("m_a_y", "A*m^2", "actuator dipole, y"),
+    Signal("m_a_z", "A*m^2", "actuator dipole, z"),
+    Signal("Omega_hat_x", "1", "actuator rotation axis (unit), x"),
+    Signal("Omega_hat_y", "1", "actuator rotation axis (unit), y"),
+    Signal("Omega_hat_z", "1", "actuator rotation axis (unit), z"),
+)
+
+PARAMETERS = (
+    ParameterSpec("R", "m", "roller radius", gt=0, source="paper: 5 mm diameter"),
+    ParameterSpec("m_r", "A*m^2", "roller dipole magnitude |m|", gt=0, source="paper: 0.07"),
+    ParameterSpec("m_a", "A*m^2", "actuator dipole magnitude |m_a| (feed-forward, eq. (19))",
+                  gt=0, source="paper: 28.6"),
+    ParameterSpec("R_a", "m", "actuator magnet radius", gt=0, source="paper: 38 mm diameter"),
+    ParameterSpec("M_a", "kg", "actuator magnet mass (eq. (19))", gt=0,
+                  source="chosen: N40 density 7500 kg/m^3 x sphere volume"),
+    ParameterSpec("eta", "Pa*s", "fluid viscosity", gt=0, source="paper: 1 Pa.s silicone oil"),
+    ParameterSpec("delta", "m", "liquid film height between roller and surface", gt=0,
+                  source="chosen: 25 um = 0.01 R, see docs/model.md"),
+    ParameterSpec("mu_f", "1", "dynamic friction coefficient", ge=0,
+                  source="chosen: 0.02, contact on a thin oil film"),
+    ParameterSpec("rho_r", "kg/m^3", "roller density", gt=0, source="chosen: sintered NdFeB"),
+    ParameterSpec("rho_f", "kg/m^3", "fluid density", ge=0,
+                  source="chosen: PDMS oil of 1 Pa.s (~1000 cSt)"),
+    ParameterSpec("g", "m/s^2", "gravitational acceleration", gt=0, source="standard"),
+    ParameterSpec("k", "1", "torque factor of eq. (8), sine of the lag of m behind B",
+                  gt=0, le=1, source="chosen: 0.2, see docs/model.md"),
+    ParameterSpec("z_r", "m", "height of the roller centre above the magnet centre", gt=0,
+                  source="paper: sensors 120 mm above magnet, 30 mm below roller"),
+    ParameterSpec("z_s", "m", "height of the sensor plane above the magnet centre", gt=0,
+                  source="paper: 12 cm"),
+    ParameterSpec("pitch_x", "m", "sensor centre-to-centre distance along x", gt=0,
+                  source="paper: 7 mm"),
+    ParameterSpec("pitch_y", "m", "sensor centre-to-centre distance along y", gt=0,
+                  source="paper: 14 mm"),
+    ParameterSpec("eps_v", "1", "smoothing of the unit velocity in eq. (6)", gt=0, lt=1,
+                  source="chosen: 1e-3"),
+    ParameterSpec("mu0", "T*m/A", "vacuum permeability", gt=0, source="CODATA 2022"),
+)
+
+STRUCTURE = (
+    StructureSpec("sensor_rows", "sensor rows (along y)"),
+    StructureSpec("sensor_cols", "sensor columns (along x)"),
+)
+
+# Largest film height at which the near-wall couplings (5), (10) keep their physical
+# sign: f_r > 0 and T_t > 0 need ln(δ/R) < -1.894, i.e. δ/R < 0.150.
+DELTA_OVER_R_MAX = 0.15
+
+
+def outputs(structure):
+    n = structure["sensor_rows"] * structure["sensor_cols"]
+    return tuple(
+        Signal(f"B_s{i}_{c}", "T", f"roller field at sensor {i}, {c}", sensor=i, component=c)
+        for i in range(n) for c in "xyz"
+    )
+
+
+def sensor_grid(pitch_x, pitch_y, z_s, rows, cols):
+    """Sensor centres, list of (x, y, z) in m, index = row*cols + col, centred on z."""
+    return [
+        ((c - (cols - 1) / 2) * pitch_x, (r - (rows - 1) / 2) * pitch_y, z_s)
+        for r in range(rows) for c in range(cols)
+    ]
+
+
+def equations(ops, x, u, th, structure):
+    """State eqs. (1)-(10) and (16) against ``ops``; solve (2), (7) for the velocity."""
+    d = ops.define
+    pi = ops.pi
+    N = ops.vec(0, 0, 1)
+    R = th["R"]
+    c0 = th["mu0"] / (4 * pi)
+
+    def dipole(r, m):
+        """Field of dipole m at offset r from it, eq. (1) (even in r)."""
+        rn = ops.norm(r)
+        return c0 * (3 * r * ops.dot(r, m) / rn**5 - m / rn**3)
+
+    m_a = ops.rows(u, 0, 3)
+    Omega_hat = ops.rows(u, 3, 6)
+    p = d("p", ops.vec(x[0], x[1], th["z_r"]), "", "roller centre in the actuator frame")
+
+    # Field and magnetic force, eqs. (1), (3) with the roller dipole aligned with B.
+    B = d("B", dipole(p, m_a), "(1)", "actuator field at the roller")
+    B_norm = d("|B|", ops.norm(B), "(1)", "field magnitude")
+    m = d("m", th["m_r"] * B / B_norm, "(3)", "roller dipole, aligned with B")
+    F_m = d("F_m", ops.jacobian(B, p) @ m, "(3)", "magnetic force (m.grad)B")
+    F_m_plane = F_m - N * ops.dot(N, F_m)
+
+    # Near-wall coefficients, eqs. (5) and (10).
+    ln_dr = ops.log(th["delta"] / R)
+    f_t = d("f_t", 8 / 15 * ln_dr - 0.9588, "(5)", "near-wall translational force")
+    f_r = d("f_r", -2 / 15 * ln_dr - 0.2526, "(5)", "near-wall rotational force")
+    T_t = d("T_t", -1 / 10 * ln_dr - 0.189, "(10)", "near-wall translational torque")
+    T_r = d("T_r", 2 / 5 * ln_dr - 0.3817, "(10)", "near-wall rotational torque")
+
+    # Roller rotation axis from the actuator axis, eq. (8): ω̂ ∥ H⁻¹ Ω̂, H⁻¹ = (H - I)/2.
+    P = p / ops.norm(p)
+    H = d("H", 3 * (P @ P.T) - ops.eye(3), "(8)", "position-dependent field map")
+    w = (H - ops.eye(3)) / 2 @ Omega_hat
+    omega_hat = d("omega_hat", w / ops.norm(w), "(8)", "roller rotation axis (unit)")
+
+    # Contact force (6); its unit velocity made explicit along the rolling direction.
+    V = 4 / 3 * pi * R**3
+    W = d("W", (th["rho_r"] - th["rho_f"]) * V * th["g"], "(6)", "weight minus buoyancy")
+    s = ops.cross(omega_hat, N)
+    v_hat = d("v_hat", s / ops.sqrt(ops.dot(s, s) + th["eps_v"] ** 2), "(6)",
+              "smooth unit velocity along the rolling direction")
+    F_c = d("F_c", -th["mu_f"] * W * v_hat, "(6)", "contact (friction) force")
+
+    # Magnetic torque (8); contact moment with arm -R N (centre to contact point).
+    T_m = d("T_m", th["k"] * th["m_r"] * B_norm * omega_hat, "(8)", "magnetic torque")
+    T_c = d("T_c", ops.cross(-R * N, F_c), "(7)", "moment of the contact force")
+    F = d("F", F_m_plane + F_c, "(11)", "in-plane non-hydrodynamic force")
+    T = d("T", T_m + T_c, "(11)", "non-hydrodynamic torque")
+
+    # Balances (2) and (7) with the drag of (4) and (9) in vector form:
+    #   F_d = 6πηR (f_t v + f_r R ω×N),  T_d = 8πηR² (T_t N×v + T_r R ω),
+    # linear in q = (v_x, v_y, ω_x, ω_y, ω_z). Rows: x, y force; x, y, z torque.
+    cf = 6 * pi * th["eta"] * R
+    ct = 8 * pi * th["eta"] * R**2
+    A = d("A", ops.vec(
+        ops.vec(cf * f_t, 0, 0, cf * f_r * R, 0).T,
+        ops.vec(0, cf * f_t, -cf * f_r * R, 0, 0).T,
+        ops.vec(0, -ct * T_t, ct * T_r * R, 0, 0).T,
+        ops.vec(ct * T_t, 0, 0, ct * T_r * R, 0).T,
+        ops.vec(0, 0, 0, 0, ct * T_r * R).T,
+    ), "(2),(4),(7),(9)", "drag resistance: F_d, T_d = A q")
+    b = d("b", -ops.vec(F[0], F[1], T[0], T[1], T[2]), "(2),(7)", "balances: A q = b")
+    q = d("q", ops.solve(A, b), "(2),(7)", "velocity and angular velocity")
+    xdot = d("xdot", ops.rows(q, 0, 2), "(12)", "roller velocity")
+
+    rows, cols = structure["sensor_rows"], structure["sensor_cols"]
+    grid = sensor_grid(th["pitch_x"], th["pitch_y"], th["z_s"], rows, cols)
+    y, b_act, p_s = [], [], []
+    for i, (sx, sy, sz) in enumerate(grid):
+        ps = ops.vec(sx, sy, sz)
+        # Only sensor 0 is recorded for display; it stands for every sensor.
+        di = d if i == 0 else (lambda name, e, *a, **k: e)
+        y.append(di("B_r_s0", dipole(p - ps, m), "(16)", "roller field at sensor 0 (output)"))
+        b_act.append(di("B_a_s0", dipole(ps, m_a), "(1)", "actuator field at sensor 0"))
+        p_s.append(ps)
+    return {
+        "xdot": xdot,
+        "y": ops.stack(y),
+        "b_act": ops.stack(b_act),
+        "sensor_positions": ops.stack(p_s),
+    }
+
+
+def check(v, structure):
+    """Constraints across several parameters (one clear error per violation)."""
+    if not v["delta"] < DELTA_OVER_R_MAX * v["R"]:
+        raise ParameterError(received(
+            "parameters.delta", v["delta"],
+            f"0 < delta < {DELTA_OVER_R_MAX} R = {DELTA_OVER_R_MAX * v['R']:.3g} m: the "
+            "near-wall coefficients (5), (10) hold only for a thin film (delta << R)"))
+    if not v["rho_f"] < v["rho_r"]:
+        raise ParameterError(received(
+            "parameters.rho_f", v["rho_f"],
+            f"a fluid density below the roller's (rho_r = {v['rho_r']:g} kg/m^3), "
+            "so that the roller rests on the surface"))
+    if not v["z_r"] > v["R_a"] + v["R"]:
+        raise ParameterError(received(
+            "parameters.z_r", v["z_r"], f"> R_a + R = {v['R_a'] + v['R']:.4g} m "
+            "(the roller above the actuator magnet)"))
+    if not abs(v["z_s"] - v["z_r"]) > v["R"]:
+        raise ParameterError(received(
+            "parameters.z_s", v["z_s"],
+            f"a sensor plane at least R = {v['R']:g} m away from the roller's plane "
+            f"z_r = {v['z_r']:g} m (else the roller runs into the sensors)"))
+    grid = np.array(sensor_grid(v["pitch_x"], v["pitch_y"], v["z_s"],
+                                structure["sensor_rows"], structure["sensor_cols"]))
+    inside = np.linalg.norm(grid, axis=1) <= v["R_a"]
+    if inside.any():
+        raise ParameterError(received(
+            "parameters.z_s", v["z_s"],
+            f"every sensor outside the actuator magnet (radius R_a = {v['R_a']:g} m); "
+            f"sensor {int(np.argmax(inside))} is inside it"))
+
+
+def check_inputs(v):
+    axis = np.array([v["Omega_hat_x"], v["Omega_hat_y"], v["Omega_hat_z"]])
+    if abs(np.linalg.norm(axis) - 1) > 1e-6:
+        raise ParameterError(received(
+            "inputs.Omega_hat", axis.tolist(),
+            f"a unit rotation axis (|Omega_hat| = 1 within 1e-6, got {np.linalg.norm(axis):.6g})"))
+    if np.linalg.norm([v["m_a_x"], v["m_a_y"], v["m_a_z"]]) == 0:
+        raise ParameterError(received("inputs.m_a", [v["m_a_x"], v["m_a_y"], v["m_a_z"]],
+                                      "a non-zero actuator dipole"))
+
+
+def definition() -> ModelDefinition:
+    return ModelDefinition(
+        name="milliroller",
+        description="5 mm magnetic milli-roller on a surface in silicone oil, driven by a "
+                    "rotating 38 mm permanent magnet, sensed by a 4x4 array of 3-axis Hall "
+                    "sensors (Micheal et al., RA-L 2022)",
+        states=STATES,
+        inputs=INPUTS,
+        parameters=PARAMETERS,
+        structure=STRUCTURE,
+        outputs=outputs,
+        equations=equations,
+        params_file=HERE / "params.toml",
+        check=check,
+        check_inputs=check_inputs,
+        extras=(ExtraSpec("b_act", "b_act", "T",
+                          "actuator field at every sensor (the pre-calculated map, eq. (1))"),),
+        deviations="docs/model.md",
+    )

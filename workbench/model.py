@@ -1,0 +1,585 @@
+"""The symbolic model container: symbols, ``f``, ``h``, names, units, parameter loading.
+
+A model package (``models/<name>/``) exposes ``definition() -> ModelDefinition``: plain
+data (names, units, parameter specifications) plus one function that states the
+equations against an ``ops`` backend (:mod:`workbench.symbolic`). :func:`load_model`
+reads and validates the package's parameter file, builds the CasADi functions
+
+    f(x, u, theta) -> xdot        eq. (12), first line
+    h(x, u, theta) -> y           eq. (12), second line
+
+and returns a frozen :class:`Model`. The parameters ``theta`` are a symbolic input,
+so modelling-error studies and generated code change them without rebuilding.
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import importlib
+import importlib.util
+import json
+import math
+import sys
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from importlib.metadata import entry_points
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import sympy as sp
+
+from .errors import ModelError, ParameterError, SelectionError, received
+from .symbolic import CasadiOps, DisplayOps, Equation, SympyOps
+
+ENTRY_POINT_GROUP = "workbench.models"
+
+
+@dataclass(frozen=True)
+class Signal:
+    """A named state, input or output with its SI unit.
+
+    ``sensor`` and ``component`` tie an output to the sensor (index) and axis that
+    measures it; they are ``None`` for states, inputs and sensor-less outputs.
+    """
+
+    name: str
+    unit: str
+    description: str = ""
+    sensor: int | None = None
+    component: str | None = None
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One scalar entry of the parameter vector ``theta``.
+
+    Bounds follow JSON-schema naming: ``gt``/``ge`` lower, ``lt``/``le`` upper.
+    ``source`` says where the nominal value comes from (paper, datasheet, choice).
+    """
+
+    name: str
+    unit: str
+    description: str
+    gt: float | None = None
+    ge: float | None = None
+    lt: float | None = None
+    le: float | None = None
+    source: str = ""
+
+    def expected(self) -> str:
+        parts = []
+        if self.gt is not None:
+            parts.append(f"> {self.gt:g}")
+        if self.ge is not None:
+            parts.append(f">= {self.ge:g}")
+        if self.lt is not None:
+            parts.append(f"< {self.lt:g}")
+        if self.le is not None:
+            parts.append(f"<= {self.le:g}")
+        bound = " and ".join(parts)
+        return f"a finite number{' ' + bound if bound else ''} (in {self.unit})"
+
+    def check(self, key: str, value: Any) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ParameterError(received(key, value, self.expected()))
+        v = float(value)
+        ok = math.isfinite(v)
+        ok = ok and (self.gt is None or v > self.gt) and (self.ge is None or v >= self.ge)
+        ok = ok and (self.lt is None or v < self.lt) and (self.le is None or v <= self.le)
+        if not ok:
+            raise ParameterError(received(key, value, self.expected()))
+        return v
+
+
+@dataclass(frozen=True)
+class StructureSpec:
+    """An integer that fixes the shape of the model (e.g. sensor rows), not part of theta."""
+
+    name: str
+    description: str
+    minimum: int = 1
+
+    def check(self, key: str, value: Any) -> int:
+        if isinstance(value, bool) or not isinstance(value, int) or value < self.minimum:
+            raise ParameterError(received(key, value, f"an integer >= {self.minimum}"))
+        return int(value)
+
+
+@dataclass(frozen=True)
+class ExtraSpec:
+    """A further function of ``(u, theta)`` a model offers beside ``f`` and ``h``."""
+
+    name: str
+    output: str
+    unit: str
+    description: str
+
+
+@dataclass(frozen=True)
+class ModelDefinition:
+    """Everything a model package states; plain data plus the equations.
+
+    Attributes
+    ----------
+    equations : callable
+        ``equations(ops, x, u, theta, structure) -> dict`` with keys ``"xdot"``
+        (n_x column), ``"y"`` (n_y column), ``"sensor_positions"`` (column of 3 n_s
+        entries, sensor-major, m; may be empty) and one key per entry of ``extras``. ``theta`` is a
+        mapping from parameter name to a scalar symbol.
+    outputs : callable
+        ``outputs(structure) -> tuple[Signal, ...]`` in the order of ``y``.
+    check : callable
+        ``check(values, structure)`` raises :class:`ParameterError` for constraints
+        across several keys (e.g. film height below the roller radius).
+    params_file : Path
+        The package's validated parameter file.
+    check_inputs : callable
+        ``check_inputs(values)`` raises :class:`ParameterError` for an input vector
+        that breaks the model's assumptions (e.g. a non-unit rotation axis).
+    """
+
+    name: str
+    description: str
+    states: tuple[Signal, ...]
+    inputs: tuple[Signal, ...]
+    parameters: tuple[ParameterSpec, ...]
+    structure: tuple[StructureSpec, ...]
+    outputs: Callable[[Mapping[str, int]], tuple[Signal, ...]]
+    equations: Callable[..., dict]
+    params_file: Path
+    check: Callable[[Mapping[str, float], Mapping[str, int]], None] = lambda values, s: None
+    check_inputs: Callable[[Mapping[str, float]], None] = lambda values: None
+    extras: tuple[ExtraSpec, ...] = ()
+    deviations: str = ""
+
+
+# --------------------------------------------------------------------------- parameter file
+_TABLES = ("parameters", "structure", "workspace", "noise", "inputs")
+
+
+def _unknown(key: str, known: Sequence[str], where: str) -> ParameterError:
+    close = difflib.get_close_matches(key, known, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return ParameterError(
+        f"{where}{key}: unknown key{hint}; expected one of {', '.join(sorted(known))}"
+    )
+
+
+def _check_table(table: Mapping, known: Sequence[str], where: str, required=True) -> None:
+    for key in table:
+        if key not in known:
+            raise _unknown(key, known, where)
+    if required:
+        for key in known:
+            if key not in table:
+                raise ParameterError(f"{where}{key}: missing key; expected a value for it")
+
+
+def validate_config(
+    definition: ModelDefinition, raw: Mapping, overrides: Mapping[str, Any] | None = None
+) -> tuple[dict[str, float], dict[str, int], np.ndarray, float, np.ndarray]:
+    """Validate a parameter file's content.
+
+    Returns ``(theta, structure, workspace, noise_std, u_nominal)``: parameter values
+    by name, structural integers, workspace bounds (n_x, 2), the output noise
+    standard deviation and the nominal operating input (n_u,).
+
+    Raises
+    ------
+    ParameterError
+        Naming the first offending key, the value received and what was expected.
+    """
+    if not isinstance(raw, Mapping):
+        raise ParameterError(received("parameter file", raw, "a TOML table"))
+    _check_table(raw, _TABLES, "")
+    for t in _TABLES:
+        if not isinstance(raw[t], Mapping):
+            raise ParameterError(received(t, raw[t], "a TOML table [" + t + "]"))
+    specs = {p.name: p for p in definition.parameters}
+    params = dict(raw["parameters"])
+    for key, value in (overrides or {}).items():
+        if key not in specs:
+            raise _unknown(key, list(specs), "override ")
+        params[key] = value
+    _check_table(params, list(specs), "parameters.")
+    values = {k: specs[k].check(f"parameters.{k}", params[k]) for k in specs}
+
+    sspecs = {s.name: s for s in definition.structure}
+    _check_table(raw["structure"], list(sspecs), "structure.")
+    structure = {k: sspecs[k].check(f"structure.{k}", raw["structure"][k]) for k in sspecs}
+
+    states = [s.name for s in definition.states]
+    _check_table(raw["workspace"], states, "workspace.")
+    workspace = np.zeros((len(states), 2))
+    for i, s in enumerate(states):
+        b = raw["workspace"][s]
+        ok = (
+            isinstance(b, list) and len(b) == 2
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in b)
+            and all(math.isfinite(v) for v in b) and b[0] < b[1]
+        )
+        if not ok:
+            raise ParameterError(received(f"workspace.{s}", b, "[low, high] in SI units, low < high"))
+        workspace[i] = b
+
+    _check_table(raw["noise"], ["std"], "noise.")
+    noise = ParameterSpec("std", "output unit", "", gt=0.0).check("noise.std", raw["noise"]["std"])
+
+    inames = [s.name for s in definition.inputs]
+    _check_table(raw["inputs"], inames, "inputs.")
+    ispecs = {s.name: ParameterSpec(s.name, s.unit, s.description) for s in definition.inputs}
+    inputs = {k: ispecs[k].check(f"inputs.{k}", raw["inputs"][k]) for k in inames}
+
+    definition.check(values, structure)
+    definition.check_inputs(inputs)
+    return values, structure, workspace, noise, np.array([inputs[k] for k in inames])
+
+
+# --------------------------------------------------------------------------- the model
+@dataclass(frozen=True)
+class Model:
+    """A model with its CasADi functions, names, units and nominal parameters.
+
+    Attributes
+    ----------
+    f : casadi.Function
+        ``f(x, u, theta) -> xdot``, eq. (12).
+    h : casadi.Function
+        ``h(x, u, theta) -> y`` restricted to the selected outputs.
+    extras : dict of casadi.Function
+        Further functions of ``(u, theta)`` (for the milli-roller ``b_act``, the
+        actuator field at every sensor: the map the estimator subtracts).
+    theta_nominal : ndarray, shape (n_theta,)
+        Nominal parameters in SI units, order of ``parameter_names``.
+    workspace : ndarray, shape (n_x, 2)
+        Lower and upper bound of each state over the workspace (SI).
+    noise_std : ndarray, shape (n_y,)
+        Sensor noise standard deviation of each selected output (output unit).
+    u_nominal : ndarray, shape (n_u,)
+        Nominal operating input of the parameter file (for quick looks and plots).
+    output_index : tuple of int
+        Rows of the full output vector kept by :meth:`select`.
+    """
+
+    definition: ModelDefinition
+    theta_nominal: np.ndarray
+    structure: dict
+    workspace: np.ndarray
+    noise_std: np.ndarray
+    u_nominal: np.ndarray
+    output_index: tuple[int, ...]
+    x: ca.SX
+    u: ca.SX
+    theta: ca.SX
+    xdot: ca.SX
+    y: ca.SX
+    f: ca.Function
+    h: ca.Function
+    extras: dict
+    sensor_function: ca.Function
+    params_source: str
+    all_outputs: tuple[Signal, ...] = field(repr=False, default=())
+
+    # -- names and sizes ------------------------------------------------------------
+    @property
+    def name(self) -> str:
+        return self.definition.name
+
+    @property
+    def states(self) -> tuple[Signal, ...]:
+        return self.definition.states
+
+    @property
+    def inputs(self) -> tuple[Signal, ...]:
+        return self.definition.inputs
+
+    @property
+    def outputs(self) -> tuple[Signal, ...]:
+        return tuple(self.all_outputs[i] for i in self.output_index)
+
+    @property
+    def parameters(self) -> tuple[ParameterSpec, ...]:
+        return self.definition.parameters
+
+    state_names = property(lambda self: [s.name for s in self.states])
+    state_units = property(lambda self: [s.unit for s in self.states])
+    input_names = property(lambda self: [s.name for s in self.inputs])
+    input_units = property(lambda self: [s.unit for s in self.inputs])
+    output_names = property(lambda self: [s.name for s in self.outputs])
+    output_units = property(lambda self: [s.unit for s in self.outputs])
+    parameter_names = property(lambda self: [p.name for p in self.parameters])
+    parameter_units = property(lambda self: [p.unit for p in self.parameters])
+    n_x = property(lambda self: self.x.numel())
+    n_u = property(lambda self: self.u.numel())
+    n_y = property(lambda self: len(self.output_index))
+    n_theta = property(lambda self: self.theta.numel())
+
+    @property
+    def sensor_positions(self) -> np.ndarray:
+        """Positions of all sensors at nominal theta, shape (n_s, 3), m."""
+        return self.sensor_positions_at(self.theta_nominal)
+
+    def sensor_positions_at(self, theta) -> np.ndarray:
+        """Positions of all sensors for a parameter vector, shape (n_s, 3), m."""
+        return np.array(self.sensor_function(theta)).reshape(-1, 3)
+
+    @property
+    def output_sensors(self) -> tuple[int | None, ...]:
+        """Sensor index of each selected output (None for sensor-less outputs)."""
+        return tuple(s.sensor for s in self.outputs)
+
+    @property
+    def selected_sensors(self) -> tuple[int, ...]:
+        return tuple(sorted({s for s in self.output_sensors if s is not None}))
+
+    # -- parameters -----------------------------------------------------------------
+    def theta_vector(self, **overrides: float) -> np.ndarray:
+        """Nominal theta with some entries replaced (validated against their spec)."""
+        specs = {p.name: (i, p) for i, p in enumerate(self.parameters)}
+        th = self.theta_nominal.copy()
+        for key, value in overrides.items():
+            if key not in specs:
+                raise _unknown(key, list(specs), "override ")
+            i, spec = specs[key]
+            th[i] = spec.check(key, value)
+        return th
+
+    def theta_dict(self, theta=None) -> dict[str, float]:
+        th = self.theta_nominal if theta is None else np.asarray(theta, float).ravel()
+        return dict(zip(self.parameter_names, map(float, th), strict=True))
+
+    def parameter_index(self, name: str) -> int:
+        try:
+            return self.parameter_names.index(name)
+        except ValueError:
+            raise _unknown(name, self.parameter_names, "parameter ") from None
+
+    @property
+    def identity(self) -> dict:
+        """Model name, output selection and hashes of equations and parameters."""
+        ph = hashlib.sha256(np.ascontiguousarray(self.theta_nominal).tobytes()).hexdigest()
+        fh = hashlib.sha256((self.f.serialize() + self.h.serialize()).encode()).hexdigest()
+        return {
+            "model": self.name,
+            "outputs": list(self.output_names),
+            "parameter_hash": ph[:16],
+            "function_hash": fh[:16],
+            "params_source": self.params_source,
+        }
+
+    # -- selection ------------------------------------------------------------------
+    def select(self, sensors: Sequence[int] | None = None,
+               components: Sequence[int | str] | None = None) -> Model:
+        """Keep a subset of the outputs.
+
+        Parameters
+        ----------
+        sensors : sequence of int, optional
+            Sensor indices; all components of each are kept, in the order given.
+        components : sequence of int or str, optional
+            Output indices into the *current* output vector, or output names
+            (``"B_s5_z"``). Applied after ``sensors``.
+        """
+        index = list(self.output_index)
+        if sensors is not None:
+            known = {s.sensor for s in self.outputs if s.sensor is not None}
+            picked = []
+            for s in sensors:
+                if isinstance(s, bool) or not isinstance(s, int | np.integer) or s not in known:
+                    raise SelectionError(received(
+                        "sensor", s, f"a sensor index in 0..{max(known) if known else -1}"))
+                picked += [i for i in index if self.all_outputs[i].sensor == s]
+            index = picked
+        if components is not None:
+            names = [self.all_outputs[i].name for i in index]
+            picked = []
+            for c in components:
+                if isinstance(c, str) and c in names:
+                    picked.append(index[names.index(c)])
+                elif isinstance(c, int | np.integer) and not isinstance(c, bool) \
+                        and 0 <= c < len(index):
+                    picked.append(index[c])
+                else:
+                    raise SelectionError(received(
+                        "component", c, f"an output name or an index in 0..{len(index) - 1}"))
+            index = picked
+        if not index:
+            raise SelectionError(received("selection", [], "at least one output"))
+        if len(set(index)) != len(index):
+            raise SelectionError(received("selection", index, "no output selected twice"))
+        y_full = self.h_full_expr
+        y = y_full[index]
+        h = ca.Function("h", [self.x, self.u, self.theta], [y], ["x", "u", "theta"], ["y"])
+        noise = np.full(len(index), float(self.noise_std[0]))
+        return replace(self, output_index=tuple(index), y=y, h=h, noise_std=noise)
+
+    @property
+    def h_full_expr(self) -> ca.SX:
+        return self.extras["_y_full"](self.x, self.u, self.theta)
+
+    # -- other views ----------------------------------------------------------------
+    def sympy_model(self) -> dict:
+        """The same equations as plain sympy expressions (independent reference).
+
+        Returns a dict with sympy ``x``, ``u``, ``theta`` symbol matrices and the
+        ``xdot`` and ``y`` expressions (selected outputs), fully substituted.
+        """
+        d = self.definition
+        xs = sp.Matrix(sp.symbols(f"x0:{self.n_x}", real=True))
+        us = sp.Matrix(sp.symbols(f"u0:{self.n_u}", real=True))
+        ths = sp.Matrix(sp.symbols(self.parameter_names, real=True))
+        out = d.equations(SympyOps, xs, us, dict(zip(self.parameter_names, ths, strict=True)),
+                          self.structure)
+        y = sp.Matrix(out["y"])[list(self.output_index), :]
+        return {"x": xs, "u": us, "theta": ths, "xdot": sp.Matrix(out["xdot"]), "y": y}
+
+    def equations(self) -> list[Equation]:
+        """The model's named definitions in order, as sympy equations (for display)."""
+        ops = DisplayOps()
+        d = self.definition
+        xs = sp.Matrix([sp.Symbol(n) for n in self.state_names])
+        us = sp.Matrix([sp.Symbol(n) for n in self.input_names])
+        th = {p.name: sp.Symbol(p.name) for p in self.parameters}
+        d.equations(ops, xs, us, th, self.structure)
+        return ops.equations
+
+    def describe(self) -> dict:
+        """Machine-readable description (what ``workbench model show --json`` prints)."""
+        sig = lambda s: {k: v for k, v in s.__dict__.items() if v not in (None, "")}  # noqa: E731
+        return {
+            "model": self.name,
+            "description": self.definition.description,
+            "identity": self.identity,
+            "states": [sig(s) for s in self.states],
+            "inputs": [sig(s) for s in self.inputs],
+            "outputs": [sig(s) for s in self.outputs],
+            "parameters": [
+                {"name": p.name, "unit": p.unit, "nominal": float(v),
+                 "description": p.description, "source": p.source}
+                for p, v in zip(self.parameters, self.theta_nominal, strict=True)
+            ],
+            "structure": dict(self.structure),
+            "workspace": {s: list(map(float, b))
+                          for s, b in zip(self.state_names, self.workspace, strict=True)},
+            "noise_std": float(self.noise_std[0]),
+            "u_nominal": dict(zip(self.input_names, map(float, self.u_nominal), strict=True)),
+            "sensor_positions_m": self.sensor_positions.tolist(),
+            "functions": {
+                "f": _signature(self.f), "h": _signature(self.h),
+                **{k: _signature(v) for k, v in self.extras.items() if not k.startswith("_")},
+            },
+            "equations": [
+                {"name": e.name, "eq": e.eq, "description": e.description, "latex": e.latex()}
+                for e in self.equations()
+            ],
+        }
+
+
+def _signature(fn: ca.Function) -> dict:
+    return {
+        "inputs": {fn.name_in(i): list(fn.size_in(i)) for i in range(fn.n_in())},
+        "outputs": {fn.name_out(i): list(fn.size_out(i)) for i in range(fn.n_out())},
+    }
+
+
+# --------------------------------------------------------------------------- loading
+def _resolve(name_or_path: str | Path):
+    """Return the model package module for a registered name or a directory path."""
+    p = Path(name_or_path)
+    if p.is_dir() or str(name_or_path).endswith(".py") or "/" in str(name_or_path):
+        init = p / "__init__.py" if p.is_dir() else p
+        if not init.is_file():
+            raise ModelError(received("model", str(name_or_path),
+                                      "a registered model name or a directory with __init__.py"))
+        mod_name = f"_workbench_model_{hashlib.sha1(str(init.resolve()).encode()).hexdigest()[:8]}"
+        spec = importlib.util.spec_from_file_location(
+            mod_name, init, submodule_search_locations=[str(init.parent)])
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[mod_name] = module
+        spec.loader.exec_module(module)
+        return module
+    found = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+    if str(name_or_path) not in found:
+        raise _unknown(str(name_or_path), list(found), "model ") from None
+    return importlib.import_module(found[str(name_or_path)].value)
+
+
+def available_models() -> list[str]:
+    """Names of the models registered under the ``workbench.models`` entry point."""
+    return sorted(ep.name for ep in entry_points(group=ENTRY_POINT_GROUP))
+
+
+def load_model(name_or_path: str | Path = "milliroller", *, params: str | Path | None = None,
+               overrides: Mapping[str, Any] | None = None) -> Model:
+    """Load, validate and build a model.
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        A registered model name (``"milliroller"``) or the directory of a model package.
+    params : path, optional
+        Parameter file (TOML) to use instead of the package's own.
+    overrides : mapping, optional
+        Parameter values (SI) replacing those of the file, validated like the file.
+
+    Raises
+    ------
+    ModelError, ParameterError
+    """
+    module = _resolve(name_or_path)
+    if not hasattr(module, "definition"):
+        raise ModelError(received("model", str(name_or_path), "a package defining definition()"))
+    d: ModelDefinition = module.definition()
+    path = Path(params) if params is not None else d.params_file
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ParameterError(received("params", str(path), "an existing TOML file")) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ParameterError(f"{path}: not valid TOML ({exc})") from None
+    values, structure, workspace, noise, u_nominal = validate_config(d, raw, overrides)
+    return build_model(d, values, structure, workspace, noise, u_nominal, str(path))
+
+
+def build_model(d: ModelDefinition, values: Mapping[str, float], structure: Mapping[str, int],
+                workspace: np.ndarray, noise: float, u_nominal: np.ndarray,
+                source: str = "") -> Model:
+    """Build the CasADi functions of a definition (values already validated)."""
+    names = [p.name for p in d.parameters]
+    x = ca.SX.sym("x", len(d.states))
+    u = ca.SX.sym("u", len(d.inputs))
+    theta = ca.SX.sym("theta", len(names))
+    th = {n: theta[i] for i, n in enumerate(names)}
+    out = d.equations(CasadiOps, x, u, th, structure)
+    outputs = tuple(d.outputs(structure))
+    y = out["y"]
+    if y.numel() != len(outputs) or out["xdot"].numel() != len(d.states):
+        raise ModelError(
+            f"model {d.name}: equations give {out['xdot'].numel()} state derivatives and "
+            f"{y.numel()} outputs; the definition names {len(d.states)} and {len(outputs)}")
+    f = ca.Function("f", [x, u, theta], [out["xdot"]], ["x", "u", "theta"], ["xdot"])
+    h = ca.Function("h", [x, u, theta], [y], ["x", "u", "theta"], ["y"])
+    extras = {"_y_full": ca.Function("y_full", [x, u, theta], [y])}
+    for e in d.extras:
+        extras[e.name] = ca.Function(e.name, [u, theta], [out[e.name]], ["u", "theta"], [e.output])
+    sensors = ca.Function("sensor_positions", [theta], [out["sensor_positions"]],
+                          ["theta"], ["p_s"])
+    return Model(
+        definition=d,
+        theta_nominal=np.array([values[n] for n in names]),
+        structure=dict(structure),
+        workspace=workspace,
+        noise_std=np.full(len(outputs), noise),
+        u_nominal=np.asarray(u_nominal, float),
+        output_index=tuple(range(len(outputs))),
+        x=x, u=u, theta=theta, xdot=out["xdot"], y=y, f=f, h=h, extras=extras,
+        sensor_function=sensors, params_source=source, all_outputs=outputs,
+    )
+
+
+def model_json(model: Model) -> str:
+    return json.dumps(model.describe(), indent=2)

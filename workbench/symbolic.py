@@ -1,0 +1,193 @@
+"""Backends that let a model state its equations once and get CasADi and sympy from them.
+
+A model's ``equations(ops, x, u, theta, structure)`` uses only the operations of an
+``ops`` object. Three backends implement them:
+
+* :class:`CasadiOps` builds ``casadi.SX`` graphs: the functions every later stage uses.
+* :class:`SympyOps` builds plain sympy expressions: the independent symbolic
+  reference the tests differentiate with sympy to check CasADi's AD.
+* :class:`DisplayOps` records every ``ops.define(...)`` as one named equation in terms
+  of the quantities defined before it, for ``workbench model show`` and the notebooks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import sympy as sp
+
+
+class CasadiOps:
+    """Operations on ``casadi.SX`` column vectors and matrices."""
+
+    name = "casadi"
+    pi = ca.pi
+
+    @staticmethod
+    def vec(*entries):
+        return ca.vertcat(*entries)
+
+    @staticmethod
+    def rows(v, start, stop):
+        return v[start:stop]
+
+    @staticmethod
+    def stack(vectors):
+        """Stack column vectors into one long column (sensor-major layouts)."""
+        return ca.vertcat(*vectors)
+
+    @staticmethod
+    def eye(n):
+        return ca.SX.eye(n)
+
+    sqrt = staticmethod(ca.sqrt)
+    log = staticmethod(ca.log)
+    dot = staticmethod(ca.dot)
+    cross = staticmethod(ca.cross)
+    jacobian = staticmethod(ca.jacobian)
+
+    @staticmethod
+    def norm(v):
+        return ca.sqrt(ca.dot(v, v))
+
+    @staticmethod
+    def solve(A, b):
+        """Symbolic solution of the square linear system ``A q = b``."""
+        return ca.solve(A, b)
+
+    @staticmethod
+    def define(name, expr, eq="", description=""):
+        return expr
+
+
+class SympyOps:
+    """The same operations on sympy column matrices (fully substituted expressions)."""
+
+    name = "sympy"
+    pi = sp.pi
+
+    @staticmethod
+    def vec(*entries):
+        return sp.Matrix(entries)
+
+    @staticmethod
+    def rows(v, start, stop):
+        return v[start:stop, :]
+
+    @staticmethod
+    def stack(vectors):
+        return sp.Matrix.vstack(*vectors)
+
+    @staticmethod
+    def eye(n):
+        return sp.eye(n)
+
+    sqrt = staticmethod(sp.sqrt)
+    log = staticmethod(sp.log)
+
+    @staticmethod
+    def dot(a, b):
+        return (a.T * b)[0, 0]
+
+    @staticmethod
+    def cross(a, b):
+        return a.cross(b)
+
+    @staticmethod
+    def jacobian(expr, var):
+        return sp.Matrix(expr).jacobian(var)
+
+    @staticmethod
+    def norm(v):
+        return sp.sqrt((v.T * v)[0, 0])
+
+    @staticmethod
+    def solve(A, b):
+        return sp.Matrix(A).LUsolve(sp.Matrix(b))
+
+    @staticmethod
+    def define(name, expr, eq="", description=""):
+        return expr
+
+
+@dataclass(frozen=True)
+class Equation:
+    """One named definition of a model, as the model states it.
+
+    Attributes
+    ----------
+    name : str
+        Symbol of the defined quantity (``"B"``, ``"f_t"``).
+    eq : str
+        Paper equation number(s), e.g. ``"(1)"``; empty where the model adds a step.
+    description : str
+        One line of prose.
+    lhs, rhs : sympy expression or Matrix
+        The quantity and its definition in terms of earlier quantities.
+    """
+
+    name: str
+    eq: str
+    description: str
+    lhs: object
+    rhs: object
+
+    def latex(self) -> str:
+        return f"{sp.latex(self.lhs)} = {sp.latex(self.rhs)}"
+
+    def pretty(self) -> str:
+        return sp.pretty(sp.Eq(self.lhs, self.rhs, evaluate=False), use_unicode=True)
+
+
+class DisplayOps(SympyOps):
+    """Sympy backend that records each ``define`` and returns a placeholder symbol.
+
+    Use a fresh instance per model; ``equations`` holds the record afterwards.
+    """
+
+    name = "display"
+
+    def __init__(self):
+        self.equations: list[Equation] = []
+
+    @staticmethod
+    def _component_names(name, n):
+        return [f"{name}_{c}" for c in "xyz"] if n == 3 else [f"{name}_{i}" for i in range(n)]
+
+    def define(self, name, expr, eq="", description=""):
+        if isinstance(expr, sp.MatrixExpr) and not isinstance(expr, sp.MatrixBase):
+            lhs = sp.MatrixSymbol(name, *expr.shape)
+            self.equations.append(Equation(name, eq, description, lhs, expr))
+            return lhs
+        if isinstance(expr, sp.MatrixBase):
+            if expr.shape[1] == 1:
+                lhs = sp.Matrix([sp.Symbol(s) for s in self._component_names(name, expr.shape[0])])
+            else:
+                lhs = sp.Matrix(
+                    expr.shape[0], expr.shape[1],
+                    lambda i, j: sp.Symbol(f"{name}_{i}{j}"),
+                )
+        else:
+            lhs = sp.Symbol(name)
+        self.equations.append(Equation(name, eq, description, lhs, expr))
+        return lhs
+
+    @staticmethod
+    def rows(v, start, stop):
+        return sp.Matrix(v[start:stop, :])
+
+    @staticmethod
+    def solve(A, b):
+        # Show the solution as A^-1 b instead of expanding a symbolic inverse.
+        n = A.shape[0]
+        return sp.MatMul(sp.Inverse(sp.MatrixSymbol("A", n, n)), sp.MatrixSymbol("b", n, 1))
+
+    @staticmethod
+    def jacobian(expr, var):
+        # Placeholders carry no dependence on ``var``: show the Jacobian by name.
+        expr = sp.Matrix(expr)
+        return sp.Matrix(
+            expr.shape[0], len(var),
+            lambda i, j: sp.Symbol(f"∂{expr[i]}/∂{var[j]}"),
+        )
