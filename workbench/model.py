@@ -137,6 +137,11 @@ class ModelDefinition:
         across several keys (e.g. film height below the roller radius).
     params_file : Path
         The package's validated parameter file.
+    feedforward : callable, optional
+        ``feedforward(ops, x, r, theta) -> u``: the open-loop input law u = U(x̄, r)
+        of eq. (13), where ``r`` holds the scenario coordinates named in ``scenario``
+        (for the milli-roller: rolling heading and actuator phase, rad). Later stages
+        sweep ``r`` to cover "every input the actuator produces".
     check_inputs : callable
         ``check_inputs(values)`` raises :class:`ParameterError` for an input vector
         that breaks the model's assumptions (e.g. a non-unit rotation axis).
@@ -154,6 +159,8 @@ class ModelDefinition:
     check: Callable[[Mapping[str, float], Mapping[str, int]], None] = lambda values, s: None
     check_inputs: Callable[[Mapping[str, float]], None] = lambda values: None
     extras: tuple[ExtraSpec, ...] = ()
+    feedforward: Callable[..., object] | None = None
+    scenario: tuple[Signal, ...] = ()
     deviations: str = ""
 
 
@@ -250,6 +257,9 @@ class Model:
         ``f(x, u, theta) -> xdot``, eq. (12).
     h : casadi.Function
         ``h(x, u, theta) -> y`` restricted to the selected outputs.
+    U : casadi.Function or None
+        ``U(x, r, theta) -> u``, the feed-forward input law of eq. (13) over the
+        scenario coordinates ``r`` (see :attr:`scenario`).
     extras : dict of casadi.Function
         Further functions of ``(u, theta)`` (for the milli-roller ``b_act``, the
         actuator field at every sensor: the map the estimator subtracts).
@@ -281,6 +291,7 @@ class Model:
     h: ca.Function
     extras: dict
     sensor_function: ca.Function
+    U: ca.Function | None
     params_source: str
     all_outputs: tuple[Signal, ...] = field(repr=False, default=())
 
@@ -304,6 +315,11 @@ class Model:
     @property
     def parameters(self) -> tuple[ParameterSpec, ...]:
         return self.definition.parameters
+
+    @property
+    def scenario(self) -> tuple[Signal, ...]:
+        """Names and units of the scenario coordinates ``r`` of :attr:`U`."""
+        return self.definition.scenario
 
     state_names = property(lambda self: [s.name for s in self.states])
     state_units = property(lambda self: [s.unit for s in self.states])
@@ -468,8 +484,10 @@ class Model:
             "noise_std": float(self.noise_std[0]),
             "u_nominal": dict(zip(self.input_names, map(float, self.u_nominal), strict=True)),
             "sensor_positions_m": self.sensor_positions.tolist(),
+            "scenario": [sig(s) for s in self.scenario],
             "functions": {
                 "f": _signature(self.f), "h": _signature(self.h),
+                **({"U": _signature(self.U)} if self.U is not None else {}),
                 **{k: _signature(v) for k, v in self.extras.items() if not k.startswith("_")},
             },
             "equations": [
@@ -566,6 +584,11 @@ def build_model(d: ModelDefinition, values: Mapping[str, float], structure: Mapp
     extras = {"_y_full": ca.Function("y_full", [x, u, theta], [y])}
     for e in d.extras:
         extras[e.name] = ca.Function(e.name, [u, theta], [out[e.name]], ["u", "theta"], [e.output])
+    U = None
+    if d.feedforward is not None:
+        r = ca.SX.sym("r", len(d.scenario))
+        U = ca.Function("U", [x, r, theta], [d.feedforward(CasadiOps, x, r, th)],
+                        ["x", "r", "theta"], ["u"])
     sensors = ca.Function("sensor_positions", [theta], [out["sensor_positions"]],
                           ["theta"], ["p_s"])
     return Model(
@@ -577,7 +600,7 @@ def build_model(d: ModelDefinition, values: Mapping[str, float], structure: Mapp
         u_nominal=np.asarray(u_nominal, float),
         output_index=tuple(range(len(outputs))),
         x=x, u=u, theta=theta, xdot=out["xdot"], y=y, f=f, h=h, extras=extras,
-        sensor_function=sensors, params_source=source, all_outputs=outputs,
+        sensor_function=sensors, U=U, params_source=source, all_outputs=outputs,
     )
 
 

@@ -43,6 +43,8 @@ class CasadiOps:
 
     sqrt = staticmethod(ca.sqrt)
     log = staticmethod(ca.log)
+    sin = staticmethod(ca.sin)
+    cos = staticmethod(ca.cos)
     dot = staticmethod(ca.dot)
     cross = staticmethod(ca.cross)
     jacobian = staticmethod(ca.jacobian)
@@ -85,6 +87,8 @@ class SympyOps:
 
     sqrt = staticmethod(sp.sqrt)
     log = staticmethod(sp.log)
+    sin = staticmethod(sp.sin)
+    cos = staticmethod(sp.cos)
 
     @staticmethod
     def dot(a, b):

@@ -175,6 +175,29 @@ def equations(ops, x, u, th, structure):
     }
 
 
+def feedforward(ops, x, r, th):
+    """Open-loop input u = U(x̄, r) of eq. (13) and Sec. II-E, r = (heading ψ, phase φ).
+
+    To roll along the in-plane heading d̂ = (cos ψ, sin ψ, 0) the roller must rotate
+    about ω̂ = N × d̂ (then v ∥ ω̂ × N = d̂); the actuator rotates about
+    Ω̂ = H ω̂ / |H ω̂| and its dipole is m_a = |m_a| exp(φ S(Ω̂)) m̂_o, with
+    m̂_o the unit projection of N on the plane normal to Ω̂ (never degenerate: for an
+    in-plane ω̂, H ω̂ always has an in-plane part).
+    """
+    N = ops.vec(0, 0, 1)
+    p = ops.vec(x[0], x[1], th["z_r"])
+    P = p / ops.norm(p)
+    H = 3 * (P @ P.T) - ops.eye(3)
+    heading = ops.vec(ops.cos(r[0]), ops.sin(r[0]), 0)
+    omega_hat = ops.cross(N, heading)
+    w = H @ omega_hat
+    Omega_hat = w / ops.norm(w)
+    mo = N - Omega_hat * ops.dot(N, Omega_hat)
+    mo = mo / ops.norm(mo)
+    m_hat = ops.cos(r[1]) * mo + ops.sin(r[1]) * ops.cross(Omega_hat, mo)
+    return ops.vec(th["m_a"] * m_hat, Omega_hat)
+
+
 def check(v, structure):
     """Constraints across several parameters (one clear error per violation)."""
     if not v["delta"] < DELTA_OVER_R_MAX * v["R"]:
@@ -234,5 +257,8 @@ def definition() -> ModelDefinition:
         check_inputs=check_inputs,
         extras=(ExtraSpec("b_act", "b_act", "T",
                           "actuator field at every sensor (the pre-calculated map, eq. (1))"),),
+        feedforward=feedforward,
+        scenario=(Signal("heading", "rad", "rolling direction, from +x toward +y"),
+                  Signal("phase", "rad", "actuator rotation angle exp(phase S(Omega_hat))")),
         deviations="docs/model.md",
     )
