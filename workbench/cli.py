@@ -8,6 +8,7 @@ and exit code 2; nothing else is caught, so a bug still shows its traceback.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from pathlib import Path
@@ -123,6 +124,10 @@ def add_model(sub) -> None:
 
 COMMANDS = [add_model]
 
+# Stage modules, each defining ``add_command(subparsers)``; imported when the parser is
+# built so that ``workbench --help`` lists every stage.
+STAGES: list[str] = []
+
 
 # --------------------------------------------------------------------------- entry point
 def build_parser() -> argparse.ArgumentParser:
@@ -134,6 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in COMMANDS:
         add(sub)
+    for name in STAGES:
+        importlib.import_module(name).add_command(sub)
     return parser
 
 
