@@ -1,7 +1,8 @@
 """The ``workbench`` command line: thin argument parsing over the library functions.
 
-Every subcommand registers itself in :data:`COMMANDS` through ``add_<name>(subparsers)``
-and sets ``func`` on its parser. Any :class:`WorkbenchError` becomes one line on stderr
+Every subcommand registers itself through ``add_<name>(subparsers)`` (in
+:data:`COMMANDS`, or ``add_command`` of a module listed in :data:`STAGES`) and sets
+``func`` on its parser. Any :class:`WorkbenchError` becomes one line on stderr
 and exit code 2; nothing else is caught, so a bug still shows its traceback.
 """
 
