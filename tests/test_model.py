@@ -1,0 +1,334 @@
+"""Foundation: the milli-roller model against independent references and physics pins.
+
+References: Magpylib (field of a dipole and of a uniformly magnetised sphere), sympy
+(symbolic differentiation of the same equations), central finite differences, and an
+independent numpy implementation of the closed-form velocity of docs/model.md.
+"""
+
+import math
+
+import casadi as ca
+import magpylib as mp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import workbench as wb
+
+MU0 = 1.25663706127e-6
+
+
+@pytest.fixture(scope="module")
+def model():
+    return wb.load_model("milliroller")
+
+
+def ev(fn, *args):
+    return np.array(fn(*args)).ravel()
+
+
+def unit(v):
+    v = np.asarray(v, float)
+    return v / np.linalg.norm(v)
+
+
+def random_input(rng, m_a=28.6):
+    return np.concatenate([m_a * unit(rng.normal(size=3)), unit(rng.normal(size=3))])
+
+
+# ----------------------------------------------------------------- Magpylib oracle, eqs (1), (16)
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_actuator_field_matches_magpylib_dipole_and_sphere(model, seed):
+    rng = np.random.default_rng(seed)
+    # Random sensor geometry (moves every sensor) and a random actuator dipole.
+    th = model.theta_vector(z_s=rng.uniform(0.05, 0.13), pitch_x=rng.uniform(2e-3, 0.03),
+                            pitch_y=rng.uniform(2e-3, 0.03))
+    u = random_input(rng)
+    ps = model.sensor_positions_at(th)
+    ours = ev(model.extras["b_act"], u, th).reshape(-1, 3)
+    dip = mp.misc.Dipole(position=(0, 0, 0), moment=u[:3]).getB(ps)
+    R_a = th[model.parameter_index("R_a")]
+    volume = 4 / 3 * math.pi * R_a**3
+    sphere = mp.magnet.Sphere(position=(0, 0, 0), diameter=2 * R_a,
+                              polarization=MU0 * u[:3] / volume).getB(ps)
+    np.testing.assert_allclose(ours, dip, rtol=1e-9, atol=0)
+    np.testing.assert_allclose(ours, sphere, rtol=1e-9, atol=0)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_roller_field_matches_magpylib(model, seed):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-0.025, 0.025, size=2)
+    u = random_input(rng)
+    th = model.theta_nominal
+    p = np.array([x[0], x[1], th[model.parameter_index("z_r")]])
+    B = mp.misc.Dipole(position=(0, 0, 0), moment=u[:3]).getB(p)
+    m_r = th[model.parameter_index("m_r")]
+    roller = mp.misc.Dipole(position=p, moment=m_r * B / np.linalg.norm(B))
+    ref = roller.getB(model.sensor_positions).ravel()
+    np.testing.assert_allclose(ev(model.h, x, u, th), ref, rtol=1e-9, atol=0)
+    # and the same roller as a uniformly magnetised 5 mm sphere
+    R = th[model.parameter_index("R")]
+    pol = MU0 * m_r * B / np.linalg.norm(B) / (4 / 3 * math.pi * R**3)
+    sphere = mp.magnet.Sphere(position=p, diameter=2 * R, polarization=pol)
+    np.testing.assert_allclose(ev(model.h, x, u, th), sphere.getB(model.sensor_positions).ravel(),
+                               rtol=1e-9, atol=0)
+
+
+# ----------------------------------------------------------------- the paper's own figures
+def test_actuator_field_about_1p5_mT_at_15_cm_over_a_rotation(model):
+    """Sec. IV-A: 'an average field of 1.5 mT at distance of 15 cm'."""
+    th = model.theta_nominal
+    x = np.zeros(2)  # roller centre plane z_r = 15 cm, on the axis
+    phases = np.linspace(0, 2 * np.pi, 360, endpoint=False)
+    # Roll along +x at the centre: the dipole turns in the x-z plane.
+    u = [ev(model.U, x, [0.0, ph], th) for ph in phases]
+    B = np.array([mp.misc.Dipole(position=(0, 0, 0), moment=ui[:3]).getB([0, 0, 0.15])
+                  for ui in u])
+    mean = np.linalg.norm(B, axis=1).mean()
+    # The dipole model gives 1.31 mT (|B| between 0.85 and 1.70 mT): "about 1.5 mT".
+    assert 1.2e-3 < mean < 1.8e-3
+
+
+def test_field_magnitudes_at_the_sensors(model):
+    th = model.theta_nominal
+    rng = np.random.default_rng(1)
+    act, rol = [], []
+    for _ in range(200):
+        x = rng.uniform(-0.025, 0.025, 2)
+        u = ev(model.U, x, rng.uniform(0, 2 * np.pi, 2), th)
+        act.append(np.abs(ev(model.extras["b_act"], u, th)).max())
+        rol.append(np.linalg.norm(ev(model.h, x, u, th).reshape(-1, 3), axis=1).max())
+    # Sec. IV-B: "the maximum actuating field measured by the sensors is 2 mT"; the
+    # dipole model at 12 cm spans 1.7 (equator) to 3.3 mT (axis): order 2 mT, within the
+    # sensors' +-5 mT range.
+    assert 1e-3 < np.median(act) < 5e-3 and max(act) < 5e-3
+    # The roller, 30 mm above the sensors: a few hundred uT.
+    assert 100e-6 < np.median(rol) < 600e-6
+
+
+# ----------------------------------------------------------------- physics pins
+def speed(model, x, u, th=None):
+    return ev(model.f, x, u, model.theta_nominal if th is None else th)
+
+
+def test_rolling_about_plus_y_moves_along_plus_x(model):
+    th = model.theta_nominal
+    for ph in np.linspace(0, 2 * np.pi, 12, endpoint=False):
+        u = ev(model.U, [0, 0], [0.0, ph], th)
+        # at the centre the feed-forward rolls the roller about +y
+        np.testing.assert_allclose(u[3:], [0, -1, 0], atol=1e-12)
+        v = speed(model, [0, 0], u)
+        assert v[0] > 0 and abs(v[1]) < 1e-9 * abs(v[0])
+
+
+def test_lateral_force_moves_the_roller_along_it(model):
+    """With no torque (k -> 0) and no friction only F_m acts: v is parallel to it."""
+    th = model.theta_vector(k=1e-12, mu_f=0.0)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        x = rng.uniform(-0.025, 0.025, 2)
+        u = random_input(rng)
+        p = np.array([*x, 0.15])
+        # independent force: |m| grad |B| by central differences of Magpylib's field
+        def Bn(q):
+            return np.linalg.norm(mp.misc.Dipole(position=(0, 0, 0), moment=u[:3]).getB(q))
+        h = 1e-6
+        grad = np.array([(Bn(p + h * e) - Bn(p - h * e)) / (2 * h) for e in np.eye(3)])
+        F = 0.07 * grad[:2]
+        v = speed(model, x, u, th)
+        cosang = v @ F / np.linalg.norm(v) / np.linalg.norm(F)
+        assert cosang > 1 - 1e-6
+
+
+@settings(max_examples=25, deadline=None)
+@given(phi=st.floats(0, 2 * np.pi), seed=st.integers(0, 2**32 - 1))
+def test_velocity_field_equivariant_under_rotation_about_z(model, phi, seed):
+    rng = np.random.default_rng(seed)
+    c, s = math.cos(phi), math.sin(phi)
+    Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    x = rng.uniform(-0.02, 0.02, 2)
+    u = random_input(rng)
+    v = speed(model, x, u)
+    xr = (Rz @ [*x, 0])[:2]
+    ur = np.concatenate([Rz @ u[:3], Rz @ u[3:]])
+    np.testing.assert_allclose(speed(model, xr, ur), (Rz @ [*v, 0])[:2],
+                               rtol=1e-9, atol=1e-9 * np.linalg.norm(v))
+
+
+def test_velocity_scales_as_one_over_viscosity(model):
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        x, u = rng.uniform(-0.025, 0.025, 2), random_input(rng)
+        v1 = speed(model, x, u, model.theta_vector(eta=1.0))
+        v3 = speed(model, x, u, model.theta_vector(eta=3.0))
+        # round-off of the 5x5 solve: 1e-10 relative to the speed
+        np.testing.assert_allclose(v3, v1 / 3, rtol=0, atol=1e-10 * np.linalg.norm(v1))
+
+
+def test_output_equivariant_under_half_turn_with_sensor_permutation(model):
+    """The 4x4 grid maps onto itself under a half turn about z: sensor i -> 15 - i."""
+    Rz = np.diag([-1.0, -1.0, 1.0])
+    rng = np.random.default_rng(5)
+    th = model.theta_nominal
+    for _ in range(10):
+        x, u = rng.uniform(-0.025, 0.025, 2), random_input(rng)
+        y = ev(model.h, x, u, th).reshape(16, 3)
+        yr = ev(model.h, -x, np.concatenate([Rz @ u[:3], Rz @ u[3:]]), th).reshape(16, 3)
+        np.testing.assert_allclose(yr[::-1], y @ Rz.T, rtol=1e-9, atol=1e-18)
+
+
+def test_near_wall_reciprocity(model):
+    """6 f_r = 8 T_t (symmetric resistance matrix) to the printed 3 digits, eqs. (5), (10)."""
+    for dr in [1e-3, 1e-2, 0.05, 0.1]:
+        L = math.log(dr)
+        f_r = -2 / 15 * L - 0.2526
+        T_t = -1 / 10 * L - 0.189
+        assert abs(6 * f_r - 8 * T_t) < 5e-3
+
+
+def test_printed_eq11_denominator_is_negative_with_paper_values(model):
+    """Eq. (11) as printed: C = 24 pi eta R^2 (f_r T_t - f_t T_r) < 0 (a slip of sign)."""
+    th = model.theta_dict()
+    L = math.log(th["delta"] / th["R"])
+    f_t, f_r = 8 / 15 * L - 0.9588, -2 / 15 * L - 0.2526
+    T_t, T_r = -1 / 10 * L - 0.189, 2 / 5 * L - 0.3817
+    assert f_r * T_t - f_t * T_r < 0
+    assert f_t * T_r - f_r * T_t > 0
+
+
+def reference_velocity(th, x, u):
+    """Independent numpy closed form v = [-4 R T_r F + 3 f_r (T x N)] / (24 pi eta R^2 D)."""
+    R, eta = th["R"], th["eta"]
+    N = np.array([0.0, 0.0, 1.0])
+    p = np.array([x[0], x[1], th["z_r"]])
+    dip = mp.misc.Dipole(position=(0, 0, 0), moment=u[:3])
+    B = dip.getB(p)
+    Bn = np.linalg.norm(B)
+    m = th["m_r"] * B / Bn
+    h = 1e-7  # (m . grad) B by central differences, m held fixed
+    F_m = sum(m[j] * (dip.getB(p + h * e) - dip.getB(p - h * e)) / (2 * h)
+              for j, e in enumerate(np.eye(3)))
+    L = math.log(th["delta"] / R)
+    f_t, f_r = 8 / 15 * L - 0.9588, -2 / 15 * L - 0.2526
+    T_t, T_r = -1 / 10 * L - 0.189, 2 / 5 * L - 0.3817
+    P = p / np.linalg.norm(p)
+    Hinv = (3 * np.outer(P, P) - 2 * np.eye(3)) / 2
+    w = unit(Hinv @ u[3:])
+    W = (th["rho_r"] - th["rho_f"]) * 4 / 3 * math.pi * R**3 * th["g"]
+    s = np.cross(w, N)
+    F_c = -th["mu_f"] * W * s / math.sqrt(s @ s + th["eps_v"] ** 2)
+    F = np.array([F_m[0], F_m[1], 0.0]) + F_c
+    T = th["k"] * th["m_r"] * Bn * w + np.cross(-R * N, F_c)
+    D = f_t * T_r - f_r * T_t
+    return ((-4 * R * T_r * F + 3 * f_r * np.cross(T, N)) / (24 * math.pi * eta * R**2 * D))[:2]
+
+
+def test_symbolic_balance_solution_equals_closed_form(model):
+    """f solves (2), (7) symbolically; compare with the closed form of docs/model.md."""
+    rng = np.random.default_rng(6)
+    th = model.theta_dict()
+    for _ in range(20):
+        x, u = rng.uniform(-0.025, 0.025, 2), random_input(rng)
+        np.testing.assert_allclose(speed(model, x, u), reference_velocity(th, x, u),
+                                   rtol=1e-6, atol=1e-12)
+
+
+def test_friction_never_reverses_the_motion(model):
+    """Coulomb friction (6) acts against the rolling direction v_hat; it may slow the
+    roller but must not overturn a motion along the commanded heading."""
+    th0 = model.theta_vector(mu_f=0.0)
+    th = model.theta_nominal
+    g = np.linspace(-0.025, 0.025, 11)
+    a = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    X, Y, PSI, PH = (v.ravel() for v in np.meshgrid(g, g, a, a, indexing="ij"))
+    xs, rs = np.vstack([X, Y]), np.vstack([PSI, PH])
+    n = xs.shape[1]
+    us = np.array(model.U.map(n)(xs, rs, th))
+    heading = np.vstack([np.cos(PSI), np.sin(PSI)])
+    along = lambda t: np.sum(np.array(model.f.map(n)(xs, us, t)) * heading, axis=0)  # noqa: E731
+    free, rubbed = along(th0), along(th)
+    assert np.all(rubbed[free > 0] > 0)
+    assert np.all(rubbed < free)  # and friction always brakes along the heading
+
+
+# ----------------------------------------------------------------- derivatives three ways
+def test_jacobians_agree_with_sympy_and_finite_differences(model):
+    import sympy as sp
+
+    sm = model.sympy_model()
+    Jf_sym = sm["xdot"].jacobian(sm["x"])
+    Jh_sym = sm["y"][:6, :].jacobian(sm["x"])  # two sensors keep sympy fast
+    args = [*sm["x"], *sm["u"], *sm["theta"]]
+    f_sym = sp.lambdify(args, Jf_sym, "mpmath")
+    h_sym = sp.lambdify(args, Jh_sym, "mpmath")
+    Jf = ca.Function("Jf", [model.x, model.u, model.theta], [ca.jacobian(model.xdot, model.x)])
+    Jh = ca.Function("Jh", [model.x, model.u, model.theta], [ca.jacobian(model.y, model.x)])
+    rng = np.random.default_rng(7)
+    th = model.theta_nominal
+    for _ in range(5):
+        x = rng.uniform(-0.025, 0.025, 2)
+        u = ev(model.U, x, rng.uniform(0, 2 * np.pi, 2), th)
+        a = [*x, *u, *th]
+        ad_f, ad_h = np.array(Jf(x, u, th)), np.array(Jh(x, u, th))[:6]
+        sy_f = np.array(f_sym(*a).tolist(), dtype=float)
+        sy_h = np.array(h_sym(*a).tolist(), dtype=float)
+        hstep = 1e-6
+        fd_f = np.column_stack([(speed(model, x + hstep * e, u) - speed(model, x - hstep * e, u))
+                                / (2 * hstep) for e in np.eye(2)])
+        fd_h = np.column_stack([(ev(model.h, x + hstep * e, u, th) - ev(model.h, x - hstep * e,
+                                 u, th))[:6] / (2 * hstep) for e in np.eye(2)])
+        np.testing.assert_allclose(ad_f, sy_f, rtol=1e-9, atol=1e-12 * np.abs(sy_f).max())
+        np.testing.assert_allclose(ad_h, sy_h, rtol=1e-9, atol=1e-12 * np.abs(sy_h).max())
+        np.testing.assert_allclose(ad_f, fd_f, rtol=1e-5, atol=1e-6 * np.abs(ad_f).max())
+        np.testing.assert_allclose(ad_h, fd_h, rtol=1e-5, atol=1e-6 * np.abs(ad_h).max())
+
+
+# ----------------------------------------------------------------- API
+def test_function_signatures(model):
+    assert model.f.name_in() == ["x", "u", "theta"] and model.f.name_out() == ["xdot"]
+    assert model.h.name_in() == ["x", "u", "theta"] and model.h.name_out() == ["y"]
+    assert model.n_y == 48 and model.output_names[:4] == ["B_s0_x", "B_s0_y", "B_s0_z", "B_s1_x"]
+    # sensor index = row*4 + col, col along +x, row along +y; grid centred on the z axis
+    ps = model.sensor_positions
+    np.testing.assert_allclose(ps[1] - ps[0], [0.007, 0, 0], atol=1e-15)
+    np.testing.assert_allclose(ps[4] - ps[0], [0, 0.014, 0], atol=1e-15)
+    np.testing.assert_allclose(ps.mean(axis=0), [0, 0, 0.12], atol=1e-15)
+
+
+def test_select_sensors_and_components(model):
+    th, u = model.theta_nominal, model.u_nominal
+    x = np.array([0.004, -0.003])
+    y = ev(model.h, x, u, th)
+    sub = model.select(sensors=[5, 0])
+    assert sub.output_names == ["B_s5_x", "B_s5_y", "B_s5_z", "B_s0_x", "B_s0_y", "B_s0_z"]
+    np.testing.assert_array_equal(ev(sub.h, x, u, th), y[[15, 16, 17, 0, 1, 2]])
+    sub2 = sub.select(components=["B_s0_z", 1])
+    assert sub2.output_names == ["B_s0_z", "B_s5_y"] and sub2.selected_sensors == (0, 5)
+    with pytest.raises(wb.SelectionError, match="sensor"):
+        model.select(sensors=[16])
+    with pytest.raises(wb.SelectionError, match="component"):
+        model.select(components=["B_s0_w"])
+    with pytest.raises(wb.SelectionError, match="at least one"):
+        model.select(sensors=[])
+
+
+def test_overrides_and_theta_is_symbolic(model):
+    """A parameter change needs no rebuild: the same Function, another theta."""
+    th = model.theta_vector(m_r=0.14)
+    x, u = np.array([0.01, 0.0]), model.u_nominal
+    np.testing.assert_allclose(ev(model.h, x, u, th), 2 * ev(model.h, x, u, model.theta_nominal),
+                               rtol=1e-12)
+    m2 = wb.load_model("milliroller", overrides={"m_r": 0.14})
+    np.testing.assert_array_equal(m2.theta_nominal, th)
+
+
+def test_equations_display(model):
+    eqs = model.equations()
+    numbers = {e.eq for e in eqs}
+    for n in ["(1)", "(3)", "(5)", "(6)", "(7)", "(8)", "(10)", "(16)"]:
+        assert n in numbers
+    assert all(e.latex() for e in eqs)
