@@ -168,12 +168,11 @@ class ModelDefinition:
 _TABLES = ("parameters", "structure", "workspace", "noise", "inputs")
 
 
-def _unknown(key: str, known: Sequence[str], where: str) -> ParameterError:
+def _unknown(key: str, known: Sequence[str], where: str, what: str = "key",
+             cls: type = ParameterError) -> Exception:
     close = difflib.get_close_matches(key, known, n=1)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
-    return ParameterError(
-        f"{where}{key}: unknown key{hint}; expected one of {', '.join(sorted(known))}"
-    )
+    return cls(f"{where}{key}: unknown {what}{hint}; expected one of {', '.join(sorted(known))}")
 
 
 def _check_table(table: Mapping, known: Sequence[str], where: str, required=True) -> None:
@@ -522,7 +521,8 @@ def _resolve(name_or_path: str | Path):
         return module
     found = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
     if str(name_or_path) not in found:
-        raise _unknown(str(name_or_path), list(found), "model ") from None
+        raise _unknown(str(name_or_path), list(found), "", "model name (or a model directory)",
+                       ModelError)
     return importlib.import_module(found[str(name_or_path)].value)
 
 
