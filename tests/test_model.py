@@ -134,8 +134,9 @@ def test_lateral_force_moves_the_roller_along_it(model):
         u = random_input(rng)
         p = np.array([*x, 0.15])
         # independent force: |m| grad |B| by central differences of Magpylib's field
-        def Bn(q):
-            return np.linalg.norm(mp.misc.Dipole(position=(0, 0, 0), moment=u[:3]).getB(q))
+        dip = mp.misc.Dipole(position=(0, 0, 0), moment=u[:3])
+        def Bn(q, dip=dip):
+            return np.linalg.norm(dip.getB(q))
         h = 1e-6
         grad = np.array([(Bn(p + h * e) - Bn(p - h * e)) / (2 * h) for e in np.eye(3)])
         F = 0.07 * grad[:2]

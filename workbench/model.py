@@ -229,7 +229,8 @@ def validate_config(
             and all(math.isfinite(v) for v in b) and b[0] < b[1]
         )
         if not ok:
-            raise ParameterError(received(f"workspace.{s}", b, "[low, high] in SI units, low < high"))
+            raise ParameterError(
+                received(f"workspace.{s}", b, "[low, high] in SI units, low < high"))
         workspace[i] = b
 
     _check_table(raw["noise"], ["std"], "noise.")
