@@ -605,5 +605,34 @@ def build_model(d: ModelDefinition, values: Mapping[str, float], structure: Mapp
     )
 
 
+def velocity_field(model: Model, r, n: int = 21, theta=None):
+    """The plant's velocity over the workspace for one scenario ``r`` of ``model.U``.
+
+    Parameters
+    ----------
+    r : array_like, shape (n_r,)
+        Scenario coordinates of the feed-forward law (milli-roller: heading, phase, rad).
+    n : int
+        Grid points per axis over the first two states' workspace bounds.
+
+    Returns
+    -------
+    X, Y : ndarray, shape (n, n)
+        Grid of the first two states (SI).
+    V : ndarray, shape (n_x, n, n)
+        ``f(x, U(x, r, theta), theta)`` at each grid point (SI).
+    """
+    if model.U is None:
+        raise ModelError(f"model {model.name}: has no feed-forward law U to drive the plant")
+    th = model.theta_nominal if theta is None else np.asarray(theta, float)
+    xs = [np.linspace(lo, hi, n) for lo, hi in model.workspace[:2]]
+    X, Y = np.meshgrid(*xs, indexing="xy")
+    pts = np.zeros((model.n_x, n * n))
+    pts[0], pts[1] = X.ravel(), Y.ravel()
+    u = model.U.map(n * n)(pts, np.asarray(r, float), th)
+    V = np.array(model.f.map(n * n)(pts, u, th)).reshape(model.n_x, n, n)
+    return X, Y, V
+
+
 def model_json(model: Model) -> str:
     return json.dumps(model.describe(), indent=2)
