@@ -1,0 +1,814 @@
+"""C generation of the embedded observer and the hardware loop -> :class:`GeneratedCode`.
+
+From any :class:`~workbench.model.Model` and a gain function ``L(x̄, u, θ)`` (the gain
+directory contract: ``gain.casadi`` + ``gains.json``) this module builds three CasADi
+functions and writes them as C99 with ``casadi.CodeGenerator``:
+
+``obs_step(x_hat, x_bar, u, y, valid, theta, dt) -> (x_next, y_hat, status)``
+    One sample of the observer (13), x̂' = f(x̂, ū, θ) + L(x̄, ū, θ)(y − h(x̂, ū, θ)),
+    integrated over ``dt`` with explicit Euler or classical RK4 (y, ū, x̄ held over the
+    step). Outputs with ``valid = 0`` (saturated or non-finite) do not enter the residual.
+``preprocess(counts, b_earth, u, theta) -> (y, valid, status)``
+    Raw sensor counts -> field in tesla (``counts * lsb``), minus the Earth-field
+    calibration, minus the actuator's field at each sensor (the model extra named by
+    ``actuator_field``: the paper's "pre-calculated map", eq. (1)), with saturation flags.
+``actuate(x, r, rate, coil_map, theta) -> (u, current, status)``
+    The feed-forward input u = U(x, r, θ) of eq. (13) (for the milli-roller: actuator
+    dipole m̂_d and rotation axis Ω̂ = H ω̂ / |H ω̂|), and the coil currents of eq. (19),
+    I = 𝓑⁻¹ (2 M_a R_a² |Ω|² / (5 |m_a|)) m̂_d, with 𝓑 (T/A) a run-time input and M_a, R_a
+    entries of θ named in :class:`CoilLaw`.
+
+Every function guards its results: a non-finite or out-of-range value never reaches an
+output; a status bit mask (a real holding an integer, bits in :data:`STATUS_BITS`) says
+what was replaced. Beside them a hand-written runtime (``templates/hw.c``) holds the loop
+state, a 2 kHz actuation tick and a 0.94 kHz localization tick with user HAL hooks.
+
+Generation is deterministic: the same model, gain and options give byte-identical files
+(no time stamps, no absolute paths), so ``generated/`` is checked for drift by a test.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+import shutil
+import subprocess
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from string import Template
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from .errors import ModelError, ParameterError, SelectionError, received
+
+TEMPLATES = Path(__file__).parent / "templates"
+
+#: Bits of the ``status`` output of each generated function.
+STATUS_BITS = {
+    "obs_step": {
+        "NONFINITE": (1, "the step gave a non-finite state; the previous state is kept"),
+        "CLAMPED": (2, "the state was clamped to the clamp box"),
+        "MASKED": (4, "some outputs were invalid (saturated, non-finite) and left out"),
+        "NO_MEASUREMENT": (8, "every output invalid: prediction only"),
+        "BAD_STATE": (16, "the incoming state was non-finite; reset to the box centre"),
+        "BAD_DT": (32, "dt not in (0, dt_max]; the state is held"),
+    },
+    "preprocess": {
+        "SATURATED": (1, "at least one count at or beyond the sensor range"),
+        "NONFINITE": (2, "a non-finite field (actuator map or calibration); output invalid"),
+    },
+    "actuate": {
+        "NONFINITE": (1, "non-finite input law; u and currents replaced by zeros"),
+        "SINGULAR_COIL_MAP": (2, "coil map singular or non-finite; currents zero"),
+        "NO_COIL_LAW": (4, "no coil law configured; currents zero"),
+    },
+}
+
+# Magnitudes above this count as non-finite: the test |v| <= BIG is false for NaN and
+# +-inf, and CasADi does not simplify it away (unlike v - v == 0). Below FLT_MAX.
+BIG = 1e30
+
+
+@dataclass(frozen=True)
+class SensorInterface:
+    """How raw sensor counts map to the model's outputs.
+
+    Attributes
+    ----------
+    lsb : float
+        Field per count, T (MLX90393 of the paper: 0.16 uT).
+    full_scale : float
+        Largest field the sensor measures, T (paper: 5 mT); ``|counts| * lsb >= full_scale``
+        or an int16 extreme counts as saturated.
+    """
+
+    lsb: float = 0.16e-6
+    full_scale: float = 5e-3
+
+    def __post_init__(self):
+        for key in ("lsb", "full_scale"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
+                    or v <= 0:
+                raise ParameterError(received(f"sensors.{key}", v, "a positive number (T)"))
+
+    @property
+    def saturation_counts(self) -> float:
+        """Counts at or beyond which an axis is saturated (at most the int16 limit)."""
+        return float(min(math.floor(self.full_scale / self.lsb), 32767))
+
+
+@dataclass(frozen=True)
+class CoilLaw:
+    """Which model quantities enter the coil currents of eq. (19).
+
+    Attributes
+    ----------
+    dipole_inputs : tuple of int
+        Indices into ``u`` of the actuator dipole m_a (A·m²), three entries.
+    mass : str
+        Name of the parameter holding the actuator magnet's mass M_a (kg).
+    radius : str
+        Name of the parameter holding the actuator magnet's radius R_a (m).
+    """
+
+    dipole_inputs: tuple[int, ...]
+    mass: str
+    radius: str
+
+
+@dataclass(frozen=True)
+class CodegenOptions:
+    """Options of :func:`generate_c` (checked at construction).
+
+    Attributes
+    ----------
+    real : {"double", "float"}
+        C type of ``casadi_real``.
+    integrator : {"euler", "rk4"}
+        Discretisation of the observer (13) over one sample.
+    prefix : str or None
+        C symbol prefix; default ``"<model name>_"``.
+    sensors : SensorInterface
+        Count conversion and saturation.
+    actuator_field : str or None
+        Name of the model extra ``(u, theta) -> field at every output`` subtracted from the
+        measurement; None subtracts nothing.
+    coil_law : CoilLaw or None
+        Quantities of eq. (19); None generates zero currents (status NO_COIL_LAW).
+    phase : str or None
+        Name of the scenario coordinate (rad) the actuation tick advances at the commanded
+        rotation rate |Ω| (rad/s); None leaves r as commanded.
+    clamp_margin : float
+        The observer state is clamped to the workspace widened by this fraction of its
+        width on each side.
+    dt_max : float
+        Largest accepted sample time, s.
+    loc_rate, act_rate : float
+        Nominal localization and actuation rates, Hz (paper: 0.94 kHz and 2 kHz).
+    coil_map : tuple of float
+        Default coil map 𝓑 (T/A, 3x3 row-major) written by ``init``; replace it with the
+        calibrated map of the actuator through ``<prefix>hw_set_coil_map``.
+    """
+
+    real: Literal["double", "float"] = "double"
+    integrator: Literal["euler", "rk4"] = "rk4"
+    prefix: str | None = None
+    sensors: SensorInterface = field(default_factory=SensorInterface)
+    actuator_field: str | None = None
+    coil_law: CoilLaw | None = None
+    phase: str | None = None
+    clamp_margin: float = 0.5
+    dt_max: float = 0.1
+    loc_rate: float = 940.0
+    act_rate: float = 2000.0
+    coil_map: tuple[float, ...] = (1e-3, 0, 0, 0, 1e-3, 0, 0, 0, 1e-3)
+
+    def __post_init__(self):
+        if self.real not in ("double", "float"):
+            raise ParameterError(received("real", self.real, "'double' or 'float'"))
+        if self.integrator not in ("euler", "rk4"):
+            raise ParameterError(received("integrator", self.integrator, "'euler' or 'rk4'"))
+        if self.prefix is not None and not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", self.prefix):
+            raise ParameterError(received("prefix", self.prefix, "a C identifier prefix"))
+        for key in ("dt_max", "loc_rate", "act_rate"):
+            v = getattr(self, key)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ParameterError(received(key, v, "a positive number"))
+        if not (math.isfinite(self.clamp_margin) and self.clamp_margin >= 0):
+            raise ParameterError(received("clamp_margin", self.clamp_margin, "a number >= 0"))
+        if len(self.coil_map) != 9 or not all(math.isfinite(float(v)) for v in self.coil_map):
+            raise ParameterError(received("coil_map", self.coil_map, "9 finite numbers (T/A)"))
+
+
+@dataclass(frozen=True)
+class GeneratedCode:
+    """What :func:`generate_c` wrote.
+
+    Attributes
+    ----------
+    out : Path
+        Output directory.
+    files : tuple of str
+        File names written, relative to ``out``, sorted.
+    functions : dict of casadi.Function
+        The generated functions by short name (``obs_step``, ``preprocess``, ``actuate``);
+        the C symbol is ``prefix + name``.
+    manifest : dict
+        Content of ``manifest.json``.
+    prefix : str
+        C symbol prefix.
+    """
+
+    out: Path
+    files: tuple[str, ...]
+    functions: dict
+    manifest: dict
+    prefix: str
+
+    def c_sources(self) -> list[Path]:
+        """The C files to compile (generated functions and the runtime)."""
+        return [self.out / f for f in self.files if f.endswith(".c")]
+
+
+# --------------------------------------------------------------------------- gains
+def load_gain(gain_dir: str | Path) -> tuple[ca.Function, dict]:
+    """Read a gain design directory (``gain.casadi`` + ``gains.json``).
+
+    Returns
+    -------
+    L : casadi.Function
+        ``L(x, u, theta) -> L`` of shape (n_x, n_y_sel).
+    info : dict
+        The content of ``gains.json``.
+
+    Raises
+    ------
+    ParameterError
+        If a file is missing or malformed.
+    """
+    d = Path(gain_dir)
+    gfile, jfile = d / "gain.casadi", d / "gains.json"
+    for p in (gfile, jfile):
+        if not p.is_file():
+            raise ParameterError(received("--gain", str(d), f"a gain directory with {p.name}"))
+    try:
+        info = json.loads(jfile.read_text())
+    except json.JSONDecodeError as exc:
+        raise ParameterError(f"{jfile.name}: not valid JSON ({exc})") from None
+    if not isinstance(info, dict) or not isinstance(info.get("outputs"), list):
+        raise ParameterError(received("gains.json outputs", info.get("outputs")
+                                      if isinstance(info, dict) else info,
+                                      "a list of output names"))
+    try:
+        L = ca.Function.load(str(gfile))
+    except RuntimeError as exc:
+        raise ParameterError(f"{gfile.name}: not a saved casadi.Function ({exc})") from None
+    return L, info
+
+
+def model_for_gain(model, info: dict):
+    """Select the gain's outputs on ``model`` and check that they fit.
+
+    Raises
+    ------
+    SelectionError
+        If ``model`` already has a selection that differs from the gain's outputs.
+    ModelError
+        If the gain was designed for another model or other parameters.
+    """
+    ident = info.get("model") or {}
+    if isinstance(ident, dict):
+        if ident.get("model", model.name) != model.name:
+            raise ModelError(received("gain model", ident.get("model"), f"model {model.name!r}"))
+        ph = ident.get("parameter_hash")
+        if ph is not None and ph != model.identity["parameter_hash"]:
+            raise ModelError(received(
+                "gain parameter_hash", ph,
+                f"{model.identity['parameter_hash']} (the gain was designed for other "
+                "parameters; regenerate it or pass the same --params/--set)"))
+    outputs = list(info["outputs"])
+    if len(model.output_index) != len(model.all_outputs) and model.output_names != outputs:
+        raise SelectionError(received(
+            "--sensors/--components", model.output_names,
+            f"the gain's outputs {outputs} (or no selection)"))
+    return model.select(components=outputs)
+
+
+def check_gain(model, L: ca.Function) -> None:
+    """Check the gain signature against the (selected) model."""
+    want_in = [(model.n_x, 1), (model.n_u, 1), (model.n_theta, 1)]
+    got_in = [tuple(L.size_in(i)) for i in range(L.n_in())]
+    if got_in != want_in or L.n_out() < 1 or tuple(L.size_out(0)) != (model.n_x, model.n_y):
+        raise ParameterError(received(
+            "gain.casadi", f"{L.name()} {got_in} -> {[L.size_out(i) for i in range(L.n_out())]}",
+            f"L(x[{model.n_x}], u[{model.n_u}], theta[{model.n_theta}]) -> "
+            f"L[{model.n_x}x{model.n_y}]"))
+
+
+def gauss_newton_gain(model, alpha: float = 5.0) -> ca.Function:
+    """A reference gain L = α (J' Σ⁻¹ J)⁻¹ J' Σ⁻¹ with J = ∂h/∂x at (x̄, ū, θ).
+
+    It places the output-injection part of the linearised error dynamics (14) at
+    −α I (L J = α I). Not certified: for tests and smoke builds of the code generator;
+    the designed gains come from the gains stage.
+
+    Parameters
+    ----------
+    model : Model
+        With the outputs selected that the gain uses.
+    alpha : float
+        Injection rate, 1/s.
+
+    Returns
+    -------
+    casadi.Function
+        ``L(x, u, theta) -> L`` of shape (n_x, n_y).
+    """
+    J = ca.jacobian(model.y, model.x)
+    Si = ca.diag(1.0 / np.asarray(model.noise_std, float) ** 2)
+    Lx = alpha * ca.solve(J.T @ Si @ J, J.T @ Si)
+    return ca.Function("L", [model.x, model.u, model.theta], [Lx], ["x", "u", "theta"], ["L"])
+
+
+def write_gain_dir(path: str | Path, model, L: ca.Function, info: dict) -> Path:
+    """Write a gain directory following the stage contract (``gain.casadi``, ``gains.json``)."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    L.save(str(path / "gain.casadi"))
+    data = {"structure": "reference", "outputs": list(model.output_names), "alpha": None,
+            "model": _identity(model), "verdict": "not certified", **info}
+    (path / "gains.json").write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    return path
+
+
+# --------------------------------------------------------------------------- functions
+def _finite(v):
+    """1 where |v| <= BIG (false for NaN and inf), elementwise."""
+    return ca.fabs(v) <= BIG
+
+
+def _all(c):
+    out = c[0]
+    for i in range(1, c.numel()):
+        out = ca.logic_and(out, c[i])
+    return out
+
+
+def _any(c):
+    out = c[0]
+    for i in range(1, c.numel()):
+        out = ca.logic_or(out, c[i])
+    return out
+
+
+def _clamp(v, lo, hi):
+    return ca.fmin(ca.fmax(v, lo), hi)
+
+
+def clamp_box(model, margin: float) -> np.ndarray:
+    """Workspace widened by ``margin`` times its width on each side, shape (n_x, 2)."""
+    ws = np.asarray(model.workspace, float)
+    w = ws[:, 1] - ws[:, 0]
+    return np.column_stack([ws[:, 0] - margin * w, ws[:, 1] + margin * w])
+
+
+def observer_step_function(model, L: ca.Function, options: CodegenOptions) -> ca.Function:
+    """The guarded observer sample ``obs_step`` (see the module docstring).
+
+    Parameters
+    ----------
+    model : Model
+        Outputs selected as the gain's columns.
+    L : casadi.Function
+        ``L(x̄, u, θ)``, shape (n_x, n_y).
+    options : CodegenOptions
+
+    Returns
+    -------
+    casadi.Function
+        ``obs_step(x_hat[n_x] m, x_bar[n_x], u[n_u], y[n_y] T, valid[n_y] (1/0), theta,
+        dt s) -> (x_next[n_x], y_hat[n_y] = h(x_hat), status)``, SX.
+    """
+    nx, ny = model.n_x, model.n_y
+    xh = ca.SX.sym("x_hat", nx)
+    xb = ca.SX.sym("x_bar", nx)
+    u = ca.SX.sym("u", model.n_u)
+    y = ca.SX.sym("y", ny)
+    valid = ca.SX.sym("valid", ny)
+    th = ca.SX.sym("theta", model.n_theta)
+    dt = ca.SX.sym("dt")
+    bits = {k: v[0] for k, v in STATUS_BITS["obs_step"].items()}
+
+    box = clamp_box(model, options.clamp_margin)
+    lo, hi = ca.DM(box[:, 0]), ca.DM(box[:, 1])
+    centre = ca.DM(box.mean(axis=1))
+    x_ok = _all(_finite(xh))
+    x0 = ca.if_else(x_ok, _clamp(xh, lo, hi), centre)
+
+    mask = ca.logic_and(valid > 0.5, _finite(y))
+    y0 = ca.if_else(mask, y, 0)
+    dt_ok = ca.logic_and(dt > 0, dt <= options.dt_max)
+    dt0 = ca.if_else(dt_ok, dt, 0)
+    Lv = L(xb, u, th)
+
+    def rhs(x):
+        r = ca.if_else(mask, y0 - model.h(x, u, th), 0)
+        return model.f(x, u, th) + Lv @ r
+
+    if options.integrator == "euler":
+        x1 = x0 + dt0 * rhs(x0)
+    else:
+        k1 = rhs(x0)
+        k2 = rhs(x0 + dt0 / 2 * k1)
+        k3 = rhs(x0 + dt0 / 2 * k2)
+        k4 = rhs(x0 + dt0 * k3)
+        x1 = x0 + dt0 / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    step_ok = _all(_finite(x1))
+    x2 = ca.if_else(step_ok, x1, x0)
+    x_next = _clamp(x2, lo, hi)
+    clamped = _any(ca.logic_or(x2 < lo, x2 > hi))
+    yh = model.h(x0, u, th)
+    y_hat = ca.if_else(_finite(yh), yh, 0)
+    n_valid = ca.sum1(ca.if_else(mask, 1, 0))
+    status = (bits["NONFINITE"] * ca.logic_not(step_ok)
+              + bits["CLAMPED"] * clamped
+              + bits["MASKED"] * (n_valid < ny)
+              + bits["NO_MEASUREMENT"] * (n_valid < 0.5)
+              + bits["BAD_STATE"] * ca.logic_not(x_ok)
+              + bits["BAD_DT"] * ca.logic_not(dt_ok))
+    return ca.Function("obs_step", [xh, xb, u, y, valid, th, dt], [x_next, y_hat, status],
+                       ["x_hat", "x_bar", "u", "y", "valid", "theta", "dt"],
+                       ["x_next", "y_hat", "status"])
+
+
+def preprocess_function(model, options: CodegenOptions) -> ca.Function:
+    """Counts -> field of the roller, ``preprocess`` (see the module docstring).
+
+    Returns
+    -------
+    casadi.Function
+        ``preprocess(counts[n_y] (integers as reals), b_earth[n_y] T, u[n_u], theta)
+        -> (y[n_y] T, valid[n_y] 1/0, status)``, SX.
+    """
+    ny = model.n_y
+    counts = ca.SX.sym("counts", ny)
+    b_earth = ca.SX.sym("b_earth", ny)
+    u = ca.SX.sym("u", model.n_u)
+    th = ca.SX.sym("theta", model.n_theta)
+    bits = {k: v[0] for k, v in STATUS_BITS["preprocess"].items()}
+    if options.actuator_field is None:
+        b_act = ca.SX.zeros(ny)
+    else:
+        fn = model.extras.get(options.actuator_field)
+        if fn is None or options.actuator_field.startswith("_"):
+            raise ParameterError(received(
+                "actuator_field", options.actuator_field,
+                "the name of a model extra: "
+                + ", ".join(k for k in model.extras if not k.startswith("_"))))
+        full = fn(u, th)
+        if full.numel() != len(model.all_outputs):
+            raise ParameterError(received(
+                "actuator_field", options.actuator_field,
+                f"an extra with one value per model output ({len(model.all_outputs)}); "
+                f"it has {full.numel()}"))
+        b_act = full[list(model.output_index)]
+    sat = options.sensors.saturation_counts
+    field_ = counts * options.sensors.lsb - b_earth - b_act
+    in_range = ca.logic_and(ca.fabs(counts) < sat, _finite(counts))
+    fin = ca.logic_and(_finite(field_), ca.logic_and(_finite(b_act), _finite(b_earth)))
+    ok = ca.logic_and(in_range, fin)
+    y = ca.if_else(ok, field_, 0)
+    valid = ca.if_else(ok, 1, 0)
+    status = (bits["SATURATED"] * _any(ca.logic_not(in_range))
+              + bits["NONFINITE"] * _any(ca.logic_not(fin)))
+    return ca.Function("preprocess", [counts, b_earth, u, th], [y, valid, status],
+                       ["counts", "b_earth", "u", "theta"], ["y", "valid", "status"])
+
+
+def actuation_function(model, options: CodegenOptions) -> ca.Function:
+    """Feed-forward input and coil currents, ``actuate`` (see the module docstring).
+
+    Returns
+    -------
+    casadi.Function
+        ``actuate(x[n_x] m, r[n_r], rate rad/s, coil_map[3x3] T/A, theta)
+        -> (u[n_u], current[3] A, status)``, SX.
+    """
+    if model.U is None:
+        raise ModelError(received("model", model.name, "a model with a feed-forward law U"))
+    nr = model.U.size1_in(1)
+    x = ca.SX.sym("x", model.n_x)
+    r = ca.SX.sym("r", nr)
+    rate = ca.SX.sym("rate")
+    B = ca.SX.sym("coil_map", 3, 3)
+    th = ca.SX.sym("theta", model.n_theta)
+    bits = {k: v[0] for k, v in STATUS_BITS["actuate"].items()}
+    u_raw = model.U(x, r, th)
+    u_ok = _all(_finite(u_raw))
+    u = ca.if_else(u_ok, u_raw, 0)
+    law = options.coil_law
+    if law is None:
+        current = ca.SX.zeros(3)
+        status = bits["NONFINITE"] * ca.logic_not(u_ok) + bits["NO_COIL_LAW"]
+    else:
+        idx = list(law.dipole_inputs)
+        if len(idx) != 3 or not all(isinstance(i, int) and 0 <= i < model.n_u for i in idx):
+            raise ParameterError(received("coil_law.dipole_inputs", law.dipole_inputs,
+                                          f"three input indices in 0..{model.n_u - 1}"))
+        Ma = th[model.parameter_index(law.mass)]
+        Ra = th[model.parameter_index(law.radius)]
+        m_a = u[idx]
+        m_norm = ca.norm_2(m_a)
+        m_ok = m_norm > 0
+        m_safe = ca.if_else(m_ok, m_norm, 1)
+        # eq. (19): I = B^-1 (2 M_a R_a^2 |Omega|^2 / (5 |m_a|)) m_hat_d, m_hat_d = m_a/|m_a|
+        b_c = 2 * Ma * Ra**2 * rate**2 / (5 * m_safe) * (m_a / m_safe)
+        det = ca.det(B)
+        B_ok = ca.logic_and(_all(_finite(ca.vec(B))), ca.fabs(det) > 1e-12 * ca.fmax(
+            ca.mmax(ca.fabs(ca.vec(B))) ** 3, 1e-30))
+        det_safe = ca.if_else(B_ok, det, 1)
+        adj = _adjugate3(B)
+        I_raw = adj @ b_c / det_safe
+        I_ok = ca.logic_and(_all(_finite(I_raw)), ca.logic_and(u_ok, m_ok))
+        current = ca.if_else(ca.logic_and(I_ok, B_ok), I_raw, 0)
+        status = (bits["NONFINITE"] * ca.logic_not(ca.logic_and(u_ok, m_ok))
+                  + bits["SINGULAR_COIL_MAP"] * ca.logic_not(B_ok))
+    return ca.Function("actuate", [x, r, rate, B, th], [u, current, status],
+                       ["x", "r", "rate", "coil_map", "theta"], ["u", "current", "status"])
+
+
+def _adjugate3(B):
+    """Adjugate of a 3x3 matrix (B⁻¹ = adj(B)/det(B)) without pivoting branches."""
+    c = lambda i, j: (B[(i + 1) % 3, (j + 1) % 3] * B[(i + 2) % 3, (j + 2) % 3]  # noqa: E731
+                      - B[(i + 1) % 3, (j + 2) % 3] * B[(i + 2) % 3, (j + 1) % 3])
+    return ca.vertcat(*[ca.horzcat(*[c(j, i) for j in range(3)]) for i in range(3)])
+
+
+def _renamed(fn: ca.Function, name: str) -> ca.Function:
+    args = fn.sx_in()
+    return ca.Function(name, args, fn.call(args), fn.name_in(), fn.name_out())
+
+
+def build_functions(model, L: ca.Function, options: CodegenOptions) -> dict:
+    """The three functions of the embedded loop, by short name."""
+    check_gain(model, L)
+    return {
+        "obs_step": observer_step_function(model, L, options),
+        "preprocess": preprocess_function(model, options),
+        "actuate": actuation_function(model, options),
+    }
+
+
+# --------------------------------------------------------------------------- emit
+_MATH = ("sqrt", "sin", "cos", "tan", "asin", "acos", "atan", "atan2", "exp", "log", "pow",
+         "fabs", "floor", "ceil", "fmin", "fmax", "sinh", "cosh", "tanh", "erf", "log1p",
+         "expm1", "cbrt", "fmod", "copysign", "hypot")
+_MATH_RE = re.compile(r"(?<![A-Za-z0-9_])(" + "|".join(_MATH) + r")\(")
+_SIG_RE = re.compile(r"^(static int casadi_f\d+|int \w+)\(const casadi_real\*\* arg, "
+                     r"casadi_real\*\* res, casadi_int\* iw, casadi_real\* w, int mem\) \{$")
+
+
+def _polish(text: str, real: str) -> str:
+    """Make CasADi's C clean under -Wall -Wextra -Werror -pedantic (and float-only maths).
+
+    Marks unused work arguments ``(void)`` and, for ``float``, calls the C99 float maths
+    (``sqrtf``...) so that nothing is promoted to double (``-Wdouble-promotion``) and the
+    Cortex-M4F never runs software double arithmetic.
+    """
+    out = []
+    for line in text.splitlines():
+        out.append(line)
+        if _SIG_RE.match(line):
+            out.append("  (void)arg; (void)res; (void)iw; (void)w; (void)mem;")
+        elif re.match(r"^void \w+_release\(int mem\) \{$", line):
+            out.append("  (void)mem;")
+        elif re.match(r"^casadi_real \w+_default_in\(casadi_int i\) \{$", line):
+            out.append("  (void)i;")
+    text = "\n".join(out) + "\n"
+    if real == "float":
+        text = _MATH_RE.sub(lambda mm: mm.group(1) + "f(", text)
+        # literal constants stay double in the source but are assigned to float
+        # variables (an exact compile-time conversion); make the intent explicit
+        text = re.sub(r"=(-?\d\.\d+e[+-]\d+);", r"=(casadi_real)\1;", text)
+        text = text.replace("(2.*", "((casadi_real)2*")
+    # CasADi names its version in the banner; keep it (it is in the manifest too)
+    return text
+
+
+def _identity(model) -> dict:
+    ident = dict(model.identity)
+    ident["params_source"] = Path(str(ident.get("params_source", ""))).name
+    return ident
+
+
+def _hash_bytes(b: bytes) -> str:
+    return hashlib.sha256(b).hexdigest()[:16]
+
+
+def _c_array(values) -> str:
+    return "{" + ", ".join(repr(float(v)) for v in values) + "}"
+
+
+def generate_c(model, L: ca.Function, out: str | Path, options: CodegenOptions | None = None,
+               *, gain_dir: str | Path | None = None, command: str = "") -> GeneratedCode:
+    """Generate the embedded observer and hardware loop into ``out``.
+
+    Parameters
+    ----------
+    model : Model
+        With the outputs selected that are the columns of ``L``.
+    L : casadi.Function
+        Gain ``L(x̄, u, θ) -> (n_x, n_y)``.
+    out : path
+        Output directory; replaced atomically (written to a temporary sibling, then
+        renamed), so a failure leaves the previous content.
+    options : CodegenOptions, optional
+    gain_dir : path, optional
+        Gain directory; its ``gain.casadi`` and ``gains.json`` are copied to ``out/gain/``.
+    command : str
+        The command that produced the build, recorded in the manifest.
+
+    Returns
+    -------
+    GeneratedCode
+    """
+    options = options or CodegenOptions()
+    prefix = options.prefix or f"{model.name}_"
+    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", prefix):
+        raise ParameterError(received("prefix", prefix, "a C identifier prefix"))
+    fns = {name: _renamed(fn, prefix + name)
+           for name, fn in build_functions(model, L, options).items()}
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        files = _emit(model, L, fns, options, prefix, tmp, gain_dir, command)
+        manifest = json.loads((tmp / "manifest.json").read_text())
+        if out.exists():
+            old = out.with_name(f".{out.name}.old")
+            if old.exists():
+                shutil.rmtree(old)
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return GeneratedCode(out=out, files=tuple(files), functions=fns, manifest=manifest,
+                         prefix=prefix)
+
+
+def _emit(model, L, fns, options, prefix, d: Path, gain_dir, command) -> list[str]:
+    real = options.real
+    base = f"{prefix}funcs"
+    cg = ca.CodeGenerator(f"{base}.c", {
+        "with_header": True, "casadi_real": real, "avoid_stack": True, "prefix": prefix,
+        "with_export": False, "verbose": False, "indent": 2,
+    })
+    for fn in fns.values():
+        cg.add(fn)
+    with tempfile.TemporaryDirectory() as raw:
+        cg.generate(raw + "/")
+        for ext in (".c", ".h"):
+            text = (Path(raw) / f"{base}{ext}").read_text()
+            (d / f"{base}{ext}").write_text(_polish(text, real))
+    for name, fn in fns.items():
+        fn.save(str(d / f"{prefix}{name}.casadi"))
+    gain_sub = d / "gain"
+    gain_sub.mkdir()
+    L.save(str(gain_sub / "gain.casadi"))
+    gain_info = {}
+    if gain_dir is not None:
+        src = Path(gain_dir) / "gains.json"
+        if src.is_file():
+            shutil.copyfile(src, gain_sub / "gains.json")
+            gain_info = json.loads(src.read_text())
+    else:
+        (gain_sub / "gains.json").write_text(json.dumps(
+            {"outputs": list(model.output_names), "model": _identity(model),
+             "structure": "unknown", "alpha": None, "verdict": "unknown"},
+            indent=2, sort_keys=True) + "\n")
+
+    work = {k: max(int(getattr(fn, k)()) for fn in fns.values())
+            for k in ("sz_arg", "sz_res", "sz_iw", "sz_w")}
+    nr = fns["actuate"].size1_in(1)
+    phase_index = -1
+    if options.phase is not None:
+        names = [s.name for s in model.scenario]
+        if options.phase not in names:
+            raise ParameterError(received("phase", options.phase,
+                                          "a scenario coordinate: " + ", ".join(names)))
+        phase_index = names.index(options.phase)
+    P = prefix.upper()
+    x0 = clamp_box(model, 0.0).mean(axis=1)
+    subs = {
+        "prefix": prefix, "P": P, "funcs_h": f"{base}.h",
+        "model": model.name, "n_x": model.n_x, "n_u": model.n_u, "n_y": model.n_y,
+        "n_theta": model.n_theta, "n_r": nr, "phase_index": phase_index,
+        "sz_arg": work["sz_arg"], "sz_res": work["sz_res"], "sz_iw": max(work["sz_iw"], 1),
+        "sz_w": work["sz_w"],
+        "loc_period_us": int(round(1e6 / options.loc_rate)),
+        "act_period_us": int(round(1e6 / options.act_rate)),
+        "dt_max": repr(float(options.dt_max)),
+        "theta_nominal": _c_array(model.theta_nominal),
+        "x_init": _c_array(x0),
+        "coil_map": _c_array(options.coil_map),
+        "state_doc": ", ".join(f"{n} [{u}]" for n, u in zip(model.state_names,
+                                                             model.state_units, strict=True)),
+        "input_doc": ", ".join(f"{n} [{u}]" for n, u in zip(model.input_names,
+                                                             model.input_units, strict=True)),
+        "output_doc": _wrap_names(model.output_names),
+        "theta_doc": _wrap_names([f"{n} [{u}]" for n, u in zip(
+            model.parameter_names, model.parameter_units, strict=True)]),
+        "scenario_doc": ", ".join(f"{s.name} [{s.unit}]" for s in model.scenario) or "none",
+        "lsb": repr(float(options.sensors.lsb)),
+        "sat_counts": int(options.sensors.saturation_counts),
+        "status_defines": _status_defines(P),
+        "integrator": options.integrator,
+        "real": real,
+        "fabs": "fabsf" if real == "float" else "fabs",
+        "fmod": "fmodf" if real == "float" else "fmod",
+    }
+    for tname in ("hw.h", "hw.c"):
+        text = Template((TEMPLATES / tname).read_text()).substitute(subs)
+        (d / f"{prefix}{tname}").write_text(text)
+
+    files = sorted(str(p.relative_to(d)) for p in d.rglob("*") if p.is_file())
+    hashes = {f: _hash_bytes((d / f).read_bytes()) for f in files}
+    gain_bytes = (gain_sub / "gain.casadi").read_bytes()
+    manifest = {
+        "generator": "workbench.codegen",
+        "command": command,
+        "casadi_version": ca.__version__,
+        "model": _identity(model),
+        "theta_nominal": [float(v) for v in model.theta_nominal],
+        "gain": {
+            "hash": _hash_bytes(gain_bytes),
+            "structure": gain_info.get("structure"),
+            "alpha": gain_info.get("alpha"),
+            "verdict": gain_info.get("verdict"),
+            "outputs": list(model.output_names),
+        },
+        "options": _options_json(options),
+        "prefix": prefix,
+        "real": real,
+        "sizes": {"n_x": model.n_x, "n_u": model.n_u, "n_y": model.n_y,
+                  "n_theta": model.n_theta, "n_r": nr, **work},
+        "functions": {
+            name: {"symbol": prefix + name,
+                   "inputs": {fn.name_in(i): list(fn.size_in(i)) for i in range(fn.n_in())},
+                   "outputs": {fn.name_out(i): list(fn.size_out(i))
+                               for i in range(fn.n_out())},
+                   "n_instructions": int(fn.n_instructions()),
+                   "status_bits": {k: v[0] for k, v in STATUS_BITS[name].items()}}
+            for name, fn in fns.items()
+        },
+        "clamp_box": clamp_box(model, options.clamp_margin).tolist(),
+        "phase_index": phase_index,
+        "files": hashes,
+    }
+    (d / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    return sorted([*files, "manifest.json"])
+
+
+def _options_json(options: CodegenOptions) -> dict:
+    o = asdict(options)
+    o["coil_map"] = [float(v) for v in options.coil_map]
+    if options.coil_law is not None:
+        o["coil_law"]["dipole_inputs"] = list(options.coil_law.dipole_inputs)
+    return o
+
+
+def _wrap_names(names, width=86) -> str:
+    lines, cur = [], ""
+    for n in names:
+        if cur and len(cur) + len(n) + 2 > width:
+            lines.append(cur + ",")
+            cur = n
+        else:
+            cur = f"{cur}, {n}" if cur else n
+    lines.append(cur)
+    return "\n *     ".join(lines)
+
+
+def _status_defines(P: str) -> str:
+    lines = []
+    for fn, bits in STATUS_BITS.items():
+        for name, (bit, doc) in bits.items():
+            lines.append(f"#define {P}{fn.upper()}_{name} {bit}u  /* {doc} */")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- build helpers
+STRICT_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
+
+
+def compile_flags(real: str) -> list[str]:
+    """The strict warning set; ``-Wdouble-promotion`` for float builds."""
+    return STRICT_FLAGS + (["-Wdouble-promotion"] if real == "float" else [])
+
+
+def build_shared(code: GeneratedCode, target: str | Path, *, cc: str = "gcc",
+                 extra: tuple[str, ...] = (), opt: str = "-O2") -> Path:
+    """Compile the generated C (functions and runtime) into a shared library.
+
+    Raises
+    ------
+    RuntimeError
+        With the compiler's output if compilation fails.
+    """
+    target = Path(target)
+    cmd = [cc, *compile_flags(code.manifest["real"]), opt, "-fPIC", "-shared",
+           *extra, *map(str, code.c_sources()), "-o", str(target), "-lm"]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)}\n{res.stdout}{res.stderr}")
+    return target
