@@ -186,6 +186,7 @@ def _select(args, model) -> int:
     relax = parse_int_list(args.relax, "--relax") or ()
     kw = _common(args, model)
     kw["scaling"] = args.scaling if args.scaling_given else "noise"
+    kw.pop("rtol")  # selection ranks by sigma_min, no rank test
     sel = ob.select_sensors(model, grid=args.grid or 21, compare=compare, relaxation_k=relax,
                             **kw)
     with _Staging(args.out) as tmp:
@@ -194,6 +195,7 @@ def _select(args, model) -> int:
         fig, ax = plt.subplots(figsize=(5.5, 4))
         k = np.arange(1, len(sel.order) + 1)
         ax.plot(k, sel.sigma_min_worst, "o-", ms=4, label="greedy")
+        ax.plot(k, sel.best_sigma_min_worst, "x--", ms=5, label="greedy + swaps")
         ax.axhline(sel.full, color="k", lw=0.8, label="full array")
         ax.axhline(0.95 * sel.full, color="k", ls="--", lw=0.8, label="95 % of full")
         for label, c in sel.compare.items():
@@ -208,10 +210,17 @@ def _select(args, model) -> int:
         plt.close(fig)
     print(f"greedy order: {list(sel.order)}")
     print("worst-case sigma_min: " + " ".join(f"{v:.4g}" for v in sel.sigma_min_worst))
-    print(f"full array {sel.full:.4g}; {sel.k95} sensors reach 95 %")
+    print("after swaps:          " + " ".join(f"{v:.4g}" for v in sel.best_sigma_min_worst))
+    for kk in (1, 2, 3, 4):
+        if kk <= len(sel.best_sets):
+            print(f"best {kk}: {list(sel.best_sets[kk - 1])}")
+    print(f"exhaustive (optimal on the grid) for k in {list(sel.exact_k)}")
+    print(f"full array {sel.full:.4g}; {sel.k95} sensors reach 95 % "
+          f"({list(sel.best_sets[sel.k95 - 1])})")
     for label, c in sel.compare.items():
         print(f"{label} {c['sensors']}: {c['sigma_min_worst']:.4g} vs greedy "
-              f"{c['greedy_sensors']}: {c['greedy_same_k']:.4g}")
+              f"{c['greedy_sensors']}: {c['greedy_same_k']:.4g}, best "
+              f"{c['best_sensors']}: {c['best_same_k']:.4g}")
     for kk, r in (sel.relaxation or {}).items():
         print(f"relaxation k={kk}: {r}")
     print(f"wrote {args.out}/selection.json, selection.png")

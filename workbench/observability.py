@@ -31,6 +31,7 @@ subexpressions of ``u`` and ``theta`` alone are evaluated once, not once per poi
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -280,11 +281,11 @@ def scale_factors(model, order: int, scaling: str) -> tuple[np.ndarray, np.ndarr
     scaling = _check_scaling(scaling)
     if scaling == "raw":
         return (np.ones((order + 1) * model.n_y), np.ones(model.n_x),
-                "SI (output unit per state unit, times 1/s^j in Lie block j)")
+                "SI: output unit / state unit (x 1/s^j in Lie block j)")
     col = np.array([1e-3 if unit == "m" else 1.0 for unit in model.state_units])
     row = np.tile(1.0 / np.asarray(model.noise_std, float), order + 1)
     per = "mm" if all(u == "m" for u in model.state_units) else "state unit (m as mm)"
-    return row, col, f"noise std per {per} (times 1/s^j in Lie block j)"
+    return row, col, f"noise std / {per} (x 1/s^j in Lie block j)"
 
 
 @dataclass(frozen=True)
@@ -900,18 +901,22 @@ def fig2(model, *, panel_sensors: Mapping[int, Sequence[int]] | None = None,
 # --------------------------------------------------------------------------- sensor selection
 @dataclass(frozen=True)
 class SensorSelection:
-    """Greedy choice of sensors maximising the worst-case sigma_min (noise-normalised).
+    """Choice of k sensors maximising the worst-case sigma_min (noise-normalised).
 
     Attributes
     ----------
     order : tuple of int
         Sensors in the order the greedy search added them.
     sigma_min_worst : ndarray, shape (n_s,)
-        Worst case over grid and inputs of sigma_min of the first k sensors, k = 1..n_s.
+        Worst case over grid and inputs of sigma_min of the first k greedy sensors.
     full : float
         The same for every sensor of the model.
     k95 : int
-        Fewest greedy sensors reaching 95 % of ``full``.
+        Fewest sensors (best set found) reaching 95 % of ``full``.
+    best_sets : tuple of tuple of int
+        For each k, the greedy prefix improved by single-swap local search.
+    best_sigma_min_worst : ndarray, shape (n_s,)
+        Its worst-case sigma_min.
     compare : dict
         Label -> (sensors, worst-case sigma_min) for given reference choices.
     relaxation : dict or None
@@ -927,11 +932,18 @@ class SensorSelection:
     n_input_samples: int
     scaling: str
     order_k: int
+    best_sets: tuple = ()
+    best_sigma_min_worst: np.ndarray | None = None
+    exact_k: tuple = ()
     relaxation: dict | None = None
 
     def to_json(self) -> dict:
         return {"greedy_order": list(self.order),
                 "sigma_min_worst": self.sigma_min_worst.tolist(),
+                "best_sets": [list(b) for b in self.best_sets],
+                "best_sigma_min_worst": np.asarray(self.best_sigma_min_worst).tolist(),
+                "exact_k": list(self.exact_k),
+                "fraction_of_full": (np.asarray(self.best_sigma_min_worst) / self.full).tolist(),
                 "full_array_sigma_min_worst": self.full, "k95": self.k95,
                 "criterion": "max over sensor sets of min over grid points and input samples "
                              "of sigma_min(O), noise-normalised scaling" if self.scaling == "noise"
@@ -954,22 +966,29 @@ def _sensor_grams(model, sw: _Sweep, sensors) -> np.ndarray:
 
 
 def _worst_sigma(G: np.ndarray) -> float:
-    lam = np.linalg.eigvalsh(G)[:, 0]
+    """sqrt of the smallest eigenvalue over a stack of Gram matrices (P, n, n)."""
+    if G.shape[-1] == 2:  # closed form, same result as eigvalsh, ~10x faster
+        a, b, c = G[:, 0, 0], G[:, 0, 1], G[:, 1, 1]
+        lam = 0.5 * (a + c) - np.sqrt(0.25 * (a - c) ** 2 + b * b)
+    else:
+        lam = np.linalg.eigvalsh(G)[:, 0]
     return float(np.sqrt(max(lam.min(), 0.0)))
 
 
 def select_sensors(model, *, grid: int | Grid = 21, order: int | None = None,
                    scaling: Scaling = "noise", inputs: InputSet | None = None, theta=None,
                    compare: Mapping[str, Sequence[int]] | None = None,
-                   relaxation_k: Sequence[int] = (), backend: Backend = "numpy",
-                   progress: bool = False) -> SensorSelection:
+                   relaxation_k: Sequence[int] = (), max_exhaustive: int = 2000,
+                   backend: Backend = "numpy", progress: bool = False) -> SensorSelection:
     """Greedy sensor selection on the worst-case sigma_min of O over workspace and inputs.
 
     sigma_min^2 = lambda_min(sum_s O_s^T O_s), so adding a sensor never lowers it and the
     worst case over points and inputs is evaluated from per-sensor Gram blocks. With
     ``relaxation_k`` a convex relaxation is solved for each k with cvxpy (Clarabel):
     maximise t s.t. sum_s w_s G_s(p) >= t I at every point p, sum w = k, 0 <= w <= 1;
-    its top-k weights are rounded to a sensor set.
+    its top-k weights are rounded to a sensor set. For every k with at most
+    ``max_exhaustive`` subsets all are evaluated, so ``best_sets[k-1]`` is then optimal on
+    the grid (``exact_k`` lists those k).
     """
     order = _check_order(model, order)
     scaling = _check_scaling(scaling)
@@ -993,7 +1012,33 @@ def select_sensors(model, *, grid: int | Grid = 21, order: int | None = None,
         values.append(max(scores))
     full = _worst_sigma(G.sum(axis=0))
     values = np.array(values)
-    k95 = int(np.argmax(values >= 0.95 * full) + 1)
+    relax = {int(k): _relaxation(G, sensors, k) for k in relaxation_k}
+    # Greedy is not optimal for a max-min criterion: improve each k by single-swap local
+    # search from several seeds (greedy prefix, previous best plus one, rounded relaxation,
+    # the reference choices) and keep the best set found.
+    refs = [[sensors.index(s) for s in ss] for ss in (compare or {}).values()
+            if all(s in sensors for s in ss)]
+    improved, improved_values, prev, exact = [], [], [], []
+    for k in range(1, len(sensors) + 1):
+        seeds = [list(chosen[:k])]
+        if prev:
+            rest = [j for j in range(len(sensors)) if j not in prev]
+            add = max(rest, key=lambda j: _worst_sigma(G[prev + [j]].sum(axis=0)))
+            seeds.append(prev + [add])
+        if k in relax and "rounded" in relax[k]:
+            seeds.append([sensors.index(s) for s in relax[k]["rounded"]])
+        seeds += [r for r in refs if len(r) == k]
+        found = [_swap_search(G, sd, _worst_sigma(G[sd].sum(axis=0))) for sd in seeds]
+        if math.comb(len(sensors), k) <= max_exhaustive:
+            found += [(list(c), _worst_sigma(G[list(c)].sum(axis=0)))
+                      for c in itertools.combinations(range(len(sensors)), k)]
+            exact.append(k)
+        best_set, best = max(found, key=lambda t: t[1])
+        prev = list(best_set)
+        improved.append(tuple(sorted(sensors[j] for j in best_set)))
+        improved_values.append(best)
+    improved_values = np.array(improved_values)
+    k95 = int(np.argmax(improved_values >= 0.95 * full - 1e-15 * full) + 1)
     cmp = {}
     for label, ss in (compare or {}).items():
         idx = [sensors.index(s) for s in ss if s in sensors]
@@ -1001,10 +1046,33 @@ def select_sensors(model, *, grid: int | Grid = 21, order: int | None = None,
             raise SelectionError(received(f"compare[{label}]", list(ss), f"sensors in {sensors}"))
         cmp[label] = {"sensors": list(ss), "sigma_min_worst": _worst_sigma(G[idx].sum(axis=0)),
                       "greedy_same_k": float(values[len(ss) - 1]),
+                      "best_same_k": float(improved_values[len(ss) - 1]),
+                      "best_sensors": list(improved[len(ss) - 1]),
                       "greedy_sensors": [sensors[j] for j in chosen[:len(ss)]]}
-    relax = {str(k): _relaxation(G, sensors, k) for k in relaxation_k} if relaxation_k else None
+    relax = {str(k): v for k, v in relax.items()} or None
     return SensorSelection(tuple(sensors[j] for j in chosen), values, full, k95, cmp,
-                           int(np.prod(g.shape)), inputs.n_samples, scaling, order, relax)
+                           int(np.prod(g.shape)), inputs.n_samples, scaling, order,
+                           tuple(improved), improved_values, tuple(exact), relax)
+
+
+def _swap_search(G: np.ndarray, chosen: list[int], value: float, max_rounds: int = 20):
+    """Best-improvement single-swap local search from ``chosen`` (indices into G)."""
+    n_s = G.shape[0]
+    for _ in range(max_rounds):
+        base = G[chosen].sum(axis=0)
+        best_move, best_val = None, value
+        for i in chosen:
+            for j in range(n_s):
+                if j in chosen:
+                    continue
+                v = _worst_sigma(base - G[i] + G[j])
+                if v > best_val * (1 + 1e-12):
+                    best_move, best_val = (i, j), v
+        if best_move is None:
+            break
+        chosen = [best_move[1] if c == best_move[0] else c for c in chosen]
+        value = best_val
+    return chosen, value
 
 
 def _relaxation(G: np.ndarray, sensors, k: int) -> dict:
@@ -1060,7 +1128,7 @@ def plot_map(omap: ObservabilityMap, quantity: str = "condition_mean", ax=None, 
            g.y_axis[-1] * to_mm[1]]
     vals = masked.compressed()
     norm = None
-    if log and vals.size and vals.min() > 0 and vals.max() > vals.min():
+    if log and vals.size and vals.min() > 0 and vals.max() > 10 * vals.min():
         norm = mcolors.LogNorm(vals.min(), vals.max())
     cmap = plt.get_cmap("viridis").copy()
     cmap.set_bad("0.6")
@@ -1081,7 +1149,7 @@ def plot_map(omap: ObservabilityMap, quantity: str = "condition_mean", ax=None, 
             ax.annotate(str(i), (px, py), fontsize=5, xytext=(2, 2), textcoords="offset points")
     if bad.any():
         ax.plot([], [], "s", color="0.6", label=f"rank deficient ({int(bad.sum())} pts)")
-    ax.legend(loc="upper right", fontsize=6, framealpha=0.7)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=3, fontsize=6, frameon=False)
     names = [f"{omap.state_names[a]} [{'mm' if omap.state_units[a] == 'm' else omap.state_units[a]}]"
              for a in g.axes]
     ax.set_xlabel(names[0])
