@@ -127,7 +127,7 @@ COMMANDS = [add_model]
 
 # Stage modules, each defining ``add_command(subparsers)``; imported when the parser is
 # built so that ``workbench --help`` lists every stage.
-STAGES: list[str] = ["workbench.cli_codegen", "workbench.cli_observability"]
+STAGES: list[str] = ["workbench.cli_codegen", "workbench.cli_observability", "workbench.cli_gains"]
 
 
 # --------------------------------------------------------------------------- entry point

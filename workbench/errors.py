@@ -22,6 +22,10 @@ class SelectionError(WorkbenchError, ValueError):
     """A sensor or output-component selection does not exist in the model."""
 
 
+class SolverError(WorkbenchError, RuntimeError):
+    """A numerical solver (e.g. the LMI solver of the gain synthesis) returned no solution."""
+
+
 def received(key, value, expected):
     """Format the house error message: ``key``, the value received, what was expected."""
     return f"{key}: expected {expected}; instead received {value!r}"

@@ -1,0 +1,1037 @@
+"""Observer gains that satisfy inequality (15) over a scenario set, with a certificate.
+
+The observer of eq. (13) is x̂' = f(x̂, ū, θ) + L(x̄, ū, θ)·(y − h(x̂, ū, θ)). Its
+linearised error dynamics at a scenario k (a state x, a feed-forward input
+u = U(x, r, θ) and a plant parameter vector θ_k) is
+
+    ė = A_cl,k e,   A_cl,k = ∂f/∂x(x, u_k, θ_k) − L(x, ū, θ̄) · ∂h/∂x(x, u_k, θ_k),
+
+where ū = U(x, r, θ̄) and θ̄ are the observer's (nominal) input and parameters, and
+u_k = U(x, r, θ_k) is what the plant really receives. Eq. (15) asks Re λ(A_cl,k) < 0
+at every scenario. A common quadratic Lyapunov function V = eᵀ P e certifies more:
+if, for all k,
+
+    A_cl,kᵀ P + P A_cl,k + 2 α P ≺ 0,   P ≻ 0,                              (LMI)
+
+then e(t) decays at least as exp(−α t) in the V-norm along *any* switching between
+the scenarios (a time-varying error, not only a frozen one). The gain structures:
+
+``diagonal``      L = diag(l) on n_x selected outputs (the paper's L = diag(l1, l2)).
+``diagonal-jt``   L(x̄, ū, θ̄) = Λ · J_h(x̄, ū, θ̄)ᵀ · Σ⁻¹, Λ = diag(l), J_h = ∂h/∂x, Σ the
+                  sensor noise covariance: a state-dependent gain as eq. (13) writes it.
+``full``          a constant n_x × n_y matrix L.
+
+With a diagonal P and Y = P·Λ (diagonal structures) or a full P and Y = P·L
+(``full``) the LMI is linear in (P, Y) for fixed α; α is found by bisection, and large
+scenario sets are handled by a cutting plane (solve on a subset, check all, add the
+violated scenarios, repeat). Every design is re-checked with numpy, independently of
+the solver, on the design scenarios and on a validation set the solver never saw.
+
+All inputs and outputs are SI; the solver sees scaled quantities (states in
+``x_scale`` units, outputs in noise standard deviations, time in ``t_scale``) and
+the scaling is undone before anything leaves this module.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+import tempfile
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, get_args
+
+import casadi as ca
+import cvxpy as cp
+import numpy as np
+
+from .errors import ParameterError, SelectionError, SolverError, received
+
+Structure = Literal["diagonal", "diagonal-jt", "full"]
+STRUCTURES: tuple[str, ...] = get_args(Structure)
+
+#: Chunk size (scenarios) of one mapped CasADi evaluation.
+CHUNK = 20000
+
+
+# --------------------------------------------------------------------------- scenarios
+@dataclass(frozen=True)
+class ScenarioSet:
+    """A product set of scenarios: positions × scenario coordinates r × parameter vertices.
+
+    The flat scenario index is ``k = (i_position * n_r + i_r) * n_vertices + i_vertex``.
+
+    Attributes
+    ----------
+    positions : ndarray, shape (n_p, n_x)
+        States (SI, for the milli-roller positions in m).
+    r : ndarray, shape (n_r, n_rc)
+        Coordinates of the feed-forward law U(x, r, θ) (rad for the milli-roller:
+        heading, actuator phase).
+    thetas : ndarray, shape (n_v, n_theta)
+        Plant parameter vectors (the modelling-error vertices), SI.
+    vertex_labels : tuple of str
+        One label per vertex ("nominal", "eta+ R- m_r+ m_a-", ...).
+    theta_nominal : ndarray, shape (n_theta,)
+        The observer's parameters θ̄ (the gain and ū are evaluated there).
+    axes : tuple of ndarray
+        The 1-D grid of each state (SI), for maps; empty for scattered positions.
+    definition : dict
+        What built the set (JSON-serialisable), for reports.
+    """
+
+    positions: np.ndarray
+    r: np.ndarray
+    thetas: np.ndarray
+    vertex_labels: tuple[str, ...]
+    theta_nominal: np.ndarray
+    axes: tuple = ()
+    definition: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return len(self.positions) * len(self.r) * len(self.thetas)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return len(self.positions), len(self.r), len(self.thetas)
+
+    def unravel(self, k) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, r and vertex index of flat scenario indices ``k``."""
+        return np.unravel_index(np.asarray(k), self.shape)
+
+    def arrays(self, k) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Column-stacked ``x (n_x, K)``, ``r (n_rc, K)``, ``theta (n_theta, K)`` of indices k."""
+        ip, ir, iv = self.unravel(k)
+        return self.positions[ip].T, self.r[ir].T, self.thetas[iv].T
+
+    def describe(self, k: int) -> dict:
+        """One scenario as plain data (SI)."""
+        ip, ir, iv = (int(i) for i in self.unravel(int(k)))
+        return {"index": int(k), "x": self.positions[ip].tolist(), "r": self.r[ir].tolist(),
+                "vertex": self.vertex_labels[iv]}
+
+
+def parameter_vertices(model, vary: Sequence[str], delta: float):
+    """Nominal θ plus every corner θ_i = θ̄_i (1 ± Δ) of the named parameters.
+
+    Parameters
+    ----------
+    model : Model
+    vary : sequence of str
+        Parameter names (``model.parameter_names``) given the relative error Δ.
+    delta : float
+        Relative modelling error Δ, 0 <= Δ < 1 (0.2 = 20 %).
+
+    Returns
+    -------
+    thetas : ndarray, shape (1 + 2**len(vary), n_theta)
+        The nominal vector first (only it when Δ = 0 or ``vary`` is empty).
+    labels : tuple of str
+    """
+    if isinstance(delta, bool) or not isinstance(delta, int | float) or not 0 <= delta < 1:
+        raise ParameterError(received("delta", delta, "a relative error 0 <= delta < 1"))
+    idx = [model.parameter_index(n) for n in vary]
+    if len(set(idx)) != len(idx):
+        raise ParameterError(received("vary", list(vary), "distinct parameter names"))
+    th0 = np.asarray(model.theta_nominal, float)
+    thetas, labels = [th0], ["nominal"]
+    if delta > 0 and idx:
+        for signs in itertools.product((-1.0, 1.0), repeat=len(idx)):
+            th = th0.copy()
+            th[idx] *= 1.0 + delta * np.array(signs)
+            overrides = {n: float(th[i]) for n, i in zip(vary, idx, strict=True)}
+            model.theta_vector(**overrides)  # validates each value against its spec
+            thetas.append(th)
+            labels.append(" ".join(f"{n}{'+' if s > 0 else '-'}"
+                                   for n, s in zip(vary, signs, strict=True)))
+    return np.array(thetas), tuple(labels)
+
+
+def scenario_grid(model, grid: int | Sequence[int] = 11, r_points: Sequence[int] | None = None,
+                  delta: float = 0.2, vary: Sequence[str] = (), offset: float = 0.0,
+                  workspace: np.ndarray | None = None) -> ScenarioSet:
+    """Workspace grid × scenario coordinates over a full turn × parameter vertices.
+
+    Parameters
+    ----------
+    model : Model
+        Must define a feed-forward law ``model.U``.
+    grid : int or sequence of int
+        Points per state over ``workspace`` bounds (inclusive); >= 2.
+    r_points : sequence of int, optional
+        Points per scenario coordinate of U (``model.scenario``), each swept over a
+        full turn [0, 2π) rad; default 8 per coordinate.
+    delta : float
+        Relative modelling error Δ of the vertices (see :func:`parameter_vertices`).
+    vary : sequence of str
+        Names of the parameters given ±Δ.
+    offset : float
+        Shift of the r grid in steps (0.5 puts every r between two design values:
+        the validation set).
+    workspace : ndarray, shape (n_x, 2), optional
+        Bounds (SI); default ``model.workspace``.
+    """
+    if model.U is None:
+        raise ParameterError(received("model", model.name, "a model with a feed-forward law U"))
+    ws = np.asarray(model.workspace if workspace is None else workspace, float)
+    n_x, n_rc = model.n_x, len(model.scenario) or model.U.size1_in(1)
+    gs = [grid] * n_x if isinstance(grid, int | np.integer) else list(grid)
+    if len(gs) != n_x or any(isinstance(g, bool) or not isinstance(g, int | np.integer) or g < 2
+                             for g in gs):
+        raise ParameterError(received("grid", grid, f"an integer >= 2 or {n_x} of them"))
+    rp = [8] * n_rc if r_points is None else list(r_points)
+    if len(rp) != n_rc or any(isinstance(p, bool) or not isinstance(p, int | np.integer) or p < 1
+                              for p in rp):
+        raise ParameterError(received("r_points", r_points,
+                                      f"{n_rc} integers >= 1 (one per coordinate of U's r)"))
+    axes = tuple(np.linspace(lo, hi, g) for (lo, hi), g in zip(ws, gs, strict=True))
+    positions = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, n_x)
+    r_axes = [(np.arange(p) + offset) * 2 * np.pi / p for p in rp]
+    r = np.stack(np.meshgrid(*r_axes, indexing="ij"), -1).reshape(-1, n_rc)
+    thetas, labels = parameter_vertices(model, vary, delta)
+    definition = {
+        "grid": gs, "workspace_m": ws.tolist(), "r_points": rp, "r_offset_steps": offset,
+        "r_names": [s.name for s in model.scenario], "delta": delta, "vary": list(vary),
+        "vertices": list(labels), "n_scenarios": len(positions) * len(r) * len(thetas),
+    }
+    return ScenarioSet(positions, r, thetas, labels, np.asarray(model.theta_nominal, float),
+                       axes, definition)
+
+
+# --------------------------------------------------------------------------- gain functions
+def output_jacobian(model) -> ca.Function:
+    """``J(x, u, theta) -> dh/dx``, shape (n_y, n_x), output unit per state unit."""
+    x, u, th = model.x, model.u, model.theta
+    return ca.Function("J_h", [x, u, th], [ca.jacobian(model.h(x, u, th), x)],
+                       ["x", "u", "theta"], ["J"])
+
+
+def gain_function(model, structure: Structure, gain: np.ndarray) -> ca.Function:
+    """The gain of eq. (13) as ``casadi.Function L(x, u, theta) -> L (n_x, n_y)``.
+
+    Parameters
+    ----------
+    model : Model
+        With the output selection the gain acts on (its columns follow
+        ``model.output_names``).
+    structure : {"diagonal", "diagonal-jt", "full"}
+    gain : ndarray
+        ``diagonal``: l, shape (n_x,), state unit / (output unit · s);
+        ``diagonal-jt``: Λ diagonal, shape (n_x,), state unit² / s;
+        ``full``: L, shape (n_x, n_y), state unit / (output unit · s).
+    """
+    _check_structure(structure)
+    x, u, th = model.x, model.u, model.theta
+    g = np.asarray(gain, float)
+    if structure == "diagonal":
+        if model.n_y != model.n_x or g.shape != (model.n_x,):
+            raise SelectionError(received("diagonal gain", g.shape,
+                                          f"{model.n_x} gains on {model.n_x} outputs"))
+        L = ca.SX(ca.DM(np.diag(g)))
+    elif structure == "diagonal-jt":
+        if g.shape != (model.n_x,):
+            raise ParameterError(received("diagonal-jt gain", g.shape, f"shape ({model.n_x},)"))
+        J = ca.jacobian(model.h(x, u, th), x)
+        L = ca.diag(ca.DM(g)) @ J.T @ ca.diag(ca.DM(1.0 / np.asarray(model.noise_std) ** 2))
+    else:
+        if g.shape != (model.n_x, model.n_y):
+            raise ParameterError(received("full gain", g.shape,
+                                          f"shape ({model.n_x}, {model.n_y})"))
+        L = ca.SX(ca.DM(g))
+    return ca.Function("L", [x, u, th], [L], ["x", "u", "theta"], ["L"])
+
+
+def _check_structure(structure) -> None:
+    if structure not in STRUCTURES:
+        raise ParameterError(received("structure", structure, "one of " + ", ".join(STRUCTURES)))
+
+
+# --------------------------------------------------------------------------- bulk evaluation
+def _evaluate(fn: ca.Function, scenarios: ScenarioSet, index: np.ndarray | None = None,
+              progress: bool = False, desc: str = "") -> list[np.ndarray]:
+    """Evaluate ``fn(x, r, theta_v, theta_nom)`` at scenarios, mapped in chunks.
+
+    Returns one array per output, shape (K, rows, cols).
+    """
+    k_all = np.arange(scenarios.n) if index is None else np.asarray(index)
+    K = len(k_all)
+    chunk = min(CHUNK, max(K, 1))
+    mapped = fn.map(chunk)
+    outs = [np.empty((K, fn.size1_out(i), fn.size2_out(i))) for i in range(fn.n_out())]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=K, desc=desc, unit="scen", leave=False, mininterval=0.5)
+    th0 = scenarios.theta_nominal
+    for start in range(0, K, chunk):
+        k = k_all[start:start + chunk]
+        n = len(k)
+        xs, rs, ths = scenarios.arrays(k)
+        if n < chunk:  # pad the last chunk: one compiled map size for every call
+            pad = chunk - n
+            xs, rs, ths = (np.pad(a, ((0, 0), (0, pad)), mode="edge") for a in (xs, rs, ths))
+        res = mapped(xs, rs, ths, th0)
+        res = res if isinstance(res, tuple | list) else [res]
+        for i, val in enumerate(res):
+            r1, c1 = fn.size1_out(i), fn.size2_out(i)
+            # a mapped output is (rows, chunk*cols), column-major blocks per scenario
+            arr = np.asarray(val).reshape(r1, chunk, c1).transpose(1, 0, 2)
+            outs[i][start:start + n] = arr[:n]
+        if bar is not None:
+            bar.update(n)
+    if bar is not None:
+        bar.close()
+    return outs
+
+
+def _design_function(model, structure: Structure) -> ca.Function:
+    """``(x, r, θ_k, θ̄) -> (A, G, Γ)``, all SI.
+
+    A = ∂f/∂x at the plant; G the matrix with A_cl = A − gain·G: ∂h/∂x of the selected
+    outputs for ``diagonal`` and ``full``, Jᵀ Σ⁻¹ ∂h/∂x for ``diagonal-jt`` (J at the
+    observer's ū, θ̄); Γ = Jᵀ Σ⁻¹ J the observer-side output Gram matrix.
+    """
+    x, th = model.x, model.theta
+    r = ca.SX.sym("r", model.U.size1_in(1))
+    tk = ca.SX.sym("theta_k", model.n_theta)
+    uk, ub = model.U(x, r, tk), model.U(x, r, th)
+    A = ca.jacobian(model.f(x, uk, tk), x)
+    C = ca.jacobian(model.h(x, uk, tk), x)
+    J = ca.jacobian(model.h(x, ub, th), x)
+    W = ca.diag(ca.DM(1.0 / np.asarray(model.noise_std) ** 2))
+    G = J.T @ W @ C if structure == "diagonal-jt" else C
+    return ca.Function("design_data", [x, r, tk, th], [A, G, J.T @ W @ J])
+
+
+def _check_function(model, L: ca.Function) -> ca.Function:
+    """``(x, r, θ_k, θ̄) -> (A_cl, CᵀΣ⁻¹C, diag(L C))`` with the gain function ``L`` itself."""
+    x, th = model.x, model.theta
+    r = ca.SX.sym("r", model.U.size1_in(1))
+    tk = ca.SX.sym("theta_k", model.n_theta)
+    uk, ub = model.U(x, r, tk), model.U(x, r, th)
+    A = ca.jacobian(model.f(x, uk, tk), x)
+    C = ca.jacobian(model.h(x, uk, tk), x)
+    LC = L(x, ub, th) @ C
+    W = ca.diag(ca.DM(1.0 / np.asarray(model.noise_std) ** 2))
+    return ca.Function("check_data", [x, r, tk, th], [A - LC, C.T @ W @ C, ca.diag(LC)])
+
+
+# --------------------------------------------------------------------------- results
+@dataclass(frozen=True)
+class ScenarioCheck:
+    """Independent numpy check of a gain and a Lyapunov matrix on a scenario set.
+
+    Attributes
+    ----------
+    scenarios : ScenarioSet
+    max_re : ndarray, shape (N,)
+        max Re λ(A_cl,k) of eq. (15), 1/s.
+    alpha_local : ndarray, shape (N,)
+        Largest α with A_cl,kᵀP + P A_cl,k + 2αP ⪯ 0, 1/s (the decay rate of
+        V = eᵀPe the scenario guarantees); the LMI margin is ``alpha_local − alpha``.
+    sigma_min : ndarray, shape (N,)
+        Smallest singular value of Σ^(-1/2) ∂h/∂x at the plant, noise std per state unit
+        (0: the selected outputs do not see some direction, eq. (15) cannot hold).
+    injection : ndarray, shape (N, n_x)
+        diag(L ∂h/∂x), 1/s; a negative entry drives that state away from the truth
+        (a sign change of the output Jacobian against a fixed gain sign).
+    """
+
+    scenarios: ScenarioSet
+    max_re: np.ndarray
+    alpha_local: np.ndarray
+    sigma_min: np.ndarray
+    injection: np.ndarray
+
+    @property
+    def worst_eig(self) -> int:
+        return int(np.argmax(self.max_re))
+
+    @property
+    def worst_margin(self) -> int:
+        return int(np.argmin(self.alpha_local))
+
+    def violations(self, min_alpha: float) -> np.ndarray:
+        """Flat indices where (15) fails or the decay rate falls below ``min_alpha``."""
+        bad = (self.max_re >= 0) | (self.alpha_local < min_alpha) | ~np.isfinite(self.alpha_local)
+        return np.flatnonzero(bad)
+
+    def position_map(self, values: np.ndarray, worst: Literal["max", "min"]) -> np.ndarray:
+        """Reduce a per-scenario array over r and vertices: shape (n_p,)."""
+        v = np.asarray(values).reshape(len(self.scenarios.positions), -1)
+        return v.max(axis=1) if worst == "max" else v.min(axis=1)
+
+    def summary(self, min_alpha: float) -> dict:
+        s = self.scenarios
+        bad = self.violations(min_alpha)
+        return {
+            "n_scenarios": int(s.n),
+            "worst_max_re_lambda": float(self.max_re.max()),
+            "worst_max_re_lambda_at": s.describe(self.worst_eig),
+            "min_alpha_local": float(self.alpha_local.min()),
+            "min_alpha_local_at": s.describe(self.worst_margin),
+            "n_violations": int(len(bad)),
+            "n_eq15_violations": int(np.sum(self.max_re >= 0)),
+            "n_wrong_sign_injection": int(np.sum((self.injection < 0).any(axis=1))),
+            "n_unobservable": int(np.sum(self.sigma_min <= 1e-9 * max(self.sigma_min.max(), 1))),
+        }
+
+
+@dataclass(frozen=True)
+class GainDesign:
+    """A designed observer gain with its certificate and its checks.
+
+    Attributes
+    ----------
+    structure : str
+    outputs : tuple of str
+        Output names in the order of L's columns.
+    gain : ndarray
+        l (``diagonal``), Λ diagonal (``diagonal-jt``) or L (``full``), SI
+        (see :func:`gain_function`).
+    gain_function : casadi.Function
+        ``L(x, u, theta) -> L`` (n_x, n_y_sel): what consumers evaluate.
+    P : ndarray, shape (n_x, n_x)
+        Lyapunov matrix in SI state units (V = eᵀPe, trace normalised to n_x).
+    alpha : float
+        Certified decay rate, 1/s: the smallest local rate the numpy check finds on the
+        design and validation scenarios (not the solver's claim).
+    alpha_solver : float
+        The rate the bisection reached, 1/s.
+    verdict : {"feasible", "infeasible"}
+    reason : str
+        One sentence: why the verdict.
+    gain_bound : float
+        Bound on the noise std injected into each state rate, state unit / s.
+    min_alpha : float
+        Smallest decay rate accepted as feasible, 1/s.
+    design : ScenarioCheck
+    validation : ScenarioCheck or None
+    solver : dict
+        Solver name(s), final status as reported, per-round and per-solve statistics.
+    scaling : dict
+        x_scale (state unit per scaled unit), output scale (noise std), t_scale (s).
+    injected_noise_std : ndarray, shape (n_x,)
+        Largest std of L·n (n the sensor noise) per state over the checked scenarios,
+        state unit / s.
+    """
+
+    structure: str
+    outputs: tuple[str, ...]
+    gain: np.ndarray
+    gain_function: ca.Function
+    P: np.ndarray
+    alpha: float
+    alpha_solver: float
+    verdict: str
+    reason: str
+    gain_bound: float
+    min_alpha: float
+    design: ScenarioCheck
+    validation: ScenarioCheck | None
+    solver: dict
+    scaling: dict
+    injected_noise_std: np.ndarray
+    model_identity: dict
+    timings: dict
+
+    @property
+    def feasible(self) -> bool:
+        return self.verdict == "feasible"
+
+    def to_json(self) -> dict:
+        """The content of ``gains.json`` (the gain-file contract plus the evidence)."""
+        val = self.validation
+        return {
+            "structure": self.structure,
+            "outputs": list(self.outputs),
+            "alpha": self.alpha,
+            "alpha_unit": "1/s",
+            "alpha_solver": self.alpha_solver,
+            "verdict": self.verdict,
+            "reason": self.reason,
+            "model": self.model_identity,
+            "gain": {
+                "diagonal": "l: L = diag(l), state unit per (output unit s)",
+                "diagonal-jt": "Lambda: L = diag(Lambda) J_h^T Sigma^-1, state unit^2 per s",
+                "full": "L: constant (n_x, n_y), state unit per (output unit s)",
+            }[self.structure],
+            "Lambda" if self.structure == "diagonal-jt" else "L": self.gain.tolist(),
+            "P": self.P.tolist(),
+            "gain_bound": self.gain_bound,
+            "gain_bound_unit": "state unit/s (std of L n per state, n the sensor noise)",
+            "injected_noise_std": self.injected_noise_std.tolist(),
+            "min_alpha": self.min_alpha,
+            "scenarios": self.design.scenarios.definition,
+            "design_check": self.design.summary(self.min_alpha),
+            "validation": None if val is None else {
+                "scenarios": val.scenarios.definition, **val.summary(self.min_alpha)},
+            "solver": self.solver,
+            "scaling": self.scaling,
+            "timings_s": self.timings,
+        }
+
+
+# --------------------------------------------------------------------------- the LMI
+def _basis(structure: Structure, n: int, q: int):
+    """Basis matrices of P (n, n) and Y (n, q) for the structure."""
+    if structure == "full":
+        EP = []
+        for i in range(n):
+            for j in range(i, n):
+                E = np.zeros((n, n))
+                E[i, j] = E[j, i] = 1.0
+                EP.append(E)
+        EY = np.zeros((n * q, n, q))
+        EY[np.arange(n * q), np.repeat(np.arange(n), q), np.tile(np.arange(q), n)] = 1.0
+        return np.array(EP), EY
+    EP = np.zeros((n, n, n))
+    EP[np.arange(n), np.arange(n), np.arange(n)] = 1.0
+    EY = np.zeros((n, n, q))
+    EY[np.arange(n), np.arange(n), np.arange(n)] = 1.0
+    return EP, EY
+
+
+def _lmi_coefficients(A: np.ndarray, G: np.ndarray, EP: np.ndarray, EY: np.ndarray):
+    """Coefficients F (K, n, n, n_z) of Q_k = He(P A_k) − He(Y G_k) + t I in z = (P, Y, t)."""
+    K, n = A.shape[0], A.shape[1]
+    PA = np.einsum("aij,kjl->kila", EP, A)
+    YG = np.einsum("bij,kjl->kilb", EY, G)
+    F = np.concatenate([PA + PA.transpose(0, 2, 1, 3), -(YG + YG.transpose(0, 2, 1, 3)),
+                        np.broadcast_to(np.eye(n)[None, :, :, None], (K, n, n, 1))], axis=3)
+    return F
+
+
+@dataclass
+class _Lmi:
+    """A compiled LMI problem over a scenario subset; α is a cvxpy Parameter (DPP)."""
+
+    problem: cp.Problem
+    alpha: cp.Parameter
+    z: cp.Variable
+    t: cp.Expression
+    n_p: int
+
+
+def _build_lmi(A, G, structure, ybound, p_max, fbound, individual=False) -> _Lmi:
+    """max t s.t. He(PA_k) − He(YG_k) + 2αP + tI ⪯ 0 ∀k, I ⪯ P ⪯ p_max I, gain bound.
+
+    ``individual=True`` builds one cvxpy PSD constraint per scenario (the naive
+    formulation, for benchmarks); otherwise n_x = 2 uses one vectorised second-order
+    cone constraint for all scenarios ([[a, b], [b, c]] ⪯ 0 ⇔ ‖(2b, a − c)‖ ≤ −(a + c)).
+    """
+    K, n = A.shape[0], A.shape[1]
+    q = G.shape[1] if structure == "full" else n
+    EP, EY = _basis(structure, n, q)
+    nP, nY = len(EP), len(EY)
+    F = _lmi_coefficients(A, G, EP, EY)
+    z = cp.Variable(nP + nY + 1)
+    alpha = cp.Parameter(name="alpha")
+    t = z[-1]
+    P = sum(z[a] * EP[a] for a in range(nP))
+    cons = []
+    if structure == "full":
+        Y = cp.reshape(z[nP:nP + nY], (n, q), order="C")
+        cons += [P >> np.eye(n), P << p_max * np.eye(n),
+                 cp.bmat([[P, Y], [Y.T, fbound ** 2 * np.eye(q)]]) >> 0]
+    else:
+        p, y = z[:n], z[n:2 * n]
+        cons += [p >= 1, p <= p_max, cp.abs(y) <= cp.multiply(ybound, p)]
+    if n == 2 and not individual:
+        a = F[:, 0, 0, :] @ z + 2 * alpha * P[0, 0]
+        b = F[:, 0, 1, :] @ z + 2 * alpha * P[0, 1]
+        c = F[:, 1, 1, :] @ z + 2 * alpha * P[1, 1]
+        cons.append(cp.SOC(-(a + c), cp.vstack([2 * b, a - c]), axis=0))
+    else:
+        for k in range(K):
+            Qk = cp.reshape(F[k].reshape(n * n, -1) @ z, (n, n), order="C") + 2 * alpha * P
+            cons.append((Qk + Qk.T) / 2 << 0)
+    cons.append(t <= p_max)
+    return _Lmi(cp.Problem(cp.Maximize(t), cons), alpha, z, t, nP)
+
+
+_OK = ("optimal", "optimal_inaccurate")
+
+
+def _status_ok(status: str) -> bool:
+    return status.split(": ")[-1] in _OK
+
+
+def _solve(lmi: _Lmi, alpha: float, solvers: Sequence[str], log: list) -> tuple[float, str]:
+    """Solve at α; first solver in ``solvers`` that returns a solution. Returns (t*, status)."""
+    lmi.alpha.value = alpha
+    status = "not solved"
+    for name in solvers:
+        t0 = time.perf_counter()
+        try:
+            with warnings.catch_warnings():  # cvxpy warns on inaccurate solutions; we log them
+                warnings.simplefilter("ignore")
+                lmi.problem.solve(solver=name)
+            status = str(lmi.problem.status)
+        except cp.error.SolverError as exc:
+            status = f"solver_error: {str(exc).splitlines()[0][:80]}"
+        tv = lmi.t.value
+        log.append({"alpha_scaled": float(alpha), "solver": name, "status": status,
+                    "t": None if tv is None else float(tv),
+                    "seconds": round(time.perf_counter() - t0, 4)})
+        if status in _OK and tv is not None:  # fall back only when there is no solution
+            return float(tv), f"{name}: {status}"
+    return -math.inf, f"{solvers[-1]}: {status}"
+
+
+def _bisect(lmi: _Lmi, lo: float, hi: float, solvers, log, t_tol: float, rel: float = 2e-3):
+    """Largest α in [lo, hi] with t*(α) > t_tol (t* is non-increasing in α)."""
+    def ok(a):
+        tv, st = _solve(lmi, a, solvers, log)
+        return tv > t_tol, lmi.z.value.copy() if lmi.z.value is not None else None, st
+
+    good, z, status = ok(lo)
+    while not good:  # move the bracket down until feasible
+        width = max(hi - lo, 1.0)
+        hi, lo = lo, lo - 2 * width
+        if lo < -1e6:
+            return None, None, status
+        good, z, status = ok(lo)
+    best = (lo, z, status)
+    good, zh, sh = ok(hi)
+    while good:  # move the bracket up until infeasible
+        best = (hi, zh, sh)
+        lo, hi = hi, hi + 2 * max(hi - lo, 1.0)
+        if hi > 1e6:
+            return best
+        good, zh, sh = ok(hi)
+    while hi - lo > rel * max(abs(lo), abs(hi), 1e-2):
+        mid = 0.5 * (lo + hi)
+        good, zm, sm = ok(mid)
+        if good:
+            lo, best = mid, (mid, zm, sm)
+        else:
+            hi = mid
+    # near the boundary the solver may only reach "optimal_inaccurate": step back a little
+    step = rel * max(abs(best[0]), 1e-2)
+    for _ in range(4):
+        if best[2].endswith(": optimal"):
+            break
+        a = best[0] - step
+        good, za, sa = ok(a)
+        if good and sa.endswith(": optimal"):
+            best = (a, za, sa)
+        step *= 4
+    return best
+
+
+def _local_alpha(Acl: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Largest α_k with Acl_kᵀP + P Acl_k + 2α_k P ⪯ 0, for Acl (K, n, n): −λmax/2."""
+    Lc = np.linalg.cholesky(P)
+    Wi = np.linalg.inv(Lc)
+    H = np.einsum("ij,kjl->kil", P, Acl)
+    H = H + H.transpose(0, 2, 1)
+    S = Wi[None] @ H @ Wi.T[None]
+    return -np.linalg.eigvalsh(S)[:, -1] / 2
+
+
+# --------------------------------------------------------------------------- output choice
+def default_diagonal_outputs(model, scenarios: ScenarioSet, quantile: float = 10.0) -> list[str]:
+    """The n_x outputs the ``diagonal`` structure uses by default, one per state.
+
+    Among the model's selected outputs, choose the n_x-subset (assigned to the states)
+    whose noise-scaled Jacobian Σ^(-1/2) ∂h/∂x has the largest ``quantile``-th
+    percentile of |det| over the nominal scenarios: the minimal measurement set that
+    keeps the roller locally observable through eq. (15) in the most scenarios. The
+    assignment to states maximises the same percentile of the diagonal product, so
+    that diag(l) acts on the output each state moves most. Exhaustive up to 20 000
+    subsets, otherwise greedy per state.
+    """
+    n = model.n_x
+    if model.n_y < n:
+        raise SelectionError(received("outputs", model.n_y, f"at least n_x = {n} outputs"))
+    nom = ScenarioSet(scenarios.positions, scenarios.r, scenarios.theta_nominal[None],
+                      ("nominal",), scenarios.theta_nominal, scenarios.axes)
+    fn = _design_function(model, "diagonal")
+    _, C, _ = _evaluate(fn, nom)
+    scale = np.diff(np.asarray(model.workspace), axis=1).ravel()
+    Cs = C / np.asarray(model.noise_std)[None, :, None] * scale[None, None, :]
+    if math.comb(model.n_y, n) * math.factorial(n) <= 20000:
+        best, pick = -1.0, None
+        for sub in itertools.permutations(range(model.n_y), n):
+            sel = Cs[:, list(sub), :]
+            d = np.percentile(np.abs(np.linalg.det(sel)), quantile)
+            diag = np.percentile(np.abs(np.prod(sel[:, np.arange(n), np.arange(n)], axis=1)),
+                                 quantile)
+            score = (d, diag)
+            if pick is None or score > best:
+                best, pick = score, sub
+    else:
+        pick, used = [], set()
+        for i in range(n):
+            q = np.percentile(np.abs(Cs[:, :, i]), quantile, axis=0)
+            q[list(used)] = -1
+            j = int(np.argmax(q))
+            pick.append(j)
+            used.add(j)
+    return [model.output_names[j] for j in pick]
+
+
+# --------------------------------------------------------------------------- synthesis
+def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diagonal-jt", *,
+                     gain_bound: float = 0.02, min_alpha: float = 0.01,
+                     validation: ScenarioSet | None = None, initial: int = 256,
+                     max_add: int = 256, max_rounds: int = 30,
+                     solvers: Sequence[str] = ("CLARABEL", "SCS"),
+                     x_scale: Sequence[float] | None = None, t_scale: float = 1.0,
+                     p_max: float = 1e3, seed: int = 0, progress: bool = False) -> GainDesign:
+    """Design the gain of eq. (13) over a scenario set and certify it.
+
+    Parameters
+    ----------
+    model : Model
+        With the output selection the gain acts on; ``diagonal`` needs exactly n_x
+        outputs (see :func:`default_diagonal_outputs`).
+    scenarios : ScenarioSet
+        Design scenarios (see :func:`scenario_grid`).
+    structure : {"diagonal", "diagonal-jt", "full"}
+    gain_bound : float
+        Upper bound on the std of the sensor noise the gain injects into each state rate,
+        ‖row_i(L Σ^(1/2))‖ (state unit / s; 0.02 m/s = 20 mm/s). For ``diagonal-jt`` the
+        bound holds at the design scenario where ‖J_h Σ^(-1/2)‖ of that state is largest;
+        for ``full`` it bounds ‖L Σ^(1/2)‖₂ (hence every row).
+    min_alpha : float
+        Smallest certified decay rate that counts as feasible, 1/s (> 0).
+    validation : ScenarioSet, optional
+        A further set the solver never sees, checked with the final gain.
+    initial, max_add, max_rounds : int
+        Cutting plane: scenarios in the first subset, most violated scenarios added per
+        round, number of rounds.
+    solvers : sequence of str
+        cvxpy solver names tried in order at each solve (fallback on failure).
+    x_scale : sequence of float, optional
+        State unit per scaled unit; default 10^floor(log10(span))/10 of each workspace
+        span (m → mm for a 50 mm workspace).
+    t_scale : float
+        Time unit of the scaled problem, s.
+    p_max : float
+        Condition bound of the Lyapunov matrix: I ⪯ P ⪯ p_max I (scaled units).
+    seed : int
+        Seed of the random part of the first subset.
+
+    Returns
+    -------
+    GainDesign
+
+    Raises
+    ------
+    ParameterError, SelectionError
+        On invalid options.
+    SolverError
+        When no solver returns a solution at all.
+    """
+    _check_structure(structure)
+    for key, v, ok in (("gain_bound", gain_bound, lambda v: v > 0),
+                       ("min_alpha", min_alpha, lambda v: v > 0),
+                       ("t_scale", t_scale, lambda v: v > 0), ("p_max", p_max, lambda v: v > 1)):
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
+                or not ok(v):
+            raise ParameterError(received(key, v, "a positive finite number"
+                                          + (" > 1" if key == "p_max" else "")))
+    for key, v in (("initial", initial), ("max_add", max_add), ("max_rounds", max_rounds)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ParameterError(received(key, v, "an integer >= 1"))
+    n = model.n_x
+    if structure == "diagonal" and model.n_y != n:
+        raise SelectionError(received(
+            "outputs", model.output_names,
+            f"exactly n_x = {n} outputs for the diagonal structure (select them with "
+            "components, or use default_diagonal_outputs)"))
+    timings = {}
+    t_start = time.perf_counter()
+
+    # -- scaling: states in x_scale units, outputs in noise std, time in t_scale
+    span = np.diff(np.asarray(model.workspace, float), axis=1).ravel()
+    xs = (10.0 ** np.floor(np.log10(span)) / 10 if x_scale is None
+          else np.asarray(x_scale, float))
+    sig = np.asarray(model.noise_std, float)
+    D, Di = np.diag(1 / xs), np.diag(xs)
+
+    # -- design data at every scenario (bulk, CasADi map)
+    A, G, Gam = _evaluate(_design_function(model, structure), scenarios, progress=progress,
+                          desc="design Jacobians")
+    timings["design_jacobians"] = time.perf_counter() - t_start
+    As = t_scale * D @ A @ Di
+    if structure == "diagonal-jt":
+        Gs = Di @ G @ Di                       # J_sᵀ C_s, noise std² per scaled state²
+    else:
+        Gs = (G / sig[None, :, None]) @ Di     # C_s, noise std per scaled state
+    bound_s = t_scale * gain_bound / xs        # per state, scaled
+    if structure == "diagonal":
+        ybound = bound_s / 1.0                 # |l_s,i| = |row_i(L_s)| (one entry per row)
+        ybound = ybound * 1.0
+    elif structure == "diagonal-jt":
+        Gam_s = Di @ Gam @ Di
+        colnorm = np.sqrt(np.max(Gam_s[:, np.arange(n), np.arange(n)], axis=0))
+        ybound = bound_s / np.maximum(colnorm, 1e-300)
+    else:
+        ybound = None
+    fbound = float(np.min(bound_s))
+
+    # -- cutting plane
+    rng = np.random.default_rng(seed)
+    N = scenarios.n
+    # first subset: scenarios where the open loop is least stable, plus a random spread
+    openloop = np.linalg.eigvals(As).real.max(axis=1)
+    k0 = min(initial, N)
+    first = np.argsort(-openloop)[: k0 // 4]
+    rest = rng.choice(N, size=min(N, k0), replace=False)
+    active = np.unique(np.concatenate([first, rest]))[: max(k0, len(first))]
+    log, rounds = [], []
+    t_tol = 1e-7
+    lo, hi = min_alpha * t_scale, 4.0 * max(min_alpha * t_scale, 1.0)
+    best = None
+    t_lmi = time.perf_counter()
+    for rnd in range(max_rounds):
+        lmi = _build_lmi(As[active], Gs[active], structure, ybound, p_max, fbound)
+        best = _bisect(lmi, lo, hi, solvers, log, t_tol)
+        if best is None or best[1] is None:
+            statuses = sorted({e["status"] for e in log[-5:]})
+            raise SolverError(received("LMI solve", statuses,
+                                       "a solution from one of " + ", ".join(solvers)))
+        a_s, z, status = best
+        P_s, Lam_s = _unpack(z, structure, n, Gs.shape[1])
+        Acl = As - _apply(Lam_s, Gs, structure)
+        al = _local_alpha(Acl, P_s)
+        tol = 1e-6 + 1e-4 * abs(a_s)
+        bad = np.flatnonzero(al < a_s - tol)
+        bad = bad[~np.isin(bad, active)]
+        rounds.append({"round": rnd, "n_active": int(len(active)), "alpha_scaled": float(a_s),
+                       "status": status, "n_violated": int(len(bad)),
+                       "min_alpha_local_scaled": float(al.min())})
+        if len(bad) == 0:
+            break
+        add = bad[np.argsort(al[bad])[:max_add]]
+        active = np.concatenate([active, add])
+        hi = a_s + tol  # adding constraints can only lower α*
+        lo = min(lo, a_s - max(abs(a_s), 1.0))
+    timings["lmi"] = time.perf_counter() - t_lmi
+    a_s, z, status = best
+    P_s, Lam_s = _unpack(z, structure, n, Gs.shape[1])
+    converged = rounds[-1]["n_violated"] == 0
+
+    # -- back to SI: L_s = t D L S⁻¹ (diagonal, full); Λ_s = t D Λ D (diagonal-jt)
+    if structure == "diagonal":
+        gain = np.diag(Lam_s) * xs / sig / t_scale
+    elif structure == "diagonal-jt":
+        gain = np.diag(Lam_s) * xs ** 2 / t_scale
+    else:
+        gain = Di @ Lam_s * sig[None, :] / t_scale
+    P = D @ P_s @ D
+    P = P * n / np.trace(P)
+    Lfun = gain_function(model, structure, gain)
+
+    # -- independent check with the gain function itself
+    t_chk = time.perf_counter()
+    design = check_design(model, Lfun, P, scenarios, progress=progress, desc="design check")
+    val = None
+    if validation is not None:
+        val = check_design(model, Lfun, P, validation, progress=progress,
+                           desc="validation check")
+    timings["checks"] = time.perf_counter() - t_chk
+    checks = [design] + ([val] if val is not None else [])
+    alpha = float(min(c.alpha_local.min() for c in checks))
+    inj = np.max([_injected_std(model, Lfun, c.scenarios) for c in checks], axis=0)
+    timings["total"] = time.perf_counter() - t_start
+
+    final_ok = _status_ok(status)
+    n_bad = [len(c.violations(min_alpha)) for c in checks]
+    if alpha >= min_alpha and final_ok and converged and all(b == 0 for b in n_bad):
+        verdict = "feasible"
+        reason = (f"common Lyapunov certificate with decay rate {alpha:.4g} 1/s >= "
+                  f"{min_alpha:g} 1/s on all {sum(c.scenarios.n for c in checks)} checked "
+                  "scenarios; eq. (15) holds at every one")
+    else:
+        verdict = "infeasible"
+        reason = _infeasible_reason(checks, min_alpha, alpha, a_s / t_scale, status, converged,
+                                    structure)
+    solver = {
+        "solvers": list(solvers),
+        "final_status": status,
+        "statuses": _count([e["status"] for e in log]),
+        "n_solves": len(log),
+        "rounds": rounds,
+        "converged": converged,
+        "solves": log,
+        "lmi_margin_t_scaled": None,
+    }
+    return GainDesign(
+        structure=structure, outputs=tuple(model.output_names), gain=gain, gain_function=Lfun,
+        P=P, alpha=alpha, alpha_solver=float(a_s / t_scale), verdict=verdict, reason=reason,
+        gain_bound=float(gain_bound), min_alpha=float(min_alpha), design=design,
+        validation=val, solver=solver,
+        scaling={"x_scale": xs.tolist(), "output_scale": "noise std per output",
+                 "t_scale_s": t_scale, "p_max": p_max},
+        injected_noise_std=inj, model_identity=model.identity,
+        timings={k: round(v, 3) for k, v in timings.items()},
+    )
+
+
+def _unpack(z, structure, n, q):
+    if structure == "full":
+        nP = n * (n + 1) // 2
+        P = np.zeros((n, n))
+        iu = np.triu_indices(n)
+        P[iu] = z[:nP]
+        P = P + P.T - np.diag(np.diag(P))
+        Y = z[nP:nP + n * q].reshape(n, q)
+        return P, np.linalg.solve(P, Y)
+    p, y = z[:n], z[n:2 * n]
+    return np.diag(p), np.diag(y / p)
+
+
+def _apply(Lam_s, Gs, structure):
+    if structure == "full":
+        return np.einsum("ij,kjl->kil", Lam_s, Gs)
+    return np.diag(Lam_s)[None, :, None] * Gs
+
+
+def _count(items):
+    out = {}
+    for it in items:
+        out[it] = out.get(it, 0) + 1
+    return out
+
+
+def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *,
+                 progress: bool = False, desc: str = "check") -> ScenarioCheck:
+    """Check a gain function and a Lyapunov matrix at every scenario with numpy.
+
+    Parameters
+    ----------
+    model : Model
+        With the output selection of ``L``'s columns.
+    L : casadi.Function
+        ``L(x, u, theta)`` as written to ``gain.casadi``.
+    P : ndarray, shape (n_x, n_x)
+        Lyapunov matrix (SI state units), symmetric positive definite.
+    scenarios : ScenarioSet
+
+    Returns
+    -------
+    ScenarioCheck
+    """
+    P = np.asarray(P, float)
+    if P.shape != (model.n_x, model.n_x) or not np.allclose(P, P.T) \
+            or np.linalg.eigvalsh(P)[0] <= 0:
+        raise ParameterError(received("P", P.tolist(), "a symmetric positive definite matrix"))
+    Acl, Gram, inj = _evaluate(_check_function(model, L), scenarios, progress=progress, desc=desc)
+    max_re = np.linalg.eigvals(Acl).real.max(axis=1)
+    al = _local_alpha(Acl, P)
+    smin = np.sqrt(np.clip(np.linalg.eigvalsh(Gram)[:, 0], 0, None))
+    return ScenarioCheck(scenarios, max_re, al, smin, inj[:, :, 0])
+
+
+def _injected_std(model, L: ca.Function, scenarios: ScenarioSet) -> np.ndarray:
+    """max over positions × r of ‖row_i(L Σ^(1/2))‖ at the nominal parameters, per state."""
+    x, th = model.x, model.theta
+    r = ca.SX.sym("r", model.U.size1_in(1))
+    tk = ca.SX.sym("theta_k", model.n_theta)
+    Ls = L(x, model.U(x, r, th), th) @ ca.diag(ca.DM(np.asarray(model.noise_std)))
+    fn = ca.Function("inj", [x, r, tk, th], [ca.sqrt(ca.sum2(Ls ** 2))])
+    nom = ScenarioSet(scenarios.positions, scenarios.r, scenarios.theta_nominal[None],
+                      ("nominal",), scenarios.theta_nominal)
+    (rows,) = _evaluate(fn, nom)
+    return rows[:, :, 0].max(axis=0)
+
+
+def _infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged,
+                       structure) -> str:
+    if not _status_ok(status):
+        return f"the solver did not return an optimal solution (status {status})"
+    parts = []
+    if alpha_solver < min_alpha:
+        parts.append(f"the best common-Lyapunov decay rate over the design scenarios is "
+                     f"{alpha_solver:.3g} 1/s < the required {min_alpha:g} 1/s")
+    if not converged:
+        parts.append("the cutting plane did not converge within max_rounds")
+    d = checks[0]
+    s = d.summary(min_alpha)
+    n_eq = s["n_eq15_violations"]
+    parts.append(f"eq. (15) fails at {n_eq} of {d.scenarios.n} design scenarios with the best gain")
+    n_sign = s["n_wrong_sign_injection"]
+    if n_sign:
+        why = ("a constant gain sign cannot follow the output Jacobian, whose sign changes "
+               "over the scenario set" if structure != "diagonal-jt" else
+               "the plant's output Jacobian differs in sign from the observer's")
+        parts.append(f"at {n_sign} scenarios diag(L dh/dx) < 0 ({why})")
+    if s["n_unobservable"]:
+        parts.append(f"at {s['n_unobservable']} scenarios the selected outputs do not see some "
+                     "state direction (dh/dx rank-deficient)")
+    if len(checks) > 1:
+        v = checks[1].summary(min_alpha)
+        if v["n_violations"]:
+            parts.append(f"validation: {v['n_violations']} of {checks[1].scenarios.n} "
+                         f"scenarios below {min_alpha:g} 1/s")
+    return "; ".join(parts)
+
+
+# --------------------------------------------------------------------------- gain files
+GAIN_FILE = "gain.casadi"
+JSON_FILE = "gains.json"
+REPORT_FILE = "report.html"
+
+
+def save_design(design: GainDesign, directory: str | Path, report_html: str | None = None) -> Path:
+    """Write a gain design directory (the gain-file contract).
+
+    ``DIR/gain.casadi`` (``casadi.Function`` "L", inputs x, u, theta; written only for a
+    feasible design, so that no consumer picks up a gain that fails (15)),
+    ``DIR/gains.json`` (:meth:`GainDesign.to_json`) and, if given, ``DIR/report.html``.
+    Each file is written to a temporary name and renamed; ``gains.json`` comes last.
+    A stale ``gain.casadi`` of an earlier design is removed for an infeasible one.
+    """
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+
+    def atomic(name: str, write) -> None:
+        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", dir=d)
+        os.close(fd)
+        try:
+            write(tmp)
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, d / name)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    if design.feasible:
+        atomic(GAIN_FILE, design.gain_function.save)
+    else:
+        (d / GAIN_FILE).unlink(missing_ok=True)
+    if report_html is not None:
+        atomic(REPORT_FILE, lambda p: Path(p).write_text(report_html, encoding="utf-8"))
+    data = json.dumps(design.to_json(), indent=2)
+    atomic(JSON_FILE, lambda p: Path(p).write_text(data))
+    return d
+
+
+def load_gain(directory: str | Path) -> tuple[ca.Function, dict]:
+    """Read a gain design directory: ``(L, gains_json)``.
+
+    Raises
+    ------
+    ParameterError
+        When the directory holds no feasible design.
+    """
+    d = Path(directory)
+    try:
+        meta = json.loads((d / JSON_FILE).read_text())
+    except FileNotFoundError:
+        raise ParameterError(received("gain directory", str(d), f"a directory with {JSON_FILE}")) \
+            from None
+    if not (d / GAIN_FILE).is_file():
+        raise ParameterError(received(f"{d}/{GAIN_FILE}", meta.get("verdict"),
+                                      "a feasible design (verdict 'feasible')"))
+    return ca.Function.load(str(d / GAIN_FILE)), meta

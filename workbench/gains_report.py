@@ -1,0 +1,210 @@
+"""The gain-feasibility report: one self-contained HTML page for a :class:`GainDesign`."""
+
+from __future__ import annotations
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from .gains import GainDesign, ScenarioCheck
+from .report import esc, html_img, html_page, html_table, kv_table, paragraph, section
+
+N_WORST = 20
+
+STRUCTURE_TEXT = {
+    "diagonal": "L = diag(l) acting on n_x selected outputs (the paper's L = diag(l1, l2)); "
+                "LMI variables: diagonal P and Y = P diag(l).",
+    "diagonal-jt": "L(x̄, ū, θ̄) = diag(Λ) · J_h(x̄, ū, θ̄)ᵀ · Σ⁻¹ with J_h = ∂h/∂x at the "
+                   "observer's reference state, input and parameters and Σ = diag(σ²) the "
+                   "sensor noise covariance; LMI variables: diagonal P and Y = P diag(Λ); "
+                   "L·∂h/∂x = diag(Λ) J_hᵀ Σ⁻¹ ∂h/∂x.",
+    "full": "a constant L (n_x × n_y); LMI variables: full P and Y = P L; gain bound via "
+            "[[P, Y], [Yᵀ, b² I]] ⪰ 0 with P ⪰ I (hence ‖L Σ^½‖₂ ≤ b).",
+}
+
+
+def _maps_figure(design: GainDesign, check: ScenarioCheck, title: str):
+    s = check.scenarios
+    if len(s.axes) != 2:
+        return None
+    nx, ny = len(s.axes[0]), len(s.axes[1])
+    ext = [s.axes[0][0] * 1e3, s.axes[0][-1] * 1e3, s.axes[1][0] * 1e3, s.axes[1][-1] * 1e3]
+    maxre = check.position_map(check.max_re, "max").reshape(nx, ny)
+    margin = check.position_map(check.alpha_local, "min").reshape(nx, ny) - design.alpha
+    fig = Figure(figsize=(11, 4.2))
+    for ax, data, name, cmap in (
+            (fig.add_subplot(1, 2, 1), maxre, "worst max Re λ(∂f/∂x − L ∂h/∂x), 1/s", "viridis"),
+            (fig.add_subplot(1, 2, 2), margin, "smallest LMI margin α_local − α, 1/s", "magma")):
+        im = ax.imshow(data.T, origin="lower", extent=ext, cmap=cmap, aspect="equal")
+        fig.colorbar(im, ax=ax, shrink=0.85)
+        bad = check.position_map(check.max_re >= 0, "max").reshape(nx, ny) > 0
+        if "λ" in name and bad.any():
+            gx, gy = np.meshgrid(s.axes[0] * 1e3, s.axes[1] * 1e3, indexing="ij")
+            ax.plot(gx[bad], gy[bad], "rx", ms=5, label="eq. (15) violated")
+            ax.legend(loc="upper right", fontsize=7)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel(f"{design.model_identity.get('model', '')} state 1, mm")
+        ax.set_ylabel("state 2, mm")
+    fig.suptitle(f"{title}: worst case over r and parameter vertices at each position",
+                 fontsize=10)
+    return fig
+
+
+def _alpha_hist(design: GainDesign):
+    fig = Figure(figsize=(6.5, 3))
+    ax = fig.add_subplot(1, 1, 1)
+    for chk, lab in ((design.design, "design"), (design.validation, "validation")):
+        if chk is not None:
+            ax.hist(chk.alpha_local, bins=60, histtype="step", label=lab, density=True)
+    ax.axvline(design.alpha, color="k", ls="--", lw=1, label=f"certified α = {design.alpha:.3g}")
+    ax.axvline(design.min_alpha, color="r", ls=":", lw=1, label="required α")
+    ax.set_xlabel("local decay rate α_local of V = eᵀPe, 1/s")
+    ax.set_ylabel("density")
+    ax.legend(fontsize=7)
+    return fig
+
+
+def _worst_rows(check: ScenarioCheck, r_names, n=N_WORST):
+    s = check.scenarios
+    order = np.argsort(check.alpha_local)[:n]
+    rows = []
+    for k in order:
+        d = s.describe(int(k))
+        rows.append([int(k), ", ".join(f"{v * 1e3:.2f}" for v in d["x"]),
+                     ", ".join(f"{v:.3f}" for v in d["r"]), d["vertex"],
+                     float(check.max_re[k]), float(check.alpha_local[k]),
+                     float(check.sigma_min[k]), check.injection[k].tolist()])
+    header = ["scenario", "x (mm)", "r (" + ", ".join(r_names) + ", rad)", "parameter vertex",
+              "max Re λ (1/s)", "α_local (1/s)", "σ_min(Σ^-½ ∂h/∂x) (1/m)",
+              "diag(L ∂h/∂x) (1/s)"]
+    return html_table(rows, header)
+
+
+def _summary_table(check: ScenarioCheck, min_alpha: float) -> str:
+    s = check.summary(min_alpha)
+    at = lambda d: f"x = {np.round(np.array(d['x']) * 1e3, 2).tolist()} mm, r = "  # noqa: E731
+    loc = lambda d: at(d) + f"{np.round(d['r'], 3).tolist()} rad, {d['vertex']}"  # noqa: E731
+    return kv_table([
+        ("scenarios", s["n_scenarios"]),
+        ("worst max Re λ (1/s)", s["worst_max_re_lambda"]),
+        ("  at", loc(s["worst_max_re_lambda_at"])),
+        ("smallest local decay rate α_local (1/s)", s["min_alpha_local"]),
+        ("  at", loc(s["min_alpha_local_at"])),
+        ("scenarios violating (15) or α_local < required α", s["n_violations"]),
+        ("  of them eq. (15) violated", s["n_eq15_violations"]),
+        ("scenarios with diag(L ∂h/∂x) < 0 (wrong-sign injection)", s["n_wrong_sign_injection"]),
+        ("scenarios with rank-deficient ∂h/∂x", s["n_unobservable"]),
+    ])
+
+
+def gain_report(model, design: GainDesign, note: str | None = None) -> str:
+    """The gain-feasibility report of ``design`` (HTML string, PNGs embedded)."""
+    ident = design.model_identity
+    ok = design.feasible
+    verdict = (f'<p class="verdict {"ok" if ok else "bad"}">Verdict: '
+               f'{"FEASIBLE" if ok else "INFEASIBLE"} — {esc(design.reason)}</p>')
+    r_names = design.design.scenarios.definition.get("r_names") or ["r"]
+
+    model_sec = section("Model", kv_table([
+        ("model", ident.get("model")),
+        ("states", ", ".join(f"{n} ({u})" for n, u in zip(model.state_names, model.state_units,
+                                                          strict=True))),
+        ("selected outputs (columns of L)", f"{len(design.outputs)}: " + ", ".join(design.outputs)),
+        ("sensor noise std σ", f"{model.noise_std[0]:g} {model.output_units[0]}"),
+        ("parameter hash / function hash",
+         f"{ident.get('parameter_hash')} / {ident.get('function_hash')}"),
+        ("parameter file", ident.get("params_source")),
+    ]), paragraph(note) if note else "")
+
+    sc = design.design.scenarios.definition
+    ineq = section(
+        "Inequalities being solved",
+        "<pre>"
+        + esc("eq. (15):  Re λ_i( ∂f/∂x(x, u_k, θ_k) − L(x, ū, θ̄) ∂h/∂x(x, u_k, θ_k) ) < 0"
+              "   ∀ i, k\n"
+              "certificate (common Lyapunov function V = eᵀPe over all scenarios k):\n"
+              "           A_cl,kᵀ P + P A_cl,k + 2 α P ≺ 0,   P ≻ 0,   α maximised\n"
+              "with u_k = U(x, r, θ_k) the plant input, ū = U(x, r, θ̄) the observer's, θ̄ nominal.\n"
+              f"gain bound: ‖row_i(L Σ^½)‖ ≤ b = {design.gain_bound * 1e3:g} mm/s "
+              "(noise std injected per state rate)\n"
+              f"feasible if certified α ≥ {design.min_alpha:g} 1/s")
+        + "</pre>",
+        paragraph(f"Structure {design.structure}: {STRUCTURE_TEXT[design.structure]}"),
+        paragraph("Scaling for the solver: states in units of "
+                  f"{design.scaling['x_scale']} state units, outputs in noise standard "
+                  f"deviations, time in {design.scaling['t_scale_s']} s; "
+                  f"I ⪯ P ⪯ {design.scaling['p_max']:g} I. α is found by bisection; the "
+                  "scenario set is handled by a cutting plane (solve on a subset, check all "
+                  "with numpy, add the most violated, repeat)."))
+
+    val = design.validation
+    scen = section("Scenario set", kv_table([
+        ("design grid (points per state)", sc["grid"]),
+        ("workspace (mm)", np.round(np.array(sc["workspace_m"]) * 1e3, 3).tolist()),
+        ("r points over a full turn (" + ", ".join(r_names) + ")", sc["r_points"]),
+        ("modelling error Δ on " + ", ".join(sc["vary"]), sc["delta"]),
+        ("parameter vertices", f"{len(sc['vertices'])}: " + "; ".join(sc["vertices"])),
+        ("design scenarios", sc["n_scenarios"]),
+        ("validation scenarios (never seen by the solver)",
+         "none" if val is None else
+         f"{val.scenarios.n}: grid {val.scenarios.definition['grid']}, r shifted by "
+         f"{val.scenarios.definition['r_offset_steps']} step"),
+    ]))
+
+    maps = []
+    for chk, title in ((design.design, "design scenarios"), (val, "validation scenarios")):
+        if chk is not None:
+            fig = _maps_figure(design, chk, title)
+            if fig is not None:
+                maps.append(html_img(fig, title))
+    maps_sec = section("Maps over the workspace", *maps, html_img(_alpha_hist(design), "alpha"))
+
+    gname = "Λ (m²/s)" if design.structure == "diagonal-jt" else "L (SI)"
+    g = design.gain
+    gain_rows = (html_table([[o, *np.round(g[:, j], 6)] for j, o in enumerate(design.outputs)],
+                            ["output", *model.state_names]) if g.ndim == 2 else
+                 kv_table([(f"{gname}[{n}]", float(v)) for n, v in zip(model.state_names, g,
+                                                                      strict=True)]))
+    cert = section(
+        "Chosen gains and certificate", gain_rows,
+        kv_table([
+            ("certified decay rate α (numpy, min over all checked scenarios)",
+             f"{design.alpha:.6g} 1/s"),
+            ("decay rate reached by the solver", f"{design.alpha_solver:.6g} 1/s"),
+            ("Lyapunov matrix P (SI, trace = n_x)", np.round(design.P, 6).tolist()),
+            ("eigenvalues of P", np.linalg.eigvalsh(design.P).tolist()),
+            ("injected noise std per state (max over scenarios)",
+             f"{np.round(design.injected_noise_std * 1e3, 3).tolist()} mm/s "
+             f"(bound {design.gain_bound * 1e3:g} mm/s)"),
+            ("gain file", "gain.casadi (L(x, u, theta))" if design.feasible else
+             "not written: the design is infeasible"),
+        ]))
+
+    valid = [section("Validation (numpy, independent of the solver)",
+                     "<h3>design scenarios</h3>", _summary_table(design.design, design.min_alpha),
+                     *(["<h3>validation scenarios</h3>", _summary_table(val, design.min_alpha)]
+                       if val is not None else []))]
+    worst = [section(
+        "Violating scenarios" if not ok else "Scenarios with the smallest margin",
+        paragraph(f"The {N_WORST} design scenarios with the smallest local decay rate"
+                  + (" (all below the requirement or violating (15) where α_local ≤ 0)."
+                     if not ok else ".")),
+        _worst_rows(design.design, r_names),
+        *(["<h3>validation</h3>", _worst_rows(val, r_names)] if val is not None else []))]
+
+    s = design.solver
+    rounds = html_table([[r["round"], r["n_active"], r["alpha_scaled"], r["status"],
+                          r["n_violated"]] for r in s["rounds"]],
+                        ["round", "active scenarios", "α (scaled)", "status", "violated added"])
+    solver = section("Solver statistics", kv_table([
+        ("solvers (in fallback order)", ", ".join(s["solvers"])),
+        ("final status (as reported)", s["final_status"]),
+        ("status counts over all solves", s["statuses"]),
+        ("solves", s["n_solves"]),
+        ("cutting plane converged", s["converged"]),
+        ("timings (s)", design.timings),
+    ]), rounds)
+
+    return html_page(f"Gain feasibility: {ident.get('model')} / {design.structure}",
+                     [verdict, model_sec, ineq, scen, cert, maps_sec, *valid, *worst, solver,
+                      verdict],
+                     subtitle="Observer (13), inequality (15) and a common Lyapunov certificate")
