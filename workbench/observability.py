@@ -1130,8 +1130,7 @@ def plot_map(omap: ObservabilityMap, quantity: str = "condition_mean", ax=None, 
     norm = None
     if log and vals.size and vals.min() > 0 and vals.max() > 10 * vals.min():
         norm = mcolors.LogNorm(vals.min(), vals.max())
-    cmap = plt.get_cmap("viridis").copy()
-    cmap.set_bad("0.6")
+    cmap = plt.get_cmap("viridis").with_extremes(bad="0.6")
     im = ax.imshow(masked, origin="lower", extent=ext, cmap=cmap, norm=norm, aspect="equal",
                    interpolation="nearest")
     unit = "" if quantity.startswith("condition") else f" [{omap.sigma_unit}]"
