@@ -685,19 +685,34 @@ def _sweep(model, grid: Grid, order: int, scaling: str, inputs: InputSet, theta,
     pts = grid.points()
     th = model.theta_nominal if theta is None else np.asarray(theta, float)
     row, col, unit = scale_factors(model, order, scaling)
-    cache: dict = {}
     if inputs.kind == "scenario":
-        run = _bulk(observability_function(model, order, input_law=True), backend, cache)
+        run = _runner(model, order, True, backend)
         samples = list(inputs.r)
         call = lambda r: run(pts, np.asarray(r, float), th)  # noqa: E731
     else:
-        run = _bulk(observability_function(model, order), backend, cache)
+        run = _runner(model, order, False, backend)
         samples = [inputs.u]
         call = lambda u: run(pts, u, th)  # noqa: E731
     out = []
     for s in tqdm(samples, desc=desc, unit="input", disable=not progress, file=None, leave=False):
         out.append(row[None, :, None] * call(s) * col[None, None, :])
     return _Sweep(out, order, scaling, unit)
+
+
+_RUNNERS: dict = {}
+
+
+def _runner(model, order: int, input_law: bool, backend: str) -> Callable:
+    """Bulk evaluator of O for a model, cached (the cache pins the functions it keys on)."""
+    key = (id(model.f), id(model.h), id(model.U), order, input_law, backend)
+    hit = _RUNNERS.get(key)
+    if hit is None:
+        fn = observability_function(model, order, input_law=input_law)
+        hit = (model.f, model.h, model.U, _bulk(fn, backend, {}))
+        if len(_RUNNERS) >= 16:
+            _RUNNERS.pop(next(iter(_RUNNERS)))
+        _RUNNERS[key] = hit
+    return hit[3]
 
 
 def _rows(n_y: int, order: int, outputs: Sequence[int]) -> np.ndarray:
