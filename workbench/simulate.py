@@ -838,7 +838,8 @@ def run_estimator(est: EstimatorSet, name: str, plant: PlantRun, z: np.ndarray,
         step = est.ekf_factory(float(max(noise_var, 1e-18)))
         P0 = (est.options.ekf_p0_std ** 2) * np.eye(n).ravel(order="F")
         s0 = np.vstack([x0, np.tile(P0[:, None], (1, G))])
-        res = _horizon(est.cache, f"ekf{noise_var!r}", step, 1, K, G, s0, [Z, Uo, useg, dtseg], [th])
+        res = _horizon(est.cache, f"ekf{noise_var!r}", step, 1, K, G, s0,
+                       [Z, Uo, useg, dtseg], [th])
         X = res[1]                                   # posterior at each k (uses z_k)
     elif name == "lm":
         s0 = np.vstack([x0, np.full((1, G), est.options.lm_lambda0)])
@@ -993,7 +994,8 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
              sensing_rate: float = 940.0, options: EstimatorOptions = EstimatorOptions(),
              metric_options: MetricOptions = MetricOptions(),
              progress: Callable[[str], None] | None = None,
-             estimator_set: EstimatorSet | None = None) -> SimulationResult:
+             estimator_set: EstimatorSet | None = None,
+             plant: PlantRun | None = None) -> SimulationResult:
     """Plant, sensors and estimators over seeds: one Monte Carlo study.
 
     Parameters
@@ -1012,6 +1014,10 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
         The plant's parameters ``delta_params`` are (1 + delta) times the observer's.
     progress : callable, optional
         Called with a label after each (seed, estimator) run.
+    estimator_set, plant : optional
+        Reuse compiled estimators or a plant run (it must come from the same reference,
+        x0, delta and sensor settings other than the noise, which only :func:`measure`
+        uses).
     """
     names = check_estimators(estimators)
     seeds = tuple(int(s) for s in seeds)
@@ -1019,8 +1025,9 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
         raise ParameterError(received("seeds", seeds, "at least one seed"))
     tho = model.theta_nominal
     thp = perturbed_theta(model, delta, delta_params)
-    plant = simulate_plant(model, reference, x0, theta_plant=thp, theta_obs=tho,
-                           sensors=sensors, sensing_rate=sensing_rate)
+    if plant is None:
+        plant = simulate_plant(model, reference, x0, theta_plant=thp, theta_obs=tho,
+                               sensors=sensors, sensing_rate=sensing_rate)
     est = estimator_set or build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1],
                                             options)
     xh0 = model.workspace.mean(axis=1) if xhat0 is None else np.asarray(xhat0, float)
