@@ -1163,12 +1163,13 @@ def plot_map(omap: ObservabilityMap, quantity: str = "condition_mean", ax=None, 
             ax.annotate(str(i), (px, py), fontsize=5, xytext=(2, 2), textcoords="offset points")
     if bad.any():
         ax.plot([], [], "s", color="0.6", label=f"rank deficient ({int(bad.sum())} pts)")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=3, fontsize=6, frameon=False)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, fontsize=6, frameon=False)
     names = [f"{omap.state_names[a]} [{'mm' if omap.state_units[a] == 'm' else omap.state_units[a]}]"
              for a in g.axes]
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
-    ax.set_title(title or f"m = {omap.m}, Lie order {omap.order}", fontsize=9)
+    note = " (rank deficient everywhere)" if omap.unobservable_all.all() else ""
+    ax.set_title((title or f"m = {omap.m}, Lie order {omap.order}") + note, fontsize=9)
     return ax
 
 
