@@ -146,7 +146,7 @@ def _fig2(args, model) -> int:
         fig.tight_layout()
         fig.savefig(tmp / "fig2_curve.png", dpi=130)
         plt.close(fig)
-        for k, pm in res.panels.items():
+        for pm in res.panels.values():
             ob.save_map_figure(pm, tmp / f"fig2_m{pm.m}.png")
     fit = res.curve.fit
     for pm in res.panels.values():

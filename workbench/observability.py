@@ -215,7 +215,7 @@ class VectorizedFunction:
         if len(args) != fn.n_in():
             raise ParameterError(received(f"{fn.name()} arguments", len(args), f"{fn.n_in()}"))
         cols = []
-        for j, a in enumerate(args):
+        for a in args:
             a = np.asarray(a, dtype=float)
             cols.append(a.reshape(a.shape[0], -1) if a.ndim else a.reshape(1, 1))
         n = max(a.shape[1] for a in cols)
@@ -404,7 +404,8 @@ def scenario_inputs(model, samples: Mapping[str, int] | Sequence[int] | None = N
     if isinstance(samples, Mapping):
         for k in samples:
             if k not in names:
-                raise ParameterError(received("scenario coordinate", k, "one of " + ", ".join(names)))
+                raise ParameterError(received("scenario coordinate", k,
+                                              "one of " + ", ".join(names)))
         samples = [samples.get(n, 1) for n in names]
     if len(samples) != len(names):
         raise ParameterError(received("samples", list(samples), f"{len(names)} counts ({names})"))
@@ -526,7 +527,8 @@ def workspace_grid(model, n: int | Sequence[int] = 101, axes: Sequence[int] = (0
         raise ParameterError(received("grid", n, "one count or two counts"))
     axes = tuple(int(a) for a in axes)
     if len(axes) != 2 or axes[0] == axes[1] or not all(0 <= a < model.n_x for a in axes):
-        raise ParameterError(received("axes", axes, f"two distinct state indices in 0..{model.n_x - 1}"))
+        raise ParameterError(received("axes", axes,
+                                      f"two distinct state indices in 0..{model.n_x - 1}"))
     ws = np.asarray(model.workspace if bounds is None else bounds, float)
     fixed = ws.mean(axis=1)
     return Grid(axes, np.linspace(*ws[axes[0]], counts[0]), np.linspace(*ws[axes[1]], counts[1]),
@@ -1164,8 +1166,8 @@ def plot_map(omap: ObservabilityMap, quantity: str = "condition_mean", ax=None, 
     if bad.any():
         ax.plot([], [], "s", color="0.6", label=f"rank deficient ({int(bad.sum())} pts)")
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, fontsize=6, frameon=False)
-    names = [f"{omap.state_names[a]} [{'mm' if omap.state_units[a] == 'm' else omap.state_units[a]}]"
-             for a in g.axes]
+    shown = ["mm" if omap.state_units[a] == "m" else omap.state_units[a] for a in g.axes]
+    names = [f"{omap.state_names[a]} [{u}]" for a, u in zip(g.axes, shown, strict=True)]
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
     note = " (rank deficient everywhere)" if omap.unobservable_all.all() else ""
