@@ -211,6 +211,28 @@ def test_vectorized_function_matches_casadi_on_many_ops():
     np.testing.assert_allclose(got, ref, rtol=1e-14, atol=1e-14)
 
 
+def test_singular_values_match_lapack_across_conditioning():
+    # Matrices U diag(s) V^T with N_c from 1 to 1e12 and exact rank-1 ones.
+    rng = np.random.default_rng(6)
+    mats, expect = [], []
+    for nc in np.logspace(0, 12, 25):
+        U, _ = np.linalg.qr(rng.normal(size=(6, 2)))
+        V, _ = np.linalg.qr(rng.normal(size=(2, 2)))
+        s = np.array([3.0, 3.0 / nc])
+        mats.append(U @ np.diag(s) @ V.T)
+        expect.append(s)
+    mats.append(np.outer(rng.normal(size=6), [1.0, 2.0]))
+    sv = ob.singular_value_summary(np.array(mats))
+    lapack = np.linalg.svd(np.array(mats), compute_uv=False)
+    np.testing.assert_allclose(sv.singular_values[:-1, 0], np.array(expect)[:, 0], rtol=1e-12)
+    # sigma_min to backward-stable accuracy: absolute error ~ eps * sigma_max.
+    np.testing.assert_allclose(sv.singular_values[:-1, 1], np.array(expect)[:, 1], rtol=1e-9,
+                               atol=3 * 4e-16)
+    np.testing.assert_allclose(sv.singular_values, lapack, rtol=1e-10, atol=1e-13 * 3)
+    assert sv.rank[-1] == 1 and np.isinf(sv.condition_number[-1])
+    assert (sv.rank[:-1] == 2).all()
+
+
 # ----------------------------------------------------------------- scaling
 def test_noise_scaling_rescales_sigma_and_keeps_uniform_condition(roller):
     m = roller.select(sensors=[5, 6])

@@ -315,6 +315,34 @@ class SingularValues:
     rtol: float
 
 
+# Below this sigma_min / sigma_max the 2-column closed form (error ~ eps / ratio^2 relative)
+# hands over to LAPACK.
+_CLOSED_FORM_MIN_RATIO = 1e-3
+
+
+def _svd_values(O: np.ndarray) -> np.ndarray:
+    """Singular values of a stack (..., rows, n), descending.
+
+    For n = 2 (and rows >= 2) the eigenvalues of the 2x2 Gram matrix in closed form, about
+    3x faster than batched LAPACK; points with sigma_min / sigma_max below
+    ``_CLOSED_FORM_MIN_RATIO`` (where squaring loses digits) are recomputed with LAPACK.
+    """
+    if O.shape[-1] != 2 or O.shape[-2] < 2:
+        return np.linalg.svd(O, compute_uv=False)
+    a = np.einsum("...r,...r->...", O[..., 0], O[..., 0])
+    c = np.einsum("...r,...r->...", O[..., 1], O[..., 1])
+    b = np.einsum("...r,...r->...", O[..., 0], O[..., 1])
+    mid, rad = 0.5 * (a + c), np.sqrt(0.25 * (a - c) ** 2 + b * b)
+    hi = mid + rad
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lo = np.where(hi > 0, (a * c - b * b) / hi, 0.0)  # det / lambda_max: no cancellation
+    s = np.sqrt(np.stack([hi, np.maximum(lo, 0.0)], axis=-1))
+    bad = ~(s[..., 1] >= _CLOSED_FORM_MIN_RATIO * s[..., 0]) | ~np.isfinite(s).all(axis=-1)
+    if bad.any():
+        s[bad] = np.linalg.svd(O[bad], compute_uv=False)
+    return s
+
+
 def singular_value_summary(O: np.ndarray, rtol: float | None = None) -> SingularValues:
     """Singular values, N_c, sigma_min and numerical rank of O, shape (..., rows, n_x)."""
     O = np.asarray(O, float)
@@ -325,7 +353,7 @@ def singular_value_summary(O: np.ndarray, rtol: float | None = None) -> Singular
     if not np.isfinite(O).all():
         raise ParameterError("observability matrix: non-finite entries (a model singularity "
                              "inside the grid?); expected finite derivatives everywhere")
-    s = np.linalg.svd(O, compute_uv=False)
+    s = _svd_values(O)
     if s.shape[-1] < n_x:
         s = np.concatenate([s, np.zeros((*s.shape[:-1], n_x - s.shape[-1]))], axis=-1)
     smax, smin = s[..., 0], s[..., -1]
@@ -697,7 +725,10 @@ def _sweep(model, grid: Grid, order: int, scaling: str, inputs: InputSet, theta,
         call = lambda u: run(pts, u, th)  # noqa: E731
     out = []
     for s in tqdm(samples, desc=desc, unit="input", disable=not progress, file=None, leave=False):
-        out.append(row[None, :, None] * call(s) * col[None, None, :])
+        O = call(s)
+        if not (np.all(row == 1) and np.all(col == 1)):
+            O = row[None, :, None] * O * col[None, None, :]
+        out.append(O)
     return _Sweep(out, order, scaling, unit)
 
 
@@ -728,7 +759,8 @@ def _map_from_sweep(model, grid, sw: _Sweep, inputs, outputs, theta, rtol, label
     rtol = _check_rtol(rtol, rows.size, model.n_x)
     nc, sm, deficient = [], [], 0
     for O in sw.O:
-        sv = singular_value_summary(O[:, rows, :], rtol)
+        full = rows.size == O.shape[1] and np.array_equal(rows, np.arange(rows.size))
+        sv = singular_value_summary(O if full else O[:, rows, :], rtol)
         nc.append(sv.condition_number)
         sm.append(sv.sigma_min)
         deficient = deficient + (sv.rank < model.n_x)
