@@ -1,0 +1,263 @@
+"""Simulation stage: plant, sensors, observer (13), EKF, LM, metrics and the CLI.
+
+Runs are short (a few seconds of simulated time) so the file stays well under the
+stage's two-minute budget; the 60 s runs are in benchmarks/simulate_bench.py.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+import workbench as wb
+from workbench import simulate as sim
+from workbench.cli import main
+
+IC2 = (-5e-3, 5e-3)
+EARTH = (0.0, 20e-6, -44e-6)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return wb.load_model("milliroller")
+
+
+@pytest.fixture(scope="module")
+def pinv(model):
+    return sim.pinv_gain(model, 5.0)
+
+
+@pytest.fixture(scope="module")
+def circle6(model):
+    return sim.make_reference(model, "circle", IC2, duration=6.0)
+
+
+def _run(model, ref, gain, **kw):
+    kw.setdefault("x0", ref.xbar[0])
+    return sim.simulate(model, ref, gain, **kw)
+
+
+# --------------------------------------------------------------------------- observer
+def test_zero_noise_exact_model_error_below_1um(model, pinv, circle6):
+    """No noise, no quantisation, exact parameters: |e| < 1 µm after convergence, for good."""
+    sensors = sim.SensorModel(noise_std=0.0, earth_field=EARTH)   # Earth exactly calibrated
+    r = _run(model, circle6, pinv, estimators=["observer"], sensors=sensors)
+    e = np.linalg.norm(r.estimates["observer"][0] - r.plant.x, axis=1)
+    t = r.plant.t
+    assert e[0] == pytest.approx(math.hypot(*IC2))          # started at the workspace centre
+    # 7 mm at rate 5/s reaches 1 um after ln(7e3)/5 = 1.8 s; allow twice that
+    assert e[t >= 3.6].max() < 1e-6
+    m = r.metrics["observer"][0]
+    assert m.converged and m.convergence_s < 3.6
+
+
+def test_euler_discretisation_error_is_bounded_but_not_zero(model, pinv, circle6):
+    """Forward Euler at 0.94 kHz leaves a µm-level floor (the reason zoh is the default)."""
+    sensors = sim.SensorModel(noise_std=0.0)
+    r = _run(model, circle6, pinv, estimators=["observer"], sensors=sensors,
+             options=sim.EstimatorOptions(integrator="euler"))
+    e = np.linalg.norm(r.estimates["observer"][0] - r.plant.x, axis=1)
+    late = e[r.plant.t >= 4.0]
+    assert late.max() < 20e-6
+    assert late.max() > 1e-9
+
+
+@pytest.fixture(scope="module")
+def gain_dir(tmp_path_factory):
+    """A small certified design from ``workbench gains`` (skipped if that stage is absent)."""
+    try:
+        import workbench.cli_gains  # noqa: F401
+    except ImportError:
+        pytest.skip("workbench gains (workbench/cli_gains.py) not available: no certified gain")
+    out = tmp_path_factory.mktemp("gain") / "g"
+    rc = main(["gains", "--grid", "5", "--r-points", "4,4", "--quiet", "--no-report",
+               "--out", str(out)])
+    if rc != 0 or not (out / "gain.casadi").is_file():
+        pytest.skip(f"workbench gains gave no feasible design (exit {rc})")
+    return out
+
+
+def test_certified_gain_decays_at_least_at_alpha(model, gain_dir):
+    """Near convergence log|e| falls at least as fast as the certified rate alpha."""
+    sel, gain = sim.load_gain(model, gain_dir)
+    assert gain.kind == "design" and gain.alpha is not None and gain.alpha > 0
+    ref = sim.make_reference(sel, "circle", IC2, duration=6.0)
+    r = _run(sel, ref, gain, estimators=["observer"], sensors=sim.SensorModel(noise_std=0.0))
+    e = np.linalg.norm(r.estimates["observer"][0] - r.plant.x, axis=1)
+    t = r.plant.t
+    # linear regime: below 0.1 mm, above round-off
+    near = (e < 1e-4) & (e > 1e-10)
+    assert near.sum() > 20
+    slope = np.polyfit(t[near], np.log(e[near]), 1)[0]
+    assert slope <= -gain.alpha
+    # and pointwise in the P-norm of the certificate over every 0.2 s step of the window
+    P = np.array(gain.info.get("P", np.eye(model.n_x)))
+    X = r.estimates["observer"][0] - r.plant.x
+    v = np.sqrt(np.einsum("ki,ij,kj->k", X, P, X))
+    idx = np.flatnonzero(near)
+    step = int(0.2 * r.plant.sensing_rate)
+    a, b = idx[0], idx[-1]
+    for k in range(a, b - step, step):
+        assert v[k + step] <= v[k] * math.exp(-gain.alpha * step / r.plant.sensing_rate) * 1.01
+
+
+# --------------------------------------------------------------------------- baselines
+def test_ekf_and_observer_agree_on_an_easy_case(model, pinv, circle6):
+    """Low noise, exact model, small initial error: both settle on the same estimate."""
+    sensors = sim.SensorModel(noise_std=1e-6)
+    x0 = circle6.xbar[0]
+    r = _run(model, circle6, pinv, estimators=["observer", "ekf"], sensors=sensors,
+             xhat0=x0 + np.array([1e-3, -1e-3]))
+    t = r.plant.t
+    obs, ekf = r.estimates["observer"][0], r.estimates["ekf"][0]
+    late = t >= 2.0
+    gap = np.linalg.norm(obs[late] - ekf[late], axis=1)
+    assert gap.mean() < 5e-6 and gap.max() < 50e-6
+    for name in ("observer", "ekf"):
+        assert r.metrics[name][0].converged
+        assert np.linalg.norm(r.estimates[name][0][late] - r.plant.x[late], axis=1).mean() < 5e-6
+
+
+def test_lm_recovers_static_roller_from_noiseless_data(model):
+    x_true = np.array([3e-3, -7e-3])
+    u = np.array(model.U(x_true, [0.4, 1.1], model.theta_nominal)).ravel()
+    z = np.array(model.h(x_true, u, model.theta_nominal)).ravel()
+    x = sim.lm_solve(model, z, u, x0=[0.0, 0.0], iterations=50)
+    assert np.linalg.norm(x - x_true) < 1e-6
+
+
+def test_lm_tracks_in_the_simulation(model, pinv, circle6):
+    r = _run(model, circle6, pinv, estimators=["lm"], sensors=sim.SensorModel(noise_std=0.0))
+    e = np.linalg.norm(r.estimates["lm"][0] - r.plant.x, axis=1)
+    assert e[r.plant.t >= 0.1].max() < 1e-6
+
+
+# --------------------------------------------------------------------------- determinism
+def test_same_seed_same_numbers(model, pinv):
+    ref = sim.make_reference(model, "square", (-9e-3, 9e-3), duration=2.0)
+    kw = dict(estimators=["observer", "ekf", "lm"], seeds=[3],
+              sensors=sim.SensorModel(noise_std=20e-6, quantum=0.16e-6))
+    a, b = _run(model, ref, pinv, **kw), _run(model, ref, pinv, **kw)
+    for n in kw["estimators"]:
+        np.testing.assert_array_equal(a.estimates[n], b.estimates[n])
+        assert a.metrics[n] == b.metrics[n]
+    c = _run(model, ref, pinv, **{**kw, "seeds": [4]})
+    assert not np.array_equal(a.estimates["observer"], c.estimates["observer"])
+
+
+# --------------------------------------------------------------------------- plant and sensors
+def test_multirate_timing_and_zoh_segments(model):
+    ref = sim.make_reference(model, "sine", (0.0, 0.0), duration=1.0, rate=2000.0)
+    p = sim.simulate_plant(model, ref, ref.xbar[0], sensing_rate=940.0)
+    assert len(ref.t) == 2000 and len(p.t) == 940
+    np.testing.assert_allclose(np.diff(p.t), 1 / 940, rtol=1e-12)
+    np.testing.assert_allclose(p.seg_dt.sum(axis=1), 1 / 940, rtol=1e-12)
+    # a 0.94 kHz period spans two or three 2 kHz ticks: at most 4 segments
+    assert p.seg_dt.shape[1] == 4 and ((p.seg_dt > 0).sum(axis=1) >= 3).all()
+
+
+def test_sensor_quantisation_saturation_and_subtraction(model):
+    ref = sim.make_reference(model, "circle", IC2, duration=0.2)
+    q, sat = 0.16e-6, 1e-3
+    sensors = sim.SensorModel(noise_std=5e-6, quantum=q, saturation=sat, earth_field=EARTH)
+    p = sim.simulate_plant(model, ref, IC2, sensors=sensors)
+    z = sim.measure(p, sensors, seed=0)
+    raw = z + p.b_sub
+    np.testing.assert_allclose(raw / q, np.round(raw / q), atol=1e-6)   # on the 0.16 uT grid
+    assert np.abs(raw).max() <= sat + 1e-15 and np.isclose(np.abs(raw).max(), sat)
+    # without noise, quantisation or saturation z is exactly the roller field h
+    clean = sim.SensorModel(noise_std=0.0, earth_field=EARTH)
+    p0 = sim.simulate_plant(model, ref, IC2, sensors=clean)
+    z0 = sim.measure(p0, clean, seed=0)
+    h = np.array(model.h.map(len(p0.t))(p0.x.T, np.array(model.U.map(len(p0.t))(
+        p0.xbar.T, ref.r[np.floor(p0.t * 2000 + 1e-9).astype(int)].T, model.theta_nominal)),
+        model.theta_nominal)).T
+    np.testing.assert_allclose(z0, h, atol=1e-15)
+
+
+def test_modelling_error_changes_only_the_named_parameters(model):
+    th = sim.perturbed_theta(model, 0.2, ["eta", "m_r"])
+    ratio = th / model.theta_nominal
+    for i, n in enumerate(model.parameter_names):
+        assert ratio[i] == pytest.approx(1.2 if n in ("eta", "m_r") else 1.0)
+
+
+def test_exact_model_plant_follows_straight_csv_reference(model, tmp_path):
+    """Along +x the nominal roller rolls along +x (heading toward the next CSV point)."""
+    f = tmp_path / "line.csv"
+    f.write_text("t,x,y\n0,-10,0\n4,10,0\n")
+    ref = sim.reference_from_csv(model, f)
+    assert ref.duration == pytest.approx(4.0)
+    np.testing.assert_allclose(ref.r[:, 0], 0.0, atol=1e-12)
+    p = sim.simulate_plant(model, ref, ref.xbar[0])
+    assert p.x[-1, 0] - p.x[0, 0] > 5e-3                 # moved along +x
+    assert abs(p.x[-1, 1]) < 0.2 * (p.x[-1, 0] - p.x[0, 0])
+
+
+def test_metrics_on_a_known_error():
+    t = np.arange(1000) / 100.0
+    x = np.zeros((1000, 2))
+    xh = np.zeros((1000, 2))
+    xh[:300] = [3e-3, 4e-3]          # 5 mm for 3 s, then exact
+    m = sim.error_metrics(x, xh, rate=100.0, options=sim.MetricOptions(1.05e-3, 0.5))
+    assert m.mae == pytest.approx(0.3 * 5e-3)
+    assert m.mae_xy == pytest.approx((0.3 * 3e-3, 0.3 * 4e-3))
+    assert m.max_error == pytest.approx(5e-3)
+    # the trailing 50-sample mean at k holds (349 - k) samples of 5 mm: (349 - k) * 0.1 mm,
+    # below 1.05 mm from k = 339 on
+    assert m.convergence_s == pytest.approx(t[339])
+    assert m.ss_mae == 0.0 and m.converged
+    never = sim.error_metrics(x, xh + 2e-3, rate=100.0)
+    assert not never.converged and math.isnan(never.ss_mae)
+
+
+def test_region_of_attraction_small_grid(model, pinv):
+    ref = sim.make_reference(model, "circle", IC2, duration=3.0)
+    roa = sim.region_of_attraction(model, ref, pinv, x0=IC2, extent=4e-3, n=3,
+                                   estimators=["observer", "lm"],
+                                   sensors=sim.SensorModel(noise_std=0.0))
+    assert roa.offsets.shape == (3, 3, 2)
+    assert roa.converged["observer"][1, 1] and roa.converged["lm"][1, 1]   # zero error
+    assert 0 < roa.fraction["observer"] <= 1
+    json.dumps(roa.to_json())
+
+
+# --------------------------------------------------------------------------- CLI
+def test_cli_run_writes_metrics_and_plots(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["simulate", "--scenario", "circle", "--duration", "1.5", "--seeds", "2",
+               "--quiet", "--out", str(out)])
+    assert rc == 0
+    data = json.loads((out / "metrics.json").read_text())
+    for n in ("observer", "ekf", "lm"):
+        agg = data["estimators"][n]["aggregate"]
+        assert {"mae_mm", "mae_xy_mm", "std_xy_mm", "ss_mae_mm", "convergence_s",
+                "max_error_mm"} <= set(agg)
+        assert len(data["estimators"][n]["per_seed"]) == 2
+    assert (out / "paths.png").stat().st_size > 0 and (out / "errors.png").stat().st_size > 0
+    assert not list(tmp_path.glob(".run.tmp*"))
+
+
+@pytest.mark.parametrize("csv, extra, message", [
+    ("t,x\n0,0\n1,1\n", [], "missing ['y']"),
+    ("t,x,y\n0,0,0\n1,1,1\n0.5,2,2\n", [], "strictly increasing"),
+    ("t,x,y\n0,0,0\n1,40,0\n", [], "inside the workspace"),
+    (None, ["--noise=-1e-6"], "noise"),
+    (None, ["--estimators", "observer,ukf"], "ukf"),
+    (None, ["--scenario", "spiral"], "spiral"),
+])
+def test_cli_bad_input_one_clear_error(tmp_path, capsys, csv, extra, message):
+    args = ["simulate", "--duration", "0.5", "--seeds", "1", "--quiet", "--no-plots"]
+    if csv is not None:
+        f = tmp_path / "ref.csv"
+        f.write_text(csv)
+        args += ["--scenario", str(f)]
+    out = tmp_path / "out"
+    rc = main(args + extra + ["--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and err[0].startswith("workbench: error:") and message in err[0]
+    assert not out.exists()
