@@ -519,8 +519,11 @@ class _Lmi:
     n_p: int
 
 
-def _build_lmi(A, G, structure, ybound, p_max, fbound, individual=False) -> _Lmi:
-    """max t s.t. He(PA_k) − He(YG_k) + 2αP + tI ⪯ 0 ∀k, I ⪯ P ⪯ p_max I, gain bound.
+def _build_lmi(A, G, structure, ybound, p_max, individual=False) -> _Lmi:
+    """max t s.t. He(PA_k) − He(YG_k) + 2αP + tI ⪯ 0 ∀k, P normalised, gain bound.
+
+    Diagonal structures: trace P = n_x, P ⪰ I / p_max. ``full``: I ⪯ P ⪯ p_max I (the
+    Schur gain bound needs P ⪰ I), t <= p_max.
 
     ``individual=True`` builds one cvxpy PSD constraint per scenario (the naive
     formulation, for benchmarks); otherwise n_x = 2 uses one vectorised second-order
@@ -539,10 +542,12 @@ def _build_lmi(A, G, structure, ybound, p_max, fbound, individual=False) -> _Lmi
     if structure == "full":
         Y = cp.reshape(z[nP:nP + nY], (n, q), order="C")
         cons += [P >> np.eye(n), P << p_max * np.eye(n),
-                 cp.bmat([[P, Y], [Y.T, fbound ** 2 * np.eye(q)]]) >> 0]
+                 cp.bmat([[P, Y], [Y.T, np.eye(q)]]) >> 0]
     else:
+        # homogeneous in (P, Y, t): fix trace P = n (keeps t a normalised margin and the
+        # interior-point solve well posed; a box I ⪯ P ⪯ p_max I pushes P to its bound)
         p, y = z[:n], z[n:2 * n]
-        cons += [p >= 1, p <= p_max, cp.abs(y) <= cp.multiply(ybound, p)]
+        cons += [cp.sum(p) == n, p >= 1.0 / p_max, cp.abs(y) <= cp.multiply(ybound, p)]
     if n == 2 and not individual:
         a = F[:, 0, 0, :] @ z + 2 * alpha * P[0, 0]
         b = F[:, 0, 1, :] @ z + 2 * alpha * P[0, 1]
@@ -552,7 +557,8 @@ def _build_lmi(A, G, structure, ybound, p_max, fbound, individual=False) -> _Lmi
         for k in range(K):
             Qk = cp.reshape(F[k].reshape(n * n, -1) @ z, (n, n), order="C") + 2 * alpha * P
             cons.append((Qk + Qk.T) / 2 << 0)
-    cons.append(t <= p_max)
+    if structure == "full":
+        cons.append(t <= p_max)
     return _Lmi(cp.Problem(cp.Maximize(t), cons), alpha, z, t, nP)
 
 
@@ -615,14 +621,15 @@ def _bisect(lmi: _Lmi, lo: float, hi: float, solvers, log, t_tol: float, rel: fl
             hi = mid
     # near the boundary the solver may only reach "optimal_inaccurate": step back a little
     step = rel * max(abs(best[0]), 1e-2)
+    a = best[0]
     for _ in range(4):
         if best[2].endswith(": optimal"):
             break
-        a = best[0] - step
+        a -= step
         good, za, sa = ok(a)
         if good and sa.endswith(": optimal"):
             best = (a, za, sa)
-        step *= 4
+        step *= 2
     return best
 
 
@@ -716,7 +723,8 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
     t_scale : float
         Time unit of the scaled problem, s.
     p_max : float
-        Condition bound of the Lyapunov matrix: I ⪯ P ⪯ p_max I (scaled units).
+        Condition bound of the Lyapunov matrix (scaled units): P ⪰ I / p_max with trace P =
+        n_x for the diagonal structures, I ⪯ P ⪯ p_max I for ``full``.
     seed : int
         Seed of the random part of the first subset.
 
@@ -794,14 +802,16 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
     best = None
     t_lmi = time.perf_counter()
     for rnd in range(max_rounds):
-        lmi = _build_lmi(As[active], Gs[active], structure, ybound, p_max, fbound)
+        # full: Y = P L_s / b (G scaled by b), so the Schur block is [[P, Y], [Yᵀ, I]]
+        Gk = Gs[active] * (fbound if structure == "full" else 1.0)
+        lmi = _build_lmi(As[active], Gk, structure, ybound, p_max)
         best = _bisect(lmi, lo, hi, solvers, log, t_tol)
         if best is None or best[1] is None:
             statuses = sorted({e["status"] for e in log[-5:]})
             raise SolverError(received("LMI solve", statuses,
                                        "a solution from one of " + ", ".join(solvers)))
         a_s, z, status = best
-        P_s, Lam_s = _unpack(z, structure, n, Gs.shape[1])
+        P_s, Lam_s = _unpack(z, structure, n, Gs.shape[1], fbound)
         Acl = As - _apply(Lam_s, Gs, structure)
         al = _local_alpha(Acl, P_s)
         tol = 1e-6 + 1e-4 * abs(a_s)
@@ -818,7 +828,7 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
         lo = min(lo, a_s - max(abs(a_s), 1.0))
     timings["lmi"] = time.perf_counter() - t_lmi
     a_s, z, status = best
-    P_s, Lam_s = _unpack(z, structure, n, Gs.shape[1])
+    P_s, Lam_s = _unpack(z, structure, n, Gs.shape[1], fbound)
     converged = rounds[-1]["n_violated"] == 0
 
     # -- back to SI: L_s = t D L S⁻¹ (diagonal, full); Λ_s = t D Λ D (diagonal-jt)
@@ -827,7 +837,7 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
     elif structure == "diagonal-jt":
         gain = np.diag(Lam_s) * xs ** 2 / t_scale
     else:
-        gain = Di @ Lam_s * sig[None, :] / t_scale
+        gain = Di @ Lam_s / sig[None, :] / t_scale
     P = D @ P_s @ D
     P = P * n / np.trace(P)
     Lfun = gain_function(model, structure, gain)
@@ -878,7 +888,7 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
     )
 
 
-def _unpack(z, structure, n, q):
+def _unpack(z, structure, n, q, fbound=1.0):
     if structure == "full":
         nP = n * (n + 1) // 2
         P = np.zeros((n, n))
@@ -886,7 +896,7 @@ def _unpack(z, structure, n, q):
         P[iu] = z[:nP]
         P = P + P.T - np.diag(np.diag(P))
         Y = z[nP:nP + n * q].reshape(n, q)
-        return P, np.linalg.solve(P, Y)
+        return P, fbound * np.linalg.solve(P, Y)
     p, y = z[:n], z[n:2 * n]
     return np.diag(p), np.diag(y / p)
 

@@ -1,0 +1,211 @@
+"""Gain synthesis: closed-form recoveries, numpy re-check of the certificate, contract files."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import workbench as wb
+from workbench import gains as g
+from workbench.cli import main
+from workbench.errors import ParameterError, SelectionError
+
+LINEAR = Path(__file__).parent / "gains_linear"
+# parameters of tests/gains_linear/params.toml
+A1, A2, C1, C2, K, SIGMA = 0.5, -0.2, 1.0, 2.0, 2.0, 0.1
+DELTA = 0.1
+BOUND = 0.1  # state unit / s
+
+
+def worst_a(a):
+    """Largest a over the vertices a (1 ± Δ) (the least stable plant)."""
+    return max(a * (1 - DELTA), a * (1 + DELTA))
+
+
+# --------------------------------------------------------------------------- closed forms
+def test_diagonal_recovers_closed_form_gain_interval():
+    # A_cl = diag(a_i - l_i c_i (k + cos r)); with |l_i| σ <= b and k > 1 the best decay
+    # rate is min_i (c_i (k - 1) b / σ - max a_i), reached with l_1 = b / σ; l_2 only
+    # has to lie in [(max a_2 + α) / (c_2 (k - 1)), b / σ].
+    m = wb.load_model(LINEAR)
+    S = g.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
+    d = g.synthesize_gains(m, S, "diagonal", gain_bound=BOUND)
+    alphas = [c * (K - 1) * BOUND / SIGMA - worst_a(a) for a, c in ((A1, C1), (A2, C2))]
+    expected = min(alphas)
+    assert d.verdict == "feasible"
+    assert d.alpha == pytest.approx(expected, rel=1e-6)
+    assert d.alpha_solver == pytest.approx(expected, rel=5e-3)
+    assert d.gain[0] == pytest.approx(BOUND / SIGMA, rel=1e-6)
+    lo2 = (worst_a(A2) + expected) / (C2 * (K - 1))
+    assert lo2 - 1e-9 <= d.gain[1] <= BOUND / SIGMA + 1e-9
+    # eq. (15) at every scenario is the eigenvalue a_i - l_i c_i (k + cos r) < -α
+    assert d.design.max_re.max() == pytest.approx(-expected, rel=1e-6)
+    assert d.solver["final_status"].endswith(": optimal")
+
+
+def test_full_structure_matches_diagonal_optimum_on_decoupled_system():
+    # Off-diagonal entries only couple the states; the spectral bound ‖L Σ^½‖ <= b admits
+    # the diagonal optimum (P = I), so the certified rate is the same closed form.
+    m = wb.load_model(LINEAR)
+    S = g.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
+    d = g.synthesize_gains(m, S, "full", gain_bound=BOUND)
+    expected = min(C1 * (K - 1) * BOUND / SIGMA - worst_a(A1),
+                   C2 * (K - 1) * BOUND / SIGMA - worst_a(A2))
+    assert d.verdict == "feasible"
+    assert d.alpha == pytest.approx(expected, rel=5e-3)
+    assert np.linalg.norm(d.gain * SIGMA, 2) <= BOUND * (1 + 1e-6)
+
+
+def test_sign_change_defeats_constant_gain_but_not_jt_gain():
+    # k = 0: y_i = c_i cos(r) x_i changes sign over the turn. A constant gain must
+    # stabilise a_i ∓ l_i c_i |cos r| at once: the best is l = 0, α = -max a_1.
+    # L = Λ J_hᵀ Σ⁻¹ sees c_i² cos² r >= 0; on r = π/4 + jπ/2 (|cos r| = 1/√2) with
+    # |λ_i| max|J_i| / σ <= b the best rate is min_i (b c_i / (σ √2) - max a_i).
+    m = wb.load_model(LINEAR, overrides={"k": 0.0})
+    S = g.scenario_grid(m, 3, [4], DELTA, ["a1", "a2"], offset=0.5)
+    diag = g.synthesize_gains(m, S, "diagonal", gain_bound=BOUND)
+    assert diag.verdict == "infeasible"
+    assert diag.alpha_solver == pytest.approx(-worst_a(A1), rel=5e-3)
+    assert np.all(np.abs(diag.gain) < 1e-6)
+    assert "sign" in diag.reason or "(15) fails" in diag.reason
+    jt = g.synthesize_gains(m, S, "diagonal-jt", gain_bound=BOUND)
+    expected = min(BOUND * c / (SIGMA * math.sqrt(2)) - worst_a(a) for a, c in ((A1, C1), (A2, C2)))
+    assert jt.verdict == "feasible"
+    assert jt.alpha == pytest.approx(expected, rel=1e-6)
+    assert jt.injected_noise_std.max() <= BOUND * (1 + 1e-6)
+
+
+def test_infeasible_design_exits_nonzero_and_report_says_so(tmp_path, capsys):
+    out = tmp_path / "gd"
+    rc = main(["gains", "--model", str(LINEAR), "--set", "k=0", "--structure", "diagonal",
+               "--grid", "3", "--r-points", "8", "--delta", "0.1", "--vary", "a1,a2",
+               "--gain-bound", "100", "--quiet", "--out", str(out)])
+    assert rc == 1
+    assert "infeasible" in capsys.readouterr().err
+    meta = json.loads((out / "gains.json").read_text())
+    assert meta["verdict"] == "infeasible"
+    assert meta["design_check"]["n_violations"] > 0
+    assert not (out / "gain.casadi").exists()
+    html = (out / "report.html").read_text()
+    assert "Verdict: INFEASIBLE" in html and "Violating scenarios" in html
+    assert "data:image/png;base64," in html
+
+
+def test_usage_errors():
+    m = wb.load_model(LINEAR)
+    S = g.scenario_grid(m, 2, [2], 0.0, [])
+    with pytest.raises(ParameterError, match="structure"):
+        g.synthesize_gains(m, S, "triangular")
+    with pytest.raises(ParameterError, match="gain_bound"):
+        g.synthesize_gains(m, S, "diagonal", gain_bound=-1.0)
+    with pytest.raises(ParameterError, match="delta"):
+        g.scenario_grid(m, 3, [4], 1.5, ["a1"])
+    with pytest.raises(ParameterError, match="unknown"):
+        g.scenario_grid(m, 3, [4], 0.1, ["nope"])
+    m1 = m.select(components=["y1"])
+    with pytest.raises(SelectionError, match="diagonal"):
+        g.synthesize_gains(m1, S, "diagonal")
+    assert main(["gains", "--model", str(LINEAR), "--grid", "1", "--out", "/nonexistent/x"]) == 2
+
+
+# --------------------------------------------------------------------------- milli-roller
+@pytest.fixture(scope="module")
+def roller():
+    m = wb.load_model("milliroller")
+    S = g.scenario_grid(m, 5, [4, 4], 0.2, ["eta", "R", "m_r", "m_a"])
+    V = g.scenario_grid(m, 9, [4, 4], 0.2, ["eta", "R", "m_r", "m_a"], offset=0.5)
+    d = g.synthesize_gains(m, S, "diagonal-jt", gain_bound=0.02, validation=V, initial=64,
+                           max_add=64)
+    return m, S, d
+
+
+def _fd_jacobian(fn, x, u, th, h=1e-7):
+    cols = []
+    for j in range(len(x)):
+        e = np.zeros(len(x))
+        e[j] = h
+        cols.append((np.array(fn(x + e, u, th)) - np.array(fn(x - e, u, th))).ravel() / (2 * h))
+    return np.array(cols).T
+
+
+def test_milliroller_certificate_rechecked_with_numpy(roller, tmp_path):
+    m, S, d = roller
+    assert d.verdict == "feasible", d.reason
+    assert d.validation is not None and d.validation.scenarios.n > S.n
+    g.save_design(d, tmp_path)
+    L, meta = g.load_gain(tmp_path)
+    assert meta["verdict"] == "feasible" and meta["outputs"] == m.output_names
+    assert meta["alpha"] == pytest.approx(d.alpha)
+    P = np.array(meta["P"])
+    assert np.all(np.linalg.eigvalsh(P) > 0)
+    # Jacobians by central differences of f and h (not CasADi's AD), gain from the file
+    rng = np.random.default_rng(1)
+    alpha = 0.99 * meta["alpha"]
+    for k in rng.choice(S.n, 60, replace=False):
+        x, r, th = (a[:, 0] for a in S.arrays([k]))
+        u = np.array(m.U(x, r, th)).ravel()
+        ubar = np.array(m.U(x, r, m.theta_nominal)).ravel()
+        A = _fd_jacobian(m.f, x, u, th)
+        C = _fd_jacobian(m.h, x, u, th)
+        Acl = A - np.array(L(x, ubar, m.theta_nominal)) @ C
+        assert np.linalg.eigvals(Acl).real.max() < -alpha
+        Q = Acl.T @ P + P @ Acl + 2 * alpha * P
+        assert np.linalg.eigvalsh(Q).max() < 0
+
+
+def test_serialised_gain_equals_in_memory_gain(roller, tmp_path):
+    m, S, d = roller
+    path = tmp_path / "gain.casadi"
+    d.gain_function.save(str(path))
+    L = ca.Function.load(str(path))
+    assert L.name() == "L" and L.name_in() == ["x", "u", "theta"] and L.name_out() == ["L"]
+    assert L.size_out(0) == (m.n_x, m.n_y)
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        x = rng.uniform(*m.workspace.T)
+        u = np.array(m.U(x, rng.uniform(0, 2 * np.pi, 2), m.theta_nominal)).ravel()
+        np.testing.assert_array_equal(np.array(L(x, u, m.theta_nominal)),
+                                      np.array(d.gain_function(x, u, m.theta_nominal)))
+    # and it is the documented map diag(Λ) J_hᵀ Σ⁻¹
+    x, u = np.array([0.01, -0.005]), m.u_nominal
+    J = np.array(g.output_jacobian(m)(x, u, m.theta_nominal))
+    np.testing.assert_allclose(np.array(L(x, u, m.theta_nominal)),
+                               np.diag(d.gain) @ J.T / m.noise_std[None, :] ** 2, rtol=1e-12)
+
+
+def test_cutting_plane_matches_one_problem_over_all_scenarios(roller):
+    m, S, d = roller
+    full = g.synthesize_gains(m, S, "diagonal-jt", gain_bound=0.02, initial=S.n)
+    assert full.solver["rounds"][0]["n_active"] == S.n
+    assert d.solver["rounds"][0]["n_active"] < S.n
+    assert d.alpha_solver == pytest.approx(full.alpha_solver, rel=1e-2)
+
+
+def test_constant_gain_infeasible_over_full_actuator_turn(roller):
+    # the roller's dipole follows the actuator field, so ∂h/∂x flips sign over a turn
+    m, S, _ = roller
+    m2 = m.select(components=["B_s5_z", "B_s6_z"])
+    d = g.synthesize_gains(m2, S, "diagonal", gain_bound=0.02)
+    assert d.verdict == "infeasible"
+    assert d.design.summary(d.min_alpha)["n_wrong_sign_injection"] > 0 or \
+        np.all(np.abs(d.gain) < 1e-3 * 0.02 / 1e-5)
+
+
+def test_cli_writes_contract(tmp_path):
+    out = tmp_path / "g"
+    rc = main(["gains", "--grid", "3", "--r-points", "2,2", "--delta", "0.1",
+               "--validation-factor", "2", "--quiet", "--out", str(out)])
+    assert rc == 0
+    meta = json.loads((out / "gains.json").read_text())
+    for key in ("structure", "outputs", "alpha", "model", "verdict"):
+        assert key in meta
+    assert meta["structure"] == "diagonal-jt" and meta["verdict"] == "feasible"
+    L = ca.Function.load(str(out / "gain.casadi"))
+    m = wb.load_model("milliroller").select(components=meta["outputs"])
+    assert L.size_out(0) == (m.n_x, m.n_y)
+    assert "Verdict: FEASIBLE" in (out / "report.html").read_text()
