@@ -267,8 +267,11 @@ def test_fig2_panels_and_curve(roller):
     ins = ob.scenario_inputs(roller, {"heading": 1, "phase": 2})
     res = ob.fig2(roller, grid=5, inputs=ins)
     assert [p.m for p in res.panels.values()] == [3, 6, 9, 12]
-    assert [p.sensors for p in res.panels.values()] == [tuple(sorted(v)) for v in
-                                                         ob.FIG2_SENSORS.values()]
+    # Documented choice: central 2x2 block, diagonal first.
+    assert ob.default_panel_sensors(roller) == {3: (5,), 6: (5, 10), 9: (5, 10, 6),
+                                                12: (5, 10, 6, 9)}
+    assert [p.sensors for p in res.panels.values()] == [(5,), (5, 10), (5, 6, 10),
+                                                         (5, 6, 9, 10)]
     assert res.curve.m.tolist() == list(range(3, 49, 3))
     # The 48-output end of the curve is the full-array map (independent call).
     full = ob.observability_map(roller, grid=5, inputs=ins)

@@ -33,7 +33,7 @@ def _samples(args, model) -> ob.InputSet:
     base = ob.default_inputs(model)
     if not args.samples:
         return base
-    counts = {s.name: (8 if s.name == "phase" else 4) for s in model.scenario}
+    counts = ob.default_sample_counts(model)
     for item in args.samples:
         key, sep, value = item.partition("=")
         if not sep or not value.strip().isdigit():
@@ -181,8 +181,7 @@ def _select(args, model) -> int:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    compare = {f"fig2 m={3 * len(v)}": v for v in ob.FIG2_SENSORS.values()
-               if all(s in model.selected_sensors for s in v)}
+    compare = {f"fig2 m={m}": v for m, v in ob.default_panel_sensors(model).items()}
     relax = parse_int_list(args.relax, "--relax") or ()
     kw = _common(args, model)
     kw["scaling"] = args.scaling if args.scaling_given else "noise"
@@ -264,7 +263,8 @@ def add_command(sub) -> None:
                         "worst); nominal: the parameter file's u everywhere")
     p.add_argument("--samples", action="append", default=[], metavar="NAME=COUNT",
                    help="samples of a scenario coordinate over [0, 2 pi) rad (repeatable; "
-                        "default phase=8 and 4 for the others, e.g. heading=4)")
+                        "default 8 for the last coordinate, 4 for the others; milliroller: "
+                        "heading=4 phase=8)")
     p.add_argument("--rtol", type=float, default=None,
                    help="relative rank tolerance: rank = #{sigma > rtol sigma_max} "
                         "(default max(rows, n_x) * machine eps)")
@@ -273,7 +273,8 @@ def add_command(sub) -> None:
                         "Function.map (default %(default)s)")
     p.add_argument("--panel-sensors", default=None, metavar="I,J;I,J,K;...",
                    help="fig2: sensor sets of the panels, ';'-separated "
-                        "(default 5;5,10;5,10,6;5,10,6,9)")
+                        "(default: the 4 sensors nearest the workspace centre, farthest-point "
+                        "first; milliroller 5;5,10;5,10,6;5,10,6,9)")
     p.add_argument("--curve-order", default=None, metavar="I,J,...",
                    help="fig2: order in which the N_c(m) curve adds sensors "
                         "(default: by distance to the workspace centre)")

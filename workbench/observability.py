@@ -385,6 +385,16 @@ class InputSet:
     r: np.ndarray | None = None
     description: str = ""
 
+    def __post_init__(self):
+        if self.kind not in ("nominal", "fixed", "scenario"):
+            raise ParameterError(received("InputSet.kind", self.kind,
+                                          "one of nominal, fixed, scenario"))
+        if self.kind == "scenario" and (self.r is None or np.ndim(self.r) != 2
+                                        or len(self.r) == 0):
+            raise ParameterError(received("InputSet.r", self.r, "an array (n_samples, n_r)"))
+        if self.kind != "scenario" and self.u is None:
+            raise ParameterError(received("InputSet.u", None, "an input vector (n_u,)"))
+
     @property
     def n_samples(self) -> int:
         return 1 if self.r is None else int(self.r.shape[0])
@@ -785,13 +795,17 @@ def _map_from_sweep(model, grid, sw: _Sweep, inputs, outputs, theta, rtol, label
         state_names=tuple(model.state_names), state_units=tuple(model.state_units), label=label)
 
 
+def default_sample_counts(model) -> dict[str, int]:
+    """4 samples per scenario coordinate, 8 for the last one (the fastest-varying one; for
+    the milli-roller: 4 headings x 8 actuator phases of a full turn)."""
+    names = [s.name for s in model.scenario]
+    return {n: (8 if i == len(names) - 1 else 4) for i, n in enumerate(names)}
+
+
 def default_inputs(model) -> InputSet:
-    """8 actuator phases x 4 headings of the input law if the model has one, else nominal."""
-    if model.U is not None and model.scenario:
-        names = [s.name for s in model.scenario]
-        if all(s.unit == "rad" for s in model.scenario):
-            counts = {n: (8 if n == "phase" else 4) for n in names}
-            return scenario_inputs(model, counts)
+    """:func:`default_sample_counts` of the input law if the model has one, else nominal."""
+    if model.U is not None and model.scenario and all(s.unit == "rad" for s in model.scenario):
+        return scenario_inputs(model, default_sample_counts(model))
     return nominal_inputs(model)
 
 
@@ -843,9 +857,6 @@ def observability_map(model, *, grid: int | Grid = 101, order: int | None = None
 
 
 # --------------------------------------------------------------------------- Fig. 2
-# Sensors of the Fig. 2 panels: the paper does not say which it used; these are the
-# sensors nearest the workspace centre, added in a diagonal-first order (see docs).
-FIG2_SENSORS = {3: (5,), 6: (5, 10), 9: (5, 10, 6), 12: (5, 10, 6, 9)}
 
 
 def sensor_order_by_distance(model) -> tuple[int, ...]:
@@ -854,6 +865,27 @@ def sensor_order_by_distance(model) -> tuple[int, ...]:
     c = np.asarray(model.workspace, float).mean(axis=1)[:2]
     pos = model.sensor_positions[:, :2]
     return tuple(sorted(sensors, key=lambda s: (round(float(np.linalg.norm(pos[s] - c)), 12), s)))
+
+
+def default_panel_sensors(model, n_panels: int = 4) -> dict[int, tuple[int, ...]]:
+    """Sensors of the Fig. 2 panels (the paper does not say which it used).
+
+    The ``n_panels`` sensors nearest the workspace centre, added farthest-point first
+    (each next sensor the one farthest from those already chosen; ties by index); panel j
+    uses the first j. Keys: number of outputs m. For the milli-roller: 5; 5, 10; 5, 10, 6;
+    5, 10, 6, 9 (m = 3, 6, 9, 12).
+    """
+    central = list(sensor_order_by_distance(model)[:n_panels])
+    pos = model.sensor_positions[:, :2]
+    seq = central[:1]
+    rest = central[1:]
+    while rest:
+        def spread(s):
+            return (round(min(float(np.linalg.norm(pos[s] - pos[c])) for c in seq), 12), -s)
+        nxt = max(rest, key=spread)
+        seq.append(nxt)
+        rest.remove(nxt)
+    return {len(sensor_outputs(model, seq[:j])): tuple(seq[:j]) for j in range(1, len(seq) + 1)}
 
 
 @dataclass(frozen=True)
@@ -923,12 +955,13 @@ def fig2(model, *, panel_sensors: Mapping[int, Sequence[int]] | None = None,
 
     Parameters
     ----------
-    panel_sensors : mapping label m -> sensors, default :data:`FIG2_SENSORS`
+    panel_sensors : mapping label m -> sensors, default :func:`default_panel_sensors`
     curve_order : sequence of sensors, default :func:`sensor_order_by_distance`
         The curve uses the first j sensors of this order, j = 1 .. len(order), i.e.
         m = 3 j for three-axis sensors.
     """
-    panel_sensors = dict(FIG2_SENSORS if panel_sensors is None else panel_sensors)
+    panel_sensors = dict(default_panel_sensors(model) if panel_sensors is None
+                         else panel_sensors)
     curve_order = tuple(sensor_order_by_distance(model) if curve_order is None else curve_order)
     subsets = {f"panel_{k}": sensor_outputs(model, v) for k, v in panel_sensors.items()}
     for j in range(1, len(curve_order) + 1):
