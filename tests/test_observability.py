@@ -352,3 +352,14 @@ def test_cli_map_and_fig2_write_outputs(tmp_path, capsys):
     assert fig["curve"]["fit"]["b"] is not None
     assert (tmp_path / "f" / "fig2.png").exists() and (tmp_path / "f" / "fig2_curve.png").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_generic_model_without_input_law_or_sensors():
+    m = oscillator(lambda x, u, a: [x[0] ** 2])
+    assert ob.default_inputs(m).kind == "nominal"
+    with pytest.raises(wb.ParameterError, match="input law"):
+        ob.scenario_inputs(m, {"phase": 2})
+    with pytest.raises(wb.SelectionError, match="sensor"):
+        ob.fig2(m, grid=3)
+    with pytest.raises(wb.SelectionError, match="sensor"):
+        ob.select_sensors(m, grid=3)

@@ -963,6 +963,9 @@ def fig2(model, *, panel_sensors: Mapping[int, Sequence[int]] | None = None,
     panel_sensors = dict(default_panel_sensors(model) if panel_sensors is None
                          else panel_sensors)
     curve_order = tuple(sensor_order_by_distance(model) if curve_order is None else curve_order)
+    if not curve_order or not panel_sensors:
+        raise SelectionError(received("fig2 sensors", list(curve_order),
+                                      "a model with sensor outputs (Signal.sensor set)"))
     subsets = {f"panel_{k}": sensor_outputs(model, v) for k, v in panel_sensors.items()}
     for j in range(1, len(curve_order) + 1):
         subsets[f"curve_{j}"] = sensor_outputs(model, curve_order[:j])
