@@ -194,14 +194,17 @@ def _select(args, model) -> int:
         fig, ax = plt.subplots(figsize=(5.5, 4))
         k = np.arange(1, len(sel.order) + 1)
         ax.plot(k, sel.sigma_min_worst, "o-", ms=4, label="greedy")
-        ax.plot(k, sel.best_sigma_min_worst, "x--", ms=5, label="greedy + swaps")
+        ax.plot(k, sel.best_sigma_min_worst, "x--", ms=5,
+                label="best found (swaps; exhaustive where C(n, k) <= 2000)")
         ax.axhline(sel.full, color="k", lw=0.8, label="full array")
         ax.axhline(0.95 * sel.full, color="k", ls="--", lw=0.8, label="95 % of full")
         for label, c in sel.compare.items():
             ax.plot(len(c["sensors"]), c["sigma_min_worst"], "s", label=label)
         ax.set_xlabel("number of sensors k")
-        ax.set_ylabel(f"worst-case sigma_min ({sel.scaling} scaling)")
-        ax.set_title(f"greedy sensor selection, k95 = {sel.k95}", fontsize=9)
+        unit = ob.scale_factors(model, sel.order_k, sel.scaling)[2].split(" (")[0]
+        ax.set_ylabel(f"worst-case sigma_min [{unit}]\n({sel.scaling} scaling)", fontsize=8)
+        ax.set_title(f"sensor selection over {sel.grid_points} points x {sel.n_input_samples} "
+                     f"inputs; k95 = {sel.k95}", fontsize=9)
         ax.legend(fontsize=6)
         ax.grid(alpha=0.3)
         fig.tight_layout()
