@@ -363,3 +363,13 @@ def test_generic_model_without_input_law_or_sensors():
         ob.fig2(m, grid=3)
     with pytest.raises(wb.SelectionError, match="sensor"):
         ob.select_sensors(m, grid=3)
+
+
+def test_cli_select_writes_selection(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert main(["observability", "select", "--grid", "4", "--samples", "phase=2",
+                 "--samples", "heading=1", "--quiet", "--out", str(out)]) == 0
+    sel = json.loads((out / "selection.json").read_text())
+    assert sel["k95"] >= 1 and len(sel["best_sets"]) == 16
+    assert sel["best_sigma_min_worst"][-1] == pytest.approx(sel["full_array_sigma_min_worst"])
+    assert (out / "selection.png").exists()
