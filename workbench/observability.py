@@ -180,9 +180,9 @@ class VectorizedFunction:
     """Run a CasADi SX function on many points at once with numpy.
 
     The function's instruction list (``Function.instruction_id`` ...) is executed once,
-    each instruction on arrays that hold all points; values that depend only on inputs
-    given as single vectors (``u``, ``theta``) stay scalars and are computed once. Points
-    are processed in chunks of ``chunk`` to stay in cache. Ops without a numpy twin raise
+    each instruction on arrays that hold all points of a chunk (``chunk`` points, to stay
+    in cache); values that depend only on inputs given as single vectors (``u``,
+    ``theta``) stay Python scalars, so they cost one scalar operation per chunk. Ops without a numpy twin raise
     :class:`NotImplementedError` at construction (then use ``Function.map``).
 
     Calling it with arrays of shape (n_i,) (shared) or (n_i, N) per input returns one
@@ -703,7 +703,7 @@ class ObservabilityMap:
 
 
 SCALING_TEXT = {
-    "raw": "raw: SI states (m) and outputs (T), as in the paper's eq. (17)",
+    "raw": "raw: states and outputs in SI units (m, T for the roller), as in eq. (17)",
     "noise": "noise-normalised: outputs divided by their noise std, states in mm",
 }
 
