@@ -1,6 +1,6 @@
 """Benchmark: a 101 x 101 observability map (17) with all 48 outputs, bulk vs per-point loop.
 
-Run:  python benchmarks/observability_bench.py [--grid 101] [--repeat 3]
+Run:  python benchmarks/observability_bench.py [--grid 101] [--repeat 5] [--loop-repeat 2]
 
 Both are timed in the same run on the same points and input:
 
@@ -27,12 +27,14 @@ from workbench import observability as ob
 
 
 def best_of(fn, repeat):
-    times, out = [], None
+    """Best wall time and best process CPU time (less sensitive to other load) of ``fn``."""
+    wall, cpu, out = [], [], None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), out
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return (min(wall), min(cpu)), out
 
 
 def loop_map(model, pts, th, u=None, r=None):
@@ -49,7 +51,8 @@ def loop_map(model, pts, th, u=None, r=None):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grid", type=int, default=101)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5, help="repeats of the bulk map")
+    ap.add_argument("--loop-repeat", type=int, default=2, help="repeats of the loop")
     args = ap.parse_args()
     model = wb.load_model("milliroller")
     th = model.theta_nominal
@@ -62,25 +65,27 @@ def main() -> None:
                                                 description="one (heading, phase) sample"),
     }
     print(f"{model.name}: {model.n_y} outputs, grid {args.grid} x {args.grid} "
-          f"= {pts.shape[1]} points, Lie order {model.n_x - 1}, best of {args.repeat}")
+          f"= {pts.shape[1]} points, Lie order {model.n_x - 1}; best of {args.repeat} (bulk) "
+          f"and {args.loop_repeat} (loop)")
     for label, ins in cases.items():
-        t_cold, _ = best_of(lambda ins=ins: ob.observability_map(model, grid=grid, inputs=ins),
-                            1)
+        (t_cold, _), _ = best_of(
+            lambda ins=ins: ob.observability_map(model, grid=grid, inputs=ins), 1)
         for backend in ob.BACKENDS:
-            t_bulk, omap = best_of(lambda ins=ins, b=backend: ob.observability_map(
+            (t_bulk, c_bulk), omap = best_of(lambda ins=ins, b=backend: ob.observability_map(
                 model, grid=grid, inputs=ins, backend=b), args.repeat)
             if backend == "numpy":
-                t_np, map_np = t_bulk, omap
-            print(f"  [{label}] bulk ({backend:5s}): {t_bulk * 1e3:8.1f} ms")
-        t_loop, (nc, smin) = best_of(lambda ins=ins: loop_map(
-            model, pts, th, u=ins.u, r=None if ins.r is None else ins.r[0]), 1)
+                t_np, c_np, map_np = t_bulk, c_bulk, omap
+            print(f"  [{label}] bulk ({backend:5s}): wall {t_bulk * 1e3:8.1f} ms, "
+                  f"cpu {c_bulk * 1e3:8.1f} ms")
+        (t_loop, c_loop), (nc, smin) = best_of(lambda ins=ins: loop_map(
+            model, pts, th, u=ins.u, r=None if ins.r is None else ins.r[0]), args.loop_repeat)
         err = max(np.max(np.abs(map_np.condition_mean.ravel() - nc) / nc),
                   np.max(np.abs(map_np.sigma_min_mean.ravel() - smin) / smin))
-        print(f"  [{label}] bulk cold (numpy, incl. symbolic build): {t_cold * 1e3:8.1f} ms")
-        print(f"  [{label}] per-point Python loop:                  {t_loop * 1e3:8.1f} ms")
-        print(f"  [{label}] ratio loop / bulk (numpy, warm): {t_loop / t_np:6.1f}x   "
-              f"(max rel. difference {err:.1e})")
-
+        print(f"  [{label}] bulk cold (numpy, incl. symbolic build): wall {t_cold * 1e3:8.1f} ms")
+        print(f"  [{label}] per-point Python loop: wall {t_loop * 1e3:8.1f} ms, "
+              f"cpu {c_loop * 1e3:8.1f} ms")
+        print(f"  [{label}] ratio loop / bulk (numpy, warm): wall {t_loop / t_np:5.1f}x, "
+              f"cpu {c_loop / c_np:5.1f}x   (max rel. difference {err:.1e})")
 
 if __name__ == "__main__":
     main()
