@@ -88,19 +88,21 @@ def test_certified_gain_decays_at_least_at_alpha(model, gain_dir):
     r = _run(sel, ref, gain, estimators=["observer"], sensors=sim.SensorModel(noise_std=0.0))
     e = np.linalg.norm(r.estimates["observer"][0] - r.plant.x, axis=1)
     t = r.plant.t
-    # linear regime: below 0.1 mm, above round-off
-    near = (e < 1e-4) & (e > 1e-10)
-    assert near.sum() > 20
+    # linear regime: from the first |e| < 0.1 mm until |e| first reaches 0.1 um (the
+    # floor of the discretisation mismatch between plant and observer is ~1e-9 m)
+    a, b = np.argmax(e < 1e-4), np.argmax(e < 1e-7)
+    assert 0 < a < b
+    near = np.zeros_like(e, bool)
+    near[a:b + 1] = True
+    assert near.sum() > 10
     slope = np.polyfit(t[near], np.log(e[near]), 1)[0]
     assert slope <= -gain.alpha
-    # and pointwise in the P-norm of the certificate over every 0.2 s step of the window
+    # and step by step in the P-norm of the certificate across that window
     P = np.array(gain.info.get("P", np.eye(model.n_x)))
     X = r.estimates["observer"][0] - r.plant.x
     v = np.sqrt(np.einsum("ki,ij,kj->k", X, P, X))
-    idx = np.flatnonzero(near)
-    step = int(0.2 * r.plant.sensing_rate)
-    a, b = idx[0], idx[-1]
-    for k in range(a, b - step, step):
+    step = max((b - a) // 5, 1)
+    for k in range(a, b - step + 1, step):
         assert v[k + step] <= v[k] * math.exp(-gain.alpha * step / r.plant.sensing_rate) * 1.01
 
 

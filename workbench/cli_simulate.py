@@ -312,7 +312,8 @@ def _fmt_pair(v, s=None, nd=2):
 def section3_table(rows: list[dict], estimators: list[str]) -> str:
     """Markdown table of the Section III grid: the paper's numbers beside ours."""
     head = ["case", "fig.", "traj.", "IC (mm)", "σ (µT)", "Δ", "paper MAE (x, y) mm",
-            "observer MAE (x, y) ± std mm", "observer |e| MAE mm", "SS-MAE mm", "conv. s"]
+            "observer MAE (x, y) ± std mm", "observer |e| MAE mm", "SS-MAE mm", "conv. s",
+            "final |e| mm", "seeds"]
     extra = [e for e in estimators if e != "observer"]
     head += [f"{e} |e| MAE mm" for e in extra]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -330,8 +331,9 @@ def section3_table(rows: list[dict], estimators: list[str]) -> str:
                  f"{r['noise_T'] * 1e6:g}", f"{r['delta'] * 100:g} %", paper,
                  _fmt_pair(agg["mae_xy_mm"]["mean"], agg["std_xy_mm"]["mean"]),
                  f"{agg['mae_mm']['mean']:.3f}",
-                 "diverged" if ss is None else f"{ss:.3f}",
-                 "-" if cv is None else f"{cv:.2f}"]
+                 "never < thr." if ss is None else f"{ss:.3f}",
+                 "-" if cv is None else f"{cv:.2f}",
+                 f"{agg['final_error_mm']['mean']:.3g}", f"{agg['n_seeds']}"]
         for e in extra:
             a = r["ours"].get(e)
             cells.append("-" if a is None else f"{a['aggregate']['mae_mm']['mean']:.3f}")
@@ -354,8 +356,9 @@ def cmd_section3(args) -> int:
     plants: dict = {}
     done: dict = {}
     est = None
-    n_runs = sum(len(seeds) * (len(names) if c["figure"] in ("3(a)", "3(b)", "3(c)", "3(d)")
-                               else 1) for c in cases)
+    n_runs = sum((1 if c["figure"] == "3(e)" else len(seeds))
+                 * (len(names) if c["figure"] in ("3(a)", "3(b)", "3(c)", "3(d)") else 1)
+                 for c in cases)
     bar = _Progress(n_runs, "section III", args.quiet)
     rows = []
     t0 = time.perf_counter()
@@ -377,8 +380,10 @@ def cmd_section3(args) -> int:
             sensors = dataclasses.replace(sensors0, noise_std=c["noise"])
             todo = [e for e in ests if (key, e) not in done]
             if todo:
+                # the Fig. 3(e) sweep runs the first seed only (run time)
                 res = sim.simulate(model, plant.reference, gain, x0=c["ic"], estimators=todo,
-                                   seeds=seeds, delta=c["delta"], delta_params=dparams,
+                                   seeds=seeds[:1] if c["figure"] == "3(e)" else seeds,
+                                   delta=c["delta"], delta_params=dparams,
                                    sensors=sensors, sensing_rate=args.sensing_rate,
                                    options=opts, metric_options=mopts, progress=bar,
                                    estimator_set=est, plant=plant)
@@ -407,7 +412,7 @@ def cmd_section3(args) -> int:
           f"{len(seeds)} seeds, {args.duration:g} s per run, rotation {args.frequency:g} Hz, "
           f"sensing {args.sensing_rate:g} Hz, actuation {args.actuation_rate:g} Hz. "
           "Paper numbers are per-axis MAE (x, y) in mm (± the std of the error, Fig. 4); ours "
-          "are means over seeds. `diverged`: the error never settled below the convergence "
+          "are means over seeds. `never < thr.`: the error never settled below the convergence "
           f"threshold ({args.threshold:g} mm, {args.window:g} s window). Run time "
           f"{elapsed:.0f} s.", "", table, ""]
     with _Output(args.out) as tmp:
@@ -450,7 +455,7 @@ def _plot_noise(rows, png):
 
 def cmd(args) -> int:
     if args.seeds is None:
-        args.seeds = 3 if args.mode == "section3" else 5
+        args.seeds = 2 if args.mode == "section3" else 5
     if not (isinstance(args.seeds, int) and args.seeds >= 1):
         raise ParameterError(received("--seeds", args.seeds, "an integer >= 1"))
     return {"run": cmd_run, "section3": cmd_section3, "roa": cmd_roa}[args.mode](args)
@@ -492,7 +497,7 @@ def add_command(sub) -> None:
     g.add_argument("--delta-params", default="eta,R,m_r,m_a", metavar="NAME,...",
                    help="parameters carrying the modelling error (default: %(default)s)")
     g.add_argument("--seeds", type=int, default=None, help="Monte Carlo seeds (default: 5; "
-                   "section3: 3)")
+                   "section3: 2, its Fig. 3(e) sweep 1)")
     g.add_argument("--seed0", type=int, default=0, help="first seed (default: 0)")
     s = p.add_argument_group("sensors (defaults: MLX90393)")
     s.add_argument("--noise", type=float, default=10e-6,
@@ -524,8 +529,9 @@ def add_command(sub) -> None:
                    help="without --gain/--diag-gain: L = rate * pinv(dh/dx) at the reference, "
                         "1/s (default: 5)")
     e.add_argument("--integrator", choices=("zoh", "euler"), default="zoh",
-                   help="prediction over a sensing period: zoh = exact over the actuation "
-                        "segments (RK4), euler = one forward-Euler step (default: zoh)")
+                   help="prediction over a sensing period: zoh = follow the actuation "
+                        "segments (Euler per segment), euler = one forward-Euler step "
+                        "(default: zoh)")
     e.add_argument("--ekf-velocity-std", type=float, default=1.0,
                    help="EKF process noise, std of unmodelled velocity, mm/s (default: 1)")
     e.add_argument("--ekf-p0-std", type=float, default=10.0,

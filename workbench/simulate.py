@@ -2,7 +2,7 @@
 
 Data flow of one run (docs/simulation.md states every choice)::
 
-    Reference (actuation rate)  --U(x̄, r, θ_plant)-->  plant ẋ = f(x, u, θ_plant)   (ZOH, RK4)
+    Reference (actuation rate)  --U(x̄, r, θ_plant)-->  plant ẋ = f(x, u, θ_plant)   (ZOH, RK2)
                                 --U(x̄, r, θ_obs)---->  ū for the estimators
     plant state at the sensing instants --> field h + actuator map + Earth + noise,
         quantised and saturated --> the estimator subtracts its actuator map and its
@@ -97,10 +97,10 @@ class EstimatorOptions:
     Attributes
     ----------
     integrator : {"zoh", "euler"}
-        Prediction over one sensing period: ``"zoh"`` integrates f exactly over the
-        actuation segments the period spans (RK4 per segment, the commands are known in
-        advance in open loop); ``"euler"`` is one forward-Euler step with the command
-        in force at the sample (what a minimal firmware does).
+        Prediction over one sensing period: ``"zoh"`` follows the actuation segments
+        the period spans (one Euler step per segment with its command; the commands
+        are known in advance in open loop); ``"euler"`` is one forward-Euler step with
+        the command in force at the sample (what a minimal firmware does).
     ekf_velocity_std : float
         EKF process noise: std of the unmodelled velocity, m/s (Q = (σ_v T_s)² I).
     ekf_p0_std : float
@@ -523,18 +523,20 @@ class PlantRun:
         return 1.0 / self.sensing_rate
 
 
-def _rk4(f, x, u, th, dt):
-    k1 = f(x, u, th)
-    k2 = f(x + dt / 2 * k1, u, th)
-    k3 = f(x + dt / 2 * k2, u, th)
-    k4 = f(x + dt * k3, u, th)
-    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+def _midpoint(f, x, u, th, dt):
+    """One explicit midpoint (RK2) step with the input held.
+
+    Over a 0.5 ms tick the state moves micrometres while ∂f/∂x is ~0.1 1/s, so the
+    local error (∝ dt³) is far below 1e-15 m: the input's zero-order hold, not the
+    state integration, is what needs care (see :func:`_prediction`).
+    """
+    return x + dt * f(x + dt / 2 * f(x, u, th), u, th)
 
 
-def _rk4_function(model: Model) -> ca.Function:
+def _plant_step_function(model: Model) -> ca.Function:
     dt = ca.SX.sym("dt")
-    return ca.Function("rk4", [model.x, model.u, model.theta, dt],
-                       [_rk4(model.f, model.x, model.u, model.theta, dt)],
+    return ca.Function("plant_step", [model.x, model.u, model.theta, dt],
+                       [_midpoint(model.f, model.x, model.u, model.theta, dt)],
                        ["x", "u", "theta", "dt"], ["x_next"])
 
 
@@ -571,8 +573,8 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
     """Drive the plant open loop along ``reference`` and sample its noiseless outputs.
 
     The input u_j = U(x̄_j, r_j, θ_plant) is held over each actuation tick; the plant
-    ẋ = f(x, u, θ_plant) is integrated with one RK4 step per tick, and to each sensing
-    instant with a partial RK4 step from the last tick.
+    ẋ = f(x, u, θ_plant) is integrated with one midpoint (RK2) step per tick, and to
+    each sensing instant with a partial step from the last tick.
     """
     _check_scenario(model)
     if not (math.isfinite(sensing_rate) and sensing_rate > 0):
@@ -588,7 +590,7 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
     Ua = _map_eval(model.U, N, reference.xbar.T, reference.r.T, thp)           # (n_u, N)
     Uo = Ua if np.array_equal(thp, tho) else \
         _map_eval(model.U, N, reference.xbar.T, reference.r.T, tho)
-    step = _rk4_function(model)
+    step = _plant_step_function(model)
     Xa = _horizon({}, "plant", step, 1, N, 1, x0[:, None], [Ua], [thp, Ta])[0]     # after tick j
     x_act = np.hstack([x0[:, None], Xa[:, :-1]])                                # at tick j
     K = int(math.floor(reference.duration * sensing_rate - 1e-9)) + 1
@@ -643,10 +645,17 @@ def measure(plant: PlantRun, sensors: SensorModel, seed: int) -> np.ndarray:
 
 # =========================================================================== estimators
 def _prediction(model: Model, x, useg, dtseg, u0, Ts, integrator: str):
+    """x over one sensing period: ``"euler"`` with the sample's input, or ``"zoh"``.
+
+    ``"zoh"`` takes one forward-Euler step per actuation segment, each with the input
+    held during it: the commands change every 0.5 ms and f with them (the actuator
+    phase), whereas the state dependence of f over a segment is negligible (local
+    error ~ ½ |∂f/∂x| |f| dt² ≈ 1e-13 m).
+    """
     if integrator == "euler":
         return x + Ts * model.f(x, u0, model.theta)
     for s in range(useg.shape[1]):
-        x = _rk4(model.f, x, useg[:, s], model.theta, dtseg[s])
+        x = x + dtseg[s] * model.f(x, useg[:, s], model.theta)
     return x
 
 
@@ -659,7 +668,8 @@ def observer_step(model: Model, gain: Gain, Ts: float, n_seg: int,
     """One sensing period of the observer (13).
 
     x̂⁺ = Φ(x̂; ū segments) + T_s · L(x̄, ū, θ)·(z − h(x̂, ū, θ)) with Φ the prediction
-    (ZOH-exact RK4 or forward Euler). Inputs (xhat, z, u, xbar, useg, dtseg, theta).
+    (per actuation segment, or one forward-Euler step).
+    Inputs (xhat, z, u, xbar, useg, dtseg, theta).
     """
     x, u, th = model.x, model.u, model.theta
     z = ca.SX.sym("z", model.n_y)
