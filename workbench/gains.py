@@ -692,7 +692,9 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
                      max_add: int = 256, max_rounds: int = 30,
                      solvers: Sequence[str] = ("CLARABEL", "SCS"),
                      x_scale: Sequence[float] | None = None, t_scale: float = 1.0,
-                     p_max: float = 1e3, seed: int = 0, progress: bool = False) -> GainDesign:
+                     p_max: float = 1e3, seed: int = 0,
+                     lmi_form: Literal["vectorised", "per-scenario"] = "vectorised",
+                     progress: bool = False) -> GainDesign:
     """Design the gain of eq. (13) over a scenario set and certify it.
 
     Parameters
@@ -727,6 +729,10 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
         n_x for the diagonal structures, I ⪯ P ⪯ p_max I for ``full``.
     seed : int
         Seed of the random part of the first subset.
+    lmi_form : {"vectorised", "per-scenario"}
+        ``vectorised`` (n_x = 2): one second-order-cone constraint object for all active
+        scenarios; ``per-scenario``: one cvxpy PSD constraint per scenario (the naive
+        build, kept for benchmarks and for n_x > 2, where it is always used).
 
     Returns
     -------
@@ -747,6 +753,8 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
                 or not ok(v):
             raise ParameterError(received(key, v, "a positive finite number"
                                           + (" > 1" if key == "p_max" else "")))
+    if lmi_form not in ("vectorised", "per-scenario"):
+        raise ParameterError(received("lmi_form", lmi_form, "'vectorised' or 'per-scenario'"))
     for key, v in (("initial", initial), ("max_add", max_add), ("max_rounds", max_rounds)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ParameterError(received(key, v, "an integer >= 1"))
@@ -804,7 +812,8 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
     for rnd in range(max_rounds):
         # full: Y = P L_s / b (G scaled by b), so the Schur block is [[P, Y], [Yᵀ, I]]
         Gk = Gs[active] * (fbound if structure == "full" else 1.0)
-        lmi = _build_lmi(As[active], Gk, structure, ybound, p_max)
+        lmi = _build_lmi(As[active], Gk, structure, ybound, p_max,
+                         individual=lmi_form == "per-scenario")
         best = _bisect(lmi, lo, hi, solvers, log, t_tol)
         if best is None or best[1] is None:
             statuses = sorted({e["status"] for e in log[-5:]})

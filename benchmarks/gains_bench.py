@@ -1,0 +1,69 @@
+"""Benchmark: gain synthesis plus validation over >= 10^4 scenarios.
+
+Compares, in the same run and on the same scenario set,
+
+* the workbench method: cutting plane over the scenarios, one vectorised second-order
+  cone constraint for the active ones (2 x 2 LMIs), α by bisection with a DPP-compiled
+  problem, numpy check of every scenario;
+* the baseline: one problem holding one cvxpy PSD constraint per scenario, the same
+  bisection and the same numpy check.
+
+Prints the times, the certified decay rates (they must agree) and the speed-up of the
+synthesis step and of the whole run. Target (issue #4): the workbench method < 30 s for
+synthesis + validation, and >= 10x faster than the baseline.
+
+    python benchmarks/gains_bench.py [--grid 7] [--r-points 4,4] [--skip-baseline]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import workbench as wb
+from workbench import gains as g
+
+VARY = ["eta", "R", "m_r", "m_a"]
+
+
+def run(model, S, V, **kw):
+    t0 = time.perf_counter()
+    d = g.synthesize_gains(model, S, "diagonal-jt", validation=V, **kw)
+    return d, time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--grid", type=int, default=7)
+    ap.add_argument("--r-points", default="4,4")
+    ap.add_argument("--delta", type=float, default=0.2)
+    ap.add_argument("--skip-baseline", action="store_true")
+    a = ap.parse_args()
+    rp = [int(v) for v in a.r_points.split(",")]
+    m = wb.load_model("milliroller")
+    S = g.scenario_grid(m, a.grid, rp, a.delta, VARY)
+    V = g.scenario_grid(m, 2 * a.grid - 1, rp, a.delta, VARY, offset=0.5)
+    print(f"design scenarios {S.n}, validation scenarios {V.n}")
+
+    ours, t_ours = run(m, S, V)
+    lmi_ours = ours.timings["lmi"]
+    print(f"workbench : total {t_ours:7.2f} s  (jacobians {ours.timings['design_jacobians']:.2f}"
+          f" s, LMI {lmi_ours:.2f} s, checks {ours.timings['checks']:.2f} s), "
+          f"{len(ours.solver['rounds'])} rounds, {ours.solver['n_solves']} solves, "
+          f"alpha {ours.alpha:.5f} 1/s (solver {ours.alpha_solver:.5f}), "
+          f"status {ours.solver['final_status']}, verdict {ours.verdict}")
+    print(f"target    : total < 30 s -> {'met' if t_ours < 30 else 'NOT met'}")
+    if a.skip_baseline:
+        return
+    base, t_base = run(m, S, V, initial=S.n, lmi_form="per-scenario")
+    lmi_base = base.timings["lmi"]
+    print(f"baseline  : total {t_base:7.2f} s  (LMI build+solves {lmi_base:.2f} s), "
+          f"{base.solver['n_solves']} solves, alpha {base.alpha:.5f} 1/s "
+          f"(solver {base.alpha_solver:.5f}), status {base.solver['final_status']}")
+    print(f"speed-up  : synthesis (LMI) {lmi_base / lmi_ours:6.1f}x, "
+          f"whole run {t_base / t_ours:5.2f}x  (target >= 10x on the synthesis)")
+    print(f"agreement : |alpha_ours - alpha_base| = {abs(ours.alpha - base.alpha):.2e} 1/s")
+
+
+if __name__ == "__main__":
+    main()
