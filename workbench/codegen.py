@@ -477,7 +477,7 @@ def actuation_function(model, options: CodegenOptions) -> ca.Function:
     Returns
     -------
     casadi.Function
-        ``actuate(x[n_x] m, r[n_r], rate rad/s, coil_map[3x3] T/A, theta)
+        ``actuate(x[n_x] m, r[n_r], rate rad/s, coil_map[9] T/A row-major, theta)
         -> (u[n_u], current[3] A, status)``, SX.
     """
     if model.U is None:
@@ -486,7 +486,8 @@ def actuation_function(model, options: CodegenOptions) -> ca.Function:
     x = ca.SX.sym("x", model.n_x)
     r = ca.SX.sym("r", nr)
     rate = ca.SX.sym("rate")
-    B = ca.SX.sym("coil_map", 3, 3)
+    Bv = ca.SX.sym("coil_map", 9)
+    B = ca.reshape(Bv, 3, 3).T  # row-major in C: coil_map[3*i + j] = B_ij
     th = ca.SX.sym("theta", model.n_theta)
     bits = {k: v[0] for k, v in STATUS_BITS["actuate"].items()}
     u_raw = model.U(x, r, th)
@@ -519,7 +520,7 @@ def actuation_function(model, options: CodegenOptions) -> ca.Function:
         current = ca.if_else(ca.logic_and(I_ok, B_ok), I_raw, 0)
         status = (bits["NONFINITE"] * ca.logic_not(ca.logic_and(u_ok, m_ok))
                   + bits["SINGULAR_COIL_MAP"] * ca.logic_not(B_ok))
-    return ca.Function("actuate", [x, r, rate, B, th], [u, current, status],
+    return ca.Function("actuate", [x, r, rate, Bv, th], [u, current, status],
                        ["x", "r", "rate", "coil_map", "theta"], ["u", "current", "status"])
 
 

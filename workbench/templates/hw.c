@@ -167,4 +167,6 @@ const casadi_real* ${prefix}hw_u_bar(const ${prefix}hw_t* s) { return s->u_bar; 
 const casadi_real* ${prefix}hw_y(const ${prefix}hw_t* s) { return s->y; }
 const casadi_real* ${prefix}hw_valid(const ${prefix}hw_t* s) { return s->valid; }
 const casadi_real* ${prefix}hw_current(const ${prefix}hw_t* s) { return s->current; }
+const casadi_real* ${prefix}hw_x_ref(const ${prefix}hw_t* s) { return s->x_ref; }
+const casadi_real* ${prefix}hw_r(const ${prefix}hw_t* s) { return s->r; }
 casadi_real ${prefix}hw_dt_loc(const ${prefix}hw_t* s) { return s->dt_loc; }

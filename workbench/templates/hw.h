@@ -117,6 +117,8 @@ void ${prefix}hw_init(${prefix}hw_t* s, const ${prefix}hal_t* hal, const casadi_
 uint32_t ${prefix}hw_actuation_tick(${prefix}hw_t* s);
 uint32_t ${prefix}hw_localization_tick(${prefix}hw_t* s);
 
+/* Command: reference x_bar (NULL: keep), scenario r (NULL: keep; the actuation tick advances
+ * r[PHASE_INDEX] at the rate), actuator rotation rate |Omega| in rad/s. */
 void ${prefix}hw_set_command(${prefix}hw_t* s, const casadi_real* x_ref, const casadi_real* r,
                          casadi_real rate);
 void ${prefix}hw_set_theta(${prefix}hw_t* s, const casadi_real* theta);
@@ -131,6 +133,8 @@ const casadi_real* ${prefix}hw_u_bar(const ${prefix}hw_t* s);
 const casadi_real* ${prefix}hw_y(const ${prefix}hw_t* s);
 const casadi_real* ${prefix}hw_valid(const ${prefix}hw_t* s);
 const casadi_real* ${prefix}hw_current(const ${prefix}hw_t* s);
+const casadi_real* ${prefix}hw_x_ref(const ${prefix}hw_t* s);
+const casadi_real* ${prefix}hw_r(const ${prefix}hw_t* s);
 casadi_real ${prefix}hw_dt_loc(const ${prefix}hw_t* s);
 
 #ifdef __cplusplus

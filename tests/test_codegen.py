@@ -1,0 +1,502 @@
+"""Code generation: strict compiles, C == CasADi, sanitizers, software-in-the-loop, M4F.
+
+Everything is compiled once per session (module-scoped fixtures). The gain is a
+Gauss-Newton reference gain built here (independent of the gains stage), written as a
+gain directory that follows the stage contract.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import shlex
+import shutil
+import subprocess
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+from codegen_harness import (
+    EPS_FLOAT,
+    HAL,
+    ROOT,
+    SANITIZER_MAIN,
+    build_and_run_m4,
+    default_options,
+    float_bound,
+    load_c_function,
+    m4_tools,
+    random_inputs,
+    singular_inputs,
+    write_currents_type,
+)
+
+import workbench as wb
+from workbench import codegen as cg
+from workbench.cli import main as cli_main
+
+N_RANDOM = 1000
+SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer"]
+ALPHA = 5.0  # 1/s, injection rate of the reference gain
+
+
+@pytest.fixture(scope="module")
+def model():
+    return wb.load_model("milliroller")
+
+
+@pytest.fixture(scope="module")
+def gain_dir(model, tmp_path_factory):
+    d = tmp_path_factory.mktemp("gain")
+    L = cg.gauss_newton_gain(model, ALPHA)
+    return cg.write_gain_dir(d, model, L, {"alpha": ALPHA, "structure": "gauss-newton"})
+
+
+@pytest.fixture(scope="module")
+def builds(model, gain_dir, tmp_path_factory):
+    """Generated code and shared libraries: double rk4, float rk4, double euler."""
+    L, info = cg.load_gain(gain_dir)
+    m = cg.model_for_gain(model, info)
+    out = {}
+    for real, integ in [("double", "rk4"), ("float", "rk4"), ("double", "euler")]:
+        d = tmp_path_factory.mktemp(f"gen_{real}_{integ}")
+        code = cg.generate_c(m, L, d / "out", default_options(real, integ), gain_dir=gain_dir)
+        lib = cg.build_shared(code, d / "lib.so")
+        out[real, integ] = (code, lib)
+    return out
+
+
+def _rel_err(c, p, scale):
+    return np.abs(c - p) / np.maximum(np.abs(p), scale)
+
+
+# --------------------------------------------------------------------------- compiles
+def test_strict_compile_float_and_double(builds):
+    for (real, _), (code, lib) in builds.items():
+        assert lib.is_file()
+        assert code.manifest["real"] == real
+        text = (code.out / f"{code.prefix}funcs.c").read_text()
+        assert f"#define casadi_real {real}" in text
+        if real == "float":
+            # float maths only: nothing in the float build computes in double
+            assert "sqrt(" not in text.replace("sqrtf(", "")
+            assert "sqrtf(" in text
+
+
+def test_compiles_with_clang_if_installed(builds, tmp_path):
+    if shutil.which("clang") is None:
+        pytest.skip("clang not installed")
+    for (real, _), (code, _) in builds.items():
+        cg.build_shared(code, tmp_path / f"clang_{real}.so", cc="clang")
+
+
+def test_no_heap_no_mutable_globals(builds):
+    for code, _ in builds.values():
+        for f in code.c_sources():
+            text = f.read_text()
+            assert "malloc" not in text and "free(" not in text
+            for line in text.splitlines():
+                if line.startswith("static ") and "=" in line and "(" not in line.split("=")[0]:
+                    assert "const" in line, line
+
+
+# --------------------------------------------------------------------------- equality
+@pytest.mark.parametrize("key", [("double", "rk4"), ("double", "euler")])
+def test_external_equals_casadi_double(model, builds, key):
+    code, lib = builds[key]
+    rng = np.random.default_rng(1)
+    m = cg.model_for_gain(model, json.loads((code.out / "gain" / "gains.json").read_text()))
+    for name, fn in code.functions.items():
+        ext = ca.external(fn.name(), str(lib))
+        inputs = random_inputs(m, name, N_RANDOM, rng)
+        want = [np.array(v) for v in fn.map(N_RANDOM)(*inputs)]
+        got = [np.array(v) for v in ext.map(N_RANDOM)(*inputs)]
+        for k, (g, w) in enumerate(zip(got, want, strict=True)):
+            # relative to the entry, floored at 1e-6 of the output's largest magnitude
+            scale = 1e-6 * np.max(np.abs(w), axis=1, keepdims=True) + 1e-300
+            err = _rel_err(g, w, scale)
+            assert err.max() <= 1e-12, (name, fn.name_out(k), err.max())
+        assert np.all(np.isfinite(got[0]))
+
+
+def test_float_build_within_derived_bound(model, builds):
+    code, lib = builds["float", "rk4"]
+    dll = ctypes.CDLL(str(lib))
+    rng = np.random.default_rng(2)
+    for name, fn in code.functions.items():
+        call = load_c_function(dll, fn.name(), fn, "float")
+        inputs = random_inputs(model, name, N_RANDOM, rng)
+        # the C sees float inputs; the CasADi reference sees the same doubles
+        want = [np.array(v) for v in fn.map(N_RANDOM)(*inputs)]
+        bound = float_bound(fn, inputs)
+        got = [np.zeros_like(w) for w in want]
+        for j in range(N_RANDOM):
+            res = call(*[a[:, j] for a in inputs])
+            for k, r in enumerate(res):
+                got[k][:, j] = r
+        for k, (g, w, b) in enumerate(zip(got, want, bound, strict=True)):
+            if fn.name_out(k) == "status":
+                assert np.mean(g == w) >= 0.99, name
+                continue
+            ratio = np.abs(g - w) / b
+            assert ratio.max() <= 1.0, (name, fn.name_out(k), ratio.max())
+        # the bound is not vacuous: the state error it allows is below 1 um
+        if name == "obs_step":
+            assert np.max(bound[0]) < 1e-6
+            assert np.max(np.abs(got[0] - want[0])) > 0  # float really differs
+
+
+# --------------------------------------------------------------------------- guards
+def test_singular_inputs_give_defined_results_and_flags(model, builds):
+    code, lib = builds["double", "rk4"]
+    bits = cg.STATUS_BITS
+    fns = code.functions
+    rng = np.random.default_rng(3)
+    x, xb, u, y, valid, th, dt = [a[:, 0] for a in random_inputs(model, "obs_step", 1, rng)]
+    step = fns["obs_step"]
+    # NaN measurement: masked, state finite
+    y2 = y.copy()
+    y2[3] = np.nan
+    xn, _, st = step(x, xb, u, y2, valid, th, dt)
+    assert np.all(np.isfinite(np.array(xn))) and int(st) & bits["obs_step"]["MASKED"][0]
+    # zero actuator dipole: zero field at the roller, f and h are NaN -> state kept
+    xn, yh, st = step(x, xb, np.zeros_like(u), y, valid, th, dt)
+    assert np.allclose(np.array(xn).ravel(), x) and int(st) & bits["obs_step"]["NONFINITE"][0]
+    assert np.all(np.isfinite(np.array(yh)))
+    # non-finite incoming state: reset to the box centre, then one step from there
+    xn, _, st = step(np.array([np.nan, 0.0]), xb, u, y, valid, th, dt)
+    centre = cg.clamp_box(model, 0.5).mean(axis=1)
+    assert np.linalg.norm(np.array(xn).ravel() - centre) < 1e-3
+    assert int(st) & bits["obs_step"]["BAD_STATE"][0]
+    # bad dt: held
+    xn, _, st = step(x, xb, u, y, valid, th, np.nan)
+    assert np.allclose(np.array(xn).ravel(), x) and int(st) & bits["obs_step"]["BAD_DT"][0]
+    # saturated counts are invalid
+    pre = fns["preprocess"]
+    counts = np.zeros(model.n_y)
+    counts[[0, 5]] = [32767, -31250]
+    yy, vv, st = pre(counts, np.zeros(model.n_y), u, th)
+    vv = np.array(vv).ravel()
+    assert vv[0] == 0 and vv[5] == 0 and vv[1] == 1
+    assert int(st) & bits["preprocess"]["SATURATED"][0]
+    # singular coil map: zero currents and a flag
+    act = fns["actuate"]
+    _, cur, st = act(xb, [0.2, 0.3], 10.0, np.zeros(9), th)
+    assert np.all(np.array(cur) == 0) and int(st) & bits["actuate"]["SINGULAR_COIL_MAP"][0]
+
+
+def test_actuation_is_feedforward_and_eq19(model, builds):
+    code, _ = builds["double", "rk4"]
+    act = code.functions["actuate"]
+    rng = np.random.default_rng(4)
+    th = model.theta_nominal
+    Ma, Ra = th[model.parameter_index("M_a")], th[model.parameter_index("R_a")]
+    for _ in range(20):
+        x = rng.uniform(-0.02, 0.02, 2)
+        r = rng.uniform(0, 2 * np.pi, 2)
+        rate = rng.uniform(1, 30)
+        B = np.eye(3) * 1e-3 + 1e-4 * rng.standard_normal((3, 3))
+        u, cur, st = act(x, r, rate, B.ravel(), th)
+        u = np.array(u).ravel()
+        assert np.allclose(u, np.array(model.U(x, r, th)).ravel(), rtol=1e-14, atol=0)
+        m_a = u[:3]
+        # eq. (19) with B_c = B I: I = B^-1 (2/5 M_a R_a^2 |Omega|^2 / |m_a|) m_a/|m_a|
+        want = np.linalg.solve(B, 0.4 * Ma * Ra**2 * rate**2 / np.linalg.norm(m_a)
+                               * m_a / np.linalg.norm(m_a))
+        np.testing.assert_allclose(np.array(cur).ravel(), want, rtol=1e-10)
+        assert int(st) == 0
+
+
+def test_sanitizers_random_and_singular(model, builds, tmp_path):
+    code, _ = builds["double", "rk4"]
+    P = code.prefix
+    rng = np.random.default_rng(5)
+    files = []
+    for name in ("obs_step", "preprocess", "actuate"):
+        n_rand, n_sing = 5000, 5000
+        cols = [np.hstack([a, b]) for a, b in zip(random_inputs(model, name, n_rand, rng),
+                                                   singular_inputs(model, name, rng, n_sing),
+                                                   strict=True)]
+        data = np.vstack(cols).T.astype(np.float64)  # one sample per row
+        path = tmp_path / f"{name}.bin"
+        data.tofile(path)
+        files.append(path)
+    (tmp_path / "san_main.c").write_text(SANITIZER_MAIN.replace("@PU@", P.upper())
+                                         .replace("@P@", P))
+    exe = tmp_path / "san"
+    objs = []
+    for src in [tmp_path / "san_main.c", *code.c_sources()]:
+        obj = tmp_path / (src.stem + ".o")
+        flags = SANITIZE
+        if src.name.endswith("_funcs.c"):
+            # null/alignment/pointer-overflow checks instrument each of the ~10^4 w[] accesses
+            # of the straight-line generated code (a minute of compile time) and cannot fire
+            # there: w, arg, res are the caller's arrays, bounds-checked by ASan. The full set
+            # runs in benchmarks/codegen_bench.py --sanitize-full.
+            flags = SANITIZE + ["-fno-sanitize=null,alignment,pointer-overflow"]
+        subprocess.run(["gcc", *cg.compile_flags("double"), "-O0", *flags, "-I", str(code.out),
+                        "-c", str(src), "-o", str(obj)], check=True, capture_output=True)
+        objs.append(obj)
+    subprocess.run(["gcc", *SANITIZE, *map(str, objs), "-o", str(exe), "-lm"], check=True,
+                   capture_output=True)
+    res = subprocess.run([str(exe), *map(str, files)], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "runtime error" not in res.stderr and "AddressSanitizer" not in res.stderr
+    assert res.stdout.count("10000 samples, 0 non-finite") == 3, res.stdout
+
+
+# --------------------------------------------------------------------------- SIL
+class Loop:
+    """The compiled hardware loop over ctypes; HAL hooks backed by the model as the plant."""
+
+    def __init__(self, model, code, lib):
+        self.model, self.code = model, code
+        self.real = code.manifest["real"]
+        self.rt = ctypes.c_float if self.real == "float" else ctypes.c_double
+        self.dll = ctypes.CDLL(str(lib))
+        self.P = code.prefix
+        for fn in ("x_hat", "u_bar", "y", "valid", "current", "x_ref", "r"):
+            self._fn(f"hw_{fn}").restype = ctypes.POINTER(self.rt)
+        self._fn("hw_dt_loc").restype = self.rt
+        self._fn("hw_sizeof").restype = ctypes.c_uint32
+        for t in ("actuation", "localization"):
+            self._fn(f"hw_{t}_tick").restype = ctypes.c_uint32
+        self.t_us = 0
+        self.counts = np.zeros(model.n_y, np.int16)
+        self.currents = []
+        self.sensor = None  # callable () -> counts (int16, n_y)
+
+        @HAL._fields_[0][1]
+        def read_counts(ctx, out):
+            c = self.sensor()
+            self.counts = c
+            ctypes.memmove(out, c.ctypes.data, c.nbytes)
+            return 0
+
+        @HAL._fields_[2][1]
+        def time_us(ctx):
+            return self.t_us % (1 << 32)
+
+        @write_currents_type(self.real)
+        def write_currents(ctx, cur):
+            self.currents.append([cur[0], cur[1], cur[2]])
+            return 0
+
+        self._keep = (read_counts, time_us, write_currents)
+        self.hal = HAL(read_counts, ctypes.cast(write_currents, ctypes.c_void_p), time_us,
+                       None, None, None)
+        self.state = ctypes.create_string_buffer(self._fn("hw_sizeof")())
+
+    def _fn(self, name):
+        return getattr(self.dll, self.P + name)
+
+    def arr(self, v):
+        return (self.rt * len(v))(*[float(a) for a in v])
+
+    def get(self, name, n):
+        return np.ctypeslib.as_array(self._fn(f"hw_{name}")(self.state), (n,)).astype(float)
+
+    def init(self, x0):
+        self._fn("hw_init")(self.state, ctypes.byref(self.hal), self.arr(x0))
+
+    def __getattr__(self, name):  # hw_* calls with the state as first argument
+        if name.startswith("hw_"):
+            f = self._fn(name)
+            return lambda *a: f(self.state, *a)
+        raise AttributeError(name)
+
+
+def run_sil(model, code, lib, L, T=5.0):
+    """Circular run: plant = model (RK4 between events), C loop ticks, Python observer.
+
+    Returns the log (t, x_true(2), x_c(2), x_py(2), status) per localization sample and
+    the currents written by the actuation ticks.
+    """
+    th = model.theta_nominal
+    opts = code.manifest["options"]
+    lsb, full = opts["sensors"]["lsb"], opts["sensors"]["full_scale"]
+    sel = list(model.output_index)
+    b_act = model.extras["b_act"]
+    b_earth = np.resize([20e-6, -5e-6, 45e-6], model.n_y)
+    xs, us, hs = ca.SX.sym("x", model.n_x), ca.SX.sym("u", model.n_u), ca.SX.sym("dt")
+    k1 = model.f(xs, us, th)
+    k2 = model.f(xs + hs / 2 * k1, us, th)
+    k3 = model.f(xs + hs / 2 * k2, us, th)
+    k4 = model.f(xs + hs * k3, us, th)
+    plant = ca.Function("plant", [xs, us, hs], [xs + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    sense = ca.Function("sense", [xs, us], [model.h(xs, us, th) + b_act(us, th)[sel]])
+
+    loop = Loop(model, code, lib)
+    x_true = np.array([-5e-3, 5e-3])  # I.C.2 of the paper
+    loop.sensor = lambda: np.clip(np.round(
+        (np.array(sense(x_true, loop.get("u_bar", model.n_u))).ravel() + b_earth) / lsb),
+        -32768, 32767).astype(np.int16)
+    centre, rho = np.array([-5e-3, 0.0]), 5e-3
+    w_ref, rate = 2 * np.pi / T, 2 * np.pi  # rad/s: one circle in T, actuator at 1 Hz
+
+    def ref(t):
+        phi = w_ref * t + np.pi / 2
+        return centre + rho * np.array([np.cos(phi), np.sin(phi)]), phi + np.pi / 2
+
+    x_ref, heading = ref(0.0)
+    loop.init(x_ref)
+    x_py = np.zeros(model.n_x)  # the observer starts at the centre (paper), the roller at I.C.2
+    loop.hw_set_estimate(loop.arr(x_py))
+    loop.hw_set_earth_field(loop.arr(b_earth))
+    act_us, loc_us = 500, 1064
+    t_end = int(T * 1e6)
+    events = sorted(set(range(0, t_end, act_us)) | set(range(0, t_end, loc_us)))
+    integ = opts["integrator"]
+    log = []
+    for t in events:
+        if t > loop.t_us:
+            x_true = np.array(plant(x_true, loop.get("u_bar", model.n_u),
+                                    (t - loop.t_us) * 1e-6)).ravel()
+        loop.t_us = t
+        if t % act_us == 0:
+            x_ref, heading = ref(t * 1e-6)
+            r = loop.get("r", len(model.scenario))
+            r[0] = heading  # the runtime advances the phase r[1] itself
+            loop.hw_set_command(loop.arr(x_ref), loop.arr(r), loop.rt(rate))
+            loop.hw_actuation_tick()
+        if t % loc_us == 0:
+            u = loop.get("u_bar", model.n_u)
+            xb = loop.get("x_ref", model.n_x)
+            st = loop.hw_localization_tick()
+            dt = float(loop.hw_dt_loc())
+            # the Python observer (13): same counts and inputs, its own arithmetic
+            c = loop.counts.astype(float)
+            y = c * lsb - b_earth - np.array(b_act(u, th)).ravel()[sel]
+            ok = np.abs(c) < full / lsb
+            Lv = np.array(L(xb, u, th))
+
+            def g(x, u=u, y=y, ok=ok, Lv=Lv):
+                res = np.where(ok, y - np.array(model.h(x, u, th)).ravel(), 0.0)
+                return np.array(model.f(x, u, th)).ravel() + Lv @ res
+
+            if integ == "rk4":
+                a1 = g(x_py)
+                a2 = g(x_py + dt / 2 * a1)
+                a3 = g(x_py + dt / 2 * a2)
+                a4 = g(x_py + dt * a3)
+                x_py = x_py + dt / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
+            else:
+                x_py = x_py + dt * g(x_py)
+            log.append((t * 1e-6, *x_true, *loop.get("x_hat", model.n_x), *x_py, st))
+    return np.array(log, float), np.array(loop.currents, float)
+
+
+@pytest.fixture(scope="module")
+def gain_fn(gain_dir):
+    return cg.load_gain(gain_dir)[0]
+
+
+def test_sil_double_tracks_circle_and_matches_python(model, builds, gain_fn):
+    code, lib = builds["double", "rk4"]
+    log, currents = run_sil(model, code, lib, gain_fn)
+    t, xt, xc, xp, st = log[:, 0], log[:, 1:3], log[:, 3:5], log[:, 5:7], log[:, 7]
+    # C loop == Python observer to 1 um (in practice ~1e-15 m)
+    assert np.max(np.linalg.norm(xc - xp, axis=1)) < 1e-6
+    # the estimate converges from the centre to the roller (I.C.2, 7 mm away) and tracks it
+    err = np.linalg.norm(xc - xt, axis=1)
+    assert err[0] > 5e-3
+    assert np.max(err[t > 2.0]) < 20e-6
+    # the roller really runs: at least 5 mm of path
+    assert np.sum(np.linalg.norm(np.diff(xt, axis=0), axis=1)) > 5e-3
+    assert np.all((st.astype(int) & 0xFF) & ~cg.STATUS_BITS["obs_step"]["CLAMPED"][0] == 0)
+    assert len(currents) > 0 and np.all(np.isfinite(currents))
+
+
+def test_sil_float_within_bound(model, builds, gain_fn):
+    code, lib = builds["float", "rk4"]
+    log, _ = run_sil(model, code, lib, gain_fn, T=3.0)
+    xc, xp = log[:, 3:5], log[:, 5:7]
+    # float bound: each sample rounds the state by eps*|x| (eps = 2^-24, |x| <= 25 mm:
+    # 1.5 nm); the error dynamics contract at ~ALPHA, so the rounding accumulates to
+    # eps*|x|/(ALPHA*dt) = 0.28 um; a factor 2 covers the rounding of the measurement
+    # residual injected by L (same order). Stated bound: 0.56 um.
+    bound = 2 * EPS_FLOAT * 0.025 / (ALPHA * 1.064e-3)
+    err = np.max(np.linalg.norm(xc - xp, axis=1))
+    assert 0 < err < bound
+
+
+# --------------------------------------------------------------------------- M4F
+def test_cortex_m4_qemu_matches_host(model, builds, tmp_path):
+    reason = m4_tools()
+    if reason:
+        pytest.skip(reason)
+    code, lib = builds["float", "rk4"]
+    fn = code.functions["obs_step"]
+    rng = np.random.default_rng(6)
+    inputs = [a.astype(np.float32).astype(float) for a in
+              random_inputs(model, "obs_step", 8, rng)]
+    res = build_and_run_m4(code, inputs, tmp_path, n_vec=8, n_time=20)
+    want = np.array(fn.map(8)(*inputs)[0]).T
+    bound = float_bound(fn, inputs)[0].T
+    host = load_c_function(ctypes.CDLL(str(lib)), fn.name(), fn, "float")
+    host_out = np.array([host(*[a[:, j] for a in inputs])[0] for j in range(8)])
+    assert np.all(np.abs(res["outputs"][:, :2] - want) <= bound)
+    assert np.all(np.abs(res["outputs"][:, :2] - host_out) <= bound)
+    assert res["insn_per_step"] > 100
+    assert res["sizes"][f"{code.prefix}funcs.o"]["bss"] == 0
+    assert res["sizes"][f"{code.prefix}funcs.o"]["data"] == 0
+
+
+# --------------------------------------------------------------------------- CLI, drift
+def test_cli_generates_and_reports_errors(gain_dir, tmp_path, capsys):
+    out = tmp_path / "cli"
+    rc = cli_main(["codegen", "--gain", str(gain_dir), "--out", str(out), "--real", "float",
+                   "--integrator", "euler", "--actuator-field", "b_act"])
+    assert rc == 0
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["real"] == "float" and man["options"]["integrator"] == "euler"
+    assert "--real float" in man["command"] and str(out) in man["command"]
+    for name in ("obs_step", "preprocess", "actuate"):
+        f = ca.Function.load(str(out / f"milliroller_{name}.casadi"))
+        assert f.name() == f"milliroller_{name}"
+    capsys.readouterr()
+    assert cli_main(["codegen", "--gain", str(tmp_path / "none"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "gain.casadi" in err
+    assert cli_main(["codegen", "--gain", str(gain_dir), "--out", str(tmp_path / "x"),
+                     "--dipole-inputs", "0,1,2"]) == 2
+    assert not (tmp_path / "x").exists()  # nothing half-written
+    assert cli_main(["codegen", "--gain", str(gain_dir), "--out", str(tmp_path / "y"),
+                     "--sensors", "0,1"]) == 2
+
+
+def test_generation_is_deterministic(model, gain_dir, tmp_path):
+    L, info = cg.load_gain(gain_dir)
+    m = cg.model_for_gain(model, info)
+    a = cg.generate_c(m, L, tmp_path / "a", default_options("float"), gain_dir=gain_dir)
+    b = cg.generate_c(m, L, tmp_path / "b", default_options("float"), gain_dir=gain_dir)
+    assert a.files == b.files
+    for f in a.files:
+        assert (a.out / f).read_bytes() == (b.out / f).read_bytes(), f
+        text = (a.out / f).read_bytes()
+        assert str(tmp_path).encode() not in text and b"/work/" not in text
+
+
+GENERATED = ROOT / "generated" / "milliroller"
+
+
+def test_committed_build_does_not_drift(tmp_path):
+    if not (GENERATED / "manifest.json").is_file():
+        pytest.skip("generated/milliroller not committed yet")
+    man = json.loads((GENERATED / "manifest.json").read_text())
+    argv = shlex.split(man["command"])[1:]
+    # regenerate from the committed gain copy into a temporary directory
+    for flag, value in (("--gain", str(GENERATED / "gain")), ("--out", str(tmp_path / "g"))):
+        argv[argv.index(flag) + 1] = value
+    assert cli_main([*argv, "--record-command", man["command"]]) == 0
+    want = sorted(str(p.relative_to(GENERATED)) for p in GENERATED.rglob("*") if p.is_file())
+    got = sorted(str(p.relative_to(tmp_path / "g")) for p in (tmp_path / "g").rglob("*")
+                 if p.is_file())
+    assert got == want
+    for f in want:
+        if f == "gain/gains.json":
+            continue  # copied as is
+        assert (tmp_path / "g" / f).read_bytes() == (GENERATED / f).read_bytes(), (
+            f"{f} differs from the model: regenerate with: {man['command']}")
