@@ -290,6 +290,15 @@ def _evaluate(fn: ca.Function, scenarios: ScenarioSet, index: np.ndarray | None 
     return outs
 
 
+def _partials(model) -> tuple[ca.Function, ca.Function]:
+    """∂f/∂x and ∂h/∂x at fixed u (the input u = U(x̄, r) follows the reference x̄, not
+    the perturbed state: differentiate first, substitute u = U(x, r, θ) afterwards)."""
+    x, u, th = model.x, model.u, model.theta
+    fx = ca.Function("f_x", [x, u, th], [ca.jacobian(model.f(x, u, th), x)])
+    hx = ca.Function("h_x", [x, u, th], [ca.jacobian(model.h(x, u, th), x)])
+    return fx, hx
+
+
 def _design_function(model, structure: Structure) -> ca.Function:
     """``(x, r, θ_k, θ̄) -> (A, G, Γ)``, all SI.
 
@@ -301,9 +310,9 @@ def _design_function(model, structure: Structure) -> ca.Function:
     r = ca.SX.sym("r", model.U.size1_in(1))
     tk = ca.SX.sym("theta_k", model.n_theta)
     uk, ub = model.U(x, r, tk), model.U(x, r, th)
-    A = ca.jacobian(model.f(x, uk, tk), x)
-    C = ca.jacobian(model.h(x, uk, tk), x)
-    J = ca.jacobian(model.h(x, ub, th), x)
+    fx, hx = _partials(model)
+    A, C = fx(x, uk, tk), hx(x, uk, tk)
+    J = hx(x, ub, th)
     W = ca.diag(ca.DM(1.0 / np.asarray(model.noise_std) ** 2))
     G = J.T @ W @ C if structure == "diagonal-jt" else C
     return ca.Function("design_data", [x, r, tk, th], [A, G, J.T @ W @ J])
@@ -315,8 +324,8 @@ def _check_function(model, L: ca.Function) -> ca.Function:
     r = ca.SX.sym("r", model.U.size1_in(1))
     tk = ca.SX.sym("theta_k", model.n_theta)
     uk, ub = model.U(x, r, tk), model.U(x, r, th)
-    A = ca.jacobian(model.f(x, uk, tk), x)
-    C = ca.jacobian(model.h(x, uk, tk), x)
+    fx, hx = _partials(model)
+    A, C = fx(x, uk, tk), hx(x, uk, tk)
     LC = L(x, ub, th) @ C
     W = ca.diag(ca.DM(1.0 / np.asarray(model.noise_std) ** 2))
     return ca.Function("check_data", [x, r, tk, th], [A - LC, C.T @ W @ C, ca.diag(LC)])
