@@ -56,7 +56,7 @@ def _options(args) -> sim.EstimatorOptions:
     return sim.EstimatorOptions(integrator=args.integrator,
                                 ekf_velocity_std=args.ekf_velocity_std * 1e-3,
                                 ekf_p0_std=args.ekf_p0_std * 1e-3,
-                                lm_iterations=args.lm_iterations)
+                                lm_iterations=args.lm_iterations, schedule=args.schedule)
 
 
 def _gain(args, model):
@@ -532,6 +532,9 @@ def add_command(sub) -> None:
                    help="prediction over a sensing period: zoh = follow the actuation "
                         "segments (Euler per segment), euler = one forward-Euler step "
                         "(default: zoh)")
+    e.add_argument("--schedule", choices=("reference", "estimate"), default="reference",
+                   help="evaluate the observer gain L at the reference x̄ (eq. (13), the "
+                        "paper's) or at the estimate x̂ (default: reference)")
     e.add_argument("--ekf-velocity-std", type=float, default=1.0,
                    help="EKF process noise, std of unmodelled velocity, mm/s (default: 1)")
     e.add_argument("--ekf-p0-std", type=float, default=10.0,

@@ -109,6 +109,9 @@ class EstimatorOptions:
         Levenberg-Marquardt iterations per sample.
     lm_lambda0 : float
         Initial LM damping (relative to diag(JᵀJ)).
+    schedule : {"reference", "estimate"}
+        Where the observer gain is evaluated: at the reference x̄ as in eq. (13)
+        (the paper's), or at the current estimate x̂.
     """
 
     integrator: Literal["zoh", "euler"] = "zoh"
@@ -116,10 +119,14 @@ class EstimatorOptions:
     ekf_p0_std: float = 10e-3
     lm_iterations: int = 4
     lm_lambda0: float = 1e-2
+    schedule: Literal["reference", "estimate"] = "reference"
 
     def __post_init__(self):
         if self.integrator not in ("zoh", "euler"):
             raise ParameterError(received("integrator", self.integrator, "'zoh' or 'euler'"))
+        if self.schedule not in ("reference", "estimate"):
+            raise ParameterError(received("schedule", self.schedule,
+                                          "'reference' or 'estimate'"))
         if not self.ekf_velocity_std > 0 or not self.ekf_p0_std > 0:
             raise ParameterError(received("ekf stds", (self.ekf_velocity_std, self.ekf_p0_std),
                                           "positive numbers (m/s, m)"))
@@ -129,10 +136,15 @@ class EstimatorOptions:
 
 @dataclass(frozen=True)
 class MetricOptions:
-    """Convergence: the trailing ``window`` s mean of |e| stays below ``threshold`` m."""
+    """Convergence: the trailing ``window`` s mean of |e| stays below ``threshold`` m.
+
+    It must stay there for at least ``min_hold`` of the run (fraction), so that a
+    wandering error that dips below the threshold just before the end does not count.
+    """
 
     threshold: float = 1e-3
     window: float = 0.5
+    min_hold: float = 0.1
 
 
 # =========================================================================== gains
@@ -664,19 +676,20 @@ def _seg_symbols(model: Model, n_seg: int):
 
 
 def observer_step(model: Model, gain: Gain, Ts: float, n_seg: int,
-                  integrator: str = "zoh") -> ca.Function:
+                  integrator: str = "zoh", schedule: str = "reference") -> ca.Function:
     """One sensing period of the observer (13).
 
     x̂⁺ = Φ(x̂; ū segments) + T_s · L(x̄, ū, θ)·(z − h(x̂, ū, θ)) with Φ the prediction
-    (per actuation segment, or one forward-Euler step).
-    Inputs (xhat, z, u, xbar, useg, dtseg, theta).
+    (per actuation segment, or one forward-Euler step); ``schedule="estimate"``
+    evaluates L at x̂ instead of x̄. Inputs (xhat, z, u, xbar, useg, dtseg, theta).
     """
     x, u, th = model.x, model.u, model.theta
     z = ca.SX.sym("z", model.n_y)
     xbar = ca.SX.sym("xbar", model.n_x)
     useg, dtseg = _seg_symbols(model, n_seg)
     innov = z - model.h(x, u, th)
-    xn = _prediction(model, x, useg, dtseg, u, Ts, integrator) + Ts * gain.L(xbar, u, th) @ innov
+    at = xbar if schedule == "reference" else x
+    xn = _prediction(model, x, useg, dtseg, u, Ts, integrator) + Ts * gain.L(at, u, th) @ innov
     return ca.Function("observer_step", [x, z, u, xbar, useg, dtseg, th], [xn],
                        ["xhat", "z", "u", "xbar", "useg", "dtseg", "theta"], ["xhat_next"])
 
@@ -777,7 +790,8 @@ def build_estimators(model: Model, gain: Gain, Ts: float, n_seg: int,
         return cache[var]
 
     return EstimatorSet(model, gain, options, Ts, n_seg,
-                        observer_step(model, gain, Ts, n_seg, options.integrator),
+                        observer_step(model, gain, Ts, n_seg, options.integrator,
+                                      options.schedule),
                         lm_step(model, options.lm_iterations), ekf)
 
 
@@ -928,7 +942,7 @@ def error_metrics(x_true: np.ndarray, x_hat: np.ndarray, rate: float,
     en = np.linalg.norm(e, axis=1)
     k = int(convergence_index(en, rate, options))
     K = len(en)
-    conv = k < K
+    conv = k < K and (K - k) >= options.min_hold * K
     return Metrics(
         mae=float(en.mean()), mae_xy=tuple(map(float, np.abs(e).mean(axis=0))),
         std_xy=tuple(map(float, e.std(axis=0))),
@@ -977,8 +991,13 @@ class SimulationResult:
     config: dict
 
     def to_json(self) -> dict:
+        dev = np.linalg.norm(self.plant.x[:, :2] - self.plant.xbar[:, :2], axis=1) * 1e3
         return {
             "config": self.config,
+            "plant": {"mean_deviation_from_reference_mm": float(dev.mean()),
+                      "max_deviation_from_reference_mm": float(dev.max()),
+                      "path_length_mm": float(np.linalg.norm(
+                          np.diff(self.plant.x[:, :2], axis=0), axis=1).sum() * 1e3)},
             "estimators": {
                 name: {"aggregate": aggregate(ms),
                        "per_seed": [{"seed": s, **m.to_json()}
@@ -1065,12 +1084,13 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
                     "map_error": sensors.map_error, "actuator_map": sensors.actuator_map},
         "gain": {"kind": gain.kind, "alpha": gain.alpha, "source": gain.source,
                  "n_outputs": len(gain.outputs)},
-        "estimator_options": {"integrator": options.integrator,
+        "estimator_options": {"integrator": options.integrator, "schedule": options.schedule,
                               "ekf_velocity_std_m_s": options.ekf_velocity_std,
                               "ekf_p0_std_m": options.ekf_p0_std,
                               "lm_iterations": options.lm_iterations},
         "metric_options": {"threshold_m": metric_options.threshold,
-                           "window_s": metric_options.window},
+                           "window_s": metric_options.window,
+                           "min_hold_fraction": metric_options.min_hold},
     }
     return SimulationResult(plant, {k: np.array(v) for k, v in estimates.items()}, metrics,
                             seeds, config)
