@@ -263,3 +263,36 @@ def test_cli_bad_input_one_clear_error(tmp_path, capsys, csv, extra, message):
     assert rc == 2
     assert len(err) == 1 and err[0].startswith("workbench: error:") and message in err[0]
     assert not out.exists()
+
+
+# --------------------------------------------------------------------------- gains
+def test_diagonal_gain_pairs_state_i_with_selected_output_i(model):
+    sel = model.select(components=["B_s5_x", "B_s5_y", "B_s5_z"])
+    g = sim.diagonal_gain(sel, [2.0, 3.0])
+    L = np.array(g.L(np.zeros(2), sel.u_nominal, sel.theta_nominal))
+    np.testing.assert_array_equal(L, [[2.0, 0, 0], [0, 3.0, 0]])
+    with pytest.raises(wb.ParameterError, match="one per state"):
+        sim.diagonal_gain(sel, [1.0])
+
+
+def test_gain_directory_contract_errors(model, tmp_path):
+    with pytest.raises(wb.ParameterError, match="gain.casadi and gains.json"):
+        sim.load_gain(model, tmp_path)
+    (tmp_path / "gain.casadi").write_text("not a function")
+    (tmp_path / "gains.json").write_text(json.dumps({"outputs": ["B_s0_x", "B_s0_y"]}))
+    with pytest.raises(wb.ParameterError):
+        sim.load_gain(model, tmp_path)
+
+
+def test_schedule_at_estimate_equals_reference_when_they_coincide(model, pinv):
+    """With x̂ = x̄ at every step the two schedules are the same observer."""
+    ref = sim.make_reference(model, "circle", IC2, duration=0.5)
+    p = sim.simulate_plant(model, ref, IC2, sensors=sim.SensorModel(noise_std=0.0))
+    z = sim.measure(p, sim.SensorModel(noise_std=0.0), 0)
+    out = []
+    for sch in ("reference", "estimate"):
+        est = sim.build_estimators(model, pinv, p.Ts, p.seg_dt.shape[1],
+                                   sim.EstimatorOptions(schedule=sch))
+        out.append(sim.run_estimator(est, "observer", p, z, p.xbar[0], 0.0))
+    # started on the reference; they drift apart only as x̂ leaves x̄ (open loop)
+    np.testing.assert_allclose(out[0][:5], out[1][:5], atol=1e-12)
