@@ -23,7 +23,7 @@ EPS_FLOAT = 2.0**-24  # unit roundoff of IEEE binary32
 FLOAT_FACTOR = 64.0
 
 
-def default_options(real="double", integrator="rk4") -> cg.CodegenOptions:
+def default_options(real="double", integrator="euler") -> cg.CodegenOptions:
     """The milli-roller hardware options of the default build (docs/codegen.md)."""
     return cg.CodegenOptions(real=real, integrator=integrator, actuator_field="b_act",
                              coil_law=cg.CoilLaw((0, 1, 2), "M_a", "R_a"), phase="phase")
@@ -278,7 +278,10 @@ int main(int argc, char** argv) {
   hal.critical_enter = 0; hal.critical_exit = 0; hal.ctx = 0;
   @P@hw_init(s, &hal, 0);
   for (k = 0; k < 2000; ++k) {
-    if (k % 500 == 250) { r[0] = (casadi_real)(rnd() % 628u) / 100; @P@hw_set_command(s, 0, r, (casadi_real)(rnd() % 40u)); }
+    if (k % 500 == 250) {
+      r[0] = (casadi_real)(rnd() % 628u) / 100;
+      @P@hw_set_command(s, 0, r, (casadi_real)(rnd() % 40u));
+    }
     @P@hw_actuation_tick(s);
     if (k % 2 == 0) @P@hw_localization_tick(s);
     if (!isfinite(s->x_hat[0]) || !isfinite(s->u_bar[0]) || !isfinite(s->current[0])) bad++;

@@ -12,7 +12,7 @@ import json
 import shlex
 import shutil
 import subprocess
-from pathlib import Path
+from concurrent.futures import ThreadPoolExecutor
 
 import casadi as ca
 import numpy as np
@@ -55,16 +55,18 @@ def gain_dir(model, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def builds(model, gain_dir, tmp_path_factory):
-    """Generated code and shared libraries: double rk4, float rk4, double euler."""
+    """Generated code and shared libraries: double and float euler (default), double rk4."""
     L, info = cg.load_gain(gain_dir)
     m = cg.model_for_gain(model, info)
-    out = {}
-    for real, integ in [("double", "rk4"), ("float", "rk4"), ("double", "euler")]:
+    codes = {}
+    for real, integ in [("double", "euler"), ("float", "euler"), ("double", "rk4")]:
         d = tmp_path_factory.mktemp(f"gen_{real}_{integ}")
-        code = cg.generate_c(m, L, d / "out", default_options(real, integ), gain_dir=gain_dir)
-        lib = cg.build_shared(code, d / "lib.so")
-        out[real, integ] = (code, lib)
-    return out
+        codes[real, integ] = cg.generate_c(m, L, d / "out", default_options(real, integ),
+                                           gain_dir=gain_dir)
+    with ThreadPoolExecutor(max_workers=2) as pool:  # gcc runs in parallel
+        libs = {k: pool.submit(cg.build_shared, c, c.out.parent / "lib.so")
+                for k, c in codes.items()}
+        return {k: (codes[k], libs[k].result()) for k in codes}
 
 
 def _rel_err(c, p, scale):
@@ -121,7 +123,7 @@ def test_external_equals_casadi_double(model, builds, key):
 
 
 def test_float_build_within_derived_bound(model, builds):
-    code, lib = builds["float", "rk4"]
+    code, lib = builds["float", "euler"]
     dll = ctypes.CDLL(str(lib))
     rng = np.random.default_rng(2)
     for name, fn in code.functions.items():
@@ -149,7 +151,7 @@ def test_float_build_within_derived_bound(model, builds):
 
 # --------------------------------------------------------------------------- guards
 def test_singular_inputs_give_defined_results_and_flags(model, builds):
-    code, lib = builds["double", "rk4"]
+    code, lib = builds["double", "euler"]
     bits = cg.STATUS_BITS
     fns = code.functions
     rng = np.random.default_rng(3)
@@ -187,7 +189,7 @@ def test_singular_inputs_give_defined_results_and_flags(model, builds):
 
 
 def test_actuation_is_feedforward_and_eq19(model, builds):
-    code, _ = builds["double", "rk4"]
+    code, _ = builds["double", "euler"]
     act = code.functions["actuate"]
     rng = np.random.default_rng(4)
     th = model.theta_nominal
@@ -209,7 +211,7 @@ def test_actuation_is_feedforward_and_eq19(model, builds):
 
 
 def test_sanitizers_random_and_singular(model, builds, tmp_path):
-    code, _ = builds["double", "rk4"]
+    code, _ = builds["double", "euler"]
     P = code.prefix
     rng = np.random.default_rng(5)
     files = []
@@ -394,7 +396,7 @@ def gain_fn(gain_dir):
 
 
 def test_sil_double_tracks_circle_and_matches_python(model, builds, gain_fn):
-    code, lib = builds["double", "rk4"]
+    code, lib = builds["double", "euler"]
     log, currents = run_sil(model, code, lib, gain_fn)
     t, xt, xc, xp, st = log[:, 0], log[:, 1:3], log[:, 3:5], log[:, 5:7], log[:, 7]
     # C loop == Python observer to 1 um (in practice ~1e-15 m)
@@ -410,7 +412,7 @@ def test_sil_double_tracks_circle_and_matches_python(model, builds, gain_fn):
 
 
 def test_sil_float_within_bound(model, builds, gain_fn):
-    code, lib = builds["float", "rk4"]
+    code, lib = builds["float", "euler"]
     log, _ = run_sil(model, code, lib, gain_fn, T=3.0)
     xc, xp = log[:, 3:5], log[:, 5:7]
     # float bound: each sample rounds the state by eps*|x| (eps = 2^-24, |x| <= 25 mm:
@@ -427,7 +429,7 @@ def test_cortex_m4_qemu_matches_host(model, builds, tmp_path):
     reason = m4_tools()
     if reason:
         pytest.skip(reason)
-    code, lib = builds["float", "rk4"]
+    code, lib = builds["float", "euler"]
     fn = code.functions["obs_step"]
     rng = np.random.default_rng(6)
     inputs = [a.astype(np.float32).astype(float) for a in
@@ -479,24 +481,26 @@ def test_generation_is_deterministic(model, gain_dir, tmp_path):
         assert str(tmp_path).encode() not in text and b"/work/" not in text
 
 
-GENERATED = ROOT / "generated" / "milliroller"
+GENERATED = sorted(p.parent for p in (ROOT / "generated").glob("*/manifest.json"))
 
 
-def test_committed_build_does_not_drift(tmp_path):
-    if not (GENERATED / "manifest.json").is_file():
-        pytest.skip("generated/milliroller not committed yet")
-    man = json.loads((GENERATED / "manifest.json").read_text())
+@pytest.mark.parametrize("build", GENERATED, ids=[p.name for p in GENERATED])
+def test_committed_build_does_not_drift(build, tmp_path):
+    man = json.loads((build / "manifest.json").read_text())
     argv = shlex.split(man["command"])[1:]
     # regenerate from the committed gain copy into a temporary directory
-    for flag, value in (("--gain", str(GENERATED / "gain")), ("--out", str(tmp_path / "g"))):
+    for flag, value in (("--gain", str(build / "gain")), ("--out", str(tmp_path / "g"))):
         argv[argv.index(flag) + 1] = value
     assert cli_main([*argv, "--record-command", man["command"]]) == 0
-    want = sorted(str(p.relative_to(GENERATED)) for p in GENERATED.rglob("*") if p.is_file())
+    want = sorted(str(p.relative_to(build)) for p in build.rglob("*") if p.is_file())
     got = sorted(str(p.relative_to(tmp_path / "g")) for p in (tmp_path / "g").rglob("*")
                  if p.is_file())
     assert got == want
     for f in want:
-        if f == "gain/gains.json":
-            continue  # copied as is
-        assert (tmp_path / "g" / f).read_bytes() == (GENERATED / f).read_bytes(), (
-            f"{f} differs from the model: regenerate with: {man['command']}")
+        assert (tmp_path / "g" / f).read_bytes() == (build / f).read_bytes(), (
+            f"{build.name}/{f} differs from what the model and gain give: regenerate with "
+            f"{man['gain']['command'] or '(gain)'} && {man['command']}")
+
+
+def test_committed_default_build_exists():
+    assert (ROOT / "generated" / "milliroller" / "manifest.json").is_file()

@@ -29,7 +29,8 @@ def cmd_codegen(args) -> int:
         actuator_field=args.actuator_field, coil_law=coil_law, phase=args.phase,
         clamp_margin=args.clamp_margin, loc_rate=args.loc_rate, act_rate=args.act_rate)
     command = args.record_command or canonical_command(args)
-    code = generate_c(model, L, args.out, options, gain_dir=args.gain, command=command)
+    code = generate_c(model, L, args.out, options, gain_dir=args.gain, command=command,
+                      gain_command=args.gain_command or "")
     m = code.manifest
     print(f"wrote {len(code.files)} files to {code.out} (prefix {code.prefix}, "
           f"casadi_real {m['real']}, {options.integrator}, {model.n_y} outputs, "
@@ -41,8 +42,9 @@ def cmd_codegen(args) -> int:
 _FLAGS = [
     ("--model", "model", "milliroller"), ("--params", "params", None),
     ("--sensors", "sensors", None), ("--components", "components", None),
-    ("--gain", "gain", None), ("--real", "real", "double"),
-    ("--integrator", "integrator", "rk4"), ("--prefix", "prefix", None),
+    ("--gain", "gain", None), ("--gain-command", "gain_command", None),
+    ("--real", "real", "double"),
+    ("--integrator", "integrator", "euler"), ("--prefix", "prefix", None),
     ("--lsb-uT", "lsb_uT", 0.16), ("--range-mT", "range_mT", 5.0),
     ("--actuator-field", "actuator_field", None), ("--dipole-inputs", "dipole_inputs", None),
     ("--actuator-mass", "actuator_mass", None), ("--actuator-radius", "actuator_radius", None),
@@ -78,12 +80,16 @@ def add_command(sub) -> None:
     add_selection_options(p)
     p.add_argument("--gain", type=Path, required=True, metavar="DIR",
                    help="gain design directory (gain.casadi + gains.json of 'workbench gains')")
+    p.add_argument("--gain-command", default=None, metavar="TEXT",
+                   help="the command that produced --gain, recorded in manifest.json")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
                    help="output directory (replaced as a whole)")
     p.add_argument("--real", choices=["double", "float"], default="double",
                    help="C type of casadi_real (default: %(default)s; float for the Cortex-M4F)")
-    p.add_argument("--integrator", choices=["euler", "rk4"], default="rk4",
-                   help="discretisation of the observer over one sample (default: %(default)s)")
+    p.add_argument("--integrator", choices=["euler", "rk4"], default="euler",
+                   help="discretisation of the observer over one sample: one explicit Euler "
+                        "step (default; ~14k instructions per step on the Cortex-M4F) or "
+                        "classical RK4 (~22k)")
     p.add_argument("--prefix", default=None,
                    help="C symbol prefix (default: '<model>_')")
     p.add_argument("--lsb-uT", dest="lsb_uT", type=float, default=0.16,

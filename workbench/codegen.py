@@ -157,7 +157,7 @@ class CodegenOptions:
     """
 
     real: Literal["double", "float"] = "double"
-    integrator: Literal["euler", "rk4"] = "rk4"
+    integrator: Literal["euler", "rk4"] = "euler"
     prefix: str | None = None
     sensors: SensorInterface = field(default_factory=SensorInterface)
     actuator_field: str | None = None
@@ -582,6 +582,15 @@ def _polish(text: str, real: str) -> str:
     return text
 
 
+def _normalised_gain_info(info: dict) -> dict:
+    """The gain record without what differs between runs or machines (timings, paths)."""
+    info = {k: v for k, v in info.items() if not k.startswith("timings")}
+    ident = info.get("model")
+    if isinstance(ident, dict) and "params_source" in ident:
+        info["model"] = {**ident, "params_source": Path(str(ident["params_source"])).name}
+    return info
+
+
 def _identity(model) -> dict:
     ident = dict(model.identity)
     ident["params_source"] = Path(str(ident.get("params_source", ""))).name
@@ -597,7 +606,8 @@ def _c_array(values) -> str:
 
 
 def generate_c(model, L: ca.Function, out: str | Path, options: CodegenOptions | None = None,
-               *, gain_dir: str | Path | None = None, command: str = "") -> GeneratedCode:
+               *, gain_dir: str | Path | None = None, command: str = "",
+               gain_command: str = "") -> GeneratedCode:
     """Generate the embedded observer and hardware loop into ``out``.
 
     Parameters
@@ -614,6 +624,8 @@ def generate_c(model, L: ca.Function, out: str | Path, options: CodegenOptions |
         Gain directory; its ``gain.casadi`` and ``gains.json`` are copied to ``out/gain/``.
     command : str
         The command that produced the build, recorded in the manifest.
+    gain_command : str
+        The command that produced the gain directory, recorded in the manifest.
 
     Returns
     -------
@@ -628,8 +640,9 @@ def generate_c(model, L: ca.Function, out: str | Path, options: CodegenOptions |
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    tmp.chmod(0o755)
     try:
-        files = _emit(model, L, fns, options, prefix, tmp, gain_dir, command)
+        files = _emit(model, L, fns, options, prefix, tmp, gain_dir, command, gain_command)
         manifest = json.loads((tmp / "manifest.json").read_text())
         if out.exists():
             old = out.with_name(f".{out.name}.old")
@@ -647,7 +660,8 @@ def generate_c(model, L: ca.Function, out: str | Path, options: CodegenOptions |
                          prefix=prefix)
 
 
-def _emit(model, L, fns, options, prefix, d: Path, gain_dir, command) -> list[str]:
+def _emit(model, L, fns, options, prefix, d: Path, gain_dir, command,
+          gain_command) -> list[str]:
     real = options.real
     base = f"{prefix}funcs"
     cg = ca.CodeGenerator(f"{base}.c", {
@@ -670,8 +684,9 @@ def _emit(model, L, fns, options, prefix, d: Path, gain_dir, command) -> list[st
     if gain_dir is not None:
         src = Path(gain_dir) / "gains.json"
         if src.is_file():
-            shutil.copyfile(src, gain_sub / "gains.json")
             gain_info = json.loads(src.read_text())
+            (gain_sub / "gains.json").write_text(
+                json.dumps(_normalised_gain_info(gain_info), indent=2, sort_keys=True) + "\n")
     else:
         (gain_sub / "gains.json").write_text(json.dumps(
             {"outputs": list(model.output_names), "model": _identity(model),
@@ -733,6 +748,7 @@ def _emit(model, L, fns, options, prefix, d: Path, gain_dir, command) -> list[st
         "theta_nominal": [float(v) for v in model.theta_nominal],
         "gain": {
             "hash": _hash_bytes(gain_bytes),
+            "command": gain_command,
             "structure": gain_info.get("structure"),
             "alpha": gain_info.get("alpha"),
             "verdict": gain_info.get("verdict"),

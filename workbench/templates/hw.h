@@ -9,8 +9,9 @@
  *                                 converts them to the roller field (preprocess) and runs
  *                                 one observer sample (obs_step, ${integrator}).
  * No heap, no globals: all state lives in one ${prefix}hw_t per instance (reentrant).
- * Stack: the generated functions keep every intermediate in the work array w of the
- * state struct (CasADi avoid_stack), so the stack use is a few frames of pointers.
+ * Stack: bounded, no recursion. The generated functions keep their intermediates in the
+ * work array w of the state struct (CasADi avoid_stack); what the compiler still spills
+ * is measured with gcc -fstack-usage in docs/codegen.md (about 2.6 kB on the M4F at -O2).
  * The actuation tick may preempt the localization tick: the two use separate work
  * arrays; u_bar is copied under the optional critical-section hooks.
  *

@@ -1,0 +1,196 @@
+"""Benchmark of the generated observer step: host nanoseconds per step, M4 instructions.
+
+Prints, from one run on this machine:
+- ns per observer step (all selected outputs; 16 sensors = 48 for the default gain) of the
+  compiled C (-O2, timed inside C over 2e5 steps, and through ctypes), next to the CasADi
+  Python call of the same function (the baseline), and their ratio;
+- instructions per step on the Cortex-M4F (float build, QEMU mps2-an386 with
+  ``-icount shift=0``: one instruction per virtual ns, read with SysTick at 25 MHz and
+  calibrated in the same run against a loop of 20000 instructions), flash/RAM of the
+  generated objects and the deepest stack frame (-fstack-usage);
+- with ``--sanitize-full``, the sanitizer run of the tests with every UBSan check also on
+  the generated functions (slow to compile: about a minute).
+
+Run:  python benchmarks/codegen_bench.py [--gain DIR] [--integrator euler|rk4] [--sanitize-full]
+Targets (issue): <= 1 us per step on this machine; <= 20 000 instructions per step on the M4.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import importlib.util
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import workbench as wb
+from workbench import codegen as cg
+
+ROOT = Path(__file__).resolve().parent.parent
+_spec = importlib.util.spec_from_file_location("codegen_harness",
+                                               ROOT / "tests" / "codegen_harness.py")
+H = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(H)
+
+TIMING_MAIN = r"""
+#include <stdio.h>
+#include <time.h>
+#include "@P@funcs.h"
+#include "vectors.h"
+static casadi_real w[@SZ_W@];
+static casadi_int iw[@SZ_IW@];
+int main(void) {
+  const casadi_real* arg[@SZ_ARG@];
+  casadi_real* res[@SZ_RES@];
+  casadi_real x[@NX@], yh[@NY@], st;
+  struct timespec t0, t1;
+  long k, n = @N@;
+  int i, off;
+  volatile casadi_real sink = 0;
+  res[0] = x; res[1] = yh; res[2] = &st;
+  clock_gettime(CLOCK_MONOTONIC, &t0);
+  for (k = 0; k < n; ++k) {
+    off = 0;
+    for (i = 0; i < @N_IN@; ++i) { arg[i] = &vec_in[k % N_VEC][off]; off += vec_in_sizes[i]; }
+    @P@obs_step(arg, res, iw, w, 0);
+    sink += x[0];
+  }
+  clock_gettime(CLOCK_MONOTONIC, &t1);
+  printf("%.3f\n", ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / (double)n);
+  return sink == 12345.0;
+}
+"""
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--gain", type=Path, default=ROOT / "generated" / "milliroller" / "gain")
+    ap.add_argument("--integrator", choices=["euler", "rk4"], default="euler")
+    ap.add_argument("--sanitize-full", action="store_true")
+    args = ap.parse_args(argv)
+
+    model = wb.load_model("milliroller")
+    if (args.gain / "gain.casadi").is_file():
+        L, info = cg.load_gain(args.gain)
+        m = cg.model_for_gain(model, info)
+        src = str(args.gain)
+    else:
+        m, L, src = model, cg.gauss_newton_gain(model, 5.0), "Gauss-Newton reference gain"
+    print(f"gain: {src}; outputs: {m.n_y} ({len(m.selected_sensors)} sensors); "
+          f"integrator: {args.integrator}")
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        code = cg.generate_c(m, L, tmp / "double", H.default_options("double", args.integrator))
+        fn = code.functions["obs_step"]
+        lib = cg.build_shared(code, tmp / "lib.so")
+        n_vec = 16
+        inputs = H.random_inputs(m, "obs_step", n_vec, rng)
+
+        # CasADi Python call (baseline): numeric evaluation of the same Function
+        cols = [[a[:, j] for a in inputs] for j in range(n_vec)]
+        reps = 2000
+        t0 = time.perf_counter()
+        for k in range(reps):
+            fn(*cols[k % n_vec])
+        t_py = (time.perf_counter() - t0) / reps * 1e9
+
+        # compiled C through ctypes (includes the ctypes marshalling)
+        call = H.load_c_function(ctypes.CDLL(str(lib)), fn.name(), fn, "double")
+        t0 = time.perf_counter()
+        for k in range(reps):
+            call(*cols[k % n_vec])
+        t_ct = (time.perf_counter() - t0) / reps * 1e9
+
+        # compiled C timed in C
+        sz = code.manifest["sizes"]
+        hdr = H.m4_vectors_header(inputs, n_vec).replace("float", "double").replace("f,", ",")
+        hdr = hdr.replace("f}", "}")
+        (tmp / "vectors.h").write_text(hdr)
+        n_c = 200000
+        main_c = (TIMING_MAIN.replace("@P@", code.prefix).replace("@N@", str(n_c))
+                  .replace("@SZ_W@", str(sz["sz_w"])).replace("@SZ_IW@", str(max(sz["sz_iw"], 1)))
+                  .replace("@SZ_ARG@", str(sz["sz_arg"])).replace("@SZ_RES@", str(sz["sz_res"]))
+                  .replace("@NX@", str(sz["n_x"])).replace("@NY@", str(sz["n_y"]))
+                  .replace("@N_IN@", str(len(inputs))))
+        (tmp / "timing.c").write_text(main_c)
+        exe = tmp / "timing"
+        subprocess.run(["gcc", "-std=c99", "-O2", "-I", str(code.out), str(tmp / "timing.c"),
+                        str(code.out / f"{code.prefix}funcs.c"), "-o", str(exe), "-lm"],
+                       check=True)
+        t_c = min(float(subprocess.run([str(exe)], capture_output=True, text=True,
+                                       check=True).stdout) for _ in range(3))
+        print(f"host, double, -O2: C {t_c:.0f} ns/step (in C), {t_ct:.0f} ns/step via ctypes; "
+              f"CasADi Python call {t_py:.0f} ns/step; ratio Python/C = {t_py / t_c:.0f}x; "
+              f"target <= 1000 ns: {'met' if t_c <= 1000 else 'NOT met'}")
+
+        reason = H.m4_tools()
+        if reason:
+            print(f"Cortex-M4F: skipped ({reason})")
+        else:
+            fcode = cg.generate_c(m, L, tmp / "float", H.default_options("float", args.integrator))
+            finputs = [a.astype(np.float32).astype(float) for a in inputs[:]]
+            for opt in ("-O2", "-Os"):
+                r = H.build_and_run_m4(fcode, finputs, tmp / f"m4{opt}", n_vec=8, n_time=100,
+                                       opt=opt)
+                s = r["sizes"]
+                flash = sum(v["text"] + v["data"] for v in s.values())
+                ram = sum(v["data"] + v["bss"] for v in s.values())
+                print(f"Cortex-M4F {opt}: {r['insn_per_step']:.0f} instructions/step "
+                      f"({r['insn_per_tick']:.2f} insn per SysTick tick); generated objects "
+                      f"flash {flash} B, static RAM {ram} B, state struct "
+                      f"{struct_size(fcode)} B, deepest stack frame {r['stack']} B; "
+                      f"target <= 20000: {'met' if r['insn_per_step'] <= 20000 else 'NOT met'}")
+
+        if args.sanitize_full:
+            sanitize_full(m, code, tmp)
+    return 0
+
+
+def struct_size(code) -> int:
+    """sizeof(<prefix>hw_t) of a float build for the Cortex-M4F (from the ELF symbol)."""
+    src = code.out / f"{code.prefix}hw.c"
+    obj = src.with_suffix(".sz.o")
+    subprocess.run(["arm-none-eabi-gcc", *H.M4_FLAGS, "-O2", "-std=c99", "-c", str(src),
+                    "-o", str(obj)], check=True)
+    out = subprocess.run(["arm-none-eabi-gdb", "-batch", "-ex",
+                          f"print sizeof({code.prefix}hw_t)", str(obj)],
+                         capture_output=True, text=True)
+    if out.returncode == 0 and "=" in out.stdout:
+        return int(out.stdout.split("=")[1])
+    sz = code.manifest["sizes"]
+    # fall back: the struct is dominated by two work arrays of sz_w floats
+    return 4 * (2 * sz["sz_w"] + 4 * sz["n_y"] + 9 + sz["n_theta"])
+
+
+def sanitize_full(model, code, tmp: Path) -> None:
+    rng = np.random.default_rng(5)
+    files = []
+    for name in ("obs_step", "preprocess", "actuate"):
+        cols = [np.hstack([a, b]) for a, b in zip(H.random_inputs(model, name, 5000, rng),
+                                                   H.singular_inputs(model, name, rng, 5000),
+                                                   strict=True)]
+        path = tmp / f"{name}.bin"
+        np.vstack(cols).T.astype(np.float64).tofile(path)
+        files.append(path)
+    P = code.prefix
+    (tmp / "san_main.c").write_text(H.SANITIZER_MAIN.replace("@PU@", P.upper())
+                                    .replace("@P@", P))
+    t0 = time.perf_counter()
+    subprocess.run(["gcc", *cg.compile_flags("double"), "-O0", "-fsanitize=address,undefined",
+                    "-fno-sanitize-recover=all", "-I", str(code.out), str(tmp / "san_main.c"),
+                    *map(str, code.c_sources()), "-o", str(tmp / "san"), "-lm"], check=True)
+    t_build = time.perf_counter() - t0
+    res = subprocess.run([str(tmp / "san"), *map(str, files)], capture_output=True, text=True)
+    print(f"full ASan+UBSan (built in {t_build:.0f} s): exit {res.returncode}; "
+          + "; ".join(res.stdout.strip().splitlines())
+          + ("" if "runtime error" not in res.stderr else "; UBSan findings:\n" + res.stderr))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
