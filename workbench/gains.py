@@ -196,7 +196,7 @@ def scenario_grid(model, grid: int | Sequence[int] = 11, r_points: Sequence[int]
     r = np.stack(np.meshgrid(*r_axes, indexing="ij"), -1).reshape(-1, n_rc)
     thetas, labels = parameter_vertices(model, vary, delta)
     definition = {
-        "grid": gs, "workspace_m": ws.tolist(), "r_points": rp, "r_offset_steps": offset,
+        "grid": gs, "workspace": ws.tolist(), "r_points": rp, "r_offset_steps": offset,
         "r_names": [s.name for s in model.scenario], "delta": delta, "vary": list(vary),
         "vertices": list(labels), "n_scenarios": len(positions) * len(r) * len(thetas),
     }

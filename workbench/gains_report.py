@@ -22,12 +22,19 @@ STRUCTURE_TEXT = {
 }
 
 
-def _maps_figure(design: GainDesign, check: ScenarioCheck, title: str):
+def _edge(units) -> tuple[float, str]:
+    """Scale and unit of states at the report's edge: mm for lengths in m."""
+    return (1e3, "mm") if all(u == "m" for u in units) else (1.0, "/".join(dict.fromkeys(units)))
+
+
+def _maps_figure(design: GainDesign, check: ScenarioCheck, title: str, model):
     s = check.scenarios
     if len(s.axes) != 2:
         return None
+    k, unit = _edge(model.state_units)
+    labels = [f"{n}, {unit}" for n in model.state_names]
     nx, ny = len(s.axes[0]), len(s.axes[1])
-    ext = [s.axes[0][0] * 1e3, s.axes[0][-1] * 1e3, s.axes[1][0] * 1e3, s.axes[1][-1] * 1e3]
+    ext = [s.axes[0][0] * k, s.axes[0][-1] * k, s.axes[1][0] * k, s.axes[1][-1] * k]
     maxre = check.position_map(check.max_re, "max").reshape(nx, ny)
     margin = check.position_map(check.alpha_local, "min").reshape(nx, ny) - design.alpha
     fig = Figure(figsize=(11, 4.2))
@@ -38,12 +45,12 @@ def _maps_figure(design: GainDesign, check: ScenarioCheck, title: str):
         fig.colorbar(im, ax=ax, shrink=0.85)
         bad = check.position_map(check.max_re >= 0, "max").reshape(nx, ny) > 0
         if "λ" in name and bad.any():
-            gx, gy = np.meshgrid(s.axes[0] * 1e3, s.axes[1] * 1e3, indexing="ij")
+            gx, gy = np.meshgrid(s.axes[0] * k, s.axes[1] * k, indexing="ij")
             ax.plot(gx[bad], gy[bad], "rx", ms=5, label="eq. (15) violated")
             ax.legend(loc="upper right", fontsize=7)
         ax.set_title(name, fontsize=9)
-        ax.set_xlabel(f"{design.model_identity.get('model', '')} state 1, mm")
-        ax.set_ylabel("state 2, mm")
+        ax.set_xlabel(labels[0])
+        ax.set_ylabel(labels[1])
     fig.suptitle(f"{title}: worst case over r and parameter vertices at each position",
                  fontsize=10)
     return fig
@@ -63,25 +70,27 @@ def _alpha_hist(design: GainDesign):
     return fig
 
 
-def _worst_rows(check: ScenarioCheck, r_names, n=N_WORST):
+def _worst_rows(check: ScenarioCheck, r_names, model, n=N_WORST):
     s = check.scenarios
+    kx, unit = _edge(model.state_units)
     order = np.argsort(check.alpha_local)[:n]
     rows = []
     for k in order:
         d = s.describe(int(k))
-        rows.append([int(k), ", ".join(f"{v * 1e3:.2f}" for v in d["x"]),
+        rows.append([int(k), ", ".join(f"{v * kx:.4g}" for v in d["x"]),
                      ", ".join(f"{v:.3f}" for v in d["r"]), d["vertex"],
                      float(check.max_re[k]), float(check.alpha_local[k]),
                      float(check.sigma_min[k]), check.injection[k].tolist()])
-    header = ["scenario", "x (mm)", "r (" + ", ".join(r_names) + ", rad)", "parameter vertex",
+    header = ["scenario", f"x ({unit})", "r (" + ", ".join(r_names) + ", rad)", "parameter vertex",
               "max Re λ (1/s)", "α_local (1/s)", "σ_min(Σ^-½ ∂h/∂x) (1/m)",
               "diag(L ∂h/∂x) (1/s)"]
     return html_table(rows, header)
 
 
-def _summary_table(check: ScenarioCheck, min_alpha: float) -> str:
+def _summary_table(check: ScenarioCheck, min_alpha: float, model) -> str:
     s = check.summary(min_alpha)
-    at = lambda d: f"x = {np.round(np.array(d['x']) * 1e3, 2).tolist()} mm, r = "  # noqa: E731
+    k, unit = _edge(model.state_units)
+    at = lambda d: f"x = {np.round(np.array(d['x']) * k, 4).tolist()} {unit}, r = "  # noqa: E731
     loc = lambda d: at(d) + f"{np.round(d['r'], 3).tolist()} rad, {d['vertex']}"  # noqa: E731
     return kv_table([
         ("scenarios", s["n_scenarios"]),
@@ -116,6 +125,7 @@ def gain_report(model, design: GainDesign, note: str | None = None) -> str:
     ]), paragraph(note) if note else "")
 
     sc = design.design.scenarios.definition
+    k, unit = _edge(model.state_units)
     ineq = section(
         "Inequalities being solved",
         "<pre>"
@@ -124,7 +134,7 @@ def gain_report(model, design: GainDesign, note: str | None = None) -> str:
               "certificate (common Lyapunov function V = eᵀPe over all scenarios k):\n"
               "           A_cl,kᵀ P + P A_cl,k + 2 α P ≺ 0,   P ≻ 0,   α maximised\n"
               "with u_k = U(x, r, θ_k) the plant input, ū = U(x, r, θ̄) the observer's, θ̄ nominal.\n"
-              f"gain bound: ‖row_i(L Σ^½)‖ ≤ b = {design.gain_bound * 1e3:g} mm/s "
+              f"gain bound: ‖row_i(L Σ^½)‖ ≤ b = {design.gain_bound * k:g} {unit}/s "
               "(noise std injected per state rate)\n"
               f"feasible if certified α ≥ {design.min_alpha:g} 1/s")
         + "</pre>",
@@ -139,7 +149,7 @@ def gain_report(model, design: GainDesign, note: str | None = None) -> str:
     val = design.validation
     scen = section("Scenario set", kv_table([
         ("design grid (points per state)", sc["grid"]),
-        ("workspace (mm)", np.round(np.array(sc["workspace_m"]) * 1e3, 3).tolist()),
+        (f"workspace ({unit})", np.round(np.array(sc["workspace"]) * k, 4).tolist()),
         ("r points over a full turn (" + ", ".join(r_names) + ")", sc["r_points"]),
         ("modelling error Δ on " + ", ".join(sc["vary"]), sc["delta"]),
         ("parameter vertices", f"{len(sc['vertices'])}: " + "; ".join(sc["vertices"])),
@@ -153,7 +163,7 @@ def gain_report(model, design: GainDesign, note: str | None = None) -> str:
     maps = []
     for chk, title in ((design.design, "design scenarios"), (val, "validation scenarios")):
         if chk is not None:
-            fig = _maps_figure(design, chk, title)
+            fig = _maps_figure(design, chk, title, model)
             if fig is not None:
                 maps.append(html_img(fig, title))
     maps_sec = section("Maps over the workspace", *maps, html_img(_alpha_hist(design), "alpha"))
@@ -173,23 +183,24 @@ def gain_report(model, design: GainDesign, note: str | None = None) -> str:
             ("Lyapunov matrix P (SI, trace = n_x)", np.round(design.P, 6).tolist()),
             ("eigenvalues of P", np.linalg.eigvalsh(design.P).tolist()),
             ("injected noise std per state (max over scenarios)",
-             f"{np.round(design.injected_noise_std * 1e3, 3).tolist()} mm/s "
-             f"(bound {design.gain_bound * 1e3:g} mm/s)"),
+             f"{np.round(design.injected_noise_std * k, 4).tolist()} {unit}/s "
+             f"(bound {design.gain_bound * k:g} {unit}/s)"),
             ("gain file", "gain.casadi (L(x, u, theta))" if design.feasible else
              "not written: the design is infeasible"),
         ]))
 
+    summ = [_summary_table(c, design.min_alpha, model) if c is not None else None
+            for c in (design.design, val)]
     valid = [section("Validation (numpy, independent of the solver)",
-                     "<h3>design scenarios</h3>", _summary_table(design.design, design.min_alpha),
-                     *(["<h3>validation scenarios</h3>", _summary_table(val, design.min_alpha)]
-                       if val is not None else []))]
+                     "<h3>design scenarios</h3>", summ[0],
+                     *(["<h3>validation scenarios</h3>", summ[1]] if val is not None else []))]
     worst = [section(
         "Violating scenarios" if not ok else "Scenarios with the smallest margin",
         paragraph(f"The {N_WORST} design scenarios with the smallest local decay rate"
                   + (" (all below the requirement or violating (15) where α_local ≤ 0)."
                      if not ok else ".")),
-        _worst_rows(design.design, r_names),
-        *(["<h3>validation</h3>", _worst_rows(val, r_names)] if val is not None else []))]
+        _worst_rows(design.design, r_names, model),
+        *(["<h3>validation</h3>", _worst_rows(val, r_names, model)] if val is not None else []))]
 
     s = design.solver
     rounds = html_table([[r["round"], r["n_active"], r["alpha_scaled"], r["status"],
