@@ -38,6 +38,7 @@ H = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(H)
 
 TIMING_MAIN = r"""
+#define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
 #include <time.h>
 #include "@P@funcs.h"
@@ -112,7 +113,7 @@ def main(argv=None) -> int:
         hdr = H.m4_vectors_header(inputs, n_vec).replace("float", "double").replace("f,", ",")
         hdr = hdr.replace("f}", "}")
         (tmp / "vectors.h").write_text(hdr)
-        n_c = 200000
+        n_c = 100000
         main_c = (TIMING_MAIN.replace("@P@", code.prefix).replace("@N@", str(n_c))
                   .replace("@SZ_W@", str(sz["sz_w"])).replace("@SZ_IW@", str(max(sz["sz_iw"], 1)))
                   .replace("@SZ_ARG@", str(sz["sz_arg"])).replace("@SZ_RES@", str(sz["sz_res"]))
@@ -120,14 +121,20 @@ def main(argv=None) -> int:
                   .replace("@N_IN@", str(len(inputs))))
         (tmp / "timing.c").write_text(main_c)
         exe = tmp / "timing"
-        subprocess.run(["gcc", "-std=c99", "-O2", "-I", str(code.out), str(tmp / "timing.c"),
-                        str(code.out / f"{code.prefix}funcs.c"), "-o", str(exe), "-lm"],
-                       check=True)
-        t_c = min(float(subprocess.run([str(exe)], capture_output=True, text=True,
-                                       check=True).stdout) for _ in range(3))
-        print(f"host, double, -O2: C {t_c:.0f} ns/step (in C), {t_ct:.0f} ns/step via ctypes; "
-              f"CasADi Python call {t_py:.0f} ns/step; ratio Python/C = {t_py / t_c:.0f}x; "
-              f"target <= 1000 ns: {'met' if t_c <= 1000 else 'NOT met'}")
+        t_c = {}
+        for opt in ("-O2", "-O3"):
+            subprocess.run(["gcc", "-std=c99", opt, "-I", str(code.out), str(tmp / "timing.c"),
+                            str(code.out / f"{code.prefix}funcs.c"), "-o", str(exe), "-lm"],
+                           check=True)
+            runs = [float(subprocess.run([str(exe)], capture_output=True, text=True,
+                                         check=True).stdout) for _ in range(7)]
+            t_c[opt] = (min(runs), float(np.median(runs)))
+        best = t_c["-O2"][0]
+        print("host, double: C " + ", ".join(f"{o} {a:.0f} ns/step (min of 7 x {n_c} steps; "
+                                              f"median {b:.0f})" for o, (a, b) in t_c.items())
+              + f"; via ctypes {t_ct:.0f} ns/step (numpy marshalling); CasADi Python call "
+              f"{t_py:.0f} ns/step; ratio Python / C(-O2 min) = {t_py / best:.0f}x; "
+              f"target <= 1000 ns: {'met' if best <= 1000 else 'NOT met'}")
 
         reason = H.m4_tools()
         if reason:
@@ -144,28 +151,12 @@ def main(argv=None) -> int:
                 print(f"Cortex-M4F {opt}: {r['insn_per_step']:.0f} instructions/step "
                       f"({r['insn_per_tick']:.2f} insn per SysTick tick); generated objects "
                       f"flash {flash} B, static RAM {ram} B, state struct "
-                      f"{struct_size(fcode)} B, deepest stack frame {r['stack']} B; "
+                      f"{r['hw_struct_bytes']} B, deepest stack frame {r['stack']} B; "
                       f"target <= 20000: {'met' if r['insn_per_step'] <= 20000 else 'NOT met'}")
 
         if args.sanitize_full:
             sanitize_full(m, code, tmp)
     return 0
-
-
-def struct_size(code) -> int:
-    """sizeof(<prefix>hw_t) of a float build for the Cortex-M4F (from the ELF symbol)."""
-    src = code.out / f"{code.prefix}hw.c"
-    obj = src.with_suffix(".sz.o")
-    subprocess.run(["arm-none-eabi-gcc", *H.M4_FLAGS, "-O2", "-std=c99", "-c", str(src),
-                    "-o", str(obj)], check=True)
-    out = subprocess.run(["arm-none-eabi-gdb", "-batch", "-ex",
-                          f"print sizeof({code.prefix}hw_t)", str(obj)],
-                         capture_output=True, text=True)
-    if out.returncode == 0 and "=" in out.stdout:
-        return int(out.stdout.split("=")[1])
-    sz = code.manifest["sizes"]
-    # fall back: the struct is dominated by two work arrays of sz_w floats
-    return 4 * (2 * sz["sz_w"] + 4 * sz["n_y"] + 9 + sz["n_theta"])
 
 
 def sanitize_full(model, code, tmp: Path) -> None:

@@ -300,7 +300,7 @@ M4_MAIN = r"""
 #include <stdint.h>
 #include <stdio.h>
 #include <string.h>
-#include "@P@funcs.h"
+#include "@P@hw.h"
 #include "m4_vectors.h"
 
 static casadi_real w[@SZ_W@];
@@ -335,6 +335,7 @@ int main(void) {
   t2 = syst[2];
   __asm volatile("mov r0, #10000\n1: subs r0, r0, #1\n bne 1b" ::: "r0", "cc");
   t3 = syst[2];
+  printf("hwsize %lu\n", (unsigned long)sizeof(@P@hw_t));
   printf("ticks %lu steps %d calib %lu\n", (unsigned long)((t0 - t1) & 0xFFFFFFu), @N_TIME@,
          (unsigned long)((t2 - t3) & 0xFFFFFFu));
   return 0;
@@ -372,8 +373,9 @@ def build_and_run_m4(code, inputs: list[np.ndarray], work: Path, n_vec: int = 8,
     """Cross-compile the float build for the Cortex-M4F, run it on QEMU mps2-an386.
 
     Returns a dict with ``outputs`` (n_vec, n_x + 1) float results, ``insn_per_step``,
-    ``sizes`` of the generated objects (text/data/bss bytes) and ``stack`` (max bytes of
-    any generated function, from -fstack-usage).
+    ``sizes`` of the generated objects (text/data/bss bytes), ``stack`` (max bytes of
+    any generated function, from -fstack-usage) and ``hw_struct_bytes`` (sizeof the loop
+    state struct on the target).
     """
     man = code.manifest
     P = code.prefix
@@ -411,19 +413,22 @@ def build_and_run_m4(code, inputs: list[np.ndarray], work: Path, n_vec: int = 8,
     qemu = _run(["qemu-system-arm", "-M", "mps2-an386", "-nographic", "-monitor", "none",
                  "-serial", "none", "-semihosting-config", "enable=on,target=native",
                  "-icount", "shift=0", "-kernel", str(elf)], cwd=work, timeout=timeout)
-    outs, ticks = [], None
+    outs, ticks, hw_size = [], None, None
     for line in qemu.stdout.splitlines():
         parts = line.split()
         if parts and parts[0] == "vec":
             outs.append(np.frombuffer(bytes.fromhex("".join(
                 p[6:8] + p[4:6] + p[2:4] + p[0:2] for p in parts[2:])), np.float32))
+        elif parts and parts[0] == "hwsize":
+            hw_size = int(parts[1])
         elif parts and parts[0] == "ticks":
             ticks = (int(parts[1]), int(parts[3]), int(parts[5]))
     if ticks is None or len(outs) != n_vec:
         raise RuntimeError(f"unexpected QEMU output:\n{qemu.stdout}\n{qemu.stderr}")
     insn_per_tick = 20000.0 / ticks[2]
     return {"outputs": np.array(outs, float), "insn_per_step": ticks[0] * insn_per_tick / n_time,
-            "insn_per_tick": insn_per_tick, "sizes": sizes, "stack": stack}
+            "insn_per_tick": insn_per_tick, "sizes": sizes, "stack": stack,
+            "hw_struct_bytes": hw_size}
 
 
 def _run(cmd, cwd, timeout=300.0):
