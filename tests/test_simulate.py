@@ -230,8 +230,8 @@ def test_region_of_attraction_small_grid(model, pinv):
 # --------------------------------------------------------------------------- CLI
 def test_cli_run_writes_metrics_and_plots(tmp_path, capsys):
     out = tmp_path / "run"
-    rc = main(["simulate", "--scenario", "circle", "--duration", "1.5", "--seeds", "2",
-               "--quiet", "--out", str(out)])
+    rc = main(["simulate", "--scenario", "circle", "--ic", "-5,5", "--duration", "1.5",
+               "--seeds", "2", "--quiet", "--out", str(out)])
     assert rc == 0
     data = json.loads((out / "metrics.json").read_text())
     for n in ("observer", "ekf", "lm"):
@@ -247,7 +247,7 @@ def test_cli_run_writes_metrics_and_plots(tmp_path, capsys):
     ("t,x\n0,0\n1,1\n", [], "missing ['y']"),
     ("t,x,y\n0,0,0\n1,1,1\n0.5,2,2\n", [], "strictly increasing"),
     ("t,x,y\n0,0,0\n1,40,0\n", [], "inside the workspace"),
-    (None, ["--noise=-1e-6"], "noise"),
+    (None, ["--noise", "-1e-6"], "noise"),
     (None, ["--estimators", "observer,ukf"], "ukf"),
     (None, ["--scenario", "spiral"], "spiral"),
 ])

@@ -17,6 +17,7 @@ import argparse
 import dataclasses
 import math
 import os
+import re
 import shutil
 import sys
 import time
@@ -312,10 +313,10 @@ def _fmt_pair(v, s=None, nd=2):
 def section3_table(rows: list[dict], estimators: list[str]) -> str:
     """Markdown table of the Section III grid: the paper's numbers beside ours."""
     head = ["case", "fig.", "traj.", "IC (mm)", "σ (µT)", "Δ", "paper MAE (x, y) mm",
-            "observer MAE (x, y) ± std mm", "observer |e| MAE mm", "SS-MAE mm", "conv. s",
-            "final |e| mm", "seeds"]
+            "observer MAE (x, y) ± std mm", "observer ‖e‖ MAE mm", "SS-MAE mm", "conv. s",
+            "final ‖e‖ mm", "seeds"]
     extra = [e for e in estimators if e != "observer"]
-    head += [f"{e} |e| MAE mm" for e in extra]
+    head += [f"{e} ‖e‖ MAE mm" for e in extra]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         p = r["paper"]
@@ -469,6 +470,10 @@ def add_command(sub) -> None:
         "feed-forward law U(x̄, r) along the reference; the estimators (observer (13), EKF, "
         "Levenberg-Marquardt inversion of h) all see the same noisy, quantised readings minus "
         "the actuator map and the Earth calibration. See docs/simulation.md.")
+    # let values such as "--ic -5,5" and "--noise -1e-6" through as values (argparse only
+    # recognises plain negative numbers like "-5" by itself)
+    p._negative_number_matcher = re.compile(
+        r"^-(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?(,[-+]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?)*$")
     p.add_argument("mode", nargs="?", default="run", choices=MODES,
                    help="run (default): one Monte Carlo study; section3: the paper's Section "
                         "III grid and comparison table; roa: region-of-attraction map")
