@@ -296,3 +296,32 @@ def test_schedule_at_estimate_equals_reference_when_they_coincide(model, pinv):
         out.append(sim.run_estimator(est, "observer", p, z, p.xbar[0], 0.0))
     # started on the reference; they drift apart only as x̂ leaves x̄ (open loop)
     np.testing.assert_allclose(out[0][:5], out[1][:5], atol=1e-12)
+
+
+def test_cli_roa_small(tmp_path):
+    out = tmp_path / "roa"
+    rc = main(["simulate", "roa", "--roa-grid", "2", "--roa-extent", "3", "--roa-duration",
+               "1.5", "--estimators", "observer,lm", "--quiet", "--out", str(out)])
+    assert rc == 0
+    data = json.loads((out / "roa.json").read_text())
+    assert set(data["fraction"]) == {"observer", "lm"}
+    assert np.array(data["offsets_mm"]).shape == (2, 2, 2)
+    assert (out / "roa.png").stat().st_size > 0
+
+
+def test_section3_cases_carry_the_papers_numbers():
+    from workbench.cli_simulate import section3_table
+    cases = sim.section3_cases()
+    ids = {c["id"]: c for c in cases}
+    assert ids["fig3a"]["paper"]["mae_xy_mm"] == [2.03, 0.66]
+    assert ids["fig4h"]["paper"] == {"mae_xy_mm": [0.97, 0.62], "std_xy_mm": [1.4, 2.57]}
+    assert ids["fig3c"]["scenario"] == "square" and ids["fig3c"]["ic"] == (-9e-3, 9e-3)
+    agg = {"mae_mm": {"mean": 1.0}, "mae_xy_mm": {"mean": [0.5, 0.25]},
+           "std_xy_mm": {"mean": [0.1, 0.2]}, "ss_mae_mm": {"mean": None},
+           "convergence_s": {"mean": None}, "final_error_mm": {"mean": 2.0}, "n_seeds": 1}
+    row = {"id": "fig4h", "figure": "4(h)", "scenario": "circle", "ic_name": "IC2",
+           "ic_mm": [-5, 5], "noise_T": 10e-6, "delta": 0.5, "paper": ids["fig4h"]["paper"],
+           "ours": {"observer": {"aggregate": agg}}}
+    table = section3_table([row], ["observer"]).splitlines()
+    assert len(table) == 3 and table[0].count("|") == table[2].count("|")
+    assert "(0.97 ± 1.40, 0.62 ± 2.57)" in table[2] and "(0.50 ± 0.10, 0.25 ± 0.20)" in table[2]
