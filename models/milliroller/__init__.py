@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from workbench.errors import ParameterError, received
+from workbench.magnetics import dipole_field, field_map, rotating_actuator_input, sensor_grid
 from workbench.model import ExtraSpec, ModelDefinition, ParameterSpec, Signal, StructureSpec
 
 HERE = Path(__file__).parent
@@ -82,26 +83,15 @@ def outputs(structure):
     )
 
 
-def sensor_grid(pitch_x, pitch_y, z_s, rows, cols):
-    """Sensor centres, list of (x, y, z) in m, index = row*cols + col, centred on z."""
-    return [
-        ((c - (cols - 1) / 2) * pitch_x, (r - (rows - 1) / 2) * pitch_y, z_s)
-        for r in range(rows) for c in range(cols)
-    ]
-
-
 def equations(ops, x, u, th, structure):
     """State eqs. (1)-(10) and (16) against ``ops``; solve (2), (7) for the velocity."""
     d = ops.define
     pi = ops.pi
     N = ops.vec(0, 0, 1)
     R = th["R"]
-    c0 = th["mu0"] / (4 * pi)
 
     def dipole(r, m):
-        """Field of dipole m at offset r from it, eq. (1) (even in r)."""
-        rn = ops.norm(r)
-        return c0 * (3 * r * ops.dot(r, m) / rn**5 - m / rn**3)
+        return dipole_field(ops, r, m, th["mu0"])
 
     m_a = ops.rows(u, 0, 3)
     Omega_hat = ops.rows(u, 3, 6)
@@ -122,8 +112,7 @@ def equations(ops, x, u, th, structure):
     T_r = d("T_r", 2 / 5 * ln_dr - 0.3817, "(10)", "near-wall rotational torque")
 
     # Roller rotation axis from the actuator axis, eq. (8): ω̂ ∥ H⁻¹ Ω̂, H⁻¹ = (H - I)/2.
-    P = p / ops.norm(p)
-    H = d("H", 3 * (P @ P.T) - ops.eye(3), "(8)", "position-dependent field map")
+    H = d("H", field_map(ops, p), "(8)", "position-dependent field map")
     w = (H - ops.eye(3)) / 2 @ Omega_hat
     omega_hat = d("omega_hat", w / ops.norm(w), "(8)", "roller rotation axis (unit)")
 
@@ -186,16 +175,8 @@ def feedforward(ops, x, r, th):
     """
     N = ops.vec(0, 0, 1)
     p = ops.vec(x[0], x[1], th["z_r"])
-    P = p / ops.norm(p)
-    H = 3 * (P @ P.T) - ops.eye(3)
-    heading = ops.vec(ops.cos(r[0]), ops.sin(r[0]), 0)
-    omega_hat = ops.cross(N, heading)
-    w = H @ omega_hat
-    Omega_hat = w / ops.norm(w)
-    mo = N - Omega_hat * ops.dot(N, Omega_hat)
-    mo = mo / ops.norm(mo)
-    m_hat = ops.cos(r[1]) * mo + ops.sin(r[1]) * ops.cross(Omega_hat, mo)
-    return ops.vec(th["m_a"] * m_hat, Omega_hat)
+    omega_hat = ops.cross(N, ops.vec(ops.cos(r[0]), ops.sin(r[0]), 0))
+    return rotating_actuator_input(ops, p, omega_hat, r[1], th["m_a"], N)
 
 
 def check(v, structure):
