@@ -34,7 +34,14 @@ def cmd_gains(args) -> int:
     model = model_from_args(args)
     grid = args.grid
     r_points = parse_int_list(args.r_points, "--r-points")
-    vary = [v.strip() for v in args.vary.split(",") if v.strip()] if args.vary else []
+    if args.vary is None:  # the milli-roller's names where the model has them all
+        vary = DEFAULT_VARY.split(",")
+        if not set(vary) <= set(model.parameter_names):
+            print(f"workbench gains: model {model.name} lacks some of {DEFAULT_VARY}; "
+                  "no parameter vertices (pass --vary)", file=sys.stderr)
+            vary = []
+    else:
+        vary = [v.strip() for v in args.vary.split(",") if v.strip()]
     for key, v, lo in (("--grid", grid, 2), ("--validation-factor", args.validation_factor, 1)):
         if v < lo:
             raise ParameterError(received(key, v, f"an integer >= {lo}"))
@@ -91,7 +98,8 @@ def add_command(sub) -> None:
             "Writes DIR/gain.casadi (casadi.Function L(x, u, theta) -> (n_x, n_y_selected),\n"
             "feasible designs only), DIR/gains.json and DIR/report.html.\n"
             "Exit status: 0 feasible, 1 infeasible (report shows the violating scenarios),\n"
-            "2 usage error."))
+            "2 usage error. The defaults (131 648 design + 479 808 validation scenarios for\n"
+            "the milli-roller) take about 15-45 s on 2 cores; see docs/gains.md."))
     add_model_options(p)
     add_selection_options(p)
     p.add_argument("--structure", choices=["diagonal", "diagonal-jt", "full"],
@@ -108,9 +116,10 @@ def add_command(sub) -> None:
     p.add_argument("--delta", type=float, default=0.2,
                    help="relative modelling error of the parameter vertices, 0 <= delta < 1 "
                         "(default: %(default)s = 20 %%; 0 for the nominal model only)")
-    p.add_argument("--vary", default=DEFAULT_VARY, metavar="NAME,...",
-                   help="parameters given +-delta, all 2^k corners plus nominal "
-                        "(default: %(default)s)")
+    p.add_argument("--vary", default=None, metavar="NAME,...",
+                   help="parameters given +-delta, all 2^k corners plus nominal; '' for none "
+                        f"(default: {DEFAULT_VARY}, the paper's eta, R, |m|, |m_a|, when the "
+                        "model has them)")
     p.add_argument("--gain-bound", type=lambda s: _floats_positive(s, "--gain-bound"),
                    default=20.0, metavar="MM_PER_S",
                    help="bound on the std of sensor noise the gain injects into each state "

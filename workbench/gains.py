@@ -794,8 +794,7 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
         Gs = (G / sig[None, :, None]) @ Di     # C_s, noise std per scaled state
     bound_s = t_scale * gain_bound / xs        # per state, scaled
     if structure == "diagonal":
-        ybound = bound_s / 1.0                 # |l_s,i| = |row_i(L_s)| (one entry per row)
-        ybound = ybound * 1.0
+        ybound = bound_s                       # |l_s,i| = ‖row_i(L_s)‖ (one entry per row)
     elif structure == "diagonal-jt":
         Gam_s = Di @ Gam @ Di
         colnorm = np.sqrt(np.max(Gam_s[:, np.arange(n), np.arange(n)], axis=0))
@@ -892,7 +891,6 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
         "rounds": rounds,
         "converged": converged,
         "solves": log,
-        "lmi_margin_t_scaled": None,
     }
     return GainDesign(
         structure=structure, outputs=tuple(model.output_names), gain=gain, gain_function=Lfun,
