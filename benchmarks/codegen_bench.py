@@ -8,8 +8,8 @@ Prints, from one run on this machine:
   ``-icount shift=0``: one instruction per virtual ns, read with SysTick at 25 MHz and
   calibrated in the same run against a loop of 20000 instructions), flash/RAM of the
   generated objects and the deepest stack frame (-fstack-usage);
-- with ``--sanitize-full``, the sanitizer run of the tests with every UBSan check also on
-  the generated functions (slow to compile: about a minute).
+- with ``--sanitize-full``, the sanitizer run of the tests (ASan + every UBSan check on all
+  files, 3 x 10^4 random and singular inputs) standalone.
 
 Run:  python benchmarks/codegen_bench.py [--gain DIR] [--integrator euler|rk4] [--sanitize-full]
 Targets (issue): <= 1 us per step on this machine; <= 20 000 instructions per step on the M4.

@@ -230,16 +230,10 @@ def test_sanitizers_random_and_singular(model, builds, tmp_path):
     objs = []
     for src in [tmp_path / "san_main.c", *code.c_sources()]:
         obj = tmp_path / (src.stem + ".o")
-        flags = SANITIZE
-        if src.name.endswith("_funcs.c"):
-            # null/alignment/pointer-overflow checks instrument each of the ~10^4 w[] accesses
-            # of the straight-line generated code (a minute of compile time) and cannot fire
-            # there: w, arg, res are the caller's arrays, bounds-checked by ASan. The full set
-            # runs in benchmarks/codegen_bench.py --sanitize-full.
-            flags = SANITIZE + ["-fno-sanitize=null,alignment,pointer-overflow"]
-        subprocess.run(["gcc", *cg.compile_flags("double"), "-O0", *flags, "-I", str(code.out),
-                        "-c", str(src), "-o", str(obj)], check=True, capture_output=True)
         objs.append(obj)
+        subprocess.run(["gcc", *cg.compile_flags("double"), "-O0", *SANITIZE, "-I",
+                        str(code.out), "-c", str(src), "-o", str(obj)], check=True,
+                       capture_output=True)
     subprocess.run(["gcc", *SANITIZE, *map(str, objs), "-o", str(exe), "-lm"], check=True,
                    capture_output=True)
     res = subprocess.run([str(exe), *map(str, files)], capture_output=True, text=True,

@@ -88,8 +88,8 @@ def add_command(sub) -> None:
                    help="C type of casadi_real (default: %(default)s; float for the Cortex-M4F)")
     p.add_argument("--integrator", choices=["euler", "rk4"], default="euler",
                    help="discretisation of the observer over one sample: one explicit Euler "
-                        "step (default; ~14k instructions per step on the Cortex-M4F) or "
-                        "classical RK4 (~22k)")
+                        "step (default; ~10k instructions per step on the Cortex-M4F for 16 "
+                        "sensors) or classical RK4 (~17k); see docs/codegen.md")
     p.add_argument("--prefix", default=None,
                    help="C symbol prefix (default: '<model>_')")
     p.add_argument("--lsb-uT", dest="lsb_uT", type=float, default=0.16,
