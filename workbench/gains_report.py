@@ -36,11 +36,15 @@ def _maps_figure(design: GainDesign, check: ScenarioCheck, title: str, model):
     nx, ny = len(s.axes[0]), len(s.axes[1])
     ext = [s.axes[0][0] * k, s.axes[0][-1] * k, s.axes[1][0] * k, s.axes[1][-1] * k]
     maxre = check.position_map(check.max_re, "max").reshape(nx, ny)
-    margin = check.position_map(check.alpha_local, "min").reshape(nx, ny) - design.alpha
+    # margin against the certified α (feasible) or the required α (infeasible: < 0 fails)
+    ref, ref_name = ((design.alpha, "α") if design.feasible else
+                     (design.min_alpha, "α_required"))
+    margin = check.position_map(check.alpha_local, "min").reshape(nx, ny) - ref
     fig = Figure(figsize=(11, 4.2))
     for ax, data, name, cmap in (
             (fig.add_subplot(1, 2, 1), maxre, "worst max Re λ(∂f/∂x − L ∂h/∂x), 1/s", "viridis"),
-            (fig.add_subplot(1, 2, 2), margin, "smallest LMI margin α_local − α, 1/s", "magma")):
+            (fig.add_subplot(1, 2, 2), margin, f"smallest LMI margin α_local − {ref_name}, 1/s",
+             "magma")):
         im = ax.imshow(data.T, origin="lower", extent=ext, cmap=cmap, aspect="equal")
         fig.colorbar(im, ax=ax, shrink=0.85)
         bad = check.position_map(check.max_re >= 0, "max").reshape(nx, ny) > 0
