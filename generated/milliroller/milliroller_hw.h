@@ -11,12 +11,12 @@
  * No heap, no globals: all state lives in one milliroller_hw_t per instance (reentrant).
  * Stack: bounded, no recursion. The generated functions keep their intermediates in the
  * work array w of the state struct (CasADi avoid_stack); what the compiler still spills
- * is measured with gcc -fstack-usage in docs/codegen.md (about 2.6 kB on the M4F at -O2).
+ * is measured with gcc -fstack-usage (figures in docs/codegen.md).
  * The actuation tick may preempt the localization tick: the two use separate work
  * arrays; u_bar is copied under the optional critical-section hooks.
  *
- * Real type: casadi_real = double (define casadi_real before including to override only
- * if the generated functions are compiled with the same definition).
+ * Real type: casadi_real = double, fixed at generation (milliroller_funcs.h); every array below
+ * is of casadi_real unless stated.
  *
  * Array layouts and units (SI):
  *   x      [MILLIROLLER_NX]      state: p_x [m], p_y [m]
