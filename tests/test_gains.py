@@ -158,6 +158,29 @@ def test_milliroller_certificate_rechecked_with_numpy(roller, tmp_path):
         assert np.linalg.eigvalsh(Q).max() < 0
 
 
+def test_lyapunov_matrix_negative_definite_at_every_scenario(roller, tmp_path):
+    # rebuilt here from the model's f, h, U and the saved gain only (no gains internals)
+    m, S, d = roller
+    g.save_design(d, tmp_path)
+    L = ca.Function.load(str(tmp_path / "gain.casadi"))
+    P = np.array(json.loads((tmp_path / "gains.json").read_text())["P"])
+    x, u, th = m.x, m.u, m.theta
+    r, tk = ca.SX.sym("r", 2), ca.SX.sym("tk", m.n_theta)
+    fx = ca.Function("fx", [x, u, th], [ca.jacobian(m.f(x, u, th), x)])
+    hx = ca.Function("hx", [x, u, th], [ca.jacobian(m.h(x, u, th), x)])
+    uk, ub = m.U(x, r, tk), m.U(x, r, th)
+    acl = ca.Function("acl", [x, r, tk, th], [fx(x, uk, tk) - L(x, ub, th) @ hx(x, uk, tk)])
+    ks = np.arange(S.n)
+    xs, rs, ths = S.arrays(ks)
+    out = np.array(acl.map(S.n)(xs, rs, ths, m.theta_nominal))
+    Acl = out.reshape(2, S.n, 2).transpose(1, 0, 2)
+    alpha = d.alpha * (1 - 1e-6)
+    Q = np.transpose(Acl, (0, 2, 1)) @ P + P @ Acl + 2 * alpha * P
+    assert np.all(np.linalg.eigvalsh(P) > 0)
+    assert np.linalg.eigvalsh(Q).max() < 0
+    assert np.linalg.eigvals(Acl).real.max() < 0  # eq. (15)
+
+
 def test_serialised_gain_equals_in_memory_gain(roller, tmp_path):
     m, S, d = roller
     path = tmp_path / "gain.casadi"
