@@ -284,7 +284,8 @@ def cmd_roa(args) -> int:
             model, ref, gain, x0=x0, extent=args.roa_extent * 1e-3, n=args.roa_grid,
             estimators=names, seed=args.seed0, sensors=_sensors(args),
             sensing_rate=args.sensing_rate, options=_options(args),
-            threshold=args.threshold * 1e-3, progress=bar)
+            threshold=args.threshold * 1e-3, delta=args.delta,
+            delta_params=[s for s in args.delta_params.split(",") if s], progress=bar)
     finally:
         bar.close()
     data = roa.to_json()
@@ -294,7 +295,8 @@ def cmd_roa(args) -> int:
         if not args.no_plots:
             _plot_roa(roa, tmp / "roa.png",
                       f"region of attraction, {args.scenario} from ({ic_mm[0]:g}, {ic_mm[1]:g}) mm,"
-                      f" {args.roa_duration:g} s, noise {args.noise * 1e6:g} uT, gain {gain.kind}")
+                      f" {args.roa_duration:g} s, noise {args.noise * 1e6:g} uT, delta "
+                      f"{args.delta * 100:g} %, gain {gain.kind}, {model.n_y} outputs")
     if not args.quiet:
         print("converged fraction: " + ", ".join(f"{k} {v * 100:.0f} %"
                                                  for k, v in roa.fraction.items()))

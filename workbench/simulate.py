@@ -1131,7 +1131,8 @@ def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
                          estimators: Sequence[str] = ESTIMATORS, seed: int = 0,
                          sensors: SensorModel = SensorModel(), sensing_rate: float = 940.0,
                          options: EstimatorOptions = EstimatorOptions(),
-                         threshold: float = 1e-3,
+                         threshold: float = 1e-3, delta: float = 0.0,
+                         delta_params: Sequence[str] = (),
                          progress: Callable[[str], None] | None = None) -> RegionOfAttraction:
     """Run every estimator from an n x n grid of initial errors in [-extent, extent]².
 
@@ -1142,7 +1143,9 @@ def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
     names = check_estimators(estimators)
     if not (isinstance(n, int) and n >= 2):
         raise ParameterError(received("grid points", n, "an integer >= 2"))
-    plant = simulate_plant(model, reference, x0, sensors=sensors, sensing_rate=sensing_rate)
+    thp = perturbed_theta(model, delta, delta_params)
+    plant = simulate_plant(model, reference, x0, theta_plant=thp, sensors=sensors,
+                           sensing_rate=sensing_rate)
     est = build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1], options)
     z = measure(plant, sensors, seed)
     g = np.linspace(-extent, extent, n)
@@ -1163,7 +1166,9 @@ def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
     config = {"model": model.identity, "reference": reference.name,
               "duration_s": reference.duration, "x0_mm": (np.asarray(x0) * 1e3).tolist(),
               "extent_mm": extent * 1e3, "grid": n, "seed": seed, "threshold_mm": threshold * 1e3,
-              "noise_std_T": sensors.noise_std, "gain": {"kind": gain.kind, "source": gain.source}}
+              "noise_std_T": sensors.noise_std, "delta": delta, "delta_params": list(delta_params),
+              "schedule": options.schedule,
+              "gain": {"kind": gain.kind, "source": gain.source}}
     return RegionOfAttraction(off, conv, fin, frac, config)
 
 
