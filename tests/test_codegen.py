@@ -498,3 +498,28 @@ def test_committed_build_does_not_drift(build, tmp_path):
 
 def test_committed_default_build_exists():
     assert (ROOT / "generated" / "milliroller" / "manifest.json").is_file()
+
+
+def test_generic_second_model_compiles_and_matches(tmp_path):
+    """workbench.codegen names no milli-roller quantity: any model package works."""
+    pkg = ROOT / "models" / "helical"
+    if not (pkg / "__init__.py").is_file():
+        pytest.skip("no second model package in models/")
+    m = wb.load_model(pkg)
+    L = cg.gauss_newton_gain(m, 2.0)
+    code = cg.generate_c(m, L, tmp_path / "out", cg.CodegenOptions())
+    lib = cg.build_shared(code, tmp_path / "lib.so", opt="-O1")
+    fn = code.functions["obs_step"]
+    rng = np.random.default_rng(7)
+    ws = m.workspace
+    n = 50
+    x = ws[:, :1] + (ws[:, 1:] - ws[:, :1]) * rng.uniform(0, 1, (m.n_x, n))
+    u = np.array(m.U.map(n)(x, rng.uniform(0, 2 * np.pi, (m.U.size1_in(1), n)),
+                            m.theta_nominal))
+    y = np.array(m.h.map(n)(x, u, m.theta_nominal))
+    args = [x + 1e-3 * rng.standard_normal(x.shape), x, u, y, np.ones((m.n_y, n)),
+            np.tile(m.theta_nominal[:, None], n), np.full((1, n), 1e-3)]
+    want = np.array(fn.map(n)(*args)[0])
+    got = np.array(ca.external(fn.name(), str(lib)).map(n)(*args)[0])
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+    assert code.manifest["functions"]["actuate"]["status_bits"]["NO_COIL_LAW"] == 4
