@@ -75,7 +75,11 @@ def add_command(sub) -> None:
                     "pre-processing (counts -> T, minus Earth field and actuator field), the "
                     "actuation (feed-forward U and the coil currents of eq. (19)), the hand-"
                     "written hardware-loop runtime, a header, manifest.json and a .casadi "
-                    "twin of every generated function. See docs/codegen.md.")
+                    "twin of every generated function. See docs/codegen.md.",
+        epilog="Example, the committed milli-roller build: workbench codegen --gain "
+               "build/gains/milliroller --actuator-field b_act --dipole-inputs 0,1,2 "
+               "--actuator-mass M_a --actuator-radius R_a --phase phase "
+               "--out generated/milliroller")
     add_model_options(p)
     add_selection_options(p)
     p.add_argument("--gain", type=Path, required=True, metavar="DIR",

@@ -584,7 +584,6 @@ def _polish(text: str, real: str) -> str:
         # variables (an exact compile-time conversion); make the intent explicit
         text = re.sub(r"=(-?\d\.\d+e[+-]\d+);", r"=(casadi_real)\1;", text)
         text = text.replace("(2.*", "((casadi_real)2*")
-    # CasADi names its version in the banner; keep it (it is in the manifest too)
     return text
 
 
