@@ -157,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("workbench: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into head or less and closed early
+        sys.stderr.close()
+        return 0
 
 
 def write_json(path: Path, data: dict) -> None:

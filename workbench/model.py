@@ -613,7 +613,8 @@ def velocity_field(model: Model, r, n: int = 21, theta=None):
     r : array_like, shape (n_r,)
         Scenario coordinates of the feed-forward law (milli-roller: heading, phase, rad).
     n : int
-        Grid points per axis over the first two states' workspace bounds.
+        Grid points per axis over the first two states' workspace bounds; further
+        states sit at the middle of their workspace range.
 
     Returns
     -------
@@ -627,7 +628,7 @@ def velocity_field(model: Model, r, n: int = 21, theta=None):
     th = model.theta_nominal if theta is None else np.asarray(theta, float)
     xs = [np.linspace(lo, hi, n) for lo, hi in model.workspace[:2]]
     X, Y = np.meshgrid(*xs, indexing="xy")
-    pts = np.zeros((model.n_x, n * n))
+    pts = np.repeat(model.workspace.mean(axis=1)[:, None], n * n, axis=1)  # others mid-range
     pts[0], pts[1] = X.ravel(), Y.ravel()
     u = model.U.map(n * n)(pts, np.asarray(r, float), th)
     V = np.array(model.f.map(n * n)(pts, u, th)).reshape(model.n_x, n, n)

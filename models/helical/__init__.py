@@ -1,0 +1,158 @@
+"""A magnetic helical swimmer in 3D, sensed by a Hall-sensor array: the workbench's second model.
+
+Not from the paper: it exists to prove the workbench generic (3 states, 7 inputs, 3
+scenario coordinates, another sensor grid). It reuses the paper's actuation: a rotating
+permanent magnet below the workspace, eq. (1), with the swimmer's dipole aligned with the
+field (as in eq. (3)) and rotating about ω̂ ∥ H⁻¹Ω̂ (eq. (8)). See docs/model-helical.md.
+
+State x = (p_x, p_y, p_z) in m (origin at the actuator magnet's centre, z up). Inputs u =
+(m_a (3), Ω̂ (3), f_rot (1, Hz)). Output y: the swimmer's field at each sensor, sensor-major.
+"""
+
+from pathlib import Path
+
+import numpy as np
+
+from workbench.errors import ParameterError, received
+from workbench.magnetics import dipole_field, field_map, rotating_actuator_input, sensor_grid
+from workbench.model import ExtraSpec, ModelDefinition, ParameterSpec, Signal, StructureSpec
+
+HERE = Path(__file__).parent
+
+STATES = (
+    Signal("p_x", "m", "swimmer centre, x"),
+    Signal("p_y", "m", "swimmer centre, y"),
+    Signal("p_z", "m", "swimmer centre, z (height above the magnet centre)"),
+)
+
+INPUTS = (
+    Signal("m_a_x", "A*m^2", "actuator dipole, x"),
+    Signal("m_a_y", "A*m^2", "actuator dipole, y"),
+    Signal("m_a_z", "A*m^2", "actuator dipole, z"),
+    Signal("Omega_hat_x", "1", "actuator rotation axis (unit), x"),
+    Signal("Omega_hat_y", "1", "actuator rotation axis (unit), y"),
+    Signal("Omega_hat_z", "1", "actuator rotation axis (unit), z"),
+    Signal("f_rot", "Hz", "actuator rotation frequency"),
+)
+
+PARAMETERS = (
+    ParameterSpec("R_s", "m", "hydrodynamic radius of the swimmer (Stokes sphere)", gt=0,
+                  source="chosen: 2 mm (a 4 mm x 10 mm helix)"),
+    ParameterSpec("m_s", "A*m^2", "swimmer dipole magnitude", gt=0,
+                  source="chosen: ~2 mm^3 NdFeB core"),
+    ParameterSpec("m_a", "A*m^2", "actuator dipole magnitude", gt=0, source="as the milli-roller"),
+    ParameterSpec("R_a", "m", "actuator magnet radius", gt=0, source="as the milli-roller"),
+    ParameterSpec("eta", "Pa*s", "fluid viscosity", gt=0, source="as the milli-roller"),
+    ParameterSpec("kappa", "m", "propulsion per revolution (helix pitch x efficiency)", gt=0,
+                  source="chosen: 4 mm pitch at 50 % slip"),
+    ParameterSpec("f_nom", "Hz", "rotation frequency of the feed-forward law", gt=0, le=20,
+                  source="chosen: 2 Hz"),
+    ParameterSpec("rho_s", "kg/m^3", "mean swimmer density", gt=0, source="chosen"),
+    ParameterSpec("rho_f", "kg/m^3", "fluid density", ge=0, source="as the milli-roller"),
+    ParameterSpec("g", "m/s^2", "gravitational acceleration", gt=0, source="standard"),
+    ParameterSpec("z_s", "m", "height of the sensor plane above the magnet centre", gt=0,
+                  source="chosen: 120 mm"),
+    ParameterSpec("pitch_x", "m", "sensor pitch along x", gt=0, source="chosen: 12 mm"),
+    ParameterSpec("pitch_y", "m", "sensor pitch along y", gt=0, source="chosen: 12 mm"),
+    ParameterSpec("mu0", "T*m/A", "vacuum permeability", gt=0, source="CODATA 2022"),
+)
+
+STRUCTURE = (
+    StructureSpec("sensor_rows", "sensor rows (along y)"),
+    StructureSpec("sensor_cols", "sensor columns (along x)"),
+)
+
+
+def outputs(structure):
+    n = structure["sensor_rows"] * structure["sensor_cols"]
+    return tuple(
+        Signal(f"B_s{i}_{c}", "T", f"swimmer field at sensor {i}, {c}", sensor=i, component=c)
+        for i in range(n) for c in "xyz"
+    )
+
+
+def equations(ops, x, u, th, structure):
+    """Propulsion along the rotation axis plus Stokes drift under magnetic and net gravity force."""
+    d = ops.define
+    p = d("p", ops.vec(x[0], x[1], x[2]), "", "swimmer centre in the actuator frame")
+    m_a = ops.rows(u, 0, 3)
+    Omega_hat = ops.rows(u, 3, 6)
+    f_rot = u[6]
+    B = d("B", dipole_field(ops, p, m_a, th["mu0"]), "(1)", "actuator field at the swimmer")
+    m = d("m", th["m_s"] * B / ops.norm(B), "(3)", "swimmer dipole, aligned with B")
+    F_m = d("F_m", ops.jacobian(B, p) @ m, "(3)", "magnetic force (m.grad)B")
+    V = 4 / 3 * ops.pi * th["R_s"] ** 3
+    F_g = d("F_g", ops.vec(0, 0, -(th["rho_s"] - th["rho_f"]) * V * th["g"]), "",
+            "weight minus buoyancy")
+    w = (field_map(ops, p) - ops.eye(3)) / 2 @ Omega_hat
+    omega_hat = d("omega_hat", w / ops.norm(w), "(8)", "swimmer rotation (= helix) axis")
+    v_prop = d("v_prop", th["kappa"] * f_rot * omega_hat, "", "helical propulsion")
+    v_drift = d("v_drift", (F_m + F_g) / (6 * ops.pi * th["eta"] * th["R_s"]), "",
+                "Stokes drift under the external forces")
+    xdot = d("xdot", v_prop + v_drift, "", "swimmer velocity")
+
+    grid = sensor_grid(th["pitch_x"], th["pitch_y"], th["z_s"],
+                       structure["sensor_rows"], structure["sensor_cols"])
+    y, b_act, p_s = [], [], []
+    for i, (sx, sy, sz) in enumerate(grid):
+        ps = ops.vec(sx, sy, sz)
+        di = d if i == 0 else (lambda name, e, *a, **k: e)
+        y.append(di("B_r_s0", dipole_field(ops, p - ps, m, th["mu0"]), "(16)",
+                    "swimmer field at sensor 0 (output)"))
+        b_act.append(di("B_a_s0", dipole_field(ops, ps, m_a, th["mu0"]), "(1)",
+                        "actuator field at sensor 0"))
+        p_s.append(ps)
+    return {"xdot": xdot, "y": ops.stack(y), "b_act": ops.stack(b_act),
+            "sensor_positions": ops.stack(p_s)}
+
+
+def feedforward(ops, x, r, th):
+    """u = U(x̄, r): swim along (azimuth r0, elevation r1) with actuator phase r2."""
+    p = ops.vec(x[0], x[1], x[2])
+    ce = ops.cos(r[1])
+    omega_hat = ops.vec(ce * ops.cos(r[0]), ce * ops.sin(r[0]), ops.sin(r[1]))
+    mu = rotating_actuator_input(ops, p, omega_hat, r[2], th["m_a"], ops.vec(0, 0, 1))
+    return ops.vec(mu, th["f_nom"])
+
+
+def check(v, structure):
+    grid = np.array(sensor_grid(v["pitch_x"], v["pitch_y"], v["z_s"],
+                                structure["sensor_rows"], structure["sensor_cols"]))
+    inside = np.linalg.norm(grid, axis=1) <= v["R_a"]
+    if inside.any():
+        raise ParameterError(received(
+            "parameters.z_s", v["z_s"],
+            f"every sensor outside the actuator magnet (radius R_a = {v['R_a']:g} m); "
+            f"sensor {int(np.argmax(inside))} is inside it"))
+
+
+def check_inputs(v):
+    axis = np.array([v["Omega_hat_x"], v["Omega_hat_y"], v["Omega_hat_z"]])
+    if abs(np.linalg.norm(axis) - 1) > 1e-6:
+        raise ParameterError(received("inputs.Omega_hat", axis.tolist(),
+                                      "a unit rotation axis (|Omega_hat| = 1 within 1e-6)"))
+    if v["f_rot"] < 0:
+        raise ParameterError(received("inputs.f_rot", v["f_rot"], "a frequency >= 0 Hz"))
+
+
+def definition() -> ModelDefinition:
+    return ModelDefinition(
+        name="helical",
+        description="magnetic helical swimmer in 3D above a rotating permanent magnet, sensed "
+                    "by a 3x3 Hall-sensor array (workbench example, not from the paper)",
+        states=STATES,
+        inputs=INPUTS,
+        parameters=PARAMETERS,
+        structure=STRUCTURE,
+        outputs=outputs,
+        equations=equations,
+        params_file=HERE / "params.toml",
+        check=check,
+        check_inputs=check_inputs,
+        extras=(ExtraSpec("b_act", "b_act", "T", "actuator field at every sensor, eq. (1)"),),
+        feedforward=feedforward,
+        scenario=(Signal("azimuth", "rad", "swimming direction, from +x toward +y"),
+                  Signal("elevation", "rad", "swimming direction above the x-y plane"),
+                  Signal("phase", "rad", "actuator rotation angle")),
+        deviations="docs/model-helical.md",
+    )
