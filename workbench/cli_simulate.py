@@ -198,15 +198,16 @@ def _plot_roa(roa: sim.RegionOfAttraction, png: Path, title: str) -> None:
     ext = [off[..., 0].min(), off[..., 0].max(), off[..., 1].min(), off[..., 1].max()]
     step = (off[0, 1, 0] - off[0, 0, 0]) / 2
     ext = [ext[0] - step, ext[1] + step, ext[2] - step, ext[3] + step]
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="tab:red")
+    vmax = max([np.nanmax(v) for v in roa.convergence_s.values() if np.isfinite(v).any()],
+               default=1.0)
     for a, name in zip(axs[0], names, strict=True):
-        err = np.log10(np.maximum(roa.final_error[name] * 1e3, 1e-6))
-        im = a.imshow(err, origin="lower", extent=ext, cmap="RdYlGn_r", vmin=-3, vmax=2)
-        a.contour(off[..., 0], off[..., 1], roa.converged[name].astype(float), levels=[0.5],
-                  colors="k", linewidths=1)
-        a.set_title(f"{name}: {roa.fraction[name] * 100:.0f} % converge", fontsize=9)
+        im = a.imshow(np.ma.masked_invalid(roa.convergence_s[name]), origin="lower", extent=ext,
+                      cmap=cmap, vmin=0, vmax=vmax)
+        a.set_title(f"{name}: {roa.fraction[name] * 100:.0f} % converge (red: not)", fontsize=9)
         a.set_xlabel("initial error e_x(0) (mm)")
         a.set_ylabel("initial error e_y(0) (mm)")
-        fig.colorbar(im, ax=a, label="log10 final-second mean |e| (mm)", shrink=0.8)
+        fig.colorbar(im, ax=a, label="convergence time (s)", shrink=0.8)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(png, dpi=120)

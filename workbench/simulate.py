@@ -1109,21 +1109,27 @@ class RegionOfAttraction:
         Whether the mean error over the final second is below the threshold.
     final_error : dict str -> ndarray, shape (G, G)
         That final-second mean error, m.
+    convergence_s : dict str -> ndarray, shape (G, G)
+        Convergence time (trailing 0.5 s mean below the threshold to the end), s; nan
+        where it does not converge.
     fraction : dict str -> float
     """
 
     offsets: np.ndarray
     converged: dict
     final_error: dict
+    convergence_s: dict
     fraction: dict
     config: dict
 
     def to_json(self) -> dict:
+        nan = lambda a: [[None if not math.isfinite(v) else v for v in r] for r in a]  # noqa: E731
         return {"config": self.config,
                 "offsets_mm": (self.offsets * 1e3).tolist(),
                 "fraction": self.fraction,
                 "converged": {k: v.tolist() for k, v in self.converged.items()},
-                "final_error_mm": {k: (v * 1e3).tolist() for k, v in self.final_error.items()}}
+                "final_error_mm": {k: (v * 1e3).tolist() for k, v in self.final_error.items()},
+                "convergence_s": {k: nan(v.tolist()) for k, v in self.convergence_s.items()}}
 
 
 def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
@@ -1154,12 +1160,16 @@ def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
     starts[:2] = (np.asarray(x0, float)[:2, None] + off.reshape(-1, 2).T)
     var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
     last = max(int(round(plant.sensing_rate)), 1)
-    conv, fin, frac = {}, {}, {}
+    conv, fin, frac, tconv = {}, {}, {}, {}
+    K = len(plant.t)
     for name in names:
         X = run_estimator(est, name, plant, z, starts, var)             # (G, K, n_x)
-        e = np.linalg.norm(X[:, -last:, :] - plant.x[None, -last:, :], axis=2).mean(axis=1)
-        fin[name] = e.reshape(n, n)
+        en = np.linalg.norm(X - plant.x[None], axis=2)                   # (G, K)
+        fin[name] = en[:, -last:].mean(axis=1).reshape(n, n)
         conv[name] = fin[name] < threshold
+        k = convergence_index(en, plant.sensing_rate, MetricOptions(threshold, 0.5))
+        tconv[name] = np.where((k < K) & conv[name].ravel(), k / plant.sensing_rate,
+                               np.nan).reshape(n, n)
         frac[name] = float(conv[name].mean())
         if progress is not None:
             progress(name)
@@ -1169,7 +1179,7 @@ def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
               "noise_std_T": sensors.noise_std, "delta": delta, "delta_params": list(delta_params),
               "schedule": options.schedule,
               "gain": {"kind": gain.kind, "source": gain.source}}
-    return RegionOfAttraction(off, conv, fin, frac, config)
+    return RegionOfAttraction(off, conv, fin, tconv, frac, config)
 
 
 def section3_cases(paper: Mapping | None = None) -> list[dict]:
