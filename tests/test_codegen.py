@@ -253,7 +253,7 @@ class Loop:
         self.rt = ctypes.c_float if self.real == "float" else ctypes.c_double
         self.dll = ctypes.CDLL(str(lib))
         self.P = code.prefix
-        for fn in ("x_hat", "u_bar", "y", "valid", "current", "x_ref", "r"):
+        for fn in ("x_hat", "u_bar", "y", "valid", "current", "x_ref", "r", "b_earth"):
             self._fn(f"hw_{fn}").restype = ctypes.POINTER(self.rt)
         self._fn("hw_dt_loc").restype = self.rt
         self._fn("hw_sizeof").restype = ctypes.c_uint32
@@ -541,3 +541,31 @@ def test_generic_second_model_compiles_and_matches(tmp_path):
     got = np.array(ca.external(fn.name(), str(lib)).map(n)(*args)[0])
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
     assert code.manifest["functions"]["actuate"]["status_bits"]["NO_COIL_LAW"] == 4
+
+
+def test_runtime_earth_field_calibration(model, builds):
+    """calibration_tick/finish: with the roller away, b_earth = mean(counts*lsb - b_act)."""
+    code, lib = builds["double", "euler"]
+    th = model.theta_nominal
+    lsb = code.manifest["options"]["sensors"]["lsb"]
+    b_act = model.extras["b_act"]
+    rng = np.random.default_rng(8)
+    earth = rng.uniform(-50e-6, 50e-6, model.n_y)
+    loop = Loop(model, code, lib)
+    loop.sensor = lambda: np.round(
+        (np.array(b_act(loop.get("u_bar", model.n_u), th)).ravel() + earth) / lsb
+    ).astype(np.int16)
+    loop.init([0.0, 0.0])
+    loop.hw_set_command(None, loop.arr([0.3, 0.0]), loop.rt(2 * np.pi * 3))
+    for k in range(200):
+        loop.t_us = 500 * k
+        loop.hw_actuation_tick()
+        if k % 2 == 0:
+            loop.hw_calibration_tick()
+    loop._fn("hw_calibration_finish").restype = ctypes.c_uint32
+    assert loop.hw_calibration_finish() == 100
+    # each sample is off by at most half a count; so is their mean
+    got = loop.get("b_earth", model.n_y)
+    assert np.max(np.abs(got - earth)) <= 0.5 * lsb + 1e-15
+    # the phase really advanced: the actuator field changed over the calibration
+    assert loop.get("r", 2)[1] > 0

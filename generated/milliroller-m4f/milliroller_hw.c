@@ -93,32 +93,68 @@ uint32_t milliroller_hw_actuation_tick(milliroller_hw_t* s) {
   return status;
 }
 
-uint32_t milliroller_hw_localization_tick(milliroller_hw_t* s) {
+/* Read the counts and run preprocess with the given Earth field into s->y, s->valid. */
+static uint32_t milliroller_measure(milliroller_hw_t* s, const casadi_real* b_earth, casadi_real* u) {
   int16_t counts[MILLIROLLER_NY];
-  casadi_real u[MILLIROLLER_NU], x_next[MILLIROLLER_NX], st_pre = 0, st_obs = 0;
-  uint32_t status = 0;
+  casadi_real st_pre = 0;
   int i;
-  uint32_t now = s->hal.time_us ? s->hal.time_us(s->hal.ctx) : s->t_loc + MILLIROLLER_LOC_PERIOD_US;
-  s->dt_loc = milliroller_interval(now, &s->t_loc, s->n_loc, MILLIROLLER_LOC_PERIOD_US, &status);
-  s->n_loc++;
   if (!s->hal.read_counts || s->hal.read_counts(s->hal.ctx, counts) != 0) {
-    status |= MILLIROLLER_HW_READ_FAILED;
-    s->status_loc = status;
-    return status;
+    return MILLIROLLER_HW_READ_FAILED;
   }
   for (i = 0; i < MILLIROLLER_NY; ++i) s->scratch[i] = (casadi_real)counts[i];
   if (s->hal.critical_enter) s->hal.critical_enter(s->hal.ctx);
   milliroller_copy(u, s->u_bar, MILLIROLLER_NU);
   if (s->hal.critical_exit) s->hal.critical_exit(s->hal.ctx);
-
   s->arg_loc[0] = s->scratch;
-  s->arg_loc[1] = s->b_earth;
+  s->arg_loc[1] = b_earth;
   s->arg_loc[2] = u;
   s->arg_loc[3] = s->theta;
   s->res_loc[0] = s->y;
   s->res_loc[1] = s->valid;
   s->res_loc[2] = &st_pre;
   milliroller_preprocess(s->arg_loc, s->res_loc, s->iw_loc, s->w_loc, 0);
+  return (uint32_t)st_pre << 8;
+}
+
+uint32_t milliroller_hw_calibration_tick(milliroller_hw_t* s) {
+  static const casadi_real zero[MILLIROLLER_NY] = {0};
+  casadi_real u[MILLIROLLER_NU];
+  uint32_t status = milliroller_measure(s, zero, u);
+  int i;
+  if (!(status & MILLIROLLER_HW_READ_FAILED)) {
+    for (i = 0; i < MILLIROLLER_NY; ++i) {
+      if (s->valid[i] > (casadi_real)0.5) {
+        s->cal_sum[i] += s->y[i];
+        s->cal_n[i] += 1;
+      }
+    }
+  }
+  s->status_loc = status;
+  return status;
+}
+
+uint32_t milliroller_hw_calibration_finish(milliroller_hw_t* s) {
+  casadi_real n_min = s->cal_n[0];
+  int i;
+  for (i = 1; i < MILLIROLLER_NY; ++i) if (s->cal_n[i] < n_min) n_min = s->cal_n[i];
+  if (n_min >= 1) {
+    for (i = 0; i < MILLIROLLER_NY; ++i) s->b_earth[i] = s->cal_sum[i] / s->cal_n[i];
+  }
+  for (i = 0; i < MILLIROLLER_NY; ++i) s->cal_sum[i] = s->cal_n[i] = 0;
+  return (uint32_t)n_min;
+}
+
+uint32_t milliroller_hw_localization_tick(milliroller_hw_t* s) {
+  casadi_real u[MILLIROLLER_NU], x_next[MILLIROLLER_NX], st_obs = 0;
+  uint32_t status = 0;
+  uint32_t now = s->hal.time_us ? s->hal.time_us(s->hal.ctx) : s->t_loc + MILLIROLLER_LOC_PERIOD_US;
+  s->dt_loc = milliroller_interval(now, &s->t_loc, s->n_loc, MILLIROLLER_LOC_PERIOD_US, &status);
+  s->n_loc++;
+  status |= milliroller_measure(s, s->b_earth, u);
+  if (status & MILLIROLLER_HW_READ_FAILED) {
+    s->status_loc = status;
+    return status;
+  }
 
   s->arg_loc[0] = s->x_hat;
   s->arg_loc[1] = s->x_ref;
@@ -133,7 +169,7 @@ uint32_t milliroller_hw_localization_tick(milliroller_hw_t* s) {
   milliroller_obs_step(s->arg_loc, s->res_loc, s->iw_loc, s->w_loc, 0);
   /* obs_step never returns a non-finite state; checked again as the last line of defence */
   if (milliroller_all_finite(x_next, MILLIROLLER_NX)) milliroller_copy(s->x_hat, x_next, MILLIROLLER_NX);
-  status |= (uint32_t)st_obs | ((uint32_t)st_pre << 8);
+  status |= (uint32_t)st_obs;
   s->status_loc = status;
   return status;
 }
@@ -169,4 +205,5 @@ const casadi_real* milliroller_hw_valid(const milliroller_hw_t* s) { return s->v
 const casadi_real* milliroller_hw_current(const milliroller_hw_t* s) { return s->current; }
 const casadi_real* milliroller_hw_x_ref(const milliroller_hw_t* s) { return s->x_ref; }
 const casadi_real* milliroller_hw_r(const milliroller_hw_t* s) { return s->r; }
+const casadi_real* milliroller_hw_b_earth(const milliroller_hw_t* s) { return s->b_earth; }
 casadi_real milliroller_hw_dt_loc(const milliroller_hw_t* s) { return s->dt_loc; }

@@ -126,6 +126,9 @@ typedef struct {
   casadi_int iw_act[MILLIROLLER_SZ_IW];
   casadi_real w_act[MILLIROLLER_SZ_W];
   casadi_real scratch[MILLIROLLER_NY];       /* counts as reals */
+  /* Earth-field calibration accumulators */
+  casadi_real cal_sum[MILLIROLLER_NY];
+  casadi_real cal_n[MILLIROLLER_NY];
 } milliroller_hw_t;
 
 /* Initialise: nominal theta, default coil map, zero Earth field, x_hat = x_ref = x0
@@ -133,6 +136,15 @@ typedef struct {
 void milliroller_hw_init(milliroller_hw_t* s, const milliroller_hal_t* hal, const casadi_real* x0);
 uint32_t milliroller_hw_actuation_tick(milliroller_hw_t* s);
 uint32_t milliroller_hw_localization_tick(milliroller_hw_t* s);
+
+/* Earth-field calibration, with the roller away from the array and the actuator running:
+ * call calibration_tick instead of localization_tick N times (it reads the counts and
+ * accumulates counts*lsb - actuator field per output, skipping saturated ones), then
+ * calibration_finish: b_earth = the mean; returns the smallest number of samples an
+ * output got (0: b_earth unchanged). Returns of calibration_tick as localization_tick. */
+uint32_t milliroller_hw_calibration_tick(milliroller_hw_t* s);
+uint32_t milliroller_hw_calibration_finish(milliroller_hw_t* s);
+const casadi_real* milliroller_hw_b_earth(const milliroller_hw_t* s);
 
 /* Command: reference x_bar (NULL: keep), scenario r (NULL: keep; the actuation tick advances
  * r[PHASE_INDEX] at the rate), actuator rotation rate |Omega| in rad/s. */

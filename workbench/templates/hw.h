@@ -110,6 +110,9 @@ typedef struct {
   casadi_int iw_act[${P}SZ_IW];
   casadi_real w_act[${P}SZ_W];
   casadi_real scratch[${P}NY];       /* counts as reals */
+  /* Earth-field calibration accumulators */
+  casadi_real cal_sum[${P}NY];
+  casadi_real cal_n[${P}NY];
 } ${prefix}hw_t;
 
 /* Initialise: nominal theta, default coil map, zero Earth field, x_hat = x_ref = x0
@@ -117,6 +120,15 @@ typedef struct {
 void ${prefix}hw_init(${prefix}hw_t* s, const ${prefix}hal_t* hal, const casadi_real* x0);
 uint32_t ${prefix}hw_actuation_tick(${prefix}hw_t* s);
 uint32_t ${prefix}hw_localization_tick(${prefix}hw_t* s);
+
+/* Earth-field calibration, with the roller away from the array and the actuator running:
+ * call calibration_tick instead of localization_tick N times (it reads the counts and
+ * accumulates counts*lsb - actuator field per output, skipping saturated ones), then
+ * calibration_finish: b_earth = the mean; returns the smallest number of samples an
+ * output got (0: b_earth unchanged). Returns of calibration_tick as localization_tick. */
+uint32_t ${prefix}hw_calibration_tick(${prefix}hw_t* s);
+uint32_t ${prefix}hw_calibration_finish(${prefix}hw_t* s);
+const casadi_real* ${prefix}hw_b_earth(const ${prefix}hw_t* s);
 
 /* Command: reference x_bar (NULL: keep), scenario r (NULL: keep; the actuation tick advances
  * r[PHASE_INDEX] at the rate), actuator rotation rate |Omega| in rad/s. */
