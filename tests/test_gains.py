@@ -96,6 +96,22 @@ def test_infeasible_design_exits_nonzero_and_report_says_so(tmp_path, capsys):
     assert "data:image/png;base64," in html
 
 
+def test_refined_validation_set_excludes_design_pairs():
+    m = wb.load_model(LINEAR)
+    S = g.scenario_grid(m, 3, [4], 0.1, ["a1"], offset=0.5)
+    V = g.refined_scenarios(S, 2)
+    xs, rs, _ = S.arrays(np.arange(S.n))
+    xv, rv, _ = V.arrays(np.arange(V.n))
+    design_pairs = {tuple(np.round(np.r_[a, b], 12)) for a, b in zip(xs.T, rs.T, strict=True)}
+    valid_pairs = {tuple(np.round(np.r_[a, b], 12)) for a, b in zip(xv.T, rv.T, strict=True)}
+    assert not design_pairs & valid_pairs
+    # 5 x 5 positions x 8 r values, minus the 3 x 3 x 4 design pairs, times 3 vertices
+    assert V.n == (25 * 8 - 9 * 4) * 3
+    assert len(V.positions) == 25 and np.allclose(np.diff(np.unique(rv)), np.pi / 4)
+    W = g.refined_scenarios(S, 2, samples=50, seed=0)
+    assert W.n == 50 and set(W.subset) <= set(V.subset)
+
+
 def test_usage_errors():
     m = wb.load_model(LINEAR)
     S = g.scenario_grid(m, 2, [2], 0.0, [])
@@ -118,7 +134,7 @@ def test_usage_errors():
 def roller():
     m = wb.load_model("milliroller")
     S = g.scenario_grid(m, 5, [4, 4], 0.2, ["eta", "R", "m_r", "m_a"])
-    V = g.scenario_grid(m, 9, [4, 4], 0.2, ["eta", "R", "m_r", "m_a"], offset=0.5)
+    V = g.refined_scenarios(S, 2, samples=20000, seed=3)
     d = g.synthesize_gains(m, S, "diagonal-jt", gain_bound=0.02, validation=V, initial=64,
                            max_add=64)
     return m, S, d

@@ -48,10 +48,8 @@ def cmd_gains(args) -> int:
     design_set = g.scenario_grid(model, grid, r_points, args.delta, vary)
     validation = None
     if args.validation_factor > 1:
-        vf = args.validation_factor
-        validation = g.scenario_grid(model, (grid - 1) * vf + 1,
-                                     [p for p in design_set.definition["r_points"]],
-                                     args.delta, vary, offset=0.5)
+        samples = args.validation_samples or None
+        validation = g.refined_scenarios(design_set, args.validation_factor, samples, args.seed)
     note = None
     if args.structure == "diagonal" and model.n_y != model.n_x:
         outputs = g.default_diagonal_outputs(model, design_set)
@@ -93,12 +91,13 @@ def add_command(sub) -> None:
             "bisection, cutting plane over the scenarios). Scenarios: workspace grid x the\n"
             "coordinates r of the feed-forward law U(x, r, theta) over a full turn (milli-\n"
             "roller: heading, actuator phase) x modelling-error vertices theta_i (1 +- delta).\n"
-            "The design is re-checked with numpy on all scenarios and on a denser validation\n"
-            "set (positions between the design points, r shifted by half a step).\n\n"
+            "The design is re-checked with numpy on all scenarios and on a validation set\n"
+            "the solver never saw (a random sample of the grid refined K-fold in every\n"
+            "coordinate, design points removed).\n\n"
             "Writes DIR/gain.casadi (casadi.Function L(x, u, theta) -> (n_x, n_y_selected),\n"
             "feasible designs only), DIR/gains.json and DIR/report.html.\n"
             "Exit status: 0 feasible, 1 infeasible (report shows the violating scenarios),\n"
-            "2 usage error. The defaults (131 648 design + 479 808 validation scenarios for\n"
+            "2 usage error. The defaults (131 648 design + 400 000 validation scenarios for\n"
             "the milli-roller) take about 15-45 s on 2 cores; see docs/gains.md."))
     add_model_options(p)
     add_selection_options(p)
@@ -130,8 +129,12 @@ def add_command(sub) -> None:
                    help="smallest certified decay rate accepted as feasible, 1/s "
                         "(default: %(default)s)")
     p.add_argument("--validation-factor", type=int, default=2, metavar="K",
-                   help="validation grid = (grid-1)*K+1 points per state, r shifted by half a "
-                        "step; 1 disables validation (default: %(default)s)")
+                   help="validation grid: design grid refined K-fold in every state and r "
+                        "coordinate, design (x, r) pairs removed; 1 disables validation "
+                        "(default: %(default)s)")
+    p.add_argument("--validation-samples", type=int, default=400000, metavar="N",
+                   help="check a random subset of N scenarios of the refined grid (seeded by "
+                        "--seed); 0 checks all of it (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first cutting-plane subset")
     p.add_argument("--no-report", action="store_true", help="skip DIR/report.html")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

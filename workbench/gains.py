@@ -64,7 +64,9 @@ CHUNK = 20000
 class ScenarioSet:
     """A product set of scenarios: positions × scenario coordinates r × parameter vertices.
 
-    The flat scenario index is ``k = (i_position * n_r + i_r) * n_vertices + i_vertex``.
+    The flat scenario index is ``k = (i_position * n_r + i_r) * n_vertices + i_vertex``;
+    with ``subset`` the set holds only those flat indices of the product (scenario k is
+    product index ``subset[k]``).
 
     Attributes
     ----------
@@ -92,18 +94,23 @@ class ScenarioSet:
     theta_nominal: np.ndarray
     axes: tuple = ()
     definition: dict = field(default_factory=dict)
+    subset: np.ndarray | None = None
 
     @property
     def n(self) -> int:
+        if self.subset is not None:
+            return len(self.subset)
         return len(self.positions) * len(self.r) * len(self.thetas)
 
     @property
     def shape(self) -> tuple[int, int, int]:
+        """Shape of the full product (n_p, n_r, n_v), also when ``subset`` picks from it."""
         return len(self.positions), len(self.r), len(self.thetas)
 
     def unravel(self, k) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Position, r and vertex index of flat scenario indices ``k``."""
-        return np.unravel_index(np.asarray(k), self.shape)
+        """Position, r and vertex index of scenario indices ``k`` (0 <= k < n)."""
+        k = np.asarray(k)
+        return np.unravel_index(k if self.subset is None else self.subset[k], self.shape)
 
     def arrays(self, k) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Column-stacked ``x (n_x, K)``, ``r (n_rc, K)``, ``theta (n_theta, K)`` of indices k."""
@@ -202,6 +209,59 @@ def scenario_grid(model, grid: int | Sequence[int] = 11, r_points: Sequence[int]
     }
     return ScenarioSet(positions, r, thetas, labels, np.asarray(model.theta_nominal, float),
                        axes, definition)
+
+
+def refined_scenarios(design: ScenarioSet, factor: int = 2, samples: int | None = None,
+                      seed: int = 0) -> ScenarioSet:
+    """A validation set: the design grid refined ``factor``-fold in every coordinate.
+
+    Positions get (g − 1)·factor + 1 points per state over the same bounds, every
+    coordinate of r ``factor`` × as many points over the full turn, the vertices are the
+    same. Every (x, r) pair of the design set is removed, so the solver has seen none of
+    the remaining scenarios (all of them lie between design points in at least one
+    coordinate). With ``samples`` a uniformly random subset of that many scenarios is
+    kept (seeded): the refined product grows as factor^(n_x + n_r).
+
+    Parameters
+    ----------
+    design : ScenarioSet
+        Made by :func:`scenario_grid` (needs its ``axes`` and ``definition``).
+    factor : int
+        Refinement, >= 2.
+    samples : int, optional
+        Keep at most this many scenarios (random, without replacement).
+    seed : int
+    """
+    if isinstance(factor, bool) or not isinstance(factor, int) or factor < 2:
+        raise ParameterError(received("factor", factor, "an integer >= 2"))
+    if samples is not None and (isinstance(samples, bool) or not isinstance(samples, int)
+                                or samples < 1):
+        raise ParameterError(received("samples", samples, "a positive integer or None"))
+    d = design.definition
+    if not design.axes or "r_points" not in d:
+        raise ParameterError(received("design", "scattered set", "a set from scenario_grid"))
+    gs = [(len(a) - 1) * factor + 1 for a in design.axes]
+    axes = tuple(np.linspace(a[0], a[-1], g) for a, g in zip(design.axes, gs, strict=True))
+    positions = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
+    rp = [p * factor for p in d["r_points"]]
+    off = d.get("r_offset_steps", 0.0) * factor
+    r_axes = [(np.arange(p) + off) * 2 * np.pi / p for p in rp]
+    r = np.stack(np.meshgrid(*r_axes, indexing="ij"), -1).reshape(-1, len(rp))
+    # (x, r) pairs on the design grid: every per-axis index a multiple of factor
+    on_p = np.all(np.stack(np.unravel_index(np.arange(len(positions)), gs)) % factor == 0, 0)
+    on_r = np.all(np.stack(np.unravel_index(np.arange(len(r)), rp)) % factor == 0, 0)
+    keep_pr = np.flatnonzero(~(on_p[:, None] & on_r[None, :]).ravel())
+    n_v = len(design.thetas)
+    flat = (keep_pr[:, None] * n_v + np.arange(n_v)[None, :]).ravel()
+    total = len(flat)
+    if samples is not None and samples < total:
+        flat = np.sort(np.random.default_rng(seed).choice(flat, size=samples, replace=False))
+    definition = {**d, "grid": gs, "r_points": rp, "r_offset_steps": off,
+                  "refined_from_design": factor, "design_pairs_removed": True,
+                  "n_refined_scenarios": int(total), "samples": samples, "seed": seed,
+                  "n_scenarios": int(len(flat))}
+    return ScenarioSet(positions, r, design.thetas, design.vertex_labels, design.theta_nominal,
+                       axes, definition, subset=flat)
 
 
 # --------------------------------------------------------------------------- gain functions
@@ -372,9 +432,18 @@ class ScenarioCheck:
         return np.flatnonzero(bad)
 
     def position_map(self, values: np.ndarray, worst: Literal["max", "min"]) -> np.ndarray:
-        """Reduce a per-scenario array over r and vertices: shape (n_p,)."""
-        v = np.asarray(values).reshape(len(self.scenarios.positions), -1)
-        return v.max(axis=1) if worst == "max" else v.min(axis=1)
+        """Reduce a per-scenario array over r and vertices: shape (n_p,), NaN where a
+        (sub-sampled) set has no scenario at a position."""
+        s = self.scenarios
+        v = np.asarray(values, float)
+        if s.subset is None:
+            v = v.reshape(len(s.positions), -1)
+            return v.max(axis=1) if worst == "max" else v.min(axis=1)
+        ip = s.unravel(np.arange(s.n))[0]
+        out = np.full(len(s.positions), -np.inf if worst == "max" else np.inf)
+        (np.maximum if worst == "max" else np.minimum).at(out, ip, v)
+        out[~np.isfinite(out)] = np.nan
+        return out
 
     def summary(self, min_alpha: float) -> dict:
         s = self.scenarios

@@ -91,6 +91,17 @@ def _worst_rows(check: ScenarioCheck, r_names, model, n=N_WORST):
     return html_table(rows, header)
 
 
+def _validation_text(s) -> str:
+    d = s.definition
+    if "refined_from_design" in d:
+        smp = (f"random sample (seed {d['seed']}) of " if d.get("samples") and
+               s.n < d["n_refined_scenarios"] else "all of ")
+        return (f"{s.n}: {smp}{d['n_refined_scenarios']} scenarios of the design grid refined "
+                f"{d['refined_from_design']}x in every coordinate (grid {d['grid']}, r points "
+                f"{d['r_points']}), design (x, r) pairs removed")
+    return f"{s.n}: grid {d.get('grid')}, r points {d.get('r_points')}"
+
+
 def _summary_table(check: ScenarioCheck, min_alpha: float, model) -> str:
     s = check.summary(min_alpha)
     k, unit = _edge(model.state_units)
@@ -145,8 +156,10 @@ def gain_report(model, design: GainDesign, note: str | None = None) -> str:
         paragraph(f"Structure {design.structure}: {STRUCTURE_TEXT[design.structure]}"),
         paragraph("Scaling for the solver: states in units of "
                   f"{design.scaling['x_scale']} state units, outputs in noise standard "
-                  f"deviations, time in {design.scaling['t_scale_s']} s; "
-                  f"I ⪯ P ⪯ {design.scaling['p_max']:g} I. α is found by bisection; the "
+                  f"deviations, time in {design.scaling['t_scale_s']} s; normalisation "
+                  + (f"I ⪯ P ⪯ {design.scaling['p_max']:g} I" if design.structure == "full"
+                     else f"trace P = n_x, P ⪰ I/{design.scaling['p_max']:g}")
+                  + ". α is found by bisection; the "
                   "scenario set is handled by a cutting plane (solve on a subset, check all "
                   "with numpy, add the most violated, repeat)."))
 
@@ -160,8 +173,7 @@ def gain_report(model, design: GainDesign, note: str | None = None) -> str:
         ("design scenarios", sc["n_scenarios"]),
         ("validation scenarios (never seen by the solver)",
          "none" if val is None else
-         f"{val.scenarios.n}: grid {val.scenarios.definition['grid']}, r shifted by "
-         f"{val.scenarios.definition['r_offset_steps']} step"),
+         _validation_text(val.scenarios)),
     ]))
 
     maps = []
