@@ -42,7 +42,7 @@ def main() -> None:
     rp = [int(v) for v in a.r_points.split(",")]
     m = wb.load_model("milliroller")
     S = g.scenario_grid(m, a.grid, rp, a.delta, VARY)
-    V = g.scenario_grid(m, 2 * a.grid - 1, rp, a.delta, VARY, offset=0.5)
+    V = g.refined_scenarios(S, 2)  # every refined scenario, design pairs removed
     print(f"design scenarios {S.n}, validation scenarios {V.n}")
 
     ours, t_ours = run(m, S, V)
