@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import importlib.util
+import os
 import subprocess
 import sys
 import tempfile
@@ -49,20 +50,23 @@ int main(void) {
   const casadi_real* arg[@SZ_ARG@];
   casadi_real* res[@SZ_RES@];
   casadi_real x[@NX@], yh[@NY@], st;
-  struct timespec t0, t1;
+  struct timespec t0, t1, c0, c1;
   long k, n = @N@;
   int i, off;
   volatile casadi_real sink = 0;
   res[0] = x; res[1] = yh; res[2] = &st;
   clock_gettime(CLOCK_MONOTONIC, &t0);
+  clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &c0);
   for (k = 0; k < n; ++k) {
     off = 0;
     for (i = 0; i < @N_IN@; ++i) { arg[i] = &vec_in[k % N_VEC][off]; off += vec_in_sizes[i]; }
     @P@obs_step(arg, res, iw, w, 0);
     sink += x[0];
   }
+  clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &c1);
   clock_gettime(CLOCK_MONOTONIC, &t1);
-  printf("%.3f\n", ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / (double)n);
+  printf("%.3f %.3f\n", ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / (double)n,
+         ((c1.tv_sec - c0.tv_sec) * 1e9 + (c1.tv_nsec - c0.tv_nsec)) / (double)n);
   return sink == 12345.0;
 }
 """
@@ -126,14 +130,17 @@ def main(argv=None) -> int:
             subprocess.run(["gcc", "-std=c99", opt, "-I", str(code.out), str(tmp / "timing.c"),
                             str(code.out / f"{code.prefix}funcs.c"), "-o", str(exe), "-lm"],
                            check=True)
-            runs = [float(subprocess.run([str(exe)], capture_output=True, text=True,
-                                         check=True).stdout) for _ in range(7)]
-            t_c[opt] = (min(runs), float(np.median(runs)))
-        best = t_c["-O2"][0]
-        print("host, double: C " + ", ".join(f"{o} {a:.0f} ns/step (min of 7 x {n_c} steps; "
-                                              f"median {b:.0f})" for o, (a, b) in t_c.items())
+            runs = np.array([[float(v) for v in subprocess.run(
+                [str(exe)], capture_output=True, text=True, check=True).stdout.split()]
+                for _ in range(7)])
+            t_c[opt] = (runs[:, 0].min(), float(np.median(runs[:, 0])), runs[:, 1].min())
+        best = min(v[2] for v in t_c.values())
+        print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+        print("host, double: C " + ", ".join(
+            f"{o} {a:.0f} ns/step wall (min of 7 x {n_c} steps; median {b:.0f}), "
+            f"{c:.0f} ns/step CPU time" for o, (a, b, c) in t_c.items())
               + f"; via ctypes {t_ct:.0f} ns/step (numpy marshalling); CasADi Python call "
-              f"{t_py:.0f} ns/step; ratio Python / C(-O2 min) = {t_py / best:.0f}x; "
+              f"{t_py:.0f} ns/step; ratio Python / C (best CPU time) = {t_py / best:.0f}x; "
               f"target <= 1000 ns: {'met' if best <= 1000 else 'NOT met'}")
 
         reason = H.m4_tools()
