@@ -394,7 +394,7 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   w[52]=casadi_fabs(w[19]);
   w[52]=(w[52]<=w[2]);
   w[45]=(w[45]&&w[52]);
-  w[52]=2.8924944759738886e+04;
+  w[52]=3.2454572971632442e+04;
   w[57]=arg[1]? arg[1][0] : 0;
   w[38]=-1.5000000000000000e+00;
   w[35]=arg[5]? arg[5][14] : 0;
@@ -2607,7 +2607,7 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   w[17]=(w[17]*w[18]);
   w[16]=(w[16]-w[17]);
   w[16]=(w[16]/w[14]);
-  w[14]=2.6044421537391238e+04;
+  w[14]=2.9108056468153241e+04;
   w[10]=(w[10]*w[25]);
   w[10]=(w[10]/w[62]);
   w[17]=(w[59]/w[34]);
