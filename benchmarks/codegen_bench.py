@@ -150,8 +150,10 @@ def main(argv=None) -> int:
             fcode = cg.generate_c(m, L, tmp / "float", H.default_options("float", args.integrator))
             finputs = [a.astype(np.float32).astype(float) for a in inputs[:]]
             for opt in ("-O2", "-Os"):
+                others = {name: [a[:, 0] for a in H.random_inputs(m, name, 1, rng)]
+                          for name in ("preprocess", "actuate")}
                 r = H.build_and_run_m4(fcode, finputs, tmp / f"m4{opt}", n_vec=8, n_time=100,
-                                       opt=opt)
+                                       opt=opt, others=others)
                 s = r["sizes"]
                 flash = sum(v["text"] + v["data"] for v in s.values())
                 ram = sum(v["data"] + v["bss"] for v in s.values())
@@ -159,7 +161,9 @@ def main(argv=None) -> int:
                       f"({r['insn_per_tick']:.2f} insn per SysTick tick); generated objects "
                       f"flash {flash} B, static RAM {ram} B, state struct "
                       f"{r['hw_struct_bytes']} B, deepest stack frame {r['stack']} B; "
-                      f"target <= 20000: {'met' if r['insn_per_step'] <= 20000 else 'NOT met'}")
+                      f"target <= 20000: {'met' if r['insn_per_step'] <= 20000 else 'NOT met'}; "
+                      + ", ".join(f"{k} {v:.0f} instructions/call"
+                                  for k, v in r["insn_per_call"].items()))
 
         if args.sanitize_full:
             sanitize_full(m, code, tmp)

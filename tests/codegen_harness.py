@@ -338,6 +338,7 @@ int main(void) {
   printf("hwsize %lu\n", (unsigned long)sizeof(@P@hw_t));
   printf("ticks %lu steps %d calib %lu\n", (unsigned long)((t0 - t1) & 0xFFFFFFu), @N_TIME@,
          (unsigned long)((t2 - t3) & 0xFFFFFFu));
+@EXTRA_TIMING@
   return 0;
 }
 """
@@ -368,14 +369,39 @@ def m4_vectors_header(inputs: list[np.ndarray], n_vec: int) -> str:
             + "\n};\n")
 
 
+def _extra_timing(P: str, others: dict, n_time: int) -> tuple[str, str]:
+    """C declarations and timing loops of further generated functions (one sample each)."""
+    decl, body = [], []
+    for name, cols in others.items():
+        vals = [np.asarray(c, float).ravel(order="F").astype(np.float32) for c in cols]
+        for i, v in enumerate(vals):
+            decl.append(f"static const float x_{name}_{i}[{len(v)}] = {{"
+                        + ", ".join(f"{float(a):.9e}f" for a in v) + "};")
+        decl.append(f"static float y_{name}[3][256];")
+        body.append("  {")
+        body.append(f"    const float* a[{len(vals)}];")
+        body.append("    float* r[3];")
+        for i in range(len(vals)):
+            body.append(f"    a[{i}] = x_{name}_{i};")
+        body.append(f"    r[0] = y_{name}[0]; r[1] = y_{name}[1]; r[2] = y_{name}[2];")
+        body.append("    t0 = syst[2];")
+        body.append(f"    for (k = 0; k < {n_time}; ++k) {P}{name}(a, r, iw, w, 0);")
+        body.append("    t1 = syst[2];")
+        body.append(f'    printf("time {name} %lu\\n", (unsigned long)((t0 - t1) & 0xFFFFFFu));')
+        body.append("  }")
+    return "\n".join(decl), "\n".join(body)
+
+
 def build_and_run_m4(code, inputs: list[np.ndarray], work: Path, n_vec: int = 8,
-                     n_time: int = 50, opt: str = "-O2", timeout: float = 120.0) -> dict:
+                     n_time: int = 50, opt: str = "-O2", timeout: float = 120.0,
+                     others: dict | None = None) -> dict:
     """Cross-compile the float build for the Cortex-M4F, run it on QEMU mps2-an386.
 
     Returns a dict with ``outputs`` (n_vec, n_x + 1) float results, ``insn_per_step``,
     ``sizes`` of the generated objects (text/data/bss bytes), ``stack`` (max bytes of
-    any generated function, from -fstack-usage) and ``hw_struct_bytes`` (sizeof the loop
-    state struct on the target).
+    any generated function, from -fstack-usage), ``hw_struct_bytes`` (sizeof the loop
+    state struct on the target) and ``insn_per_call`` of the functions in ``others``
+    (name -> one input sample, list of arrays).
     """
     man = code.manifest
     P = code.prefix
@@ -387,6 +413,9 @@ def build_and_run_m4(code, inputs: list[np.ndarray], work: Path, n_vec: int = 8,
             .replace("@SZ_ARG@", str(sz["sz_arg"])).replace("@SZ_RES@", str(sz["sz_res"]))
             .replace("@NX@", str(sz["n_x"])).replace("@NY@", str(sz["n_y"]))
             .replace("@N_IN@", str(len(inputs))))
+    decl, body = _extra_timing(P, others or {}, n_time)
+    main = main.replace("@EXTRA_TIMING@", body).replace(
+        '#include "m4_vectors.h"', '#include "m4_vectors.h"\n' + decl)
     (work / "m4_main.c").write_text(main)
     tpl = Path(cg.__file__).parent / "templates"
     objs = []
@@ -413,12 +442,14 @@ def build_and_run_m4(code, inputs: list[np.ndarray], work: Path, n_vec: int = 8,
     qemu = _run(["qemu-system-arm", "-M", "mps2-an386", "-nographic", "-monitor", "none",
                  "-serial", "none", "-semihosting-config", "enable=on,target=native",
                  "-icount", "shift=0", "-kernel", str(elf)], cwd=work, timeout=timeout)
-    outs, ticks, hw_size = [], None, None
+    outs, ticks, hw_size, extra = [], None, None, {}
     for line in qemu.stdout.splitlines():
         parts = line.split()
         if parts and parts[0] == "vec":
             outs.append(np.frombuffer(bytes.fromhex("".join(
                 p[6:8] + p[4:6] + p[2:4] + p[0:2] for p in parts[2:])), np.float32))
+        elif parts and parts[0] == "time":
+            extra[parts[1]] = int(parts[2])
         elif parts and parts[0] == "hwsize":
             hw_size = int(parts[1])
         elif parts and parts[0] == "ticks":
@@ -428,7 +459,8 @@ def build_and_run_m4(code, inputs: list[np.ndarray], work: Path, n_vec: int = 8,
     insn_per_tick = 20000.0 / ticks[2]
     return {"outputs": np.array(outs, float), "insn_per_step": ticks[0] * insn_per_tick / n_time,
             "insn_per_tick": insn_per_tick, "sizes": sizes, "stack": stack,
-            "hw_struct_bytes": hw_size}
+            "hw_struct_bytes": hw_size,
+            "insn_per_call": {k: v * insn_per_tick / n_time for k, v in extra.items()}}
 
 
 def _run(cmd, cwd, timeout=300.0):
