@@ -166,6 +166,13 @@ def test_singular_inputs_give_defined_results_and_flags(model, builds):
     xn, yh, st = step(x, xb, np.zeros_like(u), y, valid, th, dt)
     assert np.allclose(np.array(xn).ravel(), x) and int(st) & bits["obs_step"]["NONFINITE"][0]
     assert np.all(np.isfinite(np.array(yh)))
+    # roller estimate on top of a sensor (sensor plane moved into the roller plane)
+    th_on = th.copy()
+    th_on[model.parameter_index("z_s")] = th_on[model.parameter_index("z_r")]
+    on = model.sensor_positions_at(th_on)[5, :2]
+    xn, yh, st = step(on, xb, u, y, valid, th_on, dt)
+    assert np.allclose(np.array(xn).ravel(), on) and int(st) & bits["obs_step"]["NONFINITE"][0]
+    assert np.all(np.isfinite(np.array(yh)))
     # non-finite incoming state: reset to the box centre, then one step from there
     xn, _, st = step(np.array([np.nan, 0.0]), xb, u, y, valid, th, dt)
     centre = cg.clamp_box(model, 0.5).mean(axis=1)
