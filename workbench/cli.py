@@ -127,8 +127,8 @@ COMMANDS = [add_model]
 
 # Stage modules, each defining ``add_command(subparsers)``; imported when the parser is
 # built so that ``workbench --help`` lists every stage.
-STAGES: list[str] = ["workbench.cli_codegen", "workbench.cli_observability", "workbench.cli_gains",
-                     "workbench.cli_simulate"]
+STAGES: list[str] = ["workbench.cli_observability", "workbench.cli_gains",
+                     "workbench.cli_simulate", "workbench.cli_codegen", "workbench.cli_design"]
 
 
 # --------------------------------------------------------------------------- entry point

@@ -1,0 +1,40 @@
+"""``workbench design``: the whole pipeline on one model, one HTML design report."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .cli import add_model_options, model_from_args
+
+
+def cmd_design(args) -> int:
+    from .design import load_config, run_design
+
+    model_from_args(args)  # validate model, parameters and overrides before any work
+    config = load_config(args.config) if args.config is not None else None
+    overrides = dict(item.split("=", 1) for item in args.overrides)
+    result = run_design(args.model, args.out, config=config, params=args.params,
+                        overrides=overrides, progress=not args.quiet)
+    status = "complete" if result.ok else "FAILED"
+    print(f"design {status}: {result.report}")
+    return 0 if result.ok else 1
+
+
+def add_command(sub) -> None:
+    p = sub.add_parser(
+        "design", help="run the whole design pipeline and write one HTML report",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run model check -> observability maps -> gain synthesis with certificate "
+                    "-> simulation with the designed gain -> C code generation (strict compile "
+                    "and C-vs-CasADi check when gcc is present) and write DIR/report.html with "
+                    "a verdict line per stage, plus every stage's outputs under DIR.\n\n"
+                    "Exit status: 0 every stage passed, 1 a stage failed (the report says which "
+                    "and why), 2 usage error. The output directory appears only when complete.\n"
+                    "Config (TOML): tables [observability] [gains] [simulation] [codegen]; see "
+                    "docs/design.md. Default: the model package's design.toml.")
+    add_model_options(p)
+    p.add_argument("--config", type=Path, default=None, help="design config (TOML)")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--quiet", action="store_true", help="no per-stage progress on stderr")
+    p.set_defaults(func=cmd_design)
