@@ -64,7 +64,8 @@ def builds(model, gain_dir, tmp_path_factory):
         codes[real, integ] = cg.generate_c(m, L, d / "out", default_options(real, integ),
                                            gain_dir=gain_dir)
     with ThreadPoolExecutor(max_workers=2) as pool:  # gcc runs in parallel
-        libs = {k: pool.submit(cg.build_shared, c, c.out.parent / "lib.so")
+        # -O1 halves the compile time; the benchmark measures -O2/-O3
+        libs = {k: pool.submit(cg.build_shared, c, c.out.parent / "lib.so", opt="-O1")
                 for k, c in codes.items()}
         return {k: (codes[k], libs[k].result()) for k in codes}
 
