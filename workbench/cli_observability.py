@@ -126,23 +126,11 @@ def _fig2(args, model) -> int:
                   grid=args.grid or 101, **_common(args, model))
     with _Staging(args.out) as tmp:
         _write_json(tmp / "fig2.json", res.to_json())
-        n = len(res.panels)
-        fig, axes = plt.subplots(1, n + 1, figsize=(4.4 * (n + 1), 4.2))
-        for ax, (k, pm) in zip(axes, res.panels.items(), strict=False):
-            ob.plot_map(pm, "condition_mean", ax=ax,
-                        title=f"({'abcdefgh'[list(res.panels).index(k)]}) m = {pm.m}, "
-                              f"sensors {list(pm.sensors)}")
-        _plot_curve(res.curve, axes[-1], f"({'abcdefgh'[n]})")
-        fig.suptitle(f"Fig. 2 reproduction: N_c of O (17), Lie order "
-                     f"{next(iter(res.panels.values())).order}, "
-                     f"{ob.SCALING_TEXT[args.scaling]}", fontsize=9)
-        pm0 = next(iter(res.panels.values()))
-        fig.text(0.01, 0.01, "inputs: " + pm0.inputs.description, fontsize=6)
-        fig.tight_layout(rect=(0, 0.04, 1, 0.95))
+        fig = ob.plot_fig2(res, args.scaling)
         fig.savefig(tmp / "fig2.png", dpi=130)
         plt.close(fig)
         fig, ax = plt.subplots(figsize=(5, 4))
-        _plot_curve(res.curve, ax, "(e)")
+        ob.plot_condition_curve(res.curve, ax, "(e)")
         fig.tight_layout()
         fig.savefig(tmp / "fig2_curve.png", dpi=130)
         plt.close(fig)
@@ -160,21 +148,6 @@ def _fig2(args, model) -> int:
         print(f"trend N_c = {fit['a']:.4g} * m^{fit['b']:.4g} (R^2 = {fit['r2']:.3f})")
     print(f"wrote {args.out}/fig2.json, fig2.png, fig2_curve.png")
     return 0
-
-
-def _plot_curve(curve: ob.ConditionCurve, ax, tag: str) -> None:
-    import numpy as np
-
-    ax.plot(curve.m, curve.condition_mean, "o", ms=4, label="mean N_c over workspace")
-    if curve.fit["a"] is not None:
-        mm = np.linspace(curve.m.min(), curve.m.max(), 200)
-        ax.plot(mm, curve.trend(mm), "k-", lw=1,
-                label=f"fit {curve.fit['a']:.3g} m^{curve.fit['b']:.3g}")
-    ax.set_xlabel("number of field measurements m")
-    ax.set_ylabel("mean condition number N_c")
-    ax.set_title(f"{tag} N_c against m", fontsize=9)
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
 
 
 def _select(args, model) -> int:

@@ -182,8 +182,9 @@ class VectorizedFunction:
     The function's instruction list (``Function.instruction_id`` ...) is executed once,
     each instruction on arrays that hold all points of a chunk (``chunk`` points, to stay
     in cache); values that depend only on inputs given as single vectors (``u``,
-    ``theta``) stay Python scalars, so they cost one scalar operation per chunk. Ops without a numpy twin raise
-    :class:`NotImplementedError` at construction (then use ``Function.map``).
+    ``theta``) stay Python scalars, so they cost one scalar operation per chunk. Ops
+    without a numpy twin raise :class:`NotImplementedError` at construction (then use
+    ``Function.map``).
 
     Calling it with arrays of shape (n_i,) (shared) or (n_i, N) per input returns one
     array of shape (nnz_out, N) per output (column-major nonzeros; dense outputs).
@@ -1257,3 +1258,35 @@ def save_map_figure(omap: ObservabilityMap, path, quantities=("condition_mean", 
     fig.tight_layout(rect=(0, 0.05, 1, 0.95))
     fig.savefig(path, dpi=130)
     plt.close(fig)
+
+
+def plot_condition_curve(curve: ConditionCurve, ax, tag: str = "") -> None:
+    """Fig. 2(e): mean N_c over the workspace against the number of measurements m."""
+    ax.plot(curve.m, curve.condition_mean, "o", ms=4, label="mean N_c over workspace")
+    if curve.fit["a"] is not None:
+        mm = np.linspace(curve.m.min(), curve.m.max(), 200)
+        ax.plot(mm, curve.trend(mm), "k-", lw=1,
+                label=f"fit {curve.fit['a']:.3g} m^{curve.fit['b']:.3g}")
+    ax.set_xlabel("number of field measurements m")
+    ax.set_ylabel("mean condition number N_c")
+    ax.set_title(f"{tag} N_c against m".strip(), fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+
+
+def plot_fig2(res: Fig2Result, scaling: str = "raw"):
+    """Fig. 2 reproduced: the N_c maps of every panel and the N_c(m) curve, one figure."""
+    import matplotlib.pyplot as plt
+
+    n = len(res.panels)
+    fig, axes = plt.subplots(1, n + 1, figsize=(4.4 * (n + 1), 4.2))
+    for i, (ax, pm) in enumerate(zip(axes, res.panels.values(), strict=False)):
+        plot_map(pm, "condition_mean", ax=ax,
+                 title=f"({'abcdefgh'[i]}) m = {pm.m}, sensors {list(pm.sensors)}")
+    plot_condition_curve(res.curve, axes[-1], f"({'abcdefgh'[n]})")
+    pm0 = next(iter(res.panels.values()))
+    fig.suptitle(f"Fig. 2 reproduction: N_c of O (17), Lie order {pm0.order}, "
+                 f"{SCALING_TEXT[scaling]}", fontsize=9)
+    fig.text(0.01, 0.01, "inputs: " + pm0.inputs.description, fontsize=6)
+    fig.tight_layout(rect=(0, 0.04, 1, 0.95))
+    return fig
