@@ -27,7 +27,8 @@ def _edge(units) -> tuple[float, str]:
     return (1e3, "mm") if all(u == "m" for u in units) else (1.0, "/".join(dict.fromkeys(units)))
 
 
-def _maps_figure(design: GainDesign, check: ScenarioCheck, title: str, model):
+def gain_maps_figure(design: GainDesign, check: ScenarioCheck, title: str, model):
+    """Maps of the worst max Re λ (eq. (15)) and of the LMI margin over the positions."""
     s = check.scenarios
     if len(s.axes) != 2:
         return None
@@ -179,7 +180,7 @@ def gain_report(model, design: GainDesign, note: str | None = None) -> str:
     maps = []
     for chk, title in ((design.design, "design scenarios"), (val, "validation scenarios")):
         if chk is not None:
-            fig = _maps_figure(design, chk, title, model)
+            fig = gain_maps_figure(design, chk, title, model)
             if fig is not None:
                 maps.append(html_img(fig, title))
     maps_sec = section("Maps over the workspace", *maps, html_img(_alpha_hist(design), "alpha"))
