@@ -133,87 +133,6 @@ class _Output:
 
 
 # --------------------------------------------------------------------------- plots
-_COLOURS = {"observer": "tab:red", "ekf": "tab:blue", "lm": "tab:green"}
-
-
-def _plot_run(result: sim.SimulationResult, path_png: Path, err_png: Path, title: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    p = result.plant
-    fig, ax = plt.subplots(figsize=(6, 5.5))
-    ref = p.reference.xbar * 1e3
-    ax.plot(ref[:, 0], ref[:, 1], "--", color="0.6", lw=1, label="reference")
-    ax.plot(p.x[:, 0] * 1e3, p.x[:, 1] * 1e3, "k-", lw=1.5, label="true path")
-    for name, X in reversed(list(result.estimates.items())):   # observer drawn last, on top
-        ax.plot(X[0][:, 0] * 1e3, X[0][:, 1] * 1e3, ":", color=_COLOURS.get(name), lw=1.2,
-                alpha=0.5 if name == "lm" else 1.0,
-                label=f"{name} estimate (seed {result.seeds[0]})")
-    ax.plot(*p.x[0, :2] * 1e3, "ko", ms=5, label="true start")
-    for name, X in result.estimates.items():
-        ax.plot(*X[0][0, :2] * 1e3, "s", color=_COLOURS.get(name), ms=4)
-    ax.set_xlabel("p_x (mm)")
-    ax.set_ylabel("p_y (mm)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, loc="best")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path_png, dpi=120)
-    plt.close(fig)
-
-    fig, axs = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
-    for name, X in reversed(list(result.estimates.items())):
-        e = (p.x - X[0]) * 1e3
-        c = _COLOURS.get(name)
-        axs[0].plot(p.t, np.linalg.norm(e, axis=1), color=c, lw=0.8, label=name)
-        axs[1].plot(p.t, e[:, 0], color=c, lw=0.8, label=name)
-        axs[2].plot(p.t, e[:, 1], color=c, lw=0.8, label=name)
-        conv = result.metrics[name][0].convergence_s
-        if math.isfinite(conv):
-            axs[0].axvline(conv, color=c, ls="--", lw=0.8)
-    axs[0].set_yscale("log")
-    axs[0].set_ylabel("|e| (mm)")
-    axs[1].set_ylabel("e_x (mm)")
-    axs[2].set_ylabel("e_y (mm)")
-    axs[2].set_xlabel("t (s)")
-    axs[0].set_title(title + "  (dashed: convergence time)", fontsize=9)
-    axs[0].legend(fontsize=7)
-    for a in axs:
-        a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(err_png, dpi=120)
-    plt.close(fig)
-
-
-def _plot_roa(roa: sim.RegionOfAttraction, png: Path, title: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = list(roa.converged)
-    fig, axs = plt.subplots(1, len(names), figsize=(4.2 * len(names), 4.2), squeeze=False)
-    off = roa.offsets * 1e3
-    ext = [off[..., 0].min(), off[..., 0].max(), off[..., 1].min(), off[..., 1].max()]
-    step = (off[0, 1, 0] - off[0, 0, 0]) / 2
-    ext = [ext[0] - step, ext[1] + step, ext[2] - step, ext[3] + step]
-    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="tab:red")
-    vmax = max([np.nanmax(v) for v in roa.convergence_s.values() if np.isfinite(v).any()],
-               default=1.0)
-    for a, name in zip(axs[0], names, strict=True):
-        im = a.imshow(np.ma.masked_invalid(roa.convergence_s[name]), origin="lower", extent=ext,
-                      cmap=cmap, vmin=0, vmax=vmax)
-        a.set_title(f"{name}: {roa.fraction[name] * 100:.0f} % converge (red: not)", fontsize=9)
-        a.set_xlabel("initial error e_x(0) (mm)")
-        a.set_ylabel("initial error e_y(0) (mm)")
-        fig.colorbar(im, ax=a, label="convergence time (s)", shrink=0.8)
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(png, dpi=120)
-    plt.close(fig)
-
-
 # --------------------------------------------------------------------------- commands
 def _title(args, model, gain, ic_mm) -> str:
     return (f"{model.name}, {args.scenario}, IC ({ic_mm[0]:g}, {ic_mm[1]:g}) mm, "
@@ -259,7 +178,10 @@ def cmd_run(args) -> int:
     with _Output(args.out) as tmp:
         write_json(tmp / "metrics.json", data)
         if not args.no_plots:
-            _plot_run(res, tmp / "paths.png", tmp / "errors.png", _title(args, model, gain, ic_mm))
+            title = _title(args, model, gain, ic_mm)
+            for fig, name in ((sim.plot_paths(res, title), "paths.png"),
+                              (sim.plot_errors(res, title), "errors.png")):
+                fig.savefig(tmp / name, dpi=120)
     if not args.quiet:
         for n in names:
             a = data["estimators"][n]["aggregate"]
@@ -294,10 +216,10 @@ def cmd_roa(args) -> int:
     with _Output(args.out) as tmp:
         write_json(tmp / "roa.json", data)
         if not args.no_plots:
-            _plot_roa(roa, tmp / "roa.png",
-                      f"region of attraction, {args.scenario} from ({ic_mm[0]:g}, {ic_mm[1]:g}) mm,"
-                      f" {args.roa_duration:g} s, noise {args.noise * 1e6:g} uT, delta "
-                      f"{args.delta * 100:g} %, gain {gain.kind}, {model.n_y} outputs")
+            title = (f"region of attraction, {args.scenario} from ({ic_mm[0]:g}, {ic_mm[1]:g}) "
+                     f"mm, {args.roa_duration:g} s, noise {args.noise * 1e6:g} uT, delta "
+                     f"{args.delta * 100:g} %, gain {gain.kind}, {model.n_y} outputs")
+            sim.plot_roa(roa, title).savefig(tmp / "roa.png", dpi=120)
     if not args.quiet:
         print("converged fraction: " + ", ".join(f"{k} {v * 100:.0f} %"
                                                  for k, v in roa.fraction.items()))

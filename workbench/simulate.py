@@ -1217,3 +1217,89 @@ def section3_cases(paper: Mapping | None = None) -> list[dict]:
         c["ic_name"] = c["ic"]
         c["ic"] = ic[c["ic"]]
     return cases
+
+# --------------------------------------------------------------------------- figures
+COLOURS = {"observer": "tab:red", "ekf": "tab:blue", "lm": "tab:green"}
+
+
+def plot_paths(result: SimulationResult, title: str = ""):
+    """True path, reference and each estimator's estimate (first seed), in mm, like Fig. 3."""
+    from matplotlib.figure import Figure
+
+    p = result.plant
+    fig = Figure(figsize=(6, 5.5))
+    ax = fig.add_subplot()
+    ref = p.reference.xbar * 1e3
+    ax.plot(ref[:, 0], ref[:, 1], "--", color="0.6", lw=1, label="reference")
+    ax.plot(p.x[:, 0] * 1e3, p.x[:, 1] * 1e3, "k-", lw=1.5, label="true path")
+    for name, X in reversed(list(result.estimates.items())):   # observer drawn last, on top
+        ax.plot(X[0][:, 0] * 1e3, X[0][:, 1] * 1e3, ":", color=COLOURS.get(name), lw=1.2,
+                alpha=0.5 if name == "lm" else 1.0,
+                label=f"{name} estimate (seed {result.seeds[0]})")
+    ax.plot(*p.x[0, :2] * 1e3, "ko", ms=5, label="true start")
+    for name, X in result.estimates.items():
+        ax.plot(*X[0][0, :2] * 1e3, "s", color=COLOURS.get(name), ms=4)
+    ax.set_xlabel("p_x (mm)")
+    ax.set_ylabel("p_y (mm)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="best")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def plot_errors(result: SimulationResult, title: str = ""):
+    """Estimation error over time (norm and per axis, mm, first seed), like Fig. 4."""
+    from matplotlib.figure import Figure
+
+    p = result.plant
+    fig = Figure(figsize=(7, 7))
+    axs = fig.subplots(3, 1, sharex=True)
+    for name, X in reversed(list(result.estimates.items())):
+        e = (p.x - X[0]) * 1e3
+        c = COLOURS.get(name)
+        axs[0].plot(p.t, np.linalg.norm(e, axis=1), color=c, lw=0.8, label=name)
+        axs[1].plot(p.t, e[:, 0], color=c, lw=0.8, label=name)
+        axs[2].plot(p.t, e[:, 1], color=c, lw=0.8, label=name)
+        conv = result.metrics[name][0].convergence_s
+        if math.isfinite(conv):
+            axs[0].axvline(conv, color=c, ls="--", lw=0.8)
+    axs[0].set_yscale("log")
+    axs[0].set_ylabel("|e| (mm)")
+    axs[1].set_ylabel("e_x (mm)")
+    axs[2].set_ylabel("e_y (mm)")
+    axs[2].set_xlabel("t (s)")
+    axs[0].set_title(title + "  (dashed: convergence time)", fontsize=9)
+    axs[0].legend(fontsize=7)
+    for a in axs:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def plot_roa(roa: RegionOfAttraction, title: str = ""):
+    """Region of attraction: convergence time per initial error, red where it fails."""
+    import matplotlib
+    from matplotlib.figure import Figure
+
+    names = list(roa.converged)
+    fig = Figure(figsize=(4.2 * len(names), 4.2))
+    axs = fig.subplots(1, len(names), squeeze=False)
+    off = roa.offsets * 1e3
+    ext = [off[..., 0].min(), off[..., 0].max(), off[..., 1].min(), off[..., 1].max()]
+    step = (off[0, 1, 0] - off[0, 0, 0]) / 2
+    ext = [ext[0] - step, ext[1] + step, ext[2] - step, ext[3] + step]
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="tab:red")
+    vmax = max([np.nanmax(v) for v in roa.convergence_s.values() if np.isfinite(v).any()],
+               default=1.0)
+    for a, name in zip(axs[0], names, strict=True):
+        im = a.imshow(np.ma.masked_invalid(roa.convergence_s[name]), origin="lower", extent=ext,
+                      cmap=cmap, vmin=0, vmax=vmax)
+        a.set_title(f"{name}: {roa.fraction[name] * 100:.0f} % converge (red: not)", fontsize=9)
+        a.set_xlabel("initial error e_x(0) (mm)")
+        a.set_ylabel("initial error e_y(0) (mm)")
+        fig.colorbar(im, ax=a, label="convergence time (s)", shrink=0.8)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return fig
