@@ -139,6 +139,16 @@ def _title(args, model, gain, ic_mm) -> str:
             f"noise {args.noise * 1e6:g} uT, delta {args.delta * 100:g} %, gain {gain.kind}")
 
 
+PAPER_DELTA_PARAMS = ("eta", "R", "m_r", "m_a")
+
+
+def _delta_params(args, model) -> list[str]:
+    """--delta-params, or the paper's eta, R, m_r, m_a that the model has."""
+    if args.delta_params is None:
+        return [p for p in PAPER_DELTA_PARAMS if p in model.parameter_names]
+    return [s for s in args.delta_params.split(",") if s]
+
+
 def _ic(args):
     if args.ic is None:
         return [-5.0, 5.0]
@@ -154,16 +164,16 @@ def cmd_run(args) -> int:
                                       "roller starts at its first point)"))
     ic_mm = _ic(args)
     ref = _reference(args, model, ic_mm)
-    x0 = ref.xbar[0] if args.scenario not in sim.SCENARIOS else np.array(ic_mm) * 1e-3
+    x0 = ref.xbar[0]  # every reference starts at its first point (the IC for built-in shapes)
     ic_mm = list(np.asarray(x0) * 1e3)
     seeds = range(args.seed0, args.seed0 + args.seeds)
     bar = _Progress(args.seeds * len(names), "simulate", args.quiet)
     t0 = time.perf_counter()
     try:
-        res = sim.simulate(model, ref, gain, x0=x0, xhat0=np.array(_floats(args.xhat0, "--xhat0",
-                                                                               2)) * 1e-3,
+        xhat0 = sim.planar_state(model, np.array(_floats(args.xhat0, "--xhat0", 2)) * 1e-3)[0]
+        res = sim.simulate(model, ref, gain, x0=x0, xhat0=xhat0,
                            estimators=names, seeds=seeds, delta=args.delta,
-                           delta_params=[s for s in args.delta_params.split(",") if s],
+                           delta_params=_delta_params(args, model),
                            sensors=_sensors(args), sensing_rate=args.sensing_rate,
                            options=_options(args),
                            metric_options=sim.MetricOptions(args.threshold * 1e-3, args.window),
@@ -208,7 +218,7 @@ def cmd_roa(args) -> int:
             estimators=names, seed=args.seed0, sensors=_sensors(args),
             sensing_rate=args.sensing_rate, options=_options(args),
             threshold=args.threshold * 1e-3, delta=args.delta,
-            delta_params=[s for s in args.delta_params.split(",") if s], progress=bar)
+            delta_params=_delta_params(args, model), progress=bar)
     finally:
         bar.close()
     data = roa.to_json()
@@ -277,7 +287,7 @@ def cmd_section3(args) -> int:
     seeds = list(range(args.seed0, args.seed0 + args.seeds))
     sensors0 = _sensors(args)
     opts = _options(args)
-    dparams = [s for s in args.delta_params.split(",") if s]
+    dparams = _delta_params(args, model)
     mopts = sim.MetricOptions(args.threshold * 1e-3, args.window)
     plants: dict = {}
     done: dict = {}
@@ -424,8 +434,9 @@ def add_command(sub) -> None:
     g.add_argument("--delta", type=float, default=0.0,
                    help="modelling error: the plant's --delta-params are (1 + delta) times the "
                         "observer's (0.1 = 10 %%; default 0)")
-    g.add_argument("--delta-params", default="eta,R,m_r,m_a", metavar="NAME,...",
-                   help="parameters carrying the modelling error (default: %(default)s)")
+    g.add_argument("--delta-params", default=None, metavar="NAME,...",
+                   help="parameters carrying the modelling error (default: the paper's eta, R, "
+                        "m_r, m_a that the model has)")
     g.add_argument("--seeds", type=int, default=None, help="Monte Carlo seeds (default: 5; "
                    "section3: 2, its Fig. 3(e) sweep 1)")
     g.add_argument("--seed0", type=int, default=0, help="first seed (default: 0)")

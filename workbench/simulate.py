@@ -281,36 +281,32 @@ class Reference:
 
 
 def _check_scenario(model: Model) -> None:
+    """References are planar paths in the first two states: U's scenario coordinates must
+    be (in-plane heading, [further direction angles, held at 0], phase)."""
     if model.U is None:
         raise ModelError(f"model {model.name}: no feed-forward law U(x, r, theta) to drive it")
     names = [s.name for s in model.scenario]
-    if names != ["heading", "phase"] or model.n_x < 2:
+    if model.n_x < 2 or len(names) < 2 or names[0] not in ("heading", "azimuth") \
+            or names[-1] != "phase":
         raise ModelError(received(
             f"model {model.name} scenario coordinates", names,
-            "['heading', 'phase'] (planar rolling) for the trajectory references"))
+            "(heading or azimuth, [further direction angles], phase) for the planar "
+            "trajectory references"))
 
 
-def heading_phase(t: np.ndarray, xbar: np.ndarray, frequency: float) -> np.ndarray:
-    """Scenario coordinates r = (heading, phase) for a planar reference.
+def scenario_r(model: Model, heading: np.ndarray, phase: np.ndarray) -> np.ndarray:
+    """Scenario coordinates (N, n_r): heading, 0 for the further direction angles, phase."""
+    heading = np.asarray(heading, float).reshape(-1)
+    mid = np.zeros((heading.size, len(model.scenario) - 2))
+    return np.column_stack([heading, mid, np.broadcast_to(phase, heading.shape)])
 
-    heading = direction from each reference point toward the next (the last one
-    repeats; where the reference stands still the previous heading is kept), rad;
-    phase = 2π·frequency·t, rad.
 
-    Returns
-    -------
-    ndarray, shape (N, 2)
-    """
-    d = np.diff(xbar[:, :2], axis=0)
-    moving = np.hypot(d[:, 0], d[:, 1]) > 1e-15
-    psi = np.arctan2(d[:, 1], d[:, 0])
-    # keep the last heading over stand-stills (forward fill, vectorised)
-    idx = np.where(moving, np.arange(len(psi)), 0)
-    np.maximum.accumulate(idx, out=idx)
-    first = np.argmax(moving) if moving.any() else 0
-    psi = np.where(np.arange(len(psi)) < first, psi[first], psi[idx])
-    psi = np.append(psi, psi[-1] if len(psi) else 0.0)
-    return np.column_stack([psi, 2 * np.pi * frequency * t])
+def planar_state(model: Model, xy) -> np.ndarray:
+    """Full states (N, n_x) from planar points (N, 2), m: further states at mid-workspace."""
+    xy = np.atleast_2d(np.asarray(xy, float))
+    x = np.repeat(model.workspace.mean(axis=1)[None, :], len(xy), axis=0)
+    x[:, :2] = xy[:, :2]
+    return x
 
 
 def _path(kind: str, start: np.ndarray, centre: np.ndarray, size: float) -> np.ndarray:
@@ -348,8 +344,8 @@ def nominal_speed(model: Model, x: np.ndarray, heading: float, theta=None, n: in
     _check_scenario(model)
     th = model.theta_nominal if theta is None else np.asarray(theta, float)
     phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    r = np.vstack([np.full(n, heading), phi])
-    X = np.tile(np.asarray(x, float).reshape(-1, 1), (1, n))
+    r = scenario_r(model, np.full(n, heading), phi).T
+    X = np.tile(planar_state(model, np.asarray(x, float).ravel()[:2]).reshape(-1, 1), (1, n))
     u = model.U.map(n)(X, r, th)
     v = np.array(model.f.map(n)(X, u, th))
     return float(np.mean(v[0] * math.cos(heading) + v[1] * math.sin(heading)))
@@ -416,10 +412,8 @@ def make_reference(model: Model, kind: str, start: Sequence[float], *, duration:
     # of a closed path the chord is still the tangent)
     k = np.clip(np.searchsorted(s_path, s, side="right") - 1, 0, len(seg) - 1)
     tang = path[k + 1] - path[k]
-    r = np.column_stack([np.arctan2(tang[:, 1], tang[:, 0]), 2 * np.pi * frequency * t])
-    xfull = np.zeros((len(t), model.n_x))
-    xfull[:, :2] = xbar
-    return Reference(kind, t, xfull, r)
+    r = scenario_r(model, np.arctan2(tang[:, 1], tang[:, 0]), 2 * np.pi * frequency * t)
+    return Reference(kind, t, planar_state(model, xbar), r)
 
 
 def reference_from_csv(model: Model, path: str | Path, *, duration: float | None = None,
@@ -472,10 +466,8 @@ def reference_from_csv(model: Model, path: str | Path, *, duration: float | None
     d = pts[k] - xbar
     close = np.hypot(d[:, 0], d[:, 1]) < 1e-12
     d[close] = (pts[k] - pts[k - 1])[close]
-    r = np.column_stack([np.arctan2(d[:, 1], d[:, 0]), 2 * np.pi * frequency * t])
-    xfull = np.zeros((len(t), model.n_x))
-    xfull[:, :2] = xbar
-    return Reference(p.stem, t, xfull, r)
+    r = scenario_r(model, np.arctan2(d[:, 1], d[:, 0]), 2 * np.pi * frequency * t)
+    return Reference(p.stem, t, planar_state(model, xbar), r)
 
 
 # =========================================================================== plant
@@ -1156,8 +1148,8 @@ def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
     z = measure(plant, sensors, seed)
     g = np.linspace(-extent, extent, n)
     off = np.stack(np.meshgrid(g, g, indexing="xy"), axis=-1)          # [iy, ix, :]
-    starts = np.zeros((model.n_x, n * n))
-    starts[:2] = (np.asarray(x0, float)[:2, None] + off.reshape(-1, 2).T)
+    starts = np.repeat(np.asarray(x0, float).reshape(-1, 1), n * n, axis=1)
+    starts[:2] += off.reshape(-1, 2).T
     var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
     last = max(int(round(plant.sensing_rate)), 1)
     conv, fin, frac, tconv = {}, {}, {}, {}
