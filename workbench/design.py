@@ -41,7 +41,7 @@ DEFAULTS: dict[str, dict[str, object]] = {
     "gains": {"structure": "diagonal-jt", "grid": 11, "delta": 0.2, "gain_bound": None,
               "r_points": "", "vary": ""},
     "simulation": {"scenario": "circle", "duration": 30.0, "seeds": 3, "noise": 10e-6,
-                   "delta": 0.1, "estimators": "observer,ekf,lm"},
+                   "delta": 0.1, "estimators": "observer,ekf,lm", "max_mae_mm": 5.0},
     "codegen": {"real": "double", "integrator": "euler", "compile": True, "checks": 200,
                 "actuator_field": "", "dipole_inputs": "", "actuator_mass": "",
                 "actuator_radius": "", "phase": ""},
@@ -291,6 +291,11 @@ def run_design(model: str = "milliroller", out: str | Path = "design", *,
                           "n_seeds": agg.get("n_seeds")}
         verdict = "; ".join(f"{n} MAE {r['mae_mm']:.3g} mm" for n, r in rows.items()
                             if isinstance(r["mae_mm"], float))
+        limit = float(cfg["simulation"]["max_mae_mm"])
+        obs = rows.get("observer", {}).get("mae_mm")
+        if isinstance(obs, float) and not obs <= limit:
+            raise WorkbenchError(f"observer MAE {obs:.3g} mm exceeds simulation.max_mae_mm = "
+                                 f"{limit:g} mm ({verdict})")
         return verdict, rows
 
     def codegen_stage():
@@ -331,7 +336,7 @@ def run_design(model: str = "milliroller", out: str | Path = "design", *,
             gains_summary)),
         ("simulation", lambda: cli_stage("simulation", [
             "simulate", *margs, "--gain", str(tmp / "gains"), "--out",
-            str(tmp / "simulation"), *_flags(s)], sim_summary)),
+            str(tmp / "simulation"), *_flags(s, skip=("max_mae_mm",))], sim_summary)),
         ("codegen", codegen_stage),
     ]
     try:
