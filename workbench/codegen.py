@@ -45,6 +45,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import ModelError, ParameterError, SelectionError, received
+from .gains import load_gain  # noqa: F401  (re-exported: the one gain-directory reader)
 
 TEMPLATES = Path(__file__).parent / "templates"
 
@@ -221,41 +222,6 @@ class GeneratedCode:
 
 
 # --------------------------------------------------------------------------- gains
-def load_gain(gain_dir: str | Path) -> tuple[ca.Function, dict]:
-    """Read a gain design directory (``gain.casadi`` + ``gains.json``).
-
-    Returns
-    -------
-    L : casadi.Function
-        ``L(x, u, theta) -> L`` of shape (n_x, n_y_sel).
-    info : dict
-        The content of ``gains.json``.
-
-    Raises
-    ------
-    ParameterError
-        If a file is missing or malformed.
-    """
-    d = Path(gain_dir)
-    gfile, jfile = d / "gain.casadi", d / "gains.json"
-    for p in (gfile, jfile):
-        if not p.is_file():
-            raise ParameterError(received("--gain", str(d), f"a gain directory with {p.name}"))
-    try:
-        info = json.loads(jfile.read_text())
-    except json.JSONDecodeError as exc:
-        raise ParameterError(f"{jfile.name}: not valid JSON ({exc})") from None
-    if not isinstance(info, dict) or not isinstance(info.get("outputs"), list):
-        raise ParameterError(received("gains.json outputs", info.get("outputs")
-                                      if isinstance(info, dict) else info,
-                                      "a list of output names"))
-    try:
-        L = ca.Function.load(str(gfile))
-    except RuntimeError as exc:
-        raise ParameterError(f"{gfile.name}: not a saved casadi.Function ({exc})") from None
-    return L, info
-
-
 def model_for_gain(model, info: dict):
     """Select the gain's outputs on ``model`` and check that they fit.
 

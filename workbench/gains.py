@@ -1113,20 +1113,35 @@ def save_design(design: GainDesign, directory: str | Path, report_html: str | No
 
 
 def load_gain(directory: str | Path) -> tuple[ca.Function, dict]:
-    """Read a gain design directory: ``(L, gains_json)``.
+    """Read a gain design directory, the contract every consumer uses: ``(L, gains_json)``.
+
+    ``L`` is the saved ``casadi.Function`` ``L(x, u, theta) -> (n_x, n_y_sel)``;
+    ``gains_json["outputs"]`` names its columns (``model.select(components=...)``).
 
     Raises
     ------
     ParameterError
-        When the directory holds no feasible design.
+        A missing file, unreadable JSON, no output list, an unloadable function, or a
+        directory whose design was infeasible (no ``gain.casadi``).
     """
     d = Path(directory)
+    gfile, jfile = d / GAIN_FILE, d / JSON_FILE
+    if not jfile.is_file():
+        raise ParameterError(received("gain directory", str(d),
+                                      f"a directory holding {GAIN_FILE} and {JSON_FILE}"))
     try:
-        meta = json.loads((d / JSON_FILE).read_text())
-    except FileNotFoundError:
-        raise ParameterError(received("gain directory", str(d), f"a directory with {JSON_FILE}")) \
-            from None
-    if not (d / GAIN_FILE).is_file():
+        meta = json.loads(jfile.read_text())
+    except json.JSONDecodeError as exc:
+        raise ParameterError(f"{jfile}: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("outputs"), list) \
+            or not meta["outputs"]:
+        raise ParameterError(received(f"{jfile}: outputs", meta.get("outputs") if
+                                      isinstance(meta, dict) else meta, "a list of output names"))
+    if not gfile.is_file():
         raise ParameterError(received(f"{d}/{GAIN_FILE}", meta.get("verdict"),
                                       "a feasible design (verdict 'feasible')"))
-    return ca.Function.load(str(d / GAIN_FILE)), meta
+    try:
+        L = ca.Function.load(str(gfile))
+    except RuntimeError as exc:
+        raise ParameterError(f"{gfile}: not a saved casadi.Function ({exc})") from None
+    return L, meta

@@ -21,7 +21,6 @@ error come in as arguments; the CLI supplies the milli-roller values as defaults
 from __future__ import annotations
 
 import csv
-import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -32,6 +31,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import ModelError, ParameterError, received
+from .gains import load_gain as read_gain_dir
 from .model import Model
 
 EstimatorName = Literal["observer", "ekf", "lm"]
@@ -186,22 +186,10 @@ def load_gain(model: Model, directory: str | Path) -> tuple[Model, Gain]:
         Missing files, unreadable JSON, or an L whose shape does not fit the outputs.
     """
     d = Path(directory)
-    fn_path, js_path = d / "gain.casadi", d / "gains.json"
-    if not fn_path.is_file() or not js_path.is_file():
-        raise ParameterError(received("gain directory", str(d),
-                                      "a directory holding gain.casadi and gains.json"))
-    try:
-        info = json.loads(js_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ParameterError(f"{js_path}: not valid JSON ({exc})") from None
-    outputs = info.get("outputs")
-    if not isinstance(outputs, list) or not outputs:
-        raise ParameterError(received(f"{js_path}: outputs", outputs, "a list of output names"))
+    L, info = read_gain_dir(d)
+    outputs = info["outputs"]
     sel = model.select(components=outputs)
-    try:
-        L = ca.Function.load(str(fn_path))
-    except RuntimeError as exc:
-        raise ParameterError(f"{fn_path}: cannot load the CasADi function ({exc})") from None
+    fn_path = d / "gain.casadi"
     want_in = [(sel.n_x, 1), (sel.n_u, 1), (sel.n_theta, 1)]
     got_in = [tuple(L.size_in(i)) for i in range(L.n_in())]
     if got_in != want_in or tuple(L.size_out(0)) != (sel.n_x, sel.n_y):
