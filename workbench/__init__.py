@@ -1,12 +1,34 @@
 """Symbolic-to-code observer design workbench.
 
-Data flow: model (``models/``) -> derivatives -> observability -> gains -> simulation
--> codegen -> report. ``workbench`` never imports ``models``; models are found by name
-through the ``workbench.models`` entry point or loaded from a directory.
+Data flow: model (``models/``) -> observability -> gains -> simulation -> codegen ->
+design report. ``workbench`` never imports ``models``; models are found by name through
+the ``workbench.models`` entry point or loaded from a directory.
+
+The stage functions below are imported on first use, so ``import workbench`` stays fast
+(cvxpy and matplotlib load only with the stages that need them).
 """
+
+import importlib
 
 from .errors import ModelError, ParameterError, SelectionError, WorkbenchError
 from .model import Model, available_models, load_model
+
+_LAZY = {
+    "observability_map": "observability", "observability_maps": "observability",
+    "fig2": "observability", "select_sensors": "observability",
+    "scenario_grid": "gains", "synthesize_gains": "gains", "load_gain": "gains",
+    "make_reference": "simulate", "simulate": "simulate",
+    "region_of_attraction": "simulate",
+    "generate_c": "codegen",
+    "run_design": "design",
+}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module 'workbench' has no attribute {name!r}")
+
 
 __all__ = [
     "Model",
@@ -16,4 +38,5 @@ __all__ = [
     "WorkbenchError",
     "available_models",
     "load_model",
+    *_LAZY,
 ]
