@@ -5,7 +5,9 @@ design report. ``workbench`` never imports ``models``; models are found by name 
 the ``workbench.models`` entry point or loaded from a directory.
 
 The stage functions below are imported on first use, so ``import workbench`` stays fast
-(cvxpy and matplotlib load only with the stages that need them).
+(cvxpy and matplotlib load only with the stages that need them). ``simulate`` is both a
+module and its main function: use ``from workbench import simulate as sim`` and
+``sim.simulate(...)``.
 """
 
 import importlib
@@ -17,7 +19,7 @@ _LAZY = {
     "observability_map": "observability", "observability_maps": "observability",
     "fig2": "observability", "select_sensors": "observability",
     "scenario_grid": "gains", "synthesize_gains": "gains", "load_gain": "gains",
-    "make_reference": "simulate", "simulate": "simulate",
+    "make_reference": "simulate",
     "region_of_attraction": "simulate",
     "generate_c": "codegen",
     "run_design": "design",
