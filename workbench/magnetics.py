@@ -3,6 +3,21 @@
 Equation numbers refer to Micheal et al., RA-L 2022.
 """
 
+import numpy as np
+
+from .errors import ParameterError, received
+from .model import Signal
+
+#: The inputs of a rotating-permanent-magnet actuator: dipole and unit rotation axis.
+ACTUATOR_INPUTS = (
+    Signal("m_a_x", "A*m^2", "actuator dipole, x"),
+    Signal("m_a_y", "A*m^2", "actuator dipole, y"),
+    Signal("m_a_z", "A*m^2", "actuator dipole, z"),
+    Signal("Omega_hat_x", "1", "actuator rotation axis (unit), x"),
+    Signal("Omega_hat_y", "1", "actuator rotation axis (unit), y"),
+    Signal("Omega_hat_z", "1", "actuator rotation axis (unit), z"),
+)
+
 
 def dipole_field(ops, r, m, mu0):
     """Field of a point dipole ``m`` at offset ``r`` from it, eq. (1) (even in ``r``).
@@ -48,3 +63,25 @@ def sensor_grid(pitch_x, pitch_y, z_s, rows, cols):
         ((c - (cols - 1) / 2) * pitch_x, (r - (rows - 1) / 2) * pitch_y, z_s)
         for r in range(rows) for c in range(cols)
     ]
+
+
+def check_actuator_inputs(v) -> None:
+    """Input-file check for :data:`ACTUATOR_INPUTS`: a unit axis and a non-zero dipole."""
+    axis = np.array([v["Omega_hat_x"], v["Omega_hat_y"], v["Omega_hat_z"]])
+    if abs(np.linalg.norm(axis) - 1) > 1e-6:
+        raise ParameterError(received(
+            "inputs.Omega_hat", axis.tolist(),
+            f"a unit rotation axis (|Omega_hat| = 1 within 1e-6, got {np.linalg.norm(axis):.6g})"))
+    dipole = [v["m_a_x"], v["m_a_y"], v["m_a_z"]]
+    if np.linalg.norm(dipole) == 0:
+        raise ParameterError(received("inputs.m_a", dipole, "a non-zero actuator dipole"))
+
+
+def check_sensors_outside_magnet(grid, R_a: float, key: str = "parameters.z_s",
+                                 value=None) -> None:
+    """Every sensor centre (n_s, 3), m, must lie outside the actuator sphere of radius R_a."""
+    inside = np.linalg.norm(np.asarray(grid, float), axis=1) <= R_a
+    if inside.any():
+        raise ParameterError(received(
+            key, value, f"every sensor outside the actuator magnet (radius R_a = {R_a:g} m); "
+                        f"sensor {int(np.argmax(inside))} is inside it"))

@@ -14,7 +14,15 @@ from pathlib import Path
 import numpy as np
 
 from workbench.errors import ParameterError, received
-from workbench.magnetics import dipole_field, field_map, rotating_actuator_input, sensor_grid
+from workbench.magnetics import (
+    ACTUATOR_INPUTS,
+    check_actuator_inputs,
+    check_sensors_outside_magnet,
+    dipole_field,
+    field_map,
+    rotating_actuator_input,
+    sensor_grid,
+)
 from workbench.model import ExtraSpec, ModelDefinition, ParameterSpec, Signal, StructureSpec
 
 HERE = Path(__file__).parent
@@ -25,15 +33,7 @@ STATES = (
     Signal("p_z", "m", "swimmer centre, z (height above the magnet centre)"),
 )
 
-INPUTS = (
-    Signal("m_a_x", "A*m^2", "actuator dipole, x"),
-    Signal("m_a_y", "A*m^2", "actuator dipole, y"),
-    Signal("m_a_z", "A*m^2", "actuator dipole, z"),
-    Signal("Omega_hat_x", "1", "actuator rotation axis (unit), x"),
-    Signal("Omega_hat_y", "1", "actuator rotation axis (unit), y"),
-    Signal("Omega_hat_z", "1", "actuator rotation axis (unit), z"),
-    Signal("f_rot", "Hz", "actuator rotation frequency"),
-)
+INPUTS = (*ACTUATOR_INPUTS, Signal("f_rot", "Hz", "actuator rotation frequency"))
 
 PARAMETERS = (
     ParameterSpec("R_s", "m", "hydrodynamic radius of the swimmer (Stokes sphere)", gt=0,
@@ -119,19 +119,11 @@ def feedforward(ops, x, r, th):
 def check(v, structure):
     grid = np.array(sensor_grid(v["pitch_x"], v["pitch_y"], v["z_s"],
                                 structure["sensor_rows"], structure["sensor_cols"]))
-    inside = np.linalg.norm(grid, axis=1) <= v["R_a"]
-    if inside.any():
-        raise ParameterError(received(
-            "parameters.z_s", v["z_s"],
-            f"every sensor outside the actuator magnet (radius R_a = {v['R_a']:g} m); "
-            f"sensor {int(np.argmax(inside))} is inside it"))
+    check_sensors_outside_magnet(grid, v["R_a"], value=v["z_s"])
 
 
 def check_inputs(v):
-    axis = np.array([v["Omega_hat_x"], v["Omega_hat_y"], v["Omega_hat_z"]])
-    if abs(np.linalg.norm(axis) - 1) > 1e-6:
-        raise ParameterError(received("inputs.Omega_hat", axis.tolist(),
-                                      "a unit rotation axis (|Omega_hat| = 1 within 1e-6)"))
+    check_actuator_inputs(v)
     if v["f_rot"] < 0:
         raise ParameterError(received("inputs.f_rot", v["f_rot"], "a frequency >= 0 Hz"))
 

@@ -14,7 +14,15 @@ from pathlib import Path
 import numpy as np
 
 from workbench.errors import ParameterError, received
-from workbench.magnetics import dipole_field, field_map, rotating_actuator_input, sensor_grid
+from workbench.magnetics import (
+    ACTUATOR_INPUTS,
+    check_actuator_inputs,
+    check_sensors_outside_magnet,
+    dipole_field,
+    field_map,
+    rotating_actuator_input,
+    sensor_grid,
+)
 from workbench.model import ExtraSpec, ModelDefinition, ParameterSpec, Signal, StructureSpec
 
 HERE = Path(__file__).parent
@@ -24,14 +32,7 @@ STATES = (
     Signal("p_y", "m", "roller centre, y"),
 )
 
-INPUTS = (
-    Signal("m_a_x", "A*m^2", "actuator dipole, x"),
-    Signal("m_a_y", "A*m^2", "actuator dipole, y"),
-    Signal("m_a_z", "A*m^2", "actuator dipole, z"),
-    Signal("Omega_hat_x", "1", "actuator rotation axis (unit), x"),
-    Signal("Omega_hat_y", "1", "actuator rotation axis (unit), y"),
-    Signal("Omega_hat_z", "1", "actuator rotation axis (unit), z"),
-)
+INPUTS = ACTUATOR_INPUTS
 
 PARAMETERS = (
     ParameterSpec("R", "m", "roller radius", gt=0, source="paper: 5 mm diameter"),
@@ -202,23 +203,7 @@ def check(v, structure):
             f"z_r = {v['z_r']:g} m (else the roller runs into the sensors)"))
     grid = np.array(sensor_grid(v["pitch_x"], v["pitch_y"], v["z_s"],
                                 structure["sensor_rows"], structure["sensor_cols"]))
-    inside = np.linalg.norm(grid, axis=1) <= v["R_a"]
-    if inside.any():
-        raise ParameterError(received(
-            "parameters.z_s", v["z_s"],
-            f"every sensor outside the actuator magnet (radius R_a = {v['R_a']:g} m); "
-            f"sensor {int(np.argmax(inside))} is inside it"))
-
-
-def check_inputs(v):
-    axis = np.array([v["Omega_hat_x"], v["Omega_hat_y"], v["Omega_hat_z"]])
-    if abs(np.linalg.norm(axis) - 1) > 1e-6:
-        raise ParameterError(received(
-            "inputs.Omega_hat", axis.tolist(),
-            f"a unit rotation axis (|Omega_hat| = 1 within 1e-6, got {np.linalg.norm(axis):.6g})"))
-    if np.linalg.norm([v["m_a_x"], v["m_a_y"], v["m_a_z"]]) == 0:
-        raise ParameterError(received("inputs.m_a", [v["m_a_x"], v["m_a_y"], v["m_a_z"]],
-                                      "a non-zero actuator dipole"))
+    check_sensors_outside_magnet(grid, v["R_a"], value=v["z_s"])
 
 
 def definition() -> ModelDefinition:
@@ -235,7 +220,7 @@ def definition() -> ModelDefinition:
         equations=equations,
         params_file=HERE / "params.toml",
         check=check,
-        check_inputs=check_inputs,
+        check_inputs=check_actuator_inputs,
         extras=(ExtraSpec("b_act", "b_act", "T",
                           "actuator field at every sensor (the pre-calculated map, eq. (1))"),),
         feedforward=feedforward,
