@@ -108,6 +108,15 @@ def load_config(path: str | Path | None = None) -> dict[str, dict[str, object]]:
     return cfg
 
 
+def model_config(model) -> dict[str, dict[str, object]]:
+    """The design config a model package ships (``design.toml`` beside its parameter
+    file), validated; the defaults where it has none. ``model``: a Model or a name/path."""
+    if not hasattr(model, "params_source"):
+        model = load_model(model)
+    own = Path(model.params_source).parent / "design.toml"
+    return load_config(own if own.is_file() else None)
+
+
 def _unknown(key, known, where):
     close = difflib.get_close_matches(key, known, n=1)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
@@ -222,11 +231,8 @@ def run_design(model: str = "milliroller", out: str | Path = "design", *,
         ``ok`` is False when a stage failed; the report and the stage outputs up to the
         failure are still written (the output directory appears only complete).
     """
-    if config is None:
-        own = Path(load_model(model, params=params, overrides=overrides).params_source)
-        own = own.parent / "design.toml"
-        config = load_config(own if own.is_file() else None)
-    cfg = config
+    cfg = config if config is not None else model_config(
+        load_model(model, params=params, overrides=overrides))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
