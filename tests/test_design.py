@@ -89,3 +89,18 @@ def test_failing_stage_stops_the_pipeline_and_the_report_says_why(tmp_path):
     # simulation and codegen skipped: each in the verdict table and in its own section
     assert html.count("an earlier stage failed") == 4
     assert not (out / "generated").exists()
+
+
+def test_output_directory_is_never_a_users_folder(tmp_path, monkeypatch):
+    """The output is replaced as a whole: refuse the working directory and foreign files."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(wb.ParameterError, match="not the working directory"):
+        run_design("milliroller", ".", config=load_config(write(tmp_path, SMALL)),
+                   progress=False)
+    own = tmp_path / "project"
+    own.mkdir()
+    (own / "thesis.tex").write_text("keep me")
+    with pytest.raises(wb.ParameterError, match="holds other files"):
+        run_design("milliroller", own, config=load_config(write(tmp_path, SMALL)),
+                   progress=False)
+    assert (own / "thesis.tex").read_text() == "keep me"

@@ -46,10 +46,21 @@ def parse_int_list(text: str | None, key: str) -> list[int] | None:
         raise SelectionError(received(key, text, "comma-separated integers, e.g. 0,5,10")) from None
 
 
-def model_from_args(args) -> object:
-    """Load the model named by ``args`` with overrides and output selection applied."""
+def nonnegative_int(text: str) -> int:
+    """argparse type for seeds and counts: an integer >= 0 (else a usage error, exit 2)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0; instead received {text!r}")
+    return value
+
+
+def parse_overrides(items) -> dict[str, float]:
+    """``--set KEY=VALUE`` items as a mapping of parameter name to number (SI)."""
     overrides = {}
-    for item in args.overrides:
+    for item in items:
         key, sep, value = item.partition("=")
         if not sep:
             raise ParameterError(received("--set", item, "KEY=VALUE"))
@@ -57,7 +68,12 @@ def model_from_args(args) -> object:
             overrides[key.strip()] = float(value)
         except ValueError:
             raise ParameterError(received(f"--set {key.strip()}", value, "a number")) from None
-    model = load_model(args.model, params=args.params, overrides=overrides)
+    return overrides
+
+
+def model_from_args(args) -> object:
+    """Load the model named by ``args`` with overrides and output selection applied."""
+    model = load_model(args.model, params=args.params, overrides=parse_overrides(args.overrides))
     sensors = parse_int_list(getattr(args, "sensors", None), "--sensors")
     comps = getattr(args, "components", None)
     components = None
@@ -92,8 +108,10 @@ def cmd_model_show(args) -> int:
     rows = [(p["name"], p["unit"], f"{p['nominal']:.6g}", p["source"]) for p in d["parameters"]]
     out += ["parameters theta", _fmt_table(rows, ["name", "unit", "nominal", "source"]), ""]
     out += ["structure: " + ", ".join(f"{k} = {v}" for k, v in d["structure"].items())]
-    out += ["workspace: " + ", ".join(f"{k} in [{lo * 1e3:g}, {hi * 1e3:g}] mm"
-                                       for k, (lo, hi) in d["workspace"].items()), ""]
+    units = dict(zip(model.state_names, model.state_units, strict=True))
+    out += ["workspace: " + ", ".join(
+        f"{k} in [{lo * 1e3:g}, {hi * 1e3:g}] mm" if units[k] == "m" else
+        f"{k} in [{lo:g}, {hi:g}] {units[k]}" for k, (lo, hi) in d["workspace"].items()), ""]
     out += ["equations (paper numbers in brackets)"]
     for e in model.equations():
         out += [f"[{e.eq or '-'}] {e.name}: {e.description}"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .cli import add_model_options, model_from_args
+from .cli import add_model_options, model_from_args, parse_overrides
 
 
 def cmd_design(args) -> int:
@@ -13,7 +13,7 @@ def cmd_design(args) -> int:
 
     model_from_args(args)  # validate model, parameters and overrides before any work
     config = load_config(args.config) if args.config is not None else None
-    overrides = dict(item.split("=", 1) for item in args.overrides)
+    overrides = parse_overrides(args.overrides)
     result = run_design(args.model, args.out, config=config, params=args.params,
                         overrides=overrides, progress=not args.quiet)
     status = "complete" if result.ok else "FAILED"

@@ -12,7 +12,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from .cli import add_model_options, add_selection_options, model_from_args, parse_int_list
+from .cli import (
+    add_model_options,
+    add_selection_options,
+    model_from_args,
+    nonnegative_int,
+    parse_int_list,
+)
 from .errors import ParameterError, received
 
 DEFAULT_VARY = "eta,R,m_r,m_a"
@@ -135,7 +141,8 @@ def add_command(sub) -> None:
     p.add_argument("--validation-samples", type=int, default=400000, metavar="N",
                    help="check a random subset of N scenarios of the refined grid (seeded by "
                         "--seed); 0 checks all of it (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the first cutting-plane subset")
+    p.add_argument("--seed", type=nonnegative_int, default=0,
+                   help="seed of the first cutting-plane subset")
     p.add_argument("--no-report", action="store_true", help="skip DIR/report.html")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",

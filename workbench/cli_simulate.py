@@ -26,7 +26,13 @@ from pathlib import Path
 import numpy as np
 
 from . import simulate as sim
-from .cli import add_model_options, add_selection_options, model_from_args, write_json
+from .cli import (
+    add_model_options,
+    add_selection_options,
+    model_from_args,
+    nonnegative_int,
+    write_json,
+)
 from .errors import ParameterError, received
 
 MODES = ("run", "section3", "roa")
@@ -439,7 +445,7 @@ def add_command(sub) -> None:
                         "m_r, m_a that the model has)")
     g.add_argument("--seeds", type=int, default=None, help="Monte Carlo seeds (default: 5; "
                    "section3: 2, its Fig. 3(e) sweep 1)")
-    g.add_argument("--seed0", type=int, default=0, help="first seed (default: 0)")
+    g.add_argument("--seed0", type=nonnegative_int, default=0, help="first seed (default: 0)")
     s = p.add_argument_group("sensors (defaults: MLX90393)")
     s.add_argument("--noise", type=float, default=10e-6,
                    help="Gaussian noise std per field component, T (default: 10e-6)")

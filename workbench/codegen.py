@@ -46,6 +46,7 @@ import numpy as np
 
 from .errors import ModelError, ParameterError, SelectionError, received
 from .gains import load_gain  # noqa: F401  (re-exported: the one gain-directory reader)
+from .outdir import check_output_dir, install_dir, staging_dir
 
 TEMPLATES = Path(__file__).parent / "templates"
 
@@ -608,22 +609,12 @@ def generate_c(model, L: ca.Function, out: str | Path, options: CodegenOptions |
         raise ParameterError(received("prefix", prefix, "a C identifier prefix"))
     fns = {name: _renamed(fn, prefix + name)
            for name, fn in build_functions(model, L, options).items()}
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    tmp.chmod(0o755)
+    out = check_output_dir(out, "manifest.json")
+    tmp = staging_dir(out)
     try:
         files = _emit(model, L, fns, options, prefix, tmp, gain_dir, command, gain_command)
         manifest = json.loads((tmp / "manifest.json").read_text())
-        if out.exists():
-            old = out.with_name(f".{out.name}.old")
-            if old.exists():
-                shutil.rmtree(old)
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old)
-        else:
-            tmp.rename(out)
+        install_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

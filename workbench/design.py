@@ -12,14 +12,12 @@ from __future__ import annotations
 
 import base64
 import contextlib
-import difflib
 import io
 import json
 import math
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 import tomllib
 from collections.abc import Mapping
@@ -31,7 +29,8 @@ import numpy as np
 
 from . import report as rep
 from .errors import ParameterError, WorkbenchError, received
-from .model import load_model
+from .model import _unknown, load_model
+from .outdir import check_output_dir, install_dir, staging_dir
 
 #: Every key a design config may set, with its default. Keys map to the stage's CLI flag
 #: ``--<key with - for _>``; None or "" leaves the stage's own default. A model package may
@@ -113,15 +112,8 @@ def model_config(model) -> dict[str, dict[str, object]]:
     file), validated; the defaults where it has none. ``model``: a Model or a name/path."""
     if not hasattr(model, "params_source"):
         model = load_model(model)
-    own = Path(model.params_source).parent / "design.toml"
+    own = Path(model.definition.params_file).parent / "design.toml"
     return load_config(own if own.is_file() else None)
-
-
-def _unknown(key, known, where):
-    close = difflib.get_close_matches(key, known, n=1)
-    hint = f" (did you mean {close[0]!r}?)" if close else ""
-    return ParameterError(f"{where}{key}: unknown key{hint}; expected one of "
-                          f"{', '.join(sorted(known))}")
 
 
 def _check_type(key, value, default):
@@ -187,7 +179,7 @@ def _check_generated(gen: Path, real: str, checks: int, rng) -> dict:
     man = json.loads((gen / "manifest.json").read_text())
     sources = sorted(str(p) for p in gen.glob("*_funcs.c"))
     lib = gen.parent / f"_{gen.name}_check.so"
-    cmd = ["gcc", "-std=c99", *compile_flags(real), "-O2", "-shared", "-fPIC",
+    cmd = ["gcc", *compile_flags(real), "-O2", "-shared", "-fPIC",
            f"-Dcasadi_real={real}", *sources, "-o", str(lib), "-lm"]
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
@@ -210,7 +202,7 @@ def _check_generated(gen: Path, real: str, checks: int, rng) -> dict:
             worst[name] = err
     finally:
         lib.unlink(missing_ok=True)
-    return {"compile": " ".join(cmd[:3 + len(compile_flags(real))]) + " ...",
+    return {"compile": " ".join(cmd[:2 + len(compile_flags(real))]) + " ...",
             "max_rel_error": worst, "checks": checks}
 
 
@@ -233,9 +225,8 @@ def run_design(model: str = "milliroller", out: str | Path = "design", *,
     """
     cfg = config if config is not None else model_config(
         load_model(model, params=params, overrides=overrides))
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
+    out = check_output_dir(out, "report.html")
+    tmp = staging_dir(out)
     margs = _model_args(model, params, overrides)
     stages: list[StageResult] = []
     cc = shutil.which("gcc")
@@ -354,9 +345,7 @@ def run_design(model: str = "milliroller", out: str | Path = "design", *,
             failed = not stage(i, name, fn)
         html = design_report(model, stages, tmp, cfg)
         (tmp / "report.html").write_text(html)
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.replace(out)
+        install_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

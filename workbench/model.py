@@ -556,7 +556,7 @@ def load_model(name_or_path: str | Path = "milliroller", *, params: str | Path |
     path = Path(params) if params is not None else d.params_file
     try:
         raw = tomllib.loads(path.read_text())
-    except FileNotFoundError:
+    except (FileNotFoundError, IsADirectoryError):
         raise ParameterError(received("params", str(path), "an existing TOML file")) from None
     except tomllib.TOMLDecodeError as exc:
         raise ParameterError(f"{path}: not valid TOML ({exc})") from None
