@@ -21,8 +21,6 @@ from .cli import (
 )
 from .errors import ParameterError, received
 
-DEFAULT_VARY = "eta,R,m_r,m_a"
-
 
 def _floats_positive(text: str, key: str) -> float:
     try:
@@ -40,12 +38,8 @@ def cmd_gains(args) -> int:
     model = model_from_args(args)
     grid = args.grid
     r_points = parse_int_list(args.r_points, "--r-points")
-    if args.vary is None:  # the milli-roller's names where the model has them all
-        vary = DEFAULT_VARY.split(",")
-        if not set(vary) <= set(model.parameter_names):
-            print(f"workbench gains: model {model.name} lacks some of {DEFAULT_VARY}; "
-                  "no parameter vertices (pass --vary)", file=sys.stderr)
-            vary = []
+    if args.vary is None:  # the model's own uncertain parameters
+        vary = list(model.definition.uncertain)
     else:
         vary = [v.strip() for v in args.vary.split(",") if v.strip()]
     for key, v, lo in (("--grid", grid, 2), ("--validation-factor", args.validation_factor, 1)):
@@ -123,8 +117,8 @@ def add_command(sub) -> None:
                         "(default: %(default)s = 20 %%; 0 for the nominal model only)")
     p.add_argument("--vary", default=None, metavar="NAME,...",
                    help="parameters given +-delta, all 2^k corners plus nominal; '' for none "
-                        f"(default: {DEFAULT_VARY}, the paper's eta, R, |m|, |m_a|, when the "
-                        "model has them)")
+                        "(default: the model's uncertain parameters; milli-roller: the paper's "
+                        "eta, R, m_r, m_a)")
     p.add_argument("--gain-bound", type=lambda s: _floats_positive(s, "--gain-bound"),
                    default=20.0, metavar="MM_PER_S",
                    help="bound on the std of sensor noise the gain injects into each state "

@@ -145,13 +145,10 @@ def _title(args, model, gain, ic_mm) -> str:
             f"noise {args.noise * 1e6:g} uT, delta {args.delta * 100:g} %, gain {gain.kind}")
 
 
-PAPER_DELTA_PARAMS = ("eta", "R", "m_r", "m_a")
-
-
 def _delta_params(args, model) -> list[str]:
-    """--delta-params, or the paper's eta, R, m_r, m_a that the model has."""
+    """--delta-params, or the model's uncertain parameters (milli-roller: eta, R, m_r, m_a)."""
     if args.delta_params is None:
-        return [p for p in PAPER_DELTA_PARAMS if p in model.parameter_names]
+        return list(model.definition.uncertain)
     return [s for s in args.delta_params.split(",") if s]
 
 
@@ -441,8 +438,8 @@ def add_command(sub) -> None:
                    help="modelling error: the plant's --delta-params are (1 + delta) times the "
                         "observer's (0.1 = 10 %%; default 0)")
     g.add_argument("--delta-params", default=None, metavar="NAME,...",
-                   help="parameters carrying the modelling error (default: the paper's eta, R, "
-                        "m_r, m_a that the model has)")
+                   help="parameters carrying the modelling error (default: the model's "
+                        "uncertain parameters; milli-roller: eta, R, m_r, m_a)")
     g.add_argument("--seeds", type=int, default=None, help="Monte Carlo seeds (default: 5; "
                    "section3: 2, its Fig. 3(e) sweep 1)")
     g.add_argument("--seed0", type=nonnegative_int, default=0, help="first seed (default: 0)")

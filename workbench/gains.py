@@ -51,6 +51,7 @@ import cvxpy as cp
 import numpy as np
 
 from .errors import ParameterError, SelectionError, SolverError, received
+from .gainfile import GAIN_FILE, JSON_FILE, load_gain  # noqa: F401  (re-export)
 
 Structure = Literal["diagonal", "diagonal-jt", "full"]
 STRUCTURES: tuple[str, ...] = get_args(Structure)
@@ -1073,8 +1074,6 @@ def _infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged
 
 
 # --------------------------------------------------------------------------- gain files
-GAIN_FILE = "gain.casadi"
-JSON_FILE = "gains.json"
 REPORT_FILE = "report.html"
 
 
@@ -1110,38 +1109,3 @@ def save_design(design: GainDesign, directory: str | Path, report_html: str | No
     data = json.dumps(design.to_json(), indent=2)
     atomic(JSON_FILE, lambda p: Path(p).write_text(data))
     return d
-
-
-def load_gain(directory: str | Path) -> tuple[ca.Function, dict]:
-    """Read a gain design directory, the contract every consumer uses: ``(L, gains_json)``.
-
-    ``L`` is the saved ``casadi.Function`` ``L(x, u, theta) -> (n_x, n_y_sel)``;
-    ``gains_json["outputs"]`` names its columns (``model.select(components=...)``).
-
-    Raises
-    ------
-    ParameterError
-        A missing file, unreadable JSON, no output list, an unloadable function, or a
-        directory whose design was infeasible (no ``gain.casadi``).
-    """
-    d = Path(directory)
-    gfile, jfile = d / GAIN_FILE, d / JSON_FILE
-    if not jfile.is_file():
-        raise ParameterError(received("gain directory", str(d),
-                                      f"a directory holding {GAIN_FILE} and {JSON_FILE}"))
-    try:
-        meta = json.loads(jfile.read_text())
-    except json.JSONDecodeError as exc:
-        raise ParameterError(f"{jfile}: not valid JSON ({exc})") from None
-    if not isinstance(meta, dict) or not isinstance(meta.get("outputs"), list) \
-            or not meta["outputs"]:
-        raise ParameterError(received(f"{jfile}: outputs", meta.get("outputs") if
-                                      isinstance(meta, dict) else meta, "a list of output names"))
-    if not gfile.is_file():
-        raise ParameterError(received(f"{d}/{GAIN_FILE}", meta.get("verdict"),
-                                      "a feasible design (verdict 'feasible')"))
-    try:
-        L = ca.Function.load(str(gfile))
-    except RuntimeError as exc:
-        raise ParameterError(f"{gfile}: not a saved casadi.Function ({exc})") from None
-    return L, meta

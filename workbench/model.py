@@ -142,6 +142,11 @@ class ModelDefinition:
         of eq. (13), where ``r`` holds the scenario coordinates named in ``scenario``
         (for the milli-roller: rolling heading and actuator phase, rad). Later stages
         sweep ``r`` to cover "every input the actuator produces".
+    uncertain : tuple of str
+        Parameters that modelling-error studies vary by default (gain vertices,
+        simulated plant mismatch); for the milli-roller the paper's eta, R, |m|, |m_a|.
+    deviations : str
+        Repository path of the model's notes (equations, deviations, parameters).
     check_inputs : callable
         ``check_inputs(values)`` raises :class:`ParameterError` for an input vector
         that breaks the model's assumptions (e.g. a non-unit rotation axis).
@@ -161,6 +166,7 @@ class ModelDefinition:
     extras: tuple[ExtraSpec, ...] = ()
     feedforward: Callable[..., object] | None = None
     scenario: tuple[Signal, ...] = ()
+    uncertain: tuple[str, ...] = ()
     deviations: str = ""
 
 

@@ -31,7 +31,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import ModelError, ParameterError, received
-from .gains import load_gain as read_gain_dir
+from .gainfile import load_gain as read_gain_dir
 from .model import Model
 
 EstimatorName = Literal["observer", "ekf", "lm"]

@@ -147,5 +147,6 @@ def definition() -> ModelDefinition:
         scenario=(Signal("azimuth", "rad", "swimming direction, from +x toward +y"),
                   Signal("elevation", "rad", "swimming direction above the x-y plane"),
                   Signal("phase", "rad", "actuator rotation angle")),
+        uncertain=("eta", "m_s", "m_a"),
         deviations="docs/model-helical.md",
     )

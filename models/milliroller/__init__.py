@@ -226,5 +226,6 @@ def definition() -> ModelDefinition:
         feedforward=feedforward,
         scenario=(Signal("heading", "rad", "rolling direction, from +x toward +y"),
                   Signal("phase", "rad", "actuator rotation angle exp(phase S(Omega_hat))")),
+        uncertain=("eta", "R", "m_r", "m_a"),
         deviations="docs/model.md",
     )
