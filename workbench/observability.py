@@ -415,13 +415,6 @@ def nominal_inputs(model) -> InputSet:
                     description="nominal input u_nominal of the parameter file")
 
 
-def fixed_inputs(model, u) -> InputSet:
-    u = np.asarray(u, float).ravel()
-    if u.shape != (model.n_u,) or not np.isfinite(u).all():
-        raise ParameterError(received("u", u.tolist(), f"{model.n_u} finite numbers"))
-    return InputSet("fixed", u=u, description="fixed input u = " + np.array2string(u, precision=4))
-
-
 def scenario_inputs(model, samples: Mapping[str, int] | Sequence[int] | None = None,
                     values: Mapping[str, Sequence[float]] | None = None) -> InputSet:
     """Full-factorial samples of the scenario coordinates r of the input law U(x, r, theta).
@@ -1029,7 +1022,8 @@ class SensorSelection:
                 "best_sets": [list(b) for b in self.best_sets],
                 "best_sigma_min_worst": np.asarray(self.best_sigma_min_worst).tolist(),
                 "exact_k": list(self.exact_k),
-                "fraction_of_full": (np.asarray(self.best_sigma_min_worst) / self.full).tolist(),
+                "fraction_of_full": ((np.asarray(self.best_sigma_min_worst) / self.full).tolist()
+                                     if self.full > 0 else None),  # unobservable array
                 "full_array_sigma_min_worst": self.full, "k95": self.k95,
                 "criterion": "max over sensor sets of min over grid points and input samples "
                              "of sigma_min(O), noise-normalised scaling" if self.scaling == "noise"

@@ -34,9 +34,7 @@ from .errors import ModelError, ParameterError, received
 from .gainfile import load_gain as read_gain_dir
 from .model import Model
 
-EstimatorName = Literal["observer", "ekf", "lm"]
 ESTIMATORS: tuple[str, ...] = ("observer", "ekf", "lm")
-ScenarioKind = Literal["circle", "square", "sine"]
 SCENARIOS: tuple[str, ...] = ("circle", "square", "sine")
 CHUNK = 1024  # samples per map/mapaccum call: building one for a whole horizon costs more
 
