@@ -171,16 +171,45 @@ def _model_args(model: str, params, overrides) -> list[str]:
     return args
 
 
-def _check_generated(gen: Path, real: str, checks: int, rng) -> dict:
+def _physical_inputs(model, fn: ca.Function, rng) -> list[np.ndarray]:
+    """Inputs of a generated function near the operating envelope, chosen by input name:
+    states uniform over the workspace, ``u`` from the feed-forward law, ``y`` from ``h``,
+    ``theta`` within 1 % of nominal, ``dt`` the 0.94 kHz period, masks all valid; any other
+    input standard normal."""
+    lo, hi = model.workspace[:, 0], model.workspace[:, 1]
+    x = lo + (hi - lo) * rng.uniform(size=model.n_x)
+    th = model.theta_nominal * (1 + 0.01 * rng.standard_normal(model.n_theta))
+    r = rng.uniform(0, 2 * np.pi, len(model.scenario)) if model.U is not None else None
+    u = np.array(model.U(x, r, th)).ravel() if r is not None else model.u_nominal
+    y = np.array(model.h(x + 1e-3 * rng.standard_normal(model.n_x), u, th)).ravel()
+    by_name = {"theta": th, "u": u, "y": y, "dt": np.array([1 / 940]), "r": r,
+               "valid": np.ones(model.n_y)}
+    args = []
+    for i in range(fn.n_in()):
+        name, size = fn.name_in(i), fn.size_in(i)
+        if name.startswith("x"):
+            v = lo + (hi - lo) * rng.uniform(size=model.n_x)
+        else:
+            v = by_name.get(name)
+        if v is None or np.size(v) != size[0] * size[1]:
+            v = rng.standard_normal(size[0] * size[1])
+        args.append(np.asarray(v, float).reshape(size, order="F"))
+    return args
+
+
+def _check_generated(gen: Path, real: str, checks: int, model, rng) -> dict:
     """Compile the generated C strictly, load it with casadi.external and compare each
-    function with its ``.casadi`` twin on random inputs."""
+    function with its ``.casadi`` twin on inputs near the operating envelope.
+
+    The error of an output is max |C - CasADi| over its entries divided by its largest
+    |CasADi| entry; non-finite entries must agree in place."""
     from .codegen import compile_flags
 
     man = json.loads((gen / "manifest.json").read_text())
     sources = sorted(str(p) for p in gen.glob("*_funcs.c"))
     lib = gen.parent / f"_{gen.name}_check.so"
-    cmd = ["gcc", *compile_flags(real), "-O2", "-shared", "-fPIC",
-           f"-Dcasadi_real={real}", *sources, "-o", str(lib), "-lm"]
+    cmd = ["gcc", *compile_flags(real), "-O2", "-shared", "-fPIC", *sources, "-o", str(lib),
+           "-lm"]
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         raise WorkbenchError(f"strict compile failed: {r.stderr.strip()[:400]}")
@@ -191,19 +220,22 @@ def _check_generated(gen: Path, real: str, checks: int, rng) -> dict:
             ext = ca.external(info["symbol"], str(lib))
             err = 0.0
             for _ in range(checks):
-                args = [rng.normal(size=twin.size_in(i)) for i in range(twin.n_in())]
-                a, b = twin.call(args), ext.call(args)
-                for va, vb in zip(a, b, strict=True):
+                args = _physical_inputs(model, twin, rng)
+                for va, vb in zip(twin.call(args), ext.call(args), strict=True):
                     va, vb = np.array(va), np.array(vb)
-                    fin = np.isfinite(va) & np.isfinite(vb)
-                    scale = np.maximum(np.abs(va[fin]), 1e-300)
+                    fin = np.isfinite(va)
+                    if not np.array_equal(fin, np.isfinite(vb)):
+                        err = math.inf
+                        continue
                     if fin.any():
-                        err = max(err, float(np.max(np.abs(va[fin] - vb[fin]) / scale)))
+                        scale = max(float(np.max(np.abs(va[fin]))), 1e-300)
+                        err = max(err, float(np.max(np.abs(va[fin] - vb[fin]))) / scale)
             worst[name] = err
     finally:
         lib.unlink(missing_ok=True)
-    return {"compile": " ".join(cmd[:2 + len(compile_flags(real))]) + " ...",
-            "max_rel_error": worst, "checks": checks}
+    return {"compile": " ".join(cmd[:1 + len(compile_flags(real))]) + " ...",
+            "max_rel_error": worst, "checks": checks,
+            "inputs": "states over the workspace, u = U(x, r), y = h(x), theta within 1 %"}
 
 
 def run_design(model: str = "milliroller", out: str | Path = "design", *,
@@ -309,6 +341,7 @@ def run_design(model: str = "milliroller", out: str | Path = "design", *,
                                     for k, v in man["functions"].items()}}
         if cfg["codegen"]["compile"] and cc:
             chk = _check_generated(gen, man["real"], int(cfg["codegen"]["checks"]),
+                                   load_model(model, params=params, overrides=overrides),
                                    np.random.default_rng(0))
             summary["check"] = chk
             bound = 1e-9 if man["real"] == "double" else 1e-3
@@ -316,7 +349,8 @@ def run_design(model: str = "milliroller", out: str | Path = "design", *,
             if worst > bound:
                 return "failed", f"C differs from CasADi: max rel error {worst:.3g}", summary
             verdict = (f"{len(man['functions'])} functions, strict {man['real']} build, C == "
-                       f"CasADi on {chk['checks']} random inputs (max rel error {worst:.2g})")
+                       f"CasADi on {chk['checks']} inputs in the operating envelope (max rel error "
+                       f"{worst:.2g})")
         else:
             verdict = f"{len(man['functions'])} functions ({man['real']}); " + (
                 "no C compiler: compile check skipped" if not cc else "compile check off")
