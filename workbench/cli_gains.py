@@ -36,7 +36,9 @@ def cmd_gains(args) -> int:
     from . import gains as g
 
     model = model_from_args(args)
-    grid = args.grid
+    # default: 11 points per axis for a planar state (121 positions); a 3D state keeps
+    # about as many positions (5 per axis) instead of 11^3
+    grid = args.grid if args.grid is not None else max(3, int(round(121 ** (1 / model.n_x))))
     r_points = parse_int_list(args.r_points, "--r-points")
     if args.vary is None:  # the model's own uncertain parameters
         vary = list(model.definition.uncertain)
@@ -106,9 +108,10 @@ def add_command(sub) -> None:
                    help="diagonal: L = diag(l) on n_x outputs (the paper's; chosen automatically "
                         "when more are selected); diagonal-jt: L = diag(Lambda) J_h^T Sigma^-1, "
                         "state-dependent; full: constant n_x x n_y L (default: %(default)s)")
-    p.add_argument("--grid", type=int, default=11,
-                   help="points per state across the workspace bounds, inclusive "
-                        "(default: %(default)s, 5 mm steps on the 50 mm milli-roller workspace)")
+    p.add_argument("--grid", type=int, default=None,
+                   help="points per state across the workspace bounds, inclusive (default: "
+                        "about 121 positions: 11 per axis for 2 states, i.e. 5 mm steps on the "
+                        "50 mm milli-roller workspace; 5 per axis for 3 states)")
     p.add_argument("--r-points", default=None, metavar="N,M,...",
                    help="points per coordinate of U's r over a full turn [0, 2pi) "
                         "(milli-roller: heading,phase; default: 8 each)")
