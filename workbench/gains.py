@@ -360,6 +360,21 @@ def _partials(model) -> tuple[ca.Function, ca.Function]:
     return fx, hx
 
 
+def _scenario_symbols(model):
+    """Symbols of one scenario and the linearisation there: ``(x, r, θ_k, θ̄, ū, A, C, W)``.
+
+    The plant sees u_k = U(x, r, θ_k), the observer ū = U(x, r, θ̄); A = ∂f/∂x and
+    C = ∂h/∂x at the plant (u held fixed, then substituted); W = Σ⁻¹.
+    """
+    x, th = model.x, model.theta
+    r = ca.SX.sym("r", model.U.size1_in(1))
+    tk = ca.SX.sym("theta_k", model.n_theta)
+    uk, ub = model.U(x, r, tk), model.U(x, r, th)
+    fx, hx = _partials(model)
+    W = ca.diag(ca.DM(1.0 / np.asarray(model.noise_std) ** 2))
+    return x, r, tk, th, ub, fx(x, uk, tk), hx(x, uk, tk), W
+
+
 def _design_function(model, structure: Structure) -> ca.Function:
     """``(x, r, θ_k, θ̄) -> (A, G, Γ)``, all SI.
 
@@ -367,28 +382,16 @@ def _design_function(model, structure: Structure) -> ca.Function:
     outputs for ``diagonal`` and ``full``, Jᵀ Σ⁻¹ ∂h/∂x for ``diagonal-jt`` (J at the
     observer's ū, θ̄); Γ = Jᵀ Σ⁻¹ J the observer-side output Gram matrix.
     """
-    x, th = model.x, model.theta
-    r = ca.SX.sym("r", model.U.size1_in(1))
-    tk = ca.SX.sym("theta_k", model.n_theta)
-    uk, ub = model.U(x, r, tk), model.U(x, r, th)
-    fx, hx = _partials(model)
-    A, C = fx(x, uk, tk), hx(x, uk, tk)
-    J = hx(x, ub, th)
-    W = ca.diag(ca.DM(1.0 / np.asarray(model.noise_std) ** 2))
+    x, r, tk, th, ub, A, C, W = _scenario_symbols(model)
+    J = _partials(model)[1](x, ub, th)
     G = J.T @ W @ C if structure == "diagonal-jt" else C
     return ca.Function("design_data", [x, r, tk, th], [A, G, J.T @ W @ J])
 
 
 def _check_function(model, L: ca.Function) -> ca.Function:
     """``(x, r, θ_k, θ̄) -> (A_cl, CᵀΣ⁻¹C, diag(L C))`` with the gain function ``L`` itself."""
-    x, th = model.x, model.theta
-    r = ca.SX.sym("r", model.U.size1_in(1))
-    tk = ca.SX.sym("theta_k", model.n_theta)
-    uk, ub = model.U(x, r, tk), model.U(x, r, th)
-    fx, hx = _partials(model)
-    A, C = fx(x, uk, tk), hx(x, uk, tk)
+    x, r, tk, th, ub, A, C, W = _scenario_symbols(model)
     LC = L(x, ub, th) @ C
-    W = ca.diag(ca.DM(1.0 / np.asarray(model.noise_std) ** 2))
     return ca.Function("check_data", [x, r, tk, th], [A - LC, C.T @ W @ C, ca.diag(LC)])
 
 
