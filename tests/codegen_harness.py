@@ -346,13 +346,14 @@ int main(void) {
 M4_FLAGS = ["-mcpu=cortex-m4", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard", "-mthumb"]
 
 
+#: Programs the Cortex-M4 build and QEMU run need (tests/tools.py names their packages).
+M4_TOOLS = ("arm-none-eabi-gcc", "arm-none-eabi-size", "qemu-system-arm")
+
+
 def m4_tools() -> str | None:
-    """Reason the Cortex-M4 run cannot happen here, or None."""
-    for tool in ("arm-none-eabi-gcc", "arm-none-eabi-size", "qemu-system-arm"):
-        if shutil.which(tool) is None:
-            return (f"{tool} not installed (Debian: gcc-arm-none-eabi libnewlib-arm-none-eabi "
-                    "qemu-system-arm; .ci/run installs them)")
-    return None
+    """Reason the Cortex-M4 run cannot happen here, or None (for the benchmark)."""
+    missing = [t for t in M4_TOOLS if shutil.which(t) is None]
+    return f"{', '.join(missing)} not installed (.ci/run installs them)" if missing else None
 
 
 def m4_vectors_header(inputs: list[np.ndarray], n_vec: int) -> str:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import ctypes
 import json
 import shlex
-import shutil
 import subprocess
 from concurrent.futures import ThreadPoolExecutor
 
@@ -20,21 +19,23 @@ import pytest
 from codegen_harness import (
     EPS_FLOAT,
     HAL,
+    M4_TOOLS,
     ROOT,
     SANITIZER_MAIN,
     build_and_run_m4,
     default_options,
     float_bound,
     load_c_function,
-    m4_tools,
     random_inputs,
     singular_inputs,
     write_currents_type,
 )
+from tools import require_tools
 
 import workbench as wb
 from workbench import codegen as cg
 from workbench.cli import main as cli_main
+from workbench.simulate import Gain, observer_step
 
 N_RANDOM = 1000
 SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer"]
@@ -56,6 +57,7 @@ def gain_dir(model, tmp_path_factory):
 @pytest.fixture(scope="module")
 def builds(model, gain_dir, tmp_path_factory):
     """Generated code and shared libraries: double and float euler (default), double rk4."""
+    require_tools("gcc")
     L, info = cg.load_gain(gain_dir)
     m = cg.model_for_gain(model, info)
     codes = {}
@@ -87,9 +89,8 @@ def test_strict_compile_float_and_double(builds):
             assert "sqrtf(" in text
 
 
-def test_compiles_with_clang_if_installed(builds, tmp_path):
-    if shutil.which("clang") is None:
-        pytest.skip("clang not installed")
+def test_compiles_with_clang(builds, tmp_path):
+    require_tools("clang")
     for (real, _), (code, _) in builds.items():
         cg.build_shared(code, tmp_path / f"clang_{real}.so", cc="clang")
 
@@ -397,14 +398,10 @@ def run_sil(model, code, lib, L, T=5.0):
 
 
 def _simulation_stage_observer(model, L, Ts):
-    """The simulation stage's observer (13), one Euler step per sample, if it is there."""
-    try:
-        from workbench.simulate import Gain, observer_step
-        gain = Gain(L=L, kind="design", alpha=ALPHA, outputs=tuple(model.output_names),
-                    source="test")
-        return observer_step(model, gain, Ts, 1, integrator="euler", schedule="reference")
-    except (ImportError, TypeError):
-        return None
+    """The simulation stage's observer (13), one Euler step per sample."""
+    gain = Gain(L=L, kind="design", alpha=ALPHA, outputs=tuple(model.output_names),
+                source="test")
+    return observer_step(model, gain, Ts, 1, integrator="euler", schedule="reference")
 
 
 @pytest.fixture(scope="module")
@@ -419,8 +416,7 @@ def test_sil_double_tracks_circle_and_matches_python(model, builds, gain_fn):
     # C loop == Python observer to 1 um (measured: 2e-18 m)
     assert np.max(np.linalg.norm(xc - xp, axis=1)) < 1e-6
     # ... and == the simulation stage's observer step (workbench.simulate), fed the same data
-    if _simulation_stage_observer(model, gain_fn, 1.064e-3) is not None:
-        assert np.max(np.linalg.norm(xc - log[:, 8:10], axis=1)) < 1e-6
+    assert np.max(np.linalg.norm(xc - log[:, 8:10], axis=1)) < 1e-6
     # the estimate converges from the centre to the roller (I.C.2, 7 mm away) and tracks it
     err = np.linalg.norm(xc - xt, axis=1)
     assert err[0] > 5e-3
@@ -446,9 +442,7 @@ def test_sil_float_within_bound(model, builds, gain_fn):
 
 # --------------------------------------------------------------------------- M4F
 def test_cortex_m4_qemu_matches_host(model, builds, tmp_path):
-    reason = m4_tools()
-    if reason:
-        pytest.skip(reason)
+    require_tools(*M4_TOOLS)
     code, lib = builds["float", "euler"]
     fn = code.functions["obs_step"]
     rng = np.random.default_rng(6)
@@ -528,10 +522,7 @@ def test_committed_default_build_exists():
 
 def test_generic_second_model_compiles_and_matches(tmp_path):
     """workbench.codegen names no milli-roller quantity: any model package works."""
-    pkg = ROOT / "models" / "helical"
-    if not (pkg / "__init__.py").is_file():
-        pytest.skip("no second model package in models/")
-    m = wb.load_model(pkg)
+    m = wb.load_model(ROOT / "models" / "helical")
     L = cg.gauss_newton_gain(m, 2.0)
     code = cg.generate_c(m, L, tmp_path / "out", cg.CodegenOptions())
     lib = cg.build_shared(code, tmp_path / "lib.so", opt="-O1")

@@ -67,16 +67,12 @@ def test_euler_discretisation_error_is_bounded_but_not_zero(model, pinv, circle6
 
 @pytest.fixture(scope="module")
 def gain_dir(tmp_path_factory):
-    """A small certified design from ``workbench gains`` (skipped if that stage is absent)."""
-    try:
-        import workbench.cli_gains  # noqa: F401
-    except ImportError:
-        pytest.skip("workbench gains (workbench/cli_gains.py) not available: no certified gain")
+    """A small certified design from ``workbench gains``: an infeasible design is a failure."""
     out = tmp_path_factory.mktemp("gain") / "g"
     rc = main(["gains", "--grid", "5", "--r-points", "4,4", "--quiet", "--no-report",
                "--out", str(out)])
-    if rc != 0 or not (out / "gain.casadi").is_file():
-        pytest.skip(f"workbench gains gave no feasible design (exit {rc})")
+    assert rc == 0, f"workbench gains gave no feasible design (exit {rc})"
+    assert (out / "gain.casadi").is_file()
     return out
 
 
