@@ -15,6 +15,7 @@ import pytest
 import workbench as wb
 from workbench import simulate as sim
 from workbench.cli import main
+from workbench.cli.simulate import section3_table
 
 IC2 = (-5e-3, 5e-3)
 EARTH = (0.0, 20e-6, -44e-6)
@@ -306,7 +307,6 @@ def test_cli_roa_small(tmp_path):
 
 
 def test_section3_cases_carry_the_papers_numbers():
-    from workbench.cli_simulate import section3_table
     cases = sim.section3_cases()
     ids = {c["id"]: c for c in cases}
     assert ids["fig3a"]["paper"]["mae_xy_mm"] == [2.03, 0.66]

@@ -42,9 +42,9 @@ import tempfile
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Literal
 
 import casadi as ca
 import cvxpy as cp
@@ -52,303 +52,20 @@ import numpy as np
 
 from .errors import ParameterError, SelectionError, SolverError, received
 from .gainfile import GAIN_FILE, JSON_FILE, load_gain  # noqa: F401  (re-export)
-
-Structure = Literal["diagonal", "diagonal-jt", "full"]
-STRUCTURES: tuple[str, ...] = get_args(Structure)
-
-#: Chunk size (scenarios) of one mapped CasADi evaluation.
-CHUNK = 20000
-
-
-# --------------------------------------------------------------------------- scenarios
-@dataclass(frozen=True)
-class ScenarioSet:
-    """A product set of scenarios: positions × scenario coordinates r × parameter vertices.
-
-    The flat scenario index is ``k = (i_position * n_r + i_r) * n_vertices + i_vertex``;
-    with ``subset`` the set holds only those flat indices of the product (scenario k is
-    product index ``subset[k]``).
-
-    Attributes
-    ----------
-    positions : ndarray, shape (n_p, n_x)
-        States (SI, for the milli-roller positions in m).
-    r : ndarray, shape (n_r, n_rc)
-        Coordinates of the feed-forward law U(x, r, θ) (rad for the milli-roller:
-        heading, actuator phase).
-    thetas : ndarray, shape (n_v, n_theta)
-        Plant parameter vectors (the modelling-error vertices), SI.
-    vertex_labels : tuple of str
-        One label per vertex ("nominal", "eta+ R- m_r+ m_a-", ...).
-    theta_nominal : ndarray, shape (n_theta,)
-        The observer's parameters θ̄ (the gain and ū are evaluated there).
-    axes : tuple of ndarray
-        The 1-D grid of each state (SI), for maps; empty for scattered positions.
-    definition : dict
-        What built the set (JSON-serialisable), for reports.
-    """
-
-    positions: np.ndarray
-    r: np.ndarray
-    thetas: np.ndarray
-    vertex_labels: tuple[str, ...]
-    theta_nominal: np.ndarray
-    axes: tuple = ()
-    definition: dict = field(default_factory=dict)
-    subset: np.ndarray | None = None
-
-    @property
-    def n(self) -> int:
-        if self.subset is not None:
-            return len(self.subset)
-        return len(self.positions) * len(self.r) * len(self.thetas)
-
-    @property
-    def shape(self) -> tuple[int, int, int]:
-        """Shape of the full product (n_p, n_r, n_v), also when ``subset`` picks from it."""
-        return len(self.positions), len(self.r), len(self.thetas)
-
-    def unravel(self, k) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Position, r and vertex index of scenario indices ``k`` (0 <= k < n)."""
-        k = np.asarray(k)
-        return np.unravel_index(k if self.subset is None else self.subset[k], self.shape)
-
-    def arrays(self, k) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Column-stacked ``x (n_x, K)``, ``r (n_rc, K)``, ``theta (n_theta, K)`` of indices k."""
-        ip, ir, iv = self.unravel(k)
-        return self.positions[ip].T, self.r[ir].T, self.thetas[iv].T
-
-    def describe(self, k: int) -> dict:
-        """One scenario as plain data (SI)."""
-        ip, ir, iv = (int(i) for i in self.unravel(int(k)))
-        return {"index": int(k), "x": self.positions[ip].tolist(), "r": self.r[ir].tolist(),
-                "vertex": self.vertex_labels[iv]}
-
-
-def parameter_vertices(model, vary: Sequence[str], delta: float):
-    """Nominal θ plus every corner θ_i = θ̄_i (1 ± Δ) of the named parameters.
-
-    Parameters
-    ----------
-    model : Model
-    vary : sequence of str
-        Parameter names (``model.parameter_names``) given the relative error Δ.
-    delta : float
-        Relative modelling error Δ, 0 <= Δ < 1 (0.2 = 20 %).
-
-    Returns
-    -------
-    thetas : ndarray, shape (1 + 2**len(vary), n_theta)
-        The nominal vector first (only it when Δ = 0 or ``vary`` is empty).
-    labels : tuple of str
-    """
-    if isinstance(delta, bool) or not isinstance(delta, int | float) or not 0 <= delta < 1:
-        raise ParameterError(received("delta", delta, "a relative error 0 <= delta < 1"))
-    idx = [model.parameter_index(n) for n in vary]
-    if len(set(idx)) != len(idx):
-        raise ParameterError(received("vary", list(vary), "distinct parameter names"))
-    th0 = np.asarray(model.theta_nominal, float)
-    thetas, labels = [th0], ["nominal"]
-    if delta > 0 and idx:
-        for signs in itertools.product((-1.0, 1.0), repeat=len(idx)):
-            th = th0.copy()
-            th[idx] *= 1.0 + delta * np.array(signs)
-            overrides = {n: float(th[i]) for n, i in zip(vary, idx, strict=True)}
-            model.theta_vector(**overrides)  # validates each value against its spec
-            thetas.append(th)
-            labels.append(" ".join(f"{n}{'+' if s > 0 else '-'}"
-                                   for n, s in zip(vary, signs, strict=True)))
-    return np.array(thetas), tuple(labels)
-
-
-def scenario_grid(model, grid: int | Sequence[int] = 11, r_points: Sequence[int] | None = None,
-                  delta: float = 0.2, vary: Sequence[str] = (), offset: float = 0.0,
-                  workspace: np.ndarray | None = None) -> ScenarioSet:
-    """Workspace grid × scenario coordinates over a full turn × parameter vertices.
-
-    Parameters
-    ----------
-    model : Model
-        Must define a feed-forward law ``model.U``.
-    grid : int or sequence of int
-        Points per state over ``workspace`` bounds (inclusive); >= 2.
-    r_points : sequence of int, optional
-        Points per scenario coordinate of U (``model.scenario``), each swept over a
-        full turn [0, 2π) rad; default 8 per coordinate.
-    delta : float
-        Relative modelling error Δ of the vertices (see :func:`parameter_vertices`).
-    vary : sequence of str
-        Names of the parameters given ±Δ.
-    offset : float
-        Shift of the r grid in steps (0.5 puts every r between two design values:
-        the validation set).
-    workspace : ndarray, shape (n_x, 2), optional
-        Bounds (SI); default ``model.workspace``.
-    """
-    if model.U is None:
-        raise ParameterError(received("model", model.name, "a model with a feed-forward law U"))
-    ws = np.asarray(model.workspace if workspace is None else workspace, float)
-    n_x, n_rc = model.n_x, len(model.scenario) or model.U.size1_in(1)
-    gs = [grid] * n_x if isinstance(grid, int | np.integer) else list(grid)
-    if len(gs) != n_x or any(isinstance(g, bool) or not isinstance(g, int | np.integer) or g < 2
-                             for g in gs):
-        raise ParameterError(received("grid", grid, f"an integer >= 2 or {n_x} of them"))
-    rp = [8] * n_rc if r_points is None else list(r_points)
-    if len(rp) != n_rc or any(isinstance(p, bool) or not isinstance(p, int | np.integer) or p < 1
-                              for p in rp):
-        raise ParameterError(received("r_points", r_points,
-                                      f"{n_rc} integers >= 1 (one per coordinate of U's r)"))
-    axes = tuple(np.linspace(lo, hi, g) for (lo, hi), g in zip(ws, gs, strict=True))
-    positions = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, n_x)
-    r_axes = [(np.arange(p) + offset) * 2 * np.pi / p for p in rp]
-    r = np.stack(np.meshgrid(*r_axes, indexing="ij"), -1).reshape(-1, n_rc)
-    thetas, labels = parameter_vertices(model, vary, delta)
-    definition = {
-        "grid": gs, "workspace": ws.tolist(), "r_points": rp, "r_offset_steps": offset,
-        "r_names": [s.name for s in model.scenario], "delta": delta, "vary": list(vary),
-        "vertices": list(labels), "n_scenarios": len(positions) * len(r) * len(thetas),
-    }
-    return ScenarioSet(positions, r, thetas, labels, np.asarray(model.theta_nominal, float),
-                       axes, definition)
-
-
-def refined_scenarios(design: ScenarioSet, factor: int = 2, samples: int | None = None,
-                      seed: int = 0) -> ScenarioSet:
-    """A validation set: the design grid refined ``factor``-fold in every coordinate.
-
-    Positions get (g − 1)·factor + 1 points per state over the same bounds, every
-    coordinate of r ``factor`` × as many points over the full turn, the vertices are the
-    same. Every (x, r) pair of the design set is removed, so the solver has seen none of
-    the remaining scenarios (all of them lie between design points in at least one
-    coordinate). With ``samples`` a uniformly random subset of that many scenarios is
-    kept (seeded): the refined product grows as factor^(n_x + n_r).
-
-    Parameters
-    ----------
-    design : ScenarioSet
-        Made by :func:`scenario_grid` (needs its ``axes`` and ``definition``).
-    factor : int
-        Refinement, >= 2.
-    samples : int, optional
-        Keep at most this many scenarios (random, without replacement).
-    seed : int
-    """
-    if isinstance(factor, bool) or not isinstance(factor, int) or factor < 2:
-        raise ParameterError(received("factor", factor, "an integer >= 2"))
-    if samples is not None and (isinstance(samples, bool) or not isinstance(samples, int)
-                                or samples < 1):
-        raise ParameterError(received("samples", samples, "a positive integer or None"))
-    d = design.definition
-    if not design.axes or "r_points" not in d:
-        raise ParameterError(received("design", "scattered set", "a set from scenario_grid"))
-    gs = [(len(a) - 1) * factor + 1 for a in design.axes]
-    axes = tuple(np.linspace(a[0], a[-1], g) for a, g in zip(design.axes, gs, strict=True))
-    positions = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
-    rp = [p * factor for p in d["r_points"]]
-    off = d.get("r_offset_steps", 0.0) * factor
-    r_axes = [(np.arange(p) + off) * 2 * np.pi / p for p in rp]
-    r = np.stack(np.meshgrid(*r_axes, indexing="ij"), -1).reshape(-1, len(rp))
-    # (x, r) pairs on the design grid: every per-axis index a multiple of factor
-    on_p = np.all(np.stack(np.unravel_index(np.arange(len(positions)), gs)) % factor == 0, 0)
-    on_r = np.all(np.stack(np.unravel_index(np.arange(len(r)), rp)) % factor == 0, 0)
-    keep_pr = np.flatnonzero(~(on_p[:, None] & on_r[None, :]).ravel())
-    n_v = len(design.thetas)
-    flat = (keep_pr[:, None] * n_v + np.arange(n_v)[None, :]).ravel()
-    total = len(flat)
-    if samples is not None and samples < total:
-        flat = np.sort(np.random.default_rng(seed).choice(flat, size=samples, replace=False))
-    definition = {**d, "grid": gs, "r_points": rp, "r_offset_steps": off,
-                  "refined_from_design": factor, "design_pairs_removed": True,
-                  "n_refined_scenarios": int(total), "samples": samples, "seed": seed,
-                  "n_scenarios": int(len(flat))}
-    return ScenarioSet(positions, r, design.thetas, design.vertex_labels, design.theta_nominal,
-                       axes, definition, subset=flat)
-
-
-# --------------------------------------------------------------------------- gain functions
-def output_jacobian(model) -> ca.Function:
-    """``J(x, u, theta) -> dh/dx``, shape (n_y, n_x), output unit per state unit."""
-    x, u, th = model.x, model.u, model.theta
-    return ca.Function("J_h", [x, u, th], [ca.jacobian(model.h(x, u, th), x)],
-                       ["x", "u", "theta"], ["J"])
-
-
-def gain_function(model, structure: Structure, gain: np.ndarray) -> ca.Function:
-    """The gain of eq. (13) as ``casadi.Function L(x, u, theta) -> L (n_x, n_y)``.
-
-    Parameters
-    ----------
-    model : Model
-        With the output selection the gain acts on (its columns follow
-        ``model.output_names``).
-    structure : {"diagonal", "diagonal-jt", "full"}
-    gain : ndarray
-        ``diagonal``: l, shape (n_x,), state unit / (output unit · s);
-        ``diagonal-jt``: Λ diagonal, shape (n_x,), state unit² / s;
-        ``full``: L, shape (n_x, n_y), state unit / (output unit · s).
-    """
-    _check_structure(structure)
-    x, u, th = model.x, model.u, model.theta
-    g = np.asarray(gain, float)
-    if structure == "diagonal":
-        if model.n_y != model.n_x or g.shape != (model.n_x,):
-            raise SelectionError(received("diagonal gain", g.shape,
-                                          f"{model.n_x} gains on {model.n_x} outputs"))
-        L = ca.SX(ca.DM(np.diag(g)))
-    elif structure == "diagonal-jt":
-        if g.shape != (model.n_x,):
-            raise ParameterError(received("diagonal-jt gain", g.shape, f"shape ({model.n_x},)"))
-        J = ca.jacobian(model.h(x, u, th), x)
-        L = ca.diag(ca.DM(g)) @ J.T @ ca.diag(ca.DM(1.0 / np.asarray(model.noise_std) ** 2))
-    else:
-        if g.shape != (model.n_x, model.n_y):
-            raise ParameterError(received("full gain", g.shape,
-                                          f"shape ({model.n_x}, {model.n_y})"))
-        L = ca.SX(ca.DM(g))
-    return ca.Function("L", [x, u, th], [L], ["x", "u", "theta"], ["L"])
-
-
-def _check_structure(structure) -> None:
-    if structure not in STRUCTURES:
-        raise ParameterError(received("structure", structure, "one of " + ", ".join(STRUCTURES)))
-
-
-# --------------------------------------------------------------------------- bulk evaluation
-def _evaluate(fn: ca.Function, scenarios: ScenarioSet, index: np.ndarray | None = None,
-              progress: bool = False, desc: str = "") -> list[np.ndarray]:
-    """Evaluate ``fn(x, r, theta_v, theta_nom)`` at scenarios, mapped in chunks.
-
-    Returns one array per output, shape (K, rows, cols).
-    """
-    k_all = np.arange(scenarios.n) if index is None else np.asarray(index)
-    K = len(k_all)
-    chunk = min(CHUNK, max(K, 1))
-    mapped = fn.map(chunk)
-    outs = [np.empty((K, fn.size1_out(i), fn.size2_out(i))) for i in range(fn.n_out())]
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=K, desc=desc, unit="scen", leave=False, mininterval=0.5)
-    th0 = scenarios.theta_nominal
-    for start in range(0, K, chunk):
-        k = k_all[start:start + chunk]
-        n = len(k)
-        xs, rs, ths = scenarios.arrays(k)
-        if n < chunk:  # pad the last chunk: one compiled map size for every call
-            pad = chunk - n
-            xs, rs, ths = (np.pad(a, ((0, 0), (0, pad)), mode="edge") for a in (xs, rs, ths))
-        res = mapped(xs, rs, ths, th0)
-        res = res if isinstance(res, tuple | list) else [res]
-        for i, val in enumerate(res):
-            r1, c1 = fn.size1_out(i), fn.size2_out(i)
-            # a mapped output is (rows, chunk*cols), column-major blocks per scenario
-            arr = np.asarray(val).reshape(r1, chunk, c1).transpose(1, 0, 2)
-            outs[i][start:start + n] = arr[:n]
-        if bar is not None:
-            bar.update(n)
-    if bar is not None:
-        bar.close()
-    return outs
+from .gainlaws import (  # noqa: F401  (re-export)
+    STRUCTURES,
+    Structure,
+    _check_structure,
+    gain_function,
+    output_jacobian,
+)
+from .sampling import (  # noqa: F401  (re-export)
+    ScenarioSet,
+    evaluate_scenarios,
+    parameter_vertices,
+    refined_scenarios,
+    scenario_grid,
+)
 
 
 def _partials(model) -> tuple[ca.Function, ca.Function]:
@@ -743,7 +460,7 @@ def default_diagonal_outputs(model, scenarios: ScenarioSet, quantile: float = 10
     nom = ScenarioSet(scenarios.positions, scenarios.r, scenarios.theta_nominal[None],
                       ("nominal",), scenarios.theta_nominal, scenarios.axes)
     fn = _design_function(model, "diagonal")
-    _, C, _ = _evaluate(fn, nom)
+    _, C, _ = evaluate_scenarios(fn, nom)
     scale = np.diff(np.asarray(model.workspace), axis=1).ravel()
     Cs = C / np.asarray(model.noise_std)[None, :, None] * scale[None, None, :]
     if math.comb(model.n_y, n) * math.factorial(n) <= 20000:
@@ -857,7 +574,7 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
     D, Di = np.diag(1 / xs), np.diag(xs)
 
     # -- design data at every scenario (bulk, CasADi map)
-    A, G, Gam = _evaluate(_design_function(model, structure), scenarios, progress=progress,
+    A, G, Gam = evaluate_scenarios(_design_function(model, structure), scenarios, progress=progress,
                           desc="design Jacobians")
     timings["design_jacobians"] = time.perf_counter() - t_start
     As = t_scale * D @ A @ Di
@@ -1025,7 +742,8 @@ def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *
     if P.shape != (model.n_x, model.n_x) or not np.allclose(P, P.T) \
             or np.linalg.eigvalsh(P)[0] <= 0:
         raise ParameterError(received("P", P.tolist(), "a symmetric positive definite matrix"))
-    Acl, Gram, inj = _evaluate(_check_function(model, L), scenarios, progress=progress, desc=desc)
+    Acl, Gram, inj = evaluate_scenarios(_check_function(model, L), scenarios,
+                                        progress=progress, desc=desc)
     max_re = np.linalg.eigvals(Acl).real.max(axis=1)
     al = _local_alpha(Acl, P)
     smin = np.sqrt(np.clip(np.linalg.eigvalsh(Gram)[:, 0], 0, None))
@@ -1041,7 +759,7 @@ def _injected_std(model, L: ca.Function, scenarios: ScenarioSet) -> np.ndarray:
     fn = ca.Function("inj", [x, r, tk, th], [ca.sqrt(ca.sum2(Ls ** 2))])
     nom = ScenarioSet(scenarios.positions, scenarios.r, scenarios.theta_nominal[None],
                       ("nominal",), scenarios.theta_nominal)
-    (rows,) = _evaluate(fn, nom)
+    (rows,) = evaluate_scenarios(fn, nom)
     return rows[:, :, 0].max(axis=0)
 
 

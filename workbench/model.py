@@ -44,6 +44,12 @@ class Signal:
 
     ``sensor`` and ``component`` tie an output to the sensor (index) and axis that
     measures it; they are ``None`` for states, inputs and sensor-less outputs.
+
+    ``role`` says what a scenario coordinate of the feed-forward law means, so that no
+    stage depends on its name (see :data:`SCENARIO_ROLES`): ``"heading"`` the in-plane
+    direction of motion (rad, from +x toward +y), ``"direction"`` a further direction
+    angle (rad), ``"phase"`` the angle the actuator advances by itself at the loop rate
+    (rad), ``None`` any other coordinate (sampled from explicit values).
     """
 
     name: str
@@ -51,6 +57,39 @@ class Signal:
     description: str = ""
     sensor: int | None = None
     component: str | None = None
+    role: str | None = None
+
+    def __post_init__(self):
+        if self.role is not None and self.role not in SCENARIO_ROLES:
+            raise ModelError(received(f"signal {self.name} role", self.role,
+                                      "one of " + ", ".join(SCENARIO_ROLES) + " or None"))
+
+
+#: Roles a scenario coordinate may carry (:attr:`Signal.role`).
+SCENARIO_ROLES = ("heading", "direction", "phase")
+
+
+@dataclass(frozen=True)
+class Hardware:
+    """Hardware facts of a model that the generated runtime needs (all optional).
+
+    Attributes
+    ----------
+    actuator_field : str or None
+        Name of the extra (``ModelDefinition.extras``) that gives the actuator's own field
+        at the sensors (T): the pre-calculated map subtracted on the microcontroller.
+    dipole_inputs : tuple of int
+        Indices in ``u`` of the actuator dipole m_a (A·m²), for a coil law such as the
+        milli-roller's eq. (19); empty when the model has none.
+    magnet_mass, magnet_radius : str or None
+        Parameter names of the actuator magnet's mass (kg) and radius (m) that the coil
+        law of eq. (19) uses.
+    """
+
+    actuator_field: str | None = None
+    dipole_inputs: tuple[int, ...] = ()
+    magnet_mass: str | None = None
+    magnet_radius: str | None = None
 
 
 @dataclass(frozen=True)
@@ -142,6 +181,8 @@ class ModelDefinition:
         of eq. (13), where ``r`` holds the scenario coordinates named in ``scenario``
         (for the milli-roller: rolling heading and actuator phase, rad). Later stages
         sweep ``r`` to cover "every input the actuator produces".
+    hardware : Hardware
+        Facts the generated runtime needs (actuator field map, actuation inputs, ...).
     uncertain : tuple of str
         Parameters that modelling-error studies vary by default (gain vertices,
         simulated plant mismatch); for the milli-roller the paper's eta, R, |m|, |m_a|.
@@ -168,6 +209,7 @@ class ModelDefinition:
     scenario: tuple[Signal, ...] = ()
     uncertain: tuple[str, ...] = ()
     deviations: str = ""
+    hardware: Hardware = field(default_factory=Hardware)
 
 
 # --------------------------------------------------------------------------- parameter file
@@ -326,6 +368,17 @@ class Model:
     def scenario(self) -> tuple[Signal, ...]:
         """Names and units of the scenario coordinates ``r`` of :attr:`U`."""
         return self.definition.scenario
+
+    def scenario_index(self, role: str) -> int | None:
+        """Index in ``r`` of the (first) scenario coordinate with ``role``, or None."""
+        if role not in SCENARIO_ROLES:
+            raise ParameterError(received("role", role, "one of " + ", ".join(SCENARIO_ROLES)))
+        return next((i for i, s in enumerate(self.scenario) if s.role == role), None)
+
+    @property
+    def hardware(self) -> Hardware:
+        """The model's hardware facts (:class:`Hardware`)."""
+        return self.definition.hardware
 
     state_names = property(lambda self: [s.name for s in self.states])
     state_units = property(lambda self: [s.unit for s in self.states])

@@ -41,6 +41,15 @@ import casadi as ca
 import numpy as np
 
 from .errors import ParameterError, SelectionError, received
+from .sampling import (  # noqa: F401  (re-export)
+    Grid,
+    InputSet,
+    default_inputs,
+    default_sample_counts,
+    nominal_inputs,
+    scenario_inputs,
+    workspace_grid,
+)
 
 Scaling = Literal["raw", "noise"]
 Backend = Literal["numpy", "map"]
@@ -365,107 +374,6 @@ def singular_value_summary(O: np.ndarray, rtol: float | None = None) -> Singular
     return SingularValues(s, nc, smin, smax, rank, tol, rtol)
 
 
-# --------------------------------------------------------------------------- input sets
-@dataclass(frozen=True)
-class InputSet:
-    """The inputs at which O is evaluated at every grid point.
-
-    Attributes
-    ----------
-    kind : {"nominal", "fixed", "scenario"}
-        ``nominal``/``fixed``: one input vector ``u`` everywhere. ``scenario``: the model's
-        feed-forward law u = U(x, r, theta) of eq. (13) at each sample ``r``.
-    u : ndarray, shape (n_u,) or None
-    r : ndarray, shape (n_samples, n_r) or None
-    description : str
-        What the set covers, in words (goes on every plot and into JSON).
-    """
-
-    kind: Literal["nominal", "fixed", "scenario"]
-    u: np.ndarray | None = None
-    r: np.ndarray | None = None
-    description: str = ""
-
-    def __post_init__(self):
-        if self.kind not in ("nominal", "fixed", "scenario"):
-            raise ParameterError(received("InputSet.kind", self.kind,
-                                          "one of nominal, fixed, scenario"))
-        if self.kind == "scenario" and (self.r is None or np.ndim(self.r) != 2
-                                        or len(self.r) == 0):
-            raise ParameterError(received("InputSet.r", self.r, "an array (n_samples, n_r)"))
-        if self.kind != "scenario" and self.u is None:
-            raise ParameterError(received("InputSet.u", None, "an input vector (n_u,)"))
-
-    @property
-    def n_samples(self) -> int:
-        return 1 if self.r is None else int(self.r.shape[0])
-
-    def to_json(self) -> dict:
-        d = {"kind": self.kind, "description": self.description, "n_samples": self.n_samples}
-        if self.u is not None:
-            d["u"] = self.u.tolist()
-        if self.r is not None:
-            d["r"] = self.r.tolist()
-        return d
-
-
-def nominal_inputs(model) -> InputSet:
-    """The model's nominal operating input everywhere."""
-    return InputSet("nominal", u=np.asarray(model.u_nominal, float).copy(),
-                    description="nominal input u_nominal of the parameter file")
-
-
-def scenario_inputs(model, samples: Mapping[str, int] | Sequence[int] | None = None,
-                    values: Mapping[str, Sequence[float]] | None = None) -> InputSet:
-    """Full-factorial samples of the scenario coordinates r of the input law U(x, r, theta).
-
-    Parameters
-    ----------
-    samples : mapping name -> count, or counts in the order of ``model.scenario``
-        Angular coordinates (unit rad) are sampled uniformly on [0, 2 pi); for the
-        milli-roller ``{"heading": 4, "phase": 8}`` covers 4 rolling directions and a full
-        actuator turn in 8 phases.
-    values : mapping name -> explicit values, optional
-        Overrides ``samples`` per coordinate (required for non-angular coordinates).
-    """
-    if model.U is None or not model.scenario:
-        raise ParameterError(received("inputs", "scenario", "a model with an input law U(x, r)"))
-    names = [s.name for s in model.scenario]
-    if samples is None:
-        samples = [4] * len(names)
-    if isinstance(samples, Mapping):
-        for k in samples:
-            if k not in names:
-                raise ParameterError(received("scenario coordinate", k,
-                                              "one of " + ", ".join(names)))
-        samples = [samples.get(n, 1) for n in names]
-    if len(samples) != len(names):
-        raise ParameterError(received("samples", list(samples), f"{len(names)} counts ({names})"))
-    values = dict(values or {})
-    axes, parts = [], []
-    for sig, n in zip(model.scenario, samples, strict=True):
-        if sig.name in values:
-            v = np.asarray(values[sig.name], float).ravel()
-            if v.size == 0 or not np.isfinite(v).all():
-                raise ParameterError(received(f"values[{sig.name}]", v.tolist(), "finite numbers"))
-        else:
-            if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
-                raise ParameterError(received(f"samples[{sig.name}]", n, "an integer >= 1"))
-            if sig.unit != "rad":
-                raise ParameterError(received(
-                    f"samples[{sig.name}]", n,
-                    f"explicit values for a coordinate in {sig.unit} (only rad is swept)"))
-            v = 2 * np.pi * np.arange(n) / n
-        axes.append(v)
-        parts.append(f"{v.size} {sig.name} ({sig.description}) in "
-                     f"[{v.min():.3g}, {v.max():.3g}] {sig.unit}")
-    grids = np.meshgrid(*axes, indexing="ij")
-    r = np.stack([g.ravel() for g in grids], axis=1)
-    desc = ("input law U(x, r, theta), eq. (13), at " + " x ".join(parts)
-            + f"; mean and worst over the {r.shape[0]} samples")
-    return InputSet("scenario", r=r, description=desc)
-
-
 # --------------------------------------------------------------------------- pointwise API
 @dataclass(frozen=True)
 class ObservabilityAnalysis:
@@ -514,59 +422,7 @@ def analyse(model, x, u=None, theta=None, *, order: int | None = None, scaling: 
                                  tuple(model.output_names))
 
 
-# --------------------------------------------------------------------------- grids, maps
-@dataclass(frozen=True)
-class Grid:
-    """A rectangular grid over two states (others fixed), SI units.
-
-    Attributes
-    ----------
-    axes : (int, int)
-        State indices on the horizontal and vertical axis.
-    x_axis, y_axis : ndarray, shape (n_1,), (n_2,)
-    fixed : ndarray, shape (n_x,)
-        Values of the states not gridded (grid columns overwrite the two gridded ones).
-    """
-
-    axes: tuple[int, int]
-    x_axis: np.ndarray
-    y_axis: np.ndarray
-    fixed: np.ndarray
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return (self.y_axis.size, self.x_axis.size)
-
-    def points(self) -> np.ndarray:
-        """All grid points as columns, shape (n_x, n_2 * n_1), row-major over (y, x)."""
-        X, Y = np.meshgrid(self.x_axis, self.y_axis, indexing="xy")
-        pts = np.repeat(self.fixed[:, None], X.size, axis=1)
-        pts[self.axes[0]] = X.ravel()
-        pts[self.axes[1]] = Y.ravel()
-        return pts
-
-
-def workspace_grid(model, n: int | Sequence[int] = 101, axes: Sequence[int] = (0, 1),
-                   bounds=None) -> Grid:
-    """A grid of ``n`` (or ``(n_1, n_2)``) points per axis over ``model.workspace`` (m)."""
-    if model.n_x < 2:
-        raise ParameterError(received("model n_x", model.n_x, ">= 2 states for a 2-D map"))
-    counts = [n, n] if isinstance(n, int | np.integer) and not isinstance(n, bool) else list(n)
-    for c in counts:
-        if isinstance(c, bool) or not isinstance(c, int | np.integer) or c < 2:
-            raise ParameterError(received("grid", n, "an integer >= 2 points per axis"))
-    if len(counts) != 2:
-        raise ParameterError(received("grid", n, "one count or two counts"))
-    axes = tuple(int(a) for a in axes)
-    if len(axes) != 2 or axes[0] == axes[1] or not all(0 <= a < model.n_x for a in axes):
-        raise ParameterError(received("axes", axes,
-                                      f"two distinct state indices in 0..{model.n_x - 1}"))
-    ws = np.asarray(model.workspace if bounds is None else bounds, float)
-    fixed = ws.mean(axis=1)
-    return Grid(axes, np.linspace(*ws[axes[0]], counts[0]), np.linspace(*ws[axes[1]], counts[1]),
-                fixed)
-
-
+# --------------------------------------------------------------------------- maps
 @dataclass(frozen=True)
 class ObservabilityMap:
     """Condition number and sigma_min of O, eq. (17), over a workspace grid.
@@ -787,20 +643,6 @@ def _map_from_sweep(model, grid, sw: _Sweep, inputs, outputs, theta, rtol, label
             model.theta_nominal if theta is None else np.asarray(theta, float)),
         identity=ident, theta=np.asarray(model.theta_nominal if theta is None else theta, float),
         state_names=tuple(model.state_names), state_units=tuple(model.state_units), label=label)
-
-
-def default_sample_counts(model) -> dict[str, int]:
-    """4 samples per scenario coordinate, 8 for the last one (the fastest-varying one; for
-    the milli-roller: 4 headings x 8 actuator phases of a full turn)."""
-    names = [s.name for s in model.scenario]
-    return {n: (8 if i == len(names) - 1 else 4) for i, n in enumerate(names)}
-
-
-def default_inputs(model) -> InputSet:
-    """:func:`default_sample_counts` of the input law if the model has one, else nominal."""
-    if model.U is not None and model.scenario and all(s.unit == "rad" for s in model.scenario):
-        return scenario_inputs(model, default_sample_counts(model))
-    return nominal_inputs(model)
 
 
 def observability_maps(model, subsets: Mapping[str, Sequence[int]] | None = None, *,

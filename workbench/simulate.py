@@ -31,8 +31,9 @@ import casadi as ca
 import numpy as np
 
 from .errors import ModelError, ParameterError, received
-from .gainfile import load_gain as read_gain_dir
+from .gainlaws import Gain, diagonal_gain, load_gain, pinv_gain  # noqa: F401  (re-export)
 from .model import Model
+from .sampling import map_columns
 
 ESTIMATORS: tuple[str, ...] = ("observer", "ekf", "lm")
 SCENARIOS: tuple[str, ...] = ("circle", "square", "sine")
@@ -143,97 +144,6 @@ class MetricOptions:
     threshold: float = 1e-3
     window: float = 0.5
     min_hold: float = 0.1
-
-
-# =========================================================================== gains
-@dataclass(frozen=True)
-class Gain:
-    """An observer gain L(x̄, ū, θ) -> (n_x, n_y) for the outputs of ``model``.
-
-    Attributes
-    ----------
-    L : casadi.Function
-        Inputs (x, u, theta), output L of shape (n_x, n_y), m/(T·s) for field outputs.
-    kind : str
-        ``"design"`` (a gain directory), ``"diagonal"`` or ``"pinv"``.
-    alpha : float or None
-        Certified decay rate of the design, 1/s (None when nothing is certified).
-    outputs : tuple of str
-        Output names in the order of L's columns.
-    source : str
-        Where it came from (directory, or the formula).
-    """
-
-    L: ca.Function
-    kind: str
-    alpha: float | None
-    outputs: tuple[str, ...]
-    source: str
-    info: dict = field(default_factory=dict, repr=False)
-
-
-def load_gain(model: Model, directory: str | Path) -> tuple[Model, Gain]:
-    """Load a gain directory (``gain.casadi`` + ``gains.json``) and select its outputs.
-
-    Returns the model restricted to the gain's outputs (``model.select(components=...)``)
-    and the :class:`Gain`.
-
-    Raises
-    ------
-    ParameterError
-        Missing files, unreadable JSON, or an L whose shape does not fit the outputs.
-    """
-    d = Path(directory)
-    L, info = read_gain_dir(d)
-    outputs = info["outputs"]
-    sel = model.select(components=outputs)
-    fn_path = d / "gain.casadi"
-    want_in = [(sel.n_x, 1), (sel.n_u, 1), (sel.n_theta, 1)]
-    got_in = [tuple(L.size_in(i)) for i in range(L.n_in())]
-    if got_in != want_in or tuple(L.size_out(0)) != (sel.n_x, sel.n_y):
-        raise ParameterError(received(
-            f"{fn_path}", f"inputs {got_in}, output {tuple(L.size_out(0))}",
-            f"inputs {want_in} (x, u, theta) and output L of shape ({sel.n_x}, {sel.n_y})"))
-    alpha = info.get("alpha")
-    alpha = float(alpha) if isinstance(alpha, int | float) and not isinstance(alpha, bool) \
-        else None
-    return sel, Gain(L, "design", alpha, tuple(outputs), str(d), info)
-
-
-def diagonal_gain(model: Model, values: Sequence[float]) -> Gain:
-    """The paper's constant diagonal gain L = diag(l_1, ..., l_nx) (Sec. II-B).
-
-    L is n_x x n_y with ``L[i, i] = values[i]`` and zeros elsewhere, so state i is
-    corrected by output i of the (selected) model: pick the outputs with
-    ``model.select`` first. Units m/(T·s) for field outputs.
-    """
-    vals = [float(v) for v in values]
-    if len(vals) != model.n_x or not all(math.isfinite(v) for v in vals):
-        raise ParameterError(received("diagonal gain", list(values),
-                                      f"{model.n_x} finite numbers (one per state)"))
-    if model.n_y < model.n_x:
-        raise ParameterError(received("diagonal gain outputs", model.n_y,
-                                      f"at least n_x = {model.n_x} selected outputs"))
-    Lm = np.zeros((model.n_x, model.n_y))
-    Lm[np.arange(model.n_x), np.arange(model.n_x)] = vals
-    L = ca.Function("L", [model.x, model.u, model.theta], [ca.DM(Lm)],
-                    ["x", "u", "theta"], ["L"])
-    return Gain(L, "diagonal", None, tuple(model.output_names), f"diag({vals})")
-
-
-def pinv_gain(model: Model, rate: float) -> Gain:
-    """Scheduled least-squares gain L = rate · (HᵀH)⁻¹Hᵀ, H = ∂h/∂x at (x̄, ū, θ).
-
-    It makes the output-injection part of the linearised error dynamics (14) equal to
-    ``-rate·I`` at the reference: the simplest gain that satisfies (15) wherever H has
-    full column rank and ``rate`` exceeds the largest eigenvalue of ∂f/∂x.
-    """
-    if not (math.isfinite(rate) and rate > 0):
-        raise ParameterError(received("gain rate", rate, "a rate > 0 in 1/s"))
-    H = ca.jacobian(model.y, model.x)
-    L = rate * ca.solve(H.T @ H, H.T)
-    fn = ca.Function("L", [model.x, model.u, model.theta], [L], ["x", "u", "theta"], ["L"])
-    return Gain(fn, "pinv", None, tuple(model.output_names), f"{rate:g} * pinv(dh/dx)")
 
 
 # =========================================================================== reference
@@ -530,25 +440,6 @@ def _plant_step_function(model: Model) -> ca.Function:
                        ["x", "u", "theta", "dt"], ["x_next"])
 
 
-def _map_eval(fn: ca.Function, N: int, *args) -> np.ndarray:
-    """``fn`` at N samples (first output, shape (rows, N)), evaluated in chunks.
-
-    2-D array arguments with N columns are per sample; every other argument is the
-    same at all samples. ``Function.map`` is built per chunk size, not for the whole
-    N, whose construction time grows with N.
-    """
-    per = [isinstance(a, np.ndarray) and a.ndim == 2 and a.shape[1] == N for a in args]
-    out = []
-    maps: dict[int, ca.Function] = {}
-    for k in range(0, N, CHUNK):
-        M = min(CHUNK, N - k)
-        if M not in maps:
-            maps[M] = fn.map(M)
-        out.append(np.array(maps[M](*[a[:, k:k + M] if p else a
-                                      for a, p in zip(args, per, strict=True)])))
-    return np.hstack(out)
-
-
 def _output_layout(model: Model, vec3: Sequence[float]) -> np.ndarray:
     """A uniform (x, y, z) field mapped onto the selected outputs by component letter."""
     comp = {"x": 0, "y": 1, "z": 2}
@@ -577,9 +468,9 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
     N = len(reference.t)
     fa = reference.rate
     Ta = 1.0 / fa
-    Ua = _map_eval(model.U, N, reference.xbar.T, reference.r.T, thp)           # (n_u, N)
+    Ua = map_columns(model.U, N, reference.xbar.T, reference.r.T, thp)           # (n_u, N)
     Uo = Ua if np.array_equal(thp, tho) else \
-        _map_eval(model.U, N, reference.xbar.T, reference.r.T, tho)
+        map_columns(model.U, N, reference.xbar.T, reference.r.T, tho)
     step = _plant_step_function(model)
     Xa = _horizon({}, "plant", step, 1, N, 1, x0[:, None], [Ua], [thp, Ta])[0]     # after tick j
     x_act = np.hstack([x0[:, None], Xa[:, :-1]])                                # at tick j
@@ -587,8 +478,8 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
     t = np.arange(K) / sensing_rate
     j = np.minimum(np.floor(t * fa + 1e-9).astype(int), N - 1)
     tau = t - j * Ta
-    xs = _map_eval(step, K, x_act[:, j], Ua[:, j], thp, tau.reshape(1, -1))     # (n_x, K)
-    y_r = _map_eval(model.h, K, xs, Ua[:, j], thp)                              # (n_y, K)
+    xs = map_columns(step, K, x_act[:, j], Ua[:, j], thp, tau.reshape(1, -1))     # (n_x, K)
+    y_r = map_columns(model.h, K, xs, Ua[:, j], thp)                              # (n_y, K)
     b_true = np.zeros_like(y_r)
     if sensors.actuator_map is not None:
         if sensors.actuator_map not in model.extras:
@@ -599,7 +490,7 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
         if fn.size_out(0) != (n_full, 1):
             raise ModelError(received(f"extra {sensors.actuator_map} size", fn.size_out(0),
                                       f"({n_full}, 1), laid out like the full output vector"))
-        b_true = _map_eval(fn, K, Ua[:, j], thp)[list(model.output_index)]
+        b_true = map_columns(fn, K, Ua[:, j], thp)[list(model.output_index)]
     earth = _output_layout(model, sensors.earth_field)[:, None]
     cal = earth + _output_layout(model, sensors.earth_calibration_error)[:, None]
     # ZOH segments of each sensing period [t_k, t_k + Ts): boundaries at the ticks

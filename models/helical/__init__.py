@@ -23,7 +23,14 @@ from workbench.magnetics import (
     rotating_actuator_input,
     sensor_grid,
 )
-from workbench.model import ExtraSpec, ModelDefinition, ParameterSpec, Signal, StructureSpec
+from workbench.model import (
+    ExtraSpec,
+    Hardware,
+    ModelDefinition,
+    ParameterSpec,
+    Signal,
+    StructureSpec,
+)
 
 HERE = Path(__file__).parent
 
@@ -142,11 +149,14 @@ def definition() -> ModelDefinition:
         params_file=HERE / "params.toml",
         check=check,
         check_inputs=check_inputs,
+        hardware=Hardware(actuator_field="b_act"),
         extras=(ExtraSpec("b_act", "b_act", "T", "actuator field at every sensor, eq. (1)"),),
         feedforward=feedforward,
-        scenario=(Signal("azimuth", "rad", "swimming direction, from +x toward +y"),
-                  Signal("elevation", "rad", "swimming direction above the x-y plane"),
-                  Signal("phase", "rad", "actuator rotation angle")),
+        scenario=(Signal("azimuth", "rad", "swimming direction, from +x toward +y",
+                         role="heading"),
+                  Signal("elevation", "rad", "swimming direction above the x-y plane",
+                         role="direction"),
+                  Signal("phase", "rad", "actuator rotation angle", role="phase")),
         uncertain=("eta", "m_s", "m_a"),
         deviations="docs/model-helical.md",
     )

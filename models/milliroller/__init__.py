@@ -23,7 +23,14 @@ from workbench.magnetics import (
     rotating_actuator_input,
     sensor_grid,
 )
-from workbench.model import ExtraSpec, ModelDefinition, ParameterSpec, Signal, StructureSpec
+from workbench.model import (
+    ExtraSpec,
+    Hardware,
+    ModelDefinition,
+    ParameterSpec,
+    Signal,
+    StructureSpec,
+)
 
 HERE = Path(__file__).parent
 
@@ -221,11 +228,15 @@ def definition() -> ModelDefinition:
         params_file=HERE / "params.toml",
         check=check,
         check_inputs=check_actuator_inputs,
+        hardware=Hardware(actuator_field="b_act", dipole_inputs=(0, 1, 2), magnet_mass="M_a",
+                          magnet_radius="R_a"),
         extras=(ExtraSpec("b_act", "b_act", "T",
                           "actuator field at every sensor (the pre-calculated map, eq. (1))"),),
         feedforward=feedforward,
-        scenario=(Signal("heading", "rad", "rolling direction, from +x toward +y"),
-                  Signal("phase", "rad", "actuator rotation angle exp(phase S(Omega_hat))")),
+        scenario=(Signal("heading", "rad", "rolling direction, from +x toward +y",
+                         role="heading"),
+                  Signal("phase", "rad", "actuator rotation angle exp(phase S(Omega_hat))",
+                         role="phase")),
         uncertain=("eta", "R", "m_r", "m_a"),
         deviations="docs/model.md",
     )

@@ -25,15 +25,15 @@ from pathlib import Path
 
 import numpy as np
 
-from . import simulate as sim
-from .cli import (
+from .. import simulate as sim
+from ..errors import ParameterError, received
+from ..io import write_json
+from .common import (
     add_model_options,
     add_selection_options,
     model_from_args,
     nonnegative_int,
-    write_json,
 )
-from .errors import ParameterError, received
 
 MODES = ("run", "section3", "roa")
 

@@ -12,14 +12,14 @@ import argparse
 import sys
 from pathlib import Path
 
-from .cli import (
+from ..errors import ParameterError, received
+from .common import (
     add_model_options,
     add_selection_options,
     model_from_args,
     nonnegative_int,
     parse_int_list,
 )
-from .errors import ParameterError, received
 
 
 def _floats_positive(text: str, key: str) -> float:
@@ -33,7 +33,7 @@ def _floats_positive(text: str, key: str) -> float:
 
 
 def cmd_gains(args) -> int:
-    from . import gains as g
+    from .. import gains as g
 
     model = model_from_args(args)
     # default: 11 points per axis for a planar state (121 positions); a 3D state keeps
@@ -66,7 +66,7 @@ def cmd_gains(args) -> int:
         progress=not args.quiet)
     html = None
     if not args.no_report:
-        from .gains_report import gain_report
+        from ..gains_report import gain_report
         html = gain_report(model, design, note=note)
     out = g.save_design(design, args.out, html)
     tag = "feasible" if design.feasible else "INFEASIBLE"

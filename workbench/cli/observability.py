@@ -17,9 +17,9 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from . import observability as ob
-from .cli import add_model_options, add_selection_options, model_from_args, parse_int_list
-from .errors import ParameterError, received
+from .. import observability as ob
+from ..errors import ParameterError, received
+from .common import add_model_options, add_selection_options, model_from_args, parse_int_list
 
 ACTIONS = ("map", "fig2", "select")
 

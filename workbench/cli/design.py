@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .cli import add_model_options, model_from_args, parse_overrides
+from .common import add_model_options, model_from_args, parse_overrides
 
 
 def cmd_design(args) -> int:
-    from .design import load_config, run_design
+    from ..design import load_config, run_design
 
     model_from_args(args)  # validate model, parameters and overrides before any work
     config = load_config(args.config) if args.config is not None else None

@@ -6,9 +6,16 @@ import argparse
 import shlex
 from pathlib import Path
 
-from .cli import add_model_options, add_selection_options, model_from_args, parse_int_list
-from .codegen import CodegenOptions, CoilLaw, SensorInterface, generate_c, load_gain, model_for_gain
-from .errors import ParameterError, received
+from ..codegen import (
+    CodegenOptions,
+    CoilLaw,
+    SensorInterface,
+    generate_c,
+    load_gain,
+    model_for_gain,
+)
+from ..errors import ParameterError, received
+from .common import add_model_options, add_selection_options, model_from_args, parse_int_list
 
 
 def cmd_codegen(args) -> int:

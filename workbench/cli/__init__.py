@@ -1,0 +1,49 @@
+"""The ``workbench`` command line: thin argument parsing over the library functions.
+
+Each subcommand is one module of this package with ``add_command(subparsers)``
+(listed in :data:`COMMANDS`) that sets ``func`` on its parser: parse -> typed options ->
+library call -> save -> one summary line. Any :class:`WorkbenchError` becomes one line on stderr
+and exit code 2; nothing else is caught, so a bug still shows its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from ..errors import WorkbenchError
+
+# Subcommand modules, each defining ``add_command(subparsers)``; imported when the parser is
+# built so that ``workbench --help`` lists every command.
+COMMANDS: list[str] = ["model", "observability", "gains", "simulate", "codegen", "design"]
+
+
+# --------------------------------------------------------------------------- entry point
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="workbench",
+        description="Observer design workbench: from the symbolic model of a magnetically "
+                    "actuated micro-robot and its Hall-sensor array to verified embedded C. "
+                    "SI units inside; plots and reports in mm.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMANDS:
+        importlib.import_module(f"{__name__}.{name}").add_command(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except WorkbenchError as exc:
+        print(f"workbench: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("workbench: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # output piped into head or less and closed early
+        sys.stderr.close()
+        return 0
+

@@ -1,0 +1,455 @@
+"""Sampling: workspace grids, scenario sets and the bulk evaluator every stage uses.
+
+A *scenario* is one operating point of the observer's error dynamics: a state x, the
+scenario coordinates r of the feed-forward law u = U(x, r, θ) (eq. (13); for the
+milli-roller the rolling heading and the actuator phase) and a plant parameter vector θ
+(a modelling-error vertex). Observability samples (x, r) at the nominal θ
+(:class:`InputSet` over a :class:`Grid`); the gain synthesis and its check use the
+product positions × r × parameter vertices (:class:`ScenarioSet`). Everything is SI.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from .errors import ParameterError, received
+
+#: Chunk size (scenarios) of one mapped CasADi evaluation.
+CHUNK = 20000
+
+
+# --------------------------------------------------------------------------- grids
+@dataclass(frozen=True)
+class Grid:
+    """A rectangular grid over two states (others fixed), SI units.
+
+    Attributes
+    ----------
+    axes : (int, int)
+        State indices on the horizontal and vertical axis.
+    x_axis, y_axis : ndarray, shape (n_1,), (n_2,)
+    fixed : ndarray, shape (n_x,)
+        Values of the states not gridded (grid columns overwrite the two gridded ones).
+    """
+
+    axes: tuple[int, int]
+    x_axis: np.ndarray
+    y_axis: np.ndarray
+    fixed: np.ndarray
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.y_axis.size, self.x_axis.size)
+
+    def points(self) -> np.ndarray:
+        """All grid points as columns, shape (n_x, n_2 * n_1), row-major over (y, x)."""
+        X, Y = np.meshgrid(self.x_axis, self.y_axis, indexing="xy")
+        pts = np.repeat(self.fixed[:, None], X.size, axis=1)
+        pts[self.axes[0]] = X.ravel()
+        pts[self.axes[1]] = Y.ravel()
+        return pts
+
+
+def workspace_grid(model, n: int | Sequence[int] = 101, axes: Sequence[int] = (0, 1),
+                   bounds=None) -> Grid:
+    """A grid of ``n`` (or ``(n_1, n_2)``) points per axis over ``model.workspace`` (m)."""
+    if model.n_x < 2:
+        raise ParameterError(received("model n_x", model.n_x, ">= 2 states for a 2-D map"))
+    counts = [n, n] if isinstance(n, int | np.integer) and not isinstance(n, bool) else list(n)
+    for c in counts:
+        if isinstance(c, bool) or not isinstance(c, int | np.integer) or c < 2:
+            raise ParameterError(received("grid", n, "an integer >= 2 points per axis"))
+    if len(counts) != 2:
+        raise ParameterError(received("grid", n, "one count or two counts"))
+    axes = tuple(int(a) for a in axes)
+    if len(axes) != 2 or axes[0] == axes[1] or not all(0 <= a < model.n_x for a in axes):
+        raise ParameterError(received("axes", axes,
+                                      f"two distinct state indices in 0..{model.n_x - 1}"))
+    ws = np.asarray(model.workspace if bounds is None else bounds, float)
+    fixed = ws.mean(axis=1)
+    return Grid(axes, np.linspace(*ws[axes[0]], counts[0]), np.linspace(*ws[axes[1]], counts[1]),
+                fixed)
+
+
+# --------------------------------------------------------------------------- input sets
+# --------------------------------------------------------------------------- input sets
+@dataclass(frozen=True)
+class InputSet:
+    """The inputs at which O is evaluated at every grid point.
+
+    Attributes
+    ----------
+    kind : {"nominal", "fixed", "scenario"}
+        ``nominal``/``fixed``: one input vector ``u`` everywhere. ``scenario``: the model's
+        feed-forward law u = U(x, r, theta) of eq. (13) at each sample ``r``.
+    u : ndarray, shape (n_u,) or None
+    r : ndarray, shape (n_samples, n_r) or None
+    description : str
+        What the set covers, in words (goes on every plot and into JSON).
+    """
+
+    kind: Literal["nominal", "fixed", "scenario"]
+    u: np.ndarray | None = None
+    r: np.ndarray | None = None
+    description: str = ""
+
+    def __post_init__(self):
+        if self.kind not in ("nominal", "fixed", "scenario"):
+            raise ParameterError(received("InputSet.kind", self.kind,
+                                          "one of nominal, fixed, scenario"))
+        if self.kind == "scenario" and (self.r is None or np.ndim(self.r) != 2
+                                        or len(self.r) == 0):
+            raise ParameterError(received("InputSet.r", self.r, "an array (n_samples, n_r)"))
+        if self.kind != "scenario" and self.u is None:
+            raise ParameterError(received("InputSet.u", None, "an input vector (n_u,)"))
+
+    @property
+    def n_samples(self) -> int:
+        return 1 if self.r is None else int(self.r.shape[0])
+
+    def to_json(self) -> dict:
+        d = {"kind": self.kind, "description": self.description, "n_samples": self.n_samples}
+        if self.u is not None:
+            d["u"] = self.u.tolist()
+        if self.r is not None:
+            d["r"] = self.r.tolist()
+        return d
+
+
+def nominal_inputs(model) -> InputSet:
+    """The model's nominal operating input everywhere."""
+    return InputSet("nominal", u=np.asarray(model.u_nominal, float).copy(),
+                    description="nominal input u_nominal of the parameter file")
+
+
+def scenario_inputs(model, samples: Mapping[str, int] | Sequence[int] | None = None,
+                    values: Mapping[str, Sequence[float]] | None = None) -> InputSet:
+    """Full-factorial samples of the scenario coordinates r of the input law U(x, r, theta).
+
+    Parameters
+    ----------
+    samples : mapping name -> count, or counts in the order of ``model.scenario``
+        Angular coordinates (unit rad) are sampled uniformly on [0, 2 pi); for the
+        milli-roller ``{"heading": 4, "phase": 8}`` covers 4 rolling directions and a full
+        actuator turn in 8 phases.
+    values : mapping name -> explicit values, optional
+        Overrides ``samples`` per coordinate (required for non-angular coordinates).
+    """
+    if model.U is None or not model.scenario:
+        raise ParameterError(received("inputs", "scenario", "a model with an input law U(x, r)"))
+    names = [s.name for s in model.scenario]
+    if samples is None:
+        samples = [4] * len(names)
+    if isinstance(samples, Mapping):
+        for k in samples:
+            if k not in names:
+                raise ParameterError(received("scenario coordinate", k,
+                                              "one of " + ", ".join(names)))
+        samples = [samples.get(n, 1) for n in names]
+    if len(samples) != len(names):
+        raise ParameterError(received("samples", list(samples), f"{len(names)} counts ({names})"))
+    values = dict(values or {})
+    axes, parts = [], []
+    for sig, n in zip(model.scenario, samples, strict=True):
+        if sig.name in values:
+            v = np.asarray(values[sig.name], float).ravel()
+            if v.size == 0 or not np.isfinite(v).all():
+                raise ParameterError(received(f"values[{sig.name}]", v.tolist(), "finite numbers"))
+        else:
+            if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+                raise ParameterError(received(f"samples[{sig.name}]", n, "an integer >= 1"))
+            if sig.unit != "rad":
+                raise ParameterError(received(
+                    f"samples[{sig.name}]", n,
+                    f"explicit values for a coordinate in {sig.unit} (only rad is swept)"))
+            v = 2 * np.pi * np.arange(n) / n
+        axes.append(v)
+        parts.append(f"{v.size} {sig.name} ({sig.description}) in "
+                     f"[{v.min():.3g}, {v.max():.3g}] {sig.unit}")
+    grids = np.meshgrid(*axes, indexing="ij")
+    r = np.stack([g.ravel() for g in grids], axis=1)
+    desc = ("input law U(x, r, theta), eq. (13), at " + " x ".join(parts)
+            + f"; mean and worst over the {r.shape[0]} samples")
+    return InputSet("scenario", r=r, description=desc)
+
+
+def default_sample_counts(model) -> dict[str, int]:
+    """4 samples per scenario coordinate, 8 for the last one (the fastest-varying one; for
+    the milli-roller: 4 headings x 8 actuator phases of a full turn)."""
+    names = [s.name for s in model.scenario]
+    return {n: (8 if i == len(names) - 1 else 4) for i, n in enumerate(names)}
+
+
+def default_inputs(model) -> InputSet:
+    """:func:`default_sample_counts` of the input law if the model has one, else nominal."""
+    if model.U is not None and model.scenario and all(s.unit == "rad" for s in model.scenario):
+        return scenario_inputs(model, default_sample_counts(model))
+    return nominal_inputs(model)
+
+
+# --------------------------------------------------------------------------- scenarios
+@dataclass(frozen=True)
+class ScenarioSet:
+    """A product set of scenarios: positions × scenario coordinates r × parameter vertices.
+
+    The flat scenario index is ``k = (i_position * n_r + i_r) * n_vertices + i_vertex``;
+    with ``subset`` the set holds only those flat indices of the product (scenario k is
+    product index ``subset[k]``).
+
+    Attributes
+    ----------
+    positions : ndarray, shape (n_p, n_x)
+        States (SI, for the milli-roller positions in m).
+    r : ndarray, shape (n_r, n_rc)
+        Coordinates of the feed-forward law U(x, r, θ) (rad for the milli-roller:
+        heading, actuator phase).
+    thetas : ndarray, shape (n_v, n_theta)
+        Plant parameter vectors (the modelling-error vertices), SI.
+    vertex_labels : tuple of str
+        One label per vertex ("nominal", "eta+ R- m_r+ m_a-", ...).
+    theta_nominal : ndarray, shape (n_theta,)
+        The observer's parameters θ̄ (the gain and ū are evaluated there).
+    axes : tuple of ndarray
+        The 1-D grid of each state (SI), for maps; empty for scattered positions.
+    definition : dict
+        What built the set (JSON-serialisable), for reports.
+    """
+
+    positions: np.ndarray
+    r: np.ndarray
+    thetas: np.ndarray
+    vertex_labels: tuple[str, ...]
+    theta_nominal: np.ndarray
+    axes: tuple = ()
+    definition: dict = field(default_factory=dict)
+    subset: np.ndarray | None = None
+
+    @property
+    def n(self) -> int:
+        if self.subset is not None:
+            return len(self.subset)
+        return len(self.positions) * len(self.r) * len(self.thetas)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Shape of the full product (n_p, n_r, n_v), also when ``subset`` picks from it."""
+        return len(self.positions), len(self.r), len(self.thetas)
+
+    def unravel(self, k) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, r and vertex index of scenario indices ``k`` (0 <= k < n)."""
+        k = np.asarray(k)
+        return np.unravel_index(k if self.subset is None else self.subset[k], self.shape)
+
+    def arrays(self, k) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Column-stacked ``x (n_x, K)``, ``r (n_rc, K)``, ``theta (n_theta, K)`` of indices k."""
+        ip, ir, iv = self.unravel(k)
+        return self.positions[ip].T, self.r[ir].T, self.thetas[iv].T
+
+    def describe(self, k: int) -> dict:
+        """One scenario as plain data (SI)."""
+        ip, ir, iv = (int(i) for i in self.unravel(int(k)))
+        return {"index": int(k), "x": self.positions[ip].tolist(), "r": self.r[ir].tolist(),
+                "vertex": self.vertex_labels[iv]}
+
+
+def parameter_vertices(model, vary: Sequence[str], delta: float):
+    """Nominal θ plus every corner θ_i = θ̄_i (1 ± Δ) of the named parameters.
+
+    Parameters
+    ----------
+    model : Model
+    vary : sequence of str
+        Parameter names (``model.parameter_names``) given the relative error Δ.
+    delta : float
+        Relative modelling error Δ, 0 <= Δ < 1 (0.2 = 20 %).
+
+    Returns
+    -------
+    thetas : ndarray, shape (1 + 2**len(vary), n_theta)
+        The nominal vector first (only it when Δ = 0 or ``vary`` is empty).
+    labels : tuple of str
+    """
+    if isinstance(delta, bool) or not isinstance(delta, int | float) or not 0 <= delta < 1:
+        raise ParameterError(received("delta", delta, "a relative error 0 <= delta < 1"))
+    idx = [model.parameter_index(n) for n in vary]
+    if len(set(idx)) != len(idx):
+        raise ParameterError(received("vary", list(vary), "distinct parameter names"))
+    th0 = np.asarray(model.theta_nominal, float)
+    thetas, labels = [th0], ["nominal"]
+    if delta > 0 and idx:
+        for signs in itertools.product((-1.0, 1.0), repeat=len(idx)):
+            th = th0.copy()
+            th[idx] *= 1.0 + delta * np.array(signs)
+            overrides = {n: float(th[i]) for n, i in zip(vary, idx, strict=True)}
+            model.theta_vector(**overrides)  # validates each value against its spec
+            thetas.append(th)
+            labels.append(" ".join(f"{n}{'+' if s > 0 else '-'}"
+                                   for n, s in zip(vary, signs, strict=True)))
+    return np.array(thetas), tuple(labels)
+
+
+def scenario_grid(model, grid: int | Sequence[int] = 11, r_points: Sequence[int] | None = None,
+                  delta: float = 0.2, vary: Sequence[str] = (), offset: float = 0.0,
+                  workspace: np.ndarray | None = None) -> ScenarioSet:
+    """Workspace grid × scenario coordinates over a full turn × parameter vertices.
+
+    Parameters
+    ----------
+    model : Model
+        Must define a feed-forward law ``model.U``.
+    grid : int or sequence of int
+        Points per state over ``workspace`` bounds (inclusive); >= 2.
+    r_points : sequence of int, optional
+        Points per scenario coordinate of U (``model.scenario``), each swept over a
+        full turn [0, 2π) rad; default 8 per coordinate.
+    delta : float
+        Relative modelling error Δ of the vertices (see :func:`parameter_vertices`).
+    vary : sequence of str
+        Names of the parameters given ±Δ.
+    offset : float
+        Shift of the r grid in steps (0.5 puts every r between two design values:
+        the validation set).
+    workspace : ndarray, shape (n_x, 2), optional
+        Bounds (SI); default ``model.workspace``.
+    """
+    if model.U is None:
+        raise ParameterError(received("model", model.name, "a model with a feed-forward law U"))
+    ws = np.asarray(model.workspace if workspace is None else workspace, float)
+    n_x, n_rc = model.n_x, len(model.scenario) or model.U.size1_in(1)
+    gs = [grid] * n_x if isinstance(grid, int | np.integer) else list(grid)
+    if len(gs) != n_x or any(isinstance(g, bool) or not isinstance(g, int | np.integer) or g < 2
+                             for g in gs):
+        raise ParameterError(received("grid", grid, f"an integer >= 2 or {n_x} of them"))
+    rp = [8] * n_rc if r_points is None else list(r_points)
+    if len(rp) != n_rc or any(isinstance(p, bool) or not isinstance(p, int | np.integer) or p < 1
+                              for p in rp):
+        raise ParameterError(received("r_points", r_points,
+                                      f"{n_rc} integers >= 1 (one per coordinate of U's r)"))
+    axes = tuple(np.linspace(lo, hi, g) for (lo, hi), g in zip(ws, gs, strict=True))
+    positions = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, n_x)
+    r_axes = [(np.arange(p) + offset) * 2 * np.pi / p for p in rp]
+    r = np.stack(np.meshgrid(*r_axes, indexing="ij"), -1).reshape(-1, n_rc)
+    thetas, labels = parameter_vertices(model, vary, delta)
+    definition = {
+        "grid": gs, "workspace": ws.tolist(), "r_points": rp, "r_offset_steps": offset,
+        "r_names": [s.name for s in model.scenario], "delta": delta, "vary": list(vary),
+        "vertices": list(labels), "n_scenarios": len(positions) * len(r) * len(thetas),
+    }
+    return ScenarioSet(positions, r, thetas, labels, np.asarray(model.theta_nominal, float),
+                       axes, definition)
+
+
+def refined_scenarios(design: ScenarioSet, factor: int = 2, samples: int | None = None,
+                      seed: int = 0) -> ScenarioSet:
+    """A validation set: the design grid refined ``factor``-fold in every coordinate.
+
+    Positions get (g − 1)·factor + 1 points per state over the same bounds, every
+    coordinate of r ``factor`` × as many points over the full turn, the vertices are the
+    same. Every (x, r) pair of the design set is removed, so the solver has seen none of
+    the remaining scenarios (all of them lie between design points in at least one
+    coordinate). With ``samples`` a uniformly random subset of that many scenarios is
+    kept (seeded): the refined product grows as factor^(n_x + n_r).
+
+    Parameters
+    ----------
+    design : ScenarioSet
+        Made by :func:`scenario_grid` (needs its ``axes`` and ``definition``).
+    factor : int
+        Refinement, >= 2.
+    samples : int, optional
+        Keep at most this many scenarios (random, without replacement).
+    seed : int
+    """
+    if isinstance(factor, bool) or not isinstance(factor, int) or factor < 2:
+        raise ParameterError(received("factor", factor, "an integer >= 2"))
+    if samples is not None and (isinstance(samples, bool) or not isinstance(samples, int)
+                                or samples < 1):
+        raise ParameterError(received("samples", samples, "a positive integer or None"))
+    d = design.definition
+    if not design.axes or "r_points" not in d:
+        raise ParameterError(received("design", "scattered set", "a set from scenario_grid"))
+    gs = [(len(a) - 1) * factor + 1 for a in design.axes]
+    axes = tuple(np.linspace(a[0], a[-1], g) for a, g in zip(design.axes, gs, strict=True))
+    positions = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
+    rp = [p * factor for p in d["r_points"]]
+    off = d.get("r_offset_steps", 0.0) * factor
+    r_axes = [(np.arange(p) + off) * 2 * np.pi / p for p in rp]
+    r = np.stack(np.meshgrid(*r_axes, indexing="ij"), -1).reshape(-1, len(rp))
+    # (x, r) pairs on the design grid: every per-axis index a multiple of factor
+    on_p = np.all(np.stack(np.unravel_index(np.arange(len(positions)), gs)) % factor == 0, 0)
+    on_r = np.all(np.stack(np.unravel_index(np.arange(len(r)), rp)) % factor == 0, 0)
+    keep_pr = np.flatnonzero(~(on_p[:, None] & on_r[None, :]).ravel())
+    n_v = len(design.thetas)
+    flat = (keep_pr[:, None] * n_v + np.arange(n_v)[None, :]).ravel()
+    total = len(flat)
+    if samples is not None and samples < total:
+        flat = np.sort(np.random.default_rng(seed).choice(flat, size=samples, replace=False))
+    definition = {**d, "grid": gs, "r_points": rp, "r_offset_steps": off,
+                  "refined_from_design": factor, "design_pairs_removed": True,
+                  "n_refined_scenarios": int(total), "samples": samples, "seed": seed,
+                  "n_scenarios": int(len(flat))}
+    return ScenarioSet(positions, r, design.thetas, design.vertex_labels, design.theta_nominal,
+                       axes, definition, subset=flat)
+
+
+# --------------------------------------------------------------------------- bulk evaluation
+def evaluate_scenarios(fn: ca.Function, scenarios: ScenarioSet, index: np.ndarray | None = None,
+              progress: bool = False, desc: str = "") -> list[np.ndarray]:
+    """Evaluate ``fn(x, r, theta_v, theta_nom)`` at scenarios, mapped in chunks.
+
+    Returns one array per output, shape (K, rows, cols).
+    """
+    k_all = np.arange(scenarios.n) if index is None else np.asarray(index)
+    K = len(k_all)
+    chunk = min(CHUNK, max(K, 1))
+    mapped = fn.map(chunk)
+    outs = [np.empty((K, fn.size1_out(i), fn.size2_out(i))) for i in range(fn.n_out())]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=K, desc=desc, unit="scen", leave=False, mininterval=0.5)
+    th0 = scenarios.theta_nominal
+    for start in range(0, K, chunk):
+        k = k_all[start:start + chunk]
+        n = len(k)
+        xs, rs, ths = scenarios.arrays(k)
+        if n < chunk:  # pad the last chunk: one compiled map size for every call
+            pad = chunk - n
+            xs, rs, ths = (np.pad(a, ((0, 0), (0, pad)), mode="edge") for a in (xs, rs, ths))
+        res = mapped(xs, rs, ths, th0)
+        res = res if isinstance(res, tuple | list) else [res]
+        for i, val in enumerate(res):
+            r1, c1 = fn.size1_out(i), fn.size2_out(i)
+            # a mapped output is (rows, chunk*cols), column-major blocks per scenario
+            arr = np.asarray(val).reshape(r1, chunk, c1).transpose(1, 0, 2)
+            outs[i][start:start + n] = arr[:n]
+        if bar is not None:
+            bar.update(n)
+    if bar is not None:
+        bar.close()
+    return outs
+
+
+def map_columns(fn: ca.Function, N: int, *args, chunk: int = 1024) -> np.ndarray:
+    """``fn`` at N samples (first output, shape (rows, N)), evaluated in chunks.
+
+    2-D array arguments with N columns are per sample; every other argument is the
+    same at all samples. ``Function.map`` is built per chunk size, not for the whole
+    N, whose construction time grows with N.
+    """
+    per = [isinstance(a, np.ndarray) and a.ndim == 2 and a.shape[1] == N for a in args]
+    out = []
+    maps: dict[int, ca.Function] = {}
+    for k in range(0, N, chunk):
+        M = min(chunk, N - k)
+        if M not in maps:
+            maps[M] = fn.map(M)
+        out.append(np.array(maps[M](*[a[:, k:k + M] if p else a
+                                      for a, p in zip(args, per, strict=True)])))
+    return np.hstack(out)
