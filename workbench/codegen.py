@@ -45,7 +45,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import ModelError, ParameterError, SelectionError, received
-from .gainfile import load_gain  # noqa: F401  (re-exported: the one gain-directory reader)
+from .io import read_gain_dir as load_gain  # noqa: F401  (re-export)
 from .outdir import check_output_dir, install_dir, staging_dir
 
 TEMPLATES = Path(__file__).parent / "templates"

@@ -5,7 +5,7 @@ x̂' = f(x̂, ū, θ) + L(x̄, ū, θ)·(y − h(x̂, ū, θ)). Every stage that
 simulation, the code generator, the design pipeline) receives a :class:`Gain` and checks
 it against its model with :func:`check_gain`; the gains stage produces one
 (:meth:`workbench.gains.GainDesign.to_gain`), :func:`load_gain` reads one from a gain
-directory (the contract in :mod:`workbench.gainfile`), and :func:`least_squares_gain`
+directory (the contract in :mod:`workbench.io`), and :func:`least_squares_gain`
 and :func:`diagonal_gain` make uncertified reference gains.
 """
 
@@ -21,8 +21,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import ModelError, ParameterError, SelectionError, received
-from .gainfile import GAIN_FILE
-from .gainfile import load_gain as read_gain_dir
+from .io import GAIN_FILE, read_gain_dir
 
 Structure = Literal["diagonal", "diagonal-jt", "full"]
 STRUCTURES: tuple[str, ...] = get_args(Structure)

@@ -35,10 +35,7 @@ the scaling is undone before anything leaves this module.
 from __future__ import annotations
 
 import itertools
-import json
 import math
-import os
-import tempfile
 import time
 import warnings
 from collections.abc import Sequence
@@ -51,7 +48,6 @@ import cvxpy as cp
 import numpy as np
 
 from .errors import ParameterError, SelectionError, SolverError, received
-from .gainfile import GAIN_FILE, JSON_FILE, load_gain  # noqa: F401  (re-export)
 from .gainlaws import (  # noqa: F401  (re-export)
     STRUCTURES,
     Structure,
@@ -59,6 +55,9 @@ from .gainlaws import (  # noqa: F401  (re-export)
     gain_function,
     output_jacobian,
 )
+from .io import GAIN_JSON as JSON_FILE  # noqa: F401
+from .io import read_gain_dir as load_gain  # noqa: F401  (re-export)
+from .io import write_gain_dir
 from .sampling import (  # noqa: F401  (re-export)
     ScenarioSet,
     evaluate_scenarios,
@@ -807,26 +806,6 @@ def save_design(design: GainDesign, directory: str | Path, report_html: str | No
     Each file is written to a temporary name and renamed; ``gains.json`` comes last.
     A stale ``gain.casadi`` of an earlier design is removed for an infeasible one.
     """
-    d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
-
-    def atomic(name: str, write) -> None:
-        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", dir=d)
-        os.close(fd)
-        try:
-            write(tmp)
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, d / name)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-
-    if design.feasible:
-        atomic(GAIN_FILE, design.gain_function.save)
-    else:
-        (d / GAIN_FILE).unlink(missing_ok=True)
-    if report_html is not None:
-        atomic(REPORT_FILE, lambda p: Path(p).write_text(report_html, encoding="utf-8"))
-    data = json.dumps(design.to_json(), indent=2)
-    atomic(JSON_FILE, lambda p: Path(p).write_text(data))
-    return d
+    return write_gain_dir(directory, design.gain_function if design.feasible else None,
+                          design.to_json(),
+                          {REPORT_FILE: report_html} if report_html is not None else None)

@@ -9,6 +9,12 @@ staging behind.
 
 JSON is written with NaN and ±inf as ``null`` (:func:`jsonable`): a missing value is
 ``null``, never the non-standard ``NaN``.
+
+The gain-directory contract, read by every stage that uses a designed gain:
+``DIR/gain.casadi`` is the ``casadi.Function`` ``L(x, u, theta) -> (n_x, n_y_sel)`` (written
+only for a feasible design), ``DIR/gains.json`` holds at least ``structure``, ``outputs``
+(the names of L's columns, in order), ``alpha`` (certified decay rate, 1/s), ``model``
+identity and ``verdict`` (:func:`read_gain_dir`, :func:`write_gain_dir`).
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 
 from .errors import ParameterError, received
@@ -29,6 +36,9 @@ from .errors import ParameterError, received
 MARKER = ".workbench-output.json"
 #: Version of the marker's format (and of the directory layouts it vouches for).
 FORMAT_VERSION = 1
+#: Files of the gain-directory contract.
+GAIN_FILE = "gain.casadi"
+GAIN_JSON = "gains.json"
 
 
 # --------------------------------------------------------------------------- JSON
@@ -192,3 +202,61 @@ class OutputDir:
             shutil.rmtree(self.tmp, ignore_errors=True)
             raise
         return False
+
+
+# --------------------------------------------------------------------------- gain directories
+def read_gain_dir(directory: str | Path) -> tuple[ca.Function, dict]:
+    """Read a gain directory: ``(L, gains_json)``.
+
+    ``L`` is the saved ``casadi.Function`` ``L(x, u, theta) -> (n_x, n_y_sel)``;
+    ``gains_json["outputs"]`` names its columns (``model.select(components=...)``).
+    :func:`workbench.gainlaws.load_gain` turns both into a checked ``Gain``.
+
+    Raises
+    ------
+    ParameterError
+        A missing file, unreadable JSON, no output list, an unloadable function, or a
+        directory whose design was infeasible (no ``gain.casadi``).
+    """
+    d = Path(directory)
+    gfile, jfile = d / GAIN_FILE, d / GAIN_JSON
+    if not jfile.is_file():
+        raise ParameterError(received("gain directory", str(d),
+                                      f"a directory holding {GAIN_FILE} and {GAIN_JSON}"))
+    try:
+        meta = json.loads(jfile.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ParameterError(f"{jfile}: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("outputs"), list) \
+            or not meta["outputs"]:
+        raise ParameterError(received(f"{jfile}: outputs", meta.get("outputs") if
+                                      isinstance(meta, dict) else meta, "a list of output names"))
+    if not gfile.is_file():
+        raise ParameterError(received(f"{d}/{GAIN_FILE}", meta.get("verdict"),
+                                      "a feasible design (verdict 'feasible')"))
+    try:
+        L = ca.Function.load(str(gfile))
+    except RuntimeError:
+        raise ParameterError(received(str(gfile), "an unreadable file",
+                                      "a casadi.Function saved by 'workbench gains'")) from None
+    return L, meta
+
+
+def write_gain_dir(directory: str | Path, L: ca.Function | None, data: Mapping,
+                   files: Mapping[str, str] | None = None) -> Path:
+    """Write the gain-directory contract into the existing ``directory``.
+
+    ``L`` goes to ``gain.casadi`` (None for an infeasible design: no gain file, and a stale
+    one is removed), ``data`` to ``gains.json`` (written last), ``files`` maps further file
+    names to their text (e.g. ``report.html``). Each file is written atomically.
+    """
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    if L is not None:
+        write_atomic(d / GAIN_FILE, L.save)
+    else:
+        (d / GAIN_FILE).unlink(missing_ok=True)
+    for name, text in (files or {}).items():
+        write_atomic(d / name, lambda p, text=text: Path(p).write_text(text, encoding="utf-8"))
+    write_json(d / GAIN_JSON, data)
+    return d

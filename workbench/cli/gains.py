@@ -66,7 +66,7 @@ def cmd_gains(args) -> int:
         progress=not args.quiet)
     html = None
     if not args.no_report:
-        from ..gains_report import gain_report
+        from ..report.gains import gain_report
         html = gain_report(model, design, note=note)
     out = g.save_design(design, args.out, html)
     tag = "feasible" if design.feasible else "INFEASIBLE"

@@ -1,7 +1,7 @@
 """Self-contained HTML reports: small reusable builders (no templates, no external assets).
 
 ``png_data_uri(fig)`` embeds a matplotlib figure; ``html_table``, ``section`` and
-``html_page`` assemble a page. Stage reports (e.g. :mod:`workbench.gains_report`)
+``html_page`` assemble a page. Stage reports (e.g. :mod:`workbench.report.gains`)
 compose these; a pipeline report can reuse the same pieces.
 """
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
-from .gains import GainDesign, ScenarioCheck
-from .report import esc, html_img, html_page, html_table, kv_table, paragraph, section
+from ..gains import GainDesign, ScenarioCheck
+from . import esc, html_img, html_page, html_table, kv_table, paragraph, section
 
 N_WORST = 20
 
