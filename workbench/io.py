@@ -127,7 +127,7 @@ def check_output_dir(out, command: str) -> Path:
             raise ParameterError(received(
                 "--out", str(out),
                 f"a new or empty directory, or an earlier 'workbench {command}' output (this "
-                f"one holds {owner}; choose a new path)"))
+                f"one holds other files: {owner}; choose a new path)"))
     parent = path.parent
     while not parent.exists():
         parent = parent.parent
