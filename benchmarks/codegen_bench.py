@@ -31,6 +31,7 @@ import numpy as np
 
 import workbench as wb
 from workbench import codegen as cg
+from workbench import gainlaws
 
 ROOT = Path(__file__).resolve().parent.parent
 _spec = importlib.util.spec_from_file_location("codegen_harness",
@@ -81,17 +82,18 @@ def main(argv=None) -> int:
 
     model = wb.load_model("milliroller")
     if (args.gain / "gain.casadi").is_file():
-        L, info = cg.load_gain(args.gain)
-        m = cg.model_for_gain(model, info)
+        m, gain = gainlaws.load_gain(model, args.gain)
         src = str(args.gain)
     else:
-        m, L, src = model, cg.gauss_newton_gain(model, 5.0), "Gauss-Newton reference gain"
+        m, gain = model, gainlaws.least_squares_gain(model, 5.0, weights="noise")
+        src = "Gauss-Newton reference gain"
     print(f"gain: {src}; outputs: {m.n_y} ({len(m.selected_sensors)} sensors); "
           f"integrator: {args.integrator}")
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        code = cg.generate_c(m, L, tmp / "double", H.default_options("double", args.integrator))
+        code = cg.generate_c(m, gain, tmp / "double",
+                             H.default_options("double", args.integrator))
         fn = code.functions["obs_step"]
         lib = cg.build_shared(code, tmp / "lib.so")
         n_vec = 16
@@ -147,7 +149,8 @@ def main(argv=None) -> int:
         if reason:
             print(f"Cortex-M4F: skipped ({reason})")
         else:
-            fcode = cg.generate_c(m, L, tmp / "float", H.default_options("float", args.integrator))
+            fcode = cg.generate_c(m, gain, tmp / "float",
+                                  H.default_options("float", args.integrator))
             finputs = [a.astype(np.float32).astype(float) for a in inputs[:]]
             for opt in ("-O2", "-Os"):
                 others = {name: [a[:, 0] for a in H.random_inputs(m, name, 1, rng)]

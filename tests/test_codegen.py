@@ -1,13 +1,15 @@
 """Code generation: strict compiles, C == CasADi, sanitizers, software-in-the-loop, M4F.
 
 Everything is compiled once per session (module-scoped fixtures). The gain is a
-Gauss-Newton reference gain built here (independent of the gains stage), written as a
-gain directory that follows the stage contract.
+Gauss-Newton reference gain (``gainlaws.least_squares_gain(..., weights="noise")``,
+independent of the gains stage), written as a gain directory that follows the stage
+contract (``io.write_gain_dir``) and loaded back with ``gainlaws.load_gain``.
 """
 
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import json
 import shlex
 import subprocess
@@ -34,7 +36,9 @@ from tools import require_tools
 
 import workbench as wb
 from workbench import codegen as cg
+from workbench import gainlaws
 from workbench.cli import main as cli_main
+from workbench.io import MARKER, write_gain_dir
 from workbench.simulate import Gain, observer_step
 
 N_RANDOM = 1000
@@ -50,21 +54,21 @@ def model():
 @pytest.fixture(scope="module")
 def gain_dir(model, tmp_path_factory):
     d = tmp_path_factory.mktemp("gain")
-    L = cg.gauss_newton_gain(model, ALPHA)
-    return cg.write_gain_dir(d, model, L, {"alpha": ALPHA, "structure": "gauss-newton"})
+    gain = gainlaws.least_squares_gain(model, ALPHA, weights="noise")
+    return write_gain_dir(d, gain.L, {
+        "structure": "gauss-newton", "outputs": list(gain.outputs), "alpha": ALPHA,
+        "model": dict(model.identity), "verdict": "not certified"})
 
 
 @pytest.fixture(scope="module")
 def builds(model, gain_dir, tmp_path_factory):
     """Generated code and shared libraries: double and float euler (default), double rk4."""
     require_tools("gcc")
-    L, info = cg.load_gain(gain_dir)
-    m = cg.model_for_gain(model, info)
+    m, gain = gainlaws.load_gain(model, gain_dir)
     codes = {}
     for real, integ in [("double", "euler"), ("float", "euler"), ("double", "rk4")]:
         d = tmp_path_factory.mktemp(f"gen_{real}_{integ}")
-        codes[real, integ] = cg.generate_c(m, L, d / "out", default_options(real, integ),
-                                           gain_dir=gain_dir)
+        codes[real, integ] = cg.generate_c(m, gain, d / "out", default_options(real, integ))
     with ThreadPoolExecutor(max_workers=2) as pool:  # gcc runs in parallel
         # -O1 halves the compile time; the benchmark measures -O2/-O3
         libs = {k: pool.submit(cg.build_shared, c, c.out.parent / "lib.so", opt="-O1")
@@ -110,7 +114,7 @@ def test_no_heap_no_mutable_globals(builds):
 def test_external_equals_casadi_double(model, builds, key):
     code, lib = builds[key]
     rng = np.random.default_rng(1)
-    m = cg.model_for_gain(model, json.loads((code.out / "gain" / "gains.json").read_text()))
+    m = gainlaws.load_gain(model, code.out / "gain")[0]
     for name, fn in code.functions.items():
         ext = ca.external(fn.name(), str(lib))
         inputs = random_inputs(m, name, N_RANDOM, rng)
@@ -405,8 +409,8 @@ def _simulation_stage_observer(model, L, Ts):
 
 
 @pytest.fixture(scope="module")
-def gain_fn(gain_dir):
-    return cg.load_gain(gain_dir)[0]
+def gain_fn(model, gain_dir):
+    return gainlaws.load_gain(model, gain_dir)[1].L
 
 
 def test_sil_double_tracks_circle_and_matches_python(model, builds, gain_fn):
@@ -469,6 +473,10 @@ def test_cli_generates_and_reports_errors(gain_dir, tmp_path, capsys):
     man = json.loads((out / "manifest.json").read_text())
     assert man["real"] == "float" and man["options"]["integrator"] == "euler"
     assert "--real float" in man["command"] and str(out) in man["command"]
+    # no coil-law or phase flag: the model's hardware facts
+    assert man["options"]["coil_law"] == {"dipole_inputs": [0, 1, 2], "mass": "M_a",
+                                          "radius": "R_a"}
+    assert man["options"]["phase"] == "phase" and man["phase_index"] == 1
     for name in ("obs_step", "preprocess", "actuate"):
         f = ca.Function.load(str(out / f"milliroller_{name}.casadi"))
         assert f.name() == f"milliroller_{name}"
@@ -484,10 +492,9 @@ def test_cli_generates_and_reports_errors(gain_dir, tmp_path, capsys):
 
 
 def test_generation_is_deterministic(model, gain_dir, tmp_path):
-    L, info = cg.load_gain(gain_dir)
-    m = cg.model_for_gain(model, info)
-    a = cg.generate_c(m, L, tmp_path / "a", default_options("float"), gain_dir=gain_dir)
-    b = cg.generate_c(m, L, tmp_path / "b", default_options("float"), gain_dir=gain_dir)
+    m, gain = gainlaws.load_gain(model, gain_dir)
+    a = cg.generate_c(m, gain, tmp_path / "a", default_options("float"))
+    b = cg.generate_c(m, gain, tmp_path / "b", default_options("float"))
     assert a.files == b.files
     for f in a.files:
         assert (a.out / f).read_bytes() == (b.out / f).read_bytes(), f
@@ -506,6 +513,9 @@ def test_committed_build_does_not_drift(build, tmp_path):
     for flag, value in (("--gain", str(build / "gain")), ("--out", str(tmp_path / "g"))):
         argv[argv.index(flag) + 1] = value
     assert cli_main([*argv, "--record-command", man["command"]]) == 0
+    # io's ownership marker is part of every codegen output, committed builds included
+    assert json.loads((tmp_path / "g" / MARKER).read_text()) == {"command": "codegen",
+                                                                 "format": 1}
     want = sorted(str(p.relative_to(build)) for p in build.rglob("*") if p.is_file())
     got = sorted(str(p.relative_to(tmp_path / "g")) for p in (tmp_path / "g").rglob("*")
                  if p.is_file())
@@ -516,6 +526,25 @@ def test_committed_build_does_not_drift(build, tmp_path):
             f"{man['gain']['command'] or '(gain)'} && {man['command']}")
 
 
+def test_options_come_from_the_model_hardware(model):
+    """CodegenOptions.for_model: the model's hardware facts, overridable; options checked."""
+    assert cg.CodegenOptions.for_model(model) == default_options()
+    assert cg.CodegenOptions.for_model(model, real="float") == default_options("float")
+    off = cg.CodegenOptions.for_model(model, phase=None, coil_law=None, actuator_field=None)
+    assert (off.phase, off.coil_law, off.actuator_field) == (None, None, None)
+    helical = cg.CodegenOptions.for_model(wb.load_model(ROOT / "models" / "helical"))
+    assert (helical.actuator_field, helical.coil_law, helical.phase) == ("b_act", None, "phase")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        helical.real = "float"
+    for bad in ({"phaze": "phase"}, {"loc_rate": -1.0}, {"real": "half"},
+                {"coil_map": (1.0,) * 8}, {"coil_law": ((0, 1, 2), "M_a", "R_a")},
+                {"avoid_stack": 1}, {"clamp_margin": float("nan")}):
+        with pytest.raises(wb.ParameterError, match=next(iter(bad))):
+            cg.CodegenOptions.for_model(model, **bad)
+    with pytest.raises(wb.ParameterError, match="dipole_inputs"):
+        cg.CoilLaw((0, 1), "M_a", "R_a")
+
+
 def test_committed_default_build_exists():
     assert (ROOT / "generated" / "milliroller" / "manifest.json").is_file()
 
@@ -523,8 +552,8 @@ def test_committed_default_build_exists():
 def test_generic_second_model_compiles_and_matches(tmp_path):
     """workbench.codegen names no milli-roller quantity: any model package works."""
     m = wb.load_model(ROOT / "models" / "helical")
-    L = cg.gauss_newton_gain(m, 2.0)
-    code = cg.generate_c(m, L, tmp_path / "out", cg.CodegenOptions())
+    gain = gainlaws.least_squares_gain(m, 2.0, weights="noise")
+    code = cg.generate_c(m, gain, tmp_path / "out", cg.CodegenOptions())
     lib = cg.build_shared(code, tmp_path / "lib.so", opt="-O1")
     fn = code.functions["obs_step"]
     rng = np.random.default_rng(7)
@@ -540,6 +569,45 @@ def test_generic_second_model_compiles_and_matches(tmp_path):
     got = np.array(ca.external(fn.name(), str(lib)).map(n)(*args)[0])
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
     assert code.manifest["functions"]["actuate"]["status_bits"]["NO_COIL_LAW"] == 4
+    # the pipeline's check: strict build through build_shared, C == CasADi near the envelope
+    chk = cg.check_c(code, m, checks=20)
+    assert set(chk) == {"compile", "max_rel_error", "checks", "inputs"}
+    assert set(chk["max_rel_error"]) == {"actuate", "obs_step", "preprocess"}
+    assert max(chk["max_rel_error"].values()) < 1e-9 and chk["checks"] == 20
+    assert chk["compile"].startswith("gcc -std=c99 -Wall")
+    with pytest.raises(wb.WorkbenchError, match="strict compile failed"):
+        cg.check_c(code, m, checks=1, cc="false")
+
+
+def test_write_c_and_output_directory_rules(tmp_path):
+    """write_c: an existing empty directory, nothing written on a bad input; generate_c:
+    an output directory of its own with io's ownership marker."""
+    m = wb.load_model(ROOT / "models" / "helical")
+    gain = gainlaws.least_squares_gain(m, 2.0, weights="noise")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "notes.txt").write_text("mine")
+    with pytest.raises(wb.ParameterError, match="empty directory"):
+        cg.write_c(m, gain, tmp_path / "full")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(wb.ParameterError, match="phase"):
+        cg.write_c(m, gain, tmp_path / "empty", cg.CodegenOptions(phase="spin"))
+    other = wb.load_model(ROOT / "models" / "helical", overrides={"eta": 2.0})
+    with pytest.raises(wb.ModelError, match="parameter_hash"):
+        cg.write_c(other, gainlaws.Gain(gain.L, "pinv", None, gain.outputs, "test",
+                                        model_identity=m.identity), tmp_path / "empty")
+    assert not any((tmp_path / "empty").iterdir())
+    code = cg.write_c(m, gain, tmp_path / "empty")  # default: the model's hardware facts
+    assert code.out == tmp_path / "empty" and code.manifest["phase_index"] == 2
+    assert code.manifest["options"]["actuator_field"] == "b_act"
+    assert json.loads((code.out / "gain" / "gains.json").read_text())["structure"] == \
+        "gauss-newton"
+    with pytest.raises(wb.ParameterError, match="did not write"):
+        cg.generate_c(m, gain, tmp_path / "full")
+    assert (tmp_path / "full" / "notes.txt").read_text() == "mine"
+    out = cg.generate_c(m, gain, tmp_path / "gen")
+    assert out.out == (tmp_path / "gen").resolve() and MARKER not in out.files
+    assert json.loads((out.out / MARKER).read_text())["command"] == "codegen"
+    assert cg.generate_c(m, gain, tmp_path / "gen").files == out.files  # its own: replaced
 
 
 def test_runtime_earth_field_calibration(model, builds):

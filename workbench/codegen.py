@@ -1,8 +1,8 @@
 """C generation of the embedded observer and the hardware loop -> :class:`GeneratedCode`.
 
-From any :class:`~workbench.model.Model` and a gain function ``L(x̄, u, θ)`` (the gain
-directory contract: ``gain.casadi`` + ``gains.json``) this module builds three CasADi
-functions and writes them as C99 with ``casadi.CodeGenerator``:
+From any :class:`~workbench.model.Model` and a :class:`~workbench.gainlaws.Gain`
+``L(x̄, u, θ)`` (checked against the model by :func:`~workbench.gainlaws.check_gain`) this
+module builds three CasADi functions and writes them as C99 with ``casadi.CodeGenerator``:
 
 ``obs_step(x_hat, x_bar, u, y, valid, theta, dt) -> (x_next, y_hat, status)``
     One sample of the observer (13), x̂' = f(x̂, ū, θ) + L(x̄, ū, θ)(y − h(x̂, ū, θ)),
@@ -11,32 +11,39 @@ functions and writes them as C99 with ``casadi.CodeGenerator``:
 ``preprocess(counts, b_earth, u, theta) -> (y, valid, status)``
     Raw sensor counts -> field in tesla (``counts * lsb``), minus the Earth-field
     calibration, minus the actuator's field at each sensor (the model extra named by
-    ``actuator_field``: the paper's "pre-calculated map", eq. (1)), with saturation flags.
+    ``Hardware.actuator_field``: the paper's "pre-calculated map", eq. (1)), with
+    saturation flags.
 ``actuate(x, r, rate, coil_map, theta) -> (u, current, status)``
     The feed-forward input u = U(x, r, θ) of eq. (13) (for the milli-roller: actuator
     dipole m̂_d and rotation axis Ω̂ = H ω̂ / |H ω̂|), and the coil currents of eq. (19),
     I = 𝓑⁻¹ (2 M_a R_a² |Ω|² / (5 |m_a|)) m̂_d, with 𝓑 (T/A) a run-time input and M_a, R_a
     entries of θ named in :class:`CoilLaw`.
 
+The hardware facts (actuator field, coil law, phase coordinate) come from the model's
+definition (:class:`~workbench.model.Hardware`, the scenario coordinate with role
+``"phase"``) through :meth:`CodegenOptions.for_model`; nothing here names a model.
+
 Every function guards its results: a non-finite or out-of-range value never reaches an
 output; a status bit mask (a real holding an integer, bits in :data:`STATUS_BITS`) says
 what was replaced. Beside them a hand-written runtime (``templates/hw.c``) holds the loop
 state, a 2 kHz actuation tick and a 0.94 kHz localization tick with user HAL hooks.
 
-Generation is deterministic: the same model, gain and options give byte-identical files
-(no time stamps, no absolute paths), so ``generated/`` is checked for drift by a test.
+Collect, then emit: :func:`write_c` writes into an existing empty directory (a pipeline's
+staging directory), :func:`generate_c` into an output directory of its own
+(:class:`workbench.io.OutputDir`); :func:`build_shared` compiles the result and
+:func:`check_c` compares the compiled C with CasADi. Generation is deterministic: the same
+model, gain and options give byte-identical files (no time stamps, no absolute paths), so
+``generated/`` is checked for drift by a test.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import re
-import shutil
 import subprocess
 import tempfile
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from string import Template
 from typing import Literal
@@ -44,9 +51,10 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from .errors import ModelError, ParameterError, SelectionError, received
-from .io import read_gain_dir as load_gain  # noqa: F401  (re-export)
-from .outdir import check_output_dir, install_dir, staging_dir
+from . import io
+from .errors import ModelError, ParameterError, WorkbenchError, received
+from .gainlaws import Gain, check_gain
+from .sampling import operating_inputs
 
 TEMPLATES = Path(__file__).parent / "templates"
 
@@ -123,10 +131,35 @@ class CoilLaw:
     mass: str
     radius: str
 
+    def __post_init__(self):
+        idx = self.dipole_inputs
+        if not isinstance(idx, tuple | list) or len(idx) != 3 or not all(
+                isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in idx):
+            raise ParameterError(received("coil_law.dipole_inputs", idx,
+                                          "three input indices >= 0"))
+        object.__setattr__(self, "dipole_inputs", tuple(idx))
+        for key in ("mass", "radius"):
+            v = getattr(self, key)
+            if not isinstance(v, str) or not v:
+                raise ParameterError(received(f"coil_law.{key}", v, "a parameter name"))
+
+    @classmethod
+    def for_model(cls, model) -> CoilLaw | None:
+        """The coil law of the model's hardware facts, or None when it declares none
+        (no dipole inputs, or no magnet mass or radius parameter)."""
+        hw = model.hardware
+        if not (hw.dipole_inputs and hw.magnet_mass and hw.magnet_radius):
+            return None
+        return cls(tuple(hw.dipole_inputs), hw.magnet_mass, hw.magnet_radius)
+
 
 @dataclass(frozen=True)
 class CodegenOptions:
     """Options of :func:`generate_c` (checked at construction).
+
+    The defaults here name no hardware; :meth:`for_model` fills ``actuator_field``,
+    ``coil_law`` and ``phase`` from the model's definition (what the CLI and the design
+    pipeline use).
 
     Attributes
     ----------
@@ -139,13 +172,16 @@ class CodegenOptions:
     sensors : SensorInterface
         Count conversion and saturation.
     actuator_field : str or None
-        Name of the model extra ``(u, theta) -> field at every output`` subtracted from the
-        measurement; None subtracts nothing.
+        Name of the model extra ``(u, theta) -> field at every output`` (T) subtracted from
+        the measurement; None subtracts nothing. Model default:
+        ``model.hardware.actuator_field``.
     coil_law : CoilLaw or None
-        Quantities of eq. (19); None generates zero currents (status NO_COIL_LAW).
+        Quantities of eq. (19); None generates zero currents (status NO_COIL_LAW). Model
+        default: :meth:`CoilLaw.for_model`.
     phase : str or None
         Name of the scenario coordinate (rad) the actuation tick advances at the commanded
-        rotation rate |Ω| (rad/s); None leaves r as commanded.
+        rotation rate |Ω| (rad/s); None leaves r as commanded. Model default: the
+        coordinate with role ``"phase"`` (``model.scenario_index("phase")``).
     clamp_margin : float
         The observer state is clamped to the workspace widened by this fraction of its
         width on each side.
@@ -180,28 +216,72 @@ class CodegenOptions:
             raise ParameterError(received("real", self.real, "'double' or 'float'"))
         if self.integrator not in ("euler", "rk4"):
             raise ParameterError(received("integrator", self.integrator, "'euler' or 'rk4'"))
-        if self.prefix is not None and not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", self.prefix):
+        if self.prefix is not None and not (isinstance(self.prefix, str) and re.fullmatch(
+                r"[A-Za-z][A-Za-z0-9_]*", self.prefix)):
             raise ParameterError(received("prefix", self.prefix, "a C identifier prefix"))
+        if not isinstance(self.sensors, SensorInterface):
+            raise ParameterError(received("sensors", self.sensors, "a SensorInterface"))
+        for key in ("actuator_field", "phase"):
+            v = getattr(self, key)
+            if v is not None and not (isinstance(v, str) and v):
+                raise ParameterError(received(key, v, "a name or None"))
+        if self.coil_law is not None and not isinstance(self.coil_law, CoilLaw):
+            raise ParameterError(received("coil_law", self.coil_law, "a CoilLaw or None"))
         for key in ("dt_max", "loc_rate", "act_rate"):
             v = getattr(self, key)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            if not (_is_number(v) and math.isfinite(v) and v > 0):
                 raise ParameterError(received(key, v, "a positive number"))
-        if not (math.isfinite(self.clamp_margin) and self.clamp_margin >= 0):
+        if not (_is_number(self.clamp_margin) and math.isfinite(self.clamp_margin)
+                and self.clamp_margin >= 0):
             raise ParameterError(received("clamp_margin", self.clamp_margin, "a number >= 0"))
-        if len(self.coil_map) != 9 or not all(math.isfinite(float(v)) for v in self.coil_map):
-            raise ParameterError(received("coil_map", self.coil_map, "9 finite numbers (T/A)"))
+        cm = self.coil_map
+        if not isinstance(cm, tuple | list) or len(cm) != 9 or not all(
+                _is_number(v) and math.isfinite(v) for v in cm):
+            raise ParameterError(received("coil_map", cm, "9 finite numbers (T/A)"))
+        object.__setattr__(self, "coil_map", tuple(cm))
+        if not isinstance(self.avoid_stack, bool):
+            raise ParameterError(received("avoid_stack", self.avoid_stack, "true or false"))
+
+    @classmethod
+    def for_model(cls, model, **overrides) -> CodegenOptions:
+        """The options for ``model``: its hardware facts, then ``overrides``.
+
+        ``actuator_field`` from ``model.hardware.actuator_field``, ``coil_law`` from
+        :meth:`CoilLaw.for_model`, ``phase`` the name of the scenario coordinate with role
+        ``"phase"``; every other field its default. ``overrides`` are field values (None
+        switches a hardware fact off).
+
+        Raises
+        ------
+        ParameterError
+            For an unknown field or a value that fails the checks.
+        """
+        names = [f.name for f in fields(cls)]
+        for key in overrides:
+            if key not in names:
+                raise ParameterError(received("codegen option", key, "one of " + ", ".join(names)))
+        i = model.scenario_index("phase")
+        facts = {"actuator_field": model.hardware.actuator_field,
+                 "coil_law": CoilLaw.for_model(model),
+                 "phase": None if i is None else model.scenario[i].name}
+        return cls(**{**facts, **overrides})
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True)
 class GeneratedCode:
-    """What :func:`generate_c` wrote.
+    """What :func:`write_c` / :func:`generate_c` wrote.
 
     Attributes
     ----------
     out : Path
-        Output directory.
+        Directory holding the files.
     files : tuple of str
-        File names written, relative to ``out``, sorted.
+        File names written, relative to ``out``, sorted (the ownership marker of
+        :class:`workbench.io.OutputDir` is not among them).
     functions : dict of casadi.Function
         The generated functions by short name (``obs_step``, ``preprocess``, ``actuate``);
         the C symbol is ``prefix + name``.
@@ -220,82 +300,6 @@ class GeneratedCode:
     def c_sources(self) -> list[Path]:
         """The C files to compile (generated functions and the runtime)."""
         return [self.out / f for f in self.files if f.endswith(".c")]
-
-
-# --------------------------------------------------------------------------- gains
-def model_for_gain(model, info: dict):
-    """Select the gain's outputs on ``model`` and check that they fit.
-
-    Raises
-    ------
-    SelectionError
-        If ``model`` already has a selection that differs from the gain's outputs.
-    ModelError
-        If the gain was designed for another model or other parameters.
-    """
-    ident = info.get("model") or {}
-    if isinstance(ident, dict):
-        if ident.get("model", model.name) != model.name:
-            raise ModelError(received("gain model", ident.get("model"), f"model {model.name!r}"))
-        ph = ident.get("parameter_hash")
-        if ph is not None and ph != model.identity["parameter_hash"]:
-            raise ModelError(received(
-                "gain parameter_hash", ph,
-                f"{model.identity['parameter_hash']} (the gain was designed for other "
-                "parameters; regenerate it or pass the same --params/--set)"))
-    outputs = list(info["outputs"])
-    if len(model.output_index) != len(model.all_outputs) and model.output_names != outputs:
-        raise SelectionError(received(
-            "--sensors/--components", model.output_names,
-            f"the gain's outputs {outputs} (or no selection)"))
-    return model.select(components=outputs)
-
-
-def check_gain(model, L: ca.Function) -> None:
-    """Check the gain signature against the (selected) model."""
-    want_in = [(model.n_x, 1), (model.n_u, 1), (model.n_theta, 1)]
-    got_in = [tuple(L.size_in(i)) for i in range(L.n_in())]
-    if got_in != want_in or L.n_out() < 1 or tuple(L.size_out(0)) != (model.n_x, model.n_y):
-        raise ParameterError(received(
-            "gain.casadi", f"{L.name()} {got_in} -> {[L.size_out(i) for i in range(L.n_out())]}",
-            f"L(x[{model.n_x}], u[{model.n_u}], theta[{model.n_theta}]) -> "
-            f"L[{model.n_x}x{model.n_y}]"))
-
-
-def gauss_newton_gain(model, alpha: float = 5.0) -> ca.Function:
-    """A reference gain L = α (J' Σ⁻¹ J)⁻¹ J' Σ⁻¹ with J = ∂h/∂x at (x̄, ū, θ).
-
-    It places the output-injection part of the linearised error dynamics (14) at
-    −α I (L J = α I). Not certified: for tests and smoke builds of the code generator;
-    the designed gains come from the gains stage.
-
-    Parameters
-    ----------
-    model : Model
-        With the outputs selected that the gain uses.
-    alpha : float
-        Injection rate, 1/s.
-
-    Returns
-    -------
-    casadi.Function
-        ``L(x, u, theta) -> L`` of shape (n_x, n_y).
-    """
-    J = ca.jacobian(model.y, model.x)
-    Si = ca.diag(1.0 / np.asarray(model.noise_std, float) ** 2)
-    Lx = alpha * ca.solve(J.T @ Si @ J, J.T @ Si)
-    return ca.Function("L", [model.x, model.u, model.theta], [Lx], ["x", "u", "theta"], ["L"])
-
-
-def write_gain_dir(path: str | Path, model, L: ca.Function, info: dict) -> Path:
-    """Write a gain directory following the stage contract (``gain.casadi``, ``gains.json``)."""
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
-    L.save(str(path / "gain.casadi"))
-    data = {"structure": "reference", "outputs": list(model.output_names), "alpha": None,
-            "model": _identity(model), "verdict": "not certified", **info}
-    (path / "gains.json").write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    return path
 
 
 # --------------------------------------------------------------------------- functions
@@ -509,11 +513,14 @@ def _renamed(fn: ca.Function, name: str) -> ca.Function:
     return ca.Function(name, args, fn.call(args), fn.name_in(), fn.name_out(), {"cse": True})
 
 
-def build_functions(model, L: ca.Function, options: CodegenOptions) -> dict:
-    """The three functions of the embedded loop, by short name."""
-    check_gain(model, L)
+def build_functions(model, gain: Gain, options: CodegenOptions) -> dict:
+    """The three functions of the embedded loop, by short name.
+
+    ``model`` is restricted to the gain's outputs first (:func:`~workbench.gainlaws.check_gain`).
+    """
+    model = check_gain(model, gain)
     return {
-        "obs_step": observer_step_function(model, L, options),
+        "obs_step": observer_step_function(model, gain.L, options),
         "preprocess": preprocess_function(model, options),
         "actuate": actuation_function(model, options),
     }
@@ -577,53 +584,119 @@ def _c_array(values) -> str:
     return "{" + ", ".join(repr(float(v)) for v in values) + "}"
 
 
-def generate_c(model, L: ca.Function, out: str | Path, options: CodegenOptions | None = None,
-               *, gain_dir: str | Path | None = None, command: str = "",
-               gain_command: str = "") -> GeneratedCode:
-    """Generate the embedded observer and hardware loop into ``out``.
+def _sorted(data):
+    """``data`` with every mapping's keys in sorted order (deterministic JSON files)."""
+    if isinstance(data, dict):
+        return {str(k): _sorted(data[k]) for k in sorted(data, key=str)}
+    if isinstance(data, list | tuple):
+        return [_sorted(v) for v in data]
+    return data
+
+
+def _gain_record(model, gain: Gain) -> dict:
+    """The ``gain/gains.json`` of a build: the gain's own record without timings and
+    absolute paths, or, for a gain made in memory, what is known of it."""
+    if gain.info:
+        return _normalised_gain_info(gain.info)
+    ident = dict(gain.model_identity or model.identity)
+    ident["params_source"] = Path(str(ident.get("params_source", ""))).name
+    return {"outputs": list(gain.outputs), "model": ident, "structure": gain.structure,
+            "alpha": gain.alpha, "verdict": "not certified" if gain.alpha is None else "unknown"}
+
+
+def _phase_index(model, options: CodegenOptions) -> int:
+    """Index in ``r`` of ``options.phase`` (-1 for none)."""
+    if options.phase is None:
+        return -1
+    names = [s.name for s in model.scenario]
+    if options.phase not in names:
+        raise ParameterError(received("phase", options.phase,
+                                      "a scenario coordinate: " + (", ".join(names) or "none")))
+    return names.index(options.phase)
+
+
+def write_c(model, gain: Gain, directory: str | Path, options: CodegenOptions | None = None,
+            *, command: str = "", gain_command: str = "") -> GeneratedCode:
+    """Generate the embedded observer and hardware loop into the existing empty ``directory``.
+
+    Everything is checked (the gain against the model, the options against the model)
+    before the first file is written.
 
     Parameters
     ----------
     model : Model
-        With the outputs selected that are the columns of ``L``.
-    L : casadi.Function
-        Gain ``L(x̄, u, θ) -> (n_x, n_y)``.
-    out : path
-        Output directory; replaced atomically (written to a temporary sibling, then
-        renamed), so a failure leaves the previous content.
+        The model the gain was made for; restricted to the gain's outputs
+        (:func:`~workbench.gainlaws.check_gain`, which refuses a gain of another model,
+        other parameters or another output selection).
+    gain : Gain
+        ``L(x̄, u, θ) -> (n_x, n_y)``; ``L`` and its record (``gain.info``) are copied to
+        ``gain/gain.casadi`` and ``gain/gains.json``.
+    directory : path
+        An existing, empty directory (a staging directory of :class:`workbench.io.OutputDir`
+        or of the design pipeline).
     options : CodegenOptions, optional
-    gain_dir : path, optional
-        Gain directory; its ``gain.casadi`` and ``gains.json`` are copied to ``out/gain/``.
+        Default :meth:`CodegenOptions.for_model` (the model's hardware facts).
     command : str
         The command that produced the build, recorded in the manifest.
     gain_command : str
-        The command that produced the gain directory, recorded in the manifest.
+        The command that produced the gain, recorded in the manifest.
 
     Returns
     -------
     GeneratedCode
+        With ``out = directory``.
+
+    Raises
+    ------
+    ParameterError, ModelError, SelectionError
     """
-    options = options or CodegenOptions()
+    d = Path(directory)
+    if not d.is_dir() or any(d.iterdir()):
+        raise ParameterError(received("codegen directory", str(d), "an existing empty directory"))
+    options = CodegenOptions.for_model(model) if options is None else options
+    if not isinstance(options, CodegenOptions):
+        raise ParameterError(received("options", options, "a CodegenOptions"))
+    model = check_gain(model, gain)
     prefix = options.prefix or f"{model.name}_"
     if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", prefix):
         raise ParameterError(received("prefix", prefix, "a C identifier prefix"))
     fns = {name: _renamed(fn, prefix + name)
-           for name, fn in build_functions(model, L, options).items()}
-    out = check_output_dir(out, "manifest.json")
-    tmp = staging_dir(out)
-    try:
-        files = _emit(model, L, fns, options, prefix, tmp, gain_dir, command, gain_command)
-        manifest = json.loads((tmp / "manifest.json").read_text())
-        install_dir(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return GeneratedCode(out=out, files=tuple(files), functions=fns, manifest=manifest,
+           for name, fn in build_functions(model, gain, options).items()}
+    phase_index = _phase_index(model, options)
+    files, manifest = _emit(model, gain, fns, options, prefix, phase_index, d, command,
+                            gain_command)
+    return GeneratedCode(out=d, files=tuple(files), functions=fns, manifest=manifest,
                          prefix=prefix)
 
 
-def _emit(model, L, fns, options, prefix, d: Path, gain_dir, command,
-          gain_command) -> list[str]:
+def generate_c(model, gain: Gain, out: str | Path, options: CodegenOptions | None = None,
+               *, command: str = "", gain_command: str = "") -> GeneratedCode:
+    """Generate the embedded observer and hardware loop into the output directory ``out``.
+
+    :func:`write_c` inside :class:`workbench.io.OutputDir` (command ``"codegen"``): ``out``
+    must be new, empty or an earlier ``workbench codegen`` output; it is replaced whole
+    (with the ownership marker) or, on any error, left as it was.
+
+    Parameters
+    ----------
+    model, gain, options, command, gain_command
+        As in :func:`write_c`.
+    out : path
+        Output directory.
+
+    Returns
+    -------
+    GeneratedCode
+        With ``out`` the installed output directory.
+    """
+    output = io.OutputDir(out, "codegen")
+    with output as tmp:
+        code = write_c(model, gain, tmp, options, command=command, gain_command=gain_command)
+    return replace(code, out=output.out)
+
+
+def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command,
+          gain_command) -> tuple[list[str], dict]:
     real = options.real
     base = f"{prefix}funcs"
     cg = ca.CodeGenerator(f"{base}.c", {
@@ -640,32 +713,14 @@ def _emit(model, L, fns, options, prefix, d: Path, gain_dir, command,
             (d / f"{base}{ext}").write_text(_polish(text, real))
     for name, fn in fns.items():
         fn.save(str(d / f"{prefix}{name}.casadi"))
+    gain_info = _gain_record(model, gain)
     gain_sub = d / "gain"
     gain_sub.mkdir()
-    L.save(str(gain_sub / "gain.casadi"))
-    gain_info = {}
-    if gain_dir is not None:
-        src = Path(gain_dir) / "gains.json"
-        if src.is_file():
-            gain_info = json.loads(src.read_text())
-            (gain_sub / "gains.json").write_text(
-                json.dumps(_normalised_gain_info(gain_info), indent=2, sort_keys=True) + "\n")
-    else:
-        (gain_sub / "gains.json").write_text(json.dumps(
-            {"outputs": list(model.output_names), "model": _identity(model),
-             "structure": "unknown", "alpha": None, "verdict": "unknown"},
-            indent=2, sort_keys=True) + "\n")
+    io.write_gain_dir(gain_sub, gain.L, _sorted(gain_info))
 
     work = {k: max(int(getattr(fn, k)()) for fn in fns.values())
             for k in ("sz_arg", "sz_res", "sz_iw", "sz_w")}
     nr = fns["actuate"].size1_in(1)
-    phase_index = -1
-    if options.phase is not None:
-        names = [s.name for s in model.scenario]
-        if options.phase not in names:
-            raise ParameterError(received("phase", options.phase,
-                                          "a scenario coordinate: " + ", ".join(names)))
-        phase_index = names.index(options.phase)
     P = prefix.upper()
     x0 = clamp_box(model, 0.0).mean(axis=1)
     subs = {
@@ -702,7 +757,7 @@ def _emit(model, L, fns, options, prefix, d: Path, gain_dir, command,
 
     files = sorted(str(p.relative_to(d)) for p in d.rglob("*") if p.is_file())
     hashes = {f: _hash_bytes((d / f).read_bytes()) for f in files}
-    gain_bytes = (gain_sub / "gain.casadi").read_bytes()
+    gain_bytes = (gain_sub / io.GAIN_FILE).read_bytes()
     manifest = {
         "generator": "workbench.codegen",
         "command": command,
@@ -735,8 +790,9 @@ def _emit(model, L, fns, options, prefix, d: Path, gain_dir, command,
         "phase_index": phase_index,
         "files": hashes,
     }
-    (d / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    return sorted([*files, "manifest.json"])
+    manifest = _sorted(io.jsonable(manifest))
+    io.write_json(d / "manifest.json", manifest)
+    return sorted([*files, "manifest.json"]), manifest
 
 
 def _options_json(options: CodegenOptions) -> dict:
@@ -792,3 +848,79 @@ def build_shared(code: GeneratedCode, target: str | Path, *, cc: str = "gcc",
     if res.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)}\n{res.stdout}{res.stderr}")
     return target
+
+
+# --------------------------------------------------------------------------- C == CasADi
+#: What :func:`check_c` draws its inputs from (:func:`workbench.sampling.operating_inputs`).
+CHECK_INPUTS = "states over the workspace, u = U(x, r), y = h(x), theta within 1 %"
+
+
+def check_c(code: GeneratedCode, model, checks: int = 200, rng=None, *,
+            cc: str = "gcc") -> dict:
+    """Compile the generated C strictly and compare every function with CasADi.
+
+    The sources are compiled with :func:`build_shared` (the strict flags of
+    :func:`compile_flags`, ``-O2``) into a temporary shared library, loaded with
+    ``casadi.external`` and evaluated beside each function of ``code.functions`` (in the
+    order of the manifest) on ``checks`` inputs near the operating envelope
+    (:func:`workbench.sampling.operating_inputs`). The error of a function is the largest,
+    over its outputs and the inputs, of max |C − CasADi| over the finite entries divided by
+    the largest |CasADi| entry; it is inf where the non-finite entries differ in place.
+
+    Parameters
+    ----------
+    code : GeneratedCode
+        From :func:`write_c` or :func:`generate_c` (its files still on disk).
+    model : Model
+        The model the code was generated for (restricted here to the gain's outputs).
+    checks : int
+        Input samples per function.
+    rng : numpy.random.Generator, optional
+        Default ``numpy.random.default_rng(0)``.
+    cc : str
+        C compiler.
+
+    Returns
+    -------
+    dict
+        ``compile`` (the compiler and strict flags, str), ``max_rel_error`` (function
+        name -> float, relative), ``checks`` (int), ``inputs`` (how they were drawn, str).
+
+    Raises
+    ------
+    WorkbenchError
+        If the strict compile fails.
+    ParameterError
+        For ``checks`` < 1.
+    """
+    if isinstance(checks, bool) or not isinstance(checks, int | np.integer) or checks < 1:
+        raise ParameterError(received("checks", checks, "a positive integer"))
+    rng = np.random.default_rng(0) if rng is None else rng
+    real = code.manifest["real"]
+    model = model.select(components=list(code.manifest["gain"]["outputs"]))
+    worst = {}
+    with tempfile.TemporaryDirectory(prefix="workbench-check-") as tmp:
+        lib = Path(tmp) / f"{code.prefix}check.so"
+        try:
+            build_shared(code, lib, cc=cc)
+        except RuntimeError as exc:
+            detail = str(exc).partition("\n")[2].strip() or str(exc)
+            raise WorkbenchError(f"strict compile failed: {detail[:400]}") from None
+        for name in sorted(code.functions):
+            fn = code.functions[name]
+            ext = ca.external(fn.name(), str(lib))
+            err = 0.0
+            for _ in range(int(checks)):
+                args = operating_inputs(model, fn, rng)
+                for va, vb in zip(fn.call(args), ext.call(args), strict=True):
+                    va, vb = np.array(va), np.array(vb)
+                    fin = np.isfinite(va)
+                    if not np.array_equal(fin, np.isfinite(vb)):
+                        err = math.inf
+                        continue
+                    if fin.any():
+                        scale = max(float(np.max(np.abs(va[fin]))), 1e-300)
+                        err = max(err, float(np.max(np.abs(va[fin] - vb[fin]))) / scale)
+            worst[name] = err
+    return {"compile": " ".join([cc, *compile_flags(real)]) + " ...",
+            "max_rel_error": worst, "checks": int(checks), "inputs": CHECK_INPUTS}

@@ -453,3 +453,47 @@ def map_columns(fn: ca.Function, N: int, *args, chunk: int = 1024) -> np.ndarray
         out.append(np.array(maps[M](*[a[:, k:k + M] if p else a
                                       for a, p in zip(args, per, strict=True)])))
     return np.hstack(out)
+
+
+# --------------------------------------------------------------------------- operating points
+def operating_inputs(model, fn: ca.Function, rng: np.random.Generator) -> list[np.ndarray]:
+    """One set of inputs of a generated function near the operating envelope, by input name.
+
+    States (inputs whose name starts with ``x``) uniform over the workspace, ``u`` from the
+    feed-forward law U(x, r, θ) (``model.u_nominal`` without one), ``r`` uniform in
+    [0, 2π), ``y`` = h(x + 1 mm noise, u, θ), ``theta`` within 1 % of nominal (normal),
+    ``dt`` the 0.94 kHz period (s), ``valid`` all ones; any other input, or one whose size
+    does not fit, standard normal. Used to compare generated C with CasADi
+    (:func:`workbench.codegen.check_c`).
+
+    Parameters
+    ----------
+    model : Model
+        With the output selection of ``fn``'s ``y``.
+    fn : casadi.Function
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    list of ndarray
+        One array per input of ``fn``, shaped like it.
+    """
+    lo, hi = model.workspace[:, 0], model.workspace[:, 1]
+    x = lo + (hi - lo) * rng.uniform(size=model.n_x)
+    th = model.theta_nominal * (1 + 0.01 * rng.standard_normal(model.n_theta))
+    r = rng.uniform(0, 2 * np.pi, len(model.scenario)) if model.U is not None else None
+    u = np.array(model.U(x, r, th)).ravel() if r is not None else model.u_nominal
+    y = np.array(model.h(x + 1e-3 * rng.standard_normal(model.n_x), u, th)).ravel()
+    by_name = {"theta": th, "u": u, "y": y, "dt": np.array([1 / 940]), "r": r,
+               "valid": np.ones(model.n_y)}
+    args = []
+    for i in range(fn.n_in()):
+        name, size = fn.name_in(i), fn.size_in(i)
+        if name.startswith("x"):
+            v = lo + (hi - lo) * rng.uniform(size=model.n_x)
+        else:
+            v = by_name.get(name)
+        if v is None or np.size(v) != size[0] * size[1]:
+            v = rng.standard_normal(size[0] * size[1])
+        args.append(np.asarray(v, float).reshape(size, order="F"))
+    return args

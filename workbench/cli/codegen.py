@@ -1,4 +1,9 @@
-"""``workbench codegen``: the embedded observer and hardware loop in C (thin shim)."""
+"""``workbench codegen``: the embedded observer and hardware loop in C (thin shim).
+
+parse -> :class:`~workbench.codegen.CodegenOptions` (the model's hardware facts, the flags
+as overrides) -> :func:`~workbench.codegen.generate_c` (which writes the output directory
+through :class:`workbench.io.OutputDir`) -> one summary line.
+"""
 
 from __future__ import annotations
 
@@ -6,37 +11,58 @@ import argparse
 import shlex
 from pathlib import Path
 
-from ..codegen import (
-    CodegenOptions,
-    CoilLaw,
-    SensorInterface,
-    generate_c,
-    load_gain,
-    model_for_gain,
-)
+from ..codegen import CodegenOptions, CoilLaw, SensorInterface, generate_c
 from ..errors import ParameterError, received
+from ..gainlaws import load_gain
 from .common import add_model_options, add_selection_options, model_from_args, parse_int_list
+
+#: The defaults of every flag (the model's hardware facts are filled in by for_model).
+DEFAULTS = CodegenOptions()
+#: Shown and parsed in µT and mT at the edge; SI inside.
+LSB_UT = round(DEFAULTS.sensors.lsb * 1e6, 12)
+RANGE_MT = round(DEFAULTS.sensors.full_scale * 1e3, 12)
+#: Value of --actuator-field, --phase and --dipole-inputs that switches the model's fact off.
+NONE = "none"
+
+
+def options_from_args(args, model) -> CodegenOptions:
+    """The options of ``args``: the model's hardware facts, the given flags as overrides.
+
+    Raises
+    ------
+    ParameterError
+        For a partial coil law (``--dipole-inputs/--actuator-mass/--actuator-radius``:
+        all three, ``--dipole-inputs none`` alone, or none) or a value the options refuse.
+    """
+    over: dict = {}
+    if args.actuator_field is not None:
+        over["actuator_field"] = None if args.actuator_field == NONE else args.actuator_field
+    if args.phase is not None:
+        over["phase"] = None if args.phase == NONE else args.phase
+    coil = (args.dipole_inputs, args.actuator_mass, args.actuator_radius)
+    if coil == (NONE, None, None):
+        over["coil_law"] = None
+    elif any(c is not None for c in coil):
+        if not all(c is not None for c in coil) or args.dipole_inputs == NONE:
+            raise ParameterError(received(
+                "--dipole-inputs/--actuator-mass/--actuator-radius", coil,
+                "all three (the coil law of eq. (19)), '--dipole-inputs none' alone, or none "
+                "(the model's coil law)"))
+        idx = parse_int_list(args.dipole_inputs, "--dipole-inputs")
+        over["coil_law"] = CoilLaw(tuple(idx), args.actuator_mass, args.actuator_radius)
+    sensors = DEFAULTS.sensors
+    if args.lsb_uT != LSB_UT or args.range_mT != RANGE_MT:
+        sensors = SensorInterface(lsb=args.lsb_uT * 1e-6, full_scale=args.range_mT * 1e-3)
+    return CodegenOptions.for_model(
+        model, real=args.real, integrator=args.integrator, prefix=args.prefix, sensors=sensors,
+        clamp_margin=args.clamp_margin, loc_rate=args.loc_rate, act_rate=args.act_rate, **over)
 
 
 def cmd_codegen(args) -> int:
-    L, info = load_gain(args.gain)
-    model = model_for_gain(model_from_args(args), info)
-    coil_law = None
-    coil = (args.dipole_inputs, args.actuator_mass, args.actuator_radius)
-    if any(c is not None for c in coil):
-        if not all(c is not None for c in coil):
-            raise ParameterError(received(
-                "--dipole-inputs/--actuator-mass/--actuator-radius", coil,
-                "all three (the coil law of eq. (19)) or none"))
-        idx = parse_int_list(args.dipole_inputs, "--dipole-inputs")
-        coil_law = CoilLaw(tuple(idx), args.actuator_mass, args.actuator_radius)
-    options = CodegenOptions(
-        real=args.real, integrator=args.integrator, prefix=args.prefix,
-        sensors=SensorInterface(lsb=args.lsb_uT * 1e-6, full_scale=args.range_mT * 1e-3),
-        actuator_field=args.actuator_field, coil_law=coil_law, phase=args.phase,
-        clamp_margin=args.clamp_margin, loc_rate=args.loc_rate, act_rate=args.act_rate)
+    model, gain = load_gain(model_from_args(args), args.gain)
+    options = options_from_args(args, model)
     command = args.record_command or canonical_command(args)
-    code = generate_c(model, L, args.out, options, gain_dir=args.gain, command=command,
+    code = generate_c(model, gain, args.out, options, command=command,
                       gain_command=args.gain_command or "")
     m = code.manifest
     print(f"wrote {len(code.files)} files to {code.out} (prefix {code.prefix}, "
@@ -50,13 +76,13 @@ _FLAGS = [
     ("--model", "model", "milliroller"), ("--params", "params", None),
     ("--sensors", "sensors", None), ("--components", "components", None),
     ("--gain", "gain", None), ("--gain-command", "gain_command", None),
-    ("--real", "real", "double"),
-    ("--integrator", "integrator", "euler"), ("--prefix", "prefix", None),
-    ("--lsb-uT", "lsb_uT", 0.16), ("--range-mT", "range_mT", 5.0),
+    ("--real", "real", DEFAULTS.real),
+    ("--integrator", "integrator", DEFAULTS.integrator), ("--prefix", "prefix", None),
+    ("--lsb-uT", "lsb_uT", LSB_UT), ("--range-mT", "range_mT", RANGE_MT),
     ("--actuator-field", "actuator_field", None), ("--dipole-inputs", "dipole_inputs", None),
     ("--actuator-mass", "actuator_mass", None), ("--actuator-radius", "actuator_radius", None),
-    ("--phase", "phase", None), ("--clamp-margin", "clamp_margin", 0.5),
-    ("--loc-rate", "loc_rate", 940.0), ("--act-rate", "act_rate", 2000.0),
+    ("--phase", "phase", None), ("--clamp-margin", "clamp_margin", DEFAULTS.clamp_margin),
+    ("--loc-rate", "loc_rate", DEFAULTS.loc_rate), ("--act-rate", "act_rate", DEFAULTS.act_rate),
     ("--out", "out", None),
 ]
 
@@ -82,11 +108,11 @@ def add_command(sub) -> None:
                     "pre-processing (counts -> T, minus Earth field and actuator field), the "
                     "actuation (feed-forward U and the coil currents of eq. (19)), the hand-"
                     "written hardware-loop runtime, a header, manifest.json and a .casadi "
-                    "twin of every generated function. See docs/codegen.md.",
+                    "twin of every generated function. The actuator field, the coil law and "
+                    "the phase coordinate are the model's hardware facts unless overridden. "
+                    "See docs/codegen.md.",
         epilog="Example, the committed milli-roller build: workbench codegen --gain "
-               "build/gains/milliroller --actuator-field b_act --dipole-inputs 0,1,2 "
-               "--actuator-mass M_a --actuator-radius R_a --phase phase "
-               "--out generated/milliroller")
+               "build/gains/milliroller --out generated/milliroller")
     add_model_options(p)
     add_selection_options(p)
     p.add_argument("--gain", type=Path, required=True, metavar="DIR",
@@ -94,38 +120,42 @@ def add_command(sub) -> None:
     p.add_argument("--gain-command", default=None, metavar="TEXT",
                    help="the command that produced --gain, recorded in manifest.json")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
-                   help="output directory (replaced as a whole)")
-    p.add_argument("--real", choices=["double", "float"], default="double",
+                   help="output directory (new, or an earlier codegen output: replaced whole)")
+    p.add_argument("--real", choices=["double", "float"], default=DEFAULTS.real,
                    help="C type of casadi_real (default: %(default)s; float for the Cortex-M4F)")
-    p.add_argument("--integrator", choices=["euler", "rk4"], default="euler",
+    p.add_argument("--integrator", choices=["euler", "rk4"], default=DEFAULTS.integrator,
                    help="discretisation of the observer over one sample: one explicit Euler "
                         "step (default; ~10k instructions per step on the Cortex-M4F for 16 "
                         "sensors) or classical RK4 (~17k); see docs/codegen.md")
-    p.add_argument("--prefix", default=None,
+    p.add_argument("--prefix", default=DEFAULTS.prefix,
                    help="C symbol prefix (default: '<model>_')")
-    p.add_argument("--lsb-uT", dest="lsb_uT", type=float, default=0.16,
+    p.add_argument("--lsb-uT", dest="lsb_uT", type=float, default=LSB_UT,
                    help="sensor field per count in uT (default: %(default)s, MLX90393)")
-    p.add_argument("--range-mT", dest="range_mT", type=float, default=5.0,
+    p.add_argument("--range-mT", dest="range_mT", type=float, default=RANGE_MT,
                    help="sensor full scale in mT; at or beyond it an axis is saturated "
                         "(default: %(default)s)")
     p.add_argument("--actuator-field", default=None, metavar="EXTRA",
                    help="model extra (u, theta) -> actuator field at every output (T), "
-                        "subtracted from the measurement; default: none")
+                        "subtracted from the measurement; default: the model's hardware "
+                        "fact; 'none' subtracts nothing")
     p.add_argument("--dipole-inputs", default=None, metavar="I,J,K",
-                   help="indices of the actuator dipole (A*m^2) in u, for eq. (19)")
+                   help="indices of the actuator dipole (A*m^2) in u, for eq. (19); with "
+                        "--actuator-mass and --actuator-radius, or 'none' alone (no coil "
+                        "law); default: the model's hardware facts")
     p.add_argument("--actuator-mass", default=None, metavar="PARAM",
                    help="parameter holding the actuator magnet mass (kg), for eq. (19)")
     p.add_argument("--actuator-radius", default=None, metavar="PARAM",
                    help="parameter holding the actuator magnet radius (m), for eq. (19)")
     p.add_argument("--phase", default=None, metavar="NAME",
                    help="scenario coordinate (rad) that the actuation tick advances at the "
-                        "commanded rotation rate (rad/s); default: none")
-    p.add_argument("--clamp-margin", type=float, default=0.5,
+                        "commanded rotation rate (rad/s); default: the model's coordinate "
+                        "with role 'phase'; 'none' leaves r as commanded")
+    p.add_argument("--clamp-margin", type=float, default=DEFAULTS.clamp_margin,
                    help="clamp the estimate to the workspace widened by this fraction of its "
                         "width on each side (default: %(default)s)")
-    p.add_argument("--loc-rate", type=float, default=940.0,
+    p.add_argument("--loc-rate", type=float, default=DEFAULTS.loc_rate,
                    help="nominal localization rate in Hz (default: %(default)s)")
-    p.add_argument("--act-rate", type=float, default=2000.0,
+    p.add_argument("--act-rate", type=float, default=DEFAULTS.act_rate,
                    help="nominal actuation rate in Hz (default: %(default)s)")
     p.add_argument("--record-command", default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_codegen)
