@@ -22,6 +22,7 @@ import time
 
 import workbench as wb
 from workbench import gains as g
+from workbench import sampling
 
 VARY = ["eta", "R", "m_r", "m_a"]
 
@@ -41,8 +42,8 @@ def main() -> None:
     a = ap.parse_args()
     rp = [int(v) for v in a.r_points.split(",")]
     m = wb.load_model("milliroller")
-    S = g.scenario_grid(m, a.grid, rp, a.delta, VARY)
-    V = g.refined_scenarios(S, 2)  # every refined scenario, design pairs removed
+    S = sampling.scenario_grid(m, a.grid, rp, a.delta, VARY)
+    V = sampling.refined_scenarios(S, 2)  # every refined scenario, design pairs removed
     print(f"design scenarios {S.n}, validation scenarios {V.n}")
 
     ours, t_ours = run(m, S, V)

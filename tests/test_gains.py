@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 from pathlib import Path
@@ -11,9 +12,13 @@ import numpy as np
 import pytest
 
 import workbench as wb
+from workbench import gainlaws, sampling
 from workbench import gains as g
+from workbench.cli import gains as gains_cli
 from workbench.cli import main
 from workbench.errors import ParameterError, SelectionError
+from workbench.io import MARKER, read_gain_dir
+from workbench.report import gains as gains_report
 
 LINEAR = Path(__file__).parent / "gains_linear"
 # parameters of tests/gains_linear/params.toml
@@ -33,7 +38,7 @@ def test_diagonal_recovers_closed_form_gain_interval():
     # rate is min_i (c_i (k - 1) b / σ - max a_i), reached with l_1 = b / σ; l_2 only
     # has to lie in [(max a_2 + α) / (c_2 (k - 1)), b / σ].
     m = wb.load_model(LINEAR)
-    S = g.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
+    S = sampling.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
     d = g.synthesize_gains(m, S, "diagonal", gain_bound=BOUND)
     alphas = [c * (K - 1) * BOUND / SIGMA - worst_a(a) for a, c in ((A1, C1), (A2, C2))]
     expected = min(alphas)
@@ -52,7 +57,7 @@ def test_full_structure_matches_diagonal_optimum_on_decoupled_system():
     # Off-diagonal entries only couple the states; the spectral bound ‖L Σ^½‖ <= b admits
     # the diagonal optimum (P = I), so the certified rate is the same closed form.
     m = wb.load_model(LINEAR)
-    S = g.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
+    S = sampling.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
     d = g.synthesize_gains(m, S, "full", gain_bound=BOUND)
     expected = min(C1 * (K - 1) * BOUND / SIGMA - worst_a(A1),
                    C2 * (K - 1) * BOUND / SIGMA - worst_a(A2))
@@ -67,7 +72,7 @@ def test_sign_change_defeats_constant_gain_but_not_jt_gain():
     # L = Λ J_hᵀ Σ⁻¹ sees c_i² cos² r >= 0; on r = π/4 + jπ/2 (|cos r| = 1/√2) with
     # |λ_i| max|J_i| / σ <= b the best rate is min_i (b c_i / (σ √2) - max a_i).
     m = wb.load_model(LINEAR, overrides={"k": 0.0})
-    S = g.scenario_grid(m, 3, [4], DELTA, ["a1", "a2"], offset=0.5)
+    S = sampling.scenario_grid(m, 3, [4], DELTA, ["a1", "a2"], offset=0.5)
     diag = g.synthesize_gains(m, S, "diagonal", gain_bound=BOUND)
     assert diag.verdict == "infeasible"
     assert diag.alpha_solver == pytest.approx(-worst_a(A1), rel=5e-3)
@@ -98,8 +103,8 @@ def test_infeasible_design_exits_nonzero_and_report_says_so(tmp_path, capsys):
 
 def test_refined_validation_set_excludes_design_pairs():
     m = wb.load_model(LINEAR)
-    S = g.scenario_grid(m, 3, [4], 0.1, ["a1"], offset=0.5)
-    V = g.refined_scenarios(S, 2)
+    S = sampling.scenario_grid(m, 3, [4], 0.1, ["a1"], offset=0.5)
+    V = sampling.refined_scenarios(S, 2)
     xs, rs, _ = S.arrays(np.arange(S.n))
     xv, rv, _ = V.arrays(np.arange(V.n))
     design_pairs = {tuple(np.round(np.r_[a, b], 12)) for a, b in zip(xs.T, rs.T, strict=True)}
@@ -108,33 +113,121 @@ def test_refined_validation_set_excludes_design_pairs():
     # 5 x 5 positions x 8 r values, minus the 3 x 3 x 4 design pairs, times 3 vertices
     assert V.n == (25 * 8 - 9 * 4) * 3
     assert len(V.positions) == 25 and np.allclose(np.diff(np.unique(rv)), np.pi / 4)
-    W = g.refined_scenarios(S, 2, samples=50, seed=0)
+    W = sampling.refined_scenarios(S, 2, samples=50, seed=0)
     assert W.n == 50 and set(W.subset) <= set(V.subset)
 
 
 def test_usage_errors():
     m = wb.load_model(LINEAR)
-    S = g.scenario_grid(m, 2, [2], 0.0, [])
+    S = sampling.scenario_grid(m, 2, [2], 0.0, [])
     with pytest.raises(ParameterError, match="structure"):
         g.synthesize_gains(m, S, "triangular")
     with pytest.raises(ParameterError, match="gain_bound"):
         g.synthesize_gains(m, S, "diagonal", gain_bound=-1.0)
     with pytest.raises(ParameterError, match="delta"):
-        g.scenario_grid(m, 3, [4], 1.5, ["a1"])
+        sampling.scenario_grid(m, 3, [4], 1.5, ["a1"])
     with pytest.raises(ParameterError, match="unknown"):
-        g.scenario_grid(m, 3, [4], 0.1, ["nope"])
+        sampling.scenario_grid(m, 3, [4], 0.1, ["nope"])
     m1 = m.select(components=["y1"])
     with pytest.raises(SelectionError, match="diagonal"):
         g.synthesize_gains(m1, S, "diagonal")
     assert main(["gains", "--model", str(LINEAR), "--grid", "1", "--out", "/nonexistent/x"]) == 2
 
 
+# --------------------------------------------------------------------------- the stage API
+def _gains_parser():
+    parser = argparse.ArgumentParser()
+    gains_cli.add_command(parser.add_subparsers())
+    return parser
+
+
+def test_options_hold_the_cli_defaults():
+    o = g.GainOptions()
+    assert (o.structure, o.grid, o.r_points, o.delta, o.vary) == ("diagonal-jt", None, None, 0.2,
+                                                                  None)
+    assert (o.gain_bound_m_s, o.min_alpha_per_s) == (0.02, 0.01)
+    assert (o.validation_factor, o.validation_samples, o.seed) == (2, 400_000, 0)
+    assert g.default_grid(2) == 11 and g.default_grid(3) == 5
+    # argparse reads its defaults from the options (the gain bound in mm/s at the edge)
+    args = _gains_parser().parse_args(["gains", "--out", "x"])
+    assert args.gain_bound == 20.0
+    assert gains_cli.options_from_args(args) == o
+    args = _gains_parser().parse_args(["gains", "--out", "x", "--gain-bound", "100", "--vary",
+                                       "", "--r-points", "4,2", "--validation-samples", "0"])
+    o2 = gains_cli.options_from_args(args)
+    assert (o2.gain_bound_m_s, o2.vary, o2.r_points, o2.validation_samples) == (0.1, (), (4, 2),
+                                                                                None)
+    for key, value in (("structure", "triangular"), ("grid", 1), ("r_points", (0,)),
+                       ("delta", 1.0), ("vary", "eta"), ("gain_bound_m_s", 0.0),
+                       ("min_alpha_per_s", -1.0), ("validation_factor", 0),
+                       ("validation_samples", 0), ("seed", -1), ("initial", 0), ("solvers", ())):
+        with pytest.raises(ParameterError, match=key):
+            g.GainOptions(**{key: value})
+
+
+def test_run_designs_what_synthesize_gains_does_and_hands_its_gain_on(tmp_path):
+    m = wb.load_model(LINEAR)
+    opts = g.GainOptions(structure="diagonal", grid=3, r_points=(8,), delta=DELTA,
+                         vary=("a1", "a2"), gain_bound_m_s=BOUND, validation_factor=1)
+    d = g.run(m, opts)
+    ref = g.synthesize_gains(m, sampling.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"]),
+                             "diagonal", gain_bound=BOUND)
+    assert d.verdict == "feasible" and d.validation is None and d.note is None
+    assert d.alpha == ref.alpha
+    np.testing.assert_array_equal(d.gain, ref.gain)
+    gain = d.to_gain()
+    assert (gain.kind, gain.alpha, gain.outputs, gain.source) == ("design", d.alpha, d.outputs,
+                                                                  "synthesized")
+    assert gain.info["verdict"] == "feasible" and gain.model_identity == m.identity
+    assert gainlaws.check_gain(m, gain).output_names == list(d.outputs)
+    # saved and loaded through the gain-directory contract: the same gain
+    gains_report.save(d, tmp_path)
+    sel, loaded = gainlaws.load_gain(m, tmp_path)
+    assert (loaded.alpha, loaded.outputs, loaded.structure) == (gain.alpha, gain.outputs,
+                                                                "diagonal")
+    np.testing.assert_array_equal(loaded.P, gain.P)
+    x, u = np.array([0.3, -0.2]), np.array([0.5])
+    np.testing.assert_array_equal(np.array(loaded.L(x, u, m.theta_nominal)),
+                                  np.array(gain.L(x, u, m.theta_nominal)))
+    assert "Verdict: FEASIBLE" in (tmp_path / gains_report.REPORT_FILE).read_text()
+    # an infeasible design is not handed on (its directory has no gain.casadi either)
+    bad = g.run(wb.load_model(LINEAR, overrides={"k": 0.0}), opts)
+    assert bad.verdict == "infeasible"
+    with pytest.raises(ParameterError, match="feasible"):
+        bad.to_gain()
+
+
+def test_run_chooses_the_diagonal_outputs_and_says_so():
+    m = wb.load_model("milliroller").select(sensors=[5, 6])
+    d = g.run(m, g.GainOptions(structure="diagonal", grid=3, r_points=(2, 2), delta=0.0,
+                               validation_factor=1))
+    assert len(d.outputs) == m.n_x and set(d.outputs) <= set(m.output_names)
+    assert d.note is not None and all(o in d.note for o in d.outputs)
+    assert d.note in gains_report.gain_report(d)
+
+
+def test_cli_replaces_only_its_own_output(tmp_path):
+    cmd = ["gains", "--model", str(LINEAR), "--structure", "diagonal", "--grid", "3",
+           "--r-points", "8", "--delta", "0.1", "--vary", "a1,a2", "--gain-bound", "100",
+           "--validation-factor", "1", "--quiet", "--no-report", "--out"]
+    out = tmp_path / "g"
+    assert main([*cmd, str(out)]) == 0
+    assert main([*cmd, str(out)]) == 0  # a rerun replaces what it wrote
+    assert (out / "gain.casadi").is_file() and (out / MARKER).is_file()
+    assert not (out / gains_report.REPORT_FILE).exists()
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep")
+    assert main([*cmd, str(foreign)]) == 2
+    assert [p.name for p in foreign.iterdir()] == ["notes.txt"]
+
+
 # --------------------------------------------------------------------------- milli-roller
 @pytest.fixture(scope="module")
 def roller():
     m = wb.load_model("milliroller")
-    S = g.scenario_grid(m, 5, [4, 4], 0.2, ["eta", "R", "m_r", "m_a"])
-    V = g.refined_scenarios(S, 2, samples=20000, seed=3)
+    S = sampling.scenario_grid(m, 5, [4, 4], 0.2, ["eta", "R", "m_r", "m_a"])
+    V = sampling.refined_scenarios(S, 2, samples=20000, seed=3)
     d = g.synthesize_gains(m, S, "diagonal-jt", gain_bound=0.02, validation=V, initial=64,
                            max_add=64)
     return m, S, d
@@ -153,8 +246,8 @@ def test_milliroller_certificate_rechecked_with_numpy(roller, tmp_path):
     m, S, d = roller
     assert d.verdict == "feasible", d.reason
     assert d.validation is not None and d.validation.scenarios.n > S.n
-    g.save_design(d, tmp_path)
-    L, meta = g.load_gain(tmp_path)
+    gains_report.save(d, tmp_path, report=False)
+    L, meta = read_gain_dir(tmp_path)
     assert meta["verdict"] == "feasible" and meta["outputs"] == m.output_names
     assert meta["alpha"] == pytest.approx(d.alpha)
     P = np.array(meta["P"])
@@ -177,7 +270,7 @@ def test_milliroller_certificate_rechecked_with_numpy(roller, tmp_path):
 def test_lyapunov_matrix_negative_definite_at_every_scenario(roller, tmp_path):
     # rebuilt here from the model's f, h, U and the saved gain only (no gains internals)
     m, S, d = roller
-    g.save_design(d, tmp_path)
+    gains_report.save(d, tmp_path, report=False)
     L = ca.Function.load(str(tmp_path / "gain.casadi"))
     P = np.array(json.loads((tmp_path / "gains.json").read_text())["P"])
     x, u, th = m.x, m.u, m.theta
@@ -212,7 +305,7 @@ def test_serialised_gain_equals_in_memory_gain(roller, tmp_path):
                                       np.array(d.gain_function(x, u, m.theta_nominal)))
     # and it is the documented map diag(Λ) J_hᵀ Σ⁻¹
     x, u = np.array([0.01, -0.005]), m.u_nominal
-    J = np.array(g.output_jacobian(m)(x, u, m.theta_nominal))
+    J = np.array(gainlaws.output_jacobian(m)(x, u, m.theta_nominal))
     np.testing.assert_allclose(np.array(L(x, u, m.theta_nominal)),
                                np.diag(d.gain) @ J.T / m.noise_std[None, :] ** 2, rtol=1e-12)
 

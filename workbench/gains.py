@@ -30,6 +30,13 @@ the solver, on the design scenarios and on a validation set the solver never saw
 All inputs and outputs are SI; the solver sees scaled quantities (states in
 ``x_scale`` units, outputs in noise standard deviations, time in ``t_scale``) and
 the scaling is undone before anything leaves this module.
+
+Where things live: the gain structures and the :class:`~workbench.gainlaws.Gain` type in
+:mod:`workbench.gainlaws`, the scenario sets in :mod:`workbench.sampling`, the LMI and its
+bisection in :mod:`workbench.lmi`; this module synthesises and checks
+(:func:`synthesize_gains`, :func:`check_design` -> :class:`GainDesign`), and :func:`run`
+does what ``workbench gains`` does with :class:`GainOptions`. Saving is
+:func:`workbench.report.gains.save`.
 """
 
 from __future__ import annotations
@@ -37,34 +44,17 @@ from __future__ import annotations
 import itertools
 import math
 import time
-import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
-from pathlib import Path
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import casadi as ca
-import cvxpy as cp
 import numpy as np
 
+from . import lmi
 from .errors import ParameterError, SelectionError, SolverError, received
-from .gainlaws import (  # noqa: F401  (re-export)
-    STRUCTURES,
-    Structure,
-    _check_structure,
-    gain_function,
-    output_jacobian,
-)
-from .io import GAIN_JSON as JSON_FILE  # noqa: F401
-from .io import read_gain_dir as load_gain  # noqa: F401  (re-export)
-from .io import write_gain_dir
-from .sampling import (  # noqa: F401  (re-export)
-    ScenarioSet,
-    evaluate_scenarios,
-    parameter_vertices,
-    refined_scenarios,
-    scenario_grid,
-)
+from .gainlaws import Gain, Structure, _check_structure, gain_function
+from .sampling import ScenarioSet, evaluate_scenarios, refined_scenarios, scenario_grid
 
 
 def _partials(model) -> tuple[ca.Function, ca.Function]:
@@ -109,6 +99,124 @@ def _check_function(model, L: ca.Function) -> ca.Function:
     x, r, tk, th, ub, A, C, W = _scenario_symbols(model)
     LC = L(x, ub, th) @ C
     return ca.Function("check_data", [x, r, tk, th], [A - LC, C.T @ W @ C, ca.diag(LC)])
+
+
+# --------------------------------------------------------------------------- options
+#: Positions of the default design grid, whatever the number of states (11 per axis in 2D).
+DEFAULT_POSITIONS = 121
+
+
+def default_grid(n_x: int) -> int:
+    """Points per state of the default design grid: about 121 positions, at least 3 per axis.
+
+    11 per axis for a planar state (5 mm steps on the 50 mm milli-roller workspace), 5 per
+    axis for a 3D one, instead of 11^n_x.
+    """
+    return max(3, int(round(DEFAULT_POSITIONS ** (1 / n_x))))
+
+
+def _number(key: str, v, ok, expected: str) -> None:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
+            or not ok(v):
+        raise ParameterError(received(key, v, expected))
+
+
+def _integer(key: str, v, lo: int) -> None:
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise ParameterError(received(key, v, f"an integer >= {lo}"))
+
+
+def _names(key: str, v, expected: str) -> tuple[str, ...]:
+    if isinstance(v, str) or not isinstance(v, Sequence) \
+            or not all(isinstance(n, str) and n for n in v):
+        raise ParameterError(received(key, v, expected))
+    return tuple(v)
+
+
+@dataclass(frozen=True)
+class GainOptions:
+    """Everything ``workbench gains`` chooses, with its defaults (THE defaults).
+
+    Attributes
+    ----------
+    structure : {"diagonal", "diagonal-jt", "full"}
+        Gain structure (see :func:`workbench.gainlaws.gain_function`). ``diagonal`` on a
+        model with more than n_x selected outputs uses :func:`default_diagonal_outputs`.
+    grid : int or None
+        Points per state across the workspace bounds, inclusive, >= 2; None:
+        :func:`default_grid` (about 121 positions).
+    r_points : tuple of int or None
+        Points per scenario coordinate of U's r over a full turn; None: 8 each.
+    delta : float
+        Relative modelling error of the parameter vertices, 0 <= delta < 1 (0: nominal only).
+    vary : tuple of str or None
+        Parameters given ±delta (all 2^k corners plus nominal); None: the model's
+        ``definition.uncertain``; () for none.
+    gain_bound_m_s : float
+        Bound on the std of sensor noise the gain injects into each state rate,
+        ‖row_i(L Σ^(1/2))‖, state unit / s (m/s for positions; 0.02 m/s = 20 mm/s).
+    min_alpha_per_s : float
+        Smallest certified decay rate accepted as feasible, 1/s.
+    validation_factor : int
+        Validation set: the design grid refined K-fold in every coordinate, design (x, r)
+        pairs removed (:func:`workbench.sampling.refined_scenarios`); 1: no validation.
+    validation_samples : int or None
+        Check a random subset of this many refined scenarios (seeded by ``seed``); None:
+        all of them.
+    seed : int
+        Seed of the validation sample and of the first cutting-plane subset, >= 0.
+    initial, max_add, max_rounds : int
+        Cutting plane: scenarios in the first subset, most violated scenarios added per
+        round, number of rounds.
+    solvers : tuple of str
+        cvxpy solver names tried in order at each solve (fallback on failure).
+    """
+
+    structure: Structure = "diagonal-jt"
+    grid: int | None = None
+    r_points: tuple[int, ...] | None = None
+    delta: float = 0.2
+    vary: tuple[str, ...] | None = None
+    gain_bound_m_s: float = 0.02
+    min_alpha_per_s: float = 0.01
+    validation_factor: int = 2
+    validation_samples: int | None = 400_000
+    seed: int = 0
+    initial: int = 256
+    max_add: int = 256
+    max_rounds: int = 30
+    solvers: tuple[str, ...] = ("CLARABEL", "SCS")
+
+    def __post_init__(self):
+        _check_structure(self.structure)
+        if self.grid is not None:
+            _integer("grid", self.grid, 2)
+        if self.r_points is not None:
+            rp = self.r_points
+            if isinstance(rp, str) or not isinstance(rp, Sequence) or not rp or any(
+                    isinstance(p, bool) or not isinstance(p, int) or p < 1 for p in rp):
+                raise ParameterError(received("r_points", rp, "integers >= 1, one per "
+                                              "scenario coordinate, or None"))
+            object.__setattr__(self, "r_points", tuple(rp))
+        _number("delta", self.delta, lambda v: 0 <= v < 1, "a relative error 0 <= delta < 1")
+        if self.vary is not None:
+            object.__setattr__(self, "vary", _names("vary", self.vary,
+                                                    "a sequence of parameter names, or None"))
+        _number("gain_bound_m_s", self.gain_bound_m_s, lambda v: v > 0,
+                "a positive finite bound in m/s")
+        _number("min_alpha_per_s", self.min_alpha_per_s, lambda v: v > 0,
+                "a positive finite rate in 1/s")
+        _integer("validation_factor", self.validation_factor, 1)
+        if self.validation_samples is not None:
+            _integer("validation_samples", self.validation_samples, 1)
+        _integer("seed", self.seed, 0)
+        for key in ("initial", "max_add", "max_rounds"):
+            _integer(key, getattr(self, key), 1)
+        solvers = _names("solvers", self.solvers, "a non-empty sequence of cvxpy solver names")
+        if not solvers:
+            raise ParameterError(received("solvers", self.solvers,
+                                          "a non-empty sequence of cvxpy solver names"))
+        object.__setattr__(self, "solvers", solvers)
 
 
 # --------------------------------------------------------------------------- results
@@ -192,7 +300,7 @@ class GainDesign:
         Output names in the order of L's columns.
     gain : ndarray
         l (``diagonal``), Λ diagonal (``diagonal-jt``) or L (``full``), SI
-        (see :func:`gain_function`).
+        (see :func:`workbench.gainlaws.gain_function`).
     gain_function : casadi.Function
         ``L(x, u, theta) -> L`` (n_x, n_y_sel): what consumers evaluate.
     P : ndarray, shape (n_x, n_x)
@@ -218,6 +326,18 @@ class GainDesign:
     injected_noise_std : ndarray, shape (n_x,)
         Largest std of L·n (n the sensor noise) per state over the checked scenarios,
         state unit / s.
+    model_identity : dict
+        ``Model.identity`` of the model designed for (name, parameter hash, ...).
+    timings : dict
+        Seconds per step.
+    state_names, state_units : tuple of str
+        The model's states (what the rows of L and the axes of the maps are).
+    output_units : tuple of str
+        Units of the selected outputs (the columns of L).
+    noise_std : ndarray, shape (n_y,)
+        Sensor noise std of the selected outputs, output units.
+    note : str or None
+        How the outputs were chosen, when :func:`run` chose them.
     """
 
     structure: str
@@ -238,10 +358,36 @@ class GainDesign:
     injected_noise_std: np.ndarray
     model_identity: dict
     timings: dict
+    state_names: tuple[str, ...] = ()
+    state_units: tuple[str, ...] = ()
+    output_units: tuple[str, ...] = ()
+    noise_std: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    note: str | None = None
 
     @property
     def feasible(self) -> bool:
         return self.verdict == "feasible"
+
+    def to_gain(self) -> Gain:
+        """The designed gain as the one :class:`~workbench.gainlaws.Gain` type.
+
+        What the next stages receive in memory (the same as
+        :func:`workbench.gainlaws.load_gain` reads back from a saved design): kind
+        ``"design"``, the certified α, the outputs, P, the model identity and
+        :meth:`to_json` as ``info``.
+
+        Raises
+        ------
+        ParameterError
+            For an infeasible design (no consumer gets a gain that fails (15); a saved
+            infeasible design has no ``gain.casadi`` either).
+        """
+        if not self.feasible:
+            raise ParameterError(received("gain design", self.verdict,
+                                          f"a feasible design ({self.reason})"))
+        return Gain(L=self.gain_function, kind="design", alpha=self.alpha,
+                    outputs=self.outputs, source="synthesized", info=self.to_json(),
+                    P=self.P, model_identity=self.model_identity)
 
     def to_json(self) -> dict:
         """The content of ``gains.json`` (the gain-file contract plus the evidence)."""
@@ -274,171 +420,6 @@ class GainDesign:
             "scaling": self.scaling,
             "timings_s": self.timings,
         }
-
-
-# --------------------------------------------------------------------------- the LMI
-def _basis(structure: Structure, n: int, q: int):
-    """Basis matrices of P (n, n) and Y (n, q) for the structure."""
-    if structure == "full":
-        EP = []
-        for i in range(n):
-            for j in range(i, n):
-                E = np.zeros((n, n))
-                E[i, j] = E[j, i] = 1.0
-                EP.append(E)
-        EY = np.zeros((n * q, n, q))
-        EY[np.arange(n * q), np.repeat(np.arange(n), q), np.tile(np.arange(q), n)] = 1.0
-        return np.array(EP), EY
-    EP = np.zeros((n, n, n))
-    EP[np.arange(n), np.arange(n), np.arange(n)] = 1.0
-    EY = np.zeros((n, n, q))
-    EY[np.arange(n), np.arange(n), np.arange(n)] = 1.0
-    return EP, EY
-
-
-def _lmi_coefficients(A: np.ndarray, G: np.ndarray, EP: np.ndarray, EY: np.ndarray):
-    """Coefficients F (K, n, n, n_z) of Q_k = He(P A_k) − He(Y G_k) + t I in z = (P, Y, t)."""
-    K, n = A.shape[0], A.shape[1]
-    PA = np.einsum("aij,kjl->kila", EP, A)
-    YG = np.einsum("bij,kjl->kilb", EY, G)
-    F = np.concatenate([PA + PA.transpose(0, 2, 1, 3), -(YG + YG.transpose(0, 2, 1, 3)),
-                        np.broadcast_to(np.eye(n)[None, :, :, None], (K, n, n, 1))], axis=3)
-    return F
-
-
-@dataclass
-class _Lmi:
-    """A compiled LMI problem over a scenario subset; α is a cvxpy Parameter (DPP)."""
-
-    problem: cp.Problem
-    alpha: cp.Parameter
-    z: cp.Variable
-    t: cp.Expression
-    n_p: int
-
-
-def _build_lmi(A, G, structure, ybound, p_max, individual=False) -> _Lmi:
-    """max t s.t. He(PA_k) − He(YG_k) + 2αP + tI ⪯ 0 ∀k, P normalised, gain bound.
-
-    Diagonal structures: trace P = n_x, P ⪰ I / p_max. ``full``: I ⪯ P ⪯ p_max I (the
-    Schur gain bound needs P ⪰ I), t <= p_max.
-
-    ``individual=True`` builds one cvxpy PSD constraint per scenario (the naive
-    formulation, for benchmarks); otherwise n_x = 2 uses one vectorised second-order
-    cone constraint for all scenarios ([[a, b], [b, c]] ⪯ 0 ⇔ ‖(2b, a − c)‖ ≤ −(a + c)).
-    """
-    K, n = A.shape[0], A.shape[1]
-    q = G.shape[1] if structure == "full" else n
-    EP, EY = _basis(structure, n, q)
-    nP, nY = len(EP), len(EY)
-    F = _lmi_coefficients(A, G, EP, EY)
-    z = cp.Variable(nP + nY + 1)
-    alpha = cp.Parameter(name="alpha")
-    t = z[-1]
-    P = sum(z[a] * EP[a] for a in range(nP))
-    cons = []
-    if structure == "full":
-        Y = cp.reshape(z[nP:nP + nY], (n, q), order="C")
-        cons += [P >> np.eye(n), P << p_max * np.eye(n),
-                 cp.bmat([[P, Y], [Y.T, np.eye(q)]]) >> 0]
-    else:
-        # homogeneous in (P, Y, t): fix trace P = n (keeps t a normalised margin and the
-        # interior-point solve well posed; a box I ⪯ P ⪯ p_max I pushes P to its bound)
-        p, y = z[:n], z[n:2 * n]
-        cons += [cp.sum(p) == n, p >= 1.0 / p_max, cp.abs(y) <= cp.multiply(ybound, p)]
-    if n == 2 and not individual:
-        a = F[:, 0, 0, :] @ z + 2 * alpha * P[0, 0]
-        b = F[:, 0, 1, :] @ z + 2 * alpha * P[0, 1]
-        c = F[:, 1, 1, :] @ z + 2 * alpha * P[1, 1]
-        cons.append(cp.SOC(-(a + c), cp.vstack([2 * b, a - c]), axis=0))
-    else:
-        for k in range(K):
-            Qk = cp.reshape(F[k].reshape(n * n, -1) @ z, (n, n), order="C") + 2 * alpha * P
-            cons.append((Qk + Qk.T) / 2 << 0)
-    if structure == "full":
-        cons.append(t <= p_max)
-    return _Lmi(cp.Problem(cp.Maximize(t), cons), alpha, z, t, nP)
-
-
-_OK = ("optimal", "optimal_inaccurate")
-
-
-def _status_ok(status: str) -> bool:
-    return status.split(": ")[-1] in _OK
-
-
-def _solve(lmi: _Lmi, alpha: float, solvers: Sequence[str], log: list) -> tuple[float, str]:
-    """Solve at α; first solver in ``solvers`` that returns a solution. Returns (t*, status)."""
-    lmi.alpha.value = alpha
-    status = "not solved"
-    for name in solvers:
-        t0 = time.perf_counter()
-        try:
-            with warnings.catch_warnings():  # cvxpy warns on inaccurate solutions; we log them
-                warnings.simplefilter("ignore")
-                lmi.problem.solve(solver=name)
-            status = str(lmi.problem.status)
-        except cp.error.SolverError as exc:
-            status = f"solver_error: {str(exc).splitlines()[0][:80]}"
-        tv = lmi.t.value
-        log.append({"alpha_scaled": float(alpha), "solver": name, "status": status,
-                    "t": None if tv is None else float(tv),
-                    "seconds": round(time.perf_counter() - t0, 4)})
-        if status in _OK and tv is not None:  # fall back only when there is no solution
-            return float(tv), f"{name}: {status}"
-    return -math.inf, f"{solvers[-1]}: {status}"
-
-
-def _bisect(lmi: _Lmi, lo: float, hi: float, solvers, log, t_tol: float, rel: float = 2e-3):
-    """Largest α in [lo, hi] with t*(α) > t_tol (t* is non-increasing in α)."""
-    def ok(a):
-        tv, st = _solve(lmi, a, solvers, log)
-        return tv > t_tol, lmi.z.value.copy() if lmi.z.value is not None else None, st
-
-    good, z, status = ok(lo)
-    while not good:  # move the bracket down until feasible
-        width = max(hi - lo, 1.0)
-        hi, lo = lo, lo - 2 * width
-        if lo < -1e6:
-            return None, None, status
-        good, z, status = ok(lo)
-    best = (lo, z, status)
-    good, zh, sh = ok(hi)
-    while good:  # move the bracket up until infeasible
-        best = (hi, zh, sh)
-        lo, hi = hi, hi + 2 * max(hi - lo, 1.0)
-        if hi > 1e6:
-            return best
-        good, zh, sh = ok(hi)
-    while hi - lo > rel * max(abs(lo), abs(hi), 1e-2):
-        mid = 0.5 * (lo + hi)
-        good, zm, sm = ok(mid)
-        if good:
-            lo, best = mid, (mid, zm, sm)
-        else:
-            hi = mid
-    # near the boundary the solver may only reach "optimal_inaccurate": step back a little
-    step = rel * max(abs(best[0]), 1e-2)
-    a = best[0]
-    for _ in range(4):
-        if best[2].endswith(": optimal"):
-            break
-        a -= step
-        good, za, sa = ok(a)
-        if good and sa.endswith(": optimal"):
-            best = (a, za, sa)
-        step *= 2
-    return best
-
-
-def _local_alpha(Acl: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """Largest α_k with Acl_kᵀP + P Acl_k + 2α_k P ⪯ 0, for Acl (K, n, n): −λmax/2."""
-    Lc = np.linalg.cholesky(P)
-    Wi = np.linalg.inv(Lc)
-    H = np.einsum("ij,kjl->kil", P, Acl)
-    H = H + H.transpose(0, 2, 1)
-    S = Wi[None] @ H @ Wi.T[None]
-    return -np.linalg.eigvalsh(S)[:, -1] / 2
 
 
 # --------------------------------------------------------------------------- output choice
@@ -484,11 +465,14 @@ def default_diagonal_outputs(model, scenarios: ScenarioSet, quantile: float = 10
 
 
 # --------------------------------------------------------------------------- synthesis
-def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diagonal-jt", *,
-                     gain_bound: float = 0.02, min_alpha: float = 0.01,
-                     validation: ScenarioSet | None = None, initial: int = 256,
-                     max_add: int = 256, max_rounds: int = 30,
-                     solvers: Sequence[str] = ("CLARABEL", "SCS"),
+def synthesize_gains(model, scenarios: ScenarioSet,
+                     structure: Structure = GainOptions.structure, *,
+                     gain_bound: float = GainOptions.gain_bound_m_s,
+                     min_alpha: float = GainOptions.min_alpha_per_s,
+                     validation: ScenarioSet | None = None,
+                     initial: int = GainOptions.initial, max_add: int = GainOptions.max_add,
+                     max_rounds: int = GainOptions.max_rounds,
+                     solvers: Sequence[str] = GainOptions.solvers,
                      x_scale: Sequence[float] | None = None, t_scale: float = 1.0,
                      p_max: float = 1e3, seed: int = 0,
                      lmi_form: Literal["vectorised", "per-scenario"] = "vectorised",
@@ -501,7 +485,7 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
         With the output selection the gain acts on; ``diagonal`` needs exactly n_x
         outputs (see :func:`default_diagonal_outputs`).
     scenarios : ScenarioSet
-        Design scenarios (see :func:`scenario_grid`).
+        Design scenarios (see :func:`workbench.sampling.scenario_grid`).
     structure : {"diagonal", "diagonal-jt", "full"}
     gain_bound : float
         Upper bound on the std of the sensor noise the gain injects into each state rate,
@@ -609,15 +593,15 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
     for rnd in range(max_rounds):
         # full: Y = P L_s / b (G scaled by b), so the Schur block is [[P, Y], [Yᵀ, I]]
         Gk = Gs[active] * (fbound if structure == "full" else 1.0)
-        lmi = _build_lmi(As[active], Gk, structure, ybound, p_max,
-                         individual=lmi_form == "per-scenario")
-        best = _bisect(lmi, lo, hi, solvers, log, t_tol)
+        problem = lmi.build_lmi(As[active], Gk, structure, ybound, p_max,
+                                individual=lmi_form == "per-scenario")
+        best = lmi.bisect_alpha(problem, lo, hi, solvers, log, t_tol)
         if best is None or best[1] is None:
             statuses = sorted({e["status"] for e in log[-5:]})
             raise SolverError(received("LMI solve", statuses,
                                        "a solution from one of " + ", ".join(solvers)))
         a_s, z, status = best
-        P_s, Lam_s = _unpack(z, structure, n, Gs.shape[1], fbound)
+        P_s, Lam_s = lmi.unpack(z, structure, n, Gs.shape[1], fbound)
         Acl = As - _apply(Lam_s, Gs, structure)
         al = _local_alpha(Acl, P_s)
         tol = 1e-6 + 1e-4 * abs(a_s)
@@ -634,7 +618,7 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
         lo = min(lo, a_s - max(abs(a_s), 1.0))
     timings["lmi"] = time.perf_counter() - t_lmi
     a_s, z, status = best
-    P_s, Lam_s = _unpack(z, structure, n, Gs.shape[1], fbound)
+    P_s, Lam_s = lmi.unpack(z, structure, n, Gs.shape[1], fbound)
     converged = rounds[-1]["n_violated"] == 0
 
     # -- back to SI: L_s = t D L S⁻¹ (diagonal, full); Λ_s = t D Λ D (diagonal-jt)
@@ -661,7 +645,7 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
     inj = np.max([_injected_std(model, Lfun, c.scenarios) for c in checks], axis=0)
     timings["total"] = time.perf_counter() - t_start
 
-    final_ok = _status_ok(status)
+    final_ok = lmi.status_ok(status)
     n_bad = [len(c.violations(min_alpha)) for c in checks]
     if alpha >= min_alpha and final_ok and converged and all(b == 0 for b in n_bad):
         verdict = "feasible"
@@ -690,20 +674,10 @@ def synthesize_gains(model, scenarios: ScenarioSet, structure: Structure = "diag
                  "t_scale_s": t_scale, "p_max": p_max},
         injected_noise_std=inj, model_identity=model.identity,
         timings={k: round(v, 3) for k, v in timings.items()},
+        state_names=tuple(model.state_names), state_units=tuple(model.state_units),
+        output_units=tuple(model.output_units),
+        noise_std=np.asarray(model.noise_std, float).copy(),
     )
-
-
-def _unpack(z, structure, n, q, fbound=1.0):
-    if structure == "full":
-        nP = n * (n + 1) // 2
-        P = np.zeros((n, n))
-        iu = np.triu_indices(n)
-        P[iu] = z[:nP]
-        P = P + P.T - np.diag(np.diag(P))
-        Y = z[nP:nP + n * q].reshape(n, q)
-        return P, fbound * np.linalg.solve(P, Y)
-    p, y = z[:n], z[n:2 * n]
-    return np.diag(p), np.diag(y / p)
 
 
 def _apply(Lam_s, Gs, structure):
@@ -717,6 +691,17 @@ def _count(items):
     for it in items:
         out[it] = out.get(it, 0) + 1
     return out
+
+
+# --------------------------------------------------------------------------- checks
+def _local_alpha(Acl: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Largest α_k with Acl_kᵀP + P Acl_k + 2α_k P ⪯ 0, for Acl (K, n, n): −λmax/2."""
+    Lc = np.linalg.cholesky(P)
+    Wi = np.linalg.inv(Lc)
+    H = np.einsum("ij,kjl->kil", P, Acl)
+    H = H + H.transpose(0, 2, 1)
+    S = Wi[None] @ H @ Wi.T[None]
+    return -np.linalg.eigvalsh(S)[:, -1] / 2
 
 
 def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *,
@@ -764,7 +749,7 @@ def _injected_std(model, L: ca.Function, scenarios: ScenarioSet) -> np.ndarray:
 
 def _infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged,
                        structure) -> str:
-    if not _status_ok(status):
+    if not lmi.status_ok(status):
         return f"the solver did not return an optimal solution (status {status})"
     parts = []
     if alpha_solver < min_alpha:
@@ -793,19 +778,53 @@ def _infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged
     return "; ".join(parts)
 
 
-# --------------------------------------------------------------------------- gain files
-REPORT_FILE = "report.html"
+# --------------------------------------------------------------------------- the stage
+def run(model, options: GainOptions | None = None, *, progress: bool = False) -> GainDesign:
+    """The gains stage: scenario sets from ``options``, synthesis and checks.
 
+    What ``workbench gains`` does, minus the files: the design set
+    (:func:`workbench.sampling.scenario_grid` on ``options.grid``, or :func:`default_grid`),
+    the validation set (:func:`workbench.sampling.refined_scenarios`, unless
+    ``validation_factor`` is 1), for ``diagonal`` on more than n_x outputs the outputs of
+    :func:`default_diagonal_outputs` (said in ``GainDesign.note``), then
+    :func:`synthesize_gains`.
 
-def save_design(design: GainDesign, directory: str | Path, report_html: str | None = None) -> Path:
-    """Write a gain design directory (the gain-file contract).
+    Parameters
+    ----------
+    model : Model
+        With the output selection the gain may act on.
+    options : GainOptions, optional
+        Default ``GainOptions()``.
+    progress : bool
+        Progress bars (tqdm) for the bulk evaluations.
 
-    ``DIR/gain.casadi`` (``casadi.Function`` "L", inputs x, u, theta; written only for a
-    feasible design, so that no consumer picks up a gain that fails (15)),
-    ``DIR/gains.json`` (:meth:`GainDesign.to_json`) and, if given, ``DIR/report.html``.
-    Each file is written to a temporary name and renamed; ``gains.json`` comes last.
-    A stale ``gain.casadi`` of an earlier design is removed for an infeasible one.
+    Returns
+    -------
+    GainDesign
+        Feasible or not (see ``verdict``); :meth:`GainDesign.to_gain` hands a feasible
+        one on.
     """
-    return write_gain_dir(directory, design.gain_function if design.feasible else None,
-                          design.to_json(),
-                          {REPORT_FILE: report_html} if report_html is not None else None)
+    o = GainOptions() if options is None else options
+    if not isinstance(o, GainOptions):
+        raise ParameterError(received("options", type(o).__name__, "a GainOptions"))
+    grid = default_grid(model.n_x) if o.grid is None else o.grid
+    vary = list(model.definition.uncertain) if o.vary is None else list(o.vary)
+    r_points = None if o.r_points is None else list(o.r_points)
+    design_set = scenario_grid(model, grid, r_points, o.delta, vary)
+    validation = None
+    if o.validation_factor > 1:
+        validation = refined_scenarios(design_set, o.validation_factor, o.validation_samples,
+                                       o.seed)
+    note = None
+    if o.structure == "diagonal" and model.n_y != model.n_x:
+        outputs = default_diagonal_outputs(model, design_set)
+        note = (f"diagonal structure: outputs {', '.join(outputs)} chosen from "
+                f"{model.n_y} candidates (largest 10th-percentile |det| of the noise-scaled "
+                "output Jacobian over the nominal scenarios)")
+        model = model.select(components=outputs)
+    design = synthesize_gains(
+        model, design_set, o.structure, gain_bound=o.gain_bound_m_s,
+        min_alpha=o.min_alpha_per_s, validation=validation, initial=o.initial,
+        max_add=o.max_add, max_rounds=o.max_rounds, solvers=o.solvers, seed=o.seed,
+        progress=progress)
+    return design if note is None else replace(design, note=note)

@@ -1,7 +1,8 @@
 """``workbench gains``: observer gains satisfying inequality (15), with a certificate.
 
-Thin shim over :mod:`workbench.gains`: build the design and validation scenario sets,
-synthesise, write ``DIR/gain.casadi``, ``DIR/gains.json`` and ``DIR/report.html``.
+Thin shim: flags -> :class:`workbench.gains.GainOptions` -> :func:`workbench.gains.run`
+-> :func:`workbench.report.gains.save` into a :class:`workbench.io.OutputDir`
+(``DIR/gain.casadi``, ``DIR/gains.json``, ``DIR/report.html``) -> one summary line.
 Exit code 0 for a feasible design, 1 for an infeasible one (the report and the JSON
 say where and why; no ``gain.casadi`` is written), 2 for a usage error.
 """
@@ -12,7 +13,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from .. import io
 from ..errors import ParameterError, received
+from ..gains import GainOptions
 from .common import (
     add_model_options,
     add_selection_options,
@@ -20,6 +23,10 @@ from .common import (
     nonnegative_int,
     parse_int_list,
 )
+
+#: The options' defaults, shown in --help (the gain bound in mm/s at this edge).
+DEFAULTS = GainOptions()
+MM = 1e3  # mm per m
 
 
 def _floats_positive(text: str, key: str) -> float:
@@ -32,49 +39,36 @@ def _floats_positive(text: str, key: str) -> float:
     return v
 
 
-def cmd_gains(args) -> int:
-    from .. import gains as g
-
-    model = model_from_args(args)
-    # default: 11 points per axis for a planar state (121 positions); a 3D state keeps
-    # about as many positions (5 per axis) instead of 11^3
-    grid = args.grid if args.grid is not None else max(3, int(round(121 ** (1 / model.n_x))))
+def options_from_args(args) -> GainOptions:
+    """The :class:`GainOptions` of the parsed flags (``--gain-bound`` mm/s -> m/s)."""
+    vary = None if args.vary is None else [v.strip() for v in args.vary.split(",") if v.strip()]
     r_points = parse_int_list(args.r_points, "--r-points")
-    if args.vary is None:  # the model's own uncertain parameters
-        vary = list(model.definition.uncertain)
-    else:
-        vary = [v.strip() for v in args.vary.split(",") if v.strip()]
-    for key, v, lo in (("--grid", grid, 2), ("--validation-factor", args.validation_factor, 1)):
-        if v < lo:
-            raise ParameterError(received(key, v, f"an integer >= {lo}"))
-    design_set = g.scenario_grid(model, grid, r_points, args.delta, vary)
-    validation = None
-    if args.validation_factor > 1:
-        samples = args.validation_samples or None
-        validation = g.refined_scenarios(design_set, args.validation_factor, samples, args.seed)
-    note = None
-    if args.structure == "diagonal" and model.n_y != model.n_x:
-        outputs = g.default_diagonal_outputs(model, design_set)
-        note = (f"diagonal structure: outputs {', '.join(outputs)} chosen from "
-                f"{model.n_y} candidates (largest 10th-percentile |det| of the noise-scaled "
-                "output Jacobian over the nominal scenarios)")
-        print(f"workbench gains: {note}", file=sys.stderr)
-        model = model.select(components=outputs)
-    design = g.synthesize_gains(
-        model, design_set, args.structure, gain_bound=args.gain_bound * 1e-3,
-        min_alpha=args.min_alpha, validation=validation, seed=args.seed,
-        progress=not args.quiet)
-    html = None
-    if not args.no_report:
-        from ..report.gains import gain_report
-        html = gain_report(model, design, note=note)
-    out = g.save_design(design, args.out, html)
+    return GainOptions(
+        structure=args.structure, grid=args.grid,
+        r_points=None if r_points is None else tuple(r_points), delta=args.delta,
+        vary=None if vary is None else tuple(vary), gain_bound_m_s=args.gain_bound / MM,
+        min_alpha_per_s=args.min_alpha, validation_factor=args.validation_factor,
+        validation_samples=args.validation_samples or None, seed=args.seed)
+
+
+def cmd_gains(args) -> int:
+    from ..gains import run
+    from ..report.gains import save
+
+    options = options_from_args(args)
+    model = model_from_args(args)
+    output = io.OutputDir(args.out, "gains")  # checked before the long run
+    design = run(model, options, progress=not args.quiet)
+    if design.note:
+        print(f"workbench gains: {design.note}", file=sys.stderr)
+    with output as tmp:
+        save(design, tmp, report=not args.no_report)
     tag = "feasible" if design.feasible else "INFEASIBLE"
-    print(f"{args.structure}: {tag}, certified alpha = {design.alpha:.4g} 1/s "
+    val = design.validation
+    print(f"{design.structure}: {tag}, certified alpha = {design.alpha:.4g} 1/s "
           f"(solver {design.alpha_solver:.4g}), {design.solver['final_status']}, "
-          f"{design.design.scenarios.n} design + "
-          f"{0 if validation is None else validation.n} validation scenarios, "
-          f"{design.timings['total']:.1f} s -> {out}")
+          f"{design.design.scenarios.n} design + {0 if val is None else val.scenarios.n} "
+          f"validation scenarios, {design.timings['total']:.1f} s -> {output.out}")
     if not design.feasible:
         print(f"workbench gains: infeasible: {design.reason}", file=sys.stderr)
         return 1
@@ -104,7 +98,7 @@ def add_command(sub) -> None:
     add_model_options(p)
     add_selection_options(p)
     p.add_argument("--structure", choices=["diagonal", "diagonal-jt", "full"],
-                   default="diagonal-jt",
+                   default=DEFAULTS.structure,
                    help="diagonal: L = diag(l) on n_x outputs (the paper's; chosen automatically "
                         "when more are selected); diagonal-jt: L = diag(Lambda) J_h^T Sigma^-1, "
                         "state-dependent; full: constant n_x x n_y L (default: %(default)s)")
@@ -115,7 +109,7 @@ def add_command(sub) -> None:
     p.add_argument("--r-points", default=None, metavar="N,M,...",
                    help="points per coordinate of U's r over a full turn [0, 2pi) "
                         "(milli-roller: heading,phase; default: 8 each)")
-    p.add_argument("--delta", type=float, default=0.2,
+    p.add_argument("--delta", type=float, default=DEFAULTS.delta,
                    help="relative modelling error of the parameter vertices, 0 <= delta < 1 "
                         "(default: %(default)s = 20 %%; 0 for the nominal model only)")
     p.add_argument("--vary", default=None, metavar="NAME,...",
@@ -123,25 +117,29 @@ def add_command(sub) -> None:
                         "(default: the model's uncertain parameters; milli-roller: the paper's "
                         "eta, R, m_r, m_a)")
     p.add_argument("--gain-bound", type=lambda s: _floats_positive(s, "--gain-bound"),
-                   default=20.0, metavar="MM_PER_S",
+                   default=DEFAULTS.gain_bound_m_s * MM, metavar="MM_PER_S",
                    help="bound on the std of sensor noise the gain injects into each state "
                         "rate, ||row_i(L Sigma^1/2)||, in mm/s (state unit 1e-3/s) "
                         "(default: %(default)s)")
     p.add_argument("--min-alpha", type=lambda s: _floats_positive(s, "--min-alpha"),
-                   default=0.01, metavar="PER_S",
+                   default=DEFAULTS.min_alpha_per_s, metavar="PER_S",
                    help="smallest certified decay rate accepted as feasible, 1/s "
                         "(default: %(default)s)")
-    p.add_argument("--validation-factor", type=int, default=2, metavar="K",
+    p.add_argument("--validation-factor", type=int, default=DEFAULTS.validation_factor,
+                   metavar="K",
                    help="validation grid: design grid refined K-fold in every state and r "
                         "coordinate, design (x, r) pairs removed; 1 disables validation "
                         "(default: %(default)s)")
-    p.add_argument("--validation-samples", type=int, default=400000, metavar="N",
+    p.add_argument("--validation-samples", type=int, default=DEFAULTS.validation_samples or 0,
+                   metavar="N",
                    help="check a random subset of N scenarios of the refined grid (seeded by "
                         "--seed); 0 checks all of it (default: %(default)s)")
-    p.add_argument("--seed", type=nonnegative_int, default=0,
-                   help="seed of the first cutting-plane subset")
+    p.add_argument("--seed", type=nonnegative_int, default=DEFAULTS.seed,
+                   help="seed of the validation sample and of the first cutting-plane subset "
+                        "(default: %(default)s)")
     p.add_argument("--no-report", action="store_true", help="skip DIR/report.html")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
-                   help="output directory (created; gain files in it are replaced)")
+                   help="output directory: a new one, or one an earlier 'workbench gains' "
+                        "wrote (replaced whole)")
     p.set_defaults(func=cmd_gains)

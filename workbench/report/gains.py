@@ -1,14 +1,23 @@
-"""The gain-feasibility report: one self-contained HTML page for a :class:`GainDesign`."""
+"""The gains stage's files: the gain directory and its self-contained HTML report.
+
+:func:`save` writes a :class:`~workbench.gains.GainDesign` as the gain-directory contract
+of :mod:`workbench.io` (``gain.casadi`` for a feasible design, ``gains.json``,
+``report.html``); :func:`gain_report` renders the report, :func:`gain_maps_figure` its maps.
+"""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
 
 from ..gains import GainDesign, ScenarioCheck
+from ..io import write_gain_dir
 from . import esc, html_img, html_page, html_table, kv_table, paragraph, section
 
 N_WORST = 20
+REPORT_FILE = "report.html"
 
 STRUCTURE_TEXT = {
     "diagonal": "L = diag(l) acting on n_x selected outputs (the paper's L = diag(l1, l2)); "
@@ -27,13 +36,13 @@ def _edge(units) -> tuple[float, str]:
     return (1e3, "mm") if all(u == "m" for u in units) else (1.0, "/".join(dict.fromkeys(units)))
 
 
-def gain_maps_figure(design: GainDesign, check: ScenarioCheck, title: str, model):
+def gain_maps_figure(design: GainDesign, check: ScenarioCheck, title: str):
     """Maps of the worst max Re λ (eq. (15)) and of the LMI margin over the positions."""
     s = check.scenarios
     if len(s.axes) != 2:
         return None
-    k, unit = _edge(model.state_units)
-    labels = [f"{n}, {unit}" for n in model.state_names]
+    k, unit = _edge(design.state_units)
+    labels = [f"{n}, {unit}" for n in design.state_names]
     nx, ny = len(s.axes[0]), len(s.axes[1])
     ext = [s.axes[0][0] * k, s.axes[0][-1] * k, s.axes[1][0] * k, s.axes[1][-1] * k]
     maxre = check.position_map(check.max_re, "max").reshape(nx, ny)
@@ -75,9 +84,9 @@ def _alpha_hist(design: GainDesign):
     return fig
 
 
-def _worst_rows(check: ScenarioCheck, r_names, model, n=N_WORST):
+def _worst_rows(check: ScenarioCheck, r_names, state_units, n=N_WORST):
     s = check.scenarios
-    kx, unit = _edge(model.state_units)
+    kx, unit = _edge(state_units)
     order = np.argsort(check.alpha_local)[:n]
     rows = []
     for k in order:
@@ -103,9 +112,9 @@ def _validation_text(s) -> str:
     return f"{s.n}: grid {d.get('grid')}, r points {d.get('r_points')}"
 
 
-def _summary_table(check: ScenarioCheck, min_alpha: float, model) -> str:
+def _summary_table(check: ScenarioCheck, min_alpha: float, state_units) -> str:
     s = check.summary(min_alpha)
-    k, unit = _edge(model.state_units)
+    k, unit = _edge(state_units)
     at = lambda d: f"x = {np.round(np.array(d['x']) * k, 4).tolist()} {unit}, r = "  # noqa: E731
     loc = lambda d: at(d) + f"{np.round(d['r'], 3).tolist()} rad, {d['vertex']}"  # noqa: E731
     return kv_table([
@@ -121,8 +130,9 @@ def _summary_table(check: ScenarioCheck, min_alpha: float, model) -> str:
     ])
 
 
-def gain_report(model, design: GainDesign, note: str | None = None) -> str:
+def gain_report(design: GainDesign) -> str:
     """The gain-feasibility report of ``design`` (HTML string, PNGs embedded)."""
+    note = design.note
     ident = design.model_identity
     ok = design.feasible
     verdict = (f'<p class="verdict {"ok" if ok else "bad"}">Verdict: '
@@ -131,17 +141,17 @@ def gain_report(model, design: GainDesign, note: str | None = None) -> str:
 
     model_sec = section("Model", kv_table([
         ("model", ident.get("model")),
-        ("states", ", ".join(f"{n} ({u})" for n, u in zip(model.state_names, model.state_units,
+        ("states", ", ".join(f"{n} ({u})" for n, u in zip(design.state_names, design.state_units,
                                                           strict=True))),
         ("selected outputs (columns of L)", f"{len(design.outputs)}: " + ", ".join(design.outputs)),
-        ("sensor noise std σ", f"{model.noise_std[0]:g} {model.output_units[0]}"),
+        ("sensor noise std σ", f"{design.noise_std[0]:g} {design.output_units[0]}"),
         ("parameter hash / function hash",
          f"{ident.get('parameter_hash')} / {ident.get('function_hash')}"),
         ("parameter file", ident.get("params_source")),
     ]), paragraph(note) if note else "")
 
     sc = design.design.scenarios.definition
-    k, unit = _edge(model.state_units)
+    k, unit = _edge(design.state_units)
     ineq = section(
         "Inequalities being solved",
         "<pre>"
@@ -180,7 +190,7 @@ def gain_report(model, design: GainDesign, note: str | None = None) -> str:
     maps = []
     for chk, title in ((design.design, "design scenarios"), (val, "validation scenarios")):
         if chk is not None:
-            fig = gain_maps_figure(design, chk, title, model)
+            fig = gain_maps_figure(design, chk, title)
             if fig is not None:
                 maps.append(html_img(fig, title))
     maps_sec = section("Maps over the workspace", *maps, html_img(_alpha_hist(design), "alpha"))
@@ -188,8 +198,8 @@ def gain_report(model, design: GainDesign, note: str | None = None) -> str:
     gname = "Λ (m²/s)" if design.structure == "diagonal-jt" else "L (SI)"
     g = design.gain
     gain_rows = (html_table([[o, *np.round(g[:, j], 6)] for j, o in enumerate(design.outputs)],
-                            ["output", *model.state_names]) if g.ndim == 2 else
-                 kv_table([(f"{gname}[{n}]", float(v)) for n, v in zip(model.state_names, g,
+                            ["output", *design.state_names]) if g.ndim == 2 else
+                 kv_table([(f"{gname}[{n}]", float(v)) for n, v in zip(design.state_names, g,
                                                                       strict=True)]))
     cert = section(
         "Chosen gains and certificate", gain_rows,
@@ -206,7 +216,7 @@ def gain_report(model, design: GainDesign, note: str | None = None) -> str:
              "not written: the design is infeasible"),
         ]))
 
-    summ = [_summary_table(c, design.min_alpha, model) if c is not None else None
+    summ = [_summary_table(c, design.min_alpha, design.state_units) if c is not None else None
             for c in (design.design, val)]
     valid = [section("Validation (numpy, independent of the solver)",
                      "<h3>design scenarios</h3>", summ[0],
@@ -216,8 +226,9 @@ def gain_report(model, design: GainDesign, note: str | None = None) -> str:
         paragraph(f"The {N_WORST} design scenarios with the smallest local decay rate"
                   + (" (all below the requirement or violating (15) where α_local ≤ 0)."
                      if not ok else ".")),
-        _worst_rows(design.design, r_names, model),
-        *(["<h3>validation</h3>", _worst_rows(val, r_names, model)] if val is not None else []))]
+        _worst_rows(design.design, r_names, design.state_units),
+        *(["<h3>validation</h3>", _worst_rows(val, r_names, design.state_units)]
+          if val is not None else []))]
 
     s = design.solver
     rounds = html_table([[r["round"], r["n_active"], r["alpha_scaled"], r["status"],
@@ -236,3 +247,22 @@ def gain_report(model, design: GainDesign, note: str | None = None) -> str:
                      [verdict, model_sec, ineq, scen, cert, maps_sec, *valid, *worst, solver,
                       verdict],
                      subtitle="Observer (13), inequality (15) and a common Lyapunov certificate")
+
+
+def save(design: GainDesign, directory: str | Path, *, report: bool = True) -> Path:
+    """Write a gain design into the existing ``directory`` (the gain-directory contract).
+
+    ``DIR/gain.casadi`` (``casadi.Function`` "L", inputs x, u, theta; written only for a
+    feasible design, so that no consumer picks up a gain that fails (15); a stale one is
+    removed), ``DIR/gains.json`` (:meth:`GainDesign.to_json`, written last) and, with
+    ``report``, ``DIR/report.html`` (:func:`gain_report`). Each file is written atomically
+    (:func:`workbench.io.write_gain_dir`).
+
+    Returns
+    -------
+    Path
+        ``directory``.
+    """
+    files = {REPORT_FILE: gain_report(design)} if report else None
+    return write_gain_dir(directory, design.gain_function if design.feasible else None,
+                          design.to_json(), files)

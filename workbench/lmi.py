@@ -1,0 +1,222 @@
+"""The LMI of the gain synthesis: variables, one cvxpy problem per scenario subset, bisection.
+
+For a fixed decay rate α the certificate of :mod:`workbench.gains`,
+
+    He(P A_k) − He(Y G_k) + 2 α P + t I ⪯ 0   for every active scenario k,
+
+is linear in z = (P, Y, t) (Y = P·Λ for the diagonal structures, Y = P·L for ``full``).
+:func:`build_lmi` compiles it once per scenario subset with α a cvxpy ``Parameter``
+(DPP); :func:`bisect_alpha` finds the largest α with t* > 0, :func:`solve_at` tries the
+solvers in order, :func:`unpack` turns the solution back into (P, gain). Everything here
+works in the scaled units the synthesis chooses; nothing here knows SI.
+
+cvxpy is imported when the first problem is built, not with the module: the CLI reads
+:class:`workbench.gains.GainOptions` for its ``--help`` without loading the solver stack.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .gainlaws import Structure
+
+if TYPE_CHECKING:
+    import cvxpy as cp
+
+#: cvxpy statuses that carry a usable solution.
+OK_STATUSES = ("optimal", "optimal_inaccurate")
+
+
+def basis(structure: Structure, n: int, q: int) -> tuple[np.ndarray, np.ndarray]:
+    """Basis matrices of P and Y for the structure.
+
+    Returns
+    -------
+    EP : ndarray, shape (n_P, n, n)
+        Diagonal structures: the n diagonal units (n_P = n); ``full``: the symmetric
+        units (n_P = n (n + 1) / 2).
+    EY : ndarray, shape (n_Y, n, q)
+        Diagonal structures: the n diagonal units; ``full``: every entry (n_Y = n q).
+    """
+    if structure == "full":
+        EP = []
+        for i in range(n):
+            for j in range(i, n):
+                E = np.zeros((n, n))
+                E[i, j] = E[j, i] = 1.0
+                EP.append(E)
+        EY = np.zeros((n * q, n, q))
+        EY[np.arange(n * q), np.repeat(np.arange(n), q), np.tile(np.arange(q), n)] = 1.0
+        return np.array(EP), EY
+    EP = np.zeros((n, n, n))
+    EP[np.arange(n), np.arange(n), np.arange(n)] = 1.0
+    EY = np.zeros((n, n, q))
+    EY[np.arange(n), np.arange(n), np.arange(n)] = 1.0
+    return EP, EY
+
+
+def lmi_coefficients(A: np.ndarray, G: np.ndarray, EP: np.ndarray, EY: np.ndarray):
+    """Coefficients F (K, n, n, n_z) of Q_k = He(P A_k) − He(Y G_k) + t I in z = (P, Y, t)."""
+    K, n = A.shape[0], A.shape[1]
+    PA = np.einsum("aij,kjl->kila", EP, A)
+    YG = np.einsum("bij,kjl->kilb", EY, G)
+    F = np.concatenate([PA + PA.transpose(0, 2, 1, 3), -(YG + YG.transpose(0, 2, 1, 3)),
+                        np.broadcast_to(np.eye(n)[None, :, :, None], (K, n, n, 1))], axis=3)
+    return F
+
+
+@dataclass
+class Lmi:
+    """A compiled LMI problem over a scenario subset; α is a cvxpy Parameter (DPP)."""
+
+    problem: cp.Problem
+    alpha: cp.Parameter
+    z: cp.Variable
+    t: cp.Expression
+    n_p: int
+
+
+def build_lmi(A, G, structure, ybound, p_max, individual=False) -> Lmi:
+    """max t s.t. He(PA_k) − He(YG_k) + 2αP + tI ⪯ 0 ∀k, P normalised, gain bound.
+
+    Diagonal structures: trace P = n_x, P ⪰ I / p_max. ``full``: I ⪯ P ⪯ p_max I (the
+    Schur gain bound needs P ⪰ I), t <= p_max.
+
+    ``individual=True`` builds one cvxpy PSD constraint per scenario (the naive
+    formulation, for benchmarks); otherwise n_x = 2 uses one vectorised second-order
+    cone constraint for all scenarios ([[a, b], [b, c]] ⪯ 0 ⇔ ‖(2b, a − c)‖ ≤ −(a + c)).
+    """
+    import cvxpy as cp
+
+    K, n = A.shape[0], A.shape[1]
+    q = G.shape[1] if structure == "full" else n
+    EP, EY = basis(structure, n, q)
+    nP, nY = len(EP), len(EY)
+    F = lmi_coefficients(A, G, EP, EY)
+    z = cp.Variable(nP + nY + 1)
+    alpha = cp.Parameter(name="alpha")
+    t = z[-1]
+    P = sum(z[a] * EP[a] for a in range(nP))
+    cons = []
+    if structure == "full":
+        Y = cp.reshape(z[nP:nP + nY], (n, q), order="C")
+        cons += [P >> np.eye(n), P << p_max * np.eye(n),
+                 cp.bmat([[P, Y], [Y.T, np.eye(q)]]) >> 0]
+    else:
+        # homogeneous in (P, Y, t): fix trace P = n (keeps t a normalised margin and the
+        # interior-point solve well posed; a box I ⪯ P ⪯ p_max I pushes P to its bound)
+        p, y = z[:n], z[n:2 * n]
+        cons += [cp.sum(p) == n, p >= 1.0 / p_max, cp.abs(y) <= cp.multiply(ybound, p)]
+    if n == 2 and not individual:
+        a = F[:, 0, 0, :] @ z + 2 * alpha * P[0, 0]
+        b = F[:, 0, 1, :] @ z + 2 * alpha * P[0, 1]
+        c = F[:, 1, 1, :] @ z + 2 * alpha * P[1, 1]
+        cons.append(cp.SOC(-(a + c), cp.vstack([2 * b, a - c]), axis=0))
+    else:
+        for k in range(K):
+            Qk = cp.reshape(F[k].reshape(n * n, -1) @ z, (n, n), order="C") + 2 * alpha * P
+            cons.append((Qk + Qk.T) / 2 << 0)
+    if structure == "full":
+        cons.append(t <= p_max)
+    return Lmi(cp.Problem(cp.Maximize(t), cons), alpha, z, t, nP)
+
+
+def status_ok(status: str) -> bool:
+    """Whether a ``"SOLVER: status"`` string of :func:`solve_at` carries a solution."""
+    return status.split(": ")[-1] in OK_STATUSES
+
+
+def solve_at(lmi: Lmi, alpha: float, solvers: Sequence[str], log: list) -> tuple[float, str]:
+    """Solve at α; first solver in ``solvers`` that returns a solution. Returns (t*, status)."""
+    import cvxpy as cp
+
+    lmi.alpha.value = alpha
+    status = "not solved"
+    for name in solvers:
+        t0 = time.perf_counter()
+        try:
+            with warnings.catch_warnings():  # cvxpy warns on inaccurate solutions; we log them
+                warnings.simplefilter("ignore")
+                lmi.problem.solve(solver=name)
+            status = str(lmi.problem.status)
+        except cp.error.SolverError as exc:
+            status = f"solver_error: {str(exc).splitlines()[0][:80]}"
+        tv = lmi.t.value
+        log.append({"alpha_scaled": float(alpha), "solver": name, "status": status,
+                    "t": None if tv is None else float(tv),
+                    "seconds": round(time.perf_counter() - t0, 4)})
+        if status in OK_STATUSES and tv is not None:  # fall back only when there is no solution
+            return float(tv), f"{name}: {status}"
+    return -math.inf, f"{solvers[-1]}: {status}"
+
+
+def bisect_alpha(lmi: Lmi, lo: float, hi: float, solvers, log, t_tol: float, rel: float = 2e-3):
+    """Largest α in [lo, hi] with t*(α) > t_tol (t* is non-increasing in α)."""
+    def ok(a):
+        tv, st = solve_at(lmi, a, solvers, log)
+        return tv > t_tol, lmi.z.value.copy() if lmi.z.value is not None else None, st
+
+    good, z, status = ok(lo)
+    while not good:  # move the bracket down until feasible
+        width = max(hi - lo, 1.0)
+        hi, lo = lo, lo - 2 * width
+        if lo < -1e6:
+            return None, None, status
+        good, z, status = ok(lo)
+    best = (lo, z, status)
+    good, zh, sh = ok(hi)
+    while good:  # move the bracket up until infeasible
+        best = (hi, zh, sh)
+        lo, hi = hi, hi + 2 * max(hi - lo, 1.0)
+        if hi > 1e6:
+            return best
+        good, zh, sh = ok(hi)
+    while hi - lo > rel * max(abs(lo), abs(hi), 1e-2):
+        mid = 0.5 * (lo + hi)
+        good, zm, sm = ok(mid)
+        if good:
+            lo, best = mid, (mid, zm, sm)
+        else:
+            hi = mid
+    # near the boundary the solver may only reach "optimal_inaccurate": step back a little
+    step = rel * max(abs(best[0]), 1e-2)
+    a = best[0]
+    for _ in range(4):
+        if best[2].endswith(": optimal"):
+            break
+        a -= step
+        good, za, sa = ok(a)
+        if good and sa.endswith(": optimal"):
+            best = (a, za, sa)
+        step *= 2
+    return best
+
+
+def unpack(z: np.ndarray, structure: Structure, n: int, q: int,
+           fbound: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """The solution z = (P, Y, t) as (P, gain) in the solver's scaled units.
+
+    Returns
+    -------
+    P : ndarray, shape (n, n)
+    gain : ndarray
+        Diagonal structures: diag(Λ) = P⁻¹ Y, shape (n, n); ``full``: L = ``fbound`` P⁻¹ Y,
+        shape (n, q) (the full problem is solved for Y = P L / ``fbound``).
+    """
+    if structure == "full":
+        nP = n * (n + 1) // 2
+        P = np.zeros((n, n))
+        iu = np.triu_indices(n)
+        P[iu] = z[:nP]
+        P = P + P.T - np.diag(np.diag(P))
+        Y = z[nP:nP + n * q].reshape(n, q)
+        return P, fbound * np.linalg.solve(P, Y)
+    p, y = z[:n], z[n:2 * n]
+    return np.diag(p), np.diag(y / p)
