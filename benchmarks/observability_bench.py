@@ -24,6 +24,7 @@ import numpy as np
 
 import workbench as wb
 from workbench import observability as ob
+from workbench import sampling
 
 
 def best_of(fn, repeat):
@@ -56,12 +57,12 @@ def main() -> None:
     args = ap.parse_args()
     model = wb.load_model("milliroller")
     th = model.theta_nominal
-    grid = ob.workspace_grid(model, args.grid)
+    grid = sampling.workspace_grid(model, args.grid)
     pts = grid.points()
     r0 = np.array([0.3, 1.1])
     cases = {
-        "nominal u": ob.nominal_inputs(model),
-        "input law U(x, r), one r": ob.InputSet("scenario", r=r0[None, :],
+        "nominal u": sampling.nominal_inputs(model),
+        "input law U(x, r), one r": sampling.InputSet("scenario", r=r0[None, :],
                                                 description="one (heading, phase) sample"),
     }
     print(f"{model.name}: {model.n_y} outputs, grid {args.grid} x {args.grid} "

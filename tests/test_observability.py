@@ -15,6 +15,7 @@ import pytest
 
 import workbench as wb
 from workbench import observability as ob
+from workbench import sampling, sensors
 from workbench.cli import main
 from workbench.model import ModelDefinition, ParameterSpec, Signal, build_model
 
@@ -84,7 +85,7 @@ def oscillator(y):
 def test_textbook_nonlinear_rank_deficiency_where_known():
     # y = x1^2: O = [[2 x1, 0], [2 x2, 2 x1]], det = 4 x1^2 -> rank deficient on x1 = 0.
     m = oscillator(lambda x, u, a: [x[0] ** 2])
-    omap = ob.observability_map(m, grid=(11, 9), inputs=ob.nominal_inputs(m))
+    omap = ob.observability_map(m, grid=(11, 9), inputs=sampling.nominal_inputs(m))
     x1 = omap.grid.x_axis
     expect = np.broadcast_to(np.isclose(x1, 0.0, atol=1e-15)[None, :], omap.grid.shape)
     np.testing.assert_array_equal(omap.unobservable_all, expect)
@@ -104,7 +105,7 @@ def test_textbook_nonlinear_rank_deficiency_where_known():
 def test_radial_output_of_oscillator_is_never_observable():
     # y = x1^2 + x2^2 is invariant along the flow: L_f h = 0, rank O <= 1 everywhere.
     m = oscillator(lambda x, u, a: [x[0] ** 2 + x[1] ** 2])
-    omap = ob.observability_map(m, grid=6, order=3, inputs=ob.nominal_inputs(m))
+    omap = ob.observability_map(m, grid=6, order=3, inputs=sampling.nominal_inputs(m))
     assert omap.unobservable_all.all()
     s = omap.summary()
     assert s["observable_everywhere"] is False and s["condition_mean_over_workspace"] is None
@@ -113,7 +114,7 @@ def test_radial_output_of_oscillator_is_never_observable():
 
 def test_order_zero_single_output_is_rank_deficient(roller):
     m1 = roller.select(components=["B_s5_z"])
-    omap = ob.observability_map(m1, grid=4, order=0, inputs=ob.nominal_inputs(m1))
+    omap = ob.observability_map(m1, grid=4, order=0, inputs=sampling.nominal_inputs(m1))
     assert omap.unobservable_all.all() and omap.summary()["n_unobservable_all_inputs"] == 16
 
 
@@ -178,7 +179,7 @@ def test_u_held_constant_in_lie_derivative():
 @pytest.mark.parametrize("backend", ob.BACKENDS)
 def test_bulk_map_equals_pointwise_loop(roller, backend):
     m = roller.select(sensors=[5, 10])
-    inputs = ob.scenario_inputs(m, {"heading": 2, "phase": 3})
+    inputs = sampling.scenario_inputs(m, {"heading": 2, "phase": 3})
     omap = ob.observability_map(m, grid=(5, 4), inputs=inputs, backend=backend)
     fn = ob.observability_function(m, 1)
     th = m.theta_nominal
@@ -236,7 +237,7 @@ def test_singular_values_match_lapack_across_conditioning():
 # ----------------------------------------------------------------- scaling
 def test_noise_scaling_rescales_sigma_and_keeps_uniform_condition(roller):
     m = roller.select(sensors=[5, 6])
-    ins = ob.nominal_inputs(m)
+    ins = sampling.nominal_inputs(m)
     raw = ob.observability_map(m, grid=4, inputs=ins, scaling="raw")
     noi = ob.observability_map(m, grid=4, inputs=ins, scaling="noise")
     # Every output has the same noise std and both states are in m: O_noise = O_raw * 1e-3 / std.
@@ -264,7 +265,7 @@ def test_fit_power_law_recovers_known_trend():
 
 
 def test_fig2_panels_and_curve(roller):
-    ins = ob.scenario_inputs(roller, {"heading": 1, "phase": 2})
+    ins = sampling.scenario_inputs(roller, {"heading": 1, "phase": 2})
     res = ob.fig2(roller, grid=5, inputs=ins)
     assert [p.m for p in res.panels.values()] == [3, 6, 9, 12]
     # Documented choice: central 2x2 block, diagonal first.
@@ -281,8 +282,8 @@ def test_fig2_panels_and_curve(roller):
 
 
 def test_sensor_selection_consistent_with_maps(roller):
-    ins = ob.scenario_inputs(roller, {"heading": 2, "phase": 2})
-    sel = ob.select_sensors(roller, grid=5, inputs=ins, compare={"fig2": (5, 10, 6, 9)},
+    ins = sampling.scenario_inputs(roller, {"heading": 2, "phase": 2})
+    sel = sensors.select_sensors(roller, grid=5, inputs=ins, compare={"fig2": (5, 10, 6, 9)},
                             relaxation_k=(2,))
     best = np.asarray(sel.best_sigma_min_worst)
     assert np.all(np.diff(best) >= -1e-12 * best.max())      # adding sensors never hurts
@@ -356,13 +357,13 @@ def test_cli_map_and_fig2_write_outputs(tmp_path, capsys):
 
 def test_generic_model_without_input_law_or_sensors():
     m = oscillator(lambda x, u, a: [x[0] ** 2])
-    assert ob.default_inputs(m).kind == "nominal"
+    assert sampling.default_inputs(m).kind == "nominal"
     with pytest.raises(wb.ParameterError, match="input law"):
-        ob.scenario_inputs(m, {"phase": 2})
+        sampling.scenario_inputs(m, {"phase": 2})
     with pytest.raises(wb.SelectionError, match="sensor"):
         ob.fig2(m, grid=3)
     with pytest.raises(wb.SelectionError, match="sensor"):
-        ob.select_sensors(m, grid=3)
+        sensors.select_sensors(m, grid=3)
 
 
 def test_cli_select_writes_selection(tmp_path, capsys):
@@ -373,3 +374,67 @@ def test_cli_select_writes_selection(tmp_path, capsys):
     assert sel["k95"] >= 1 and len(sel["best_sets"]) == 16
     assert sel["best_sigma_min_worst"][-1] == pytest.approx(sel["full_array_sigma_min_worst"])
     assert (out / "selection.png").exists()
+
+
+# ----------------------------------------------------------------- options, run, save
+def test_options_are_the_cli_defaults():
+    from workbench.cli import build_parser
+    from workbench.cli.observability import options_from_args
+
+    for action, cls in (("map", ob.ObservabilityOptions), ("fig2", ob.Fig2Options),
+                        ("select", sensors.SelectionOptions)):
+        args = build_parser().parse_args(["observability", action, "--out", "x"])
+        assert options_from_args(args, cls) == cls()
+    o, s = ob.ObservabilityOptions(), sensors.SelectionOptions()
+    assert (o.grid, o.order, o.scaling, o.inputs, o.samples, o.rtol, o.backend) == (
+        101, None, "raw", "scenario", (), None, "numpy")
+    assert (s.grid, s.scaling, s.relaxation_k, s.max_exhaustive, s.compare) == (
+        21, "noise", (), 2000, None)
+
+
+@pytest.mark.parametrize("cls, kwargs, field", [
+    (ob.ObservabilityOptions, {"grid": 1}, "grid"),
+    (ob.ObservabilityOptions, {"order": -1}, "order"),
+    (ob.ObservabilityOptions, {"scaling": "mm"}, "scaling"),
+    (ob.ObservabilityOptions, {"inputs": "random"}, "inputs"),
+    (ob.ObservabilityOptions, {"samples": {"phase": 0}}, "samples"),
+    (ob.ObservabilityOptions, {"rtol": 2.0}, "rtol"),
+    (ob.ObservabilityOptions, {"backend": "gpu"}, "backend"),
+    (ob.Fig2Options, {"panel_sensors": ((),)}, "panel_sensors"),
+    (ob.Fig2Options, {"curve_order": "5,6"}, "curve_order"),
+    (sensors.SelectionOptions, {"relaxation_k": (0,)}, "relaxation_k"),
+    (sensors.SelectionOptions, {"max_exhaustive": -1}, "max_exhaustive"),
+])
+def test_bad_options_raise_one_error_naming_the_field(cls, kwargs, field):
+    with pytest.raises(wb.ParameterError, match=f"^{field}: expected"):
+        cls(**kwargs)
+
+
+def test_run_equals_the_map_and_save_writes_its_json(roller, tmp_path):
+    from workbench.report.observability import save
+
+    m = roller.select(sensors=[5, 10])
+    opts = ob.ObservabilityOptions(grid=4, scaling="noise", samples={"heading": 1, "phase": 2})
+    omap = ob.run(m, opts)
+    ref = ob.observability_map(m, grid=4, scaling="noise",
+                               inputs=sampling.scenario_inputs(m, {"heading": 1, "phase": 2}))
+    np.testing.assert_array_equal(omap.condition_mean, ref.condition_mean)
+    assert save(omap, tmp_path, figures=False) == [tmp_path / "observability.json"]
+    assert json.loads((tmp_path / "observability.json").read_text()) == json.loads(
+        json.dumps(ref.to_json(), allow_nan=False))
+    sel = sensors.run(roller, sensors.SelectionOptions(grid=3, samples={"heading": 1,
+                                                                         "phase": 1}))
+    assert sel.identity == roller.identity and sel.inputs.n_samples == 1
+    assert [p.name for p in save(sel, tmp_path)] == ["selection.json", "selection.png"]
+    with pytest.raises(wb.ParameterError, match="directory"):
+        save(omap, tmp_path / "missing")
+
+
+def test_cli_rerun_replaces_its_own_output_and_refuses_another(tmp_path, capsys):
+    small = ["--grid", "3", "--samples", "phase=1", "--samples", "heading=1", "--quiet"]
+    out = tmp_path / "o"
+    assert main(["observability", *small, "--out", str(out)]) == 0
+    assert main(["observability", *small, "--order", "0", "--out", str(out)]) == 0
+    assert json.loads((out / "observability.json").read_text())["order"] == 0
+    assert main(["observability", "fig2", *small, "--out", str(out)]) == 2
+    assert "--out" in capsys.readouterr().err and (out / "observability.json").exists()

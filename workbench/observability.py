@@ -27,12 +27,16 @@ of O is either mapped (``casadi.Function.map``, ``backend="map"``) or run by
 :class:`VectorizedFunction`, which executes its instruction list once on numpy arrays that
 hold every grid point (``backend="numpy"``, the default, about 4x faster here because
 subexpressions of ``u`` and ``theta`` alone are evaluated once, not once per point).
+
+The stage entry points are :func:`run` (a map with :class:`ObservabilityOptions`, what
+``workbench observability`` computes) and :func:`run_fig2` (Fig. 2 with
+:class:`Fig2Options`). Sensor selection lives in :mod:`workbench.sensors`, the figures and
+the saving of these results in :mod:`workbench.report.observability`; grids and input sets
+come from :mod:`workbench.sampling`.
 """
 
 from __future__ import annotations
 
-import itertools
-import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -41,11 +45,13 @@ import casadi as ca
 import numpy as np
 
 from .errors import ParameterError, SelectionError, received
-from .sampling import (  # noqa: F401  (re-export)
+from .io import jsonable
+from .sampling import (
     Grid,
     InputSet,
     default_inputs,
     default_sample_counts,
+    map_columns,
     nominal_inputs,
     scenario_inputs,
     workspace_grid,
@@ -53,14 +59,20 @@ from .sampling import (  # noqa: F401  (re-export)
 
 Scaling = Literal["raw", "noise"]
 Backend = Literal["numpy", "map"]
+InputKind = Literal["scenario", "nominal"]
 SCALINGS = ("raw", "noise")
 BACKENDS = ("numpy", "map")
+INPUT_KINDS = ("scenario", "nominal")
 
 
 # --------------------------------------------------------------------------- checks
 def _check_order(model, order) -> int:
     if order is None:
         return max(model.n_x - 1, 0)
+    return _check_order_value(order)
+
+
+def _check_order_value(order) -> int:
     if isinstance(order, bool) or not isinstance(order, int | np.integer) or order < 0:
         raise ParameterError(received("order", order, "an integer >= 0 (Lie derivative order k)"))
     return int(order)
@@ -82,6 +94,10 @@ def _check_rtol(rtol, rows: int, n_x: int) -> float:
     if rtol is None:
         # numpy.linalg.matrix_rank's default: max(M, N) * eps relative to sigma_max.
         return float(max(rows, n_x) * np.finfo(float).eps)
+    return _check_rtol_value(rtol)
+
+
+def _check_rtol_value(rtol) -> float:
     if isinstance(rtol, bool) or not isinstance(rtol, int | float) or not 0 < rtol < 1:
         raise ParameterError(received("rtol", rtol, "a number in (0, 1)"))
     return float(rtol)
@@ -256,7 +272,11 @@ class VectorizedFunction:
 
 
 def _bulk(fn: ca.Function, backend: str, kernel_cache: dict) -> Callable:
-    """A callable ``(*args) -> O array (N, rows, n_x)`` evaluating ``fn`` on many points."""
+    """A callable ``(*args) -> O array (N, rows, n_x)`` evaluating ``fn`` on many points.
+
+    ``backend="numpy"``: :class:`VectorizedFunction` (falls back to ``"map"`` for an op
+    without a numpy kernel); ``"map"``: :func:`workbench.sampling.map_columns`.
+    """
     rows, cols = fn.size_out(0)
 
     def to3(flat: np.ndarray, n: int) -> np.ndarray:
@@ -276,7 +296,7 @@ def _bulk(fn: ca.Function, backend: str, kernel_cache: dict) -> Callable:
 
     def run_map(*args):
         n = max(np.asarray(a).reshape(np.shape(a)[0], -1).shape[1] for a in args)
-        out = np.asarray(fn.map(n)(*args))  # (rows, cols * N), point-major blocks of cols
+        out = map_columns(fn, n, *args)  # (rows, cols * N), point-major blocks of cols
         return out.reshape(rows, n, cols).transpose(1, 0, 2)
     return run_map
 
@@ -493,7 +513,6 @@ class ObservabilityMap:
     def summary(self) -> dict:
         """Statistics over the observable points (JSON-safe; None where undefined)."""
         ok = ~self.unobservable_any
-        fin = lambda a: float(a) if np.isfinite(a) else None  # noqa: E731
         nm, nw = self.condition_mean[ok], self.condition_worst[ok]
         return {
             "m": self.m,
@@ -501,10 +520,10 @@ class ObservabilityMap:
             "n_unobservable_any_input": int(self.unobservable_any.sum()),
             "n_unobservable_all_inputs": int(self.unobservable_all.sum()),
             "observable_everywhere": bool(ok.all()),
-            "condition_mean_over_workspace": fin(nm.mean()) if nm.size else None,
-            "condition_median_over_workspace": fin(np.median(nm)) if nm.size else None,
-            "condition_min": fin(nm.min()) if nm.size else None,
-            "condition_worst": fin(nw.max()) if nw.size else None,
+            "condition_mean_over_workspace": jsonable(nm.mean()) if nm.size else None,
+            "condition_median_over_workspace": jsonable(np.median(nm)) if nm.size else None,
+            "condition_min": jsonable(nm.min()) if nm.size else None,
+            "condition_worst": jsonable(nw.max()) if nw.size else None,
             "sigma_min_worst": float(self.sigma_min_worst.min()),
             "sigma_min_mean_over_workspace": float(self.sigma_min_mean.mean()),
             "note": ("statistics of N_c over observable points only; "
@@ -514,10 +533,7 @@ class ObservabilityMap:
 
     def to_json(self) -> dict:
         """JSON-safe dict: grid axes in m, per-point maps, summary; inf -> null + mask."""
-        def arr(a):
-            a = np.asarray(a, float)
-            return [[float(v) if np.isfinite(v) else None for v in row] for row in a]
-        return {
+        return jsonable({
             "label": self.label,
             "model": self.identity,
             "theta": dict(zip(self.identity.get("parameter_names", []), self.theta.tolist(),
@@ -541,15 +557,15 @@ class ObservabilityMap:
             },
             "summary": self.summary(),
             "maps": {
-                "condition_mean": arr(self.condition_mean),
-                "condition_worst": arr(self.condition_worst),
-                "sigma_min_mean": arr(self.sigma_min_mean),
-                "sigma_min_worst": arr(self.sigma_min_worst),
+                "condition_mean": np.asarray(self.condition_mean, float),
+                "condition_worst": np.asarray(self.condition_worst, float),
+                "sigma_min_mean": np.asarray(self.sigma_min_mean, float),
+                "sigma_min_worst": np.asarray(self.sigma_min_worst, float),
                 "deficient_samples": self.deficient.astype(int).tolist(),
                 "unobservable": self.unobservable_any.astype(int).tolist(),
             },
             **self.extra,
-        }
+        })
 
 
 SCALING_TEXT = {
@@ -559,17 +575,37 @@ SCALING_TEXT = {
 
 
 @dataclass(frozen=True)
-class _Sweep:
-    """Scaled O of the full output vector at every grid point and input sample."""
+class Sweep:
+    """Scaled O of the full output vector at every grid point and input sample.
 
-    O: list  # per input sample: ndarray (N, rows, n_x), scaled
+    Maps (:func:`observability_maps`) and sensor selection (:mod:`workbench.sensors`)
+    take row subsets of it (:func:`output_rows`).
+
+    Attributes
+    ----------
+    O : list of ndarray, shape (N, (k+1) n_y, n_x)
+        One stack per input sample, N grid points, scaled (:func:`scale_factors`).
+    order : int
+        Lie derivative order k.
+    scaling : str
+    sigma_unit : str
+        Unit of the singular values of the scaled O.
+    """
+
+    O: list
     order: int
     scaling: str
     sigma_unit: str
 
 
-def _sweep(model, grid: Grid, order: int, scaling: str, inputs: InputSet, theta, backend,
-           progress: bool, desc: str = "observability") -> _Sweep:
+def sweep(model, grid: Grid, order: int, scaling: str, inputs: InputSet, theta=None,
+          backend: Backend = "numpy", progress: bool = False, desc: str = "observability"
+          ) -> Sweep:
+    """Evaluate the scaled O of every output at every point of ``grid`` and input of ``inputs``.
+
+    ``order`` and ``scaling`` as checked by the callers (an int, one of :data:`SCALINGS`);
+    ``theta`` (n_theta,) defaults to ``model.theta_nominal``.
+    """
     from tqdm import tqdm
 
     pts = grid.points()
@@ -589,7 +625,7 @@ def _sweep(model, grid: Grid, order: int, scaling: str, inputs: InputSet, theta,
         if not (np.all(row == 1) and np.all(col == 1)):
             O = row[None, :, None] * O * col[None, None, :]
         out.append(O)
-    return _Sweep(out, order, scaling, unit)
+    return Sweep(out, order, scaling, unit)
 
 
 _RUNNERS: dict = {}
@@ -608,14 +644,14 @@ def _runner(model, order: int, input_law: bool, backend: str) -> Callable:
     return hit[3]
 
 
-def _rows(n_y: int, order: int, outputs: Sequence[int]) -> np.ndarray:
-    """Rows of O (all Lie blocks) that belong to the given outputs."""
+def output_rows(n_y: int, order: int, outputs: Sequence[int]) -> np.ndarray:
+    """Rows of O (all Lie blocks 0..order of n_y rows each) that belong to ``outputs``."""
     return np.array([j * n_y + i for j in range(order + 1) for i in outputs], dtype=int)
 
 
-def _map_from_sweep(model, grid, sw: _Sweep, inputs, outputs, theta, rtol, label="",
+def _map_from_sweep(model, grid, sw: Sweep, inputs, outputs, theta, rtol, label="",
                     ) -> ObservabilityMap:
-    rows = _rows(model.n_y, sw.order, outputs)
+    rows = output_rows(model.n_y, sw.order, outputs)
     rtol = _check_rtol(rtol, rows.size, model.n_x)
     nc, sm, deficient = [], [], 0
     for O in sw.O:
@@ -671,7 +707,7 @@ def observability_maps(model, subsets: Mapping[str, Sequence[int]] | None = None
     checked = {k: _check_outputs(model, v) for k, v in subsets.items()}
     g = grid if isinstance(grid, Grid) else workspace_grid(model, grid)
     inputs = default_inputs(model) if inputs is None else inputs
-    sw = _sweep(model, g, order, scaling, inputs, theta, backend, progress)
+    sw = sweep(model, g, order, scaling, inputs, theta, backend, progress)
     return {k: _map_from_sweep(model, g, sw, inputs, v, theta, rtol, label=k)
             for k, v in checked.items()}
 
@@ -690,6 +726,131 @@ def observability_map(model, *, grid: int | Grid = 101, order: int | None = None
     return observability_maps(model, sub, grid=grid, order=order, scaling=scaling,
                               inputs=inputs, theta=theta, rtol=rtol, backend=backend,
                               progress=progress)["selected"]
+
+
+# --------------------------------------------------------------------------- stage options
+def _choice(name: str, value, choices: Sequence[str]) -> None:
+    if value not in choices:
+        raise ParameterError(received(name, value, "one of " + ", ".join(choices)))
+
+
+def _index_tuple(name: str, value) -> tuple[int, ...]:
+    """``value`` as a tuple of integers (sensor indices), else one ParameterError."""
+    if isinstance(value, str | bytes) or not isinstance(value, Sequence) or any(
+            isinstance(i, bool) or not isinstance(i, int | np.integer) for i in value):
+        raise ParameterError(received(name, value, "a sequence of integer sensor indices"))
+    return tuple(int(i) for i in value)
+
+
+@dataclass(frozen=True)
+class SweepOptions:
+    """Grid, Lie order, scaling, input set and backend of a sweep of O over the workspace.
+
+    The defaults are those of ``workbench observability``; the CLI and the design config
+    read them from here.
+
+    Attributes
+    ----------
+    grid : int
+        Points per axis over ``model.workspace`` (>= 2).
+    order : int or None
+        Lie derivative order k (>= 0); None: n_x - 1 as in eq. (17).
+    scaling : {"raw", "noise"}
+        See :func:`scale_factors`.
+    inputs : {"scenario", "nominal"}
+        ``scenario``: the input law U(x, r, theta) of eq. (13) at full-factorial samples of
+        its coordinates r (mean and worst over them); ``nominal``: ``model.u_nominal``.
+    samples : mapping str -> int, stored as a tuple of (str, int)
+        Samples per scenario coordinate over [0, 2 pi) rad, e.g. ``{"phase": 8}``,
+        overriding :func:`~workbench.sampling.default_sample_counts`; the names are
+        checked against the model by :meth:`input_set`.
+    backend : {"numpy", "map"}
+        Bulk evaluator: :class:`VectorizedFunction` or ``casadi.Function.map``.
+    """
+
+    grid: int = 101
+    order: int | None = None
+    scaling: Scaling = "raw"
+    inputs: InputKind = "scenario"
+    samples: Mapping[str, int] | tuple[tuple[str, int], ...] = ()
+    backend: Backend = "numpy"
+
+    def __post_init__(self):
+        if isinstance(self.grid, bool) or not isinstance(self.grid, int | np.integer) \
+                or self.grid < 2:
+            raise ParameterError(received("grid", self.grid, "an integer >= 2 points per axis"))
+        object.__setattr__(self, "grid", int(self.grid))
+        if self.order is not None:
+            object.__setattr__(self, "order", _check_order_value(self.order))
+        _choice("scaling", self.scaling, SCALINGS)
+        _choice("inputs", self.inputs, INPUT_KINDS)
+        _choice("backend", self.backend, BACKENDS)
+        items = self.samples.items() if isinstance(self.samples, Mapping) else self.samples
+        try:
+            pairs = tuple((k, n) for k, n in items)
+        except (TypeError, ValueError):
+            pairs = None
+        if pairs is None or any(not isinstance(k, str) or isinstance(n, bool)
+                                or not isinstance(n, int | np.integer) or n < 1
+                                for k, n in pairs):
+            raise ParameterError(received("samples", self.samples,
+                                          "scenario coordinate names with counts >= 1, "
+                                          "e.g. {'phase': 8}"))
+        object.__setattr__(self, "samples", tuple((k, int(n)) for k, n in pairs))
+
+    def input_set(self, model) -> InputSet:
+        """The :class:`~workbench.sampling.InputSet` these options select for ``model``."""
+        if self.inputs == "nominal":
+            return nominal_inputs(model)
+        if model.U is None:
+            raise ParameterError(received("inputs", "scenario",
+                                          "a model with an input law U (or inputs 'nominal', "
+                                          "--inputs nominal)"))
+        if not self.samples:
+            return default_inputs(model)
+        counts = default_sample_counts(model)
+        counts.update(self.samples)
+        return scenario_inputs(model, counts)
+
+
+@dataclass(frozen=True)
+class ObservabilityOptions(SweepOptions):
+    """Options of the observability map (``workbench observability``), see :class:`SweepOptions`.
+
+    Attributes
+    ----------
+    rtol : float or None
+        Relative rank tolerance in (0, 1): rank = #{sigma > rtol sigma_max}; None:
+        max(rows, n_x) * machine eps (numpy's ``matrix_rank`` rule).
+    """
+
+    rtol: float | None = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.rtol is not None:
+            object.__setattr__(self, "rtol", _check_rtol_value(self.rtol))
+
+
+def _options(options, cls):
+    if options is None:
+        return cls()
+    if not isinstance(options, cls):
+        raise ParameterError(received("options", type(options).__name__, cls.__name__))
+    return options
+
+
+def run(model, options: ObservabilityOptions | None = None, *, progress: bool = False
+        ) -> ObservabilityMap:
+    """The observability map of ``model``'s selected outputs: ``workbench observability``.
+
+    Select sensors or components with ``model.select(...)`` first. Writes nothing: save
+    the map with :func:`workbench.report.observability.save`.
+    """
+    o = _options(options, ObservabilityOptions)
+    return observability_map(model, grid=o.grid, order=o.order, scaling=o.scaling,
+                             inputs=o.input_set(model), rtol=o.rtol, backend=o.backend,
+                             progress=progress)
 
 
 # --------------------------------------------------------------------------- Fig. 2
@@ -749,10 +910,10 @@ class ConditionCurve:
         return self.fit["a"] * np.asarray(m, float) ** self.fit["b"]
 
     def to_json(self) -> dict:
-        fin = lambda v: float(v) if np.isfinite(v) else None  # noqa: E731
-        return {"m": self.m.tolist(), "condition_mean": [fin(v) for v in self.condition_mean],
-                "condition_worst": [fin(v) for v in self.condition_worst],
-                "sensors": [list(s) for s in self.sensors], "fit": self.fit}
+        """JSON-safe dict; N_c of a rank-deficient m (inf) is null."""
+        return jsonable({"m": self.m, "condition_mean": self.condition_mean,
+                         "condition_worst": self.condition_worst,
+                         "sensors": [list(s) for s in self.sensors], "fit": self.fit})
 
 
 def fit_power_law(m, y) -> dict:
@@ -819,310 +980,48 @@ def fig2(model, *, panel_sensors: Mapping[int, Sequence[int]] | None = None,
     return Fig2Result(panels, curve)
 
 
-# --------------------------------------------------------------------------- sensor selection
 @dataclass(frozen=True)
-class SensorSelection:
-    """Choice of k sensors maximising the worst-case sigma_min (noise-normalised).
+class Fig2Options(ObservabilityOptions):
+    """Options of Fig. 2 (``workbench observability fig2``), see :class:`ObservabilityOptions`.
 
     Attributes
     ----------
-    order : tuple of int
-        Sensors in the order the greedy search added them.
-    sigma_min_worst : ndarray, shape (n_s,)
-        Worst case over grid and inputs of sigma_min of the first k greedy sensors.
-    full : float
-        The same for every sensor of the model.
-    k95 : int
-        Fewest sensors (best set found) reaching 95 % of ``full``.
-    best_sets : tuple of tuple of int
-        For each k, the greedy prefix improved by single-swap local search.
-    best_sigma_min_worst : ndarray, shape (n_s,)
-        Its worst-case sigma_min.
-    compare : dict
-        Label -> (sensors, worst-case sigma_min) for given reference choices.
-    relaxation : dict or None
-        Convex relaxation (cvxpy) result per k, if requested.
+    panel_sensors : tuple of tuple of int, or None
+        The sensor set of each panel, of distinct sizes; None:
+        :func:`default_panel_sensors`.
+    curve_order : tuple of int, or None
+        Order in which the N_c(m) curve adds sensors; None:
+        :func:`sensor_order_by_distance`.
     """
 
-    order: tuple[int, ...]
-    sigma_min_worst: np.ndarray
-    full: float
-    k95: int
-    compare: dict
-    grid_points: int
-    n_input_samples: int
-    scaling: str
-    order_k: int
-    best_sets: tuple = ()
-    best_sigma_min_worst: np.ndarray | None = None
-    exact_k: tuple = ()
-    relaxation: dict | None = None
+    panel_sensors: tuple[tuple[int, ...], ...] | None = None
+    curve_order: tuple[int, ...] | None = None
 
-    def to_json(self) -> dict:
-        return {"greedy_order": list(self.order),
-                "sigma_min_worst": self.sigma_min_worst.tolist(),
-                "best_sets": [list(b) for b in self.best_sets],
-                "best_sigma_min_worst": np.asarray(self.best_sigma_min_worst).tolist(),
-                "exact_k": list(self.exact_k),
-                "fraction_of_full": ((np.asarray(self.best_sigma_min_worst) / self.full).tolist()
-                                     if self.full > 0 else None),  # unobservable array
-                "full_array_sigma_min_worst": self.full, "k95": self.k95,
-                "criterion": "max over sensor sets of min over grid points and input samples "
-                             "of sigma_min(O), noise-normalised scaling" if self.scaling == "noise"
-                             else "worst-case sigma_min, raw scaling",
-                "compare": self.compare, "grid_points": self.grid_points,
-                "n_input_samples": self.n_input_samples, "lie_order": self.order_k,
-                "relaxation": self.relaxation}
+    def __post_init__(self):
+        super().__post_init__()
+        if self.panel_sensors is not None:
+            if isinstance(self.panel_sensors, str) or not isinstance(self.panel_sensors, Sequence):
+                raise ParameterError(received("panel_sensors", self.panel_sensors,
+                                              "sensor sets like ((5,), (5, 10))"))
+            sets = tuple(_index_tuple("panel_sensors", s) for s in self.panel_sensors)
+            if not sets or not all(sets):
+                raise ParameterError(received("panel_sensors", self.panel_sensors,
+                                              "non-empty sensor sets like ((5,), (5, 10))"))
+            object.__setattr__(self, "panel_sensors", sets)
+        if self.curve_order is not None:
+            object.__setattr__(self, "curve_order",
+                               _index_tuple("curve_order", self.curve_order))
 
 
-def _sensor_grams(model, sw: _Sweep, sensors) -> np.ndarray:
-    """Per-sensor Gram contributions O_s^T O_s, shape (n_s, n_samples * N, n_x, n_x)."""
-    O = np.concatenate(sw.O, axis=0)  # (S*N, rows, n_x)
-    out = []
-    for s in sensors:
-        rows = _rows(model.n_y, sw.order, [i for i, si in enumerate(model.output_sensors)
-                                           if si == s])
-        Os = O[:, rows, :]
-        out.append(np.einsum("pri,prj->pij", Os, Os))
-    return np.array(out)
-
-
-def _worst_sigma(G: np.ndarray) -> float:
-    """sqrt of the smallest eigenvalue over a stack of Gram matrices (P, n, n)."""
-    if G.shape[-1] == 2:  # closed form, same result as eigvalsh, ~10x faster
-        a, b, c = G[:, 0, 0], G[:, 0, 1], G[:, 1, 1]
-        lam = 0.5 * (a + c) - np.sqrt(0.25 * (a - c) ** 2 + b * b)
-    else:
-        lam = np.linalg.eigvalsh(G)[:, 0]
-    return float(np.sqrt(max(lam.min(), 0.0)))
-
-
-def select_sensors(model, *, grid: int | Grid = 21, order: int | None = None,
-                   scaling: Scaling = "noise", inputs: InputSet | None = None, theta=None,
-                   compare: Mapping[str, Sequence[int]] | None = None,
-                   relaxation_k: Sequence[int] = (), max_exhaustive: int = 2000,
-                   backend: Backend = "numpy", progress: bool = False) -> SensorSelection:
-    """Greedy sensor selection on the worst-case sigma_min of O over workspace and inputs.
-
-    sigma_min^2 = lambda_min(sum_s O_s^T O_s), so adding a sensor never lowers it and the
-    worst case over points and inputs is evaluated from per-sensor Gram blocks. With
-    ``relaxation_k`` a convex relaxation is solved for each k with cvxpy (Clarabel):
-    maximise t s.t. sum_s w_s G_s(p) >= t I at every point p, sum w = k, 0 <= w <= 1;
-    its top-k weights are rounded to a sensor set. For every k with at most
-    ``max_exhaustive`` subsets all are evaluated, so ``best_sets[k-1]`` is then optimal on
-    the grid (``exact_k`` lists those k).
-    """
-    order = _check_order(model, order)
-    scaling = _check_scaling(scaling)
-    sensors = sorted({s for s in model.output_sensors if s is not None})
-    if not sensors:
-        raise SelectionError(received("model outputs", model.output_names, "outputs of sensors"))
-    g = grid if isinstance(grid, Grid) else workspace_grid(model, grid)
-    inputs = default_inputs(model) if inputs is None else inputs
-    sw = _sweep(model, g, order, scaling, inputs, theta, backend, progress, desc="selection")
-    G = _sensor_grams(model, sw, sensors)
-    chosen: list[int] = []
-    acc = np.zeros(G.shape[1:])
-    values = []
-    remaining = list(range(len(sensors)))
-    while remaining:
-        scores = [_worst_sigma(acc + G[j]) for j in remaining]
-        best = remaining[int(np.argmax(scores))]
-        chosen.append(best)
-        remaining.remove(best)
-        acc = acc + G[best]
-        values.append(max(scores))
-    full = _worst_sigma(G.sum(axis=0))
-    values = np.array(values)
-    relax = {int(k): _relaxation(G, sensors, k) for k in relaxation_k}
-    # Greedy is not optimal for a max-min criterion: improve each k by single-swap local
-    # search from several seeds (greedy prefix, previous best plus one, rounded relaxation,
-    # the reference choices) and keep the best set found.
-    refs = [[sensors.index(s) for s in ss] for ss in (compare or {}).values()
-            if all(s in sensors for s in ss)]
-    improved, improved_values, prev, exact = [], [], [], []
-    for k in range(1, len(sensors) + 1):
-        seeds = [list(chosen[:k])]
-        if prev:
-            rest = [j for j in range(len(sensors)) if j not in prev]
-            add = max(rest, key=lambda j: _worst_sigma(G[prev + [j]].sum(axis=0)))
-            seeds.append(prev + [add])
-        if k in relax and "rounded" in relax[k]:
-            seeds.append([sensors.index(s) for s in relax[k]["rounded"]])
-        seeds += [r for r in refs if len(r) == k]
-        found = [_swap_search(G, sd, _worst_sigma(G[sd].sum(axis=0))) for sd in seeds]
-        if math.comb(len(sensors), k) <= max_exhaustive:
-            found += [(list(c), _worst_sigma(G[list(c)].sum(axis=0)))
-                      for c in itertools.combinations(range(len(sensors)), k)]
-            exact.append(k)
-        best_set, best = max(found, key=lambda t: t[1])
-        prev = list(best_set)
-        improved.append(tuple(sorted(sensors[j] for j in best_set)))
-        improved_values.append(best)
-    improved_values = np.array(improved_values)
-    k95 = int(np.argmax(improved_values >= 0.95 * full - 1e-15 * full) + 1)
-    cmp = {}
-    for label, ss in (compare or {}).items():
-        idx = [sensors.index(s) for s in ss if s in sensors]
-        if len(idx) != len(ss):
-            raise SelectionError(received(f"compare[{label}]", list(ss), f"sensors in {sensors}"))
-        cmp[label] = {"sensors": list(ss), "sigma_min_worst": _worst_sigma(G[idx].sum(axis=0)),
-                      "greedy_same_k": float(values[len(ss) - 1]),
-                      "best_same_k": float(improved_values[len(ss) - 1]),
-                      "best_sensors": list(improved[len(ss) - 1]),
-                      "greedy_sensors": [sensors[j] for j in chosen[:len(ss)]]}
-    relax = {str(k): v for k, v in relax.items()} or None
-    return SensorSelection(tuple(sensors[j] for j in chosen), values, full, k95, cmp,
-                           int(np.prod(g.shape)), inputs.n_samples, scaling, order,
-                           tuple(improved), improved_values, tuple(exact), relax)
-
-
-def _swap_search(G: np.ndarray, chosen: list[int], value: float, max_rounds: int = 20):
-    """Best-improvement single-swap local search from ``chosen`` (indices into G)."""
-    n_s = G.shape[0]
-    for _ in range(max_rounds):
-        base = G[chosen].sum(axis=0)
-        best_move, best_val = None, value
-        for i in chosen:
-            for j in range(n_s):
-                if j in chosen:
-                    continue
-                v = _worst_sigma(base - G[i] + G[j])
-                if v > best_val * (1 + 1e-12):
-                    best_move, best_val = (i, j), v
-        if best_move is None:
-            break
-        chosen = [best_move[1] if c == best_move[0] else c for c in chosen]
-        value = best_val
-    return chosen, value
-
-
-def _relaxation(G: np.ndarray, sensors, k: int) -> dict:
-    """Convex relaxation of worst-case sigma_min selection, vectorised for n_x = 2."""
-    import cvxpy as cp
-
-    n_s, P, n, _ = G.shape
-    if isinstance(k, bool) or not isinstance(k, int | np.integer) or not 1 <= k <= n_s:
-        raise ParameterError(received("relaxation k", k, f"an integer in 1..{n_s}"))
-    if n != 2:
-        raise ParameterError(received("relaxation n_x", n, "2 states (vectorised 2x2 LMI as SOC)"))
-    scale = float(np.abs(G).max()) or 1.0
-    a, b, c = (G[:, :, 0, 0].T / scale, G[:, :, 0, 1].T / scale, G[:, :, 1, 1].T / scale)
-    w, t = cp.Variable(n_s), cp.Variable()
-    A, B, C = a @ w, b @ w, c @ w
-    # [[A - t, B], [B, C - t]] >= 0  <=>  A + C - 2t >= ||(A - C, 2B)||
-    cons = [cp.SOC(A + C - 2 * t, cp.vstack([A - C, 2 * B]), axis=0),
-            cp.sum(w) == k, w >= 0, w <= 1]
-    prob = cp.Problem(cp.Maximize(t), cons)
-    prob.solve(solver=cp.CLARABEL)
-    if prob.status not in ("optimal", "optimal_inaccurate"):
-        return {"status": prob.status}
-    wv = np.asarray(w.value).ravel()
-    top = sorted(np.argsort(-wv)[:k].tolist())
-    return {"status": prob.status, "bound_sigma_min": float(math.sqrt(max(t.value, 0) * scale)),
-            "weights": wv.round(4).tolist(), "rounded": [sensors[j] for j in top],
-            "rounded_sigma_min_worst": _worst_sigma(G[top].sum(axis=0))}
-
-
-# --------------------------------------------------------------------------- plots
-def plot_map(omap: ObservabilityMap, quantity: str = "condition_mean", ax=None, log=True,
-             title: str | None = None):
-    """Draw one map (axes in mm, sensors drawn, rank-deficient points marked)."""
-    import matplotlib.colors as mcolors
-    import matplotlib.pyplot as plt
-
-    labels = {
-        "condition_mean": "N_c, mean over inputs",
-        "condition_worst": "N_c, worst over inputs",
-        "sigma_min_mean": "sigma_min, mean over inputs",
-        "sigma_min_worst": "sigma_min, worst over inputs",
-    }
-    if quantity not in labels:
-        raise ParameterError(received("quantity", quantity, "one of " + ", ".join(labels)))
-    if ax is None:
-        _, ax = plt.subplots(figsize=(5.2, 4.4))
-    data = np.asarray(getattr(omap, quantity), float)
-    bad = omap.unobservable_any if quantity.startswith("condition") else np.zeros_like(data, bool)
-    masked = np.ma.masked_where(bad | ~np.isfinite(data), data)
-    g = omap.grid
-    to_mm = [1e3 if omap.state_units[a] == "m" else 1.0 for a in g.axes]
-    ext = [g.x_axis[0] * to_mm[0], g.x_axis[-1] * to_mm[0], g.y_axis[0] * to_mm[1],
-           g.y_axis[-1] * to_mm[1]]
-    vals = masked.compressed()
-    norm = None
-    if log and vals.size and vals.min() > 0 and vals.max() > 10 * vals.min():
-        norm = mcolors.LogNorm(vals.min(), vals.max())
-    cmap = plt.get_cmap("viridis").with_extremes(bad="0.6")
-    im = ax.imshow(masked, origin="lower", extent=ext, cmap=cmap, norm=norm, aspect="equal",
-                   interpolation="nearest")
-    unit = "" if quantity.startswith("condition") else f" [{omap.sigma_unit}]"
-    cb = ax.figure.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
-    cb.set_label(f"{labels[quantity]}{unit}\n{omap.scaling} scaling", fontsize=7)
-    ps = omap.sensor_positions
-    if ps.size:
-        used = list(omap.sensors)
-        ax.scatter(ps[:, 0] * 1e3, ps[:, 1] * 1e3, marker="s", s=18, facecolors="none",
-                   edgecolors="0.3", linewidths=0.6, label="sensors")
-        if used:
-            ax.scatter(ps[used, 0] * 1e3, ps[used, 1] * 1e3, marker="s", s=26, c="k",
-                       label="sensors used")
-        for i, (px, py) in enumerate(ps[:, :2] * 1e3):
-            ax.annotate(str(i), (px, py), fontsize=5, xytext=(2, 2), textcoords="offset points")
-    if bad.any():
-        ax.plot([], [], "s", color="0.6", label=f"rank deficient ({int(bad.sum())} pts)")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, fontsize=6, frameon=False)
-    shown = ["mm" if omap.state_units[a] == "m" else omap.state_units[a] for a in g.axes]
-    names = [f"{omap.state_names[a]} [{u}]" for a, u in zip(g.axes, shown, strict=True)]
-    ax.set_xlabel(names[0])
-    ax.set_ylabel(names[1])
-    note = " (rank deficient everywhere)" if omap.unobservable_all.all() else ""
-    ax.set_title((title or f"m = {omap.m}, Lie order {omap.order}") + note, fontsize=9)
-    return ax
-
-
-def save_map_figure(omap: ObservabilityMap, path, quantities=("condition_mean", "condition_worst",
-                                                             "sigma_min_worst")) -> None:
-    """Save a labelled PNG with one panel per quantity and the input set in the caption."""
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(quantities), figsize=(5.0 * len(quantities), 4.6))
-    for ax, q in zip(np.atleast_1d(axes), quantities, strict=True):
-        plot_map(omap, q, ax=ax)
-    fig.suptitle(f"{omap.identity.get('model', '')}: observability (17), m = {omap.m} outputs, "
-                 f"Lie order {omap.order}, {SCALING_TEXT[omap.scaling]}", fontsize=9)
-    fig.text(0.01, 0.01, "inputs: " + omap.inputs.description, fontsize=6, wrap=True)
-    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-
-
-def plot_condition_curve(curve: ConditionCurve, ax, tag: str = "") -> None:
-    """Fig. 2(e): mean N_c over the workspace against the number of measurements m."""
-    ax.plot(curve.m, curve.condition_mean, "o", ms=4, label="mean N_c over workspace")
-    if curve.fit["a"] is not None:
-        mm = np.linspace(curve.m.min(), curve.m.max(), 200)
-        ax.plot(mm, curve.trend(mm), "k-", lw=1,
-                label=f"fit {curve.fit['a']:.3g} m^{curve.fit['b']:.3g}")
-    ax.set_xlabel("number of field measurements m")
-    ax.set_ylabel("mean condition number N_c")
-    ax.set_title(f"{tag} N_c against m".strip(), fontsize=9)
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-
-
-def plot_fig2(res: Fig2Result, scaling: str = "raw"):
-    """Fig. 2 reproduced: the N_c maps of every panel and the N_c(m) curve, one figure."""
-    import matplotlib.pyplot as plt
-
-    n = len(res.panels)
-    fig, axes = plt.subplots(1, n + 1, figsize=(4.4 * (n + 1), 4.2))
-    for i, (ax, pm) in enumerate(zip(axes, res.panels.values(), strict=False)):
-        plot_map(pm, "condition_mean", ax=ax,
-                 title=f"({'abcdefgh'[i]}) m = {pm.m}, sensors {list(pm.sensors)}")
-    plot_condition_curve(res.curve, axes[-1], f"({'abcdefgh'[n]})")
-    pm0 = next(iter(res.panels.values()))
-    fig.suptitle(f"Fig. 2 reproduction: N_c of O (17), Lie order {pm0.order}, "
-                 f"{SCALING_TEXT[scaling]}", fontsize=9)
-    fig.text(0.01, 0.01, "inputs: " + pm0.inputs.description, fontsize=6)
-    fig.tight_layout(rect=(0, 0.04, 1, 0.95))
-    return fig
+def run_fig2(model, options: Fig2Options | None = None, *, progress: bool = False) -> Fig2Result:
+    """Fig. 2 of ``model``: ``workbench observability fig2`` (writes nothing)."""
+    o = _options(options, Fig2Options)
+    panels = None
+    if o.panel_sensors is not None:
+        panels = {len(sensor_outputs(model, s)): s for s in o.panel_sensors}
+        if len(panels) != len(o.panel_sensors):
+            raise ParameterError(received("panel_sensors", [list(s) for s in o.panel_sensors],
+                                          "sets of distinct sizes (one panel per m)"))
+    return fig2(model, panel_sensors=panels, curve_order=o.curve_order, grid=o.grid,
+                order=o.order, scaling=o.scaling, inputs=o.input_set(model), rtol=o.rtol,
+                backend=o.backend, progress=progress)

@@ -4,105 +4,89 @@
     workbench observability fig2   --out DIR   Fig. 2 panels (m = 3, 6, 9, 12) and N_c(m)
     workbench observability select --out DIR   greedy sensor selection (worst-case sigma_min)
 
-Thin shim over :mod:`workbench.observability`. Outputs are written into a temporary
-directory next to DIR and moved in only when complete.
+Thin shim: flags -> :class:`~workbench.observability.ObservabilityOptions` (or
+``Fig2Options``, :class:`~workbench.sensors.SelectionOptions`) -> ``run`` ->
+:func:`workbench.report.observability.save` into a :class:`workbench.io.OutputDir` -> a
+short summary. Each action owns its output directory (marker ``observability``,
+``observability fig2``, ``observability select``).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import shutil
-import tempfile
+from dataclasses import fields
 from pathlib import Path
 
-from .. import observability as ob
+from .. import io
 from ..errors import ParameterError, received
+from ..observability import (
+    BACKENDS,
+    INPUT_KINDS,
+    SCALINGS,
+    Fig2Options,
+    ObservabilityOptions,
+    SweepOptions,
+)
+from ..sensors import SelectionOptions
 from .common import add_model_options, add_selection_options, model_from_args, parse_int_list
 
 ACTIONS = ("map", "fig2", "select")
+#: The options' defaults, shown in --help.
+MAP, SELECT = ObservabilityOptions(), SelectionOptions()
 
 
-def _samples(args, model) -> ob.InputSet:
-    if args.inputs == "nominal":
-        return ob.nominal_inputs(model)
-    if model.U is None:
-        raise ParameterError(received("--inputs", "scenario",
-                                      "a model with an input law U (or --inputs nominal)"))
-    base = ob.default_inputs(model)
-    if not args.samples:
-        return base
-    counts = ob.default_sample_counts(model)
-    for item in args.samples:
+def _samples(items) -> dict[str, int] | None:
+    """``--samples NAME=COUNT`` items as a mapping (None when not given)."""
+    counts = {}
+    for item in items:
         key, sep, value = item.partition("=")
         if not sep or not value.strip().isdigit():
             raise ParameterError(received("--samples", item, "NAME=COUNT, e.g. phase=8"))
         counts[key.strip()] = int(value)
-    return ob.scenario_inputs(model, counts)
+    return counts or None
 
 
-def _panel_sets(text: str | None, model):
-    """``'5;5,10'`` -> {number of outputs: sensors}, one panel per set."""
+def _panel_sets(text: str | None) -> tuple[tuple[int, ...], ...] | None:
+    """``'5;5,10'`` -> ((5,), (5, 10)), one panel per set."""
     if text is None:
         return None
     sets = [parse_int_list(part, "--panel-sensors") for part in text.split(";") if part.strip()]
     if not sets or any(not s for s in sets):
         raise ParameterError(received("--panel-sensors", text, "sets like '5;5,10;5,10,6'"))
-    panels = {len(ob.sensor_outputs(model, s)): s for s in sets}
-    if len(panels) != len(sets):
-        raise ParameterError(received("--panel-sensors", text,
-                                      "sets of distinct sizes (one panel per m)"))
-    return panels
+    return tuple(tuple(s) for s in sets)
 
 
-class _Staging:
-    """Write into a temporary sibling of ``out``; move files in on success, else remove."""
-
-    def __init__(self, out: Path):
-        self.out = Path(out)
-
-    def __enter__(self) -> Path:
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.", dir=self.out.parent))
-        return self.tmp
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            self.out.mkdir(parents=True, exist_ok=True)
-            for f in sorted(self.tmp.iterdir()):
-                os.replace(f, self.out / f.name)
-        shutil.rmtree(self.tmp, ignore_errors=True)
-        return False
-
-
-def _write_json(path: Path, data: dict) -> None:
-    # allow_nan=False: a stray inf/NaN is a bug, never silently written.
-    path.write_text(json.dumps(data, indent=1, allow_nan=False))
-
-
-def _common(args, model):
-    return dict(order=args.order, scaling=args.scaling, inputs=_samples(args, model),
-                rtol=args.rtol, backend=args.backend, progress=not args.quiet)
+def options_from_args(args, cls: type[SweepOptions] = ObservabilityOptions) -> SweepOptions:
+    """The options of class ``cls`` from the parsed flags; flags not given keep its defaults."""
+    if args.grid is not None and args.grid < 2:
+        raise ParameterError(received("--grid", args.grid, "an integer >= 2 points per axis"))
+    relax = parse_int_list(args.relax, "--relax")
+    curve = parse_int_list(args.curve_order, "--curve-order")
+    given = {"grid": args.grid, "order": args.order, "scaling": args.scaling,
+             "inputs": args.inputs, "samples": _samples(args.samples), "rtol": args.rtol,
+             "backend": args.backend, "panel_sensors": _panel_sets(args.panel_sensors),
+             "curve_order": None if curve is None else tuple(curve),
+             "relaxation_k": None if relax is None else tuple(relax)}
+    names = {f.name for f in fields(cls)}
+    return cls(**{k: v for k, v in given.items() if k in names and v is not None})
 
 
 def cmd_observability(args) -> int:
-    import matplotlib
-
-    matplotlib.use("Agg")
     model = model_from_args(args)
-    if args.grid is not None and args.grid < 2:
-        raise ParameterError(received("--grid", args.grid, "an integer >= 2 points per axis"))
+    cls = {"map": ObservabilityOptions, "fig2": Fig2Options, "select": SelectionOptions}
+    options = options_from_args(args, cls[args.action])
+    command = "observability" if args.action == "map" else f"observability {args.action}"
+    output = io.OutputDir(args.out, command)  # checked before the long run
     if args.action == "fig2":
-        return _fig2(args, model)
+        return _fig2(args, model, options, output)
     if args.action == "select":
-        return _select(args, model)
-    omap = ob.observability_map(model, grid=args.grid or 101, **_common(args, model))
-    with _Staging(args.out) as tmp:
-        _write_json(tmp / "observability.json", omap.to_json())
-        ob.save_map_figure(omap, tmp / "observability.png")
-        for q in ("condition_mean", "condition_worst", "sigma_min_mean", "sigma_min_worst"):
-            ob.save_map_figure(omap, tmp / f"map_{q}.png", quantities=(q,))
+        return _select(args, model, options, output)
+    from ..observability import run
+    from ..report.observability import save
+
+    omap = run(model, options, progress=not args.quiet)
+    with output as tmp:
+        save(omap, tmp)
     s = omap.summary()
     print(f"m = {s['m']} outputs, order {omap.order}, {omap.scaling} scaling, "
           f"{omap.inputs.n_samples} input samples, {s['n_points']} points")
@@ -117,25 +101,15 @@ def _f(v):
     return "n/a (rank deficient everywhere)" if v is None else f"{v:.4g}"
 
 
-def _fig2(args, model) -> int:
-    import matplotlib.pyplot as plt
+def _fig2(args, model, options, output) -> int:
     import numpy as np
 
-    res = ob.fig2(model, panel_sensors=_panel_sets(args.panel_sensors, model),
-                  curve_order=parse_int_list(args.curve_order, "--curve-order"),
-                  grid=args.grid or 101, **_common(args, model))
-    with _Staging(args.out) as tmp:
-        _write_json(tmp / "fig2.json", res.to_json())
-        fig = ob.plot_fig2(res, args.scaling)
-        fig.savefig(tmp / "fig2.png", dpi=130)
-        plt.close(fig)
-        fig, ax = plt.subplots(figsize=(5, 4))
-        ob.plot_condition_curve(res.curve, ax, "(e)")
-        fig.tight_layout()
-        fig.savefig(tmp / "fig2_curve.png", dpi=130)
-        plt.close(fig)
-        for pm in res.panels.values():
-            ob.save_map_figure(pm, tmp / f"fig2_m{pm.m}.png")
+    from ..observability import run_fig2
+    from ..report.observability import save
+
+    res = run_fig2(model, options, progress=not args.quiet)
+    with output as tmp:
+        save(res, tmp)
     fit = res.curve.fit
     for pm in res.panels.values():
         s = pm.summary()
@@ -150,39 +124,13 @@ def _fig2(args, model) -> int:
     return 0
 
 
-def _select(args, model) -> int:
-    import matplotlib.pyplot as plt
-    import numpy as np
+def _select(args, model, options, output) -> int:
+    from ..report.observability import save
+    from ..sensors import run
 
-    compare = {f"fig2 m={m}": v for m, v in ob.default_panel_sensors(model).items()}
-    relax = parse_int_list(args.relax, "--relax") or ()
-    kw = _common(args, model)
-    kw["scaling"] = args.scaling if args.scaling_given else "noise"
-    kw.pop("rtol")  # selection ranks by sigma_min, no rank test
-    sel = ob.select_sensors(model, grid=args.grid or 21, compare=compare, relaxation_k=relax,
-                            **kw)
-    with _Staging(args.out) as tmp:
-        _write_json(tmp / "selection.json", {"model": model.identity, **sel.to_json(),
-                                             "inputs": kw["inputs"].to_json()})
-        fig, ax = plt.subplots(figsize=(5.5, 4))
-        k = np.arange(1, len(sel.order) + 1)
-        ax.plot(k, sel.sigma_min_worst, "o-", ms=4, label="greedy")
-        ax.plot(k, sel.best_sigma_min_worst, "x--", ms=5,
-                label="best found (swaps; exhaustive where C(n, k) <= 2000)")
-        ax.axhline(sel.full, color="k", lw=0.8, label="full array")
-        ax.axhline(0.95 * sel.full, color="k", ls="--", lw=0.8, label="95 % of full")
-        for label, c in sel.compare.items():
-            ax.plot(len(c["sensors"]), c["sigma_min_worst"], "s", label=label)
-        ax.set_xlabel("number of sensors k")
-        unit = ob.scale_factors(model, sel.order_k, sel.scaling)[2].split(" (")[0]
-        ax.set_ylabel(f"worst-case sigma_min [{unit}]\n({sel.scaling} scaling)", fontsize=8)
-        ax.set_title(f"sensor selection over {sel.grid_points} points x {sel.n_input_samples} "
-                     f"inputs; k95 = {sel.k95}", fontsize=9)
-        ax.legend(fontsize=6)
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(tmp / "selection.png", dpi=130)
-        plt.close(fig)
+    sel = run(model, options, progress=not args.quiet)
+    with output as tmp:
+        save(sel, tmp)
     print(f"greedy order: {list(sel.order)}")
     print("worst-case sigma_min: " + " ".join(f"{v:.4g}" for v in sel.sigma_min_worst))
     print("after swaps:          " + " ".join(f"{v:.4g}" for v in sel.best_sigma_min_worst))
@@ -202,12 +150,6 @@ def _select(args, model) -> int:
     return 0
 
 
-class _ScalingAction(argparse.Action):
-    def __call__(self, parser, ns, values, option_string=None):
-        setattr(ns, self.dest, values)
-        ns.scaling_given = True
-
-
 def add_command(sub) -> None:
     p = sub.add_parser(
         "observability", help="observability maps (17), Fig. 2, sensor selection",
@@ -224,27 +166,30 @@ def add_command(sub) -> None:
                    help="what to compute (default: %(default)s)")
     add_model_options(p)
     add_selection_options(p)
-    p.add_argument("--out", type=Path, required=True, help="output directory (created)")
+    p.add_argument("--out", type=Path, required=True,
+                   help="output directory: new, empty, or an earlier output of the same action "
+                        "(replaced whole)")
+    # Defaults that differ per action are None here and filled from the action's options.
     p.add_argument("--grid", type=int, default=None, metavar="N",
-                   help="grid points per axis over the model workspace (>= 2; default 101, "
-                        "21 for select)")
-    p.add_argument("--order", type=int, default=None, metavar="K",
+                   help=f"grid points per axis over the model workspace (>= 2; default "
+                        f"{MAP.grid}, {SELECT.grid} for select)")
+    p.add_argument("--order", type=int, default=MAP.order, metavar="K",
                    help="highest Lie derivative order k (>= 0; default n_x - 1 as in (17))")
-    p.add_argument("--scaling", choices=ob.SCALINGS, default="raw", action=_ScalingAction,
-                   help="raw: SI (m, T) as in the paper; noise: outputs / noise std, states "
-                        "in mm (default raw; noise for select)")
-    p.set_defaults(scaling_given=False)
-    p.add_argument("--inputs", choices=("scenario", "nominal"), default="scenario",
+    p.add_argument("--scaling", choices=SCALINGS, default=None,
+                   help=f"raw: SI (m, T) as in the paper; noise: outputs / noise std, states "
+                        f"in mm (default {MAP.scaling}; {SELECT.scaling} for select)")
+    p.add_argument("--inputs", choices=INPUT_KINDS, default=MAP.inputs,
                    help="scenario: input law U(x, r) swept over its coordinates (mean and "
-                        "worst); nominal: the parameter file's u everywhere")
+                        "worst); nominal: the parameter file's u everywhere "
+                        "(default %(default)s)")
     p.add_argument("--samples", action="append", default=[], metavar="NAME=COUNT",
                    help="samples of a scenario coordinate over [0, 2 pi) rad (repeatable; "
                         "default 8 for the last coordinate, 4 for the others; milliroller: "
                         "heading=4 phase=8)")
-    p.add_argument("--rtol", type=float, default=None,
+    p.add_argument("--rtol", type=float, default=MAP.rtol,
                    help="relative rank tolerance: rank = #{sigma > rtol sigma_max} "
                         "(default max(rows, n_x) * machine eps)")
-    p.add_argument("--backend", choices=ob.BACKENDS, default="numpy",
+    p.add_argument("--backend", choices=BACKENDS, default=MAP.backend,
                    help="bulk evaluator: numpy (vectorised SX instructions) or casadi "
                         "Function.map (default %(default)s)")
     p.add_argument("--panel-sensors", default=None, metavar="I,J;I,J,K;...",
