@@ -16,7 +16,10 @@ import time
 import numpy as np
 
 import workbench as wb
-from workbench import simulate as sim
+from workbench import estimators as es
+from workbench import gainlaws as gl
+from workbench import references as refs
+from workbench import simulation as sim
 
 
 def main() -> None:
@@ -27,19 +30,19 @@ def main() -> None:
 
     model = wb.load_model("milliroller")
     if args.gain:
-        model, gain = sim.load_gain(model, args.gain)
+        model, gain = gl.load_gain(model, args.gain)
     else:
-        gain = sim.pinv_gain(model, 5.0)
+        gain = gl.pinv_gain(model, 5.0)
     sensors = sim.SensorModel(noise_std=10e-6, quantum=0.16e-6, saturation=5e-3,
                               earth_field=(0.0, 20e-6, -44e-6))
     ic = (-5e-3, 5e-3)
     t = {}
     t0 = time.perf_counter()
-    ref = sim.make_reference(model, "circle", ic, duration=args.duration)
+    ref = refs.make_reference(model, "circle", ic, duration=args.duration)
     plant = sim.simulate_plant(model, ref, ic, sensors=sensors)
     t["plant + sensors (2 kHz / 0.94 kHz)"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    est = sim.build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1])
+    est = es.build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1])
     z = sim.measure(plant, sensors, seed=0)
     t["build estimators + noise"] = time.perf_counter() - t0
     var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
@@ -47,7 +50,7 @@ def main() -> None:
     res = {}
     for name in ("observer", "ekf", "lm"):
         t0 = time.perf_counter()
-        res[name] = sim.run_estimator(est, name, plant, z, xh0, var)
+        res[name] = es.run_estimator(est, name, plant, z, xh0, var)
         t[f"{name} (mapaccum, {len(plant.t)} samples)"] = time.perf_counter() - t0
 
     # plain-Python reference: the same observer step, one call per sample

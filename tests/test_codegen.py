@@ -38,8 +38,9 @@ import workbench as wb
 from workbench import codegen as cg
 from workbench import gainlaws
 from workbench.cli import main as cli_main
+from workbench.estimators import observer_step
+from workbench.gainlaws import Gain
 from workbench.io import MARKER, write_gain_dir
-from workbench.simulate import Gain, observer_step
 
 N_RANDOM = 1000
 SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer"]

@@ -6,16 +6,23 @@ stage's two-minute budget; the 60 s runs are in benchmarks/simulate_bench.py.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import workbench as wb
-from workbench import simulate as sim
-from workbench.cli import main
-from workbench.cli.simulate import section3_table
+from workbench import estimators as es
+from workbench import gainlaws as gl
+from workbench import references as refs
+from workbench import simulation as sim
+from workbench.cli import build_parser, main
+from workbench.cli.simulate import _options
+from workbench.model import build_model, load_model
+from workbench.report.simulation import section3_table
 
 IC2 = (-5e-3, 5e-3)
 EARTH = (0.0, 20e-6, -44e-6)
@@ -28,12 +35,12 @@ def model():
 
 @pytest.fixture(scope="module")
 def pinv(model):
-    return sim.pinv_gain(model, 5.0)
+    return gl.pinv_gain(model, 5.0)
 
 
 @pytest.fixture(scope="module")
 def circle6(model):
-    return sim.make_reference(model, "circle", IC2, duration=6.0)
+    return refs.make_reference(model, "circle", IC2, duration=6.0)
 
 
 def _run(model, ref, gain, **kw):
@@ -59,7 +66,7 @@ def test_euler_discretisation_error_is_bounded_but_not_zero(model, pinv, circle6
     """Forward Euler at 0.94 kHz leaves a µm-level floor (the reason zoh is the default)."""
     sensors = sim.SensorModel(noise_std=0.0)
     r = _run(model, circle6, pinv, estimators=["observer"], sensors=sensors,
-             options=sim.EstimatorOptions(integrator="euler"))
+             options=es.EstimatorOptions(integrator="euler"))
     e = np.linalg.norm(r.estimates["observer"][0] - r.plant.x, axis=1)
     late = e[r.plant.t >= 4.0]
     assert late.max() < 20e-6
@@ -79,9 +86,9 @@ def gain_dir(tmp_path_factory):
 
 def test_certified_gain_decays_at_least_at_alpha(model, gain_dir):
     """Near convergence log|e| falls at least as fast as the certified rate alpha."""
-    sel, gain = sim.load_gain(model, gain_dir)
+    sel, gain = gl.load_gain(model, gain_dir)
     assert gain.kind == "design" and gain.alpha is not None and gain.alpha > 0
-    ref = sim.make_reference(sel, "circle", IC2, duration=6.0)
+    ref = refs.make_reference(sel, "circle", IC2, duration=6.0)
     r = _run(sel, ref, gain, estimators=["observer"], sensors=sim.SensorModel(noise_std=0.0))
     e = np.linalg.norm(r.estimates["observer"][0] - r.plant.x, axis=1)
     t = r.plant.t
@@ -124,7 +131,7 @@ def test_lm_recovers_static_roller_from_noiseless_data(model):
     x_true = np.array([3e-3, -7e-3])
     u = np.array(model.U(x_true, [0.4, 1.1], model.theta_nominal)).ravel()
     z = np.array(model.h(x_true, u, model.theta_nominal)).ravel()
-    x = sim.lm_solve(model, z, u, x0=[0.0, 0.0], iterations=50)
+    x = es.lm_solve(model, z, u, x0=[0.0, 0.0], iterations=50)
     assert np.linalg.norm(x - x_true) < 1e-6
 
 
@@ -136,7 +143,7 @@ def test_lm_tracks_in_the_simulation(model, pinv, circle6):
 
 # --------------------------------------------------------------------------- determinism
 def test_same_seed_same_numbers(model, pinv):
-    ref = sim.make_reference(model, "square", (-9e-3, 9e-3), duration=2.0)
+    ref = refs.make_reference(model, "square", (-9e-3, 9e-3), duration=2.0)
     kw = dict(estimators=["observer", "ekf", "lm"], seeds=[3],
               sensors=sim.SensorModel(noise_std=20e-6, quantum=0.16e-6))
     a, b = _run(model, ref, pinv, **kw), _run(model, ref, pinv, **kw)
@@ -149,7 +156,7 @@ def test_same_seed_same_numbers(model, pinv):
 
 # --------------------------------------------------------------------------- plant and sensors
 def test_multirate_timing_and_zoh_segments(model):
-    ref = sim.make_reference(model, "sine", (0.0, 0.0), duration=1.0, rate=2000.0)
+    ref = refs.make_reference(model, "sine", (0.0, 0.0), duration=1.0, rate=2000.0)
     p = sim.simulate_plant(model, ref, ref.xbar[0], sensing_rate=940.0)
     assert len(ref.t) == 2000 and len(p.t) == 940
     np.testing.assert_allclose(np.diff(p.t), 1 / 940, rtol=1e-12)
@@ -159,7 +166,7 @@ def test_multirate_timing_and_zoh_segments(model):
 
 
 def test_sensor_quantisation_saturation_and_subtraction(model):
-    ref = sim.make_reference(model, "circle", IC2, duration=0.2)
+    ref = refs.make_reference(model, "circle", IC2, duration=0.2)
     q, sat = 0.16e-6, 1e-3
     sensors = sim.SensorModel(noise_std=5e-6, quantum=q, saturation=sat, earth_field=EARTH)
     p = sim.simulate_plant(model, ref, IC2, sensors=sensors)
@@ -188,7 +195,7 @@ def test_exact_model_plant_follows_straight_csv_reference(model, tmp_path):
     """Along +x the nominal roller rolls along +x (heading toward the next CSV point)."""
     f = tmp_path / "line.csv"
     f.write_text("t,x,y\n0,-10,0\n4,10,0\n")
-    ref = sim.reference_from_csv(model, f)
+    ref = refs.reference_from_csv(model, f)
     assert ref.duration == pytest.approx(4.0)
     np.testing.assert_allclose(ref.r[:, 0], 0.0, atol=1e-12)
     p = sim.simulate_plant(model, ref, ref.xbar[0])
@@ -214,7 +221,7 @@ def test_metrics_on_a_known_error():
 
 
 def test_region_of_attraction_small_grid(model, pinv):
-    ref = sim.make_reference(model, "circle", IC2, duration=3.0)
+    ref = refs.make_reference(model, "circle", IC2, duration=3.0)
     roa = sim.region_of_attraction(model, ref, pinv, x0=IC2, extent=4e-3, n=3,
                                    estimators=["observer", "lm"],
                                    sensors=sim.SensorModel(noise_std=0.0))
@@ -265,32 +272,32 @@ def test_cli_bad_input_one_clear_error(tmp_path, capsys, csv, extra, message):
 # --------------------------------------------------------------------------- gains
 def test_diagonal_gain_pairs_state_i_with_selected_output_i(model):
     sel = model.select(components=["B_s5_x", "B_s5_y", "B_s5_z"])
-    g = sim.diagonal_gain(sel, [2.0, 3.0])
+    g = gl.diagonal_gain(sel, [2.0, 3.0])
     L = np.array(g.L(np.zeros(2), sel.u_nominal, sel.theta_nominal))
     np.testing.assert_array_equal(L, [[2.0, 0, 0], [0, 3.0, 0]])
     with pytest.raises(wb.ParameterError, match="one per state"):
-        sim.diagonal_gain(sel, [1.0])
+        gl.diagonal_gain(sel, [1.0])
 
 
 def test_gain_directory_contract_errors(model, tmp_path):
     with pytest.raises(wb.ParameterError, match="gain.casadi and gains.json"):
-        sim.load_gain(model, tmp_path)
+        gl.load_gain(model, tmp_path)
     (tmp_path / "gain.casadi").write_text("not a function")
     (tmp_path / "gains.json").write_text(json.dumps({"outputs": ["B_s0_x", "B_s0_y"]}))
     with pytest.raises(wb.ParameterError):
-        sim.load_gain(model, tmp_path)
+        gl.load_gain(model, tmp_path)
 
 
 def test_schedule_at_estimate_equals_reference_when_they_coincide(model, pinv):
     """With x̂ = x̄ at every step the two schedules are the same observer."""
-    ref = sim.make_reference(model, "circle", IC2, duration=0.5)
+    ref = refs.make_reference(model, "circle", IC2, duration=0.5)
     p = sim.simulate_plant(model, ref, IC2, sensors=sim.SensorModel(noise_std=0.0))
     z = sim.measure(p, sim.SensorModel(noise_std=0.0), 0)
     out = []
     for sch in ("reference", "estimate"):
-        est = sim.build_estimators(model, pinv, p.Ts, p.seg_dt.shape[1],
-                                   sim.EstimatorOptions(schedule=sch))
-        out.append(sim.run_estimator(est, "observer", p, z, p.xbar[0], 0.0))
+        est = es.build_estimators(model, pinv, p.Ts, p.seg_dt.shape[1],
+                                   es.EstimatorOptions(schedule=sch))
+        out.append(es.run_estimator(est, "observer", p, z, p.xbar[0], 0.0))
     # started on the reference; they drift apart only as x̂ leaves x̄ (open loop)
     np.testing.assert_allclose(out[0][:5], out[1][:5], atol=1e-12)
 
@@ -306,8 +313,8 @@ def test_cli_roa_small(tmp_path):
     assert (out / "roa.png").stat().st_size > 0
 
 
-def test_section3_cases_carry_the_papers_numbers():
-    cases = sim.section3_cases()
+def test_section3_cases_carry_the_papers_numbers(model):
+    cases = sim.section3_cases(model)
     ids = {c["id"]: c for c in cases}
     assert ids["fig3a"]["paper"]["mae_xy_mm"] == [2.03, 0.66]
     assert ids["fig4h"]["paper"] == {"mae_xy_mm": [0.97, 0.62], "std_xy_mm": [1.4, 2.57]}
@@ -321,3 +328,74 @@ def test_section3_cases_carry_the_papers_numbers():
     table = section3_table([row], ["observer"]).splitlines()
     assert len(table) == 3 and table[0].count("|") == table[2].count("|")
     assert "(0.97 ± 1.40, 0.62 ± 2.57)" in table[2] and "(0.50 ± 0.10, 0.25 ± 0.20)" in table[2]
+
+
+# --------------------------------------------------------------------------- options, roles, output
+def test_cli_defaults_are_the_options_defaults(tmp_path):
+    """argparse takes its defaults from the dataclasses (mm/uT flags converted at the edge)."""
+    for mode, cls in (("run", sim.SimulationOptions), ("roa", sim.RoaOptions),
+                      ("section3", sim.Section3Options)):
+        args = build_parser().parse_args(["simulate", mode, "--out", str(tmp_path / "o")])
+        assert _options(args, cls) == cls()
+    args = build_parser().parse_args(["simulate", "--ic", "-9,9", "--earth", "0,20,-44",
+                                      "--saturation", "0", "--out", str(tmp_path / "o")])
+    o = _options(args, sim.SimulationOptions)
+    assert o.ic_m == pytest.approx((-9e-3, 9e-3)) and o.saturation_T is None
+    assert o.sensors.earth_field == sim.SimulationOptions().sensors.earth_field
+    with pytest.raises(wb.ParameterError, match="duration_s"):
+        sim.SimulationOptions(duration_s=0.0)
+    with pytest.raises(wb.ParameterError, match="ic_m"):
+        sim.SimulationOptions(scenario="path.csv", ic_m=(0.0, 0.0))
+
+
+def _without_phase(model):
+    """The milli-roller with the actuator phase frozen at 0.3 rad: U(x, heading, theta)."""
+    d = model.definition
+    ff = d.feedforward
+    d2 = dataclasses.replace(d, name="roller_no_phase", scenario=d.scenario[:1],
+                             feedforward=lambda ops, x, r, th: ff(ops, x, ops.vec(r[0], 0.3), th))
+    return build_model(d2, model.theta_dict(), model.structure, model.workspace,
+                       float(model.noise_std[0]), model.u_nominal)
+
+
+def test_references_fill_scenario_coordinates_by_role(model, pinv):
+    """heading, 0 for further direction angles, phase; without a phase the column is absent."""
+    ref = refs.make_reference(model, "circle", IC2, duration=0.5)
+    np.testing.assert_allclose(ref.r[:, 1], 2 * np.pi * ref.t)
+    helical = wb.load_model("helical")
+    assert [s.role for s in helical.scenario] == ["heading", "direction", "phase"]
+    rh = refs.make_reference(helical, "circle", IC2, duration=0.5)
+    assert rh.r.shape == (len(rh.t), 3) and (rh.r[:, 1] == 0).all()
+    np.testing.assert_array_equal(rh.r[:, 2], 2 * np.pi * rh.t)
+    flat = _without_phase(model)
+    assert flat.scenario_index("phase") is None
+    rf = refs.make_reference(flat, "circle", IC2, duration=2.0)
+    assert rf.r.shape == (len(rf.t), 1)
+    r = _run(flat, rf, gl.pinv_gain(flat, 5.0), estimators=["observer"],
+             sensors=sim.SensorModel(noise_std=0.0))
+    assert np.linalg.norm(r.estimates["observer"][0][-1] - r.plant.x[-1]) < 1e-5
+    linear = load_model(Path(__file__).parent / "gains_linear")    # a coordinate with no role
+    with pytest.raises(wb.ModelError, match="role"):
+        refs.make_reference(linear, "circle", (0.0, 0.0), duration=1.0)
+
+
+def test_simulate_refuses_a_gain_for_other_parameters(model, pinv, circle6):
+    other = dataclasses.replace(pinv, model_identity={"model": model.name,
+                                                      "parameter_hash": "0" * 16})
+    with pytest.raises(wb.ModelError, match="parameter_hash"):
+        _run(model, circle6, other, estimators=["observer"])
+
+
+def test_cli_reruns_into_its_own_output_but_not_a_foreign_folder(tmp_path, capsys):
+    args = ["simulate", "--duration", "0.3", "--seeds", "1", "--estimators", "observer",
+            "--quiet", "--no-plots", "--out"]
+    out = tmp_path / "run"
+    assert main(args + [str(out)]) == 0
+    assert main(args + [str(out)]) == 0 and (out / "metrics.json").is_file()
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep")
+    capsys.readouterr()
+    assert main(args + [str(foreign)]) == 2
+    assert "did not write" in capsys.readouterr().err
+    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]

@@ -1,0 +1,317 @@
+"""Estimators: the observer (13), an extended Kalman filter and a Levenberg-Marquardt inversion.
+
+Each estimator is one CasADi step function (:func:`observer_step`, :func:`ekf_step`,
+:func:`lm_step`) compiled once per model, gain and sensing rate (:func:`build_estimators`)
+and evaluated over a whole horizon with ``mapaccum`` in chunks of :data:`CHUNK` samples
+(:func:`horizons`), so that no Python loop runs per sample (:func:`run_estimator`). All
+three see the same measurements z_k (the readings minus the actuator map and the Earth
+calibration, :func:`workbench.simulation.measure`) and predict with the same
+discretisation of f (:class:`EstimatorOptions`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Literal
+
+import casadi as ca
+import numpy as np
+
+from .errors import ParameterError, received
+from .gainlaws import Gain, check_gain
+from .model import Model
+
+if TYPE_CHECKING:  # the plant run is built by workbench.simulation, which imports this module
+    from .simulation import PlantRun
+
+ESTIMATORS: tuple[str, ...] = ("observer", "ekf", "lm")
+CHUNK = 1024  # samples per map/mapaccum call: building one for a whole horizon costs more
+
+
+@dataclass(frozen=True)
+class EstimatorOptions:
+    """Discretisation and tuning of the three estimators.
+
+    Attributes
+    ----------
+    integrator : {"zoh", "euler"}
+        Prediction over one sensing period: ``"zoh"`` follows the actuation segments
+        the period spans (one Euler step per segment with its command; the commands
+        are known in advance in open loop); ``"euler"`` is one forward-Euler step with
+        the command in force at the sample (what a minimal firmware does).
+    ekf_velocity_std : float
+        EKF process noise: std of the unmodelled velocity, m/s (Q = (σ_v T_s)² I).
+    ekf_p0_std : float
+        EKF initial covariance std, m.
+    lm_iterations : int
+        Levenberg-Marquardt iterations per sample.
+    lm_lambda0 : float
+        Initial LM damping (relative to diag(JᵀJ)).
+    schedule : {"reference", "estimate"}
+        Where the observer gain is evaluated: at the reference x̄ as in eq. (13)
+        (the paper's), or at the current estimate x̂.
+    """
+
+    integrator: Literal["zoh", "euler"] = "zoh"
+    ekf_velocity_std: float = 1e-3
+    ekf_p0_std: float = 10e-3
+    lm_iterations: int = 4
+    lm_lambda0: float = 1e-2
+    schedule: Literal["reference", "estimate"] = "reference"
+
+    def __post_init__(self):
+        if self.integrator not in ("zoh", "euler"):
+            raise ParameterError(received("integrator", self.integrator, "'zoh' or 'euler'"))
+        if self.schedule not in ("reference", "estimate"):
+            raise ParameterError(received("schedule", self.schedule,
+                                          "'reference' or 'estimate'"))
+        if not self.ekf_velocity_std > 0 or not self.ekf_p0_std > 0:
+            raise ParameterError(received("ekf stds", (self.ekf_velocity_std, self.ekf_p0_std),
+                                          "positive numbers (m/s, m)"))
+        if not (isinstance(self.lm_iterations, int) and self.lm_iterations >= 1):
+            raise ParameterError(received("lm_iterations", self.lm_iterations, "an integer >= 1"))
+
+
+
+def check_estimators(names: Sequence[str]) -> tuple[str, ...]:
+    """The estimator names (stripped, empty entries dropped), each one of :data:`ESTIMATORS`."""
+    out = tuple(n.strip() for n in names if n.strip())
+    for n in out:
+        if n not in ESTIMATORS:
+            raise ParameterError(received("estimator", n, f"one of {', '.join(ESTIMATORS)}"))
+    if not out:
+        raise ParameterError(received("estimators", list(names), "at least one estimator"))
+    return out
+
+
+def _prediction(model: Model, x, useg, dtseg, u0, Ts, integrator: str):
+    """x over one sensing period: ``"euler"`` with the sample's input, or ``"zoh"``.
+
+    ``"zoh"`` takes one forward-Euler step per actuation segment, each with the input
+    held during it: the commands change every 0.5 ms and f with them (the actuator
+    phase), whereas the state dependence of f over a segment is negligible (local
+    error ~ ½ |∂f/∂x| |f| dt² ≈ 1e-13 m).
+    """
+    if integrator == "euler":
+        return x + Ts * model.f(x, u0, model.theta)
+    for s in range(useg.shape[1]):
+        x = x + dtseg[s] * model.f(x, useg[:, s], model.theta)
+    return x
+
+
+def _seg_symbols(model: Model, n_seg: int):
+    return ca.SX.sym("useg", model.n_u, n_seg), ca.SX.sym("dtseg", n_seg)
+
+
+
+def observer_step(model: Model, gain: Gain, Ts: float, n_seg: int,
+                  integrator: str = "zoh", schedule: str = "reference") -> ca.Function:
+    """One sensing period of the observer (13).
+
+    x̂⁺ = Φ(x̂; ū segments) + T_s · L(x̄, ū, θ)·(z − h(x̂, ū, θ)) with Φ the prediction
+    (per actuation segment, or one forward-Euler step); ``schedule="estimate"``
+    evaluates L at x̂ instead of x̄. Inputs (xhat, z, u, xbar, useg, dtseg, theta).
+    """
+    x, u, th = model.x, model.u, model.theta
+    z = ca.SX.sym("z", model.n_y)
+    xbar = ca.SX.sym("xbar", model.n_x)
+    useg, dtseg = _seg_symbols(model, n_seg)
+    innov = z - model.h(x, u, th)
+    at = xbar if schedule == "reference" else x
+    xn = _prediction(model, x, useg, dtseg, u, Ts, integrator) + Ts * gain.L(at, u, th) @ innov
+    return ca.Function("observer_step", [x, z, u, xbar, useg, dtseg, th], [xn],
+                       ["xhat", "z", "u", "xbar", "useg", "dtseg", "theta"], ["xhat_next"])
+
+
+def ekf_step(model: Model, Ts: float, n_seg: int, noise_var: float, q_var: float,
+             integrator: str = "zoh") -> ca.Function:
+    """Measurement update at z_k then prediction to k+1 of an EKF on (f, h).
+
+    State s = (x⁻, vec P⁻) (the prior); output (s_next, x⁺) with x⁺ the posterior
+    estimate at k. Information form of the update (R = noise_var·I), so only
+    n_x x n_x matrices are inverted.
+    """
+    n = model.n_x
+    x, u, th = model.x, model.u, model.theta
+    s = ca.SX.sym("s", n + n * n)
+    xm, Pm = s[:n], ca.reshape(s[n:], n, n)
+    z = ca.SX.sym("z", model.n_y)
+    useg, dtseg = _seg_symbols(model, n_seg)
+    H = ca.jacobian(model.h(x, u, th), x)
+    Hf = ca.Function("H", [x, u, th], [H])
+    Hk = Hf(xm, u, th)
+    r = z - model.h(xm, u, th)
+    Pp = ca.inv(ca.inv(Pm) + Hk.T @ Hk / noise_var)
+    Pp = (Pp + Pp.T) / 2
+    xp = xm + Pp @ Hk.T @ r / noise_var
+    xq = ca.SX.sym("xq", n)
+    phi = _prediction(model, xq, useg, dtseg, u, Ts, integrator)
+    Phi = ca.Function("Phi", [xq, u, useg, dtseg, th], [phi, ca.jacobian(phi, xq)])
+    xn, F = Phi(xp, u, useg, dtseg, th)
+    Pn = F @ Pp @ F.T + q_var * ca.DM.eye(n)
+    out = ca.vertcat(xn, ca.vec(Pn))
+    return ca.Function("ekf_step", [s, z, u, useg, dtseg, th], [out, xp],
+                       ["s", "z", "u", "useg", "dtseg", "theta"], ["s_next", "xhat"])
+
+
+def lm_step(model: Model, iterations: int) -> ca.Function:
+    """Levenberg-Marquardt inversion of h for one sample, warm-started.
+
+    State s = (x, λ); ``iterations`` damped Gauss-Newton steps on |z − h(x, ū, θ)|²,
+    each accepted only if it lowers the cost (λ/10 then, else λ·10, λ in [1e-9, 1e9]).
+    """
+    n = model.n_x
+    x, u, th = model.x, model.u, model.theta
+    s = ca.SX.sym("s", n + 1)
+    z = ca.SX.sym("z", model.n_y)
+    hf = ca.Function("hh", [x, u, th], [model.h(x, u, th), ca.jacobian(model.h(x, u, th), x)])
+    xi, lam = s[:n], s[n]
+    for _ in range(iterations):
+        hx, J = hf(xi, u, th)
+        rr = z - hx
+        A = J.T @ J
+        dx = ca.solve(A + lam * ca.diag(ca.diag(A)) + 1e-30 * ca.DM.eye(n), J.T @ rr)
+        hn, _ = hf(xi + dx, u, th)
+        better = ca.sumsqr(z - hn) < ca.sumsqr(rr)
+        xi = ca.if_else(better, xi + dx, xi)
+        lam = ca.if_else(better, ca.fmax(lam / 10, 1e-9), ca.fmin(lam * 10, 1e9))
+    return ca.Function("lm_step", [s, z, u, th], [ca.vertcat(xi, lam)],
+                       ["s", "z", "u", "theta"], ["s_next"])
+
+
+def lm_solve(model: Model, z: np.ndarray, u: np.ndarray, x0: Sequence[float],
+             theta: np.ndarray | None = None, iterations: int = 50,
+             lambda0: float = 1e-2) -> np.ndarray:
+    """Invert h for one measurement z (n_y,) from x0: the LM of Son et al. 2016, m."""
+    th = model.theta_nominal if theta is None else theta
+    s = np.array(lm_step(model, iterations)(np.append(np.asarray(x0, float), lambda0),
+                                            z, u, th)).ravel()
+    return s[:model.n_x]
+
+
+@dataclass(frozen=True)
+class EstimatorSet:
+    """The three estimators compiled for one model, gain and sensing rate."""
+
+    model: Model
+    gain: Gain
+    options: EstimatorOptions
+    Ts: float
+    n_seg: int
+    observer: ca.Function
+    lm: ca.Function
+    ekf_factory: Callable[[float], ca.Function]
+    cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+
+def build_estimators(model: Model, gain: Gain, Ts: float, n_seg: int,
+                     options: EstimatorOptions = EstimatorOptions()) -> EstimatorSet:
+    """Compile the step functions (the EKF per measurement-noise variance, lazily).
+
+    ``gain`` passes the identity check :func:`workbench.gainlaws.check_gain` and must act
+    on exactly ``model``'s outputs (select them first, e.g. with ``check_gain``).
+
+    Raises
+    ------
+    ModelError, SelectionError, ParameterError
+        A gain for another model or other parameters, or for other outputs.
+    """
+    if check_gain(model, gain).output_names != model.output_names:
+        raise ParameterError(received("gain outputs", list(gain.outputs),
+                                      f"the model's outputs {model.output_names}"))
+    cache: dict[float, ca.Function] = {}
+
+    def ekf(var: float) -> ca.Function:
+        if var not in cache:
+            q = (options.ekf_velocity_std * Ts) ** 2
+            cache[var] = ekf_step(model, Ts, n_seg, var, q, options.integrator)
+        return cache[var]
+
+    return EstimatorSet(model, gain, options, Ts, n_seg,
+                        observer_step(model, gain, Ts, n_seg, options.integrator,
+                                      options.schedule),
+                        lm_step(model, options.lm_iterations), ekf)
+
+
+def horizons(cache: dict, key: str, step: ca.Function, n_accum: int, K: int, G: int,
+             s0: np.ndarray, seq: Sequence[np.ndarray], const: Sequence[np.ndarray]) -> list:
+    """Evaluate ``step`` over K samples with ``mapaccum`` in chunks of :data:`CHUNK`.
+
+    ``cache`` keeps the compiled chunk functions under ``key`` (one per chunk length and
+    G). ``seq`` hold one column per sample (``seq[i]`` shape (rows, K·w_i) with w_i columns
+    per sample), ``const`` are the same at every sample. G > 1 maps the horizon over
+    G initial states ``s0`` (columns). Returns every output, shape (rows, G·K) ordered
+    [g0 samples..., g1 samples...].
+    """
+    widths = [a.shape[1] // K for a in seq]
+    outs: list[list[np.ndarray]] = []
+    state = s0
+    k = 0
+    while k < K:
+        M = min(CHUNK, K - k)
+        fkey = (key, M, G)
+        if fkey not in cache:
+            body = step.mapaccum(f"{step.name()}_h{M}", M, n_accum)
+            cache[fkey] = body.map(G, "serial") if G > 1 else body
+        fn = cache[fkey]
+        args = [a[:, k * w:(k + M) * w] for a, w in zip(seq, widths, strict=True)]
+        # (with G > 1 the per-sample data of one instance is broadcast to all of them)
+        res = fn(state, *args, *const)
+        res = [np.array(r) for r in (res if isinstance(res, list | tuple) else [res])]
+        # the last accumulated column of each instance is the next chunk's state
+        last = np.arange(1, G + 1) * M - 1
+        state = res[0][:, last]
+        outs.append([r.reshape(r.shape[0], G, M) for r in res])
+        k += M
+    return [np.concatenate([o[i] for o in outs], axis=2).reshape(outs[0][i].shape[0], -1)
+            for i in range(len(outs[0]))]
+
+
+def run_estimator(est: EstimatorSet, name: str, plant: PlantRun, z: np.ndarray,
+                  xhat0: np.ndarray, noise_var: float) -> np.ndarray:
+    """Run one estimator over the horizon (CasADi ``mapaccum``, no Python loop per sample).
+
+    Parameters
+    ----------
+    xhat0 : ndarray, shape (n_x,) or (n_x, G)
+        Initial estimate(s); G > 1 runs G estimators on the same data (one ``map``).
+    noise_var : float
+        Measurement noise variance the EKF assumes, T².
+
+    Returns
+    -------
+    ndarray, shape (K, n_x) or (G, K, n_x)
+        Estimate at every sensing instant, m.
+    """
+    K = len(plant.t)
+    n = est.model.n_x
+    single = np.ndim(xhat0) == 1
+    x0 = np.asarray(xhat0, float).reshape(n, -1)
+    G = x0.shape[1]
+    th = plant.theta_obs
+    Z, Uo, Xb = z.T, plant.u_obs.T, plant.xbar.T
+    useg = np.ascontiguousarray(
+        plant.seg_u.transpose(2, 1, 0).reshape(est.model.n_u, -1, order="F"))
+    dtseg = plant.seg_dt.T
+    if name == "observer":
+        res = horizons(est.cache, "observer", est.observer, 1, K, G, x0,
+                       [Z, Uo, Xb, useg, dtseg], [th])
+        X = res[0]                                   # x̂ after each step = x̂_{k+1}
+    elif name == "ekf":
+        step = est.ekf_factory(float(max(noise_var, 1e-18)))
+        P0 = (est.options.ekf_p0_std ** 2) * np.eye(n).ravel(order="F")
+        s0 = np.vstack([x0, np.tile(P0[:, None], (1, G))])
+        res = horizons(est.cache, f"ekf{noise_var!r}", step, 1, K, G, s0,
+                       [Z, Uo, useg, dtseg], [th])
+        X = res[1]                                   # posterior at each k (uses z_k)
+    elif name == "lm":
+        s0 = np.vstack([x0, np.full((1, G), est.options.lm_lambda0)])
+        res = horizons(est.cache, "lm", est.lm, 1, K, G, s0, [Z, Uo], [th])
+        X = res[0][:n]                               # solution at each k (uses z_k)
+    else:
+        raise ParameterError(received("estimator", name, f"one of {', '.join(ESTIMATORS)}"))
+    X = X.reshape(n, G, K).transpose(1, 2, 0)
+    if name == "observer":                           # estimate at t_k: before using z_k
+        X = np.concatenate([x0.T[:, None, :], X[:, :-1, :]], axis=1)
+    return X[0] if single else X

@@ -1,0 +1,271 @@
+"""References: planar trajectories that the feed-forward law U(x̄, r, θ) follows.
+
+A :class:`Reference` holds the reference state x̄ and the scenario coordinates r of the
+feed-forward law at every actuation tick. References are planar paths in the first two
+states; the scenario coordinates are filled by their *role* (:attr:`Signal.role`), never
+by their name: the ``"heading"`` coordinate is the direction of the path, further
+``"direction"`` angles are held at 0, and the ``"phase"`` coordinate (if the model has
+one) advances at the actuator's rotation frequency. Further states sit at the middle of
+their workspace range (:func:`planar_state`).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ModelError, ParameterError, received
+from .model import Model
+
+SCENARIOS: tuple[str, ...] = ("circle", "square", "sine")
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A reference trajectory sampled at the actuation rate.
+
+    Attributes
+    ----------
+    name : str
+    t : ndarray, shape (N,)
+        Actuation instants, s (uniform, from 0).
+    xbar : ndarray, shape (N, n_x)
+        Reference state x̄ (the feed-forward and the gain are evaluated there), m.
+    r : ndarray, shape (N, n_r)
+        Scenario coordinates of the feed-forward law U(x̄, r, θ) (see
+        :func:`scenario_coordinates`).
+    """
+
+    name: str
+    t: np.ndarray
+    xbar: np.ndarray
+    r: np.ndarray
+
+    @property
+    def rate(self) -> float:
+        return 1.0 / float(self.t[1] - self.t[0])
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1] + (self.t[1] - self.t[0]))
+
+
+def check_scenario(model: Model) -> tuple[int, int | None]:
+    """Indices in r of the heading and of the phase (None without one) of ``model``'s U.
+
+    References are planar paths in the first two states: U needs a ``"heading"``
+    coordinate; every other coordinate must be a further ``"direction"`` angle (held at
+    0) or the ``"phase"``.
+
+    Raises
+    ------
+    ModelError
+        No feed-forward law, fewer than two states, no heading, or a coordinate
+        without one of those roles.
+    """
+    if model.U is None:
+        raise ModelError(f"model {model.name}: no feed-forward law U(x, r, theta) to drive it")
+    heading = model.scenario_index("heading")
+    roles = [s.role for s in model.scenario]
+    others = [s.name for s in model.scenario if s.role not in ("heading", "direction", "phase")]
+    if model.n_x < 2 or heading is None or others or roles.count("heading") > 1 \
+            or roles.count("phase") > 1:
+        raise ModelError(received(
+            f"model {model.name} scenario coordinate roles",
+            {s.name: s.role for s in model.scenario},
+            "one 'heading', any further 'direction' angles and at most one 'phase' "
+            "(Signal.role) for the planar trajectory references"))
+    return heading, model.scenario_index("phase")
+
+
+def scenario_coordinates(model: Model, heading, phase) -> np.ndarray:
+    """Scenario coordinates r (N, n_r) by role: the heading, 0 for further direction
+    angles, the phase (dropped when the model has no phase coordinate), rad."""
+    ih, ip = check_scenario(model)
+    heading = np.asarray(heading, float).reshape(-1)
+    r = np.zeros((heading.size, len(model.scenario)))
+    r[:, ih] = heading
+    if ip is not None:
+        r[:, ip] = np.broadcast_to(phase, heading.shape)
+    return r
+
+
+def planar_state(model: Model, xy) -> np.ndarray:
+    """Full states (N, n_x) from planar points (N, 2), m: further states at mid-workspace."""
+    xy = np.atleast_2d(np.asarray(xy, float))
+    x = np.repeat(model.workspace.mean(axis=1)[None, :], len(xy), axis=0)
+    x[:, :2] = xy[:, :2]
+    return x
+
+
+def shape_path(kind: str, start: np.ndarray, centre: np.ndarray, size: float) -> np.ndarray:
+    """Closed polyline (M, 2) of a built-in shape through ``start``, m."""
+    toward = centre - start
+    nrm = np.hypot(*toward)
+    if kind == "circle":
+        # radius size/2; centre on the line from the start toward the workspace centre
+        rad = size / 2
+        u = toward / nrm if nrm > 1e-12 else np.array([1.0, 0.0])
+        c = start + rad * u
+        a0 = math.atan2(*(start - c)[::-1])
+        a = a0 + np.linspace(0, 2 * np.pi, 721)
+        return c + rad * np.column_stack([np.cos(a), np.sin(a)])
+    if kind == "square":
+        # side `size`, one corner at the start, the square lying toward the centre
+        sx = 1.0 if toward[0] >= 0 else -1.0
+        sy = 1.0 if toward[1] >= 0 else -1.0
+        c = np.array([[0, 0], [sx, 0], [sx, sy], [0, sy], [0, 0]], float)
+        return start + size * c
+    if kind == "sine":
+        # back and forth over a span of `size` along x toward the centre,
+        # amplitude size/5, wavelength size/2 (two periods each way)
+        sx = 1.0 if toward[0] >= 0 else -1.0
+        s = np.linspace(0, 1, 401)
+        xs = start[0] + sx * size * s
+        ys = start[1] + size / 5 * np.sin(2 * np.pi * 2 * s)
+        fwd = np.column_stack([xs, ys])
+        return np.vstack([fwd, fwd[-2::-1]])
+    raise ParameterError(received("scenario", kind, f"one of {', '.join(SCENARIOS)} or a CSV"))
+
+
+def nominal_speed(model: Model, x: np.ndarray, heading: float, theta=None, n: int = 64) -> float:
+    """Phase-averaged speed along ``heading`` of the model under its own feed-forward, m/s."""
+    check_scenario(model)
+    th = model.theta_nominal if theta is None else np.asarray(theta, float)
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    r = scenario_coordinates(model, np.full(n, heading), phi).T
+    X = np.tile(planar_state(model, np.asarray(x, float).ravel()[:2]).reshape(-1, 1), (1, n))
+    u = model.U.map(n)(X, r, th)
+    v = np.array(model.f.map(n)(X, u, th))
+    return float(np.mean(v[0] * math.cos(heading) + v[1] * math.sin(heading)))
+
+
+def _in_workspace(model: Model, pts: np.ndarray, what: str) -> None:
+    ws = model.workspace[:2]
+    bad = (pts < ws[:, 0] - 1e-12) | (pts > ws[:, 1] + 1e-12)
+    if bad.any():
+        i = int(np.argmax(bad.any(axis=1)))
+        raise ParameterError(received(
+            what, f"point ({pts[i, 0] * 1e3:.3g}, {pts[i, 1] * 1e3:.3g}) mm",
+            "every reference point inside the workspace "
+            f"x in [{ws[0, 0] * 1e3:g}, {ws[0, 1] * 1e3:g}] mm, "
+            f"y in [{ws[1, 0] * 1e3:g}, {ws[1, 1] * 1e3:g}] mm"))
+
+
+def make_reference(model: Model, kind: str, start: Sequence[float], *, duration: float = 60.0,
+                   size: float | None = None, speed: float | None = None,
+                   frequency: float = 1.0, rate: float = 2000.0) -> Reference:
+    """A built-in reference through ``start`` at constant speed, sampled at ``rate``.
+
+    Parameters
+    ----------
+    kind : {"circle", "square", "sine"}
+        circle: diameter ``size`` (default 20 mm), counter-clockwise, its centre on
+        the line from ``start`` toward the workspace centre. square: side ``size``
+        (default 28 mm, the paper's), one corner at ``start``. sine: back and forth
+        along x over ``size`` (default 20 mm), amplitude size/5, two periods.
+    start : (2,) m
+        First reference point (= the plant's initial position).
+    duration : float
+        Length, s.
+    size : float, optional
+        Shape size, m.
+    speed : float, optional
+        Reference speed, m/s; default :func:`nominal_speed` at the start along the
+        first heading (the nominal roller's own phase-averaged speed there).
+    frequency : float
+        Actuator rotation frequency |Ω|/2π, Hz (phase = 2π·frequency·t).
+    rate : float
+        Actuation rate, Hz.
+    """
+    check_scenario(model)
+    if not (math.isfinite(duration) and duration > 0):
+        raise ParameterError(received("duration", duration, "a duration > 0 in s"))
+    if not (math.isfinite(frequency) and frequency >= 0):
+        raise ParameterError(received("frequency", frequency, "a frequency >= 0 in Hz"))
+    if not (math.isfinite(rate) and rate > 0):
+        raise ParameterError(received("actuation rate", rate, "a rate > 0 in Hz"))
+    size = {"circle": 20e-3, "square": 28e-3, "sine": 20e-3}.get(kind, 0.0) \
+        if size is None else float(size)
+    if not size > 0:
+        raise ParameterError(received("size", size, "a size > 0 in m"))
+    start = np.asarray(start, float).ravel()[:2]
+    centre = model.workspace[:2].mean(axis=1)
+    path = shape_path(kind, start, centre, size)
+    _in_workspace(model, path, f"{kind} reference")
+    seg = np.hypot(*np.diff(path, axis=0).T)
+    s_path = np.concatenate([[0.0], np.cumsum(seg)])
+    if speed is None:
+        d0 = path[1] - path[0]
+        speed = nominal_speed(model, start, math.atan2(d0[1], d0[0]))
+    if not (math.isfinite(speed) and speed > 0):
+        raise ParameterError(received("speed", speed, "a reference speed > 0 in m/s"))
+    t = np.arange(int(round(duration * rate))) / rate
+    s = np.mod(speed * t, s_path[-1])
+    xbar = np.column_stack([np.interp(s, s_path, path[:, 0]), np.interp(s, s_path, path[:, 1])])
+    # heading along the path tangent at s (not the chord between samples: at the wrap
+    # of a closed path the chord is still the tangent)
+    k = np.clip(np.searchsorted(s_path, s, side="right") - 1, 0, len(seg) - 1)
+    tang = path[k + 1] - path[k]
+    r = scenario_coordinates(model, np.arctan2(tang[:, 1], tang[:, 0]),
+                             2 * np.pi * frequency * t)
+    return Reference(kind, t, planar_state(model, xbar), r)
+
+
+def reference_from_csv(model: Model, path: str | Path, *, duration: float | None = None,
+                       frequency: float = 1.0, rate: float = 2000.0) -> Reference:
+    """A reference from a CSV file with a header naming ``t`` (s), ``x`` and ``y`` (mm).
+
+    The samples are interpolated linearly onto the actuation grid; the heading is the
+    direction from the reference position toward the next CSV point. The run lasts
+    the CSV's span (or ``duration`` s if shorter).
+
+    Raises
+    ------
+    ParameterError
+        Missing file or columns, non-numeric values, fewer than two rows, times not
+        strictly increasing, or points outside the workspace.
+    """
+    check_scenario(model)
+    p = Path(path)
+    if not p.is_file():
+        raise ParameterError(received("scenario CSV", str(p), "an existing CSV file"))
+    with p.open(newline="") as fh:
+        rows = list(csv.reader(fh))
+    rows = [r for r in rows if r and any(c.strip() for c in r)]
+    if not rows:
+        raise ParameterError(received(f"{p}", "an empty file", "a header t,x,y and rows"))
+    header = [c.strip().lower() for c in rows[0]]
+    missing = [c for c in ("t", "x", "y") if c not in header]
+    if missing:
+        raise ParameterError(received(f"{p}: header", rows[0],
+                                      f"columns t (s), x (mm), y (mm); missing {missing}"))
+    cols = [header.index(c) for c in ("t", "x", "y")]
+    try:
+        data = np.array([[float(r[c]) for c in cols] for r in rows[1:]])
+    except (ValueError, IndexError):
+        raise ParameterError(f"{p}: expected numbers in columns t, x, y on every row") from None
+    if data.shape[0] < 2 or not np.isfinite(data).all():
+        raise ParameterError(received(f"{p}: rows", data.shape[0], "at least two finite rows"))
+    tt, pts = data[:, 0] - data[0, 0], data[:, 1:] * 1e-3
+    bad = np.flatnonzero(np.diff(tt) <= 0)
+    if bad.size:
+        raise ParameterError(received(f"{p}: t at row {bad[0] + 3}", data[bad[0] + 1, 0],
+                                      f"strictly increasing times (> {data[bad[0], 0]:g} s)"))
+    _in_workspace(model, pts, f"{p}")
+    span = float(tt[-1])
+    dur = span if duration is None else min(float(duration), span)
+    t = np.arange(max(int(math.floor(dur * rate)), 2)) / rate
+    xbar = np.column_stack([np.interp(t, tt, pts[:, 0]), np.interp(t, tt, pts[:, 1])])
+    # heading toward the next CSV point
+    k = np.clip(np.searchsorted(tt, t, side="right"), 1, len(tt) - 1)
+    d = pts[k] - xbar
+    close = np.hypot(d[:, 0], d[:, 1]) < 1e-12
+    d[close] = (pts[k] - pts[k - 1])[close]
+    r = scenario_coordinates(model, np.arctan2(d[:, 1], d[:, 0]), 2 * np.pi * frequency * t)
+    return Reference(p.stem, t, planar_state(model, xbar), r)

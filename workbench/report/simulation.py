@@ -1,0 +1,268 @@
+"""Figures, tables and files of the simulation stage (:mod:`workbench.simulation`).
+
+:func:`save` writes a result into an existing directory (the CLI's or the pipeline's
+staging directory): a :class:`~workbench.simulation.SimulationResult` as ``metrics.json``
++ ``paths.png`` + ``errors.png``, a :class:`~workbench.simulation.RegionOfAttraction` as
+``roa.json`` + ``roa.png``, a :class:`~workbench.simulation.Section3Result` as
+``section3.json`` + ``section3.md`` + ``section3_noise.png``. Plots are in mm.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+
+from ..io import write_atomic, write_json
+from ..simulation import RegionOfAttraction, Section3Result, SimulationResult
+
+COLOURS = {"observer": "tab:red", "ekf": "tab:blue", "lm": "tab:green"}
+DPI = 120
+UNITS = "lengths in mm, times in s; metrics per estimator, per seed and aggregated"
+
+
+# --------------------------------------------------------------------------- one study
+def run_title(result: SimulationResult) -> str:
+    """Model, scenario, initial position, noise, modelling error and gain of a run."""
+    c = result.config
+    ic = c["x0_mm"]
+    return (f"{c['model']['model']}, {c.get('scenario_arg', c['reference'])}, "
+            f"IC ({ic[0]:g}, {ic[1]:g}) mm, noise {c['sensors']['noise_std_T'] * 1e6:g} uT, "
+            f"delta {c['delta'] * 100:g} %, gain {c['gain']['kind']}")
+
+
+def plot_paths(result: SimulationResult, title: str = ""):
+    """True path, reference and each estimator's estimate (first seed), in mm, like Fig. 3."""
+    p = result.plant
+    fig = Figure(figsize=(6, 5.5))
+    ax = fig.add_subplot()
+    ref = p.reference.xbar * 1e3
+    ax.plot(ref[:, 0], ref[:, 1], "--", color="0.6", lw=1, label="reference")
+    ax.plot(p.x[:, 0] * 1e3, p.x[:, 1] * 1e3, "k-", lw=1.5, label="true path")
+    for name, X in reversed(list(result.estimates.items())):   # observer drawn last, on top
+        ax.plot(X[0][:, 0] * 1e3, X[0][:, 1] * 1e3, ":", color=COLOURS.get(name), lw=1.2,
+                alpha=0.5 if name == "lm" else 1.0,
+                label=f"{name} estimate (seed {result.seeds[0]})")
+    ax.plot(*p.x[0, :2] * 1e3, "ko", ms=5, label="true start")
+    for name, X in result.estimates.items():
+        ax.plot(*X[0][0, :2] * 1e3, "s", color=COLOURS.get(name), ms=4)
+    ax.set_xlabel("p_x (mm)")
+    ax.set_ylabel("p_y (mm)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="best")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def plot_errors(result: SimulationResult, title: str = ""):
+    """Estimation error over time (norm and per axis, mm, first seed), like Fig. 4."""
+    p = result.plant
+    fig = Figure(figsize=(7, 7))
+    axs = fig.subplots(3, 1, sharex=True)
+    for name, X in reversed(list(result.estimates.items())):
+        e = (p.x - X[0]) * 1e3
+        c = COLOURS.get(name)
+        axs[0].plot(p.t, np.linalg.norm(e, axis=1), color=c, lw=0.8, label=name)
+        axs[1].plot(p.t, e[:, 0], color=c, lw=0.8, label=name)
+        axs[2].plot(p.t, e[:, 1], color=c, lw=0.8, label=name)
+        conv = result.metrics[name][0].convergence_s
+        if math.isfinite(conv):
+            axs[0].axvline(conv, color=c, ls="--", lw=0.8)
+    axs[0].set_yscale("log")
+    axs[0].set_ylabel("|e| (mm)")
+    axs[1].set_ylabel("e_x (mm)")
+    axs[2].set_ylabel("e_y (mm)")
+    axs[2].set_xlabel("t (s)")
+    axs[0].set_title(title + "  (dashed: convergence time)", fontsize=9)
+    axs[0].legend(fontsize=7)
+    for a in axs:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def run_json(result: SimulationResult) -> dict:
+    """The content of ``metrics.json``: :meth:`SimulationResult.to_json`, timing and units."""
+    data = result.to_json()
+    if result.timing_s is not None:
+        data["timing_s"] = result.timing_s
+    data["units"] = UNITS
+    return data
+
+
+# --------------------------------------------------------------------------- region of attraction
+def roa_title(roa: RegionOfAttraction) -> str:
+    c = roa.config
+    ic = c["x0_mm"]
+    return (f"region of attraction, {roa.scenario or c['reference']} from ({ic[0]:g}, "
+            f"{ic[1]:g}) mm, {c['duration_s']:g} s, noise {c['noise_std_T'] * 1e6:g} uT, "
+            f"delta {c['delta'] * 100:g} %, gain {c['gain']['kind']}, "
+            f"{len(c['model']['outputs'])} outputs")
+
+
+def plot_roa(roa: RegionOfAttraction, title: str = ""):
+    """Region of attraction: convergence time per initial error, red where it fails."""
+    names = list(roa.converged)
+    fig = Figure(figsize=(4.2 * len(names), 4.2))
+    axs = fig.subplots(1, len(names), squeeze=False)
+    off = roa.offsets * 1e3
+    ext = [off[..., 0].min(), off[..., 0].max(), off[..., 1].min(), off[..., 1].max()]
+    step = (off[0, 1, 0] - off[0, 0, 0]) / 2
+    ext = [ext[0] - step, ext[1] + step, ext[2] - step, ext[3] + step]
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="tab:red")
+    vmax = max([np.nanmax(v) for v in roa.convergence_s.values() if np.isfinite(v).any()],
+               default=1.0)
+    for a, name in zip(axs[0], names, strict=True):
+        im = a.imshow(np.ma.masked_invalid(roa.convergence_s[name]), origin="lower", extent=ext,
+                      cmap=cmap, vmin=0, vmax=vmax)
+        a.set_title(f"{name}: {roa.fraction[name] * 100:.0f} % converge (red: not)", fontsize=9)
+        a.set_xlabel("initial error e_x(0) (mm)")
+        a.set_ylabel("initial error e_y(0) (mm)")
+        fig.colorbar(im, ax=a, label="convergence time (s)", shrink=0.8)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def roa_json(roa: RegionOfAttraction) -> dict:
+    """The content of ``roa.json``: :meth:`RegionOfAttraction.to_json` and timing."""
+    data = roa.to_json()
+    if roa.timing_s is not None:
+        data["timing_s"] = roa.timing_s
+    return data
+
+
+# --------------------------------------------------------------------------- Section III
+def _fmt_pair(v, s=None, nd=2):
+    if v is None:
+        return "-"
+    txt = ", ".join(f"{a:.{nd}f}" + (f" ± {b:.{nd}f}" if s is not None else "")
+                    for a, b in zip(v, s if s is not None else v, strict=True))
+    return f"({txt})"
+
+
+def section3_table(rows: list[dict], estimators: list[str]) -> str:
+    """Markdown table of the Section III grid: the paper's numbers beside ours."""
+    head = ["case", "fig.", "traj.", "IC (mm)", "σ (µT)", "Δ", "paper MAE (x, y) mm",
+            "observer MAE (x, y) ± std mm", "observer ‖e‖ MAE mm", "SS-MAE mm", "conv. s",
+            "final ‖e‖ mm", "seeds"]
+    extra = [e for e in estimators if e != "observer"]
+    head += [f"{e} ‖e‖ MAE mm" for e in extra]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        p = r["paper"]
+        paper = _fmt_pair(p.get("mae_xy_mm"), p.get("std_xy_mm")) if p else "-"
+        o = r["ours"].get("observer")
+        if o is None:
+            continue
+        agg = o["aggregate"]
+        ss = agg["ss_mae_mm"]["mean"]
+        cv = agg["convergence_s"]["mean"]
+        cells = [r["id"], r["figure"], r["scenario"],
+                 f"{r['ic_name']} ({r['ic_mm'][0]:g}, {r['ic_mm'][1]:g})",
+                 f"{r['noise_T'] * 1e6:g}", f"{r['delta'] * 100:g} %", paper,
+                 _fmt_pair(agg["mae_xy_mm"]["mean"], agg["std_xy_mm"]["mean"]),
+                 f"{agg['mae_mm']['mean']:.3f}",
+                 "never < thr." if ss is None else f"{ss:.3f}",
+                 "-" if cv is None else f"{cv:.2f}",
+                 f"{agg['final_error_mm']['mean']:.3g}", f"{agg['n_seeds']}"]
+        for e in extra:
+            a = r["ours"].get(e)
+            cells.append("-" if a is None else f"{a['aggregate']['mae_mm']['mean']:.3f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def section3_markdown(result: Section3Result) -> str:
+    """``section3.md``: the run's settings and :func:`section3_table`."""
+    o = result.options
+    g = result.gain
+    table = section3_table(list(result.rows), list(result.estimators))
+    md = ["# Section III reproduced", "",
+          f"Model `{result.model['model']}` ({len(result.model['outputs'])} outputs), gain "
+          f"{g['kind']} ({g['source']}), {o.seeds} seeds, {o.duration_s:g} s per run, rotation "
+          f"{o.frequency_hz:g} Hz, sensing {o.sensing_rate_hz:g} Hz, actuation "
+          f"{o.actuation_rate_hz:g} Hz. Paper numbers are per-axis MAE (x, y) in mm (± the std "
+          "of the error, Fig. 4); ours are means over seeds. `never < thr.`: the error never "
+          f"settled below the convergence threshold ({o.threshold_m * 1e3:g} mm, "
+          f"{o.window_s:g} s window). Run time {result.timing_s:.0f} s.", "", table, ""]
+    return "\n".join(md)
+
+
+def plot_noise(rows: list[dict]):
+    """Observer MAE against the noise std on the circle at Δ = 0, per initial condition
+    (cf. Fig. 3(e)); None when no row fits."""
+    pts: dict = {}
+    for r in rows:
+        if r["scenario"] == "circle" and r["delta"] == 0 and "observer" in r["ours"]:
+            a = r["ours"]["observer"]["aggregate"]["mae_mm"]
+            pts.setdefault(r["ic_name"], {})[r["noise_T"] * 1e6] = (a["mean"], a["std"])
+    if not pts:
+        return None
+    fig = Figure(figsize=(5.5, 4))
+    ax = fig.add_subplot()
+    for ic, d in sorted(pts.items()):
+        s = sorted(d)
+        ax.errorbar(s, [d[k][0] for k in s], yerr=[d[k][1] for k in s], marker="o", capsize=3,
+                    label=ic)
+    ax.set_xlabel("noise std σ (µT)")
+    ax.set_ylabel("observer MAE |e| (mm)")
+    ax.set_title("circular trajectory, MAE vs noise (cf. Fig. 3(e))", fontsize=9)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+# --------------------------------------------------------------------------- saving
+def _text(path: Path, text: str) -> None:
+    write_atomic(path, lambda p: Path(p).write_text(text, encoding="utf-8"))
+
+
+def save(result, directory, *, figures: bool = True) -> list[Path]:
+    """Write a simulation result into the existing ``directory``.
+
+    Parameters
+    ----------
+    result : SimulationResult, RegionOfAttraction or Section3Result
+    directory : path
+        An existing directory (e.g. the staging directory of :class:`workbench.io.OutputDir`).
+    figures : bool
+        Also write the PNG figures.
+
+    Returns
+    -------
+    list of Path
+        The files written.
+    """
+    d = Path(directory)
+    out: list[Path] = []
+    if isinstance(result, SimulationResult):
+        out.append(write_json(d / "metrics.json", run_json(result)))
+        if figures:
+            title = run_title(result)
+            for fig, name in ((plot_paths(result, title), "paths.png"),
+                              (plot_errors(result, title), "errors.png")):
+                fig.savefig(d / name, dpi=DPI)
+                out.append(d / name)
+    elif isinstance(result, RegionOfAttraction):
+        out.append(write_json(d / "roa.json", roa_json(result)))
+        if figures:
+            plot_roa(result, roa_title(result)).savefig(d / "roa.png", dpi=DPI)
+            out.append(d / "roa.png")
+    elif isinstance(result, Section3Result):
+        out.append(write_json(d / "section3.json", result.to_json()))
+        _text(d / "section3.md", section3_markdown(result))
+        out.append(d / "section3.md")
+        fig = plot_noise(list(result.rows)) if figures else None
+        if fig is not None:
+            fig.savefig(d / "section3_noise.png", dpi=DPI)
+            out.append(d / "section3_noise.png")
+    else:
+        raise TypeError(f"save: a simulation result, not {type(result).__name__}")
+    return out

@@ -1,0 +1,1160 @@
+"""Simulation: plant, sensors and metrics of the estimators -> :class:`SimulationResult`.
+
+Data flow of one run (docs/simulation.md states every choice)::
+
+    Reference (actuation rate)  --U(x̄, r, θ_plant)-->  plant ẋ = f(x, u, θ_plant)   (ZOH, RK2)
+                                --U(x̄, r, θ_obs)---->  ū for the estimators
+    plant state at the sensing instants --> field h + actuator map + Earth + noise,
+        quantised and saturated --> the estimator subtracts its actuator map and its
+        Earth calibration --> z_k --> observer (13) | EKF | Levenberg-Marquardt
+
+The references come from :mod:`workbench.references`, the estimators from
+:mod:`workbench.estimators`, the gain from :mod:`workbench.gainlaws` (checked against the
+model with :func:`~workbench.gainlaws.check_gain`). The plant runs at the actuation rate
+(inputs held between ticks), the sensors and the estimators at the sensing rate; both
+rates are options. Every kernel is one CasADi function evaluated over the whole horizon
+with ``mapaccum`` (estimators) or ``map`` (measurements), so a 60 s run at 0.94 kHz takes
+about a second.
+
+Entry points: :func:`run` (one Monte Carlo study from :class:`SimulationOptions`),
+:func:`run_roa` (region of attraction, :class:`RoaOptions`) and :func:`run_section3`
+(a grid of paper cases such as the milli-roller's Section III, :class:`Section3Options`);
+:func:`simulate` and :func:`region_of_attraction` are the building blocks they call.
+Saving and figures: :mod:`workbench.report.simulation`.
+
+Nothing here knows the milli-roller: the sensor constants (quantisation step, saturation,
+Earth field, the MLX90393's by default), the parameters that carry the modelling error
+(default: the model's ``uncertain`` ones), the actuator map (the model's
+``hardware.actuator_field``) and the paper's cases (a data file of the model package)
+come in as options, model facts or arguments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from .errors import ModelError, ParameterError, received
+from .estimators import (
+    ESTIMATORS,
+    EstimatorOptions,
+    EstimatorSet,
+    build_estimators,
+    check_estimators,
+    horizons,
+    run_estimator,
+)
+from .gainlaws import Gain, check_gain, pinv_gain
+from .io import jsonable
+from .model import Model
+from .references import (
+    SCENARIOS,
+    Reference,
+    check_scenario,
+    make_reference,
+    planar_state,
+    reference_from_csv,
+)
+from .sampling import map_columns
+
+#: ``SensorModel.actuator_map`` value that takes the map the model declares
+#: (``model.hardware.actuator_field``).
+HARDWARE = "hardware"
+UT = 1e-6  # T per µT (the sensor defaults are the MLX90393's, stated in µT)
+ESTIMATOR_DEFAULTS = EstimatorOptions()
+
+
+# =========================================================================== sensors and metrics
+@dataclass(frozen=True)
+class SensorModel:
+    """What the sensors add to the roller field and what the estimator subtracts.
+
+    Attributes
+    ----------
+    noise_std : float
+        Standard deviation of the white Gaussian noise on every output, T.
+    quantum : float
+        Quantisation step of the readings, T (0: none).
+    saturation : float
+        Readings are clipped to ±saturation, T (inf: none).
+    earth_field : tuple of float
+        Uniform background field (x, y, z) added at every sensor, T; mapped onto the
+        outputs by their ``component`` letter.
+    earth_calibration_error : tuple of float
+        Error of the Earth-field calibration the estimator subtracts, T.
+    map_error : float
+        Relative error of the estimator's pre-calculated actuator map (the map is
+        ``(1 + map_error)`` times the true actuator field), 1.
+    actuator_map : str or None
+        Name of the model extra ``(u, theta) -> field at every sensor`` that gives the
+        actuator's field (laid out like the full output vector); :data:`HARDWARE`
+        (default): the one the model declares as ``hardware.actuator_field`` (none if it
+        declares none); None: no actuator field.
+    """
+
+    noise_std: float = 10e-6
+    quantum: float = 0.0
+    saturation: float = math.inf
+    earth_field: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    earth_calibration_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    map_error: float = 0.0
+    actuator_map: str | None = HARDWARE
+
+    def __post_init__(self):
+        if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
+            raise ParameterError(received("noise", self.noise_std, "a noise std >= 0 in T"))
+        if not (math.isfinite(self.quantum) and self.quantum >= 0):
+            raise ParameterError(received("quantum", self.quantum, "a step >= 0 in T"))
+        if not self.saturation > 0:
+            raise ParameterError(received("saturation", self.saturation, "a limit > 0 in T"))
+        for key in ("earth_field", "earth_calibration_error"):
+            v = getattr(self, key)
+            if len(v) != 3 or not all(math.isfinite(c) for c in v):
+                raise ParameterError(received(key, v, "three finite numbers (x, y, z) in T"))
+        if not (math.isfinite(self.map_error) and self.map_error > -1):
+            raise ParameterError(received("map_error", self.map_error, "a number > -1"))
+
+    def actuator_extra(self, model: Model) -> str | None:
+        """The model extra that gives the actuator field, or None (see ``actuator_map``)."""
+        if self.actuator_map == HARDWARE:
+            return model.hardware.actuator_field
+        return self.actuator_map
+
+
+@dataclass(frozen=True)
+class MetricOptions:
+    """Convergence: the trailing ``window`` s mean of |e| stays below ``threshold`` m.
+
+    It must stay there for at least ``min_hold`` of the run (fraction), so that a
+    wandering error that dips below the threshold just before the end does not count.
+    """
+
+    threshold: float = 1e-3
+    window: float = 0.5
+    min_hold: float = 0.1
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """Errors of one estimate against the truth (SI: m, s).
+
+    ``mae`` is the paper's MAE = mean |e| (Euclidean); ``mae_xy`` the mean |e_i| per
+    state and ``std_xy`` the standard deviation of e_i; ``ss_mae`` the MAE after
+    convergence (nan if never converged); ``convergence_s`` the convergence time.
+    """
+
+    mae: float
+    mae_xy: tuple[float, ...]
+    std_xy: tuple[float, ...]
+    ss_mae: float
+    convergence_s: float
+    converged: bool
+    max_error: float
+    final_error: float
+
+    def to_json(self) -> dict:
+        """JSON-ready (lengths in mm, NaN as None)."""
+        return jsonable({
+            "mae_mm": self.mae * 1e3,
+            "mae_xy_mm": [v * 1e3 for v in self.mae_xy],
+            "std_xy_mm": [v * 1e3 for v in self.std_xy],
+            "ss_mae_mm": self.ss_mae * 1e3,
+            "convergence_s": self.convergence_s,
+            "converged": self.converged,
+            "max_error_mm": self.max_error * 1e3,
+            "final_error_mm": self.final_error * 1e3,
+        })
+
+
+def convergence_index(err: np.ndarray, rate: float, options: MetricOptions = MetricOptions()
+                      ) -> np.ndarray:
+    """First sample after which the trailing-mean error stays below the threshold.
+
+    Parameters
+    ----------
+    err : ndarray, shape (..., K)
+        Error norms, m.
+
+    Returns
+    -------
+    ndarray of int, shape (...)
+        Index, or K where it never converges.
+    """
+    K = err.shape[-1]
+    w = max(int(round(options.window * rate)), 1)
+    c = np.cumsum(np.concatenate([np.zeros(err.shape[:-1] + (1,)), err], axis=-1), axis=-1)
+    lo = np.maximum(np.arange(1, K + 1) - w, 0)
+    mean = (c[..., 1:] - c[..., lo]) / (np.arange(1, K + 1) - lo)
+    above = mean >= options.threshold
+    # last index above threshold, +1; 0 if never above
+    last = np.where(above.any(axis=-1), K - np.argmax(above[..., ::-1], axis=-1), 0)
+    return last
+
+
+def error_metrics(x_true: np.ndarray, x_hat: np.ndarray, rate: float,
+                  options: MetricOptions = MetricOptions()) -> Metrics:
+    """Metrics of an estimate (K, n_x) against the truth (K, n_x), both m."""
+    e = x_true - x_hat
+    en = np.linalg.norm(e, axis=1)
+    k = int(convergence_index(en, rate, options))
+    K = len(en)
+    conv = k < K and (K - k) >= options.min_hold * K
+    return Metrics(
+        mae=float(en.mean()), mae_xy=tuple(map(float, np.abs(e).mean(axis=0))),
+        std_xy=tuple(map(float, e.std(axis=0))),
+        ss_mae=float(en[k:].mean()) if conv else math.nan,
+        convergence_s=k / rate if conv else math.nan, converged=bool(conv),
+        max_error=float(en.max()), final_error=float(en[-1]))
+
+
+def aggregate(metrics: Sequence[Metrics]) -> dict:
+    """Mean and standard deviation over seeds (nan-aware for ss_mae and convergence)."""
+    js = [m.to_json() for m in metrics]
+    out = {"n_seeds": len(js), "converged_fraction": float(np.mean([m.converged for m in metrics]))}
+    for key in ("mae_mm", "mae_xy_mm", "std_xy_mm", "ss_mae_mm", "convergence_s",
+                "max_error_mm", "final_error_mm"):
+        a = np.array([np.nan if j[key] is None else j[key] for j in js], float)
+        ok = ~np.isnan(a).any(axis=tuple(range(1, a.ndim))) if a.ndim > 1 else ~np.isnan(a)
+        if not ok.any():
+            out[key] = {"mean": None, "std": None}
+            continue
+        mean, std = a[ok].mean(axis=0), a[ok].std(axis=0)
+        out[key] = {"mean": mean.tolist(), "std": std.tolist()}
+    return out
+
+
+# =========================================================================== plant
+def perturbed_theta(model: Model, delta: float, names: Sequence[str],
+                    theta: np.ndarray | None = None) -> np.ndarray:
+    """θ with the named parameters scaled by (1 + delta): the plant's modelling error."""
+    th = np.array(model.theta_nominal if theta is None else theta, float)
+    if not (math.isfinite(delta) and delta > -1):
+        raise ParameterError(received("delta", delta, "a relative error > -1 (0.1 = 10 %)"))
+    for n in names:
+        th[model.parameter_index(n)] *= 1 + delta
+    return th
+
+
+@dataclass(frozen=True)
+class PlantRun:
+    """The true motion and the noiseless sensor data at the sensing instants.
+
+    Attributes
+    ----------
+    t : ndarray, shape (K,)
+        Sensing instants k / f_s, s.
+    x : ndarray, shape (K, n_x)
+        True state at the sensing instants, m.
+    xbar : ndarray, shape (K, n_x)
+        Reference state at the actuation tick in force, m.
+    u_obs : ndarray, shape (K, n_u)
+        The estimators' input ū (feed-forward with θ_obs) in force at each sample.
+    y_clean : ndarray, shape (K, n_y)
+        Noiseless total field at the sensors (roller + actuator + Earth), T.
+    b_sub : ndarray, shape (K, n_y)
+        What the estimator subtracts (actuator map and Earth calibration), T.
+    seg_u : ndarray, shape (K, S, n_u)
+        ū over the actuation segments of each sensing period (for the ZOH prediction).
+    seg_dt : ndarray, shape (K, S)
+        Lengths of those segments, s (zero-padded).
+    x_act : ndarray, shape (N, n_x)
+        True state at the actuation ticks, m.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    xbar: np.ndarray
+    u_obs: np.ndarray
+    y_clean: np.ndarray
+    b_sub: np.ndarray
+    seg_u: np.ndarray
+    seg_dt: np.ndarray
+    x_act: np.ndarray
+    theta_plant: np.ndarray
+    theta_obs: np.ndarray
+    sensing_rate: float
+    reference: Reference = field(repr=False)
+
+    @property
+    def Ts(self) -> float:
+        return 1.0 / self.sensing_rate
+
+
+def _midpoint(f, x, u, th, dt):
+    """One explicit midpoint (RK2) step with the input held.
+
+    Over a 0.5 ms tick the state moves micrometres while ∂f/∂x is ~0.1 1/s, so the
+    local error (∝ dt³) is far below 1e-15 m: the input's zero-order hold, not the
+    state integration, is what needs care (see :func:`_prediction`).
+    """
+    return x + dt * f(x + dt / 2 * f(x, u, th), u, th)
+
+
+def _plant_step_function(model: Model) -> ca.Function:
+    dt = ca.SX.sym("dt")
+    return ca.Function("plant_step", [model.x, model.u, model.theta, dt],
+                       [_midpoint(model.f, model.x, model.u, model.theta, dt)],
+                       ["x", "u", "theta", "dt"], ["x_next"])
+
+
+def _output_layout(model: Model, vec3: Sequence[float]) -> np.ndarray:
+    """A uniform (x, y, z) field mapped onto the selected outputs by component letter."""
+    comp = {"x": 0, "y": 1, "z": 2}
+    return np.array([vec3[comp[s.component]] if s.component in comp else 0.0
+                     for s in model.outputs])
+
+
+def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
+                   theta_plant: np.ndarray | None = None, theta_obs: np.ndarray | None = None,
+                   sensors: SensorModel = SensorModel(), sensing_rate: float = 940.0
+                   ) -> PlantRun:
+    """Drive the plant open loop along ``reference`` and sample its noiseless outputs.
+
+    The input u_j = U(x̄_j, r_j, θ_plant) is held over each actuation tick; the plant
+    ẋ = f(x, u, θ_plant) is integrated with one midpoint (RK2) step per tick, and to
+    each sensing instant with a partial step from the last tick.
+    """
+    check_scenario(model)
+    if not (math.isfinite(sensing_rate) and sensing_rate > 0):
+        raise ParameterError(received("sensing rate", sensing_rate, "a rate > 0 in Hz"))
+    thp = model.theta_nominal if theta_plant is None else np.asarray(theta_plant, float)
+    tho = model.theta_nominal if theta_obs is None else np.asarray(theta_obs, float)
+    x0 = np.asarray(x0, float).ravel()
+    if x0.size != model.n_x:
+        raise ParameterError(received("x0", x0.tolist(), f"{model.n_x} numbers in m"))
+    N = len(reference.t)
+    fa = reference.rate
+    Ta = 1.0 / fa
+    Ua = map_columns(model.U, N, reference.xbar.T, reference.r.T, thp)           # (n_u, N)
+    Uo = Ua if np.array_equal(thp, tho) else \
+        map_columns(model.U, N, reference.xbar.T, reference.r.T, tho)
+    step = _plant_step_function(model)
+    Xa = horizons({}, "plant", step, 1, N, 1, x0[:, None], [Ua], [thp, Ta])[0]     # after tick j
+    x_act = np.hstack([x0[:, None], Xa[:, :-1]])                                # at tick j
+    K = int(math.floor(reference.duration * sensing_rate - 1e-9)) + 1
+    t = np.arange(K) / sensing_rate
+    j = np.minimum(np.floor(t * fa + 1e-9).astype(int), N - 1)
+    tau = t - j * Ta
+    xs = map_columns(step, K, x_act[:, j], Ua[:, j], thp, tau.reshape(1, -1))     # (n_x, K)
+    y_r = map_columns(model.h, K, xs, Ua[:, j], thp)                              # (n_y, K)
+    b_true = np.zeros_like(y_r)
+    amap = sensors.actuator_extra(model)
+    if amap is not None:
+        if amap not in model.extras:
+            raise ModelError(received("actuator map", amap,
+                                      f"a function among the model extras {list(model.extras)}"))
+        fn = model.extras[amap]
+        n_full = len(model.all_outputs)
+        if fn.size_out(0) != (n_full, 1):
+            raise ModelError(received(f"extra {amap} size", fn.size_out(0),
+                                      f"({n_full}, 1), laid out like the full output vector"))
+        b_true = map_columns(fn, K, Ua[:, j], thp)[list(model.output_index)]
+    earth = _output_layout(model, sensors.earth_field)[:, None]
+    cal = earth + _output_layout(model, sensors.earth_calibration_error)[:, None]
+    # ZOH segments of each sensing period [t_k, t_k + Ts): boundaries at the ticks
+    Ts = 1.0 / sensing_rate
+    S = int(math.ceil(Ts * fa)) + 1
+    edges = (j[:, None] + np.arange(1, S)[None, :]) * Ta                       # (K, S-1)
+    lo = np.concatenate([t[:, None], np.minimum(edges, (t + Ts)[:, None])], axis=1)
+    hi = np.concatenate([lo[:, 1:], (t + Ts)[:, None]], axis=1)
+    seg_dt = np.clip(hi - lo, 0.0, None)
+    seg_j = np.minimum(j[:, None] + np.arange(S)[None, :], N - 1)
+    seg_u = Uo.T[seg_j]                                                          # (K, S, n_u)
+    return PlantRun(
+        t=t, x=xs.T, xbar=reference.xbar[j], u_obs=Uo[:, j].T,
+        y_clean=(y_r + b_true + earth).T, b_sub=((1 + sensors.map_error) * b_true + cal).T,
+        seg_u=seg_u, seg_dt=seg_dt, x_act=x_act.T, theta_plant=thp, theta_obs=tho,
+        sensing_rate=float(sensing_rate), reference=reference)
+
+
+def measure(plant: PlantRun, sensors: SensorModel, seed: int) -> np.ndarray:
+    """The estimators' input z_k, shape (K, n_y), T: readings minus map and calibration.
+
+    Readings = clean field + N(0, σ²) noise, quantised to ``sensors.quantum`` and
+    clipped to ±``sensors.saturation``. Deterministic for a given ``seed``.
+    """
+    rng = np.random.default_rng(seed)
+    raw = plant.y_clean + sensors.noise_std * rng.standard_normal(plant.y_clean.shape)
+    if sensors.quantum > 0:
+        raw = sensors.quantum * np.round(raw / sensors.quantum)
+    if math.isfinite(sensors.saturation):
+        raw = np.clip(raw, -sensors.saturation, sensors.saturation)
+    return raw - plant.b_sub
+
+
+# =========================================================================== one study
+@dataclass(frozen=True)
+class SimulationResult:
+    """Estimates and metrics of a Monte Carlo run over seeds.
+
+    Attributes
+    ----------
+    plant : PlantRun
+    estimates : dict str -> ndarray, shape (n_seeds, K, n_x)
+        Estimates at the sensing instants, m.
+    metrics : dict str -> list of Metrics
+        One per seed.
+    seeds : tuple of int
+    config : dict
+        Everything needed to repeat the run (JSON-ready).
+    timing_s : float or None
+        Wall time of the run, s (set by :func:`run`).
+    """
+
+    plant: PlantRun
+    estimates: dict
+    metrics: dict
+    seeds: tuple[int, ...]
+    config: dict
+    timing_s: float | None = None
+
+    def to_json(self) -> dict:
+        """Configuration, the plant's deviation from the reference and the metrics of every
+        estimator per seed and aggregated (lengths in mm)."""
+        dev = np.linalg.norm(self.plant.x[:, :2] - self.plant.xbar[:, :2], axis=1) * 1e3
+        return {
+            "config": self.config,
+            "plant": {"mean_deviation_from_reference_mm": float(dev.mean()),
+                      "max_deviation_from_reference_mm": float(dev.max()),
+                      "path_length_mm": float(np.linalg.norm(
+                          np.diff(self.plant.x[:, :2], axis=0), axis=1).sum() * 1e3)},
+            "estimators": {
+                name: {"aggregate": aggregate(ms),
+                       "per_seed": [{"seed": s, **m.to_json()}
+                                    for s, m in zip(self.seeds, ms, strict=True)]}
+                for name, ms in self.metrics.items()},
+        }
+
+
+def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[float],
+             xhat0: Sequence[float] | None = None, estimators: Sequence[str] = ESTIMATORS,
+             seeds: Sequence[int] = (0,), delta: float = 0.0,
+             delta_params: Sequence[str] = (), sensors: SensorModel = SensorModel(),
+             sensing_rate: float = 940.0, options: EstimatorOptions = ESTIMATOR_DEFAULTS,
+             metric_options: MetricOptions = MetricOptions(),
+             progress: Callable[[str], None] | None = None,
+             estimator_set: EstimatorSet | None = None,
+             plant: PlantRun | None = None) -> SimulationResult:
+    """Plant, sensors and estimators over seeds: one Monte Carlo study.
+
+    Parameters
+    ----------
+    model : Model
+        The observer's model (its outputs are the measured ones; θ_obs = nominal).
+    reference : Reference
+        At the actuation rate (see :func:`make_reference`, :func:`reference_from_csv`).
+    gain : Gain
+        The observer gain; ``model`` is restricted to its outputs after the identity
+        check (:func:`~workbench.gainlaws.check_gain`).
+    x0 : (n_x,) m
+        True initial state.
+    xhat0 : (n_x,) m, optional
+        Initial estimate of every estimator; default the workspace centre.
+    delta, delta_params
+        The plant's parameters ``delta_params`` are (1 + delta) times the observer's.
+    progress : callable, optional
+        Called with a label after each (seed, estimator) run.
+    estimator_set, plant : optional
+        Reuse compiled estimators or a plant run (it must come from the same reference,
+        x0, delta and sensor settings other than the noise, which only :func:`measure`
+        uses).
+    """
+    model = check_gain(model, gain)
+    names = check_estimators(estimators)
+    seeds = tuple(int(s) for s in seeds)
+    if not seeds:
+        raise ParameterError(received("seeds", seeds, "at least one seed"))
+    tho = model.theta_nominal
+    thp = perturbed_theta(model, delta, delta_params)
+    if plant is None:
+        plant = simulate_plant(model, reference, x0, theta_plant=thp, theta_obs=tho,
+                               sensors=sensors, sensing_rate=sensing_rate)
+    est = estimator_set or build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1],
+                                            options)
+    xh0 = model.workspace.mean(axis=1) if xhat0 is None else np.asarray(xhat0, float)
+    var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
+    estimates = {n: [] for n in names}
+    metrics = {n: [] for n in names}
+    for s in seeds:
+        z = measure(plant, sensors, s)
+        for n in names:
+            X = run_estimator(est, n, plant, z, xh0, var)
+            estimates[n].append(X)
+            metrics[n].append(error_metrics(plant.x, X, plant.sensing_rate, metric_options))
+            if progress is not None:
+                progress(f"seed {s} {n}")
+    config = {
+        "model": model.identity, "reference": reference.name,
+        "duration_s": reference.duration, "actuation_rate_hz": reference.rate,
+        "sensing_rate_hz": sensing_rate, "x0_mm": (np.asarray(x0) * 1e3).tolist(),
+        "xhat0_mm": (xh0 * 1e3).tolist(), "seeds": list(seeds), "delta": delta,
+        "delta_params": list(delta_params),
+        "sensors": {"noise_std_T": sensors.noise_std, "quantum_T": sensors.quantum,
+                    "saturation_T": sensors.saturation if math.isfinite(sensors.saturation)
+                    else None, "earth_field_T": list(sensors.earth_field),
+                    "earth_calibration_error_T": list(sensors.earth_calibration_error),
+                    "map_error": sensors.map_error,
+                    "actuator_map": sensors.actuator_extra(model)},
+        "gain": {"kind": gain.kind, "alpha": gain.alpha, "source": gain.source,
+                 "n_outputs": len(gain.outputs)},
+        "estimator_options": {"integrator": options.integrator, "schedule": options.schedule,
+                              "ekf_velocity_std_m_s": options.ekf_velocity_std,
+                              "ekf_p0_std_m": options.ekf_p0_std,
+                              "lm_iterations": options.lm_iterations},
+        "metric_options": {"threshold_m": metric_options.threshold,
+                           "window_s": metric_options.window,
+                           "min_hold_fraction": metric_options.min_hold},
+    }
+    return SimulationResult(plant, {k: np.array(v) for k, v in estimates.items()}, metrics,
+                            seeds, config)
+
+
+# =========================================================================== region of attraction
+@dataclass(frozen=True)
+class RegionOfAttraction:
+    """Which initial estimation errors each estimator recovers from.
+
+    Attributes
+    ----------
+    offsets : ndarray, shape (G, G, 2)
+        Initial estimation error x̂(0) − x(0) on the grid, m.
+    converged : dict str -> ndarray of bool, shape (G, G)
+        Whether the mean error over the final second is below the threshold.
+    final_error : dict str -> ndarray, shape (G, G)
+        That final-second mean error, m.
+    convergence_s : dict str -> ndarray, shape (G, G)
+        Convergence time (trailing 0.5 s mean below the threshold to the end), s; nan
+        where it does not converge.
+    fraction : dict str -> float
+    config : dict
+        Everything needed to repeat the map (JSON-ready).
+    scenario : str
+        The scenario option it ran (set by :func:`run_roa`).
+    timing_s : float or None
+        Wall time, s (set by :func:`run_roa`).
+    """
+
+    offsets: np.ndarray
+    converged: dict
+    final_error: dict
+    convergence_s: dict
+    fraction: dict
+    config: dict
+    scenario: str = ""
+    timing_s: float | None = None
+
+    def to_json(self) -> dict:
+        """JSON-ready (lengths in mm, NaN as None)."""
+        return jsonable({"config": self.config,
+                         "offsets_mm": self.offsets * 1e3,
+                         "fraction": self.fraction,
+                         "converged": self.converged,
+                         "final_error_mm": {k: v * 1e3 for k, v in self.final_error.items()},
+                         "convergence_s": self.convergence_s})
+
+
+def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
+                         x0: Sequence[float], extent: float = 25e-3, n: int = 9,
+                         estimators: Sequence[str] = ESTIMATORS, seed: int = 0,
+                         sensors: SensorModel = SensorModel(), sensing_rate: float = 940.0,
+                         options: EstimatorOptions = ESTIMATOR_DEFAULTS,
+                         threshold: float = 1e-3, delta: float = 0.0,
+                         delta_params: Sequence[str] = (),
+                         progress: Callable[[str], None] | None = None) -> RegionOfAttraction:
+    """Run every estimator from an n x n grid of initial errors in [-extent, extent]².
+
+    All grid points see the same plant and the same noisy measurements (one ``map``
+    over the grid per estimator). Converged: the mean |e| over the final second is
+    below ``threshold`` (m).
+    """
+    model = check_gain(model, gain)
+    names = check_estimators(estimators)
+    if not (isinstance(n, int) and n >= 2):
+        raise ParameterError(received("grid points", n, "an integer >= 2"))
+    thp = perturbed_theta(model, delta, delta_params)
+    plant = simulate_plant(model, reference, x0, theta_plant=thp, sensors=sensors,
+                           sensing_rate=sensing_rate)
+    est = build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1], options)
+    z = measure(plant, sensors, seed)
+    g = np.linspace(-extent, extent, n)
+    off = np.stack(np.meshgrid(g, g, indexing="xy"), axis=-1)          # [iy, ix, :]
+    starts = np.repeat(np.asarray(x0, float).reshape(-1, 1), n * n, axis=1)
+    starts[:2] += off.reshape(-1, 2).T
+    var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
+    last = max(int(round(plant.sensing_rate)), 1)
+    conv, fin, frac, tconv = {}, {}, {}, {}
+    K = len(plant.t)
+    for name in names:
+        X = run_estimator(est, name, plant, z, starts, var)             # (G, K, n_x)
+        en = np.linalg.norm(X - plant.x[None], axis=2)                   # (G, K)
+        fin[name] = en[:, -last:].mean(axis=1).reshape(n, n)
+        conv[name] = fin[name] < threshold
+        k = convergence_index(en, plant.sensing_rate, MetricOptions(threshold, 0.5))
+        tconv[name] = np.where((k < K) & conv[name].ravel(), k / plant.sensing_rate,
+                               np.nan).reshape(n, n)
+        frac[name] = float(conv[name].mean())
+        if progress is not None:
+            progress(name)
+    config = {"model": model.identity, "reference": reference.name,
+              "duration_s": reference.duration, "x0_mm": (np.asarray(x0) * 1e3).tolist(),
+              "extent_mm": extent * 1e3, "grid": n, "seed": seed, "threshold_mm": threshold * 1e3,
+              "noise_std_T": sensors.noise_std, "delta": delta, "delta_params": list(delta_params),
+              "schedule": options.schedule,
+              "gain": {"kind": gain.kind, "source": gain.source}}
+    return RegionOfAttraction(off, conv, fin, tconv, frac, config)
+
+
+# =========================================================================== typed options
+#: The initial position of a built-in reference when none is given: the paper's I.C.2, m.
+DEFAULT_IC_M: tuple[float, float] = (-5e-3, 5e-3)
+
+
+def _finite(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _pair(key: str, v, unit: str) -> None:
+    if not (isinstance(v, tuple | list) and len(v) == 2 and all(_finite(c) for c in v)):
+        raise ParameterError(received(key, v, f"two finite numbers (x, y) in {unit}"))
+
+
+@dataclass(frozen=True)
+class SimulationOptions:
+    """One Monte Carlo study (``workbench simulate``); its defaults are the CLI's.
+
+    The sensor defaults are the MLX90393 of the paper's array (0.16 µT steps, ±5 mT range,
+    an Earth field of (0, 20, −44) µT), the rates its 2 kHz actuation and 0.94 kHz sensing.
+
+    Attributes
+    ----------
+    scenario : str
+        A built-in reference (``"circle"``, ``"square"``, ``"sine"``) through the initial
+        position, or the path of a CSV file with a header naming t, x, y (s, mm).
+    ic_m : tuple of float or None
+        True initial position (x, y) of a built-in reference, m; None:
+        :data:`DEFAULT_IC_M`. A CSV reference starts at its first point (no ``ic_m``).
+    xhat0_m : tuple of float
+        Initial estimate (x, y) of every estimator, m (further states mid-workspace).
+    duration_s : float
+        Run length, s.
+    frequency_hz : float
+        Actuator rotation frequency |Ω|/2π, Hz (the phase coordinate advances 2π·f·t).
+    speed_m_s : float or None
+        Reference speed, m/s; None: the nominal model's phase-averaged speed at the start.
+    size_m : float or None
+        Circle diameter / square side / sine span, m; None: 20 / 28 / 20 mm.
+    delta : float
+        Modelling error: the plant's ``delta_params`` are (1 + delta) times the observer's.
+    delta_params : tuple of str or None
+        Parameters carrying the modelling error; None: the model's ``uncertain`` ones.
+    seeds, seed0 : int
+        Number of Monte Carlo seeds and the first one (seeds seed0, seed0 + 1, ...).
+    noise_std_T : float
+        White Gaussian noise std per output, T.
+    quantum_T : float
+        Quantisation step of the readings, T (0: none).
+    saturation_T : float or None
+        Sensor range ±, T (None: none).
+    earth_field_T, earth_calibration_error_T : tuple of float
+        Earth field (x, y, z) at the sensors and the error of its calibration, T.
+    map_error : float
+        Relative error of the estimator's actuator map, 1.
+    sensing_rate_hz, actuation_rate_hz : float
+        Sensing/estimation rate and actuation/plant rate, Hz.
+    estimators : tuple of str
+        Any of ``"observer"``, ``"ekf"``, ``"lm"``.
+    gain_rate_per_s : float
+        Rate of the least-squares gain L = rate·pinv(∂h/∂x) used when no gain is given, 1/s.
+    integrator, schedule : str
+        See :class:`~workbench.estimators.EstimatorOptions`.
+    ekf_velocity_std_m_s, ekf_p0_std_m : float
+        EKF process noise (std of unmodelled velocity, m/s) and initial std, m.
+    lm_iterations : int
+        Levenberg-Marquardt iterations per sample.
+    threshold_m, window_s : float
+        Convergence: the trailing ``window_s`` mean of ‖e‖ stays below ``threshold_m``.
+    """
+
+    scenario: str = "circle"
+    ic_m: tuple[float, ...] | None = None
+    xhat0_m: tuple[float, ...] = (0.0, 0.0)
+    duration_s: float = 60.0
+    frequency_hz: float = 1.0
+    speed_m_s: float | None = None
+    size_m: float | None = None
+    delta: float = 0.0
+    delta_params: tuple[str, ...] | None = None
+    seeds: int = 5
+    seed0: int = 0
+    noise_std_T: float = 10e-6
+    quantum_T: float = 0.16 * UT
+    saturation_T: float | None = 5e-3
+    earth_field_T: tuple[float, ...] = (0.0, 20 * UT, -44 * UT)
+    earth_calibration_error_T: tuple[float, ...] = (0.0, 0.0, 0.0)
+    map_error: float = 0.0
+    sensing_rate_hz: float = 940.0
+    actuation_rate_hz: float = 2000.0
+    estimators: tuple[str, ...] = ESTIMATORS
+    gain_rate_per_s: float = 5.0
+    integrator: Literal["zoh", "euler"] = "zoh"
+    schedule: Literal["reference", "estimate"] = "reference"
+    ekf_velocity_std_m_s: float = 1e-3
+    ekf_p0_std_m: float = 10e-3
+    lm_iterations: int = 4
+    threshold_m: float = 1e-3
+    window_s: float = 0.5
+
+    def __post_init__(self):
+        if not isinstance(self.scenario, str) or not (
+                self.scenario in SCENARIOS or self.scenario.lower().endswith(".csv")
+                or Path(self.scenario).is_file()):
+            raise ParameterError(received("scenario", self.scenario,
+                                          f"one of {', '.join(SCENARIOS)} or a CSV file"))
+        if self.ic_m is not None:
+            _pair("ic_m", self.ic_m, "m")
+            if self.scenario not in SCENARIOS:
+                raise ParameterError(received("ic_m", self.ic_m, "no initial position with a "
+                                              "CSV reference (the roller starts at its first "
+                                              "point)"))
+        _pair("xhat0_m", self.xhat0_m, "m")
+        positive = {"duration_s": "s", "sensing_rate_hz": "Hz", "actuation_rate_hz": "Hz",
+                    "gain_rate_per_s": "1/s", "ekf_velocity_std_m_s": "m/s",
+                    "ekf_p0_std_m": "m", "threshold_m": "m", "window_s": "s"}
+        for key, unit in positive.items():
+            v = getattr(self, key)
+            if not (_finite(v) and v > 0):
+                raise ParameterError(received(key, v, f"a number > 0 in {unit}"))
+        for key, unit in {"speed_m_s": "m/s", "size_m": "m", "saturation_T": "T"}.items():
+            v = getattr(self, key)
+            if v is not None and not (_finite(v) and v > 0):
+                raise ParameterError(received(key, v, f"a number > 0 in {unit}, or none"))
+        for key, unit in {"frequency_hz": "Hz", "noise_std_T": "T", "quantum_T": "T"}.items():
+            v = getattr(self, key)
+            if not (_finite(v) and v >= 0):
+                raise ParameterError(received(key, v, f"a number >= 0 in {unit}"))
+        for key in ("delta", "map_error"):
+            v = getattr(self, key)
+            if not (_finite(v) and v > -1):
+                raise ParameterError(received(key, v, "a relative error > -1 (0.1 = 10 %)"))
+        for key in ("earth_field_T", "earth_calibration_error_T"):
+            v = getattr(self, key)
+            if not (isinstance(v, tuple | list) and len(v) == 3 and all(_finite(c) for c in v)):
+                raise ParameterError(received(key, v, "three finite numbers (x, y, z) in T"))
+        if self.delta_params is not None and not (
+                isinstance(self.delta_params, tuple | list)
+                and all(isinstance(n, str) for n in self.delta_params)):
+            raise ParameterError(received("delta_params", self.delta_params,
+                                          "parameter names, or none for the model's uncertain"))
+        for key, low in (("seeds", 1), ("seed0", 0), ("lm_iterations", 1)):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ParameterError(received(key, v, f"an integer >= {low}"))
+        if isinstance(self.estimators, str):
+            raise ParameterError(received("estimators", self.estimators, "a list of names"))
+        object.__setattr__(self, "estimators", check_estimators(self.estimators))
+        if self.integrator not in ("zoh", "euler"):
+            raise ParameterError(received("integrator", self.integrator, "'zoh' or 'euler'"))
+        if self.schedule not in ("reference", "estimate"):
+            raise ParameterError(received("schedule", self.schedule,
+                                          "'reference' or 'estimate'"))
+
+    # -- the pieces the library functions take ----------------------------------------
+    @property
+    def sensors(self) -> SensorModel:
+        """The :class:`SensorModel` of these options."""
+        return SensorModel(
+            noise_std=self.noise_std_T, quantum=self.quantum_T,
+            saturation=math.inf if self.saturation_T is None else self.saturation_T,
+            earth_field=tuple(self.earth_field_T),
+            earth_calibration_error=tuple(self.earth_calibration_error_T),
+            map_error=self.map_error)
+
+    @property
+    def estimator_options(self) -> EstimatorOptions:
+        return EstimatorOptions(integrator=self.integrator,
+                                ekf_velocity_std=self.ekf_velocity_std_m_s,
+                                ekf_p0_std=self.ekf_p0_std_m,
+                                lm_iterations=self.lm_iterations, schedule=self.schedule)
+
+    @property
+    def metric_options(self) -> MetricOptions:
+        return MetricOptions(self.threshold_m, self.window_s)
+
+    @property
+    def seed_list(self) -> tuple[int, ...]:
+        return tuple(range(self.seed0, self.seed0 + self.seeds))
+
+    def delta_params_for(self, model: Model) -> list[str]:
+        """``delta_params``, or the model's uncertain parameters (milli-roller: eta, R, m_r,
+        m_a)."""
+        if self.delta_params is None:
+            return list(model.definition.uncertain)
+        return list(self.delta_params)
+
+
+@dataclass(frozen=True)
+class RoaOptions(SimulationOptions):
+    """A region-of-attraction map (``workbench simulate roa``).
+
+    As :class:`SimulationOptions` (``seeds`` unused: one noise realisation, ``seed0``), with
+    a shorter default run and the grid of initial errors.
+
+    Attributes
+    ----------
+    extent_m : float
+        Initial estimation errors up to ±extent in x and y, m.
+    grid : int
+        Grid points per axis (≥ 2).
+    """
+
+    duration_s: float = 15.0
+    extent_m: float = 25e-3
+    grid: int = 9
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not (_finite(self.extent_m) and self.extent_m > 0):
+            raise ParameterError(received("extent_m", self.extent_m, "a number > 0 in m"))
+        if isinstance(self.grid, bool) or not isinstance(self.grid, int) or self.grid < 2:
+            raise ParameterError(received("grid", self.grid, "an integer >= 2"))
+
+
+@dataclass(frozen=True)
+class Section3Options(SimulationOptions):
+    """A grid of paper cases (``workbench simulate section3``).
+
+    As :class:`SimulationOptions`; each case sets its own scenario, initial position,
+    noise and modelling error (``scenario``, ``ic_m``, ``noise_std_T``, ``delta``,
+    ``speed_m_s``, ``size_m`` are unused) and the estimators start at the workspace centre.
+
+    Attributes
+    ----------
+    seeds : int
+        Seeds per case (2; a case marked ``first_seed_only`` runs the first one).
+    quick : bool
+        Skip the cases marked ``optional`` (the milli-roller's Fig. 3(e) noise sweep).
+    """
+
+    seeds: int = 2
+    quick: bool = False
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not isinstance(self.quick, bool):
+            raise ParameterError(received("quick", self.quick, "true or false"))
+
+
+def build_reference(model: Model, options: SimulationOptions) -> Reference:
+    """The reference of ``options``: a built-in shape from ``ic_m`` or the CSV file."""
+    if options.scenario in SCENARIOS:
+        ic = DEFAULT_IC_M if options.ic_m is None else options.ic_m
+        return make_reference(model, options.scenario, np.array(ic),
+                              duration=options.duration_s, size=options.size_m,
+                              speed=options.speed_m_s, frequency=options.frequency_hz,
+                              rate=options.actuation_rate_hz)
+    return reference_from_csv(model, options.scenario, duration=options.duration_s,
+                              frequency=options.frequency_hz, rate=options.actuation_rate_hz)
+
+
+class _Bar:
+    """A tqdm progress bar on stderr (nothing when disabled), called after each run."""
+
+    def __init__(self, enabled: bool, total: int, desc: str):
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, desc=desc, file=sys.stderr, leave=False,
+                            dynamic_ncols=True)
+
+    def __call__(self, label: str = "") -> None:
+        if self.bar is not None:
+            self.bar.set_postfix_str(label)
+            self.bar.update(1)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self.bar is not None:
+            self.bar.close()
+        return False
+
+
+def _gain_for(model: Model, gain: Gain | None, options: SimulationOptions):
+    """(model restricted to the gain's outputs, gain): the identity check, or the
+    least-squares gain of ``options`` when ``gain`` is None."""
+    if gain is None:
+        gain = pinv_gain(model, options.gain_rate_per_s)
+    return check_gain(model, gain), gain
+
+
+# =========================================================================== entry points
+def run(model: Model, gain: Gain | None = None, options: SimulationOptions = SimulationOptions(),
+        *, progress: bool = False) -> SimulationResult:
+    """One Monte Carlo study as ``workbench simulate`` runs it (without writing).
+
+    Parameters
+    ----------
+    model : Model
+        The observer's model; it is restricted to the gain's outputs
+        (:func:`~workbench.gainlaws.check_gain`).
+    gain : Gain, optional
+        The observer gain (e.g. ``GainDesign.to_gain()`` or ``load_gain``); default the
+        least-squares gain at ``options.gain_rate_per_s``.
+    options : SimulationOptions
+    progress : bool
+        A progress bar on stderr.
+
+    Returns
+    -------
+    SimulationResult
+        With ``config["scenario_arg"]``, ``config["frequency_hz"]`` and ``timing_s``.
+    """
+    t0 = time.perf_counter()
+    model, gain = _gain_for(model, gain, options)
+    ref = build_reference(model, options)
+    x0 = ref.xbar[0]  # every reference starts at its first point (the IC for built-in shapes)
+    xhat0 = planar_state(model, options.xhat0_m)[0]
+    with _Bar(progress, options.seeds * len(options.estimators), "simulate") as bar:
+        res = simulate(model, ref, gain, x0=x0, xhat0=xhat0, estimators=options.estimators,
+                       seeds=options.seed_list, delta=options.delta,
+                       delta_params=options.delta_params_for(model), sensors=options.sensors,
+                       sensing_rate=options.sensing_rate_hz, options=options.estimator_options,
+                       metric_options=options.metric_options, progress=bar)
+    config = {**res.config, "scenario_arg": options.scenario,
+              "frequency_hz": options.frequency_hz}
+    return dataclasses.replace(res, config=config, timing_s=time.perf_counter() - t0)
+
+
+def run_roa(model: Model, gain: Gain | None = None, options: RoaOptions = RoaOptions(), *,
+            progress: bool = False) -> RegionOfAttraction:
+    """The region-of-attraction map as ``workbench simulate roa`` runs it (without writing).
+
+    Every estimator starts from an ``options.grid``² grid of initial errors within
+    ±``options.extent_m`` around the reference's first point, on one plant and one noise
+    realisation (seed ``options.seed0``); ``gain`` as in :func:`run`.
+    """
+    t0 = time.perf_counter()
+    model, gain = _gain_for(model, gain, options)
+    ref = build_reference(model, options)
+    with _Bar(progress, len(options.estimators), "region of attraction") as bar:
+        roa = region_of_attraction(
+            model, ref, gain, x0=ref.xbar[0], extent=options.extent_m, n=options.grid,
+            estimators=options.estimators, seed=options.seed0, sensors=options.sensors,
+            sensing_rate=options.sensing_rate_hz, options=options.estimator_options,
+            threshold=options.threshold_m, delta=options.delta,
+            delta_params=options.delta_params_for(model), progress=bar)
+    return dataclasses.replace(roa, scenario=options.scenario,
+                               timing_s=time.perf_counter() - t0)
+
+
+# =========================================================================== paper cases
+#: The file of a model package that holds its paper's Section III cases (beside its
+#: parameter file; see :func:`section3_cases`).
+SECTION3_FILE = "section3.toml"
+_CASE_FLAGS = ("all_estimators", "first_seed_only", "optional")
+_CASE_KEYS = ("id", "figure", "scenario", "ic", "noise_T", "delta", "paper", *_CASE_FLAGS)
+
+
+def load_section3_cases(path: str | Path) -> list[dict]:
+    """Read a grid of paper cases from a TOML file.
+
+    The file holds ``[initial_conditions]`` (name = [x, y], m) and one ``[[case]]`` table
+    per case with ``id``, ``figure``, ``scenario`` (a built-in shape), ``ic`` (a name of
+    ``initial_conditions``), ``noise_T`` (T), ``delta``, optionally ``paper`` (what the
+    paper reports, e.g. ``mae_xy_mm = [x, y]``) and the flags ``all_estimators`` (run
+    every estimator; else the observer only), ``first_seed_only`` and ``optional``
+    (skipped by a quick run), all false by default.
+
+    Returns
+    -------
+    list of dict
+        One per case, in file order, SI units. Keys: id, figure, scenario, ic (tuple, m),
+        ic_name, noise (T), delta, paper, all_estimators, first_seed_only, optional.
+
+    Raises
+    ------
+    ParameterError
+        Missing or unreadable file, an unknown or missing key, a bad value.
+    """
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text())
+    except (FileNotFoundError, IsADirectoryError):
+        raise ParameterError(received("paper cases", str(p), "an existing TOML file")) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ParameterError(f"{p}: not valid TOML ({exc})") from None
+    ics = raw.get("initial_conditions")
+    if not isinstance(ics, dict) or not ics:
+        raise ParameterError(received(f"{p}: initial_conditions", ics,
+                                      "a table of name = [x, y] in m"))
+    for name, v in ics.items():
+        _pair(f"{p}: initial_conditions.{name}", v, "m")
+    cases = raw.get("case")
+    if not isinstance(cases, list) or not cases:
+        raise ParameterError(received(f"{p}: case", cases, "one [[case]] table per case"))
+    out: list[dict] = []
+    for i, c in enumerate(cases):
+        where = f"{p}: case {i + 1}"
+        unknown = [k for k in c if k not in _CASE_KEYS]
+        missing = [k for k in _CASE_KEYS[:6] if k not in c]
+        if unknown or missing:
+            raise ParameterError(received(where, sorted(c), f"the keys {', '.join(_CASE_KEYS)} "
+                                          f"(missing {missing}, unknown {unknown})"))
+        for key in ("id", "figure"):
+            if not isinstance(c[key], str) or not c[key]:
+                raise ParameterError(received(f"{where}.{key}", c[key], "a non-empty string"))
+        if c["scenario"] not in SCENARIOS:
+            raise ParameterError(received(f"{where}.scenario", c["scenario"],
+                                          f"one of {', '.join(SCENARIOS)}"))
+        if c["ic"] not in ics:
+            raise ParameterError(received(f"{where}.ic", c["ic"],
+                                          f"one of the initial_conditions {list(ics)}"))
+        if not (_finite(c["noise_T"]) and c["noise_T"] >= 0):
+            raise ParameterError(received(f"{where}.noise_T", c["noise_T"], "a std >= 0 in T"))
+        if not (_finite(c["delta"]) and c["delta"] > -1):
+            raise ParameterError(received(f"{where}.delta", c["delta"], "a number > -1"))
+        paper = c.get("paper", {})
+        if not isinstance(paper, dict):
+            raise ParameterError(received(f"{where}.paper", paper, "a table of reported values"))
+        flags = {k: c.get(k, False) for k in _CASE_FLAGS}
+        for k, v in flags.items():
+            if not isinstance(v, bool):
+                raise ParameterError(received(f"{where}.{k}", v, "true or false"))
+        out.append(dict(id=c["id"], figure=c["figure"], scenario=c["scenario"],
+                        ic=tuple(float(v) for v in ics[c["ic"]]), ic_name=c["ic"],
+                        noise=float(c["noise_T"]), delta=float(c["delta"]), paper=dict(paper),
+                        **flags))
+    ids = [c["id"] for c in out]
+    if len(set(ids)) != len(ids):
+        raise ParameterError(received(f"{p}: case ids", ids, "unique ids"))
+    return out
+
+
+def section3_cases(model: Model) -> list[dict]:
+    """The paper cases of ``model``'s package: :data:`SECTION3_FILE` beside its
+    parameter file (:func:`load_section3_cases`).
+
+    Raises
+    ------
+    ModelError
+        The model package has no such file.
+    """
+    path = Path(model.definition.params_file).parent / SECTION3_FILE
+    if not path.is_file():
+        raise ModelError(received(f"model {model.name}", f"no {SECTION3_FILE} in {path.parent}",
+                                  "a model package that states its paper's Section III cases"))
+    return load_section3_cases(path)
+
+
+@dataclass(frozen=True)
+class Section3Result:
+    """A grid of paper cases run with one gain: the paper's numbers beside ours.
+
+    Attributes
+    ----------
+    rows : tuple of dict
+        One per case: id, figure, scenario, ic_name, ic_mm, noise_T, delta, paper (as the
+        case states it) and ours (estimator -> ``{"aggregate", "per_seed"}`` as in
+        ``metrics.json``).
+    estimators : tuple of str
+    options : Section3Options
+    model : dict
+        ``Model.identity`` of the observer's model.
+    gain : dict
+        kind, alpha, source of the gain.
+    delta_params : tuple of str
+    timing_s : float
+    """
+
+    rows: tuple[dict, ...]
+    estimators: tuple[str, ...]
+    options: Section3Options
+    model: dict
+    gain: dict
+    delta_params: tuple[str, ...]
+    timing_s: float
+
+    def to_json(self) -> dict:
+        o, s = self.options, self.options.sensors
+        return jsonable({
+            "model": self.model, "gain": self.gain, "seeds": list(o.seed_list),
+            "duration_s": o.duration_s, "frequency_hz": o.frequency_hz,
+            "sensors": {"quantum_T": s.quantum, "saturation_T": s.saturation,
+                        "earth_field_T": list(s.earth_field), "map_error": s.map_error},
+            "delta_params": list(self.delta_params),
+            "estimator_options": dataclasses.asdict(o.estimator_options),
+            "timing_s": self.timing_s, "cases": list(self.rows)})
+
+
+def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
+                 options: Section3Options = Section3Options(), *,
+                 progress: bool = False) -> Section3Result:
+    """Run a grid of paper cases (:func:`load_section3_cases`) with one gain.
+
+    Every case runs the observer (all of ``options.estimators`` where the case says
+    ``all_estimators``) on ``options.seeds`` seeds (the first only where it says
+    ``first_seed_only``), estimators starting at the workspace centre. Cases that share
+    a trajectory, initial position and modelling error share the plant; cases that also
+    share the noise share the results.
+    """
+    t0 = time.perf_counter()
+    model, gain = _gain_for(model, gain, options)
+    names = options.estimators
+    cases = [c for c in cases if not (options.quick and c.get("optional", False))]
+    seeds = list(options.seed_list)
+    sensors0 = options.sensors
+    opts = options.estimator_options
+    dparams = options.delta_params_for(model)
+    mopts = options.metric_options
+    plants: dict = {}
+    done: dict = {}
+    est = None
+    n_runs = sum((1 if c.get("first_seed_only") else len(seeds))
+                 * (len(names) if c.get("all_estimators") else 1) for c in cases)
+    rows = []
+    with _Bar(progress, n_runs, "section III") as bar:
+        for c in cases:
+            ic = tuple(c["ic"])
+            key = (c["scenario"], ic, c["noise"], c["delta"])
+            ests = names if c.get("all_estimators") else ("observer",)
+            pkey = (c["scenario"], ic, c["delta"])
+            if pkey not in plants:
+                ref = make_reference(model, c["scenario"], ic, duration=options.duration_s,
+                                     frequency=options.frequency_hz,
+                                     rate=options.actuation_rate_hz)
+                thp = perturbed_theta(model, c["delta"], dparams)
+                plants[pkey] = simulate_plant(model, ref, ic, theta_plant=thp, sensors=sensors0,
+                                              sensing_rate=options.sensing_rate_hz)
+            plant = plants[pkey]
+            if est is None:
+                est = build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1], opts)
+            sensors = dataclasses.replace(sensors0, noise_std=c["noise"])
+            todo = [e for e in ests if (key, e) not in done]
+            if todo:
+                res = simulate(model, plant.reference, gain, x0=ic, estimators=todo,
+                               seeds=seeds[:1] if c.get("first_seed_only") else seeds,
+                               delta=c["delta"], delta_params=dparams, sensors=sensors,
+                               sensing_rate=options.sensing_rate_hz, options=opts,
+                               metric_options=mopts, progress=bar, estimator_set=est,
+                               plant=plant)
+                js = res.to_json()["estimators"]
+                for e in todo:
+                    done[(key, e)] = js[e]
+            rows.append({"id": c["id"], "figure": c["figure"], "scenario": c["scenario"],
+                         "ic_name": c["ic_name"], "ic_mm": [v * 1e3 for v in ic],
+                         "noise_T": c["noise"], "delta": c["delta"], "paper": c["paper"],
+                         "ours": {e: done[(key, e)] for e in ests}})
+    return Section3Result(tuple(rows), tuple(names), options, model.identity,
+                          {"kind": gain.kind, "alpha": gain.alpha, "source": gain.source},
+                          tuple(dparams), time.perf_counter() - t0)
