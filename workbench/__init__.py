@@ -5,9 +5,7 @@ design report. ``workbench`` never imports ``models``; models are found by name 
 the ``workbench.models`` entry point or loaded from a directory.
 
 The stage functions below are imported on first use, so ``import workbench`` stays fast
-(cvxpy and matplotlib load only with the stages that need them). ``simulate`` is both a
-module and its main function: use ``from workbench import simulate as sim`` and
-``sim.simulate(...)``.
+(cvxpy and matplotlib load only with the stages that need them).
 """
 
 import importlib
@@ -17,12 +15,12 @@ from .model import Model, available_models, load_model
 
 _LAZY = {
     "observability_map": "observability", "observability_maps": "observability",
-    "fig2": "observability", "select_sensors": "observability",
-    "scenario_grid": "gains", "synthesize_gains": "gains", "load_gain": "gains",
-    "make_reference": "simulate",
-    "region_of_attraction": "simulate",
-    "generate_c": "codegen",
-    "run_design": "design",
+    "fig2": "observability", "select_sensors": "sensors",
+    "scenario_grid": "sampling", "synthesize_gains": "gains", "load_gain": "gainlaws",
+    "make_reference": "references",
+    "simulate": "simulation", "region_of_attraction": "simulation",
+    "generate_c": "codegen", "write_c": "codegen", "check_c": "codegen",
+    "run_design": "pipeline", "save_design": "pipeline", "load_config": "pipeline",
 }
 
 

@@ -123,7 +123,8 @@ def _number(key: str, v, ok, expected: str) -> None:
 
 def _integer(key: str, v, lo: int) -> None:
     if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ParameterError(received(key, v, f"an integer >= {lo}"))
+        raise ParameterError(received(key, v, f"a positive integer >= {lo}" if lo > 0 else
+                                      f"an integer >= {lo}"))
 
 
 def _names(key: str, v, expected: str) -> tuple[str, ...]:

@@ -24,6 +24,7 @@ import math
 import os
 import shutil
 import tempfile
+import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -87,6 +88,24 @@ def write_atomic(path: str | Path, write) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+# --------------------------------------------------------------------------- TOML
+def read_toml(path: str | Path, key: str) -> dict:
+    """The TOML file ``path`` as a dict; ``key`` names it in the one-line error.
+
+    Raises
+    ------
+    ParameterError
+        Missing file, a directory, not UTF-8 text or not valid TOML.
+    """
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        raise ParameterError(received(key, str(path), "an existing TOML file")) from None
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ParameterError(f"{path}: not valid TOML ({exc})") from None
 
 
 # --------------------------------------------------------------------------- ownership

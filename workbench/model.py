@@ -21,7 +21,6 @@ import importlib.util
 import json
 import math
 import sys
-import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from importlib.metadata import entry_points
@@ -33,6 +32,7 @@ import numpy as np
 import sympy as sp
 
 from .errors import ModelError, ParameterError, SelectionError, received
+from .io import read_toml
 from .symbolic import CasadiOps, DisplayOps, Equation, SympyOps
 
 ENTRY_POINT_GROUP = "workbench.models"
@@ -613,12 +613,7 @@ def load_model(name_or_path: str | Path = "milliroller", *, params: str | Path |
         raise ModelError(received("model", str(name_or_path), "a package defining definition()"))
     d: ModelDefinition = module.definition()
     path = Path(params) if params is not None else d.params_file
-    try:
-        raw = tomllib.loads(path.read_text())
-    except (FileNotFoundError, IsADirectoryError):
-        raise ParameterError(received("params", str(path), "an existing TOML file")) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"{path}: not valid TOML ({exc})") from None
+    raw = read_toml(path, "params")
     values, structure, workspace, noise, u_nominal = validate_config(d, raw, overrides)
     return build_model(d, values, structure, workspace, noise, u_nominal, str(path))
 

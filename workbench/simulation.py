@@ -35,7 +35,6 @@ import dataclasses
 import math
 import sys
 import time
-import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,7 +54,7 @@ from .estimators import (
     run_estimator,
 )
 from .gainlaws import Gain, check_gain, pinv_gain
-from .io import jsonable
+from .io import jsonable, read_toml
 from .model import Model
 from .references import (
     SCENARIOS,
@@ -988,12 +987,7 @@ def load_section3_cases(path: str | Path) -> list[dict]:
         Missing or unreadable file, an unknown or missing key, a bad value.
     """
     p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text())
-    except (FileNotFoundError, IsADirectoryError):
-        raise ParameterError(received("paper cases", str(p), "an existing TOML file")) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"{p}: not valid TOML ({exc})") from None
+    raw = read_toml(p, "paper cases")
     ics = raw.get("initial_conditions")
     if not isinstance(ics, dict) or not ics:
         raise ParameterError(received(f"{p}: initial_conditions", ics,

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 
 from ..errors import WorkbenchError
 
@@ -32,9 +34,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that every output directory cleans up."""
+
+
+def _terminate(signum, frame):
+    raise Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command. Exit 0 done, 1 a design verdict failed, 2 bad input, 130 SIGINT,
+    143 SIGTERM (an interrupted command leaves its previous output untouched)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if in_main else None
     try:
         return int(args.func(args) or 0)
     except WorkbenchError as exc:
@@ -43,7 +57,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("workbench: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print("workbench: terminated", file=sys.stderr)
+        return 143
     except BrokenPipeError:  # output piped into head or less and closed early
         sys.stderr.close()
         return 0
-
+    finally:
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)

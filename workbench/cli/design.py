@@ -5,19 +5,21 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_model_options, model_from_args, parse_overrides
+from .common import add_model_options, model_from_args
 
 
 def cmd_design(args) -> int:
-    from ..design import load_config, run_design
+    from .. import io
+    from ..pipeline import load_config, run_design, save_design
 
-    model_from_args(args)  # validate model, parameters and overrides before any work
-    config = load_config(args.config) if args.config is not None else None
-    overrides = parse_overrides(args.overrides)
-    result = run_design(args.model, args.out, config=config, params=args.params,
-                        overrides=overrides, progress=not args.quiet)
+    model = model_from_args(args)
+    config = load_config(args.config, model)       # every key checked before any work
+    io.check_output_dir(args.out, "design")        # refuse a foreign folder before any work
+    result = run_design(model, config, progress=not args.quiet)
+    with io.OutputDir(args.out, "design") as tmp:
+        save_design(result, tmp)
     status = "complete" if result.ok else "FAILED"
-    print(f"design {status}: {result.report}")
+    print(f"design {status}: {Path(args.out) / 'report.html'}")
     return 0 if result.ok else 1
 
 
@@ -30,7 +32,8 @@ def add_command(sub) -> None:
                     "and C-vs-CasADi check when gcc is present) and write DIR/report.html with "
                     "a verdict line per stage, plus every stage's outputs under DIR.\n\n"
                     "Exit status: 0 every stage passed, 1 a stage failed (the report says which "
-                    "and why), 2 usage error. The output directory appears only when complete.\n"
+                    "and why), 2 bad input (nothing is written). DIR must be new, empty or an "
+                    "earlier 'workbench design' output; it appears only when complete.\n"
                     "Config (TOML): tables [observability] [gains] [simulation] [codegen]; see "
                     "docs/design.md. Default: the model package's design.toml.")
     add_model_options(p)

@@ -1,0 +1,369 @@
+"""The design pipeline, composed in memory: model -> observability -> gains -> simulation -> C.
+
+:func:`run_design` calls each stage's library function and hands its result object to the
+next stage (the synthesized :class:`~workbench.gainlaws.Gain` goes straight to the
+simulation and the code generator). A stage that fails on its own terms (an infeasible
+gain, an observer above the MAE gate, C that differs from CasADi, a solver failure) stops
+the pipeline and is reported; a bad input (:class:`ParameterError`, :class:`ModelError`,
+:class:`SelectionError`) is raised at once, before any output exists. Nothing is written
+until :func:`save_design`, which the CLI runs inside an :class:`~workbench.io.OutputDir`.
+
+The design config (:class:`DesignConfig`) holds one typed options object per stage; a
+TOML file (a model package's ``design.toml``, or ``--config``) is validated into it by
+:func:`load_config` with one error per bad key, before anything runs.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import tempfile
+import time
+import weakref
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import codegen as cg
+from . import gains as gn
+from . import observability as ob
+from . import simulation as sm
+from .errors import ModelError, ParameterError, SelectionError, WorkbenchError, received
+from .gainlaws import Gain, check_gain
+from .io import read_toml, write_json
+from .model import Model, _unknown
+from .options import from_mapping, to_mapping
+
+STAGES = ("model", "observability", "gains", "simulation", "codegen")
+#: Tables of a design config, in pipeline order.
+TABLES = ("observability", "gains", "simulation", "codegen")
+#: Errors that are the user's input, not a stage's verdict: raised, never reported.
+INPUT_ERRORS = (ParameterError, ModelError, SelectionError)
+
+
+# --------------------------------------------------------------------------- config
+@dataclass(frozen=True)
+class SimulationGate:
+    """Design gate on the simulation: the observer's mean absolute error, mm."""
+
+    max_mae_mm: float = 5.0
+
+    def __post_init__(self):
+        if not self.max_mae_mm > 0:
+            raise ParameterError(received("max_mae_mm", self.max_mae_mm, "a number > 0 (mm)"))
+
+
+@dataclass(frozen=True)
+class CodegenCheck:
+    """Design gate on the generated C: strict compile and ``checks`` C-vs-CasADi inputs."""
+
+    compile: bool = True
+    checks: int = 200
+
+    def __post_init__(self):
+        if isinstance(self.checks, bool) or not isinstance(self.checks, int) \
+                or not 1 <= self.checks <= 100_000:
+            raise ParameterError(received("checks", self.checks, "an integer in 1..100000"))
+
+
+@dataclass(frozen=True)
+class DesignConfig:
+    """Every choice of a design run, typed: one options object per stage plus the gates.
+
+    ``codegen`` holds the code-generation choices (real type, integrator, ...); the
+    hardware facts (actuator map, coil law, phase coordinate) come from the model
+    (:meth:`workbench.codegen.CodegenOptions.for_model`).
+    """
+
+    observability: ob.ObservabilityOptions = field(default_factory=ob.ObservabilityOptions)
+    gains: gn.GainOptions = field(default_factory=gn.GainOptions)
+    simulation: sm.SimulationOptions = field(default_factory=sm.SimulationOptions)
+    codegen: Mapping = field(default_factory=dict)
+    simulation_gate: SimulationGate = field(default_factory=SimulationGate)
+    codegen_check: CodegenCheck = field(default_factory=CodegenCheck)
+    source: str = "defaults"
+
+    def to_json(self) -> dict:
+        return {
+            "source": self.source,
+            "observability": to_mapping(self.observability),
+            "gains": to_mapping(self.gains),
+            "simulation": {**to_mapping(self.simulation), **to_mapping(self.simulation_gate)},
+            "codegen": {**dict(self.codegen), **to_mapping(self.codegen_check)},
+        }
+
+
+def parse_config(raw: Mapping, model: Model, source: str = "") -> DesignConfig:
+    """A :class:`DesignConfig` from plain tables (a parsed TOML file), validated for ``model``.
+
+    Raises
+    ------
+    ParameterError
+        For an unknown table or key (with a suggestion) or a bad value, naming
+        ``table.key``.
+    """
+    for table in raw:
+        if table not in TABLES:
+            raise _unknown(table, list(TABLES), "")
+    tables = {t: dict(raw.get(t, {})) if isinstance(raw.get(t, {}), Mapping) else raw[t]
+              for t in TABLES}
+    for t, entries in tables.items():
+        if not isinstance(entries, Mapping):
+            raise ParameterError(received(t, entries, f"a table [{t}]"))
+
+    def split(table, gate_cls):
+        gate_keys = set(gate_cls.__dataclass_fields__)
+        entries = tables[table]
+        return ({k: v for k, v in entries.items() if k not in gate_keys},
+                from_mapping(gate_cls, {k: v for k, v in entries.items() if k in gate_keys},
+                             table))
+
+    sim_entries, gate = split("simulation", SimulationGate)
+    cg_entries, check = split("codegen", CodegenCheck)
+    try:
+        cg.CodegenOptions.for_model(model, **cg_entries)
+    except WorkbenchError as exc:
+        raise ParameterError(f"codegen: {exc}") from None
+    return DesignConfig(
+        observability=from_mapping(ob.ObservabilityOptions, tables["observability"],
+                                   "observability"),
+        gains=from_mapping(gn.GainOptions, tables["gains"], "gains"),
+        simulation=from_mapping(sm.SimulationOptions, sim_entries, "simulation"),
+        codegen=cg_entries, simulation_gate=gate, codegen_check=check,
+        source=source or "defaults")
+
+
+def load_config(path: str | Path | None, model: Model) -> DesignConfig:
+    """The design config in the TOML file ``path`` (None: the model package's own
+    ``design.toml``, else the stage defaults), validated for ``model``."""
+    if path is None:
+        own = Path(model.definition.params_file).parent / "design.toml"
+        if not own.is_file():
+            return DesignConfig()
+        path = own
+    p = Path(path)
+    raw = read_toml(p, "--config")
+    return parse_config(raw, model, str(p))
+
+
+# --------------------------------------------------------------------------- results
+@dataclass(frozen=True)
+class StageResult:
+    """Outcome of one pipeline stage.
+
+    ``status`` is "ok", "failed" or "skipped"; ``verdict`` one line for the report;
+    ``summary`` the key figures (plain data); ``result`` the stage's result object
+    (None when it failed or was skipped).
+    """
+
+    name: str
+    status: str
+    verdict: str
+    seconds: float
+    summary: dict
+    result: object = field(default=None, repr=False, compare=False)
+
+
+@dataclass(frozen=True)
+class DesignResult:
+    """The pipeline's outcome: the model, the config, one :class:`StageResult` per stage.
+
+    ``gain`` is the synthesized gain the simulation and the code generator used.
+    """
+
+    model: Model
+    config: DesignConfig
+    stages: tuple[StageResult, ...]
+    gain: Gain | None = None
+
+    @property
+    def ok(self) -> bool:
+        return all(s.status == "ok" for s in self.stages)
+
+    @property
+    def model_name(self) -> str:
+        return self.model.name
+
+    def stage(self, name: str) -> StageResult:
+        return next(s for s in self.stages if s.name == name)
+
+    def config_json(self) -> dict:
+        return self.config.to_json()
+
+
+# --------------------------------------------------------------------------- stages
+def _observability(model, cfg, progress):
+    omap = ob.run(model, cfg.observability, progress=progress)
+    s = omap.summary()
+    verdict = (f"observable everywhere; N_c mean {s['condition_mean_over_workspace']:.3g}, "
+               f"worst {s['condition_worst']:.3g}" if s["observable_everywhere"] else
+               f"rank-deficient at {s['n_unobservable_any_input']} of {s['n_points']} points")
+    return "ok", verdict, s, omap
+
+
+def _gains(model, cfg, progress):
+    design = gn.run(model, cfg.gains, progress=progress)
+    summary = {"structure": design.structure, "alpha": design.alpha, "verdict": design.verdict,
+               "reason": design.reason, "outputs": list(design.outputs)}
+    verdict = (f"{design.structure}: {design.verdict}, certified decay rate "
+               f"{design.alpha:.3g} 1/s")
+    if not design.feasible:
+        return "failed", f"{verdict}: {design.reason}", summary, design
+    return "ok", verdict, summary, design
+
+
+def _simulation(model, gain, cfg, progress):
+    sel = check_gain(model, gain)
+    res = sm.run(sel, gain, cfg.simulation, progress=progress)
+    rows = {}
+    for name, est in res.to_json()["estimators"].items():
+        agg = est["aggregate"]
+
+        def mean(k, agg=agg):
+            return agg[k]["mean"] if isinstance(agg.get(k), dict) else agg.get(k)
+
+        rows[name] = {"mae_mm": mean("mae_mm"), "ss_mae_mm": mean("ss_mae_mm"),
+                      "convergence_s": mean("convergence_s"),
+                      "max_error_mm": mean("max_error_mm"),
+                      "converged_fraction": agg.get("converged_fraction"),
+                      "n_seeds": agg.get("n_seeds")}
+    verdict = "; ".join(f"{n} MAE {r['mae_mm']:.3g} mm" for n, r in rows.items()
+                        if isinstance(r["mae_mm"], float))
+    limit = cfg.simulation_gate.max_mae_mm
+    obs = rows.get("observer", {}).get("mae_mm")
+    if isinstance(obs, float) and not obs <= limit:
+        return ("failed", f"observer MAE {obs:.3g} mm exceeds simulation.max_mae_mm = "
+                          f"{limit:g} mm ({verdict})", rows, res)
+    return "ok", verdict, rows, res
+
+
+def _codegen(model, gain, cfg, work: Path):
+    sel = check_gain(model, gain)
+    options = cg.CodegenOptions.for_model(sel, **cfg.codegen)
+    work.mkdir(parents=True, exist_ok=True)
+    code = cg.write_c(sel, gain, work, options)
+    man = code.manifest
+    summary = {"sizes": man["sizes"], "real": man["real"],
+               "instructions": {k: v.get("n_instructions") for k, v in man["functions"].items()}}
+    n = len(man["functions"])
+    check = cfg.codegen_check
+    if not check.compile:
+        return "ok", f"{n} functions ({man['real']}); compile check off", summary, code
+    if shutil.which("gcc") is None:
+        return ("ok", f"{n} functions ({man['real']}); no C compiler: compile check skipped",
+                summary, code)
+    chk = cg.check_c(code, sel, checks=check.checks, rng=np.random.default_rng(0))
+    summary["check"] = chk
+    bound = 1e-9 if man["real"] == "double" else 1e-3
+    worst = max(chk["max_rel_error"].values())
+    if worst > bound:
+        return "failed", f"C differs from CasADi: max rel error {worst:.3g}", summary, code
+    return ("ok", f"{n} functions, strict {man['real']} build, C == CasADi on {chk['checks']} "
+                  f"inputs in the operating envelope (max rel error {worst:.2g})", summary, code)
+
+
+def run_design(model: Model, config: DesignConfig | None = None, *,
+               progress: bool | Callable[[str], None] = True) -> DesignResult:
+    """Run the whole pipeline on ``model`` in memory.
+
+    Parameters
+    ----------
+    model : Model
+        A loaded model (:func:`workbench.load_model`), with any parameter overrides.
+    config : DesignConfig, optional
+        Default: the model package's ``design.toml`` (:func:`load_config`).
+    progress : bool or callable
+        Print one line per stage to stderr (True), nothing (False), or call it with
+        each line.
+
+    Returns
+    -------
+    DesignResult
+        ``ok`` is False when a stage failed; the stages after it are "skipped".
+
+    Raises
+    ------
+    ParameterError, ModelError, SelectionError
+        A bad input found by a stage (nothing is reported: fix the input).
+    """
+    if not isinstance(model, Model):
+        raise ParameterError(received("model", type(model).__name__,
+                                      "a Model (workbench.load_model(...))"))
+    cfg = config if config is not None else load_config(None, model)
+    say = progress if callable(progress) else (
+        (lambda text: print(text, file=sys.stderr, flush=True)) if progress else
+        (lambda text: None))
+    quiet = not progress
+    work = Path(tempfile.mkdtemp(prefix="workbench-design-"))
+    stages: list[StageResult] = []
+    gain: Gain | None = None
+
+    def model_stage():
+        return ("ok", f"{model.n_x} states, {model.n_u} inputs, {model.n_y} outputs, "
+                      f"{model.n_theta} parameters from {Path(model.params_source).name}",
+                model.identity, model)
+
+    plan = [
+        ("model", model_stage),
+        ("observability", lambda: _observability(model, cfg, not quiet)),
+        ("gains", lambda: _gains(model, cfg, not quiet)),
+        ("simulation", lambda: _simulation(model, gain, cfg, not quiet)),
+        ("codegen", lambda: _codegen(model, gain, cfg, work / "generated")),
+    ]
+    try:
+        failed = False
+        for i, (name, fn) in enumerate(plan, 1):
+            if failed:
+                stages.append(StageResult(name, "skipped", "an earlier stage failed", 0.0, {}))
+                continue
+            say(f"[{i}/{len(plan)}] {name} ...")
+            t0 = time.perf_counter()
+            try:
+                status, verdict, summary, result = fn()
+            except INPUT_ERRORS:
+                raise
+            except WorkbenchError as exc:
+                status, verdict, summary, result = "failed", str(exc), {}, None
+            res = StageResult(name, status, verdict, time.perf_counter() - t0, summary, result)
+            stages.append(res)
+            say(f"[{i}/{len(plan)}] {name}: {status} ({res.seconds:.1f} s) {verdict}")
+            if name == "gains" and status == "ok":
+                gain = result.to_gain()
+            failed = status != "ok"
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    out = DesignResult(model, cfg, tuple(stages), gain)
+    weakref.finalize(out, shutil.rmtree, work, True)  # the generated C lives until saved
+    return out
+
+
+# --------------------------------------------------------------------------- save
+def save_design(result: DesignResult, directory: str | Path) -> Path:
+    """Write every stage's output and ``report.html`` into the existing ``directory``.
+
+    Layout: ``model.json``, ``observability/``, ``gains/`` (the gain-directory contract
+    and the gain report), ``simulation/``, ``generated/`` (the C build), ``report.html``.
+    Returns the report's path.
+    """
+    from .report import design as rd
+    from .report import gains as rgn
+    from .report import observability as rob
+    from .report import simulation as rsm
+
+    d = Path(directory)
+    write_json(d / "model.json", result.model.describe())
+    savers = {"observability": rob.save, "gains": rgn.save, "simulation": rsm.save}
+    for s in result.stages:
+        if s.result is None or s.name == "model":
+            continue
+        if s.name in savers:
+            (d / s.name).mkdir()
+            savers[s.name](s.result, d / s.name)
+        elif s.name == "codegen":
+            shutil.copytree(s.result.out, d / "generated")
+    report = d / "report.html"
+    report.write_text(rd.design_report(result, d), encoding="utf-8")
+    return report
