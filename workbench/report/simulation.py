@@ -86,13 +86,17 @@ def plot_errors(result: SimulationResult, title: str = ""):
     return fig
 
 
-def run_json(result: SimulationResult) -> dict:
-    """The content of ``metrics.json``: :meth:`SimulationResult.to_json`, timing and units."""
+def _timed_json(result) -> dict:
+    """``result.to_json()`` with the run's wall time (``timing_s``) when it has one."""
     data = result.to_json()
     if result.timing_s is not None:
         data["timing_s"] = result.timing_s
-    data["units"] = UNITS
     return data
+
+
+def run_json(result: SimulationResult) -> dict:
+    """The content of ``metrics.json``: :meth:`SimulationResult.to_json`, timing and units."""
+    return {**_timed_json(result), "units": UNITS}
 
 
 # --------------------------------------------------------------------------- region of attraction
@@ -131,10 +135,7 @@ def plot_roa(roa: RegionOfAttraction, title: str = ""):
 
 def roa_json(roa: RegionOfAttraction) -> dict:
     """The content of ``roa.json``: :meth:`RegionOfAttraction.to_json` and timing."""
-    data = roa.to_json()
-    if roa.timing_s is not None:
-        data["timing_s"] = roa.timing_s
-    return data
+    return _timed_json(roa)
 
 
 # --------------------------------------------------------------------------- Section III
