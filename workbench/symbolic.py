@@ -8,6 +8,12 @@ A model's ``equations(ops, x, u, theta, structure)`` uses only the operations of
   reference the tests differentiate with sympy to check CasADi's AD.
 * :class:`DisplayOps` records every ``ops.define(...)`` as one named equation in terms
   of the quantities defined before it, for ``workbench model show`` and the notebooks.
+
+Every backend has the same operations (docs/models.md lists them): ``vec``, ``rows``,
+``stack``, ``eye``, ``sqrt``, ``log``, ``exp``, ``sin``, ``cos``, ``atan2``, ``abs``,
+``max``/``min`` (= ``fmax``/``fmin``, element-wise on two arguments), ``if_else(cond, a, b)``
+(``cond`` a comparison such as ``c > 0``), ``dot``, ``cross``, ``norm``, ``solve``,
+``jacobian`` (against a column of plain symbols only) and ``define``.
 """
 
 from __future__ import annotations
@@ -16,6 +22,36 @@ from dataclasses import dataclass
 
 import casadi as ca
 import sympy as sp
+
+from .errors import ModelError
+
+_JACOBIAN_HINT = (
+    "differentiate against a column of plain symbols: states x[i], inputs u[i] or "
+    "parameters theta[name], e.g. ops.jacobian(B, ops.vec(x[0], x[1], theta['z_r'])); a "
+    "fixed coordinate (a number, or an expression such as 2*x[0]) cannot be a variable: "
+    "make it a parameter, or differentiate with respect to the symbols it is built from")
+
+
+def _not_symbol(entry, i):
+    return ModelError(f"ops.jacobian: entry {i} of the variable is {entry}, not a symbol; "
+                      + _JACOBIAN_HINT)
+
+
+def _sympy_elementwise(fn, *args):
+    """Apply a scalar sympy function element-wise; scalars broadcast against matrices."""
+    mats = [a for a in args if isinstance(a, sp.MatrixBase)]
+    if not mats:
+        return fn(*args)
+    shape = mats[0].shape
+    if any(m.shape != shape for m in mats):
+        raise ModelError(f"element-wise operation on shapes {[m.shape for m in mats]}; "
+                         "expected equal shapes (or scalars)")
+    return sp.Matrix(*shape, lambda i, j: fn(
+        *(a[i, j] if isinstance(a, sp.MatrixBase) else a for a in args)))
+
+
+def _sympy_if_else(cond, a, b):
+    return sp.Piecewise((a, cond), (b, True))
 
 
 class CasadiOps:
@@ -45,9 +81,29 @@ class CasadiOps:
     log = staticmethod(ca.log)
     sin = staticmethod(ca.sin)
     cos = staticmethod(ca.cos)
+    exp = staticmethod(ca.exp)
+    atan2 = staticmethod(ca.atan2)
+    abs = staticmethod(ca.fabs)
+    fmax = staticmethod(ca.fmax)
+    fmin = staticmethod(ca.fmin)
+    max = staticmethod(ca.fmax)
+    min = staticmethod(ca.fmin)
     dot = staticmethod(ca.dot)
     cross = staticmethod(ca.cross)
-    jacobian = staticmethod(ca.jacobian)
+
+    @staticmethod
+    def if_else(cond, a, b):
+        """``a`` where ``cond`` holds, else ``b`` (element-wise; both branches evaluated)."""
+        return ca.if_else(cond, a, b)
+
+    @staticmethod
+    def jacobian(expr, var):
+        """d expr / d var; ``var`` must be a column of plain symbols (else a ModelError)."""
+        var = ca.SX(var)
+        if not var.is_valid_input():
+            bad = next(i for i in range(var.numel()) if not var[i].is_symbolic())
+            raise _not_symbol(var[bad], bad)
+        return ca.jacobian(expr, var)
 
     @staticmethod
     def norm(v):
@@ -91,6 +147,33 @@ class SympyOps:
     cos = staticmethod(sp.cos)
 
     @staticmethod
+    def exp(a):
+        return _sympy_elementwise(sp.exp, a)
+
+    @staticmethod
+    def atan2(y, x):
+        return _sympy_elementwise(sp.atan2, y, x)
+
+    @staticmethod
+    def abs(a):
+        return _sympy_elementwise(sp.Abs, a)
+
+    @staticmethod
+    def fmax(a, b):
+        return _sympy_elementwise(sp.Max, a, b)
+
+    @staticmethod
+    def fmin(a, b):
+        return _sympy_elementwise(sp.Min, a, b)
+
+    max = fmax
+    min = fmin
+
+    @staticmethod
+    def if_else(cond, a, b):
+        return _sympy_elementwise(_sympy_if_else, cond, a, b)
+
+    @staticmethod
     def dot(a, b):
         return (a.T * b)[0, 0]
 
@@ -99,8 +182,16 @@ class SympyOps:
         return a.cross(b)
 
     @staticmethod
+    def _check_var(var):
+        var = sp.Matrix(var)
+        for i, e in enumerate(var):
+            if not isinstance(e, sp.Symbol):
+                raise _not_symbol(e, i)
+        return var
+
+    @staticmethod
     def jacobian(expr, var):
-        return sp.Matrix(expr).jacobian(var)
+        return sp.Matrix(expr).jacobian(SympyOps._check_var(var))
 
     @staticmethod
     def norm(v):
@@ -190,6 +281,7 @@ class DisplayOps(SympyOps):
     @staticmethod
     def jacobian(expr, var):
         # Placeholders carry no dependence on ``var``: show the Jacobian by name.
+        var = SympyOps._check_var(var)
         expr = sp.Matrix(expr)
         return sp.Matrix(
             expr.shape[0], len(var),
