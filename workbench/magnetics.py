@@ -85,3 +85,34 @@ def check_sensors_outside_magnet(grid, R_a: float, key: str = "parameters.z_s",
         raise ParameterError(received(
             key, value, f"every sensor outside the actuator magnet (radius R_a = {R_a:g} m); "
                         f"sensor {int(np.argmax(inside))} is inside it"))
+
+
+def ring_positions(n: int, radius, z, phase0: float = 0.0):
+    """Centres of ``n`` sources evenly spaced on a circle about the z axis.
+
+    Source k sits at azimuth ψ_k = phase0 + 2πk/n (rad, from +x toward +y); returns a list
+    of (x, y, z) in m (entries may be symbols), index = k.
+    """
+    angles = [phase0 + 2 * np.pi * k / n for k in range(n)]
+    return [(radius * float(np.cos(a)), radius * float(np.sin(a)), z) for a in angles]
+
+
+def dipole_array_field(ops, p, sources, moments, mu0):
+    """Field at ``p`` of point dipoles (a coil array in the far field), eq. (1) summed.
+
+    Parameters
+    ----------
+    p : column of 3, m
+        Field point.
+    sources : sequence of columns of 3, m
+        Dipole centres.
+    moments : sequence of columns of 3, A·m²
+        Dipole moments, one per source (a coil of n turns of radius a carrying I:
+        n I π a² along its axis).
+    mu0 : scalar, T·m/A
+    """
+    fields = [dipole_field(ops, p - s, m, mu0) for s, m in zip(sources, moments, strict=True)]
+    total = fields[0]
+    for f in fields[1:]:
+        total = total + f
+    return total

@@ -18,6 +18,7 @@ import difflib
 import hashlib
 import importlib
 import importlib.util
+import inspect
 import json
 import math
 import sys
@@ -172,8 +173,11 @@ class ModelDefinition:
     outputs : callable
         ``outputs(structure) -> tuple[Signal, ...]`` in the order of ``y``.
     check : callable
-        ``check(values, structure)`` raises :class:`ParameterError` for constraints
-        across several keys (e.g. film height below the roller radius).
+        ``check(values, structure, workspace)`` (or ``check(values, structure)``) raises
+        :class:`ParameterError` for constraints across several keys (e.g. film height below
+        the roller radius, coils outside the workspace); ``workspace`` is the (n_x, 2)
+        array of state bounds, SI. It also runs on every parameter vertex of a
+        modelling-error study (:meth:`Model.check_vertex`).
     params_file : Path
         The package's validated parameter file.
     feedforward : callable, optional
@@ -187,7 +191,8 @@ class ModelDefinition:
         Parameters that modelling-error studies vary by default (gain vertices,
         simulated plant mismatch); for the milli-roller the paper's eta, R, |m|, |m_a|.
     deviations : str
-        Repository path of the model's notes (equations, deviations, parameters).
+        Repository path of the model's notes (equations, deviations, parameters); None
+        when the model states none (test fixtures); an empty string is a ModelError.
     check_inputs : callable
         ``check_inputs(values)`` raises :class:`ParameterError` for an input vector
         that breaks the model's assumptions (e.g. a non-unit rotation axis).
@@ -208,8 +213,32 @@ class ModelDefinition:
     feedforward: Callable[..., object] | None = None
     scenario: tuple[Signal, ...] = ()
     uncertain: tuple[str, ...] = ()
-    deviations: str = ""
+    deviations: str | None = None
     hardware: Hardware = field(default_factory=Hardware)
+
+    def __post_init__(self):
+        if self.deviations is not None and (
+                not isinstance(self.deviations, str) or not self.deviations.strip()):
+            raise ModelError(received(
+                f"model {self.name} deviations", self.deviations,
+                "the path of the model's notes (e.g. 'docs/model-NAME.md'): every model states "
+                "its equations, choices and deviations somewhere a reader can find them"))
+        for name in self.uncertain:
+            if name not in [p.name for p in self.parameters]:
+                raise _unknown(name, [p.name for p in self.parameters],
+                               f"model {self.name} uncertain ", "parameter", ModelError)
+
+    def run_check(self, values: Mapping[str, float], structure: Mapping[str, int],
+                  workspace: np.ndarray) -> None:
+        """Call :attr:`check` with the workspace if it takes one (three arguments)."""
+        try:
+            n = len(inspect.signature(self.check).parameters)
+        except (TypeError, ValueError):
+            n = 2
+        if n >= 3:
+            self.check(values, structure, np.asarray(workspace, float))
+        else:
+            self.check(values, structure)
 
 
 # --------------------------------------------------------------------------- parameter file
@@ -289,7 +318,7 @@ def validate_config(
     ispecs = {s.name: ParameterSpec(s.name, s.unit, s.description) for s in definition.inputs}
     inputs = {k: ispecs[k].check(f"inputs.{k}", raw["inputs"][k]) for k in inames}
 
-    definition.check(values, structure)
+    definition.run_check(values, structure, workspace)
     definition.check_inputs(inputs)
     return values, structure, workspace, noise, np.array([inputs[k] for k in inames])
 
@@ -422,6 +451,33 @@ class Model:
             i, spec = specs[key]
             th[i] = spec.check(key, value)
         return th
+
+    def check_vertex(self, theta, label: str, delta: float | None = None) -> None:
+        """Validate a modelling-error vertex θ like the parameter file (bounds and ``check``).
+
+        Raises
+        ------
+        ParameterError
+            Naming the vertex (``"eta+ R-"``, each parameter at nominal × (1 ± Δ)), the
+            offending key, the vertex value and its nominal value.
+        """
+        th = np.asarray(theta, float).ravel()
+        where = f"parameter vertex {label!r}" + (f" (Δ = {delta:g})" if delta is not None
+                                                  else "")
+        for i, spec in enumerate(self.parameters):
+            try:
+                spec.check(f"parameters.{spec.name}", float(th[i]))
+            except ParameterError as exc:
+                nominal = float(self.theta_nominal[i])
+                ratio = th[i] / nominal if nominal else float("nan")
+                raise ParameterError(
+                    f"{where}: {exc} (nominal {nominal:g} x {ratio:.3g}); reduce delta or "
+                    f"leave {spec.name} out of vary") from None
+        try:
+            self.definition.run_check(self.theta_dict(th), self.structure, self.workspace)
+        except ParameterError as exc:
+            raise ParameterError(f"{where}: {exc}; reduce delta or leave the parameter out "
+                                 "of vary") from None
 
     def theta_dict(self, theta=None) -> dict[str, float]:
         th = self.theta_nominal if theta is None else np.asarray(theta, float).ravel()

@@ -286,11 +286,11 @@ def parameter_vertices(model, vary: Sequence[str], delta: float):
         for signs in itertools.product((-1.0, 1.0), repeat=len(idx)):
             th = th0.copy()
             th[idx] *= 1.0 + delta * np.array(signs)
-            overrides = {n: float(th[i]) for n, i in zip(vary, idx, strict=True)}
-            model.theta_vector(**overrides)  # validates each value against its spec
+            label = " ".join(f"{n}{'+' if s > 0 else '-'}"
+                             for n, s in zip(vary, signs, strict=True))
+            model.check_vertex(th, label, delta)  # bounds and the model's check, by vertex
             thetas.append(th)
-            labels.append(" ".join(f"{n}{'+' if s > 0 else '-'}"
-                                   for n, s in zip(vary, signs, strict=True)))
+            labels.append(label)
     return np.array(thetas), tuple(labels)
 
 
