@@ -197,7 +197,8 @@ def test_exact_model_plant_follows_straight_csv_reference(model, tmp_path):
     f.write_text("t,x,y\n0,-10,0\n4,10,0\n")
     ref = refs.reference_from_csv(model, f)
     assert ref.duration == pytest.approx(4.0)
-    np.testing.assert_allclose(ref.r[:, 0], 0.0, atol=1e-12)
+    # the heading steers toward the path: 1e-15 m of round-off in y is ~1e-12 rad
+    np.testing.assert_allclose(ref.r[:, 0], 0.0, atol=1e-9)
     p = sim.simulate_plant(model, ref, ref.xbar[0])
     assert p.x[-1, 0] - p.x[0, 0] > 5e-3                 # moved along +x
     assert abs(p.x[-1, 1]) < 0.2 * (p.x[-1, 0] - p.x[0, 0])
@@ -399,3 +400,74 @@ def test_cli_reruns_into_its_own_output_but_not_a_foreign_folder(tmp_path, capsy
     assert main(args + [str(foreign)]) == 2
     assert "did not write" in capsys.readouterr().err
     assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
+
+
+# --------------------------------------------------------------------------- issue 12
+@pytest.mark.parametrize("kind, start, within_mm", [("circle", IC2, 0.25),
+                                                    ("square", (-9e-3, 9e-3), 0.45),
+                                                    ("sine", (0.0, 0.0), 0.05)])
+def test_nominal_plant_follows_its_reference_and_the_reference_its_shape(model, kind, start,
+                                                                         within_mm):
+    """The reference is the nominal model's own path steered along the shape: at Δ = 0 the
+    plant is on it (only the sensing instant between two ticks separates them, µm), and
+    the reference stays within a stated distance of the named shape."""
+    ref = refs.make_reference(model, kind, start, duration=20.0)
+    p = sim.simulate_plant(model, ref, ref.xbar[0])
+    d_tick = np.linalg.norm(p.x_act - ref.xbar, axis=1)
+    assert d_tick.max() < 1e-12                        # same f, same integrator, same U
+    assert np.linalg.norm(p.x - p.xbar, axis=1).mean() < 0.1e-3
+    to_shape = ref.path_distance()
+    assert to_shape.max() < within_mm * 1e-3
+    travelled = np.linalg.norm(np.diff(ref.xbar, axis=0), axis=1).sum()
+    assert travelled > 50e-3                           # it goes round, not stuck
+
+
+def test_modelling_error_alone_moves_the_plant_off_the_reference(model):
+    ref = refs.make_reference(model, "circle", IC2, duration=20.0)
+    off = []
+    for d in (0.1, 0.2):
+        p = sim.simulate_plant(model, ref, ref.xbar[0],
+                               theta_plant=sim.perturbed_theta(model, d, ["eta"]))
+        off.append(np.linalg.norm(p.x - p.xbar, axis=1).mean())
+    assert 0.1e-3 < off[0] < off[1]
+
+
+@pytest.mark.parametrize("ic", [(-5e-3, 5e-3), (-3e-3, 3e-3)])
+@pytest.mark.parametrize("delta", [0.1, 0.2])
+def test_reference_scheduled_observer_holds_under_modelling_error(model, ic, delta):
+    """Eq. (13) as written (L at x̄) from the Fig. 4 starts, observer at (0, 0): MAE < 3 mm."""
+    o = sim.SimulationOptions(ic_m=ic, delta=delta, seeds=1, duration_s=30.0,
+                              estimators=("observer",))
+    js = sim.run(model, None, o).to_json()
+    assert js["estimators"]["observer"]["aggregate"]["mae_mm"]["mean"] < 3.0
+    assert js["plant"]["mean_deviation_from_reference_mm"] > 0.5   # the error is real
+
+
+def test_delta_sides_come_from_what_h_depends_on(model):
+    """The split is derived from the symbolic h (not from names): the milli-roller's h
+    depends on m_r only; a model whose h depends on nothing uncertain has an empty h side."""
+    assert sim.parameter_sides(model, model.definition.uncertain) == {
+        "h": ["m_r"], "f": ["eta", "R", "m_a"]}
+    o = sim.SimulationOptions(delta_on="f")
+    assert o.delta_params_for(model) == ["eta", "R", "m_a"]
+    helical = wb.load_model("helical")
+    sides = sim.parameter_sides(helical, helical.definition.uncertain)
+    assert sorted(sides["h"] + sides["f"]) == sorted(helical.definition.uncertain)
+    with pytest.raises(wb.ParameterError, match="delta_on"):
+        sim.SimulationOptions(delta_on="g")
+
+
+def test_noise_bound_predicts_the_lm_and_the_averaging_count(model, pinv):
+    """LM: the per-sample bound (HᵀH/r)⁻¹ is its error (within 10 %); the pinv observer at
+    5 1/s averages (2 − λT_s)/(λT_s) = 375 samples at 0.94 kHz."""
+    ref = refs.make_reference(model, "circle", IC2, duration=6.0)
+    sensors = sim.SensorModel(noise_std=10e-6, earth_field=EARTH)
+    r = _run(model, ref, pinv, estimators=["lm"], sensors=sensors, seeds=(0,))
+    est = es.build_estimators(model, pinv, r.plant.Ts, r.plant.seg_dt.shape[1])
+    b = es.noise_bound(est, r.plant, sensors.noise_std ** 2 + sensors.quantum ** 2 / 12)
+    lm = r.metrics["lm"][0].mae_xy
+    np.testing.assert_allclose(b["lm"]["mae_xy_m"], lm, rtol=0.1)
+    assert b["observer"]["rate_per_s"] == pytest.approx(5.0, rel=0.05)
+    assert b["observer"]["n_eff"] == pytest.approx(375, rel=0.05)
+    assert 10 < b["ekf"]["n_eff"] < 10_000
+    assert b["observer"]["mae_xy_m"][0] < b["lm"]["mae_xy_m"][0] / 15

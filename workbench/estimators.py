@@ -11,6 +11,7 @@ discretisation of f (:class:`EstimatorOptions`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
@@ -315,3 +316,81 @@ def run_estimator(est: EstimatorSet, name: str, plant: PlantRun, z: np.ndarray,
     if name == "observer":                           # estimate at t_k: before using z_k
         X = np.concatenate([x0.T[:, None, :], X[:, :-1, :]], axis=1)
     return X[0] if single else X
+
+
+# =========================================================================== noise-limited bound
+def noise_bound(est: EstimatorSet, plant: PlantRun, noise_var: float,
+                max_points: int = 400) -> dict[str, dict]:
+    """The per-axis MAE that the sensor noise alone leaves each estimator, m.
+
+    With J_k = H_kᵀH_k / r the Fisher information of one sample (H = ∂h/∂x at the true
+    state and ū, r the noise variance incl. quantisation), the per-sample bound is
+    C_k = J_k⁻¹ (the LM's covariance). An estimator that averages N_eff samples has
+    covariance C / N_eff:
+
+    * LM: N_eff = 1, P = mean_k C_k.
+    * Observer (13): the error obeys e⁺ = A_k e + T_s L_k n, A_k = I + T_s(F_k − L_k H_k);
+      with λ the slowest decay rate of L H − F (mean over the run) the steady covariance is
+      P = T_s² mean_k(r L_k L_kᵀ) / (1 − (1 − λT_s)²). For L = λ(HᵀH)⁻¹Hᵀ this is
+      P = C λT_s/(2 − λT_s), i.e. N_eff = (2 − λT_s)/(λT_s) ≈ 2/(λT_s): 375 samples at
+      λ = 5 1/s and 0.94 kHz.
+    * EKF: the steady gain of its own Riccati recursion for a random walk,
+      P⁻ = P + Q, P = (P⁻⁻¹ + J̄)⁻¹, Q = (σ_v T_s)² I, with the run's mean information J̄;
+      its error from the noise alone is S = A S Aᵀ + P J̄ P with A = I − P J̄ (P itself
+      also counts the assumed Q, which an exact plant does not have).
+
+    The per-axis MAE of a zero-mean Gaussian error is √(2/π)·√P_ii; the value per
+    estimator is the mean over up to ``max_points`` samples of the run (LM, observer) or
+    from J̄ (EKF).
+
+    Returns
+    -------
+    dict
+        estimator -> {"mae_xy_m": [x, y], "n_eff": N_eff (trace ratio to mean C)}.
+    """
+    model, Ts = est.model, est.Ts
+    x, u, th = model.x, model.u, model.theta
+    K = len(plant.t)
+    idx = np.unique(np.linspace(0, K - 1, min(K, max_points)).astype(int))
+    n = len(idx)
+    jac = ca.Function("HF", [x, u, th], [ca.jacobian(model.h(x, u, th), x),
+                                         ca.jacobian(model.f(x, u, th), x)])
+    xs, us = plant.x[idx].T, plant.u_obs[idx].T
+    H, F = jac.map(n)(xs, us, plant.theta_obs)
+    ny, nx = model.n_y, model.n_x
+    H = np.array(H).reshape(ny, n, nx).transpose(1, 0, 2)          # (n, n_y, n_x)
+    F = np.array(F).reshape(nx, n, nx).transpose(1, 0, 2)
+    J = np.einsum("kyi,kyj->kij", H, H) / noise_var
+    C = np.linalg.inv(J)
+    Cm = C.mean(axis=0)
+    c = math.sqrt(2 / math.pi)
+    out = {"lm": {"mae_xy_m": (c * np.sqrt(np.diagonal(C, axis1=1, axis2=2))[:, :2]).mean(0),
+                  "n_eff": 1.0}}
+    at = plant.xbar[idx].T if est.options.schedule == "reference" else xs
+    L = np.array(est.gain.L.map(n)(at, us, plant.theta_obs)).reshape(nx, n, ny).transpose(1, 0, 2)
+    lam = np.linalg.eigvals(np.einsum("kiy,kyj->kij", L, H) - F).real.min(axis=1).mean()
+    LL = noise_var * np.einsum("kiy,kjy->kij", L, L)
+    if lam > 0 and lam * Ts < 2:
+        P = Ts**2 * LL / (1 - (1 - lam * Ts) ** 2)
+        out["observer"] = {
+            "mae_xy_m": (c * np.sqrt(np.diagonal(P, axis1=1, axis2=2))[:, :2]).mean(0),
+            "n_eff": float(np.trace(Cm) / np.trace(P.mean(axis=0))), "rate_per_s": float(lam)}
+    else:  # not contracting on average: no steady noise level
+        out["observer"] = {"mae_xy_m": np.full(2, np.nan), "n_eff": float("nan"),
+                           "rate_per_s": float(lam)}
+    Jm = J.mean(axis=0)
+    Q = (est.options.ekf_velocity_std * Ts) ** 2 * np.eye(nx)
+    P = Cm.copy()
+    for _ in range(100000):
+        Pn = np.linalg.inv(np.linalg.inv(P + Q) + Jm)
+        if np.abs(Pn - P).max() <= 1e-9 * np.abs(P).max():
+            P = Pn
+            break
+        P = Pn
+    # the filter's own P also carries the random-walk Q that the exact plant does not have:
+    # the noise-only error of its steady gain K H = P J̄ obeys S = A S Aᵀ + P J̄ P, A = I − P J̄
+    A = np.eye(nx) - P @ Jm
+    S = np.linalg.solve(np.eye(nx * nx) - np.kron(A, A), (P @ Jm @ P).ravel()).reshape(nx, nx)
+    out["ekf"] = {"mae_xy_m": c * np.sqrt(np.diag(S))[:2],
+                  "n_eff": float(np.trace(np.linalg.inv(Jm)) / np.trace(S))}
+    return {k: {**v, "mae_xy_m": [float(a) for a in v["mae_xy_m"]]} for k, v in out.items()}

@@ -1,7 +1,11 @@
-"""References: planar trajectories that the feed-forward law U(x̄, r, θ) follows.
+"""References: the paths the nominal model follows under its feed-forward law U(x̄, r, θ).
 
 A :class:`Reference` holds the reference state x̄ and the scenario coordinates r of the
-feed-forward law at every actuation tick. References are planar paths in the first two
+feed-forward law at every actuation tick. x̄ is not the named shape itself but the path
+the *nominal* model follows when its heading is steered toward a look-ahead point of the
+shape (:func:`follow_path`), so that the nominal plant follows x̄ exactly and every
+plant-reference offset comes from a modelling error; the shape is kept beside it
+(:attr:`Reference.path`, :func:`path_distance`). References are planar paths in the first two
 states; the scenario coordinates are filled by their *role* (:attr:`Signal.role`), never
 by their name: the ``"heading"`` coordinate is the direction of the path, further
 ``"direction"`` angles are held at 0, and the ``"phase"`` coordinate (if the model has
@@ -17,9 +21,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 
 from .errors import ModelError, ParameterError, received
+from .estimators import horizons
 from .model import Model
 
 SCENARIOS: tuple[str, ...] = ("circle", "square", "sine")
@@ -39,12 +45,19 @@ class Reference:
     r : ndarray, shape (N, n_r)
         Scenario coordinates of the feed-forward law U(x̄, r, θ) (see
         :func:`scenario_coordinates`).
+    path : ndarray, shape (M, 2) or None
+        The desired (named) path the reference was steered along, m.
     """
 
     name: str
     t: np.ndarray
     xbar: np.ndarray
     r: np.ndarray
+    path: np.ndarray | None = None
+
+    def path_distance(self) -> np.ndarray | None:
+        """Distance of the reference to its named path at up to 4000 instants, m."""
+        return None if self.path is None else path_distance(self.xbar, self.path)
 
     @property
     def rate(self) -> float:
@@ -157,10 +170,122 @@ def _in_workspace(model: Model, pts: np.ndarray, what: str) -> None:
             f"y in [{ws[1, 0] * 1e3:g}, {ws[1, 1] * 1e3:g}] mm"))
 
 
+def path_distance(points: np.ndarray, path: np.ndarray, max_points: int = 4000) -> np.ndarray:
+    """Distance of each point (N, 2) to the polyline ``path`` (M, 2), m.
+
+    At most ``max_points`` evenly spaced points are evaluated (the returned array has
+    their distances): enough for a mean and a maximum over a smooth trajectory.
+    """
+    pts = np.asarray(points, float)[:, :2]
+    pts = pts[np.unique(np.linspace(0, len(pts) - 1, min(len(pts), max_points)).astype(int))]
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    L2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-30)
+    out = np.empty(len(pts))
+    for i in range(0, len(pts), 500):  # chunks of 500 x M segments
+        q = pts[i:i + 500, None, :]
+        tt = np.clip(np.einsum("nmj,mj->nm", q - a, ab) / L2, 0.0, 1.0)
+        d = q - (a + tt[..., None] * ab)
+        out[i:i + 500] = np.sqrt(np.einsum("nmj,nmj->nm", d, d).min(axis=1))
+    return out
+
+
+def _clean_path(path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The polyline without repeated points and its cumulative arc length (M,), m."""
+    keep = np.concatenate([[True], np.hypot(*np.diff(path, axis=0).T) > 1e-12])
+    path = path[keep]
+    return path, np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+
+
+def _pursuit_step(model: Model, path: np.ndarray, closed: bool, lookahead: float,
+                  dt: float) -> ca.Function:
+    """One actuation tick of the nominal model steered toward a look-ahead point.
+
+    State z = (x̄, σ): the reference state and the arc length of its projection on the
+    path. The heading ψ points from x̄ toward the path point at σ + ``lookahead``; the
+    input u = U(x̄, r(ψ, φ), θ) is held over the tick and x̄ advances by the same
+    explicit midpoint step as the plant (:func:`workbench.simulation.simulate_plant`).
+    σ advances by the tangential speed plus a correction toward the projection
+    (rate :data:`PROGRESS_RATE`).
+    """
+    path, s = _clean_path(path)
+    total = float(s[-1])
+    px = ca.interpolant("path_x", "linear", [s], path[:, 0])
+    py = ca.interpolant("path_y", "linear", [s], path[:, 1])
+
+    def at(q):
+        # a loop wraps; an open path continues along its last segment past its end
+        q = q - total * ca.floor(q / total) if closed else ca.fmax(q, 0.0)
+        return ca.vertcat(px(q), py(q))
+
+    ih, ip = check_scenario(model)
+    z = ca.MX.sym("z", model.n_x + 1)
+    phase = ca.MX.sym("phase")
+    th = ca.MX.sym("theta", model.theta.shape[0])
+    x, sig = z[:model.n_x], z[model.n_x]
+    d = at(sig + lookahead) - x[:2]
+    r = [ca.MX(0.0)] * len(model.scenario)
+    r[ih] = ca.atan2(d[1], d[0])
+    if ip is not None:
+        r[ip] = phase
+    r = ca.vertcat(*r)
+    u = model.U(x, r, th)
+    x_next = x + dt * model.f(x + dt / 2 * model.f(x, u, th), u, th)
+    eps = min(0.2e-3, total / 20)
+    tan = at(sig + eps) - at(sig - eps)
+    tan = tan / ca.norm_2(tan)
+    v = (x_next[:2] - x[:2]) / dt
+    sig_next = sig + dt * (ca.dot(tan, v) + PROGRESS_RATE * ca.dot(tan, x[:2] - at(sig)))
+    return ca.Function("pursuit_step", [z, phase, th], [ca.vertcat(x_next, sig_next), r],
+                       ["z", "phase", "theta"], ["z_next", "r"])
+
+
+#: Rate at which the reference's path coordinate σ is pulled onto the projection, 1/s.
+PROGRESS_RATE = 20.0
+#: Default look-ahead distance of the steering toward the named path, m.
+LOOKAHEAD = 1.0e-3
+
+
+def follow_path(model: Model, name: str, path: np.ndarray, t: np.ndarray, *, closed: bool,
+                frequency: float, lookahead: float = LOOKAHEAD, theta=None) -> Reference:
+    """The path the *nominal* model follows under its feed-forward, steered along ``path``.
+
+    At every actuation tick the heading points from the reference state toward the point
+    ``lookahead`` ahead (along the path) of its projection, the phase is 2π·frequency·t,
+    and the reference advances by the model's own f under u = U(x̄, r, θ) (the plant's
+    integrator): with the nominal parameters the plant follows x̄ exactly, and every
+    plant-reference offset is caused by a modelling error.
+
+    Parameters
+    ----------
+    path : (M, 2) m
+        The desired (named) path, starting at the initial position.
+    t : (N,) s
+        Actuation instants (uniform, from 0).
+    closed : bool
+        The path is a loop (traversed again and again) or open (past its end the target
+        continues along its last segment).
+    """
+    if not (math.isfinite(lookahead) and lookahead > 0):
+        raise ParameterError(received("lookahead", lookahead, "a look-ahead distance > 0 in m"))
+    th = model.theta_nominal if theta is None else np.asarray(theta, float)
+    dt = float(t[1] - t[0])
+    step = _pursuit_step(model, path, closed, lookahead, dt)
+    x0 = planar_state(model, path[0])[0]
+    z0 = np.concatenate([x0, [0.0]])[:, None]
+    phase = (2 * np.pi * frequency * t)[None, :]
+    Z, r = horizons({}, "reference", step, 1, len(t), 1, z0, [phase], [th])
+    xbar = np.hstack([z0[:model.n_x], Z[:model.n_x, :-1]]).T
+    if not np.isfinite(xbar).all():
+        raise ModelError(f"model {model.name}: the nominal model does not follow the {name} "
+                         "path (non-finite reference state)")
+    return Reference(name, t, xbar, r.T, np.asarray(path, float)[:, :2])
+
+
 def make_reference(model: Model, kind: str, start: Sequence[float], *, duration: float = 60.0,
-                   size: float | None = None, speed: float | None = None,
+                   size: float | None = None, lookahead: float = LOOKAHEAD,
                    frequency: float = 1.0, rate: float = 2000.0) -> Reference:
-    """A built-in reference through ``start`` at constant speed, sampled at ``rate``.
+    """A built-in shape through ``start``, followed by the nominal model (:func:`follow_path`).
 
     Parameters
     ----------
@@ -175,9 +300,8 @@ def make_reference(model: Model, kind: str, start: Sequence[float], *, duration:
         Length, s.
     size : float, optional
         Shape size, m.
-    speed : float, optional
-        Reference speed, m/s; default :func:`nominal_speed` at the start along the
-        first heading (the nominal roller's own phase-averaged speed there).
+    lookahead : float
+        Look-ahead distance of the steering along the shape, m.
     frequency : float
         Actuator rotation frequency |Ω|/2π, Hz (phase = 2π·frequency·t).
     rate : float
@@ -198,32 +322,20 @@ def make_reference(model: Model, kind: str, start: Sequence[float], *, duration:
     centre = model.workspace[:2].mean(axis=1)
     path = shape_path(kind, start, centre, size)
     _in_workspace(model, path, f"{kind} reference")
-    seg = np.hypot(*np.diff(path, axis=0).T)
-    s_path = np.concatenate([[0.0], np.cumsum(seg)])
-    if speed is None:
-        d0 = path[1] - path[0]
-        speed = nominal_speed(model, start, math.atan2(d0[1], d0[0]))
-    if not (math.isfinite(speed) and speed > 0):
-        raise ParameterError(received("speed", speed, "a reference speed > 0 in m/s"))
-    t = np.arange(int(round(duration * rate))) / rate
-    s = np.mod(speed * t, s_path[-1])
-    xbar = np.column_stack([np.interp(s, s_path, path[:, 0]), np.interp(s, s_path, path[:, 1])])
-    # heading along the path tangent at s (not the chord between samples: at the wrap
-    # of a closed path the chord is still the tangent)
-    k = np.clip(np.searchsorted(s_path, s, side="right") - 1, 0, len(seg) - 1)
-    tang = path[k + 1] - path[k]
-    r = scenario_coordinates(model, np.arctan2(tang[:, 1], tang[:, 0]),
-                             2 * np.pi * frequency * t)
-    return Reference(kind, t, planar_state(model, xbar), r)
+    t = np.arange(max(int(round(duration * rate)), 2)) / rate
+    return follow_path(model, kind, path, t, closed=True, frequency=frequency,
+                       lookahead=lookahead)
 
 
 def reference_from_csv(model: Model, path: str | Path, *, duration: float | None = None,
-                       frequency: float = 1.0, rate: float = 2000.0) -> Reference:
+                       frequency: float = 1.0, rate: float = 2000.0,
+                       lookahead: float = LOOKAHEAD) -> Reference:
     """A reference from a CSV file with a header naming ``t`` (s), ``x`` and ``y`` (mm).
 
-    The samples are interpolated linearly onto the actuation grid; the heading is the
-    direction from the reference position toward the next CSV point. The run lasts
-    the CSV's span (or ``duration`` s if shorter).
+    The CSV points are the desired path (an open polyline); the reference is the path the
+    nominal model follows along it (:func:`follow_path`; past the last point it goes on
+    along the last segment). The run lasts the CSV's span (or ``duration`` s if shorter): the
+    times set the length of the run, not the pace (the roller rolls at its own speed).
 
     Raises
     ------
@@ -261,11 +373,5 @@ def reference_from_csv(model: Model, path: str | Path, *, duration: float | None
     span = float(tt[-1])
     dur = span if duration is None else min(float(duration), span)
     t = np.arange(max(int(math.floor(dur * rate)), 2)) / rate
-    xbar = np.column_stack([np.interp(t, tt, pts[:, 0]), np.interp(t, tt, pts[:, 1])])
-    # heading toward the next CSV point
-    k = np.clip(np.searchsorted(tt, t, side="right"), 1, len(tt) - 1)
-    d = pts[k] - xbar
-    close = np.hypot(d[:, 0], d[:, 1]) < 1e-12
-    d[close] = (pts[k] - pts[k - 1])[close]
-    r = scenario_coordinates(model, np.arctan2(d[:, 1], d[:, 0]), 2 * np.pi * frequency * t)
-    return Reference(p.stem, t, planar_state(model, xbar), r)
+    return follow_path(model, p.stem, pts, t, closed=False, frequency=frequency,
+                       lookahead=lookahead)

@@ -51,12 +51,14 @@ from .estimators import (
     build_estimators,
     check_estimators,
     horizons,
+    noise_bound,
     run_estimator,
 )
 from .gainlaws import Gain, check_gain, pinv_gain
 from .io import jsonable, read_toml
 from .model import Model
 from .references import (
+    LOOKAHEAD,
     SCENARIOS,
     Reference,
     check_scenario,
@@ -244,6 +246,22 @@ def perturbed_theta(model: Model, delta: float, names: Sequence[str],
     return th
 
 
+def parameter_sides(model: Model, names: Sequence[str]) -> dict[str, list[str]]:
+    """Split parameters by where they act: ``"h"`` those the measurement h depends on
+    (symbolically, on any output), ``"f"`` the others (they act through f or U only)."""
+    y = model.h_full_expr
+    out: dict[str, list[str]] = {"h": [], "f": []}
+    for n in names:
+        side = "h" if ca.depends_on(y, model.theta[model.parameter_index(n)]) else "f"
+        out[side].append(n)
+    return out
+
+
+#: Where a modelling error acts: every parameter named, or only the h- or f-side ones
+#: (:func:`parameter_sides`).
+DELTA_SIDES = ("all", "h", "f")
+
+
 @dataclass(frozen=True)
 class PlantRun:
     """The true motion and the noiseless sensor data at the sensing instants.
@@ -421,8 +439,14 @@ class SimulationResult:
         """Configuration, the plant's deviation from the reference and the metrics of every
         estimator per seed and aggregated (lengths in mm)."""
         dev = np.linalg.norm(self.plant.x[:, :2] - self.plant.xbar[:, :2], axis=1) * 1e3
+        ref = self.plant.reference
+        to_path = ref.path_distance()
         return {
             "config": self.config,
+            "reference": None if to_path is None else {
+                "name": ref.name,
+                "mean_distance_to_path_mm": float(to_path.mean() * 1e3),
+                "max_distance_to_path_mm": float(to_path.max() * 1e3)},
             "plant": {"mean_deviation_from_reference_mm": float(dev.mean()),
                       "max_deviation_from_reference_mm": float(dev.max()),
                       "path_length_mm": float(np.linalg.norm(
@@ -648,14 +672,19 @@ class SimulationOptions:
         Run length, s.
     frequency_hz : float
         Actuator rotation frequency |Ω|/2π, Hz (the phase coordinate advances 2π·f·t).
-    speed_m_s : float or None
-        Reference speed, m/s; None: the nominal model's phase-averaged speed at the start.
+    lookahead_m : float
+        Look-ahead distance of the reference's steering along the named path, m
+        (:func:`~workbench.references.follow_path`).
     size_m : float or None
         Circle diameter / square side / sine span, m; None: 20 / 28 / 20 mm.
     delta : float
         Modelling error: the plant's ``delta_params`` are (1 + delta) times the observer's.
     delta_params : tuple of str or None
         Parameters carrying the modelling error; None: the model's ``uncertain`` ones.
+    delta_on : {"all", "h", "f"}
+        Of those, all, or only those the measurement h depends on (``"h"``), or only the
+        others (``"f"``: they act through f or the feed-forward), see
+        :func:`parameter_sides`.
     seeds, seed0 : int
         Number of Monte Carlo seeds and the first one (seeds seed0, seed0 + 1, ...).
     noise_std_T : float
@@ -689,10 +718,11 @@ class SimulationOptions:
     xhat0_m: tuple[float, ...] = (0.0, 0.0)
     duration_s: float = 60.0
     frequency_hz: float = 1.0
-    speed_m_s: float | None = None
+    lookahead_m: float = LOOKAHEAD
     size_m: float | None = None
     delta: float = 0.0
     delta_params: tuple[str, ...] | None = None
+    delta_on: Literal["all", "h", "f"] = "all"
     seeds: int = 5
     seed0: int = 0
     noise_std_T: float = 10e-6
@@ -728,12 +758,13 @@ class SimulationOptions:
         _pair("xhat0_m", self.xhat0_m, "m")
         positive = {"duration_s": "s", "sensing_rate_hz": "Hz", "actuation_rate_hz": "Hz",
                     "gain_rate_per_s": "1/s", "ekf_velocity_std_m_s": "m/s",
-                    "ekf_p0_std_m": "m", "threshold_m": "m", "window_s": "s"}
+                    "ekf_p0_std_m": "m", "threshold_m": "m", "window_s": "s",
+                    "lookahead_m": "m"}
         for key, unit in positive.items():
             v = getattr(self, key)
             if not (_finite(v) and v > 0):
                 raise ParameterError(received(key, v, f"a number > 0 in {unit}"))
-        for key, unit in {"speed_m_s": "m/s", "size_m": "m", "saturation_T": "T"}.items():
+        for key, unit in {"size_m": "m", "saturation_T": "T"}.items():
             v = getattr(self, key)
             if v is not None and not (_finite(v) and v > 0):
                 raise ParameterError(received(key, v, f"a number > 0 in {unit}, or none"))
@@ -754,6 +785,8 @@ class SimulationOptions:
                 and all(isinstance(n, str) for n in self.delta_params)):
             raise ParameterError(received("delta_params", self.delta_params,
                                           "parameter names, or none for the model's uncertain"))
+        if self.delta_on not in DELTA_SIDES:
+            raise ParameterError(received("delta_on", self.delta_on, "'all', 'h' or 'f'"))
         for key, low in (("seeds", 1), ("seed0", 0), ("lm_iterations", 1)):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
@@ -794,11 +827,10 @@ class SimulationOptions:
         return tuple(range(self.seed0, self.seed0 + self.seeds))
 
     def delta_params_for(self, model: Model) -> list[str]:
-        """``delta_params``, or the model's uncertain parameters (milli-roller: eta, R, m_r,
-        m_a)."""
-        if self.delta_params is None:
-            return list(model.definition.uncertain)
-        return list(self.delta_params)
+        """``delta_params`` (or the model's uncertain parameters) on the side ``delta_on``."""
+        names = list(model.definition.uncertain if self.delta_params is None
+                     else self.delta_params)
+        return delta_params_on(model, names, self.delta_on)
 
 
 @dataclass(frozen=True)
@@ -834,7 +866,7 @@ class Section3Options(SimulationOptions):
 
     As :class:`SimulationOptions`; each case sets its own scenario, initial position,
     noise and modelling error (``scenario``, ``ic_m``, ``noise_std_T``, ``delta``,
-    ``speed_m_s``, ``size_m`` are unused) and the estimators start at the workspace centre.
+    ``size_m`` are unused) and the estimators start at the workspace centre.
 
     Attributes
     ----------
@@ -853,16 +885,24 @@ class Section3Options(SimulationOptions):
             raise ParameterError(received("quick", self.quick, "true or false"))
 
 
+def delta_params_on(model: Model, names: Sequence[str], side: str) -> list[str]:
+    """``names`` (all), or those on one side of :func:`parameter_sides`."""
+    for n in names:
+        model.parameter_index(n)
+    return list(names) if side == "all" else parameter_sides(model, names)[side]
+
+
 def build_reference(model: Model, options: SimulationOptions) -> Reference:
     """The reference of ``options``: a built-in shape from ``ic_m`` or the CSV file."""
     if options.scenario in SCENARIOS:
         ic = DEFAULT_IC_M if options.ic_m is None else options.ic_m
         return make_reference(model, options.scenario, np.array(ic),
                               duration=options.duration_s, size=options.size_m,
-                              speed=options.speed_m_s, frequency=options.frequency_hz,
+                              lookahead=options.lookahead_m, frequency=options.frequency_hz,
                               rate=options.actuation_rate_hz)
     return reference_from_csv(model, options.scenario, duration=options.duration_s,
-                              frequency=options.frequency_hz, rate=options.actuation_rate_hz)
+                              frequency=options.frequency_hz, rate=options.actuation_rate_hz,
+                              lookahead=options.lookahead_m)
 
 
 class _Bar:
@@ -962,7 +1002,8 @@ def run_roa(model: Model, gain: Gain | None = None, options: RoaOptions = RoaOpt
 #: parameter file; see :func:`section3_cases`).
 SECTION3_FILE = "section3.toml"
 _CASE_FLAGS = ("all_estimators", "first_seed_only", "optional")
-_CASE_KEYS = ("id", "figure", "scenario", "ic", "noise_T", "delta", "paper", *_CASE_FLAGS)
+_CASE_KEYS = ("id", "figure", "scenario", "ic", "noise_T", "delta", "paper", "delta_on",
+              "note", *_CASE_FLAGS)
 
 
 def load_section3_cases(path: str | Path) -> list[dict]:
@@ -971,7 +1012,10 @@ def load_section3_cases(path: str | Path) -> list[dict]:
     The file holds ``[initial_conditions]`` (name = [x, y], m) and one ``[[case]]`` table
     per case with ``id``, ``figure``, ``scenario`` (a built-in shape), ``ic`` (a name of
     ``initial_conditions``), ``noise_T`` (T), ``delta``, optionally ``paper`` (what the
-    paper reports, e.g. ``mae_xy_mm = [x, y]``) and the flags ``all_estimators`` (run
+    paper reports, e.g. ``mae_xy_mm = [x, y]``), ``delta_on`` (``"all"``, ``"h"`` or
+    ``"f"``: which of the modelling-error parameters carry ``delta``, see
+    :func:`parameter_sides`; default all), ``note`` (a remark) and the flags
+    ``all_estimators`` (run
     every estimator; else the observer only), ``first_seed_only`` and ``optional``
     (skipped by a quick run), all false by default.
 
@@ -979,7 +1023,8 @@ def load_section3_cases(path: str | Path) -> list[dict]:
     -------
     list of dict
         One per case, in file order, SI units. Keys: id, figure, scenario, ic (tuple, m),
-        ic_name, noise (T), delta, paper, all_estimators, first_seed_only, optional.
+        ic_name, noise (T), delta, delta_on, note, paper, all_estimators, first_seed_only,
+        optional.
 
     Raises
     ------
@@ -1021,14 +1066,20 @@ def load_section3_cases(path: str | Path) -> list[dict]:
         paper = c.get("paper", {})
         if not isinstance(paper, dict):
             raise ParameterError(received(f"{where}.paper", paper, "a table of reported values"))
+        delta_on = c.get("delta_on", "all")
+        if delta_on not in DELTA_SIDES:
+            raise ParameterError(received(f"{where}.delta_on", delta_on, "'all', 'h' or 'f'"))
+        note = c.get("note", "")
+        if not isinstance(note, str):
+            raise ParameterError(received(f"{where}.note", note, "a string"))
         flags = {k: c.get(k, False) for k in _CASE_FLAGS}
         for k, v in flags.items():
             if not isinstance(v, bool):
                 raise ParameterError(received(f"{where}.{k}", v, "true or false"))
         out.append(dict(id=c["id"], figure=c["figure"], scenario=c["scenario"],
                         ic=tuple(float(v) for v in ics[c["ic"]]), ic_name=c["ic"],
-                        noise=float(c["noise_T"]), delta=float(c["delta"]), paper=dict(paper),
-                        **flags))
+                        noise=float(c["noise_T"]), delta=float(c["delta"]), delta_on=delta_on,
+                        note=note, paper=dict(paper), **flags))
     ids = [c["id"] for c in out]
     if len(set(ids)) != len(ids):
         raise ParameterError(received(f"{p}: case ids", ids, "unique ids"))
@@ -1098,9 +1149,11 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
 
     Every case runs the observer (all of ``options.estimators`` where the case says
     ``all_estimators``) on ``options.seeds`` seeds (the first only where it says
-    ``first_seed_only``), estimators starting at the workspace centre. Cases that share
+    ``first_seed_only``), estimators starting at ``options.xhat0_m``. Cases that share
     a trajectory, initial position and modelling error share the plant; cases that also
-    share the noise share the results.
+    share the noise share the results. Each row also carries the noise-limited bound of
+    every estimator it ran (:func:`~workbench.estimators.noise_bound`, on the case's
+    plant and noise).
     """
     t0 = time.perf_counter()
     model, gain = _gain_for(model, gain, options)
@@ -1110,6 +1163,7 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
     sensors0 = options.sensors
     opts = options.estimator_options
     dparams = options.delta_params_for(model)
+    xhat0 = planar_state(model, options.xhat0_m)[0]
     mopts = options.metric_options
     plants: dict = {}
     done: dict = {}
@@ -1120,15 +1174,19 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
     with _Bar(progress, n_runs, "section III") as bar:
         for c in cases:
             ic = tuple(c["ic"])
-            key = (c["scenario"], ic, c["noise"], c["delta"])
+            side = c.get("delta_on", "all")
+            cparams = delta_params_on(model, dparams, side)
+            key = (c["scenario"], ic, c["noise"], c["delta"], side)
             ests = names if c.get("all_estimators") else ("observer",)
-            pkey = (c["scenario"], ic, c["delta"])
+            pkey = (c["scenario"], ic, c["delta"], side)
             if pkey not in plants:
                 ref = make_reference(model, c["scenario"], ic, duration=options.duration_s,
                                      frequency=options.frequency_hz,
+                                     lookahead=options.lookahead_m,
                                      rate=options.actuation_rate_hz)
-                thp = perturbed_theta(model, c["delta"], dparams)
-                plants[pkey] = simulate_plant(model, ref, ic, theta_plant=thp, sensors=sensors0,
+                thp = perturbed_theta(model, c["delta"], cparams)
+                plants[pkey] = simulate_plant(model, ref, ref.xbar[0], theta_plant=thp,
+                                              sensors=sensors0,
                                               sensing_rate=options.sensing_rate_hz)
             plant = plants[pkey]
             if est is None:
@@ -1136,18 +1194,25 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
             sensors = dataclasses.replace(sensors0, noise_std=c["noise"])
             todo = [e for e in ests if (key, e) not in done]
             if todo:
-                res = simulate(model, plant.reference, gain, x0=ic, estimators=todo,
+                res = simulate(model, plant.reference, gain, x0=plant.x[0], xhat0=xhat0,
+                               estimators=todo,
                                seeds=seeds[:1] if c.get("first_seed_only") else seeds,
-                               delta=c["delta"], delta_params=dparams, sensors=sensors,
+                               delta=c["delta"], delta_params=cparams, sensors=sensors,
                                sensing_rate=options.sensing_rate_hz, options=opts,
                                metric_options=mopts, progress=bar, estimator_set=est,
                                plant=plant)
                 js = res.to_json()["estimators"]
+                var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
+                bound = noise_bound(est, plant, var) if var > 0 else {}
                 for e in todo:
-                    done[(key, e)] = js[e]
+                    done[(key, e)] = {**js[e], "bound": bound.get(e)}
             rows.append({"id": c["id"], "figure": c["figure"], "scenario": c["scenario"],
                          "ic_name": c["ic_name"], "ic_mm": [v * 1e3 for v in ic],
-                         "noise_T": c["noise"], "delta": c["delta"], "paper": c["paper"],
+                         "noise_T": c["noise"], "delta": c["delta"], "delta_on": side,
+                         "delta_params": cparams, "note": c.get("note", ""),
+                         "paper": c["paper"],
+                         "plant_reference_mm": float(np.mean(np.linalg.norm(
+                             plant.x[:, :2] - plant.xbar[:, :2], axis=1)) * 1e3),
                          "ours": {e: done[(key, e)] for e in ests}})
     return Section3Result(tuple(rows), tuple(names), options, model.identity,
                           {"kind": gain.kind, "alpha": gain.alpha, "source": gain.source},

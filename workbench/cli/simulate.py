@@ -27,6 +27,7 @@ from ..errors import ParameterError, received
 from ..gainlaws import diagonal_gain, load_gain
 from ..report import simulation as report
 from .common import (
+    add_figures_option,
     add_model_options,
     add_selection_options,
     model_from_args,
@@ -59,7 +60,8 @@ def _options(args, cls):
     """The options dataclass ``cls`` from the flags (mm, µT and mT converted to SI here)."""
     kw = dict(
         scenario=args.scenario, duration_s=args.duration, frequency_hz=args.frequency,
-        delta=args.delta, seed0=args.seed0, noise_std_T=args.noise, map_error=args.map_error,
+        delta=args.delta, delta_on=args.delta_on, seed0=args.seed0, noise_std_T=args.noise,
+        map_error=args.map_error,
         sensing_rate_hz=args.sensing_rate, actuation_rate_hz=args.actuation_rate,
         estimators=tuple(args.estimators.split(",")), gain_rate_per_s=args.gain_rate,
         integrator=args.integrator, schedule=args.schedule, lm_iterations=args.lm_iterations,
@@ -73,7 +75,7 @@ def _options(args, cls):
                            "--earth-cal-error")):
         if ut is not None:
             kw[key] = tuple(v * 1e-6 for v in _floats(ut, flag, 3))
-    scaled = {"speed_m_s": (args.speed, 1e-3), "size_m": (args.size, 1e-3),
+    scaled = {"lookahead_m": (args.lookahead, 1e-3), "size_m": (args.size, 1e-3),
               "quantum_T": (args.quantum, 1e-6),
               "ekf_velocity_std_m_s": (args.ekf_velocity_std, 1e-3),
               "ekf_p0_std_m": (args.ekf_p0_std, 1e-3), "threshold_m": (args.threshold, 1e-3)}
@@ -124,7 +126,7 @@ def cmd(args) -> int:
         result = sim.run_section3(model, gain, sim.section3_cases(model), options,
                                   progress=not args.quiet)
     with out as tmp:
-        report.save(result, tmp, figures=not args.no_plots)
+        report.save(result, tmp, figures=not args.no_plots, fmt=args.figures)
     if not args.quiet:
         _summary(result)
         print(f"-> {args.out}" + (f" ({result.timing_s:.0f} s)" if args.mode == "section3"
@@ -180,9 +182,10 @@ def add_command(sub) -> None:
     g.add_argument("--frequency", type=float, default=D.frequency_hz,
                    help="actuator rotation frequency |Omega|/2pi, Hz (paper: 0-5; default "
                         "%(default)g)")
-    g.add_argument("--speed", type=float, default=None,
-                   help="reference speed, mm/s (default: the nominal model's phase-averaged "
-                        "speed at the start)")
+    g.add_argument("--lookahead", type=float, default=None,
+                   help="look-ahead of the reference's steering along the named path, mm "
+                        f"(default {D.lookahead_m * 1e3:g}; the reference is the nominal "
+                        "model's own path)")
     g.add_argument("--size", type=float, default=None,
                    help="circle diameter / square side / sine span, mm (default 20 / 28 / 20)")
     g.add_argument("--delta", type=float, default=D.delta,
@@ -191,6 +194,9 @@ def add_command(sub) -> None:
     g.add_argument("--delta-params", default=None, metavar="NAME,...",
                    help="parameters carrying the modelling error (default: the model's "
                         "uncertain parameters; milli-roller: eta, R, m_r, m_a)")
+    g.add_argument("--delta-on", choices=sim.DELTA_SIDES, default=D.delta_on,
+                   help="which of those carry it: all, only those the measurement h depends "
+                        "on (h; milli-roller: m_r) or only the others (f) (default %(default)s)")
     g.add_argument("--seeds", type=int, default=None, help=f"Monte Carlo seeds (default: "
                    f"{D.seeds}; section3: {S3.seeds}, its Fig. 3(e) sweep 1)")
     g.add_argument("--seed0", type=nonnegative_int, default=D.seed0,
@@ -254,6 +260,7 @@ def add_command(sub) -> None:
     m.add_argument("--quick", action="store_true",
                    help="section3: skip the optional cases (the Fig. 3(e) noise sweep)")
     m.add_argument("--no-plots", action="store_true", help="write JSON (and Markdown) only")
+    add_figures_option(m)
     m.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     m.add_argument("--out", type=Path, required=True, help="output directory")
     p.set_defaults(func=cmd)
