@@ -223,3 +223,16 @@ def test_design_runs_end_to_end_from_the_package_defaults(model):
     assert result.stage("simulation").summary["observer"]["mae_mm"] < cfg.simulation_gate.max_mae_mm
     omap = result.stage("observability").result
     assert omap.summary()["observable_everywhere"]
+
+
+def test_an_infeasible_gain_design_names_the_binding_scenarios_and_a_knob(model):
+    """Item 4: a gain bound too tight for any rate says where it binds and what would help."""
+    from workbench import gains
+    d = gains.run(model, gains.GainOptions(grid=3, gain_bound_m_s=1e-7, validation_factor=1))
+    assert d.verdict == "infeasible"
+    assert "binding: x = (" in d.reason and "rate" in d.reason
+    assert "Would help: a larger gain_bound_m_s (now 1e-07" in d.reason
+    d = gains.run(model, gains.GainOptions(grid=3, delta=0.9, vary=("m_m",), validation_factor=1,
+                                           min_alpha_per_s=50.0))
+    assert d.verdict == "infeasible"
+    assert "a smaller delta or fewer parameters in vary" in d.reason

@@ -656,7 +656,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     else:
         verdict = "infeasible"
         reason = _infeasible_reason(checks, min_alpha, alpha, a_s / t_scale, status, converged,
-                                    structure)
+                                    structure, gain_bound)
     solver = {
         "solvers": list(solvers),
         "final_status": status,
@@ -748,10 +748,45 @@ def _injected_std(model, L: ca.Function, scenarios: ScenarioSet) -> np.ndarray:
     return rows[:, :, 0].max(axis=0)
 
 
+def _binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign, n_unobs) -> str:
+    """Which scenarios bind (the three worst) and which knob of GainOptions would help."""
+    d = checks[0]
+    order = np.argsort(d.alpha_local)[:3]
+    worst = []
+    for k in order:
+        sc = d.scenarios.describe(int(k))
+        x = ", ".join(f"{v:.3g}" for v in sc["x"])
+        r = ", ".join(f"{v:.3g}" for v in sc["r"])
+        worst.append(f"x = ({x}), r = ({r}), {sc['vertex']}: rate "
+                     f"{float(d.alpha_local[k]):.3g} 1/s")
+    knobs = []
+    vertices = [d.scenarios.describe(int(k))["vertex"] for k in d.violations(min_alpha)]
+    if n_sign:
+        knobs.append("structure = 'diagonal-jt' or 'full', or other outputs (sensors/"
+                     "components) whose Jacobian keeps its sign")
+    if n_unobs:
+        knobs.append("other or more outputs (sensors), or a workspace the outputs observe")
+    if vertices and all(v != "nominal" for v in vertices):
+        knobs.append("a smaller delta or fewer parameters in vary (every failing scenario is "
+                     "a modelling-error vertex, none is nominal)")
+    if alpha_solver < min_alpha and gain_bound is not None and not (n_sign or n_unobs):
+        knobs.append(f"a larger gain_bound_m_s (now {gain_bound:g}; the certified rate grows "
+                     "with the sensor noise the gain may inject)")
+    if len(checks) > 1 and not len(d.violations(min_alpha)) \
+            and len(checks[1].violations(min_alpha)):
+        knobs.append("a finer design grid (grid, r_points): the validation's failing "
+                     "scenarios lie between the design points")
+    if not knobs:
+        knobs.append(f"a larger gain_bound_m_s (now {gain_bound:g}), a smaller delta, or "
+                     "other outputs")
+    return "binding: " + "; ".join(worst) + ". Would help: " + "; or ".join(knobs)
+
+
 def _infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged,
-                       structure) -> str:
+                       structure, gain_bound=None) -> str:
     if not lmi.status_ok(status):
-        return f"the solver did not return an optimal solution (status {status})"
+        return (f"the solver did not return an optimal solution (status {status}); would "
+                "help: other solvers (solvers), a coarser grid, or a smaller delta")
     parts = []
     if alpha_solver < min_alpha:
         parts.append(f"the best common-Lyapunov decay rate over the design scenarios is "
@@ -776,6 +811,8 @@ def _infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged
         if v["n_violations"]:
             parts.append(f"validation: {v['n_violations']} of {checks[1].scenarios.n} "
                          f"scenarios below {min_alpha:g} 1/s")
+    parts.append(_binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign,
+                          s["n_unobservable"]))
     return "; ".join(parts)
 
 
