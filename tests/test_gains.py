@@ -341,3 +341,81 @@ def test_cli_writes_contract(tmp_path):
     m = wb.load_model("milliroller").select(components=meta["outputs"])
     assert L.size_out(0) == (m.n_x, m.n_y)
     assert "Verdict: FEASIBLE" in (out / "report.html").read_text()
+
+
+# --------------------------------------------------------------------------- noise objective
+TS = 1e-3  # sensing period of the noise tests, s
+
+
+def _noise_closed_form(a, c, alpha):
+    """Scalar state ė = (a − l c) e − T_s l n, n ~ N(0, σ²) per sample, worst a, c: the
+    bound T_s σ² l² / (2 (l c − a)) is smallest at l = 2a/c (a > 0) and must keep
+    l c − a >= α, hence l* = max(2a/c, (α + a)/c)."""
+    lv = max(2 * a / c if a > 0 else 0.0, (alpha + a) / c)
+    return lv, TS * SIGMA ** 2 * lv ** 2 / (2 * (lv * c - a))
+
+
+def test_noise_objective_recovers_closed_form_gain_and_bound():
+    # decoupled states, worst scenario c_i (k − 1) at r = π and the largest a_i vertex
+    m = wb.load_model(LINEAR)
+    S = sampling.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
+    alpha = 1.0
+    d = g.synthesize_gains(m, S, "diagonal", min_alpha=alpha, objective="noise",
+                           alpha_margin=0, sensing_period=TS)
+    assert d.verdict == "feasible" and d.objective == "noise"
+    assert d.alpha >= alpha * (1 - 1e-6)
+    for i, (a, c) in enumerate(((A1, C1), (A2, C2))):
+        lv, bound = _noise_closed_form(worst_a(a), c * (K - 1), alpha)
+        assert d.gain[i] == pytest.approx(lv, rel=1e-4)
+        # the certified bound is the discrete recursion's: above the continuous closed
+        # form by the factor 1 + O(T_s (l c − a)), here < 0.1 %
+        assert bound <= d.noise_cov[i, i] <= bound * 1.001
+    assert d.noise_cov[0, 1] == pytest.approx(0.0, abs=1e-15)
+    # the rate design has a larger certified noise bound than the noise design at its α
+    r = g.synthesize_gains(m, S, "diagonal", gain_bound=BOUND, sensing_period=TS)
+    n = g.synthesize_gains(m, S, "diagonal", min_alpha=r.alpha * (1 - 1e-4), alpha_margin=0,
+                           objective="noise", sensing_period=TS)
+    assert n.alpha >= r.alpha * (1 - 2e-4) and np.trace(r.noise_cov) > np.trace(n.noise_cov)
+
+
+def test_noise_bound_is_the_worst_exact_discrete_covariance():
+    # Independent of the LMI: at every scenario of this time-invariant linear model the
+    # exact steady-state covariance of e⁺ = (I + T_s A_cl) e − T_s L n solves a discrete
+    # Lyapunov equation (scipy); the certified bound must dominate all of them and be
+    # reached at the worst one.
+    from scipy.linalg import solve_discrete_lyapunov
+
+    m = wb.load_model(LINEAR)
+    S = sampling.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
+    d = g.synthesize_gains(m, S, "diagonal-jt", min_alpha=0.8, objective="noise",
+                           sensing_period=TS)
+    assert d.verdict == "feasible"
+    Acl, _, _, Q = sampling.evaluate_scenarios(g._check_function(m, d.gain_function), S)
+    exact = np.array([solve_discrete_lyapunov(np.eye(2) + TS * A, TS ** 2 * q)
+                      for A, q in zip(Acl, Q, strict=True)])
+    gap = np.linalg.eigvalsh(d.noise_cov[None] - exact)[:, 0]
+    assert gap.min() >= -1e-12 * np.trace(d.noise_cov)
+    # reached (one scalar scales the solver's X: tight in the binding direction)
+    worst = np.linalg.eigvalsh(np.linalg.solve(d.noise_cov, exact.max(axis=0)))
+    ratio = max(exact[:, i, i].max() / d.noise_cov[i, i] for i in range(2))
+    assert ratio == pytest.approx(1.0, rel=1e-6), worst
+
+
+def test_noise_objective_options_and_cli():
+    assert g.GainOptions().objective == "rate"
+    for key, value in (("objective", "fast"), ("sensing_rate_hz", 0.0)):
+        with pytest.raises(ParameterError, match=key):
+            g.GainOptions(**{key: value})
+    args = _gains_parser().parse_args(["gains", "--out", "x", "--objective", "noise",
+                                       "--min-alpha", "0.5"])
+    o = gains_cli.options_from_args(args)
+    assert (o.objective, o.min_alpha_per_s) == ("noise", 0.5)
+    with pytest.raises(SystemExit) as exc:
+        _gains_parser().parse_args(["gains", "--out", "x", "--objective", "fast"])
+    assert exc.value.code == 2
+    m = wb.load_model(LINEAR)
+    S = sampling.scenario_grid(m, 2, [2], 0.0, [])
+    with pytest.raises(ParameterError, match="objective"):
+        g.synthesize_gains(m, S, "diagonal", objective="fast")
+    with pytest.raises(ParameterError, match="sensing_period"):
+        g.synthesize_gains(m, S, "diagonal", objective="noise", sensing_period=-1.0)

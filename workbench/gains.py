@@ -95,13 +95,24 @@ def _design_function(model, structure: Structure) -> ca.Function:
 
 
 def _check_function(model, L: ca.Function) -> ca.Function:
-    """``(x, r, θ_k, θ̄) -> (A_cl, CᵀΣ⁻¹C, diag(L C))`` with the gain function ``L`` itself."""
+    """``(x, r, θ_k, θ̄) -> (A_cl, CᵀΣ⁻¹C, diag(L C), L Σ Lᵀ)`` with the gain function ``L``
+    itself (L Σ Lᵀ: the covariance rate of the injected sensor noise per unit sensing
+    period, state unit² / s²)."""
     x, r, tk, th, ub, A, C, W = _scenario_symbols(model)
-    LC = L(x, ub, th) @ C
-    return ca.Function("check_data", [x, r, tk, th], [A - LC, C.T @ W @ C, ca.diag(LC)])
+    Lx = L(x, ub, th)
+    LC = Lx @ C
+    Sig = ca.diag(ca.DM(np.asarray(model.noise_std, float) ** 2))
+    return ca.Function("check_data", [x, r, tk, th],
+                       [A - LC, C.T @ W @ C, ca.diag(LC), Lx @ Sig @ Lx.T])
 
 
 # --------------------------------------------------------------------------- options
+#: Noise objective: scenarios in the first H2 set and most violated ones added per round.
+H2_INITIAL, H2_ADD = 32, 32
+
+#: The design objectives (see :class:`GainOptions`).
+OBJECTIVES: tuple[str, ...] = ("rate", "noise")
+
 #: Positions of the default design grid, whatever the number of states (11 per axis in 2D).
 DEFAULT_POSITIONS = 121
 
@@ -143,6 +154,11 @@ class GainOptions:
     structure : {"diagonal", "diagonal-jt", "full"}
         Gain structure (see :func:`workbench.gainlaws.gain_function`). ``diagonal`` on a
         model with more than n_x selected outputs uses :func:`default_diagonal_outputs`.
+    objective : {"rate", "noise"}
+        ``rate``: maximise the certified decay rate under the gain bound;
+        ``noise``: minimise the certified bound on the steady-state error covariance
+        from the sensor noise, subject to the certified decay rate >= ``min_alpha_per_s``
+        at every scenario (the gain bound is not used). docs/gains.md derives both.
     grid : int or None
         Points per state across the workspace bounds, inclusive, >= 2; None:
         :func:`default_grid` (about 121 positions).
@@ -157,7 +173,15 @@ class GainOptions:
         Bound on the std of sensor noise the gain injects into each state rate,
         ‖row_i(L Σ^(1/2))‖, state unit / s (m/s for positions; 0.02 m/s = 20 mm/s).
     min_alpha_per_s : float
-        Smallest certified decay rate accepted as feasible, 1/s.
+        Smallest certified decay rate accepted as feasible, 1/s (``noise``: the decay
+        rate the design must certify at every scenario).
+    alpha_margin : float
+        ``noise``: the design scenarios are asked for (1 + margin)·``min_alpha_per_s``, so
+        that the rate the validation set certifies (between the design headings and
+        phases the local rate is lower) still reaches ``min_alpha_per_s``; >= 0.
+    sensing_rate_hz : float
+        Rate of the observer's measurement updates, Hz (the noise of each sample enters
+        as T_s·L·n, T_s = 1 / rate; the simulation's default sensing rate).
     validation_factor : int
         Validation set: the design grid refined K-fold in every coordinate, design (x, r)
         pairs removed (:func:`workbench.sampling.refined_scenarios`); 1: no validation.
@@ -174,12 +198,15 @@ class GainOptions:
     """
 
     structure: Structure = "diagonal-jt"
+    objective: Literal["rate", "noise"] = "rate"
     grid: int | None = None
     r_points: tuple[int, ...] | None = None
     delta: float = 0.2
     vary: tuple[str, ...] | None = None
     gain_bound_m_s: float = 0.02
     min_alpha_per_s: float = 0.01
+    alpha_margin: float = 0.2
+    sensing_rate_hz: float = 940.0
     validation_factor: int = 2
     validation_samples: int | None = 400_000
     seed: int = 0
@@ -190,6 +217,9 @@ class GainOptions:
 
     def __post_init__(self):
         _check_structure(self.structure)
+        if self.objective not in OBJECTIVES:
+            raise ParameterError(received("objective", self.objective,
+                                          "one of " + ", ".join(OBJECTIVES)))
         if self.grid is not None:
             _integer("grid", self.grid, 2)
         if self.r_points is not None:
@@ -207,6 +237,10 @@ class GainOptions:
                 "a positive finite bound in m/s")
         _number("min_alpha_per_s", self.min_alpha_per_s, lambda v: v > 0,
                 "a positive finite rate in 1/s")
+        _number("alpha_margin", self.alpha_margin, lambda v: v >= 0,
+                "a relative margin >= 0")
+        _number("sensing_rate_hz", self.sensing_rate_hz, lambda v: v > 0,
+                "a positive finite rate in Hz")
         _integer("validation_factor", self.validation_factor, 1)
         if self.validation_samples is not None:
             _integer("validation_samples", self.validation_samples, 1)
@@ -239,6 +273,11 @@ class ScenarioCheck:
     injection : ndarray, shape (N, n_x)
         diag(L ∂h/∂x), 1/s; a negative entry drives that state away from the truth
         (a sign change of the output Jacobian against a fixed gain sign).
+    noise_factor : ndarray, shape (N,), or None
+        Smallest c_k with c_k·X a steady-state covariance bound at scenario k for the
+        checked X and sensing period (eq. (N7) of docs/gains.md: the discrete recursion
+        e⁺ = (I + T_s A_cl) e − T_s L n exactly); inf where X certifies nothing. None
+        when no noise bound was checked.
     """
 
     scenarios: ScenarioSet
@@ -246,6 +285,7 @@ class ScenarioCheck:
     alpha_local: np.ndarray
     sigma_min: np.ndarray
     injection: np.ndarray
+    noise_factor: np.ndarray | None = None
 
     @property
     def worst_eig(self) -> int:
@@ -287,6 +327,9 @@ class ScenarioCheck:
             "n_eq15_violations": int(np.sum(self.max_re >= 0)),
             "n_wrong_sign_injection": int(np.sum((self.injection < 0).any(axis=1))),
             "n_unobservable": int(np.sum(self.sigma_min <= 1e-9 * max(self.sigma_min.max(), 1))),
+            **({} if self.noise_factor is None else {
+                "max_noise_factor": float(self.noise_factor.max()),
+                "max_noise_factor_at": s.describe(int(np.argmax(self.noise_factor)))}),
         }
 
 
@@ -339,6 +382,13 @@ class GainDesign:
         Sensor noise std of the selected outputs, output units.
     note : str or None
         How the outputs were chosen, when :func:`run` chose them.
+    objective : {"rate", "noise"}
+    sensing_period_s : float or None
+        T_s of the noise bound, s.
+    noise_cov : ndarray, shape (n_x, n_x), or None
+        Certified bound X on the steady-state covariance of the estimation error from the
+        sensor noise, SI state units² (E[e eᵀ] ⪯ X along any switching between the checked
+        scenarios): the solver's X scaled by the largest noise factor of the numpy checks.
     """
 
     structure: str
@@ -364,10 +414,21 @@ class GainDesign:
     output_units: tuple[str, ...] = ()
     noise_std: np.ndarray = field(default_factory=lambda: np.zeros(0))
     note: str | None = None
+    objective: str = "rate"
+    sensing_period_s: float | None = None
+    noise_cov: np.ndarray | None = None
 
     @property
     def feasible(self) -> bool:
         return self.verdict == "feasible"
+
+    @property
+    def noise_bound_rms(self) -> float:
+        """sqrt(tr X): certified RMS of the error vector from sensor noise, state units
+        (m for the milli-roller); inf when nothing is certified."""
+        if self.noise_cov is None or not np.all(np.isfinite(self.noise_cov)):
+            return math.inf
+        return float(np.sqrt(np.trace(self.noise_cov)))
 
     def to_gain(self) -> Gain:
         """The designed gain as the one :class:`~workbench.gainlaws.Gain` type.
@@ -413,6 +474,16 @@ class GainDesign:
             "gain_bound_unit": "state unit/s (std of L n per state, n the sensor noise)",
             "injected_noise_std": self.injected_noise_std.tolist(),
             "min_alpha": self.min_alpha,
+            "objective": self.objective,
+            "noise_bound": None if self.noise_cov is None else {
+                "covariance": self.noise_cov.tolist(),
+                "covariance_unit": "state unit^2",
+                "rms": self.noise_bound_rms,
+                "rms_per_state": np.sqrt(np.diag(self.noise_cov)).tolist(),
+                "sensing_period_s": self.sensing_period_s,
+                "meaning": "E[e e^T] <= covariance in steady state, sensor noise only, any "
+                           "switching between the checked scenarios",
+            },
             "scenarios": self.design.scenarios.definition,
             "design_check": self.design.summary(self.min_alpha),
             "validation": None if val is None else {
@@ -477,6 +548,9 @@ def synthesize_gains(model, scenarios: ScenarioSet,
                      x_scale: Sequence[float] | None = None, t_scale: float = 1.0,
                      p_max: float = 1e3, seed: int = 0,
                      lmi_form: Literal["vectorised", "per-scenario"] = "vectorised",
+                     objective: Literal["rate", "noise"] = GainOptions.objective,
+                     sensing_period: float = 1.0 / GainOptions.sensing_rate_hz,
+                     alpha_margin: float = GainOptions.alpha_margin,
                      progress: bool = False) -> GainDesign:
     """Design the gain of eq. (13) over a scenario set and certify it.
 
@@ -516,6 +590,17 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         ``vectorised`` (n_x = 2): one second-order-cone constraint object for all active
         scenarios; ``per-scenario``: one cvxpy PSD constraint per scenario (the naive
         build, kept for benchmarks and for n_x > 2, where it is always used).
+    objective : {"rate", "noise"}
+        ``rate``: maximise α under ``gain_bound``; ``noise``: minimise the certified bound
+        tr X on the steady-state error covariance from the sensor noise subject to the
+        decay rate ``min_alpha`` at every scenario (``gain_bound`` unused; one convex
+        solve per cutting-plane round, docs/gains.md eqs. (N1)–(N7)). Both report the
+        certified noise bound (``GainDesign.noise_cov``).
+    sensing_period : float
+        T_s of the observer's measurement updates, s (the noise of a sample enters as
+        T_s·L·n).
+    alpha_margin : float
+        ``noise``: the design scenarios must reach (1 + alpha_margin)·``min_alpha``.
 
     Returns
     -------
@@ -536,6 +621,14 @@ def synthesize_gains(model, scenarios: ScenarioSet,
                 or not ok(v):
             raise ParameterError(received(key, v, "a positive finite number"
                                           + (" > 1" if key == "p_max" else "")))
+    if objective not in OBJECTIVES:
+        raise ParameterError(received("objective", objective, "one of " + ", ".join(OBJECTIVES)))
+    if isinstance(sensing_period, bool) or not isinstance(sensing_period, int | float) \
+            or not (math.isfinite(sensing_period) and sensing_period > 0):
+        raise ParameterError(received("sensing_period", sensing_period, "a period > 0 in s"))
+    if isinstance(alpha_margin, bool) or not isinstance(alpha_margin, int | float) \
+            or not (math.isfinite(alpha_margin) and alpha_margin >= 0):
+        raise ParameterError(received("alpha_margin", alpha_margin, "a relative margin >= 0"))
     if lmi_form not in ("vectorised", "per-scenario"):
         raise ParameterError(received("lmi_form", lmi_form, "'vectorised' or 'per-scenario'"))
     for key, v in (("initial", initial), ("max_add", max_add), ("max_rounds", max_rounds)):
@@ -591,7 +684,11 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     lo, hi = min_alpha * t_scale, 4.0 * max(min_alpha * t_scale, 1.0)
     best = None
     t_lmi = time.perf_counter()
-    for rnd in range(max_rounds):
+    if objective == "noise":
+        best, rounds, converged = _noise_rounds(
+            As, Gs, Gam_s if structure == "diagonal-jt" else None, structure, active,
+            (1 + alpha_margin) * min_alpha * t_scale, solvers, log, max_rounds, max_add)
+    for rnd in range(0 if objective == "noise" else max_rounds):
         # full: Y = P L_s / b (G scaled by b), so the Schur block is [[P, Y], [Yᵀ, I]]
         Gk = Gs[active] * (fbound if structure == "full" else 1.0)
         problem = lmi.build_lmi(As[active], Gk, structure, ybound, p_max,
@@ -619,8 +716,11 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         lo = min(lo, a_s - max(abs(a_s), 1.0))
     timings["lmi"] = time.perf_counter() - t_lmi
     a_s, z, status = best
+    if objective == "noise":
+        fbound = 1.0  # the noise problem is solved for Y = P L itself
+    else:
+        converged = rounds[-1]["n_violated"] == 0
     P_s, Lam_s = lmi.unpack(z, structure, n, Gs.shape[1], fbound)
-    converged = rounds[-1]["n_violated"] == 0
 
     # -- back to SI: L_s = t D L S⁻¹ (diagonal, full); Λ_s = t D Λ D (diagonal-jt)
     if structure == "diagonal":
@@ -630,33 +730,46 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     else:
         gain = Di @ Lam_s / sig[None, :] / t_scale
     P = D @ P_s @ D
+    X = np.linalg.inv(P)  # the covariance-bound direction (N5): X = P⁻¹ in SI
+    X = (X + X.T) / 2
     P = P * n / np.trace(P)
     Lfun = gain_function(model, structure, gain)
 
     # -- independent check with the gain function itself
     t_chk = time.perf_counter()
-    design = check_design(model, Lfun, P, scenarios, progress=progress, desc="design check")
+    noise = (X, sensing_period)
+    design = check_design(model, Lfun, P, scenarios, noise=noise, progress=progress,
+                          desc="design check")
     val = None
     if validation is not None:
-        val = check_design(model, Lfun, P, validation, progress=progress,
+        val = check_design(model, Lfun, P, validation, noise=noise, progress=progress,
                            desc="validation check")
     timings["checks"] = time.perf_counter() - t_chk
     checks = [design] + ([val] if val is not None else [])
     alpha = float(min(c.alpha_local.min() for c in checks))
+    c_max = float(max(c.noise_factor.max() for c in checks))
+    noise_cov = c_max * X if math.isfinite(c_max) else np.full_like(X, np.inf)
     inj = np.max([_injected_std(model, Lfun, c.scenarios) for c in checks], axis=0)
     timings["total"] = time.perf_counter() - t_start
 
     final_ok = lmi.status_ok(status)
     n_bad = [len(c.violations(min_alpha)) for c in checks]
-    if alpha >= min_alpha and final_ok and converged and all(b == 0 for b in n_bad):
+    noise_ok = objective == "rate" or math.isfinite(c_max)
+    if alpha >= min_alpha and final_ok and converged and noise_ok \
+            and all(b == 0 for b in n_bad):
         verdict = "feasible"
         reason = (f"common Lyapunov certificate with decay rate {alpha:.4g} 1/s >= "
                   f"{min_alpha:g} 1/s on all {sum(c.scenarios.n for c in checks)} checked "
                   "scenarios; eq. (15) holds at every one")
+        if objective == "noise":
+            rms = math.sqrt(np.trace(noise_cov))
+            reason += f"; steady-state noise error bound {1e3 * rms:.4g} (RMS, 1e-3 state units)"
     else:
         verdict = "infeasible"
         reason = _infeasible_reason(checks, min_alpha, alpha, a_s / t_scale, status, converged,
                                     structure, gain_bound)
+        if not noise_ok:
+            reason += "; the noise bound is not certified at every checked scenario"
     solver = {
         "solvers": list(solvers),
         "final_status": status,
@@ -678,7 +791,73 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         state_names=tuple(model.state_names), state_units=tuple(model.state_units),
         output_units=tuple(model.output_units),
         noise_std=np.asarray(model.noise_std, float).copy(),
+        objective=objective, sensing_period_s=float(sensing_period), noise_cov=noise_cov,
     )
+
+
+def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, solvers, log, max_rounds,
+                  max_add):
+    """Cutting plane of the noise objective (scaled units): one convex solve per round.
+
+    Solved for P' = T_s P, Y' = T_s Y, i.e. with T_s = 1 in (N4): the gain P⁻¹Y does not
+    depend on T_s and the bound is T_s P'⁻¹ (eq. (N6); it keeps P' of order one, where
+    the solver's tolerances mean what they say). Returns ``((alpha_s, z, status), rounds,
+    converged)``. A scenario is violated when its local decay rate falls below
+    ``alpha_s`` or the continuous H2 inequality (N3) fails there with the round's
+    (P, gain).
+    """
+    n = As.shape[1]
+    q = Gs.shape[1]
+    rounds, best = [], None
+    # H2 set: few scenarios bind the noise bound; start with the least informative ones
+    # (smallest eigenvalue of the noise Gram) and the least stable open loops
+    if Gam_s is not None:
+        info = np.linalg.eigvalsh(Gam_s)[:, 0]
+    else:
+        info = np.linalg.svd(Gs, compute_uv=False)[:, -1]
+    openloop = np.linalg.eigvals(As).real.max(axis=1)
+    h2 = np.unique(np.concatenate([np.argsort(info)[:H2_INITIAL // 2],
+                                   np.argsort(-openloop)[:H2_INITIAL // 2]]))
+    for rnd in range(max_rounds):
+        if Gam_s is not None:
+            R = lmi.noise_factors(Gam_s[h2])
+        else:
+            eye = np.eye(q if structure == "full" else n)  # outputs in noise std: N = I
+            R = np.broadcast_to(eye, (len(h2),) + eye.shape)
+        problem = lmi.build_noise_lmi(As[active], Gs[active], As[h2], Gs[h2], R, structure,
+                                      alpha_s, 1.0, np.ones(n))
+        z, status = lmi.solve_noise(problem, solvers, log)
+        if z is None:
+            statuses = sorted({e["status"] for e in log[-3:]})
+            raise SolverError(received("noise LMI solve", statuses,
+                                       "a solution from one of " + ", ".join(solvers)))
+        best = (alpha_s, z, status)
+        P_s, Lam_s = lmi.unpack(z, structure, n, q, 1.0)
+        Acl = As - _apply(Lam_s, Gs, structure)
+        al = _local_alpha(Acl, P_s)
+        if structure == "diagonal-jt":
+            lam = np.diag(Lam_s)
+            Q = lam[None, :, None] * Gam_s * lam[None, None, :]
+        else:
+            Lm = Lam_s if structure == "full" else np.diag(np.diag(Lam_s))
+            Q = np.broadcast_to(Lm @ Lm.T, Acl.shape)
+        cf = noise_factors(Acl, Q, np.linalg.inv(P_s), 1.0, discrete=False)
+        tol = 1e-6 + 1e-4 * abs(alpha_s)
+        bad_a = np.flatnonzero(al < alpha_s - tol)
+        bad_a = bad_a[~np.isin(bad_a, active)]
+        bad_n = np.flatnonzero(cf > 1 + 1e-4)
+        bad_n = bad_n[~np.isin(bad_n, h2)]
+        rounds.append({"round": rnd, "n_active": int(len(active)), "n_h2": int(len(h2)),
+                       "alpha_scaled": float(alpha_s), "status": status,
+                       "n_violated": int(len(bad_a) + len(bad_n)),
+                       "min_alpha_local_scaled": float(al.min()),
+                       "max_noise_factor": float(cf.max()),
+                       "objective": float(problem.problem.value)})
+        if len(bad_a) + len(bad_n) == 0:
+            break
+        active = np.concatenate([active, bad_a[np.argsort(al[bad_a])[:max_add]]])
+        h2 = np.concatenate([h2, bad_n[np.argsort(-cf[bad_n])[:H2_ADD]]])
+    return best, rounds, rounds[-1]["n_violated"] == 0
 
 
 def _apply(Lam_s, Gs, structure):
@@ -705,7 +884,29 @@ def _local_alpha(Acl: np.ndarray, P: np.ndarray) -> np.ndarray:
     return -np.linalg.eigvalsh(S)[:, -1] / 2
 
 
+def noise_factors(Acl: np.ndarray, Q: np.ndarray, X: np.ndarray, Ts: float,
+                  discrete: bool = True) -> np.ndarray:
+    """c_k, the smallest c with c·X ⪰ F_k (c·X) F_kᵀ + T_s² Q_k, F_k = I + T_s A_cl,k.
+
+    Eq. (N7): with S_k = A_cl,k X + X A_cl,kᵀ + T_s A_cl,k X A_cl,kᵀ ≺ 0,
+    c_k = λ_max((−S_k)^(-½) T_s Q_k (−S_k)^(-½)); inf where −S_k is not positive definite
+    (X then bounds nothing at that scenario). ``Q`` is L Σ Lᵀ (K, n, n).
+    ``discrete=False`` drops the T_s A X Aᵀ term (the continuous bound (N3) the LMI uses).
+    """
+    AX = Acl @ X[None]
+    S = AX + AX.transpose(0, 2, 1)
+    if discrete:
+        S = S + Ts * AX @ Acl.transpose(0, 2, 1)
+    w, V = np.linalg.eigh(-(S + S.transpose(0, 2, 1)) / 2)
+    ok = w[:, 0] > 0
+    Wi = V / np.sqrt(np.where(w > 0, w, 1.0))[:, None, :]
+    M = Wi.transpose(0, 2, 1) @ (Ts * Q) @ Wi
+    c = np.linalg.eigvalsh((M + M.transpose(0, 2, 1)) / 2)[:, -1]
+    return np.where(ok, c, np.inf)
+
+
 def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *,
+                 noise: tuple[np.ndarray, float] | None = None,
                  progress: bool = False, desc: str = "check") -> ScenarioCheck:
     """Check a gain function and a Lyapunov matrix at every scenario with numpy.
 
@@ -718,6 +919,9 @@ def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *
     P : ndarray, shape (n_x, n_x)
         Lyapunov matrix (SI state units), symmetric positive definite.
     scenarios : ScenarioSet
+    noise : (X, T_s), optional
+        A candidate covariance bound X (SI, state units²) and the sensing period T_s (s):
+        fills ``ScenarioCheck.noise_factor`` (:func:`noise_factors`).
 
     Returns
     -------
@@ -727,12 +931,14 @@ def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *
     if P.shape != (model.n_x, model.n_x) or not np.allclose(P, P.T) \
             or np.linalg.eigvalsh(P)[0] <= 0:
         raise ParameterError(received("P", P.tolist(), "a symmetric positive definite matrix"))
-    Acl, Gram, inj = evaluate_scenarios(_check_function(model, L), scenarios,
-                                        progress=progress, desc=desc)
+    Acl, Gram, inj, Q = evaluate_scenarios(_check_function(model, L), scenarios,
+                                           progress=progress, desc=desc)
     max_re = np.linalg.eigvals(Acl).real.max(axis=1)
     al = _local_alpha(Acl, P)
     smin = np.sqrt(np.clip(np.linalg.eigvalsh(Gram)[:, 0], 0, None))
-    return ScenarioCheck(scenarios, max_re, al, smin, inj[:, :, 0])
+    nf = None if noise is None else noise_factors(Acl, Q, np.asarray(noise[0], float),
+                                                  float(noise[1]))
+    return ScenarioCheck(scenarios, max_re, al, smin, inj[:, :, 0], nf)
 
 
 def _injected_std(model, L: ca.Function, scenarios: ScenarioSet) -> np.ndarray:
@@ -864,5 +1070,6 @@ def run(model, options: GainOptions | None = None, *, progress: bool = False) ->
         model, design_set, o.structure, gain_bound=o.gain_bound_m_s,
         min_alpha=o.min_alpha_per_s, validation=validation, initial=o.initial,
         max_add=o.max_add, max_rounds=o.max_rounds, solvers=o.solvers, seed=o.seed,
-        progress=progress)
+        objective=o.objective, sensing_period=1.0 / o.sensing_rate_hz,
+        alpha_margin=o.alpha_margin, progress=progress)
     return design if note is None else replace(design, note=note)

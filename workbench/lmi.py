@@ -220,3 +220,100 @@ def unpack(z: np.ndarray, structure: Structure, n: int, q: int,
         return P, fbound * np.linalg.solve(P, Y)
     p, y = z[:n], z[n:2 * n]
     return np.diag(p), np.diag(y / p)
+
+
+# --------------------------------------------------------------------------- noise objective
+def noise_factors(N: np.ndarray) -> np.ndarray:
+    """R_k with R_kᵀ R_k = N_k for a stack of PSD matrices N (K, q, q) (symmetric square root)."""
+    w, V = np.linalg.eigh(N)
+    return np.einsum("kij,kj,klj->kil", V, np.sqrt(np.clip(w, 0, None)), V)
+
+
+@dataclass
+class NoiseLmi:
+    """A compiled noise problem over a scenario subset (the decay rate fixed)."""
+
+    problem: cp.Problem
+    z: cp.Variable
+    n_p: int
+
+
+def build_noise_lmi(A, G, A2, G2, R, structure, alpha, Ts, weights, p_max=1e6) -> NoiseLmi:
+    """min tr(W P⁻¹) s.t. the decay LMI at ``alpha`` on (A, G) and the H2 LMI on (A2, G2, R).
+
+    With Y = P·Λ (diagonal structures) or Y = P·L (``full``) and the noise Gram
+    L Σ Lᵀ = Λ N_k Λ (resp. L Lᵀ in noise units), N_k = R_kᵀ R_k:
+
+        He(P A_k − Y G_k) + 2 α P ⪯ 0,
+        [[He(P A_k − Y G_k), Y R_kᵀ], [R_k Yᵀ, −I / T_s]] ⪯ 0,
+
+    the second the Schur complement of He(P A_cl,k) + T_s P L N Lᵀ P ⪯ 0, i.e.
+    A_cl,k X + X A_cl,kᵀ + T_s L N Lᵀ ⪯ 0 with X = P⁻¹ (docs/gains.md, eqs. N1–N6).
+    ``R`` has shape (K2, r, q) (q = n for the diagonal structures). The decay LMIs of an
+    n_x = 2 problem are one vectorised second-order cone (as in :func:`build_lmi`), the
+    H2 LMIs one PSD constraint each: the cutting plane keeps their set (A2, G2) small.
+    P ⪯ p_max I bounds the problem; tr(W P⁻¹) is ``sum(w / p)`` for a diagonal P,
+    tr(W Z) with [[Z, I], [I, P]] ⪰ 0 for a full one.
+    """
+    import cvxpy as cp
+
+    K, n = A.shape[0], A.shape[1]
+    q = G.shape[1] if structure == "full" else n
+    EP, EY = basis(structure, n, q)
+    nP, nY = len(EP), len(EY)
+    F = lmi_coefficients(A, G, EP, EY)[..., :-1]          # drop the margin column t
+    F2 = lmi_coefficients(A2, G2, EP, EY)[..., :-1]
+    z = cp.Variable(nP + nY)
+    P = sum(z[a] * EP[a] for a in range(nP))
+    w = np.asarray(weights, float)
+    cons = []
+    if structure == "full":
+        Y = cp.reshape(z[nP:], (n, q), order="C")
+        Z = cp.Variable((n, n), symmetric=True)
+        cons += [cp.bmat([[Z, np.eye(n)], [np.eye(n), P]]) >> 0, P << p_max * np.eye(n)]
+        objective = cp.trace(np.diag(w) @ Z)
+    else:
+        p, y = z[:n], z[n:]
+        cons += [p <= p_max]
+        objective = cp.sum(cp.multiply(w, cp.inv_pos(p)))
+    if n == 2:
+        a = F[:, 0, 0, :] @ z + 2 * alpha * P[0, 0]
+        b = F[:, 0, 1, :] @ z + 2 * alpha * P[0, 1]
+        c = F[:, 1, 1, :] @ z + 2 * alpha * P[1, 1]
+        cons.append(cp.SOC(-(a + c), cp.vstack([2 * b, a - c]), axis=0))
+    else:
+        for k in range(K):
+            Mk = cp.reshape(F[k].reshape(n * n, -1) @ z, (n, n), order="C")
+            cons.append((Mk + Mk.T) / 2 + 2 * alpha * P << 0)
+    for k in range(len(F2)):
+        Mk = cp.reshape(F2[k].reshape(n * n, -1) @ z, (n, n), order="C")
+        Mk = (Mk + Mk.T) / 2
+        if structure == "full":
+            Bk = Y @ R[k].T
+        else:
+            Bk = cp.multiply(cp.reshape(y, (n, 1), order="C"), R[k].T)
+        r = R.shape[1]
+        cons.append(cp.bmat([[Mk, Bk], [Bk.T, -np.eye(r) / Ts]]) << 0)
+    return NoiseLmi(cp.Problem(cp.Minimize(objective), cons), z, nP)
+
+
+def solve_noise(lmi: NoiseLmi, solvers: Sequence[str], log: list) -> tuple[np.ndarray | None, str]:
+    """Solve a :class:`NoiseLmi`; the first solver in ``solvers`` that returns a solution."""
+    import cvxpy as cp
+
+    status = "not solved"
+    for name in solvers:
+        t0 = time.perf_counter()
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                lmi.problem.solve(solver=name)
+            status = str(lmi.problem.status)
+        except cp.error.SolverError as exc:
+            status = f"solver_error: {str(exc).splitlines()[0][:80]}"
+        val = lmi.problem.value
+        log.append({"objective": None if val is None else float(val), "solver": name,
+                    "status": status, "seconds": round(time.perf_counter() - t0, 4)})
+        if status in OK_STATUSES and lmi.z.value is not None:
+            return lmi.z.value.copy(), f"{name}: {status}"
+    return None, f"{solvers[-1]}: {status}"

@@ -10,13 +10,14 @@ say where and why; no ``gain.casadi`` is written), 2 for a usage error.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
 from .. import io
-from ..errors import ParameterError, received
 from ..gains import GainOptions
 from .common import (
+    add_figures_option,
     add_model_options,
     add_selection_options,
     model_from_args,
@@ -30,12 +31,14 @@ MM = 1e3  # mm per m
 
 
 def _floats_positive(text: str, key: str) -> float:
+    """argparse type: a finite number > 0 (an ArgumentTypeError names the expectation)."""
     try:
         v = float(text)
     except ValueError:
-        raise ParameterError(received(key, text, "a number")) from None
-    if not v > 0:
-        raise ParameterError(received(key, text, "a positive number"))
+        v = float("nan")
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0; instead received "
+                                         f"{text!r}")
     return v
 
 
@@ -44,7 +47,7 @@ def options_from_args(args) -> GainOptions:
     vary = None if args.vary is None else [v.strip() for v in args.vary.split(",") if v.strip()]
     r_points = parse_int_list(args.r_points, "--r-points")
     return GainOptions(
-        structure=args.structure, grid=args.grid,
+        structure=args.structure, objective=args.objective, grid=args.grid,
         r_points=None if r_points is None else tuple(r_points), delta=args.delta,
         vary=None if vary is None else tuple(vary), gain_bound_m_s=args.gain_bound / MM,
         min_alpha_per_s=args.min_alpha, validation_factor=args.validation_factor,
@@ -62,13 +65,14 @@ def cmd_gains(args) -> int:
     if design.note:
         print(f"workbench gains: {design.note}", file=sys.stderr)
     with output as tmp:
-        save(design, tmp, report=not args.no_report)
+        save(design, tmp, report=not args.no_report, fmt=args.figures)
     tag = "feasible" if design.feasible else "INFEASIBLE"
     val = design.validation
     print(f"{design.structure}: {tag}, certified alpha = {design.alpha:.4g} 1/s "
           f"(solver {design.alpha_solver:.4g}), {design.solver['final_status']}, "
           f"{design.design.scenarios.n} design + {0 if val is None else val.scenarios.n} "
-          f"validation scenarios, {design.timings['total']:.1f} s -> {output.out}")
+          f"validation scenarios, noise bound {design.noise_bound_rms * MM:.3g} mm RMS, "
+          f"{design.timings['total']:.1f} s -> {output.out}")
     if not design.feasible:
         print(f"workbench gains: infeasible: {design.reason}", file=sys.stderr)
         return 1
@@ -102,6 +106,11 @@ def add_command(sub) -> None:
                    help="diagonal: L = diag(l) on n_x outputs (the paper's; chosen automatically "
                         "when more are selected); diagonal-jt: L = diag(Lambda) J_h^T Sigma^-1, "
                         "state-dependent; full: constant n_x x n_y L (default: %(default)s)")
+    p.add_argument("--objective", choices=["rate", "noise"], default=DEFAULTS.objective,
+                   help="rate: maximise the certified decay rate under --gain-bound; noise: "
+                        "minimise the certified steady-state error bound from sensor noise "
+                        "subject to a certified decay rate >= --min-alpha at every scenario "
+                        "(--gain-bound unused) (default: %(default)s)")
     p.add_argument("--grid", type=int, default=None,
                    help="points per state across the workspace bounds, inclusive (default: "
                         "about 121 positions: 11 per axis for 2 states, i.e. 5 mm steps on the "
@@ -123,7 +132,8 @@ def add_command(sub) -> None:
                         "(default: %(default)s)")
     p.add_argument("--min-alpha", type=lambda s: _floats_positive(s, "--min-alpha"),
                    default=DEFAULTS.min_alpha_per_s, metavar="PER_S",
-                   help="smallest certified decay rate accepted as feasible, 1/s "
+                   help="smallest certified decay rate accepted as feasible, 1/s; with "
+                        "--objective noise the rate the design must certify "
                         "(default: %(default)s)")
     p.add_argument("--validation-factor", type=int, default=DEFAULTS.validation_factor,
                    metavar="K",
@@ -138,6 +148,7 @@ def add_command(sub) -> None:
                    help="seed of the validation sample and of the first cutting-plane subset "
                         "(default: %(default)s)")
     p.add_argument("--no-report", action="store_true", help="skip DIR/report.html")
+    add_figures_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
                    help="output directory: a new one, or one an earlier 'workbench gains' "
