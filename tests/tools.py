@@ -19,6 +19,7 @@ DEBIAN_PACKAGE = {
     "arm-none-eabi-gcc": "gcc-arm-none-eabi libnewlib-arm-none-eabi",
     "arm-none-eabi-size": "binutils-arm-none-eabi",
     "qemu-system-arm": "qemu-system-arm",
+    "chromium": "chromium",
 }
 
 

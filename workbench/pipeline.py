@@ -16,6 +16,7 @@ TOML file (a model package's ``design.toml``, or ``--config``) is validated into
 from __future__ import annotations
 
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -246,7 +247,9 @@ def _codegen(model, gain, cfg, work: Path):
     code = cg.write_c(sel, gain, work, options)
     man = code.manifest
     summary = {"sizes": man["sizes"], "real": man["real"],
-               "instructions": {k: v.get("n_instructions") for k, v in man["functions"].items()}}
+               "instructions": {k: v.get("n_instructions") for k, v in man["functions"].items()},
+               "work_bytes": man["sizes"]["sz_w"] * (8 if man["real"] == "double" else 4),
+               "deadline_s": 1.0 / cfg.simulation.sensing_rate_hz}
     n = len(man["functions"])
     check = cfg.codegen_check
     if not check.compile:
@@ -256,12 +259,33 @@ def _codegen(model, gain, cfg, work: Path):
                 summary, code)
     chk = cg.check_c(code, sel, checks=check.checks, rng=np.random.default_rng(0))
     summary["check"] = chk
+    summary.update(_host_memory(code))
     bound = 1e-9 if man["real"] == "double" else 1e-3
     worst = max(chk["max_rel_error"].values())
     if worst > bound:
         return "failed", f"C differs from CasADi: max rel error {worst:.3g}", summary, code
     return ("ok", f"{n} functions, strict {man['real']} build, C == CasADi on {chk['checks']} "
                   f"inputs in the operating envelope (max rel error {worst:.2g})", summary, code)
+
+
+def _host_memory(code) -> dict:
+    """Flash (text + data) and deepest stack frame of the generated C, host gcc -O2 objects."""
+    flags = [*cg.compile_flags(code.manifest["real"]), "-O2", "-fstack-usage", "-c"]
+    with tempfile.TemporaryDirectory(prefix="workbench-size-") as tmp:
+        objs = []
+        for src in code.c_sources():
+            obj = Path(tmp) / (src.stem + ".o")
+            if subprocess.run(["gcc", *flags, str(src), "-o", str(obj)],
+                              capture_output=True).returncode != 0:
+                return {}
+            objs.append(obj)
+        size = subprocess.run(["size", *map(str, objs)], capture_output=True, text=True)
+        if size.returncode != 0:
+            return {}
+        flash = sum(int(r.split()[0]) + int(r.split()[1]) for r in size.stdout.splitlines()[1:])
+        stack = max((int(line.split()[-2]) for su in Path(tmp).glob("*.su")
+                     for line in su.read_text().splitlines() if line.strip()), default=0)
+    return {"flash_bytes": flash, "stack_bytes": stack, "memory_build": "host gcc -O2"}
 
 
 def run_design(model: Model, config: DesignConfig | None = None, *,
@@ -341,8 +365,10 @@ def run_design(model: Model, config: DesignConfig | None = None, *,
 
 
 # --------------------------------------------------------------------------- save
-def save_design(result: DesignResult, directory: str | Path) -> Path:
+def save_design(result: DesignResult, directory: str | Path, *, figures: str = "png") -> Path:
     """Write every stage's output and ``report.html`` into the existing ``directory``.
+
+    ``figures`` svg or pdf also writes every figure as a vector file beside its PNG.
 
     Layout: ``model.json``, ``observability/``, ``gains/`` (the gain-directory contract
     and the gain report), ``simulation/``, ``generated/`` (the C build), ``report.html``.
@@ -356,14 +382,13 @@ def save_design(result: DesignResult, directory: str | Path) -> Path:
     d = Path(directory)
     write_json(d / "model.json", result.model.describe())
     savers = {"observability": rob.save, "gains": rgn.save, "simulation": rsm.save}
+    rd.style.check_format(figures, "figures")
     for s in result.stages:
         if s.result is None or s.name == "model":
             continue
         if s.name in savers:
             (d / s.name).mkdir()
-            savers[s.name](s.result, d / s.name)
+            savers[s.name](s.result, d / s.name, fmt=figures)
         elif s.name == "codegen":
             shutil.copytree(s.result.out, d / "generated")
-    report = d / "report.html"
-    report.write_text(rd.design_report(result, d), encoding="utf-8")
-    return report
+    return rd.save(result, d, figures)

@@ -20,6 +20,13 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
                    help="override one parameter, SI units (repeatable), e.g. --set eta=0.9")
 
 
+def add_figures_option(p: argparse.ArgumentParser) -> None:
+    """``--figures png|svg|pdf`` for every command that draws (PNG always; svg/pdf beside it)."""
+    p.add_argument("--figures", choices=("png", "svg", "pdf"), default="png",
+                   help="figure files: png (default; the HTML embeds PNG) or svg/pdf vector "
+                        "files beside each PNG")
+
+
 def add_selection_options(p: argparse.ArgumentParser) -> None:
     """``--sensors`` and ``--components`` output selections."""
     p.add_argument("--sensors", default=None, metavar="I,J,...",

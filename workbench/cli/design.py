@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_model_options, model_from_args
+from .common import add_figures_option, add_model_options, model_from_args
 
 
 def cmd_design(args) -> int:
@@ -17,7 +17,7 @@ def cmd_design(args) -> int:
     io.check_output_dir(args.out, "design")        # refuse a foreign folder before any work
     result = run_design(model, config, progress=not args.quiet)
     with io.OutputDir(args.out, "design") as tmp:
-        save_design(result, tmp)
+        save_design(result, tmp, figures=args.figures)
     status = "complete" if result.ok else "FAILED"
     print(f"design {status}: {Path(args.out) / 'report.html'}")
     return 0 if result.ok else 1
@@ -39,5 +39,6 @@ def add_command(sub) -> None:
     add_model_options(p)
     p.add_argument("--config", type=Path, default=None, help="design config (TOML)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
+    add_figures_option(p)
     p.add_argument("--quiet", action="store_true", help="no per-stage progress on stderr")
     p.set_defaults(func=cmd_design)

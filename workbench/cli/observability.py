@@ -28,7 +28,13 @@ from ..observability import (
     SweepOptions,
 )
 from ..sensors import SelectionOptions
-from .common import add_model_options, add_selection_options, model_from_args, parse_int_list
+from .common import (
+    add_figures_option,
+    add_model_options,
+    add_selection_options,
+    model_from_args,
+    parse_int_list,
+)
 
 ACTIONS = ("map", "fig2", "select")
 #: The options' defaults, shown in --help.
@@ -86,7 +92,7 @@ def cmd_observability(args) -> int:
 
     omap = run(model, options, progress=not args.quiet)
     with output as tmp:
-        save(omap, tmp)
+        save(omap, tmp, fmt=args.figures)
     s = omap.summary()
     print(f"m = {s['m']} outputs, order {omap.order}, {omap.scaling} scaling, "
           f"{omap.inputs.n_samples} input samples, {s['n_points']} points")
@@ -109,7 +115,7 @@ def _fig2(args, model, options, output) -> int:
 
     res = run_fig2(model, options, progress=not args.quiet)
     with output as tmp:
-        save(res, tmp)
+        save(res, tmp, fmt=args.figures)
     fit = res.curve.fit
     for pm in res.panels.values():
         s = pm.summary()
@@ -130,7 +136,7 @@ def _select(args, model, options, output) -> int:
 
     sel = run(model, options, progress=not args.quiet)
     with output as tmp:
-        save(sel, tmp)
+        save(sel, tmp, fmt=args.figures)
     print(f"greedy order: {list(sel.order)}")
     print("worst-case sigma_min: " + " ".join(f"{v:.4g}" for v in sel.sigma_min_worst))
     print("after swaps:          " + " ".join(f"{v:.4g}" for v in sel.best_sigma_min_worst))
@@ -201,5 +207,6 @@ def add_command(sub) -> None:
                         "(default: by distance to the workspace centre)")
     p.add_argument("--relax", default=None, metavar="K,...",
                    help="select: also solve the cvxpy convex relaxation for these k")
+    add_figures_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_observability)

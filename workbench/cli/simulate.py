@@ -27,6 +27,7 @@ from ..errors import ParameterError, received
 from ..gainlaws import diagonal_gain, load_gain
 from ..report import simulation as report
 from .common import (
+    add_figures_option,
     add_model_options,
     add_selection_options,
     model_from_args,
@@ -125,7 +126,7 @@ def cmd(args) -> int:
         result = sim.run_section3(model, gain, sim.section3_cases(model), options,
                                   progress=not args.quiet)
     with out as tmp:
-        report.save(result, tmp, figures=not args.no_plots)
+        report.save(result, tmp, figures=not args.no_plots, fmt=args.figures)
     if not args.quiet:
         _summary(result)
         print(f"-> {args.out}" + (f" ({result.timing_s:.0f} s)" if args.mode == "section3"
@@ -259,6 +260,7 @@ def add_command(sub) -> None:
     m.add_argument("--quick", action="store_true",
                    help="section3: skip the optional cases (the Fig. 3(e) noise sweep)")
     m.add_argument("--no-plots", action="store_true", help="write JSON (and Markdown) only")
+    add_figures_option(m)
     m.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     m.add_argument("--out", type=Path, required=True, help="output directory")
     p.set_defaults(func=cmd)

@@ -13,8 +13,8 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from ..gains import GainDesign, ScenarioCheck
-from ..io import write_gain_dir
-from . import esc, html_img, html_page, html_table, kv_table, paragraph, section
+from ..io import write_atomic, write_gain_dir
+from . import esc, figure_html, html_page, html_table, kv_table, paragraph, section, style
 
 N_WORST = 20
 REPORT_FILE = "report.html"
@@ -36,52 +36,101 @@ def _edge(units) -> tuple[float, str]:
     return (1e3, "mm") if all(u == "m" for u in units) else (1.0, "/".join(dict.fromkeys(units)))
 
 
+def certified_rate_map(design: GainDesign, check: ScenarioCheck) -> np.ndarray:
+    """The smallest local decay rate α_local (1/s) at each position, worst over r and the
+    parameter vertices: shape (n_x_grid, n_y_grid) for a 2-D scenario grid."""
+    s = check.scenarios
+    return check.position_map(check.alpha_local, "min").reshape(len(s.axes[0]), len(s.axes[1]))
+
+
+def _extent(design: GainDesign, check: ScenarioCheck):
+    s = check.scenarios
+    k, unit = _edge(design.state_units)
+    return ([s.axes[0][0] * k, s.axes[0][-1] * k, s.axes[1][0] * k, s.axes[1][-1] * k],
+            [f"{n} [{unit}]" for n in design.state_names])
+
+
+@style.styled
+def plot_rate_map(design: GainDesign, check: ScenarioCheck, ax, title: str = "") -> None:
+    """The certified-rate map: worst α_local per position (sequential colour map, 1/s)."""
+    ext, labels = _extent(design, check)
+    rate = certified_rate_map(design, check)
+    im = ax.imshow(np.ma.masked_invalid(rate.T), origin="lower", extent=ext,
+                   cmap=style.cmap("rate"), aspect="equal")
+    style.colorbar(im, ax, "worst local decay rate α_local [1/s]")
+    low = np.unravel_index(np.nanargmin(rate), rate.shape)
+    s = check.scenarios
+    k, _ = _edge(design.state_units)
+    ax.plot(s.axes[0][low[0]] * k, s.axes[1][low[1]] * k, "x", color="tab:red", ms=8, mew=2,
+            label=f"slowest: {np.nanmin(rate):.3g} 1/s")
+    ax.set_xlabel(labels[0])
+    ax.set_ylabel(labels[1])
+    style.title(ax, title or "certified decay rate, worst over r and parameter vertices")
+
+
+@style.styled
 def gain_maps_figure(design: GainDesign, check: ScenarioCheck, title: str):
     """Maps of the worst max Re λ (eq. (15)) and of the LMI margin over the positions."""
     s = check.scenarios
     if len(s.axes) != 2:
         return None
-    k, unit = _edge(design.state_units)
-    labels = [f"{n}, {unit}" for n in design.state_names]
+    ext, labels = _extent(design, check)
+    k, _ = _edge(design.state_units)
     nx, ny = len(s.axes[0]), len(s.axes[1])
-    ext = [s.axes[0][0] * k, s.axes[0][-1] * k, s.axes[1][0] * k, s.axes[1][-1] * k]
     maxre = check.position_map(check.max_re, "max").reshape(nx, ny)
     # margin against the certified α (feasible) or the required α (infeasible: < 0 fails)
     ref, ref_name = ((design.alpha, "α") if design.feasible else
                      (design.min_alpha, "α_required"))
-    margin = check.position_map(check.alpha_local, "min").reshape(nx, ny) - ref
-    fig = Figure(figsize=(11, 4.2))
-    for ax, data, name, cmap in (
-            (fig.add_subplot(1, 2, 1), maxre, "worst max Re λ(∂f/∂x − L ∂h/∂x), 1/s", "viridis"),
-            (fig.add_subplot(1, 2, 2), margin, f"smallest LMI margin α_local − {ref_name}, 1/s",
-             "magma")):
-        im = ax.imshow(data.T, origin="lower", extent=ext, cmap=cmap, aspect="equal")
-        fig.colorbar(im, ax=ax, shrink=0.85)
+    margin = certified_rate_map(design, check) - ref
+    fig = style.figure(1.0, 4.9)
+    axes = fig.subplots(1, 2)
+    for ax, data, name, label, kind in (
+            (axes[0], maxre, "worst max Re λ(∂f/∂x − L ∂h/∂x)", "max Re λ [1/s]", "signed"),
+            (axes[1], margin, f"smallest LMI margin α_local − {ref_name}", "margin [1/s]",
+             "margin")):
+        im = ax.imshow(np.ma.masked_invalid(data.T), origin="lower", extent=ext,
+                       cmap=style.cmap(kind), norm=style.norm_for(data, kind), aspect="equal")
+        style.colorbar(im, ax, label)
         bad = check.position_map(check.max_re >= 0, "max").reshape(nx, ny) > 0
         if "λ" in name and bad.any():
             gx, gy = np.meshgrid(s.axes[0] * k, s.axes[1] * k, indexing="ij")
-            ax.plot(gx[bad], gy[bad], "rx", ms=5, label="eq. (15) violated")
-            ax.legend(loc="upper right", fontsize=7)
-        ax.set_title(name, fontsize=9)
+            ax.plot(gx[bad], gy[bad], "kx", ms=5, label="eq. (15) violated")
+            style.legend(ax)
+        style.title(ax, name)
         ax.set_xlabel(labels[0])
         ax.set_ylabel(labels[1])
-    fig.suptitle(f"{title}: worst case over r and parameter vertices at each position",
-                 fontsize=10)
+    style.suptitle(fig, f"{title}: worst case over r and parameter vertices at each position "
+                        "(blue: stable side, red: unstable side)")
     return fig
 
 
+@style.styled
 def _alpha_hist(design: GainDesign):
-    fig = Figure(figsize=(6.5, 3))
+    fig = style.figure(0.7, 3.4)
     ax = fig.add_subplot(1, 1, 1)
     for chk, lab in ((design.design, "design"), (design.validation, "validation")):
         if chk is not None:
             ax.hist(chk.alpha_local, bins=60, histtype="step", label=lab, density=True)
     ax.axvline(design.alpha, color="k", ls="--", lw=1, label=f"certified α = {design.alpha:.3g}")
     ax.axvline(design.min_alpha, color="r", ls=":", lw=1, label="required α")
-    ax.set_xlabel("local decay rate α_local of V = eᵀPe, 1/s")
-    ax.set_ylabel("density")
-    ax.legend(fontsize=7)
+    ax.set_xlabel("local decay rate α_local of V = eᵀPe [1/s]")
+    ax.set_ylabel("density [s]")
+    style.title(ax, "distribution of the local decay rate over the scenarios")
+    style.legend(ax, where="right")
     return fig
+
+
+def figures(design: GainDesign) -> dict[str, Figure]:
+    """Every figure of the gain report by file stem (``maps_design``, ``maps_validation``,
+    ``alpha_hist``)."""
+    out = {}
+    for chk, tag, title in ((design.design, "design", "design scenarios"),
+                            (design.validation, "validation", "validation scenarios")):
+        fig = gain_maps_figure(design, chk, title) if chk is not None else None
+        if fig is not None:
+            out[f"maps_{tag}"] = fig
+    out["alpha_hist"] = _alpha_hist(design)
+    return out
 
 
 def _worst_rows(check: ScenarioCheck, r_names, state_units, n=N_WORST):
@@ -130,8 +179,9 @@ def _summary_table(check: ScenarioCheck, min_alpha: float, state_units) -> str:
     ])
 
 
-def gain_report(design: GainDesign) -> str:
-    """The gain-feasibility report of ``design`` (HTML string, PNGs embedded)."""
+def gain_report(design: GainDesign, vector: str = "png") -> str:
+    """The gain-feasibility report of ``design`` (HTML string, PNGs embedded; ``vector`` svg
+    or pdf links the vector file of each figure, written by :func:`save`)."""
     note = design.note
     ident = design.model_identity
     ok = design.feasible
@@ -187,13 +237,11 @@ def gain_report(design: GainDesign) -> str:
          _validation_text(val.scenarios)),
     ]))
 
-    maps = []
-    for chk, title in ((design.design, "design scenarios"), (val, "validation scenarios")):
-        if chk is not None:
-            fig = gain_maps_figure(design, chk, title)
-            if fig is not None:
-                maps.append(html_img(fig, title))
-    maps_sec = section("Maps over the workspace", *maps, html_img(_alpha_hist(design), "alpha"))
+    figs = figures(design)
+    maps_sec = section("Maps over the workspace", *(
+        figure_html(fig, stem.replace("_", " "),
+                    links=[f"{stem}.{vector}"] if vector != "png" else ())
+        for stem, fig in figs.items()))
 
     gname = "Λ (m²/s)" if design.structure == "diagonal-jt" else "L (SI)"
     g = design.gain
@@ -249,20 +297,28 @@ def gain_report(design: GainDesign) -> str:
                      subtitle="Observer (13), inequality (15) and a common Lyapunov certificate")
 
 
-def save(design: GainDesign, directory: str | Path, *, report: bool = True) -> Path:
+def save(design: GainDesign, directory: str | Path, *, report: bool = True,
+         fmt: str = "png") -> Path:
     """Write a gain design into the existing ``directory`` (the gain-directory contract).
 
     ``DIR/gain.casadi`` (``casadi.Function`` "L", inputs x, u, theta; written only for a
     feasible design, so that no consumer picks up a gain that fails (15); a stale one is
     removed), ``DIR/gains.json`` (:meth:`GainDesign.to_json`, written last) and, with
     ``report``, ``DIR/report.html`` (:func:`gain_report`). Each file is written atomically
-    (:func:`workbench.io.write_gain_dir`).
+    (:func:`workbench.io.write_gain_dir`). With ``report`` and ``fmt`` svg or pdf, every
+    figure of the report is also written as ``DIR/<stem>.<fmt>`` (:func:`figures`).
 
     Returns
     -------
     Path
         ``directory``.
     """
-    files = {REPORT_FILE: gain_report(design)} if report else None
+    style.check_format(fmt, "fmt")
+    if report and fmt != "png":       # before gains.json, which the contract writes last
+        Path(directory).mkdir(parents=True, exist_ok=True)
+        for stem, fig in figures(design).items():
+            write_atomic(Path(directory) / f"{stem}.{fmt}",
+                         lambda p, fig=fig: style.save_vector(fig, p, fmt))
+    files = {REPORT_FILE: gain_report(design, fmt)} if report else None
     return write_gain_dir(directory, design.gain_function if design.feasible else None,
                           design.to_json(), files)

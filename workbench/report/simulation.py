@@ -4,7 +4,9 @@
 staging directory): a :class:`~workbench.simulation.SimulationResult` as ``metrics.json``
 + ``paths.png`` + ``errors.png``, a :class:`~workbench.simulation.RegionOfAttraction` as
 ``roa.json`` + ``roa.png``, a :class:`~workbench.simulation.Section3Result` as
-``section3.json`` + ``section3.md`` + ``section3_noise.png``. Plots are in mm.
+``section3.json`` + ``section3.md`` + ``fig3.png``/``fig4.png`` (the paper's panel
+layouts) + ``section3_noise.png``; ``fmt`` svg|pdf adds a vector file beside each PNG.
+Plots are in mm, in the style of :mod:`workbench.report.style`.
 """
 
 from __future__ import annotations
@@ -14,13 +16,13 @@ from pathlib import Path
 
 import matplotlib
 import numpy as np
-from matplotlib.figure import Figure
 
 from ..io import write_atomic, write_json
 from ..simulation import RegionOfAttraction, Section3Result, SimulationResult
+from . import style
 
-COLOURS = {"observer": "tab:red", "ekf": "tab:blue", "lm": "tab:green"}
-DPI = 120
+COLOURS = style.ESTIMATOR_COLOURS
+DPI = style.DPI
 UNITS = "lengths in mm, times in s; metrics per estimator, per seed and aggregated"
 
 
@@ -34,10 +36,11 @@ def run_title(result: SimulationResult) -> str:
             f"delta {c['delta'] * 100:g} %, gain {c['gain']['kind']}")
 
 
+@style.styled
 def plot_paths(result: SimulationResult, title: str = ""):
     """True path, reference and each estimator's estimate (first seed), in mm, like Fig. 3."""
     p = result.plant
-    fig = Figure(figsize=(6, 5.5))
+    fig = style.figure(0.75, 5.2)
     ax = fig.add_subplot()
     ref = p.reference.xbar * 1e3
     ax.plot(ref[:, 0], ref[:, 1], "--", color="0.6", lw=1, label="reference")
@@ -49,20 +52,20 @@ def plot_paths(result: SimulationResult, title: str = ""):
     ax.plot(*p.x[0, :2] * 1e3, "ko", ms=5, label="true start")
     for name, X in result.estimates.items():
         ax.plot(*X[0][0, :2] * 1e3, "s", color=COLOURS.get(name), ms=4)
-    ax.set_xlabel("p_x (mm)")
-    ax.set_ylabel("p_y (mm)")
+    ax.set_xlabel("p_x [mm]")
+    ax.set_ylabel("p_y [mm]")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, loc="best")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
+    style.title(ax, title)
+    style.legend(ax, where="right")
+    ax.grid(True)
     return fig
 
 
+@style.styled
 def plot_errors(result: SimulationResult, title: str = ""):
     """Estimation error over time (norm and per axis, mm, first seed), like Fig. 4."""
     p = result.plant
-    fig = Figure(figsize=(7, 7))
+    fig = style.figure(0.8, 6.5)
     axs = fig.subplots(3, 1, sharex=True)
     for name, X in reversed(list(result.estimates.items())):
         e = (p.x - X[0]) * 1e3
@@ -74,15 +77,14 @@ def plot_errors(result: SimulationResult, title: str = ""):
         if math.isfinite(conv):
             axs[0].axvline(conv, color=c, ls="--", lw=0.8)
     axs[0].set_yscale("log")
-    axs[0].set_ylabel("|e| (mm)")
-    axs[1].set_ylabel("e_x (mm)")
-    axs[2].set_ylabel("e_y (mm)")
-    axs[2].set_xlabel("t (s)")
-    axs[0].set_title(title + "  (dashed: convergence time)", fontsize=9)
-    axs[0].legend(fontsize=7)
+    axs[0].set_ylabel("|e| [mm]")
+    axs[1].set_ylabel("e_x [mm]")
+    axs[2].set_ylabel("e_y [mm]")
+    axs[2].set_xlabel("t [s]")
+    style.suptitle(fig, title + "  (dashed: convergence time)")
+    style.legend(axs[0], where="right")
     for a in axs:
-        a.grid(alpha=0.3)
-    fig.tight_layout()
+        a.grid(True)
     return fig
 
 
@@ -109,10 +111,11 @@ def roa_title(roa: RegionOfAttraction) -> str:
             f"{len(c['model']['outputs'])} outputs")
 
 
+@style.styled
 def plot_roa(roa: RegionOfAttraction, title: str = ""):
     """Region of attraction: convergence time per initial error, red where it fails."""
     names = list(roa.converged)
-    fig = Figure(figsize=(4.2 * len(names), 4.2))
+    fig = style.figure(min(1.0, 0.36 * len(names)), 4.0)
     axs = fig.subplots(1, len(names), squeeze=False)
     off = roa.offsets * 1e3
     ext = [off[..., 0].min(), off[..., 0].max(), off[..., 1].min(), off[..., 1].max()]
@@ -124,12 +127,11 @@ def plot_roa(roa: RegionOfAttraction, title: str = ""):
     for a, name in zip(axs[0], names, strict=True):
         im = a.imshow(np.ma.masked_invalid(roa.convergence_s[name]), origin="lower", extent=ext,
                       cmap=cmap, vmin=0, vmax=vmax)
-        a.set_title(f"{name}: {roa.fraction[name] * 100:.0f} % converge (red: not)", fontsize=9)
-        a.set_xlabel("initial error e_x(0) (mm)")
-        a.set_ylabel("initial error e_y(0) (mm)")
-        fig.colorbar(im, ax=a, label="convergence time (s)", shrink=0.8)
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
+        style.title(a, f"{name}: {roa.fraction[name] * 100:.0f} % converge (red: not)")
+        a.set_xlabel("initial error e_x(0) [mm]")
+        a.set_ylabel("initial error e_y(0) [mm]")
+        style.colorbar(im, a, "convergence time [s]")
+    style.suptitle(fig, title)
     return fig
 
 
@@ -212,6 +214,7 @@ def section3_markdown(result: Section3Result) -> str:
     return "\n".join(md)
 
 
+@style.styled
 def plot_noise(rows: list[dict]):
     """Observer MAE against the noise std on the circle at Δ = 0, per initial condition
     (cf. Fig. 3(e)); None when no row fits."""
@@ -222,19 +225,72 @@ def plot_noise(rows: list[dict]):
             pts.setdefault(r["ic_name"], {})[r["noise_T"] * 1e6] = (a["mean"], a["std"])
     if not pts:
         return None
-    fig = Figure(figsize=(5.5, 4))
+    fig = style.figure(0.55, 3.8)
     ax = fig.add_subplot()
     for ic, d in sorted(pts.items()):
         s = sorted(d)
         ax.errorbar(s, [d[k][0] for k in s], yerr=[d[k][1] for k in s], marker="o", capsize=3,
                     label=ic)
-    ax.set_xlabel("noise std σ (µT)")
-    ax.set_ylabel("observer MAE |e| (mm)")
-    ax.set_title("circular trajectory, MAE vs noise (cf. Fig. 3(e))", fontsize=9)
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
+    ax.set_xlabel("noise std σ [µT]")
+    ax.set_ylabel("observer MAE |e| [mm]")
+    style.title(ax, "circular trajectory, MAE vs noise (cf. Fig. 3(e))")
+    style.legend(ax, where="right")
+    ax.grid(True)
     return fig
+
+
+@style.styled
+def plot_section3_panels(result: Section3Result, figure_no: str):
+    """The panel layout of the paper's Fig. ``figure_no`` ("3" or "4"): one panel per case
+    (a), (b), ... with the per-axis MAE (x, y) ± std of each estimator (mean over seeds)
+    beside the paper's; Fig. 3(e) is :func:`plot_noise`. None when no case is of that figure.
+    """
+    rows = [r for r in result.rows if r["figure"].startswith(f"{figure_no}(")
+            and r["figure"] != "3(e)"]
+    if not rows:
+        return None
+    ncols = 4
+    nrows = -(-len(rows) // ncols)
+    fig = style.figure(1.0, 2.9 * nrows + 1.0)
+    axs = fig.subplots(nrows, ncols, squeeze=False, sharey=True).ravel()
+    names = list(result.estimators)
+    width = 0.8 / (len(names) + 1)
+    for ax, r in zip(axs, rows, strict=False):
+        series = [("paper", (r["paper"] or {}).get("mae_xy_mm"), (r["paper"] or {}).get(
+            "std_xy_mm"), "0.55")]
+        for e in names:
+            agg = r["ours"].get(e, {}).get("aggregate")
+            if agg is not None:
+                series.append((e, agg["mae_xy_mm"]["mean"], agg["std_xy_mm"]["mean"],
+                               COLOURS.get(e)))
+        for i, (lab, mae, std, c) in enumerate(series):
+            if mae is None:
+                continue
+            xs = np.arange(2) + (i - len(series) / 2 + 0.5) * width
+            ax.bar(xs, mae, width, yerr=std, color=c, label=lab, capsize=2,
+                   error_kw={"lw": 0.7})
+        ax.set_xticks([0, 1], ["x", "y"])
+        ax.grid(True, axis="y")
+        style.title(ax, f"({r['figure'][2:-1]}) {r['scenario']}, {r['ic_name']}, "
+                        f"σ {r['noise_T'] * 1e6:g} µT, Δ {r['delta'] * 100:g} %")
+    for ax in axs[::ncols]:
+        ax.set_ylabel("MAE per axis ± std [mm]")
+    for ax in axs[len(rows):]:
+        ax.set_axis_off()
+    handles, labels = axs[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels))
+    style.suptitle(fig, f"Fig. {figure_no} reproduction: per-axis MAE of each estimator "
+                        f"(mean over {len(result.options.seed_list)} seeds) beside the paper's; "
+                        "error bars: std of the error")
+    return fig
+
+
+def section3_figures(result: Section3Result) -> dict:
+    """Every figure of a Section III run by file stem: ``fig3`` and ``fig4`` (the paper's
+    panel layouts) and ``section3_noise`` (Fig. 3(e)); absent ones left out."""
+    figs = {"fig3": plot_section3_panels(result, "3"), "fig4": plot_section3_panels(result, "4"),
+            "section3_noise": plot_noise(list(result.rows))}
+    return {k: v for k, v in figs.items() if v is not None}
 
 
 # --------------------------------------------------------------------------- saving
@@ -242,7 +298,7 @@ def _text(path: Path, text: str) -> None:
     write_atomic(path, lambda p: Path(p).write_text(text, encoding="utf-8"))
 
 
-def save(result, directory, *, figures: bool = True) -> list[Path]:
+def save(result, directory, *, figures: bool = True, fmt: str = "png") -> list[Path]:
     """Write a simulation result into the existing ``directory``.
 
     Parameters
@@ -252,35 +308,35 @@ def save(result, directory, *, figures: bool = True) -> list[Path]:
         An existing directory (e.g. the staging directory of :class:`workbench.io.OutputDir`).
     figures : bool
         Also write the PNG figures.
+    fmt : {"png", "svg", "pdf"}
+        svg or pdf also writes every figure as a vector file beside its PNG
+        (a Section III run: ``fig3``, ``fig4``, the paper's panel layouts).
 
     Returns
     -------
     list of Path
         The files written.
     """
+    style.check_format(fmt, "fmt")
     d = Path(directory)
     out: list[Path] = []
     if isinstance(result, SimulationResult):
         out.append(write_json(d / "metrics.json", run_json(result)))
         if figures:
             title = run_title(result)
-            for fig, name in ((plot_paths(result, title), "paths.png"),
-                              (plot_errors(result, title), "errors.png")):
-                fig.savefig(d / name, dpi=DPI)
-                out.append(d / name)
+            for fig, name in ((plot_paths(result, title), "paths"),
+                              (plot_errors(result, title), "errors")):
+                out += style.save(fig, d, name, fmt)
     elif isinstance(result, RegionOfAttraction):
         out.append(write_json(d / "roa.json", roa_json(result)))
         if figures:
-            plot_roa(result, roa_title(result)).savefig(d / "roa.png", dpi=DPI)
-            out.append(d / "roa.png")
+            out += style.save(plot_roa(result, roa_title(result)), d, "roa", fmt)
     elif isinstance(result, Section3Result):
         out.append(write_json(d / "section3.json", result.to_json()))
         _text(d / "section3.md", section3_markdown(result))
         out.append(d / "section3.md")
-        fig = plot_noise(list(result.rows)) if figures else None
-        if fig is not None:
-            fig.savefig(d / "section3_noise.png", dpi=DPI)
-            out.append(d / "section3_noise.png")
+        for stem, fig in (section3_figures(result).items() if figures else ()):
+            out += style.save(fig, d, stem, fmt)
     else:
         raise TypeError(f"save: a simulation result, not {type(result).__name__}")
     return out
