@@ -236,3 +236,27 @@ def test_an_infeasible_gain_design_names_the_binding_scenarios_and_a_knob(model)
                                            min_alpha_per_s=50.0))
     assert d.verdict == "infeasible"
     assert "a smaller delta or fewer parameters in vary" in d.reason
+
+
+def test_workbench_gains_takes_its_defaults_from_the_package_design_toml(tmp_path):
+    """Item 4: `workbench gains --model coils` uses [gains] of models/coils/design.toml (grid 9,
+    r_points [8], delta 0.1: 81 x 8 x 9 vertices = 5832 scenarios); a given flag wins."""
+    import json
+    import subprocess
+    import sys
+
+    def gains(*flags):
+        out = tmp_path / f"g{len(list(tmp_path.iterdir()))}"
+        r = subprocess.run([sys.executable, "-m", "workbench.cli", "gains", "--model", "coils",
+                            "--quiet", "--no-report", "--validation-factor", "1", *flags,
+                            "--out", str(out)], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        return json.loads((out / "gains.json").read_text())
+
+    d = gains()
+    assert (d["scenarios"]["grid"], d["scenarios"]["r_points"], d["scenarios"]["delta"]) == \
+        ([9, 9], [8], 0.1)
+    assert d["design_check"]["n_scenarios"] == 5832
+    d = gains("--grid", "3", "--delta", "0.2")
+    assert (d["scenarios"]["grid"], d["scenarios"]["delta"]) == ([3, 3], 0.2)
+    assert d["design_check"]["n_scenarios"] == 3 * 3 * 8 * 9

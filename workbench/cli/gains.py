@@ -5,11 +5,16 @@ Thin shim: flags -> :class:`workbench.gains.GainOptions` -> :func:`workbench.gai
 (``DIR/gain.casadi``, ``DIR/gains.json``, ``DIR/report.html``) -> one summary line.
 Exit code 0 for a feasible design, 1 for an infeasible one (the report and the JSON
 say where and why; no ``gain.casadi`` is written), 2 for a usage error.
+
+Defaults: a flag left out takes the model package's ``design.toml`` ``[gains]`` value where
+it sets one (:func:`workbench.pipeline.load_config`), else the :class:`GainOptions` default
+shown in ``--help``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -30,6 +35,27 @@ DEFAULTS = GainOptions()
 MM = 1e3  # mm per m
 
 
+class _Float(float):
+    """An argparse default (not given on the command line)."""
+
+
+class _Int(int):
+    """An argparse default (not given on the command line)."""
+
+
+class _Str(str):
+    """An argparse default (not given on the command line)."""
+
+
+def _default(value):
+    """Mark ``value`` as a default, so that a flag left out can take design.toml's value."""
+    return {float: _Float, int: _Int, str: _Str}[type(value)](value)
+
+
+def _given(value) -> bool:
+    return value is not None and not isinstance(value, _Float | _Int | _Str)
+
+
 def _floats_positive(text: str, key: str) -> float:
     """argparse type: a finite number > 0 (an ArgumentTypeError names the expectation)."""
     try:
@@ -42,24 +68,39 @@ def _floats_positive(text: str, key: str) -> float:
     return v
 
 
-def options_from_args(args) -> GainOptions:
-    """The :class:`GainOptions` of the parsed flags (``--gain-bound`` mm/s -> m/s)."""
+def options_from_args(args, base: GainOptions | None = None) -> GainOptions:
+    """The :class:`GainOptions` of the parsed flags (``--gain-bound`` mm/s -> m/s).
+
+    ``base``: the options a flag left out keeps (the model package's ``[gains]`` design
+    choices); None: every flag's value, given or default.
+    """
     vary = None if args.vary is None else [v.strip() for v in args.vary.split(",") if v.strip()]
     r_points = parse_int_list(args.r_points, "--r-points")
-    return GainOptions(
+    flags = dict(
         structure=args.structure, objective=args.objective, grid=args.grid,
         r_points=None if r_points is None else tuple(r_points), delta=args.delta,
         vary=None if vary is None else tuple(vary), gain_bound_m_s=args.gain_bound / MM,
         min_alpha_per_s=args.min_alpha, validation_factor=args.validation_factor,
         validation_samples=args.validation_samples or None, seed=args.seed)
+    if base is None:
+        return GainOptions(**flags)
+    raw = dict(structure=args.structure, objective=args.objective, grid=args.grid,
+               r_points=args.r_points, delta=args.delta, vary=args.vary,
+               gain_bound_m_s=args.gain_bound, min_alpha_per_s=args.min_alpha,
+               validation_factor=args.validation_factor,
+               validation_samples=args.validation_samples, seed=args.seed)
+    return dataclasses.replace(base, **{k: v for k, v in flags.items() if _given(raw[k])})
 
 
 def cmd_gains(args) -> int:
     from ..gains import run
+    from ..pipeline import load_config
     from ..report.gains import save
 
-    options = options_from_args(args)
+    options_from_args(args)  # the flags alone, checked before the model is built
     model = model_from_args(args)
+    base = load_config(None, model).gains  # the package's design.toml [gains], else defaults
+    options = options_from_args(args, base)
     output = io.OutputDir(args.out, "gains")  # checked before the long run
     design = run(model, options, progress=not args.quiet)
     if design.note:
@@ -98,15 +139,17 @@ def add_command(sub) -> None:
             "feasible designs only), DIR/gains.json and DIR/report.html.\n"
             "Exit status: 0 feasible, 1 infeasible (report shows the violating scenarios),\n"
             "2 usage error. The defaults (131 648 design + 400 000 validation scenarios for\n"
-            "the milli-roller) take about 15-45 s on 2 cores; see docs/gains.md."))
+            "the milli-roller) take about 15-45 s on 2 cores; see docs/gains.md.\n"
+            "A flag left out takes the model package's design.toml [gains] value where it\n"
+            "sets one, else the default shown."))
     add_model_options(p)
     add_selection_options(p)
     p.add_argument("--structure", choices=["diagonal", "diagonal-jt", "full"],
-                   default=DEFAULTS.structure,
+                   default=_default(DEFAULTS.structure),
                    help="diagonal: L = diag(l) on n_x outputs (the paper's; chosen automatically "
                         "when more are selected); diagonal-jt: L = diag(Lambda) J_h^T Sigma^-1, "
                         "state-dependent; full: constant n_x x n_y L (default: %(default)s)")
-    p.add_argument("--objective", choices=["rate", "noise"], default=DEFAULTS.objective,
+    p.add_argument("--objective", choices=["rate", "noise"], default=_default(DEFAULTS.objective),
                    help="rate: maximise the certified decay rate under --gain-bound; noise: "
                         "minimise the certified steady-state error bound from sensor noise "
                         "subject to a certified decay rate >= --min-alpha at every scenario "
@@ -118,7 +161,7 @@ def add_command(sub) -> None:
     p.add_argument("--r-points", default=None, metavar="N,M,...",
                    help="points per coordinate of U's r over a full turn [0, 2pi) "
                         "(milli-roller: heading,phase; default: 8 each)")
-    p.add_argument("--delta", type=float, default=DEFAULTS.delta,
+    p.add_argument("--delta", type=float, default=_default(DEFAULTS.delta),
                    help="relative modelling error of the parameter vertices, 0 <= delta < 1 "
                         "(default: %(default)s = 20 %%; 0 for the nominal model only)")
     p.add_argument("--vary", default=None, metavar="NAME,...",
@@ -126,25 +169,27 @@ def add_command(sub) -> None:
                         "(default: the model's uncertain parameters; milli-roller: the paper's "
                         "eta, R, m_r, m_a)")
     p.add_argument("--gain-bound", type=lambda s: _floats_positive(s, "--gain-bound"),
-                   default=DEFAULTS.gain_bound_m_s * MM, metavar="MM_PER_S",
+                   default=_default(DEFAULTS.gain_bound_m_s * MM), metavar="MM_PER_S",
                    help="bound on the std of sensor noise the gain injects into each state "
                         "rate, ||row_i(L Sigma^1/2)||, in mm/s (state unit 1e-3/s) "
                         "(default: %(default)s)")
     p.add_argument("--min-alpha", type=lambda s: _floats_positive(s, "--min-alpha"),
-                   default=DEFAULTS.min_alpha_per_s, metavar="PER_S",
+                   default=_default(DEFAULTS.min_alpha_per_s), metavar="PER_S",
                    help="smallest certified decay rate accepted as feasible, 1/s; with "
                         "--objective noise the rate the design must certify "
                         "(default: %(default)s)")
-    p.add_argument("--validation-factor", type=int, default=DEFAULTS.validation_factor,
+    p.add_argument("--validation-factor", type=int,
+                   default=_default(DEFAULTS.validation_factor),
                    metavar="K",
                    help="validation grid: design grid refined K-fold in every state and r "
                         "coordinate, design (x, r) pairs removed; 1 disables validation "
                         "(default: %(default)s)")
-    p.add_argument("--validation-samples", type=int, default=DEFAULTS.validation_samples or 0,
+    p.add_argument("--validation-samples", type=int,
+                   default=_default(DEFAULTS.validation_samples or 0),
                    metavar="N",
                    help="check a random subset of N scenarios of the refined grid (seeded by "
                         "--seed); 0 checks all of it (default: %(default)s)")
-    p.add_argument("--seed", type=nonnegative_int, default=DEFAULTS.seed,
+    p.add_argument("--seed", type=nonnegative_int, default=_default(DEFAULTS.seed),
                    help="seed of the validation sample and of the first cutting-plane subset "
                         "(default: %(default)s)")
     p.add_argument("--no-report", action="store_true", help="skip DIR/report.html")
