@@ -91,7 +91,7 @@ def ring_positions(n: int, radius, z, phase0: float = 0.0):
     """Centres of ``n`` sources evenly spaced on a circle about the z axis.
 
     Source k sits at azimuth ψ_k = phase0 + 2πk/n (rad, from +x toward +y); returns a list
-    of (x, y, z) in m (entries may be symbols), index = k.
+    of (x, y, z) in m (numbers: scale a unit ring by a symbolic radius), index = k.
     """
     angles = [phase0 + 2 * np.pi * k / n for k in range(n)]
     return [(radius * float(np.cos(a)), radius * float(np.sin(a)), z) for a in angles]
