@@ -260,3 +260,28 @@ def test_workbench_gains_takes_its_defaults_from_the_package_design_toml(tmp_pat
     d = gains("--grid", "3", "--delta", "0.2")
     assert (d["scenarios"]["grid"], d["scenarios"]["delta"]) == ([3, 3], 0.2)
     assert d["design_check"]["n_scenarios"] == 3 * 3 * 8 * 9
+
+
+def test_generated_runtime_compiles_strictly_and_runs_in_sil(model, tmp_path):
+    """The coils' C: strict build, the hardware loop in SIL (plant = the model, Python
+    observer beside it) on the codegen tests' circular run; no phase to advance. (The
+    runtime's actuation still writes the milli-roller's current[3], zeros here: issue #15
+    item 5, open.)"""
+    from test_codegen import run_sil
+    from tools import require_tools
+
+    from workbench import codegen as cg
+    from workbench import gainlaws
+
+    require_tools("gcc")
+    gain = gainlaws.least_squares_gain(model, 5.0, weights="noise")
+    options = cg.CodegenOptions.for_model(model)
+    assert (options.phase, options.actuator_field) == (None, "b_act")
+    code = cg.generate_c(model, gain, tmp_path / "out", options)
+    lib = cg.build_shared(code, tmp_path / "lib.so", opt="-O1")
+    log, _ = run_sil(model, code, lib, gain.L, T=5.0)
+    t, xt, xc, xp = log[:, 0], log[:, 1:3], log[:, 3:5], log[:, 5:7]
+    assert np.max(np.linalg.norm(xc - xp, axis=1)) < 1e-6          # C loop == Python observer
+    err = np.linalg.norm(xc - xt, axis=1)
+    assert err[0] > 5e-3 and np.max(err[t > 2.0]) < 20e-6           # 7 mm -> measured 3 um
+    assert np.sum(np.linalg.norm(np.diff(xt, axis=0), axis=1)) > 1e-3   # the magnet moves
