@@ -153,6 +153,9 @@ class CoilLaw:
         return cls(tuple(hw.dipole_inputs), hw.magnet_mass, hw.magnet_radius)
 
 
+#: Fastest nominal tick rate, Hz: a period of 1 us (the runtime's clock resolution).
+MAX_RATE_HZ = 1e6
+
 @dataclass(frozen=True)
 class CodegenOptions:
     """Options of :func:`generate_c` (checked at construction).
@@ -231,6 +234,14 @@ class CodegenOptions:
             v = getattr(self, key)
             if not (_is_number(v) and math.isfinite(v) and v > 0):
                 raise ParameterError(received(key, v, "a positive number"))
+        for key in ("loc_rate", "act_rate"):
+            # the nominal period (whole us, uint32) must be >= 1 us and within dt_max, else
+            # every tick would be flagged BAD_DT or the period overflows
+            v = getattr(self, key)
+            if not (1.0 / self.dt_max <= v <= MAX_RATE_HZ):
+                raise ParameterError(received(key, v, f"a rate in Hz from 1/dt_max = "
+                                              f"{1.0 / self.dt_max:g} to {MAX_RATE_HZ:g} "
+                                              "(a nominal period of 1 us to dt_max)"))
         if not (_is_number(self.clamp_margin) and math.isfinite(self.clamp_margin)
                 and self.clamp_margin >= 0):
             raise ParameterError(received("clamp_margin", self.clamp_margin, "a number >= 0"))

@@ -22,6 +22,11 @@ class SelectionError(WorkbenchError, ValueError):
     """A sensor or output-component selection does not exist in the model."""
 
 
+class OutputError(WorkbenchError, OSError):
+    """An output could not be written (disk full, file too large, permissions); the
+    previous output is left as it was."""
+
+
 class SolverError(WorkbenchError, RuntimeError):
     """A numerical solver (e.g. the LMI solver of the gain synthesis) returned no solution."""
 
@@ -29,3 +34,20 @@ class SolverError(WorkbenchError, RuntimeError):
 def received(key, value, expected):
     """Format the house error message: ``key``, the value received, what was expected."""
     return f"{key}: expected {expected}; instead received {value!r}"
+
+
+def check_cost(key, value, estimate: float, limit: float, unit: str, hint: str = "") -> None:
+    """Refuse a request whose estimated cost ``estimate`` exceeds ``limit`` (both in ``unit``).
+
+    Every size a user can ask for is bounded before any work starts, so that a typo such as
+    ``--grid 1000000`` is one line instead of a MemoryError or a run that never ends.
+
+    Raises
+    ------
+    ParameterError
+        Naming ``key``, the value received, the limit and the estimate.
+    """
+    if estimate > limit:
+        raise ParameterError(received(
+            key, value, f"a request of at most {limit:.3g} {unit} (this one needs about "
+                        f"{estimate:.3g}){'; ' + hint if hint else ''}"))

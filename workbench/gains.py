@@ -654,6 +654,12 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     A, G, Gam = evaluate_scenarios(_design_function(model, structure), scenarios, progress=progress,
                           desc="design Jacobians")
     timings["design_jacobians"] = time.perf_counter() - t_start
+    bad = np.flatnonzero(~(np.isfinite(A).all(axis=(1, 2)) & np.isfinite(G).all(axis=(1, 2))))
+    if bad.size:  # e.g. --set eta=1e-300: the model itself overflows, no LMI can help
+        raise ParameterError(received(
+            "model parameters", scenarios.describe(int(bad[0])),
+            f"finite Jacobians df/dx, dh/dx at every design scenario ({bad.size} of "
+            f"{scenarios.n} are not finite; check the parameter values and delta)"))
     As = t_scale * D @ A @ Di
     if structure == "diagonal-jt":
         Gs = Di @ G @ Di                       # J_sᵀ C_s, noise std² per scaled state²

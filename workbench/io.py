@@ -19,6 +19,7 @@ identity and ``verdict`` (:func:`read_gain_dir`, :func:`write_gain_dir`).
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -31,7 +32,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .errors import ParameterError, received
+from .errors import OutputError, ParameterError, WorkbenchError, received
 
 #: Ownership marker of every workbench output directory.
 MARKER = ".workbench-output.json"
@@ -186,6 +187,19 @@ def install_dir(tmp: Path, out: Path) -> None:
         shutil.rmtree(trash, ignore_errors=True)
 
 
+#: errno values of a write that the file system refused (disk full, quota, file size, ...).
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS, errno.EACCES,
+                 errno.EPERM}
+
+
+def _write_failure(exc, tmp: Path) -> bool:
+    """True for an OSError of writing the staged output (not, e.g., a missing input file)."""
+    if not isinstance(exc, OSError) or isinstance(exc, WorkbenchError):
+        return False
+    inside = exc.filename is not None and str(exc.filename).startswith(str(tmp))
+    return exc.errno in _WRITE_ERRNOS or inside
+
+
 class OutputDir:
     """The output directory of one command: staged, marked, installed whole.
 
@@ -212,15 +226,29 @@ class OutputDir:
         assert self.tmp is not None
         if exc_type is not None:
             shutil.rmtree(self.tmp, ignore_errors=True)
+            if _write_failure(exc, self.tmp):
+                raise self._failed(exc) from None
             return False
         try:
             write_json(self.tmp / MARKER, {"command": self.command, "format": FORMAT_VERSION,
                                            **self.details})
             install_dir(self.tmp, self.out)
+        except OSError as exc:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            if isinstance(exc, WorkbenchError):
+                raise
+            raise self._failed(exc) from None
         except BaseException:
             shutil.rmtree(self.tmp, ignore_errors=True)
             raise
         return False
+
+    def _failed(self, exc: OSError) -> OutputError:
+        """Disk full, file too large, permissions: one line; the previous output is kept."""
+        why = exc.strerror or type(exc).__name__
+        where = f" ({Path(exc.filename).name})" if exc.filename else ""
+        return OutputError(f"--out {self.out}: could not write the output: {why}{where}; "
+                           "the previous output (if any) is unchanged")
 
 
 # --------------------------------------------------------------------------- gain directories

@@ -32,7 +32,7 @@ import casadi as ca
 import numpy as np
 import sympy as sp
 
-from .errors import ModelError, ParameterError, SelectionError, received
+from .errors import ModelError, ParameterError, SelectionError, WorkbenchError, received
 from .io import read_toml
 from .symbolic import CasadiOps, DisplayOps, Equation, SympyOps
 
@@ -243,6 +243,8 @@ class ModelDefinition:
 
 # --------------------------------------------------------------------------- parameter file
 _TABLES = ("parameters", "structure", "workspace", "noise", "inputs")
+#: Most outputs a model may have (12 000 outputs, e.g. sensor_rows = 1000, build for minutes).
+MAX_OUTPUTS = 1200
 
 
 def _unknown(key: str, known: Sequence[str], where: str, what: str = "key",
@@ -318,7 +320,19 @@ def validate_config(
     ispecs = {s.name: ParameterSpec(s.name, s.unit, s.description) for s in definition.inputs}
     inputs = {k: ispecs[k].check(f"inputs.{k}", raw["inputs"][k]) for k in inames}
 
-    definition.run_check(values, structure, workspace)
+    n_out = len(tuple(definition.outputs(structure)))
+    if n_out > MAX_OUTPUTS:
+        raise ParameterError(received(
+            "structure", dict(raw["structure"]),
+            f"a model of at most {MAX_OUTPUTS} outputs (every stage's cost grows with them; "
+            f"this structure gives {n_out})"))
+    try:
+        definition.run_check(values, structure, workspace)
+    except ParameterError as exc:
+        if not overrides:
+            raise
+        given = ", ".join(f"{k}={v!r}" for k, v in overrides.items())
+        raise ParameterError(f"{exc} (with the override {given})") from None
     definition.check_inputs(inputs)
     return values, structure, workspace, noise, np.array([inputs[k] for k in inames])
 
@@ -481,6 +495,10 @@ class Model:
 
     def theta_dict(self, theta=None) -> dict[str, float]:
         th = self.theta_nominal if theta is None else np.asarray(theta, float).ravel()
+        if th.size != self.n_theta:
+            names = ", ".join(self.parameter_names)
+            raise ParameterError(received("theta", np.asarray(theta).tolist(),
+                                          f"{self.n_theta} values ({names})"))
         return dict(zip(self.parameter_names, map(float, th), strict=True))
 
     def parameter_index(self, name: str) -> int:
@@ -516,6 +534,9 @@ class Model:
             (``"B_s5_z"``). Applied after ``sensors``.
         """
         index = list(self.output_index)
+        for key, v in (("sensors", sensors), ("components", components)):
+            if v is not None and (isinstance(v, str | bytes) or not isinstance(v, Sequence)):
+                raise SelectionError(received(key, v, "a list of indices (or names), or None"))
         if sensors is not None:
             known = {s.sensor for s in self.outputs if s.sensor is not None}
             picked = []
@@ -541,7 +562,12 @@ class Model:
         if not index:
             raise SelectionError(received("selection", [], "at least one output"))
         if len(set(index)) != len(index):
-            raise SelectionError(received("selection", index, "no output selected twice"))
+            twice = sorted({self.all_outputs[i].name for i in index if index.count(i) > 1})
+            given = {"sensors": list(sensors) if sensors is not None else None,
+                     "components": list(components) if components is not None else None}
+            raise SelectionError(received(
+                "sensors/components", {k: v for k, v in given.items() if v is not None},
+                f"each output selected once ({', '.join(twice)} selected twice)"))
         y_full = self.h_full_expr
         y = y_full[index]
         h = ca.Function("h", [self.x, self.u, self.theta], [y], ["x", "u", "theta"], ["y"])
@@ -631,9 +657,17 @@ def _resolve(name_or_path: str | Path):
         mod_name = f"_workbench_model_{hashlib.sha1(str(init.resolve()).encode()).hexdigest()[:8]}"
         spec = importlib.util.spec_from_file_location(
             mod_name, init, submodule_search_locations=[str(init.parent)])
+        if spec is None or spec.loader is None:
+            raise ModelError(received("model", str(name_or_path),
+                                      "a model package directory or a .py file"))
         module = importlib.util.module_from_spec(spec)
         sys.modules[mod_name] = module
-        spec.loader.exec_module(module)
+        try:
+            spec.loader.exec_module(module)
+        except Exception as exc:  # a broken user package: one line naming it, not our trace
+            sys.modules.pop(mod_name, None)
+            raise ModelError(received("model", str(name_or_path), "a model package that "
+                                      f"imports ({type(exc).__name__}: {exc})")) from None
         return module
     found = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
     if str(name_or_path) not in found:
@@ -667,7 +701,20 @@ def load_model(name_or_path: str | Path = "milliroller", *, params: str | Path |
     module = _resolve(name_or_path)
     if not hasattr(module, "definition"):
         raise ModelError(received("model", str(name_or_path), "a package defining definition()"))
-    d: ModelDefinition = module.definition()
+    try:
+        d: ModelDefinition = module.definition()
+    except WorkbenchError:
+        raise
+    except Exception as exc:  # the package's own bug: say where, in one line
+        raise ModelError(received(f"model {name_or_path}: definition()",
+                                  f"{type(exc).__name__}: {exc}",
+                                  "a ModelDefinition")) from None
+    if not isinstance(d, ModelDefinition):
+        raise ModelError(received(f"model {name_or_path}: definition()", type(d).__name__,
+                                  "a ModelDefinition"))
+    if overrides is not None and not isinstance(overrides, Mapping):
+        raise ParameterError(received("overrides", overrides,
+                                      "a mapping of parameter name to value, e.g. {'eta': 0.9}"))
     path = Path(params) if params is not None else d.params_file
     raw = read_toml(path, "params")
     values, structure, workspace, noise, u_nominal = validate_config(d, raw, overrides)

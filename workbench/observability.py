@@ -37,6 +37,7 @@ come from :mod:`workbench.sampling`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -44,7 +45,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from .errors import ParameterError, SelectionError, received
+from .errors import ParameterError, SelectionError, check_cost, received
 from .io import jsonable
 from .sampling import (
     Grid,
@@ -134,6 +135,10 @@ def sensor_outputs(model, sensors: Sequence[int]) -> tuple[int, ...]:
     return _check_outputs(model, idx)
 
 
+#: Largest symbolic Lie derivative (expression nodes) and sweep (GB of O) a request may need.
+MAX_LIE_NODES = 300_000
+MAX_SWEEP_GB = 4.0
+
 # --------------------------------------------------------------------------- symbolic O
 def lie_derivatives(model, order: int | None = None) -> list[ca.SX]:
     """``[h, L_f h, ..., L_f^k h]`` as SX columns in ``model.x``, ``model.u``, ``model.theta``.
@@ -144,7 +149,14 @@ def lie_derivatives(model, order: int | None = None) -> list[ca.SX]:
     x, u, th = model.x, model.u, model.theta
     fx = model.f(x, u, th)
     out = [model.h(x, u, th)]
-    for _ in range(k):
+    for j in range(k):
+        # each order multiplies the expression (milli-roller: x 3.3 per order; order 6 =
+        # 0.6 M nodes, about 30 s to build O): refuse before the next step would pass the limit
+        nodes = ca.n_nodes(out[-1])
+        growth = max(nodes / max(ca.n_nodes(out[-2]), 1) if j else 1.0, 1.0)
+        top = j + int(math.log(MAX_LIE_NODES / nodes) / math.log(growth)) if growth > 1 else k
+        check_cost("order", order, nodes * growth ** (k - j), MAX_LIE_NODES,
+                   "expression nodes of L_f^k h", f"this model allows at most order {top}")
         out.append(ca.jtimes(out[-1], x, fx))
     return out
 
@@ -608,6 +620,12 @@ def sweep(model, grid: Grid, order: int, scaling: str, inputs: InputSet, theta=N
     """
     from tqdm import tqdm
 
+    # O of every point and input is kept in memory: bound it before evaluating (the
+    # default 101 x 101 grid x 32 inputs of the milli-roller, order 1, is about 0.5 GB)
+    n_eval = grid.x_axis.size * grid.y_axis.size * inputs.n_samples
+    check_cost("grid", grid.shape, n_eval * (order + 1) * model.n_y * model.n_x * 8 / 1e9,
+               MAX_SWEEP_GB, "GB of observability matrices (points x inputs x rows x n_x)",
+               "use a coarser grid, fewer input samples or a lower order")
     pts = grid.points()
     th = model.theta_nominal if theta is None else np.asarray(theta, float)
     row, col, unit = scale_factors(model, order, scaling)

@@ -347,8 +347,12 @@ def reference_from_csv(model: Model, path: str | Path, *, duration: float | None
     p = Path(path)
     if not p.is_file():
         raise ParameterError(received("scenario CSV", str(p), "an existing CSV file"))
-    with p.open(newline="") as fh:
-        rows = list(csv.reader(fh))
+    try:
+        with p.open(newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise ParameterError(received("scenario CSV", str(p), f"UTF-8 CSV text ({exc})")) \
+            from None
     rows = [r for r in rows if r and any(c.strip() for c in r)]
     if not rows:
         raise ParameterError(received(f"{p}", "an empty file", "a header t,x,y and rows"))
@@ -372,6 +376,9 @@ def reference_from_csv(model: Model, path: str | Path, *, duration: float | None
     _in_workspace(model, pts, f"{p}")
     span = float(tt[-1])
     dur = span if duration is None else min(float(duration), span)
+    if dur * rate < 2:
+        raise ParameterError(received(f"{p}: t span", f"{dur:g} s", f"at least two actuation "
+                                      f"periods ({2 / rate:g} s at {rate:g} Hz)"))
     t = np.arange(max(int(math.floor(dur * rate)), 2)) / rate
     return follow_path(model, p.stem, pts, t, closed=False, frequency=frequency,
                        lookahead=lookahead)

@@ -18,10 +18,14 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from .errors import ParameterError, received
+from .errors import ParameterError, check_cost, received
 
 #: Chunk size (scenarios) of one mapped CasADi evaluation.
 CHUNK = 20000
+#: Most grid points / positions and scenarios one request may ask for (the default gain
+#: design has 131 648 scenarios; observability 10 201 points).
+MAX_POINTS = 4_000_000
+MAX_SCENARIOS = 5_000_000
 
 
 # --------------------------------------------------------------------------- grids
@@ -61,12 +65,18 @@ def workspace_grid(model, n: int | Sequence[int] = 101, axes: Sequence[int] = (0
     """A grid of ``n`` (or ``(n_1, n_2)``) points per axis over ``model.workspace`` (m)."""
     if model.n_x < 2:
         raise ParameterError(received("model n_x", model.n_x, ">= 2 states for a 2-D map"))
-    counts = [n, n] if isinstance(n, int | np.integer) and not isinstance(n, bool) else list(n)
+    if isinstance(n, int | np.integer) and not isinstance(n, bool):
+        counts = [n, n]
+    elif isinstance(n, Sequence) and not isinstance(n, str):
+        counts = list(n)
+    else:
+        raise ParameterError(received("grid", n, "an integer >= 2 points per axis"))
     for c in counts:
         if isinstance(c, bool) or not isinstance(c, int | np.integer) or c < 2:
             raise ParameterError(received("grid", n, "an integer >= 2 points per axis"))
     if len(counts) != 2:
         raise ParameterError(received("grid", n, "one count or two counts"))
+    check_cost("grid", n, float(np.prod([float(c) for c in counts])), MAX_POINTS, "grid points")
     axes = tuple(int(a) for a in axes)
     if len(axes) != 2 or axes[0] == axes[1] or not all(0 <= a < model.n_x for a in axes):
         raise ParameterError(received("axes", axes,
@@ -331,6 +341,13 @@ def scenario_grid(model, grid: int | Sequence[int] = 11, r_points: Sequence[int]
                               for p in rp):
         raise ParameterError(received("r_points", r_points,
                                       f"{n_rc} integers >= 1 (one per coordinate of U's r)"))
+    n_v = 1 + (2 ** len(vary) if delta and len(vary) else 0)
+    check_cost("grid", grid, float(np.prod([float(g) for g in gs])), MAX_POINTS,
+               "workspace positions")
+    check_cost("grid/r_points/vary", (grid, r_points, len(vary)),
+               float(np.prod([float(g) for g in gs])) * float(np.prod([float(p) for p in rp]))
+               * n_v, MAX_SCENARIOS, "scenarios (positions x r x parameter vertices)",
+               "use a coarser grid, fewer r points or fewer varied parameters")
     axes = tuple(np.linspace(lo, hi, g) for (lo, hi), g in zip(ws, gs, strict=True))
     positions = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, n_x)
     r_axes = [(np.arange(p) + offset) * 2 * np.pi / p for p in rp]
@@ -375,6 +392,10 @@ def refined_scenarios(design: ScenarioSet, factor: int = 2, samples: int | None 
     if not design.axes or "r_points" not in d:
         raise ParameterError(received("design", "scattered set", "a set from scenario_grid"))
     gs = [(len(a) - 1) * factor + 1 for a in design.axes]
+    check_cost("validation_factor", factor, float(np.prod([float(g) for g in gs]))
+               * float(np.prod([float(p) * factor for p in d["r_points"]]))
+               * len(design.thetas), MAX_SCENARIOS * 20, "refined scenarios",
+               "use a smaller validation factor")
     axes = tuple(np.linspace(a[0], a[-1], g) for a, g in zip(design.axes, gs, strict=True))
     positions = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
     rp = [p * factor for p in d["r_points"]]

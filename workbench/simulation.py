@@ -43,7 +43,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from .errors import ModelError, ParameterError, received
+from .errors import ModelError, ParameterError, check_cost, received
 from .estimators import (
     ESTIMATORS,
     EstimatorOptions,
@@ -651,6 +651,9 @@ def _pair(key: str, v, unit: str) -> None:
         raise ParameterError(received(key, v, f"two finite numbers (x, y) in {unit}"))
 
 
+#: Largest number of simulation steps one seed may ask for (2e6 = 1000 s at 2 kHz).
+MAX_STEPS = 2_000_000
+
 @dataclass(frozen=True)
 class SimulationOptions:
     """One Monte Carlo study (``workbench simulate``); its defaults are the CLI's.
@@ -791,6 +794,15 @@ class SimulationOptions:
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ParameterError(received(key, v, f"an integer >= {low}"))
+        # bound the run before it starts (issue #11): 200 s at 2 kHz, one seed, three
+        # estimators take about 35 s and 0.6 GB (workbench simulate --duration 200 --seeds 1)
+        steps = self.duration_s * max(self.actuation_rate_hz, self.sensing_rate_hz)
+        check_cost("duration_s", self.duration_s, steps, MAX_STEPS, "simulation steps per seed "
+                   "(duration x rate)", "shorten the run or lower the rates")
+        check_cost("seeds", self.seeds, steps * self.seeds, MAX_STEPS * 10,
+                   "simulation steps over all seeds", "use fewer seeds or a shorter run")
+        check_cost("lm_iterations", self.lm_iterations, self.lm_iterations, 1000,
+                   "iterations per sample")
         if isinstance(self.estimators, str):
             raise ParameterError(received("estimators", self.estimators, "a list of names"))
         object.__setattr__(self, "estimators", check_estimators(self.estimators))
@@ -858,6 +870,9 @@ class RoaOptions(SimulationOptions):
             raise ParameterError(received("extent_m", self.extent_m, "a number > 0 in m"))
         if isinstance(self.grid, bool) or not isinstance(self.grid, int) or self.grid < 2:
             raise ParameterError(received("grid", self.grid, "an integer >= 2"))
+        steps = self.duration_s * max(self.actuation_rate_hz, self.sensing_rate_hz)
+        check_cost("grid", self.grid, steps * self.grid ** 2, MAX_STEPS * 10,
+                   "simulation steps over the grid (grid^2 runs)", "use a coarser grid")
 
 
 @dataclass(frozen=True)

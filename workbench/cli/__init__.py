@@ -22,8 +22,15 @@ COMMANDS: list[str] = ["model", "observability", "gains", "simulate", "codegen",
 
 
 # --------------------------------------------------------------------------- entry point
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line usage errors (exit 2), like every other bad input."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="workbench",
         description="Observer design workbench: from the symbolic model of a magnetically "
                     "actuated micro-robot and its Hall-sensor array to verified embedded C. "

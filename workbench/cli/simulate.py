@@ -83,7 +83,7 @@ def _options(args, cls):
         if v is not None:
             kw[key] = v * k
     if args.saturation is not None:
-        kw["saturation_T"] = args.saturation * 1e-3 if args.saturation > 0 else None
+        kw["saturation_T"] = args.saturation * 1e-3 if args.saturation != 0 else None
     if args.delta_params is not None:
         kw["delta_params"] = tuple(s for s in args.delta_params.split(",") if s)
     if args.seeds is not None:
