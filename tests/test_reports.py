@@ -13,6 +13,7 @@ import io
 import json
 import re
 import subprocess
+import sys
 import xml.etree.ElementTree as ET
 from html.parser import HTMLParser
 from pathlib import Path
@@ -175,3 +176,59 @@ def test_figures_keep_their_text_on_the_canvas(design_dir):
     for name, fig in figs.items():
         clipped = _clipped(fig)
         assert not clipped, (name, clipped)
+
+
+def _valid_svgs(out: Path) -> None:
+    """Every PNG under ``out`` has a valid SVG beside it."""
+    pngs = sorted(out.rglob("*.png"))
+    assert pngs
+    for p in pngs:
+        svg = p.with_suffix(".svg")
+        assert svg.is_file(), f"{p.name}: no {svg.name}"
+        assert ET.parse(svg).getroot().tag.endswith("svg"), svg
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("args,expect", [
+    (["observability", "--grid", "7"], ["observability.svg", "map_condition_mean.svg"]),
+    (["observability", "fig2", "--grid", "7"], ["fig2.svg", "fig2_curve.svg"]),
+    (["simulate", "--duration", "1", "--seeds", "1"], ["paths.svg", "errors.svg"]),
+    (["simulate", "section3", "--quick", "--duration", "1", "--seeds", "1"],
+     ["fig3.svg", "fig4.svg", "section3_noise.svg"]),
+])
+def test_figures_svg_writes_a_valid_svg_for_every_figure(tmp_path, args, expect):
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "workbench.cli", *args, "--figures", "svg",
+                        "--quiet", "--out", str(out)], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    _valid_svgs(out)
+    for name in expect:
+        assert (out / name).is_file(), name
+
+
+@pytest.mark.slow
+def test_gains_figures_svg(tmp_path):
+    out = tmp_path / "gains"
+    r = subprocess.run([sys.executable, "-m", "workbench.cli", "gains", "--grid", "5",
+                        "--r-points", "4,4", "--figures", "svg", "--quiet", "--out", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    html = (out / "report.html").read_text()
+    for stem in ("maps_design", "maps_validation", "alpha_hist"):
+        assert ET.parse(out / f"{stem}.svg").getroot().tag.endswith("svg")
+        assert f'href="{stem}.svg"' in html
+
+
+def test_bad_figures_format_is_one_line_and_exit_2(tmp_path):
+    out = tmp_path / "o"
+    r = subprocess.run([sys.executable, "-m", "workbench.cli", "observability", "--figures",
+                        "jpg", "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--figures" in r.stderr and "jpg" in r.stderr
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_design_svg_every_stage(design_dir):
+    out, _ = design_dir
+    _valid_svgs(out)

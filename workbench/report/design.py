@@ -69,7 +69,7 @@ def stage_sentence(stage, result) -> str:
     """One sentence for a person: what this stage's outcome means for the design."""
     r, s = stage.result, stage.summary
     if stage.status == "skipped":
-        return f"{stage.name.capitalize()}: not run, because an earlier stage failed."
+        return f"{stage.name.capitalize()}: not run (a previous stage failed)."
     if stage.status == "failed" and r is None:
         return f"{stage.name.capitalize()} failed: {stage.verdict}."
     if stage.name == "model":
@@ -342,9 +342,9 @@ def design_report(result, root: Path, fmt: str = "png", summary=None) -> str:
     ok = result.ok
     failed = next((s for s in stages if s.status == "failed"), None)
     banner = (f'<p class="verdict {"ok" if ok else "bad"}">'
-              + (f"Design complete: every stage passed for model {esc(result.model_name)}."
+              + (f"design complete: every stage passed for model {esc(result.model_name)}"
                  if ok else
-                 f"Design FAILED at stage {esc(failed.name)}: {esc(failed.verdict)}")
+                 f"design FAILED at stage {esc(failed.name)}: {esc(failed.verdict)}")
               + "</p>")
     glance = [banner, bullet_list([stage_sentence(s, result) for s in stages], "verdicts")]
     fig = summary if summary is not None else summary_figure(result)
