@@ -55,3 +55,47 @@ def test_bad_name_and_foreign_folder_refused(tmp_path):
     r = _wb("model", "new", "ok", "--out", str(tmp_path / "mine"))
     assert r.returncode == 2
     assert sorted(p.name for p in (tmp_path / "mine").iterdir()) == ["keep.txt"]
+
+
+def test_docs_models_states_every_contract():
+    """Item 9: docs/models.md names every field a model or a design.toml can set, so that
+    a contract added to the code without its documentation fails here."""
+    import dataclasses
+    from pathlib import Path
+
+    from workbench import codegen, gains, observability, simulation
+    from workbench.model import _TABLES, SCENARIO_ROLES, Hardware, ModelDefinition
+    from workbench.pipeline import CodegenCheck, SimulationGate
+    from workbench.symbolic import CasadiOps, DisplayOps, SympyOps
+
+    text = (Path(__file__).parents[1] / "docs" / "models.md").read_text(encoding="utf-8")
+
+    def named(name):
+        return f"`{name}`" in text or f"`{name}(" in text or f"`{name} " in text
+
+    fields = [f.name for f in dataclasses.fields(ModelDefinition)]
+    fields += [f.name for f in dataclasses.fields(Hardware)]
+    fields += ["xdot", "y", "sensor_positions", "sensor=", "component=", "role"]
+    missing = [f for f in fields if f not in text]
+    assert not missing, missing
+    assert all(f'"{r}"' in text for r in SCENARIO_ROLES)
+    assert all(f"[{t}]" in text for t in _TABLES)
+    ops = {n for cls in (CasadiOps, SympyOps, DisplayOps) for n in vars(cls)
+           if not n.startswith("_") and n not in ("name", "equations")}
+    assert not [n for n in ops if not named(n)], [n for n in ops if not named(n)]
+    design = {
+        "[observability]": observability.ObservabilityOptions,
+        "[gains]": gains.GainOptions,
+        "[simulation]": simulation.SimulationOptions,
+    }
+    for table, cls in design.items():
+        row = next(line for line in text.splitlines() if line.startswith(f"| `{table}`"))
+        missing = [f.name for f in dataclasses.fields(cls) if f"`{f.name}`" not in row]
+        assert not missing, (table, missing)
+    row = next(line for line in text.splitlines() if line.startswith("| `[codegen]`"))
+    toml_codegen = [f.name for f in dataclasses.fields(codegen.CodegenOptions)
+                    if f.name not in ("sensors", "actuator_field", "coil_law", "phase")]
+    gates = [f.name for c in (CodegenCheck, SimulationGate) for f in dataclasses.fields(c)]
+    missing = [n for n in toml_codegen + gates if f"`{n}`" not in row
+               and f"`{n}`" not in text]
+    assert not missing, missing
