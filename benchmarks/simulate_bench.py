@@ -39,6 +39,8 @@ def main() -> None:
     t = {}
     t0 = time.perf_counter()
     ref = refs.make_reference(model, "circle", ic, duration=args.duration)
+    t["reference (nominal model steered along the circle, 2 kHz)"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     plant = sim.simulate_plant(model, ref, ic, sensors=sensors)
     t["plant + sensors (2 kHz / 0.94 kHz)"] = time.perf_counter() - t0
     t0 = time.perf_counter()
