@@ -471,3 +471,24 @@ def test_noise_bound_predicts_the_lm_and_the_averaging_count(model, pinv):
     assert b["observer"]["n_eff"] == pytest.approx(375, rel=0.05)
     assert 10 < b["ekf"]["n_eff"] < 10_000
     assert b["observer"]["mae_xy_m"][0] < b["lm"]["mae_xy_m"][0] / 15
+
+
+def test_cli_reports_both_distances_and_the_delta_side(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["simulate", "--duration", "1", "--seeds", "1", "--estimators", "observer",
+               "--delta", "0.2", "--delta-on", "h", "--quiet", "--no-plots", "--out", str(out)])
+    assert rc == 0
+    js = json.loads((out / "metrics.json").read_text())
+    assert js["config"]["delta_params"] == ["m_r"]
+    assert 0 < js["reference"]["max_distance_to_path_mm"] < 0.25
+    assert js["plant"]["mean_deviation_from_reference_mm"] >= 0
+    with pytest.raises(SystemExit) as exc:          # argparse refuses the choice: exit 2
+        main(["simulate", "--delta-on", "x", "--out", str(tmp_path / "bad")])
+    assert exc.value.code == 2
+    assert not (tmp_path / "bad").exists()
+    bad = tmp_path / "cases.toml"
+    bad.write_text('[initial_conditions]\nA = [0.0, 0.0]\n[[case]]\nid = "a"\nfigure = "1"\n'
+                   'scenario = "circle"\nic = "A"\nnoise_T = 1e-5\ndelta = 0.1\n'
+                   'delta_on = "both"\n')
+    with pytest.raises(wb.ParameterError, match="delta_on"):
+        sim.load_section3_cases(bad)
