@@ -333,3 +333,98 @@ def test_equations_display(model):
     for n in ["(1)", "(3)", "(5)", "(6)", "(7)", "(8)", "(10)", "(16)"]:
         assert n in numbers
     assert all(e.latex() for e in eqs)
+
+
+# --------------------------------------------------------------------------- field rotation rate
+def _rotating_dipole(model, x, heading, phase, rate):
+    """Roller position p, actuator dipole m_a and angular velocity Ω = rate·Ω̂ from U."""
+    th = model.theta_nominal
+    u = ev(model.U, np.array(x, float), [heading, phase], th)
+    p = np.array([x[0], x[1], model.theta_dict()["z_r"]])
+    return p, u[:3], rate * u[3:6]
+
+
+def _rotate(m, W, t):
+    """m rotated by |W| t about W (Rodrigues)."""
+    w = np.linalg.norm(W)
+    k = W / w
+    c, s = math.cos(w * t), math.sin(w * t)
+    return m * c + np.cross(k, m) * s + k * (k @ m) * (1 - c)
+
+
+@pytest.mark.parametrize("x, heading, phase", [((0.0, 0.0), 0.0, 0.3),
+                                               ((12e-3, -7e-3), 2.0, 4.0),
+                                               ((-20e-3, 18e-3), -1.0, 1.2)])
+def test_field_rotation_rate_three_ways(model, x, heading, phase):
+    """dB̂/dt = ω_B × B̂ with ω_B = B × Ḃ/|B|² (magnetics.field_rotation_rate), against
+    CasADi AD in t, sympy's diff in t and central differences in t of the rotating dipole."""
+    import sympy as sp
+
+    from workbench.magnetics import dipole_field, field_rotation_rate
+    from workbench.symbolic import CasadiOps, SympyOps
+
+    mu0 = model.theta_dict()["mu0"]
+    p, m0, W = _rotating_dipole(model, x, heading, phase, 2 * math.pi * 1.7)
+    fn = ca.Function("wB", [], [field_rotation_rate(CasadiOps(), ca.DM(p), ca.DM(m0),
+                                                    ca.DM(W), mu0)])
+    w_B = np.array(fn()["o0"]).ravel()
+    B = np.array(ca.evalf(dipole_field(CasadiOps(), ca.DM(p), ca.DM(m0), mu0))).ravel()
+    expected = np.cross(w_B, B / np.linalg.norm(B))               # dB̂/dt at t = 0
+    # AD: B̂(t) of m(t) = exp(t S(Ω)) m0 in CasADi, differentiated in t
+    t = ca.SX.sym("t")
+    k = W / np.linalg.norm(W)
+    wn = float(np.linalg.norm(W))
+    m_t = m0 * ca.cos(wn * t) + np.cross(k, m0) * ca.sin(wn * t) \
+        + k * (k @ m0) * (1 - ca.cos(wn * t))
+    Bt = dipole_field(CasadiOps(), ca.DM(p), m_t, mu0)
+    ad = np.array(ca.Function("d", [t], [ca.jacobian(Bt / ca.norm_2(Bt), t)])(0.0)).ravel()
+    # sympy: the same in exact arithmetic
+    ts = sp.Symbol("t")
+    ms = sp.Matrix(m0) * sp.cos(wn * ts) + sp.Matrix(np.cross(k, m0)) * sp.sin(wn * ts) \
+        + sp.Matrix(k) * float(k @ m0) * (1 - sp.cos(wn * ts))
+    Bs = dipole_field(SympyOps(), sp.Matrix(p), ms, mu0)
+    sym = np.array(sp.diff(Bs / sp.sqrt((Bs.T * Bs)[0]), ts).subs(ts, 0).evalf(), float).ravel()
+    # central differences in t
+    h = 1e-6
+
+    def b_hat(tt):
+        b = np.array(ca.evalf(dipole_field(CasadiOps(), ca.DM(p), ca.DM(_rotate(m0, W, tt)),
+                                           mu0))).ravel()
+        return b / np.linalg.norm(b)
+
+    fd = (b_hat(h) - b_hat(-h)) / (2 * h)
+    scale = np.linalg.norm(expected)
+    np.testing.assert_allclose(ad, expected, atol=1e-9 * scale)
+    np.testing.assert_allclose(sym, expected, atol=1e-9 * scale)
+    np.testing.assert_allclose(fd, expected, atol=1e-6 * scale)
+    # the sympy backend of the same function agrees too
+    w_sym = np.array(field_rotation_rate(SympyOps(), sp.Matrix(p), sp.Matrix(m0), sp.Matrix(W),
+                                         mu0).evalf(), float).ravel()
+    np.testing.assert_allclose(w_sym, w_B, atol=1e-9 * np.linalg.norm(w_B))
+
+
+def test_field_direction_turns_once_per_turn_about_the_rolling_axis(model):
+    """Physics pin: B̂ at the roller rotates about ω̂ = H⁻¹Ω̂/|H⁻¹Ω̂| (the axis of eq. (8)),
+    and the mean of |ω_B| over one actuator turn is |Ω| although it is not uniform."""
+    from workbench.magnetics import field_map, field_rotation_rate
+    from workbench.symbolic import CasadiOps
+
+    mu0 = model.theta_dict()["mu0"]
+    ops = CasadiOps()
+    rate = 2 * math.pi * 1.0
+    for x, heading in (((0.0, 0.0), 0.0), ((15e-3, 10e-3), 0.7), ((-20e-3, -20e-3), 2.5)):
+        n = 720
+        phases = np.linspace(0, 2 * math.pi, n, endpoint=False)
+        mags = []
+        for ph in phases:
+            p, m_a, W = _rotating_dipole(model, x, heading, ph, rate)
+            w = np.array(ca.evalf(field_rotation_rate(ops, ca.DM(p), ca.DM(m_a), ca.DM(W),
+                                                      mu0))).ravel()
+            H = np.array(ca.evalf(field_map(ops, ca.DM(p))))
+            axis = unit((H - np.eye(3)) / 2 @ (W / rate))
+            assert np.linalg.norm(np.cross(w, axis)) < 1e-9 * np.linalg.norm(w)
+            assert w @ axis > 0                            # same sense as the rolling axis
+            mags.append(np.linalg.norm(w))
+        mags = np.array(mags)
+        assert mags.mean() == pytest.approx(rate, rel=1e-3)
+        assert mags.max() / mags.min() > 1.2               # not uniform over a turn

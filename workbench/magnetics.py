@@ -54,6 +54,21 @@ def rotating_actuator_input(ops, p, omega_hat, phase, m_a, ref):
     return ops.vec(m_a * m_hat, Omega_hat)
 
 
+def field_rotation_rate(ops, r, m, Omega, mu0):
+    """Angular velocity (rad/s) of the field direction B̂ at offset ``r`` from a dipole ``m``
+    that rotates with angular velocity ``Omega`` (column of 3, rad/s).
+
+    B is linear in m and ṁ = Ω × m, so Ḃ = B(r, Ω × m) and the rotation of the unit vector
+    is ω_B = B × Ḃ / |B|² (the part of Ḃ along B changes |B| only). Over one turn of the
+    dipole B̂ makes one turn (it stays in the plane H m, m ⊥ Ω), so the mean of |ω_B| over
+    a turn is |Ω|, but not its instantaneous value: this is the rate at which a magnet
+    dragged synchronously by the field must rotate.
+    """
+    B = dipole_field(ops, r, m, mu0)
+    B_dot = dipole_field(ops, r, ops.cross(Omega, m), mu0)
+    return ops.cross(B, B_dot) / ops.dot(B, B)
+
+
 def sensor_grid(pitch_x, pitch_y, z_s, rows, cols):
     """Centres of a rows × cols sensor grid in the plane z = z_s, centred on the z axis.
 
