@@ -637,3 +637,53 @@ def test_runtime_earth_field_calibration(model, builds):
     assert np.max(np.abs(got - earth)) <= 0.5 * lsb + 1e-15
     # the phase really advanced: the actuator field changed over the calibration
     assert loop.get("r", 2)[1] > 0
+
+
+# --------------------------------------------------------------------------- degraded outputs
+def test_every_degraded_actuation_sets_a_status_bit(model, builds):
+    """actuate (compiled C, ca.external: double) zeroes the currents only with a documented
+    bit: a NaN, infinite or overflowing rate (BAD_RATE), a non-finite magnet mass
+    (BAD_MAGNET); a sound command keeps status 0 (#11)."""
+    code, lib = builds["double", "euler"]
+    bits = code.manifest["functions"]["actuate"]["status_bits"]
+    act = ca.external(code.prefix + "actuate", str(lib))
+    th = model.theta_nominal.copy()
+    x, r, cmap = [0.0, 0.0], [0.3, 0.0], list(code.manifest["options"]["coil_map"])
+    _, cur, st = act(x, r, 2 * np.pi * 3, cmap, th)
+    assert int(st) == 0 and np.all(np.isfinite(np.array(cur))) and np.any(np.array(cur) != 0)
+    rate_max = code.manifest["options"]["rate_max"]
+    for rate in (np.nan, np.inf, -np.inf, 1e200, 1e25, rate_max * 1.01):
+        _, cur, st = act(x, r, rate, cmap, th)
+        assert int(st) & bits["BAD_RATE"], rate
+        assert np.all(np.array(cur) == 0), rate
+    mass = model.parameter_index(model.hardware.magnet_mass)
+    for bad in (np.nan, np.inf):
+        th_bad = th.copy()
+        th_bad[mass] = bad
+        _, cur, st = act(x, r, 2 * np.pi * 3, cmap, th_bad)
+        assert int(st) & bits["BAD_MAGNET"] and np.all(np.array(cur) == 0), bad
+
+
+def test_set_command_rejects_out_of_range_rates(model, builds):
+    """hw_set_command refuses a NaN, infinite or too large rate (CMD_BAD_RATE), keeps the
+    previous one, and the next actuation tick still drives the coils (#11)."""
+    code, lib = builds["double", "euler"]
+    loop = Loop(model, code, lib)
+    loop.sensor = lambda: np.zeros(model.n_y, np.int16)
+    loop._fn("hw_set_command").restype = ctypes.c_uint32
+    loop.init([0.0, 0.0])
+    good = 2 * np.pi * 3
+    assert loop.hw_set_command(None, loop.arr([0.3, 0.0]), loop.rt(good)) == 0
+    loop.t_us = 500
+    assert loop.hw_actuation_tick() & 0xFF == 0   # actuate's own bits (first tick: DT_NOMINAL)
+    before = loop.get("current", 3)
+    rate_max = code.manifest["options"]["rate_max"]
+    for rate in (np.nan, np.inf, -np.inf, 1e200, 2 * rate_max):
+        assert loop.hw_set_command(None, None, loop.rt(rate)) == 4, rate   # CMD_BAD_RATE
+        loop.t_us += 500
+        st = loop.hw_actuation_tick()
+        assert st & 0xFF == 0, (rate, st)     # the kept rate: a sound actuation
+        assert np.all(np.isfinite(loop.get("current", 3)))
+        assert np.linalg.norm(loop.get("current", 3)) == pytest.approx(np.linalg.norm(before))
+    assert loop.hw_set_command(loop.arr([np.nan, 0.0]), loop.arr([np.inf, 0.0]),
+                               loop.rt(good)) == 1 | 2

@@ -76,6 +76,10 @@ STATUS_BITS = {
         "NONFINITE": (1, "non-finite input law; u and currents replaced by zeros"),
         "SINGULAR_COIL_MAP": (2, "coil map singular or non-finite; currents zero"),
         "NO_COIL_LAW": (4, "no coil law configured; currents zero"),
+        "BAD_RATE": (8, "rate non-finite or |rate| > rate_max (its square would overflow); "
+                        "currents zero"),
+        "BAD_MAGNET": (16, "magnet mass or radius in theta non-finite; currents zero"),
+        "BAD_CURRENT": (32, "the coil law gave non-finite currents; currents zero"),
     },
 }
 
@@ -190,6 +194,9 @@ class CodegenOptions:
         width on each side.
     dt_max : float
         Largest accepted sample time, s.
+    rate_max : float
+        Largest accepted actuator rotation rate |Ω|, rad/s: ``hw_set_command`` refuses a
+        larger or non-finite rate and ``actuate`` flags one (status BAD_RATE, currents zero).
     loc_rate, act_rate : float
         Nominal localization and actuation rates, Hz (paper: 0.94 kHz and 2 kHz).
     coil_map : tuple of float
@@ -209,6 +216,7 @@ class CodegenOptions:
     phase: str | None = None
     clamp_margin: float = 0.5
     dt_max: float = 0.1
+    rate_max: float = 1e4
     loc_rate: float = 940.0
     act_rate: float = 2000.0
     coil_map: tuple[float, ...] = (1e-3, 0, 0, 0, 1e-3, 0, 0, 0, 1e-3)
@@ -230,7 +238,7 @@ class CodegenOptions:
                 raise ParameterError(received(key, v, "a name or None"))
         if self.coil_law is not None and not isinstance(self.coil_law, CoilLaw):
             raise ParameterError(received("coil_law", self.coil_law, "a CoilLaw or None"))
-        for key in ("dt_max", "loc_rate", "act_rate"):
+        for key in ("dt_max", "loc_rate", "act_rate", "rate_max"):
             v = getattr(self, key)
             if not (_is_number(v) and math.isfinite(v) and v > 0):
                 raise ParameterError(received(key, v, "a positive number"))
@@ -490,6 +498,8 @@ def actuation_function(model, options: CodegenOptions) -> ca.Function:
                                           f"three input indices in 0..{model.n_u - 1}"))
         Ma = th[model.parameter_index(law.mass)]
         Ra = th[model.parameter_index(law.radius)]
+        mag_ok = ca.logic_and(ca.fabs(Ma) <= BIG, ca.fabs(Ra) <= BIG)
+        rate_ok = ca.fabs(rate) <= options.rate_max       # false for NaN and +-inf
         m_a = u[idx]
         m_norm = ca.norm_2(m_a)
         m_ok = m_norm > 0
@@ -502,10 +512,16 @@ def actuation_function(model, options: CodegenOptions) -> ca.Function:
         det_safe = ca.if_else(B_ok, det, 1)
         adj = _adjugate3(B)
         I_raw = adj @ b_c / det_safe
-        I_ok = ca.logic_and(_all(_finite(I_raw)), ca.logic_and(u_ok, m_ok))
-        current = ca.if_else(ca.logic_and(I_ok, B_ok), I_raw, 0)
+        inputs_ok = ca.logic_and(ca.logic_and(u_ok, m_ok), ca.logic_and(rate_ok, mag_ok))
+        I_fin = _all(_finite(I_raw))
+        current = ca.if_else(ca.logic_and(ca.logic_and(I_fin, inputs_ok), B_ok), I_raw, 0)
+        # every way the currents are zeroed sets a bit (BAD_CURRENT: none of the others)
         status = (bits["NONFINITE"] * ca.logic_not(ca.logic_and(u_ok, m_ok))
-                  + bits["SINGULAR_COIL_MAP"] * ca.logic_not(B_ok))
+                  + bits["SINGULAR_COIL_MAP"] * ca.logic_not(B_ok)
+                  + bits["BAD_RATE"] * ca.logic_not(rate_ok)
+                  + bits["BAD_MAGNET"] * ca.logic_not(mag_ok)
+                  + bits["BAD_CURRENT"] * ca.logic_and(ca.logic_and(inputs_ok, B_ok),
+                                                       ca.logic_not(I_fin)))
     return ca.Function("actuate", [x, r, rate, Bv, th], [u, current, status],
                        ["x", "r", "rate", "coil_map", "theta"], ["u", "current", "status"])
 
@@ -743,6 +759,7 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
         "loc_period_us": int(round(1e6 / options.loc_rate)),
         "act_period_us": int(round(1e6 / options.act_rate)),
         "dt_max": repr(float(options.dt_max)),
+        "rate_max": repr(float(options.rate_max)),
         "theta_nominal": _c_array(model.theta_nominal),
         "x_init": _c_array(x0),
         "coil_map": _c_array(options.coil_map),

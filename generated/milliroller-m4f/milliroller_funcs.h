@@ -70,7 +70,7 @@ int milliroller_actuate_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casad
 #define milliroller_actuate_SZ_ARG 5
 #define milliroller_actuate_SZ_RES 3
 #define milliroller_actuate_SZ_IW 0
-#define milliroller_actuate_SZ_W 29
+#define milliroller_actuate_SZ_W 32
 void milliroller__casadi_version(int* major, int* minor, int* patch);
 int milliroller__casadi_int_size(void);
 int milliroller__casadi_real_size(void);

@@ -174,11 +174,21 @@ uint32_t milliroller_hw_localization_tick(milliroller_hw_t* s) {
   return status;
 }
 
-void milliroller_hw_set_command(milliroller_hw_t* s, const casadi_real* x_ref, const casadi_real* r,
-                         casadi_real rate) {
-  if (x_ref && milliroller_all_finite(x_ref, MILLIROLLER_NX)) milliroller_copy(s->x_ref, x_ref, MILLIROLLER_NX);
-  if (r && milliroller_all_finite(r, MILLIROLLER_NR)) milliroller_copy(s->r, r, MILLIROLLER_NR);
-  if (fabs(rate) <= (casadi_real)1e30) s->rate = rate;
+uint32_t milliroller_hw_set_command(milliroller_hw_t* s, const casadi_real* x_ref,
+                             const casadi_real* r, casadi_real rate) {
+  uint32_t rejected = 0;
+  if (x_ref) {
+    if (milliroller_all_finite(x_ref, MILLIROLLER_NX)) milliroller_copy(s->x_ref, x_ref, MILLIROLLER_NX);
+    else rejected |= MILLIROLLER_CMD_BAD_X_REF;
+  }
+  if (r) {
+    if (milliroller_all_finite(r, MILLIROLLER_NR)) milliroller_copy(s->r, r, MILLIROLLER_NR);
+    else rejected |= MILLIROLLER_CMD_BAD_R;
+  }
+  /* false for NaN and +-inf: the rate is kept as it was */
+  if (fabs(rate) <= (casadi_real)MILLIROLLER_RATE_MAX) s->rate = rate;
+  else rejected |= MILLIROLLER_CMD_BAD_RATE;
+  return rejected;
 }
 
 void milliroller_hw_set_theta(milliroller_hw_t* s, const casadi_real* theta) {

@@ -71,12 +71,22 @@ extern "C" {
 #define MILLIROLLER_ACTUATE_NONFINITE 1u  /* non-finite input law; u and currents replaced by zeros */
 #define MILLIROLLER_ACTUATE_SINGULAR_COIL_MAP 2u  /* coil map singular or non-finite; currents zero */
 #define MILLIROLLER_ACTUATE_NO_COIL_LAW 4u  /* no coil law configured; currents zero */
+#define MILLIROLLER_ACTUATE_BAD_RATE 8u  /* rate non-finite or |rate| > rate_max (its square would overflow); currents zero */
+#define MILLIROLLER_ACTUATE_BAD_MAGNET 16u  /* magnet mass or radius in theta non-finite; currents zero */
+#define MILLIROLLER_ACTUATE_BAD_CURRENT 32u  /* the coil law gave non-finite currents; currents zero */
 /* Bits added by the runtime ticks. The localization tick returns
  * obs_step status | (preprocess status << 8) | runtime bits; the actuation tick returns
  * the actuate status | runtime bits. */
 #define MILLIROLLER_HW_READ_FAILED (1u << 16)   /* HAL read_counts failed: no update */
 #define MILLIROLLER_HW_WRITE_FAILED (1u << 17)  /* HAL write_currents failed */
 #define MILLIROLLER_HW_DT_NOMINAL (1u << 18)    /* first tick or implausible interval: nominal dt */
+
+/* Largest actuator rotation rate |Omega| hw_set_command accepts, rad/s, and the bits it
+ * returns for a rejected argument (that part of the command is kept as it was). */
+#define MILLIROLLER_RATE_MAX 10000.0
+#define MILLIROLLER_CMD_BAD_X_REF 1u  /* x_ref non-finite */
+#define MILLIROLLER_CMD_BAD_R 2u      /* r non-finite */
+#define MILLIROLLER_CMD_BAD_RATE 4u   /* rate non-finite or |rate| > RATE_MAX */
 
 /* HAL hooks the user implements. ctx is passed through unchanged. */
 typedef struct {
@@ -147,9 +157,10 @@ uint32_t milliroller_hw_calibration_finish(milliroller_hw_t* s);
 const casadi_real* milliroller_hw_b_earth(const milliroller_hw_t* s);
 
 /* Command: reference x_bar (NULL: keep), scenario r (NULL: keep; the actuation tick advances
- * r[PHASE_INDEX] at the rate), actuator rotation rate |Omega| in rad/s. */
-void milliroller_hw_set_command(milliroller_hw_t* s, const casadi_real* x_ref, const casadi_real* r,
-                         casadi_real rate);
+ * r[PHASE_INDEX] at the rate), actuator rotation rate |Omega| in rad/s (|rate| <= RATE_MAX).
+ * Returns 0, or the CMD_BAD_* bits of the arguments it refused and kept as they were. */
+uint32_t milliroller_hw_set_command(milliroller_hw_t* s, const casadi_real* x_ref,
+                             const casadi_real* r, casadi_real rate);
 void milliroller_hw_set_theta(milliroller_hw_t* s, const casadi_real* theta);
 void milliroller_hw_set_coil_map(milliroller_hw_t* s, const casadi_real* coil_map);
 void milliroller_hw_set_earth_field(milliroller_hw_t* s, const casadi_real* b_earth);

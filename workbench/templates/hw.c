@@ -174,11 +174,21 @@ uint32_t ${prefix}hw_localization_tick(${prefix}hw_t* s) {
   return status;
 }
 
-void ${prefix}hw_set_command(${prefix}hw_t* s, const casadi_real* x_ref, const casadi_real* r,
-                         casadi_real rate) {
-  if (x_ref && ${prefix}all_finite(x_ref, ${P}NX)) ${prefix}copy(s->x_ref, x_ref, ${P}NX);
-  if (r && ${prefix}all_finite(r, ${P}NR)) ${prefix}copy(s->r, r, ${P}NR);
-  if (${fabs}(rate) <= (casadi_real)1e30) s->rate = rate;
+uint32_t ${prefix}hw_set_command(${prefix}hw_t* s, const casadi_real* x_ref,
+                             const casadi_real* r, casadi_real rate) {
+  uint32_t rejected = 0;
+  if (x_ref) {
+    if (${prefix}all_finite(x_ref, ${P}NX)) ${prefix}copy(s->x_ref, x_ref, ${P}NX);
+    else rejected |= ${P}CMD_BAD_X_REF;
+  }
+  if (r) {
+    if (${prefix}all_finite(r, ${P}NR)) ${prefix}copy(s->r, r, ${P}NR);
+    else rejected |= ${P}CMD_BAD_R;
+  }
+  /* false for NaN and +-inf: the rate is kept as it was */
+  if (${fabs}(rate) <= (casadi_real)${P}RATE_MAX) s->rate = rate;
+  else rejected |= ${P}CMD_BAD_RATE;
+  return rejected;
 }
 
 void ${prefix}hw_set_theta(${prefix}hw_t* s, const casadi_real* theta) {

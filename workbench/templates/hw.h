@@ -62,6 +62,13 @@ ${status_defines}
 #define ${P}HW_WRITE_FAILED (1u << 17)  /* HAL write_currents failed */
 #define ${P}HW_DT_NOMINAL (1u << 18)    /* first tick or implausible interval: nominal dt */
 
+/* Largest actuator rotation rate |Omega| hw_set_command accepts, rad/s, and the bits it
+ * returns for a rejected argument (that part of the command is kept as it was). */
+#define ${P}RATE_MAX ${rate_max}
+#define ${P}CMD_BAD_X_REF 1u  /* x_ref non-finite */
+#define ${P}CMD_BAD_R 2u      /* r non-finite */
+#define ${P}CMD_BAD_RATE 4u   /* rate non-finite or |rate| > RATE_MAX */
+
 /* HAL hooks the user implements. ctx is passed through unchanged. */
 typedef struct {
   /* Fill counts[${P}NY] (order of y); return 0 on success. */
@@ -131,9 +138,10 @@ uint32_t ${prefix}hw_calibration_finish(${prefix}hw_t* s);
 const casadi_real* ${prefix}hw_b_earth(const ${prefix}hw_t* s);
 
 /* Command: reference x_bar (NULL: keep), scenario r (NULL: keep; the actuation tick advances
- * r[PHASE_INDEX] at the rate), actuator rotation rate |Omega| in rad/s. */
-void ${prefix}hw_set_command(${prefix}hw_t* s, const casadi_real* x_ref, const casadi_real* r,
-                         casadi_real rate);
+ * r[PHASE_INDEX] at the rate), actuator rotation rate |Omega| in rad/s (|rate| <= RATE_MAX).
+ * Returns 0, or the CMD_BAD_* bits of the arguments it refused and kept as they were. */
+uint32_t ${prefix}hw_set_command(${prefix}hw_t* s, const casadi_real* x_ref,
+                             const casadi_real* r, casadi_real rate);
 void ${prefix}hw_set_theta(${prefix}hw_t* s, const casadi_real* theta);
 void ${prefix}hw_set_coil_map(${prefix}hw_t* s, const casadi_real* coil_map);
 void ${prefix}hw_set_earth_field(${prefix}hw_t* s, const casadi_real* b_earth);
