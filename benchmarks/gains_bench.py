@@ -12,7 +12,13 @@ Prints the times, the certified decay rates (they must agree) and the speed-up o
 synthesis step and of the whole run. Target (issue #4): the workbench method < 30 s for
 synthesis + validation, and >= 10x faster than the baseline.
 
+``--objectives`` instead compares the two design objectives in the same run on the
+default design set (grid 11, r 8 x 8, 17 vertices: 131 648 scenarios, and the default
+400 000-scenario validation sample): ``rate`` (today's design) and ``noise`` at
+``--min-alpha`` (issue #13). Target: the noise synthesis in under 2x the rate synthesis.
+
     python benchmarks/gains_bench.py [--grid 7] [--r-points 4,4] [--skip-baseline]
+    python benchmarks/gains_bench.py --objectives [--min-alpha 0.1]
 """
 
 from __future__ import annotations
@@ -33,15 +39,42 @@ def run(model, S, V, **kw):
     return d, time.perf_counter() - t0
 
 
+def objectives(model, min_alpha: float) -> None:
+    """rate vs noise on the default design and validation sets, same run."""
+    out = {}
+    for obj in ("rate", "noise"):
+        o = g.GainOptions(objective=obj, min_alpha_per_s=min_alpha if obj == "noise" else 0.01)
+        t0 = time.perf_counter()
+        d = g.run(model, o)
+        out[obj] = (d, time.perf_counter() - t0)
+        print(f"{obj:5s}: total {out[obj][1]:6.2f} s (jacobians {d.timings['design_jacobians']:.2f}"
+              f" s, LMI {d.timings['lmi']:.2f} s, checks {d.timings['checks']:.2f} s), "
+              f"{d.design.scenarios.n} design + {d.validation.scenarios.n} validation scenarios, "
+              f"{len(d.solver['rounds'])} rounds, {d.solver['n_solves']} solves, "
+              f"alpha {d.alpha:.4f} 1/s, noise bound {d.noise_bound_rms * 1e3:.4f} mm RMS, "
+              f"{d.solver['final_status']}, {d.verdict}")
+    ratio = out["noise"][1] / out["rate"][1]
+    lmi = out["noise"][0].timings["lmi"] / out["rate"][0].timings["lmi"]
+    print(f"ratio noise/rate: whole synthesis {ratio:.2f}x (target < 2x -> "
+          f"{'met' if ratio < 2 else 'NOT met'}), LMI step {lmi:.2f}x")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grid", type=int, default=7)
     ap.add_argument("--r-points", default="4,4")
     ap.add_argument("--delta", type=float, default=0.2)
     ap.add_argument("--skip-baseline", action="store_true")
+    ap.add_argument("--objectives", action="store_true",
+                    help="compare --objective rate and noise on the default sets instead")
+    ap.add_argument("--min-alpha", type=float, default=0.1,
+                    help="decay rate the noise design certifies, 1/s (with --objectives)")
     a = ap.parse_args()
     rp = [int(v) for v in a.r_points.split(",")]
     m = wb.load_model("milliroller")
+    if a.objectives:
+        objectives(m, a.min_alpha)
+        return
     S = sampling.scenario_grid(m, a.grid, rp, a.delta, VARY)
     V = sampling.refined_scenarios(S, 2)  # every refined scenario, design pairs removed
     print(f"design scenarios {S.n}, validation scenarios {V.n}")

@@ -419,3 +419,33 @@ def test_noise_objective_options_and_cli():
         g.synthesize_gains(m, S, "diagonal", objective="fast")
     with pytest.raises(ParameterError, match="sensing_period"):
         g.synthesize_gains(m, S, "diagonal", objective="noise", sensing_period=-1.0)
+
+
+def test_milliroller_noise_design_is_validated_beats_rate_bound_and_predicts(roller):
+    # coarse sets (grid 5, r 4 x 4, 17 vertices; 20 000 refined validation scenarios)
+    from workbench import simulation as sim
+
+    m, S, rate = roller
+    # run() redesigns with a larger margin when the validation set certifies less than A
+    # (on this coarse r grid the default 20 % margin is not enough)
+    d = g.run(m, g.GainOptions(objective="noise", min_alpha_per_s=0.1, grid=5, r_points=(4, 4),
+                               validation_samples=20000, seed=3, initial=64, max_add=64))
+    assert d.verdict == "feasible", d.reason
+    assert "redesigned" in d.note and d.validation.scenarios.n == 20000
+    assert d.alpha >= 0.1
+    assert np.all(np.isfinite(d.noise_cov))
+    # the rate design (gain at its bound) certifies a larger noise error
+    assert d.noise_bound_rms < 0.5 * rate.noise_bound_rms
+    # simulated from I.C.2 (nominal plant, 10 µT): the steady-state error stays below the
+    # certified RMS bound, and the phase-averaged local rate predicts the time to 0.5 mm
+    ic = (-5e-3, 5e-3)
+    res = sim.run(m, d.to_gain(), sim.SimulationOptions(
+        scenario="circle", ic_m=ic, duration_s=8.0, seeds=1, threshold_m=0.5e-3,
+        window_s=0.02, estimators=("observer",)))
+    met = res.metrics["observer"][0]
+    err = np.linalg.norm(res.estimates["observer"][0] - res.plant.x, axis=1)
+    assert met.converged and err[res.plant.t > 5.0].mean() < d.noise_bound_rms
+    t_pred = g.predicted_time(d, ic, math.hypot(*ic), average=g.phase_coordinate(m))
+    assert met.convergence_s / 3 <= t_pred <= 3 * met.convergence_s
+    # the worst-over-phase rate is a (much) more conservative guarantee
+    assert g.predicted_time(d, ic, math.hypot(*ic)) > t_pred

@@ -110,6 +110,9 @@ def _check_function(model, L: ca.Function) -> ca.Function:
 #: Noise objective: scenarios in the first H2 set and most violated ones added per round.
 H2_INITIAL, H2_ADD = 32, 32
 
+#: Noise objective in :func:`run`: redesigns with a larger margin when validation falls short.
+NOISE_RETRIES = 2
+
 #: The design objectives (see :class:`GainOptions`).
 OBJECTIVES: tuple[str, ...] = ("rate", "noise")
 
@@ -492,6 +495,66 @@ class GainDesign:
             "scaling": self.scaling,
             "timings_s": self.timings,
         }
+
+
+# --------------------------------------------------------------------------- prediction
+def phase_coordinate(model) -> int | None:
+    """Index of the scenario coordinate with role ``"phase"`` (the one the actuator
+    advances by itself), or None for a model without one."""
+    roles = [getattr(sig, "role", None) for sig in model.scenario]
+    return roles.index("phase") if "phase" in roles else None
+
+
+def local_rate(design: GainDesign, x: Sequence[float], radius: float | None = None,
+               average: int | None = None) -> float:
+    """The certified local decay rate near x, 1/s.
+
+    The smallest α_local over every checked scenario (design and validation: all scenario
+    coordinates and Δ vertices) whose position lies within ``radius`` of x in every state
+    (default: one design-grid step, so that the cell around x is covered by points on
+    both sides). With the common P, V̇ ≤ −2 α_k V at every scenario k, so while the
+    roller stays near x: ‖e(t)‖ ≤ sqrt(κ(P)) e^(−∫α dt) ‖e(0)‖.
+
+    ``average``: index of a scenario coordinate that sweeps uniformly in time (the
+    actuator phase, :func:`phase_coordinate`): the worst over the other coordinates and
+    the vertices at each of its values, then the mean over its values — the rate
+    ∫α dt / t of V over whole turns (the phase is not chosen by an adversary, it
+    advances at the actuator's rate).
+    """
+    x = np.asarray(x, float)
+    checks = [design.design] + ([design.validation] if design.validation is not None else [])
+    if radius is None:
+        step = [np.diff(a).min() if len(a) > 1 else np.inf for a in design.design.scenarios.axes]
+        near = np.asarray(step, float)
+    else:
+        near = np.full(x.shape, float(radius))
+    worst: dict[float, float] = {}
+    for c in checks:
+        s = c.scenarios
+        ip, ir, _ = s.unravel(np.arange(s.n))
+        close = np.all(np.abs(s.positions[ip] - x[None]) <= near[None] * (1 + 1e-9), axis=1)
+        key = np.zeros(s.n) if average is None else np.round(s.r[ir, average], 9)
+        for v in np.unique(key[close]):
+            sel = close & (key == v)
+            worst[float(v)] = min(worst.get(float(v), np.inf), float(c.alpha_local[sel].min()))
+    if not worst:
+        raise ParameterError(received("x", x.tolist(), "a state inside the checked scenario set"))
+    return float(np.mean(list(worst.values())))
+
+
+def predicted_time(design: GainDesign, x: Sequence[float], error0: float,
+                   threshold: float = 0.5e-3, average: int | None = None) -> float:
+    """Time the certificate predicts for ‖e‖ to fall from ``error0`` to ``threshold``, s.
+
+    t = ln(sqrt(κ(P)) · error0 / threshold) / α_loc with α_loc = :func:`local_rate` at x
+    (``average`` as there; 0 when error0·sqrt(κ) is already below the threshold). Units
+    of ``error0`` and ``threshold``: the state's (m for the milli-roller).
+    """
+    w = np.linalg.eigvalsh(design.P)
+    ratio = math.sqrt(w[-1] / w[0]) * float(error0) / float(threshold)
+    if ratio <= 1:
+        return 0.0
+    return math.log(ratio) / local_rate(design, x, average=average)
 
 
 # --------------------------------------------------------------------------- output choice
@@ -1072,10 +1135,24 @@ def run(model, options: GainOptions | None = None, *, progress: bool = False) ->
                 f"{model.n_y} candidates (largest 10th-percentile |det| of the noise-scaled "
                 "output Jacobian over the nominal scenarios)")
         model = model.select(components=outputs)
-    design = synthesize_gains(
-        model, design_set, o.structure, gain_bound=o.gain_bound_m_s,
-        min_alpha=o.min_alpha_per_s, validation=validation, initial=o.initial,
-        max_add=o.max_add, max_rounds=o.max_rounds, solvers=o.solvers, seed=o.seed,
-        objective=o.objective, sensing_period=1.0 / o.sensing_rate_hz,
-        alpha_margin=o.alpha_margin, progress=progress)
+    margin = o.alpha_margin
+    for _attempt in range(1 + (NOISE_RETRIES if o.objective == "noise" else 0)):
+        design = synthesize_gains(
+            model, design_set, o.structure, gain_bound=o.gain_bound_m_s,
+            min_alpha=o.min_alpha_per_s, validation=validation, initial=o.initial,
+            max_add=o.max_add, max_rounds=o.max_rounds, solvers=o.solvers, seed=o.seed,
+            objective=o.objective, sensing_period=1.0 / o.sensing_rate_hz,
+            alpha_margin=margin, progress=progress)
+        short = o.min_alpha_per_s - design.alpha
+        if design.feasible or o.objective != "noise" or not (0 < short < math.inf) \
+                or design.alpha_solver < (1 + margin) * o.min_alpha_per_s * (1 - 1e-3):
+            break
+        # the validation set certified less than the design scenarios: ask the design
+        # scenarios for 3x the relative shortfall more, at least 5 % (between grid points
+        # the open loop's drift, not only the injection, lowers the local rate, so the
+        # validated rate grows more slowly than the design target)
+        margin = margin + max(3.0 * short / o.min_alpha_per_s, 0.05)
+        retry = (f"noise design: the validation set certified {design.alpha:.4g} < "
+                 f"{o.min_alpha_per_s:g} 1/s; redesigned with alpha_margin {margin:.3g}")
+        note = retry if note is None else f"{note}; {retry}"
     return design if note is None else replace(design, note=note)
