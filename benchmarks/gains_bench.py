@@ -19,6 +19,8 @@ default design set (grid 11, r 8 x 8, 17 vertices: 131 648 scenarios, and the de
 
     python benchmarks/gains_bench.py [--grid 7] [--r-points 4,4] [--skip-baseline]
     python benchmarks/gains_bench.py --objectives [--min-alpha 0.1]
+    python benchmarks/gains_bench.py --tradeoff [--sigmas 10e-6,80e-6] [--alphas 0.1,0.3,1.0]
+    python benchmarks/gains_bench.py --predict [--min-alpha 0.1]
 """
 
 from __future__ import annotations
@@ -59,6 +61,74 @@ def objectives(model, min_alpha: float) -> None:
           f"{'met' if ratio < 2 else 'NOT met'}), LMI step {lmi:.2f}x")
 
 
+def tradeoff(sigmas, alphas, rate: bool) -> None:
+    """Designs for each σ (the model's [noise] std set by a parameter file) and A, each
+    simulated on the circle and the square from I.C.2 (30 s, 2 seeds, observer + EKF):
+    one JSON line per design (certified α, Λ, bound, steady-state MAE in mm)."""
+    import json
+    import re
+    import tempfile
+    from pathlib import Path
+
+    import numpy as np
+
+    from workbench import simulation as sim
+
+    src = Path(wb.load_model("milliroller").definition.params_file).read_text()
+    tmp = Path(tempfile.mkdtemp(prefix="gains_tradeoff_"))
+    for sigma in sigmas:
+        p = tmp / f"params_{sigma:g}.toml"
+        p.write_text(re.sub(r"(?m)^std = .*$", f"std = {sigma!r}", src))
+        m = wb.load_model("milliroller", params=p)
+        designs = ([("rate", None)] if rate else []) + [("noise", a) for a in alphas]
+        for obj, a in designs:
+            t0 = time.perf_counter()
+            d = g.run(m, g.GainOptions(objective=obj, min_alpha_per_s=a or 0.01))
+            row = {"sigma_uT": sigma * 1e6, "objective": obj, "A": a, "verdict": d.verdict,
+                   "alpha": d.alpha, "gain": d.gain.tolist(),
+                   "bound_rms_mm": d.noise_bound_rms * 1e3,
+                   "t_design_s": round(time.perf_counter() - t0, 1), "note": d.note}
+            if d.feasible:
+                for sc in ("circle", "square"):
+                    r = sim.run(m, d.to_gain(), sim.SimulationOptions(
+                        scenario=sc, duration_s=30.0, seeds=2, noise_std_T=sigma,
+                        estimators=("observer", "ekf")))
+                    row[sc] = {k: float(np.mean([x.ss_mae * 1e3 for x in v]))
+                               for k, v in r.metrics.items()}
+            print(json.dumps(row), flush=True)
+
+
+def predict(alpha: float) -> None:
+    """Predicted (local rate, worst and phase-averaged) vs simulated time to 0.5 mm from
+    I.C.2 and I.C.3 on the circle, for the rate design and the noise design at ``alpha``."""
+    import json
+    import math
+
+    import numpy as np
+
+    from workbench import simulation as sim
+
+    m = wb.load_model("milliroller")
+    ph = g.phase_coordinate(m)
+    for name, o in (("rate", g.GainOptions()),
+                    (f"noise A={alpha:g}", g.GainOptions(objective="noise",
+                                                         min_alpha_per_s=alpha))):
+        d = g.run(m, o)
+        for ic in ((-5e-3, 5e-3), (-9e-3, 9e-3)):
+            e0 = math.hypot(*ic)
+            r = sim.run(m, d.to_gain(), sim.SimulationOptions(
+                scenario="circle", ic_m=ic, duration_s=6.0, seeds=2, threshold_m=0.5e-3,
+                window_s=0.02, estimators=("observer",)))
+            ts = float(np.mean([x.convergence_s for x in r.metrics["observer"]]))
+            tp = g.predicted_time(d, ic, e0, average=ph)
+            print(json.dumps({
+                "design": name, "alpha": d.alpha, "ic_mm": [1e3 * c for c in ic],
+                "rate_worst": g.local_rate(d, ic),
+                "rate_phase_mean": g.local_rate(d, ic, average=ph),
+                "pred_worst_s": g.predicted_time(d, ic, e0), "pred_phase_mean_s": tp,
+                "simulated_s": ts, "ratio": tp / ts}), flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grid", type=int, default=7)
@@ -69,8 +139,22 @@ def main() -> None:
                     help="compare --objective rate and noise on the default sets instead")
     ap.add_argument("--min-alpha", type=float, default=0.1,
                     help="decay rate the noise design certifies, 1/s (with --objectives)")
+    ap.add_argument("--tradeoff", action="store_true",
+                    help="design + simulate the noise designs at --alphas for each --sigmas")
+    ap.add_argument("--sigmas", default="10e-6,80e-6", help="sensor noise std, T")
+    ap.add_argument("--alphas", default="0.1,0.3,1.0", help="A of the noise designs, 1/s")
+    ap.add_argument("--no-rate", action="store_true", help="--tradeoff without the rate design")
+    ap.add_argument("--predict", action="store_true",
+                    help="predicted vs simulated convergence time (noise design at --min-alpha)")
     a = ap.parse_args()
     rp = [int(v) for v in a.r_points.split(",")]
+    if a.tradeoff:
+        tradeoff([float(v) for v in a.sigmas.split(",")], [float(v) for v in a.alphas.split(",")],
+                 not a.no_rate)
+        return
+    if a.predict:
+        predict(a.min_alpha)
+        return
     m = wb.load_model("milliroller")
     if a.objectives:
         objectives(m, a.min_alpha)

@@ -255,6 +255,12 @@ def gain_report(design: GainDesign, vector: str = "png") -> str:
             ("certified decay rate α (numpy, min over all checked scenarios)",
              f"{design.alpha:.6g} 1/s"),
             ("decay rate reached by the solver", f"{design.alpha_solver:.6g} 1/s"),
+            ("objective", design.objective + (
+                f" (minimum certified noise bound at decay rate >= {design.min_alpha:g} 1/s)"
+                if design.objective == "noise" else " (maximum decay rate under the gain bound)")),
+            ("certified steady-state noise error bound (RMS, sqrt tr X, eq. (N7) of "
+             "docs/gains.md)", f"{design.noise_bound_rms * k:.4g} {unit} at T_s = "
+             f"{design.sensing_period_s:.4g} s" if design.sensing_period_s else "not computed"),
             ("Lyapunov matrix P (SI, trace = n_x)", np.round(design.P, 6).tolist()),
             ("eigenvalues of P", np.linalg.eigvalsh(design.P).tolist()),
             ("injected noise std per state (max over scenarios)",
