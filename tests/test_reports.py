@@ -31,6 +31,7 @@ from workbench.pipeline import load_config, run_design, save_design
 from workbench.report import design as rd
 from workbench.report import gains as rgn
 from workbench.report import observability as rob
+from workbench.report import simulation as rsm
 from workbench.report import style
 
 CHROMIUM = ["chromium", "--headless", "--no-sandbox", "--disable-gpu",
@@ -171,8 +172,11 @@ def test_figures_keep_their_text_on_the_canvas(design_dir):
     _, res = design_dir
     omap = res.stage("observability").result
     design = res.stage("gains").result
+    sim = res.stage("simulation").result
+    title = rsm.run_title(sim)
     figs = {"summary": rd.summary_figure(res), "map": rob.map_figure(omap),
-            **rgn.figures(design)}
+            "one map": rob.map_figure(omap, ("condition_worst",)), **rgn.figures(design),
+            "paths": rsm.plot_paths(sim, title), "errors": rsm.plot_errors(sim, title)}
     for name, fig in figs.items():
         clipped = _clipped(fig)
         assert not clipped, (name, clipped)
@@ -232,3 +236,15 @@ def test_bad_figures_format_is_one_line_and_exit_2(tmp_path):
 def test_design_svg_every_stage(design_dir):
     out, _ = design_dir
     _valid_svgs(out)
+
+
+def test_table_cells_are_text_for_people():
+    from workbench.report import Missing, fmt, html_table
+
+    assert fmt({"mae_mm": 0.8060191568129627, "ss_mae_mm": None}) == "mae_mm: 0.806; ss_mae_mm: n/a"
+    assert fmt([[0.94551234, 0.0], [0.0, 1.0549]]) == "[[0.9455, 0], [0, 1.055]]"
+    assert fmt(float("nan")) == "n/a" and fmt(True) == "yes" and fmt(3) == "3"
+    html = html_table([["observer", 0.8060191568129627, Missing("did not converge within 1 mm")]])
+    assert '<td class="num">0.806</td>' in html
+    assert '<td class="missing">did not converge within 1 mm</td>' in html
+    assert not raw_json("mae_mm: 0.806") and raw_json('{"mae_mm": 0.8}') and raw_json("null")

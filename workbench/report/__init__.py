@@ -108,6 +108,10 @@ def fmt(value, digits: int = 4) -> str:
     if isinstance(value, np.ndarray | list | tuple):
         flat = np.ravel(np.asarray(value, dtype=object)) if not isinstance(value, np.ndarray) \
             else np.ravel(value)
+        arr = np.asarray(value) if all(isinstance(v, int | float | np.number) for v in flat) \
+            else None
+        if arr is not None and arr.ndim == 2 and arr.dtype.kind in "iuf":
+            return "[" + ", ".join(fmt(list(row), digits) for row in arr) + "]"
         if all(isinstance(v, int | float | np.number) for v in flat):
             return "[" + ", ".join(fmt(float(v), digits) if isinstance(v, float | np.floating)
                                    else str(v) for v in flat) + "]"
