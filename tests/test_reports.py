@@ -197,6 +197,7 @@ def _valid_svgs(out: Path) -> None:
     (["observability", "--grid", "7"], ["observability.svg", "map_condition_mean.svg"]),
     (["observability", "fig2", "--grid", "7"], ["fig2.svg", "fig2_curve.svg"]),
     (["simulate", "--duration", "1", "--seeds", "1"], ["paths.svg", "errors.svg"]),
+    (["simulate", "roa", "--roa-grid", "3", "--roa-duration", "1"], ["roa.svg"]),
     (["simulate", "section3", "--quick", "--duration", "1", "--seeds", "1"],
      ["fig3.svg", "fig4.svg", "section3_noise.svg"]),
 ])
