@@ -1,0 +1,119 @@
+"""Property test of the command line (issue #11): random command lines built from the real
+argparse options, each with one to three numeric flags set to a value out of range for every
+numeric option, never give a traceback and never exit 0; they exit 2 with one line and
+write nothing.
+
+The flags are read from ``workbench.cli.build_parser()`` (every option whose type parses a
+number), so a new numeric flag is covered without editing this file; a flag that only one
+mode reads is given with that mode (``simulate roa`` for ``--roa-*``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io as _io
+import os
+import signal
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from test_outputs import SMALL_GAINS
+
+import workbench as wb
+from workbench.cli import build_parser, main
+
+#: Out of range for every numeric flag of the workbench (all are positive, >= 0, > -1,
+#: in (0, 1) or integers), or not a number at all.
+BAD = ["nan", "inf", "-inf", "1e999", "-1e300", "-5", "abc", "", "0x1p3", "1,2"]
+#: Bad values for --set KEY=VALUE (parameters may be negative in general: no finite value).
+BAD_PARAM = ["nan", "inf", "-inf", "1e999", "abc", ""]
+COMMANDS = ("observability", "gains", "simulate", "codegen")
+#: Flags read by one mode only, and the mode that reads them.
+MODE_OF = {"--roa-extent": "roa", "--roa-grid": "roa", "--roa-duration": "roa"}
+
+
+def _numeric(action) -> bool:
+    t = action.type
+    if t in (int, float):
+        return True
+    try:
+        return t is not None and isinstance(t("3"), int | float)
+    except (argparse.ArgumentTypeError, ValueError, TypeError):
+        return False
+
+
+def numeric_flags() -> dict[str, list[str]]:
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return {name: sorted(a.option_strings[-1] for a in sub.choices[name]._actions
+                         if a.option_strings and _numeric(a))
+            for name in COMMANDS}
+
+
+FLAGS = numeric_flags()
+PARAMETERS = wb.load_model("milliroller").parameter_names
+
+
+def test_the_flags_are_read_from_the_parser():
+    assert "--grid" in FLAGS["observability"] and "--gain-bound" in FLAGS["gains"]
+    assert "--threshold" in FLAGS["simulate"] and "--loc-rate" in FLAGS["codegen"]
+
+
+@st.composite
+def command_lines(draw):
+    command = draw(st.sampled_from(COMMANDS))
+    flags = draw(st.lists(st.sampled_from(FLAGS[command]), min_size=1, max_size=3,
+                          unique=True))
+    argv = [command]
+    modes = {MODE_OF[f] for f in flags if f in MODE_OF}
+    if command == "simulate" and modes:
+        argv.append(modes.pop())
+        flags = [f for f in flags if f not in MODE_OF or MODE_OF[f] == argv[1]]
+    for f in flags:
+        argv += [f"{f}={draw(st.sampled_from(BAD))}"]
+    if draw(st.booleans()):
+        argv += ["--set", f"{draw(st.sampled_from(PARAMETERS))}={draw(st.sampled_from(BAD_PARAM))}"]
+    return argv
+
+
+@pytest.fixture(scope="module")
+def gain_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("g") / "gain"
+    assert main(["gains", *SMALL_GAINS, "--no-report", "--out", str(out)]) == 0
+    return out
+
+
+class _TooLong(Exception):
+    pass
+
+
+def _alarm(signum, frame):
+    raise _TooLong("a bad value was accepted and a real run started")
+
+
+@settings(max_examples=150, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(argv=command_lines())
+def test_random_bad_command_lines_exit_2_in_one_line(argv, gain_dir, tmp_path):
+    out = tmp_path / "never"
+    argv = [*argv, "--out", str(out)]
+    if argv[0] == "codegen":
+        argv += ["--gain", str(gain_dir)]
+    err = _io.StringIO()
+    previous = signal.signal(signal.SIGALRM, _alarm)
+    signal.alarm(20)
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(_io.StringIO()):
+            try:
+                rc = main(argv)
+            except SystemExit as exc:     # argparse usage errors
+                rc = exc.code
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+    text = err.getvalue()
+    assert rc == 2, (argv, rc, text)
+    assert "Traceback" not in text and text.count("\n") == 1, (argv, text)
+    assert not out.exists() and not [p for p in os.listdir(tmp_path) if "never" in p]
