@@ -18,6 +18,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
+from .compiled import compiled
 from .errors import ParameterError, check_cost, received
 
 #: Chunk size (scenarios) of one mapped CasADi evaluation.
@@ -190,10 +191,36 @@ def scenario_inputs(model, samples: Mapping[str, int] | Sequence[int] | None = N
 
 
 def default_sample_counts(model) -> dict[str, int]:
-    """4 samples per scenario coordinate, 8 for the last one (the fastest-varying one; for
-    the milli-roller: 4 headings x 8 actuator phases of a full turn)."""
-    names = [s.name for s in model.scenario]
-    return {n: (8 if i == len(names) - 1 else 4) for i, n in enumerate(names)}
+    """Default samples per scenario coordinate, by :attr:`~workbench.model.Signal.role`.
+
+    ``phase`` 8 (a full actuator turn in 45 degree steps); ``heading`` 4, or 8 when the law
+    has no phase (the heading is then what turns the input); ``direction`` and a coordinate
+    without a role 4; a coordinate the input law U does not depend on 1 (a constant
+    coordinate is sampled once, whatever its name or role). For the milli-roller
+    4 headings x 8 phases; for the helical swimmer 4 azimuths x 4 elevations x 8 phases.
+    """
+    used = _used_coordinates(model)
+    has_phase = any(s.role == "phase" and u for s, u in zip(model.scenario, used, strict=True))
+    counts = {}
+    for s, u in zip(model.scenario, used, strict=True):
+        if not u:
+            counts[s.name] = 1
+        elif s.role == "phase":
+            counts[s.name] = 8
+        elif s.role == "heading":
+            counts[s.name] = 4 if has_phase else 8
+        else:
+            counts[s.name] = 4
+    return counts
+
+
+def _used_coordinates(model) -> list[bool]:
+    """Whether the input law U(x, r, theta) depends on each scenario coordinate r_i."""
+    if model.U is None or not model.scenario:
+        return [True] * len(model.scenario)
+    r = ca.SX.sym("r", len(model.scenario))
+    u = model.U(ca.SX.sym("x", model.n_x), r, ca.SX.sym("t", len(model.theta_nominal)))
+    return [bool(ca.depends_on(u, r[i])) for i in range(len(model.scenario))]
 
 
 def default_inputs(model) -> InputSet:
@@ -429,7 +456,7 @@ def evaluate_scenarios(fn: ca.Function, scenarios: ScenarioSet, index: np.ndarra
     k_all = np.arange(scenarios.n) if index is None else np.asarray(index)
     K = len(k_all)
     chunk = min(CHUNK, max(K, 1))
-    mapped = fn.map(chunk)
+    mapped = compiled(fn).map(chunk)  # gcc-compiled where a compiler is present
     outs = [np.empty((K, fn.size1_out(i), fn.size2_out(i))) for i in range(fn.n_out())]
     bar = None
     if progress:
@@ -467,10 +494,11 @@ def map_columns(fn: ca.Function, N: int, *args, chunk: int = 1024) -> np.ndarray
     per = [isinstance(a, np.ndarray) and a.ndim == 2 and a.shape[1] == N for a in args]
     out = []
     maps: dict[int, ca.Function] = {}
+    fc = compiled(fn) if N > chunk // 8 else fn  # a few samples: not worth a compile
     for k in range(0, N, chunk):
         M = min(chunk, N - k)
         if M not in maps:
-            maps[M] = fn.map(M)
+            maps[M] = fc.map(M)
         out.append(np.array(maps[M](*[a[:, k:k + M] if p else a
                                       for a, p in zip(args, per, strict=True)])))
     return np.hstack(out)
