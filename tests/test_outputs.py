@@ -110,8 +110,10 @@ def _interrupt(argv, sig, after_s, cwd):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-@pytest.mark.parametrize("command", ["gains", "design"])
-def test_signal_leaves_previous_output_byte_identical(command, sig, code, tmp_path):
+@pytest.mark.parametrize("command,after_s", [
+    # early (imports, model, first Jacobians) and mid-run; design also in a later stage
+    ("gains", 2.0), ("gains", 6.0), ("design", 2.0), ("design", 6.0), ("design", 15.0)])
+def test_signal_leaves_previous_output_byte_identical(command, after_s, sig, code, tmp_path):
     out = tmp_path / "out"
     cfg = tmp_path / "small.toml"
     cfg.write_text(SMALL_DESIGN)
@@ -120,8 +122,8 @@ def test_signal_leaves_previous_output_byte_identical(command, sig, code, tmp_pa
                         str(out)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     before = tree(out)
-    # the full default run takes tens of seconds; interrupt it mid-computation
-    rc, err = _interrupt([command, "--out", str(out), "--quiet"], sig, 6.0, tmp_path)
+    # the full default run takes tens of seconds; interrupt it at after_s
+    rc, err = _interrupt([command, "--out", str(out), "--quiet"], sig, after_s, tmp_path)
     assert rc == code, err
     assert "Traceback" not in err
     assert tree(out) == before
