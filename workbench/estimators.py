@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Literal
 import casadi as ca
 import numpy as np
 
+from .compiled import compiled
 from .errors import ParameterError, received
 from .gainlaws import Gain, check_gain
 from .model import Model
@@ -253,7 +254,7 @@ def horizons(cache: dict, key: str, step: ca.Function, n_accum: int, K: int, G: 
         M = min(CHUNK, K - k)
         fkey = (key, M, G)
         if fkey not in cache:
-            body = step.mapaccum(f"{step.name()}_h{M}", M, n_accum)
+            body = compiled(step).mapaccum(f"{step.name()}_h{M}", M, n_accum)
             cache[fkey] = body.map(G, "serial") if G > 1 else body
         fn = cache[fkey]
         args = [a[:, k * w:(k + M) * w] for a, w in zip(seq, widths, strict=True)]

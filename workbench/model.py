@@ -24,17 +24,15 @@ import math
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
 import casadi as ca
 import numpy as np
-import sympy as sp
 
 from .errors import ModelError, ParameterError, SelectionError, WorkbenchError, received
 from .io import read_toml
-from .symbolic import CasadiOps, DisplayOps, Equation, SympyOps
+from .symbolic import CasadiOps, DisplayOps, Equation, SympyOps, sp
 
 ENTRY_POINT_GROUP = "workbench.models"
 
@@ -674,6 +672,13 @@ def _resolve(name_or_path: str | Path):
         raise _unknown(str(name_or_path), list(found), "", "model name (or a model directory)",
                        ModelError)
     return importlib.import_module(found[str(name_or_path)].value)
+
+
+def entry_points(group: str):
+    """``importlib.metadata.entry_points``, imported on first use (import time)."""
+    from importlib.metadata import entry_points as eps
+
+    return eps(group=group)
 
 
 def available_models() -> list[str]:

@@ -21,9 +21,31 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import casadi as ca
-import sympy as sp
 
 from .errors import ModelError
+
+
+class _LazySympy:
+    """``sympy``, imported on first attribute access: it takes longer to import than the
+    rest of ``workbench`` and only the sympy reference and the display need it."""
+
+    def __getattr__(self, name):
+        import sympy
+
+        return getattr(sympy, name)
+
+
+class _Sympy:
+    """A class attribute that is ``sympy.<name>``, looked up on first use."""
+
+    def __init__(self, name: str):
+        self.attr = name
+
+    def __get__(self, obj, cls=None):
+        return getattr(sp, self.attr)
+
+
+sp = _LazySympy()
 
 _JACOBIAN_HINT = (
     "differentiate against a column of plain symbols: states x[i], inputs u[i] or "
@@ -123,7 +145,7 @@ class SympyOps:
     """The same operations on sympy column matrices (fully substituted expressions)."""
 
     name = "sympy"
-    pi = sp.pi
+    pi = _Sympy("pi")
 
     @staticmethod
     def vec(*entries):
@@ -141,10 +163,10 @@ class SympyOps:
     def eye(n):
         return sp.eye(n)
 
-    sqrt = staticmethod(sp.sqrt)
-    log = staticmethod(sp.log)
-    sin = staticmethod(sp.sin)
-    cos = staticmethod(sp.cos)
+    sqrt = _Sympy("sqrt")
+    log = _Sympy("log")
+    sin = _Sympy("sin")
+    cos = _Sympy("cos")
 
     @staticmethod
     def exp(a):

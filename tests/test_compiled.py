@@ -1,0 +1,121 @@
+"""workbench.compiled: bulk CasADi functions through gcc, bit-identical, cached, with fallback."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import workbench as wb
+from workbench import compiled as cm
+from workbench import estimators as es
+from workbench import gainlaws as gl
+from workbench import gains as g
+
+needs_cc = pytest.mark.skipif(cm._compiler() is None, reason="no C compiler")
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setattr(cm, "_loaded", {})
+    monkeypatch.setattr(cm, "_noticed", False)
+    cm.set_enabled(None)
+    monkeypatch.delenv("WORKBENCH_COMPILE", raising=False)
+    yield tmp_path / "workbench" / "compiled"
+    cm.set_enabled(None)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return wb.load_model("milliroller")
+
+
+def _inputs(fn, N, rng, model):
+    args = []
+    for i in range(fn.n_in()):
+        n = fn.size1_in(i)
+        if fn.name_in(i).startswith("theta") or n == model.n_theta:
+            args.append(np.tile(model.theta_nominal[:, None], (1, N)))
+        else:
+            args.append(rng.uniform(-5e-3, 5e-3, (n, N)))
+    return args
+
+
+@needs_cc
+def test_design_function_bit_identical_and_cached(cache, model):
+    fn = g._design_function(model, "diagonal-jt")
+    fc = cm.compiled(fn)
+    assert fc.class_name() != fn.class_name()          # really the external library
+    assert [p.name for p in cache.glob("*.so")] and len(list(cache.glob("*.so"))) == 1
+    args = _inputs(fn, 300, np.random.default_rng(1), model)
+    for a, b in zip(fn.map(300)(*args), fc.map(300)(*args), strict=True):
+        assert np.array_equal(np.array(a), np.array(b))  # bit-identical, not just close
+    lib = next(cache.glob("*.so"))
+    mtime = lib.stat().st_mtime_ns
+    cm._loaded.clear()
+    cm.compiled(fn)                                    # a second process: the cache hit
+    assert lib.stat().st_mtime_ns == mtime and len(list(cache.glob("*.so"))) == 1
+
+
+@needs_cc
+def test_estimator_steps_bit_identical_over_a_horizon(cache, model):
+    gain = gl.pinv_gain(model, 5.0)
+    Ts = 1 / 940
+    obs = es.observer_step(model, gain, Ts, 3)
+    lm = es.lm_step(model, 3)
+    rng = np.random.default_rng(2)
+    for step in (obs, lm):
+        M = 50
+        seq = _inputs(step, M, rng, model)
+        s0, rest = seq[0][:, :1], seq[1:]
+        if step is lm:
+            s0[-1] = 1e-3
+        const = [a[:, 0] for a, i in zip(rest, range(1, step.n_in()), strict=True)
+                 if step.size1_in(i) == model.n_theta]
+        per = [a for a, i in zip(rest, range(1, step.n_in()), strict=True)
+               if step.size1_in(i) != model.n_theta]
+        a = step.mapaccum(M)(s0, *per, *const)
+        b = cm.compiled(step).mapaccum(M)(s0, *per, *const)
+        assert np.array_equal(np.array(a), np.array(b))
+
+
+def test_interpreter_selectable(cache, model, monkeypatch):
+    fn = g._design_function(model, "diagonal-jt")
+    monkeypatch.setenv("WORKBENCH_COMPILE", "0")
+    assert cm.compiled(fn) is fn and not cache.exists()
+    monkeypatch.delenv("WORKBENCH_COMPILE")
+    cm.set_enabled(False)
+    assert cm.compiled(fn) is fn and not cache.exists()
+
+
+def test_no_compiler_falls_back_with_one_notice(cache, model, monkeypatch, capsys):
+    monkeypatch.setattr(cm, "_compiler", lambda: None)
+    fn = g._design_function(model, "diagonal-jt")
+    assert cm.compiled(fn) is fn
+    assert cm.compiled(fn) is fn
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no C compiler" in err[0] and "interpreter" in err[0]
+    assert not cache.exists()
+
+
+@needs_cc
+def test_failing_compile_falls_back(cache, model, monkeypatch, capsys):
+    monkeypatch.setattr(cm, "CFLAGS", ("--no-such-flag-for-gcc",))
+    x = ca.SX.sym("x", 2)
+    fn = ca.Function("sq", [x], [x * x])
+    assert cm.compiled(fn) is fn
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "compiling sq failed" in err[0]
+    assert not list(cache.glob("*.so"))
+
+
+def test_import_workbench_loads_no_sympy_cvxpy_matplotlib():
+    code = ("import sys, workbench; "
+            "print(sorted(m for m in ('sympy', 'cvxpy', 'matplotlib') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "[]"
