@@ -149,7 +149,7 @@ CASES = [
     ("override-names-itself", ["observability", "--set", "R=1e300", "--out",
                                "{h}/prev_observability"], ["override R=1e+300"]),
     ("delta-vertex", ["gains", "--delta", "0.99", "--out", "{h}/prev_gains"],
-     ["parameter vertex", "0.99", "reduce delta"]),
+     ["parameter vertex", "0.99", "modelling-error vertex", "--delta", "reduce delta"]),
     ("duplicate-sensors", ["observability", "--sensors", "1,1,2", "--out",
                            "{h}/prev_observability"], ["sensors", "B_s1_x", "selected twice"]),
     ("bad-choice-one-line", ["gains", "--structure", "bogus", "--out", "{h}/prev_gains"],
@@ -231,7 +231,9 @@ def test_disk_full_is_one_line_and_leaves_the_previous_output(home, tmp_path):
     before = tree(out)
     r = subprocess.run([sys.executable, "-m", "workbench.cli", "gains", *SMALL_GAINS,
                         "--out", str(out)], capture_output=True, text=True, timeout=300,
-                       preexec_fn=_limit_file_size)
+                       preexec_fn=_limit_file_size,
+                       # the output is what must fail, not the compile cache of the stages
+                       env={**os.environ, "WORKBENCH_COMPILE": "0"})
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr and r.stderr.count("\n") == 1, r.stderr
     assert "--out" in r.stderr and "could not write" in r.stderr

@@ -241,6 +241,9 @@ class ModelDefinition:
 
 # --------------------------------------------------------------------------- parameter file
 _TABLES = ("parameters", "structure", "workspace", "noise", "inputs")
+#: What a vertex message says the vertex is (not a value the user set).
+VERTEX = ("the values are a modelling-error vertex (varied parameters x (1 ± Δ), Δ from "
+          "--delta / delta), not values you set")
 #: Most outputs a model may have (12 000 outputs, e.g. sensor_rows = 1000, build for minutes).
 MAX_OUTPUTS = 1200
 
@@ -483,13 +486,13 @@ class Model:
                 nominal = float(self.theta_nominal[i])
                 ratio = th[i] / nominal if nominal else float("nan")
                 raise ParameterError(
-                    f"{where}: {exc} (nominal {nominal:g} x {ratio:.3g}); reduce delta or "
-                    f"leave {spec.name} out of vary") from None
+                    f"{where}: {exc} (nominal {nominal:g} x {ratio:.3g}); {VERTEX}: reduce "
+                    f"delta or leave {spec.name} out of vary") from None
         try:
             self.definition.run_check(self.theta_dict(th), self.structure, self.workspace)
         except ParameterError as exc:
-            raise ParameterError(f"{where}: {exc}; reduce delta or leave the parameter out "
-                                 "of vary") from None
+            raise ParameterError(f"{where}: {exc}; {VERTEX}: reduce delta or leave the "
+                                 "parameter out of vary") from None
 
     def theta_dict(self, theta=None) -> dict[str, float]:
         th = self.theta_nominal if theta is None else np.asarray(theta, float).ravel()
