@@ -51,3 +51,127 @@ def test_dummy_constant_coordinate_is_sampled_once(role):
     ma = observability_map(coils, grid=7, inputs=opts.input_set(coils), scaling="noise")
     mb = observability_map(m, grid=7, inputs=opts.input_set(m), scaling="noise")
     np.testing.assert_allclose(mb.condition_worst, ma.condition_worst, rtol=1e-9)
+
+
+# --------------------------------------------------------------------------- item 3
+def test_models_declare_their_sensor_and_loop():
+    from workbench.model import SensorFacts
+    mr, coils = wb.load_model("milliroller"), wb.load_model("coils")
+    assert mr.sensor == SensorFacts(0.16e-6, 5e-3, 940.0, 2000.0)  # the paper's
+    assert (coils.sensor.sensing_rate_hz, coils.sensor.actuation_rate_hz) == (200.0, 1000.0)
+    assert coils.describe()["sensor"]["sensing_rate_hz"] == 200.0
+    with pytest.raises(wb.ModelError, match="sensor.range_T"):
+        SensorFacts(range_T=0.0)
+    with pytest.raises(wb.ModelError, match="SensorFacts"):
+        replace(coils.definition, sensor={"quantum_T": 1e-7})
+
+
+def test_simulation_takes_the_models_noise_sensor_and_rates():
+    from workbench import simulation as sim
+    coils = wb.load_model("coils")
+    o = sim.SimulationOptions()
+    assert not o.resolved
+    r = o.for_model(coils)
+    assert r.resolved and r.noise_std_T == 2e-6 and r.noise_std_T == coils.noise_std[0]
+    assert (r.quantum_T, r.saturation_T) == (0.16e-6, 5e-3)
+    assert (r.sensing_rate_hz, r.actuation_rate_hz) == (200.0, 1000.0)
+    # a given value wins; saturation None stays "no limit"
+    g = sim.SimulationOptions(noise_std_T=5e-6, sensing_rate_hz=100.0,
+                              saturation_T=None).for_model(coils)
+    assert (g.noise_std_T, g.sensing_rate_hz, g.saturation_T) == (5e-6, 100.0, None)
+    with pytest.raises(wb.ParameterError, match="for_model"):
+        o.sensors  # noqa: B018
+    res = sim.run(coils, options=sim.SimulationOptions(duration_s=1.0, seeds=1,
+                                                       estimators=("observer",)))
+    c = res.config
+    assert c["sensors"]["noise_std_T"] == 2e-6
+    assert (c["sensing_rate_hz"], c["actuation_rate_hz"]) == (200.0, 1000.0)
+    # the milli-roller's results are the paper's defaults as before
+    m = sim.SimulationOptions().for_model(wb.load_model("milliroller"))
+    assert (m.noise_std_T, m.quantum_T, m.saturation_T, m.sensing_rate_hz,
+            m.actuation_rate_hz) == (10e-6, 0.16e-6, 5e-3, 940.0, 2000.0)
+
+
+def test_codegen_takes_the_models_sensor_and_rates():
+    from workbench.codegen import CodegenOptions, SensorInterface
+    coils = wb.load_model("coils")
+    o = CodegenOptions.for_model(coils)
+    assert (o.loc_rate, o.act_rate) == (200.0, 1000.0)
+    assert o.sensors == SensorInterface(lsb=0.16e-6, full_scale=5e-3)
+    assert CodegenOptions.for_model(coils, loc_rate=50.0).loc_rate == 50.0
+    mr = CodegenOptions.for_model(wb.load_model("milliroller"))
+    assert (mr.loc_rate, mr.act_rate, mr.sensors) == (940.0, 2000.0, SensorInterface())
+
+
+def test_cli_codegen_and_simulate_defaults_are_the_models(tmp_path):
+    from workbench.cli import build_parser
+    from workbench.cli.codegen import options_from_args
+    coils = wb.load_model("coils")
+    args = build_parser().parse_args(["codegen", "--model", "coils", "--gain", "g",
+                                      "--out", str(tmp_path / "c")])
+    o = options_from_args(args, coils)
+    assert (o.loc_rate, o.sensors.lsb) == (200.0, 0.16e-6)
+    args = build_parser().parse_args(["codegen", "--model", "coils", "--gain", "g",
+                                      "--lsb-uT", "0.3", "--out", str(tmp_path / "c")])
+    o = options_from_args(args, coils)
+    assert (o.sensors.lsb, o.sensors.full_scale) == (pytest.approx(0.3e-6), 5e-3)
+
+
+# --------------------------------------------------------------------------- item 2
+@pytest.fixture(scope="module")
+def untrapped():
+    """The coils with the trap removed (z_m below 1.9 d_c, `check` refuses it: built
+    directly) and a weak steering: equal currents make a field minimum on the axis and the
+    magnet runs toward a coil."""
+    return _rebuild(wb.load_model("coils").definition, z_m=0.045, steer=0.05)
+
+
+def test_unstable_plant_is_stopped_and_named(untrapped, tmp_path):
+    from workbench import simulation as sim
+    from workbench.report import simulation as report
+    res = sim.run(untrapped, options=sim.SimulationOptions(duration_s=30.0, seeds=1))
+    left = res.plant.left_workspace
+    assert left is not None and 5.0 < left["t_s"] < 20.0 and left["requested_s"] == 30.0
+    # stopped where it left: 25 % of the 30 mm workspace outside it (beyond 22.5 mm)
+    assert max(abs(v) for v in left["x_mm"]) == pytest.approx(22.5, abs=0.1)
+    assert len(res.plant.t) == pytest.approx(left["duration_s"] * 200.0, abs=1)
+    assert np.abs(res.plant.x).max() <= 0.0226
+    assert res.problems and res.problems[0].startswith("the plant left the workspace at t = ")
+    js = report.run_json(res)
+    assert js["config"]["plant_left_workspace"]["t_s"] == left["t_s"]
+    assert js["problems"] == res.problems
+    report.save(res, tmp_path, figures=False)
+    assert "left the workspace" in (tmp_path / "metrics.json").read_text()
+
+
+def test_unstable_plant_fails_the_design_gate(untrapped):
+    from workbench import pipeline
+    from workbench.gainlaws import pinv_gain
+    cfg = pipeline.load_config(None, untrapped)
+    status, verdict, _, res = pipeline._simulation(untrapped, pinv_gain(untrapped, 5.0), cfg,
+                                                   False)
+    assert status == "failed" and "the plant left the workspace at t = " in verdict
+    assert "the run was stopped there" in verdict
+
+
+def test_a_stable_run_has_no_problems():
+    from workbench import simulation as sim
+    res = sim.run(wb.load_model("coils"), options=sim.SimulationOptions(
+        duration_s=5.0, seeds=1, estimators=("observer",)))
+    assert res.plant.left_workspace is None and res.problems == []
+    assert not res.metrics["observer"][0].diverged
+
+
+def test_diverged_estimate_is_flagged():
+    from workbench.simulation import ESTIMATE_MARGIN, departure, error_metrics
+    ws = np.array([[-0.015, 0.015], [-0.015, 0.015]])
+    t = np.linspace(0, 1, 101)
+    x = np.zeros((101, 2))
+    xh = np.zeros((101, 2))
+    xh[60:, 0] = np.exp(30 * t[60:])   # runs away
+    xh[90:, 1] = np.nan
+    k = departure(xh, ws, ESTIMATE_MARGIN)
+    assert k == 60 and departure(x, ws, ESTIMATE_MARGIN) is None
+    m = error_metrics(x, xh, 100.0, workspace=ws)
+    assert m.diverged and m.diverged_s == pytest.approx(0.6)
+    assert m.to_json()["diverged_at_mm"][0] > 45.0

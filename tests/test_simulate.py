@@ -342,7 +342,9 @@ def test_cli_defaults_are_the_options_defaults(tmp_path):
                                       "--saturation", "0", "--out", str(tmp_path / "o")])
     o = _options(args, sim.SimulationOptions)
     assert o.ic_m == pytest.approx((-9e-3, 9e-3)) and o.saturation_T is None
-    assert o.sensors.earth_field == sim.SimulationOptions().sensors.earth_field
+    m = wb.load_model()
+    assert o.for_model(m).sensors.earth_field == \
+        sim.SimulationOptions().for_model(m).sensors.earth_field
     with pytest.raises(wb.ParameterError, match="duration_s"):
         sim.SimulationOptions(duration_s=0.0)
     with pytest.raises(wb.ParameterError, match="ic_m"):

@@ -95,9 +95,11 @@ class SensorInterface:
     Attributes
     ----------
     lsb : float
-        Field per count, T (MLX90393 of the paper: 0.16 uT).
+        Field per count, T (model default: ``model.sensor.quantum_T``; milli-roller: the
+        paper's MLX90393, 0.16 uT).
     full_scale : float
-        Largest field the sensor measures, T (paper: 5 mT); ``|counts| * lsb >= full_scale``
+        Largest field the sensor measures, T (model default: ``model.sensor.range_T``;
+        milli-roller: 5 mT); ``|counts| * lsb >= full_scale``
         or an int16 extreme counts as saturated.
     """
 
@@ -110,6 +112,15 @@ class SensorInterface:
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
                     or v <= 0:
                 raise ParameterError(received(f"sensors.{key}", v, "a positive number (T)"))
+
+    @classmethod
+    def for_model(cls, model) -> SensorInterface:
+        """The model's sensor (``model.sensor``): field per count its quantum (the default
+        when it states none, 0), full scale its range (32767 counts when unlimited)."""
+        facts = model.sensor
+        lsb = facts.quantum_T if facts.quantum_T > 0 else cls.lsb
+        full = facts.range_T if math.isfinite(facts.range_T) else 32767 * lsb
+        return cls(lsb=lsb, full_scale=full)
 
     @property
     def saturation_counts(self) -> float:
@@ -198,7 +209,8 @@ class CodegenOptions:
         Largest accepted actuator rotation rate |Ω|, rad/s: ``hw_set_command`` refuses a
         larger or non-finite rate and ``actuate`` flags one (status BAD_RATE, currents zero).
     loc_rate, act_rate : float
-        Nominal localization and actuation rates, Hz (paper: 0.94 kHz and 2 kHz).
+        Nominal localization and actuation rates, Hz. Model default: ``model.sensor``'s
+        sensing and actuation rates (milli-roller: the paper's 0.94 kHz and 2 kHz).
     coil_map : tuple of float
         Default coil map 𝓑 (T/A, 3x3 row-major) written by ``init``; replace it with the
         calibrated map of the actuator through ``<prefix>hw_set_coil_map``.
@@ -267,8 +279,9 @@ class CodegenOptions:
 
         ``actuator_field`` from ``model.hardware.actuator_field``, ``coil_law`` from
         :meth:`CoilLaw.for_model`, ``phase`` the name of the scenario coordinate with role
-        ``"phase"``; every other field its default. ``overrides`` are field values (None
-        switches a hardware fact off).
+        ``"phase"``, ``sensors`` from :meth:`SensorInterface.for_model`, ``loc_rate`` and
+        ``act_rate`` the model's sensing and actuation rates; every other field its
+        default. ``overrides`` are field values (None switches a hardware fact off).
 
         Raises
         ------
@@ -282,7 +295,10 @@ class CodegenOptions:
         i = model.scenario_index("phase")
         facts = {"actuator_field": model.hardware.actuator_field,
                  "coil_law": CoilLaw.for_model(model),
-                 "phase": None if i is None else model.scenario[i].name}
+                 "phase": None if i is None else model.scenario[i].name,
+                 "sensors": SensorInterface.for_model(model),
+                 "loc_rate": float(model.sensor.sensing_rate_hz),
+                 "act_rate": float(model.sensor.actuation_rate_hz)}
         return cls(**{**facts, **overrides})
 
 

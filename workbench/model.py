@@ -92,6 +92,46 @@ class Hardware:
 
 
 @dataclass(frozen=True)
+class SensorFacts:
+    """The sensor and loop rates a model's hardware has: every stage's default.
+
+    The sensor noise is the parameter file's ``[noise] std``; these are the rest. The
+    defaults are the MLX90393 array and loop of the milli-roller paper (a model package
+    states its own).
+
+    Attributes
+    ----------
+    quantum_T : float
+        Field per count of the readings (quantisation step), T (>= 0; 0: none).
+    range_T : float
+        Largest field the sensor measures, ±T (> 0; inf: no limit).
+    sensing_rate_hz : float
+        Sensing and estimation rate, Hz.
+    actuation_rate_hz : float
+        Actuation rate (inputs held between ticks), Hz.
+    """
+
+    quantum_T: float = 0.16e-6
+    range_T: float = 5e-3
+    sensing_rate_hz: float = 940.0
+    actuation_rate_hz: float = 2000.0
+
+    def __post_init__(self):
+        checks = {"quantum_T": lambda v: v >= 0 and math.isfinite(v),
+                  "range_T": lambda v: v > 0,
+                  "sensing_rate_hz": lambda v: v > 0 and math.isfinite(v),
+                  "actuation_rate_hz": lambda v: v > 0 and math.isfinite(v)}
+        for key, ok in checks.items():
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v) \
+                    or not ok(v):
+                raise ModelError(received(f"sensor.{key}", v, "a positive number (SI)"))
+
+    def to_json(self) -> dict:
+        return {k: (v if math.isfinite(v) else None) for k, v in self.__dict__.items()}
+
+
+@dataclass(frozen=True)
 class ParameterSpec:
     """One scalar entry of the parameter vector ``theta``.
 
@@ -185,6 +225,9 @@ class ModelDefinition:
         sweep ``r`` to cover "every input the actuator produces".
     hardware : Hardware
         Facts the generated runtime needs (actuator field map, actuation inputs, ...).
+    sensor : SensorFacts
+        Sensor quantum and range and the loop rates: the default of every stage
+        (simulation, design, codegen); the noise std is the parameter file's.
     uncertain : tuple of str
         Parameters that modelling-error studies vary by default (gain vertices,
         simulated plant mismatch); for the milli-roller the paper's eta, R, |m|, |m_a|.
@@ -213,8 +256,13 @@ class ModelDefinition:
     uncertain: tuple[str, ...] = ()
     deviations: str | None = None
     hardware: Hardware = field(default_factory=Hardware)
+    sensor: SensorFacts = field(default_factory=SensorFacts)
 
     def __post_init__(self):
+        if not isinstance(self.sensor, SensorFacts):
+            raise ModelError(received(f"model {self.name} sensor", self.sensor,
+                                      "a SensorFacts(quantum_T, range_T, sensing_rate_hz, "
+                                      "actuation_rate_hz)"))
         if self.deviations is not None and (
                 not isinstance(self.deviations, str) or not self.deviations.strip()):
             raise ModelError(received(
@@ -424,6 +472,11 @@ class Model:
         """The model's hardware facts (:class:`Hardware`)."""
         return self.definition.hardware
 
+    @property
+    def sensor(self) -> SensorFacts:
+        """The model's sensor and loop facts (:class:`SensorFacts`)."""
+        return self.definition.sensor
+
     state_names = property(lambda self: [s.name for s in self.states])
     state_units = property(lambda self: [s.unit for s in self.states])
     input_names = property(lambda self: [s.name for s in self.inputs])
@@ -624,6 +677,7 @@ class Model:
             "workspace": {s: list(map(float, b))
                           for s, b in zip(self.state_names, self.workspace, strict=True)},
             "noise_std": float(self.noise_std[0]),
+            "sensor": self.sensor.to_json(),
             "u_nominal": dict(zip(self.input_names, map(float, self.u_nominal), strict=True)),
             "sensor_positions_m": self.sensor_positions.tolist(),
             "scenario": [sig(s) for s in self.scenario],

@@ -232,6 +232,12 @@ def _simulation(model, gain, cfg, progress):
                       "n_seeds": agg.get("n_seeds")}
     verdict = "; ".join(f"{n} MAE {r['mae_mm']:.3g} mm" for n, r in rows.items()
                         if isinstance(r["mae_mm"], float))
+    problems = res.problems
+    if res.plant.left_workspace is not None or any(m.diverged for m in res.metrics.get(
+            "observer", ())):
+        return "failed", "; ".join(problems) + f" ({verdict})", rows, res
+    if problems:
+        verdict += "; " + "; ".join(problems)
     limit = cfg.simulation_gate.max_mae_mm
     obs = rows.get("observer", {}).get("mae_mm")
     if isinstance(obs, float) and not obs <= limit:
@@ -249,7 +255,7 @@ def _codegen(model, gain, cfg, work: Path):
     summary = {"sizes": man["sizes"], "real": man["real"],
                "instructions": {k: v.get("n_instructions") for k, v in man["functions"].items()},
                "work_bytes": man["sizes"]["sz_w"] * (8 if man["real"] == "double" else 4),
-               "deadline_s": 1.0 / cfg.simulation.sensing_rate_hz}
+               "deadline_s": 1.0 / cfg.simulation.for_model(model).sensing_rate_hz}
     n = len(man["functions"])
     check = cfg.codegen_check
     if not check.compile:

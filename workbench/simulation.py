@@ -56,7 +56,7 @@ from .estimators import (
 )
 from .gainlaws import Gain, check_gain, pinv_gain
 from .io import jsonable, read_toml
-from .model import Model
+from .model import Model, SensorFacts
 from .references import (
     LOOKAHEAD,
     SCENARIOS,
@@ -71,7 +71,9 @@ from .sampling import map_columns
 #: ``SensorModel.actuator_map`` value that takes the map the model declares
 #: (``model.hardware.actuator_field``).
 HARDWARE = "hardware"
-UT = 1e-6  # T per µT (the sensor defaults are the MLX90393's, stated in µT)
+UT = 1e-6  # T per µT
+#: ``SimulationOptions.saturation_T`` value that takes the model's sensor range.
+MODEL = "model"
 ESTIMATOR_DEFAULTS = EstimatorOptions()
 
 
@@ -152,6 +154,9 @@ class Metrics:
     ``mae`` is the paper's MAE = mean |e| (Euclidean); ``mae_xy`` the mean |e_i| per
     state and ``std_xy`` the standard deviation of e_i; ``ss_mae`` the MAE after
     convergence (nan if never converged); ``convergence_s`` the convergence time.
+    ``diverged_s`` is the first instant the estimate was non-finite or far outside the
+    workspace (:func:`departure`, margin :data:`ESTIMATE_MARGIN`), nan if never;
+    ``diverged_at`` the last finite estimate there (m).
     """
 
     mae: float
@@ -162,10 +167,20 @@ class Metrics:
     converged: bool
     max_error: float
     final_error: float
+    diverged_s: float = math.nan
+    diverged_at: tuple[float, ...] | None = None
+
+    @property
+    def diverged(self) -> bool:
+        return not math.isnan(self.diverged_s)
 
     def to_json(self) -> dict:
         """JSON-ready (lengths in mm, NaN as None)."""
         return jsonable({
+            "diverged": self.diverged,
+            "diverged_at_s": self.diverged_s,
+            "diverged_at_mm": None if self.diverged_at is None
+            else [v * 1e3 for v in self.diverged_at],
             "mae_mm": self.mae * 1e3,
             "mae_xy_mm": [v * 1e3 for v in self.mae_xy],
             "std_xy_mm": [v * 1e3 for v in self.std_xy],
@@ -202,9 +217,37 @@ def convergence_index(err: np.ndarray, rate: float, options: MetricOptions = Met
     return last
 
 
+#: The plant has left the workspace when it is this fraction of the workspace's width
+#: outside it (on any state); an estimate has diverged at :data:`ESTIMATE_MARGIN` widths.
+PLANT_MARGIN = 0.25
+ESTIMATE_MARGIN = 1.0
+
+
+def departure(x: np.ndarray, workspace: np.ndarray, margin: float) -> int | None:
+    """First row of ``x`` (K, n_x) that is non-finite or outside ``workspace`` (n_x, 2)
+    widened by ``margin`` times its width on each side; None if every row is inside."""
+    ws = np.asarray(workspace, float)
+    w = ws[:, 1] - ws[:, 0]
+    lo, hi = ws[:, 0] - margin * w, ws[:, 1] + margin * w
+    with np.errstate(invalid="ignore"):
+        bad = ~np.isfinite(x).all(axis=1) | (x < lo).any(axis=1) | (x > hi).any(axis=1)
+    return int(np.argmax(bad)) if bad.any() else None
+
+
+def _last_finite(x: np.ndarray, k: int) -> tuple[float, ...]:
+    """The state at row k, or the last finite one before it (m)."""
+    for i in range(k, -1, -1):
+        if np.isfinite(x[i]).all():
+            return tuple(map(float, x[i]))
+    return tuple(math.nan for _ in x[0])
+
+
 def error_metrics(x_true: np.ndarray, x_hat: np.ndarray, rate: float,
-                  options: MetricOptions = MetricOptions()) -> Metrics:
-    """Metrics of an estimate (K, n_x) against the truth (K, n_x), both m."""
+                  options: MetricOptions = MetricOptions(),
+                  workspace: np.ndarray | None = None) -> Metrics:
+    """Metrics of an estimate (K, n_x) against the truth (K, n_x), both m; with
+    ``workspace`` (n_x, 2) also where the estimate diverged (:data:`ESTIMATE_MARGIN`)."""
+    kd = None if workspace is None else departure(x_hat, workspace, ESTIMATE_MARGIN)
     e = x_true - x_hat
     en = np.linalg.norm(e, axis=1)
     k = int(convergence_index(en, rate, options))
@@ -215,13 +258,16 @@ def error_metrics(x_true: np.ndarray, x_hat: np.ndarray, rate: float,
         std_xy=tuple(map(float, e.std(axis=0))),
         ss_mae=float(en[k:].mean()) if conv else math.nan,
         convergence_s=k / rate if conv else math.nan, converged=bool(conv),
-        max_error=float(en.max()), final_error=float(en[-1]))
+        max_error=float(en.max()), final_error=float(en[-1]),
+        diverged_s=math.nan if kd is None else kd / rate,
+        diverged_at=None if kd is None else _last_finite(x_hat, kd))
 
 
 def aggregate(metrics: Sequence[Metrics]) -> dict:
     """Mean and standard deviation over seeds (nan-aware for ss_mae and convergence)."""
     js = [m.to_json() for m in metrics]
-    out = {"n_seeds": len(js), "converged_fraction": float(np.mean([m.converged for m in metrics]))}
+    out = {"n_seeds": len(js), "converged_fraction": float(np.mean([m.converged for m in metrics])),
+           "diverged_fraction": float(np.mean([m.diverged for m in metrics]))}
     for key in ("mae_mm", "mae_xy_mm", "std_xy_mm", "ss_mae_mm", "convergence_s",
                 "max_error_mm", "final_error_mm"):
         a = np.array([np.nan if j[key] is None else j[key] for j in js], float)
@@ -286,6 +332,11 @@ class PlantRun:
         Lengths of those segments, s (zero-padded).
     x_act : ndarray, shape (N, n_x)
         True state at the actuation ticks, m.
+    left_workspace : dict or None
+        Where the plant left the workspace (non-finite, or :data:`PLANT_MARGIN` of the
+        workspace's width outside it): ``{"t_s", "x_mm", "margin", "duration_s",
+        "requested_s"}``; the run is truncated to the samples before (``duration_s`` of the
+        ``requested_s``). None: it stayed inside.
     """
 
     t: np.ndarray
@@ -301,6 +352,7 @@ class PlantRun:
     theta_obs: np.ndarray
     sensing_rate: float
     reference: Reference = field(repr=False)
+    left_workspace: dict | None = None
 
     @property
     def Ts(self) -> float:
@@ -363,6 +415,19 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
     j = np.minimum(np.floor(t * fa + 1e-9).astype(int), N - 1)
     tau = t - j * Ta
     xs = map_columns(step, K, x_act[:, j], Ua[:, j], thp, tau.reshape(1, -1))     # (n_x, K)
+    # an unstable plant (e.g. a magnet pulled into a coil) leaves the workspace: stop there
+    kd = departure(xs.T, model.workspace, PLANT_MARGIN)
+    left = None
+    if kd is not None:
+        K = max(kd, 2)
+        left = {"t_s": float(t[kd]), "x_mm": [v * 1e3 for v in _last_finite(xs.T, kd)],
+                "margin": PLANT_MARGIN, "duration_s": float(t[K - 1] + 1.0 / sensing_rate),
+                "requested_s": float(reference.duration)}
+        t, j, tau, xs = t[:K], j[:K], tau[:K], xs[:, :K]
+        if not np.isfinite(xs).all():
+            raise ModelError(received(
+                "plant state", "non-finite within the first two samples",
+                "a plant that stays finite (check f and the feed-forward law U)"))
     y_r = map_columns(model.h, K, xs, Ua[:, j], thp)                              # (n_y, K)
     b_true = np.zeros_like(y_r)
     amap = sensors.actuator_extra(model)
@@ -391,7 +456,7 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
         t=t, x=xs.T, xbar=reference.xbar[j], u_obs=Uo[:, j].T,
         y_clean=(y_r + b_true + earth).T, b_sub=((1 + sensors.map_error) * b_true + cal).T,
         seg_u=seg_u, seg_dt=seg_dt, x_act=x_act.T, theta_plant=thp, theta_obs=tho,
-        sensing_rate=float(sensing_rate), reference=reference)
+        sensing_rate=float(sensing_rate), reference=reference, left_workspace=left)
 
 
 def measure(plant: PlantRun, sensors: SensorModel, seed: int) -> np.ndarray:
@@ -435,14 +500,37 @@ class SimulationResult:
     config: dict
     timing_s: float | None = None
 
+    @property
+    def problems(self) -> list[str]:
+        """One sentence per failure the numbers alone would hide: the plant left the
+        workspace (the run was stopped there), an estimator diverged. Empty when none."""
+        out = []
+        left = self.plant.left_workspace
+        if left is not None:
+            x = ", ".join(f"{v:.3g}" for v in left["x_mm"])
+            out.append(f"the plant left the workspace at t = {left['t_s']:.3g} s at ({x}) mm "
+                       f"(open-loop unstable or a bad input law); the run was stopped there: "
+                       f"{left['duration_s']:.3g} of {left['requested_s']:.3g} s simulated")
+        for name, ms in self.metrics.items():
+            bad = [(s, m) for s, m in zip(self.seeds, ms, strict=True) if m.diverged]
+            if bad:
+                s, m = bad[0]
+                x = ", ".join(f"{v * 1e3:.3g}" for v in m.diverged_at)
+                out.append(f"the {name} estimate diverged (non-finite or far outside the "
+                           f"workspace) in {len(bad)} of {len(ms)} seeds, first at "
+                           f"t = {m.diverged_s:.3g} s near ({x}) mm (seed {s})")
+        return out
+
     def to_json(self) -> dict:
         """Configuration, the plant's deviation from the reference and the metrics of every
-        estimator per seed and aggregated (lengths in mm)."""
+        estimator per seed and aggregated (lengths in mm); ``problems``: see
+        :attr:`problems`."""
         dev = np.linalg.norm(self.plant.x[:, :2] - self.plant.xbar[:, :2], axis=1) * 1e3
         ref = self.plant.reference
         to_path = ref.path_distance()
         return {
             "config": self.config,
+            "problems": self.problems,
             "reference": None if to_path is None else {
                 "name": ref.name,
                 "mean_distance_to_path_mm": float(to_path.mean() * 1e3),
@@ -513,12 +601,14 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
         for n in names:
             X = run_estimator(est, n, plant, z, xh0, var)
             estimates[n].append(X)
-            metrics[n].append(error_metrics(plant.x, X, plant.sensing_rate, metric_options))
+            metrics[n].append(error_metrics(plant.x, X, plant.sensing_rate, metric_options,
+                                            model.workspace))
             if progress is not None:
                 progress(f"seed {s} {n}")
     config = {
         "model": model.identity, "reference": reference.name,
         "duration_s": reference.duration, "actuation_rate_hz": reference.rate,
+        "plant_left_workspace": plant.left_workspace,
         "sensing_rate_hz": sensing_rate, "x0_mm": (np.asarray(x0) * 1e3).tolist(),
         "xhat0_mm": (xh0 * 1e3).tolist(), "seeds": list(seeds), "delta": delta,
         "delta_params": list(delta_params),
@@ -658,8 +748,12 @@ MAX_STEPS = 2_000_000
 class SimulationOptions:
     """One Monte Carlo study (``workbench simulate``); its defaults are the CLI's.
 
-    The sensor defaults are the MLX90393 of the paper's array (0.16 µT steps, ±5 mT range,
-    an Earth field of (0, 20, −44) µT), the rates its 2 kHz actuation and 0.94 kHz sensing.
+    The sensor noise, quantum, range and the two rates default to the model's own
+    (``None`` / :data:`MODEL`: the parameter file's ``[noise] std`` and
+    ``model.sensor``, a :class:`~workbench.model.SensorFacts`; for the milli-roller the
+    paper's MLX90393 array, 10 µT, 0.16 µT steps, ±5 mT, 2 kHz actuation, 0.94 kHz
+    sensing); :meth:`for_model` fills them in, and every entry point calls it. The Earth
+    field defaults to (0, 20, −44) µT.
 
     Attributes
     ----------
@@ -690,18 +784,19 @@ class SimulationOptions:
         :func:`parameter_sides`.
     seeds, seed0 : int
         Number of Monte Carlo seeds and the first one (seeds seed0, seed0 + 1, ...).
-    noise_std_T : float
-        White Gaussian noise std per output, T.
-    quantum_T : float
-        Quantisation step of the readings, T (0: none).
-    saturation_T : float or None
-        Sensor range ±, T (None: none).
+    noise_std_T : float or None
+        White Gaussian noise std per output, T; None: the model's ``noise_std``.
+    quantum_T : float or None
+        Quantisation step of the readings, T (0: none); None: ``model.sensor.quantum_T``.
+    saturation_T : float, None or "model"
+        Sensor range ±, T (None: none); :data:`MODEL`: ``model.sensor.range_T``.
     earth_field_T, earth_calibration_error_T : tuple of float
         Earth field (x, y, z) at the sensors and the error of its calibration, T.
     map_error : float
         Relative error of the estimator's actuator map, 1.
-    sensing_rate_hz, actuation_rate_hz : float
-        Sensing/estimation rate and actuation/plant rate, Hz.
+    sensing_rate_hz, actuation_rate_hz : float or None
+        Sensing/estimation rate and actuation/plant rate, Hz; None: the model's
+        (``model.sensor``).
     estimators : tuple of str
         Any of ``"observer"``, ``"ekf"``, ``"lm"``.
     gain_rate_per_s : float
@@ -728,14 +823,14 @@ class SimulationOptions:
     delta_on: Literal["all", "h", "f"] = "all"
     seeds: int = 5
     seed0: int = 0
-    noise_std_T: float = 10e-6
-    quantum_T: float = 0.16 * UT
-    saturation_T: float | None = 5e-3
+    noise_std_T: float | None = None
+    quantum_T: float | None = None
+    saturation_T: float | str | None = "model"
     earth_field_T: tuple[float, ...] = (0.0, 20 * UT, -44 * UT)
     earth_calibration_error_T: tuple[float, ...] = (0.0, 0.0, 0.0)
     map_error: float = 0.0
-    sensing_rate_hz: float = 940.0
-    actuation_rate_hz: float = 2000.0
+    sensing_rate_hz: float | None = None
+    actuation_rate_hz: float | None = None
     estimators: tuple[str, ...] = ESTIMATORS
     gain_rate_per_s: float = 5.0
     integrator: Literal["zoh", "euler"] = "zoh"
@@ -759,20 +854,26 @@ class SimulationOptions:
                                               "CSV reference (the roller starts at its first "
                                               "point)"))
         _pair("xhat0_m", self.xhat0_m, "m")
-        positive = {"duration_s": "s", "sensing_rate_hz": "Hz", "actuation_rate_hz": "Hz",
-                    "gain_rate_per_s": "1/s", "ekf_velocity_std_m_s": "m/s",
+        positive = {"duration_s": "s", "gain_rate_per_s": "1/s", "ekf_velocity_std_m_s": "m/s",
                     "ekf_p0_std_m": "m", "threshold_m": "m", "window_s": "s",
                     "lookahead_m": "m"}
         for key, unit in positive.items():
             v = getattr(self, key)
             if not (_finite(v) and v > 0):
                 raise ParameterError(received(key, v, f"a number > 0 in {unit}"))
-        for key, unit in {"size_m": "m", "saturation_T": "T"}.items():
+        for key in ("sensing_rate_hz", "actuation_rate_hz"):
             v = getattr(self, key)
             if v is not None and not (_finite(v) and v > 0):
+                raise ParameterError(received(key, v, "a number > 0 in Hz, or none for the "
+                                              "model's"))
+        for key, unit in {"size_m": "m", "saturation_T": "T"}.items():
+            v = getattr(self, key)
+            if v is not None and v != MODEL and not (_finite(v) and v > 0):
                 raise ParameterError(received(key, v, f"a number > 0 in {unit}, or none"))
         for key, unit in {"frequency_hz": "Hz", "noise_std_T": "T", "quantum_T": "T"}.items():
             v = getattr(self, key)
+            if key != "frequency_hz" and v is None:
+                continue
             if not (_finite(v) and v >= 0):
                 raise ParameterError(received(key, v, f"a number >= 0 in {unit}"))
         for key in ("delta", "map_error"):
@@ -796,7 +897,7 @@ class SimulationOptions:
                 raise ParameterError(received(key, v, f"an integer >= {low}"))
         # bound the run before it starts (issue #11): 200 s at 2 kHz, one seed, three
         # estimators take about 35 s and 0.6 GB (workbench simulate --duration 200 --seeds 1)
-        steps = self.duration_s * max(self.actuation_rate_hz, self.sensing_rate_hz)
+        steps = self.duration_s * max(*self._rates)
         check_cost("duration_s", self.duration_s, steps, MAX_STEPS, "simulation steps per seed "
                    "(duration x rate)", "shorten the run or lower the rates")
         check_cost("seeds", self.seeds, steps * self.seeds, MAX_STEPS * 10,
@@ -812,10 +913,50 @@ class SimulationOptions:
             raise ParameterError(received("schedule", self.schedule,
                                           "'reference' or 'estimate'"))
 
+    @property
+    def _rates(self) -> tuple[float, float]:
+        """(actuation, sensing) rate, Hz; unresolved ones at the :class:`SensorFacts`
+        defaults (for the cost bound at construction; :meth:`for_model` checks again)."""
+        return (SensorFacts.actuation_rate_hz if self.actuation_rate_hz is None
+                else self.actuation_rate_hz,
+                SensorFacts.sensing_rate_hz if self.sensing_rate_hz is None
+                else self.sensing_rate_hz)
+
+    def for_model(self, model: Model):
+        """These options with the model's sensor noise, quantum, range and rates where they
+        are left to the model (None / :data:`MODEL`)."""
+        facts = model.sensor
+        fill = {}
+        if self.noise_std_T is None:
+            fill["noise_std_T"] = float(model.noise_std[0])
+        if self.quantum_T is None:
+            fill["quantum_T"] = facts.quantum_T
+        if self.saturation_T == MODEL:
+            fill["saturation_T"] = facts.range_T if math.isfinite(facts.range_T) else None
+        if self.sensing_rate_hz is None:
+            fill["sensing_rate_hz"] = facts.sensing_rate_hz
+        if self.actuation_rate_hz is None:
+            fill["actuation_rate_hz"] = facts.actuation_rate_hz
+        return dataclasses.replace(self, **fill) if fill else self
+
+    @property
+    def resolved(self) -> bool:
+        """Whether no value is left to the model (:meth:`for_model`)."""
+        return None not in (self.noise_std_T, self.quantum_T, self.sensing_rate_hz,
+                            self.actuation_rate_hz) and self.saturation_T != MODEL
+
+    def _require_resolved(self, what: str) -> None:
+        if not self.resolved:
+            raise ParameterError(received(
+                what, "options with the model's sensor values unresolved",
+                "options.for_model(model) first (noise, quantum, range and rates default to "
+                "the model's)"))
+
     # -- the pieces the library functions take ----------------------------------------
     @property
     def sensors(self) -> SensorModel:
-        """The :class:`SensorModel` of these options."""
+        """The :class:`SensorModel` of these options (after :meth:`for_model`)."""
+        self._require_resolved("sensors")
         return SensorModel(
             noise_std=self.noise_std_T, quantum=self.quantum_T,
             saturation=math.inf if self.saturation_T is None else self.saturation_T,
@@ -870,7 +1011,7 @@ class RoaOptions(SimulationOptions):
             raise ParameterError(received("extent_m", self.extent_m, "a number > 0 in m"))
         if isinstance(self.grid, bool) or not isinstance(self.grid, int) or self.grid < 2:
             raise ParameterError(received("grid", self.grid, "an integer >= 2"))
-        steps = self.duration_s * max(self.actuation_rate_hz, self.sensing_rate_hz)
+        steps = self.duration_s * max(*self._rates)
         check_cost("grid", self.grid, steps * self.grid ** 2, MAX_STEPS * 10,
                    "simulation steps over the grid (grid^2 runs)", "use a coarser grid")
 
@@ -909,6 +1050,7 @@ def delta_params_on(model: Model, names: Sequence[str], side: str) -> list[str]:
 
 def build_reference(model: Model, options: SimulationOptions) -> Reference:
     """The reference of ``options``: a built-in shape from ``ic_m`` or the CSV file."""
+    options = options.for_model(model)
     if options.scenario in SCENARIOS:
         ic = DEFAULT_IC_M if options.ic_m is None else options.ic_m
         return make_reference(model, options.scenario, np.array(ic),
@@ -975,6 +1117,7 @@ def run(model: Model, gain: Gain | None = None, options: SimulationOptions = Sim
         With ``config["scenario_arg"]``, ``config["frequency_hz"]`` and ``timing_s``.
     """
     t0 = time.perf_counter()
+    options = options.for_model(model)
     model, gain = _gain_for(model, gain, options)
     ref = build_reference(model, options)
     x0 = ref.xbar[0]  # every reference starts at its first point (the IC for built-in shapes)
@@ -999,6 +1142,7 @@ def run_roa(model: Model, gain: Gain | None = None, options: RoaOptions = RoaOpt
     realisation (seed ``options.seed0``); ``gain`` as in :func:`run`.
     """
     t0 = time.perf_counter()
+    options = options.for_model(model)
     model, gain = _gain_for(model, gain, options)
     ref = build_reference(model, options)
     with _Bar(progress, len(options.estimators), "region of attraction") as bar:
@@ -1171,6 +1315,7 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
     plant and noise).
     """
     t0 = time.perf_counter()
+    options = options.for_model(model)
     model, gain = _gain_for(model, gain, options)
     names = options.estimators
     cases = [c for c in cases if not (options.quick and c.get("optional", False))]

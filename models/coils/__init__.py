@@ -23,6 +23,7 @@ from workbench.model import (
     Hardware,
     ModelDefinition,
     ParameterSpec,
+    SensorFacts,
     Signal,
     StructureSpec,
 )
@@ -171,6 +172,10 @@ def definition() -> ModelDefinition:
         params_file=HERE / "params.toml",
         check=check,
         check_inputs=check_inputs,
+        # MLX90393 array at high oversampling (2 uT noise, params.toml): ~200 Hz for the
+        # array; coil drivers updated at 1 kHz (docs/model-coils.md)
+        sensor=SensorFacts(quantum_T=0.16e-6, range_T=5e-3, sensing_rate_hz=200.0,
+                           actuation_rate_hz=1000.0),
         hardware=Hardware(actuator_field="b_act"),
         extras=(ExtraSpec("b_act", "b_act", "T", "coil field at every sensor (the map the "
                                                   "estimator subtracts)"),),

@@ -28,6 +28,7 @@ from workbench.model import (
     Hardware,
     ModelDefinition,
     ParameterSpec,
+    SensorFacts,
     Signal,
     StructureSpec,
 )
@@ -149,6 +150,8 @@ def definition() -> ModelDefinition:
         params_file=HERE / "params.toml",
         check=check,
         check_inputs=check_inputs,
+        sensor=SensorFacts(quantum_T=0.16e-6, range_T=5e-3, sensing_rate_hz=940.0,
+                           actuation_rate_hz=2000.0),  # the milli-roller's MLX90393 array
         hardware=Hardware(actuator_field="b_act"),
         extras=(ExtraSpec("b_act", "b_act", "T", "actuator field at every sensor, eq. (1)"),),
         feedforward=feedforward,

@@ -28,6 +28,7 @@ from workbench.model import (
     Hardware,
     ModelDefinition,
     ParameterSpec,
+    SensorFacts,
     Signal,
     StructureSpec,
 )
@@ -228,6 +229,8 @@ def definition() -> ModelDefinition:
         params_file=HERE / "params.toml",
         check=check,
         check_inputs=check_actuator_inputs,
+        sensor=SensorFacts(quantum_T=0.16e-6, range_T=5e-3, sensing_rate_hz=940.0,
+                           actuation_rate_hz=2000.0),  # the paper's MLX90393 array and loop
         hardware=Hardware(actuator_field="b_act", dipole_inputs=(0, 1, 2), magnet_mass="M_a",
                           magnet_radius="R_a"),
         extras=(ExtraSpec("b_act", "b_act", "T",

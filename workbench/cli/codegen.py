@@ -18,9 +18,10 @@ from .common import add_model_options, add_selection_options, model_from_args, p
 
 #: The defaults of every flag (the model's hardware facts are filled in by for_model).
 DEFAULTS = CodegenOptions()
-#: Shown and parsed in µT and mT at the edge; SI inside.
-LSB_UT = round(DEFAULTS.sensors.lsb * 1e6, 12)
-RANGE_MT = round(DEFAULTS.sensors.full_scale * 1e3, 12)
+#: --lsb-uT, --range-mT, --loc-rate, --act-rate default to the model's sensor facts
+#: (``model.sensor``; None here). Shown and parsed in µT and mT at the edge; SI inside.
+LSB_UT = None
+RANGE_MT = None
 #: Value of --actuator-field, --phase and --dipole-inputs that switches the model's fact off.
 NONE = "none"
 
@@ -50,12 +51,17 @@ def options_from_args(args, model) -> CodegenOptions:
                 "(the model's coil law)"))
         idx = parse_int_list(args.dipole_inputs, "--dipole-inputs")
         over["coil_law"] = CoilLaw(tuple(idx), args.actuator_mass, args.actuator_radius)
-    sensors = DEFAULTS.sensors
-    if args.lsb_uT != LSB_UT or args.range_mT != RANGE_MT:
-        sensors = SensorInterface(lsb=args.lsb_uT * 1e-6, full_scale=args.range_mT * 1e-3)
+    if args.lsb_uT is not None or args.range_mT is not None:
+        base = SensorInterface.for_model(model)
+        over["sensors"] = SensorInterface(
+            lsb=base.lsb if args.lsb_uT is None else args.lsb_uT * 1e-6,
+            full_scale=base.full_scale if args.range_mT is None else args.range_mT * 1e-3)
+    for key in ("loc_rate", "act_rate"):
+        if getattr(args, key) is not None:
+            over[key] = getattr(args, key)
     return CodegenOptions.for_model(
-        model, real=args.real, integrator=args.integrator, prefix=args.prefix, sensors=sensors,
-        clamp_margin=args.clamp_margin, loc_rate=args.loc_rate, act_rate=args.act_rate, **over)
+        model, real=args.real, integrator=args.integrator, prefix=args.prefix,
+        clamp_margin=args.clamp_margin, **over)
 
 
 def cmd_codegen(args) -> int:
@@ -82,7 +88,7 @@ _FLAGS = [
     ("--actuator-field", "actuator_field", None), ("--dipole-inputs", "dipole_inputs", None),
     ("--actuator-mass", "actuator_mass", None), ("--actuator-radius", "actuator_radius", None),
     ("--phase", "phase", None), ("--clamp-margin", "clamp_margin", DEFAULTS.clamp_margin),
-    ("--loc-rate", "loc_rate", DEFAULTS.loc_rate), ("--act-rate", "act_rate", DEFAULTS.act_rate),
+    ("--loc-rate", "loc_rate", None), ("--act-rate", "act_rate", None),
     ("--out", "out", None),
 ]
 
@@ -130,10 +136,11 @@ def add_command(sub) -> None:
     p.add_argument("--prefix", default=DEFAULTS.prefix,
                    help="C symbol prefix (default: '<model>_')")
     p.add_argument("--lsb-uT", dest="lsb_uT", type=float, default=LSB_UT,
-                   help="sensor field per count in uT (default: %(default)s, MLX90393)")
+                   help="sensor field per count in uT (default: the model's sensor "
+                        "quantum_T)")
     p.add_argument("--range-mT", dest="range_mT", type=float, default=RANGE_MT,
                    help="sensor full scale in mT; at or beyond it an axis is saturated "
-                        "(default: %(default)s)")
+                        "(default: the model's sensor range_T)")
     p.add_argument("--actuator-field", default=None, metavar="EXTRA",
                    help="model extra (u, theta) -> actuator field at every output (T), "
                         "subtracted from the measurement; default: the model's hardware "
@@ -153,9 +160,11 @@ def add_command(sub) -> None:
     p.add_argument("--clamp-margin", type=float, default=DEFAULTS.clamp_margin,
                    help="clamp the estimate to the workspace widened by this fraction of its "
                         "width on each side (default: %(default)s)")
-    p.add_argument("--loc-rate", type=float, default=DEFAULTS.loc_rate,
-                   help="nominal localization rate in Hz (default: %(default)s)")
-    p.add_argument("--act-rate", type=float, default=DEFAULTS.act_rate,
-                   help="nominal actuation rate in Hz (default: %(default)s)")
+    p.add_argument("--loc-rate", type=float, default=None,
+                   help="nominal localization rate in Hz (default: the model's "
+                        "sensing_rate_hz)")
+    p.add_argument("--act-rate", type=float, default=None,
+                   help="nominal actuation rate in Hz (default: the model's "
+                        "actuation_rate_hz)")
     p.add_argument("--record-command", default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_codegen)

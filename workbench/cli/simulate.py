@@ -6,9 +6,9 @@ Three modes share the options::
     workbench simulate section3 --out DIR      # the paper's Figs. 3-4 grid, table
     workbench simulate roa      --scenario ... --out DIR   # region of attraction map
 
-The defaults are those of workbench.simulation.SimulationOptions: the milli-roller's
-hardware (MLX90393: 0.16 uT steps, +-5 mT range; 2 kHz actuation, 0.94 kHz sensing;
-modelling error on the model's uncertain parameters, for the milli-roller eta, R, m_r, m_a).
+The defaults are those of workbench.simulation.SimulationOptions: the model's own sensor
+noise ([noise] std of its parameter file), sensor quantum, range and loop rates (its
+SensorFacts, `workbench model show`), modelling error on the model's uncertain parameters.
 The section3 cases come from the model package (section3.toml beside its params.toml).
 """
 
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import math
 import re
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -131,7 +132,12 @@ def cmd(args) -> int:
         _summary(result)
         print(f"-> {args.out}" + (f" ({result.timing_s:.0f} s)" if args.mode == "section3"
                                   else ""))
-    return 0
+    problems = getattr(result, "problems", [])
+    for p in problems:
+        print(f"FAILED: {p}", file=sys.stderr)
+    # a plant that left the workspace gives no meaningful metrics: exit 1 (results written)
+    return 1 if isinstance(result, sim.SimulationResult) and \
+        result.plant.left_workspace is not None else 0
 
 
 def _summary(result) -> None:
@@ -201,13 +207,14 @@ def add_command(sub) -> None:
                    f"{D.seeds}; section3: {S3.seeds}, its Fig. 3(e) sweep 1)")
     g.add_argument("--seed0", type=nonnegative_int, default=D.seed0,
                    help="first seed (default: %(default)s)")
-    s = p.add_argument_group("sensors (defaults: MLX90393)")
+    s = p.add_argument_group("sensors (defaults: the model's, `workbench model show`)")
     s.add_argument("--noise", type=float, default=D.noise_std_T,
-                   help="Gaussian noise std per field component, T (default: %(default)g)")
+                   help="Gaussian noise std per output, T (default: the parameter file's "
+                        "[noise] std)")
     s.add_argument("--quantum", type=float, default=None, help="quantisation step, uT "
-                   f"(default: {D.quantum_T * 1e6:g}; 0: none)")
+                   "(default: the model's sensor quantum_T; 0: none)")
     s.add_argument("--saturation", type=float, default=None,
-                   help=f"sensor range +-, mT (default: {D.saturation_T * 1e3:g}; 0: none)")
+                   help="sensor range +-, mT (default: the model's sensor range_T; 0: none)")
     s.add_argument("--earth", default=None, metavar="BX,BY,BZ",
                    help=f"Earth field at the sensors, uT (default: {_csv(D.earth_field_T, 1e6)})")
     s.add_argument("--earth-cal-error", default=None, metavar="BX,BY,BZ",
@@ -217,9 +224,9 @@ def add_command(sub) -> None:
                    help="relative error of the pre-calculated actuator map (0.125 = 0.25 mT at "
                         "2 mT; default %(default)g)")
     s.add_argument("--sensing-rate", type=float, default=D.sensing_rate_hz,
-                   help="sensing/estimation rate, Hz (default: %(default)g)")
+                   help="sensing/estimation rate, Hz (default: the model's sensing_rate_hz)")
     s.add_argument("--actuation-rate", type=float, default=D.actuation_rate_hz,
-                   help="actuation/plant rate, Hz (default: %(default)g)")
+                   help="actuation/plant rate, Hz (default: the model's actuation_rate_hz)")
     e = p.add_argument_group("estimators")
     e.add_argument("--estimators", default=",".join(D.estimators), metavar="NAME,...",
                    help="any of observer, ekf, lm (default: %(default)s)")

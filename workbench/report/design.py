@@ -129,7 +129,7 @@ def stage_sentence(stage, result) -> str:
                         f"the {n.upper()} is {1 / ratio:.1f}× worse" if ratio < 1 / 1.1 else
                         f"the {n.upper()} is as good")
         if stage.status == "failed":
-            txt += f", above the gate ({stage.verdict})"
+            txt += f"; the design gate fails: {stage.verdict}"
         return head + txt + ("; " + ", ".join(comp) if comp else "") + "."
     if stage.name == "codegen":
         ins = s.get("instructions", {})
