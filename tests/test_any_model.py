@@ -14,10 +14,12 @@ from workbench.observability import ObservabilityOptions, observability_map
 from workbench.sampling import default_inputs, default_sample_counts
 
 
-def _rebuild(d, **params):
-    """Build ``d`` from its own params.toml with ``params`` overriding (no check)."""
-    raw = read_toml(d.params_file, "params")
-    values, structure, workspace, noise, u_nominal = validate_config(d, raw, {})
+def _rebuild(d, base=None, **params):
+    """Build ``d`` from the params.toml of ``base`` (default ``d``) with ``params``
+    overriding (no check)."""
+    base = d if base is None else base
+    raw = read_toml(base.params_file, "params")
+    values, structure, workspace, noise, u_nominal = validate_config(base, raw, {})
     values = {**values, **params}
     return build_model(d, values, structure, workspace, noise, u_nominal)
 
@@ -175,3 +177,33 @@ def test_diverged_estimate_is_flagged():
     m = error_metrics(x, xh, 100.0, workspace=ws)
     assert m.diverged and m.diverged_s == pytest.approx(0.6)
     assert m.to_json()["diverged_at_mm"][0] > 45.0
+
+
+# --------------------------------------------------------------------------- item 8
+def test_simulation_plots_take_labels_from_the_models_states():
+    from workbench import simulation as sim
+    from workbench.report import simulation as report
+    coils = wb.load_model("coils")
+    d = coils.definition
+    renamed = replace(d, states=(Signal("q_east", "m", "east"), Signal("q_north", "m", "north")))
+    m = _rebuild(renamed, d)
+    res = sim.run(m, options=sim.SimulationOptions(duration_s=1.0, seeds=1,
+                                                   estimators=("observer",)))
+    assert res.config["states"][0] == {"name": "q_east", "unit": "m"}
+    ax = report.plot_paths(res).axes[0]
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("q_east [mm]", "q_north [mm]")
+    axs = report.plot_errors(res).axes
+    assert axs[1].get_ylabel() == "error in q_east [mm]"
+    assert all("p_x" not in a.get_ylabel() for a in axs)
+
+
+def test_help_texts_name_no_models_parameters():
+    from workbench.cli import build_parser
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    for cmd in ("simulate", "gains"):
+        text = sub.choices[cmd].format_help()
+        assert "eta, R, m_r, m_a" not in text, cmd
+        assert "The roller is driven" not in text
+    sim_help = sub.choices["simulate"].format_help()
+    assert "role 'phase'" in sim_help and "[noise] std" in sim_help

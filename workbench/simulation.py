@@ -80,7 +80,7 @@ ESTIMATOR_DEFAULTS = EstimatorOptions()
 # =========================================================================== sensors and metrics
 @dataclass(frozen=True)
 class SensorModel:
-    """What the sensors add to the roller field and what the estimator subtracts.
+    """What the sensors add to the model's field outputs and what the estimator subtracts.
 
     Attributes
     ----------
@@ -323,7 +323,7 @@ class PlantRun:
     u_obs : ndarray, shape (K, n_u)
         The estimators' input ū (feed-forward with θ_obs) in force at each sample.
     y_clean : ndarray, shape (K, n_y)
-        Noiseless total field at the sensors (roller + actuator + Earth), T.
+        Noiseless total field at the sensors (the model's outputs + actuator + Earth), T.
     b_sub : ndarray, shape (K, n_y)
         What the estimator subtracts (actuator map and Earth calibration), T.
     seg_u : ndarray, shape (K, S, n_u)
@@ -607,6 +607,7 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
                 progress(f"seed {s} {n}")
     config = {
         "model": model.identity, "reference": reference.name,
+        "states": [{"name": s.name, "unit": s.unit} for s in model.states],
         "duration_s": reference.duration, "actuation_rate_hz": reference.rate,
         "plant_left_workspace": plant.left_workspace,
         "sensing_rate_hz": sensing_rate, "x0_mm": (np.asarray(x0) * 1e3).tolist(),
@@ -851,7 +852,7 @@ class SimulationOptions:
             _pair("ic_m", self.ic_m, "m")
             if self.scenario not in SCENARIOS:
                 raise ParameterError(received("ic_m", self.ic_m, "no initial position with a "
-                                              "CSV reference (the roller starts at its first "
+                                              "CSV reference (the plant starts at its first "
                                               "point)"))
         _pair("xhat0_m", self.xhat0_m, "m")
         positive = {"duration_s": "s", "gain_rate_per_s": "1/s", "ekf_velocity_std_m_s": "m/s",

@@ -130,8 +130,8 @@ def add_command(sub) -> None:
             "with a common quadratic Lyapunov function: A_cl^T P + P A_cl + 2 alpha P < 0 for\n"
             "all scenarios (cvxpy LMIs, Clarabel with SCS as fallback, alpha maximised by\n"
             "bisection, cutting plane over the scenarios). Scenarios: workspace grid x the\n"
-            "coordinates r of the feed-forward law U(x, r, theta) over a full turn (milli-\n"
-            "roller: heading, actuator phase) x modelling-error vertices theta_i (1 +- delta).\n"
+            "coordinates r of the feed-forward law U(x, r, theta) over a full turn (the\n"
+            "model's scenario coordinates) x modelling-error vertices theta_i (1 +- delta).\n"
             "The design is re-checked with numpy on all scenarios and on a validation set\n"
             "the solver never saw (a random sample of the grid refined K-fold in every\n"
             "coordinate, design points removed).\n\n"
@@ -160,14 +160,13 @@ def add_command(sub) -> None:
                         "50 mm milli-roller workspace; 5 per axis for 3 states)")
     p.add_argument("--r-points", default=None, metavar="N,M,...",
                    help="points per coordinate of U's r over a full turn [0, 2pi) "
-                        "(milli-roller: heading,phase; default: 8 each)")
+                        "(in the order of the model's scenario coordinates; default: 8 each)")
     p.add_argument("--delta", type=float, default=_default(DEFAULTS.delta),
                    help="relative modelling error of the parameter vertices, 0 <= delta < 1 "
                         "(default: %(default)s = 20 %%; 0 for the nominal model only)")
     p.add_argument("--vary", default=None, metavar="NAME,...",
                    help="parameters given +-delta, all 2^k corners plus nominal; '' for none "
-                        "(default: the model's uncertain parameters; milli-roller: the paper's "
-                        "eta, R, m_r, m_a)")
+                        "(default: the model's uncertain parameters, `workbench model show`)")
     p.add_argument("--gain-bound", type=lambda s: _floats_positive(s, "--gain-bound"),
                    default=_default(DEFAULTS.gain_bound_m_s * MM), metavar="MM_PER_S",
                    help="bound on the std of sensor noise the gain injects into each state "

@@ -159,7 +159,7 @@ def add_command(sub) -> None:
     p = sub.add_parser(
         "simulate", help="simulate plant, sensors and estimators (observer, EKF, LM)",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description=__doc__.split("\n\n", 1)[1] + "\nThe roller is driven open loop by the "
+        description=__doc__.split("\n\n", 1)[1] + "\nThe plant is driven open loop by the "
         "feed-forward law U(x̄, r) along the reference; the estimators (observer (13), EKF, "
         "Levenberg-Marquardt inversion of h) all see the same noisy, quantised readings minus "
         "the actuator map and the Earth calibration. See docs/simulation.md.")
@@ -186,8 +186,9 @@ def add_command(sub) -> None:
     g.add_argument("--duration", type=float, default=D.duration_s,
                    help="run length, s (default: %(default)g)")
     g.add_argument("--frequency", type=float, default=D.frequency_hz,
-                   help="actuator rotation frequency |Omega|/2pi, Hz (paper: 0-5; default "
-                        "%(default)g)")
+                   help="rate of the scenario coordinate with role 'phase' / 2pi, Hz (the "
+                        "milli-roller's actuator rotation frequency, paper: 0-5; unused by a "
+                        "model without a phase; default %(default)g)")
     g.add_argument("--lookahead", type=float, default=None,
                    help="look-ahead of the reference's steering along the named path, mm "
                         f"(default {D.lookahead_m * 1e3:g}; the reference is the nominal "
@@ -199,7 +200,7 @@ def add_command(sub) -> None:
                         "observer's (0.1 = 10 %%; default %(default)g)")
     g.add_argument("--delta-params", default=None, metavar="NAME,...",
                    help="parameters carrying the modelling error (default: the model's "
-                        "uncertain parameters; milli-roller: eta, R, m_r, m_a)")
+                        "uncertain parameters, `workbench model show`)")
     g.add_argument("--delta-on", choices=sim.DELTA_SIDES, default=D.delta_on,
                    help="which of those carry it: all, only those the measurement h depends "
                         "on (h; milli-roller: m_r) or only the others (f) (default %(default)s)")

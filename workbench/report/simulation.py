@@ -36,6 +36,13 @@ def run_title(result: SimulationResult) -> str:
             f"delta {c['delta'] * 100:g} %, gain {c['gain']['kind']}")
 
 
+def state_labels(config: dict) -> tuple[str, str]:
+    """Names and plot units of the first two states (lengths in m shown in mm), from the
+    model's signals recorded in ``config["states"]``."""
+    states = config.get("states") or [{"name": "x_0", "unit": "m"}, {"name": "x_1", "unit": "m"}]
+    return tuple((s["name"], "mm" if s["unit"] == "m" else s["unit"]) for s in states[:2])
+
+
 @style.styled
 def plot_paths(result: SimulationResult, title: str = ""):
     """True path, reference and each estimator's estimate (first seed), in mm, like Fig. 3."""
@@ -52,8 +59,9 @@ def plot_paths(result: SimulationResult, title: str = ""):
     ax.plot(*p.x[0, :2] * 1e3, "ko", ms=5, label="true start")
     for name, X in result.estimates.items():
         ax.plot(*X[0][0, :2] * 1e3, "s", color=COLOURS.get(name), ms=4)
-    ax.set_xlabel("p_x [mm]")
-    ax.set_ylabel("p_y [mm]")
+    (n0, u0), (n1, u1) = state_labels(result.config)
+    ax.set_xlabel(f"{n0} [{u0}]")
+    ax.set_ylabel(f"{n1} [{u1}]")
     ax.set_aspect("equal", adjustable="datalim")
     style.title(ax, title)
     style.legend(ax, where="right")
@@ -78,8 +86,9 @@ def plot_errors(result: SimulationResult, title: str = ""):
             axs[0].axvline(conv, color=c, ls="--", lw=0.8)
     axs[0].set_yscale("log")
     axs[0].set_ylabel("|e| [mm]")
-    axs[1].set_ylabel("e_x [mm]")
-    axs[2].set_ylabel("e_y [mm]")
+    (n0, u0), (n1, u1) = state_labels(result.config)
+    axs[1].set_ylabel(f"error in {n0} [{u0}]")
+    axs[2].set_ylabel(f"error in {n1} [{u1}]")
     axs[2].set_xlabel("t [s]")
     style.suptitle(fig, title + "  (dashed: convergence time)")
     style.legend(axs[0], where="right")
