@@ -108,6 +108,10 @@ CASES = [
     ("sensor-rows-1000", ["observability", "--params", "{h}/rows.toml", "--grid", "5",
                           "--out", "{h}/prev_observability"], ["structure", "sensor_rows",
                                                                "12000"]),
+    ("observability-samples", ["observability", "--samples", "phase=1000000000", "--out",
+                               "{h}/prev_observability"], ["samples", "at most", "phase"]),
+    ("gains-r-points", ["gains", "--r-points", "100000,100000", "--out", "{h}/prev_gains"],
+     ["r_points", "at most", "needs about"]),
     ("gains-validation-factor", ["gains", "--validation-factor", "1000", "--out",
                                  "{h}/prev_gains"], ["validation_factor", "at most"]),
     # numerically hopeless parameters

@@ -27,6 +27,8 @@ CHUNK = 20000
 #: design has 131 648 scenarios; observability 10 201 points).
 MAX_POINTS = 4_000_000
 MAX_SCENARIOS = 5_000_000
+#: Most input samples of an observability sweep (the default is 32: 4 headings x 8 phases).
+MAX_INPUT_SAMPLES = 100_000
 
 
 # --------------------------------------------------------------------------- grids
@@ -166,6 +168,13 @@ def scenario_inputs(model, samples: Mapping[str, int] | Sequence[int] | None = N
     if len(samples) != len(names):
         raise ParameterError(received("samples", list(samples), f"{len(names)} counts ({names})"))
     values = dict(values or {})
+    sizes = [len(values[sig.name]) if sig.name in values else n
+             for sig, n in zip(model.scenario, samples, strict=True)]
+    if all(isinstance(n, int | np.integer) and not isinstance(n, bool) for n in sizes):
+        check_cost("samples", dict(zip(names, map(int, sizes), strict=True)),
+                   float(np.prod([float(n) for n in sizes])), MAX_INPUT_SAMPLES,
+                   "input samples (the product over the scenario coordinates)",
+                   "sample fewer values per coordinate")
     axes, parts = [], []
     for sig, n in zip(model.scenario, samples, strict=True):
         if sig.name in values:
