@@ -207,3 +207,50 @@ def test_help_texts_name_no_models_parameters():
         assert "The roller is driven" not in text
     sim_help = sub.choices["simulate"].format_help()
     assert "role 'phase'" in sim_help and "[noise] std" in sim_help
+
+
+# --------------------------------------------------------------------------- item 5
+def test_runtime_is_sized_and_named_from_the_models_actuation(tmp_path):
+    """The coils declare their actuation law (the inputs are the four coil currents): the
+    generated runtime writes four commands, equal to u, with status 0 (not three zeros and
+    NO_COIL_LAW); the header names them and calls y the model outputs."""
+    import casadi as ca
+    from tools import require_tools
+
+    from workbench import codegen as cg
+    from workbench import gainlaws
+    coils = wb.load_model("coils")
+    gain = gainlaws.least_squares_gain(coils, 5.0, weights="noise")
+    code = cg.generate_c(coils, gain, tmp_path / "out", cg.CodegenOptions.for_model(coils))
+    assert [c["name"] for c in code.manifest["commands"]] == ["I_0", "I_1", "I_2", "I_3"]
+    assert code.manifest["functions"]["actuate"]["outputs"]["current"] == [4, 1]
+    h = (code.out / "coils_hw.h").read_text()
+    assert "#define COILS_NCMD 4" in h and "casadi_real current[COILS_NCMD];" in h
+    assert "I_0 [A], I_1 [A], I_2 [A], I_3 [A]" in h and "roller" not in h
+    assert "current[3]" not in h + (code.out / "coils_hw.c").read_text()
+    x, r, th = [2e-3, -1e-3], [0.7], coils.theta_nominal
+    u = np.array(coils.U(x, r, th)).ravel()
+    bits = code.manifest["functions"]["actuate"]["status_bits"]
+    for act in (code.functions["actuate"], None):
+        if act is None:   # the compiled C
+            require_tools("gcc")
+            lib = cg.build_shared(code, tmp_path / "lib.so", opt="-O1")
+            act = ca.external("coils_actuate", str(lib))
+        _, cur, st = act(x, r, 0.0, [0.0] * 9, th)
+        np.testing.assert_allclose(np.array(cur).ravel(), u, rtol=1e-12)
+        assert int(st) == 0 and not int(st) & bits["NO_COIL_LAW"]
+        _, cur, st = act(x, [np.nan], 0.0, [0.0] * 9, th)
+        assert int(st) & bits["NONFINITE"] and np.all(np.array(cur) == 0)
+
+
+def test_actuation_law_contract():
+    from workbench.model import ActuationLaw
+    coils = wb.load_model("coils")
+    with pytest.raises(wb.ModelError, match="actuation.commands"):
+        ActuationLaw(commands=(), law=lambda ops, u, th: u)
+    with pytest.raises(wb.ModelError, match="actuation"):
+        replace(coils.definition, actuation=lambda ops, u, th: u)
+    short = replace(coils.definition, actuation=ActuationLaw(
+        coils.definition.inputs[:3], lambda ops, u, th: u))
+    with pytest.raises(wb.ModelError, match="gives 4 commands; the definition names 3"):
+        _rebuild(short)

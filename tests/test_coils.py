@@ -264,9 +264,8 @@ def test_workbench_gains_takes_its_defaults_from_the_package_design_toml(tmp_pat
 
 def test_generated_runtime_compiles_strictly_and_runs_in_sil(model, tmp_path):
     """The coils' C: strict build, the hardware loop in SIL (plant = the model, Python
-    observer beside it) on the codegen tests' circular run; no phase to advance. (The
-    runtime's actuation still writes the milli-roller's current[3], zeros here: issue #15
-    item 5, open.)"""
+    observer beside it) on the codegen tests' circular run; no phase to advance; the
+    actuation ticks write the model's four coil currents (its ActuationLaw), here u."""
     from test_codegen import run_sil
     from tools import require_tools
 
@@ -279,7 +278,9 @@ def test_generated_runtime_compiles_strictly_and_runs_in_sil(model, tmp_path):
     assert (options.phase, options.actuator_field) == (None, "b_act")
     code = cg.generate_c(model, gain, tmp_path / "out", options)
     lib = cg.build_shared(code, tmp_path / "lib.so", opt="-O1")
-    log, _ = run_sil(model, code, lib, gain.L, T=5.0)
+    log, currents = run_sil(model, code, lib, gain.L, T=5.0)
+    assert code.manifest["sizes"]["n_u"] == 4 and len(code.manifest["commands"]) == 4
+    assert np.all(np.isfinite(currents)) and np.all(np.abs(currents) > 0.1)  # not zeros
     t, xt, xc, xp = log[:, 0], log[:, 1:3], log[:, 3:5], log[:, 5:7]
     assert np.max(np.linalg.norm(xc - xp, axis=1)) < 1e-6          # C loop == Python observer
     err = np.linalg.norm(xc - xt, axis=1)

@@ -15,9 +15,12 @@ module builds three CasADi functions and writes them as C99 with ``casadi.CodeGe
     saturation flags.
 ``actuate(x, r, rate, coil_map, theta) -> (u, current, status)``
     The feed-forward input u = U(x, r, θ) of eq. (13) (for the milli-roller: actuator
-    dipole m̂_d and rotation axis Ω̂ = H ω̂ / |H ω̂|), and the coil currents of eq. (19),
-    I = 𝓑⁻¹ (2 M_a R_a² |Ω|² / (5 |m_a|)) m̂_d, with 𝓑 (T/A) a run-time input and M_a, R_a
-    entries of θ named in :class:`CoilLaw`.
+    dipole m̂_d and rotation axis Ω̂ = H ω̂ / |H ω̂|), and the actuator commands
+    (:func:`actuator_commands`, ``NCMD`` of them): with a :class:`CoilLaw` the coil currents
+    of eq. (19), I = 𝓑⁻¹ (2 M_a R_a² |Ω|² / (5 |m_a|)) m̂_d, with 𝓑 (T/A) a run-time input
+    and M_a, R_a entries of θ (the milli-roller's); else the model's own
+    :class:`~workbench.model.ActuationLaw` ``(u, θ) -> commands`` (e.g. the coils' four
+    currents); else three zeros (status NO_COIL_LAW).
 
 The hardware facts (actuator field, coil law, phase coordinate) come from the model's
 definition (:class:`~workbench.model.Hardware`, the scenario coordinate with role
@@ -26,7 +29,8 @@ definition (:class:`~workbench.model.Hardware`, the scenario coordinate with rol
 Every function guards its results: a non-finite or out-of-range value never reaches an
 output; a status bit mask (a real holding an integer, bits in :data:`STATUS_BITS`) says
 what was replaced. Beside them a hand-written runtime (``templates/hw.c``) holds the loop
-state, a 2 kHz actuation tick and a 0.94 kHz localization tick with user HAL hooks.
+state, an actuation tick and a localization tick at the model's loop rates (the
+milli-roller: 2 kHz and 0.94 kHz) with user HAL hooks.
 
 Collect, then emit: :func:`write_c` writes into an existing empty directory (a pipeline's
 staging directory), :func:`generate_c` into an output directory of its own
@@ -75,11 +79,12 @@ STATUS_BITS = {
     "actuate": {
         "NONFINITE": (1, "non-finite input law; u and currents replaced by zeros"),
         "SINGULAR_COIL_MAP": (2, "coil map singular or non-finite; currents zero"),
-        "NO_COIL_LAW": (4, "no coil law configured; currents zero"),
+        "NO_COIL_LAW": (4, "no actuation law (coil law or the model's own); commands zero"),
         "BAD_RATE": (8, "rate non-finite or |rate| > rate_max (its square would overflow); "
                         "currents zero"),
         "BAD_MAGNET": (16, "magnet mass or radius in theta non-finite; currents zero"),
-        "BAD_CURRENT": (32, "the coil law gave non-finite currents; currents zero"),
+        "BAD_CURRENT": (32, "the coil law (or the model's actuation law) gave non-finite "
+                            "commands; commands zero"),
     },
 }
 
@@ -481,14 +486,31 @@ def preprocess_function(model, options: CodegenOptions) -> ca.Function:
                        ["counts", "b_earth", "u", "theta"], ["y", "valid", "status"])
 
 
+def actuator_commands(model, options: CodegenOptions) -> tuple[tuple[str, str, str], ...]:
+    """(name, unit, description) of each actuator command the runtime writes: the three
+    coil currents of eq. (19) with a coil law, else the model's ``actuation`` commands,
+    else three unused zeros (status NO_COIL_LAW)."""
+    if options.coil_law is not None:
+        return tuple((f"I_{i}", "A", "coil current of eq. (19)") for i in range(3))
+    act = model.definition.actuation
+    if act is not None:
+        return tuple((c.name, c.unit, c.description) for c in act.commands)
+    return tuple((f"unused_{i}", "-", "zero: no actuation law") for i in range(3))
+
+
 def actuation_function(model, options: CodegenOptions) -> ca.Function:
-    """Feed-forward input and coil currents, ``actuate`` (see the module docstring).
+    """Feed-forward input and actuator commands, ``actuate`` (see the module docstring).
+
+    The commands (:func:`actuator_commands`): with ``options.coil_law`` the coil currents
+    of eq. (19) (the milli-roller's); else the model's ``actuation`` law ``(u, theta) ->
+    commands`` (any number of channels; non-finite commands are zeroed with BAD_CURRENT);
+    else three zeros with NO_COIL_LAW.
 
     Returns
     -------
     casadi.Function
         ``actuate(x[n_x] m, r[n_r], rate rad/s, coil_map[9] T/A row-major, theta)
-        -> (u[n_u], current[3] A, status)``, SX.
+        -> (u[n_u], current[n_cmd], status)``, SX.
     """
     if model.U is None:
         raise ModelError(received("model", model.name, "a model with a feed-forward law U"))
@@ -504,7 +526,13 @@ def actuation_function(model, options: CodegenOptions) -> ca.Function:
     u_ok = _all(_finite(u_raw))
     u = ca.if_else(u_ok, u_raw, 0)
     law = options.coil_law
-    if law is None:
+    if law is None and model.actuation is not None:
+        c_raw = model.actuation(u, th)
+        c_fin = _all(_finite(c_raw))
+        current = ca.if_else(ca.logic_and(u_ok, c_fin), c_raw, 0)
+        status = (bits["NONFINITE"] * ca.logic_not(u_ok)
+                  + bits["BAD_CURRENT"] * ca.logic_and(u_ok, ca.logic_not(c_fin)))
+    elif law is None:
         current = ca.SX.zeros(3)
         status = bits["NONFINITE"] * ca.logic_not(u_ok) + bits["NO_COIL_LAW"]
     else:
@@ -764,12 +792,24 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
     work = {k: max(int(getattr(fn, k)()) for fn in fns.values())
             for k in ("sz_arg", "sz_res", "sz_iw", "sz_w")}
     nr = fns["actuate"].size1_in(1)
+    commands = actuator_commands(model, options)
+    if fns["actuate"].size1_out(1) != len(commands):
+        raise ModelError(received("actuate commands", fns["actuate"].size1_out(1),
+                                  f"{len(commands)} ({', '.join(c[0] for c in commands)})"))
     P = prefix.upper()
     x0 = clamp_box(model, 0.0).mean(axis=1)
     subs = {
         "prefix": prefix, "P": P, "funcs_h": f"{base}.h",
         "model": model.name, "n_x": model.n_x, "n_u": model.n_u, "n_y": model.n_y,
         "n_theta": model.n_theta, "n_r": nr, "phase_index": phase_index,
+        "n_cmd": len(commands),
+        "command_doc": _wrap_names([f"{n} [{u}]" for n, u, _ in commands]),
+        "command_what": ("coil currents of eq. (19), A; coil_map[9] T/A, row-major 3x3 "
+                         "(B_c = coil_map I)" if options.coil_law is not None else
+                         "the model's actuation law (u, theta) -> commands"
+                         if model.definition.actuation is not None else
+                         "zeros: the model declares no actuation law (status NO_COIL_LAW)"),
+        "output_what": "model outputs, actuator map subtracted",
         "sz_arg": work["sz_arg"], "sz_res": work["sz_res"], "sz_iw": max(work["sz_iw"], 1),
         "sz_w": work["sz_w"],
         "loc_period_us": int(round(1e6 / options.loc_rate)),
@@ -832,6 +872,7 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
         },
         "clamp_box": clamp_box(model, options.clamp_margin).tolist(),
         "phase_index": phase_index,
+        "commands": [{"name": n, "unit": u, "description": t} for n, u, t in commands],
         "files": hashes,
     }
     manifest = _sorted(io.jsonable(manifest))

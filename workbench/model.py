@@ -92,6 +92,38 @@ class Hardware:
 
 
 @dataclass(frozen=True)
+class ActuationLaw:
+    """What the actuator hardware is commanded, as a function of the inputs: the law the
+    generated runtime evaluates on every actuation tick and hands to the HAL.
+
+    Attributes
+    ----------
+    commands : tuple of Signal
+        One per actuator channel (any number), with its unit: e.g. the four coil currents
+        I_0..I_3 in A.
+    law : callable
+        ``law(ops, u, theta) -> column of len(commands)``, written against ``ops`` like
+        ``equations`` (``theta`` a mapping name -> scalar). For inputs that are the
+        commands themselves (coil currents as inputs), ``lambda ops, u, th: u``.
+
+    The milli-roller's coil law of eq. (19) needs the calibrated coil map and the rotation
+    rate at run time; it stays the code generator's built-in law (:class:`Hardware`
+    ``dipole_inputs``, ``magnet_mass``, ``magnet_radius``).
+    """
+
+    commands: tuple[Signal, ...]
+    law: Callable[..., object]
+
+    def __post_init__(self):
+        if not self.commands or not all(isinstance(c, Signal) for c in self.commands):
+            raise ModelError(received("actuation.commands", self.commands,
+                                      "one Signal(name, unit) per actuator channel"))
+        if not callable(self.law):
+            raise ModelError(received("actuation.law", self.law,
+                                      "a function law(ops, u, theta) -> commands"))
+
+
+@dataclass(frozen=True)
 class SensorFacts:
     """The sensor and loop rates a model's hardware has: every stage's default.
 
@@ -228,6 +260,10 @@ class ModelDefinition:
     sensor : SensorFacts
         Sensor quantum and range and the loop rates: the default of every stage
         (simulation, design, codegen); the noise std is the parameter file's.
+    actuation : ActuationLaw or None
+        Inputs -> actuator commands (any number of channels) for the generated runtime;
+        None: the built-in coil law of eq. (19) if ``hardware`` declares one, else no
+        commands (status NO_COIL_LAW).
     uncertain : tuple of str
         Parameters that modelling-error studies vary by default (gain vertices,
         simulated plant mismatch); for the milli-roller the paper's eta, R, |m|, |m_a|.
@@ -257,8 +293,12 @@ class ModelDefinition:
     deviations: str | None = None
     hardware: Hardware = field(default_factory=Hardware)
     sensor: SensorFacts = field(default_factory=SensorFacts)
+    actuation: ActuationLaw | None = None
 
     def __post_init__(self):
+        if self.actuation is not None and not isinstance(self.actuation, ActuationLaw):
+            raise ModelError(received(f"model {self.name} actuation", self.actuation,
+                                      "an ActuationLaw(commands, law) or None"))
         if not isinstance(self.sensor, SensorFacts):
             raise ModelError(received(f"model {self.name} sensor", self.sensor,
                                       "a SensorFacts(quantum_T, range_T, sensing_rate_hz, "
@@ -434,6 +474,7 @@ class Model:
     U: ca.Function | None
     params_source: str
     all_outputs: tuple[Signal, ...] = field(repr=False, default=())
+    actuation: ca.Function | None = field(repr=False, default=None)
 
     # -- names and sizes ------------------------------------------------------------
     @property
@@ -811,6 +852,14 @@ def build_model(d: ModelDefinition, values: Mapping[str, float], structure: Mapp
                         ["x", "r", "theta"], ["u"])
     sensors = ca.Function("sensor_positions", [theta], [out["sensor_positions"]],
                           ["theta"], ["p_s"])
+    act = None
+    if d.actuation is not None:
+        cmd = ca.vertcat(d.actuation.law(CasadiOps, u, th))
+        if cmd.numel() != len(d.actuation.commands):
+            raise ModelError(
+                f"model {d.name}: the actuation law gives {cmd.numel()} commands; the "
+                f"definition names {len(d.actuation.commands)}")
+        act = ca.Function("actuation", [u, theta], [cmd], ["u", "theta"], ["command"])
     return Model(
         definition=d,
         theta_nominal=np.array([values[n] for n in names]),
@@ -821,6 +870,7 @@ def build_model(d: ModelDefinition, values: Mapping[str, float], structure: Mapp
         output_index=tuple(range(len(outputs))),
         x=x, u=u, theta=theta, xdot=out["xdot"], y=y, f=f, h=h, extras=extras,
         sensor_function=sensors, U=U, params_source=source, all_outputs=outputs,
+        actuation=act,
     )
 
 

@@ -39,9 +39,10 @@ static casadi_real milliroller_interval(uint32_t now, uint32_t* last, uint32_t c
   return dt;
 }
 
-/* u_bar and currents from the command: the generated actuate(x, r, rate, coil_map, theta). */
+/* u_bar and actuator commands from the command: the generated
+ * actuate(x, r, rate, coil_map, theta). */
 static uint32_t milliroller_actuate_now(milliroller_hw_t* s) {
-  casadi_real u[MILLIROLLER_NU], current[3], status = 0;
+  casadi_real u[MILLIROLLER_NU], current[MILLIROLLER_NCMD], status = 0;
   const casadi_real* x = s->actuate_at_estimate ? s->x_hat : s->x_ref;
   s->arg_act[0] = x;
   s->arg_act[1] = s->r;
@@ -55,7 +56,7 @@ static uint32_t milliroller_actuate_now(milliroller_hw_t* s) {
   if (s->hal.critical_enter) s->hal.critical_enter(s->hal.ctx);
   milliroller_copy(s->u_bar, u, MILLIROLLER_NU);
   if (s->hal.critical_exit) s->hal.critical_exit(s->hal.ctx);
-  milliroller_copy(s->current, current, 3);
+  milliroller_copy(s->current, current, MILLIROLLER_NCMD);
   return (uint32_t)status;
 }
 

@@ -4,9 +4,9 @@
  * Two ticks run the loop; the user calls them from timer interrupts or a scheduler:
  *   milliroller_hw_actuation_tick    nominally every 500 us: advances the command,
  *                                 evaluates the feed-forward law u = U(x, r, theta) of
- *                                 eq. (13) and the coil currents of eq. (19), writes them.
+ *                                 eq. (13) and the MILLIROLLER_NCMD actuator commands, writes them.
  *   milliroller_hw_localization_tick nominally every 1064 us: reads the sensor counts,
- *                                 converts them to the roller field (preprocess) and runs
+ *                                 converts them to the model outputs (preprocess), runs
  *                                 one observer sample (obs_step, euler).
  * No heap, no globals: all state lives in one milliroller_hw_t per instance (reentrant).
  * Stack: bounded, no recursion. The generated functions keep their intermediates in the
@@ -22,7 +22,7 @@
  *   x      [MILLIROLLER_NX]      state: p_x [m], p_y [m]
  *   u      [MILLIROLLER_NU]      input: m_a_x [A*m^2], m_a_y [A*m^2], m_a_z [A*m^2], Omega_hat_x [1], Omega_hat_y [1], Omega_hat_z [1]
  *   r      [MILLIROLLER_NR]      scenario: heading [rad], phase [rad]
- *   y      [MILLIROLLER_NY]      roller field per output, T, in the order
+ *   y      [MILLIROLLER_NY]      model outputs, actuator map subtracted, T, in the order
  *     B_s0_x, B_s0_y, B_s0_z, B_s1_x, B_s1_y, B_s1_z, B_s2_x, B_s2_y, B_s2_z, B_s3_x, B_s3_y,
  *     B_s3_z, B_s4_x, B_s4_y, B_s4_z, B_s5_x, B_s5_y, B_s5_z, B_s6_x, B_s6_y, B_s6_z, B_s7_x,
  *     B_s7_y, B_s7_z, B_s8_x, B_s8_y, B_s8_z, B_s9_x, B_s9_y, B_s9_z, B_s10_x, B_s10_y,
@@ -34,7 +34,8 @@
  *     R [m], m_r [A*m^2], m_a [A*m^2], R_a [m], M_a [kg], eta [Pa*s], delta [m], mu_f [1],
  *     rho_r [kg/m^3], rho_f [kg/m^3], g [m/s^2], k [1], z_r [m], z_s [m], pitch_x [m],
  *     pitch_y [m], eps_v [1], mu0 [T*m/A]
- *   current[3]           coil currents, A; coil_map[9] T/A, row-major 3x3 (B_c = coil_map I)
+ *   current[MILLIROLLER_NCMD]    actuator commands, I_0 [A], I_1 [A], I_2 [A]:
+ *     coil currents of eq. (19), A; coil_map[9] T/A, row-major 3x3 (B_c = coil_map I)
  */
 #ifndef MILLIROLLER_HW_H
 #define MILLIROLLER_HW_H
@@ -51,6 +52,7 @@ extern "C" {
 #define MILLIROLLER_NY 48
 #define MILLIROLLER_NTHETA 18
 #define MILLIROLLER_NR 2
+#define MILLIROLLER_NCMD 3  /* actuator commands written by write_currents */
 #define MILLIROLLER_PHASE_INDEX 1  /* scenario entry advanced at the rate; -1: none */
 #define MILLIROLLER_LOC_PERIOD_US 1064u
 #define MILLIROLLER_ACT_PERIOD_US 500u
@@ -70,10 +72,10 @@ extern "C" {
 #define MILLIROLLER_PREPROCESS_NONFINITE 2u  /* a non-finite field (actuator map or calibration); output invalid */
 #define MILLIROLLER_ACTUATE_NONFINITE 1u  /* non-finite input law; u and currents replaced by zeros */
 #define MILLIROLLER_ACTUATE_SINGULAR_COIL_MAP 2u  /* coil map singular or non-finite; currents zero */
-#define MILLIROLLER_ACTUATE_NO_COIL_LAW 4u  /* no coil law configured; currents zero */
+#define MILLIROLLER_ACTUATE_NO_COIL_LAW 4u  /* no actuation law (coil law or the model's own); commands zero */
 #define MILLIROLLER_ACTUATE_BAD_RATE 8u  /* rate non-finite or |rate| > rate_max (its square would overflow); currents zero */
 #define MILLIROLLER_ACTUATE_BAD_MAGNET 16u  /* magnet mass or radius in theta non-finite; currents zero */
-#define MILLIROLLER_ACTUATE_BAD_CURRENT 32u  /* the coil law gave non-finite currents; currents zero */
+#define MILLIROLLER_ACTUATE_BAD_CURRENT 32u  /* the coil law (or the model's actuation law) gave non-finite commands; commands zero */
 /* Bits added by the runtime ticks. The localization tick returns
  * obs_step status | (preprocess status << 8) | runtime bits; the actuation tick returns
  * the actuate status | runtime bits. */
@@ -92,7 +94,7 @@ extern "C" {
 typedef struct {
   /* Fill counts[MILLIROLLER_NY] (order of y); return 0 on success. */
   int (*read_counts)(void* ctx, int16_t* counts);
-  /* Apply current[3] (A); return 0 on success. */
+  /* Apply current[MILLIROLLER_NCMD] (the actuator commands, units above); return 0 on success. */
   int (*write_currents)(void* ctx, const casadi_real* current);
   /* Free-running microsecond clock (wraps at 2^32). */
   uint32_t (*time_us)(void* ctx);
@@ -117,7 +119,7 @@ typedef struct {
   /* loop state */
   casadi_real x_hat[MILLIROLLER_NX];
   casadi_real u_bar[MILLIROLLER_NU];         /* last feed-forward input */
-  casadi_real current[3];
+  casadi_real current[MILLIROLLER_NCMD];
   casadi_real y[MILLIROLLER_NY];
   casadi_real valid[MILLIROLLER_NY];
   casadi_real y_hat[MILLIROLLER_NY];
@@ -147,7 +149,7 @@ void milliroller_hw_init(milliroller_hw_t* s, const milliroller_hal_t* hal, cons
 uint32_t milliroller_hw_actuation_tick(milliroller_hw_t* s);
 uint32_t milliroller_hw_localization_tick(milliroller_hw_t* s);
 
-/* Earth-field calibration, with the roller away from the array and the actuator running:
+/* Earth-field calibration, with the magnet away from the array and the actuator running:
  * call calibration_tick instead of localization_tick N times (it reads the counts and
  * accumulates counts*lsb - actuator field per output, skipping saturated ones), then
  * calibration_finish: b_earth = the mean; returns the smallest number of samples an

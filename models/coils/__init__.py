@@ -19,6 +19,7 @@ import numpy as np
 from workbench.errors import ParameterError, received
 from workbench.magnetics import dipole_array_field, dipole_field, ring_positions, sensor_grid
 from workbench.model import (
+    ActuationLaw,
     ExtraSpec,
     Hardware,
     ModelDefinition,
@@ -177,6 +178,8 @@ def definition() -> ModelDefinition:
         sensor=SensorFacts(quantum_T=0.16e-6, range_T=5e-3, sensing_rate_hz=200.0,
                            actuation_rate_hz=1000.0),
         hardware=Hardware(actuator_field="b_act"),
+        # the inputs are the coil currents: the runtime writes them to the four drivers
+        actuation=ActuationLaw(commands=INPUTS, law=lambda ops, u, th: u),
         extras=(ExtraSpec("b_act", "b_act", "T", "coil field at every sensor (the map the "
                                                   "estimator subtracts)"),),
         feedforward=feedforward,

@@ -39,9 +39,10 @@ static casadi_real ${prefix}interval(uint32_t now, uint32_t* last, uint32_t coun
   return dt;
 }
 
-/* u_bar and currents from the command: the generated actuate(x, r, rate, coil_map, theta). */
+/* u_bar and actuator commands from the command: the generated
+ * actuate(x, r, rate, coil_map, theta). */
 static uint32_t ${prefix}actuate_now(${prefix}hw_t* s) {
-  casadi_real u[${P}NU], current[3], status = 0;
+  casadi_real u[${P}NU], current[${P}NCMD], status = 0;
   const casadi_real* x = s->actuate_at_estimate ? s->x_hat : s->x_ref;
   s->arg_act[0] = x;
   s->arg_act[1] = s->r;
@@ -55,7 +56,7 @@ static uint32_t ${prefix}actuate_now(${prefix}hw_t* s) {
   if (s->hal.critical_enter) s->hal.critical_enter(s->hal.ctx);
   ${prefix}copy(s->u_bar, u, ${P}NU);
   if (s->hal.critical_exit) s->hal.critical_exit(s->hal.ctx);
-  ${prefix}copy(s->current, current, 3);
+  ${prefix}copy(s->current, current, ${P}NCMD);
   return (uint32_t)status;
 }
 

@@ -4,9 +4,9 @@
  * Two ticks run the loop; the user calls them from timer interrupts or a scheduler:
  *   ${prefix}hw_actuation_tick    nominally every ${act_period_us} us: advances the command,
  *                                 evaluates the feed-forward law u = U(x, r, theta) of
- *                                 eq. (13) and the coil currents of eq. (19), writes them.
+ *                                 eq. (13) and the ${P}NCMD actuator commands, writes them.
  *   ${prefix}hw_localization_tick nominally every ${loc_period_us} us: reads the sensor counts,
- *                                 converts them to the roller field (preprocess) and runs
+ *                                 converts them to the model outputs (preprocess), runs
  *                                 one observer sample (obs_step, ${integrator}).
  * No heap, no globals: all state lives in one ${prefix}hw_t per instance (reentrant).
  * Stack: bounded, no recursion. The generated functions keep their intermediates in the
@@ -22,13 +22,14 @@
  *   x      [${P}NX]      state: ${state_doc}
  *   u      [${P}NU]      input: ${input_doc}
  *   r      [${P}NR]      scenario: ${scenario_doc}
- *   y      [${P}NY]      roller field per output, T, in the order
+ *   y      [${P}NY]      ${output_what}, T, in the order
  *     ${output_doc}
  *   counts [${P}NY]      raw sensor counts (int16) in the same order, ${lsb} T per count,
  *                        |counts| >= ${sat_counts} is saturated
  *   theta  [${P}NTHETA]  parameters:
  *     ${theta_doc}
- *   current[3]           coil currents, A; coil_map[9] T/A, row-major 3x3 (B_c = coil_map I)
+ *   current[${P}NCMD]    actuator commands, ${command_doc}:
+ *     ${command_what}
  */
 #ifndef ${P}HW_H
 #define ${P}HW_H
@@ -45,6 +46,7 @@ extern "C" {
 #define ${P}NY ${n_y}
 #define ${P}NTHETA ${n_theta}
 #define ${P}NR ${n_r}
+#define ${P}NCMD ${n_cmd}  /* actuator commands written by write_currents */
 #define ${P}PHASE_INDEX ${phase_index}  /* scenario entry advanced at the rate; -1: none */
 #define ${P}LOC_PERIOD_US ${loc_period_us}u
 #define ${P}ACT_PERIOD_US ${act_period_us}u
@@ -73,7 +75,7 @@ ${status_defines}
 typedef struct {
   /* Fill counts[${P}NY] (order of y); return 0 on success. */
   int (*read_counts)(void* ctx, int16_t* counts);
-  /* Apply current[3] (A); return 0 on success. */
+  /* Apply current[${P}NCMD] (the actuator commands, units above); return 0 on success. */
   int (*write_currents)(void* ctx, const casadi_real* current);
   /* Free-running microsecond clock (wraps at 2^32). */
   uint32_t (*time_us)(void* ctx);
@@ -98,7 +100,7 @@ typedef struct {
   /* loop state */
   casadi_real x_hat[${P}NX];
   casadi_real u_bar[${P}NU];         /* last feed-forward input */
-  casadi_real current[3];
+  casadi_real current[${P}NCMD];
   casadi_real y[${P}NY];
   casadi_real valid[${P}NY];
   casadi_real y_hat[${P}NY];
@@ -128,7 +130,7 @@ void ${prefix}hw_init(${prefix}hw_t* s, const ${prefix}hal_t* hal, const casadi_
 uint32_t ${prefix}hw_actuation_tick(${prefix}hw_t* s);
 uint32_t ${prefix}hw_localization_tick(${prefix}hw_t* s);
 
-/* Earth-field calibration, with the roller away from the array and the actuator running:
+/* Earth-field calibration, with the magnet away from the array and the actuator running:
  * call calibration_tick instead of localization_tick N times (it reads the counts and
  * accumulates counts*lsb - actuator field per output, skipping saturated ones), then
  * calibration_finish: b_earth = the mean; returns the smallest number of samples an
