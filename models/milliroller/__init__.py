@@ -53,8 +53,9 @@ PARAMETERS = (
     ParameterSpec("eta", "Pa*s", "fluid viscosity", gt=0, source="paper: 1 Pa.s silicone oil"),
     ParameterSpec("delta", "m", "liquid film height between roller and surface", gt=0,
                   source="chosen: 25 um = 0.01 R, see docs/model.md"),
-    ParameterSpec("mu_f", "1", "dynamic friction coefficient", ge=0,
-                  source="chosen: 0.01, lubricated; (6) overturns the drive above 0.013"),
+    ParameterSpec("mu_f", "1", "dynamic friction coefficient", ge=0, le=0.013,
+                  source="chosen: 0.01, lubricated; (6) overturns the drive above 0.013 "
+                         "(docs/model.md), so larger values are refused"),
     ParameterSpec("rho_r", "kg/m^3", "roller density", gt=0, source="chosen: sintered NdFeB"),
     ParameterSpec("rho_f", "kg/m^3", "fluid density", ge=0,
                   source="chosen: PDMS oil of 1 Pa.s (~1000 cSt)"),

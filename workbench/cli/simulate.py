@@ -89,6 +89,18 @@ def _options(args, cls):
         kw["delta_params"] = tuple(s for s in args.delta_params.split(",") if s)
     if args.seeds is not None:
         kw["seeds"] = args.seeds
+    # a flag of another mode is never silently ignored
+    own = {sim.RoaOptions: ("roa_extent", "roa_grid", "roa_duration"),
+           sim.Section3Options: ("quick",)}
+    defaults = {"roa_extent": None, "roa_grid": sim.RoaOptions.grid,
+                "roa_duration": sim.RoaOptions.duration_s, "quick": False}
+    for mode_cls, flags in own.items():
+        for flag in flags:
+            if cls is not mode_cls and getattr(args, flag) != defaults[flag]:
+                mode = "roa" if mode_cls is sim.RoaOptions else "section3"
+                raise ParameterError(received(
+                    "--" + flag.replace("_", "-"), getattr(args, flag),
+                    f"to be given only with 'workbench simulate {mode}'"))
     if cls is sim.RoaOptions:
         kw["duration_s"] = args.roa_duration
         kw["grid"] = args.roa_grid
