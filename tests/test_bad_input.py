@@ -73,6 +73,13 @@ def home(tmp_path_factory):
 # (id, argv, words the one-line message must contain); {h} is the user's folder, every
 # --out is an earlier output of the same command (it must stay byte-identical) or a new path
 CASES = [
+    # accepted silently before: a parameter outside the model's validity, a flag of another mode
+    ("friction-overturns-drive", ["simulate", "--set", "mu_f=1e6", "--duration", "1", "--out",
+                                  "{h}/prev_simulate"], ["mu_f", "0.013"]),
+    ("roa-flag-in-run-mode", ["simulate", "--roa-extent", "-1", "--duration", "1", "--seeds",
+                              "1", "--out", "{h}/prev_simulate"], ["--roa-extent", "roa"]),
+    ("section3-flag-in-run-mode", ["simulate", "--quick", "--duration", "1", "--out",
+                                   "{h}/prev_simulate"], ["--quick", "section3"]),
     # binary and misdirected input files
     ("binary-params", ["observability", "--params", "{h}/binary.bin", "--out",
                        "{h}/prev_observability"], ["binary.bin", "TOML"]),
