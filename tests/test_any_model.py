@@ -122,10 +122,12 @@ def test_cli_codegen_and_simulate_defaults_are_the_models(tmp_path):
 # --------------------------------------------------------------------------- item 2
 @pytest.fixture(scope="module")
 def untrapped():
-    """The coils with the trap removed (z_m below 1.9 d_c, `check` refuses it: built
-    directly) and a weak steering: equal currents make a field minimum on the axis and the
-    magnet runs toward a coil."""
-    return _rebuild(wb.load_model("coils").definition, z_m=0.045, steer=0.05)
+    """The coils with the trap removed (z_m below 1.9 d_c; the coils' `check` refuses it, so
+    as a user's model without that check, the issue's case) and a weak steering: equal
+    currents make a field minimum on the axis and the magnet runs toward a coil."""
+    d = wb.load_model("coils").definition
+    return _rebuild(replace(d, check=lambda values, structure: None), d, z_m=0.045,
+                    z_s=0.025, steer=0.05)
 
 
 def test_unstable_plant_is_stopped_and_named(untrapped, tmp_path):
@@ -147,13 +149,16 @@ def test_unstable_plant_is_stopped_and_named(untrapped, tmp_path):
 
 
 def test_unstable_plant_fails_the_design_gate(untrapped):
+    """The whole pipeline from the coils' design.toml: gains pass, the simulation gate fails
+    with when and where the plant left, codegen is skipped; not 'ok' with absurd numbers."""
     from workbench import pipeline
-    from workbench.gainlaws import pinv_gain
-    cfg = pipeline.load_config(None, untrapped)
-    status, verdict, _, res = pipeline._simulation(untrapped, pinv_gain(untrapped, 5.0), cfg,
-                                                   False)
-    assert status == "failed" and "the plant left the workspace at t = " in verdict
-    assert "the run was stopped there" in verdict
+    res = pipeline.run_design(untrapped, progress=False)
+    assert not res.ok
+    sim_stage = res.stage("simulation")
+    assert sim_stage.status == "failed"
+    assert "the plant left the workspace at t = " in sim_stage.verdict
+    assert "the run was stopped there" in sim_stage.verdict
+    assert res.stage("codegen").status == "skipped"
 
 
 def test_a_stable_run_has_no_problems():
@@ -254,3 +259,25 @@ def test_actuation_law_contract():
         coils.definition.inputs[:3], lambda ops, u, th: u))
     with pytest.raises(wb.ModelError, match="gives 4 commands; the definition names 3"):
         _rebuild(short)
+
+
+def test_design_config_takes_the_models_sensing_rate():
+    """The gain design's sampling period (noise objective) is the model's sensing rate
+    unless design.toml chooses one; the simulation's sensor values stay the model's."""
+    from workbench import pipeline
+    coils = wb.load_model("coils")
+    cfg = pipeline.load_config(None, coils)
+    assert cfg.gains.sensing_rate_hz == 200.0
+    assert cfg.simulation.for_model(coils).noise_std_T == 2e-6
+    chosen = pipeline.parse_config({"gains": {"sensing_rate_hz": 500.0}}, coils)
+    assert chosen.gains.sensing_rate_hz == 500.0
+    assert pipeline.load_config(None, wb.load_model("milliroller")).gains.sensing_rate_hz == 940.0
+
+
+def test_model_show_states_the_sensor_loop_and_commands(capsys):
+    from workbench.cli import main
+    assert main(["model", "show", "--model", "coils"]) == 0
+    out = capsys.readouterr().out
+    assert "sensor and loop: quantum 0.16 uT, range +-5 mT, sensing 200 Hz, actuation 1000 Hz" \
+        in out
+    assert "actuator commands: I_0 [A], I_1 [A], I_2 [A], I_3 [A]" in out

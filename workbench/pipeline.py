@@ -130,7 +130,9 @@ def parse_config(raw: Mapping, model: Model, source: str = "") -> DesignConfig:
     return DesignConfig(
         observability=from_mapping(ob.ObservabilityOptions, tables["observability"],
                                    "observability"),
-        gains=from_mapping(gn.GainOptions, tables["gains"], "gains"),
+        # the noise objective's sampling period: the model's sensing rate unless chosen
+        gains=from_mapping(gn.GainOptions, {"sensing_rate_hz": model.sensor.sensing_rate_hz,
+                                            **tables["gains"]}, "gains"),
         simulation=from_mapping(sm.SimulationOptions, sim_entries, "simulation"),
         codegen=cg_entries, simulation_gate=gate, codegen_check=check,
         source=source or "defaults")
@@ -142,7 +144,7 @@ def load_config(path: str | Path | None, model: Model) -> DesignConfig:
     if path is None:
         own = Path(model.definition.params_file).parent / "design.toml"
         if not own.is_file():
-            return DesignConfig()
+            return parse_config({}, model)   # the stage defaults, the model's facts
         path = own
     p = Path(path)
     raw = read_toml(p, "--config")

@@ -34,6 +34,13 @@ def cmd_model_show(args) -> int:
     rows = [(p["name"], p["unit"], f"{p['nominal']:.6g}", p["source"]) for p in d["parameters"]]
     out += ["parameters theta", _fmt_table(rows, ["name", "unit", "nominal", "source"]), ""]
     out += ["structure: " + ", ".join(f"{k} = {v}" for k, v in d["structure"].items())]
+    sf = d["sensor"]
+    out += [f"sensor and loop: quantum {sf['quantum_T'] * 1e6:g} uT, range "
+            + (f"+-{sf['range_T'] * 1e3:g} mT" if sf["range_T"] is not None else "none")
+            + f", sensing {sf['sensing_rate_hz']:g} Hz, actuation {sf['actuation_rate_hz']:g} Hz"]
+    if model.actuation is not None:
+        cmds = model.definition.actuation.commands
+        out += ["actuator commands: " + ", ".join(f"{c.name} [{c.unit}]" for c in cmds)]
     units = dict(zip(model.state_names, model.state_units, strict=True))
     out += ["workspace: " + ", ".join(
         f"{k} in [{lo * 1e3:g}, {hi * 1e3:g}] mm" if units[k] == "m" else
