@@ -281,3 +281,37 @@ def test_model_show_states_the_sensor_loop_and_commands(capsys):
     assert "sensor and loop: quantum 0.16 uT, range +-5 mT, sensing 200 Hz, actuation 1000 Hz" \
         in out
     assert "actuator commands: I_0 [A], I_1 [A], I_2 [A], I_3 [A]" in out
+
+
+def test_cli_simulate_exits_1_and_says_where_the_plant_left(tmp_path):
+    """The CLI on a package without the trap (a copy of models/coils whose check is gone,
+    z_m = 45 mm): exit 1, the sentence on stderr, metrics.json written with it."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    src = Path(wb.load_model("coils").definition.params_file).parent
+    pkg = tmp_path / "untrapped"
+    shutil.copytree(src, pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    init = (pkg / "__init__.py").read_text()
+    init = init.replace("        check=check,\n", "")
+    assert "check=check" not in init
+    (pkg / "__init__.py").write_text(init)
+    params = (pkg / "params.toml").read_text()
+    for key, old, new in (("z_m", "0.070", "0.045"), ("z_s", "0.050", "0.025"),
+                          ("steer", "0.8 ", "0.05")):
+        line = next(ln for ln in params.splitlines() if ln.startswith(key))
+        params = params.replace(line, line.replace(old, new, 1))
+    (pkg / "params.toml").write_text(params)
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "workbench.cli", "simulate", "--model", str(pkg),
+                        "--duration", "30", "--seeds", "1", "--estimators", "observer",
+                        "--no-plots", "--quiet", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1, r.stderr
+    assert "FAILED: the plant left the workspace at t = " in r.stderr
+    js = json.loads((out / "metrics.json").read_text())
+    assert js["config"]["plant_left_workspace"]["requested_s"] == 30.0
+    assert js["problems"][0].startswith("the plant left the workspace")
