@@ -581,7 +581,7 @@ class ObservabilityMap:
 
 
 SCALING_TEXT = {
-    "raw": "raw: states and outputs in SI units (m, T for the roller), as in eq. (17)",
+    "raw": "raw: states and outputs in the model's SI units, as in eq. (17)",
     "noise": "noise-normalised: outputs divided by their noise std, states in mm",
 }
 
