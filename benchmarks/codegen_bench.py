@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import dataclasses
 import importlib.util
 import os
 import subprocess
@@ -78,7 +79,10 @@ def main(argv=None) -> int:
     ap.add_argument("--gain", type=Path, default=ROOT / "generated" / "milliroller" / "gain")
     ap.add_argument("--integrator", choices=["euler", "rk4"], default="euler")
     ap.add_argument("--sanitize-full", action="store_true")
+    ap.add_argument("--avoid-stack", choices=["true", "false"], default=None,
+                    help="override CodegenOptions.avoid_stack (default: the option's default)")
     args = ap.parse_args(argv)
+    opts = {} if args.avoid_stack is None else {"avoid_stack": args.avoid_stack == "true"}
 
     model = wb.load_model("milliroller")
     if (args.gain / "gain.casadi").is_file():
@@ -92,8 +96,11 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        code = cg.generate_c(m, gain, tmp / "double",
-                             H.default_options("double", args.integrator))
+        code = cg.generate_c(m, gain, tmp / "double", dataclasses.replace(
+            H.default_options("double", args.integrator), **opts))
+        print(f"avoid_stack {code.manifest['options']['avoid_stack']}; obs_step "
+              f"{code.functions['obs_step'].n_instructions()} operations, work array "
+              f"sz_w {code.manifest['sizes']['sz_w']} reals")
         fn = code.functions["obs_step"]
         lib = cg.build_shared(code, tmp / "lib.so")
         n_vec = 16
@@ -149,8 +156,8 @@ def main(argv=None) -> int:
         if reason:
             print(f"Cortex-M4F: skipped ({reason})")
         else:
-            fcode = cg.generate_c(m, gain, tmp / "float",
-                                  H.default_options("float", args.integrator))
+            fcode = cg.generate_c(m, gain, tmp / "float", dataclasses.replace(
+                H.default_options("float", args.integrator), **opts))
             finputs = [a.astype(np.float32).astype(float) for a in inputs[:]]
             for opt in ("-O2", "-Os"):
                 others = {name: [a[:, 0] for a in H.random_inputs(m, name, 1, rng)]

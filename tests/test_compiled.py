@@ -119,3 +119,62 @@ def test_import_workbench_loads_no_sympy_cvxpy_matplotlib():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == "[]"
+
+
+@pytest.mark.parametrize("structure", ["diagonal-jt", "diagonal"])
+def test_design_check_reuses_the_design_jacobians(model, structure):
+    """The design set's check comes from the design's own evaluations (A, G, Γ, CᵀΣ⁻¹C):
+    equal to the check with the gain function itself to rounding (1e-13 relative)."""
+    from workbench import sampling
+
+    S = sampling.scenario_grid(model, 4, [4, 4], 0.1, ["eta", "R"])
+    m = model
+    if structure == "diagonal":
+        m = model.select(components=g.default_diagonal_outputs(model, S))
+    d = g.synthesize_gains(m, S, structure)
+    A, G, Gam, Gram = sampling.evaluate_scenarios(g._design_function(m, structure), S)
+    reused = g._reused_check_data(structure, d.gain, A, G, Gam, Gram,
+                                  np.asarray(m.noise_std, float))
+    direct = sampling.evaluate_scenarios(g._check_function(m, d.gain_function), S)
+    for name, a, b in zip(("A_cl", "Gram", "diag(LC)", "L Sigma L^T"), direct, reused,
+                          strict=True):
+        scale = np.abs(a).max(axis=(1, 2), keepdims=True)
+        assert np.all(np.abs(a - b) <= 1e-13 * scale), name
+    c = g.check_design(m, d.gain_function, d.P, S)
+    for f in ("max_re", "alpha_local", "sigma_min", "injection"):
+        a, b = getattr(c, f), getattr(d.design, f)
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(a).max()), f
+
+
+@needs_cc
+def test_batch_is_map_bit_for_bit_with_sparse_outputs_and_constants(cache, model):
+    """Batch (ctypes on numpy buffers) == Function.map, outputs scattered from their
+    nonzeros (structural zeros, a matrix output), per-sample and constant arguments."""
+    x = ca.SX.sym("x", 3)
+    p = ca.SX.sym("p", 2)
+    M = ca.SX(3, 3)
+    M[0, 0], M[2, 1], M[1, 2] = x[0] * p[0], ca.sin(x[1]) / p[1], x[2] ** 2
+    fn = ca.Function("sparse_out", [x, p], [M, ca.vertcat(x[0] + p[1], 0)])
+    rng = np.random.default_rng(3)
+    X, P = rng.standard_normal((3, 257)), rng.standard_normal(2)
+    fast = cm.batch(fn)
+    got = fast(257, X, P)
+    want = fn.map(257)(X, P)
+    for a, w in zip(got, want, strict=True):
+        r, c = a.shape[1:]
+        assert np.array_equal(a, np.array(w).reshape(r, 257, c).transpose(1, 0, 2))
+    # the scenario evaluation and the column map, compiled vs interpreted
+    from workbench import sampling
+
+    S = sampling.scenario_grid(model, 3, [2, 2], 0.1, ["eta"])
+    design = g._design_function(model, "diagonal-jt")
+    a = sampling.evaluate_scenarios(design, S)
+    cm.set_enabled(False)
+    b = sampling.evaluate_scenarios(design, S)
+    Xc = rng.uniform(-5e-3, 5e-3, (model.n_x, 300))
+    Uc = np.tile(model.u_nominal[:, None], (1, 300))
+    mi = sampling.map_columns(model.h, 300, Xc, Uc, model.theta_nominal)
+    cm.set_enabled(True)
+    mc = sampling.map_columns(model.h, 300, Xc, Uc, model.theta_nominal)
+    assert all(np.array_equal(u, v) for u, v in zip(a, b, strict=True))
+    assert mc.shape == mi.shape == (model.n_y, 300) and np.array_equal(mc, mi)

@@ -57,7 +57,7 @@ import numpy as np
 
 from . import io
 from .errors import ModelError, ParameterError, WorkbenchError, received
-from .gainlaws import Gain, check_gain
+from .gainlaws import Gain, check_gain, gain_apply
 from .sampling import operating_inputs
 
 TEMPLATES = Path(__file__).parent / "templates"
@@ -373,7 +373,8 @@ def clamp_box(model, margin: float) -> np.ndarray:
     return np.column_stack([ws[:, 0] - margin * w, ws[:, 1] + margin * w])
 
 
-def observer_step_function(model, L: ca.Function, options: CodegenOptions) -> ca.Function:
+def observer_step_function(model, L: ca.Function, options: CodegenOptions,
+                           apply: ca.Function | None = None) -> ca.Function:
     """The guarded observer sample ``obs_step`` (see the module docstring).
 
     Parameters
@@ -383,6 +384,10 @@ def observer_step_function(model, L: ca.Function, options: CodegenOptions) -> ca
     L : casadi.Function
         ``L(x̄, u, θ)``, shape (n_x, n_y).
     options : CodegenOptions
+    apply : casadi.Function, optional
+        ``apply(x̄, u, θ, e) = L(x̄, u, θ)·e`` without forming L
+        (:func:`workbench.gainlaws.gain_apply`); used by the Euler step, whose one
+        residual it multiplies (RK4 applies L to four residuals: L is formed once).
 
     Returns
     -------
@@ -410,11 +415,12 @@ def observer_step_function(model, L: ca.Function, options: CodegenOptions) -> ca
     y0 = ca.if_else(mask, y, 0)
     dt_ok = ca.logic_and(dt > 0, dt <= options.dt_max)
     dt0 = ca.if_else(dt_ok, dt, 0)
-    Lv = L(xb, u, th)
+    use_apply = apply is not None and options.integrator == "euler"
+    Lv = None if use_apply else L(xb, u, th)
 
     def rhs(x):
         r = ca.if_else(mask, y0 - model.h(x, u, th), 0)
-        return model.f(x, u, th) + Lv @ r
+        return model.f(x, u, th) + (apply(xb, u, th, r) if use_apply else Lv @ r)
 
     if options.integrator == "euler":
         x1 = x0 + dt0 * rhs(x0)
@@ -443,7 +449,7 @@ def observer_step_function(model, L: ca.Function, options: CodegenOptions) -> ca
 
 
 def preprocess_function(model, options: CodegenOptions) -> ca.Function:
-    """Counts -> field of the roller, ``preprocess`` (see the module docstring).
+    """Counts -> the model's outputs, ``preprocess`` (see the module docstring).
 
     Returns
     -------
@@ -591,7 +597,7 @@ def build_functions(model, gain: Gain, options: CodegenOptions) -> dict:
     """
     model = check_gain(model, gain)
     return {
-        "obs_step": observer_step_function(model, gain.L, options),
+        "obs_step": observer_step_function(model, gain.L, options, gain_apply(model, gain)),
         "preprocess": preprocess_function(model, options),
         "actuate": actuation_function(model, options),
     }
@@ -628,7 +634,7 @@ def _polish(text: str, real: str) -> str:
         # literal constants stay double in the source but are assigned to float
         # variables (an exact compile-time conversion); make the intent explicit
         text = re.sub(r"=(-?\d\.\d+e[+-]\d+);", r"=(casadi_real)\1;", text)
-        text = text.replace("(2.*", "((casadi_real)2*")
+        text = text.replace("(2.*", "((casadi_real)2*").replace("(1./", "((casadi_real)1/")
     return text
 
 

@@ -158,6 +158,37 @@ def check_gain(model, gain: Gain):
     return sel
 
 
+def gain_apply(model, gain: Gain, rtol: float = 1e-9) -> ca.Function | None:
+    """The gain's own product ``apply(x, u, theta, e) -> L(x, u, θ)·e``, without forming L.
+
+    Where the structure allows it: ``diagonal-jt`` (L = diag(Λ) J_hᵀ Σ⁻¹, Λ from the
+    gain's record ``info["Lambda"]``) gives Λ ∘ (J_hᵀ (Σ⁻¹ e)) with J_hᵀ v by reverse-mode
+    AD of the model's h (one adjoint sweep instead of the n_x × n_y matrix): the
+    milli-roller's 48-output product takes 1 321 operations where forming L takes 1 654
+    and L·e 190 more. Other structures (and a record without Λ) give None: use L.
+
+    ``model`` is restricted to the gain's outputs (:func:`check_gain`). The product is
+    checked against ``L`` itself at the workspace centre (relative ``rtol``; it rounds
+    differently, ~1e-15): a record that does not describe ``L`` gives None.
+    """
+    lam = np.asarray(gain.info.get("Lambda", []), float) if gain.info else np.zeros(0)
+    if gain.structure != "diagonal-jt" or lam.shape != (model.n_x,) \
+            or not np.all(np.isfinite(lam)):
+        return None
+    x, u, th = model.x, model.u, model.theta
+    e = ca.SX.sym("e", model.n_y)
+    w = ca.DM(1.0 / np.asarray(model.noise_std, float) ** 2)
+    prod = ca.DM(lam) * ca.jtimes(model.h(x, u, th), x, w * e, True)
+    fn = ca.Function("L_apply", [x, u, th, e], [prod], ["x", "u", "theta", "e"], ["Le"])
+    x0 = np.asarray(model.workspace, float).mean(axis=1)
+    e0 = np.random.default_rng(0).standard_normal(model.n_y) * np.asarray(model.noise_std)
+    want = np.array(gain.L(x0, model.u_nominal, model.theta_nominal)) @ e0
+    got = np.array(fn(x0, model.u_nominal, model.theta_nominal, e0)).ravel()
+    if not np.all(np.abs(got - want) <= rtol * np.abs(want).max()):
+        return None
+    return fn
+
+
 def load_gain(model, directory: str | Path):
     """Load a gain directory (``gain.casadi`` + ``gains.json``) and check it (:func:`check_gain`).
 

@@ -82,16 +82,17 @@ def _scenario_symbols(model):
 
 
 def _design_function(model, structure: Structure) -> ca.Function:
-    """``(x, r, θ_k, θ̄) -> (A, G, Γ)``, all SI.
+    """``(x, r, θ_k, θ̄) -> (A, G, Γ, CᵀΣ⁻¹C)``, all SI.
 
     A = ∂f/∂x at the plant; G the matrix with A_cl = A − gain·G: ∂h/∂x of the selected
     outputs for ``diagonal`` and ``full``, Jᵀ Σ⁻¹ ∂h/∂x for ``diagonal-jt`` (J at the
-    observer's ū, θ̄); Γ = Jᵀ Σ⁻¹ J the observer-side output Gram matrix.
+    observer's ū, θ̄); Γ = Jᵀ Σ⁻¹ J the observer-side output Gram matrix; CᵀΣ⁻¹C the
+    plant-side one (the check's, so that the design check reuses these evaluations).
     """
     x, r, tk, th, ub, A, C, W = _scenario_symbols(model)
     J = _partials(model)[1](x, ub, th)
     G = J.T @ W @ C if structure == "diagonal-jt" else C
-    return ca.Function("design_data", [x, r, tk, th], [A, G, J.T @ W @ J])
+    return ca.Function("design_data", [x, r, tk, th], [A, G, J.T @ W @ J, C.T @ W @ C])
 
 
 def _check_function(model, L: ca.Function) -> ca.Function:
@@ -575,7 +576,7 @@ def default_diagonal_outputs(model, scenarios: ScenarioSet, quantile: float = 10
     nom = ScenarioSet(scenarios.positions, scenarios.r, scenarios.theta_nominal[None],
                       ("nominal",), scenarios.theta_nominal, scenarios.axes)
     fn = _design_function(model, "diagonal")
-    _, C, _ = evaluate_scenarios(fn, nom)
+    _, C, _, _ = evaluate_scenarios(fn, nom)
     scale = np.diff(np.asarray(model.workspace), axis=1).ravel()
     Cs = C / np.asarray(model.noise_std)[None, :, None] * scale[None, None, :]
     if math.comb(model.n_y, n) * math.factorial(n) <= 20000:
@@ -714,8 +715,8 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     D, Di = np.diag(1 / xs), np.diag(xs)
 
     # -- design data at every scenario (bulk, CasADi map)
-    A, G, Gam = evaluate_scenarios(_design_function(model, structure), scenarios, progress=progress,
-                          desc="design Jacobians")
+    A, G, Gam, Gram = evaluate_scenarios(_design_function(model, structure), scenarios,
+                                         progress=progress, desc="design Jacobians")
     timings["design_jacobians"] = time.perf_counter() - t_start
     bad = np.flatnonzero(~(np.isfinite(A).all(axis=(1, 2)) & np.isfinite(G).all(axis=(1, 2))))
     if bad.size:  # e.g. --set eta=1e-300: the model itself overflows, no LMI can help
@@ -807,8 +808,12 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     # -- independent check with the gain function itself
     t_chk = time.perf_counter()
     noise = (X, sensing_period)
+    # the design set: A_cl, ... from the design's own Jacobians (L C = diag(Λ) G, L Σ Lᵀ =
+    # diag(Λ) Γ diag(Λ) for diagonal-jt, L = diag(l) for diagonal), not evaluated again;
+    # full: evaluated with L (L C sums n_y products, another order cancels differently)
     design = check_design(model, Lfun, P, scenarios, noise=noise, progress=progress,
-                          desc="design check")
+                          desc="design check", data=None if structure == "full" else
+                          _reused_check_data(structure, gain, A, G, Gam, Gram, sig))
     val = None
     if validation is not None:
         val = check_design(model, Lfun, P, validation, noise=noise, progress=progress,
@@ -929,6 +934,22 @@ def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, solvers, log, max_r
     return best, rounds, rounds[-1]["n_violated"] == 0
 
 
+def _reused_check_data(structure, gain, A, G, Gam, Gram, sig):
+    """The check's (A_cl, CᵀΣ⁻¹C, diag(L C), L Σ Lᵀ) from the design data (SI).
+
+    Equal to :func:`_check_function` of the gain function up to rounding (products
+    associated differently: relative differences of order 1e-16).
+    """
+    n = A.shape[1]
+    if structure == "diagonal-jt":
+        LC = gain[None, :, None] * G
+        Q = gain[None, :, None] * Gam * gain[None, None, :]
+    else:  # diagonal: L = diag(l) on n_x outputs
+        LC = gain[None, :, None] * G
+        Q = np.broadcast_to(np.diag(gain ** 2 * sig ** 2), (len(A), n, n))
+    return A - LC, Gram, LC[:, np.arange(n), np.arange(n)][:, :, None], Q
+
+
 def _apply(Lam_s, Gs, structure):
     if structure == "full":
         return np.einsum("ij,kjl->kil", Lam_s, Gs)
@@ -976,7 +997,8 @@ def noise_factors(Acl: np.ndarray, Q: np.ndarray, X: np.ndarray, Ts: float,
 
 def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *,
                  noise: tuple[np.ndarray, float] | None = None,
-                 progress: bool = False, desc: str = "check") -> ScenarioCheck:
+                 progress: bool = False, desc: str = "check",
+                 data: tuple[np.ndarray, ...] | None = None) -> ScenarioCheck:
     """Check a gain function and a Lyapunov matrix at every scenario with numpy.
 
     Parameters
@@ -991,6 +1013,9 @@ def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *
     noise : (X, T_s), optional
         A candidate covariance bound X (SI, state units²) and the sensing period T_s (s):
         fills ``ScenarioCheck.noise_factor`` (:func:`noise_factors`).
+    data : (A_cl, CᵀΣ⁻¹C, diag(L C), L Σ Lᵀ), optional
+        These at every scenario when already known (the design set, from the design's
+        Jacobians); default: evaluated with ``L`` itself.
 
     Returns
     -------
@@ -1000,8 +1025,8 @@ def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *
     if P.shape != (model.n_x, model.n_x) or not np.allclose(P, P.T) \
             or np.linalg.eigvalsh(P)[0] <= 0:
         raise ParameterError(received("P", P.tolist(), "a symmetric positive definite matrix"))
-    Acl, Gram, inj, Q = evaluate_scenarios(_check_function(model, L), scenarios,
-                                           progress=progress, desc=desc)
+    Acl, Gram, inj, Q = data if data is not None else evaluate_scenarios(
+        _check_function(model, L), scenarios, progress=progress, desc=desc)
     max_re = np.linalg.eigvals(Acl).real.max(axis=1)
     al = _local_alpha(Acl, P)
     smin = np.sqrt(np.clip(np.linalg.eigvalsh(Gram)[:, 0], 0, None))

@@ -22,14 +22,22 @@ ACTUATOR_INPUTS = (
 def dipole_field(ops, r, m, mu0):
     """Field of a point dipole ``m`` at offset ``r`` from it, eq. (1) (even in ``r``).
 
+    Closed form with one reciprocal of |r|: B = μ0/(4π) |r|⁻³ (3 |r|⁻² (r·m) r − m), the
+    powers |r|⁻², |r|⁻³ by products. Its derivatives (the model's ∂f/∂x through the force,
+    ∂h/∂x of every sensor) then need three divisions per dipole where r/|r|⁵ − m/|r|³
+    differentiates through quotients of powers (the milli-roller's ∂h/∂x: 151 instead of
+    451 divisions). It rounds differently from that form: relative differences ≤ 2e-15
+    (h, ∂h/∂x, f of the milli-roller, measured), far inside the 1e-12 of the checks.
+
     Parameters
     ----------
     r : column of 3, m
     m : column of 3, A·m²
     mu0 : scalar, T·m/A
     """
-    rn = ops.norm(r)
-    return mu0 / (4 * ops.pi) * (3 * r * ops.dot(r, m) / rn**5 - m / rn**3)
+    ri = 1 / ops.sqrt(ops.dot(r, r))
+    ri2 = ri * ri
+    return mu0 / (4 * ops.pi) * (ri2 * ri) * (3 * (ri2 * ops.dot(r, m)) * r - m)
 
 
 def field_map(ops, p):

@@ -14,11 +14,8 @@ so modelling-error studies and generated code change them without rebuilding.
 
 from __future__ import annotations
 
-import difflib
-import hashlib
 import importlib
 import importlib.util
-import inspect
 import json
 import math
 import sys
@@ -318,6 +315,8 @@ class ModelDefinition:
                   workspace: np.ndarray) -> None:
         """Call :attr:`check` with the workspace if it takes one (three arguments)."""
         try:
+            import inspect  # (imported where used: import time)
+
             n = len(inspect.signature(self.check).parameters)
         except (TypeError, ValueError):
             n = 2
@@ -338,6 +337,8 @@ MAX_OUTPUTS = 1200
 
 def _unknown(key: str, known: Sequence[str], where: str, what: str = "key",
              cls: type = ParameterError) -> Exception:
+    import difflib
+
     close = difflib.get_close_matches(key, known, n=1)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
     return cls(f"{where}{key}: unknown {what}{hint}; expected one of {', '.join(sorted(known))}")
@@ -605,6 +606,8 @@ class Model:
     @property
     def identity(self) -> dict:
         """Model name, output selection and hashes of equations and parameters."""
+        import hashlib
+
         ph = hashlib.sha256(np.ascontiguousarray(self.theta_nominal).tobytes()).hexdigest()
         fh = hashlib.sha256((self.f.serialize() + self.h.serialize()).encode()).hexdigest()
         return {
@@ -750,6 +753,8 @@ def _resolve(name_or_path: str | Path):
         if not init.is_file():
             raise ModelError(received("model", str(name_or_path),
                                       "a registered model name or a directory with __init__.py"))
+        import hashlib
+
         mod_name = f"_workbench_model_{hashlib.sha1(str(init.resolve()).encode()).hexdigest()[:8]}"
         spec = importlib.util.spec_from_file_location(
             mod_name, init, submodule_search_locations=[str(init.parent)])

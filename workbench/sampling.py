@@ -18,7 +18,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from .compiled import compiled
+from .compiled import batch
 from .errors import ParameterError, check_cost, received
 
 #: Chunk size (scenarios) of one mapped CasADi evaluation.
@@ -465,7 +465,8 @@ def evaluate_scenarios(fn: ca.Function, scenarios: ScenarioSet, index: np.ndarra
     k_all = np.arange(scenarios.n) if index is None else np.asarray(index)
     K = len(k_all)
     chunk = min(CHUNK, max(K, 1))
-    mapped = compiled(fn).map(chunk)  # gcc-compiled where a compiler is present
+    fast = batch(fn)  # gcc-compiled, straight on numpy, where a compiler is present
+    mapped = fn.map(chunk) if fast is None else None
     outs = [np.empty((K, fn.size1_out(i), fn.size2_out(i))) for i in range(fn.n_out())]
     bar = None
     if progress:
@@ -476,6 +477,12 @@ def evaluate_scenarios(fn: ca.Function, scenarios: ScenarioSet, index: np.ndarra
         k = k_all[start:start + chunk]
         n = len(k)
         xs, rs, ths = scenarios.arrays(k)
+        if fast is not None:
+            for i, arr in enumerate(fast(n, xs, rs, ths, th0)):
+                outs[i][start:start + n] = arr
+            if bar is not None:
+                bar.update(n)
+            continue
         if n < chunk:  # pad the last chunk: one compiled map size for every call
             pad = chunk - n
             xs, rs, ths = (np.pad(a, ((0, 0), (0, pad)), mode="edge") for a in (xs, rs, ths))
@@ -501,9 +508,13 @@ def map_columns(fn: ca.Function, N: int, *args, chunk: int = 1024) -> np.ndarray
     N, whose construction time grows with N.
     """
     per = [isinstance(a, np.ndarray) and a.ndim == 2 and a.shape[1] == N for a in args]
+    fast = batch(fn) if N > chunk // 8 else None  # a few samples: not worth a compile
+    if fast is not None:
+        r1, c1 = fn.size1_out(0), fn.size2_out(0)
+        return fast(N, *args)[0].transpose(1, 0, 2).reshape(r1, N * c1)
     out = []
     maps: dict[int, ca.Function] = {}
-    fc = compiled(fn) if N > chunk // 8 else fn  # a few samples: not worth a compile
+    fc = fn
     for k in range(0, N, chunk):
         M = min(chunk, N - k)
         if M not in maps:

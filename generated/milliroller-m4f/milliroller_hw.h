@@ -59,7 +59,7 @@ extern "C" {
 #define MILLIROLLER_SZ_ARG 7
 #define MILLIROLLER_SZ_RES 3
 #define MILLIROLLER_SZ_IW 1
-#define MILLIROLLER_SZ_W 448
+#define MILLIROLLER_SZ_W 280
 
 /* Status bits returned by the generated functions (and the ticks, see below). */
 #define MILLIROLLER_OBS_STEP_NONFINITE 1u  /* the step gave a non-finite state; the previous state is kept */
