@@ -221,7 +221,11 @@ class CodegenOptions:
         calibrated map of the actuator through ``<prefix>hw_set_coil_map``.
     avoid_stack : bool
         CasADi's ``avoid_stack``: intermediates in the work array ``w`` (in the loop state
-        struct) instead of local variables.
+        struct) instead of local variables. Default off, by measurement
+        (``benchmarks/codegen_bench.py --avoid-stack true|false``, docs/codegen.md): the
+        locals let the compiler keep temporaries in registers (M4F -O2 obs_step 6 384
+        instead of 7 577 instructions, 61 kB instead of 75 kB flash, host 424 instead of
+        526 ns) for 176 B more stack.
     """
 
     real: Literal["double", "float"] = "double"
@@ -237,7 +241,7 @@ class CodegenOptions:
     loc_rate: float = 940.0
     act_rate: float = 2000.0
     coil_map: tuple[float, ...] = (1e-3, 0, 0, 0, 1e-3, 0, 0, 0, 1e-3)
-    avoid_stack: bool = True
+    avoid_stack: bool = False
 
     def __post_init__(self):
         if self.real not in ("double", "float"):

@@ -34,7 +34,7 @@ int milliroller_obs_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casa
 #define milliroller_obs_step_SZ_ARG 7
 #define milliroller_obs_step_SZ_RES 3
 #define milliroller_obs_step_SZ_IW 0
-#define milliroller_obs_step_SZ_W 280
+#define milliroller_obs_step_SZ_W 0
 int milliroller_preprocess(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int milliroller_preprocess_checkout(void);
 void milliroller_preprocess_release(int mem);
@@ -52,7 +52,7 @@ int milliroller_preprocess_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, ca
 #define milliroller_preprocess_SZ_ARG 4
 #define milliroller_preprocess_SZ_RES 3
 #define milliroller_preprocess_SZ_IW 0
-#define milliroller_preprocess_SZ_W 155
+#define milliroller_preprocess_SZ_W 0
 int milliroller_actuate(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int milliroller_actuate_checkout(void);
 void milliroller_actuate_release(int mem);
@@ -70,7 +70,7 @@ int milliroller_actuate_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casad
 #define milliroller_actuate_SZ_ARG 5
 #define milliroller_actuate_SZ_RES 3
 #define milliroller_actuate_SZ_IW 0
-#define milliroller_actuate_SZ_W 32
+#define milliroller_actuate_SZ_W 0
 void milliroller__casadi_version(int* major, int* minor, int* patch);
 int milliroller__casadi_int_size(void);
 int milliroller__casadi_real_size(void);
