@@ -79,6 +79,8 @@ def main(argv=None) -> int:
     ap.add_argument("--gain", type=Path, default=ROOT / "generated" / "milliroller" / "gain")
     ap.add_argument("--integrator", choices=["euler", "rk4"], default="euler")
     ap.add_argument("--sanitize-full", action="store_true")
+    ap.add_argument("--handwritten", action="store_true",
+                    help="only the generated / hand-written ratio on the host (interleaved)")
     ap.add_argument("--avoid-stack", choices=["true", "false"], default=None,
                     help="override CodegenOptions.avoid_stack (default: the option's default)")
     args = ap.parse_args(argv)
@@ -91,6 +93,8 @@ def main(argv=None) -> int:
     else:
         m, gain = model, gainlaws.least_squares_gain(model, 5.0, weights="noise")
         src = "Gauss-Newton reference gain"
+    if args.handwritten:
+        return handwritten(m, gain)
     print(f"gain: {src}; outputs: {m.n_y} ({len(m.selected_sensors)} sensors); "
           f"integrator: {args.integrator}")
     rng = np.random.default_rng(0)
@@ -177,6 +181,67 @@ def main(argv=None) -> int:
 
         if args.sanitize_full:
             sanitize_full(m, code, tmp)
+    return 0
+
+
+def handwritten(m, gain, n_check: int = 5000, blocks: int = 41, steps: int = 20000) -> int:
+    """Generated ``obs_step`` (committed build's code regenerated with the default options)
+    against ``benchmarks/ref_obs_step.c``: equal on ``n_check`` in-envelope inputs
+    (relative 1e-11 of the output's magnitude, status bits equal), then ``blocks``
+    interleaved blocks of ``steps`` steps each, host double, -O2 and -O3 (CPU time)."""
+    if gain.structure != "diagonal-jt":
+        print("hand-written reference: diagonal-jt gains only")
+        return 1
+    rng = np.random.default_rng(7)
+    lam = np.asarray(gain.info["Lambda"], float)
+    w = 1.0 / np.asarray(m.noise_std, float) ** 2
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        code = cg.generate_c(m, gain, tmp / "g", H.default_options("double", "euler"))
+        fn = code.functions["obs_step"]
+        ins = H.random_inputs(m, "obs_step", n_check, rng)
+        want = [np.array(v) for v in fn.map(n_check)(*ins)]
+        flat = np.vstack(ins).T.copy()                        # (N, 125)
+        flat[:64].tofile(tmp / "in.bin")      # timing: 64 vectors (64 kB, in cache)
+        np.concatenate([lam, w]).tofile(tmp / "c.bin")
+        src = [str(code.out / f"{code.prefix}funcs.c"), str(ROOT / "benchmarks" / "ref_obs_step.c")]
+        lib = tmp / "ref.so"
+        subprocess.run(["gcc", *cg.compile_flags("double"), "-O2", "-fPIC", "-shared", src[1],
+                        "-o", str(lib), "-lm"], check=True)
+        f = ctypes.CDLL(str(lib)).ref_obs_step
+        D = ctypes.POINTER(ctypes.c_double)
+        err_x = err_y = 0.0
+        bad = 0
+        for k in range(n_check):
+            a = [np.ascontiguousarray(v[:, k]) for v in ins]
+            xn, yh = np.zeros(m.n_x), np.zeros(m.n_y)
+            st = f(*[v.ctypes.data_as(D) for v in a[:6]], ctypes.c_double(a[6][0]),
+                   lam.ctypes.data_as(D), w.ctypes.data_as(D), xn.ctypes.data_as(D),
+                   yh.ctypes.data_as(D))
+            err_x = max(err_x, np.abs(xn - want[0][:, k]).max()
+                        / max(np.abs(want[0][:, k]).max(), 1e-6))
+            err_y = max(err_y, np.abs(yh - want[1][:, k]).max()
+                        / max(np.abs(want[1][:, k]).max(), 1e-30))
+            bad += st != int(want[2][0, k])
+        print(f"hand-written vs generated on {n_check} inputs: x_next {err_x:.1e}, y_hat "
+              f"{err_y:.1e} relative, status bits differ in {bad} "
+              f"({'equal' if max(err_x, err_y) <= 1e-11 and bad == 0 else 'NOT equal'})")
+        print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+        for opt in ("-O2", "-O3"):
+            exe = tmp / f"t{opt}"
+            subprocess.run(["gcc", "-std=c99", opt, "-I", str(code.out),
+                            str(ROOT / "benchmarks" / "ref_timing_main.c"), *src, "-o", str(exe),
+                            "-lm"], check=True)
+            out = subprocess.run([str(exe), str(tmp / "in.bin"), str(tmp / "c.bin"), str(steps),
+                                  str(blocks)], capture_output=True, text=True, check=True)
+            t = np.array([[float(v) for v in line.split()] for line in out.stdout.split("\n")
+                          if line.strip()])[1:]                  # first block: warm-up
+            g_min, r_min = t.min(axis=0)
+            g_med, r_med = np.median(t, axis=0)
+            print(f"host double {opt}: generated {g_min:.0f} ns/step (median {g_med:.0f}), "
+                  f"hand-written {r_min:.0f} (median {r_med:.0f}); ratio min {g_min / r_min:.2f}, "
+                  f"median {g_med / r_med:.2f} (target <= 1.3); {blocks - 1} interleaved blocks "
+                  f"x {steps} steps, CPU time")
     return 0
 
 
