@@ -184,6 +184,84 @@ def main(argv=None) -> int:
     return 0
 
 
+M4_REF_MAIN = r"""
+/* Cortex-M4F: SysTick ticks of @N@ generated and @N@ hand-written steps (same vectors). */
+#include <stdint.h>
+#include <stdio.h>
+#include "@P@funcs.h"
+#include "m4_vectors.h"
+int ref_obs_step(const float* xh, const float* xb, const float* u, const float* y,
+                 const float* valid, const float* th, float dt, const float* lam,
+                 const float* w, float* x_next, float* y_hat);
+static const float c[50] = {@C@};
+static casadi_real w[@SZ_W@];
+static const casadi_real* arg[@SZ_ARG@];
+static casadi_real* res[@SZ_RES@];
+static casadi_real x[2], yh[48], st;
+int main(void) {
+  volatile uint32_t* syst = (volatile uint32_t*)0xE000E010u;
+  uint32_t t0, t1, t2, t3, t4, t5;
+  int k, i;
+  float d = 0;
+  syst[1] = 0xFFFFFFu; syst[2] = 0u; syst[0] = 5u;
+  res[0] = x; res[1] = yh; res[2] = &st;
+  t0 = syst[2];
+  for (k = 0; k < @N@; ++k) {
+    int off = 0;
+    for (i = 0; i < 7; ++i) { arg[i] = &vec_in[k % N_VEC][off]; off += vec_in_sizes[i]; }
+    @P@obs_step(arg, res, 0, w, 0);
+  }
+  t1 = syst[2];
+  t2 = syst[2];
+  for (k = 0; k < @N@; ++k) {
+    const float* v = vec_in[k % N_VEC];
+    d += (float)ref_obs_step(v, v + 2, v + 4, v + 10, v + 58, v + 106, v[124], c, c + 2, x, yh);
+  }
+  t3 = syst[2];
+  t4 = syst[2];
+  __asm volatile("mov r0, #10000\n1: subs r0, r0, #1\n bne 1b" ::: "r0", "cc");
+  t5 = syst[2];
+  printf("m4 %lu %lu %lu %d\n", (unsigned long)((t0 - t1) & 0xFFFFFFu),
+         (unsigned long)((t2 - t3) & 0xFFFFFFu), (unsigned long)((t4 - t5) & 0xFFFFFFu),
+         (int)d);
+  return 0;
+}
+"""
+
+
+def handwritten_m4(m, gain, inputs, lam, w, tmp: Path, n: int = 100) -> None:
+    """Instructions per step of both steps on QEMU (float, -O2), as the test harness
+    counts them (SysTick under ``-icount shift=0``, calibrated on 20 000 instructions)."""
+    code = cg.generate_c(m, gain, tmp / "f", H.default_options("float", "euler"))
+    sz = code.manifest["sizes"]
+    (tmp / "m4_vectors.h").write_text(H.m4_vectors_header(inputs, 8))
+    main = (M4_REF_MAIN.replace("@P@", code.prefix).replace("@N@", str(n))
+            .replace("@SZ_W@", str(sz["sz_w"])).replace("@SZ_ARG@", str(sz["sz_arg"]))
+            .replace("@SZ_RES@", str(sz["sz_res"]))
+            .replace("@C@", ", ".join(f"{v:.9e}f" for v in np.concatenate([lam, w]))))
+    (tmp / "m4ref.c").write_text(main)
+    tpl = Path(cg.__file__).parent / "templates"
+    elf = tmp / "m4ref.elf"
+    subprocess.run(["arm-none-eabi-gcc", *H.M4_FLAGS, "-O2", "-std=c99", "--specs=rdimon.specs",
+                    "-nostartfiles", "-DREAL=float", "-DREF_FLOAT", "-T",
+                    str(tpl / "mps2_an386.ld"), "-I", str(code.out), "-I", str(tmp),
+                    str(tpl / "m4_startup.c"), str(tmp / "m4ref.c"),
+                    str(code.out / f"{code.prefix}funcs.c"),
+                    str(ROOT / "benchmarks" / "ref_obs_step.c"), "-lm", "-o", str(elf)],
+                   check=True)
+    out = subprocess.run(["qemu-system-arm", "-M", "mps2-an386", "-nographic", "-monitor",
+                          "none", "-serial", "none", "-semihosting-config",
+                          "enable=on,target=native", "-icount", "shift=0", "-kernel", str(elf)],
+                         capture_output=True, text=True, timeout=300).stdout
+    line = next(ln for ln in out.splitlines() if ln.startswith("m4 "))
+    tg, tr, cal = (float(v) for v in line.split()[1:4])
+    per_tick = 20000 / cal
+    g, r = tg * per_tick / n, tr * per_tick / n
+    print(f"Cortex-M4F float -O2 (QEMU icount, {per_tick:.2f} insn per tick): generated "
+          f"{g:.0f} instructions/step, hand-written {r:.0f}; ratio {g / r:.2f} "
+          f"(target <= 1.3)")
+
+
 def handwritten(m, gain, n_check: int = 5000, blocks: int = 41, steps: int = 20000) -> int:
     """Generated ``obs_step`` (committed build's code regenerated with the default options)
     against ``benchmarks/ref_obs_step.c``: equal on ``n_check`` in-envelope inputs
@@ -242,6 +320,12 @@ def handwritten(m, gain, n_check: int = 5000, blocks: int = 41, steps: int = 200
                   f"hand-written {r_min:.0f} (median {r_med:.0f}); ratio min {g_min / r_min:.2f}, "
                   f"median {g_med / r_med:.2f} (target <= 1.3); {blocks - 1} interleaved blocks "
                   f"x {steps} steps, CPU time")
+        reason = H.m4_tools()
+        if reason:
+            print(f"Cortex-M4F: skipped ({reason})")
+        else:
+            handwritten_m4(m, gain, [a.astype(np.float32).astype(float) for a in ins],
+                           lam, w, tmp)
     return 0
 
 
