@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -98,22 +99,40 @@ def test_another_commands_output_is_refused(gain_dir, capsys):
     assert tree(gain_dir) == before
 
 
-def _interrupt(argv, sig, after_s, cwd):
+def _interrupt(argv, sig, marker, cwd):
+    """Run ``workbench argv``, send ``sig`` as soon as ``marker`` appears on its stderr (a
+    stage line or a progress bar: the run is then inside that stage), return (code, stderr)."""
     p = subprocess.Popen([sys.executable, "-m", "workbench.cli", *argv], cwd=cwd,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(after_s)
-    assert p.poll() is None, "the run ended before the signal: make it longer"
-    p.send_signal(sig)
-    _, err = p.communicate(timeout=120)
-    return p.returncode, err
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    seen: list[str] = []
+    reader = threading.Thread(target=lambda: seen.extend(iter(lambda: p.stderr.read(1), "")),
+                              daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 180
+        while marker not in "".join(seen):
+            assert p.poll() is None, f"the run ended before {marker!r}: {''.join(seen)[-300:]}"
+            assert time.monotonic() < deadline, f"no {marker!r} within 180 s"
+            time.sleep(0.01)
+        p.send_signal(sig)
+        p.wait(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        reader.join(timeout=10)
+        p.stderr.close()
+    return p.returncode, "".join(seen)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-@pytest.mark.parametrize("command,after_s", [
-    # early (imports, model, first Jacobians) and mid-run; design also in a later stage
-    ("gains", 2.0), ("gains", 6.0), ("design", 2.0), ("design", 6.0), ("design", 15.0)])
-def test_signal_leaves_previous_output_byte_identical(command, after_s, sig, code, tmp_path):
+@pytest.mark.parametrize("command,marker", [
+    # early (first Jacobians) and mid-run (the validation check); design in three stages
+    ("gains", "design Jacobians"), ("gains", "validation check"),
+    ("design", "[2/5] observability ..."), ("design", "[3/5] gains ..."),
+    ("design", "[4/5] simulation ...")])
+def test_signal_leaves_previous_output_byte_identical(command, marker, sig, code, tmp_path):
     out = tmp_path / "out"
     cfg = tmp_path / "small.toml"
     cfg.write_text(SMALL_DESIGN)
@@ -122,9 +141,9 @@ def test_signal_leaves_previous_output_byte_identical(command, after_s, sig, cod
                         str(out)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     before = tree(out)
-    # the full default run takes tens of seconds; interrupt it at after_s
-    rc, err = _interrupt([command, "--out", str(out), "--quiet"], sig, after_s, tmp_path)
-    assert rc == code, err
+    # the full default run, interrupted inside the stage that ``marker`` announces
+    rc, err = _interrupt([command, "--out", str(out)], sig, marker, tmp_path)
+    assert rc == code, err[-500:]
     assert "Traceback" not in err
     assert tree(out) == before
     assert not litter(tmp_path)

@@ -200,6 +200,25 @@ def _write_failure(exc, tmp: Path) -> bool:
     return exc.errno in _WRITE_ERRNOS or inside
 
 
+#: Signals received by the command line (set by ``workbench.cli``): an interrupt that Python
+#: swallowed (raised inside a finaliser, say) still stops every install.
+PENDING_SIGNALS: list[int] = []
+
+
+class Interrupted(BaseException):
+    """A signal arrived during the run; the output was not installed."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def check_interrupt() -> None:
+    """Raise :class:`Interrupted` if a signal arrived (see :data:`PENDING_SIGNALS`)."""
+    if PENDING_SIGNALS:
+        raise Interrupted(PENDING_SIGNALS[0])
+
+
 class OutputDir:
     """The output directory of one command: staged, marked, installed whole.
 
@@ -230,6 +249,7 @@ class OutputDir:
                 raise self._failed(exc) from None
             return False
         try:
+            check_interrupt()  # never install the output of an interrupted run
             write_json(self.tmp / MARKER, {"command": self.command, "format": FORMAT_VERSION,
                                            **self.details})
             install_dir(self.tmp, self.out)

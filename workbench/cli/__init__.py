@@ -14,6 +14,7 @@ import signal
 import sys
 import threading
 
+from .. import io
 from ..errors import WorkbenchError
 
 # Subcommand modules, each defining ``add_command(subparsers)``; imported when the parser is
@@ -45,8 +46,11 @@ class Terminated(BaseException):
     """SIGTERM, raised in the main thread so that every output directory cleans up."""
 
 
-def _terminate(signum, frame):
-    raise Terminated
+def _on_signal(signum, frame):
+    # remembered as well as raised: an exception raised inside a finaliser is swallowed by
+    # Python, and io.OutputDir refuses to install while a signal is pending
+    io.PENDING_SIGNALS.append(signum)
+    raise KeyboardInterrupt if signum == signal.SIGINT else Terminated
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -55,21 +59,25 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     in_main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _terminate) if in_main else None
+    handlers = (signal.SIGINT, signal.SIGTERM) if in_main else ()
+    previous = {s: signal.signal(s, _on_signal) for s in handlers
+                if signal.getsignal(s) is not signal.SIG_IGN}
+    io.PENDING_SIGNALS.clear()
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        io.check_interrupt()  # a signal swallowed during the run still ends it as interrupted
+        return code
     except WorkbenchError as exc:
         print(f"workbench: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("workbench: interrupted", file=sys.stderr)
-        return 130
-    except Terminated:
-        print("workbench: terminated", file=sys.stderr)
-        return 143
+    except (KeyboardInterrupt, Terminated, io.Interrupted) as exc:
+        term = isinstance(exc, Terminated) or (
+            isinstance(exc, io.Interrupted) and exc.signum == signal.SIGTERM)
+        print(f"workbench: {'terminated' if term else 'interrupted'}", file=sys.stderr)
+        return 143 if term else 130
     except BrokenPipeError:  # output piped into head or less and closed early
         sys.stderr.close()
         return 0
     finally:
-        if in_main:
-            signal.signal(signal.SIGTERM, previous)
+        for s, h in previous.items():
+            signal.signal(s, h)
