@@ -83,6 +83,28 @@ class Lmi:
     n_p: int
 
 
+def decay_constraints(F, z, P, alpha, soc: bool) -> list:
+    """He(P A_k − Y G_k) + 2αP ⪯ 0 at every scenario k, with ``F[k] @ z`` the vectorised
+    He(P A_k − Y G_k) (:func:`lmi_coefficients`).
+
+    For n_x = 2 and ``soc`` one vectorised second-order cone for all scenarios
+    ([[a, b], [b, c]] ⪯ 0 ⇔ ‖(2b, a − c)‖ ≤ −(a + c)); else one PSD constraint each.
+    """
+    import cvxpy as cp
+
+    n = P.shape[0]
+    if n == 2 and soc:
+        a = F[:, 0, 0, :] @ z + 2 * alpha * P[0, 0]
+        b = F[:, 0, 1, :] @ z + 2 * alpha * P[0, 1]
+        c = F[:, 1, 1, :] @ z + 2 * alpha * P[1, 1]
+        return [cp.SOC(-(a + c), cp.vstack([2 * b, a - c]), axis=0)]
+    out = []
+    for k in range(len(F)):
+        Mk = cp.reshape(F[k].reshape(n * n, -1) @ z, (n, n), order="C")
+        out.append((Mk + Mk.T) / 2 + 2 * alpha * P << 0)
+    return out
+
+
 def build_lmi(A, G, structure, ybound, p_max, individual=False) -> Lmi:
     """max t s.t. He(PA_k) − He(YG_k) + 2αP + tI ⪯ 0 ∀k, P normalised, gain bound.
 
@@ -95,7 +117,7 @@ def build_lmi(A, G, structure, ybound, p_max, individual=False) -> Lmi:
     """
     import cvxpy as cp
 
-    K, n = A.shape[0], A.shape[1]
+    n = A.shape[1]
     q = G.shape[1] if structure == "full" else n
     EP, EY = basis(structure, n, q)
     nP, nY = len(EP), len(EY)
@@ -114,15 +136,7 @@ def build_lmi(A, G, structure, ybound, p_max, individual=False) -> Lmi:
         # interior-point solve well posed; a box I ⪯ P ⪯ p_max I pushes P to its bound)
         p, y = z[:n], z[n:2 * n]
         cons += [cp.sum(p) == n, p >= 1.0 / p_max, cp.abs(y) <= cp.multiply(ybound, p)]
-    if n == 2 and not individual:
-        a = F[:, 0, 0, :] @ z + 2 * alpha * P[0, 0]
-        b = F[:, 0, 1, :] @ z + 2 * alpha * P[0, 1]
-        c = F[:, 1, 1, :] @ z + 2 * alpha * P[1, 1]
-        cons.append(cp.SOC(-(a + c), cp.vstack([2 * b, a - c]), axis=0))
-    else:
-        for k in range(K):
-            Qk = cp.reshape(F[k].reshape(n * n, -1) @ z, (n, n), order="C") + 2 * alpha * P
-            cons.append((Qk + Qk.T) / 2 << 0)
+    cons += decay_constraints(F, z, P, alpha, soc=not individual)
     if structure == "full":
         cons.append(t <= p_max)
     return Lmi(cp.Problem(cp.Maximize(t), cons), alpha, z, t, nP)
@@ -257,7 +271,7 @@ def build_noise_lmi(A, G, A2, G2, R, structure, alpha, Ts, weights, p_max=1e6) -
     """
     import cvxpy as cp
 
-    K, n = A.shape[0], A.shape[1]
+    n = A.shape[1]
     q = G.shape[1] if structure == "full" else n
     EP, EY = basis(structure, n, q)
     nP, nY = len(EP), len(EY)
@@ -276,15 +290,7 @@ def build_noise_lmi(A, G, A2, G2, R, structure, alpha, Ts, weights, p_max=1e6) -
         p, y = z[:n], z[n:]
         cons += [p <= p_max]
         objective = cp.sum(cp.multiply(w, cp.inv_pos(p)))
-    if n == 2:
-        a = F[:, 0, 0, :] @ z + 2 * alpha * P[0, 0]
-        b = F[:, 0, 1, :] @ z + 2 * alpha * P[0, 1]
-        c = F[:, 1, 1, :] @ z + 2 * alpha * P[1, 1]
-        cons.append(cp.SOC(-(a + c), cp.vstack([2 * b, a - c]), axis=0))
-    else:
-        for k in range(K):
-            Mk = cp.reshape(F[k].reshape(n * n, -1) @ z, (n, n), order="C")
-            cons.append((Mk + Mk.T) / 2 + 2 * alpha * P << 0)
+    cons += decay_constraints(F, z, P, alpha, soc=True)
     for k in range(len(F2)):
         Mk = cp.reshape(F2[k].reshape(n * n, -1) @ z, (n, n), order="C")
         Mk = (Mk + Mk.T) / 2
