@@ -1280,6 +1280,10 @@ class Section3Result:
         kind, alpha, source of the gain.
     delta_params : tuple of str
     timing_s : float
+    traces : dict
+        Case id -> ``(t (K,), x (K, n_x), x_hat (K, n_x))``: the plant and the observer's
+        estimate of the first seed at (at most ~2000 of) the sensing instants, s and m;
+        for the paper's figure panels. Not part of the JSON.
     """
 
     rows: tuple[dict, ...]
@@ -1289,6 +1293,7 @@ class Section3Result:
     gain: dict
     delta_params: tuple[str, ...]
     timing_s: float
+    traces: dict = field(default_factory=dict, repr=False, compare=False)
 
     def to_json(self) -> dict:
         o, s = self.options, self.options.sensors
@@ -1328,6 +1333,8 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
     mopts = options.metric_options
     plants: dict = {}
     done: dict = {}
+    traces: dict = {}       # (scenario, ic, noise, delta, side) -> observer trace, seed 1
+    row_traces: dict = {}   # case id -> trace
     est = None
     n_runs = sum((1 if c.get("first_seed_only") else len(seeds))
                  * (len(names) if c.get("all_estimators") else 1) for c in cases)
@@ -1363,6 +1370,10 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
                                metric_options=mopts, progress=bar, estimator_set=est,
                                plant=plant)
                 js = res.to_json()["estimators"]
+                if "observer" in todo:
+                    step = max(1, len(res.plant.t) // 2000)
+                    traces[key] = (res.plant.t[::step], res.plant.x[::step],
+                                   res.estimates["observer"][0][::step])
                 var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
                 bound = noise_bound(est, plant, var) if var > 0 else {}
                 for e in todo:
@@ -1375,6 +1386,8 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
                          "plant_reference_mm": float(np.mean(np.linalg.norm(
                              plant.x[:, :2] - plant.xbar[:, :2], axis=1)) * 1e3),
                          "ours": {e: done[(key, e)] for e in ests}})
+            if key in traces:
+                row_traces[c["id"]] = traces[key]
     return Section3Result(tuple(rows), tuple(names), options, model.identity,
                           {"kind": gain.kind, "alpha": gain.alpha, "source": gain.source},
-                          tuple(dparams), time.perf_counter() - t0)
+                          tuple(dparams), time.perf_counter() - t0, row_traces)

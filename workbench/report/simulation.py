@@ -250,47 +250,64 @@ def plot_noise(rows: list[dict]):
 
 @style.styled
 def plot_section3_panels(result: Section3Result, figure_no: str):
-    """The panel layout of the paper's Fig. ``figure_no`` ("3" or "4"): one panel per case
-    (a), (b), ... with the per-axis MAE (x, y) ± std of each estimator (mean over seeds)
-    beside the paper's; Fig. 3(e) is :func:`plot_noise`. None when no case is of that figure.
+    """The panel layout of the paper's Fig. ``figure_no`` ("3" or "4"), one panel per
+    paper panel (a), (b), ...: Fig. 3(a)-(d) the roller's path and the observer's
+    estimate in the plane; Fig. 4(a)-(h) the observer's position estimation error e_x, e_y
+    against time, solid for the panel's first initial condition and dashed for its second
+    (as in the paper). Each title gives our per-axis MAE beside the paper's. Fig. 3(e) is
+    :func:`plot_noise`. None when no case of that figure has a trace.
     """
-    rows = [r for r in result.rows if r["figure"].startswith(f"{figure_no}(")
-            and r["figure"] != "3(e)"]
-    if not rows:
+    panels: dict[str, list[dict]] = {}
+    for r in result.rows:
+        if (r["figure"].startswith(f"{figure_no}(") and r["figure"] != "3(e)"
+                and r["id"] in result.traces):
+            panels.setdefault(r["figure"], []).append(r)
+    if not panels:
         return None
-    ncols = 4
-    nrows = -(-len(rows) // ncols)
-    fig = style.figure(1.0, 2.9 * nrows + 1.0)
-    axs = fig.subplots(nrows, ncols, squeeze=False, sharey=True).ravel()
-    names = list(result.estimators)
-    width = 0.8 / (len(names) + 1)
-    for ax, r in zip(axs, rows, strict=False):
-        series = [("paper", (r["paper"] or {}).get("mae_xy_mm"), (r["paper"] or {}).get(
-            "std_xy_mm"), "0.55")]
-        for e in names:
-            agg = r["ours"].get(e, {}).get("aggregate")
-            if agg is not None:
-                series.append((e, agg["mae_xy_mm"]["mean"], agg["std_xy_mm"]["mean"],
-                               COLOURS.get(e)))
-        for i, (lab, mae, std, c) in enumerate(series):
-            if mae is None:
-                continue
-            xs = np.arange(2) + (i - len(series) / 2 + 0.5) * width
-            ax.bar(xs, mae, width, yerr=std, color=c, label=lab, capsize=2,
-                   error_kw={"lw": 0.7})
-        ax.set_xticks([0, 1], ["x", "y"])
-        ax.grid(True, axis="y")
-        style.title(ax, f"({r['figure'][2:-1]}) {r['scenario']}, {r['ic_name']}, "
-                        f"σ {r['noise_T'] * 1e6:g} µT, Δ {r['delta'] * 100:g} %")
-    for ax in axs[::ncols]:
-        ax.set_ylabel("MAE per axis ± std [mm]")
-    for ax in axs[len(rows):]:
+    ncols = 4 if figure_no == "4" else 2
+    nrows = -(-len(panels) // ncols)
+    fig = style.figure(1.0, (2.6 if figure_no == "4" else 3.6) * nrows + 1.0)
+    axs = fig.subplots(nrows, ncols, squeeze=False).ravel()
+    for ax, (label, rows) in zip(axs, panels.items(), strict=False):
+        parts = []
+        for i, r in enumerate(rows):
+            t, x, xh = result.traces[r["id"]]
+            ls = "-" if i == 0 else "--"
+            if figure_no == "3":
+                ax.plot(x[:, 0] * 1e3, x[:, 1] * 1e3, color="k", lw=1.0, ls=ls,
+                        label="roller" if i == 0 else None)
+                ax.plot(xh[:, 0] * 1e3, xh[:, 1] * 1e3, color=COLOURS["observer"], lw=0.8,
+                        ls=ls, label="observer estimate" if i == 0 else None)
+                ax.set_aspect("equal", adjustable="datalim")
+            else:
+                e = (xh[:, :2] - x[:, :2]) * 1e3
+                ax.plot(t, e[:, 0], color="tab:blue", lw=0.8, ls=ls,
+                        label="e_x" if i == 0 else None)
+                ax.plot(t, e[:, 1], color="tab:orange", lw=0.8, ls=ls,
+                        label="e_y" if i == 0 else None)
+            ours = r["ours"].get("observer", {}).get("aggregate", {}).get("mae_xy_mm", {})
+            paper = (r["paper"] or {}).get("mae_xy_mm")
+            mean = ours.get("mean") if isinstance(ours, dict) else None
+            ic = f"from ({r['ic_mm'][0]:g}, {r['ic_mm'][1]:g})"
+            parts.append(f"{ic}: ours ({mean[0]:.2f}, {mean[1]:.2f})" if mean else ic)
+            if paper:
+                parts[-1] += f", paper ({paper[0]:g}, {paper[1]:g})"
+        r0 = rows[0]
+        if figure_no == "3":
+            ax.set(xlabel="p_x [mm]", ylabel="p_y [mm]")
+        else:
+            ax.set(xlabel="t [s]", ylabel="estimation error [mm]")
+        ax.grid(True)
+        style.title(ax, f"({label[2:-1]}) {r0['scenario']}, σ {r0['noise_T'] * 1e6:g} µT, "
+                        f"Δ {r0['delta'] * 100:g} %; MAE (x, y) mm " + "; ".join(parts))
+    for ax in axs[len(panels):]:
         ax.set_axis_off()
     handles, labels = axs[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside lower center", ncol=len(labels))
-    style.suptitle(fig, f"Fig. {figure_no} reproduction: per-axis MAE of each estimator "
-                        f"(mean over {len(result.options.seed_list)} seeds) beside the paper's; "
-                        "error bars: std of the error")
+    what = ("path and observer estimate" if figure_no == "3" else
+            "observer position estimation error (solid: first, dashed: second initial "
+            "condition of the panel)")
+    style.suptitle(fig, f"Fig. {figure_no} reproduction: {what}, first seed")
     return fig
 
 
