@@ -216,6 +216,11 @@ API = [
     ("theta-dict-length", lambda m, h: m.theta_dict([1.0, 2.0]), ParameterError, "theta"),
     ("model-raises", lambda m, h: wb.load_model(h / "broken_model"), ModelError, "boom"),
     ("lie-order", lambda m, h: observability.lie_derivatives(m, 50), ParameterError, "order"),
+    # CasADi would broadcast a short numeric argument: r = [0] silently meant (0, 0)
+    ("U-short-r", lambda m, h: m.U([0.0, 0.0], [0.0], m.theta_nominal), ParameterError,
+     "input r"),
+    ("f-short-x", lambda m, h: m.f([0.0], m.u_nominal, m.theta_nominal), ParameterError,
+     "input x"),
 ]
 
 

@@ -326,6 +326,30 @@ class ModelDefinition:
             self.check(values, structure)
 
 
+class CheckedFunction(ca.Function):
+    """A ``casadi.Function`` that refuses a numeric argument of the wrong size.
+
+    CasADi broadcasts a scalar (or a 1-element list) to a whole input vector, so
+    ``U(x, [0], theta)`` would silently mean r = (0, 0). Symbolic arguments pass through
+    unchanged; ``map``, ``mapaccum`` and every other method are the Function's own.
+    """
+
+    def __call__(self, *args, **kwargs):
+        for i, a in enumerate(args[:self.n_in()]):
+            if isinstance(a, list | tuple | np.ndarray | ca.DM | int | float) \
+                    and not isinstance(a, bool):
+                n = int(np.size(np.asarray(a.full() if isinstance(a, ca.DM) else a,
+                                           dtype=object)))
+                if n != self.nnz_in(i):
+                    value = a.full().ravel().tolist() if isinstance(a, ca.DM) else (
+                        np.asarray(a).ravel().tolist() if np.ndim(a) else a)
+                    raise ParameterError(received(
+                        f"{self.name()} input {self.name_in(i)}", value,
+                        f"{self.nnz_in(i)} values (shape {self.size_in(i)}); CasADi would "
+                        "broadcast a short argument silently"))
+        return super().__call__(*args, **kwargs)
+
+
 # --------------------------------------------------------------------------- parameter file
 _TABLES = ("parameters", "structure", "workspace", "noise", "inputs")
 #: What a vertex message says the vertex is (not a value the user set).
@@ -668,7 +692,8 @@ class Model:
                 f"each output selected once ({', '.join(twice)} selected twice)"))
         y_full = self.h_full_expr
         y = y_full[index]
-        h = ca.Function("h", [self.x, self.u, self.theta], [y], ["x", "u", "theta"], ["y"])
+        h = CheckedFunction(ca.Function("h", [self.x, self.u, self.theta], [y],
+                                        ["x", "u", "theta"], ["y"]))
         noise = np.full(len(index), float(self.noise_std[0]))
         return replace(self, output_index=tuple(index), y=y, h=h, noise_std=noise)
 
@@ -845,16 +870,17 @@ def build_model(d: ModelDefinition, values: Mapping[str, float], structure: Mapp
         raise ModelError(
             f"model {d.name}: equations give {out['xdot'].numel()} state derivatives and "
             f"{y.numel()} outputs; the definition names {len(d.states)} and {len(outputs)}")
-    f = ca.Function("f", [x, u, theta], [out["xdot"]], ["x", "u", "theta"], ["xdot"])
-    h = ca.Function("h", [x, u, theta], [y], ["x", "u", "theta"], ["y"])
+    f = CheckedFunction(ca.Function("f", [x, u, theta], [out["xdot"]], ["x", "u", "theta"],
+                                    ["xdot"]))
+    h = CheckedFunction(ca.Function("h", [x, u, theta], [y], ["x", "u", "theta"], ["y"]))
     extras = {"_y_full": ca.Function("y_full", [x, u, theta], [y])}
     for e in d.extras:
         extras[e.name] = ca.Function(e.name, [u, theta], [out[e.name]], ["u", "theta"], [e.output])
     U = None
     if d.feedforward is not None:
         r = ca.SX.sym("r", len(d.scenario))
-        U = ca.Function("U", [x, r, theta], [d.feedforward(CasadiOps, x, r, th)],
-                        ["x", "r", "theta"], ["u"])
+        U = CheckedFunction(ca.Function("U", [x, r, theta], [d.feedforward(CasadiOps, x, r, th)],
+                                        ["x", "r", "theta"], ["u"]))
     sensors = ca.Function("sensor_positions", [theta], [out["sensor_positions"]],
                           ["theta"], ["p_s"])
     act = None
