@@ -6,7 +6,7 @@ Equation numbers refer to Micheal et al., RA-L 2022.
 import numpy as np
 
 from .errors import ParameterError, received
-from .model import Signal
+from .model import Signal, StructureSpec
 
 #: The inputs of a rotating-permanent-magnet actuator: dipole and unit rotation axis.
 ACTUATOR_INPUTS = (
@@ -75,6 +75,21 @@ def field_rotation_rate(ops, r, m, Omega, mu0):
     B = dipole_field(ops, r, m, mu0)
     B_dot = dipole_field(ops, r, ops.cross(Omega, m), mu0)
     return ops.cross(B, B_dot) / ops.dot(B, B)
+
+
+#: The structure of a rectangular array of 3-axis sensors (``params.toml`` [structure]).
+SENSOR_ARRAY = (
+    StructureSpec("sensor_rows", "sensor rows (along y)"),
+    StructureSpec("sensor_cols", "sensor columns (along x)"),
+)
+
+
+def sensor_array_outputs(structure, what: str) -> tuple[Signal, ...]:
+    """The outputs of a :data:`SENSOR_ARRAY`: ``B_s{i}_{x|y|z}`` (T), sensor-major,
+    ``what`` names the measured field ("roller field" -> "roller field at sensor 3, x")."""
+    n = structure["sensor_rows"] * structure["sensor_cols"]
+    return tuple(Signal(f"B_s{i}_{c}", "T", f"{what} at sensor {i}, {c}", sensor=i, component=c)
+                 for i in range(n) for c in "xyz")
 
 
 def sensor_grid(pitch_x, pitch_y, z_s, rows, cols):

@@ -17,7 +17,14 @@ from pathlib import Path
 import numpy as np
 
 from workbench.errors import ParameterError, received
-from workbench.magnetics import dipole_array_field, dipole_field, ring_positions, sensor_grid
+from workbench.magnetics import (
+    SENSOR_ARRAY,
+    dipole_array_field,
+    dipole_field,
+    ring_positions,
+    sensor_array_outputs,
+    sensor_grid,
+)
 from workbench.model import (
     ActuationLaw,
     ExtraSpec,
@@ -26,7 +33,6 @@ from workbench.model import (
     ParameterSpec,
     SensorFacts,
     Signal,
-    StructureSpec,
 )
 
 HERE = Path(__file__).parent
@@ -62,18 +68,11 @@ PARAMETERS = (
     ParameterSpec("mu0", "T*m/A", "vacuum permeability", gt=0, source="CODATA 2022"),
 )
 
-STRUCTURE = (
-    StructureSpec("sensor_rows", "sensor rows (along y)"),
-    StructureSpec("sensor_cols", "sensor columns (along x)"),
-)
+STRUCTURE = SENSOR_ARRAY
 
 
 def outputs(structure):
-    n = structure["sensor_rows"] * structure["sensor_cols"]
-    return tuple(
-        Signal(f"B_s{i}_{c}", "T", f"magnet field at sensor {i}, {c}", sensor=i, component=c)
-        for i in range(n) for c in "xyz"
-    )
+    return sensor_array_outputs(structure, "magnet field")
 
 
 def coil_moments(ops, u, th):

@@ -16,11 +16,13 @@ import numpy as np
 from workbench.errors import ParameterError, received
 from workbench.magnetics import (
     ACTUATOR_INPUTS,
+    SENSOR_ARRAY,
     check_actuator_inputs,
     check_sensors_outside_magnet,
     dipole_field,
     field_map,
     rotating_actuator_input,
+    sensor_array_outputs,
     sensor_grid,
 )
 from workbench.model import (
@@ -30,7 +32,6 @@ from workbench.model import (
     ParameterSpec,
     SensorFacts,
     Signal,
-    StructureSpec,
 )
 
 HERE = Path(__file__).parent
@@ -66,18 +67,11 @@ PARAMETERS = (
     ParameterSpec("mu0", "T*m/A", "vacuum permeability", gt=0, source="CODATA 2022"),
 )
 
-STRUCTURE = (
-    StructureSpec("sensor_rows", "sensor rows (along y)"),
-    StructureSpec("sensor_cols", "sensor columns (along x)"),
-)
+STRUCTURE = SENSOR_ARRAY
 
 
 def outputs(structure):
-    n = structure["sensor_rows"] * structure["sensor_cols"]
-    return tuple(
-        Signal(f"B_s{i}_{c}", "T", f"swimmer field at sensor {i}, {c}", sensor=i, component=c)
-        for i in range(n) for c in "xyz"
-    )
+    return sensor_array_outputs(structure, "swimmer field")
 
 
 def equations(ops, x, u, th, structure):

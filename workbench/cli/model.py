@@ -70,8 +70,8 @@ State x = (p_x, p_y) in m. Output y: the magnet's field at each sensor, sensor-m
 from pathlib import Path
 
 from workbench.errors import ParameterError, received
-from workbench.magnetics import dipole_field, sensor_grid
-from workbench.model import ModelDefinition, ParameterSpec, Signal, StructureSpec
+from workbench.magnetics import SENSOR_ARRAY, dipole_field, sensor_array_outputs, sensor_grid
+from workbench.model import ModelDefinition, ParameterSpec, Signal
 
 HERE = Path(__file__).parent
 
@@ -87,14 +87,11 @@ PARAMETERS = (
     ParameterSpec("pitch", "m", "sensor pitch along x and y", gt=0, source="chosen"),
     ParameterSpec("mu0", "T*m/A", "vacuum permeability", gt=0, source="CODATA 2022"),
 )
-STRUCTURE = (StructureSpec("sensor_rows", "sensor rows (along y)"),
-             StructureSpec("sensor_cols", "sensor columns (along x)"))
+STRUCTURE = SENSOR_ARRAY   # sensor_rows x sensor_cols 3-axis sensors ([structure] table)
 
 
 def outputs(structure):
-    n = structure["sensor_rows"] * structure["sensor_cols"]
-    return tuple(Signal(f"B_s{{i}}_{{c}}", "T", f"magnet field at sensor {{i}}, {{c}}", sensor=i,
-                        component=c) for i in range(n) for c in "xyz")
+    return sensor_array_outputs(structure, "magnet field")
 
 
 def equations(ops, x, u, th, structure):
