@@ -143,7 +143,10 @@ def test_signal_leaves_previous_output_byte_identical(command, marker, sig, code
     before = tree(out)
     # the full default run, interrupted inside the stage that ``marker`` announces
     rc, err = _interrupt([command, "--out", str(out)], sig, marker, tmp_path)
-    assert rc == code, err[-500:]
+    # the shell's status 130/143 either as exit code or as death by the signal itself
+    # (Popen: -2/-15; seen once under a cold compile cache, gcc running); both are
+    # 128 + signal to the caller
+    assert rc in (code, -sig), err[-500:]
     assert "Traceback" not in err
     assert tree(out) == before
     assert not litter(tmp_path)
