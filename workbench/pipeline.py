@@ -108,8 +108,7 @@ def parse_config(raw: Mapping, model: Model, source: str = "") -> DesignConfig:
     for table in raw:
         if table not in TABLES:
             raise _unknown(table, list(TABLES), "")
-    tables = {t: dict(raw.get(t, {})) if isinstance(raw.get(t, {}), Mapping) else raw[t]
-              for t in TABLES}
+    tables = {t: raw.get(t, {}) for t in TABLES}
     for t, entries in tables.items():
         if not isinstance(entries, Mapping):
             raise ParameterError(received(t, entries, f"a table [{t}]"))
@@ -185,15 +184,8 @@ class DesignResult:
     def ok(self) -> bool:
         return all(s.status == "ok" for s in self.stages)
 
-    @property
-    def model_name(self) -> str:
-        return self.model.name
-
     def stage(self, name: str) -> StageResult:
         return next(s for s in self.stages if s.name == name)
-
-    def config_json(self) -> dict:
-        return self.config.to_json()
 
 
 # --------------------------------------------------------------------------- stages

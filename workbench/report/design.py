@@ -225,7 +225,7 @@ def summary_figure(result):
         _budget(cstage.summary, axs[3])
     else:
         _empty(axs[3], "(d) C budget: the code generation did not run")
-    style.suptitle(fig, f"{result.model_name}: design at a glance")
+    style.suptitle(fig, f"{result.model.name}: design at a glance")
     return fig
 
 
@@ -342,7 +342,7 @@ def design_report(result, root: Path, fmt: str = "png", summary=None) -> str:
     ok = result.ok
     failed = next((s for s in stages if s.status == "failed"), None)
     banner = (f'<p class="verdict {"ok" if ok else "bad"}">'
-              + (f"design complete: every stage passed for model {esc(result.model_name)}"
+              + (f"design complete: every stage passed for model {esc(result.model.name)}"
                  if ok else
                  f"design FAILED at stage {esc(failed.name)}: {esc(failed.verdict)}")
               + "</p>")
@@ -377,8 +377,8 @@ def design_report(result, root: Path, fmt: str = "png", summary=None) -> str:
                 body.append("<p>generated files: " + ", ".join(map(esc, files)) + "</p>")
         sections.append(section(s.name, *body))
     sections.append(section("Configuration",
-                            f"<pre>{esc(json.dumps(result.config_json(), indent=2))}</pre>"))
-    return html_page(f"Design report: {result.model_name}", sections,
+                            f"<pre>{esc(json.dumps(result.config.to_json(), indent=2))}</pre>"))
+    return html_page(f"Design report: {result.model.name}", sections,
                      subtitle="model → observability → gains → simulation → codegen")
 
 
