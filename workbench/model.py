@@ -788,12 +788,16 @@ def _resolve(name_or_path: str | Path):
                                       "a model package directory or a .py file"))
         module = importlib.util.module_from_spec(spec)
         sys.modules[mod_name] = module
+        # the package is the user's folder: importing it writes no __pycache__ into it
+        dont_write, sys.dont_write_bytecode = sys.dont_write_bytecode, True
         try:
             spec.loader.exec_module(module)
         except Exception as exc:  # a broken user package: one line naming it, not our trace
             sys.modules.pop(mod_name, None)
             raise ModelError(received("model", str(name_or_path), "a model package that "
                                       f"imports ({type(exc).__name__}: {exc})")) from None
+        finally:
+            sys.dont_write_bytecode = dont_write
         return module
     found = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
     if str(name_or_path) not in found:
