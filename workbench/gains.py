@@ -757,7 +757,8 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     if objective == "noise":
         best, rounds, converged = _noise_rounds(
             As, Gs, Gam_s if structure == "diagonal-jt" else None, structure, active,
-            (1 + alpha_margin) * min_alpha * t_scale, solvers, log, max_rounds, max_add)
+            (1 + alpha_margin) * min_alpha * t_scale, sensing_period / t_scale, solvers, log,
+            max_rounds, max_add)
     for rnd in range(0 if objective == "noise" else max_rounds):
         # full: Y = P L_s / b (G scaled by b), so the Schur block is [[P, Y], [Yᵀ, I]]
         Gk = Gs[active] * (fbound if structure == "full" else 1.0)
@@ -869,7 +870,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     )
 
 
-def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, solvers, log, max_rounds,
+def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, solvers, log, max_rounds,
                   max_add):
     """Cutting plane of the noise objective (scaled units): one convex solve per round.
 
@@ -878,7 +879,8 @@ def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, solvers, log, max_r
     the solver's tolerances mean what they say). Returns ``((alpha_s, z, status), rounds,
     converged)``. A scenario is violated when its local decay rate falls below
     ``alpha_s`` or the continuous H2 inequality (N3) fails there with the round's
-    (P, gain).
+    (P, gain). ``Ts`` (the sensing period, scaled time) is not used by the LMI: the
+    sampled recursion is checked afterwards (eq. (N7)).
     """
     n = As.shape[1]
     q = Gs.shape[1]

@@ -83,25 +83,42 @@ class Lmi:
     n_p: int
 
 
-def decay_constraints(F, z, P, alpha, soc: bool) -> list:
+def row_scales(F: np.ndarray) -> np.ndarray:
+    """s_k = 1 / ‖F_k‖ (Frobenius over every coefficient of scenario k's LMI): each
+    scenario's constraint multiplied by s_k > 0 (the same feasible set) has coefficients
+    of order one.
+
+    Why: the helical swimmer's output Gram spans four decades over its scenario set
+    (smallest eigenvalue of J̄ᵀΣ⁻¹C from 1.4e-3 to 28 in noise units per mm²); unscaled,
+    Clarabel stopped its second noise solve with "insufficient progress" and the SCS
+    fallback ran for minutes. Clarabel equilibrates rows, but within the bounds 1e-4 to 1e4.
+    """
+    norm = np.sqrt(np.einsum("kija->k", F ** 2))
+    return 1.0 / np.where(norm > 0, norm, 1.0)
+
+
+def decay_constraints(F, z, P, alpha, soc: bool, scale: np.ndarray | None = None) -> list:
     """He(P A_k − Y G_k) + 2αP ⪯ 0 at every scenario k, with ``F[k] @ z`` the vectorised
     He(P A_k − Y G_k) (:func:`lmi_coefficients`).
 
     For n_x = 2 and ``soc`` one vectorised second-order cone for all scenarios
     ([[a, b], [b, c]] ⪯ 0 ⇔ ‖(2b, a − c)‖ ≤ −(a + c)); else one PSD constraint each.
+    ``scale``: s_k > 0 multiplying scenario k's inequality (:func:`row_scales`).
     """
     import cvxpy as cp
 
     n = P.shape[0]
+    s = np.ones(len(F)) if scale is None else np.asarray(scale, float)
     if n == 2 and soc:
-        a = F[:, 0, 0, :] @ z + 2 * alpha * P[0, 0]
-        b = F[:, 0, 1, :] @ z + 2 * alpha * P[0, 1]
-        c = F[:, 1, 1, :] @ z + 2 * alpha * P[1, 1]
+        Fs = F * s[:, None, None, None]
+        a = Fs[:, 0, 0, :] @ z + cp.multiply(2 * s, alpha * P[0, 0])
+        b = Fs[:, 0, 1, :] @ z + cp.multiply(2 * s, alpha * P[0, 1])
+        c = Fs[:, 1, 1, :] @ z + cp.multiply(2 * s, alpha * P[1, 1])
         return [cp.SOC(-(a + c), cp.vstack([2 * b, a - c]), axis=0)]
     out = []
     for k in range(len(F)):
-        Mk = cp.reshape(F[k].reshape(n * n, -1) @ z, (n, n), order="C")
-        out.append((Mk + Mk.T) / 2 + 2 * alpha * P << 0)
+        Mk = cp.reshape((s[k] * F[k]).reshape(n * n, -1) @ z, (n, n), order="C")
+        out.append((Mk + Mk.T) / 2 + (2 * s[k]) * alpha * P << 0)
     return out
 
 
@@ -266,8 +283,10 @@ def build_noise_lmi(A, G, A2, G2, R, structure, alpha, Ts, weights, p_max=1e6) -
     ``R`` has shape (K2, r, q) (q = n for the diagonal structures). The decay LMIs of an
     n_x = 2 problem are one vectorised second-order cone (as in :func:`build_lmi`), the
     H2 LMIs one PSD constraint each: the cutting plane keeps their set (A2, G2) small.
-    P ⪯ p_max I bounds the problem; tr(W P⁻¹) is ``sum(w / p)`` for a diagonal P,
-    tr(W Z) with [[Z, I], [I, P]] ⪰ 0 for a full one.
+    Every scenario's inequality is multiplied by s_k = 1/‖its coefficients‖
+    (:func:`row_scales`; the same feasible set). P ⪯ p_max I bounds the problem;
+    tr(W P⁻¹) is ``sum(w / p)`` for a diagonal P, tr(W Z) with [[Z, I], [I, P]] ⪰ 0 for
+    a full one.
     """
     import cvxpy as cp
 
@@ -290,16 +309,19 @@ def build_noise_lmi(A, G, A2, G2, R, structure, alpha, Ts, weights, p_max=1e6) -
         p, y = z[:n], z[n:]
         cons += [p <= p_max]
         objective = cp.sum(cp.multiply(w, cp.inv_pos(p)))
-    cons += decay_constraints(F, z, P, alpha, soc=True)
+    # every scenario's inequality times s_k = 1 / ‖coefficients‖ (row_scales): the same
+    # feasible set, coefficients of order one whatever the spread of the output Gram
+    cons += decay_constraints(F, z, P, alpha, soc=True, scale=row_scales(F))
+    s2 = row_scales(F2)
+    r = R.shape[1]
     for k in range(len(F2)):
-        Mk = cp.reshape(F2[k].reshape(n * n, -1) @ z, (n, n), order="C")
+        Mk = cp.reshape((s2[k] * F2[k]).reshape(n * n, -1) @ z, (n, n), order="C")
         Mk = (Mk + Mk.T) / 2
         if structure == "full":
-            Bk = Y @ R[k].T
+            Bk = Y @ (s2[k] * R[k].T)
         else:
-            Bk = cp.multiply(cp.reshape(y, (n, 1), order="C"), R[k].T)
-        r = R.shape[1]
-        cons.append(cp.bmat([[Mk, Bk], [Bk.T, -np.eye(r) / Ts]]) << 0)
+            Bk = cp.multiply(cp.reshape(y, (n, 1), order="C"), s2[k] * R[k].T)
+        cons.append(cp.bmat([[Mk, Bk], [Bk.T, -(s2[k] / Ts) * np.eye(r)]]) << 0)
     return NoiseLmi(cp.Problem(cp.Minimize(objective), cons), z, nP)
 
 
