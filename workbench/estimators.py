@@ -320,6 +320,27 @@ def run_estimator(est: EstimatorSet, name: str, plant: PlantRun, z: np.ndarray,
 
 
 # =========================================================================== noise-limited bound
+def mean_norm(cov: np.ndarray) -> np.ndarray:
+    """E‖e‖ for e ~ N(0, cov_k), cov of shape (K, n, n); same unit as sqrt(cov).
+
+    Exact for n ≤ 2 (n = 2: sqrt(2 a / π) · E(1 − b / a) with a ≥ b the eigenvalues and E
+    the complete elliptic integral of the second kind; sqrt(π a / 2) for a = b); for n > 2
+    the mean over 20 000 fixed (seed 0) standard normal draws (relative error ~0.4 %).
+    """
+    from scipy.special import ellipe
+
+    w = np.clip(np.linalg.eigvalsh(np.asarray(cov, float)), 0, None)  # ascending
+    n = w.shape[1]
+    if n == 1:
+        return np.sqrt(2 / np.pi * w[:, 0])
+    if n == 2:
+        a, b = w[:, 1], w[:, 0]
+        m = np.where(a > 0, 1 - b / np.where(a > 0, a, 1), 0.0)
+        return np.sqrt(2 * a / np.pi) * ellipe(m)
+    z2 = np.random.default_rng(0).standard_normal((20000, n)) ** 2
+    return np.sqrt((w[:, None, :] * z2[None]).sum(axis=2)).mean(axis=1)
+
+
 def noise_bound(est: EstimatorSet, plant: PlantRun, noise_var: float,
                 max_points: int = 400) -> dict[str, dict]:
     """The per-axis MAE that the sensor noise alone leaves each estimator, m.
@@ -344,10 +365,14 @@ def noise_bound(est: EstimatorSet, plant: PlantRun, noise_var: float,
     estimator is the mean over up to ``max_points`` samples of the run (LM, observer) or
     from J̄ (EKF).
 
+    ``mae_m`` is the mean Euclidean error E‖e‖ over all states of the same Gaussian
+    (:func:`mean_norm`), what ``Metrics.ss_mae`` measures.
+
     Returns
     -------
     dict
-        estimator -> {"mae_xy_m": [x, y], "n_eff": N_eff (trace ratio to mean C)}.
+        estimator -> {"mae_xy_m": [x, y], "mae_m": E‖e‖, "n_eff": N_eff (trace ratio to
+        mean C)}.
     """
     model, Ts = est.model, est.Ts
     x, u, th = model.x, model.u, model.theta
@@ -366,7 +391,7 @@ def noise_bound(est: EstimatorSet, plant: PlantRun, noise_var: float,
     Cm = C.mean(axis=0)
     c = math.sqrt(2 / math.pi)
     out = {"lm": {"mae_xy_m": (c * np.sqrt(np.diagonal(C, axis1=1, axis2=2))[:, :2]).mean(0),
-                  "n_eff": 1.0}}
+                  "mae_m": float(mean_norm(C).mean()), "n_eff": 1.0}}
     at = plant.xbar[idx].T if est.options.schedule == "reference" else xs
     L = np.array(est.gain.L.map(n)(at, us, plant.theta_obs)).reshape(nx, n, ny).transpose(1, 0, 2)
     lam = np.linalg.eigvals(np.einsum("kiy,kyj->kij", L, H) - F).real.min(axis=1).mean()
@@ -375,9 +400,11 @@ def noise_bound(est: EstimatorSet, plant: PlantRun, noise_var: float,
         P = Ts**2 * LL / (1 - (1 - lam * Ts) ** 2)
         out["observer"] = {
             "mae_xy_m": (c * np.sqrt(np.diagonal(P, axis1=1, axis2=2))[:, :2]).mean(0),
+            "mae_m": float(mean_norm(P).mean()),
             "n_eff": float(np.trace(Cm) / np.trace(P.mean(axis=0))), "rate_per_s": float(lam)}
     else:  # not contracting on average: no steady noise level
-        out["observer"] = {"mae_xy_m": np.full(2, np.nan), "n_eff": float("nan"),
+        out["observer"] = {"mae_xy_m": np.full(2, np.nan), "mae_m": float("nan"),
+                           "n_eff": float("nan"),
                            "rate_per_s": float(lam)}
     Jm = J.mean(axis=0)
     Q = (est.options.ekf_velocity_std * Ts) ** 2 * np.eye(nx)
@@ -393,5 +420,6 @@ def noise_bound(est: EstimatorSet, plant: PlantRun, noise_var: float,
     A = np.eye(nx) - P @ Jm
     S = np.linalg.solve(np.eye(nx * nx) - np.kron(A, A), (P @ Jm @ P).ravel()).reshape(nx, nx)
     out["ekf"] = {"mae_xy_m": c * np.sqrt(np.diag(S))[:2],
+                  "mae_m": float(mean_norm(S[None])[0]),
                   "n_eff": float(np.trace(np.linalg.inv(Jm)) / np.trace(S))}
     return {k: {**v, "mae_xy_m": [float(a) for a in v["mae_xy_m"]]} for k, v in out.items()}

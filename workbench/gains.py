@@ -393,6 +393,9 @@ class GainDesign:
         Certified bound X on the steady-state covariance of the estimation error from the
         sensor noise, SI state units² (E[e eᵀ] ⪯ X along any switching between the checked
         scenarios): the solver's X scaled by the largest noise factor of the numpy checks.
+    tradeoff : workbench.tradeoff.Tradeoff or None
+        The trade-off sweep run beside this design (opt-in: ``workbench gains --tradeoff``,
+        ``[gains.tradeoff]`` of a design config); saved and reported with the design.
     """
 
     structure: str
@@ -421,6 +424,7 @@ class GainDesign:
     objective: str = "rate"
     sensing_period_s: float | None = None
     noise_cov: np.ndarray | None = None
+    tradeoff: object | None = None
 
     @property
     def feasible(self) -> bool:

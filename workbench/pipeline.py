@@ -15,6 +15,7 @@ TOML file (a model package's ``design.toml``, or ``--config``) is validated into
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import subprocess
 import sys
@@ -31,6 +32,7 @@ from . import codegen as cg
 from . import gains as gn
 from . import observability as ob
 from . import simulation as sm
+from . import tradeoff as td
 from .errors import ModelError, ParameterError, SelectionError, WorkbenchError, received
 from .gainlaws import Gain, check_gain
 from .io import read_toml, write_json
@@ -85,12 +87,15 @@ class DesignConfig:
     simulation_gate: SimulationGate = field(default_factory=SimulationGate)
     codegen_check: CodegenCheck = field(default_factory=CodegenCheck)
     source: str = "defaults"
+    #: the opt-in trade-off sweep of the gains stage (``[gains.tradeoff]``; None: off)
+    tradeoff: td.TradeoffOptions | None = None
 
     def to_json(self) -> dict:
         return {
             "source": self.source,
             "observability": to_mapping(self.observability),
-            "gains": to_mapping(self.gains),
+            "gains": {**to_mapping(self.gains), **({} if self.tradeoff is None else {
+                "tradeoff": to_mapping(self.tradeoff)})},
             "simulation": {**to_mapping(self.simulation), **to_mapping(self.simulation_gate)},
             "codegen": {**dict(self.codegen), **to_mapping(self.codegen_check)},
         }
@@ -121,6 +126,10 @@ def parse_config(raw: Mapping, model: Model, source: str = "") -> DesignConfig:
                              table))
 
     sim_entries, gate = split("simulation", SimulationGate)
+    gain_entries = dict(tables["gains"])
+    trade = gain_entries.pop("tradeoff", None)  # [gains.tradeoff]: the opt-in sweep
+    if trade is not None:
+        trade = from_mapping(td.TradeoffOptions, trade, "gains.tradeoff")
     cg_entries, check = split("codegen", CodegenCheck)
     try:
         cg.CodegenOptions.for_model(model, **cg_entries)
@@ -131,10 +140,10 @@ def parse_config(raw: Mapping, model: Model, source: str = "") -> DesignConfig:
                                    "observability"),
         # the noise objective's sampling period: the model's sensing rate unless chosen
         gains=from_mapping(gn.GainOptions, {"sensing_rate_hz": model.sensor.sensing_rate_hz,
-                                            **tables["gains"]}, "gains"),
+                                            **gain_entries}, "gains"),
         simulation=from_mapping(sm.SimulationOptions, sim_entries, "simulation"),
         codegen=cg_entries, simulation_gate=gate, codegen_check=check,
-        source=source or "defaults")
+        source=source or "defaults", tradeoff=trade)
 
 
 def load_config(path: str | Path | None, model: Model) -> DesignConfig:
@@ -206,6 +215,11 @@ def _gains(model, cfg, progress):
                f"{design.alpha:.3g} 1/s")
     if not design.feasible:
         return "failed", f"{verdict}: {design.reason}", summary, design
+    if cfg.tradeoff is not None:  # opt-in: designs and simulates every A of the sweep
+        t = td.sweep(model, cfg.gains, cfg.tradeoff, chosen=design, simulation=cfg.simulation,
+                     progress=progress)
+        design = dataclasses.replace(design, tradeoff=t)
+        verdict += f"; trade-off over {len(t.points)} designs ({t.seconds:.0f} s)"
     return "ok", verdict, summary, design
 
 

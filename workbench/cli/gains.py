@@ -92,17 +92,42 @@ def options_from_args(args, base: GainOptions | None = None) -> GainOptions:
     return dataclasses.replace(base, **{k: v for k, v in flags.items() if _given(raw[k])})
 
 
+def _tradeoff_options(text):
+    """``--tradeoff``: None (off), "config" (the flag alone: design.toml's [gains.tradeoff]
+    or the defaults) or the options with the rates A1,A2,... given."""
+    if text is None:
+        return None
+    from ..tradeoff import TradeoffOptions
+    if text == "config":
+        return "config"
+    from ..errors import ParameterError, received
+    try:
+        alphas = tuple(float(v) for v in text.split(",") if v.strip())
+        return TradeoffOptions(alphas_per_s=alphas)
+    except (ValueError, ParameterError):
+        raise ParameterError(received("--tradeoff", text, "comma-separated decay rates > 0 "
+                                      "in 1/s (e.g. 0.03,0.1,0.3)")) from None
+
+
 def cmd_gains(args) -> int:
     from ..gains import run
     from ..pipeline import load_config
     from ..report.gains import save
 
     options_from_args(args)  # the flags alone, checked before the model is built
+    trade = _tradeoff_options(args.tradeoff)
     model = model_from_args(args)
-    base = load_config(None, model).gains  # the package's design.toml [gains], else defaults
-    options = options_from_args(args, base)
+    config = load_config(None, model)  # the package's design.toml [gains], else defaults
+    options = options_from_args(args, config.gains)
     output = io.OutputDir(args.out, "gains")  # checked before the long run
     design = run(model, options, progress=not args.quiet)
+    if trade is not None and design.feasible:
+        from ..tradeoff import sweep
+        if trade == "config":
+            trade = config.tradeoff
+        design = dataclasses.replace(design, tradeoff=sweep(
+            model, options, trade, chosen=design, simulation=config.simulation,
+            progress=not args.quiet))
     if design.note:
         print(f"workbench gains: {design.note}", file=sys.stderr)
     with output as tmp:
@@ -191,6 +216,12 @@ def add_command(sub) -> None:
     p.add_argument("--seed", type=nonnegative_int, default=_default(DEFAULTS.seed),
                    help="seed of the validation sample and of the first cutting-plane subset "
                         "(default: %(default)s)")
+    p.add_argument("--tradeoff", nargs="?", const="config", default=None, metavar="A,...",
+                   help="also run the trade-off sweep (slow: one noise design per A plus "
+                        "simulations at 10 and 80 uT on the circle and the square): the "
+                        "rates A in 1/s, or the flag alone for design.toml's "
+                        "[gains.tradeoff] (default rates 0.03,0.05,0.1,0.3,1); writes "
+                        "DIR/tradeoff.json and a report section")
     p.add_argument("--no-report", action="store_true", help="skip DIR/report.html")
     add_figures_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")

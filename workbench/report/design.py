@@ -365,6 +365,9 @@ def design_report(result, root: Path, fmt: str = "png", summary=None) -> str:
         body = [f"<p><b>{esc(s.status)}</b>: {esc(s.verdict)}</p>"]
         if s.name in TABLES and s.status != "skipped":
             body.append(TABLES[s.name](s))
+        if s.name == "gains" and getattr(s.result, "tradeoff", None) is not None:
+            from .tradeoff import tradeoff_section
+            body.append(tradeoff_section(s.result.tradeoff, fmt))
         d = root / STAGE_DIRS.get(s.name, "")
         if s.name in STAGE_DIRS and d.is_dir():
             body += _stage_figures(d, s.name)

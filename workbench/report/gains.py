@@ -7,13 +7,14 @@ of :mod:`workbench.io` (``gain.casadi`` for a feasible design, ``gains.json``,
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
 
 from ..gains import GainDesign, ScenarioCheck
-from ..io import write_atomic, write_gain_dir
+from ..io import jsonable, write_atomic, write_gain_dir
 from . import esc, figure_html, html_page, html_table, kv_table, paragraph, section, style
 
 N_WORST = 20
@@ -130,6 +131,9 @@ def figures(design: GainDesign) -> dict[str, Figure]:
         if fig is not None:
             out[f"maps_{tag}"] = fig
     out["alpha_hist"] = _alpha_hist(design)
+    if design.tradeoff is not None:
+        from .tradeoff import tradeoff_figure
+        out["tradeoff"] = tradeoff_figure(design.tradeoff)
     return out
 
 
@@ -297,9 +301,13 @@ def gain_report(design: GainDesign, vector: str = "png") -> str:
         ("timings (s)", design.timings),
     ]), rounds)
 
+    trade = []
+    if design.tradeoff is not None:
+        from .tradeoff import tradeoff_section
+        trade = [tradeoff_section(design.tradeoff, vector)]
     return html_page(f"Gain feasibility: {ident.get('model')} / {design.structure}",
-                     [verdict, model_sec, ineq, scen, cert, maps_sec, *valid, *worst, solver,
-                      verdict],
+                     [verdict, model_sec, ineq, scen, cert, *trade, maps_sec, *valid, *worst,
+                      solver, verdict],
                      subtitle="Observer (13), inequality (15) and a common Lyapunov certificate")
 
 
@@ -309,10 +317,12 @@ def save(design: GainDesign, directory: str | Path, *, report: bool = True,
 
     ``DIR/gain.casadi`` (``casadi.Function`` "L", inputs x, u, theta; written only for a
     feasible design, so that no consumer picks up a gain that fails (15); a stale one is
-    removed), ``DIR/gains.json`` (:meth:`GainDesign.to_json`, written last) and, with
-    ``report``, ``DIR/report.html`` (:func:`gain_report`). Each file is written atomically
-    (:func:`workbench.io.write_gain_dir`). With ``report`` and ``fmt`` svg or pdf, every
-    figure of the report is also written as ``DIR/<stem>.<fmt>`` (:func:`figures`).
+    removed), ``DIR/gains.json`` (:meth:`GainDesign.to_json`, written last), with
+    ``report`` ``DIR/report.html`` (:func:`gain_report`) and, with a trade-off sweep,
+    ``DIR/tradeoff.json`` (:meth:`workbench.tradeoff.Tradeoff.to_json`). Each file is
+    written atomically (:func:`workbench.io.write_gain_dir`). With ``report`` and ``fmt``
+    svg or pdf, every figure of the report is also written as ``DIR/<stem>.<fmt>``
+    (:func:`figures`).
 
     Returns
     -------
@@ -325,6 +335,9 @@ def save(design: GainDesign, directory: str | Path, *, report: bool = True,
         for stem, fig in figures(design).items():
             write_atomic(Path(directory) / f"{stem}.{fmt}",
                          lambda p, fig=fig: style.save_vector(fig, p, fmt))
-    files = {REPORT_FILE: gain_report(design, fmt)} if report else None
+    files = {REPORT_FILE: gain_report(design, fmt)} if report else {}
+    if design.tradeoff is not None:
+        from .tradeoff import FILE
+        files[FILE] = json.dumps(jsonable(design.tradeoff.to_json()), indent=1)
     return write_gain_dir(directory, design.gain_function if design.feasible else None,
                           design.to_json(), files)

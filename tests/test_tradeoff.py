@@ -1,0 +1,132 @@
+"""The trade-off sweep (issue #13 item 2), its report and config hooks, and the noise
+synthesis on a 3-state model."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import workbench as wb
+from workbench import gains as g
+from workbench import pipeline, tradeoff
+from workbench.cli import main
+from workbench.errors import ParameterError
+from workbench.estimators import mean_norm
+from workbench.report import tradeoff as rtd
+from workbench.report.gains import save
+
+COARSE = dict(grid=5, r_points=(4, 4), validation_samples=5000, initial=64, max_add=64)
+
+
+def _model_with_noise(tmp_path: Path, sigma: float):
+    src = Path(wb.load_model("milliroller").definition.params_file).read_text()
+    p = tmp_path / f"params_{sigma:g}.toml"
+    text, n = re.subn(r"(?m)^std = .*$", f"std = {sigma!r}", src)
+    assert n == 1
+    p.write_text(text)
+    return wb.load_model("milliroller", params=p)
+
+
+def test_mean_norm_matches_sampled_gaussians():
+    rng = np.random.default_rng(7)
+    covs = np.array([np.diag([4.0, 1.0]), np.eye(2), [[2.0, 0.5], [0.5, 1.0]],
+                     np.diag([1e-6, 0.0])])
+    z = rng.standard_normal((200_000, 2))
+    for C, m in zip(covs, mean_norm(covs), strict=True):
+        w, V = np.linalg.eigh(C)
+        e = z @ (V * np.sqrt(np.clip(w, 0, None))).T
+        assert m == pytest.approx(np.linalg.norm(e, axis=1).mean(), rel=1e-2)
+    C3 = np.diag([3.0, 1.0, 0.5])[None]
+    e3 = rng.standard_normal((200_000, 3)) * np.sqrt([3.0, 1.0, 0.5])
+    assert mean_norm(C3)[0] == pytest.approx(np.linalg.norm(e3, axis=1).mean(), rel=1e-2)
+
+
+def test_noise_design_gain_does_not_depend_on_a_uniform_noise_scale(tmp_path):
+    # the reason one sweep design serves every noise level: Λ scales with σ², L does not
+    a, b = (g.run(_model_with_noise(tmp_path, s), g.GainOptions(
+        objective="noise", min_alpha_per_s=0.3, validation_factor=1, **{
+            k: v for k, v in COARSE.items() if k != "validation_samples"}))
+        for s in (10e-6, 40e-6))
+    assert a.feasible and b.feasible
+    np.testing.assert_allclose(b.gain, 16 * a.gain, rtol=2e-3)
+    assert b.alpha == pytest.approx(a.alpha, rel=2e-3)
+    assert b.noise_bound_rms == pytest.approx(4 * a.noise_bound_rms, rel=5e-3)
+    assert tradeoff.scaled_bound(a, 40e-6) == pytest.approx(b.noise_bound_rms, rel=5e-3)
+
+
+def test_tradeoff_sweep_orders_designs_and_stays_under_its_bounds(tmp_path):
+    m = wb.load_model("milliroller")
+    go = g.GainOptions(**COARSE)
+    chosen = g.run(m, replace(go, objective="noise", min_alpha_per_s=0.3))
+    to = tradeoff.TradeoffOptions(alphas_per_s=(0.1, 0.3), sigmas_T=(10e-6, 80e-6),
+                                  scenarios=("circle",), duration_s=8.0, seeds=1)
+    t = tradeoff.sweep(m, go, to, chosen=chosen)
+    assert [p["A"] for p in t.points] == [0.1, 0.3]
+    assert t.chosen is t.points[1] and t.points[1]["alpha"] == chosen.alpha
+    lo, hi = t.points
+    for s in to.sigmas_T:
+        # a faster certified rate costs noise: a larger bound (and at 80 µT, where noise
+        # dominates an 8-s run, twice the simulated error; at 10 µT the slower design's
+        # transient is still in the window)
+        assert hi["bound_m"][s] > lo["bound_m"][s]
+        for p in t.points:
+            r = p["runs"][s]["circle"]
+            # the certified RMS bound holds for the simulated mean error (nominal plant;
+            # at 10 µT the A = 0.1 design is still converging in an 8-s run: 30-s runs in
+            # docs/gains.md)
+            if s == 80e-6:
+                assert r["ss_mae_m"] < p["bound_m"][s]
+            # and no estimator beats the noise limit at its own bandwidth by much
+            assert r["ss_mae_m"] > 0.5 * float(t.noise_limited(s, "circle", r["rate_per_s"]))
+        ekf = t.reference[s]["circle"]["ekf"]
+        assert 0 < ekf["rate_per_s"] < 1 / t.sensing_period_s
+    big = [p["runs"][80e-6]["circle"]["ss_mae_m"] for p in t.points]
+    assert big[1] > 1.5 * big[0]
+    # the noise limit grows with σ in proportion
+    assert t.noise_limited(80e-6, "circle", 1.0) == pytest.approx(
+        8 * t.noise_limited(10e-6, "circle", 1.0), rel=0.05)
+    # saved and reported with the design
+    save(replace(chosen, tradeoff=t), tmp_path / "out")
+    html = (tmp_path / "out" / "report.html").read_text()
+    assert "Trade-off: accuracy against certified rate" in html
+    data = (tmp_path / "out" / rtd.FILE).read_text()
+    assert '"chosen": true' in data and '"noise A = 0.1"' in data
+
+
+def test_tradeoff_options_and_config_errors():
+    m = wb.load_model("milliroller")
+    for bad, key in ((dict(alphas_per_s=()), "alphas_per_s"),
+                     (dict(alphas_per_s=(0.1, -1.0)), "alphas_per_s"),
+                     (dict(scenarios=("spiral",)), "scenarios"),
+                     (dict(seeds=0), "seeds"), (dict(duration_s=0.0), "duration_s")):
+        with pytest.raises(ParameterError, match=key):
+            tradeoff.TradeoffOptions(**bad)
+    cfg = pipeline.parse_config({"gains": {"objective": "noise", "min_alpha_per_s": 0.1,
+                                           "tradeoff": {"alphas_per_s": [0.05, 0.1]}}}, m)
+    assert cfg.tradeoff.alphas_per_s == (0.05, 0.1) and cfg.gains.objective == "noise"
+    assert cfg.to_json()["gains"]["tradeoff"]["alphas_per_s"] == [0.05, 0.1]
+    assert pipeline.parse_config({}, m).tradeoff is None
+    with pytest.raises(ParameterError, match="gains.tradeoff.alpha"):
+        pipeline.parse_config({"gains": {"tradeoff": {"alpha": [0.1]}}}, m)
+
+
+def test_cli_tradeoff_bad_rates_exit_2(tmp_path, capsys):
+    assert main(["gains", "--tradeoff", "x,1", "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "--tradeoff" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_noise_synthesis_finishes_on_the_helical_swimmer():
+    # 3 states: one PSD constraint per scenario; before row scaling Clarabel stopped the
+    # second solve with "insufficient progress" and SCS ran for minutes
+    m = wb.load_model("helical")
+    d = g.run(m, g.GainOptions(objective="noise", min_alpha_per_s=0.1, grid=3,
+                               r_points=(4, 3, 4), delta=0.1, validation_factor=1))
+    assert d.solver["converged"]
+    assert all(s["solver"] == "CLARABEL" for s in d.solver["solves"])
+    assert d.design.alpha_local.min() >= 0.1
+    assert d.timings["lmi"] < 60

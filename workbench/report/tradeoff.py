@@ -1,0 +1,113 @@
+"""The trade-off figure and HTML section (:class:`workbench.tradeoff.Tradeoff`).
+
+:func:`tradeoff_figure` draws (a) the certified noise bound and the simulated
+steady-state error against the certified decay rate, (b) the simulated error against
+the observer's own bandwidth with the noise-limited (Cramér–Rao) curve and the EKF's
+point, the chosen design ringed; :func:`tradeoff_section` wraps it with a table for the
+gains and design reports. Lengths in mm at this edge.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..tradeoff import Tradeoff
+from . import figure_html, html_table, paragraph, section, style
+
+MM = 1e3
+MARKERS = {"circle": "o", "square": "s", "sine": "^"}
+FILE = "tradeoff.json"
+
+
+def _colours(sigmas):
+    return {s: c for s, c in zip(sigmas, ("tab:red", "tab:blue", "tab:green", "tab:purple",
+                                          "tab:orange"), strict=False)}
+
+
+@style.styled
+def tradeoff_figure(t: Tradeoff):
+    """Two panels, mm against 1/s on log axes (see the module docstring)."""
+    fig = style.figure(1.0, 4.2)
+    ax1, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    col = _colours(t.options.sigmas_T)
+    ok = [p for p in t.points if "runs" in p]
+    for s in t.options.sigmas_T:
+        c, su = col[s], f"{s * 1e6:g} µT"
+        pts = sorted(ok, key=lambda p: p["alpha"])
+        a = [p["alpha"] for p in pts]
+        ax1.plot(a, [p["bound_m"][s] * MM for p in pts], "--", color=c,
+                 label=f"certified bound (RMS), {su}")
+        for sc in t.options.scenarios:
+            mk = MARKERS.get(sc, "o")
+            ax1.plot(a, [p["runs"][s][sc]["ss_mae_m"] * MM for p in pts], mk, color=c,
+                     mfc="none", label=f"simulated, {sc}, {su}")
+            lam = np.array([p["runs"][s][sc]["rate_per_s"] for p in pts])
+            ax2.plot(lam, [p["runs"][s][sc]["ss_mae_m"] * MM for p in pts], mk, color=c,
+                     mfc="none", label=f"observer, {sc}, {su}")
+            ref = t.reference[s][sc]
+            lo = min([ref["ekf"]["rate_per_s"], *lam]) / 2
+            hi = max([ref["ekf"]["rate_per_s"], *lam]) * 2
+            grid = np.geomspace(lo, hi, 60)
+            ax2.plot(grid, t.noise_limited(s, sc, grid) * MM, "-" if sc == "circle" else ":",
+                     color=c, lw=1, label=f"noise limit (Cramér–Rao), {sc}, {su}")
+            ax2.plot(ref["ekf"]["rate_per_s"], ref["ekf"]["ss_mae_m"] * MM, "x", color=c,
+                     ms=8, mew=2, label=f"EKF, {sc}, {su}")
+    ch = t.chosen
+    if ch is not None and "runs" in ch:
+        for s in t.options.sigmas_T:
+            for sc in t.options.scenarios:
+                r = ch["runs"][s][sc]
+                ax1.plot(ch["alpha"], r["ss_mae_m"] * MM, "o", ms=13, mfc="none", color="k")
+                ax2.plot(r["rate_per_s"], r["ss_mae_m"] * MM, "o", ms=13, mfc="none",
+                         color="k")
+        ax1.plot([], [], "o", ms=13, mfc="none", color="k", label=f"chosen: {ch['label']}")
+    for ax in (ax1, ax2):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.grid(True, which="both", lw=0.3)
+        ax.set_ylabel("steady-state error [mm]")
+    ax1.set_xlabel("certified decay rate α [1/s]")
+    ax2.set_xlabel("observer bandwidth on the run (mean slowest rate) [1/s]")
+    style.title(ax1, "(a) certified bound and simulated mean |e| vs certified α")
+    style.title(ax2, "(b) simulated mean |e| vs bandwidth, with the noise limit and the EKF")
+    style.legend(ax1, ncol=2)
+    style.legend(ax2, ncol=2)
+    return fig
+
+
+def tradeoff_rows(t: Tradeoff) -> list[list]:
+    rows = []
+    for p in t.points:
+        for s in t.options.sigmas_T:
+            for sc in t.options.scenarios:
+                r = p.get("runs", {}).get(s, {}).get(sc)
+                ref = t.reference.get(s, {}).get(sc)
+                rows.append([
+                    p["label"] + (" ★" if p["chosen"] else ""), p["verdict"],
+                    p["alpha"], f"{s * 1e6:g}", sc, p["bound_m"][s] * MM,
+                    None if r is None else r["ss_mae_m"] * MM,
+                    None if r is None else r["rate_per_s"],
+                    None if r is None else
+                    r["ss_mae_m"] / float(t.noise_limited(s, sc, r["rate_per_s"])),
+                    None if r is None or ref is None else r["ss_mae_m"] / ref["ekf"]["ss_mae_m"]])
+    return rows
+
+
+def tradeoff_section(t: Tradeoff, vector: str = "png") -> str:
+    """The report section: the figure, one table row per design × σ × reference."""
+    header = ["design", "verdict", "certified α (1/s)", "σ (µT)", "reference",
+              "certified bound (mm RMS)", "simulated ss mean |e| (mm)",
+              "observer bandwidth (1/s)", "ratio to the noise limit (Cramér–Rao) at that bandwidth",
+              "ratio to the EKF"]
+    o = t.options
+    return section(
+        "Trade-off: accuracy against certified rate",
+        paragraph(f"Noise designs at A = {', '.join(f'{a:g}' for a in o.alphas_per_s)} 1/s, "
+                  f"each simulated on {', '.join(o.scenarios)} for {o.duration_s:g} s, "
+                  f"{o.seeds} seeds, nominal plant, at σ = "
+                  f"{', '.join(f'{s * 1e6:g}' for s in o.sigmas_T)} µT; the bound at each σ "
+                  "is the design's bound scaled by σ / σ_design (the gain is the same). "
+                  f"Data: {FILE}; {t.seconds:.0f} s."),
+        figure_html(tradeoff_figure(t), "trade-off",
+                    links=[f"tradeoff.{vector}"] if vector != "png" else ()),
+        html_table(tradeoff_rows(t), header))

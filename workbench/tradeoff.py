@@ -1,0 +1,252 @@
+"""The accuracy/bandwidth trade-off of the gain design (issue #13, item 2).
+
+A sweep of the decay rate A the ``noise`` objective must certify: per design the
+certified α, the certified steady-state noise bound (docs/gains.md eq. (N7)), and the
+simulated steady-state error on the model's built-in references at each sensor-noise
+level, beside the noise-limited (Cramér–Rao) error at the same bandwidth and the EKF's
+point (:func:`sweep` -> :class:`Tradeoff`; figure and HTML in
+:mod:`workbench.report.tradeoff`).
+
+One design per A serves every noise level: for the ``diagonal-jt`` gain
+L = diag(Λ) J_hᵀ Σ⁻¹ with Σ = σ² I, scaling σ by c scales the optimal Λ by c² and leaves
+L, the certified α and the decay LMI unchanged, while the certified covariance bound
+scales by c² (the noise LMI (N4) is homogeneous: (P, Λ) -> (P / c², c² Λ)). So the
+designs are made once at the model's ``[noise] std`` and the bound is reported at each
+σ as c · bound (:func:`scaled_bound`; ``tests/test_gains.py`` checks the invariance by
+designing at two noise levels).
+
+The noise-limited curve: with J_k = H_kᵀH_k / r the Fisher information of one sample
+(r the noise variance incl. quantisation), an estimator of bandwidth λ averages
+N_eff = (2 − λT_s)/(λT_s) samples, so its error covariance is at best
+C_k λT_s / (2 − λT_s), C_k = J_k⁻¹ (:func:`workbench.estimators.noise_bound`); the curve
+is E‖e‖ of that Gaussian, averaged over the run (:meth:`Tradeoff.noise_limited`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import gains as gn
+from . import simulation as sm
+from .errors import ParameterError, received
+from .estimators import build_estimators, noise_bound
+from .gainlaws import check_gain
+
+
+def _positive_tuple(key: str, v, expected: str) -> tuple:
+    if isinstance(v, str) or not isinstance(v, Sequence) or not v or any(
+            isinstance(a, bool) or not isinstance(a, int | float) or not math.isfinite(a)
+            or a <= 0 for a in v):
+        raise ParameterError(received(key, v, expected))
+    return tuple(float(a) for a in v)
+
+
+@dataclass(frozen=True)
+class TradeoffOptions:
+    """What the trade-off sweep designs and simulates.
+
+    Attributes
+    ----------
+    alphas_per_s : tuple of float
+        Decay rates A the ``noise`` designs certify, 1/s (> 0).
+    sigmas_T : tuple of float
+        Sensor noise std of the simulations, T (> 0).
+    scenarios : tuple of str
+        Built-in references (:data:`workbench.simulation.SCENARIOS`).
+    duration_s : float
+        Simulated time per run, s.
+    seeds : int
+        Noise realisations per run (>= 1).
+    """
+
+    alphas_per_s: tuple[float, ...] = (0.03, 0.05, 0.1, 0.3, 1.0)
+    sigmas_T: tuple[float, ...] = (10e-6, 80e-6)
+    scenarios: tuple[str, ...] = ("circle", "square")
+    duration_s: float = 30.0
+    seeds: int = 2
+
+    def __post_init__(self):
+        object.__setattr__(self, "alphas_per_s", _positive_tuple(
+            "alphas_per_s", self.alphas_per_s, "a non-empty list of rates > 0 in 1/s"))
+        object.__setattr__(self, "sigmas_T", _positive_tuple(
+            "sigmas_T", self.sigmas_T, "a non-empty list of noise stds > 0 in T"))
+        sc = self.scenarios
+        if isinstance(sc, str) or not isinstance(sc, Sequence) or not sc \
+                or any(s not in sm.SCENARIOS for s in sc):
+            raise ParameterError(received("scenarios", sc, "built-in references, one of "
+                                          + ", ".join(sm.SCENARIOS)))
+        object.__setattr__(self, "scenarios", tuple(sc))
+        d = self.duration_s
+        if isinstance(d, bool) or not isinstance(d, int | float) or not (math.isfinite(d)
+                                                                          and d > 0):
+            raise ParameterError(received("duration_s", d, "a duration > 0 in s"))
+        if isinstance(self.seeds, bool) or not isinstance(self.seeds, int) or self.seeds < 1:
+            raise ParameterError(received("seeds", self.seeds, "an integer >= 1"))
+
+
+def scaled_bound(design: gn.GainDesign, sigma: float) -> float:
+    """The design's certified RMS noise bound at sensor noise std ``sigma`` (state units):
+    the bound at the design's σ times σ / σ_design (the bound is linear in σ for a fixed L)."""
+    return design.noise_bound_rms * float(sigma) / float(np.max(design.noise_std))
+
+
+@dataclass(frozen=True)
+class Tradeoff:
+    """The trade-off sweep's designs and runs (SI: m, 1/s, T).
+
+    Attributes
+    ----------
+    points : tuple of dict
+        One per design: ``label``, ``objective``, ``A`` (requested rate, 1/s, None for
+        ``rate``), ``alpha`` (certified, 1/s), ``verdict``, ``gain`` (list), ``chosen``
+        (the design run's own design), ``bound_m`` (σ -> certified RMS bound, m) and
+        ``runs`` (σ -> scenario -> ``ss_mae_m`` simulated steady-state mean ‖e‖ over
+        seeds, ``rate_per_s`` the observer's mean slowest decay rate on the run,
+        ``limit_m`` the noise-limited E‖e‖ at that rate); no ``runs`` when infeasible.
+    reference : dict
+        σ -> scenario -> ``ekf`` {ss_mae_m, rate_per_s (bandwidth 2 / (T_s (N_eff + 1)))},
+        ``per_sample_m`` (E‖e‖ of one sample's Cramér–Rao covariance, mean over the run).
+    sensing_period_s : float
+    options : TradeoffOptions
+    seconds : float
+    """
+
+    points: tuple[dict, ...]
+    reference: dict
+    sensing_period_s: float
+    options: TradeoffOptions
+    seconds: float
+
+    def noise_limited(self, sigma: float, scenario: str, rate) -> np.ndarray:
+        """Noise-limited mean error E‖e‖ at bandwidth ``rate`` (1/s, array), m."""
+        lam = np.asarray(rate, float) * self.sensing_period_s
+        return self.reference[sigma][scenario]["per_sample_m"] * np.sqrt(lam / (2 - lam))
+
+    @property
+    def chosen(self) -> dict | None:
+        return next((p for p in self.points if p["chosen"]), None)
+
+    def to_json(self) -> dict:
+        def key(d):
+            return {f"{s:g}": v for s, v in d.items()}
+        return {
+            "options": dataclasses.asdict(self.options),
+            "sensing_period_s": self.sensing_period_s,
+            "points": [{**p, "bound_m": key(p["bound_m"]),
+                        **({"runs": key(p["runs"])} if "runs" in p else {})}
+                       for p in self.points],
+            "reference": key(self.reference),
+            "seconds": self.seconds,
+            "meaning": "ss_mae_m: simulated steady-state mean |e| (m); limit_m: noise-limited "
+                       "mean |e| at the observer's own rate; bound_m: certified RMS bound",
+        }
+
+
+def sweep(model, gain_options: gn.GainOptions | None = None,
+          options: TradeoffOptions | None = None, *, chosen: gn.GainDesign | None = None,
+          simulation: sm.SimulationOptions | None = None,
+          progress: bool = False) -> Tradeoff:
+    """Design the ``noise`` gain at each A of ``options`` and simulate every design.
+
+    Parameters
+    ----------
+    model : Model
+    gain_options : GainOptions, optional
+        The design choices every sweep design shares (grid, Δ, structure, ...); the
+        objective is set to ``noise`` and ``min_alpha_per_s`` to each A.
+    options : TradeoffOptions, optional
+    chosen : GainDesign, optional
+        The design the run chose (marked; reused when it is the noise design at one of
+        the A, else added as a point).
+    simulation : SimulationOptions, optional
+        Everything else of the runs (estimator options, sensing rate); the scenario,
+        duration, seeds and noise std come from ``options``.
+    progress : bool
+        A progress bar on stderr.
+
+    Returns
+    -------
+    Tradeoff
+    """
+    t0 = time.perf_counter()
+    go = gn.GainOptions() if gain_options is None else gain_options
+    to = TradeoffOptions() if options is None else options
+    base = (sm.SimulationOptions() if simulation is None else simulation)
+    designs = []
+    for a in to.alphas_per_s:
+        if chosen is not None and chosen.objective == "noise" and \
+                math.isclose(chosen.min_alpha, a, rel_tol=1e-9):
+            designs.append((f"noise A = {a:g}", a, chosen, True))
+        else:
+            designs.append((f"noise A = {a:g}", a, None, False))
+    if chosen is not None and not any(c for *_, c in designs):
+        designs.append((f"{chosen.objective} (chosen)",
+                        chosen.min_alpha if chosen.objective == "noise" else None, chosen, True))
+    n_runs = len(designs) * (1 + len(to.sigmas_T) * len(to.scenarios))
+    points, reference = [], {s: {} for s in to.sigmas_T}
+    plants = {}
+    with sm._Bar(progress, n_runs, "trade-off") as bar:
+        for label, a, design, is_chosen in designs:
+            if design is None:
+                design = gn.run(model, dataclasses.replace(go, objective="noise",
+                                                           min_alpha_per_s=a))
+            bar(label)
+            pt = {"label": label, "objective": design.objective, "A": a,
+                  "alpha": design.alpha, "verdict": design.verdict,
+                  "gain": np.asarray(design.gain).tolist(), "chosen": is_chosen,
+                  "bound_m": {s: scaled_bound(design, s) for s in to.sigmas_T}}
+            if not design.feasible:
+                points.append(pt)
+                for _ in range(len(to.sigmas_T) * len(to.scenarios)):
+                    bar("infeasible")
+                continue
+            gain = design.to_gain()
+            sel = check_gain(model, gain)
+            est = None
+            pt["runs"] = {s: {} for s in to.sigmas_T}
+            for sigma in to.sigmas_T:
+                for sc in to.scenarios:
+                    so = dataclasses.replace(base, scenario=sc, duration_s=to.duration_s,
+                                             seeds=to.seeds, noise_std_T=sigma,
+                                             delta=0.0).for_model(sel)
+                    ref = sm.build_reference(sel, so)
+                    if sc not in plants:  # the plant run does not depend on gain or noise
+                        plants[sc] = sm.simulate_plant(sel, ref, ref.xbar[0],
+                                                       sensors=so.sensors,
+                                                       sensing_rate=so.sensing_rate_hz)
+                    plant = plants[sc]
+                    if est is None:
+                        est = build_estimators(sel, gain, plant.Ts, plant.seg_dt.shape[1],
+                                               so.estimator_options)
+                    need_ekf = sc not in reference[sigma]
+                    res = sm.simulate(
+                        sel, ref, gain, x0=ref.xbar[0],
+                        xhat0=sm.planar_state(sel, so.xhat0_m)[0],
+                        estimators=("observer", "ekf") if need_ekf else ("observer",),
+                        seeds=so.seed_list, sensors=so.sensors,
+                        sensing_rate=so.sensing_rate_hz, options=so.estimator_options,
+                        metric_options=so.metric_options, estimator_set=est, plant=plant)
+                    var = so.sensors.noise_std ** 2 + so.sensors.quantum ** 2 / 12
+                    nb = noise_bound(est, res.plant, var)
+                    ss = {k: float(np.nanmean([m.ss_mae for m in v]))
+                          for k, v in res.metrics.items()}
+                    lam = nb["observer"]["rate_per_s"]
+                    if need_ekf:
+                        ne = nb["ekf"]["n_eff"]
+                        reference[sigma][sc] = {
+                            "ekf": {"ss_mae_m": ss["ekf"],
+                                    "rate_per_s": 2.0 / (res.plant.Ts * (ne + 1.0))},
+                            "per_sample_m": nb["lm"]["mae_m"]}
+                    pt["runs"][sigma][sc] = {"ss_mae_m": ss["observer"], "rate_per_s": lam,
+                                             "limit_m": nb["observer"]["mae_m"]}
+                    bar(f"{label} {sc} {sigma * 1e6:g} uT")
+            points.append(pt)
+    Ts = next(iter(plants.values())).Ts if plants else 1.0 / base.for_model(
+        model).sensing_rate_hz
+    return Tradeoff(tuple(points), reference, float(Ts), to, time.perf_counter() - t0)
