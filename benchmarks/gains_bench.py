@@ -19,7 +19,8 @@ default design set (grid 11, r 8 x 8, 17 vertices: 131 648 scenarios, and the de
 
     python benchmarks/gains_bench.py [--grid 7] [--r-points 4,4] [--skip-baseline]
     python benchmarks/gains_bench.py --objectives [--min-alpha 0.1]
-    python benchmarks/gains_bench.py --tradeoff [--sigmas 10e-6,80e-6] [--alphas 0.1,0.3,1.0]
+    python benchmarks/gains_bench.py --tradeoff [--sigmas 10e-6,80e-6] [--alphas 0.03,...]
+        [--figure docs/img/gains_tradeoff.png]
     python benchmarks/gains_bench.py --predict [--min-alpha 0.1]
 """
 
@@ -61,41 +62,39 @@ def objectives(model, min_alpha: float) -> None:
           f"{'met' if ratio < 2 else 'NOT met'}), LMI step {lmi:.2f}x")
 
 
-def tradeoff(sigmas, alphas, rate: bool) -> None:
-    """Designs for each σ (the model's [noise] std set by a parameter file) and A, each
-    simulated on the circle and the square from I.C.2 (30 s, 2 seeds, observer + EKF):
-    one JSON line per design (certified α, Λ, bound, steady-state MAE in mm)."""
+def tradeoff(sigmas, alphas, figure: str | None) -> None:
+    """:func:`workbench.tradeoff.sweep` on the default design sets: one noise design per A
+    (made at the model's 10 µT; the same gain serves every σ), each simulated on the circle
+    and the square from I.C.2 (30 s, 2 seeds, observer + EKF) at each σ; the chosen design
+    is the milli-roller's design.toml one. One JSON line per design and σ, the figure
+    written to ``figure``."""
     import json
-    import re
-    import tempfile
-    from pathlib import Path
 
-    import numpy as np
+    from workbench import pipeline
+    from workbench import tradeoff as td
+    from workbench.report import style
+    from workbench.report.tradeoff import tradeoff_figure, tradeoff_rows
 
-    from workbench import simulation as sim
-
-    src = Path(wb.load_model("milliroller").definition.params_file).read_text()
-    tmp = Path(tempfile.mkdtemp(prefix="gains_tradeoff_"))
-    for sigma in sigmas:
-        p = tmp / f"params_{sigma:g}.toml"
-        p.write_text(re.sub(r"(?m)^std = .*$", f"std = {sigma!r}", src))
-        m = wb.load_model("milliroller", params=p)
-        designs = ([("rate", None)] if rate else []) + [("noise", a) for a in alphas]
-        for obj, a in designs:
-            t0 = time.perf_counter()
-            d = g.run(m, g.GainOptions(objective=obj, min_alpha_per_s=a or 0.01))
-            row = {"sigma_uT": sigma * 1e6, "objective": obj, "A": a, "verdict": d.verdict,
-                   "alpha": d.alpha, "gain": d.gain.tolist(),
-                   "bound_rms_mm": d.noise_bound_rms * 1e3,
-                   "t_design_s": round(time.perf_counter() - t0, 1), "note": d.note}
-            if d.feasible:
-                for sc in ("circle", "square"):
-                    r = sim.run(m, d.to_gain(), sim.SimulationOptions(
-                        scenario=sc, duration_s=30.0, seeds=2, noise_std_T=sigma,
-                        estimators=("observer", "ekf")))
-                    row[sc] = {k: float(np.mean([x.ss_mae * 1e3 for x in v]))
-                               for k, v in r.metrics.items()}
-            print(json.dumps(row), flush=True)
+    m = wb.load_model("milliroller")
+    cfg = pipeline.load_config(None, m)
+    chosen = g.run(m, cfg.gains)
+    t = td.sweep(m, cfg.gains, td.TradeoffOptions(alphas_per_s=tuple(alphas),
+                                                  sigmas_T=tuple(sigmas)),
+                 chosen=chosen, simulation=cfg.simulation, progress=True)
+    head = ["design", "verdict", "alpha", "sigma_uT", "reference", "bound_mm", "ss_mae_mm",
+            "bandwidth_per_s", "ratio_noise_limit", "ratio_ekf"]
+    for row in tradeoff_rows(t):
+        print(json.dumps(dict(zip(head, row, strict=True))), flush=True)
+    for s, by in t.reference.items():
+        for sc, ref in by.items():
+            print(json.dumps({"sigma_uT": s * 1e6, "reference": sc,
+                              "ekf_ss_mae_mm": ref["ekf"]["ss_mae_m"] * 1e3,
+                              "ekf_bandwidth_per_s": ref["ekf"]["rate_per_s"]}))
+    print(f"sweep: {t.seconds:.0f} s")
+    if figure:
+        from pathlib import Path
+        p = Path(figure)
+        style.save(tradeoff_figure(t), p.parent, p.stem)
 
 
 def predict(alpha: float) -> None:
@@ -142,15 +141,16 @@ def main() -> None:
     ap.add_argument("--tradeoff", action="store_true",
                     help="design + simulate the noise designs at --alphas for each --sigmas")
     ap.add_argument("--sigmas", default="10e-6,80e-6", help="sensor noise std, T")
-    ap.add_argument("--alphas", default="0.1,0.3,1.0", help="A of the noise designs, 1/s")
-    ap.add_argument("--no-rate", action="store_true", help="--tradeoff without the rate design")
+    ap.add_argument("--alphas", default="0.03,0.05,0.1,0.3,1.0",
+                    help="A of the noise designs, 1/s")
+    ap.add_argument("--figure", default=None, help="--tradeoff: write the figure here (.png)")
     ap.add_argument("--predict", action="store_true",
                     help="predicted vs simulated convergence time (noise design at --min-alpha)")
     a = ap.parse_args()
     rp = [int(v) for v in a.r_points.split(",")]
     if a.tradeoff:
         tradeoff([float(v) for v in a.sigmas.split(",")], [float(v) for v in a.alphas.split(",")],
-                 not a.no_rate)
+                 a.figure)
         return
     if a.predict:
         predict(a.min_alpha)

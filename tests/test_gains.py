@@ -330,8 +330,10 @@ def test_constant_gain_infeasible_over_full_actuator_turn(roller):
 
 def test_cli_writes_contract(tmp_path):
     out = tmp_path / "g"
+    # the rate objective explicitly: the milli-roller's design.toml chooses the noise design
+    # at 0.1 1/s, which a 2 x 2 (heading, phase) grid cannot certify between its points
     rc = main(["gains", "--grid", "3", "--r-points", "2,2", "--delta", "0.1",
-               "--validation-factor", "2", "--quiet", "--out", str(out)])
+               "--validation-factor", "2", "--objective", "rate", "--quiet", "--out", str(out)])
     assert rc == 0
     meta = json.loads((out / "gains.json").read_text())
     for key in ("structure", "outputs", "alpha", "model", "verdict"):

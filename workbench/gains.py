@@ -848,7 +848,13 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         reason = _infeasible_reason(checks, min_alpha, alpha, a_s / t_scale, status, converged,
                                     structure, gain_bound)
         if not noise_ok:
-            reason += "; the noise bound is not certified at every checked scenario"
+            n_inf = sum(int(np.sum(~np.isfinite(c.noise_factor))) for c in checks)
+            reason += (f"; the noise bound is not certified at {n_inf} of "
+                       f"{sum(c.scenarios.n for c in checks)} checked scenarios: there the "
+                       "sampled error recursion e+ = (I + T_s A_cl) e does not contract in the "
+                       "certificate's norm (the gain's local rate is too high for the sensing "
+                       "period where the outputs are most informative; would help: a higher "
+                       "sensing_rate_hz or a smaller min_alpha_per_s)")
     solver = {
         "solvers": list(solvers),
         "final_status": status,
