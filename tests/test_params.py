@@ -54,7 +54,7 @@ BAD = [
     ("parameters", "delta", 1e-3, ["parameters.delta", "0.001", "0.15 R"]),
     ("parameters", "z_s", 0.150, ["parameters.z_s", "0.15", "roller's plane"]),
     ("parameters", "z_s", 0.01, ["parameters.z_s", "0.01", "inside"]),
-    ("parameters", "k", 1.5, ["parameters.k", "1.5", "<= 1"]),
+    ("parameters", "eps_so", 1.5, ["parameters.eps_so", "1.5", "<= 0.1"]),
     ("parameters", "rho_f", 8000.0, ["parameters.rho_f", "8000.0", "roller"]),
     ("parameters", "etaa", 1.0, ["etaa", "unknown key", "did you mean 'eta'"]),
     ("parameters", "g", KeyError, ["parameters.g", "missing key"]),
@@ -116,7 +116,7 @@ def test_cli_model_show_text_and_json(capsys):
     assert len(d["outputs"]) == 6
     eta = next(p for p in d["parameters"] if p["name"] == "eta")
     assert eta == {**eta, "unit": "Pa*s", "nominal": 1.0}
-    assert d["functions"]["f"]["inputs"] == {"x": [2, 1], "u": [6, 1], "theta": [18, 1]}
+    assert d["functions"]["f"]["inputs"] == {"x": [2, 1], "u": [7, 1], "theta": [18, 1]}
 
 
 @pytest.mark.parametrize("argv,words", [

@@ -520,7 +520,8 @@ def actuation_function(model, options: CodegenOptions) -> ca.Function:
     -------
     casadi.Function
         ``actuate(x[n_x] m, r[n_r], rate rad/s, coil_map[9] T/A row-major, theta)
-        -> (u[n_u], current[n_cmd], status)``, SX.
+        -> (u[n_u], current[n_cmd], status)``, SX. A scenario coordinate with role
+        ``"rate"`` takes ``rate`` (its entry of ``r`` is not read).
     """
     if model.U is None:
         raise ModelError(received("model", model.name, "a model with a feed-forward law U"))
@@ -532,7 +533,10 @@ def actuation_function(model, options: CodegenOptions) -> ca.Function:
     B = ca.reshape(Bv, 3, 3).T  # row-major in C: coil_map[3*i + j] = B_ij
     th = ca.SX.sym("theta", model.n_theta)
     bits = {k: v[0] for k, v in STATUS_BITS["actuate"].items()}
-    u_raw = model.U(x, r, th)
+    ir = model.scenario_index("rate")
+    # a "rate" coordinate of U is the commanded rotation rate: its r entry is ignored
+    r_u = r if ir is None else ca.vertcat(r[:ir], rate, r[ir + 1:])
+    u_raw = model.U(x, r_u, th)
     u_ok = _all(_finite(u_raw))
     u = ca.if_else(u_ok, u_raw, 0)
     law = options.coil_law

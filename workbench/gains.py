@@ -167,7 +167,9 @@ class GainOptions:
         Points per state across the workspace bounds, inclusive, >= 2; None:
         :func:`default_grid` (about 121 positions).
     r_points : tuple of int or None
-        Points per scenario coordinate of U's r over a full turn; None: 8 each.
+        Points per scenario coordinate of U's r over a full turn (or over its operating
+        range, ends included); None: 8 per angle, 2 for a ``"rate"``
+        (:func:`~workbench.sampling.scenario_grid`).
     delta : float
         Relative modelling error of the parameter vertices, 0 <= delta < 1 (0: nominal only).
     vary : tuple of str or None

@@ -45,7 +45,12 @@ class Signal:
     stage depends on its name (see :data:`SCENARIO_ROLES`): ``"heading"`` the in-plane
     direction of motion (rad, from +x toward +y), ``"direction"`` a further direction
     angle (rad), ``"phase"`` the angle the actuator advances by itself at the loop rate
-    (rad), ``None`` any other coordinate (sampled from explicit values).
+    (rad), ``"rate"`` the actuator's rotation rate |Ω| (rad/s; the phase advances at it),
+    ``None`` any other coordinate (sampled from explicit values or its ``range``).
+
+    ``range`` (low, high) is the operating range of a scenario coordinate that is not an
+    angle (SI): the gain design samples it (endpoints included) and the references and the
+    generated runtime check a commanded value against it.
     """
 
     name: str
@@ -54,15 +59,26 @@ class Signal:
     sensor: int | None = None
     component: str | None = None
     role: str | None = None
+    range: tuple[float, float] | None = None
 
     def __post_init__(self):
         if self.role is not None and self.role not in SCENARIO_ROLES:
             raise ModelError(received(f"signal {self.name} role", self.role,
                                       "one of " + ", ".join(SCENARIO_ROLES) + " or None"))
+        if self.range is not None and not (
+                isinstance(self.range, tuple) and len(self.range) == 2
+                and all(isinstance(v, int | float) and math.isfinite(v) for v in self.range)
+                and self.range[0] <= self.range[1]):
+            raise ModelError(received(f"signal {self.name} range", self.range,
+                                      "a tuple (low, high) of finite numbers, low <= high"))
+        if self.role == "rate" and self.range is None:
+            raise ModelError(received(f"signal {self.name} range", None,
+                                      "an operating range (low, high) in rad/s for a "
+                                      "coordinate with role 'rate'"))
 
 
 #: Roles a scenario coordinate may carry (:attr:`Signal.role`).
-SCENARIO_ROLES = ("heading", "direction", "phase")
+SCENARIO_ROLES = ("heading", "direction", "phase", "rate")
 
 
 @dataclass(frozen=True)
@@ -218,12 +234,15 @@ class StructureSpec:
 
 @dataclass(frozen=True)
 class ExtraSpec:
-    """A further function of ``(u, theta)`` a model offers beside ``f`` and ``h``."""
+    """A further function a model offers beside ``f`` and ``h``: of ``(u, theta)``
+    (``state=False``, e.g. the actuator's own field at the sensors) or of
+    ``(x, u, theta)`` (``state=True``, e.g. a diagnostic such as the roller's spin)."""
 
     name: str
     output: str
     unit: str
     description: str
+    state: bool = False
 
 
 @dataclass(frozen=True)
@@ -879,7 +898,8 @@ def build_model(d: ModelDefinition, values: Mapping[str, float], structure: Mapp
     h = CheckedFunction(ca.Function("h", [x, u, theta], [y], ["x", "u", "theta"], ["y"]))
     extras = {"_y_full": ca.Function("y_full", [x, u, theta], [y])}
     for e in d.extras:
-        extras[e.name] = ca.Function(e.name, [u, theta], [out[e.name]], ["u", "theta"], [e.output])
+        args = ([x, u, theta], ["x", "u", "theta"]) if e.state else ([u, theta], ["u", "theta"])
+        extras[e.name] = ca.Function(e.name, args[0], [out[e.name]], args[1], [e.output])
     U = None
     if d.feedforward is not None:
         r = ca.SX.sym("r", len(d.scenario))

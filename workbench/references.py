@@ -8,8 +8,9 @@ plant-reference offset comes from a modelling error; the shape is kept beside it
 (:attr:`Reference.path`, :func:`path_distance`). References are planar paths in the first two
 states; the scenario coordinates are filled by their *role* (:attr:`Signal.role`), never
 by their name: the ``"heading"`` coordinate is the direction of the path, further
-``"direction"`` angles are held at 0, and the ``"phase"`` coordinate (if the model has
-one) advances at the actuator's rotation frequency. Further states sit at the middle of
+``"direction"`` angles are held at 0, the ``"phase"`` coordinate (if the model has
+one) advances at the actuator's rotation frequency, and the ``"rate"`` coordinate (if
+any) holds that rotation rate 2π·frequency (rad/s). Further states sit at the middle of
 their workspace range (:func:`planar_state`).
 """
 
@@ -27,6 +28,10 @@ import numpy as np
 from .errors import ModelError, ParameterError, received
 from .estimators import horizons
 from .model import Model
+
+#: Default actuator rotation frequency |Ω|/2π of the references and simulations, Hz: the
+#: middle of the paper's "0-5 Hz" at which the roller rolls at 3.0 mm/s at the centre.
+FREQUENCY_HZ = 2.0
 
 SCENARIOS: tuple[str, ...] = ("circle", "square", "sine")
 
@@ -73,7 +78,7 @@ def check_scenario(model: Model) -> tuple[int, int | None]:
 
     References are planar paths in the first two states: U needs a ``"heading"``
     coordinate; every other coordinate must be a further ``"direction"`` angle (held at
-    0) or the ``"phase"``.
+    0), the ``"phase"`` or the ``"rate"`` (:func:`rate_index`).
 
     Raises
     ------
@@ -85,26 +90,36 @@ def check_scenario(model: Model) -> tuple[int, int | None]:
         raise ModelError(f"model {model.name}: no feed-forward law U(x, r, theta) to drive it")
     heading = model.scenario_index("heading")
     roles = [s.role for s in model.scenario]
-    others = [s.name for s in model.scenario if s.role not in ("heading", "direction", "phase")]
+    others = [s.name for s in model.scenario
+              if s.role not in ("heading", "direction", "phase", "rate")]
     if model.n_x < 2 or heading is None or others or roles.count("heading") > 1 \
-            or roles.count("phase") > 1:
+            or roles.count("phase") > 1 or roles.count("rate") > 1:
         raise ModelError(received(
             f"model {model.name} scenario coordinate roles",
             {s.name: s.role for s in model.scenario},
-            "one 'heading', any further 'direction' angles and at most one 'phase' "
-            "(Signal.role) for the planar trajectory references"))
+            "one 'heading', any further 'direction' angles, at most one 'phase' and at "
+            "most one 'rate' (Signal.role) for the planar trajectory references"))
     return heading, model.scenario_index("phase")
 
 
-def scenario_coordinates(model: Model, heading, phase) -> np.ndarray:
+def rate_index(model: Model) -> int | None:
+    """Index in r of the coordinate with role ``"rate"`` (rad/s), or None."""
+    return model.scenario_index("rate")
+
+
+def scenario_coordinates(model: Model, heading, phase, frequency: float) -> np.ndarray:
     """Scenario coordinates r (N, n_r) by role: the heading, 0 for further direction
-    angles, the phase (dropped when the model has no phase coordinate), rad."""
+    angles, the phase (dropped when the model has no phase coordinate), rad, and the
+    rotation rate 2π·``frequency`` (rad/s) for a ``"rate"`` coordinate."""
     ih, ip = check_scenario(model)
     heading = np.asarray(heading, float).reshape(-1)
     r = np.zeros((heading.size, len(model.scenario)))
     r[:, ih] = heading
     if ip is not None:
         r[:, ip] = np.broadcast_to(phase, heading.shape)
+    ir = rate_index(model)
+    if ir is not None:
+        r[:, ir] = 2 * np.pi * frequency
     return r
 
 
@@ -146,12 +161,14 @@ def shape_path(kind: str, start: np.ndarray, centre: np.ndarray, size: float) ->
     raise ParameterError(received("scenario", kind, f"one of {', '.join(SCENARIOS)} or a CSV"))
 
 
-def nominal_speed(model: Model, x: np.ndarray, heading: float, theta=None, n: int = 64) -> float:
-    """Phase-averaged speed along ``heading`` of the model under its own feed-forward, m/s."""
+def nominal_speed(model: Model, x: np.ndarray, heading: float, theta=None, n: int = 64,
+                  frequency: float = FREQUENCY_HZ) -> float:
+    """Phase-averaged speed along ``heading`` of the model under its own feed-forward at
+    the actuator frequency ``frequency`` (Hz), m/s."""
     check_scenario(model)
     th = model.theta_nominal if theta is None else np.asarray(theta, float)
     phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    r = scenario_coordinates(model, np.full(n, heading), phi).T
+    r = scenario_coordinates(model, np.full(n, heading), phi, frequency).T
     X = np.tile(planar_state(model, np.asarray(x, float).ravel()[:2]).reshape(-1, 1), (1, n))
     u = model.U.map(n)(X, r, th)
     v = np.array(model.f.map(n)(X, u, th))
@@ -198,7 +215,7 @@ def _clean_path(path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _pursuit_step(model: Model, path: np.ndarray, closed: bool, lookahead: float,
-                  dt: float) -> ca.Function:
+                  dt: float, omega: float) -> ca.Function:
     """One actuation tick of the nominal model steered toward a look-ahead point.
 
     State z = (x̄, σ): the reference state and the arc length of its projection on the
@@ -206,7 +223,7 @@ def _pursuit_step(model: Model, path: np.ndarray, closed: bool, lookahead: float
     input u = U(x̄, r(ψ, φ), θ) is held over the tick and x̄ advances by the same
     explicit midpoint step as the plant (:func:`workbench.simulation.simulate_plant`).
     σ advances by the tangential speed plus a correction toward the projection
-    (rate :data:`PROGRESS_RATE`).
+    (rate :data:`PROGRESS_RATE`). A ``"rate"`` coordinate holds ``omega`` (rad/s).
     """
     path, s = _clean_path(path)
     total = float(s[-1])
@@ -228,6 +245,8 @@ def _pursuit_step(model: Model, path: np.ndarray, closed: bool, lookahead: float
     r[ih] = ca.atan2(d[1], d[0])
     if ip is not None:
         r[ip] = phase
+    if rate_index(model) is not None:
+        r[rate_index(model)] = ca.MX(omega)
     r = ca.vertcat(*r)
     u = model.U(x, r, th)
     x_next = x + dt * model.f(x + dt / 2 * model.f(x, u, th), u, th)
@@ -251,7 +270,8 @@ def follow_path(model: Model, name: str, path: np.ndarray, t: np.ndarray, *, clo
     """The path the *nominal* model follows under its feed-forward, steered along ``path``.
 
     At every actuation tick the heading points from the reference state toward the point
-    ``lookahead`` ahead (along the path) of its projection, the phase is 2π·frequency·t,
+    ``lookahead`` ahead (along the path) of its projection, the phase is 2π·frequency·t
+    (and a ``"rate"`` coordinate 2π·frequency),
     and the reference advances by the model's own f under u = U(x̄, r, θ) (the plant's
     integrator): with the nominal parameters the plant follows x̄ exactly, and every
     plant-reference offset is caused by a modelling error.
@@ -270,7 +290,7 @@ def follow_path(model: Model, name: str, path: np.ndarray, t: np.ndarray, *, clo
         raise ParameterError(received("lookahead", lookahead, "a look-ahead distance > 0 in m"))
     th = model.theta_nominal if theta is None else np.asarray(theta, float)
     dt = float(t[1] - t[0])
-    step = _pursuit_step(model, path, closed, lookahead, dt)
+    step = _pursuit_step(model, path, closed, lookahead, dt, 2 * np.pi * frequency)
     x0 = planar_state(model, path[0])[0]
     z0 = np.concatenate([x0, [0.0]])[:, None]
     phase = (2 * np.pi * frequency * t)[None, :]
@@ -284,7 +304,7 @@ def follow_path(model: Model, name: str, path: np.ndarray, t: np.ndarray, *, clo
 
 def make_reference(model: Model, kind: str, start: Sequence[float], *, duration: float = 60.0,
                    size: float | None = None, lookahead: float = LOOKAHEAD,
-                   frequency: float = 1.0, rate: float = 2000.0) -> Reference:
+                   frequency: float = FREQUENCY_HZ, rate: float = 2000.0) -> Reference:
     """A built-in shape through ``start``, followed by the nominal model (:func:`follow_path`).
 
     Parameters
@@ -328,7 +348,7 @@ def make_reference(model: Model, kind: str, start: Sequence[float], *, duration:
 
 
 def reference_from_csv(model: Model, path: str | Path, *, duration: float | None = None,
-                       frequency: float = 1.0, rate: float = 2000.0,
+                       frequency: float = FREQUENCY_HZ, rate: float = 2000.0,
                        lookahead: float = LOOKAHEAD) -> Reference:
     """A reference from a CSV file with a header naming ``t`` (s), ``x`` and ``y`` (mm).
 

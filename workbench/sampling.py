@@ -148,9 +148,11 @@ def scenario_inputs(model, samples: Mapping[str, int] | Sequence[int] | None = N
     Parameters
     ----------
     samples : mapping name -> count, or counts in the order of ``model.scenario``
-        Angular coordinates (unit rad) are sampled uniformly on [0, 2 pi); for the
-        milli-roller ``{"heading": 4, "phase": 8}`` covers 4 rolling directions and a full
-        actuator turn in 8 phases.
+        Angular coordinates (unit rad) are sampled uniformly on [0, 2 pi), a coordinate
+        with a ``range`` (:attr:`~workbench.model.Signal.range`) uniformly over it,
+        endpoints included (one sample: its middle); for the milli-roller
+        ``{"heading": 4, "phase": 8, "rate": 2}`` covers 4 rolling directions, a full
+        actuator turn in 8 phases and the lowest and highest rotation rate.
     values : mapping name -> explicit values, optional
         Overrides ``samples`` per coordinate (required for non-angular coordinates).
     """
@@ -184,11 +186,16 @@ def scenario_inputs(model, samples: Mapping[str, int] | Sequence[int] | None = N
         else:
             if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
                 raise ParameterError(received(f"samples[{sig.name}]", n, "an integer >= 1"))
-            if sig.unit != "rad":
+            if sig.range is not None:   # an operating range: endpoints included
+                lo, hi = sig.range
+                v = np.array([(lo + hi) / 2]) if n == 1 else np.linspace(lo, hi, n)
+            elif sig.unit == "rad":
+                v = 2 * np.pi * np.arange(n) / n
+            else:
                 raise ParameterError(received(
                     f"samples[{sig.name}]", n,
-                    f"explicit values for a coordinate in {sig.unit} (only rad is swept)"))
-            v = 2 * np.pi * np.arange(n) / n
+                    f"explicit values for a coordinate in {sig.unit} without a range "
+                    "(angles in rad and coordinates with a Signal.range are swept)"))
         axes.append(v)
         parts.append(f"{v.size} {sig.name} ({sig.description}) in "
                      f"[{v.min():.3g}, {v.max():.3g}] {sig.unit}")
@@ -203,10 +210,13 @@ def default_sample_counts(model) -> dict[str, int]:
     """Default samples per scenario coordinate, by :attr:`~workbench.model.Signal.role`.
 
     ``phase`` 8 (a full actuator turn in 45 degree steps); ``heading`` 4, or 8 when the law
-    has no phase (the heading is then what turns the input); ``direction`` and a coordinate
+    has no phase (the heading is then what turns the input); ``rate`` 2 (the ends of its
+    range: below step-out the velocity, and so the error dynamics, is affine in the rate,
+    so a decay certified at both ends holds between them); ``direction`` and a coordinate
     without a role 4; a coordinate the input law U does not depend on 1 (a constant
     coordinate is sampled once, whatever its name or role). For the milli-roller
-    4 headings x 8 phases; for the helical swimmer 4 azimuths x 4 elevations x 8 phases.
+    4 headings x 8 phases x 2 rates; for the helical swimmer 4 azimuths x 4 elevations x
+    8 phases.
     """
     used = _used_coordinates(model)
     has_phase = any(s.role == "phase" and u for s, u in zip(model.scenario, used, strict=True))
@@ -218,6 +228,8 @@ def default_sample_counts(model) -> dict[str, int]:
             counts[s.name] = 8
         elif s.role == "heading":
             counts[s.name] = 4 if has_phase else 8
+        elif s.role == "rate":
+            counts[s.name] = 2
         else:
             counts[s.name] = 4
     return counts
@@ -234,7 +246,8 @@ def _used_coordinates(model) -> list[bool]:
 
 def default_inputs(model) -> InputSet:
     """:func:`default_sample_counts` of the input law if the model has one, else nominal."""
-    if model.U is not None and model.scenario and all(s.unit == "rad" for s in model.scenario):
+    if model.U is not None and model.scenario and all(s.unit == "rad" or s.range is not None
+                                                         for s in model.scenario):
         return scenario_inputs(model, default_sample_counts(model))
     return nominal_inputs(model)
 
@@ -353,7 +366,9 @@ def scenario_grid(model, grid: int | Sequence[int] = 11, r_points: Sequence[int]
         Points per state over ``workspace`` bounds (inclusive); >= 2.
     r_points : sequence of int, optional
         Points per scenario coordinate of U (``model.scenario``), each swept over a
-        full turn [0, 2π) rad; default 8 per coordinate.
+        full turn [0, 2π) rad, or over its operating range (endpoints included) for a
+        coordinate with a :attr:`~workbench.model.Signal.range`; default 8 per angle and
+        2 (the ends) for a ``"rate"``.
     delta : float
         Relative modelling error Δ of the vertices (see :func:`parameter_vertices`).
     vary : sequence of str
@@ -372,7 +387,8 @@ def scenario_grid(model, grid: int | Sequence[int] = 11, r_points: Sequence[int]
     if len(gs) != n_x or any(isinstance(g, bool) or not isinstance(g, int | np.integer) or g < 2
                              for g in gs):
         raise ParameterError(received("grid", grid, f"an integer >= 2 or {n_x} of them"))
-    rp = [8] * n_rc if r_points is None else list(r_points)
+    rp = ([2 if getattr(sig, "role", None) == "rate" else 8 for sig in model.scenario]
+          or [8] * n_rc) if r_points is None else list(r_points)
     if len(rp) != n_rc or any(isinstance(p, bool) or not isinstance(p, int | np.integer) or p < 1
                               for p in rp):
         raise ParameterError(received("r_points", r_points,
@@ -386,16 +402,28 @@ def scenario_grid(model, grid: int | Sequence[int] = 11, r_points: Sequence[int]
                "use a coarser grid, fewer r points or fewer varied parameters")
     axes = tuple(np.linspace(lo, hi, g) for (lo, hi), g in zip(ws, gs, strict=True))
     positions = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, n_x)
-    r_axes = [(np.arange(p) + offset) * 2 * np.pi / p for p in rp]
+    ranges = [getattr(sig, "range", None) for sig in model.scenario] or [None] * n_rc
+    r_axes = [_r_axis(p, offset, rng) for p, rng in zip(rp, ranges, strict=True)]
     r = np.stack(np.meshgrid(*r_axes, indexing="ij"), -1).reshape(-1, n_rc)
     thetas, labels = parameter_vertices(model, vary, delta)
     definition = {
         "grid": gs, "workspace": ws.tolist(), "r_points": rp, "r_offset_steps": offset,
-        "r_names": [s.name for s in model.scenario], "delta": delta, "vary": list(vary),
+        "r_names": [s.name for s in model.scenario], "r_ranges": ranges,
+        "delta": delta, "vary": list(vary),
         "vertices": list(labels), "n_scenarios": len(positions) * len(r) * len(thetas),
     }
     return ScenarioSet(positions, r, thetas, labels, np.asarray(model.theta_nominal, float),
                        axes, definition)
+
+
+def _r_axis(p: int, offset: float, rng) -> np.ndarray:
+    """Values of one scenario coordinate: ``p`` angles over the full turn shifted by
+    ``offset`` steps, or, for a coordinate with an operating range ``rng`` (low, high),
+    ``p`` values over it with the endpoints (one: its middle; the offset is not applied)."""
+    if rng is None:
+        return (np.arange(p) + offset) * 2 * np.pi / p
+    lo, hi = rng
+    return np.array([(lo + hi) / 2]) if p == 1 else np.linspace(lo, hi, p)
 
 
 def refined_scenarios(design: ScenarioSet, factor: int = 2, samples: int | None = None,
@@ -434,9 +462,13 @@ def refined_scenarios(design: ScenarioSet, factor: int = 2, samples: int | None 
                "use a smaller validation factor")
     axes = tuple(np.linspace(a[0], a[-1], g) for a, g in zip(design.axes, gs, strict=True))
     positions = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
-    rp = [p * factor for p in d["r_points"]]
+    ranges = d.get("r_ranges") or [None] * len(d["r_points"])
+    # angles: factor x the points over the turn; a range: the design points and
+    # factor - 1 between each two (design index i -> refined index factor i)
+    rp = [p * factor if rng is None else (p - 1) * factor + 1
+          for p, rng in zip(d["r_points"], ranges, strict=True)]
     off = d.get("r_offset_steps", 0.0) * factor
-    r_axes = [(np.arange(p) + off) * 2 * np.pi / p for p in rp]
+    r_axes = [_r_axis(p, off, rng) for p, rng in zip(rp, ranges, strict=True)]
     r = np.stack(np.meshgrid(*r_axes, indexing="ij"), -1).reshape(-1, len(rp))
     # (x, r) pairs on the design grid: every per-axis index a multiple of factor
     on_p = np.all(np.stack(np.unravel_index(np.arange(len(positions)), gs)) % factor == 0, 0)

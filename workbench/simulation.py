@@ -58,6 +58,7 @@ from .gainlaws import Gain, check_gain, pinv_gain
 from .io import jsonable, read_toml
 from .model import Model, SensorFacts
 from .references import (
+    FREQUENCY_HZ,
     LOOKAHEAD,
     SCENARIOS,
     Reference,
@@ -816,7 +817,7 @@ class SimulationOptions:
     ic_m: tuple[float, ...] | None = None
     xhat0_m: tuple[float, ...] = (0.0, 0.0)
     duration_s: float = 60.0
-    frequency_hz: float = 1.0
+    frequency_hz: float = FREQUENCY_HZ
     lookahead_m: float = LOOKAHEAD
     size_m: float | None = None
     delta: float = 0.0

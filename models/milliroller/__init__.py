@@ -2,8 +2,9 @@
 
 Frame: origin at the actuator magnet's centre, z toward the roller; the roller's
 centre moves in the plane z = z_r on a surface with unit normal N = +z (pointing
-from the surface into the fluid). State x = (p_x, p_y) in m. Inputs u = (m_a, Ω̂):
-the actuator dipole (A·m²) and the unit rotation axis of the actuator magnet.
+from the surface into the fluid). State x = (p_x, p_y) in m. Inputs u = (m_a, Ω̂, |Ω|):
+the actuator dipole (A·m²), the unit rotation axis of the actuator magnet and its
+rotation rate (rad/s).
 Output y: the roller's field at each Hall sensor, eq. (16), sensor-major
 (B_s0_x, B_s0_y, B_s0_z, B_s1_x, ...), sensor index = row·cols + col, col along +x,
 row along +y. Every deviation from the printed equations is in ``docs/model.md``.
@@ -21,6 +22,7 @@ from workbench.magnetics import (
     check_sensors_outside_magnet,
     dipole_field,
     field_map,
+    field_rotation_rate,
     rotating_actuator_input,
     sensor_array_outputs,
     sensor_grid,
@@ -41,7 +43,12 @@ STATES = (
     Signal("p_y", "m", "roller centre, y"),
 )
 
-INPUTS = ACTUATOR_INPUTS
+INPUTS = (*ACTUATOR_INPUTS,
+          Signal("Omega", "rad/s", "actuator rotation rate |Omega| (eq. (19); drives the rolling)"))
+
+#: Operating range of the rotation rate, rad/s: the paper's "frequency range of 0-5 Hz"
+#: from 0.2 Hz (slower rolling is dominated by the magnetic-force drift).
+RATE_RANGE = (2 * float(np.pi) * 0.2, 2 * float(np.pi) * 5.0)
 
 PARAMETERS = (
     ParameterSpec("R", "m", "roller radius", gt=0, source="paper: 5 mm diameter"),
@@ -61,8 +68,8 @@ PARAMETERS = (
     ParameterSpec("rho_f", "kg/m^3", "fluid density", ge=0,
                   source="chosen: PDMS oil of 1 Pa.s (~1000 cSt)"),
     ParameterSpec("g", "m/s^2", "gravitational acceleration", gt=0, source="standard"),
-    ParameterSpec("k", "1", "torque factor of eq. (8), sine of the lag of m behind B",
-                  gt=0, le=1, source="chosen: 0.2, see docs/model.md"),
+    ParameterSpec("eps_so", "1", "smoothing width of the step-out transition (slip factor)",
+                  gt=0, le=0.1, source="chosen: 0.01, see docs/model.md"),
     ParameterSpec("z_r", "m", "height of the roller centre above the magnet centre", gt=0,
                   source="paper: sensors 120 mm above magnet, 30 mm below roller"),
     ParameterSpec("z_s", "m", "height of the sensor plane above the magnet centre", gt=0,
@@ -128,48 +135,84 @@ def equations(ops, x, u, th, structure):
               "smooth unit velocity along the rolling direction")
     F_c = d("F_c", -th["mu_f"] * W * v_hat, "(6)", "contact (friction) force")
 
-    # Magnetic torque (8); contact moment with arm -R N (centre to contact point).
-    T_m = d("T_m", th["k"] * th["m_r"] * B_norm * omega_hat, "(8)", "magnetic torque")
-    T_c = d("T_c", ops.cross(-R * N, F_c), "(7)", "moment of the contact force")
-    F = d("F", F_m_plane + F_c, "(11)", "in-plane non-hydrodynamic force")
-    T = d("T", T_m + T_c, "(11)", "non-hydrodynamic torque")
-
-    # Balances (2) and (7) with the drag of (4) and (9) in vector form:
-    #   F_d = 6πηR (f_t v + f_r R ω×N),  T_d = 8πηR² (T_t N×v + T_r R ω),
-    # linear in q = (v_x, v_y, ω_x, ω_y, ω_z). Rows: x, y force; x, y, z torque.
+    # Synchronous rolling (deviation from (8), docs/model.md "Rolling that obeys its field"):
+    # the roller's dipole follows B, so below step-out the roller turns with the field
+    # direction, ω = s ω_B + c B̂, where ω_B = B × Ḃ / |B|² is the rotation rate of B̂ at p
+    # (Ḃ = B(p, |Ω| Ω̂ × m_a)), c the free spin about B̂ and s ≤ 1 the slip factor. The
+    # magnetic torque m × B ⊥ B is what the balances (2), (7) require:
+    #   force (2):  c_f f_t v + c_f f_r R (ω × N)_xy = -F_xy
+    #   torque (7): c_t T_t N × v + c_t T_r R ω + T_m = -T_c,   T_m · B̂ = 0,
+    # solved in closed form: v is affine in c, and the B̂ row fixes c.
     cf = 6 * pi * th["eta"] * R
     ct = 8 * pi * th["eta"] * R**2
-    A = d("A", ops.vec(
-        ops.vec(cf * f_t, 0, 0, cf * f_r * R, 0).T,
-        ops.vec(0, cf * f_t, -cf * f_r * R, 0, 0).T,
-        ops.vec(0, -ct * T_t, ct * T_r * R, 0, 0).T,
-        ops.vec(ct * T_t, 0, 0, ct * T_r * R, 0).T,
-        ops.vec(0, 0, 0, 0, ct * T_r * R).T,
-    ), "(2),(4),(7),(9)", "drag resistance: F_d, T_d = A q")
-    b = d("b", -ops.vec(F[0], F[1], T[0], T[1], T[2]), "(2),(7)", "balances: A q = b")
-    q = d("q", ops.solve(A, b), "(2),(7)", "velocity and angular velocity")
-    xdot = d("xdot", ops.rows(q, 0, 2), "(12)", "roller velocity")
+    B_hat = B / B_norm
+    omega_B = d("omega_B", field_rotation_rate(ops, p, m_a, u[6] * Omega_hat, th["mu0"]),
+                "(1)", "rotation rate of the field direction at the roller")
+    T_c = d("T_c", ops.cross(-R * N, F_c), "(7)", "moment of the contact force")
+    F = d("F", F_m_plane + F_c, "(11)", "in-plane non-hydrodynamic force")
+
+    def planar(a):
+        return ops.vec(a[0], a[1], 0)
+
+    def rolling(spin):
+        """(v, ω, T_m) for ω = spin·ω_B + c B̂ from the balances (2), (7)."""
+        v0 = -(F + cf * f_r * R * planar(ops.cross(spin * omega_B, N))) / (cf * f_t)
+        v_c = -(f_r * R / f_t) * planar(ops.cross(B_hat, N))
+        c = -(ops.dot(T_c, B_hat) + ct * T_t * ops.dot(ops.cross(N, v0), B_hat)) / (
+            ct * (T_t * ops.dot(ops.cross(N, v_c), B_hat) + T_r * R))
+        v = v0 + c * v_c
+        omega = spin * omega_B + c * B_hat
+        T_m = -T_c - ct * T_t * ops.cross(N, v) - ct * T_r * R * omega
+        return v, omega, T_m
+
+    # Step-out: the torque of full synchronism against the largest, m_r |B| (k = 1). The
+    # lag ψ of the overdamped roller obeys ψ' = ω_s - ω_c sin ψ: locked (sin ψ = k) for
+    # k ≤ 1, else a mean spin ω_s (1 - sqrt(1 - 1/k²)) (slip). s is that law smoothed
+    # over a width eps_so of d = 1 - 1/k² (stable form, s < 1 everywhere, C^∞):
+    #   s = 1 - sqrt(d⁺),  d⁺ = ε² a / (2 (sqrt((a - b)² + ε² a²) + b - a)),
+    #   a = |T_m(s=1)|², b = (m_r |B|)².
+    _, _, T_sync = rolling(1)
+    a = ops.dot(T_sync, T_sync) + (1e-6 * th["m_r"] * B_norm) ** 2
+    b = (th["m_r"] * B_norm) ** 2
+    eps = th["eps_so"]
+    d_pos = eps**2 * a / (2 * (ops.sqrt((a - b) ** 2 + eps**2 * a**2) + b - a))
+    slip = d("s", 1 - ops.sqrt(d_pos), "(8)", "slip factor: 1 synchronous, < 1 past step-out")
+    v, omega, T_m = rolling(slip)
+    omega = d("omega", omega, "(7)", "roller angular velocity")
+    T_m = d("T_m", T_m, "(8)", "magnetic torque the balances require")
+    k = d("k", ops.norm(T_m) / (th["m_r"] * B_norm), "(8)", "torque factor |T_m|/(m_r|B|)")
+    xdot = d("xdot", ops.rows(v, 0, 2), "(12)", "roller velocity")
+
+    # The lag of m behind B that the torque implies (sin ψ = k, m × B = T_m): a plant-side
+    # modelling error (simulate --plant-output y_lag); the observer keeps m ∥ B, eq. (16).
+    m_lag = th["m_r"] * (ops.sqrt(1 - k * k * (1 - 1e-12)) * B_hat
+                         - ops.cross(T_m, B_hat) / (th["m_r"] * B_norm))
 
     rows, cols = structure["sensor_rows"], structure["sensor_cols"]
     grid = sensor_grid(th["pitch_x"], th["pitch_y"], th["z_s"], rows, cols)
-    y, b_act, p_s = [], [], []
+    y, y_lag, b_act, p_s = [], [], [], []
     for i, (sx, sy, sz) in enumerate(grid):
         ps = ops.vec(sx, sy, sz)
         # Only sensor 0 is recorded for display; it stands for every sensor.
         di = d if i == 0 else (lambda name, e, *a, **k: e)
         y.append(di("B_r_s0", dipole(p - ps, m), "(16)", "roller field at sensor 0 (output)"))
+        y_lag.append(dipole(p - ps, m_lag))
         b_act.append(di("B_a_s0", dipole(ps, m_a), "(1)", "actuator field at sensor 0"))
         p_s.append(ps)
     return {
         "xdot": xdot,
         "y": ops.stack(y),
+        "y_lag": ops.stack(y_lag),
+        "omega": omega,
+        "k": k,
         "b_act": ops.stack(b_act),
         "sensor_positions": ops.stack(p_s),
     }
 
 
 def feedforward(ops, x, r, th):
-    """Open-loop input u = U(x̄, r) of eq. (13) and Sec. II-E, r = (heading ψ, phase φ).
+    """Open-loop input u = U(x̄, r) of eq. (13) and Sec. II-E, r = (heading ψ, phase φ,
+    rate |Ω|): the actuator dipole and axis below, and the rotation rate as commanded.
 
     To roll along the in-plane heading d̂ = (cos ψ, sin ψ, 0) the roller must rotate
     about ω̂ = N × d̂ (then v ∥ ω̂ × N = d̂); the actuator rotates about
@@ -180,7 +223,7 @@ def feedforward(ops, x, r, th):
     N = ops.vec(0, 0, 1)
     p = ops.vec(x[0], x[1], th["z_r"])
     omega_hat = ops.cross(N, ops.vec(ops.cos(r[0]), ops.sin(r[0]), 0))
-    return rotating_actuator_input(ops, p, omega_hat, r[1], th["m_a"], N)
+    return ops.vec(rotating_actuator_input(ops, p, omega_hat, r[1], th["m_a"], N), r[2])
 
 
 def check(v, structure):
@@ -229,12 +272,20 @@ def definition() -> ModelDefinition:
         hardware=Hardware(actuator_field="b_act", dipole_inputs=(0, 1, 2), magnet_mass="M_a",
                           magnet_radius="R_a"),
         extras=(ExtraSpec("b_act", "b_act", "T",
-                          "actuator field at every sensor (the pre-calculated map, eq. (1))"),),
+                          "actuator field at every sensor (the pre-calculated map, eq. (1))"),
+                ExtraSpec("omega", "omega", "rad/s", "roller angular velocity", state=True),
+                ExtraSpec("k", "k", "1", "torque factor |T_m|/(m_r|B|), 1 at step-out",
+                          state=True),
+                ExtraSpec("y_lag", "y", "T", "the outputs with the roller's dipole lagging "
+                          "B by the angle its torque implies (sin psi = k): a plant-side "
+                          "modelling error", state=True)),
         feedforward=feedforward,
         scenario=(Signal("heading", "rad", "rolling direction, from +x toward +y",
                          role="heading"),
                   Signal("phase", "rad", "actuator rotation angle exp(phase S(Omega_hat))",
-                         role="phase")),
+                         role="phase"),
+                  Signal("rate", "rad/s", "actuator rotation rate |Omega| = 2 pi f",
+                         role="rate", range=RATE_RANGE)),
         uncertain=("eta", "R", "m_r", "m_a"),
         deviations="docs/model.md",
     )
