@@ -17,7 +17,7 @@ default design set (grid 11, r 8 x 8, 17 vertices: 131 648 scenarios, and the de
 400 000-scenario validation sample): ``rate`` (today's design) and ``noise`` at
 ``--min-alpha`` (issue #13). Target: the noise synthesis in under 2x the rate synthesis.
 
-    python benchmarks/gains_bench.py [--grid 7] [--r-points 4,4] [--skip-baseline]
+    python benchmarks/gains_bench.py [--grid 7] [--r-points 4,4,2] [--skip-baseline]
     python benchmarks/gains_bench.py --objectives [--min-alpha 0.1]
     python benchmarks/gains_bench.py --tradeoff [--sigmas 10e-6,80e-6] [--alphas 0.1,0.3,1.0]
     python benchmarks/gains_bench.py --predict [--min-alpha 0.1]
@@ -132,7 +132,7 @@ def predict(alpha: float) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grid", type=int, default=7)
-    ap.add_argument("--r-points", default="4,4")
+    ap.add_argument("--r-points", default="4,4,2")
     ap.add_argument("--delta", type=float, default=0.2)
     ap.add_argument("--skip-baseline", action="store_true")
     ap.add_argument("--objectives", action="store_true",

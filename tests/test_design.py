@@ -19,7 +19,7 @@ SMALL = """
 grid = 9
 [gains]
 grid = 5
-r_points = [4, 4]
+r_points = [4, 4, 2]
 delta = 0.1
 [simulation]
 scenario = "circle"

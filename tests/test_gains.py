@@ -428,7 +428,7 @@ def test_milliroller_noise_design_is_validated_beats_rate_bound_and_predicts(rol
     m, S, rate = roller
     # run() redesigns with a larger margin when the validation set certifies less than A
     # (on this coarse r grid the default 20 % margin is not enough)
-    d = g.run(m, g.GainOptions(objective="noise", min_alpha_per_s=0.1, grid=5, r_points=(4, 4),
+    d = g.run(m, g.GainOptions(objective="noise", min_alpha_per_s=0.1, grid=5, r_points=(4, 4, 2),
                                validation_samples=20000, seed=3, initial=64, max_add=64))
     assert d.verdict == "feasible", d.reason
     assert "redesigned" in d.note and d.validation.scenarios.n == 20000

@@ -21,13 +21,13 @@ import pytest
 from workbench import io
 from workbench.cli import main
 
-SMALL_GAINS = ["--grid", "5", "--r-points", "4,4", "--validation-samples", "500", "--quiet"]
+SMALL_GAINS = ["--grid", "5", "--r-points", "4,4,2", "--validation-samples", "500", "--quiet"]
 SMALL_DESIGN = """
 [observability]
 grid = 9
 [gains]
 grid = 5
-r_points = [4, 4]
+r_points = [4, 4, 2]
 delta = 0.1
 validation_samples = 500
 [simulation]

@@ -216,7 +216,7 @@ def test_figures_svg_writes_a_valid_svg_for_every_figure(tmp_path, args, expect)
 def test_gains_figures_svg(tmp_path):
     out = tmp_path / "gains"
     r = subprocess.run([sys.executable, "-m", "workbench.cli", "gains", "--grid", "5",
-                        "--r-points", "4,4", "--figures", "svg", "--quiet", "--out", str(out)],
+                        "--r-points", "4,4,2", "--figures", "svg", "--quiet", "--out", str(out)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     html = (out / "report.html").read_text()

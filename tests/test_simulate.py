@@ -77,7 +77,7 @@ def test_euler_discretisation_error_is_bounded_but_not_zero(model, pinv, circle6
 def gain_dir(tmp_path_factory):
     """A small certified design from ``workbench gains``: an infeasible design is a failure."""
     out = tmp_path_factory.mktemp("gain") / "g"
-    rc = main(["gains", "--grid", "5", "--r-points", "4,4", "--quiet", "--no-report",
+    rc = main(["gains", "--grid", "5", "--r-points", "4,4,2", "--quiet", "--no-report",
                "--out", str(out)])
     assert rc == 0, f"workbench gains gave no feasible design (exit {rc})"
     assert (out / "gain.casadi").is_file()

@@ -402,3 +402,59 @@ def reference_from_csv(model: Model, path: str | Path, *, duration: float | None
     t = np.arange(max(int(math.floor(dur * rate)), 2)) / rate
     return follow_path(model, p.stem, pts, t, closed=False, frequency=frequency,
                        lookahead=lookahead)
+
+
+@dataclass(frozen=True)
+class SpeedSweep:
+    """Phase-averaged speed of the nominal model against the actuator frequency.
+
+    Attributes
+    ----------
+    frequencies_hz : (F,)
+    positions : (P, 2) m
+    speed : (P, F) m/s
+        Mean speed along the heading over one actuator turn (:func:`nominal_speed`).
+    drift : (P,) m/s
+        The same at |Ω| = 0: what the forces alone do (magnetic-force pull, friction).
+    step_out_hz : (P,) Hz
+        First frequency at which the rolling part ``speed - drift`` per Hz falls below
+        95 % of its value at the lowest frequency (NaN: not within the sweep).
+    heading : float
+        Rolling direction, rad.
+    """
+
+    frequencies_hz: np.ndarray
+    positions: np.ndarray
+    speed: np.ndarray
+    drift: np.ndarray
+    step_out_hz: np.ndarray
+    heading: float
+
+    def table(self) -> str:
+        """Speeds in mm/s, one row per frequency, one column per position."""
+        head = "f [Hz]  " + "  ".join(f"({p[0] * 1e3:+.0f},{p[1] * 1e3:+.0f}) mm"
+                                      for p in self.positions)
+        rows = [head] + [f"{f:6.2f}  " + "  ".join(f"{v * 1e3:13.2f}" for v in self.speed[:, i])
+                         for i, f in enumerate(self.frequencies_hz)]
+        rows.append("step-out  " + "  ".join(
+            f"{s:11.2f}" if np.isfinite(s) else "        n/a" for s in self.step_out_hz))
+        return "\n".join(rows)
+
+
+def speed_sweep(model: Model, frequencies_hz: Sequence[float], positions: Sequence[Sequence[float]],
+                heading: float = 0.0, theta=None, n: int = 64) -> SpeedSweep:
+    """:func:`nominal_speed` over actuator frequencies at a few positions (m), for a model
+    whose input law has a ``"rate"`` coordinate (the frequency is its speed knob)."""
+    if rate_index(model) is None:
+        raise ModelError(received(f"model {model.name} scenario", [s.name for s in model.scenario],
+                                  "a coordinate with role 'rate' (the actuator rotation rate)"))
+    fr = np.asarray(frequencies_hz, float)
+    if fr.size < 2 or not (np.all(np.isfinite(fr)) and np.all(fr > 0) and np.all(np.diff(fr) > 0)):
+        raise ParameterError(received("frequencies", fr.tolist(), "increasing frequencies > 0 Hz"))
+    pos = np.asarray(positions, float).reshape(-1, 2)
+    speed = np.array([[nominal_speed(model, p, heading, theta, n, f) for f in fr] for p in pos])
+    drift = np.array([nominal_speed(model, p, heading, theta, n, 0.0) for p in pos])
+    per_hz = (speed - drift[:, None]) / fr[None, :]
+    below = per_hz < 0.95 * per_hz[:, :1]
+    step = np.array([fr[np.argmax(b)] if b.any() else np.nan for b in below])
+    return SpeedSweep(fr, pos, speed, drift, step, float(heading))

@@ -104,6 +104,12 @@ class SensorModel:
         actuator's field (laid out like the full output vector); :data:`HARDWARE`
         (default): the one the model declares as ``hardware.actuator_field`` (none if it
         declares none); None: no actuator field.
+    plant_output : str or None
+        Name of a model extra ``(x, u, theta) -> outputs`` (laid out like the full output
+        vector) that the *plant* measures instead of ``h``: a modelling error of the
+        measurement the estimators do not know (milli-roller: ``y_lag``, the roller's
+        dipole lagging B by the angle its torque implies, while the observer keeps m ∥ B
+        as eq. (16)); None: the plant measures ``h``.
     """
 
     noise_std: float = 10e-6
@@ -113,6 +119,7 @@ class SensorModel:
     earth_calibration_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
     map_error: float = 0.0
     actuator_map: str | None = HARDWARE
+    plant_output: str | None = None
 
     def __post_init__(self):
         if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
@@ -384,6 +391,23 @@ def _output_layout(model: Model, vec3: Sequence[float]) -> np.ndarray:
                      for s in model.outputs])
 
 
+def _plant_output(model: Model, name: str | None) -> ca.Function:
+    """``h``, or the model extra ``name`` restricted to the selected outputs."""
+    if name is None:
+        return model.h
+    fn = model.extras.get(name)
+    n_full = len(model.all_outputs)
+    if fn is None or fn.n_in() != 3 or fn.size_out(0) != (n_full, 1):
+        usable = [k for k, f in model.extras.items() if not k.startswith("_") and f.n_in() == 3
+                  and f.size_out(0) == (n_full, 1)]
+        raise ParameterError(received("plant_output", name,
+                                      "a model extra (x, u, theta) -> all outputs: "
+                                      + (", ".join(usable) or "this model has none")))
+    x, u, th = (ca.SX.sym(n, fn.size1_in(i)) for i, n in enumerate(("x", "u", "theta")))
+    y = fn(x, u, th)[list(model.output_index)]
+    return ca.Function("h_plant", [x, u, th], [y], ["x", "u", "theta"], ["y"])
+
+
 def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
                    theta_plant: np.ndarray | None = None, theta_obs: np.ndarray | None = None,
                    sensors: SensorModel = SensorModel(), sensing_rate: float = 940.0
@@ -429,7 +453,7 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
             raise ModelError(received(
                 "plant state", "non-finite within the first two samples",
                 "a plant that stays finite (check f and the feed-forward law U)"))
-    y_r = map_columns(model.h, K, xs, Ua[:, j], thp)                              # (n_y, K)
+    y_r = map_columns(_plant_output(model, sensors.plant_output), K, xs, Ua[:, j], thp)
     b_true = np.zeros_like(y_r)
     amap = sensors.actuator_extra(model)
     if amap is not None:
@@ -619,7 +643,8 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
                     else None, "earth_field_T": list(sensors.earth_field),
                     "earth_calibration_error_T": list(sensors.earth_calibration_error),
                     "map_error": sensors.map_error,
-                    "actuator_map": sensors.actuator_extra(model)},
+                    "actuator_map": sensors.actuator_extra(model),
+                    "plant_output": sensors.plant_output},
         "gain": {"kind": gain.kind, "alpha": gain.alpha, "source": gain.source,
                  "n_outputs": len(gain.outputs)},
         "estimator_options": {"integrator": options.integrator, "schedule": options.schedule,
@@ -796,6 +821,9 @@ class SimulationOptions:
         Earth field (x, y, z) at the sensors and the error of its calibration, T.
     map_error : float
         Relative error of the estimator's actuator map, 1.
+    plant_output : str or None
+        The plant measures this model extra instead of h (see :class:`SensorModel`;
+        milli-roller ``y_lag``: the lag of the roller's dipole behind B), None: h.
     sensing_rate_hz, actuation_rate_hz : float or None
         Sensing/estimation rate and actuation/plant rate, Hz; None: the model's
         (``model.sensor``).
@@ -831,6 +859,7 @@ class SimulationOptions:
     earth_field_T: tuple[float, ...] = (0.0, 20 * UT, -44 * UT)
     earth_calibration_error_T: tuple[float, ...] = (0.0, 0.0, 0.0)
     map_error: float = 0.0
+    plant_output: str | None = None
     sensing_rate_hz: float | None = None
     actuation_rate_hz: float | None = None
     estimators: tuple[str, ...] = ESTIMATORS
@@ -964,7 +993,7 @@ class SimulationOptions:
             saturation=math.inf if self.saturation_T is None else self.saturation_T,
             earth_field=tuple(self.earth_field_T),
             earth_calibration_error=tuple(self.earth_calibration_error_T),
-            map_error=self.map_error)
+            map_error=self.map_error, plant_output=self.plant_output)
 
     @property
     def estimator_options(self) -> EstimatorOptions:

@@ -62,7 +62,7 @@ def _options(args, cls):
     kw = dict(
         scenario=args.scenario, duration_s=args.duration, frequency_hz=args.frequency,
         delta=args.delta, delta_on=args.delta_on, seed0=args.seed0, noise_std_T=args.noise,
-        map_error=args.map_error,
+        map_error=args.map_error, plant_output=args.plant_output,
         sensing_rate_hz=args.sensing_rate, actuation_rate_hz=args.actuation_rate,
         estimators=tuple(args.estimators.split(",")), gain_rate_per_s=args.gain_rate,
         integrator=args.integrator, schedule=args.schedule, lm_iterations=args.lm_iterations,
@@ -198,9 +198,10 @@ def add_command(sub) -> None:
     g.add_argument("--duration", type=float, default=D.duration_s,
                    help="run length, s (default: %(default)g)")
     g.add_argument("--frequency", type=float, default=D.frequency_hz,
-                   help="rate of the scenario coordinate with role 'phase' / 2pi, Hz (the "
-                        "milli-roller's actuator rotation frequency, paper: 0-5; unused by a "
-                        "model without a phase; default %(default)g)")
+                   help="actuator rotation frequency |Omega|/2pi, Hz: the rate of the scenario "
+                        "coordinate with role 'phase' and the value of one with role 'rate' "
+                        "(milli-roller: the speed knob, paper: 0-5 Hz; unused by a model "
+                        "with neither; default %(default)g)")
     g.add_argument("--lookahead", type=float, default=None,
                    help="look-ahead of the reference's steering along the named path, mm "
                         f"(default {D.lookahead_m * 1e3:g}; the reference is the nominal "
@@ -236,6 +237,10 @@ def add_command(sub) -> None:
     s.add_argument("--map-error", type=float, default=D.map_error,
                    help="relative error of the pre-calculated actuator map (0.125 = 0.25 mT at "
                         "2 mT; default %(default)g)")
+    s.add_argument("--plant-output", default=None, metavar="EXTRA",
+                   help="the plant measures this model extra instead of h, a modelling error "
+                        "the estimators do not know (milli-roller: y_lag, the roller's dipole "
+                        "lagging B by the angle its torque implies; default: h)")
     s.add_argument("--sensing-rate", type=float, default=D.sensing_rate_hz,
                    help="sensing/estimation rate, Hz (default: the model's sensing_rate_hz)")
     s.add_argument("--actuation-rate", type=float, default=D.actuation_rate_hz,
