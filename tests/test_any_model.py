@@ -26,7 +26,8 @@ def _rebuild(d, base=None, **params):
 
 # --------------------------------------------------------------------------- item 1
 def test_default_counts_follow_roles_not_positions():
-    assert default_sample_counts(wb.load_model("milliroller")) == {"heading": 4, "phase": 8}
+    assert default_sample_counts(wb.load_model("milliroller")) == {"heading": 4, "phase": 8,
+                                                                  "rate": 2}
     assert default_sample_counts(wb.load_model("helical")) == {
         "azimuth": 4, "elevation": 4, "phase": 8}
     # no phase: the heading is what turns the input, 8 headings (45 degree steps)

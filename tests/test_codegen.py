@@ -210,12 +210,13 @@ def test_actuation_is_feedforward_and_eq19(model, builds):
     Ma, Ra = th[model.parameter_index("M_a")], th[model.parameter_index("R_a")]
     for _ in range(20):
         x = rng.uniform(-0.02, 0.02, 2)
-        r = rng.uniform(0, 2 * np.pi, 2)
+        r = [*rng.uniform(0, 2 * np.pi, 2), -1.0]     # the rate entry of r is not read
         rate = rng.uniform(1, 30)
         B = np.eye(3) * 1e-3 + 1e-4 * rng.standard_normal((3, 3))
         u, cur, st = act(x, r, rate, B.ravel(), th)
         u = np.array(u).ravel()
-        assert np.allclose(u, np.array(model.U(x, r, th)).ravel(), rtol=1e-14, atol=0)
+        assert np.allclose(u, np.array(model.U(x, [*r[:2], rate], th)).ravel(), rtol=1e-14,
+                           atol=0)
         m_a = u[:3]
         # eq. (19) with B_c = B I: I = B^-1 (2/5 M_a R_a^2 |Omega|^2 / |m_a|) m_a/|m_a|
         want = np.linalg.solve(B, 0.4 * Ma * Ra**2 * rate**2 / np.linalg.norm(m_a)

@@ -127,7 +127,7 @@ def test_design_check_reuses_the_design_jacobians(model, structure):
     equal to the check with the gain function itself to rounding (1e-13 relative)."""
     from workbench import sampling
 
-    S = sampling.scenario_grid(model, 4, [4, 4], 0.1, ["eta", "R"])
+    S = sampling.scenario_grid(model, 4, [4, 4, 2], 0.1, ["eta", "R"])
     m = model
     if structure == "diagonal":
         m = model.select(components=g.default_diagonal_outputs(model, S))

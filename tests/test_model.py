@@ -451,9 +451,9 @@ def test_friction_brakes_and_reverses_only_a_creeping_roller(model):
 def test_jacobians_agree_with_sympy_and_finite_differences(model):
     """∂h/∂x three ways: CasADi AD, sympy's exact differentiation of the same equations,
     central differences. ∂f/∂x: AD against central differences of the model and of the
-    independent numpy solve (:func:`reference_rolling`); sympy's diff of the closed-form
-    rolling does not finish in minutes (the nested norms expand without sharing), so the
-    sympy leg of f was run once outside the suite (docs/model.md, "Verification")."""
+    independent numpy solve (:func:`reference_rolling`): sympy's diff of the closed-form
+    rolling did not finish in 25 minutes (the nested norms expand without sharing), so an
+    independent implementation stands in for it (docs/model.md, "Verification")."""
     sm = model.sympy_model()
     Jh_sym = sm["y"][:6, :].jacobian(sm["x"])  # two sensors keep sympy fast
     import sympy as sp

@@ -144,7 +144,7 @@ def test_symbolic_O_matches_finite_differences_milliroller(roller):
     pts = rng.uniform(-0.025, 0.025, size=(6, 2))
     fn = ob.observability_function(roller, 1)
     for x in pts:
-        u = np.array(roller.U(x, rng.uniform(0, 2 * np.pi, 2), th)).ravel()
+        u = np.array(roller.U(x, [*rng.uniform(0, 2 * np.pi, 2), 4 * np.pi], th)).ravel()
         O = numeric_O(fn, x, u, th)
         ref = fd_lie_O(roller, x, u, th, 1)
         for blk in range(2):
@@ -340,7 +340,8 @@ def test_cli_bad_input_one_line_exit_2(tmp_path, capsys, argv, needle):
 
 
 def test_cli_map_and_fig2_write_outputs(tmp_path, capsys):
-    small = ["--grid", "5", "--samples", "phase=2", "--samples", "heading=1", "--quiet"]
+    small = ["--grid", "5", "--samples", "phase=2", "--samples", "heading=1", "--samples",
+             "rate=1", "--quiet"]
     assert main(["observability", "--sensors", "0,5,10", "--scaling", "noise", *small,
                  "--out", str(tmp_path / "a")]) == 0
     data = json.loads((tmp_path / "a" / "observability.json").read_text())
@@ -414,16 +415,18 @@ def test_run_equals_the_map_and_save_writes_its_json(roller, tmp_path):
     from workbench.report.observability import save
 
     m = roller.select(sensors=[5, 10])
-    opts = ob.ObservabilityOptions(grid=4, scaling="noise", samples={"heading": 1, "phase": 2})
+    opts = ob.ObservabilityOptions(grid=4, scaling="noise", samples={"heading": 1, "phase": 2, "rate": 1})
     omap = ob.run(m, opts)
     ref = ob.observability_map(m, grid=4, scaling="noise",
-                               inputs=sampling.scenario_inputs(m, {"heading": 1, "phase": 2}))
+                               inputs=sampling.scenario_inputs(m, {"heading": 1, "phase": 2,
+                                                                     "rate": 1}))
     np.testing.assert_array_equal(omap.condition_mean, ref.condition_mean)
     assert save(omap, tmp_path, figures=False) == [tmp_path / "observability.json"]
     assert json.loads((tmp_path / "observability.json").read_text()) == json.loads(
         json.dumps(ref.to_json(), allow_nan=False))
     sel = sensors.run(roller, sensors.SelectionOptions(grid=3, samples={"heading": 1,
-                                                                         "phase": 1}))
+                                                                         "phase": 1,
+                                                                         "rate": 1}))
     assert sel.identity == roller.identity and sel.inputs.n_samples == 1
     assert [p.name for p in save(sel, tmp_path)] == ["selection.json", "selection.png"]
     with pytest.raises(wb.ParameterError, match="directory"):

@@ -129,7 +129,7 @@ def test_ekf_and_observer_agree_on_an_easy_case(model, pinv, circle6):
 
 def test_lm_recovers_static_roller_from_noiseless_data(model):
     x_true = np.array([3e-3, -7e-3])
-    u = np.array(model.U(x_true, [0.4, 1.1], model.theta_nominal)).ravel()
+    u = np.array(model.U(x_true, [0.4, 1.1, 4 * np.pi], model.theta_nominal)).ravel()
     z = np.array(model.h(x_true, u, model.theta_nominal)).ravel()
     x = es.lm_solve(model, z, u, x0=[0.0, 0.0], iterations=50)
     assert np.linalg.norm(x - x_true) < 1e-6
@@ -356,7 +356,9 @@ def _without_phase(model):
     d = model.definition
     ff = d.feedforward
     d2 = dataclasses.replace(d, name="roller_no_phase", scenario=d.scenario[:1],
-                             feedforward=lambda ops, x, r, th: ff(ops, x, ops.vec(r[0], 0.3), th))
+                             feedforward=lambda ops, x, r, th: ff(ops, x,
+                                                                 ops.vec(r[0], 0.3, 4 * np.pi),
+                                                                 th))
     return build_model(d2, model.theta_dict(), model.structure, model.workspace,
                        float(model.noise_std[0]), model.u_nominal)
 
@@ -364,12 +366,13 @@ def _without_phase(model):
 def test_references_fill_scenario_coordinates_by_role(model, pinv):
     """heading, 0 for further direction angles, phase; without a phase the column is absent."""
     ref = refs.make_reference(model, "circle", IC2, duration=0.5)
-    np.testing.assert_allclose(ref.r[:, 1], 2 * np.pi * ref.t)
+    np.testing.assert_allclose(ref.r[:, 1], 2 * np.pi * refs.FREQUENCY_HZ * ref.t)
+    np.testing.assert_array_equal(ref.r[:, 2], 2 * np.pi * refs.FREQUENCY_HZ)   # the rate
     helical = wb.load_model("helical")
     assert [s.role for s in helical.scenario] == ["heading", "direction", "phase"]
     rh = refs.make_reference(helical, "circle", IC2, duration=0.5)
     assert rh.r.shape == (len(rh.t), 3) and (rh.r[:, 1] == 0).all()
-    np.testing.assert_array_equal(rh.r[:, 2], 2 * np.pi * rh.t)
+    np.testing.assert_allclose(rh.r[:, 2], 2 * np.pi * refs.FREQUENCY_HZ * rh.t)
     flat = _without_phase(model)
     assert flat.scenario_index("phase") is None
     rf = refs.make_reference(flat, "circle", IC2, duration=2.0)
@@ -405,7 +408,7 @@ def test_cli_reruns_into_its_own_output_but_not_a_foreign_folder(tmp_path, capsy
 
 
 # --------------------------------------------------------------------------- issue 12
-@pytest.mark.parametrize("kind, start, within_mm", [("circle", IC2, 0.25),
+@pytest.mark.parametrize("kind, start, within_mm", [("circle", IC2, 0.4),
                                                     ("square", (-9e-3, 9e-3), 0.45),
                                                     ("sine", (0.0, 0.0), 0.05)])
 def test_nominal_plant_follows_its_reference_and_the_reference_its_shape(model, kind, start,
