@@ -20,8 +20,8 @@
  *
  * Array layouts and units (SI):
  *   x      [MILLIROLLER_NX]      state: p_x [m], p_y [m]
- *   u      [MILLIROLLER_NU]      input: m_a_x [A*m^2], m_a_y [A*m^2], m_a_z [A*m^2], Omega_hat_x [1], Omega_hat_y [1], Omega_hat_z [1]
- *   r      [MILLIROLLER_NR]      scenario: heading [rad], phase [rad]
+ *   u      [MILLIROLLER_NU]      input: m_a_x [A*m^2], m_a_y [A*m^2], m_a_z [A*m^2], Omega_hat_x [1], Omega_hat_y [1], Omega_hat_z [1], Omega [rad/s]
+ *   r      [MILLIROLLER_NR]      scenario: heading [rad], phase [rad], rate [rad/s]
  *   y      [MILLIROLLER_NY]      model outputs, actuator map subtracted, T, in the order
  *     B_s0_x, B_s0_y, B_s0_z, B_s1_x, B_s1_y, B_s1_z, B_s2_x, B_s2_y, B_s2_z, B_s3_x, B_s3_y,
  *     B_s3_z, B_s4_x, B_s4_y, B_s4_z, B_s5_x, B_s5_y, B_s5_z, B_s6_x, B_s6_y, B_s6_z, B_s7_x,
@@ -32,7 +32,7 @@
  *                        |counts| >= 31250 is saturated
  *   theta  [MILLIROLLER_NTHETA]  parameters:
  *     R [m], m_r [A*m^2], m_a [A*m^2], R_a [m], M_a [kg], eta [Pa*s], delta [m], mu_f [1],
- *     rho_r [kg/m^3], rho_f [kg/m^3], g [m/s^2], k [1], z_r [m], z_s [m], pitch_x [m],
+ *     rho_r [kg/m^3], rho_f [kg/m^3], g [m/s^2], eps_so [1], z_r [m], z_s [m], pitch_x [m],
  *     pitch_y [m], eps_v [1], mu0 [T*m/A]
  *   current[MILLIROLLER_NCMD]    actuator commands, I_0 [A], I_1 [A], I_2 [A]:
  *     coil currents of eq. (19), A; coil_map[9] T/A, row-major 3x3 (B_c = coil_map I)
@@ -48,10 +48,10 @@ extern "C" {
 #endif
 
 #define MILLIROLLER_NX 2
-#define MILLIROLLER_NU 6
+#define MILLIROLLER_NU 7
 #define MILLIROLLER_NY 48
 #define MILLIROLLER_NTHETA 18
-#define MILLIROLLER_NR 2
+#define MILLIROLLER_NR 3
 #define MILLIROLLER_NCMD 3  /* actuator commands written by write_currents */
 #define MILLIROLLER_PHASE_INDEX 1  /* scenario entry advanced at the rate; -1: none */
 #define MILLIROLLER_LOC_PERIOD_US 1064u
@@ -59,7 +59,7 @@ extern "C" {
 #define MILLIROLLER_SZ_ARG 7
 #define MILLIROLLER_SZ_RES 3
 #define MILLIROLLER_SZ_IW 1
-#define MILLIROLLER_SZ_W 280
+#define MILLIROLLER_SZ_W 260
 
 /* Status bits returned by the generated functions (and the ticks, see below). */
 #define MILLIROLLER_OBS_STEP_NONFINITE 1u  /* the step gave a non-finite state; the previous state is kept */

@@ -6,7 +6,7 @@
 #include <math.h>
 #include <string.h>
 
-static const casadi_real milliroller_theta_nominal[MILLIROLLER_NTHETA] = {0.0025, 0.07, 28.6, 0.019, 0.2155, 1.0, 2.5e-05, 0.01, 7500.0, 970.0, 9.81, 0.2, 0.15, 0.12, 0.007, 0.014, 0.001, 1.25663706127e-06};
+static const casadi_real milliroller_theta_nominal[MILLIROLLER_NTHETA] = {0.0025, 0.07, 28.6, 0.019, 0.2155, 1.0, 2.5e-05, 0.01, 7500.0, 970.0, 9.81, 0.01, 0.15, 0.12, 0.007, 0.014, 0.001, 1.25663706127e-06};
 static const casadi_real milliroller_x_init[MILLIROLLER_NX] = {0.0, 0.0};
 static const casadi_real milliroller_coil_map_default[9] = {0.001, 0.0, 0.0, 0.0, 0.001, 0.0, 0.0, 0.0, 0.001};
 
