@@ -117,7 +117,7 @@ CASES = [
                                                                "12000"]),
     ("observability-samples", ["observability", "--samples", "phase=1000000000", "--out",
                                "{h}/prev_observability"], ["samples", "at most", "phase"]),
-    ("gains-r-points", ["gains", "--r-points", "100000,100000", "--out", "{h}/prev_gains"],
+    ("gains-r-points", ["gains", "--r-points", "100000,100000,2", "--out", "{h}/prev_gains"],
      ["r_points", "at most", "needs about"]),
     ("gains-validation-factor", ["gains", "--validation-factor", "1000", "--out",
                                  "{h}/prev_gains"], ["validation_factor", "at most"]),

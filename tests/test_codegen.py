@@ -198,7 +198,7 @@ def test_singular_inputs_give_defined_results_and_flags(model, builds):
     assert int(st) & bits["preprocess"]["SATURATED"][0]
     # singular coil map: zero currents and a flag
     act = fns["actuate"]
-    _, cur, st = act(xb, [0.2, 0.3], 10.0, np.zeros(9), th)
+    _, cur, st = act(xb, [0.2, 0.3, 0.0], 10.0, np.zeros(9), th)
     assert np.all(np.array(cur) == 0) and int(st) & bits["actuate"]["SINGULAR_COIL_MAP"][0]
 
 
@@ -625,7 +625,7 @@ def test_runtime_earth_field_calibration(model, builds):
         (np.array(b_act(loop.get("u_bar", model.n_u), th)).ravel() + earth) / lsb
     ).astype(np.int16)
     loop.init([0.0, 0.0])
-    loop.hw_set_command(None, loop.arr([0.3, 0.0]), loop.rt(2 * np.pi * 3))
+    loop.hw_set_command(None, loop.arr([0.3, 0.0, 0.0]), loop.rt(2 * np.pi * 3))
     for k in range(200):
         loop.t_us = 500 * k
         loop.hw_actuation_tick()
@@ -649,7 +649,7 @@ def test_every_degraded_actuation_sets_a_status_bit(model, builds):
     bits = code.manifest["functions"]["actuate"]["status_bits"]
     act = ca.external(code.prefix + "actuate", str(lib))
     th = model.theta_nominal.copy()
-    x, r, cmap = [0.0, 0.0], [0.3, 0.0], list(code.manifest["options"]["coil_map"])
+    x, r, cmap = [0.0, 0.0], [0.3, 0.0, 0.0], list(code.manifest["options"]["coil_map"])
     _, cur, st = act(x, r, 2 * np.pi * 3, cmap, th)
     assert int(st) == 0 and np.all(np.isfinite(np.array(cur))) and np.any(np.array(cur) != 0)
     rate_max = code.manifest["options"]["rate_max"]
@@ -674,7 +674,7 @@ def test_set_command_rejects_out_of_range_rates(model, builds):
     loop._fn("hw_set_command").restype = ctypes.c_uint32
     loop.init([0.0, 0.0])
     good = 2 * np.pi * 3
-    assert loop.hw_set_command(None, loop.arr([0.3, 0.0]), loop.rt(good)) == 0
+    assert loop.hw_set_command(None, loop.arr([0.3, 0.0, 0.0]), loop.rt(good)) == 0
     loop.t_us = 500
     assert loop.hw_actuation_tick() & 0xFF == 0   # actuate's own bits (first tick: DT_NOMINAL)
     before = loop.get("current", 3)

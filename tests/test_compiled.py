@@ -166,7 +166,7 @@ def test_batch_is_map_bit_for_bit_with_sparse_outputs_and_constants(cache, model
     # the scenario evaluation and the column map, compiled vs interpreted
     from workbench import sampling
 
-    S = sampling.scenario_grid(model, 3, [2, 2], 0.1, ["eta"])
+    S = sampling.scenario_grid(model, 3, [2, 2, 2], 0.1, ["eta"])
     design = g._design_function(model, "diagonal-jt")
     a = sampling.evaluate_scenarios(design, S)
     cm.set_enabled(False)
