@@ -686,5 +686,5 @@ def test_set_command_rejects_out_of_range_rates(model, builds):
         assert st & 0xFF == 0, (rate, st)     # the kept rate: a sound actuation
         assert np.all(np.isfinite(loop.get("current", 3)))
         assert np.linalg.norm(loop.get("current", 3)) == pytest.approx(np.linalg.norm(before))
-    assert loop.hw_set_command(loop.arr([np.nan, 0.0]), loop.arr([np.inf, 0.0]),
+    assert loop.hw_set_command(loop.arr([np.nan, 0.0]), loop.arr([np.inf, 0.0, 0.0]),
                                loop.rt(good)) == 1 | 2
