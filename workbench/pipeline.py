@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import augment as ag
 from . import codegen as cg
 from . import gains as gn
 from . import observability as ob
@@ -40,6 +41,8 @@ from .options import from_mapping, to_mapping
 STAGES = ("model", "observability", "gains", "simulation", "codegen")
 #: Tables of a design config, in pipeline order.
 TABLES = ("observability", "gains", "simulation", "codegen")
+#: Top-level keys of a design config (before the tables): the model transform.
+TOP_KEYS = ("augment", "augment_spread")
 #: Errors that are the user's input, not a stage's verdict: raised, never reported.
 INPUT_ERRORS = (ParameterError, ModelError, SelectionError)
 
@@ -75,7 +78,9 @@ class DesignConfig:
 
     ``codegen`` holds the code-generation choices (real type, integrator, ...); the
     hardware facts (actuator map, coil law, phase coordinate) come from the model
-    (:meth:`workbench.codegen.CodegenOptions.for_model`).
+    (:meth:`workbench.codegen.CodegenOptions.for_model`). ``augment`` names parameters
+    that every stage estimates as constant states (:func:`workbench.augment.augment`,
+    workspace nominal · [1 ∓ ``augment_spread``]); :func:`run_design` applies it.
     """
 
     observability: ob.ObservabilityOptions = field(default_factory=ob.ObservabilityOptions)
@@ -85,10 +90,13 @@ class DesignConfig:
     simulation_gate: SimulationGate = field(default_factory=SimulationGate)
     codegen_check: CodegenCheck = field(default_factory=CodegenCheck)
     source: str = "defaults"
+    augment: tuple[str, ...] = ()
+    augment_spread: float = ag.DEFAULT_SPREAD
 
     def to_json(self) -> dict:
         return {
             "source": self.source,
+            "augment": list(self.augment), "augment_spread": self.augment_spread,
             "observability": to_mapping(self.observability),
             "gains": to_mapping(self.gains),
             "simulation": {**to_mapping(self.simulation), **to_mapping(self.simulation_gate)},
@@ -106,8 +114,12 @@ def parse_config(raw: Mapping, model: Model, source: str = "") -> DesignConfig:
         ``table.key``.
     """
     for table in raw:
-        if table not in TABLES:
-            raise _unknown(table, list(TABLES), "")
+        if table not in TABLES + TOP_KEYS:
+            raise _unknown(table, list(TABLES + TOP_KEYS), "")
+    names = ag.parse_names(raw.get("augment", ()), "augment")
+    spread = raw.get("augment_spread", ag.DEFAULT_SPREAD)
+    if names or "augment_spread" in raw:   # names and ranges checked now, before any work
+        model = augmented_for(model, names, spread)
     tables = {t: raw.get(t, {}) for t in TABLES}
     for t, entries in tables.items():
         if not isinstance(entries, Mapping):
@@ -134,7 +146,18 @@ def parse_config(raw: Mapping, model: Model, source: str = "") -> DesignConfig:
                                             **tables["gains"]}, "gains"),
         simulation=from_mapping(sm.SimulationOptions, sim_entries, "simulation"),
         codegen=cg_entries, simulation_gate=gate, codegen_check=check,
-        source=source or "defaults")
+        source=source or "defaults", augment=names, augment_spread=float(spread))
+
+
+def augmented_for(model: Model, names, spread: float = ag.DEFAULT_SPREAD) -> Model:
+    """``model`` with the parameters ``names`` as states; those it already estimates as
+    states (``--augment``) are kept, so a config and the command line may both name them."""
+    done = model.augmented if ag.is_augmented(model) else ()
+    todo = tuple(n for n in ag.parse_names(names, "augment") if n not in done)
+    if not todo:
+        ag.check_spread(spread)
+        return model
+    return ag.augment(model, todo, spread=spread)
 
 
 def load_config(path: str | Path | None, model: Model) -> DesignConfig:
@@ -316,6 +339,7 @@ def run_design(model: Model, config: DesignConfig | None = None, *,
         raise ParameterError(received("model", type(model).__name__,
                                       "a Model (workbench.load_model(...))"))
     cfg = config if config is not None else load_config(None, model)
+    model = augmented_for(model, cfg.augment, cfg.augment_spread)
     say = progress if callable(progress) else (
         (lambda text: print(text, file=sys.stderr, flush=True)) if progress else
         (lambda text: None))

@@ -43,6 +43,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
+from . import augment as ag
 from .errors import ModelError, ParameterError, check_cost, received
 from .estimators import (
     ESTIMATORS,
@@ -392,7 +393,15 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
     The input u_j = U(x̄_j, r_j, θ_plant) is held over each actuation tick; the plant
     ẋ = f(x, u, θ_plant) is integrated with one midpoint (RK2) step per tick, and to
     each sensing instant with a partial step from the last tick.
+
+    For an augmented model (:mod:`workbench.augment`) the plant is its base model with
+    ``theta_plant`` (the base model's full θ, default nominal): the augmented states' true
+    values are the plant's parameters, and ū is the augmented model's U at x̄ and
+    ``theta_obs``.
     """
+    if ag.is_augmented(model):
+        return _augmented_plant(model, reference, x0, theta_plant, theta_obs, sensors,
+                                sensing_rate)
     check_scenario(model)
     if not (math.isfinite(sensing_rate) and sensing_rate > 0):
         raise ParameterError(received("sensing rate", sensing_rate, "a rate > 0 in Hz"))
@@ -457,6 +466,31 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
         y_clean=(y_r + b_true + earth).T, b_sub=((1 + sensors.map_error) * b_true + cal).T,
         seg_u=seg_u, seg_dt=seg_dt, x_act=x_act.T, theta_plant=thp, theta_obs=tho,
         sensing_rate=float(sensing_rate), reference=reference, left_workspace=left)
+
+
+def _augmented_plant(model, reference, x0, theta_plant, theta_obs, sensors, sensing_rate):
+    """:func:`simulate_plant` of an augmented model: the base model is the plant."""
+    base = ag.plant_model(model)
+    nb = base.n_x
+    xbar = np.asarray(reference.xbar, float)
+    tho = model.theta_nominal if theta_obs is None else np.asarray(theta_obs, float)
+    thp = base.theta_nominal if theta_plant is None else np.asarray(theta_plant, float)
+    if thp.size != base.n_theta:
+        raise ParameterError(received("theta_plant", thp.tolist(), f"{base.n_theta} values: "
+                                      "the true (un-augmented) model's parameters"))
+    x0 = np.asarray(x0, float).ravel()
+    if x0.size not in (nb, model.n_x):
+        raise ParameterError(received("x0", x0.tolist(), f"{nb} or {model.n_x} numbers (SI)"))
+    # the observer's parameter belief is the reference's augmented part (constant, θ̇ = 0)
+    tho_base = ag.base_theta(model, tho, xbar[0])
+    run = simulate_plant(base, dataclasses.replace(reference, xbar=xbar[:, :nb]), x0[:nb],
+                         theta_plant=thp, theta_obs=tho_base, sensors=sensors,
+                         sensing_rate=sensing_rate)
+    K = len(run.t)
+    lift = np.broadcast_to(xbar[0, nb:], (K, model.n_x - nb))
+    return dataclasses.replace(
+        run, x=ag.true_state(model, run.x, thp), xbar=np.hstack([run.xbar, lift]),
+        x_act=ag.true_state(model, run.x_act, thp), theta_obs=tho, reference=reference)
 
 
 def measure(plant: PlantRun, sensors: SensorModel, seed: int) -> np.ndarray:
@@ -586,7 +620,7 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
     if not seeds:
         raise ParameterError(received("seeds", seeds, "at least one seed"))
     tho = model.theta_nominal
-    thp = perturbed_theta(model, delta, delta_params)
+    thp = perturbed_theta(ag.plant_model(model), delta, delta_params)
     if plant is None:
         plant = simulate_plant(model, reference, x0, theta_plant=thp, theta_obs=tho,
                                sensors=sensors, sensing_rate=sensing_rate)
@@ -594,6 +628,9 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
                                             options)
     xh0 = model.workspace.mean(axis=1) if xhat0 is None else np.asarray(xhat0, float)
     var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
+    # the metrics are the true model's states; an augmented parameter's error is reported
+    # on its own (config["augmented"]), in its unit
+    nm = ag.plant_model(model).n_x
     estimates = {n: [] for n in names}
     metrics = {n: [] for n in names}
     for s in seeds:
@@ -601,8 +638,8 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
         for n in names:
             X = run_estimator(est, n, plant, z, xh0, var)
             estimates[n].append(X)
-            metrics[n].append(error_metrics(plant.x, X, plant.sensing_rate, metric_options,
-                                            model.workspace))
+            metrics[n].append(error_metrics(plant.x[:, :nm], X[:, :nm], plant.sensing_rate,
+                                            metric_options, model.workspace[:nm]))
             if progress is not None:
                 progress(f"seed {s} {n}")
     config = {
@@ -629,8 +666,32 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
                            "window_s": metric_options.window,
                            "min_hold_fraction": metric_options.min_hold},
     }
-    return SimulationResult(plant, {k: np.array(v) for k, v in estimates.items()}, metrics,
-                            seeds, config)
+    estimates = {k: np.array(v) for k, v in estimates.items()}
+    if ag.is_augmented(model):
+        config["augmented"] = parameter_estimates(model, plant, estimates, metrics)
+    return SimulationResult(plant, estimates, metrics, seeds, config)
+
+
+def parameter_estimates(model: Model, plant: PlantRun, estimates: Mapping[str, np.ndarray],
+                        metrics: Mapping[str, Sequence[Metrics]]) -> dict:
+    """The augmented parameters' true values and estimates (their SI units): for each
+    estimator the mean over seeds of the estimate averaged after the position converged
+    (over the final second when it did not), and its error relative to the truth."""
+    nb, K = model.n_base, len(plant.t)
+    truth = plant.x[0, nb:]
+    last = max(int(round(plant.sensing_rate)), 1)
+    out = {"names": list(model.augmented),
+           "units": [s.unit for s in model.states[nb:]],
+           "nominal": plant.xbar[0, nb:].tolist(), "true": truth.tolist(), "estimators": {}}
+    for name, X in estimates.items():
+        means = []
+        for X_s, m in zip(X, metrics[name], strict=True):
+            k0 = int(round(m.convergence_s * plant.sensing_rate)) if m.converged else K - last
+            means.append(np.nanmean(X_s[k0:, nb:], axis=0))
+        est = np.mean(means, axis=0)
+        out["estimators"][name] = {"estimate": est.tolist(),
+                                   "relative_error": ((est - truth) / truth).tolist()}
+    return jsonable(out)
 
 
 # =========================================================================== region of attraction
@@ -695,9 +756,10 @@ def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
     names = check_estimators(estimators)
     if not (isinstance(n, int) and n >= 2):
         raise ParameterError(received("grid points", n, "an integer >= 2"))
-    thp = perturbed_theta(model, delta, delta_params)
+    thp = perturbed_theta(ag.plant_model(model), delta, delta_params)
     plant = simulate_plant(model, reference, x0, theta_plant=thp, sensors=sensors,
                            sensing_rate=sensing_rate)
+    nm = ag.plant_model(model).n_x
     est = build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1], options)
     z = measure(plant, sensors, seed)
     g = np.linspace(-extent, extent, n)
@@ -710,7 +772,7 @@ def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
     K = len(plant.t)
     for name in names:
         X = run_estimator(est, name, plant, z, starts, var)             # (G, K, n_x)
-        en = np.linalg.norm(X - plant.x[None], axis=2)                   # (G, K)
+        en = np.linalg.norm(X[..., :nm] - plant.x[None, :, :nm], axis=2)  # (G, K)
         fin[name] = en[:, -last:].mean(axis=1).reshape(n, n)
         conv[name] = fin[name] < threshold
         k = convergence_index(en, plant.sensing_rate, MetricOptions(threshold, 0.5))
@@ -982,9 +1044,10 @@ class SimulationOptions:
 
     def delta_params_for(self, model: Model) -> list[str]:
         """``delta_params`` (or the model's uncertain parameters) on the side ``delta_on``."""
-        names = list(model.definition.uncertain if self.delta_params is None
+        plant = ag.plant_model(model)   # an augmented model's error is its true model's
+        names = list(plant.definition.uncertain if self.delta_params is None
                      else self.delta_params)
-        return delta_params_on(model, names, self.delta_on)
+        return delta_params_on(plant, names, self.delta_on)
 
 
 @dataclass(frozen=True)
@@ -1343,7 +1406,7 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
         for c in cases:
             ic = tuple(c["ic"])
             side = c.get("delta_on", "all")
-            cparams = delta_params_on(model, dparams, side)
+            cparams = delta_params_on(ag.plant_model(model), dparams, side)
             key = (c["scenario"], ic, c["noise"], c["delta"], side)
             ests = names if c.get("all_estimators") else ("observer",)
             pkey = (c["scenario"], ic, c["delta"], side)
@@ -1352,7 +1415,7 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
                                      frequency=options.frequency_hz,
                                      lookahead=options.lookahead_m,
                                      rate=options.actuation_rate_hz)
-                thp = perturbed_theta(model, c["delta"], cparams)
+                thp = perturbed_theta(ag.plant_model(model), c["delta"], cparams)
                 plants[pkey] = simulate_plant(model, ref, ref.xbar[0], theta_plant=thp,
                                               sensors=sensors0,
                                               sensing_rate=options.sensing_rate_hz)

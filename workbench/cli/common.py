@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..augment import DEFAULT_SPREAD, augment
 from ..errors import ParameterError, SelectionError, received
 from ..model import load_model
 
@@ -18,6 +19,12 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
                    help="parameter file (TOML) replacing the model's own")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one parameter, SI units (repeatable), e.g. --set eta=0.9")
+    p.add_argument("--augment", default=None, metavar="NAME[,NAME]",
+                   help="estimate these parameters as constant states (theta_dot = 0), e.g. "
+                        "--augment m_r; each state's workspace is nominal x [1 - S, 1 + S]")
+    p.add_argument("--augment-spread", type=float, default=DEFAULT_SPREAD, metavar="S",
+                   help="relative half-width S of an augmented state's workspace "
+                        "(default: %(default)s)")
 
 
 def add_figures_option(p: argparse.ArgumentParser) -> None:
@@ -70,7 +77,8 @@ def parse_overrides(items) -> dict[str, float]:
 
 
 def model_from_args(args) -> object:
-    """Load the model named by ``args`` with overrides and output selection applied."""
+    """Load the model named by ``args`` with overrides, output selection and ``--augment``
+    (parameters as states, :func:`workbench.augment.augment`) applied."""
     model = load_model(args.model, params=args.params, overrides=parse_overrides(args.overrides))
     sensors = parse_int_list(getattr(args, "sensors", None), "--sensors")
     comps = getattr(args, "components", None)
@@ -80,4 +88,7 @@ def model_from_args(args) -> object:
                       for c in comps.split(",") if c.strip()]
     if sensors is not None or components is not None:
         model = model.select(sensors=sensors, components=components)
+    names = getattr(args, "augment", None)
+    if names is not None:
+        model = augment(model, names, spread=getattr(args, "augment_spread", DEFAULT_SPREAD))
     return model
