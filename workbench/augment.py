@@ -32,7 +32,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import ParameterError, received
-from .model import Model, ModelDefinition, Signal, _unknown, build_model
+from .model import Model, Signal, _unknown, build_model
 
 #: Default half-width of an augmented state's workspace, relative to the nominal value:
 #: the range is nominal · [1 − 0.5, 1 + 0.5], wide enough for a ±20 % modelling error and
