@@ -71,16 +71,24 @@ def plot_paths(result: SimulationResult, title: str = ""):
 
 @style.styled
 def plot_errors(result: SimulationResult, title: str = ""):
-    """Estimation error over time (norm and per axis, mm, first seed), like Fig. 4."""
+    """Estimation error over time (norm and per axis, mm, first seed), like Fig. 4; with
+    parameters as states (``config["augmented"]``) a last panel of their relative error."""
     p = result.plant
-    fig = style.figure(0.8, 6.5)
-    axs = fig.subplots(3, 1, sharex=True)
+    aug = result.config.get("augmented")
+    nm = len(next(iter(result.metrics.values()))[0].mae_xy)   # the true model's states
+    fig = style.figure(0.8, 6.5 if aug is None else 8.0)
+    axs = fig.subplots(3 if aug is None else 4, 1, sharex=True)
     for name, X in reversed(list(result.estimates.items())):
-        e = (p.x - X[0]) * 1e3
+        e = (p.x[:, :nm] - X[0][:, :nm]) * 1e3
         c = COLOURS.get(name)
         axs[0].plot(p.t, np.linalg.norm(e, axis=1), color=c, lw=0.8, label=name)
         axs[1].plot(p.t, e[:, 0], color=c, lw=0.8, label=name)
         axs[2].plot(p.t, e[:, 1], color=c, lw=0.8, label=name)
+        if aug is not None:
+            for k, n in enumerate(aug["names"]):
+                rel = (X[0][:, nm + k] / p.x[:, nm + k] - 1) * 100
+                axs[3].plot(p.t, rel, color=c, lw=0.8,
+                            ls="-" if k == 0 else "--", label=f"{name} {n}")
         conv = result.metrics[name][0].convergence_s
         if math.isfinite(conv):
             axs[0].axvline(conv, color=c, ls="--", lw=0.8)
@@ -89,7 +97,10 @@ def plot_errors(result: SimulationResult, title: str = ""):
     (n0, u0), (n1, u1) = state_labels(result.config)
     axs[1].set_ylabel(f"error in {n0} [{u0}]")
     axs[2].set_ylabel(f"error in {n1} [{u1}]")
-    axs[2].set_xlabel("t [s]")
+    if aug is not None:
+        axs[3].set_ylabel(f"error in {', '.join(aug['names'])} [%]")
+        axs[3].axhline(0.0, color="0.5", lw=0.6)
+    axs[-1].set_xlabel("t [s]")
     style.suptitle(fig, title + "  (dashed: convergence time)")
     style.legend(axs[0], where="right")
     for a in axs:
