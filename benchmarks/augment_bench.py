@@ -5,11 +5,16 @@ diagonal-jt, Δ = 20 % on the model's uncertain parameters, default grid per sta
 then runs both observers on the same runs (same reference, plant, noise seeds) with the
 plant's m_r off by Δ ∈ {0, +10 %, +20 %}, and prints the steady-state MAE (mean position
 error over the second half of each run, mm) and its ratio non-augmented / augmented, the
-estimated m_r, and the cost in noise (the ratio at Δ = 0, at 10 and 80 µT). It also
+estimated m_r (bias and scatter), the convergence time (trailing 0.5 s mean of |e| below
+1 mm), and the ratio at Δ = 0 (at 10 and 80 µT). It also
 re-solves the augmented design with the m_r state left unscaled (1 A·m² per solver unit
 instead of the default 1e-3) to show what the synthesis' per-state scaling buys.
 
-    python benchmarks/augment_bench.py [--duration 30] [--seeds 3] [--quick]
+The cost in noise at equal bandwidth: the least-squares gain L = 5 1/s · pinv(∂h/∂x) of
+each model (the simulation's default gain), where the extra column of ∂h/∂x for m_r is
+all that differs, on the same runs.
+
+    python benchmarks/augment_bench.py [--duration 30] [--seeds 3] [--quick] [--pinv-only]
 """
 
 from __future__ import annotations
@@ -38,10 +43,29 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=30.0, help="s (default: 30)")
     ap.add_argument("--seeds", type=int, default=3, help="noise seeds (default: 3)")
     ap.add_argument("--quick", action="store_true", help="small gain designs (seconds)")
+    ap.add_argument("--pinv-only", action="store_true", help="only the pinv-gain table")
     args = ap.parse_args()
 
     model = wb.load_model("milliroller")
     aug = ag.augment(model, "m_r")
+    if not args.pinv_only:
+        designed(model, aug, args)
+    print(f"\npinv gains at 5 1/s (equal bandwidth), circle, steady-state MAE (second half of "
+          f"{args.duration:g} s, {args.seeds} seeds), mm")
+    print("noise_uT delta   plain  augmented  plain/augmented")
+    for noise, delta in ((10e-6, 0.0), (80e-6, 0.0), (10e-6, 0.2)):
+        o = sm.SimulationOptions(duration_s=args.duration, seeds=args.seeds, delta=delta,
+                                 delta_params=("m_r",), noise_std_T=noise,
+                                 estimators=("observer",))
+        row = {k: second_half_mae(sm.run(m, None, o)) for k, m in (("plain", model),
+                                                                    ("augmented", aug))}
+        print(f"{noise * 1e6:8.0f} {delta:+5.2f} {row['plain'] * 1e3:7.4f} "
+              f"{row['augmented'] * 1e3:10.4f} {row['plain'] / row['augmented']:8.3f}",
+              flush=True)
+
+
+def designed(model, aug, args) -> None:
+    """The certified designs of both models and their runs (the first two tables)."""
     opts = gn.GainOptions(grid=3, r_points=(4, 4), validation_samples=20_000) if args.quick \
         else gn.GainOptions()
     designs = {}
@@ -67,18 +91,17 @@ def main() -> None:
     i = model.parameter_index("m_r")
     print(f"\nsteady-state MAE (second half of {args.duration:g} s, {args.seeds} seeds), mm")
     print("scenario noise_uT delta   plain  augmented  ratio  m_r_est/true-1  m_r_std/true  "
-          "plain_s aug_s")
+          "conv_plain_s conv_aug_s")
     for scenario in ("circle", "square"):
         for noise, delta in ((10e-6, 0.0), (10e-6, 0.1), (10e-6, 0.2), (80e-6, 0.0)):
             o = sm.SimulationOptions(scenario=scenario, duration_s=args.duration,
                                      seeds=args.seeds, delta=delta, delta_params=("m_r",),
                                      noise_std_T=noise, estimators=("observer",))
-            row, secs = {}, {}
+            row, conv = {}, {}
             for key, m in (("plain", model), ("augmented", aug)):
-                t0 = time.perf_counter()
                 res = sm.run(m, designs[key].to_gain(), o)
-                secs[key] = time.perf_counter() - t0
                 row[key] = second_half_mae(res)
+                conv[key] = sm.aggregate(res.metrics["observer"])["convergence_s"]["mean"]
                 if key == "augmented":
                     rel = res.config["augmented"]["estimators"]["observer"]["relative_error"][0]
                     K = len(res.plant.t)
@@ -87,8 +110,12 @@ def main() -> None:
                     assert res.plant.theta_plant[i] == model.theta_nominal[i] * (1 + delta)
             print(f"{scenario:8s} {noise * 1e6:8.0f} {delta:+5.2f} {row['plain'] * 1e3:7.4f} "
                   f"{row['augmented'] * 1e3:10.4f} {row['plain'] / row['augmented']:6.2f} "
-                  f"{rel:+15.2e} {spread:13.2e}  {secs['plain']:7.1f} {secs['augmented']:5.1f}",
-                  flush=True)
+                  f"{rel:+15.2e} {spread:13.2e}  {_s(conv['plain']):>12s} "
+                  f"{_s(conv['augmented']):>10s}", flush=True)
+
+
+def _s(v) -> str:
+    return "never" if v is None else f"{v:.3f}"
 
 
 if __name__ == "__main__":
