@@ -582,7 +582,7 @@ class ObservabilityMap:
 
 SCALING_TEXT = {
     "raw": "raw: states and outputs in the model's SI units, as in eq. (17)",
-    "noise": "noise-normalised: outputs divided by their noise std, states in mm",
+    "noise": "noise-normalised: outputs divided by their noise std, states of unit m in mm",
 }
 
 

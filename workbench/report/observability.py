@@ -93,8 +93,20 @@ def map_figure(omap: ObservabilityMap, quantities=MAP_PANELS) -> Figure:
     style.suptitle(fig, f"{omap.identity.get('model', '')}: observability matrix O (17), "
                         f"m = {omap.m} outputs, Lie order {omap.order}; "
                         f"{SCALING_TEXT[omap.scaling]}")
-    style.caption(fig, "inputs: " + omap.inputs.description)
+    style.caption(fig, "inputs: " + omap.inputs.description + fixed_states(omap))
     return fig
+
+
+def fixed_states(omap: ObservabilityMap) -> str:
+    """The states the map does not grid and their values ("; fixed: m_r = 0.07 A*m^2")."""
+    g = omap.grid
+    rest = [i for i in range(len(omap.state_names)) if i not in g.axes]
+    if not rest:
+        return ""
+    vals = [f"{omap.state_names[i]} = {g.fixed[i] * 1e3:.4g} mm" if omap.state_units[i] == "m"
+            else f"{omap.state_names[i]} = {g.fixed[i]:.4g} {omap.state_units[i]}"
+            for i in rest]
+    return "; fixed: " + ", ".join(vals)
 
 
 def save_map_figure(omap: ObservabilityMap, path, quantities=MAP_PANELS) -> None:
