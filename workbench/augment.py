@@ -103,11 +103,11 @@ def _refuse_theta_only_uses(model: Model, names: Sequence[str]) -> None:
                 f"{', '.join(users)} read{'s' if len(users) == 1 else ''} it from theta"))
 
 
-def check_spread(spread) -> float:
+def check_spread(spread, key: str = "augment_spread") -> float:
     """The relative half-width of an augmented state's workspace, 0 < spread < 1."""
     if isinstance(spread, bool) or not isinstance(spread, int | float) \
             or not (math.isfinite(spread) and 0 < spread < 1):
-        raise ParameterError(received("augment_spread", spread,
+        raise ParameterError(received(key, spread,
                                       "a relative half-width 0 < spread < 1 (0.5 = ±50 %)"))
     return float(spread)
 

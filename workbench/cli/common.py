@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..augment import DEFAULT_SPREAD, augment
+from ..augment import DEFAULT_SPREAD, augment, check_spread
 from ..errors import ParameterError, SelectionError, received
 from ..model import load_model
 
@@ -89,6 +89,7 @@ def model_from_args(args) -> object:
     if sensors is not None or components is not None:
         model = model.select(sensors=sensors, components=components)
     names = getattr(args, "augment", None)
+    spread = check_spread(getattr(args, "augment_spread", DEFAULT_SPREAD), "--augment-spread")
     if names is not None:
-        model = augment(model, names, spread=getattr(args, "augment_spread", DEFAULT_SPREAD))
+        model = augment(model, names, spread=spread)
     return model
