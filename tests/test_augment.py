@@ -95,7 +95,8 @@ def test_selection_and_a_second_augmentation_keep_the_base(model):
     a = ag.augment(sel, ["m_r"], spread=0.3)
     assert a.output_names == sel.output_names
     assert ag.plant_model(a).output_names == a.output_names
-    np.testing.assert_allclose(a.workspace[-1], 0.07 * np.array([0.7, 1.3]))
+    nominal = model.theta_nominal[model.parameter_index("m_r")]
+    np.testing.assert_allclose(a.workspace[-1], nominal * np.array([0.7, 1.3]), rtol=1e-15)
     b = ag.augment(a, "eta")       # adds to the augmented states, the m_r range kept
     assert b.augmented == ("m_r", "eta") and b.base is sel
     np.testing.assert_allclose(b.workspace[2], a.workspace[2])

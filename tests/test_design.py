@@ -11,7 +11,7 @@ from workbench import io
 from workbench.gainlaws import Gain
 from workbench.gains import GainDesign
 from workbench.observability import ObservabilityMap
-from workbench.pipeline import TABLES, DesignConfig, load_config, run_design, save_design
+from workbench.pipeline import TABLES, TOP_KEYS, DesignConfig, load_config, run_design, save_design
 from workbench.simulation import SimulationResult
 
 SMALL = """
@@ -70,7 +70,7 @@ def test_model_packages_ship_valid_design_configs():
     for name in wb.available_models():
         m = wb.load_model(name)
         cfg = load_config(m.definition.params_file.parent / "design.toml", m)
-        assert set(cfg.to_json()) - {"source"} == set(TABLES)
+        assert set(cfg.to_json()) - {"source"} == set(TABLES) | set(TOP_KEYS)
 
 
 @pytest.mark.slow
