@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import casadi as ca
@@ -449,3 +450,134 @@ def test_milliroller_noise_design_is_validated_beats_rate_bound_and_predicts(rol
     assert met.convergence_s / 3 <= t_pred <= 3 * met.convergence_s
     # the worst-over-phase rate is a (much) more conservative guarantee
     assert g.predicted_time(d, ic, math.hypot(*ic)) > t_pred
+
+
+# --------------------------------------------------------------------------- what it predicts
+def _vdot_over_v(m, d, x, r, theta_k, e):
+    """V̇/V of the nonlinear error at one sample, straight from f, h and the gain function
+    (not the certificate's kernel): ė = f(x+e) − f(x) − L(x, ū, θ̄)(h(x+e) − h(x)) at the
+    plant's u_k, θ_k."""
+    x, e = np.asarray(x, float), np.asarray(e, float)
+    uk = np.array(m.U(x, r, theta_k)).ravel()
+    ub = np.array(m.U(x, r, m.theta_nominal)).ravel()
+    L = np.array(d.gain_function(x, ub, m.theta_nominal))
+    f = lambda z: np.array(m.f(z, uk, theta_k)).ravel()  # noqa: E731
+    h = lambda z: np.array(m.h(z, uk, theta_k)).ravel()  # noqa: E731
+    ed = f(x + e) - f(x) - L @ (h(x + e) - h(x))
+    return 2 * e @ d.P @ ed / (e @ d.P @ e)
+
+
+def test_rate_map_is_the_worst_local_rate_near_each_position(roller):
+    from workbench import certificate as cf
+
+    m, S, d = roller
+    rm = cf.rate_map(d, m)
+    assert rm["worst"].shape == (5, 5) and rm["phase_index"] == 1
+    # every checked scenario is near a grid position: the map's minimum is the certified α
+    assert np.nanmin(rm["worst"]) == pytest.approx(d.alpha, rel=1e-12)
+    step = np.array([np.diff(a).min() for a in S.axes])
+    for i, j in ((0, 0), (2, 2), (1, 3)):
+        p = np.array([S.axes[0][i], S.axes[1][j]])
+        worst, per_phase = np.inf, {}
+        for c in (d.design, d.validation):   # brute force over the scenarios near p
+            s = c.scenarios
+            ip, ir, _ = s.unravel(np.arange(s.n))
+            close = np.all(np.abs(s.positions[ip] - p) <= step * (1 + 1e-9), axis=1)
+            worst = min(worst, c.alpha_local[close].min())
+            for phase in np.unique(np.round(s.r[ir[close], 1], 9)):
+                sel = close & (np.round(s.r[ir, 1], 9) == phase)
+                per_phase[phase] = min(per_phase.get(phase, np.inf), c.alpha_local[sel].min())
+        assert rm["worst"][i, j] == pytest.approx(worst, rel=1e-12)
+        assert rm["phase_mean"][i, j] == pytest.approx(np.mean(list(per_phase.values())),
+                                                       rel=1e-12)
+
+
+def test_certificate_predicts_the_time_and_its_region_attracts(roller, tmp_path):
+    from workbench import certificate as cf
+    from workbench import simulation as sim
+    from workbench.report import simulation as rsim
+
+    m, S, d = roller
+    cert = cf.certify(m, d, cf.CertificateOptions(scenario_samples=2000, duration_s=3.0,
+                                                  boundary_points=6))
+    # (1) the phase-averaged local rate predicts the simulated time to 0.5 mm from I.C.2
+    # = (-5, 5) mm with the estimate at (0, 0) within 3x (issue #13; the worst-case α: ~10x)
+    assert cert.initial_error_m == pytest.approx(math.hypot(5e-3, 5e-3), rel=1e-9)
+    assert cert.simulated_s is not None and math.isfinite(cert.simulated_s)
+    assert 1 / 3 <= cert.prediction_ratio <= 3, (cert.predicted_s, cert.simulated_s)
+    assert cert.predicted_worst_s > cert.predicted_s
+    # (2) the region is bounded by the dynamics, not by the sampling, and the sample that
+    # bounds it fails V̇ <= -m V when recomputed from f, h and the gain function
+    reg = cert.region
+    assert reg.margin_per_s == d.alpha
+    assert 1e-3 < reg.radius_min_m <= reg.radius_max_m < reg.sampled_max_m
+    assert not reg.limited_by_sampling
+    ff = reg.first_failure
+    th = S.thetas[S.vertex_labels.index(ff["vertex"])]
+    again = _vdot_over_v(m, d, ff["x_m"], ff["r"], th, ff["error_m"])
+    assert again == pytest.approx(ff["vdot_over_v_per_s"], rel=1e-9)
+    assert again > -reg.margin_per_s
+    # off the sampled scenarios and directions, on the certified boundary, V still decreases
+    rng = np.random.default_rng(7)
+    w, Vp = np.linalg.eigh(d.P)
+    for _ in range(40):
+        x, r, thk = (a[:, 0] for a in S.arrays([rng.integers(S.n)]))
+        ang = rng.uniform(0, 2 * np.pi)
+        e = Vp @ np.diag(w ** -0.5) @ Vp.T @ np.array([np.cos(ang), np.sin(ang)])
+        assert _vdot_over_v(m, d, x, r, thk, e * math.sqrt(reg.level)) < 0
+    # (3) observers started on the region's boundary (real simulation) converge, and their
+    # error never leaves the region
+    assert len(cert.boundary_converged) == 6 and cert.boundary_converged.all()
+    assert np.all(cert.boundary_max_level <= 1 + 1e-3)
+    # (4) the region travels with the gain (gains.json) and is drawn over the simulated
+    # region of attraction, whose starts inside it all converge
+    gain = replace(d, certificate=cert).to_gain()
+    ref = sim.build_reference(m, sim.SimulationOptions(duration_s=2.0).for_model(m))
+    roa = sim.region_of_attraction(m, ref, gain, x0=ref.xbar[0], n=2,
+                                   extent=0.65 * reg.radius_min_m, estimators=("observer",))
+    assert roa.fraction["observer"] == 1.0
+    assert roa.config["gain"]["certified_region"]["level"] == pytest.approx(reg.level)
+    fig = rsim.plot_roa(roa, "roa")
+    assert any(line.get_label().startswith("certified region") for line in fig.axes[0].lines)
+
+
+def test_linear_error_dynamics_certify_every_shell_unless_the_margin_is_too_large():
+    # y = c (k + cos r) x is linear in x: V̇/V = eᵀ He(P A_cl) e / eᵀPe <= -2 α_k < -α, so
+    # every sampled shell passes; with a margin above every scenario's 2 α_k none does,
+    # and the bounding sample's V̇/V is the closed-form linear one
+    from workbench import certificate as cf
+
+    m = wb.load_model(LINEAR)
+    S = sampling.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
+    d = g.synthesize_gains(m, S, "diagonal", gain_bound=BOUND)
+    reg = cf.certified_region(m, d, cf.CertificateOptions(directions=8, shells=4))
+    assert reg.limited_by_sampling and reg.first_failure is None
+    assert reg.radius_min_m == pytest.approx(2.0)  # the smallest workspace span
+    big = 2 * d.design.alpha_local.max() + 1.0
+    reg = cf.certified_region(m, d, cf.CertificateOptions(directions=8, shells=4,
+                                                          margin_per_s=big))
+    assert reg.level == 0 and reg.radius_min_m == 0
+    ff = reg.first_failure
+    thk = S.thetas[S.vertex_labels.index(ff["vertex"])]
+    th = {n: thk[m.parameter_index(n)] for n in ("a1", "a2", "c1", "c2", "k")}
+    gain_y = np.array([th["c1"], th["c2"]]) * (th["k"] + math.cos(ff["r"][0]))
+    Acl = np.diag([th["a1"], th["a2"]] - d.gain * gain_y)
+    e = np.asarray(ff["error_m"])
+    linear = e @ (Acl.T @ d.P + d.P @ Acl) @ e / (e @ d.P @ e)
+    assert ff["vdot_over_v_per_s"] == pytest.approx(linear, rel=1e-9)
+    assert ff["vdot_over_v_per_s"] > -big
+
+
+@pytest.mark.parametrize("key,value", [("directions", 1), ("margin_per_s", -1.0),
+                                       ("schedule", "x_hat"), ("scenario", "nowhere"),
+                                       ("scenario_samples", 0), ("simulate", "yes")])
+def test_certificate_options_name_the_bad_key(key, value):
+    from workbench import certificate as cf
+
+    with pytest.raises(ParameterError, match=key):
+        cf.CertificateOptions(**{key: value})
+    m = wb.load_model(LINEAR)
+    from workbench.pipeline import parse_config
+
+    with pytest.raises(ParameterError, match="certificate.directons"):
+        parse_config({"certificate": {"directons": 4}}, m)

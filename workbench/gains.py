@@ -393,6 +393,10 @@ class GainDesign:
         Certified bound X on the steady-state covariance of the estimation error from the
         sensor noise, SI state units² (E[e eᵀ] ⪯ X along any switching between the checked
         scenarios): the solver's X scaled by the largest noise factor of the numpy checks.
+    certificate : workbench.certificate.Certificate or None
+        What the certificate predicts (local-rate map, convergence time, certified region
+        of attraction) when :func:`workbench.certificate.certify` was run on this design
+        (the pipeline and ``workbench gains --certificate`` do).
     """
 
     structure: str
@@ -421,6 +425,7 @@ class GainDesign:
     objective: str = "rate"
     sensing_period_s: float | None = None
     noise_cov: np.ndarray | None = None
+    certificate: object | None = None
 
     @property
     def feasible(self) -> bool:
@@ -495,6 +500,7 @@ class GainDesign:
             "solver": self.solver,
             "scaling": self.scaling,
             "timings_s": self.timings,
+            **({} if self.certificate is None else {"certificate": self.certificate.to_json()}),
         }
 
 
@@ -506,8 +512,8 @@ def phase_coordinate(model) -> int | None:
     return roles.index("phase") if "phase" in roles else None
 
 
-def local_rate(design: GainDesign, x: Sequence[float], radius: float | None = None,
-               average: int | None = None) -> float:
+def local_rate(design: GainDesign, x: Sequence[float] | np.ndarray, radius: float | None = None,
+               average: int | None = None) -> float | np.ndarray:
     """The certified local decay rate near x, 1/s.
 
     The smallest α_local over every checked scenario (design and validation: all scenario
@@ -521,41 +527,65 @@ def local_rate(design: GainDesign, x: Sequence[float], radius: float | None = No
     the vertices at each of its values, then the mean over its values — the rate
     ∫α dt / t of V over whole turns (the phase is not chosen by an adversary, it
     advances at the actuator's rate).
+
+    ``x`` of shape (n_x,) gives a float; shape (M, n_x) (e.g. every design-grid position,
+    the map of :func:`workbench.certificate.rate_map`) gives shape (M,), NaN where no
+    checked scenario is near. Vectorised: one reduction per (position, value of the
+    averaged coordinate), then one over the neighbourhood of each point.
     """
-    x = np.asarray(x, float)
+    pts = np.asarray(x, float)
+    single = pts.ndim == 1
+    pts = np.atleast_2d(pts)
     checks = [design.design] + ([design.validation] if design.validation is not None else [])
     if radius is None:
         step = [np.diff(a).min() if len(a) > 1 else np.inf for a in design.design.scenarios.axes]
         near = np.asarray(step, float)
     else:
-        near = np.full(x.shape, float(radius))
-    worst: dict[float, float] = {}
+        near = np.full(pts.shape[1], float(radius))
+    worst: dict[float, np.ndarray] = {}
     for c in checks:
         s = c.scenarios
         ip, ir, _ = s.unravel(np.arange(s.n))
-        close = np.all(np.abs(s.positions[ip] - x[None]) <= near[None] * (1 + 1e-9), axis=1)
         key = np.zeros(s.n) if average is None else np.round(s.r[ir, average], 9)
-        for v in np.unique(key[close]):
-            sel = close & (key == v)
-            worst[float(v)] = min(worst.get(float(v), np.inf), float(c.alpha_local[sel].min()))
-    if not worst:
-        raise ParameterError(received("x", x.tolist(), "a state inside the checked scenario set"))
-    return float(np.mean(list(worst.values())))
+        keys, ik = np.unique(key, return_inverse=True)
+        table = np.full((len(s.positions), len(keys)), np.inf)   # min per (position, key)
+        np.minimum.at(table, (ip, ik), c.alpha_local)
+        close = np.all(np.abs(s.positions[None] - pts[:, None]) <= near * (1 + 1e-9), axis=2)
+        vals = np.where(close[:, :, None], table[None], np.inf).min(axis=1)   # (M, n_keys)
+        for j, v in enumerate(keys):
+            prev = worst.get(float(v), np.full(len(pts), np.inf))
+            worst[float(v)] = np.minimum(prev, vals[:, j])
+    table = np.array(list(worst.values())).T if worst else np.full((len(pts), 1), np.inf)
+    seen = table != np.inf
+    out = np.where(seen.any(axis=1), np.where(seen, table, 0).sum(axis=1)
+                   / np.maximum(seen.sum(axis=1), 1), np.nan)
+    if single:
+        if np.isnan(out[0]):
+            raise ParameterError(received("x", pts[0].tolist(),
+                                          "a state inside the checked scenario set"))
+        return float(out[0])
+    return out
 
 
-def predicted_time(design: GainDesign, x: Sequence[float], error0: float,
-                   threshold: float = 0.5e-3, average: int | None = None) -> float:
+def predicted_time(design: GainDesign, x: Sequence[float] | np.ndarray, error0: float,
+                   threshold: float = 0.5e-3, average: int | None = None) -> float | np.ndarray:
     """Time the certificate predicts for ‖e‖ to fall from ``error0`` to ``threshold``, s.
 
     t = ln(sqrt(κ(P)) · error0 / threshold) / α_loc with α_loc = :func:`local_rate` at x
-    (``average`` as there; 0 when error0·sqrt(κ) is already below the threshold). Units
-    of ``error0`` and ``threshold``: the state's (m for the milli-roller).
+    (``average`` as there; 0 when error0·sqrt(κ) is already below the threshold; inf where
+    α_loc ≤ 0: the certificate promises no decay there). Units of ``error0`` and
+    ``threshold``: the state's (m for the milli-roller). ``x`` of shape (M, n_x) gives
+    shape (M,) (NaN where no checked scenario is near).
     """
     w = np.linalg.eigvalsh(design.P)
     ratio = math.sqrt(w[-1] / w[0]) * float(error0) / float(threshold)
+    rate = local_rate(design, x, average=average)
     if ratio <= 1:
-        return 0.0
-    return math.log(ratio) / local_rate(design, x, average=average)
+        return 0.0 if np.ndim(rate) == 0 else np.where(np.isnan(rate), np.nan, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(np.asarray(rate) > 0, math.log(ratio) / np.asarray(rate), np.inf)
+    t = np.where(np.isnan(rate), np.nan, t)
+    return float(t) if np.ndim(rate) == 0 else t
 
 
 # --------------------------------------------------------------------------- output choice

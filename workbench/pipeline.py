@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import certificate as cf
 from . import codegen as cg
 from . import gains as gn
 from . import observability as ob
@@ -39,7 +40,7 @@ from .options import from_mapping, to_mapping
 
 STAGES = ("model", "observability", "gains", "simulation", "codegen")
 #: Tables of a design config, in pipeline order.
-TABLES = ("observability", "gains", "simulation", "codegen")
+TABLES = ("observability", "gains", "certificate", "simulation", "codegen")
 #: Errors that are the user's input, not a stage's verdict: raised, never reported.
 INPUT_ERRORS = (ParameterError, ModelError, SelectionError)
 
@@ -80,6 +81,7 @@ class DesignConfig:
 
     observability: ob.ObservabilityOptions = field(default_factory=ob.ObservabilityOptions)
     gains: gn.GainOptions = field(default_factory=gn.GainOptions)
+    certificate: cf.CertificateOptions = field(default_factory=cf.CertificateOptions)
     simulation: sm.SimulationOptions = field(default_factory=sm.SimulationOptions)
     codegen: Mapping = field(default_factory=dict)
     simulation_gate: SimulationGate = field(default_factory=SimulationGate)
@@ -91,6 +93,7 @@ class DesignConfig:
             "source": self.source,
             "observability": to_mapping(self.observability),
             "gains": to_mapping(self.gains),
+            "certificate": to_mapping(self.certificate),
             "simulation": {**to_mapping(self.simulation), **to_mapping(self.simulation_gate)},
             "codegen": {**dict(self.codegen), **to_mapping(self.codegen_check)},
         }
@@ -132,6 +135,7 @@ def parse_config(raw: Mapping, model: Model, source: str = "") -> DesignConfig:
         # the noise objective's sampling period: the model's sensing rate unless chosen
         gains=from_mapping(gn.GainOptions, {"sensing_rate_hz": model.sensor.sensing_rate_hz,
                                             **tables["gains"]}, "gains"),
+        certificate=from_mapping(cf.CertificateOptions, tables["certificate"], "certificate"),
         simulation=from_mapping(sm.SimulationOptions, sim_entries, "simulation"),
         codegen=cg_entries, simulation_gate=gate, codegen_check=check,
         source=source or "defaults")
@@ -200,6 +204,8 @@ def _observability(model, cfg, progress):
 
 def _gains(model, cfg, progress):
     design = gn.run(model, cfg.gains, progress=progress)
+    if cfg.certificate.enabled:  # rate map, predicted time, certified region of attraction
+        design = cf.attach(model, design, cfg.certificate)
     summary = {"structure": design.structure, "alpha": design.alpha, "verdict": design.verdict,
                "reason": design.reason, "outputs": list(design.outputs)}
     verdict = (f"{design.structure}: {design.verdict}, certified decay rate "

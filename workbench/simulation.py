@@ -725,6 +725,9 @@ def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
               "noise_std_T": sensors.noise_std, "delta": delta, "delta_params": list(delta_params),
               "schedule": options.schedule,
               "gain": {"kind": gain.kind, "source": gain.source}}
+    cert = (gain.info or {}).get("certificate") if isinstance(gain.info, Mapping) else None
+    if cert and cert.get("region"):  # drawn over the map (workbench.certificate)
+        config["gain"]["certified_region"] = cert["region"]
     return RegionOfAttraction(off, conv, fin, tconv, frac, config)
 
 

@@ -99,10 +99,14 @@ def cmd_gains(args) -> int:
 
     options_from_args(args)  # the flags alone, checked before the model is built
     model = model_from_args(args)
-    base = load_config(None, model).gains  # the package's design.toml [gains], else defaults
-    options = options_from_args(args, base)
+    config = load_config(None, model)  # the package's design.toml, else defaults
+    options = options_from_args(args, config.gains)
     output = io.OutputDir(args.out, "gains")  # checked before the long run
     design = run(model, options, progress=not args.quiet)
+    if args.certificate:
+        from ..certificate import attach
+
+        design = attach(model, design, config.certificate)
     if design.note:
         print(f"workbench gains: {design.note}", file=sys.stderr)
     with output as tmp:
@@ -114,6 +118,14 @@ def cmd_gains(args) -> int:
           f"{design.design.scenarios.n} design + {0 if val is None else val.scenarios.n} "
           f"validation scenarios, noise bound {design.noise_bound_rms * MM:.3g} mm RMS, "
           f"{design.timings['total']:.1f} s -> {output.out}")
+    cert = design.certificate
+    if cert is not None:
+        reg = cert.region
+        sim = "not simulated" if cert.simulated_s is None else f"simulated {cert.simulated_s:.3g} s"
+        print(f"certificate: predicted {cert.predicted_s:.3g} s to "
+              f"{cert.options.threshold_m * MM:g} mm from {cert.initial_error_m * MM:.3g} mm "
+              f"({sim}); certified region of attraction {reg.radius_min_m * MM:.3g}-"
+              f"{reg.radius_max_m * MM:.3g} mm (dV/dt <= -{reg.margin_per_s:.3g} V)")
     if not design.feasible:
         print(f"workbench gains: infeasible: {design.reason}", file=sys.stderr)
         return 1
@@ -191,6 +203,11 @@ def add_command(sub) -> None:
     p.add_argument("--seed", type=nonnegative_int, default=_default(DEFAULTS.seed),
                    help="seed of the validation sample and of the first cutting-plane subset "
                         "(default: %(default)s)")
+    p.add_argument("--certificate", action="store_true",
+                   help="also run what the certificate predicts (workbench.certificate, the "
+                        "model's design.toml [certificate] options): local-rate map, predicted "
+                        "vs simulated time to 0.5 mm from I.C.2, certified region of "
+                        "attraction; in gains.json and the report (a few seconds more)")
     p.add_argument("--no-report", action="store_true", help="skip DIR/report.html")
     add_figures_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -27,6 +27,7 @@ from . import (
     section,
     style,
 )
+from .certificate import plot_local_rate, summary_rows
 from .gains import certified_rate_map, plot_rate_map
 from .observability import plot_map
 
@@ -105,9 +106,17 @@ def stage_sentence(stage, result) -> str:
             ax = d.design.scenarios.axes
             slow = (f"; the slowest position is ({ax[0][i[0]] * k:.0f}, {ax[1][i[1]] * k:.0f}) "
                     f"{unit}")
+        cert = d.certificate
+        pred = "" if cert is None else (
+            f"; locally it predicts {cert.predicted_s:.2g} s to "
+            f"{cert.options.threshold_m * k:g} {unit} from the start "
+            + ("(not simulated)" if cert.simulated_s is None else
+               f"(simulated {cert.simulated_s:.2g} s)")
+            + f", and errors up to {cert.region.radius_min_m * k:.3g} {unit} are certified to "
+            "converge (nonlinear region of attraction)")
         return (f"Gains: the {d.structure} gain is certified: under {err} every estimation "
                 f"error decays at least as e^(−{d.alpha:.3g} t), a time constant of "
-                f"{1e3 / d.alpha:.0f} ms{slow}.")
+                f"{1e3 / d.alpha:.0f} ms{slow}{pred}.")
     if stage.name == "simulation":
         rows = _sim_rows(r)
         c = r.config
@@ -208,7 +217,13 @@ def summary_figure(result):
                  title=f"(a) observability: N_c from {omap.m} outputs (lower is better)")
     else:
         _empty(axs[0], "(a) observability map: not drawn (no 2-D map)")
-    if design is not None and len(design.design.scenarios.axes) == 2:
+    cert = getattr(design, "certificate", None)
+    if cert is not None and len(cert.rates["axes"]) == 2:  # report/certificate.py
+        plot_local_rate(cert, design, axs[1], "rate",
+                        f"(b) local certified rate ({design.structure}; worst case α = "
+                        f"{design.alpha:.3g} 1/s)")
+        style.legend(axs[1], ncol=1)
+    elif design is not None and len(design.design.scenarios.axes) == 2:
         plot_rate_map(design, design.design, axs[1],
                       f"(b) certified decay rate ({design.structure}), worst over "
                       "scenarios per position")
@@ -276,6 +291,7 @@ def _gains_table(stage) -> str:
         ("validation scenarios", val.scenarios.n if val is not None else Missing("none drawn")),
         ("outputs injected (columns of L)", len(d.outputs)),
         ("synthesis time [s]", d.timings.get("total")),
+        *([] if d.certificate is None else summary_rows(d.certificate, d)),
     ])
 
 
@@ -352,8 +368,9 @@ def design_report(result, root: Path, fmt: str = "png", summary=None) -> str:
         links = [f"{SUMMARY_STEM}.{fmt}"] if fmt != "png" else []
         glance.append(figure_html(fig, "design at a glance",
                                   "(a) N_c map with the sensors (hollow squares: the array, "
-                                  "filled: the ones used), (b) worst certified local decay "
-                                  "rate per position, (c) position error of every estimator "
+                                  "filled: the ones used), (b) certified local decay "
+                                  "rate per position (phase mean when certified), (c) "
+                                  "position error of every estimator "
                                   "(first seed), (d) C operations per function with the loop "
                                   "deadline and memory.", links))
     glance.append(html_table([(s.name, s.status, f"{s.seconds:.1f}", s.verdict) for s in stages],

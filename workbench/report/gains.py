@@ -14,6 +14,7 @@ from matplotlib.figure import Figure
 
 from ..gains import GainDesign, ScenarioCheck
 from ..io import write_atomic, write_gain_dir
+from . import certificate as certificate_report
 from . import esc, figure_html, html_page, html_table, kv_table, paragraph, section, style
 
 N_WORST = 20
@@ -130,6 +131,8 @@ def figures(design: GainDesign) -> dict[str, Figure]:
         if fig is not None:
             out[f"maps_{tag}"] = fig
     out["alpha_hist"] = _alpha_hist(design)
+    if design.certificate is not None:  # what the certificate predicts (report/certificate.py)
+        out.update(certificate_report.figures(design.certificate, design))
     return out
 
 
@@ -241,7 +244,9 @@ def gain_report(design: GainDesign, vector: str = "png") -> str:
     maps_sec = section("Maps over the workspace", *(
         figure_html(fig, stem.replace("_", " "),
                     links=[f"{stem}.{vector}"] if vector != "png" else ())
-        for stem, fig in figs.items()))
+        for stem, fig in figs.items() if not stem.startswith("certificate")))
+    if design.certificate is not None:
+        maps_sec += certificate_report.certificate_section(design.certificate, design, vector)
 
     gname = "Λ (m²/s)" if design.structure == "diagonal-jt" else "L (SI)"
     g = design.gain

@@ -20,6 +20,7 @@ import numpy as np
 from ..io import write_atomic, write_json
 from ..simulation import RegionOfAttraction, Section3Result, SimulationResult
 from . import style
+from .certificate import draw_region_json
 
 COLOURS = style.ESTIMATOR_COLOURS
 DPI = style.DPI
@@ -122,7 +123,9 @@ def roa_title(roa: RegionOfAttraction) -> str:
 
 @style.styled
 def plot_roa(roa: RegionOfAttraction, title: str = ""):
-    """Region of attraction: convergence time per initial error, red where it fails."""
+    """Region of attraction: convergence time per initial error, red where it fails; the
+    gain's certified region (a level set of V = eᵀPe, when its gains.json carries a
+    certificate) drawn over it."""
     names = list(roa.converged)
     fig = style.figure(min(1.0, 0.36 * len(names)), 4.0)
     axs = fig.subplots(1, len(names), squeeze=False)
@@ -140,6 +143,10 @@ def plot_roa(roa: RegionOfAttraction, title: str = ""):
         a.set_xlabel("initial error e_x(0) [mm]")
         a.set_ylabel("initial error e_y(0) [mm]")
         style.colorbar(im, a, "convergence time [s]")
+        region = roa.config.get("gain", {}).get("certified_region")
+        if region:  # the gain's certified region of attraction (workbench.certificate)
+            draw_region_json(a, region)
+            style.legend(a)
     style.suptitle(fig, title)
     return fig
 
