@@ -21,6 +21,13 @@ default design set (grid 11, r 8 x 8, 17 vertices: 131 648 scenarios, and the de
     python benchmarks/gains_bench.py --objectives [--min-alpha 0.1]
     python benchmarks/gains_bench.py --tradeoff [--sigmas 10e-6,80e-6] [--alphas 0.1,0.3,1.0]
     python benchmarks/gains_bench.py --predict [--min-alpha 0.1]
+    python benchmarks/gains_bench.py --certificate [--min-alpha 0.1] [--models milliroller,coils]
+
+``--certificate`` runs :func:`workbench.certificate.certify` (default options) on the
+default designs of each model (the milli-roller's rate design and its noise design at
+``--min-alpha``; the other models' design.toml ``[gains]``) and, to show that the sample is
+dense enough, the certified region once more with 4x the scenarios and 2x the directions
+and shells (the radius must not shrink much).
 """
 
 from __future__ import annotations
@@ -129,6 +136,52 @@ def predict(alpha: float) -> None:
                 "simulated_s": ts, "ratio": tp / ts}), flush=True)
 
 
+def certificate_table(models: list[str], alpha: float) -> None:
+    """What the certificate predicts on the default designs (see the module docstring)."""
+    import dataclasses
+    import json
+
+    from workbench import certificate as cf
+    from workbench.pipeline import load_config
+
+    for name in models:
+        m = wb.load_model(name)
+        cfg = load_config(None, m)
+        designs = [("design.toml [gains]", cfg.gains)]
+        if name == "milliroller":
+            designs = [("rate (default)", cfg.gains),
+                       (f"noise A={alpha:g}", dataclasses.replace(
+                           cfg.gains, objective="noise", min_alpha_per_s=alpha))]
+        for label, o in designs:
+            t0 = time.perf_counter()
+            d = g.run(m, o)
+            t_design = time.perf_counter() - t0
+            c = cf.certify(m, d, cfg.certificate)
+            co = cfg.certificate
+            dense = dataclasses.replace(
+                co, scenario_samples=None if co.scenario_samples is None
+                else 4 * co.scenario_samples, directions=2 * co.directions,
+                shells=2 * co.shells)
+            rd = cf.certified_region(m, d, dense)
+            reg = c.region
+            print(json.dumps({
+                "model": name, "design": label, "alpha": d.alpha, "design_s": t_design,
+                "start_mm": (c.start_m * 1e3).tolist(), "e0_mm": c.initial_error_m * 1e3,
+                "predicted_s": c.predicted_s, "predicted_worst_s": c.predicted_worst_s,
+                "simulated_s": c.simulated_s, "ratio": c.prediction_ratio,
+                "region_mm": [reg.radius_min_m * 1e3, reg.radius_max_m * 1e3],
+                "margin_per_s": reg.margin_per_s, "samples": reg.n_samples,
+                "limited_by_sampling": reg.limited_by_sampling,
+                "first_failure": reg.first_failure,
+                "dense_region_mm": [rd.radius_min_m * 1e3, rd.radius_max_m * 1e3],
+                "dense_samples": rd.n_samples, "dense_region_s": rd.timing_s,
+                "boundary_converged": f"{int(c.boundary_converged.sum())}/"
+                                      f"{len(c.boundary_converged)}",
+                "boundary_max_level": float(c.boundary_max_level.max())
+                if len(c.boundary_max_level) else None,
+                "timings_s": c.timings}), flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grid", type=int, default=7)
@@ -146,7 +199,13 @@ def main() -> None:
     ap.add_argument("--no-rate", action="store_true", help="--tradeoff without the rate design")
     ap.add_argument("--predict", action="store_true",
                     help="predicted vs simulated convergence time (noise design at --min-alpha)")
+    ap.add_argument("--certificate", action="store_true",
+                    help="what the certificate predicts on the default designs (--models)")
+    ap.add_argument("--models", default="milliroller,coils")
     a = ap.parse_args()
+    if a.certificate:
+        certificate_table(a.models.split(","), a.min_alpha)
+        return
     rp = [int(v) for v in a.r_points.split(",")]
     if a.tradeoff:
         tradeoff([float(v) for v in a.sigmas.split(",")], [float(v) for v in a.alphas.split(",")],

@@ -453,10 +453,10 @@ def test_milliroller_noise_design_is_validated_beats_rate_bound_and_predicts(rol
 
 
 # --------------------------------------------------------------------------- what it predicts
-def _vdot_over_v(m, d, x, r, theta_k, e):
+def _vdot_over_v(m, d, x, r, theta_k, e, Ts=None):
     """V̇/V of the nonlinear error at one sample, straight from f, h and the gain function
     (not the certificate's kernel): ė = f(x+e) − f(x) − L(x, ū, θ̄)(h(x+e) − h(x)) at the
-    plant's u_k, θ_k."""
+    plant's u_k, θ_k; with ``Ts`` the sampled (V(e + Ts ė) − V(e)) / (Ts V(e))."""
     x, e = np.asarray(x, float), np.asarray(e, float)
     uk = np.array(m.U(x, r, theta_k)).ravel()
     ub = np.array(m.U(x, r, m.theta_nominal)).ravel()
@@ -464,6 +464,9 @@ def _vdot_over_v(m, d, x, r, theta_k, e):
     f = lambda z: np.array(m.f(z, uk, theta_k)).ravel()  # noqa: E731
     h = lambda z: np.array(m.h(z, uk, theta_k)).ravel()  # noqa: E731
     ed = f(x + e) - f(x) - L @ (h(x + e) - h(x))
+    if Ts is not None:
+        en = e + Ts * ed
+        return (en @ d.P @ en - e @ d.P @ e) / (Ts * (e @ d.P @ e))
     return 2 * e @ d.P @ ed / (e @ d.P @ e)
 
 
@@ -514,7 +517,8 @@ def test_certificate_predicts_the_time_and_its_region_attracts(roller, tmp_path)
     assert not reg.limited_by_sampling
     ff = reg.first_failure
     th = S.thetas[S.vertex_labels.index(ff["vertex"])]
-    again = _vdot_over_v(m, d, ff["x_m"], ff["r"], th, ff["error_m"])
+    assert reg.sensing_period_s == pytest.approx(1 / m.sensor.sensing_rate_hz)
+    again = _vdot_over_v(m, d, ff["x_m"], ff["r"], th, ff["error_m"], reg.sensing_period_s)
     assert again == pytest.approx(ff["vdot_over_v_per_s"], rel=1e-9)
     assert again > -reg.margin_per_s
     # off the sampled scenarios and directions, on the certified boundary, V still decreases
@@ -524,7 +528,8 @@ def test_certificate_predicts_the_time_and_its_region_attracts(roller, tmp_path)
         x, r, thk = (a[:, 0] for a in S.arrays([rng.integers(S.n)]))
         ang = rng.uniform(0, 2 * np.pi)
         e = Vp @ np.diag(w ** -0.5) @ Vp.T @ np.array([np.cos(ang), np.sin(ang)])
-        assert _vdot_over_v(m, d, x, r, thk, e * math.sqrt(reg.level)) < 0
+        assert _vdot_over_v(m, d, x, r, thk, e * math.sqrt(reg.level),
+                            reg.sensing_period_s) < 0
     # (3) observers started on the region's boundary (real simulation) converge, and their
     # error never leaves the region
     assert len(cert.boundary_converged) == 6 and cert.boundary_converged.all()
@@ -562,10 +567,17 @@ def test_linear_error_dynamics_certify_every_shell_unless_the_margin_is_too_larg
     th = {n: thk[m.parameter_index(n)] for n in ("a1", "a2", "c1", "c2", "k")}
     gain_y = np.array([th["c1"], th["c2"]]) * (th["k"] + math.cos(ff["r"][0]))
     Acl = np.diag([th["a1"], th["a2"]] - d.gain * gain_y)
-    e = np.asarray(ff["error_m"])
-    linear = e @ (Acl.T @ d.P + d.P @ Acl) @ e / (e @ d.P @ e)
+    e, Ts = np.asarray(ff["error_m"]), reg.sensing_period_s
+    ed = Acl @ e   # the sampled condition: (V(e + Ts ė) − V(e)) / (Ts V(e))
+    linear = (2 * e @ d.P @ ed + Ts * ed @ d.P @ ed) / (e @ d.P @ e)
     assert ff["vdot_over_v_per_s"] == pytest.approx(linear, rel=1e-9)
     assert ff["vdot_over_v_per_s"] > -big
+    # sampled at 1 Hz the update e + T_s A_cl e overshoots where 1 + T_s λ(A_cl) < -1
+    # (λ_1 = a_1 - l_1 c_1 (k + cos r) down to -2.45 1/s): the continuous-time region is
+    # not the sampled observer's
+    ts1 = cf.CertificateOptions(directions=8, shells=4, margin_per_s=0.01, sensing_rate_hz=1.0)
+    assert cf.certified_region(m, d, ts1).level == 0
+    assert cf.certified_region(m, d, replace(ts1, discrete=False)).limited_by_sampling
 
 
 @pytest.mark.parametrize("key,value", [("directions", 1), ("margin_per_s", -1.0),

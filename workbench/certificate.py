@@ -63,7 +63,8 @@ class CertificateOptions:
         Whether the design pipeline runs :func:`certify` after a feasible gain design
         (``[certificate] enabled = false`` in a design config skips it).
     margin_per_s : float or None
-        The region requires V̇ ≤ −margin·V along the nonlinear error dynamics, 1/s; None:
+        The region requires V̇ ≤ −margin·V along the nonlinear error dynamics (sampled:
+        see ``discrete``), 1/s; None:
         the design's certified α (half the linear certificate's 2α: the error then
         decays at least as e^(−α t / 2) inside the region).
     directions : int
@@ -80,6 +81,12 @@ class CertificateOptions:
     scenario_samples : int or None
         Check a seeded random subset of this many design scenarios (positions × r ×
         vertices); None: all of them.
+    discrete : bool
+        Check the sampled observer: V(e + T_s ė) ≤ (1 − margin·T_s) V(e), the observer's
+        update over one sensing period T_s (its injection T_s·L·(z − h(x̂)) exactly, the
+        prediction to first order); False: the continuous-time V̇ ≤ −margin·V.
+    sensing_rate_hz : float or None
+        1 / T_s, Hz; None: the model's sensing rate (the simulation's default).
     schedule : {"reference", "estimate"}
         Where the observer evaluates its gain: at x̄ (eq. (13), the simulation's default,
         :class:`~workbench.simulation.SimulationOptions`) or at the estimate x̂ = x + e.
@@ -112,6 +119,8 @@ class CertificateOptions:
     refine: int = 4
     max_radius_m: float | None = None
     scenario_samples: int | None = 8192
+    discrete: bool = True
+    sensing_rate_hz: float | None = None
     schedule: Schedule = "reference"
     seed: int = 0
     simulate: bool = True
@@ -135,7 +144,8 @@ class CertificateOptions:
             raise ParameterError(received("schedule", self.schedule,
                                           "'reference' or 'estimate'"))
         _count("seed", self.seed, 0)
-        for key in ("enabled", "simulate"):
+        _positive("sensing_rate_hz", self.sensing_rate_hz, "Hz", allow_none=True)
+        for key in ("enabled", "simulate", "discrete"):
             if not isinstance(getattr(self, key), bool):
                 raise ParameterError(received(key, getattr(self, key), "true or false"))
         for key, unit in (("duration_s", "s"), ("threshold_m", "m"), ("window_s", "s")):
@@ -156,7 +166,8 @@ class CertificateOptions:
         kw = dict(scenario=self.scenario, ic_m=self.ic_m, xhat0_m=tuple(self.xhat0_m),
                   duration_s=self.duration_s, seeds=1, threshold_m=self.threshold_m,
                   window_s=self.window_s, estimators=("observer",),
-                  noise_std_T=self.noise_std_T, schedule=self.schedule)
+                  noise_std_T=self.noise_std_T, schedule=self.schedule,
+                  sensing_rate_hz=self.sensing_rate_hz)
         kw.update(over)
         return SimulationOptions(**kw)
 
@@ -218,6 +229,8 @@ class CertifiedRegion:
         V̇/V there (1/s); None when every shell passed.
     schedule : str
         Where the gain was evaluated (``"reference"``: x̄ = x, eq. (13); ``"estimate"``).
+    sensing_period_s : float or None
+        T_s of the sampled condition (None: continuous time).
     timing_s : float
     """
 
@@ -234,6 +247,7 @@ class CertifiedRegion:
     n_samples: int
     first_failure: dict | None
     schedule: str
+    sensing_period_s: float | None = None
     timing_s: float = 0.0
 
     def boundary(self, n: int = 64) -> np.ndarray:
@@ -249,13 +263,15 @@ class CertifiedRegion:
         return jsonable({
             "level": self.level, "radius_min_mm": self.radius_min_m * 1e3,
             "radius_max_mm": self.radius_max_m * 1e3, "margin_per_s": self.margin_per_s,
-            "condition": "dV/dt <= -margin V on every sample (nonlinear f and h)",
+            "condition": "dV/dt <= -margin V on every sample (nonlinear f and h; sampled: "
+                         "V(e + Ts de/dt) <= (1 - margin Ts) V(e) when sensing_period_s)",
             "P": self.P, "shells_mm": self.shells_m * 1e3,
             "sampled_max_mm": self.sampled_max_m * 1e3,
             "limited_by_sampling": self.limited_by_sampling,
             "n_scenarios": self.n_scenarios, "n_directions": self.n_directions,
             "n_samples": self.n_samples, "first_failure": self.first_failure,
-            "schedule": self.schedule, "timing_s": self.timing_s})
+            "schedule": self.schedule, "sensing_period_s": self.sensing_period_s,
+            "timing_s": self.timing_s})
 
 
 def _directions(n_x: int, n: int, seed: int) -> np.ndarray:
@@ -281,11 +297,13 @@ def _scenario_data(model, gain_fn: ca.Function) -> ca.Function:
                        [uk, ub, ca.vec(L), model.f(x, uk, tk), model.h(x, uk, tk)])
 
 
-def _rate_ratio(model, gain_fn: ca.Function, P: np.ndarray, schedule: str) -> ca.Function:
+def _rate_ratio(model, gain_fn: ca.Function, P: np.ndarray, schedule: str,
+                Ts: float | None) -> ca.Function:
     """``(x, e, u_k, ū, θ_k, θ̄, vec L, f0, h0) -> V̇/V`` (1/s) of the nonlinear error.
 
     ė = f(x + e, u_k, θ_k) − f(x, u_k, θ_k) − L·(h(x + e, u_k, θ_k) − h(x, u_k, θ_k)),
-    L = L(x̄ = x, ū, θ̄) (``reference``) or L(x + e, ū, θ̄) (``estimate``).
+    L = L(x̄ = x, ū, θ̄) (``reference``) or L(x + e, ū, θ̄) (``estimate``); with a sensing
+    period ``Ts`` the sampled version (V(e + T_s ė) − V(e)) / (T_s V(e)) (eq. (R2)).
     """
     n, m = model.n_x, model.n_y
     x, th = model.x, model.theta
@@ -300,6 +318,8 @@ def _rate_ratio(model, gain_fn: ca.Function, P: np.ndarray, schedule: str) -> ca
     ed = model.f(x + e, uk, tk) - f0 - L @ (model.h(x + e, uk, tk) - h0)
     Pd = ca.DM(P)
     ratio = 2 * ca.dot(e, Pd @ ed) / ca.dot(e, Pd @ e)
+    if Ts is not None:  # + T_s ėᵀPė / V: the one-period change of V, per second
+        ratio = ratio + Ts * ca.dot(ed, Pd @ ed) / ca.dot(e, Pd @ e)
     return ca.Function("vdot_over_v", [x, e, uk, ub, tk, th, Lv, f0, h0], [ratio])
 
 
@@ -355,7 +375,11 @@ def certified_region(model, design: GainDesign, options: CertificateOptions | No
     span = np.diff(np.asarray(model.workspace, float), axis=1).ravel()
     rho_max = float(span.min() if o.max_radius_m is None else o.max_radius_m)
     shells = rho_max * np.geomspace(1 / 30, 1, o.shells)
-    fn = _rate_ratio(model, design.gain_function, P, o.schedule)
+    Ts = None
+    if o.discrete:
+        Ts = 1.0 / (model.sensor.sensing_rate_hz if o.sensing_rate_hz is None
+                    else o.sensing_rate_hz)
+    fn = _rate_ratio(model, design.gain_function, P, o.schedule, Ts)
     th0 = S.theta_nominal
     nd = dirs.shape[1]
 
@@ -421,7 +445,7 @@ def certified_region(model, design: GainDesign, options: CertificateOptions | No
         shells_m=np.sort(np.asarray(checked)), sampled_max_m=float(shells[-1]),
         limited_by_sampling=bool(rho >= shells[-1]), n_scenarios=K, n_directions=nd,
         n_samples=int(n_samples), first_failure=first, schedule=o.schedule,
-        timing_s=time.perf_counter() - t0)
+        sensing_period_s=Ts, timing_s=time.perf_counter() - t0)
 
 
 # --------------------------------------------------------------------------- everything

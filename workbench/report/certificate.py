@@ -194,8 +194,11 @@ def summary_rows(cert, design) -> list[tuple[str, object]]:
          f"{reg.radius_min_m * k:.4g} / {reg.radius_max_m * k:.4g}"
          + (" (the largest shell sampled: the region may be larger)"
             if reg.limited_by_sampling else "")),
-        ("region condition", f"V̇ ≤ −{reg.margin_per_s:.4g} V (1/s) with the nonlinear f and h, "
-                             f"gain at the {reg.schedule}"),
+        ("region condition",
+         (f"V(e + T_s ė) ≤ (1 − {reg.margin_per_s:.4g} T_s) V(e), T_s = "
+          f"{reg.sensing_period_s * 1e3:.3g} ms (the sampled observer)"
+          if reg.sensing_period_s else f"V̇ ≤ −{reg.margin_per_s:.4g} V (1/s)")
+         + f", nonlinear f and h, gain at the {reg.schedule}"),
         ("samples (scenarios × directions × shells)",
          f"{reg.n_samples} ({reg.n_scenarios} scenarios × {reg.n_directions} directions, "
          f"{len(reg.shells_m)} shells up to {reg.sampled_max_m * k:.3g} {unit})"),
