@@ -27,7 +27,8 @@ default design set (grid 11, r 8 x 8, 17 vertices: 131 648 scenarios, and the de
 default designs of each model (the milli-roller's rate design and its noise design at
 ``--min-alpha``; the other models' design.toml ``[gains]``) and, to show that the sample is
 dense enough, the certified region once more with 4x the scenarios and 2x the directions
-and shells (the radius must not shrink much).
+and shells (the radius must not shrink much), and the region of the continuous-time
+condition (``discrete=False``) beside the sampled observer's.
 """
 
 from __future__ import annotations
@@ -163,6 +164,7 @@ def certificate_table(models: list[str], alpha: float) -> None:
                 else 4 * co.scenario_samples, directions=2 * co.directions,
                 shells=2 * co.shells)
             rd = cf.certified_region(m, d, dense)
+            rc = cf.certified_region(m, d, dataclasses.replace(co, discrete=False))
             reg = c.region
             print(json.dumps({
                 "model": name, "design": label, "alpha": d.alpha, "design_s": t_design,
@@ -175,6 +177,7 @@ def certificate_table(models: list[str], alpha: float) -> None:
                 "first_failure": reg.first_failure,
                 "dense_region_mm": [rd.radius_min_m * 1e3, rd.radius_max_m * 1e3],
                 "dense_samples": rd.n_samples, "dense_region_s": rd.timing_s,
+                "continuous_time_region_mm": [rc.radius_min_m * 1e3, rc.radius_max_m * 1e3],
                 "boundary_converged": f"{int(c.boundary_converged.sum())}/"
                                       f"{len(c.boundary_converged)}",
                 "boundary_max_level": float(c.boundary_max_level.max())

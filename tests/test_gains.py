@@ -521,11 +521,15 @@ def test_certificate_predicts_the_time_and_its_region_attracts(roller, tmp_path)
     again = _vdot_over_v(m, d, ff["x_m"], ff["r"], th, ff["error_m"], reg.sensing_period_s)
     assert again == pytest.approx(ff["vdot_over_v_per_s"], rel=1e-9)
     assert again > -reg.margin_per_s
-    # off the sampled scenarios and directions, on the certified boundary, V still decreases
+    # off the samples (uniform positions, r and directions, on the certified boundary),
+    # V still decreases
     rng = np.random.default_rng(7)
     w, Vp = np.linalg.eigh(d.P)
+    ws = np.asarray(m.workspace)
     for _ in range(40):
-        x, r, thk = (a[:, 0] for a in S.arrays([rng.integers(S.n)]))
+        x = rng.uniform(ws[:, 0], ws[:, 1])
+        r = rng.uniform(S.r.min(axis=0), S.r.max(axis=0))   # each coordinate's range
+        thk = S.thetas[rng.integers(len(S.thetas))]
         ang = rng.uniform(0, 2 * np.pi)
         e = Vp @ np.diag(w ** -0.5) @ Vp.T @ np.array([np.cos(ang), np.sin(ang)])
         assert _vdot_over_v(m, d, x, r, thk, e * math.sqrt(reg.level),

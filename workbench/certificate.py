@@ -79,8 +79,9 @@ class CertificateOptions:
         Largest smallest-semi-axis sampled, m (state units); None: the smallest workspace
         span (an error as large as the workspace).
     scenario_samples : int or None
-        Check a seeded random subset of this many design scenarios (positions × r ×
-        vertices); None: all of them.
+        Check a seeded random subset of this many of the design and validation scenarios
+        (positions × r × vertices; the validation set's lie between the design grid's);
+        None: all of them.
     discrete : bool
         Check the sampled observer: V(e + T_s ė) ≤ (1 − margin·T_s) V(e), the observer's
         update over one sensing period T_s (its injection T_s·L·(z − h(x̂)) exactly, the
@@ -328,9 +329,9 @@ def certified_region(model, design: GainDesign, options: CertificateOptions | No
     """The largest sampled level set of V = eᵀPe on which V̇ ≤ −m·V (docs/gains.md).
 
     For each scenario k (position x = x̄, coordinates r, plant vertex θ_k; a seeded subset
-    of the design scenarios, ``options.scenario_samples``), each whitened direction w and
-    each shell radius ρ, the error e = ρ·sqrt(λ_max(P))·P^(−½)w lies on V = ρ²λ_max(P)
-    (an ellipse of smallest semi-axis ρ) and V̇/V = 2eᵀPė / eᵀPe is evaluated with the
+    of the design and validation scenarios, ``options.scenario_samples``), each whitened
+    direction w and each shell radius ρ, the error e = ρ·sqrt(λ_max(P))·P^(−½)w lies on
+    V = ρ²λ_max(P) (an ellipse of smallest semi-axis ρ) and V̇/V = 2eᵀPė / eᵀPe is evaluated with the
     true f and h (:func:`_rate_ratio`). The region is the largest shell such that every
     sample on it and on every smaller shell passes; between the last passing and the
     first failing shell ``options.refine`` more shells are checked.
@@ -360,14 +361,26 @@ def certified_region(model, design: GainDesign, options: CertificateOptions | No
                                       "design's α is not positive; give margin_per_s)"))
     P = np.asarray(design.P, float)
     n = model.n_x
-    S = design.design.scenarios
-    idx = np.arange(S.n)
-    if o.scenario_samples is not None and o.scenario_samples < S.n:
-        idx = np.sort(np.random.default_rng(o.seed).choice(S.n, o.scenario_samples,
-                                                           replace=False))
-    uk, ub, Lv, f0, h0 = evaluate_scenarios(_scenario_data(model, design.gain_function), S, idx)
-    xs, rs, ths = S.arrays(idx)
-    K = len(idx)
+    # the design and the validation scenarios (positions and r between the design grid's)
+    sets = [c.scenarios for c in (design.design, design.validation) if c is not None]
+    sizes = np.array([S.n for S in sets])
+    pick = np.arange(sizes.sum())
+    if o.scenario_samples is not None and o.scenario_samples < sizes.sum():
+        pick = np.sort(np.random.default_rng(o.seed).choice(sizes.sum(), o.scenario_samples,
+                                                            replace=False))
+    which = np.searchsorted(np.cumsum(sizes), pick, side="right")      # set of each pick
+    local = pick - np.concatenate([[0], np.cumsum(sizes)])[which]       # index in its set
+    data_fn = _scenario_data(model, design.gain_function)
+    parts = []
+    for i, S in enumerate(sets):
+        k = local[which == i]
+        if len(k):
+            parts.append((*evaluate_scenarios(data_fn, S, k), *S.arrays(k)))
+    uk, ub, Lv, f0, h0 = (np.concatenate([p[j] for p in parts]) for j in range(5))
+    xs, rs, ths = (np.hstack([p[j] for p in parts]) for j in range(5, 8))
+    order = np.concatenate([np.flatnonzero(which == i) for i in range(len(sets))])
+    K = len(pick)
+    th0 = design.design.scenarios.theta_nominal
     w, V = np.linalg.eigh(P)
     whiten = V @ np.diag(1 / np.sqrt(w)) @ V.T * math.sqrt(w[-1])   # ρ·this·u: min semi-axis ρ
     D = _directions(n, o.directions, o.seed)
@@ -380,10 +393,9 @@ def certified_region(model, design: GainDesign, options: CertificateOptions | No
         Ts = 1.0 / (model.sensor.sensing_rate_hz if o.sensing_rate_hz is None
                     else o.sensing_rate_hz)
     fn = _rate_ratio(model, design.gain_function, P, o.schedule, Ts)
-    th0 = S.theta_nominal
     nd = dirs.shape[1]
 
-    def worst_on(rhos: np.ndarray) -> np.ndarray:
+    def worst_on(rhos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """max over directions of V̇/V + margin, shape (K, len(rhos)), and the argmax."""
         E = (dirs[:, None, :] * rhos[None, :, None]).reshape(n, -1)  # (n, R*D), shell-major
         M = E.shape[1]
@@ -434,7 +446,8 @@ def certified_region(model, design: GainDesign, options: CertificateOptions | No
     if fail_at is not None:
         rf, v, a = fail_at
         k = int(np.argmax(v))
-        d = S.describe(int(idx[k]))
+        q = int(order[k])                       # the pick it came from
+        d = sets[int(which[q])].describe(int(local[q]))
         e = dirs[:, int(a[k])] * rf
         first = {"x_m": d["x"], "r": d["r"], "vertex": d["vertex"], "error_m": e.tolist(),
                  "vdot_over_v_per_s": float(v[k] - margin)}
