@@ -49,7 +49,7 @@ def draw_region_json(ax, region: dict | None) -> None:
     if region and region.get("level") and region.get("P") is not None:
         rmin, rmax = region["radius_min_mm"], region["radius_max_mm"]
         draw_region(ax, np.asarray(region["P"], float), float(region["level"]),
-                    f"certified region (V̇ ≤ −{region['margin_per_s']:.3g} V): "
+                    f"certified region (dV/dt ≤ −{region['margin_per_s']:.3g} V): "
                     f"{rmin:.3g}–{rmax:.3g} mm")
 
 
@@ -139,7 +139,8 @@ def region_figure(cert, design) -> Figure | None:
     if reg.first_failure is not None:
         e = np.asarray(reg.first_failure["error_m"]) * k
         ax.plot(e[0], e[1], "x", color="tab:red", ms=8, mew=2,
-                label=f"first failure: V̇/V = {reg.first_failure['vdot_over_v_per_s']:.3g} 1/s")
+                label=f"first failure: (dV/dt)/V = "
+                      f"{reg.first_failure['vdot_over_v_per_s']:.3g} 1/s")
     if len(cert.boundary_errors_m):
         e = cert.boundary_errors_m * k
         ok = cert.boundary_converged
@@ -152,7 +153,7 @@ def region_figure(cert, design) -> Figure | None:
     ax.set_xlabel(f"error e_1 ({design.state_names[0]}) [{unit}]")
     ax.set_ylabel(f"error e_2 ({design.state_names[1]}) [{unit}]")
     ax.grid(True, lw=0.4)
-    style.title(ax, f"certified region of attraction: V̇ ≤ −{reg.margin_per_s:.3g} V on "
+    style.title(ax, f"certified region of attraction: dV/dt ≤ −{reg.margin_per_s:.3g} V on "
                     f"{reg.n_samples} samples")
     style.legend(ax, ncol=1)
     return fig
