@@ -111,9 +111,12 @@ def rate_figure(cert, design) -> Figure | None:
     axs = fig.subplots(1, 2)
     plot_local_rate(cert, design, axs[0], "rate",
                     f"(a) local certified rate ({which} over r and vertices)")
+    x, y = _start(cert, k)
     plot_local_rate(cert, design, axs[1], "time",
-                    f"(b) predicted time from ‖e(0)‖ = {cert.initial_error_m * k:.3g} {unit}")
-    style.legend(axs[1], ncol=1)
+                    f"(b) predicted time from ‖e(0)‖ = {cert.initial_error_m * k:.3g} {unit}; "
+                    f"from the start ({x:.3g}, {y:.3g}) {unit} ({cert.options.scenario}): "
+                    f"{cert.predicted_s:.3g} s, "
+                    f"{_sim_text(cert)}")
     style.suptitle(fig, f"what the certificate predicts (certified worst case α = "
                         f"{design.alpha:.3g} 1/s everywhere)")
     return fig
@@ -153,8 +156,11 @@ def region_figure(cert, design) -> Figure | None:
     ax.set_xlabel(f"error e_1 ({design.state_names[0]}) [{unit}]")
     ax.set_ylabel(f"error e_2 ({design.state_names[1]}) [{unit}]")
     ax.grid(True, lw=0.4)
-    style.title(ax, f"certified region of attraction: dV/dt ≤ −{reg.margin_per_s:.3g} V on "
-                    f"{reg.n_samples} samples")
+    cond = ("V(e + T_s ė) ≤ (1 − m T_s) V(e)" if reg.sensing_period_s else "dV/dt ≤ −m V")
+    style.title(ax, (f"certified region of attraction: {cond}, m = {reg.margin_per_s:.3g} 1/s, "
+                     if reg.level > 0 else
+                     f"no certified region: {cond} (m = {reg.margin_per_s:.3g} 1/s) fails "
+                     "already at the smallest shell, ") + f"{reg.n_samples} samples")
     style.legend(ax, ncol=1)
     return fig
 
