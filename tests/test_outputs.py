@@ -30,6 +30,9 @@ grid = 5
 r_points = [4, 4]
 delta = 0.1
 validation_samples = 500
+[certificate]
+scenario_samples = 1000
+duration_s = 2.0
 [simulation]
 duration_s = 3.0
 seeds = 1
