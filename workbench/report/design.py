@@ -112,8 +112,10 @@ def stage_sentence(stage, result) -> str:
             f"{cert.options.threshold_m * k:g} {unit} from the start "
             + ("(not simulated)" if cert.simulated_s is None else
                f"(simulated {cert.simulated_s:.2g} s)")
-            + f", and errors up to {cert.region.radius_min_m * k:.3g} {unit} are certified to "
-            "converge (nonlinear region of attraction)")
+            + (f", and errors up to {cert.region.radius_min_m * k:.3g} {unit} are certified to "
+               "converge (nonlinear region of attraction)" if cert.region.level > 0 else
+               ", but no region of attraction is certified for the sampled observer (V grows "
+               "already at the smallest error sampled)"))
         return (f"Gains: the {d.structure} gain is certified: under {err} every estimation "
                 f"error decays at least as e^(−{d.alpha:.3g} t), a time constant of "
                 f"{1e3 / d.alpha:.0f} ms{slow}{pred}.")
