@@ -475,7 +475,8 @@ def test_rate_map_is_the_worst_local_rate_near_each_position(roller):
 
     m, S, d = roller
     rm = cf.rate_map(d, m)
-    assert rm["worst"].shape == (5, 5) and rm["phase_index"] == 1
+    ph = g.phase_coordinate(m)
+    assert rm["worst"].shape == (5, 5) and rm["phase_index"] == ph is not None
     # every checked scenario is near a grid position: the map's minimum is the certified α
     assert np.nanmin(rm["worst"]) == pytest.approx(d.alpha, rel=1e-12)
     step = np.array([np.diff(a).min() for a in S.axes])
@@ -487,8 +488,8 @@ def test_rate_map_is_the_worst_local_rate_near_each_position(roller):
             ip, ir, _ = s.unravel(np.arange(s.n))
             close = np.all(np.abs(s.positions[ip] - p) <= step * (1 + 1e-9), axis=1)
             worst = min(worst, c.alpha_local[close].min())
-            for phase in np.unique(np.round(s.r[ir[close], 1], 9)):
-                sel = close & (np.round(s.r[ir, 1], 9) == phase)
+            for phase in np.unique(np.round(s.r[ir[close], ph], 9)):
+                sel = close & (np.round(s.r[ir, ph], 9) == phase)
                 per_phase[phase] = min(per_phase.get(phase, np.inf), c.alpha_local[sel].min())
         assert rm["worst"][i, j] == pytest.approx(worst, rel=1e-12)
         assert rm["phase_mean"][i, j] == pytest.approx(np.mean(list(per_phase.values())),
@@ -582,6 +583,25 @@ def test_linear_error_dynamics_certify_every_shell_unless_the_margin_is_too_larg
     ts1 = cf.CertificateOptions(directions=8, shells=4, margin_per_s=0.01, sensing_rate_hz=1.0)
     assert cf.certified_region(m, d, ts1).level == 0
     assert cf.certified_region(m, d, replace(ts1, discrete=False)).limited_by_sampling
+    # a model without planar references is certified and predicted, not simulated
+    cert = cf.certify(m, d, cf.CertificateOptions(directions=8, shells=4))
+    assert cert.simulated_s is None and "heading" in cert.note
+    assert cert.predicted_s > 0 and not len(cert.boundary_converged)
+
+
+@pytest.mark.slow
+def test_gains_cli_certificate_writes_it_into_gains_json_and_the_report(tmp_path):
+    from test_outputs import SMALL_GAINS
+
+    out = tmp_path / "g"
+    assert main(["gains", *SMALL_GAINS, "--certificate", "--out", str(out)]) == 0
+    cert = json.loads((out / "gains.json").read_text())["certificate"]
+    reg, pred = cert["region"], cert["prediction"]
+    assert reg["radius_min_mm"] > 1 and reg["sensing_period_s"] > 0
+    assert pred["initial_error_mm"] == pytest.approx(math.hypot(5, 5))
+    assert 1 / 3 <= pred["ratio_predicted_over_simulated"] <= 3
+    html = (out / "report.html").read_text()
+    assert "What the certificate predicts" in html and "certified region" in html
 
 
 @pytest.mark.parametrize("key,value", [("directions", 1), ("margin_per_s", -1.0),

@@ -28,7 +28,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from .errors import ParameterError, received
+from .errors import ModelError, ParameterError, received
 from .gainlaws import check_gain
 from .gains import GainDesign, local_rate, phase_coordinate, predicted_time
 from .io import jsonable
@@ -493,6 +493,8 @@ class Certificate:
     boundary_max_level : ndarray, shape (B,)
         max over each run of V(e(t)) / c (≤ 1: the error stayed in the region).
     timings : dict
+    note : str or None
+        Why the runs were not simulated (a model without a planar reference), if so.
     """
 
     options: CertificateOptions
@@ -509,6 +511,7 @@ class Certificate:
     boundary_final_error_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
     boundary_max_level: np.ndarray = field(default_factory=lambda: np.zeros(0))
     timings: dict = field(default_factory=dict)
+    note: str | None = None
 
     @property
     def prediction_ratio(self) -> float | None:
@@ -540,7 +543,7 @@ class Certificate:
                               "converged": self.boundary_converged,
                               "final_error_mm": self.boundary_final_error_m * 1e3,
                               "max_level_ratio": self.boundary_max_level},
-            "timings_s": self.timings,
+            "timings_s": self.timings, "note": self.note,
         })
 
 
@@ -572,8 +575,13 @@ def certify(model, design: GainDesign, options: CertificateOptions | None = None
     rates = rate_map(design, model)
     ph = rates["phase_index"]
     so = o.simulation_options().for_model(model)
-    ref = sim.build_reference(model, so)
-    x0 = ref.xbar[0]
+    note = None
+    try:
+        x0 = sim.build_reference(model, so).xbar[0]
+        simulate = o.simulate
+    except ModelError as exc:  # no planar reference for this model: predict, do not simulate
+        x0 = sim.planar_state(model, so.ic_m or sim.DEFAULT_IC_M)[0]
+        simulate, note = False, f"not simulated: {exc}"
     xh0 = model.workspace.mean(axis=1).copy()
     xh0[:2] = so.xhat0_m
     e0 = float(np.linalg.norm(xh0 - x0))
@@ -589,7 +597,7 @@ def certify(model, design: GainDesign, options: CertificateOptions | None = None
     timings["region"] = time.perf_counter() - t1
     simulated = None
     extra = {}
-    if o.simulate:
+    if simulate:
         t2 = time.perf_counter()
         gain = design.to_gain()
         res = sim.run(model, gain, so)
@@ -621,4 +629,4 @@ def certify(model, design: GainDesign, options: CertificateOptions | None = None
         timings["simulation"] = time.perf_counter() - t2
     timings["total"] = time.perf_counter() - t0
     return Certificate(o, rates, np.asarray(x0, float), e0, float(pred), float(pred_w),
-                       tmap, simulated, region, timings=timings, **extra)
+                       tmap, simulated, region, timings=timings, note=note, **extra)

@@ -179,7 +179,7 @@ def summary_rows(cert, design) -> list[tuple[str, object]]:
     """Key/value rows (mm at the edge) for the gains and the design report."""
     k, unit = _edge(design.state_units)
     o, reg = cert.options, cert.region
-    sim = (Missing("not simulated") if cert.simulated_s is None else
+    sim = (Missing(cert.note or "not simulated") if cert.simulated_s is None else
            Missing(f"did not converge within {o.duration_s:g} s")
            if not np.isfinite(cert.simulated_s) else cert.simulated_s)
     ratio = cert.prediction_ratio
