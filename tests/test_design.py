@@ -21,9 +21,6 @@ grid = 9
 grid = 5
 r_points = [4, 4]
 delta = 0.1
-[certificate]
-scenario_samples = 1000
-duration_s = 2.0
 [simulation]
 scenario = "circle"
 duration_s = 4.0
@@ -31,6 +28,9 @@ seeds = 1
 [codegen]
 checks = 20
 actuator_field = "b_act"
+[certificate]
+scenario_samples = 1000
+duration_s = 2.0
 """
 
 

@@ -30,14 +30,14 @@ grid = 5
 r_points = [4, 4]
 delta = 0.1
 validation_samples = 500
-[certificate]
-scenario_samples = 1000
-duration_s = 2.0
 [simulation]
 duration_s = 3.0
 seeds = 1
 [codegen]
 checks = 5
+[certificate]
+scenario_samples = 1000
+duration_s = 2.0
 """
 
 
