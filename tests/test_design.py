@@ -28,6 +28,9 @@ seeds = 1
 [codegen]
 checks = 20
 actuator_field = "b_act"
+[certificate]
+scenario_samples = 1000
+duration_s = 2.0
 """
 
 

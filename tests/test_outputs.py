@@ -35,6 +35,9 @@ duration_s = 3.0
 seeds = 1
 [codegen]
 checks = 5
+[certificate]
+scenario_samples = 1000
+duration_s = 2.0
 """
 
 
