@@ -91,8 +91,9 @@ def _refuse_theta_only_uses(model: Model, names: Sequence[str]) -> None:
         users = [facts[n]] if n in facts else []
         if _depends(model.sensor_function, [model.theta], model.theta, i):
             users.append("the sensor positions")
-        for key, fn in model.extras.items():
-            if not key.startswith("_") and _depends(fn, [model.u, model.theta], model.theta, i):
+        for key, fn in model.extras.items():   # extras of (x, u, θ) see the state
+            if not key.startswith("_") and fn.n_in() == 2 \
+                    and _depends(fn, [model.u, model.theta], model.theta, i):
                 users.append(f"the extra {key!r}")
         if model.actuation is not None and _depends(model.actuation, [model.u, model.theta],
                                                     model.theta, i):
