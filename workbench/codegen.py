@@ -57,7 +57,8 @@ import numpy as np
 
 from . import io
 from .errors import ModelError, ParameterError, WorkbenchError, received
-from .gainlaws import Gain, check_gain, gain_apply
+from .gainlaws import Gain, check_gain, diagonal_jt_factors, gain_apply
+from .rolling import Rolled, roll
 from .sampling import operating_inputs
 
 TEMPLATES = Path(__file__).parent / "templates"
@@ -226,6 +227,10 @@ class CodegenOptions:
         locals let the compiler keep temporaries in registers (M4F -O2 obs_step 6 384
         instead of 7 577 instructions, 61 kB instead of 75 kB flash, host 424 instead of
         526 ns) for 176 B more stack.
+    roll : bool
+        Evaluate the per-sensor part of an Euler ``obs_step`` with a ``diagonal-jt`` gain
+        in a loop (:func:`rolled_observer_step_function`, when the model's h rolls over its
+        sensors, :func:`workbench.rolling.roll`) instead of writing it out per sensor.
     """
 
     real: Literal["double", "float"] = "double"
@@ -242,6 +247,7 @@ class CodegenOptions:
     act_rate: float = 2000.0
     coil_map: tuple[float, ...] = (1e-3, 0, 0, 0, 1e-3, 0, 0, 0, 1e-3)
     avoid_stack: bool = False
+    roll: bool = True
 
     def __post_init__(self):
         if self.real not in ("double", "float"):
@@ -279,8 +285,9 @@ class CodegenOptions:
                 _is_number(v) and math.isfinite(v) for v in cm):
             raise ParameterError(received("coil_map", cm, "9 finite numbers (T/A)"))
         object.__setattr__(self, "coil_map", tuple(cm))
-        if not isinstance(self.avoid_stack, bool):
-            raise ParameterError(received("avoid_stack", self.avoid_stack, "true or false"))
+        for key in ("avoid_stack", "roll"):
+            if not isinstance(getattr(self, key), bool):
+                raise ParameterError(received(key, getattr(self, key), "true or false"))
 
     @classmethod
     def for_model(cls, model, **overrides) -> CodegenOptions:
@@ -452,6 +459,128 @@ def observer_step_function(model, L: ca.Function, options: CodegenOptions,
                        ["x_next", "y_hat", "status"])
 
 
+def output_groups(model) -> list[list[int]] | None:
+    """Indices of the selected outputs of each sensor (sensor order), or None when some
+    output has no sensor or the sensors measure different numbers of outputs."""
+    sensors = model.output_sensors
+    if not sensors or any(s is None for s in sensors):
+        return None
+    groups = {}
+    for i, s in enumerate(sensors):
+        groups.setdefault(s, []).append(i)
+    out = [groups[s] for s in sorted(groups)]
+    return out if len(out) >= 2 and len({len(g) for g in out}) == 1 else None
+
+
+def rolled_output(model) -> Rolled | None:
+    """The model's h rolled over its sensors (:func:`workbench.rolling.roll`), or None."""
+    groups = output_groups(model)
+    if groups is None:
+        return None
+    x0 = np.asarray(model.workspace, float).mean(axis=1)
+    return roll(model.h, groups, [x0, model.u_nominal, model.theta_nominal])
+
+
+def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
+                                  rolled: Rolled) -> ca.Function:
+    """``obs_step`` of an Euler observer with a ``diagonal-jt`` gain, per-sensor work in a loop.
+
+    The same sample as :func:`observer_step_function` (same guards, status bits and
+    signature) with h(x) = G(x, S(x), c_g) per sensor (``rolled``): a pre-step ``S`` at x̂
+    and x̄ and f; one function per sensor giving its y_hat, its masked residual and its
+    share of J_hᵀ (w e) (reverse mode through G, by x̄ and by the shared values), called
+    once per sensor (one C function, its inputs passed by pointer); a
+    post-step that adds the shared values' share (∂S/∂x̄)ᵀ and applies Λ. It rounds
+    differently from the unrolled step (the sensors' shares are summed in another order).
+
+    Parameters
+    ----------
+    lam, w : numpy.ndarray
+        Λ (n_x) and the output weights (n_y) of L = diag(Λ) J_hᵀ diag(w).
+    rolled : Rolled
+        ``model.h`` rolled over the output groups (:func:`rolled_output`).
+    """
+    nx, ny = model.n_x, model.n_y
+    bits = {k: v[0] for k, v in STATUS_BITS["obs_step"].items()}
+    box = clamp_box(model, options.clamp_margin)
+    lo, hi = ca.DM(box[:, 0]), ca.DM(box[:, 1])
+    centre = ca.DM(box.mean(axis=1))
+    S, G = rolled.shared, rolled.per_group
+    ns, nc = S.size1_out(0), G.size1_in(4)
+    groups = [list(g) for g in rolled.groups]
+    ng, k = len(groups), len(groups[0])
+    perm = [i for g in groups for i in g]
+
+    # pre: guarded state and dt, f, shared values at x0 and x_bar, dS/dx_bar
+    xh = ca.SX.sym("x_hat", nx)
+    xb = ca.SX.sym("x_bar", nx)
+    u = ca.SX.sym("u", model.n_u)
+    th = ca.SX.sym("theta", model.n_theta)
+    dt = ca.SX.sym("dt")
+    x_ok = _all(_finite(xh))
+    x0 = ca.if_else(x_ok, _clamp(xh, lo, hi), centre)
+    dt_ok = ca.logic_and(dt > 0, dt <= options.dt_max)
+    dt0 = ca.if_else(dt_ok, dt, 0)
+    sb = S(xb, u, th)
+    pre = ca.Function("obs_pre", [xh, xb, u, th, dt],
+                      [x0, ca.vertcat(x_ok, dt_ok, dt0), model.f(x0, u, th), S(x0, u, th),
+                       sb, ca.jacobian(sb, xb)],
+                      ["x_hat", "x_bar", "u", "theta", "dt"],
+                      ["x0", "flags", "f0", "s0", "sb", "dsb"], {"cse": True})
+
+    # one sensor: y_hat, residual, its share of J^T (w e)
+    x0s, s0s = ca.SX.sym("x0", nx), ca.SX.sym("s0", ns)
+    sbs, cs = ca.SX.sym("sb", ns), ca.SX.sym("c", nc)
+    yg, vg, wg = ca.SX.sym("y", k), ca.SX.sym("valid", k), ca.SX.sym("w", k)
+    mask = ca.logic_and(vg > 0.5, _finite(yg))
+    y0 = ca.if_else(mask, yg, 0)
+    yh = G(x0s, u, th, s0s, cs)
+    r = ca.if_else(mask, y0 - yh, 0)
+    jt = ca.jtimes(G(xb, u, th, sbs, cs), ca.vertcat(xb, sbs), wg * r, True)
+    one = ca.Function("obs_sensor", [x0s, s0s, xb, sbs, u, th, cs, yg, vg, wg],
+                      [ca.if_else(_finite(yh), yh, 0), jt, ca.sum1(ca.if_else(mask, 1, 0))],
+                      ["x0", "s0", "x_bar", "sb", "u", "theta", "c", "y", "valid", "w"],
+                      ["y_hat", "jt", "n_valid"], {"cse": True})
+
+    # post: Euler step, guards, clamp, status
+    x0p, fl, f0 = ca.SX.sym("x0", nx), ca.SX.sym("flags", 3), ca.SX.sym("f0", nx)
+    dsb, jtp, nv = ca.SX.sym("dsb", ns, nx), ca.SX.sym("jt", nx + ns), ca.SX.sym("n_valid")
+    Le = ca.DM(lam) * (jtp[:nx] + dsb.T @ jtp[nx:])
+    x1 = x0p + fl[2] * (f0 + Le)
+    step_ok = _all(_finite(x1))
+    x2 = ca.if_else(step_ok, x1, x0p)
+    clamped = _any(ca.logic_or(x2 < lo, x2 > hi))
+    status = (bits["NONFINITE"] * ca.logic_not(step_ok)
+              + bits["CLAMPED"] * clamped
+              + bits["MASKED"] * (nv < ny)
+              + bits["NO_MEASUREMENT"] * (nv < 0.5)
+              + bits["BAD_STATE"] * ca.logic_not(fl[0])
+              + bits["BAD_DT"] * ca.logic_not(fl[1]))
+    post = ca.Function("obs_post", [x0p, fl, f0, dsb, jtp, nv],
+                       [_clamp(x2, lo, hi), status],
+                       ["x0", "flags", "f0", "dsb", "jt", "n_valid"], ["x_next", "status"],
+                       {"cse": True})
+
+    Xh, Xb = ca.MX.sym("x_hat", nx), ca.MX.sym("x_bar", nx)
+    U, Y, V = ca.MX.sym("u", model.n_u), ca.MX.sym("y", ny), ca.MX.sym("valid", ny)
+    Th, Dt = ca.MX.sym("theta", model.n_theta), ca.MX.sym("dt")
+    p = pre(Xh, Xb, U, Th, Dt)
+    # one call per sensor (the same C function; shared values passed by pointer, not
+    # copied), shares summed in sensor order
+    w = np.asarray(w, float)
+    yh_g, jt_sum, nv_sum = [], 0, 0
+    for g, idx in enumerate(groups):
+        yh, jt, nv = one(p[0], p[3], Xb, p[4], U, Th, ca.DM(rolled.table[:, g]), Y[idx],
+                         V[idx], ca.DM(w[idx]))
+        yh_g.append(yh)
+        jt_sum, nv_sum = jt_sum + jt, nv_sum + nv
+    x_next, status = post(p[0], p[1], p[2], p[5], jt_sum, nv_sum)
+    y_hat = ca.vertcat(*yh_g)[list(np.argsort(perm))]
+    return ca.Function("obs_step", [Xh, Xb, U, Y, V, Th, Dt], [x_next, y_hat, status],
+                       ["x_hat", "x_bar", "u", "y", "valid", "theta", "dt"],
+                       ["x_next", "y_hat", "status"])
+
+
 def preprocess_function(model, options: CodegenOptions) -> ca.Function:
     """Counts -> the model's outputs, ``preprocess`` (see the module docstring).
 
@@ -590,7 +719,7 @@ def _adjugate3(B):
 def _renamed(fn: ca.Function, name: str) -> ca.Function:
     """``fn`` under its C name, with common subexpressions merged (~25 % fewer operations
     for the observer step: the gain and the model share subexpressions of ū and θ)."""
-    args = fn.sx_in()
+    args = fn.sx_in() if fn.is_a("SXFunction") else fn.mx_in()
     return ca.Function(name, args, fn.call(args), fn.name_in(), fn.name_out(), {"cse": True})
 
 
@@ -600,8 +729,14 @@ def build_functions(model, gain: Gain, options: CodegenOptions) -> dict:
     ``model`` is restricted to the gain's outputs first (:func:`~workbench.gainlaws.check_gain`).
     """
     model = check_gain(model, gain)
+    factors = diagonal_jt_factors(model, gain) if options.integrator == "euler" else None
+    rolled = None if factors is None or not options.roll else rolled_output(model)
+    if rolled is not None:
+        obs = rolled_observer_step_function(model, options, *factors, rolled)
+    else:
+        obs = observer_step_function(model, gain.L, options, gain_apply(model, gain))
     return {
-        "obs_step": observer_step_function(model, gain.L, options, gain_apply(model, gain)),
+        "obs_step": obs,
         "preprocess": preprocess_function(model, options),
         "actuate": actuation_function(model, options),
     }

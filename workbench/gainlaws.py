@@ -171,22 +171,34 @@ def gain_apply(model, gain: Gain, rtol: float = 1e-9) -> ca.Function | None:
     checked against ``L`` itself at the workspace centre (relative ``rtol``; it rounds
     differently, ~1e-15): a record that does not describe ``L`` gives None.
     """
+    factors = diagonal_jt_factors(model, gain, rtol)
+    return None if factors is None else _jt_apply(model, *factors)
+
+
+def _jt_apply(model, lam, w) -> ca.Function:
+    x, u, th = model.x, model.u, model.theta
+    e = ca.SX.sym("e", model.n_y)
+    prod = ca.DM(lam) * ca.jtimes(model.h(x, u, th), x, ca.DM(w) * e, True)
+    return ca.Function("L_apply", [x, u, th, e], [prod], ["x", "u", "theta", "e"], ["Le"])
+
+
+def diagonal_jt_factors(model, gain: Gain, rtol: float = 1e-9):
+    """``(Λ, w)`` of a ``diagonal-jt`` gain L = diag(Λ) J_hᵀ diag(w) (w = 1/σ², the
+    model's noise), both numpy arrays, or None for another structure, a record without Λ,
+    or factors that do not reproduce ``L`` at the workspace centre (relative ``rtol``)."""
     lam = np.asarray(gain.info.get("Lambda", []), float) if gain.info else np.zeros(0)
     if gain.structure != "diagonal-jt" or lam.shape != (model.n_x,) \
             or not np.all(np.isfinite(lam)):
         return None
-    x, u, th = model.x, model.u, model.theta
-    e = ca.SX.sym("e", model.n_y)
-    w = ca.DM(1.0 / np.asarray(model.noise_std, float) ** 2)
-    prod = ca.DM(lam) * ca.jtimes(model.h(x, u, th), x, w * e, True)
-    fn = ca.Function("L_apply", [x, u, th, e], [prod], ["x", "u", "theta", "e"], ["Le"])
+    w = 1.0 / np.asarray(model.noise_std, float) ** 2
+    fn = _jt_apply(model, lam, w)
     x0 = np.asarray(model.workspace, float).mean(axis=1)
     e0 = np.random.default_rng(0).standard_normal(model.n_y) * np.asarray(model.noise_std)
     want = np.array(gain.L(x0, model.u_nominal, model.theta_nominal)) @ e0
     got = np.array(fn(x0, model.u_nominal, model.theta_nominal, e0)).ravel()
     if not np.all(np.abs(got - want) <= rtol * np.abs(want).max()):
         return None
-    return fn
+    return lam, w
 
 
 def load_gain(model, directory: str | Path):
