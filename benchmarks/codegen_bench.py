@@ -28,6 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 
 import workbench as wb
@@ -83,8 +84,12 @@ def main(argv=None) -> int:
                     help="only the generated / hand-written ratio on the host (interleaved)")
     ap.add_argument("--avoid-stack", choices=["true", "false"], default=None,
                     help="override CodegenOptions.avoid_stack (default: the option's default)")
+    ap.add_argument("--roll", choices=["true", "false"], default=None,
+                    help="override CodegenOptions.roll (default: the option's default)")
     args = ap.parse_args(argv)
     opts = {} if args.avoid_stack is None else {"avoid_stack": args.avoid_stack == "true"}
+    if args.roll is not None:
+        opts["roll"] = args.roll == "true"
 
     model = wb.load_model("milliroller")
     if (args.gain / "gain.casadi").is_file():
@@ -94,7 +99,7 @@ def main(argv=None) -> int:
         m, gain = model, gainlaws.least_squares_gain(model, 5.0, weights="noise")
         src = "Gauss-Newton reference gain"
     if args.handwritten:
-        return handwritten(m, gain)
+        return handwritten(m, gain, opts)
     print(f"gain: {src}; outputs: {m.n_y} ({len(m.selected_sensors)} sensors); "
           f"integrator: {args.integrator}")
     rng = np.random.default_rng(0)
@@ -132,7 +137,7 @@ def main(argv=None) -> int:
         (tmp / "vectors.h").write_text(hdr)
         n_c = 100000
         main_c = (TIMING_MAIN.replace("@P@", code.prefix).replace("@N@", str(n_c))
-                  .replace("@SZ_W@", str(sz["sz_w"])).replace("@SZ_IW@", str(max(sz["sz_iw"], 1)))
+                  .replace("@SZ_W@", str(max(sz["sz_w"], 1))).replace("@SZ_IW@", str(max(sz["sz_iw"], 1)))
                   .replace("@SZ_ARG@", str(sz["sz_arg"])).replace("@SZ_RES@", str(sz["sz_res"]))
                   .replace("@NX@", str(sz["n_x"])).replace("@NY@", str(sz["n_y"]))
                   .replace("@N_IN@", str(len(inputs))))
@@ -229,14 +234,15 @@ int main(void) {
 """
 
 
-def handwritten_m4(m, gain, inputs, lam, w, tmp: Path, n: int = 100) -> None:
+def handwritten_m4(m, gain, inputs, lam, w, tmp: Path, opts=None, n: int = 100) -> None:
     """Instructions per step of both steps on QEMU (float, -O2), as the test harness
     counts them (SysTick under ``-icount shift=0``, calibrated on 20 000 instructions)."""
-    code = cg.generate_c(m, gain, tmp / "f", H.default_options("float", "euler"))
+    code = cg.generate_c(m, gain, tmp / "f", dataclasses.replace(
+        H.default_options("float", "euler"), **(opts or {})))
     sz = code.manifest["sizes"]
     (tmp / "m4_vectors.h").write_text(H.m4_vectors_header(inputs, 8))
     main = (M4_REF_MAIN.replace("@P@", code.prefix).replace("@N@", str(n))
-            .replace("@SZ_W@", str(sz["sz_w"])).replace("@SZ_ARG@", str(sz["sz_arg"]))
+            .replace("@SZ_W@", str(max(sz["sz_w"], 1))).replace("@SZ_ARG@", str(sz["sz_arg"]))
             .replace("@SZ_RES@", str(sz["sz_res"]))
             .replace("@C@", ", ".join(f"{v:.9e}f" for v in np.concatenate([lam, w]))))
     (tmp / "m4ref.c").write_text(main)
@@ -260,9 +266,64 @@ def handwritten_m4(m, gain, inputs, lam, w, tmp: Path, n: int = 100) -> None:
     print(f"Cortex-M4F float -O2 (QEMU icount, {per_tick:.2f} insn per tick): generated "
           f"{g:.0f} instructions/step, hand-written {r:.0f}; ratio {g / r:.2f} "
           f"(target <= 1.3)")
+    gt, gs = m4_step_footprint(code, tmp)
+    sz_w = code.manifest["sizes"]["sz_w"]
+    work = _c_work(code, "obs_step") * 4
+    ht, hs = m4_object_footprint(ROOT / "benchmarks" / "ref_obs_step.c", tmp / "ref",
+                                 "ref_obs_step", ["-DREAL=float", "-DREF_FLOAT"])
+    print(f"Cortex-M4F float -O2 obs_step alone: .text generated {gt} B, hand-written {ht} B "
+          f"(target <= 16384: {'met' if gt <= 16384 else 'NOT met'}); stack (entry frame + "
+          f"deepest callee frame, -fstack-usage) generated {gs} B + work array {work} B "
+          f"= {gs + work} B, hand-written {hs} B, no work array (target <= 1024: "
+          f"{'met' if gs + work <= 1024 else 'NOT met'}); runtime sz_w {sz_w}")
 
 
-def handwritten(m, gain, n_check: int = 5000, blocks: int = 41, steps: int = 20000) -> int:
+def _c_work(code, name: str) -> int:
+    """Reals of work array the generated ``name`` needs (its ``_work`` function in the C)."""
+    text = (code.out / f"{code.prefix}funcs.c").read_text()
+    return cg._c_work_size(text, code.prefix + name)
+
+
+def m4_object_footprint(src: Path, work: Path, entry: str, flags=()) -> tuple[int, int]:
+    """(.text bytes, entry frame + deepest other frame) of ``src`` compiled alone for the
+    M4F at -O2 with -ffunction-sections (-fstack-usage frames; the generated wrapper calls
+    its functions one level deep, the hand-written step its field helper)."""
+    work.mkdir(parents=True, exist_ok=True)
+    obj = work / (src.stem + ".o")
+    subprocess.run(["arm-none-eabi-gcc", *H.M4_FLAGS, "-O2", "-std=c99", "-ffunction-sections",
+                    "-fstack-usage", *flags, "-I", str(src.parent), "-c", str(src), "-o",
+                    str(obj)], check=True, cwd=work)
+    out = subprocess.run(["arm-none-eabi-size", "-A", str(obj)], capture_output=True,
+                         text=True, check=True).stdout
+    text = sum(int(ln.split()[1]) for ln in out.splitlines() if ln.startswith(".text"))
+    frames = {}
+    for ln in (work / (src.stem + ".su")).read_text().splitlines():
+        name = ln.split("\t")[0].rsplit(":", 1)[-1].split(".")[0]
+        frames[name] = max(frames.get(name, 0), int(ln.split("\t")[1]))
+    top = frames.pop(entry)
+    return text, top + max(frames.values(), default=0)
+
+
+def m4_step_footprint(code, tmp: Path) -> tuple[int, int]:
+    """Footprint of ``obs_step`` alone: its C generated as in the build (same options),
+    without the other functions."""
+    fn = code.functions["obs_step"]
+    o = code.manifest["options"]
+    gen = ca.CodeGenerator("step.c", {"with_header": True, "casadi_real": code.manifest["real"],
+                                       "avoid_stack": o["avoid_stack"], "prefix": code.prefix,
+                                       "with_export": False, "verbose": False, "indent": 2})
+    gen.add(fn)
+    d = tmp / "step"
+    d.mkdir(parents=True, exist_ok=True)
+    gen.generate(str(d) + "/")
+    for ext in (".c", ".h"):
+        f = d / f"step{ext}"
+        f.write_text(cg._polish(f.read_text(), code.manifest["real"]))
+    return m4_object_footprint(d / "step.c", d, code.prefix + "obs_step")
+
+
+def handwritten(m, gain, opts=None, n_check: int = 5000, blocks: int = 41,
+                steps: int = 20000) -> int:
     """Generated ``obs_step`` (committed build's code regenerated with the default options)
     against ``benchmarks/ref_obs_step.c``: equal on ``n_check`` in-envelope inputs
     (relative 1e-11 of the output's magnitude, status bits equal), then ``blocks``
@@ -275,7 +336,8 @@ def handwritten(m, gain, n_check: int = 5000, blocks: int = 41, steps: int = 200
     w = 1.0 / np.asarray(m.noise_std, float) ** 2
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        code = cg.generate_c(m, gain, tmp / "g", H.default_options("double", "euler"))
+        code = cg.generate_c(m, gain, tmp / "g", dataclasses.replace(
+            H.default_options("double", "euler"), **(opts or {})))
         fn = code.functions["obs_step"]
         ins = H.random_inputs(m, "obs_step", n_check, rng)
         want = [np.array(v) for v in fn.map(n_check)(*ins)]
@@ -325,7 +387,7 @@ def handwritten(m, gain, n_check: int = 5000, blocks: int = 41, steps: int = 200
             print(f"Cortex-M4F: skipped ({reason})")
         else:
             handwritten_m4(m, gain, [a.astype(np.float32).astype(float) for a in ins],
-                           lam, w, tmp)
+                           lam, w, tmp, opts)
     return 0
 
 

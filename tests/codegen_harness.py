@@ -410,7 +410,7 @@ def build_and_run_m4(code, inputs: list[np.ndarray], work: Path, n_vec: int = 8,
     work.mkdir(parents=True, exist_ok=True)
     (work / "m4_vectors.h").write_text(m4_vectors_header(inputs, n_vec))
     main = (M4_MAIN.replace("@P@", P).replace("@N_TIME@", str(n_time))
-            .replace("@SZ_W@", str(sz["sz_w"])).replace("@SZ_IW@", str(max(sz["sz_iw"], 1)))
+            .replace("@SZ_W@", str(max(sz["sz_w"], 1))).replace("@SZ_IW@", str(max(sz["sz_iw"], 1)))
             .replace("@SZ_ARG@", str(sz["sz_arg"])).replace("@SZ_RES@", str(sz["sz_res"]))
             .replace("@NX@", str(sz["n_x"])).replace("@NY@", str(sz["n_y"]))
             .replace("@N_IN@", str(len(inputs))))

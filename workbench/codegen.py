@@ -247,7 +247,7 @@ class CodegenOptions:
     act_rate: float = 2000.0
     coil_map: tuple[float, ...] = (1e-3, 0, 0, 0, 1e-3, 0, 0, 0, 1e-3)
     avoid_stack: bool = False
-    roll: bool = True
+    roll: bool = False
 
     def __post_init__(self):
         if self.real not in ("double", "float"):
@@ -522,9 +522,12 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     dt_ok = ca.logic_and(dt > 0, dt <= options.dt_max)
     dt0 = ca.if_else(dt_ok, dt, 0)
     sb = S(xb, u, th)
+    # only the shared values that depend on the state carry an adjoint back to x_bar
+    dep = sorted(set(ca.jacobian(sb, xb).sparsity().row()))
+    nd = len(dep)
     pre = ca.Function("obs_pre", [xh, xb, u, th, dt],
                       [x0, ca.vertcat(x_ok, dt_ok, dt0), model.f(x0, u, th), S(x0, u, th),
-                       sb, ca.jacobian(sb, xb)],
+                       sb, ca.jacobian(sb[dep], xb)],
                       ["x_hat", "x_bar", "u", "theta", "dt"],
                       ["x0", "flags", "f0", "s0", "sb", "dsb"], {"cse": True})
 
@@ -536,7 +539,7 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     y0 = ca.if_else(mask, yg, 0)
     yh = G(x0s, u, th, s0s, cs)
     r = ca.if_else(mask, y0 - yh, 0)
-    jt = ca.jtimes(G(xb, u, th, sbs, cs), ca.vertcat(xb, sbs), wg * r, True)
+    jt = ca.jtimes(G(xb, u, th, sbs, cs), ca.vertcat(xb, sbs[dep]), wg * r, True)
     one = ca.Function("obs_sensor", [x0s, s0s, xb, sbs, u, th, cs, yg, vg, wg],
                       [ca.if_else(_finite(yh), yh, 0), jt, ca.sum1(ca.if_else(mask, 1, 0))],
                       ["x0", "s0", "x_bar", "sb", "u", "theta", "c", "y", "valid", "w"],
@@ -544,7 +547,7 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
 
     # post: Euler step, guards, clamp, status
     x0p, fl, f0 = ca.SX.sym("x0", nx), ca.SX.sym("flags", 3), ca.SX.sym("f0", nx)
-    dsb, jtp, nv = ca.SX.sym("dsb", ns, nx), ca.SX.sym("jt", nx + ns), ca.SX.sym("n_valid")
+    dsb, jtp, nv = ca.SX.sym("dsb", nd, nx), ca.SX.sym("jt", nx + nd), ca.SX.sym("n_valid")
     Le = ca.DM(lam) * (jtp[:nx] + dsb.T @ jtp[nx:])
     x1 = x0p + fl[2] * (f0 + Le)
     step_ok = _all(_finite(x1))
@@ -935,7 +938,11 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
     io.write_gain_dir(gain_sub, gain.L, _sorted(gain_info))
 
     work = {k: max(int(getattr(fn, k)()) for fn in fns.values())
-            for k in ("sz_arg", "sz_res", "sz_iw", "sz_w")}
+            for k in ("sz_arg", "sz_res", "sz_iw")}
+    # the work array the C uses, as its own <fn>_work states it (an SX function without
+    # avoid_stack keeps its temporaries in locals: 0, where Function.sz_w() counts them)
+    c_text = (d / f"{base}.c").read_text()
+    work["sz_w"] = max(_c_work_size(c_text, prefix + name) for name in fns)
     nr = fns["actuate"].size1_in(1)
     commands = actuator_commands(model, options)
     if fns["actuate"].size1_out(1) != len(commands):
@@ -956,7 +963,7 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
                          "zeros: the model declares no actuation law (status NO_COIL_LAW)"),
         "output_what": "model outputs, actuator map subtracted",
         "sz_arg": work["sz_arg"], "sz_res": work["sz_res"], "sz_iw": max(work["sz_iw"], 1),
-        "sz_w": work["sz_w"],
+        "sz_w": max(work["sz_w"], 1),
         "loc_period_us": int(round(1e6 / options.loc_rate)),
         "act_period_us": int(round(1e6 / options.act_rate)),
         "dt_max": repr(float(options.dt_max)),
@@ -1023,6 +1030,14 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
     manifest = _sorted(io.jsonable(manifest))
     io.write_json(d / "manifest.json", manifest)
     return sorted([*files, "manifest.json"]), manifest
+
+
+def _c_work_size(c_text: str, symbol: str) -> int:
+    """Reals of work array the generated ``symbol`` needs (its ``<symbol>_work``)."""
+    m = re.search(r"int " + re.escape(symbol) + r"_work\(.*?\*sz_w = (\d+);", c_text, re.S)
+    if m is None:
+        raise WorkbenchError(f"generated C without {symbol}_work: cannot size its work array")
+    return int(m.group(1))
 
 
 def _options_json(options: CodegenOptions) -> dict:

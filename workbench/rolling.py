@@ -56,7 +56,7 @@ class _NotRolled(Exception):
 
 def _algorithm(fn: ca.Function):
     F = ca.Function("roll", fn.sx_in(), fn.call(fn.sx_in()),
-                    {"cse": True, "live_variables": False})
+                    {"live_variables": False})
     n = F.n_instructions()
     ops = [F.instruction_id(k) for k in range(n)]
     ins = [list(F.instruction_input(k)) for k in range(n)]
