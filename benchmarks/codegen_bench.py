@@ -84,12 +84,12 @@ def main(argv=None) -> int:
                     help="only the generated / hand-written ratio on the host (interleaved)")
     ap.add_argument("--avoid-stack", choices=["true", "false"], default=None,
                     help="override CodegenOptions.avoid_stack (default: the option's default)")
-    ap.add_argument("--roll", choices=["true", "false"], default=None,
-                    help="override CodegenOptions.roll (default: the option's default)")
+    ap.add_argument("--roll", type=int, default=None, metavar="N",
+                    help="override CodegenOptions.roll, sensors per call (0: unrolled)")
     args = ap.parse_args(argv)
     opts = {} if args.avoid_stack is None else {"avoid_stack": args.avoid_stack == "true"}
     if args.roll is not None:
-        opts["roll"] = args.roll == "true"
+        opts["roll"] = args.roll
 
     model = wb.load_model("milliroller")
     if (args.gain / "gain.casadi").is_file():

@@ -81,7 +81,7 @@ def test_models_without_a_rollable_grid_keep_the_unrolled_step():
         m = wb.load_model(name)
         assert cg.output_groups(m) is not None
         assert cg.rolled_output(m) is None
-        fns = cg.build_functions(m, _jt_gain(m), cg.CodegenOptions.for_model(m, roll=True))
+        fns = cg.build_functions(m, _jt_gain(m), cg.CodegenOptions.for_model(m, roll=1))
         assert fns["obs_step"].is_a("SXFunction")
 
 
@@ -91,7 +91,7 @@ def rolled_build(model, tmp_path_factory):
     gain = _jt_gain(model)
     d = tmp_path_factory.mktemp("rolled")
     code = cg.generate_c(model, gain, d / "out",
-                         dataclasses.replace(default_options("double", "euler"), roll=True))
+                         dataclasses.replace(default_options("double", "euler"), roll=1))
     lib = cg.build_shared(code, d / "lib.so", opt="-O1")
     return code, lib, gain
 

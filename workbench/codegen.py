@@ -227,10 +227,12 @@ class CodegenOptions:
         locals let the compiler keep temporaries in registers (M4F -O2 obs_step 6 384
         instead of 7 577 instructions, 61 kB instead of 75 kB flash, host 424 instead of
         526 ns) for 176 B more stack.
-    roll : bool
-        Evaluate the per-sensor part of an Euler ``obs_step`` with a ``diagonal-jt`` gain
-        in a loop (:func:`rolled_observer_step_function`, when the model's h rolls over its
-        sensors, :func:`workbench.rolling.roll`) instead of writing it out per sensor.
+    roll : int
+        Sensors per call: n >= 1 evaluates the per-sensor part of an Euler ``obs_step``
+        with a ``diagonal-jt`` gain as one C function of n sensors called for each block
+        of sensors (:func:`rolled_observer_step_function`; the largest divisor of the
+        sensor count up to n; when the model's h rolls over its sensors,
+        :func:`workbench.rolling.roll`); 0 writes every sensor out (one function).
     """
 
     real: Literal["double", "float"] = "double"
@@ -247,7 +249,7 @@ class CodegenOptions:
     act_rate: float = 2000.0
     coil_map: tuple[float, ...] = (1e-3, 0, 0, 0, 1e-3, 0, 0, 0, 1e-3)
     avoid_stack: bool = False
-    roll: bool = False
+    roll: int = 0
 
     def __post_init__(self):
         if self.real not in ("double", "float"):
@@ -285,9 +287,13 @@ class CodegenOptions:
                 _is_number(v) and math.isfinite(v) for v in cm):
             raise ParameterError(received("coil_map", cm, "9 finite numbers (T/A)"))
         object.__setattr__(self, "coil_map", tuple(cm))
-        for key in ("avoid_stack", "roll"):
-            if not isinstance(getattr(self, key), bool):
-                raise ParameterError(received(key, getattr(self, key), "true or false"))
+        if not isinstance(self.avoid_stack, bool):
+            raise ParameterError(received("avoid_stack", self.avoid_stack, "true or false"))
+        if isinstance(self.roll, bool) or not isinstance(self.roll, int | np.integer) \
+                or self.roll < 0:
+            raise ParameterError(received("roll", self.roll, "an integer >= 0 (sensors per "
+                                          "call; 0: every sensor written out)"))
+        object.__setattr__(self, "roll", int(self.roll))
 
     @classmethod
     def for_model(cls, model, **overrides) -> CodegenOptions:
@@ -481,6 +487,11 @@ def rolled_output(model) -> Rolled | None:
     return roll(model.h, groups, [x0, model.u_nominal, model.theta_nominal])
 
 
+def _block_size(n_groups: int, per_call: int) -> int:
+    """The largest divisor of ``n_groups`` that is at most ``per_call`` (every call the same)."""
+    return max(d for d in range(1, max(min(per_call, n_groups), 1) + 1) if n_groups % d == 0)
+
+
 def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
                                   rolled: Rolled) -> ca.Function:
     """``obs_step`` of an Euler observer with a ``diagonal-jt`` gain, per-sensor work in a loop.
@@ -510,6 +521,7 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     groups = [list(g) for g in rolled.groups]
     ng, k = len(groups), len(groups[0])
     perm = [i for g in groups for i in g]
+    per_call = options.roll
 
     # pre: guarded state and dt, f, shared values at x0 and x_bar, dS/dx_bar
     xh = ca.SX.sym("x_hat", nx)
@@ -531,16 +543,18 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
                       ["x_hat", "x_bar", "u", "theta", "dt"],
                       ["x0", "flags", "f0", "s0", "sb", "dsb"], {"cse": True})
 
-    # one sensor: y_hat, residual, its share of J^T (w e)
+    # a block of b sensors: y_hat, residual, their share of J^T (w e)
+    b = _block_size(ng, per_call)
     x0s, s0s = ca.SX.sym("x0", nx), ca.SX.sym("s0", ns)
-    sbs, cs = ca.SX.sym("sb", ns), ca.SX.sym("c", nc)
-    yg, vg, wg = ca.SX.sym("y", k), ca.SX.sym("valid", k), ca.SX.sym("w", k)
+    sbs, cs = ca.SX.sym("sb", ns), ca.SX.sym("c", nc * b)
+    yg, vg, wg = ca.SX.sym("y", k * b), ca.SX.sym("valid", k * b), ca.SX.sym("w", k * b)
     mask = ca.logic_and(vg > 0.5, _finite(yg))
     y0 = ca.if_else(mask, yg, 0)
-    yh = G(x0s, u, th, s0s, cs)
+    yh = ca.vertcat(*[G(x0s, u, th, s0s, cs[j * nc:(j + 1) * nc]) for j in range(b)])
     r = ca.if_else(mask, y0 - yh, 0)
-    jt = ca.jtimes(G(xb, u, th, sbs, cs), ca.vertcat(xb, sbs[dep]), wg * r, True)
-    one = ca.Function("obs_sensor", [x0s, s0s, xb, sbs, u, th, cs, yg, vg, wg],
+    yb = ca.vertcat(*[G(xb, u, th, sbs, cs[j * nc:(j + 1) * nc]) for j in range(b)])
+    jt = ca.jtimes(yb, ca.vertcat(xb, sbs[dep]), wg * r, True)
+    one = ca.Function("obs_sensors", [x0s, s0s, xb, sbs, u, th, cs, yg, vg, wg],
                       [ca.if_else(_finite(yh), yh, 0), jt, ca.sum1(ca.if_else(mask, 1, 0))],
                       ["x0", "s0", "x_bar", "sb", "u", "theta", "c", "y", "valid", "w"],
                       ["y_hat", "jt", "n_valid"], {"cse": True})
@@ -572,9 +586,11 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     # copied), shares summed in sensor order
     w = np.asarray(w, float)
     yh_g, jt_sum, nv_sum = [], 0, 0
-    for g, idx in enumerate(groups):
-        yh, jt, nv = one(p[0], p[3], Xb, p[4], U, Th, ca.DM(rolled.table[:, g]), Y[idx],
-                         V[idx], ca.DM(w[idx]))
+    for g0 in range(0, ng, b):
+        idx = [i for g in groups[g0:g0 + b] for i in g]
+        yh, jt, nv = one(p[0], p[3], Xb, p[4], U, Th,
+                         ca.DM(rolled.table[:, g0:g0 + b].T.ravel()), Y[idx], V[idx],
+                         ca.DM(w[idx]))
         yh_g.append(yh)
         jt_sum, nv_sum = jt_sum + jt, nv_sum + nv
     x_next, status = post(p[0], p[1], p[2], p[5], jt_sum, nv_sum)
@@ -733,7 +749,7 @@ def build_functions(model, gain: Gain, options: CodegenOptions) -> dict:
     """
     model = check_gain(model, gain)
     factors = diagonal_jt_factors(model, gain) if options.integrator == "euler" else None
-    rolled = None if factors is None or not options.roll else rolled_output(model)
+    rolled = None if factors is None or options.roll < 1 else rolled_output(model)
     if rolled is not None:
         obs = rolled_observer_step_function(model, options, *factors, rolled)
     else:

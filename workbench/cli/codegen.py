@@ -61,7 +61,7 @@ def options_from_args(args, model) -> CodegenOptions:
             over[key] = getattr(args, key)
     return CodegenOptions.for_model(
         model, real=args.real, integrator=args.integrator, prefix=args.prefix,
-        clamp_margin=args.clamp_margin, roll=args.roll == "true", **over)
+        clamp_margin=args.clamp_margin, roll=args.roll, **over)
 
 
 def cmd_codegen(args) -> int:
@@ -89,7 +89,7 @@ _FLAGS = [
     ("--actuator-mass", "actuator_mass", None), ("--actuator-radius", "actuator_radius", None),
     ("--phase", "phase", None), ("--clamp-margin", "clamp_margin", DEFAULTS.clamp_margin),
     ("--loc-rate", "loc_rate", None), ("--act-rate", "act_rate", None),
-    ("--roll", "roll", str(DEFAULTS.roll).lower()), ("--out", "out", None),
+    ("--roll", "roll", DEFAULTS.roll), ("--out", "out", None),
 ]
 
 
@@ -166,9 +166,10 @@ def add_command(sub) -> None:
     p.add_argument("--act-rate", type=float, default=None,
                    help="nominal actuation rate in Hz (default: the model's "
                         "actuation_rate_hz)")
-    p.add_argument("--roll", choices=["true", "false"], default=str(DEFAULTS.roll).lower(),
-                   help="evaluate the per-sensor part of an Euler observer step with a "
-                        "diagonal-jt gain as one C function called per sensor (smaller "
-                        "flash and stack, slower; default: %(default)s); see docs/codegen.md")
+    p.add_argument("--roll", type=int, default=DEFAULTS.roll, metavar="N",
+                   help="sensors per call: N >= 1 evaluates the per-sensor part of an Euler "
+                        "observer step with a diagonal-jt gain as one C function called per "
+                        "block of N sensors (smaller flash and stack); 0 writes every "
+                        "sensor out (default: %(default)s); see docs/codegen.md")
     p.add_argument("--record-command", default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_codegen)
