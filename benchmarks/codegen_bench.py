@@ -318,7 +318,8 @@ def m4_step_footprint(code, tmp: Path) -> tuple[int, int]:
     gen.generate(str(d) + "/")
     for ext in (".c", ".h"):
         f = d / f"step{ext}"
-        f.write_text(cg._polish(f.read_text(), code.manifest["real"]))
+        text = cg._polish(f.read_text(), code.manifest["real"])
+        f.write_text(cg._compact_work(text) if ext == ".c" else text)
     return m4_object_footprint(d / "step.c", d, code.prefix + "obs_step")
 
 

@@ -140,8 +140,10 @@ def float_bound(fn: ca.Function, inputs: list[np.ndarray]) -> list[np.ndarray]:
     FLOAT_FACTOR (64, the depth of the longest chain that is not a plain sum is ~40)
     times (ε Σ_j |J_ij||z_j| + ε |F_i|), and add float's smallest normal number.
     """
-    args = fn.sx_in()
-    outs = fn.call(args)
+    # an MX step (calls of SX functions) has the same operations as its expansion
+    sx = fn if fn.is_a("SXFunction") else fn.expand()
+    args = sx.sx_in()
+    outs = sx.call(args)
     n = inputs[0].shape[1]
     z = ca.vertcat(*[ca.vec(a) for a in args])
     sens = ca.Function("sens", args, [ca.mtimes(ca.fabs(ca.jacobian(o, z)), ca.fabs(z))

@@ -8,13 +8,23 @@ and run under ASan + UBSan with an exact-size heap work array (the size its C st
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import subprocess
 
 import casadi as ca
 import numpy as np
 import pytest
-from codegen_harness import SANITIZER_MAIN, default_options, random_inputs, singular_inputs
+from codegen_harness import (
+    M4_TOOLS,
+    SANITIZER_MAIN,
+    build_and_run_m4,
+    default_options,
+    float_bound,
+    load_c_function,
+    random_inputs,
+    singular_inputs,
+)
 from tools import require_tools
 
 import workbench as wb
@@ -85,13 +95,14 @@ def test_models_without_a_rollable_grid_keep_the_unrolled_step():
         assert fns["obs_step"].is_a("SXFunction")
 
 
-@pytest.fixture(scope="module")
-def rolled_build(model, tmp_path_factory):
+@pytest.fixture(scope="module", params=[1, cg.CodegenOptions().roll])
+def rolled_build(request, model, tmp_path_factory):
+    """Double builds with one sensor per call and with the default block of sensors."""
     require_tools("gcc")
     gain = _jt_gain(model)
     d = tmp_path_factory.mktemp("rolled")
-    code = cg.generate_c(model, gain, d / "out",
-                         dataclasses.replace(default_options("double", "euler"), roll=1))
+    code = cg.generate_c(model, gain, d / "out", dataclasses.replace(
+        default_options("double", "euler"), roll=request.param))
     lib = cg.build_shared(code, d / "lib.so", opt="-O1")
     return code, lib, gain
 
@@ -100,7 +111,8 @@ def test_rolled_step_c_equals_casadi_and_the_unrolled_step(model, rolled_build):
     code, lib, gain = rolled_build
     fn = code.functions["obs_step"]
     assert fn.is_a("MXFunction")
-    unrolled = cg.build_functions(model, gain, default_options("double", "euler"))["obs_step"]
+    unrolled = cg.build_functions(model, gain, dataclasses.replace(
+        default_options("double", "euler"), roll=0))["obs_step"]
     assert unrolled.is_a("SXFunction")
     rng = np.random.default_rng(11)
     ins = [np.hstack([a, b]) for a, b in zip(random_inputs(model, "obs_step", 500, rng),
@@ -153,3 +165,24 @@ def test_rolled_step_under_sanitizers(model, rolled_build, tmp_path):
     assert res.returncode == 0, res.stdout + res.stderr
     assert "runtime error" not in res.stderr and "AddressSanitizer" not in res.stderr
     assert res.stdout.count("4000 samples, 0 non-finite") == 3, res.stdout
+
+
+def test_rolled_float_step_on_cortex_m4_matches_host(model, tmp_path):
+    require_tools("gcc", *M4_TOOLS)
+    code = cg.generate_c(model, _jt_gain(model), tmp_path / "f",
+                         default_options("float", "euler"))
+    fn = code.functions["obs_step"]
+    assert fn.is_a("MXFunction")                         # the default rolls
+    lib = cg.build_shared(code, tmp_path / "lib.so", opt="-O1")
+    rng = np.random.default_rng(6)
+    inputs = [a.astype(np.float32).astype(float) for a in
+              random_inputs(model, "obs_step", 8, rng)]
+    res = build_and_run_m4(code, inputs, tmp_path / "m4", n_vec=8, n_time=20)
+    want = np.array(fn.map(8)(*inputs)[0]).T
+    bound = float_bound(fn, inputs)[0].T
+    host = load_c_function(ctypes.CDLL(str(lib)), fn.name(), fn, "float")
+    host_out = np.array([host(*[a[:, j] for a in inputs])[0] for j in range(8)])
+    assert np.all(np.abs(res["outputs"][:, :2] - want) <= bound)
+    assert np.all(np.abs(res["outputs"][:, :2] - host_out) <= bound)
+    assert res["sizes"][f"{code.prefix}funcs.o"]["bss"] == 0
+    assert res["sizes"][f"{code.prefix}funcs.o"]["data"] == 0

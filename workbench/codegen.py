@@ -249,7 +249,7 @@ class CodegenOptions:
     act_rate: float = 2000.0
     coil_map: tuple[float, ...] = (1e-3, 0, 0, 0, 1e-3, 0, 0, 0, 1e-3)
     avoid_stack: bool = False
-    roll: int = 0
+    roll: int = 4
 
     def __post_init__(self):
         if self.real not in ("double", "float"):
@@ -796,6 +796,52 @@ def _polish(text: str, real: str) -> str:
     return text
 
 
+_BODY_RE = re.compile(r"^(?:static )?int (\w+)\(const casadi_real\*\* arg, casadi_real\*\* res, "
+                      r"casadi_int\* iw, casadi_real\* w, int mem\) ?\{\n(.*?)^\}", re.S | re.M)
+_ENTRY_RE = re.compile(r"^int (\w+)\(const casadi_real\*\* arg, casadi_real\*\* res, "
+                       r"casadi_int\* iw, casadi_real\* w, int mem\)\{\n  return (\w+)\(arg, res, "
+                       r"iw, w, mem\);\n\}", re.M)
+
+
+def _compact_work(text: str) -> str:
+    """Drop the callees' share of a wrapper's work array when no callee uses it.
+
+    A CasADi MX function keeps its buffers in ``w`` after room for its callees' own work
+    (their ``sz_w``); an SX callee generated without ``avoid_stack`` keeps its temporaries
+    in locals and never touches ``w``, so that room is never used. Where exactly one
+    function of the file addresses ``w`` (``w+N``) and every other one leaves it alone
+    (only ``(void)w;`` and passing it on), its offsets are moved down by the unused room
+    and its entry's ``_work``/``_work_bytes`` report the smaller size. Otherwise the text
+    is returned unchanged.
+    """
+    bodies = {m.group(1): m for m in _BODY_RE.finditer(text)}
+    users = {}
+    for name, m in bodies.items():
+        body = m.group(2).replace("(void)w;", "")
+        body = re.sub(r"\(arg1?, res1?, iw, w, (?:0|mem)\)", "", body)
+        offsets = [int(v) for v in re.findall(r"(?<![\w.])w\+(\d+)", body)]
+        if offsets:
+            users[name] = offsets
+        elif re.search(r"(?<![\w.])w(?![\w])", body):
+            return text                       # some function uses w otherwise
+    if len(users) != 1:
+        return text
+    (name, offsets), = users.items()
+    m0 = min(offsets)
+    entries = [e.group(1) for e in _ENTRY_RE.finditer(text) if e.group(2) == name]
+    if m0 == 0 or len(entries) != 1:
+        return text
+    m = bodies[name]
+    body = re.sub(r"(?<![\w.])w\+(\d+)", lambda v: f"w+{int(v.group(1)) - m0}", m.group(2))
+    text = text[:m.start(2)] + body + text[m.end(2):]
+    sym = re.escape(entries[0])
+    for suffix, fmt in (("_work", "{}"), ("_work_bytes", "{}*sizeof(casadi_real)")):
+        pat = re.compile(r"(int " + sym + suffix + r"\(.*?\*sz_w = )(\d+)(\*sizeof\(casadi_real\))?;",
+                         re.S)
+        text = pat.sub(lambda v: v.group(1) + fmt.format(int(v.group(2)) - m0) + ";", text, 1)
+    return text
+
+
 def _normalised_gain_info(info: dict) -> dict:
     """The gain record without what differs between runs or machines (timings, paths)."""
     info = {k: v for k, v in info.items() if not k.startswith("timings")}
@@ -945,7 +991,8 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
         cg.generate(raw + "/")
         for ext in (".c", ".h"):
             text = (Path(raw) / f"{base}{ext}").read_text()
-            (d / f"{base}{ext}").write_text(_polish(text, real))
+            text = _polish(text, real)
+            (d / f"{base}{ext}").write_text(_compact_work(text) if ext == ".c" else text)
     for name, fn in fns.items():
         fn.save(str(d / f"{prefix}{name}.casadi"))
     gain_info = _gain_record(model, gain)
