@@ -137,7 +137,8 @@ def main(argv=None) -> int:
         (tmp / "vectors.h").write_text(hdr)
         n_c = 100000
         main_c = (TIMING_MAIN.replace("@P@", code.prefix).replace("@N@", str(n_c))
-                  .replace("@SZ_W@", str(max(sz["sz_w"], 1))).replace("@SZ_IW@", str(max(sz["sz_iw"], 1)))
+                  .replace("@SZ_W@", str(max(sz["sz_w"], 1)))
+                  .replace("@SZ_IW@", str(max(sz["sz_iw"], 1)))
                   .replace("@SZ_ARG@", str(sz["sz_arg"])).replace("@SZ_RES@", str(sz["sz_res"]))
                   .replace("@NX@", str(sz["n_x"])).replace("@NY@", str(sz["n_y"]))
                   .replace("@N_IN@", str(len(inputs))))
@@ -198,11 +199,12 @@ M4_REF_MAIN = r"""
 int ref_obs_step(const float* xh, const float* xb, const float* u, const float* y,
                  const float* valid, const float* th, float dt, const float* lam,
                  const float* w, float* x_next, float* y_hat);
-static const float c[50] = {@C@};
+static const float c[@NC@] = {@C@};
+static const int off[7] = @OFF@;
 static casadi_real w[@SZ_W@];
 static const casadi_real* arg[@SZ_ARG@];
 static casadi_real* res[@SZ_RES@];
-static casadi_real x[2], yh[48], st;
+static casadi_real x[@NX@], yh[@NY@], st;
 int main(void) {
   volatile uint32_t* syst = (volatile uint32_t*)0xE000E010u;
   uint32_t t0, t1, t2, t3, t4, t5;
@@ -220,7 +222,8 @@ int main(void) {
   t2 = syst[2];
   for (k = 0; k < @N@; ++k) {
     const float* v = vec_in[k % N_VEC];
-    d += (float)ref_obs_step(v, v + 2, v + 4, v + 10, v + 58, v + 106, v[124], c, c + 2, x, yh);
+    d += (float)ref_obs_step(v + off[0], v + off[1], v + off[2], v + off[3], v + off[4],
+                             v + off[5], v[off[6]], c, c + @NX@, x, yh);
   }
   t3 = syst[2];
   t4 = syst[2];
@@ -244,7 +247,9 @@ def handwritten_m4(m, gain, inputs, lam, w, tmp: Path, opts=None, n: int = 100) 
     main = (M4_REF_MAIN.replace("@P@", code.prefix).replace("@N@", str(n))
             .replace("@SZ_W@", str(max(sz["sz_w"], 1))).replace("@SZ_ARG@", str(sz["sz_arg"]))
             .replace("@SZ_RES@", str(sz["sz_res"]))
-            .replace("@C@", ", ".join(f"{v:.9e}f" for v in np.concatenate([lam, w]))))
+            .replace("@C@", ", ".join(f"{v:.9e}f" for v in np.concatenate([lam, w])))
+            .replace("@NC@", str(len(lam) + len(w))).replace("@OFF@", _offsets(inputs))
+            .replace("@NX@", str(m.n_x)).replace("@NY@", str(m.n_y)))
     (tmp / "m4ref.c").write_text(main)
     tpl = Path(cg.__file__).parent / "templates"
     elf = tmp / "m4ref.elf"
@@ -276,6 +281,12 @@ def handwritten_m4(m, gain, inputs, lam, w, tmp: Path, opts=None, n: int = 100) 
           f"deepest callee frame, -fstack-usage) generated {gs} B + work array {work} B "
           f"= {gs + work} B, hand-written {hs} B, no work array (target <= 1024: "
           f"{'met' if gs + work <= 1024 else 'NOT met'}); runtime sz_w {sz_w}")
+
+
+def _offsets(inputs) -> str:
+    """The offsets of the step's inputs in one flattened input row, as a C initialiser."""
+    return "{" + ", ".join(str(int(v)) for v in np.cumsum([0] + [a.shape[0] for a in
+                                                                 inputs[:-1]])) + "}"
 
 
 def _c_work(code, name: str) -> int:
@@ -342,7 +353,7 @@ def handwritten(m, gain, opts=None, n_check: int = 5000, blocks: int = 41,
         fn = code.functions["obs_step"]
         ins = H.random_inputs(m, "obs_step", n_check, rng)
         want = [np.array(v) for v in fn.map(n_check)(*ins)]
-        flat = np.vstack(ins).T.copy()                        # (N, 125)
+        flat = np.vstack(ins).T.copy()                        # (N, inputs per step)
         flat[:64].tofile(tmp / "in.bin")      # timing: 64 vectors (64 kB, in cache)
         np.concatenate([lam, w]).tofile(tmp / "c.bin")
         src = [str(code.out / f"{code.prefix}funcs.c"), str(ROOT / "benchmarks" / "ref_obs_step.c")]
@@ -370,7 +381,9 @@ def handwritten(m, gain, opts=None, n_check: int = 5000, blocks: int = 41,
         print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
         for opt in ("-O2", "-O3"):
             exe = tmp / f"t{opt}"
-            subprocess.run(["gcc", "-std=c99", opt, "-I", str(code.out),
+            sizes = [f"-DNX={m.n_x}", f"-DNY={m.n_y}", f"-DNIN={flat.shape[1]}",
+                     f"-DOFFSETS={_offsets(ins)}"]
+            subprocess.run(["gcc", "-std=c99", opt, *sizes, "-I", str(code.out),
                             str(ROOT / "benchmarks" / "ref_timing_main.c"), *src, "-o", str(exe),
                             "-lm"], check=True)
             out = subprocess.run([str(exe), str(tmp / "in.bin"), str(tmp / "c.bin"), str(steps),

@@ -1,8 +1,10 @@
 /* Interleaved timing of the generated milliroller_obs_step and the hand-written
    ref_obs_step on the same input vectors (benchmarks/codegen_bench.py --handwritten).
-   argv: inputs.bin (N x 125 doubles: x_hat, x_bar, u, y, valid, theta, dt),
-         consts.bin (lam[2], w[48]), steps per block, blocks.
-   Prints one line per block: generated ns/step, hand-written ns/step. */
+   argv: inputs.bin (N x NIN doubles: x_hat, x_bar, u, y, valid, theta, dt),
+         consts.bin (lam[NX], w[NY]), steps per block, blocks.
+   Sizes from the model, as -D flags (codegen_bench.py): NX, NY, NIN and OFFSETS (the
+   offsets of the seven inputs in one input row, a braced list). */
+/* Prints one line per block: generated ns/step, hand-written ns/step. */
 #define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
 #include <stdlib.h>
@@ -20,19 +22,19 @@ static double now(void) {
 }
 
 int main(int argc, char** argv) {
-  static const int off[7] = {0, 2, 4, 10, 58, 106, 124};
+  static const int off[7] = OFFSETS;
   static casadi_real wk[1024];
-  double *in, c[50], x[2], yh[48], st, sink = 0;
+  double *in, c[NX + NY], x[NX], yh[NY], st, sink = 0;
   long n, nb, k, b, N;
   FILE* f;
   if (argc < 5) return 2;
   f = fopen(argv[1], "rb");
-  fseek(f, 0, SEEK_END); N = ftell(f) / (125 * sizeof(double)); fseek(f, 0, SEEK_SET);
-  in = malloc(N * 125 * sizeof(double));
-  if (fread(in, sizeof(double), N * 125, f) != (size_t)(N * 125)) return 3;
+  fseek(f, 0, SEEK_END); N = ftell(f) / (NIN * sizeof(double)); fseek(f, 0, SEEK_SET);
+  in = malloc(N * NIN * sizeof(double));
+  if (fread(in, sizeof(double), N * NIN, f) != (size_t)(N * NIN)) return 3;
   fclose(f);
   f = fopen(argv[2], "rb");
-  if (fread(c, sizeof(double), 50, f) != 50) return 4;
+  if (fread(c, sizeof(double), NX + NY, f) != NX + NY) return 4;
   fclose(f);
   n = atol(argv[3]); nb = atol(argv[4]);
   for (b = 0; b < nb; ++b) {
@@ -42,7 +44,7 @@ int main(int argc, char** argv) {
     res[0] = x; res[1] = yh; res[2] = &st;
     t0 = now();
     for (k = 0; k < n; ++k) {
-      const double* v = in + (k % N) * 125;
+      const double* v = in + (k % N) * NIN;
       int i;
       for (i = 0; i < 7; ++i) arg[i] = v + off[i];
       milliroller_obs_step(arg, res, 0, wk, 0);
@@ -51,8 +53,9 @@ int main(int argc, char** argv) {
     tg = (now() - t0) / n;
     t0 = now();
     for (k = 0; k < n; ++k) {
-      const double* v = in + (k % N) * 125;
-      sink += ref_obs_step(v, v + 2, v + 4, v + 10, v + 58, v + 106, v[124], c, c + 2, x, yh);
+      const double* v = in + (k % N) * NIN;
+      sink += ref_obs_step(v + off[0], v + off[1], v + off[2], v + off[3], v + off[4],
+                           v + off[5], v[off[6]], c, c + NX, x, yh);
       sink += x[0];
     }
     tr = (now() - t0) / n;

@@ -233,6 +233,10 @@ class CodegenOptions:
         of sensors (:func:`rolled_observer_step_function`; the largest divisor of the
         sensor count up to n; when the model's h rolls over its sensors,
         :func:`workbench.rolling.roll`); 0 writes every sensor out (one function).
+        Default 4, by measurement (``benchmarks/codegen_bench.py --handwritten --roll N``,
+        docs/codegen.md): the milli-roller's M4F -O2 ``obs_step`` takes 13 kB of .text
+        and 876 B of stack + work array instead of 30 kB and 1 148 B unrolled, for 7 500
+        instead of 6 390 instructions per step.
     """
 
     real: Literal["double", "float"] = "double"
@@ -835,10 +839,9 @@ def _compact_work(text: str) -> str:
     body = re.sub(r"(?<![\w.])w\+(\d+)", lambda v: f"w+{int(v.group(1)) - m0}", m.group(2))
     text = text[:m.start(2)] + body + text[m.end(2):]
     sym = re.escape(entries[0])
-    for suffix, fmt in (("_work", "{}"), ("_work_bytes", "{}*sizeof(casadi_real)")):
-        pat = re.compile(r"(int " + sym + suffix + r"\(.*?\*sz_w = )(\d+)(\*sizeof\(casadi_real\))?;",
-                         re.S)
-        text = pat.sub(lambda v: v.group(1) + fmt.format(int(v.group(2)) - m0) + ";", text, 1)
+    for suffix in ("_work", "_work_bytes"):
+        pat = re.compile(r"(int " + sym + suffix + r"\(.*?\*sz_w = )(\d+)", re.S)
+        text = pat.sub(lambda v: v.group(1) + str(int(v.group(2)) - m0), text, 1)
     return text
 
 
