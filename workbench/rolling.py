@@ -55,14 +55,15 @@ class _NotRolled(Exception):
 
 
 def _algorithm(fn: ca.Function):
-    F = ca.Function("roll", fn.sx_in(), fn.call(fn.sx_in()),
-                    {"live_variables": False})
+    """The instructions of ``fn`` as the model built it (no ``cse``: each group keeps its
+    own copy of what it computes), one work slot per instruction."""
+    F = ca.Function("roll", fn.sx_in(), fn.call(fn.sx_in()), {"live_variables": False})
     n = F.n_instructions()
     ops = [F.instruction_id(k) for k in range(n)]
     ins = [list(F.instruction_input(k)) for k in range(n)]
     outs = [list(F.instruction_output(k)) for k in range(n)]
     consts = [F.instruction_constant(k) if ops[k] == ca.OP_CONST else None for k in range(n)]
-    return F, ops, ins, outs, consts
+    return ops, ins, outs, consts
 
 
 def roll(fn: ca.Function, groups, point) -> Rolled | None:
@@ -87,7 +88,7 @@ def roll(fn: ca.Function, groups, point) -> Rolled | None:
             or sorted(i for g in groups for i in g) != list(range(ny))
             or not fn.sparsity_out(0).is_dense() or not fn.is_a("SXFunction")):
         return None
-    F, ops, ins, outs, consts = _algorithm(fn)
+    ops, ins, outs, consts = _algorithm(fn)
     producer, out_src = {}, {}
     for k, op in enumerate(ops):
         if op == ca.OP_OUTPUT:
@@ -113,11 +114,11 @@ def roll(fn: ca.Function, groups, point) -> Rolled | None:
         cones.append(seen)
     # inputs and constants are copied into each group at each use, never shared values
     common = {k for k in set.intersection(*cones) if ops[k] not in _LEAF}
-    sigs, values, privates = [], [], []
+    sigs, values = [], []
     for g in groups:
-        sig, vals, loc, order = [], [], {}, []
+        sig, vals, loc = [], [], {}
 
-        def ref(k, sig=sig, vals=vals, loc=loc, order=order):
+        def ref(k, sig=sig, vals=vals, loc=loc):
             if ops[k] == ca.OP_CONST:
                 return ("c", consts[k])       # its value goes to vals where it is used
             if ops[k] == ca.OP_INPUT:
@@ -130,7 +131,6 @@ def roll(fn: ca.Function, groups, point) -> Rolled | None:
                 args = tuple(ref(p) for p in operands(k))
                 loc[k] = len(sig)
                 sig.append((ops[k], *_take_consts(args, vals)))
-                order.append(k)
             return ("p", loc[k])
 
         try:
@@ -140,7 +140,6 @@ def roll(fn: ca.Function, groups, point) -> Rolled | None:
         sig.append(outs_g)
         sigs.append(sig)
         values.append(vals)
-        privates.append(order)
     if any(s != sigs[0] for s in sigs[1:]) or len({len(v) for v in values}) != 1:
         return None
     values = np.array(values, float)                 # (n_groups, n_consts)
