@@ -552,15 +552,21 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     x0s, s0s = ca.SX.sym("x0", nx), ca.SX.sym("s0", ns)
     sbs, cs = ca.SX.sym("sb", ns), ca.SX.sym("c", nc * b)
     yg, vg, wg = ca.SX.sym("y", k * b), ca.SX.sym("valid", k * b), ca.SX.sym("w", k * b)
+    # equal weights (one noise level for every output): a constant, not an input per call
+    w = np.asarray(w, float)
+    uniform = bool(np.all(w == w[0]))
+    weight = ca.DM(w[0]) if uniform else wg
     mask = ca.logic_and(vg > 0.5, _finite(yg))
     y0 = ca.if_else(mask, yg, 0)
     yh = ca.vertcat(*[G(x0s, u, th, s0s, cs[j * nc:(j + 1) * nc]) for j in range(b)])
     r = ca.if_else(mask, y0 - yh, 0)
     yb = ca.vertcat(*[G(xb, u, th, sbs, cs[j * nc:(j + 1) * nc]) for j in range(b)])
-    jt = ca.jtimes(yb, ca.vertcat(xb, sbs[dep]), wg * r, True)
-    one = ca.Function("obs_sensors", [x0s, s0s, xb, sbs, u, th, cs, yg, vg, wg],
+    jt = ca.jtimes(yb, ca.vertcat(xb, sbs[dep]), weight * r, True)
+    one = ca.Function("obs_sensors", [x0s, s0s, xb, sbs, u, th, cs, yg, vg,
+                                      *([] if uniform else [wg])],
                       [ca.if_else(_finite(yh), yh, 0), jt, ca.sum1(ca.if_else(mask, 1, 0))],
-                      ["x0", "s0", "x_bar", "sb", "u", "theta", "c", "y", "valid", "w"],
+                      ["x0", "s0", "x_bar", "sb", "u", "theta", "c", "y", "valid",
+                       *([] if uniform else ["w"])],
                       ["y_hat", "jt", "n_valid"], {"cse": True})
 
     # post: Euler step, guards, clamp, status
@@ -594,7 +600,7 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
         idx = [i for g in groups[g0:g0 + b] for i in g]
         yh, jt, nv = one(p[0], p[3], Xb, p[4], U, Th,
                          ca.DM(rolled.table[:, g0:g0 + b].T.ravel()), Y[idx], V[idx],
-                         ca.DM(w[idx]))
+                         *([] if uniform else [ca.DM(w[idx])]))
         yh_g.append(yh)
         jt_sum, nv_sum = jt_sum + jt, nv_sum + nv
     x_next, status = post(p[0], p[1], p[2], p[5], jt_sum, nv_sum)
