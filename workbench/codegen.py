@@ -234,9 +234,9 @@ class CodegenOptions:
         sensor count up to n; when the model's h rolls over its sensors,
         :func:`workbench.rolling.roll`); 0 writes every sensor out (one function).
         Default 4, by measurement (``benchmarks/codegen_bench.py --handwritten --roll N``,
-        docs/codegen.md): the milli-roller's M4F -O2 ``obs_step`` takes 13 kB of .text
-        and 876 B of stack + work array instead of 30 kB and 1 148 B unrolled, for 7 500
-        instead of 6 390 instructions per step.
+        docs/codegen.md): the milli-roller's M4F -O2 ``obs_step`` takes 12.9 kB of .text
+        and 824 B of stack + work array instead of 30.6 kB and 1 048 B unrolled, for
+        7 156 instead of 6 440 instructions per step (the hand-written step: 5 797).
     """
 
     real: Literal["double", "float"] = "double"
