@@ -140,8 +140,10 @@ def float_bound(fn: ca.Function, inputs: list[np.ndarray]) -> list[np.ndarray]:
     FLOAT_FACTOR (64, the depth of the longest chain that is not a plain sum is ~40)
     times (ε Σ_j |J_ij||z_j| + ε |F_i|), and add float's smallest normal number.
     """
-    args = fn.sx_in()
-    outs = fn.call(args)
+    # an MX step (calls of SX functions) has the same operations as its expansion
+    sx = fn if fn.is_a("SXFunction") else fn.expand()
+    args = sx.sx_in()
+    outs = sx.call(args)
     n = inputs[0].shape[1]
     z = ca.vertcat(*[ca.vec(a) for a in args])
     sens = ca.Function("sens", args, [ca.mtimes(ca.fabs(ca.jacobian(o, z)), ca.fabs(z))
@@ -410,7 +412,7 @@ def build_and_run_m4(code, inputs: list[np.ndarray], work: Path, n_vec: int = 8,
     work.mkdir(parents=True, exist_ok=True)
     (work / "m4_vectors.h").write_text(m4_vectors_header(inputs, n_vec))
     main = (M4_MAIN.replace("@P@", P).replace("@N_TIME@", str(n_time))
-            .replace("@SZ_W@", str(sz["sz_w"])).replace("@SZ_IW@", str(max(sz["sz_iw"], 1)))
+            .replace("@SZ_W@", str(max(sz["sz_w"], 1))).replace("@SZ_IW@", str(max(sz["sz_iw"], 1)))
             .replace("@SZ_ARG@", str(sz["sz_arg"])).replace("@SZ_RES@", str(sz["sz_res"]))
             .replace("@NX@", str(sz["n_x"])).replace("@NY@", str(sz["n_y"]))
             .replace("@N_IN@", str(len(inputs))))

@@ -57,7 +57,8 @@ import numpy as np
 
 from . import io
 from .errors import ModelError, ParameterError, WorkbenchError, received
-from .gainlaws import Gain, check_gain, gain_apply
+from .gainlaws import Gain, check_gain, diagonal_jt_factors, gain_apply
+from .rolling import Rolled, roll
 from .sampling import operating_inputs
 
 TEMPLATES = Path(__file__).parent / "templates"
@@ -226,6 +227,16 @@ class CodegenOptions:
         locals let the compiler keep temporaries in registers (M4F -O2 obs_step 6 384
         instead of 7 577 instructions, 61 kB instead of 75 kB flash, host 424 instead of
         526 ns) for 176 B more stack.
+    roll : int
+        Sensors per call: n >= 1 evaluates the per-sensor part of an Euler ``obs_step``
+        with a ``diagonal-jt`` gain as one C function of n sensors called for each block
+        of sensors (:func:`rolled_observer_step_function`; the largest divisor of the
+        sensor count up to n; when the model's h rolls over its sensors,
+        :func:`workbench.rolling.roll`); 0 writes every sensor out (one function).
+        Default 4, by measurement (``benchmarks/codegen_bench.py --handwritten --roll N``,
+        docs/codegen.md): the milli-roller's M4F -O2 ``obs_step`` takes 12.9 kB of .text
+        and 824 B of stack + work array instead of 30.6 kB and 1 048 B unrolled, for
+        7 156 instead of 6 440 instructions per step (the hand-written step: 5 797).
     """
 
     real: Literal["double", "float"] = "double"
@@ -242,6 +253,7 @@ class CodegenOptions:
     act_rate: float = 2000.0
     coil_map: tuple[float, ...] = (1e-3, 0, 0, 0, 1e-3, 0, 0, 0, 1e-3)
     avoid_stack: bool = False
+    roll: int = 4
 
     def __post_init__(self):
         if self.real not in ("double", "float"):
@@ -281,6 +293,11 @@ class CodegenOptions:
         object.__setattr__(self, "coil_map", tuple(cm))
         if not isinstance(self.avoid_stack, bool):
             raise ParameterError(received("avoid_stack", self.avoid_stack, "true or false"))
+        if isinstance(self.roll, bool) or not isinstance(self.roll, int | np.integer) \
+                or self.roll < 0:
+            raise ParameterError(received("roll", self.roll, "an integer >= 0 (sensors per "
+                                          "call; 0: every sensor written out)"))
+        object.__setattr__(self, "roll", int(self.roll))
 
     @classmethod
     def for_model(cls, model, **overrides) -> CodegenOptions:
@@ -452,6 +469,147 @@ def observer_step_function(model, L: ca.Function, options: CodegenOptions,
                        ["x_next", "y_hat", "status"])
 
 
+def output_groups(model) -> list[list[int]] | None:
+    """Indices of the selected outputs of each sensor (sensor order), or None when some
+    output has no sensor or the sensors measure different numbers of outputs."""
+    sensors = model.output_sensors
+    if not sensors or any(s is None for s in sensors):
+        return None
+    groups = {}
+    for i, s in enumerate(sensors):
+        groups.setdefault(s, []).append(i)
+    out = [groups[s] for s in sorted(groups)]
+    return out if len(out) >= 2 and len({len(g) for g in out}) == 1 else None
+
+
+def rolled_output(model) -> Rolled | None:
+    """The model's h rolled over its sensors (:func:`workbench.rolling.roll`), or None."""
+    groups = output_groups(model)
+    if groups is None:
+        return None
+    x0 = np.asarray(model.workspace, float).mean(axis=1)
+    return roll(model.h, groups, [x0, model.u_nominal, model.theta_nominal])
+
+
+def _block_size(n_groups: int, per_call: int) -> int:
+    """The largest divisor of ``n_groups`` that is at most ``per_call`` (every call the same)."""
+    return max(d for d in range(1, max(min(per_call, n_groups), 1) + 1) if n_groups % d == 0)
+
+
+def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
+                                  rolled: Rolled) -> ca.Function:
+    """``obs_step`` of an Euler observer with a ``diagonal-jt`` gain, per-sensor work in a loop.
+
+    The same sample as :func:`observer_step_function` (same guards, status bits and
+    signature) with h(x) = G(x, S(x), c_g) per sensor (``rolled``): a pre-step ``S`` at x̂
+    and x̄ and f; one function per sensor giving its y_hat, its masked residual and its
+    share of J_hᵀ (w e) (reverse mode through G, by x̄ and by the shared values), called
+    once per sensor (one C function, its inputs passed by pointer); a
+    post-step that adds the shared values' share (∂S/∂x̄)ᵀ and applies Λ. It rounds
+    differently from the unrolled step (the sensors' shares are summed in another order).
+
+    Parameters
+    ----------
+    lam, w : numpy.ndarray
+        Λ (n_x) and the output weights (n_y) of L = diag(Λ) J_hᵀ diag(w).
+    rolled : Rolled
+        ``model.h`` rolled over the output groups (:func:`rolled_output`).
+    """
+    nx, ny = model.n_x, model.n_y
+    bits = {k: v[0] for k, v in STATUS_BITS["obs_step"].items()}
+    box = clamp_box(model, options.clamp_margin)
+    lo, hi = ca.DM(box[:, 0]), ca.DM(box[:, 1])
+    centre = ca.DM(box.mean(axis=1))
+    S, G = rolled.shared, rolled.per_group
+    ns, nc = S.size1_out(0), G.size1_in(4)
+    groups = [list(g) for g in rolled.groups]
+    ng, k = len(groups), len(groups[0])
+    perm = [i for g in groups for i in g]
+    per_call = options.roll
+
+    # pre: guarded state and dt, f, shared values at x0 and x_bar, dS/dx_bar
+    xh = ca.SX.sym("x_hat", nx)
+    xb = ca.SX.sym("x_bar", nx)
+    u = ca.SX.sym("u", model.n_u)
+    th = ca.SX.sym("theta", model.n_theta)
+    dt = ca.SX.sym("dt")
+    x_ok = _all(_finite(xh))
+    x0 = ca.if_else(x_ok, _clamp(xh, lo, hi), centre)
+    dt_ok = ca.logic_and(dt > 0, dt <= options.dt_max)
+    dt0 = ca.if_else(dt_ok, dt, 0)
+    sb = S(xb, u, th)
+    # only the shared values that depend on the state carry an adjoint back to x_bar
+    dep = sorted(set(ca.jacobian(sb, xb).sparsity().row()))
+    nd = len(dep)
+    pre = ca.Function("obs_pre", [xh, xb, u, th, dt],
+                      [x0, ca.vertcat(x_ok, dt_ok, dt0), model.f(x0, u, th), S(x0, u, th),
+                       sb, ca.jacobian(sb[dep], xb)],
+                      ["x_hat", "x_bar", "u", "theta", "dt"],
+                      ["x0", "flags", "f0", "s0", "sb", "dsb"], {"cse": True})
+
+    # a block of b sensors: y_hat, residual, their share of J^T (w e)
+    b = _block_size(ng, per_call)
+    x0s, s0s = ca.SX.sym("x0", nx), ca.SX.sym("s0", ns)
+    sbs, cs = ca.SX.sym("sb", ns), ca.SX.sym("c", nc * b)
+    yg, vg, wg = ca.SX.sym("y", k * b), ca.SX.sym("valid", k * b), ca.SX.sym("w", k * b)
+    # equal weights (one noise level for every output): a constant, not an input per call
+    w = np.asarray(w, float)
+    uniform = bool(np.all(w == w[0]))
+    weight = ca.DM(w[0]) if uniform else wg
+    mask = ca.logic_and(vg > 0.5, _finite(yg))
+    y0 = ca.if_else(mask, yg, 0)
+    yh = ca.vertcat(*[G(x0s, u, th, s0s, cs[j * nc:(j + 1) * nc]) for j in range(b)])
+    r = ca.if_else(mask, y0 - yh, 0)
+    yb = ca.vertcat(*[G(xb, u, th, sbs, cs[j * nc:(j + 1) * nc]) for j in range(b)])
+    jt = ca.jtimes(yb, ca.vertcat(xb, sbs[dep]), weight * r, True)
+    one = ca.Function("obs_sensors", [x0s, s0s, xb, sbs, u, th, cs, yg, vg,
+                                      *([] if uniform else [wg])],
+                      [ca.if_else(_finite(yh), yh, 0), jt, ca.sum1(ca.if_else(mask, 1, 0))],
+                      ["x0", "s0", "x_bar", "sb", "u", "theta", "c", "y", "valid",
+                       *([] if uniform else ["w"])],
+                      ["y_hat", "jt", "n_valid"], {"cse": True})
+
+    # post: Euler step, guards, clamp, status
+    x0p, fl, f0 = ca.SX.sym("x0", nx), ca.SX.sym("flags", 3), ca.SX.sym("f0", nx)
+    dsb, jtp, nv = ca.SX.sym("dsb", nd, nx), ca.SX.sym("jt", nx + nd), ca.SX.sym("n_valid")
+    Le = ca.DM(lam) * (jtp[:nx] + dsb.T @ jtp[nx:])
+    x1 = x0p + fl[2] * (f0 + Le)
+    step_ok = _all(_finite(x1))
+    x2 = ca.if_else(step_ok, x1, x0p)
+    clamped = _any(ca.logic_or(x2 < lo, x2 > hi))
+    status = (bits["NONFINITE"] * ca.logic_not(step_ok)
+              + bits["CLAMPED"] * clamped
+              + bits["MASKED"] * (nv < ny)
+              + bits["NO_MEASUREMENT"] * (nv < 0.5)
+              + bits["BAD_STATE"] * ca.logic_not(fl[0])
+              + bits["BAD_DT"] * ca.logic_not(fl[1]))
+    post = ca.Function("obs_post", [x0p, fl, f0, dsb, jtp, nv],
+                       [_clamp(x2, lo, hi), status],
+                       ["x0", "flags", "f0", "dsb", "jt", "n_valid"], ["x_next", "status"],
+                       {"cse": True})
+
+    Xh, Xb = ca.MX.sym("x_hat", nx), ca.MX.sym("x_bar", nx)
+    U, Y, V = ca.MX.sym("u", model.n_u), ca.MX.sym("y", ny), ca.MX.sym("valid", ny)
+    Th, Dt = ca.MX.sym("theta", model.n_theta), ca.MX.sym("dt")
+    p = pre(Xh, Xb, U, Th, Dt)
+    # one call per sensor (the same C function; shared values passed by pointer, not
+    # copied), shares summed in sensor order
+    w = np.asarray(w, float)
+    yh_g, jt_sum, nv_sum = [], 0, 0
+    for g0 in range(0, ng, b):
+        idx = [i for g in groups[g0:g0 + b] for i in g]
+        yh, jt, nv = one(p[0], p[3], Xb, p[4], U, Th,
+                         ca.DM(rolled.table[:, g0:g0 + b].T.ravel()), Y[idx], V[idx],
+                         *([] if uniform else [ca.DM(w[idx])]))
+        yh_g.append(yh)
+        jt_sum, nv_sum = jt_sum + jt, nv_sum + nv
+    x_next, status = post(p[0], p[1], p[2], p[5], jt_sum, nv_sum)
+    y_hat = ca.vertcat(*yh_g)[list(np.argsort(perm))]
+    return ca.Function("obs_step", [Xh, Xb, U, Y, V, Th, Dt], [x_next, y_hat, status],
+                       ["x_hat", "x_bar", "u", "y", "valid", "theta", "dt"],
+                       ["x_next", "y_hat", "status"])
+
+
 def preprocess_function(model, options: CodegenOptions) -> ca.Function:
     """Counts -> the model's outputs, ``preprocess`` (see the module docstring).
 
@@ -594,7 +752,7 @@ def _adjugate3(B):
 def _renamed(fn: ca.Function, name: str) -> ca.Function:
     """``fn`` under its C name, with common subexpressions merged (~25 % fewer operations
     for the observer step: the gain and the model share subexpressions of ū and θ)."""
-    args = fn.sx_in()
+    args = fn.sx_in() if fn.is_a("SXFunction") else fn.mx_in()
     return ca.Function(name, args, fn.call(args), fn.name_in(), fn.name_out(), {"cse": True})
 
 
@@ -604,8 +762,14 @@ def build_functions(model, gain: Gain, options: CodegenOptions) -> dict:
     ``model`` is restricted to the gain's outputs first (:func:`~workbench.gainlaws.check_gain`).
     """
     model = check_gain(model, gain)
+    factors = diagonal_jt_factors(model, gain) if options.integrator == "euler" else None
+    rolled = None if factors is None or options.roll < 1 else rolled_output(model)
+    if rolled is not None:
+        obs = rolled_observer_step_function(model, options, *factors, rolled)
+    else:
+        obs = observer_step_function(model, gain.L, options, gain_apply(model, gain))
     return {
-        "obs_step": observer_step_function(model, gain.L, options, gain_apply(model, gain)),
+        "obs_step": obs,
         "preprocess": preprocess_function(model, options),
         "actuate": actuation_function(model, options),
     }
@@ -643,6 +807,51 @@ def _polish(text: str, real: str) -> str:
         # variables (an exact compile-time conversion); make the intent explicit
         text = re.sub(r"=(-?\d\.\d+e[+-]\d+);", r"=(casadi_real)\1;", text)
         text = text.replace("(2.*", "((casadi_real)2*").replace("(1./", "((casadi_real)1/")
+    return text
+
+
+_BODY_RE = re.compile(r"^(?:static )?int (\w+)\(const casadi_real\*\* arg, casadi_real\*\* res, "
+                      r"casadi_int\* iw, casadi_real\* w, int mem\) ?\{\n(.*?)^\}", re.S | re.M)
+_ENTRY_RE = re.compile(r"^int (\w+)\(const casadi_real\*\* arg, casadi_real\*\* res, "
+                       r"casadi_int\* iw, casadi_real\* w, int mem\)\{\n  return (\w+)\(arg, res, "
+                       r"iw, w, mem\);\n\}", re.M)
+
+
+def _compact_work(text: str) -> str:
+    """Drop the callees' share of a wrapper's work array when no callee uses it.
+
+    A CasADi MX function keeps its buffers in ``w`` after room for its callees' own work
+    (their ``sz_w``); an SX callee generated without ``avoid_stack`` keeps its temporaries
+    in locals and never touches ``w``, so that room is never used. Where exactly one
+    function of the file addresses ``w`` (``w+N``) and every other one leaves it alone
+    (only ``(void)w;`` and passing it on), its offsets are moved down by the unused room
+    and its entry's ``_work``/``_work_bytes`` report the smaller size. Otherwise the text
+    is returned unchanged.
+    """
+    bodies = {m.group(1): m for m in _BODY_RE.finditer(text)}
+    users = {}
+    for name, m in bodies.items():
+        body = m.group(2).replace("(void)w;", "")
+        body = re.sub(r"\(arg1?, res1?, iw, w, (?:0|mem)\)", "", body)
+        offsets = [int(v) for v in re.findall(r"(?<![\w.])w\+(\d+)", body)]
+        if offsets:
+            users[name] = offsets
+        elif re.search(r"(?<![\w.])w(?![\w])", body):
+            return text                       # some function uses w otherwise
+    if len(users) != 1:
+        return text
+    (name, offsets), = users.items()
+    m0 = min(offsets)
+    entries = [e.group(1) for e in _ENTRY_RE.finditer(text) if e.group(2) == name]
+    if m0 == 0 or len(entries) != 1:
+        return text
+    m = bodies[name]
+    body = re.sub(r"(?<![\w.])w\+(\d+)", lambda v: f"w+{int(v.group(1)) - m0}", m.group(2))
+    text = text[:m.start(2)] + body + text[m.end(2):]
+    sym = re.escape(entries[0])
+    for suffix in ("_work", "_work_bytes"):
+        pat = re.compile(r"(int " + sym + suffix + r"\(.*?\*sz_w = )(\d+)", re.S)
+        text = pat.sub(lambda v: v.group(1) + str(int(v.group(2)) - m0), text, 1)
     return text
 
 
@@ -795,7 +1004,8 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
         cg.generate(raw + "/")
         for ext in (".c", ".h"):
             text = (Path(raw) / f"{base}{ext}").read_text()
-            (d / f"{base}{ext}").write_text(_polish(text, real))
+            text = _polish(text, real)
+            (d / f"{base}{ext}").write_text(_compact_work(text) if ext == ".c" else text)
     for name, fn in fns.items():
         fn.save(str(d / f"{prefix}{name}.casadi"))
     gain_info = _gain_record(model, gain)
@@ -804,7 +1014,11 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
     io.write_gain_dir(gain_sub, gain.L, _sorted(gain_info))
 
     work = {k: max(int(getattr(fn, k)()) for fn in fns.values())
-            for k in ("sz_arg", "sz_res", "sz_iw", "sz_w")}
+            for k in ("sz_arg", "sz_res", "sz_iw")}
+    # the work array the C uses, as its own <fn>_work states it (an SX function without
+    # avoid_stack keeps its temporaries in locals: 0, where Function.sz_w() counts them)
+    c_text = (d / f"{base}.c").read_text()
+    work["sz_w"] = max(_c_work_size(c_text, prefix + name) for name in fns)
     nr = fns["actuate"].size1_in(1)
     commands = actuator_commands(model, options)
     if fns["actuate"].size1_out(1) != len(commands):
@@ -825,7 +1039,7 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
                          "zeros: the model declares no actuation law (status NO_COIL_LAW)"),
         "output_what": "model outputs, actuator map subtracted",
         "sz_arg": work["sz_arg"], "sz_res": work["sz_res"], "sz_iw": max(work["sz_iw"], 1),
-        "sz_w": work["sz_w"],
+        "sz_w": max(work["sz_w"], 1),
         "loc_period_us": int(round(1e6 / options.loc_rate)),
         "act_period_us": int(round(1e6 / options.act_rate)),
         "dt_max": repr(float(options.dt_max)),
@@ -892,6 +1106,14 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
     manifest = _sorted(io.jsonable(manifest))
     io.write_json(d / "manifest.json", manifest)
     return sorted([*files, "manifest.json"]), manifest
+
+
+def _c_work_size(c_text: str, symbol: str) -> int:
+    """Reals of work array the generated ``symbol`` needs (its ``<symbol>_work``)."""
+    m = re.search(r"int " + re.escape(symbol) + r"_work\(.*?\*sz_w = (\d+);", c_text, re.S)
+    if m is None:
+        raise WorkbenchError(f"generated C without {symbol}_work: cannot size its work array")
+    return int(m.group(1))
 
 
 def _options_json(options: CodegenOptions) -> dict:
