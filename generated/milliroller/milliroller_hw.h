@@ -56,10 +56,10 @@ extern "C" {
 #define MILLIROLLER_PHASE_INDEX 1  /* scenario entry advanced at the rate; -1: none */
 #define MILLIROLLER_LOC_PERIOD_US 1064u
 #define MILLIROLLER_ACT_PERIOD_US 500u
-#define MILLIROLLER_SZ_ARG 7
-#define MILLIROLLER_SZ_RES 3
+#define MILLIROLLER_SZ_ARG 16
+#define MILLIROLLER_SZ_RES 9
 #define MILLIROLLER_SZ_IW 1
-#define MILLIROLLER_SZ_W 260
+#define MILLIROLLER_SZ_W 88
 
 /* Status bits returned by the generated functions (and the ticks, see below). */
 #define MILLIROLLER_OBS_STEP_NONFINITE 1u  /* the step gave a non-finite state; the previous state is kept */
