@@ -198,7 +198,7 @@ def test_singular_inputs_give_defined_results_and_flags(model, builds):
     assert int(st) & bits["preprocess"]["SATURATED"][0]
     # singular coil map: zero currents and a flag
     act = fns["actuate"]
-    _, cur, st = act(xb, [0.2, 0.3], 10.0, np.zeros(9), th)
+    _, cur, st = act(xb, [0.2, 0.3, 0.0], 10.0, np.zeros(9), th)
     assert np.all(np.array(cur) == 0) and int(st) & bits["actuate"]["SINGULAR_COIL_MAP"][0]
 
 
@@ -210,12 +210,13 @@ def test_actuation_is_feedforward_and_eq19(model, builds):
     Ma, Ra = th[model.parameter_index("M_a")], th[model.parameter_index("R_a")]
     for _ in range(20):
         x = rng.uniform(-0.02, 0.02, 2)
-        r = rng.uniform(0, 2 * np.pi, 2)
+        r = [*rng.uniform(0, 2 * np.pi, 2), -1.0]     # the rate entry of r is not read
         rate = rng.uniform(1, 30)
         B = np.eye(3) * 1e-3 + 1e-4 * rng.standard_normal((3, 3))
         u, cur, st = act(x, r, rate, B.ravel(), th)
         u = np.array(u).ravel()
-        assert np.allclose(u, np.array(model.U(x, r, th)).ravel(), rtol=1e-14, atol=0)
+        assert np.allclose(u, np.array(model.U(x, [*r[:2], rate], th)).ravel(), rtol=1e-14,
+                           atol=0)
         m_a = u[:3]
         # eq. (19) with B_c = B I: I = B^-1 (2/5 M_a R_a^2 |Omega|^2 / |m_a|) m_a/|m_a|
         want = np.linalg.solve(B, 0.4 * Ma * Ra**2 * rate**2 / np.linalg.norm(m_a)
@@ -624,7 +625,7 @@ def test_runtime_earth_field_calibration(model, builds):
         (np.array(b_act(loop.get("u_bar", model.n_u), th)).ravel() + earth) / lsb
     ).astype(np.int16)
     loop.init([0.0, 0.0])
-    loop.hw_set_command(None, loop.arr([0.3, 0.0]), loop.rt(2 * np.pi * 3))
+    loop.hw_set_command(None, loop.arr([0.3, 0.0, 0.0]), loop.rt(2 * np.pi * 3))
     for k in range(200):
         loop.t_us = 500 * k
         loop.hw_actuation_tick()
@@ -648,7 +649,7 @@ def test_every_degraded_actuation_sets_a_status_bit(model, builds):
     bits = code.manifest["functions"]["actuate"]["status_bits"]
     act = ca.external(code.prefix + "actuate", str(lib))
     th = model.theta_nominal.copy()
-    x, r, cmap = [0.0, 0.0], [0.3, 0.0], list(code.manifest["options"]["coil_map"])
+    x, r, cmap = [0.0, 0.0], [0.3, 0.0, 0.0], list(code.manifest["options"]["coil_map"])
     _, cur, st = act(x, r, 2 * np.pi * 3, cmap, th)
     assert int(st) == 0 and np.all(np.isfinite(np.array(cur))) and np.any(np.array(cur) != 0)
     rate_max = code.manifest["options"]["rate_max"]
@@ -673,7 +674,7 @@ def test_set_command_rejects_out_of_range_rates(model, builds):
     loop._fn("hw_set_command").restype = ctypes.c_uint32
     loop.init([0.0, 0.0])
     good = 2 * np.pi * 3
-    assert loop.hw_set_command(None, loop.arr([0.3, 0.0]), loop.rt(good)) == 0
+    assert loop.hw_set_command(None, loop.arr([0.3, 0.0, 0.0]), loop.rt(good)) == 0
     loop.t_us = 500
     assert loop.hw_actuation_tick() & 0xFF == 0   # actuate's own bits (first tick: DT_NOMINAL)
     before = loop.get("current", 3)
@@ -685,5 +686,5 @@ def test_set_command_rejects_out_of_range_rates(model, builds):
         assert st & 0xFF == 0, (rate, st)     # the kept rate: a sound actuation
         assert np.all(np.isfinite(loop.get("current", 3)))
         assert np.linalg.norm(loop.get("current", 3)) == pytest.approx(np.linalg.norm(before))
-    assert loop.hw_set_command(loop.arr([np.nan, 0.0]), loop.arr([np.inf, 0.0]),
+    assert loop.hw_set_command(loop.arr([np.nan, 0.0]), loop.arr([np.inf, 0.0, 0.0]),
                                loop.rt(good)) == 1 | 2

@@ -127,7 +127,7 @@ def test_design_check_reuses_the_design_jacobians(model, structure):
     equal to the check with the gain function itself to rounding (1e-13 relative)."""
     from workbench import sampling
 
-    S = sampling.scenario_grid(model, 4, [4, 4], 0.1, ["eta", "R"])
+    S = sampling.scenario_grid(model, 4, [4, 4, 2], 0.1, ["eta", "R"])
     m = model
     if structure == "diagonal":
         m = model.select(components=g.default_diagonal_outputs(model, S))
@@ -166,7 +166,7 @@ def test_batch_is_map_bit_for_bit_with_sparse_outputs_and_constants(cache, model
     # the scenario evaluation and the column map, compiled vs interpreted
     from workbench import sampling
 
-    S = sampling.scenario_grid(model, 3, [2, 2], 0.1, ["eta"])
+    S = sampling.scenario_grid(model, 3, [2, 2, 2], 0.1, ["eta"])
     design = g._design_function(model, "diagonal-jt")
     a = sampling.evaluate_scenarios(design, S)
     cm.set_enabled(False)

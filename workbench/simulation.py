@@ -43,6 +43,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
+from . import augment as ag
 from .errors import ModelError, ParameterError, check_cost, received
 from .estimators import (
     ESTIMATORS,
@@ -58,6 +59,7 @@ from .gainlaws import Gain, check_gain, pinv_gain
 from .io import jsonable, read_toml
 from .model import Model, SensorFacts
 from .references import (
+    FREQUENCY_HZ,
     LOOKAHEAD,
     SCENARIOS,
     Reference,
@@ -103,6 +105,12 @@ class SensorModel:
         actuator's field (laid out like the full output vector); :data:`HARDWARE`
         (default): the one the model declares as ``hardware.actuator_field`` (none if it
         declares none); None: no actuator field.
+    plant_output : str or None
+        Name of a model extra ``(x, u, theta) -> outputs`` (laid out like the full output
+        vector) that the *plant* measures instead of ``h``: a modelling error of the
+        measurement the estimators do not know (milli-roller: ``y_lag``, the roller's
+        dipole lagging B by the angle its torque implies, while the observer keeps m ∥ B
+        as eq. (16)); None: the plant measures ``h``.
     """
 
     noise_std: float = 10e-6
@@ -112,6 +120,7 @@ class SensorModel:
     earth_calibration_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
     map_error: float = 0.0
     actuator_map: str | None = HARDWARE
+    plant_output: str | None = None
 
     def __post_init__(self):
         if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
@@ -383,6 +392,23 @@ def _output_layout(model: Model, vec3: Sequence[float]) -> np.ndarray:
                      for s in model.outputs])
 
 
+def _plant_output(model: Model, name: str | None) -> ca.Function:
+    """``h``, or the model extra ``name`` restricted to the selected outputs."""
+    if name is None:
+        return model.h
+    fn = model.extras.get(name)
+    n_full = len(model.all_outputs)
+    if fn is None or fn.n_in() != 3 or fn.size_out(0) != (n_full, 1):
+        usable = [k for k, f in model.extras.items() if not k.startswith("_") and f.n_in() == 3
+                  and f.size_out(0) == (n_full, 1)]
+        raise ParameterError(received("plant_output", name,
+                                      "a model extra (x, u, theta) -> all outputs: "
+                                      + (", ".join(usable) or "this model has none")))
+    x, u, th = (ca.SX.sym(n, fn.size1_in(i)) for i, n in enumerate(("x", "u", "theta")))
+    y = fn(x, u, th)[list(model.output_index)]
+    return ca.Function("h_plant", [x, u, th], [y], ["x", "u", "theta"], ["y"])
+
+
 def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
                    theta_plant: np.ndarray | None = None, theta_obs: np.ndarray | None = None,
                    sensors: SensorModel = SensorModel(), sensing_rate: float = 940.0
@@ -392,7 +418,15 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
     The input u_j = U(x̄_j, r_j, θ_plant) is held over each actuation tick; the plant
     ẋ = f(x, u, θ_plant) is integrated with one midpoint (RK2) step per tick, and to
     each sensing instant with a partial step from the last tick.
+
+    For an augmented model (:mod:`workbench.augment`) the plant is its base model with
+    ``theta_plant`` (the base model's full θ, default nominal): the augmented states' true
+    values are the plant's parameters, and ū is the augmented model's U at x̄ and
+    ``theta_obs``.
     """
+    if ag.is_augmented(model):
+        return _augmented_plant(model, reference, x0, theta_plant, theta_obs, sensors,
+                                sensing_rate)
     check_scenario(model)
     if not (math.isfinite(sensing_rate) and sensing_rate > 0):
         raise ParameterError(received("sensing rate", sensing_rate, "a rate > 0 in Hz"))
@@ -428,7 +462,7 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
             raise ModelError(received(
                 "plant state", "non-finite within the first two samples",
                 "a plant that stays finite (check f and the feed-forward law U)"))
-    y_r = map_columns(model.h, K, xs, Ua[:, j], thp)                              # (n_y, K)
+    y_r = map_columns(_plant_output(model, sensors.plant_output), K, xs, Ua[:, j], thp)
     b_true = np.zeros_like(y_r)
     amap = sensors.actuator_extra(model)
     if amap is not None:
@@ -457,6 +491,31 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
         y_clean=(y_r + b_true + earth).T, b_sub=((1 + sensors.map_error) * b_true + cal).T,
         seg_u=seg_u, seg_dt=seg_dt, x_act=x_act.T, theta_plant=thp, theta_obs=tho,
         sensing_rate=float(sensing_rate), reference=reference, left_workspace=left)
+
+
+def _augmented_plant(model, reference, x0, theta_plant, theta_obs, sensors, sensing_rate):
+    """:func:`simulate_plant` of an augmented model: the base model is the plant."""
+    base = ag.plant_model(model)
+    nb = base.n_x
+    xbar = np.asarray(reference.xbar, float)
+    tho = model.theta_nominal if theta_obs is None else np.asarray(theta_obs, float)
+    thp = base.theta_nominal if theta_plant is None else np.asarray(theta_plant, float)
+    if thp.size != base.n_theta:
+        raise ParameterError(received("theta_plant", thp.tolist(), f"{base.n_theta} values: "
+                                      "the true (un-augmented) model's parameters"))
+    x0 = np.asarray(x0, float).ravel()
+    if x0.size not in (nb, model.n_x):
+        raise ParameterError(received("x0", x0.tolist(), f"{nb} or {model.n_x} numbers (SI)"))
+    # the observer's parameter belief is the reference's augmented part (constant, θ̇ = 0)
+    tho_base = ag.base_theta(model, tho, xbar[0])
+    run = simulate_plant(base, dataclasses.replace(reference, xbar=xbar[:, :nb]), x0[:nb],
+                         theta_plant=thp, theta_obs=tho_base, sensors=sensors,
+                         sensing_rate=sensing_rate)
+    K = len(run.t)
+    lift = np.broadcast_to(xbar[0, nb:], (K, model.n_x - nb))
+    return dataclasses.replace(
+        run, x=ag.true_state(model, run.x, thp), xbar=np.hstack([run.xbar, lift]),
+        x_act=ag.true_state(model, run.x_act, thp), theta_obs=tho, reference=reference)
 
 
 def measure(plant: PlantRun, sensors: SensorModel, seed: int) -> np.ndarray:
@@ -586,7 +645,7 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
     if not seeds:
         raise ParameterError(received("seeds", seeds, "at least one seed"))
     tho = model.theta_nominal
-    thp = perturbed_theta(model, delta, delta_params)
+    thp = perturbed_theta(ag.plant_model(model), delta, delta_params)
     if plant is None:
         plant = simulate_plant(model, reference, x0, theta_plant=thp, theta_obs=tho,
                                sensors=sensors, sensing_rate=sensing_rate)
@@ -594,6 +653,9 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
                                             options)
     xh0 = model.workspace.mean(axis=1) if xhat0 is None else np.asarray(xhat0, float)
     var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
+    # the metrics are the true model's states; an augmented parameter's error is reported
+    # on its own (config["augmented"]), in its unit
+    nm = ag.plant_model(model).n_x
     estimates = {n: [] for n in names}
     metrics = {n: [] for n in names}
     for s in seeds:
@@ -601,8 +663,8 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
         for n in names:
             X = run_estimator(est, n, plant, z, xh0, var)
             estimates[n].append(X)
-            metrics[n].append(error_metrics(plant.x, X, plant.sensing_rate, metric_options,
-                                            model.workspace))
+            metrics[n].append(error_metrics(plant.x[:, :nm], X[:, :nm], plant.sensing_rate,
+                                            metric_options, model.workspace[:nm]))
             if progress is not None:
                 progress(f"seed {s} {n}")
     config = {
@@ -618,7 +680,8 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
                     else None, "earth_field_T": list(sensors.earth_field),
                     "earth_calibration_error_T": list(sensors.earth_calibration_error),
                     "map_error": sensors.map_error,
-                    "actuator_map": sensors.actuator_extra(model)},
+                    "actuator_map": sensors.actuator_extra(model),
+                    "plant_output": sensors.plant_output},
         "gain": {"kind": gain.kind, "alpha": gain.alpha, "source": gain.source,
                  "n_outputs": len(gain.outputs)},
         "estimator_options": {"integrator": options.integrator, "schedule": options.schedule,
@@ -629,8 +692,32 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
                            "window_s": metric_options.window,
                            "min_hold_fraction": metric_options.min_hold},
     }
-    return SimulationResult(plant, {k: np.array(v) for k, v in estimates.items()}, metrics,
-                            seeds, config)
+    estimates = {k: np.array(v) for k, v in estimates.items()}
+    if ag.is_augmented(model):
+        config["augmented"] = parameter_estimates(model, plant, estimates, metrics)
+    return SimulationResult(plant, estimates, metrics, seeds, config)
+
+
+def parameter_estimates(model: Model, plant: PlantRun, estimates: Mapping[str, np.ndarray],
+                        metrics: Mapping[str, Sequence[Metrics]]) -> dict:
+    """The augmented parameters' true values and estimates (their SI units): for each
+    estimator the mean over seeds of the estimate averaged after the position converged
+    (over the final second when it did not), and its error relative to the truth."""
+    nb, K = model.n_base, len(plant.t)
+    truth = plant.x[0, nb:]
+    last = max(int(round(plant.sensing_rate)), 1)
+    out = {"names": list(model.augmented),
+           "units": [s.unit for s in model.states[nb:]],
+           "nominal": plant.xbar[0, nb:].tolist(), "true": truth.tolist(), "estimators": {}}
+    for name, X in estimates.items():
+        means = []
+        for X_s, m in zip(X, metrics[name], strict=True):
+            k0 = int(round(m.convergence_s * plant.sensing_rate)) if m.converged else K - last
+            means.append(np.nanmean(X_s[k0:, nb:], axis=0))
+        est = np.mean(means, axis=0)
+        out["estimators"][name] = {"estimate": est.tolist(),
+                                   "relative_error": ((est - truth) / truth).tolist()}
+    return jsonable(out)
 
 
 # =========================================================================== region of attraction
@@ -695,9 +782,10 @@ def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
     names = check_estimators(estimators)
     if not (isinstance(n, int) and n >= 2):
         raise ParameterError(received("grid points", n, "an integer >= 2"))
-    thp = perturbed_theta(model, delta, delta_params)
+    thp = perturbed_theta(ag.plant_model(model), delta, delta_params)
     plant = simulate_plant(model, reference, x0, theta_plant=thp, sensors=sensors,
                            sensing_rate=sensing_rate)
+    nm = ag.plant_model(model).n_x
     est = build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1], options)
     z = measure(plant, sensors, seed)
     g = np.linspace(-extent, extent, n)
@@ -710,7 +798,7 @@ def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
     K = len(plant.t)
     for name in names:
         X = run_estimator(est, name, plant, z, starts, var)             # (G, K, n_x)
-        en = np.linalg.norm(X - plant.x[None], axis=2)                   # (G, K)
+        en = np.linalg.norm(X[..., :nm] - plant.x[None, :, :nm], axis=2)  # (G, K)
         fin[name] = en[:, -last:].mean(axis=1).reshape(n, n)
         conv[name] = fin[name] < threshold
         k = convergence_index(en, plant.sensing_rate, MetricOptions(threshold, 0.5))
@@ -725,6 +813,9 @@ def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
               "noise_std_T": sensors.noise_std, "delta": delta, "delta_params": list(delta_params),
               "schedule": options.schedule,
               "gain": {"kind": gain.kind, "source": gain.source}}
+    cert = (gain.info or {}).get("certificate") if isinstance(gain.info, Mapping) else None
+    if cert and cert.get("region"):  # drawn over the map (workbench.certificate)
+        config["gain"]["certified_region"] = cert["region"]
     return RegionOfAttraction(off, conv, fin, tconv, frac, config)
 
 
@@ -795,6 +886,9 @@ class SimulationOptions:
         Earth field (x, y, z) at the sensors and the error of its calibration, T.
     map_error : float
         Relative error of the estimator's actuator map, 1.
+    plant_output : str or None
+        The plant measures this model extra instead of h (see :class:`SensorModel`;
+        milli-roller ``y_lag``: the lag of the roller's dipole behind B), None: h.
     sensing_rate_hz, actuation_rate_hz : float or None
         Sensing/estimation rate and actuation/plant rate, Hz; None: the model's
         (``model.sensor``).
@@ -816,7 +910,7 @@ class SimulationOptions:
     ic_m: tuple[float, ...] | None = None
     xhat0_m: tuple[float, ...] = (0.0, 0.0)
     duration_s: float = 60.0
-    frequency_hz: float = 1.0
+    frequency_hz: float = FREQUENCY_HZ
     lookahead_m: float = LOOKAHEAD
     size_m: float | None = None
     delta: float = 0.0
@@ -830,6 +924,7 @@ class SimulationOptions:
     earth_field_T: tuple[float, ...] = (0.0, 20 * UT, -44 * UT)
     earth_calibration_error_T: tuple[float, ...] = (0.0, 0.0, 0.0)
     map_error: float = 0.0
+    plant_output: str | None = None
     sensing_rate_hz: float | None = None
     actuation_rate_hz: float | None = None
     estimators: tuple[str, ...] = ESTIMATORS
@@ -963,7 +1058,7 @@ class SimulationOptions:
             saturation=math.inf if self.saturation_T is None else self.saturation_T,
             earth_field=tuple(self.earth_field_T),
             earth_calibration_error=tuple(self.earth_calibration_error_T),
-            map_error=self.map_error)
+            map_error=self.map_error, plant_output=self.plant_output)
 
     @property
     def estimator_options(self) -> EstimatorOptions:
@@ -982,9 +1077,10 @@ class SimulationOptions:
 
     def delta_params_for(self, model: Model) -> list[str]:
         """``delta_params`` (or the model's uncertain parameters) on the side ``delta_on``."""
-        names = list(model.definition.uncertain if self.delta_params is None
+        plant = ag.plant_model(model)   # an augmented model's error is its true model's
+        names = list(plant.definition.uncertain if self.delta_params is None
                      else self.delta_params)
-        return delta_params_on(model, names, self.delta_on)
+        return delta_params_on(plant, names, self.delta_on)
 
 
 @dataclass(frozen=True)
@@ -1343,7 +1439,7 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
         for c in cases:
             ic = tuple(c["ic"])
             side = c.get("delta_on", "all")
-            cparams = delta_params_on(model, dparams, side)
+            cparams = delta_params_on(ag.plant_model(model), dparams, side)
             key = (c["scenario"], ic, c["noise"], c["delta"], side)
             ests = names if c.get("all_estimators") else ("observer",)
             pkey = (c["scenario"], ic, c["delta"], side)
@@ -1352,7 +1448,7 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
                                      frequency=options.frequency_hz,
                                      lookahead=options.lookahead_m,
                                      rate=options.actuation_rate_hz)
-                thp = perturbed_theta(model, c["delta"], cparams)
+                thp = perturbed_theta(ag.plant_model(model), c["delta"], cparams)
                 plants[pkey] = simulate_plant(model, ref, ref.xbar[0], theta_plant=thp,
                                               sensors=sensors0,
                                               sensing_rate=options.sensing_rate_hz)

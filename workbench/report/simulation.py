@@ -20,6 +20,7 @@ import numpy as np
 from ..io import write_atomic, write_json
 from ..simulation import RegionOfAttraction, Section3Result, SimulationResult
 from . import style
+from .certificate import draw_region_json
 
 COLOURS = style.ESTIMATOR_COLOURS
 DPI = style.DPI
@@ -71,16 +72,24 @@ def plot_paths(result: SimulationResult, title: str = ""):
 
 @style.styled
 def plot_errors(result: SimulationResult, title: str = ""):
-    """Estimation error over time (norm and per axis, mm, first seed), like Fig. 4."""
+    """Estimation error over time (norm and per axis, mm, first seed), like Fig. 4; with
+    parameters as states (``config["augmented"]``) a last panel of their relative error."""
     p = result.plant
-    fig = style.figure(0.8, 6.5)
-    axs = fig.subplots(3, 1, sharex=True)
+    aug = result.config.get("augmented")
+    nm = len(next(iter(result.metrics.values()))[0].mae_xy)   # the true model's states
+    fig = style.figure(0.8, 6.5 if aug is None else 8.0)
+    axs = fig.subplots(3 if aug is None else 4, 1, sharex=True)
     for name, X in reversed(list(result.estimates.items())):
-        e = (p.x - X[0]) * 1e3
+        e = (p.x[:, :nm] - X[0][:, :nm]) * 1e3
         c = COLOURS.get(name)
         axs[0].plot(p.t, np.linalg.norm(e, axis=1), color=c, lw=0.8, label=name)
         axs[1].plot(p.t, e[:, 0], color=c, lw=0.8, label=name)
         axs[2].plot(p.t, e[:, 1], color=c, lw=0.8, label=name)
+        if aug is not None:
+            for k, n in enumerate(aug["names"]):
+                rel = (X[0][:, nm + k] / p.x[:, nm + k] - 1) * 100
+                axs[3].plot(p.t, rel, color=c, lw=0.8,
+                            ls="-" if k == 0 else "--", label=f"{name} {n}")
         conv = result.metrics[name][0].convergence_s
         if math.isfinite(conv):
             axs[0].axvline(conv, color=c, ls="--", lw=0.8)
@@ -89,7 +98,10 @@ def plot_errors(result: SimulationResult, title: str = ""):
     (n0, u0), (n1, u1) = state_labels(result.config)
     axs[1].set_ylabel(f"error in {n0} [{u0}]")
     axs[2].set_ylabel(f"error in {n1} [{u1}]")
-    axs[2].set_xlabel("t [s]")
+    if aug is not None:
+        axs[3].set_ylabel(f"error in {', '.join(aug['names'])} [%]")
+        axs[3].axhline(0.0, color="0.5", lw=0.6)
+    axs[-1].set_xlabel("t [s]")
     style.suptitle(fig, title + "  (dashed: convergence time)")
     style.legend(axs[0], where="right")
     for a in axs:
@@ -122,7 +134,9 @@ def roa_title(roa: RegionOfAttraction) -> str:
 
 @style.styled
 def plot_roa(roa: RegionOfAttraction, title: str = ""):
-    """Region of attraction: convergence time per initial error, red where it fails."""
+    """Region of attraction: convergence time per initial error, red where it fails; the
+    gain's certified region (a level set of V = eᵀPe, when its gains.json carries a
+    certificate) drawn over it."""
     names = list(roa.converged)
     fig = style.figure(min(1.0, 0.36 * len(names)), 4.0)
     axs = fig.subplots(1, len(names), squeeze=False)
@@ -140,6 +154,10 @@ def plot_roa(roa: RegionOfAttraction, title: str = ""):
         a.set_xlabel("initial error e_x(0) [mm]")
         a.set_ylabel("initial error e_y(0) [mm]")
         style.colorbar(im, a, "convergence time [s]")
+        region = roa.config.get("gain", {}).get("certified_region")
+        if region:  # the gain's certified region of attraction (workbench.certificate)
+            draw_region_json(a, region)
+            style.legend(a)
     style.suptitle(fig, title)
     return fig
 
