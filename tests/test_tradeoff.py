@@ -19,7 +19,7 @@ from workbench.estimators import mean_norm
 from workbench.report import tradeoff as rtd
 from workbench.report.gains import save
 
-COARSE = dict(grid=5, r_points=(4, 4), validation_samples=5000, initial=64, max_add=64)
+COARSE = dict(grid=5, r_points=(4, 4, 2), validation_samples=5000, initial=64, max_add=64)
 
 
 def _model_with_noise(tmp_path: Path, sigma: float):
