@@ -66,7 +66,7 @@ def main() -> None:
 
 def designed(model, aug, args) -> None:
     """The certified designs of both models and their runs (the first two tables)."""
-    opts = gn.GainOptions(grid=3, r_points=(4, 4), validation_samples=20_000) if args.quick \
+    opts = gn.GainOptions(grid=3, r_points=(4, 4, 2), validation_samples=20_000) if args.quick \
         else gn.GainOptions()
     designs = {}
     for key, m in (("plain", model), ("augmented", aug)):

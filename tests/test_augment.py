@@ -31,7 +31,7 @@ from workbench.sampling import workspace_grid
 ROOT = Path(__file__).resolve().parent.parent
 DELTA = 0.2            # the Δ = +20 % on m_r
 #: A small certified design (seconds): 27 positions x 16 scenario coordinates, nominal θ.
-GAINS = gn.GainOptions(grid=3, r_points=(4, 4), delta=0.2, vary=(), validation_factor=2,
+GAINS = gn.GainOptions(grid=3, r_points=(4, 4, 2), delta=0.2, vary=(), validation_factor=2,
                        validation_samples=2000)
 RUN = sm.SimulationOptions(duration_s=6.0, seeds=1, delta=DELTA, delta_params=("m_r",),
                            estimators=("observer",))
