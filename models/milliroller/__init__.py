@@ -185,7 +185,7 @@ def equations(ops, x, u, th, structure):
 
     # The lag of m behind B that the torque implies (sin ψ = k, m × B = T_m): a plant-side
     # modelling error (simulate --plant-output y_lag); the observer keeps m ∥ B, eq. (16).
-    m_lag = th["m_r"] * (ops.sqrt(1 - k * k * (1 - 1e-12)) * B_hat
+    m_lag = th["m_r"] * (ops.sqrt(ops.fmax(1 - k * k, 0)) * B_hat   # k may pass 1 by ~eps_so
                          - ops.cross(T_m, B_hat) / (th["m_r"] * B_norm))
 
     rows, cols = structure["sensor_rows"], structure["sensor_cols"]
