@@ -1389,7 +1389,7 @@ static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a00=arg[0]? arg[0][0] : 0;
   a01=arg[1]? arg[1][2] : 0;
   a02=arg[2]? arg[2][0] : 0;
-  a03=(casadi_real)6.3527439846490405e-07;
+  a03=(casadi_real)3.2442254213931564e-07;
   a04=arg[4]? arg[4][0] : 0;
   a05=arg[3]? arg[3][0] : 0;
   a06=arg[4]? arg[4][2] : 0;
@@ -1412,7 +1412,7 @@ static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a03=(a03<=a04);
   a05=arg[0]? arg[0][1] : 0;
   a07=arg[2]? arg[2][1] : 0;
-  a10=(casadi_real)8.6547584812573290e-07;
+  a10=(casadi_real)4.0609277526206359e-07;
   a11=arg[4]? arg[4][1] : 0;
   a12=arg[3]? arg[3][3] : 0;
   a12=(a12*a06);
