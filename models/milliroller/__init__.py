@@ -185,7 +185,10 @@ def equations(ops, x, u, th, structure):
 
     # The lag of m behind B that the torque implies (sin ψ = k, m × B = T_m): a plant-side
     # modelling error (simulate --plant-output y_lag); the observer keeps m ∥ B, eq. (16).
-    m_lag = th["m_r"] * (ops.sqrt(ops.fmax(1 - k * k, 0)) * B_hat   # k may pass 1 by ~eps_so
+    # cos ψ = sqrt((1 - k²)⁺), the positive part smoothed over 1e-9 (k may pass 1 by ~eps_so
+    # past step-out; no max(): sympy would try to decide the sign of the whole expression)
+    one_k2 = 1 - k * k
+    m_lag = th["m_r"] * (ops.sqrt((one_k2 + ops.sqrt(one_k2 * one_k2 + 1e-18)) / 2) * B_hat
                          - ops.cross(T_m, B_hat) / (th["m_r"] * B_norm))
 
     rows, cols = structure["sensor_rows"], structure["sensor_cols"]
