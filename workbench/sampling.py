@@ -186,11 +186,8 @@ def scenario_inputs(model, samples: Mapping[str, int] | Sequence[int] | None = N
         else:
             if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
                 raise ParameterError(received(f"samples[{sig.name}]", n, "an integer >= 1"))
-            if sig.range is not None:   # an operating range: endpoints included
-                lo, hi = sig.range
-                v = np.array([(lo + hi) / 2]) if n == 1 else np.linspace(lo, hi, n)
-            elif sig.unit == "rad":
-                v = 2 * np.pi * np.arange(n) / n
+            if sig.range is not None or sig.unit == "rad":   # a range (ends included) or a turn
+                v = _r_axis(n, 0.0, sig.range)
             else:
                 raise ParameterError(received(
                     f"samples[{sig.name}]", n,
@@ -204,6 +201,11 @@ def scenario_inputs(model, samples: Mapping[str, int] | Sequence[int] | None = N
     desc = ("input law U(x, r, theta), eq. (13), at " + " x ".join(parts)
             + f"; mean and worst over the {r.shape[0]} samples")
     return InputSet("scenario", r=r, description=desc)
+
+
+#: Samples of a ``"rate"`` coordinate by default: the two ends of its range (below step-out
+#: the error dynamics are affine in the rate, so a decay certified at both holds between).
+RATE_SAMPLES = 2
 
 
 def default_sample_counts(model) -> dict[str, int]:
@@ -229,7 +231,7 @@ def default_sample_counts(model) -> dict[str, int]:
         elif s.role == "heading":
             counts[s.name] = 4 if has_phase else 8
         elif s.role == "rate":
-            counts[s.name] = 2
+            counts[s.name] = RATE_SAMPLES
         else:
             counts[s.name] = 4
     return counts
@@ -387,7 +389,7 @@ def scenario_grid(model, grid: int | Sequence[int] = 11, r_points: Sequence[int]
     if len(gs) != n_x or any(isinstance(g, bool) or not isinstance(g, int | np.integer) or g < 2
                              for g in gs):
         raise ParameterError(received("grid", grid, f"an integer >= 2 or {n_x} of them"))
-    rp = ([2 if getattr(sig, "role", None) == "rate" else 8 for sig in model.scenario]
+    rp = ([RATE_SAMPLES if getattr(sig, "role", None) == "rate" else 8 for sig in model.scenario]
           or [8] * n_rc) if r_points is None else list(r_points)
     if len(rp) != n_rc or any(isinstance(p, bool) or not isinstance(p, int | np.integer) or p < 1
                               for p in rp):
