@@ -396,7 +396,7 @@ def test_past_step_out_the_roller_slips(model):
         assert max(ks) <= 1 + eps
         lag.append(np.mean(spins) / (2 * np.pi * f))
     assert lag[0] > 0.99 and lag[1] > 0.99          # locked at 2 and 5 Hz
-    assert all(a > b for a, b in zip(lag[1:], lag[2:]))  # slipping more and more
+    assert all(a > b for a, b in zip(lag[1:-1], lag[2:], strict=True))  # slipping more
     assert lag[-1] < 0.3
 
 

@@ -415,7 +415,8 @@ def test_run_equals_the_map_and_save_writes_its_json(roller, tmp_path):
     from workbench.report.observability import save
 
     m = roller.select(sensors=[5, 10])
-    opts = ob.ObservabilityOptions(grid=4, scaling="noise", samples={"heading": 1, "phase": 2, "rate": 1})
+    opts = ob.ObservabilityOptions(grid=4, scaling="noise",
+                                   samples={"heading": 1, "phase": 2, "rate": 1})
     omap = ob.run(m, opts)
     ref = ob.observability_map(m, grid=4, scaling="noise",
                                inputs=sampling.scenario_inputs(m, {"heading": 1, "phase": 2,
