@@ -763,9 +763,10 @@ def build_functions(model, gain: Gain, options: CodegenOptions) -> dict:
     """
     model = check_gain(model, gain)
     factors = diagonal_jt_factors(model, gain) if options.integrator == "euler" else None
-    rolled = None if factors is None or options.roll < 1 else rolled_output(model)
+    rolled = None if factors is None or factors[2] or options.roll < 1 \
+        else rolled_output(model)
     if rolled is not None:
-        obs = rolled_observer_step_function(model, options, *factors, rolled)
+        obs = rolled_observer_step_function(model, options, *factors[:2], rolled)
     else:
         obs = observer_step_function(model, gain.L, options, gain_apply(model, gain))
     return {

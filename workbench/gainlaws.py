@@ -23,8 +23,12 @@ import numpy as np
 from .errors import ModelError, ParameterError, SelectionError, received
 from .io import GAIN_FILE, read_gain_dir
 
-Structure = Literal["diagonal", "diagonal-jt", "full"]
+Structure = Literal["diagonal", "diagonal-jt", "whitened-jt", "full"]
 STRUCTURES: tuple[str, ...] = get_args(Structure)
+
+#: The structures L = diag(Λ) · (a matrix of J_hᵀ Σ⁻¹ at the observer): the LMI treats them
+#: alike (docs/gains.md), only their G_k and noise Gram N_k differ.
+JT_STRUCTURES: tuple[str, ...] = ("diagonal-jt", "whitened-jt")
 
 
 
@@ -35,6 +39,15 @@ def output_jacobian(model) -> ca.Function:
                        ["x", "u", "theta"], ["J"])
 
 
+def information_whitener(J, w):
+    """W̄ = R̄⁻ᵀ with Γ̄ = Jᵀ diag(w) J = R̄ᵀR̄ (Cholesky, R̄ upper triangular, CasADi's
+    ``chol``): W̄ Γ̄ W̄ᵀ = I. The whitening of the ``whitened-jt`` gain, an inverse square
+    root of the output information (1 / state unit → state unit). ``J`` (n_y, n_x) SX,
+    ``w`` the output weights Σ⁻¹ as a vector (n_y)."""
+    Gam = J.T @ ca.diag(ca.DM(np.asarray(w, float))) @ J
+    return ca.inv(ca.chol((Gam + Gam.T) / 2).T)
+
+
 def gain_function(model, structure: Structure, gain: np.ndarray) -> ca.Function:
     """The gain of eq. (13) as ``casadi.Function L(x, u, theta) -> L (n_x, n_y)``.
 
@@ -43,10 +56,16 @@ def gain_function(model, structure: Structure, gain: np.ndarray) -> ca.Function:
     model : Model
         With the output selection the gain acts on (its columns follow
         ``model.output_names``).
-    structure : {"diagonal", "diagonal-jt", "full"}
+    structure : {"diagonal", "diagonal-jt", "whitened-jt", "full"}
     gain : ndarray
         ``diagonal``: l, shape (n_x,), state unit / (output unit · s);
-        ``diagonal-jt``: Λ diagonal, shape (n_x,), state unit² / s;
+        ``diagonal-jt``: Λ diagonal, shape (n_x,), state unit² / s
+        (L = diag(Λ) J_hᵀ Σ⁻¹: the local rate follows the output information Γ = J_hᵀΣ⁻¹J_h);
+        ``whitened-jt``: Λ diagonal, shape (n_x,), state unit / s
+        (L = diag(Λ) W̄ J_hᵀ Σ⁻¹, W̄ = R̄⁻ᵀ the inverse Cholesky factor of Γ
+        (:func:`information_whitener`): L J_h = diag(Λ) R̄, the local rate follows √Γ in
+        every direction, as a Kalman filter's steady gain does, and the injected noise
+        L Σ Lᵀ = diag(Λ²) does not depend on the state);
         ``full``: L, shape (n_x, n_y), state unit / (output unit · s).
     """
     _check_structure(structure)
@@ -57,11 +76,15 @@ def gain_function(model, structure: Structure, gain: np.ndarray) -> ca.Function:
             raise SelectionError(received("diagonal gain", g.shape,
                                           f"{model.n_x} gains on {model.n_x} outputs"))
         L = ca.SX(ca.DM(np.diag(g)))
-    elif structure == "diagonal-jt":
+    elif structure in JT_STRUCTURES:
         if g.shape != (model.n_x,):
-            raise ParameterError(received("diagonal-jt gain", g.shape, f"shape ({model.n_x},)"))
+            raise ParameterError(received(f"{structure} gain", g.shape,
+                                          f"shape ({model.n_x},)"))
         J = ca.jacobian(model.h(x, u, th), x)
-        L = ca.diag(ca.DM(g)) @ J.T @ ca.diag(ca.DM(1.0 / np.asarray(model.noise_std) ** 2))
+        w = 1.0 / np.asarray(model.noise_std, float) ** 2
+        L = ca.diag(ca.DM(g)) @ J.T @ ca.diag(ca.DM(w))
+        if structure == "whitened-jt":
+            L = ca.diag(ca.DM(g)) @ information_whitener(J, w) @ J.T @ ca.diag(ca.DM(w))
     else:
         if g.shape != (model.n_x, model.n_y):
             raise ParameterError(received("full gain", g.shape,
@@ -165,7 +188,8 @@ def gain_apply(model, gain: Gain, rtol: float = 1e-9) -> ca.Function | None:
     gain's record ``info["Lambda"]``) gives Λ ∘ (J_hᵀ (Σ⁻¹ e)) with J_hᵀ v by reverse-mode
     AD of the model's h (one adjoint sweep instead of the n_x × n_y matrix): the
     milli-roller's 48-output product takes 1 321 operations where forming L takes 1 654
-    and L·e 190 more. Other structures (and a record without Λ) give None: use L.
+    and L·e 190 more. ``whitened-jt`` applies W̄ (:func:`information_whitener`, from
+    J_h) before Λ. Other structures (and a record without Λ) give None: use L.
 
     ``model`` is restricted to the gain's outputs (:func:`check_gain`). The product is
     checked against ``L`` itself at the workspace centre (relative ``rtol``; it rounds
@@ -175,30 +199,37 @@ def gain_apply(model, gain: Gain, rtol: float = 1e-9) -> ca.Function | None:
     return None if factors is None else _jt_apply(model, *factors)
 
 
-def _jt_apply(model, lam, w) -> ca.Function:
+def _jt_apply(model, lam, w, whitened=False) -> ca.Function:
     x, u, th = model.x, model.u, model.theta
     e = ca.SX.sym("e", model.n_y)
-    prod = ca.DM(lam) * ca.jtimes(model.h(x, u, th), x, ca.DM(w) * e, True)
+    hx = model.h(x, u, th)
+    jt = ca.jtimes(hx, x, ca.DM(w) * e, True)
+    if whitened:
+        jt = information_whitener(ca.jacobian(hx, x), w) @ jt
+    prod = ca.DM(lam) * jt
     return ca.Function("L_apply", [x, u, th, e], [prod], ["x", "u", "theta", "e"], ["Le"])
 
 
 def diagonal_jt_factors(model, gain: Gain, rtol: float = 1e-9):
-    """``(Λ, w)`` of a ``diagonal-jt`` gain L = diag(Λ) J_hᵀ diag(w) (w = 1/σ², the
-    model's noise), both numpy arrays, or None for another structure, a record without Λ,
-    or factors that do not reproduce ``L`` at the workspace centre (relative ``rtol``)."""
+    """``(Λ, w, whitened)`` of a ``diagonal-jt`` gain L = diag(Λ) J_hᵀ diag(w) (w = 1/σ²,
+    the model's noise; ``whitened`` False) or a ``whitened-jt`` one (L = diag(Λ) W̄ J_hᵀ
+    diag(w), ``whitened`` True), Λ and w numpy arrays; None for another structure, a record
+    without Λ, or factors that do not reproduce ``L`` at the workspace centre (relative
+    ``rtol``)."""
     lam = np.asarray(gain.info.get("Lambda", []), float) if gain.info else np.zeros(0)
-    if gain.structure != "diagonal-jt" or lam.shape != (model.n_x,) \
+    if gain.structure not in JT_STRUCTURES or lam.shape != (model.n_x,) \
             or not np.all(np.isfinite(lam)):
         return None
     w = 1.0 / np.asarray(model.noise_std, float) ** 2
-    fn = _jt_apply(model, lam, w)
+    whitened = gain.structure == "whitened-jt"
+    fn = _jt_apply(model, lam, w, whitened)
     x0 = np.asarray(model.workspace, float).mean(axis=1)
     e0 = np.random.default_rng(0).standard_normal(model.n_y) * np.asarray(model.noise_std)
     want = np.array(gain.L(x0, model.u_nominal, model.theta_nominal)) @ e0
     got = np.array(fn(x0, model.u_nominal, model.theta_nominal, e0)).ravel()
     if not np.all(np.abs(got - want) <= rtol * np.abs(want).max()):
         return None
-    return lam, w
+    return lam, w, whitened
 
 
 def load_gain(model, directory: str | Path):

@@ -19,6 +19,10 @@ the scenarios (a time-varying error, not only a frozen one). The gain structures
 ``diagonal``      L = diag(l) on n_x selected outputs (the paper's L = diag(l1, l2)).
 ``diagonal-jt``   L(x̄, ū, θ̄) = Λ · J_h(x̄, ū, θ̄)ᵀ · Σ⁻¹, Λ = diag(l), J_h = ∂h/∂x, Σ the
                   sensor noise covariance: a state-dependent gain as eq. (13) writes it.
+``whitened-jt``   Λ · W̄ · J_hᵀ · Σ⁻¹ with W̄ = R̄⁻ᵀ, Γ̄ = J_hᵀΣ⁻¹J_h = R̄ᵀR̄ at (x̄, ū, θ̄):
+                  L J_h = Λ R̄, the local rate follows the square root of the output
+                  information in every direction, as a Kalman filter's steady gain does,
+                  instead of the information itself; the injected noise is diag(Λ²).
 ``full``          a constant n_x × n_y matrix L.
 
 With a diagonal P and Y = P·Λ (diagonal structures) or a full P and Y = P·L
@@ -53,7 +57,8 @@ import numpy as np
 
 from . import lmi
 from .errors import ParameterError, SelectionError, SolverError, received
-from .gainlaws import Gain, Structure, _check_structure, gain_function
+from .gainlaws import (JT_STRUCTURES, Gain, Structure, _check_structure, gain_function,
+                       information_whitener)
 from .sampling import ScenarioSet, evaluate_scenarios, refined_scenarios, scenario_grid
 
 
@@ -86,13 +91,20 @@ def _design_function(model, structure: Structure) -> ca.Function:
 
     A = ∂f/∂x at the plant; G the matrix with A_cl = A − gain·G: ∂h/∂x of the selected
     outputs for ``diagonal`` and ``full``, Jᵀ Σ⁻¹ ∂h/∂x for ``diagonal-jt`` (J at the
-    observer's ū, θ̄); Γ = Jᵀ Σ⁻¹ J the observer-side output Gram matrix; CᵀΣ⁻¹C the
-    plant-side one (the check's, so that the design check reuses these evaluations).
+    observer's ū, θ̄), W̄ times that for ``whitened-jt``
+    (:func:`~workbench.gainlaws.information_whitener`); Γ the Gram matrix of the injected
+    noise, L Σ Lᵀ = Λ Γ Λ (Jᵀ Σ⁻¹ J; W̄ Jᵀ Σ⁻¹ J W̄ᵀ = I for ``whitened-jt``); CᵀΣ⁻¹C the
+    plant-side output Gram
+    (the check's, so that the design check reuses these evaluations).
     """
     x, r, tk, th, ub, A, C, W = _scenario_symbols(model)
     J = _partials(model)[1](x, ub, th)
-    G = J.T @ W @ C if structure == "diagonal-jt" else C
-    return ca.Function("design_data", [x, r, tk, th], [A, G, J.T @ W @ J, C.T @ W @ C])
+    G = J.T @ W @ C if structure in JT_STRUCTURES else C
+    Gam = J.T @ W @ J
+    if structure == "whitened-jt":
+        Wh = information_whitener(J, 1.0 / np.asarray(model.noise_std, float) ** 2)
+        G, Gam = Wh @ G, Wh @ Gam @ Wh.T
+    return ca.Function("design_data", [x, r, tk, th], [A, G, Gam, C.T @ W @ C])
 
 
 def _check_function(model, L: ca.Function) -> ca.Function:
@@ -111,8 +123,10 @@ def _check_function(model, L: ca.Function) -> ca.Function:
 #: Noise objective: scenarios in the first H2 set and most violated ones added per round.
 H2_INITIAL, H2_ADD = 32, 32
 
-#: Noise objective in :func:`run`: redesigns with a larger margin when validation falls short.
+#: Noise objective in :func:`run`: redesigns when validation falls short, each adding at
+#: most ADD_FROM_VALIDATION of the failing validation scenarios to the design set.
 NOISE_RETRIES = 2
+ADD_FROM_VALIDATION = 4096
 
 #: The design objectives (see :class:`GainOptions`).
 OBJECTIVES: tuple[str, ...] = ("rate", "noise")
@@ -155,14 +169,15 @@ class GainOptions:
 
     Attributes
     ----------
-    structure : {"diagonal", "diagonal-jt", "full"}
+    structure : {"diagonal", "diagonal-jt", "whitened-jt", "full"}
         Gain structure (see :func:`workbench.gainlaws.gain_function`). ``diagonal`` on a
         model with more than n_x selected outputs uses :func:`default_diagonal_outputs`.
     objective : {"rate", "noise"}
         ``rate``: maximise the certified decay rate under the gain bound;
         ``noise``: minimise the certified bound on the steady-state error covariance
-        from the sensor noise, subject to the certified decay rate >= ``min_alpha_per_s``
-        at every scenario (the gain bound is not used). docs/gains.md derives both.
+        from the sensor noise (and the unmodelled motion ``velocity_std_m_s``), subject to
+        the certified decay rate >= ``min_alpha_per_s`` at every scenario (the gain bound
+        is not used). docs/gains.md derives both.
     grid : int or None
         Points per state across the workspace bounds, inclusive, >= 2; None:
         :func:`default_grid` (about 121 positions).
@@ -188,6 +203,13 @@ class GainOptions:
     sensing_rate_hz : float
         Rate of the observer's measurement updates, Hz (the noise of each sample enters
         as T_s·L·n, T_s = 1 / rate; the simulation's default sensing rate).
+    velocity_std_m_s : float
+        ``noise``: std of the velocity f does not model, state unit / s (m/s), white per
+        sample as the EKF's process noise (its ``ekf_velocity_std``): each sample moves
+        the state by T_s·w, w ~ N(0, σ_v² I), so the bound counts T_s²(L Σ Lᵀ + σ_v² I)
+        per sample (docs/gains.md eq. (N2)). 0: sensor noise only, the slowest gain
+        allowed is the best; > 0: the bound has an optimum bandwidth (a Kalman filter's
+        trade-off) and ``min_alpha_per_s`` is a floor. >= 0.
     validation_factor : int
         Validation set: the design grid refined K-fold in every coordinate, design (x, r)
         pairs removed (:func:`workbench.sampling.refined_scenarios`); 1: no validation.
@@ -213,6 +235,7 @@ class GainOptions:
     min_alpha_per_s: float = 0.01
     alpha_margin: float = 0.2
     sensing_rate_hz: float = 940.0
+    velocity_std_m_s: float = 0.0
     validation_factor: int = 2
     validation_samples: int | None = 400_000
     seed: int = 0
@@ -247,6 +270,8 @@ class GainOptions:
                 "a relative margin >= 0")
         _number("sensing_rate_hz", self.sensing_rate_hz, lambda v: v > 0,
                 "a positive finite rate in Hz")
+        _number("velocity_std_m_s", self.velocity_std_m_s, lambda v: v >= 0,
+                "a velocity std >= 0 in m/s")
         _integer("validation_factor", self.validation_factor, 1)
         if self.validation_samples is not None:
             _integer("validation_samples", self.validation_samples, 1)
@@ -282,8 +307,12 @@ class ScenarioCheck:
     noise_factor : ndarray, shape (N,), or None
         Smallest c_k with c_k·X a steady-state covariance bound at scenario k for the
         checked X and sensing period (eq. (N7) of docs/gains.md: the discrete recursion
-        e⁺ = (I + T_s A_cl) e − T_s L n exactly); inf where X certifies nothing. None
-        when no noise bound was checked.
+        e⁺ = (I + T_s A_cl) e − T_s L n exactly, plus the unmodelled motion T_s w when
+        checked with a velocity std); inf where X certifies nothing. None when no noise
+        bound was checked.
+    sensor_noise_factor : ndarray, shape (N,), or None
+        The same for the sensor noise alone; None when equal to ``noise_factor`` (no
+        unmodelled motion) or not checked.
     """
 
     scenarios: ScenarioSet
@@ -292,6 +321,7 @@ class ScenarioCheck:
     sigma_min: np.ndarray
     injection: np.ndarray
     noise_factor: np.ndarray | None = None
+    sensor_noise_factor: np.ndarray | None = None
 
     @property
     def worst_eig(self) -> int:
@@ -349,7 +379,7 @@ class GainDesign:
     outputs : tuple of str
         Output names in the order of L's columns.
     gain : ndarray
-        l (``diagonal``), Λ diagonal (``diagonal-jt``) or L (``full``), SI
+        l (``diagonal``), Λ diagonal (``diagonal-jt``, ``whitened-jt``) or L (``full``), SI
         (see :func:`workbench.gainlaws.gain_function`).
     gain_function : casadi.Function
         ``L(x, u, theta) -> L`` (n_x, n_y_sel): what consumers evaluate.
@@ -393,8 +423,18 @@ class GainDesign:
         T_s of the noise bound, s.
     noise_cov : ndarray, shape (n_x, n_x), or None
         Certified bound X on the steady-state covariance of the estimation error from the
-        sensor noise, SI state units² (E[e eᵀ] ⪯ X along any switching between the checked
-        scenarios): the solver's X scaled by the largest noise factor of the numpy checks.
+        sensor noise and the unmodelled motion ``velocity_std``, SI state units² (E[e eᵀ]
+        ⪯ X along any switching between the checked scenarios): the solver's X scaled by
+        the largest noise factor of the numpy checks.
+    sensor_noise_cov : ndarray, shape (n_x, n_x), or None
+        The same bound for the sensor noise alone (the solver's X scaled by the largest
+        factor of L Σ Lᵀ alone: what a simulation with an exact plant can be compared to);
+        equal to ``noise_cov`` when ``velocity_std`` is 0.
+    velocity_std : float
+        σ_v of the bound, state unit / s (0: sensor noise only).
+    added : ScenarioCheck or None
+        The check of the scenarios added to the design set (``extra`` of
+        :func:`synthesize_gains`: :func:`run` adds an earlier validation set's failures).
     tradeoff : workbench.tradeoff.Tradeoff or None
         The trade-off sweep run beside this design (opt-in: ``workbench gains --tradeoff``,
         ``[gains.tradeoff]`` of a design config); saved and reported with the design.
@@ -430,6 +470,9 @@ class GainDesign:
     objective: str = "rate"
     sensing_period_s: float | None = None
     noise_cov: np.ndarray | None = None
+    sensor_noise_cov: np.ndarray | None = None
+    velocity_std: float = 0.0
+    added: ScenarioCheck | None = None
     tradeoff: object | None = None
     certificate: object | None = None
 
@@ -439,11 +482,15 @@ class GainDesign:
 
     @property
     def noise_bound_rms(self) -> float:
-        """sqrt(tr X): certified RMS of the error vector from sensor noise, state units
-        (m for the milli-roller); inf when nothing is certified."""
-        if self.noise_cov is None or not np.all(np.isfinite(self.noise_cov)):
-            return math.inf
-        return float(np.sqrt(np.trace(self.noise_cov)))
+        """sqrt(tr X): certified RMS of the error vector from sensor noise (and the
+        unmodelled motion ``velocity_std``), state units (m for the milli-roller); inf when
+        nothing is certified."""
+        return _rms(self.noise_cov)
+
+    @property
+    def sensor_noise_bound_rms(self) -> float:
+        """sqrt(tr X) of the sensor noise alone (``sensor_noise_cov``), state units."""
+        return _rms(self.noise_cov if self.sensor_noise_cov is None else self.sensor_noise_cov)
 
     def to_gain(self) -> Gain:
         """The designed gain as the one :class:`~workbench.gainlaws.Gain` type.
@@ -481,9 +528,11 @@ class GainDesign:
             "gain": {
                 "diagonal": "l: L = diag(l), state unit per (output unit s)",
                 "diagonal-jt": "Lambda: L = diag(Lambda) J_h^T Sigma^-1, state unit^2 per s",
+                "whitened-jt": "Lambda: L = diag(Lambda) R^-T J_h^T Sigma^-1, R^T R = "
+                               "J_h^T Sigma^-1 J_h (Cholesky), state unit per s",
                 "full": "L: constant (n_x, n_y), state unit per (output unit s)",
             }[self.structure],
-            "Lambda" if self.structure == "diagonal-jt" else "L": self.gain.tolist(),
+            "Lambda" if self.structure in JT_STRUCTURES else "L": self.gain.tolist(),
             "P": self.P.tolist(),
             "gain_bound": self.gain_bound,
             "gain_bound_unit": "state unit/s (std of L n per state, n the sensor noise)",
@@ -495,19 +544,30 @@ class GainDesign:
                 "covariance_unit": "state unit^2",
                 "rms": self.noise_bound_rms,
                 "rms_per_state": np.sqrt(np.diag(self.noise_cov)).tolist(),
+                "sensor_noise_rms": self.sensor_noise_bound_rms,
                 "sensing_period_s": self.sensing_period_s,
-                "meaning": "E[e e^T] <= covariance in steady state, sensor noise only, any "
-                           "switching between the checked scenarios",
+                "velocity_std": self.velocity_std,
+                "meaning": "E[e e^T] <= covariance in steady state from the sensor noise and "
+                           "an unmodelled velocity of std velocity_std (state unit/s, white "
+                           "per sample), any switching between the checked scenarios; "
+                           "sensor_noise_rms: the sensor noise alone",
             },
             "scenarios": self.design.scenarios.definition,
             "design_check": self.design.summary(self.min_alpha),
             "validation": None if val is None else {
                 "scenarios": val.scenarios.definition, **val.summary(self.min_alpha)},
+            "added_check": None if self.added is None else self.added.summary(self.min_alpha),
             "solver": self.solver,
             "scaling": self.scaling,
             "timings_s": self.timings,
             **({} if self.certificate is None else {"certificate": self.certificate.to_json()}),
         }
+
+
+def _rms(cov) -> float:
+    if cov is None or not np.all(np.isfinite(cov)):
+        return math.inf
+    return float(np.sqrt(np.trace(cov)))
 
 
 # --------------------------------------------------------------------------- prediction
@@ -651,6 +711,8 @@ def synthesize_gains(model, scenarios: ScenarioSet,
                      objective: Literal["rate", "noise"] = GainOptions.objective,
                      sensing_period: float = 1.0 / GainOptions.sensing_rate_hz,
                      alpha_margin: float = GainOptions.alpha_margin,
+                     velocity_std: float = GainOptions.velocity_std_m_s,
+                     extra: ScenarioSet | None = None,
                      progress: bool = False) -> GainDesign:
     """Design the gain of eq. (13) over a scenario set and certify it.
 
@@ -661,10 +723,10 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         outputs (see :func:`default_diagonal_outputs`).
     scenarios : ScenarioSet
         Design scenarios (see :func:`workbench.sampling.scenario_grid`).
-    structure : {"diagonal", "diagonal-jt", "full"}
+    structure : {"diagonal", "diagonal-jt", "whitened-jt", "full"}
     gain_bound : float
         Upper bound on the std of the sensor noise the gain injects into each state rate,
-        ‖row_i(L Σ^(1/2))‖ (state unit / s; 0.02 m/s = 20 mm/s). For ``diagonal-jt`` the
+        ‖row_i(L Σ^(1/2))‖ (state unit / s; 0.02 m/s = 20 mm/s). For the ``*-jt`` gains the
         bound holds at the design scenario where ‖J_h Σ^(-1/2)‖ of that state is largest;
         for ``full`` it bounds ‖L Σ^(1/2)‖₂ (hence every row).
     min_alpha : float
@@ -701,6 +763,13 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         T_s·L·n).
     alpha_margin : float
         ``noise``: the design scenarios must reach (1 + alpha_margin)·``min_alpha``.
+    velocity_std : float
+        σ_v of the unmodelled motion in the noise bound, state unit / s (>= 0; see
+        :class:`GainOptions` ``velocity_std_m_s``).
+    extra : ScenarioSet, optional
+        Further design scenarios (another product, e.g. the scenarios of an earlier
+        validation set that failed, :func:`run`): the cutting plane sees them beside
+        ``scenarios``, and they are checked with the design set (``GainDesign.added``).
 
     Returns
     -------
@@ -729,6 +798,10 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     if isinstance(alpha_margin, bool) or not isinstance(alpha_margin, int | float) \
             or not (math.isfinite(alpha_margin) and alpha_margin >= 0):
         raise ParameterError(received("alpha_margin", alpha_margin, "a relative margin >= 0"))
+    if isinstance(velocity_std, bool) or not isinstance(velocity_std, int | float) \
+            or not (math.isfinite(velocity_std) and velocity_std >= 0):
+        raise ParameterError(received("velocity_std", velocity_std,
+                                      "a velocity std >= 0 in state unit/s"))
     if lmi_form not in ("vectorised", "per-scenario"):
         raise ParameterError(received("lmi_form", lmi_form, "'vectorised' or 'per-scenario'"))
     for key, v in (("initial", initial), ("max_add", max_add), ("max_rounds", max_rounds)):
@@ -751,24 +824,31 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     D, Di = np.diag(1 / xs), np.diag(xs)
 
     # -- design data at every scenario (bulk, CasADi map)
-    A, G, Gam, Gram = evaluate_scenarios(_design_function(model, structure), scenarios,
-                                         progress=progress, desc="design Jacobians")
+    dfun = _design_function(model, structure)
+    A, G, Gam, Gram = evaluate_scenarios(dfun, scenarios, progress=progress,
+                                         desc="design Jacobians")
+    n_design = scenarios.n
+    if extra is not None and extra.n:
+        more = evaluate_scenarios(dfun, extra, progress=progress, desc="added Jacobians")
+        A, G, Gam, Gram = (np.concatenate([a, b]) for a, b in zip((A, G, Gam, Gram), more,
+                                                                   strict=True))
     timings["design_jacobians"] = time.perf_counter() - t_start
     bad = np.flatnonzero(~(np.isfinite(A).all(axis=(1, 2)) & np.isfinite(G).all(axis=(1, 2))))
     if bad.size:  # e.g. --set eta=1e-300: the model itself overflows, no LMI can help
         raise ParameterError(received(
-            "model parameters", scenarios.describe(int(bad[0])),
+            "model parameters", scenarios.describe(int(bad[0])) if bad[0] < n_design
+            else extra.describe(int(bad[0] - n_design)),
             f"finite Jacobians df/dx, dh/dx at every design scenario ({bad.size} of "
             f"{scenarios.n} are not finite; check the parameter values and delta)"))
     As = t_scale * D @ A @ Di
-    if structure == "diagonal-jt":
-        Gs = Di @ G @ Di                       # J_sᵀ C_s, noise std² per scaled state²
+    if structure in JT_STRUCTURES:
+        Gs = Di @ G @ Di                       # J_sᵀ C_s (W̄ J_sᵀ C_s), per scaled state²
     else:
         Gs = (G / sig[None, :, None]) @ Di     # C_s, noise std per scaled state
     bound_s = t_scale * gain_bound / xs        # per state, scaled
     if structure == "diagonal":
         ybound = bound_s                       # |l_s,i| = ‖row_i(L_s)‖ (one entry per row)
-    elif structure == "diagonal-jt":
+    elif structure in JT_STRUCTURES:
         Gam_s = Di @ Gam @ Di
         colnorm = np.sqrt(np.max(Gam_s[:, np.arange(n), np.arange(n)], axis=0))
         ybound = bound_s / np.maximum(colnorm, 1e-300)
@@ -778,7 +858,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
 
     # -- cutting plane
     rng = np.random.default_rng(seed)
-    N = scenarios.n
+    N = len(As)
     # first subset: scenarios where the open loop is least stable, plus a random spread
     openloop = np.linalg.eigvals(As).real.max(axis=1)
     k0 = min(initial, N)
@@ -792,9 +872,9 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     t_lmi = time.perf_counter()
     if objective == "noise":
         best, rounds, converged = _noise_rounds(
-            As, Gs, Gam_s if structure == "diagonal-jt" else None, structure, active,
+            As, Gs, Gam_s if structure in JT_STRUCTURES else None, structure, active,
             (1 + alpha_margin) * min_alpha * t_scale, sensing_period / t_scale, solvers, log,
-            max_rounds, max_add)
+            max_rounds, max_add, t_scale * velocity_std / xs)
     for rnd in range(0 if objective == "noise" else max_rounds):
         # full: Y = P L_s / b (G scaled by b), so the Schur block is [[P, Y], [Yᵀ, I]]
         Gk = Gs[active] * (fbound if structure == "full" else 1.0)
@@ -829,10 +909,10 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         converged = rounds[-1]["n_violated"] == 0
     P_s, Lam_s = lmi.unpack(z, structure, n, Gs.shape[1], fbound)
 
-    # -- back to SI: L_s = t D L S⁻¹ (diagonal, full); Λ_s = t D Λ D (diagonal-jt)
+    # -- back to SI: L_s = t D L S⁻¹ (diagonal, full); Λ_s = t D Λ D (the *-jt gains)
     if structure == "diagonal":
         gain = np.diag(Lam_s) * xs / sig / t_scale
-    elif structure == "diagonal-jt":
+    elif structure in JT_STRUCTURES:
         gain = np.diag(Lam_s) * xs ** 2 / t_scale
     else:
         gain = Di @ Lam_s / sig[None, :] / t_scale
@@ -844,22 +924,34 @@ def synthesize_gains(model, scenarios: ScenarioSet,
 
     # -- independent check with the gain function itself
     t_chk = time.perf_counter()
-    noise = (X, sensing_period)
+    noise = (X, sensing_period, velocity_std)
     # the design set: A_cl, ... from the design's own Jacobians (L C = diag(Λ) G, L Σ Lᵀ =
-    # diag(Λ) Γ diag(Λ) for diagonal-jt, L = diag(l) for diagonal), not evaluated again;
+    # diag(Λ) Γ diag(Λ) for the *-jt gains, L = diag(l) for diagonal), not evaluated again;
     # full: evaluated with L (L C sums n_y products, another order cancels differently)
+    reused = None if structure == "full" else \
+        _reused_check_data(structure, gain, A, G, Gam, Gram, sig)
     design = check_design(model, Lfun, P, scenarios, noise=noise, progress=progress,
-                          desc="design check", data=None if structure == "full" else
-                          _reused_check_data(structure, gain, A, G, Gam, Gram, sig))
+                          desc="design check",
+                          data=None if reused is None else tuple(a[:n_design] for a in reused))
+    added = None
+    if N > n_design:
+        added = check_design(model, Lfun, P, extra, noise=noise, progress=progress,
+                             desc="added check",
+                             data=None if reused is None else tuple(a[n_design:]
+                                                                    for a in reused))
     val = None
     if validation is not None:
         val = check_design(model, Lfun, P, validation, noise=noise, progress=progress,
                            desc="validation check")
     timings["checks"] = time.perf_counter() - t_chk
-    checks = [design] + ([val] if val is not None else [])
+    checks = [design] + [c for c in (val, added) if c is not None]
     alpha = float(min(c.alpha_local.min() for c in checks))
     c_max = float(max(c.noise_factor.max() for c in checks))
     noise_cov = c_max * X if math.isfinite(c_max) else np.full_like(X, np.inf)
+    sensor_cov = None
+    if velocity_std > 0:
+        c_sen = float(max(c.sensor_noise_factor.max() for c in checks))
+        sensor_cov = c_sen * X if math.isfinite(c_sen) else np.full_like(X, np.inf)
     inj = np.max([_injected_std(model, Lfun, c.scenarios) for c in checks], axis=0)
     timings["total"] = time.perf_counter() - t_start
 
@@ -900,7 +992,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         structure=structure, outputs=tuple(model.output_names), gain=gain, gain_function=Lfun,
         P=P, alpha=alpha, alpha_solver=float(a_s / t_scale), verdict=verdict, reason=reason,
         gain_bound=float(gain_bound), min_alpha=float(min_alpha), design=design,
-        validation=val, solver=solver,
+        validation=val, solver=solver, added=added,
         scaling={"x_scale": xs.tolist(), "output_scale": "noise std per output",
                  "t_scale_s": t_scale, "p_max": p_max},
         injected_noise_std=inj, model_identity=model.identity,
@@ -909,11 +1001,12 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         output_units=tuple(model.output_units),
         noise_std=np.asarray(model.noise_std, float).copy(),
         objective=objective, sensing_period_s=float(sensing_period), noise_cov=noise_cov,
+        sensor_noise_cov=sensor_cov, velocity_std=float(velocity_std),
     )
 
 
 def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, solvers, log, max_rounds,
-                  max_add):
+                  max_add, velocity_s):
     """Cutting plane of the noise objective (scaled units): one convex solve per round.
 
     Solved for P' = T_s P, Y' = T_s Y, i.e. with T_s = 1 in (N4): the gain P⁻¹Y does not
@@ -922,7 +1015,8 @@ def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, solvers, log, m
     converged)``. A scenario is violated when its local decay rate falls below
     ``alpha_s`` or the continuous H2 inequality (N3) fails there with the round's
     (P, gain). ``Ts`` (the sensing period, scaled time) is not used by the LMI: the
-    sampled recursion is checked afterwards (eq. (N7)).
+    sampled recursion is checked afterwards (eq. (N7)). ``velocity_s`` (n,): σ_v per
+    scaled state and scaled time (t_scale σ_v / x_scale), the unmodelled motion.
     """
     n = As.shape[1]
     q = Gs.shape[1]
@@ -943,7 +1037,7 @@ def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, solvers, log, m
             eye = np.eye(q if structure == "full" else n)  # outputs in noise std: N = I
             R = np.broadcast_to(eye, (len(h2),) + eye.shape)
         problem = lmi.build_noise_lmi(As[active], Gs[active], As[h2], Gs[h2], R, structure,
-                                      alpha_s, 1.0, np.ones(n))
+                                      alpha_s, 1.0, np.ones(n), velocity=velocity_s)
         z, status = lmi.solve_noise(problem, solvers, log)
         if z is None:
             statuses = sorted({e["status"] for e in log[-3:]})
@@ -953,12 +1047,13 @@ def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, solvers, log, m
         P_s, Lam_s = lmi.unpack(z, structure, n, q, 1.0)
         Acl = As - _apply(Lam_s, Gs, structure)
         al = _local_alpha(Acl, P_s)
-        if structure == "diagonal-jt":
+        if structure in JT_STRUCTURES:
             lam = np.diag(Lam_s)
             Q = lam[None, :, None] * Gam_s * lam[None, None, :]
         else:
             Lm = Lam_s if structure == "full" else np.diag(np.diag(Lam_s))
             Q = np.broadcast_to(Lm @ Lm.T, Acl.shape)
+        Q = Q + np.diag(np.asarray(velocity_s, float) ** 2)[None]
         cf = noise_factors(Acl, Q, np.linalg.inv(P_s), 1.0, discrete=False)
         tol = 1e-6 + 1e-4 * abs(alpha_s)
         bad_a = np.flatnonzero(al < alpha_s - tol)
@@ -985,7 +1080,7 @@ def _reused_check_data(structure, gain, A, G, Gam, Gram, sig):
     associated differently: relative differences of order 1e-16).
     """
     n = A.shape[1]
-    if structure == "diagonal-jt":
+    if structure in JT_STRUCTURES:
         LC = gain[None, :, None] * G
         Q = gain[None, :, None] * Gam * gain[None, None, :]
     else:  # diagonal: L = diag(l) on n_x outputs
@@ -1019,12 +1114,13 @@ def _local_alpha(Acl: np.ndarray, P: np.ndarray) -> np.ndarray:
 
 
 def noise_factors(Acl: np.ndarray, Q: np.ndarray, X: np.ndarray, Ts: float,
-                  discrete: bool = True) -> np.ndarray:
+                  discrete: bool = True, velocity_std: float = 0.0) -> np.ndarray:
     """c_k, the smallest c with c·X ⪰ F_k (c·X) F_kᵀ + T_s² Q_k, F_k = I + T_s A_cl,k.
 
     Eq. (N7): with S_k = A_cl,k X + X A_cl,kᵀ + T_s A_cl,k X A_cl,kᵀ ≺ 0,
     c_k = λ_max((−S_k)^(-½) T_s Q_k (−S_k)^(-½)); inf where −S_k is not positive definite
-    (X then bounds nothing at that scenario). ``Q`` is L Σ Lᵀ (K, n, n).
+    (X then bounds nothing at that scenario). ``Q`` is L Σ Lᵀ (K, n, n); ``velocity_std``
+    σ_v adds the unmodelled motion, Q + σ_v² I (eq. (N2)).
     ``discrete=False`` drops the T_s A X Aᵀ term (the continuous bound (N3) the LMI uses).
     """
     AX = Acl @ X[None]
@@ -1034,6 +1130,8 @@ def noise_factors(Acl: np.ndarray, Q: np.ndarray, X: np.ndarray, Ts: float,
     w, V = np.linalg.eigh(-(S + S.transpose(0, 2, 1)) / 2)
     ok = w[:, 0] > 0
     Wi = V / np.sqrt(np.where(w > 0, w, 1.0))[:, None, :]
+    if velocity_std:
+        Q = Q + velocity_std ** 2 * np.eye(Q.shape[-1])[None]
     M = Wi.transpose(0, 2, 1) @ (Ts * Q) @ Wi
     c = np.linalg.eigvalsh((M + M.transpose(0, 2, 1)) / 2)[:, -1]
     return np.where(ok, c, np.inf)
@@ -1054,9 +1152,11 @@ def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *
     P : ndarray, shape (n_x, n_x)
         Lyapunov matrix (SI state units), symmetric positive definite.
     scenarios : ScenarioSet
-    noise : (X, T_s), optional
-        A candidate covariance bound X (SI, state units²) and the sensing period T_s (s):
-        fills ``ScenarioCheck.noise_factor`` (:func:`noise_factors`).
+    noise : (X, T_s) or (X, T_s, σ_v), optional
+        A candidate covariance bound X (SI, state units²), the sensing period T_s (s) and
+        the unmodelled velocity std σ_v (state unit / s, default 0): fills
+        ``ScenarioCheck.noise_factor`` (and ``sensor_noise_factor`` when σ_v > 0;
+        :func:`noise_factors`).
     data : (A_cl, CᵀΣ⁻¹C, diag(L C), L Σ Lᵀ), optional
         These at every scenario when already known (the design set, from the design's
         Jacobians); default: evaluated with ``L`` itself.
@@ -1074,9 +1174,13 @@ def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *
     max_re = np.linalg.eigvals(Acl).real.max(axis=1)
     al = _local_alpha(Acl, P)
     smin = np.sqrt(np.clip(np.linalg.eigvalsh(Gram)[:, 0], 0, None))
-    nf = None if noise is None else noise_factors(Acl, Q, np.asarray(noise[0], float),
-                                                  float(noise[1]))
-    return ScenarioCheck(scenarios, max_re, al, smin, inj[:, :, 0], nf)
+    nf = nfs = None
+    if noise is not None:
+        X, Ts, sv = (*noise, 0.0)[:3]
+        X = np.asarray(X, float)
+        nf = noise_factors(Acl, Q, X, float(Ts), velocity_std=float(sv))
+        nfs = noise_factors(Acl, Q, X, float(Ts)) if sv else None
+    return ScenarioCheck(scenarios, max_re, al, smin, inj[:, :, 0], nf, nfs)
 
 
 def _injected_std(model, L: ca.Function, scenarios: ScenarioSet) -> np.ndarray:
@@ -1144,7 +1248,7 @@ def _infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged
     n_sign = s["n_wrong_sign_injection"]
     if n_sign:
         why = ("a constant gain sign cannot follow the output Jacobian, whose sign changes "
-               "over the scenario set" if structure != "diagonal-jt" else
+               "over the scenario set" if structure not in JT_STRUCTURES else
                "the plant's output Jacobian differs in sign from the observer's")
         parts.append(f"at {n_sign} scenarios diag(L dh/dx) < 0 ({why})")
     if s["n_unobservable"]:
@@ -1205,23 +1309,46 @@ def run(model, options: GainOptions | None = None, *, progress: bool = False) ->
                 "output Jacobian over the nominal scenarios)")
         model = model.select(components=outputs)
     margin = o.alpha_margin
-    for _attempt in range(1 + (NOISE_RETRIES if o.objective == "noise" else 0)):
+    extra = None
+    for attempt in range(1 + (NOISE_RETRIES if o.objective == "noise" else 0)):
         design = synthesize_gains(
             model, design_set, o.structure, gain_bound=o.gain_bound_m_s,
             min_alpha=o.min_alpha_per_s, validation=validation, initial=o.initial,
             max_add=o.max_add, max_rounds=o.max_rounds, solvers=o.solvers, seed=o.seed,
             objective=o.objective, sensing_period=1.0 / o.sensing_rate_hz,
-            alpha_margin=margin, progress=progress)
+            alpha_margin=margin, velocity_std=o.velocity_std_m_s, extra=extra,
+            progress=progress)
         short = o.min_alpha_per_s - design.alpha
         if design.feasible or o.objective != "noise" or not (0 < short < math.inf) \
                 or design.alpha_solver < (1 + margin) * o.min_alpha_per_s * (1 - 1e-3):
             break
-        # the validation set certified less than the design scenarios: ask the design
-        # scenarios for 3x the relative shortfall more, at least 5 % (between grid points
-        # the open loop's drift, not only the injection, lowers the local rate, so the
-        # validated rate grows more slowly than the design target)
-        margin = margin + max(3.0 * short / o.min_alpha_per_s, 0.05)
-        retry = (f"noise design: the validation set certified {design.alpha:.4g} < "
-                 f"{o.min_alpha_per_s:g} 1/s; redesigned with alpha_margin {margin:.3g}")
+        val = design.validation
+        bad = val.violations(o.min_alpha_per_s) if val is not None else np.zeros(0, int)
+        if len(bad):
+            # the validation set found scenarios between the design points where the
+            # certified rate falls short (where the open loop itself is unstable, e.g.
+            # at the workspace edge, a low-noise gain there is too slow): add the worst
+            # of them to the design set and validate on a fresh sample without them
+            bad = bad[np.argsort(val.alpha_local[bad])[:ADD_FROM_VALIDATION]]
+            vs = val.scenarios
+            idx = vs.subset[bad] if vs.subset is not None else bad
+            if extra is not None:
+                idx = np.union1d(extra.subset, idx)
+            extra = replace(vs, subset=np.unique(idx))
+            validation = refined_scenarios(design_set, o.validation_factor,
+                                           o.validation_samples, o.seed + attempt + 1)
+            validation = replace(validation, subset=np.setdiff1d(validation.subset,
+                                                                 extra.subset))
+            retry = (f"noise design: the validation set certified {design.alpha:.4g} < "
+                     f"{o.min_alpha_per_s:g} 1/s at {len(val.violations(o.min_alpha_per_s))}"
+                     f" scenarios; redesigned with the worst {len(bad)} of them added to the "
+                     f"design set ({extra.n} added in all) and validated on a fresh sample "
+                     f"(seed {o.seed + attempt + 1}) without them")
+        else:
+            # the design set itself falls short between its solves' scenarios: ask it for
+            # 3x the relative shortfall more, at least 5 %
+            margin = margin + max(3.0 * short / o.min_alpha_per_s, 0.05)
+            retry = (f"noise design: certified {design.alpha:.4g} < {o.min_alpha_per_s:g} "
+                     f"1/s; redesigned with alpha_margin {margin:.3g}")
         note = retry if note is None else f"{note}; {retry}"
     return design if note is None else replace(design, note=note)

@@ -269,7 +269,8 @@ class NoiseLmi:
     n_p: int
 
 
-def build_noise_lmi(A, G, A2, G2, R, structure, alpha, Ts, weights, p_max=1e6) -> NoiseLmi:
+def build_noise_lmi(A, G, A2, G2, R, structure, alpha, Ts, weights, p_max=1e6,
+                    velocity=None) -> NoiseLmi:
     """min tr(W P⁻¹) s.t. the decay LMI at ``alpha`` on (A, G) and the H2 LMI on (A2, G2, R).
 
     With Y = P·Λ (diagonal structures) or Y = P·L (``full``) and the noise Gram
@@ -280,6 +281,8 @@ def build_noise_lmi(A, G, A2, G2, R, structure, alpha, Ts, weights, p_max=1e6) -
 
     the second the Schur complement of He(P A_cl,k) + T_s P L N Lᵀ P ⪯ 0, i.e.
     A_cl,k X + X A_cl,kᵀ + T_s L N Lᵀ ⪯ 0 with X = P⁻¹ (docs/gains.md, eqs. N1–N6).
+    ``velocity`` (n,), the unmodelled motion's std σ_v per state: the bound then counts
+    T_s (L N Lᵀ + diag(σ_v²)), one more Schur block [P diag(σ_v)] beside Y R_kᵀ.
     ``R`` has shape (K2, r, q) (q = n for the diagonal structures). The decay LMIs of an
     n_x = 2 problem are one vectorised second-order cone (as in :func:`build_lmi`), the
     H2 LMIs one PSD constraint each: the cutting plane keeps their set (A2, G2) small.
@@ -313,7 +316,8 @@ def build_noise_lmi(A, G, A2, G2, R, structure, alpha, Ts, weights, p_max=1e6) -
     # feasible set, coefficients of order one whatever the spread of the output Gram
     cons += decay_constraints(F, z, P, alpha, soc=True, scale=row_scales(F))
     s2 = row_scales(F2)
-    r = R.shape[1]
+    sv = None if velocity is None or not np.any(np.asarray(velocity) > 0) \
+        else np.asarray(velocity, float)
     for k in range(len(F2)):
         Mk = cp.reshape((s2[k] * F2[k]).reshape(n * n, -1) @ z, (n, n), order="C")
         Mk = (Mk + Mk.T) / 2
@@ -321,7 +325,9 @@ def build_noise_lmi(A, G, A2, G2, R, structure, alpha, Ts, weights, p_max=1e6) -
             Bk = Y @ (s2[k] * R[k].T)
         else:
             Bk = cp.multiply(cp.reshape(y, (n, 1), order="C"), s2[k] * R[k].T)
-        cons.append(cp.bmat([[Mk, Bk], [Bk.T, -(s2[k] / Ts) * np.eye(r)]]) << 0)
+        if sv is not None:  # the unmodelled motion: T_s P diag(σ_v²) P, one more block
+            Bk = cp.hstack([Bk, P @ np.diag(s2[k] * sv)])
+        cons.append(cp.bmat([[Mk, Bk], [Bk.T, -(s2[k] / Ts) * np.eye(Bk.shape[1])]]) << 0)
     return NoiseLmi(cp.Problem(cp.Minimize(objective), cons), z, nP)
 
 

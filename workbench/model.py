@@ -661,6 +661,14 @@ class Model:
             "params_source": self.params_source,
         }
 
+    def with_noise(self, std: float) -> Model:
+        """The same model with sensor noise std ``std`` (output units) on every output:
+        what a design "for the noise level of a run" is made on."""
+        if isinstance(std, bool) or not isinstance(std, int | float) \
+                or not (math.isfinite(std) and std > 0):
+            raise ParameterError(received("noise std", std, "a std > 0 in output units"))
+        return replace(self, noise_std=np.full(len(self.noise_std), float(std)))
+
     # -- selection ------------------------------------------------------------------
     def select(self, sensors: Sequence[int] | None = None,
                components: Sequence[int | str] | None = None) -> Model:

@@ -7,13 +7,19 @@ level, beside the noise-limited (Cramér–Rao) error at the same bandwidth and 
 point (:func:`sweep` -> :class:`Tradeoff`; figure and HTML in
 :mod:`workbench.report.tradeoff`).
 
-One design per A serves every noise level: for the ``diagonal-jt`` gain
-L = diag(Λ) J_hᵀ Σ⁻¹ with Σ = σ² I, scaling σ by c scales the optimal Λ by c² and leaves
-L, the certified α and the decay LMI unchanged, while the certified covariance bound
-scales by c² (the noise LMI (N4) is homogeneous: (P, Λ) -> (P / c², c² Λ)). So the
-designs are made once at the model's ``[noise] std`` and the bound is reported at each
-σ as c · bound (:func:`scaled_bound`; ``tests/test_gains.py`` checks the invariance by
-designing at two noise levels).
+Each design is made for the noise level of its runs (:meth:`workbench.model.Model.with_noise`):
+with the unmodelled motion σ_v of the bound (``GainOptions.velocity_std_m_s`` > 0) the
+best gain depends on σ as a Kalman filter's does (slower at more noise). With σ_v = 0 it
+does not: the noise LMI (N4) is homogeneous, σ -> cσ maps (P, Λ) to (P / c², c² Λ) for
+``diagonal-jt`` and L, α are unchanged (``tests/test_tradeoff.py`` checks it), so the
+per-σ designs are then one design and its bound scaled by c (:func:`scaled_bound`).
+
+The simulated error is the steady state: the mean ‖e‖ over the second half of each run
+(``TradeoffOptions.steady_from``), for the observer and the EKF alike. ``Metrics.ss_mae``
+(from the first time the error stays below 1 mm) would count the exponential tail of a
+slow observer's transient: at a bandwidth of 0.7 1/s the error takes ~4 s from 1 mm to
+the noise floor, and its tail doubled the 80 µT mean of a design that sits within 3 % of
+the EKF in the second half (docs/gains.md).
 
 The noise-limited curve: with J_k = H_kᵀH_k / r the Fisher information of one sample
 (r the noise variance incl. quantisation), an estimator of bandwidth λ averages
@@ -63,6 +69,8 @@ class TradeoffOptions:
         Simulated time per run, s.
     seeds : int
         Noise realisations per run (>= 1).
+    steady_from : float
+        The steady state of a run starts at this fraction of its duration (0 < f < 1).
     """
 
     alphas_per_s: tuple[float, ...] = (0.03, 0.05, 0.1, 0.3, 1.0)
@@ -70,6 +78,7 @@ class TradeoffOptions:
     scenarios: tuple[str, ...] = ("circle", "square")
     duration_s: float = 30.0
     seeds: int = 2
+    steady_from: float = 0.5
 
     def __post_init__(self):
         object.__setattr__(self, "alphas_per_s", _positive_tuple(
@@ -88,6 +97,9 @@ class TradeoffOptions:
             raise ParameterError(received("duration_s", d, "a duration > 0 in s"))
         if isinstance(self.seeds, bool) or not isinstance(self.seeds, int) or self.seeds < 1:
             raise ParameterError(received("seeds", self.seeds, "an integer >= 1"))
+        f = self.steady_from
+        if isinstance(f, bool) or not isinstance(f, int | float) or not 0 < f < 1:
+            raise ParameterError(received("steady_from", f, "a fraction 0 < f < 1 of the run"))
 
 
 def scaled_bound(design: gn.GainDesign, sigma: float) -> float:
@@ -103,14 +115,18 @@ class Tradeoff:
     Attributes
     ----------
     points : tuple of dict
-        One per design: ``label``, ``objective``, ``A`` (requested rate, 1/s, None for
-        ``rate``), ``alpha`` (certified, 1/s), ``verdict``, ``gain`` (list), ``chosen``
-        (the design run's own design), ``bound_m`` (σ -> certified RMS bound, m) and
-        ``runs`` (σ -> scenario -> ``ss_mae_m`` simulated steady-state mean ‖e‖ over
-        seeds, ``rate_per_s`` the observer's mean slowest decay rate on the run,
-        ``limit_m`` the noise-limited E‖e‖ at that rate); no ``runs`` when infeasible.
+        One per design rule (an A): ``label``, ``objective``, ``A`` (requested rate, 1/s,
+        None for ``rate``), ``alpha``, ``verdict``, ``gain`` (the design at the model's own
+        noise), ``chosen`` (the design run's own rule), ``designs`` (σ -> the design made
+        for σ: ``alpha`` certified 1/s, ``verdict``, ``gain`` list), ``bound_m`` (σ -> its
+        certified RMS bound, m, sensor noise and unmodelled motion), ``sensor_bound_m``
+        (σ -> the sensor noise alone) and ``runs`` (σ -> scenario -> ``ss_mae_m``
+        simulated steady-state mean ‖e‖ over seeds, ``rate_per_s`` the observer's mean
+        slowest decay rate on the run, ``limit_m`` the noise-limited E‖e‖ at that rate);
+        no ``runs`` at a σ whose design is infeasible.
     reference : dict
-        σ -> scenario -> ``ekf`` {ss_mae_m, rate_per_s (bandwidth 2 / (T_s (N_eff + 1)))},
+        σ -> scenario -> ``ekf`` {ss_mae_m (the same steady state), rate_per_s
+        (bandwidth 2 / (T_s (N_eff + 1)))},
         ``per_sample_m`` (E‖e‖ of one sample's Cramér–Rao covariance, mean over the run).
     sensing_period_s : float
     options : TradeoffOptions
@@ -139,12 +155,17 @@ class Tradeoff:
             "options": dataclasses.asdict(self.options),
             "sensing_period_s": self.sensing_period_s,
             "points": [{**p, "bound_m": key(p["bound_m"]),
-                        **({"runs": key(p["runs"])} if "runs" in p else {})}
+                        "sensor_bound_m": key(p["sensor_bound_m"]),
+                        "designs": key(p["designs"]), "runs": key(p["runs"])}
                        for p in self.points],
             "reference": key(self.reference),
             "seconds": self.seconds,
-            "meaning": "ss_mae_m: simulated steady-state mean |e| (m); limit_m: noise-limited "
-                       "mean |e| at the observer's own rate; bound_m: certified RMS bound",
+            "meaning": "ss_mae_m: simulated steady-state mean |e| (m, the mean over the "
+                       "second part of each run, from steady_from of its duration); "
+                       "limit_m: noise-limited mean |e| at the observer's own rate; "
+                       "bound_m: certified RMS bound (sensor noise and unmodelled motion), "
+                       "sensor_bound_m: the sensor noise alone; designs: the design made "
+                       "for each noise level",
         }
 
 
@@ -152,18 +173,19 @@ def sweep(model, gain_options: gn.GainOptions | None = None,
           options: TradeoffOptions | None = None, *, chosen: gn.GainDesign | None = None,
           simulation: sm.SimulationOptions | None = None,
           progress: bool = False) -> Tradeoff:
-    """Design the ``noise`` gain at each A of ``options`` and simulate every design.
+    """Design the ``noise`` gain at each A of ``options`` for each σ, and simulate it.
 
     Parameters
     ----------
     model : Model
     gain_options : GainOptions, optional
-        The design choices every sweep design shares (grid, Δ, structure, ...); the
+        The design choices every sweep design shares (grid, Δ, structure, σ_v, ...); the
         objective is set to ``noise`` and ``min_alpha_per_s`` to each A.
     options : TradeoffOptions, optional
     chosen : GainDesign, optional
-        The design the run chose (marked; reused when it is the noise design at one of
-        the A, else added as a point).
+        The design the run chose (marked; reused at the model's own noise level when it
+        is the noise design at one of the A, else added as a rule of its own: its
+        objective and A, redesigned for the other noise levels).
     simulation : SimulationOptions, optional
         Everything else of the runs (estimator options, sensing rate); the scenario,
         duration, seeds and noise std come from ``options``.
@@ -178,75 +200,94 @@ def sweep(model, gain_options: gn.GainOptions | None = None,
     go = gn.GainOptions() if gain_options is None else gain_options
     to = TradeoffOptions() if options is None else options
     base = (sm.SimulationOptions() if simulation is None else simulation)
-    designs = []
+    sigma0 = float(np.max(model.noise_std))
+    rules = []  # (label, A, options of the rule, the chosen design or None)
     for a in to.alphas_per_s:
-        if chosen is not None and chosen.objective == "noise" and \
-                math.isclose(chosen.min_alpha, a, rel_tol=1e-9):
-            designs.append((f"noise A = {a:g}", a, chosen, True))
-        else:
-            designs.append((f"noise A = {a:g}", a, None, False))
-    if chosen is not None and not any(c for *_, c in designs):
-        designs.append((f"{chosen.objective} (chosen)",
-                        chosen.min_alpha if chosen.objective == "noise" else None, chosen, True))
-    n_runs = len(designs) * (1 + len(to.sigmas_T) * len(to.scenarios))
+        mine = chosen is not None and chosen.objective == "noise" and \
+            math.isclose(chosen.min_alpha, a, rel_tol=1e-9)
+        rules.append((f"noise A = {a:g}", a,
+                      dataclasses.replace(go, objective="noise", min_alpha_per_s=a),
+                      chosen if mine else None))
+    if chosen is not None and not any(c is not None for *_, c in rules):
+        a = chosen.min_alpha
+        rules.append((f"{chosen.objective} (chosen)",
+                      a if chosen.objective == "noise" else None,
+                      dataclasses.replace(go, objective=chosen.objective,
+                                          min_alpha_per_s=a), chosen))
+    n_runs = len(rules) * len(to.sigmas_T) * (1 + len(to.scenarios))
     points, reference = [], {s: {} for s in to.sigmas_T}
     plants = {}
     with sm._Bar(progress, n_runs, "trade-off") as bar:
-        for label, a, design, is_chosen in designs:
-            if design is None:
-                design = gn.run(model, dataclasses.replace(go, objective="noise",
-                                                           min_alpha_per_s=a))
-            bar(label)
-            pt = {"label": label, "objective": design.objective, "A": a,
-                  "alpha": design.alpha, "verdict": design.verdict,
-                  "gain": np.asarray(design.gain).tolist(), "chosen": is_chosen,
-                  "bound_m": {s: scaled_bound(design, s) for s in to.sigmas_T}}
-            if not design.feasible:
-                points.append(pt)
-                for _ in range(len(to.sigmas_T) * len(to.scenarios)):
-                    bar("infeasible")
-                continue
-            gain = design.to_gain()
-            sel = check_gain(model, gain)
-            est = None
-            pt["runs"] = {s: {} for s in to.sigmas_T}
+        for label, a, rule, mine in rules:
+            pt = {"label": label, "objective": rule.objective, "A": a,
+                  "chosen": mine is not None, "designs": {}, "bound_m": {},
+                  "sensor_bound_m": {}, "runs": {}}
             for sigma in to.sigmas_T:
-                for sc in to.scenarios:
-                    so = dataclasses.replace(base, scenario=sc, duration_s=to.duration_s,
-                                             seeds=to.seeds, noise_std_T=sigma,
-                                             delta=0.0).for_model(sel)
-                    ref = sm.build_reference(sel, so)
-                    if sc not in plants:  # the plant run does not depend on gain or noise
-                        plants[sc] = sm.simulate_plant(sel, ref, ref.xbar[0],
-                                                       sensors=so.sensors,
-                                                       sensing_rate=so.sensing_rate_hz)
-                    plant = plants[sc]
-                    if est is None:
-                        est = build_estimators(sel, gain, plant.Ts, plant.seg_dt.shape[1],
-                                               so.estimator_options)
-                    need_ekf = sc not in reference[sigma]
-                    res = sm.simulate(
-                        sel, ref, gain, x0=ref.xbar[0],
-                        xhat0=sm.planar_state(sel, so.xhat0_m)[0],
-                        estimators=("observer", "ekf") if need_ekf else ("observer",),
-                        seeds=so.seed_list, sensors=so.sensors,
-                        sensing_rate=so.sensing_rate_hz, options=so.estimator_options,
-                        metric_options=so.metric_options, estimator_set=est, plant=plant)
-                    var = so.sensors.noise_std ** 2 + so.sensors.quantum ** 2 / 12
-                    nb = noise_bound(est, res.plant, var)
-                    ss = {k: float(np.nanmean([m.ss_mae for m in v]))
-                          for k, v in res.metrics.items()}
-                    lam = nb["observer"]["rate_per_s"]
-                    if need_ekf:
-                        ne = nb["ekf"]["n_eff"]
-                        reference[sigma][sc] = {
-                            "ekf": {"ss_mae_m": ss["ekf"],
-                                    "rate_per_s": 2.0 / (res.plant.Ts * (ne + 1.0))},
-                            "per_sample_m": nb["lm"]["mae_m"]}
-                    pt["runs"][sigma][sc] = {"ss_mae_m": ss["observer"], "rate_per_s": lam,
-                                             "limit_m": nb["observer"]["mae_m"]}
-                    bar(f"{label} {sc} {sigma * 1e6:g} uT")
+                own = math.isclose(sigma, sigma0, rel_tol=1e-9)
+                m_s = model if own else model.with_noise(sigma)
+                design = mine if (own and mine is not None) else gn.run(m_s, rule)
+                bar(f"{label} design {sigma * 1e6:g} uT")
+                pt["designs"][sigma] = {"alpha": design.alpha, "verdict": design.verdict,
+                                        "gain": np.asarray(design.gain).tolist()}
+                pt["bound_m"][sigma] = design.noise_bound_rms
+                pt["sensor_bound_m"][sigma] = design.sensor_noise_bound_rms
+                if own or "alpha" not in pt:
+                    pt.update(alpha=design.alpha, verdict=design.verdict,
+                              gain=np.asarray(design.gain).tolist())
+                if not design.feasible:
+                    for _ in to.scenarios:
+                        bar("infeasible")
+                    continue
+                pt["runs"][sigma] = _runs(m_s, design, sigma, to, base, plants,
+                                          reference[sigma], bar, label)
             points.append(pt)
     Ts = next(iter(plants.values())).Ts if plants else 1.0 / base.for_model(
         model).sensing_rate_hz
     return Tradeoff(tuple(points), reference, float(Ts), to, time.perf_counter() - t0)
+
+
+def steady_mae(estimates: np.ndarray, x_true: np.ndarray, start: int) -> float:
+    """Mean ‖e‖ over seeds and the samples from ``start`` on: the steady-state error, m.
+    ``estimates`` (n_seeds, K, n_x), ``x_true`` (K, n_x)."""
+    e = np.asarray(estimates, float)[:, start:] - np.asarray(x_true, float)[None, start:]
+    return float(np.linalg.norm(e, axis=2).mean())
+
+
+def _runs(model, design, sigma, to, base, plants, reference, bar, label) -> dict:
+    """The design's runs at noise ``sigma`` on every scenario of ``to`` (and the EKF's
+    reference the first time a scenario is run at that σ)."""
+    gain = design.to_gain()
+    sel = check_gain(model, gain)
+    est, out = None, {}
+    for sc in to.scenarios:
+        so = dataclasses.replace(base, scenario=sc, duration_s=to.duration_s,
+                                 seeds=to.seeds, noise_std_T=sigma,
+                                 delta=0.0).for_model(sel)
+        ref = sm.build_reference(sel, so)
+        if sc not in plants:  # the plant run does not depend on gain or noise
+            plants[sc] = sm.simulate_plant(sel, ref, ref.xbar[0], sensors=so.sensors,
+                                           sensing_rate=so.sensing_rate_hz)
+        plant = plants[sc]
+        if est is None:
+            est = build_estimators(sel, gain, plant.Ts, plant.seg_dt.shape[1],
+                                   so.estimator_options)
+        need_ekf = sc not in reference
+        res = sm.simulate(
+            sel, ref, gain, x0=ref.xbar[0], xhat0=sm.planar_state(sel, so.xhat0_m)[0],
+            estimators=("observer", "ekf") if need_ekf else ("observer",),
+            seeds=so.seed_list, sensors=so.sensors, sensing_rate=so.sensing_rate_hz,
+            options=so.estimator_options, metric_options=so.metric_options,
+            estimator_set=est, plant=plant)
+        var = so.sensors.noise_std ** 2 + so.sensors.quantum ** 2 / 12
+        nb = noise_bound(est, res.plant, var)
+        k0 = int(round(to.steady_from * len(res.plant.t)))
+        ss = {k: steady_mae(v, res.plant.x, k0) for k, v in res.estimates.items()}
+        if need_ekf:
+            ne = nb["ekf"]["n_eff"]
+            reference[sc] = {"ekf": {"ss_mae_m": ss["ekf"],
+                                     "rate_per_s": 2.0 / (res.plant.Ts * (ne + 1.0))},
+                             "per_sample_m": nb["lm"]["mae_m"]}
+        out[sc] = {"ss_mae_m": ss["observer"], "rate_per_s": nb["observer"]["rate_per_s"],
+                   "limit_m": nb["observer"]["mae_m"]}
+        bar(f"{label} {sc} {sigma * 1e6:g} uT")
+    return out
