@@ -72,7 +72,7 @@ def objectives(model, min_alpha: float) -> None:
 
 def tradeoff(sigmas, alphas, figure: str | None) -> None:
     """:func:`workbench.tradeoff.sweep` on the default design sets: one noise design per A
-    (made at the model's 10 µT; the same gain serves every σ), each simulated on the circle
+    and σ (made for that σ, design.toml's structure and σ_v), each simulated on the circle
     and the square from I.C.2 (30 s, 2 seeds, observer + EKF) at each σ; the chosen design
     is the milli-roller's design.toml one. One JSON line per design and σ, the figure
     written to ``figure``."""
@@ -89,7 +89,8 @@ def tradeoff(sigmas, alphas, figure: str | None) -> None:
     t = td.sweep(m, cfg.gains, td.TradeoffOptions(alphas_per_s=tuple(alphas),
                                                   sigmas_T=tuple(sigmas)),
                  chosen=chosen, simulation=cfg.simulation, progress=True)
-    head = ["design", "verdict", "alpha", "sigma_uT", "reference", "bound_mm", "ss_mae_mm",
+    head = ["design", "verdict", "alpha", "sigma_uT", "reference", "bound_mm",
+            "sensor_bound_mm", "ss_mae_mm",
             "bandwidth_per_s", "ratio_noise_limit", "ratio_ekf"]
     for row in tradeoff_rows(t):
         print(json.dumps(dict(zip(head, row, strict=True))), flush=True)

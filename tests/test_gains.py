@@ -332,7 +332,7 @@ def test_constant_gain_infeasible_over_full_actuator_turn(roller):
 def test_cli_writes_contract(tmp_path):
     out = tmp_path / "g"
     # the rate objective explicitly: the milli-roller's design.toml chooses the noise design
-    # at 0.1 1/s, which a 2 x 2 x 1 (heading, phase, rate) grid cannot certify between its
+    # at 0.15 1/s, which a 2 x 2 x 1 (heading, phase, rate) grid cannot certify between its
     # points
     rc = main(["gains", "--grid", "3", "--r-points", "2,2,1", "--delta", "0.1",
                "--validation-factor", "2", "--objective", "rate", "--quiet", "--out", str(out)])
@@ -340,7 +340,8 @@ def test_cli_writes_contract(tmp_path):
     meta = json.loads((out / "gains.json").read_text())
     for key in ("structure", "outputs", "alpha", "model", "verdict"):
         assert key in meta
-    assert meta["structure"] == "diagonal-jt" and meta["verdict"] == "feasible"
+    # design.toml's structure (a flag left out takes it)
+    assert meta["structure"] == "whitened-jt" and meta["verdict"] == "feasible"
     L = ca.Function.load(str(out / "gain.casadi"))
     m = wb.load_model("milliroller").select(components=meta["outputs"])
     assert L.size_out(0) == (m.n_x, m.n_y)

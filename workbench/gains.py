@@ -57,8 +57,14 @@ import numpy as np
 
 from . import lmi
 from .errors import ParameterError, SelectionError, SolverError, received
-from .gainlaws import (JT_STRUCTURES, Gain, Structure, _check_structure, gain_function,
-                       information_whitener)
+from .gainlaws import (
+    JT_STRUCTURES,
+    Gain,
+    Structure,
+    _check_structure,
+    gain_function,
+    information_whitener,
+)
 from .sampling import ScenarioSet, evaluate_scenarios, refined_scenarios, scenario_grid
 
 

@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from .. import io
+from ..gainlaws import STRUCTURES
 from ..gains import GainOptions
 from .common import (
     add_figures_option,
@@ -68,6 +69,18 @@ def _floats_positive(text: str, key: str) -> float:
     return v
 
 
+def _nonnegative_float(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0; instead received "
+                                         f"{text!r}")
+    return v
+
+
 def options_from_args(args, base: GainOptions | None = None) -> GainOptions:
     """The :class:`GainOptions` of the parsed flags (``--gain-bound`` mm/s -> m/s).
 
@@ -80,14 +93,15 @@ def options_from_args(args, base: GainOptions | None = None) -> GainOptions:
         structure=args.structure, objective=args.objective, grid=args.grid,
         r_points=None if r_points is None else tuple(r_points), delta=args.delta,
         vary=None if vary is None else tuple(vary), gain_bound_m_s=args.gain_bound / MM,
-        min_alpha_per_s=args.min_alpha, validation_factor=args.validation_factor,
+        min_alpha_per_s=args.min_alpha, velocity_std_m_s=args.velocity_std / MM,
+        validation_factor=args.validation_factor,
         validation_samples=args.validation_samples or None, seed=args.seed)
     if base is None:
         return GainOptions(**flags)
     raw = dict(structure=args.structure, objective=args.objective, grid=args.grid,
                r_points=args.r_points, delta=args.delta, vary=args.vary,
                gain_bound_m_s=args.gain_bound, min_alpha_per_s=args.min_alpha,
-               validation_factor=args.validation_factor,
+               velocity_std_m_s=args.velocity_std, validation_factor=args.validation_factor,
                validation_samples=args.validation_samples, seed=args.seed)
     return dataclasses.replace(base, **{k: v for k, v in flags.items() if _given(raw[k])})
 
@@ -181,16 +195,20 @@ def add_command(sub) -> None:
             "sets one, else the default shown."))
     add_model_options(p)
     add_selection_options(p)
-    p.add_argument("--structure", choices=["diagonal", "diagonal-jt", "full"],
+    p.add_argument("--structure", choices=list(STRUCTURES),
                    default=_default(DEFAULTS.structure),
                    help="diagonal: L = diag(l) on n_x outputs (the paper's; chosen automatically "
                         "when more are selected); diagonal-jt: L = diag(Lambda) J_h^T Sigma^-1, "
-                        "state-dependent; full: constant n_x x n_y L (default: %(default)s)")
+                        "state-dependent, local rate proportional to the output information; "
+                        "whitened-jt: L = diag(Lambda) R^-T J_h^T Sigma^-1 (R^T R = J_h^T "
+                        "Sigma^-1 J_h), local rate proportional to its square root, as a "
+                        "Kalman filter's; full: constant n_x x n_y L (default: %(default)s)")
     p.add_argument("--objective", choices=["rate", "noise"], default=_default(DEFAULTS.objective),
                    help="rate: maximise the certified decay rate under --gain-bound; noise: "
                         "minimise the certified steady-state error bound from sensor noise "
-                        "subject to a certified decay rate >= --min-alpha at every scenario "
-                        "(--gain-bound unused) (default: %(default)s)")
+                        "(and the unmodelled motion --velocity-std) subject to a certified "
+                        "decay rate >= --min-alpha at every scenario (--gain-bound unused) "
+                        "(default: %(default)s)")
     p.add_argument("--grid", type=int, default=None,
                    help="points per state across the workspace bounds, inclusive (default: "
                         "about 121 positions: 11 per axis for 2 states, i.e. 5 mm steps on the "
@@ -213,6 +231,13 @@ def add_command(sub) -> None:
                    default=_default(DEFAULTS.min_alpha_per_s), metavar="PER_S",
                    help="smallest certified decay rate accepted as feasible, 1/s; with "
                         "--objective noise the rate the design must certify "
+                        "(default: %(default)s)")
+    p.add_argument("--velocity-std", type=_nonnegative_float,
+                   default=_default(DEFAULTS.velocity_std_m_s * MM), metavar="MM_PER_S",
+                   help="--objective noise: std of the velocity the model does not predict, "
+                        "mm/s, white per sample like the EKF's process noise; with it the "
+                        "bound has an optimum bandwidth that falls as the sensor noise rises "
+                        "(0: sensor noise only, the slowest certified gain is the best) "
                         "(default: %(default)s)")
     p.add_argument("--validation-factor", type=int,
                    default=_default(DEFAULTS.validation_factor),

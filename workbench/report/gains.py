@@ -28,6 +28,11 @@ STRUCTURE_TEXT = {
                    "observer's reference state, input and parameters and Σ = diag(σ²) the "
                    "sensor noise covariance; LMI variables: diagonal P and Y = P diag(Λ); "
                    "L·∂h/∂x = diag(Λ) J_hᵀ Σ⁻¹ ∂h/∂x.",
+    "whitened-jt": "L(x̄, ū, θ̄) = diag(Λ) · R̄⁻ᵀ · J_h(x̄, ū, θ̄)ᵀ · Σ⁻¹ with R̄ᵀR̄ = "
+                   "J_hᵀΣ⁻¹J_h (Cholesky) the output information at the observer: L·J_h = "
+                   "diag(Λ) R̄, a local rate that follows the square root of the information "
+                   "(as a Kalman filter's), injected noise diag(Λ²); LMI variables: diagonal P "
+                   "and Y = P diag(Λ); L·∂h/∂x = diag(Λ) R̄⁻ᵀ J_hᵀ Σ⁻¹ ∂h/∂x.",
     "full": "a constant L (n_x × n_y); LMI variables: full P and Y = P L; gain bound via "
             "[[P, Y], [Yᵀ, b² I]] ⪰ 0 with P ⪰ I (hence ‖L Σ^½‖₂ ≤ b).",
 }
@@ -252,7 +257,8 @@ def gain_report(design: GainDesign, vector: str = "png") -> str:
     if design.certificate is not None:
         maps_sec += certificate_report.certificate_section(design.certificate, design, vector)
 
-    gname = "Λ (m²/s)" if design.structure == "diagonal-jt" else "L (SI)"
+    gname = {"diagonal-jt": "Λ (m²/s)", "whitened-jt": "Λ (m/s)"}.get(design.structure,
+                                                                     "L (SI)")
     g = design.gain
     gain_rows = (html_table([[o, *np.round(g[:, j], 6)] for j, o in enumerate(design.outputs)],
                             ["output", *design.state_names]) if g.ndim == 2 else
@@ -269,7 +275,11 @@ def gain_report(design: GainDesign, vector: str = "png") -> str:
                 if design.objective == "noise" else " (maximum decay rate under the gain bound)")),
             ("certified steady-state noise error bound (RMS, sqrt tr X, eq. (N7) of "
              "docs/gains.md)", f"{design.noise_bound_rms * k:.4g} {unit} at T_s = "
-             f"{design.sensing_period_s:.4g} s" if design.sensing_period_s else "not computed"),
+             f"{design.sensing_period_s:.4g} s" + (
+                 f", with an unmodelled velocity of {design.velocity_std * k:g} {unit}/s "
+                 f"(sensor noise alone: {design.sensor_noise_bound_rms * k:.4g} {unit})"
+                 if design.velocity_std else "")
+             if design.sensing_period_s else "not computed"),
             ("Lyapunov matrix P (SI, trace = n_x)", np.round(design.P, 6).tolist()),
             ("eigenvalues of P", np.linalg.eigvalsh(design.P).tolist()),
             ("injected noise std per state (max over scenarios)",

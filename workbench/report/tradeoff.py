@@ -30,11 +30,11 @@ def tradeoff_figure(t: Tradeoff):
     fig = style.figure(1.0, 4.2)
     ax1, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     col = _colours(t.options.sigmas_T)
-    ok = [p for p in t.points if "runs" in p]
     for s in t.options.sigmas_T:
         c, su = col[s], f"{s * 1e6:g} µT"
-        pts = sorted(ok, key=lambda p: p["alpha"])
-        a = [p["alpha"] for p in pts]
+        pts = sorted((p for p in t.points if s in p["runs"]),
+                     key=lambda p: p["designs"][s]["alpha"])
+        a = [p["designs"][s]["alpha"] for p in pts]
         ax1.plot(a, [p["bound_m"][s] * MM for p in pts], "--", color=c,
                  label=f"certified bound (RMS), {su}")
         for sc in t.options.scenarios:
@@ -53,11 +53,12 @@ def tradeoff_figure(t: Tradeoff):
             ax2.plot(ref["ekf"]["rate_per_s"], ref["ekf"]["ss_mae_m"] * MM, "x", color=c,
                      ms=8, mew=2, label=f"EKF, {sc}, {su}")
     ch = t.chosen
-    if ch is not None and "runs" in ch:
-        for s in t.options.sigmas_T:
+    if ch is not None and ch["runs"]:
+        for s in ch["runs"]:
             for sc in t.options.scenarios:
                 r = ch["runs"][s][sc]
-                ax1.plot(ch["alpha"], r["ss_mae_m"] * MM, "o", ms=13, mfc="none", color="k")
+                ax1.plot(ch["designs"][s]["alpha"], r["ss_mae_m"] * MM, "o", ms=13, mfc="none",
+                         color="k")
                 ax2.plot(r["rate_per_s"], r["ss_mae_m"] * MM, "o", ms=13, mfc="none",
                          color="k")
         ax1.plot([], [], "o", ms=13, mfc="none", color="k", label=f"chosen: {ch['label']}")
@@ -80,11 +81,13 @@ def tradeoff_rows(t: Tradeoff) -> list[list]:
     for p in t.points:
         for s in t.options.sigmas_T:
             for sc in t.options.scenarios:
-                r = p.get("runs", {}).get(s, {}).get(sc)
+                r = p["runs"].get(s, {}).get(sc)
                 ref = t.reference.get(s, {}).get(sc)
+                d = p["designs"][s]
                 rows.append([
-                    p["label"] + (" ★" if p["chosen"] else ""), p["verdict"],
-                    p["alpha"], f"{s * 1e6:g}", sc, p["bound_m"][s] * MM,
+                    p["label"] + (" ★" if p["chosen"] else ""), d["verdict"],
+                    d["alpha"], f"{s * 1e6:g}", sc, p["bound_m"][s] * MM,
+                    p["sensor_bound_m"][s] * MM,
                     None if r is None else r["ss_mae_m"] * MM,
                     None if r is None else r["rate_per_s"],
                     None if r is None else
@@ -96,7 +99,8 @@ def tradeoff_rows(t: Tradeoff) -> list[list]:
 def tradeoff_section(t: Tradeoff, vector: str = "png") -> str:
     """The report section: the figure, one table row per design × σ × reference."""
     header = ["design", "verdict", "certified α (1/s)", "σ (µT)", "reference",
-              "certified bound (mm RMS)", "simulated ss mean |e| (mm)",
+              "certified bound (mm RMS)", "of it sensor noise (mm RMS)",
+              "simulated ss mean |e| (mm)",
               "observer bandwidth (1/s)", "ratio to the noise limit (Cramér–Rao) at that bandwidth",
               "ratio to the EKF"]
     o = t.options
@@ -105,8 +109,9 @@ def tradeoff_section(t: Tradeoff, vector: str = "png") -> str:
         paragraph(f"Noise designs at A = {', '.join(f'{a:g}' for a in o.alphas_per_s)} 1/s, "
                   f"each simulated on {', '.join(o.scenarios)} for {o.duration_s:g} s, "
                   f"{o.seeds} seeds, nominal plant, at σ = "
-                  f"{', '.join(f'{s * 1e6:g}' for s in o.sigmas_T)} µT; the bound at each σ "
-                  "is the design's bound scaled by σ / σ_design (the gain is the same). "
+                  f"{', '.join(f'{s * 1e6:g}' for s in o.sigmas_T)} µT, each with the "
+                  "design made for that σ; steady state = the mean |e| from "
+                  f"{o.steady_from:.0%} of each run on (observer and EKF alike). "
                   f"Data: {FILE}; {t.seconds:.0f} s."),
         figure_html(tradeoff_figure(t), "trade-off",
                     links=[f"tradeoff.{vector}"] if vector != "png" else ()),
