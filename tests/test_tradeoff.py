@@ -130,3 +130,63 @@ def test_noise_synthesis_finishes_on_the_helical_swimmer():
     assert all(s["solver"] == "CLARABEL" for s in d.solver["solves"])
     assert d.design.alpha_local.min() >= 0.1
     assert d.timings["lmi"] < 60
+
+
+def test_whitened_gain_is_diag_lambda_times_the_cholesky_factor():
+    # L J_h = diag(Λ) R̄ and L Σ Lᵀ = diag(Λ²) with R̄ᵀR̄ = J_hᵀ Σ⁻¹ J_h, checked with a
+    # central-difference Jacobian and numpy's Cholesky (independent of the CasADi graph)
+    from workbench.gainlaws import gain_function
+    m = wb.load_model("milliroller")
+    lam = np.array([1.0e-3, 1.3e-3])
+    L = gain_function(m, "whitened-jt", lam)
+    sig = np.asarray(m.noise_std, float)
+    rng = np.random.default_rng(3)
+    ws = np.asarray(m.workspace, float)
+    for _ in range(5):
+        x = ws[:, 0] + rng.random(2) * (ws[:, 1] - ws[:, 0])
+        u = np.asarray(m.u_nominal, float)
+        th = np.asarray(m.theta_nominal, float)
+        step = 1e-7
+        J = np.stack([(np.array(m.h(x + step * e, u, th)).ravel()
+                       - np.array(m.h(x - step * e, u, th)).ravel()) / (2 * step)
+                      for e in np.eye(2)], axis=1)
+        R = np.linalg.cholesky(J.T @ (J / sig[:, None] ** 2)).T   # upper, RᵀR = Γ
+        Lx = np.array(L(x, u, th))
+        np.testing.assert_allclose(Lx @ J, np.diag(lam) @ R, rtol=1e-5,
+                                   atol=1e-6 * np.abs(np.diag(lam) @ R).max())
+        np.testing.assert_allclose(Lx @ np.diag(sig ** 2) @ Lx.T, np.diag(lam ** 2),
+                                   rtol=1e-9, atol=1e-12 * lam.max() ** 2)
+
+
+def test_unmodelled_motion_sets_the_bandwidth_and_its_bound_holds_exactly(tmp_path):
+    # With σ_v > 0 the noise bound has an optimum: for the whitened gain the scalar
+    # Kalman argument gives Λ* = σ_v whatever σ (docs/gains.md N10), so the gain L ∝ Λ/σ
+    # slows down as the sensor noise rises; with σ_v = 0 the slowest gain allowed wins.
+    from scipy.linalg import solve_discrete_lyapunov
+
+    from workbench.gains import _check_function
+    from workbench.sampling import evaluate_scenarios
+    sv = 1e-3
+    opts = g.GainOptions(structure="whitened-jt", objective="noise", min_alpha_per_s=0.02,
+                         velocity_std_m_s=sv, delta=0.0, validation_factor=1, **{
+                             k: v for k, v in COARSE.items() if k != "validation_samples"})
+    a, b = (g.run(_model_with_noise(tmp_path, s), opts) for s in (10e-6, 40e-6))
+    assert a.feasible and b.feasible and a.velocity_std == sv
+    assert np.all((0.3 * sv < a.gain) & (a.gain < 4 * sv)), a.gain
+    np.testing.assert_allclose(b.gain, a.gain, rtol=0.6)   # Λ ≈ σ_v at both noise levels
+    assert b.alpha < 0.6 * a.alpha                        # slower at 4× the noise
+    # the certified covariance bounds the exact stationary covariance of the sampled
+    # recursion e⁺ = (I + T_s A_cl) e − T_s (L n + w) frozen at each design scenario
+    # (scipy's discrete Lyapunov solver, not the check's own formula (N7))
+    m = _model_with_noise(tmp_path, 10e-6)
+    Acl, _, _, Q = evaluate_scenarios(_check_function(m, a.gain_function), a.design.scenarios,
+                                      index=np.arange(0, a.design.scenarios.n, 97))
+    Ts = a.sensing_period_s
+    for A_k, Q_k in zip(Acl, Q, strict=True):
+        F = np.eye(2) + Ts * A_k
+        X = solve_discrete_lyapunov(F, Ts ** 2 * (Q_k + sv ** 2 * np.eye(2)))
+        assert np.linalg.eigvalsh(a.noise_cov - X)[0] > -1e-9 * np.trace(a.noise_cov)
+    assert a.sensor_noise_bound_rms < a.noise_bound_rms
+    # without the unmodelled motion the bound only rewards a slower gain
+    c = g.run(m, replace(opts, velocity_std_m_s=0.0))
+    assert c.feasible and c.alpha < 0.5 * a.alpha and np.all(c.gain < 0.5 * a.gain)
