@@ -497,8 +497,9 @@ def _block_size(n_groups: int, per_call: int) -> int:
 
 
 def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
-                                  rolled: Rolled) -> ca.Function:
-    """``obs_step`` of an Euler observer with a ``diagonal-jt`` gain, per-sensor work in a loop.
+                                  rolled: Rolled, whitened: bool = False) -> ca.Function:
+    """``obs_step`` of an Euler observer with a ``diagonal-jt`` or ``whitened-jt`` gain,
+    per-sensor work in a loop.
 
     The same sample as :func:`observer_step_function` (same guards, status bits and
     signature) with h(x) = G(x, S(x), c_g) per sensor (``rolled``): a pre-step ``S`` at x̂
@@ -508,12 +509,26 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     post-step that adds the shared values' share (∂S/∂x̄)ᵀ and applies Λ. It rounds
     differently from the unrolled step (the sensors' shares are summed in another order).
 
+    Whitened (L = diag(Λ) W̄ J_hᵀ diag(w)): each block also gives its share of the
+    information of z = (x̄, S_dep(x̄)), Γ_z = J_zᵀ diag(w) J_z (J_z = ∂G/∂z of its outputs;
+    the upper triangle, row by row), summed like J_hᵀ(w e); the post-step forms
+    Γ̄ = Tᵀ Γ_z T with T = [I; ∂S_dep/∂x̄] (the chain rule J_h = J_z T) and
+    W̄ = R̄⁻ᵀ, Γ̄ = R̄ᵀR̄ (:func:`~workbench.gainlaws.information_whitener`'s formula).
+    Γ̄ is taken over every output, valid or not: it is part of the gain L(x̄), a function of
+    x̄ alone, so that the step applies the same L as the unrolled one and a masked
+    measurement only drops its residual (masking Γ̄ too would change the gain with the mask
+    and could leave Γ̄ singular). A Γ̄ that is not positive definite makes Le non-finite:
+    the step holds the state (NONFINITE), as for any other non-finite Le.
+
     Parameters
     ----------
     lam, w : numpy.ndarray
-        Λ (n_x) and the output weights (n_y) of L = diag(Λ) J_hᵀ diag(w).
+        Λ (n_x) and the output weights (n_y) of L = diag(Λ) J_hᵀ diag(w)
+        (or diag(Λ) W̄ J_hᵀ diag(w)).
     rolled : Rolled
         ``model.h`` rolled over the output groups (:func:`rolled_output`).
+    whitened : bool
+        The ``whitened-jt`` law (W̄ from the blocks' information shares).
     """
     nx, ny = model.n_x, model.n_y
     bits = {k: v[0] for k, v in STATUS_BITS["obs_step"].items()}
@@ -561,18 +576,39 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     yh = ca.vertcat(*[G(x0s, u, th, s0s, cs[j * nc:(j + 1) * nc]) for j in range(b)])
     r = ca.if_else(mask, y0 - yh, 0)
     yb = ca.vertcat(*[G(xb, u, th, sbs, cs[j * nc:(j + 1) * nc]) for j in range(b)])
-    jt = ca.jtimes(yb, ca.vertcat(xb, sbs[dep]), weight * r, True)
+    z = ca.vertcat(xb, sbs[dep])
+    jt = ca.jtimes(yb, z, weight * r, True)
+    # whitened: the block's information share J_zᵀ diag(w) J_z over all its outputs (valid
+    # or not), its upper triangle row by row
+    nz = nx + nd
+    upper = [(i, j) for i in range(nz) for j in range(i, nz)]
+    gram_out = []
+    if whitened:
+        Jz = ca.jacobian(yb, z)
+        gz = Jz.T @ ca.diag(weight * ca.DM.ones(k * b)) @ Jz
+        gram_out = [ca.vertcat(*[gz[i, j] for i, j in upper])]
     one = ca.Function("obs_sensors", [x0s, s0s, xb, sbs, u, th, cs, yg, vg,
                                       *([] if uniform else [wg])],
-                      [ca.if_else(_finite(yh), yh, 0), jt, ca.sum1(ca.if_else(mask, 1, 0))],
+                      [ca.if_else(_finite(yh), yh, 0), jt, ca.sum1(ca.if_else(mask, 1, 0)),
+                       *gram_out],
                       ["x0", "s0", "x_bar", "sb", "u", "theta", "c", "y", "valid",
                        *([] if uniform else ["w"])],
-                      ["y_hat", "jt", "n_valid"], {"cse": True})
+                      ["y_hat", "jt", "n_valid", *(["gram"] if whitened else [])],
+                      {"cse": True})
 
     # post: Euler step, guards, clamp, status
     x0p, fl, f0 = ca.SX.sym("x0", nx), ca.SX.sym("flags", 3), ca.SX.sym("f0", nx)
     dsb, jtp, nv = ca.SX.sym("dsb", nd, nx), ca.SX.sym("jt", nx + nd), ca.SX.sym("n_valid")
-    Le = ca.DM(lam) * (jtp[:nx] + dsb.T @ jtp[nx:])
+    jx = jtp[:nx] + dsb.T @ jtp[nx:]
+    gram_in = [ca.SX.sym("gram", len(upper))] if whitened else []
+    if whitened:
+        Gz = ca.SX.zeros(nz, nz)
+        for g_ij, (i, j) in zip(ca.vertsplit(gram_in[0]), upper, strict=True):
+            Gz[i, j] = Gz[j, i] = g_ij
+        T = ca.vertcat(ca.SX.eye(nx), dsb)
+        Gam = T.T @ Gz @ T
+        jx = ca.inv(ca.chol((Gam + Gam.T) / 2).T) @ jx
+    Le = ca.DM(lam) * jx
     x1 = x0p + fl[2] * (f0 + Le)
     step_ok = _all(_finite(x1))
     x2 = ca.if_else(step_ok, x1, x0p)
@@ -583,9 +619,10 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
               + bits["NO_MEASUREMENT"] * (nv < 0.5)
               + bits["BAD_STATE"] * ca.logic_not(fl[0])
               + bits["BAD_DT"] * ca.logic_not(fl[1]))
-    post = ca.Function("obs_post", [x0p, fl, f0, dsb, jtp, nv],
+    post = ca.Function("obs_post", [x0p, fl, f0, dsb, jtp, nv, *gram_in],
                        [_clamp(x2, lo, hi), status],
-                       ["x0", "flags", "f0", "dsb", "jt", "n_valid"], ["x_next", "status"],
+                       ["x0", "flags", "f0", "dsb", "jt", "n_valid",
+                        *(["gram"] if whitened else [])], ["x_next", "status"],
                        {"cse": True})
 
     Xh, Xb = ca.MX.sym("x_hat", nx), ca.MX.sym("x_bar", nx)
@@ -594,16 +631,16 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     p = pre(Xh, Xb, U, Th, Dt)
     # one call per sensor (the same C function; shared values passed by pointer, not
     # copied), shares summed in sensor order
-    w = np.asarray(w, float)
-    yh_g, jt_sum, nv_sum = [], 0, 0
+    yh_g, jt_sum, nv_sum, gram_sum = [], 0, 0, []
     for g0 in range(0, ng, b):
         idx = [i for g in groups[g0:g0 + b] for i in g]
-        yh, jt, nv = one(p[0], p[3], Xb, p[4], U, Th,
-                         ca.DM(rolled.table[:, g0:g0 + b].T.ravel()), Y[idx], V[idx],
-                         *([] if uniform else [ca.DM(w[idx])]))
+        yh, jt, nv, *gr = one(p[0], p[3], Xb, p[4], U, Th,
+                              ca.DM(rolled.table[:, g0:g0 + b].T.ravel()), Y[idx], V[idx],
+                              *([] if uniform else [ca.DM(w[idx])]))
         yh_g.append(yh)
         jt_sum, nv_sum = jt_sum + jt, nv_sum + nv
-    x_next, status = post(p[0], p[1], p[2], p[5], jt_sum, nv_sum)
+        gram_sum = [a + c for a, c in zip(gram_sum, gr, strict=True)] if gram_sum else gr
+    x_next, status = post(p[0], p[1], p[2], p[5], jt_sum, nv_sum, *gram_sum)
     y_hat = ca.vertcat(*yh_g)[list(np.argsort(perm))]
     return ca.Function("obs_step", [Xh, Xb, U, Y, V, Th, Dt], [x_next, y_hat, status],
                        ["x_hat", "x_bar", "u", "y", "valid", "theta", "dt"],
@@ -763,10 +800,10 @@ def build_functions(model, gain: Gain, options: CodegenOptions) -> dict:
     """
     model = check_gain(model, gain)
     factors = diagonal_jt_factors(model, gain) if options.integrator == "euler" else None
-    rolled = None if factors is None or factors[2] or options.roll < 1 \
-        else rolled_output(model)
+    rolled = None if factors is None or options.roll < 1 else rolled_output(model)
     if rolled is not None:
-        obs = rolled_observer_step_function(model, options, *factors[:2], rolled)
+        obs = rolled_observer_step_function(model, options, *factors[:2], rolled,
+                                            whitened=factors[2])
     else:
         obs = observer_step_function(model, gain.L, options, gain_apply(model, gain))
     return {
