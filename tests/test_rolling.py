@@ -54,6 +54,18 @@ def _jt_gain(model, alpha=5.0) -> Gain:
                  "outputs": list(model.output_names)})
 
 
+def _whitened_gain(model, lam=(1.0e-3, 1.3e-3)) -> Gain:
+    """A whitened-jt gain L = diag(Λ) W̄ J_hᵀ Σ⁻¹ (W̄ = R̄⁻ᵀ, Γ̄ = R̄ᵀR̄), Λ in m/s."""
+    lam = np.asarray(lam, float)
+    L = gainlaws.gain_function(model, "whitened-jt", lam)
+    return Gain(L, "design", None, tuple(model.output_names), "test",
+                {"structure": "whitened-jt", "Lambda": lam.tolist(),
+                 "outputs": list(model.output_names)})
+
+
+_GAINS = {"diagonal-jt": _jt_gain, "whitened-jt": _whitened_gain}
+
+
 def test_rolled_h_equals_the_models_h_bit_for_bit(model):
     rolled = cg.rolled_output(model)
     assert rolled is not None
@@ -95,14 +107,18 @@ def test_models_without_a_rollable_grid_keep_the_unrolled_step():
         assert fns["obs_step"].is_a("SXFunction")
 
 
-@pytest.fixture(scope="module", params=[1, cg.CodegenOptions().roll])
+@pytest.fixture(scope="module",
+                params=[(s, r) for s in _GAINS for r in (1, cg.CodegenOptions().roll)],
+                ids=lambda p: f"{p[0]}-roll{p[1]}")
 def rolled_build(request, model, tmp_path_factory):
-    """Double builds with one sensor per call and with the default block of sensors."""
+    """Double builds of each jt gain with one sensor per call and with the default block of
+    sensors."""
     require_tools("gcc")
-    gain = _jt_gain(model)
+    structure, per_call = request.param
+    gain = _GAINS[structure](model)
     d = tmp_path_factory.mktemp("rolled")
     code = cg.generate_c(model, gain, d / "out", dataclasses.replace(
-        default_options("double", "euler"), roll=request.param))
+        default_options("double", "euler"), roll=per_call))
     lib = cg.build_shared(code, d / "lib.so", opt="-O1")
     return code, lib, gain
 
@@ -167,9 +183,10 @@ def test_rolled_step_under_sanitizers(model, rolled_build, tmp_path):
     assert res.stdout.count("4000 samples, 0 non-finite") == 3, res.stdout
 
 
-def test_rolled_float_step_on_cortex_m4_matches_host(model, tmp_path):
+@pytest.mark.parametrize("structure", list(_GAINS))
+def test_rolled_float_step_on_cortex_m4_matches_host(model, structure, tmp_path):
     require_tools("gcc", *M4_TOOLS)
-    code = cg.generate_c(model, _jt_gain(model), tmp_path / "f",
+    code = cg.generate_c(model, _GAINS[structure](model), tmp_path / "f",
                          default_options("float", "euler"))
     fn = code.functions["obs_step"]
     assert fn.is_a("MXFunction")                         # the default rolls
