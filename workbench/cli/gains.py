@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from .. import io
+from ..gainlaws import STRUCTURES
 from ..gains import GainOptions
 from .common import (
     add_figures_option,
@@ -181,11 +182,13 @@ def add_command(sub) -> None:
             "sets one, else the default shown."))
     add_model_options(p)
     add_selection_options(p)
-    p.add_argument("--structure", choices=["diagonal", "diagonal-jt", "full"],
+    p.add_argument("--structure", choices=list(STRUCTURES),
                    default=_default(DEFAULTS.structure),
                    help="diagonal: L = diag(l) on n_x outputs (the paper's; chosen automatically "
                         "when more are selected); diagonal-jt: L = diag(Lambda) J_h^T Sigma^-1, "
-                        "state-dependent; full: constant n_x x n_y L (default: %(default)s)")
+                        "state-dependent; whitened-jt: L = diag(Lambda) R^-T J_h^T Sigma^-1 "
+                        "(R^T R = J_h^T Sigma^-1 J_h, the information's Cholesky factor); "
+                        "full: constant n_x x n_y L (default: %(default)s)")
     p.add_argument("--objective", choices=["rate", "noise"], default=_default(DEFAULTS.objective),
                    help="rate: maximise the certified decay rate under --gain-bound; noise: "
                         "minimise the certified steady-state error bound from sensor noise "

@@ -28,6 +28,10 @@ STRUCTURE_TEXT = {
                    "observer's reference state, input and parameters and Σ = diag(σ²) the "
                    "sensor noise covariance; LMI variables: diagonal P and Y = P diag(Λ); "
                    "L·∂h/∂x = diag(Λ) J_hᵀ Σ⁻¹ ∂h/∂x.",
+    "whitened-jt": "L(x̄, ū, θ̄) = diag(Λ) · W̄ · J_h(x̄, ū, θ̄)ᵀ · Σ⁻¹ with W̄ = R̄⁻ᵀ, "
+                   "Γ̄ = J_hᵀ Σ⁻¹ J_h = R̄ᵀR̄ (Cholesky) at the observer's reference state, "
+                   "input and parameters; LMI variables: diagonal P and Y = P diag(Λ); "
+                   "L·∂h/∂x = diag(Λ) W̄ J_hᵀ Σ⁻¹ ∂h/∂x and the injected noise L Σ Lᵀ = diag(Λ²).",
     "full": "a constant L (n_x × n_y); LMI variables: full P and Y = P L; gain bound via "
             "[[P, Y], [Yᵀ, b² I]] ⪰ 0 with P ⪰ I (hence ‖L Σ^½‖₂ ≤ b).",
 }
