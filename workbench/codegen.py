@@ -511,8 +511,8 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
 
     Whitened (L = diag(Λ) W̄ J_hᵀ diag(w)): each block also gives its share of the
     information of z = (x̄, S_dep(x̄)), Γ_z = J_zᵀ diag(w) J_z (J_z = ∂G/∂z of its outputs;
-    the upper triangle, row by row), summed like J_hᵀ(w e); the post-step forms
-    Γ̄ = Tᵀ Γ_z T with T = [I; ∂S_dep/∂x̄] (the chain rule J_h = J_z T) and
+    the upper triangle, row by row, appended to its J_zᵀ(w e)), summed with it; the
+    post-step forms Γ̄ = Tᵀ Γ_z T with T = [I; ∂S_dep/∂x̄] (the chain rule J_h = J_z T) and
     W̄ = R̄⁻ᵀ, Γ̄ = R̄ᵀR̄ (:func:`~workbench.gainlaws.information_whitener`'s formula).
     Γ̄ is taken over every output, valid or not: it is part of the gain L(x̄), a function of
     x̄ alone, so that the step applies the same L as the unrolled one and a masked
@@ -579,31 +579,29 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     z = ca.vertcat(xb, sbs[dep])
     jt = ca.jtimes(yb, z, weight * r, True)
     # whitened: the block's information share J_zᵀ diag(w) J_z over all its outputs (valid
-    # or not), its upper triangle row by row
+    # or not), its upper triangle row by row, after its share of J_zᵀ (w e) in the same
+    # output (one vector summed over the calls: no call's share waits in the work array)
     nz = nx + nd
-    upper = [(i, j) for i in range(nz) for j in range(i, nz)]
-    gram_out = []
+    upper = [(i, j) for i in range(nz) for j in range(i, nz)] if whitened else []
     if whitened:
         Jz = ca.jacobian(yb, z)
         gz = Jz.T @ ca.diag(weight * ca.DM.ones(k * b)) @ Jz
-        gram_out = [ca.vertcat(*[gz[i, j] for i, j in upper])]
+        jt = ca.vertcat(jt, *[gz[i, j] for i, j in upper])
     one = ca.Function("obs_sensors", [x0s, s0s, xb, sbs, u, th, cs, yg, vg,
                                       *([] if uniform else [wg])],
-                      [ca.if_else(_finite(yh), yh, 0), jt, ca.sum1(ca.if_else(mask, 1, 0)),
-                       *gram_out],
+                      [ca.if_else(_finite(yh), yh, 0), jt, ca.sum1(ca.if_else(mask, 1, 0))],
                       ["x0", "s0", "x_bar", "sb", "u", "theta", "c", "y", "valid",
                        *([] if uniform else ["w"])],
-                      ["y_hat", "jt", "n_valid", *(["gram"] if whitened else [])],
-                      {"cse": True})
+                      ["y_hat", "jt", "n_valid"], {"cse": True})
 
     # post: Euler step, guards, clamp, status
     x0p, fl, f0 = ca.SX.sym("x0", nx), ca.SX.sym("flags", 3), ca.SX.sym("f0", nx)
-    dsb, jtp, nv = ca.SX.sym("dsb", nd, nx), ca.SX.sym("jt", nx + nd), ca.SX.sym("n_valid")
-    jx = jtp[:nx] + dsb.T @ jtp[nx:]
-    gram_in = [ca.SX.sym("gram", len(upper))] if whitened else []
+    dsb, nv = ca.SX.sym("dsb", nd, nx), ca.SX.sym("n_valid")
+    jtp = ca.SX.sym("jt", nz + len(upper))
+    jx = jtp[:nx] + dsb.T @ jtp[nx:nz]
     if whitened:
         Gz = ca.SX.zeros(nz, nz)
-        for g_ij, (i, j) in zip(ca.vertsplit(gram_in[0]), upper, strict=True):
+        for g_ij, (i, j) in zip(ca.vertsplit(jtp[nz:]), upper, strict=True):
             Gz[i, j] = Gz[j, i] = g_ij
         T = ca.vertcat(ca.SX.eye(nx), dsb)
         Gam = T.T @ Gz @ T
@@ -619,10 +617,9 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
               + bits["NO_MEASUREMENT"] * (nv < 0.5)
               + bits["BAD_STATE"] * ca.logic_not(fl[0])
               + bits["BAD_DT"] * ca.logic_not(fl[1]))
-    post = ca.Function("obs_post", [x0p, fl, f0, dsb, jtp, nv, *gram_in],
+    post = ca.Function("obs_post", [x0p, fl, f0, dsb, jtp, nv],
                        [_clamp(x2, lo, hi), status],
-                       ["x0", "flags", "f0", "dsb", "jt", "n_valid",
-                        *(["gram"] if whitened else [])], ["x_next", "status"],
+                       ["x0", "flags", "f0", "dsb", "jt", "n_valid"], ["x_next", "status"],
                        {"cse": True})
 
     Xh, Xb = ca.MX.sym("x_hat", nx), ca.MX.sym("x_bar", nx)
@@ -631,16 +628,15 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     p = pre(Xh, Xb, U, Th, Dt)
     # one call per sensor (the same C function; shared values passed by pointer, not
     # copied), shares summed in sensor order
-    yh_g, jt_sum, nv_sum, gram_sum = [], 0, 0, []
+    yh_g, jt_sum, nv_sum = [], 0, 0
     for g0 in range(0, ng, b):
         idx = [i for g in groups[g0:g0 + b] for i in g]
-        yh, jt, nv, *gr = one(p[0], p[3], Xb, p[4], U, Th,
-                              ca.DM(rolled.table[:, g0:g0 + b].T.ravel()), Y[idx], V[idx],
-                              *([] if uniform else [ca.DM(w[idx])]))
+        yh, jt, nv = one(p[0], p[3], Xb, p[4], U, Th,
+                         ca.DM(rolled.table[:, g0:g0 + b].T.ravel()), Y[idx], V[idx],
+                         *([] if uniform else [ca.DM(w[idx])]))
         yh_g.append(yh)
         jt_sum, nv_sum = jt_sum + jt, nv_sum + nv
-        gram_sum = [a + c for a, c in zip(gram_sum, gr, strict=True)] if gram_sum else gr
-    x_next, status = post(p[0], p[1], p[2], p[5], jt_sum, nv_sum, *gram_sum)
+    x_next, status = post(p[0], p[1], p[2], p[5], jt_sum, nv_sum)
     y_hat = ca.vertcat(*yh_g)[list(np.argsort(perm))]
     return ca.Function("obs_step", [Xh, Xb, U, Y, V, Th, Dt], [x_next, y_hat, status],
                        ["x_hat", "x_bar", "u", "y", "valid", "theta", "dt"],
