@@ -509,11 +509,13 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     post-step that adds the shared values' share (∂S/∂x̄)ᵀ and applies Λ. It rounds
     differently from the unrolled step (the sensors' shares are summed in another order).
 
-    Whitened (L = diag(Λ) W̄ J_hᵀ diag(w)): each block also gives its share of the
-    information of z = (x̄, S_dep(x̄)), Γ_z = J_zᵀ diag(w) J_z (J_z = ∂G/∂z of its outputs;
-    the upper triangle, row by row, appended to its J_zᵀ(w e)), summed with it; the
-    post-step forms Γ̄ = Tᵀ Γ_z T with T = [I; ∂S_dep/∂x̄] (the chain rule J_h = J_z T) and
-    W̄ = R̄⁻ᵀ, Γ̄ = R̄ᵀR̄ (:func:`~workbench.gainlaws.information_whitener`'s formula).
+    Whitened (L = diag(Λ) W̄ J_hᵀ diag(w)): each block computes its rows of J_h = J_z T
+    (J_z = ∂G/∂z, z = (x̄, S_dep(x̄)), T = [I; ∂S_dep/∂x̄] passed in from the pre-step) by
+    forward mode along T's n_x columns, and from them its share of J_hᵀ(w e) and of the
+    information Γ̄ = J_hᵀ diag(w) J_h (the upper triangle appended, summed with it); the
+    post-step forms W̄ = R̄⁻ᵀ, Γ̄ = R̄ᵀR̄ (:func:`~workbench.gainlaws.information_whitener`'s
+    formula). Forward mode along 2 directions costs less than the reverse sweep plus the
+    Jacobian by z (n_x + n_dep columns) it replaces.
     Γ̄ is taken over every output, valid or not: it is part of the gain L(x̄), a function of
     x̄ alone, so that the step applies the same L as the unrolled one and a masked
     measurement only drops its residual (masking Γ̄ too would change the gain with the mask
@@ -577,35 +579,39 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     r = ca.if_else(mask, y0 - yh, 0)
     yb = ca.vertcat(*[G(xb, u, th, sbs, cs[j * nc:(j + 1) * nc]) for j in range(b)])
     z = ca.vertcat(xb, sbs[dep])
-    jt = ca.jtimes(yb, z, weight * r, True)
-    # whitened: the block's information share J_zᵀ diag(w) J_z over all its outputs (valid
-    # or not), its upper triangle row by row, after its share of J_zᵀ (w e) in the same
-    # output (one vector summed over the calls: no call's share waits in the work array)
-    nz = nx + nd
-    upper = [(i, j) for i in range(nz) for j in range(i, nz)] if whitened else []
+    dsbs = ca.SX.sym("dsb", nd, nx)
+    upper = [(i, j) for i in range(nx) for j in range(i, nx)] if whitened else []
     if whitened:
-        Jz = ca.jacobian(yb, z)
-        gz = Jz.T @ ca.diag(weight * ca.DM.ones(k * b)) @ Jz
-        jt = ca.vertcat(jt, *[gz[i, j] for i, j in upper])
+        # the block's rows of J_h = J_z T, T = [I; ∂S_dep/∂x̄] (the chain rule), by forward
+        # mode along the n_x columns of T; then its share of J_hᵀ (w e) from them (no reverse
+        # sweep) and of the information J_hᵀ diag(w) J_h over all its outputs (valid or
+        # not), the upper triangle row by row after it in the same output (one vector summed
+        # over the calls: no call's share waits in the work array)
+        Jx = ca.jtimes(yb, z, ca.vertcat(ca.SX.eye(nx), dsbs))
+        gx = Jx.T @ ca.diag(weight * ca.DM.ones(k * b)) @ Jx
+        jt = ca.vertcat(Jx.T @ (weight * r), *[gx[i, j] for i, j in upper])
+    else:
+        jt = ca.jtimes(yb, z, weight * r, True)
     one = ca.Function("obs_sensors", [x0s, s0s, xb, sbs, u, th, cs, yg, vg,
+                                      *([dsbs] if whitened else []),
                                       *([] if uniform else [wg])],
                       [ca.if_else(_finite(yh), yh, 0), jt, ca.sum1(ca.if_else(mask, 1, 0))],
                       ["x0", "s0", "x_bar", "sb", "u", "theta", "c", "y", "valid",
-                       *([] if uniform else ["w"])],
+                       *(["dsb"] if whitened else []), *([] if uniform else ["w"])],
                       ["y_hat", "jt", "n_valid"], {"cse": True})
 
     # post: Euler step, guards, clamp, status
     x0p, fl, f0 = ca.SX.sym("x0", nx), ca.SX.sym("flags", 3), ca.SX.sym("f0", nx)
     dsb, nv = ca.SX.sym("dsb", nd, nx), ca.SX.sym("n_valid")
-    jtp = ca.SX.sym("jt", nz + len(upper))
-    jx = jtp[:nx] + dsb.T @ jtp[nx:nz]
     if whitened:
-        Gz = ca.SX.zeros(nz, nz)
-        for g_ij, (i, j) in zip(ca.vertsplit(jtp[nz:]), upper, strict=True):
-            Gz[i, j] = Gz[j, i] = g_ij
-        T = ca.vertcat(ca.SX.eye(nx), dsb)
-        Gam = T.T @ Gz @ T
-        jx = ca.inv(ca.chol((Gam + Gam.T) / 2).T) @ jx
+        jtp = ca.SX.sym("jt", nx + len(upper))
+        Gam = ca.SX.zeros(nx, nx)
+        for g_ij, (i, j) in zip(ca.vertsplit(jtp[nx:]), upper, strict=True):
+            Gam[i, j] = Gam[j, i] = g_ij
+        jx = ca.inv(ca.chol(Gam).T) @ jtp[:nx]
+    else:
+        jtp = ca.SX.sym("jt", nx + nd)
+        jx = jtp[:nx] + dsb.T @ jtp[nx:]
     Le = ca.DM(lam) * jx
     x1 = x0p + fl[2] * (f0 + Le)
     step_ok = _all(_finite(x1))
@@ -633,6 +639,7 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
         idx = [i for g in groups[g0:g0 + b] for i in g]
         yh, jt, nv = one(p[0], p[3], Xb, p[4], U, Th,
                          ca.DM(rolled.table[:, g0:g0 + b].T.ravel()), Y[idx], V[idx],
+                         *([p[5]] if whitened else []),
                          *([] if uniform else [ca.DM(w[idx])]))
         yh_g.append(yh)
         jt_sum, nv_sum = jt_sum + jt, nv_sum + nv
