@@ -20,6 +20,7 @@ default design set (grid 11, r 8 x 8, 17 vertices: 131 648 scenarios, and the de
     python benchmarks/gains_bench.py [--grid 7] [--r-points 4,4,2] [--skip-baseline]
     python benchmarks/gains_bench.py --objectives [--min-alpha 0.1]
     python benchmarks/gains_bench.py --tradeoff [--sigmas 10e-6,80e-6] [--alphas 0.03,...]
+        [--velocity-stds 0.25e-3,1e-3,4e-3]
         [--figure docs/img/gains_tradeoff.png]
     python benchmarks/gains_bench.py --predict [--min-alpha 0.1]
     python benchmarks/gains_bench.py --certificate [--min-alpha 0.1] [--models milliroller,coils]
@@ -70,7 +71,7 @@ def objectives(model, min_alpha: float) -> None:
           f"{'met' if ratio < 2 else 'NOT met'}), LMI step {lmi:.2f}x")
 
 
-def tradeoff(sigmas, alphas, figure: str | None) -> None:
+def tradeoff(sigmas, alphas, velocity_stds, figure: str | None) -> None:
     """:func:`workbench.tradeoff.sweep` on the default design sets: one noise design per A
     and σ (made for that σ, design.toml's structure and σ_v), each simulated on the circle
     and the square from I.C.2 (30 s, 2 seeds, observer + EKF) at each σ; the chosen design
@@ -87,6 +88,7 @@ def tradeoff(sigmas, alphas, figure: str | None) -> None:
     cfg = pipeline.load_config(None, m)
     chosen = g.run(m, cfg.gains)
     t = td.sweep(m, cfg.gains, td.TradeoffOptions(alphas_per_s=tuple(alphas),
+                                                  velocity_stds_m_s=tuple(velocity_stds),
                                                   sigmas_T=tuple(sigmas)),
                  chosen=chosen, simulation=cfg.simulation, progress=True)
     head = ["design", "verdict", "alpha", "sigma_uT", "reference", "bound_mm",
@@ -200,6 +202,8 @@ def main() -> None:
     ap.add_argument("--sigmas", default="10e-6,80e-6", help="sensor noise std, T")
     ap.add_argument("--alphas", default="0.03,0.05,0.1,0.3,1.0",
                     help="A of the noise designs, 1/s")
+    ap.add_argument("--velocity-stds", default="0.25e-3,1e-3,4e-3",
+                    help="sigma_v of the noise designs with unmodelled motion, m/s ('' for none)")
     ap.add_argument("--figure", default=None, help="--tradeoff: write the figure here (.png)")
     ap.add_argument("--predict", action="store_true",
                     help="predicted vs simulated convergence time (noise design at --min-alpha)")
@@ -213,7 +217,7 @@ def main() -> None:
     rp = [int(v) for v in a.r_points.split(",")]
     if a.tradeoff:
         tradeoff([float(v) for v in a.sigmas.split(",")], [float(v) for v in a.alphas.split(",")],
-                 a.figure)
+                 [float(v) for v in a.velocity_stds.split(",") if v.strip()], a.figure)
         return
     if a.predict:
         predict(a.min_alpha)

@@ -62,8 +62,9 @@ def test_tradeoff_sweep_orders_designs_and_stays_under_its_bounds(tmp_path):
     m = wb.load_model("milliroller")
     go = g.GainOptions(**COARSE)
     chosen = g.run(m, replace(go, objective="noise", min_alpha_per_s=0.3))
-    to = tradeoff.TradeoffOptions(alphas_per_s=(0.1, 0.3), sigmas_T=(10e-6, 80e-6),
-                                  scenarios=("circle",), duration_s=8.0, seeds=1)
+    to = tradeoff.TradeoffOptions(alphas_per_s=(0.1, 0.3), velocity_stds_m_s=(),
+                                  sigmas_T=(10e-6, 80e-6), scenarios=("circle",),
+                                  duration_s=8.0, seeds=1)
     t = tradeoff.sweep(m, go, to, chosen=chosen)
     assert [p["A"] for p in t.points] == [0.1, 0.3]
     assert t.chosen is t.points[1] and t.points[1]["alpha"] == chosen.alpha
@@ -102,7 +103,9 @@ def test_tradeoff_options_and_config_errors():
     for bad, key in ((dict(alphas_per_s=()), "alphas_per_s"),
                      (dict(alphas_per_s=(0.1, -1.0)), "alphas_per_s"),
                      (dict(scenarios=("spiral",)), "scenarios"),
-                     (dict(seeds=0), "seeds"), (dict(duration_s=0.0), "duration_s")):
+                     (dict(seeds=0), "seeds"), (dict(duration_s=0.0), "duration_s"),
+                     (dict(velocity_stds_m_s=(-1e-3,)), "velocity_stds_m_s"),
+                     (dict(steady_from=1.0), "steady_from")):
         with pytest.raises(ParameterError, match=key):
             tradeoff.TradeoffOptions(**bad)
     cfg = pipeline.parse_config({"gains": {"objective": "noise", "min_alpha_per_s": 0.1,

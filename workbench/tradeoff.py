@@ -60,7 +60,12 @@ class TradeoffOptions:
     Attributes
     ----------
     alphas_per_s : tuple of float
-        Decay rates A the ``noise`` designs certify, 1/s (> 0).
+        Decay rates A of the sensor-noise-only designs (σ_v = 0, the floor A sets the
+        bandwidth), 1/s (> 0).
+    velocity_stds_m_s : tuple of float
+        Unmodelled-motion stds σ_v of the designs whose bound sets the bandwidth itself
+        (docs/gains.md (N10), (N12)), each at the design options' own floor A, state unit/s
+        (>= 0; empty: none).
     sigmas_T : tuple of float
         Sensor noise std of the simulations, T (> 0).
     scenarios : tuple of str
@@ -74,6 +79,7 @@ class TradeoffOptions:
     """
 
     alphas_per_s: tuple[float, ...] = (0.03, 0.05, 0.1, 0.3, 1.0)
+    velocity_stds_m_s: tuple[float, ...] = (0.25e-3, 1e-3, 4e-3)
     sigmas_T: tuple[float, ...] = (10e-6, 80e-6)
     scenarios: tuple[str, ...] = ("circle", "square")
     duration_s: float = 30.0
@@ -83,6 +89,13 @@ class TradeoffOptions:
     def __post_init__(self):
         object.__setattr__(self, "alphas_per_s", _positive_tuple(
             "alphas_per_s", self.alphas_per_s, "a non-empty list of rates > 0 in 1/s"))
+        sv = self.velocity_stds_m_s
+        if isinstance(sv, str) or not isinstance(sv, Sequence) or any(
+                isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)
+                or v < 0 for v in sv):
+            raise ParameterError(received("velocity_stds_m_s", sv,
+                                          "a list of velocity stds >= 0 in m/s (may be empty)"))
+        object.__setattr__(self, "velocity_stds_m_s", tuple(float(v) for v in sv))
         object.__setattr__(self, "sigmas_T", _positive_tuple(
             "sigmas_T", self.sigmas_T, "a non-empty list of noise stds > 0 in T"))
         sc = self.scenarios
@@ -115,9 +128,9 @@ class Tradeoff:
     Attributes
     ----------
     points : tuple of dict
-        One per design rule (an A): ``label``, ``objective``, ``A`` (requested rate, 1/s,
-        None for ``rate``), ``alpha``, ``verdict``, ``gain`` (the design at the model's own
-        noise), ``chosen`` (the design run's own rule), ``designs`` (σ -> the design made
+        One per design rule (an A, or a σ_v): ``label``, ``objective``, ``A`` (requested
+        rate, 1/s, None for ``rate``), ``velocity_std`` (σ_v, m/s), ``alpha``, ``verdict``,
+        ``gain`` (the design at the model's own noise), ``chosen`` (the design run's own rule), ``designs`` (σ -> the design made
         for σ: ``alpha`` certified 1/s, ``verdict``, ``gain`` list), ``bound_m`` (σ -> its
         certified RMS bound, m, sensor noise and unmodelled motion), ``sensor_bound_m``
         (σ -> the sensor noise alone) and ``runs`` (σ -> scenario -> ``ss_mae_m``
@@ -201,25 +214,30 @@ def sweep(model, gain_options: gn.GainOptions | None = None,
     to = TradeoffOptions() if options is None else options
     base = (sm.SimulationOptions() if simulation is None else simulation)
     sigma0 = float(np.max(model.noise_std))
-    rules = []  # (label, A, options of the rule, the chosen design or None)
-    for a in to.alphas_per_s:
-        mine = chosen is not None and chosen.objective == "noise" and \
-            math.isclose(chosen.min_alpha, a, rel_tol=1e-9)
-        rules.append((f"noise A = {a:g}", a,
-                      dataclasses.replace(go, objective="noise", min_alpha_per_s=a),
-                      chosen if mine else None))
+    def is_chosen(a, sv):
+        return chosen is not None and chosen.objective == "noise" and \
+            math.isclose(chosen.min_alpha, a, rel_tol=1e-9) and \
+            math.isclose(chosen.velocity_std, sv, rel_tol=1e-9, abs_tol=1e-15)
+
+    rules = []  # (label, A, σ_v, options of the rule, the chosen design or None)
+    for a, sv, label in [(a, 0.0, f"noise A = {a:g}") for a in to.alphas_per_s] + [
+            (go.min_alpha_per_s, sv, f"noise σ_v = {sv * 1e3:g} mm/s")
+            for sv in to.velocity_stds_m_s]:
+        rules.append((label, a, sv, dataclasses.replace(
+            go, objective="noise", min_alpha_per_s=a, velocity_std_m_s=sv),
+            chosen if is_chosen(a, sv) else None))
     if chosen is not None and not any(c is not None for *_, c in rules):
         a = chosen.min_alpha
         rules.append((f"{chosen.objective} (chosen)",
-                      a if chosen.objective == "noise" else None,
-                      dataclasses.replace(go, objective=chosen.objective,
-                                          min_alpha_per_s=a), chosen))
+                      a if chosen.objective == "noise" else None, chosen.velocity_std,
+                      dataclasses.replace(go, objective=chosen.objective, min_alpha_per_s=a,
+                                          velocity_std_m_s=chosen.velocity_std), chosen))
     n_runs = len(rules) * len(to.sigmas_T) * (1 + len(to.scenarios))
     points, reference = [], {s: {} for s in to.sigmas_T}
     plants = {}
     with sm._Bar(progress, n_runs, "trade-off") as bar:
-        for label, a, rule, mine in rules:
-            pt = {"label": label, "objective": rule.objective, "A": a,
+        for label, a, sv, rule, mine in rules:
+            pt = {"label": label, "objective": rule.objective, "A": a, "velocity_std": sv,
                   "chosen": mine is not None, "designs": {}, "bound_m": {},
                   "sensor_bound_m": {}, "runs": {}}
             for sigma in to.sigmas_T:

@@ -106,7 +106,10 @@ def tradeoff_section(t: Tradeoff, vector: str = "png") -> str:
     o = t.options
     return section(
         "Trade-off: accuracy against certified rate",
-        paragraph(f"Noise designs at A = {', '.join(f'{a:g}' for a in o.alphas_per_s)} 1/s, "
+        paragraph(f"Noise designs for the sensor noise alone at A = "
+                  f"{', '.join(f'{a:g}' for a in o.alphas_per_s)} 1/s and with an unmodelled "
+                  "velocity σ_v = "
+                  f"{', '.join(f'{v * 1e3:g}' for v in o.velocity_stds_m_s) or 'none'} mm/s, "
                   f"each simulated on {', '.join(o.scenarios)} for {o.duration_s:g} s, "
                   f"{o.seeds} seeds, nominal plant, at σ = "
                   f"{', '.join(f'{s * 1e6:g}' for s in o.sigmas_T)} µT, each with the "
