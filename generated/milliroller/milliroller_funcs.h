@@ -31,10 +31,10 @@ const casadi_int* milliroller_obs_step_sparsity_in(casadi_int i);
 const casadi_int* milliroller_obs_step_sparsity_out(casadi_int i);
 int milliroller_obs_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
 int milliroller_obs_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-#define milliroller_obs_step_SZ_ARG 16
+#define milliroller_obs_step_SZ_ARG 17
 #define milliroller_obs_step_SZ_RES 9
 #define milliroller_obs_step_SZ_IW 0
-#define milliroller_obs_step_SZ_W 152
+#define milliroller_obs_step_SZ_W 187
 int milliroller_preprocess(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int milliroller_preprocess_checkout(void);
 void milliroller_preprocess_release(int mem);

@@ -56,7 +56,7 @@ extern "C" {
 #define MILLIROLLER_PHASE_INDEX 1  /* scenario entry advanced at the rate; -1: none */
 #define MILLIROLLER_LOC_PERIOD_US 1064u
 #define MILLIROLLER_ACT_PERIOD_US 500u
-#define MILLIROLLER_SZ_ARG 16
+#define MILLIROLLER_SZ_ARG 17
 #define MILLIROLLER_SZ_RES 9
 #define MILLIROLLER_SZ_IW 1
 #define MILLIROLLER_SZ_W 88
