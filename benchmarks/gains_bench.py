@@ -53,22 +53,27 @@ def run(model, S, V, **kw):
 
 def objectives(model, min_alpha: float) -> None:
     """rate vs noise on the default design and validation sets, same run."""
+    from workbench import pipeline
+
     out = {}
-    for obj in ("rate", "noise"):
-        o = g.GainOptions(objective=obj, min_alpha_per_s=min_alpha if obj == "noise" else 0.01)
+    shipped = pipeline.load_config(None, model).gains  # design.toml's noise design
+    for obj, o in (("rate", g.GainOptions(objective="rate", min_alpha_per_s=0.01)),
+                   ("noise", g.GainOptions(objective="noise", min_alpha_per_s=min_alpha)),
+                   ("design.toml", shipped)):
         t0 = time.perf_counter()
         d = g.run(model, o)
         out[obj] = (d, time.perf_counter() - t0)
-        print(f"{obj:5s}: total {out[obj][1]:6.2f} s (jacobians {d.timings['design_jacobians']:.2f}"
+        print(f"{obj:5s} ({o.structure}, {o.objective}, sigma_v {o.velocity_std_m_s:g}): total {out[obj][1]:6.2f} s (jacobians {d.timings['design_jacobians']:.2f}"
               f" s, LMI {d.timings['lmi']:.2f} s, checks {d.timings['checks']:.2f} s), "
               f"{d.design.scenarios.n} design + {d.validation.scenarios.n} validation scenarios, "
               f"{len(d.solver['rounds'])} rounds, {d.solver['n_solves']} solves, "
               f"alpha {d.alpha:.4f} 1/s, noise bound {d.noise_bound_rms * 1e3:.4f} mm RMS, "
               f"{d.solver['final_status']}, {d.verdict}")
-    ratio = out["noise"][1] / out["rate"][1]
-    lmi = out["noise"][0].timings["lmi"] / out["rate"][0].timings["lmi"]
-    print(f"ratio noise/rate: whole synthesis {ratio:.2f}x (target < 2x -> "
-          f"{'met' if ratio < 2 else 'NOT met'}), LMI step {lmi:.2f}x")
+    for key in ("noise", "design.toml"):
+        ratio = out[key][1] / out["rate"][1]
+        lmi = out[key][0].timings["lmi"] / out["rate"][0].timings["lmi"]
+        print(f"ratio {key}/rate: whole synthesis {ratio:.2f}x (target < 2x -> "
+              f"{'met' if ratio < 2 else 'NOT met'}), LMI step {lmi:.2f}x")
 
 
 def tradeoff(sigmas, alphas, velocity_stds, figure: str | None) -> None:
