@@ -155,7 +155,9 @@ def cmd_gains(args) -> int:
     print(f"{design.structure}: {tag}, certified alpha = {design.alpha:.4g} 1/s "
           f"(solver {design.alpha_solver:.4g}), {design.solver['final_status']}, "
           f"{design.design.scenarios.n} design + {0 if val is None else val.scenarios.n} "
-          f"validation scenarios, noise bound {design.noise_bound_rms * MM:.3g} mm RMS, "
+          f"validation scenarios, noise bound {design.noise_bound_rms * MM:.3g} mm RMS"
+          + (f" (sensor noise alone {design.sensor_noise_bound_rms * MM:.3g})"
+             if design.velocity_std else "") + ", "
           f"{design.timings['total']:.1f} s -> {output.out}")
     cert = design.certificate
     if cert is not None:
