@@ -75,6 +75,11 @@ def designed(model, aug, args) -> None:
         designs[key] = d
         print(f"{key:9s} n_x {m.n_x}: {d.verdict}, certified alpha {d.alpha:.4g} 1/s, "
               f"x_scale {d.scaling['x_scale']}, {time.perf_counter() - t0:.1f} s", flush=True)
+    bad = [k for k, d in designs.items() if not d.feasible]
+    if bad:  # nothing to simulate with: say why instead of failing in to_gain()
+        for k in bad:
+            print(f"{k}: infeasible at these options, no runs: {designs[k].reason}", flush=True)
+        return
 
     # the same design set, m_r unscaled (A*m^2 per solver unit): does the scaling matter?
     grid = gn.default_grid(aug.n_x) if opts.grid is None else opts.grid

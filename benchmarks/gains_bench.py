@@ -63,8 +63,9 @@ def objectives(model, min_alpha: float) -> None:
         t0 = time.perf_counter()
         d = g.run(model, o)
         out[obj] = (d, time.perf_counter() - t0)
-        print(f"{obj:5s} ({o.structure}, {o.objective}, sigma_v {o.velocity_std_m_s:g}): total {out[obj][1]:6.2f} s (jacobians {d.timings['design_jacobians']:.2f}"
-              f" s, LMI {d.timings['lmi']:.2f} s, checks {d.timings['checks']:.2f} s), "
+        print(f"{obj:5s} ({o.structure}, {o.objective}, sigma_v {o.velocity_std_m_s:g}): "
+              f"total {out[obj][1]:6.2f} s (jacobians {d.timings['design_jacobians']:.2f} s, LMI "
+              f"{d.timings['lmi']:.2f} s, checks {d.timings['checks']:.2f} s), "
               f"{d.design.scenarios.n} design + {d.validation.scenarios.n} validation scenarios, "
               f"{len(d.solver['rounds'])} rounds, {d.solver['n_solves']} solves, "
               f"alpha {d.alpha:.4f} 1/s, noise bound {d.noise_bound_rms * 1e3:.4f} mm RMS, "
