@@ -362,7 +362,8 @@ def certified_region(model, design: GainDesign, options: CertificateOptions | No
     P = np.asarray(design.P, float)
     n = model.n_x
     # the design and the validation scenarios (positions and r between the design grid's)
-    sets = [c.scenarios for c in (design.design, design.validation) if c is not None]
+    sets = [c.scenarios for c in (design.design, design.validation, design.added)
+            if c is not None]
     sizes = np.array([S.n for S in sets])
     pick = np.arange(sizes.sum())
     if o.scenario_samples is not None and o.scenario_samples < sizes.sum():

@@ -588,8 +588,8 @@ def local_rate(design: GainDesign, x: Sequence[float] | np.ndarray, radius: floa
                average: int | None = None) -> float | np.ndarray:
     """The certified local decay rate near x, 1/s.
 
-    The smallest α_local over every checked scenario (design and validation: all scenario
-    coordinates and Δ vertices) whose position lies within ``radius`` of x in every state
+    The smallest α_local over every checked scenario (design, validation and added: all
+    scenario coordinates and Δ vertices) whose position lies within ``radius`` of x in every state
     (default: one design-grid step, so that the cell around x is covered by points on
     both sides). With the common P, V̇ ≤ −2 α_k V at every scenario k, so while the
     roller stays near x: ‖e(t)‖ ≤ sqrt(κ(P)) e^(−∫α dt) ‖e(0)‖.
@@ -608,7 +608,7 @@ def local_rate(design: GainDesign, x: Sequence[float] | np.ndarray, radius: floa
     pts = np.asarray(x, float)
     single = pts.ndim == 1
     pts = np.atleast_2d(pts)
-    checks = [design.design] + ([design.validation] if design.validation is not None else [])
+    checks = [c for c in (design.design, design.validation, design.added) if c is not None]
     if radius is None:
         step = [np.diff(a).min() if len(a) > 1 else np.inf for a in design.design.scenarios.axes]
         near = np.asarray(step, float)
