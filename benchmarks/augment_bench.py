@@ -1,7 +1,8 @@
 """Benchmark: the milli-roller with m_r as a state (``--augment m_r``) against the plain design.
 
 Designs both certified gains with the library defaults (``GainOptions()``: rate objective,
-diagonal-jt, Δ = 20 % on the model's uncertain parameters, default grid per state count),
+``--structure`` (diagonal-jt), Δ = 20 % on the model's uncertain parameters, default grid
+per state count),
 then runs both observers on the same runs (same reference, plant, noise seeds) with the
 plant's m_r off by Δ ∈ {0, +10 %, +20 %}, and prints the steady-state MAE (mean position
 error over the second half of each run, mm) and its ratio non-augmented / augmented, the
@@ -15,12 +16,14 @@ each model (the simulation's default gain), where the extra column of ∂h/∂x 
 all that differs, on the same runs.
 
     python benchmarks/augment_bench.py [--duration 30] [--seeds 3] [--quick] [--pinv-only]
+        [--structure whitened-jt]
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -28,6 +31,7 @@ import workbench as wb
 from workbench import augment as ag
 from workbench import gains as gn
 from workbench import simulation as sm
+from workbench.gainlaws import STRUCTURES
 from workbench.sampling import refined_scenarios, scenario_grid
 
 
@@ -44,6 +48,10 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3, help="noise seeds (default: 3)")
     ap.add_argument("--quick", action="store_true", help="small gain designs (seconds)")
     ap.add_argument("--pinv-only", action="store_true", help="only the pinv-gain table")
+    ap.add_argument("--structure", default="diagonal-jt", choices=STRUCTURES,
+                    help="gain structure of both certified designs (default: diagonal-jt; at "
+                         "the library's gain bound the augmented diagonal-jt design is "
+                         "infeasible on the synchronous-rolling model, whitened-jt is not)")
     args = ap.parse_args()
 
     model = wb.load_model("milliroller")
@@ -68,6 +76,7 @@ def designed(model, aug, args) -> None:
     """The certified designs of both models and their runs (the first two tables)."""
     opts = gn.GainOptions(grid=3, r_points=(4, 4, 2), validation_samples=20_000) if args.quick \
         else gn.GainOptions()
+    opts = replace(opts, structure=args.structure)
     designs = {}
     for key, m in (("plain", model), ("augmented", aug)):
         t0 = time.perf_counter()
