@@ -82,9 +82,10 @@ def gain_function(model, structure: Structure, gain: np.ndarray) -> ca.Function:
                                           f"shape ({model.n_x},)"))
         J = ca.jacobian(model.h(x, u, th), x)
         w = 1.0 / np.asarray(model.noise_std, float) ** 2
-        L = ca.diag(ca.DM(g)) @ J.T @ ca.diag(ca.DM(w))
+        lam = ca.diag(ca.DM(g))
         if structure == "whitened-jt":
-            L = ca.diag(ca.DM(g)) @ information_whitener(J, w) @ J.T @ ca.diag(ca.DM(w))
+            lam = lam @ information_whitener(J, w)
+        L = lam @ J.T @ ca.diag(ca.DM(w))
     else:
         if g.shape != (model.n_x, model.n_y):
             raise ParameterError(received("full gain", g.shape,
