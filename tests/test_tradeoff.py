@@ -193,3 +193,20 @@ def test_unmodelled_motion_sets_the_bandwidth_and_its_bound_holds_exactly(tmp_pa
     # without the unmodelled motion the bound only rewards a slower gain
     c = g.run(m, replace(opts, velocity_std_m_s=0.0))
     assert c.feasible and c.alpha < 0.5 * a.alpha and np.all(c.gain < 0.5 * a.gain)
+
+
+def test_failed_validation_scenarios_join_the_design_and_a_fresh_sample_checks_it(tmp_path):
+    # at 80 µT the whitened noise design is slow, and between the coarse grid's points the
+    # perturbed open loop diverges at the workspace edge: the validation finds it, run()
+    # adds those scenarios to the design set and validates again on a fresh sample
+    m = _model_with_noise(tmp_path, 80e-6)
+    d = g.run(m, g.GainOptions(structure="whitened-jt", objective="noise", min_alpha_per_s=0.15,
+                               velocity_std_m_s=1e-3, **COARSE))
+    assert d.feasible and d.alpha >= 0.15
+    assert d.added is not None and d.added.scenarios.n >= 1
+    assert "added to the design set" in d.note and "fresh sample" in d.note
+    assert d.added.alpha_local.min() >= 0.15                        # the added ones now hold
+    # the final validation never contains a scenario the solver was given
+    assert not np.intersect1d(d.validation.scenarios.subset, d.added.scenarios.subset).size
+    assert d.validation.scenarios.definition["seed"] != 0           # a fresh sample
+    assert d.to_json()["added_check"]["n_scenarios"] == d.added.scenarios.n
