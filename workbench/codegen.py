@@ -57,7 +57,7 @@ import numpy as np
 
 from . import io
 from .errors import ModelError, ParameterError, WorkbenchError, received
-from .gainlaws import Gain, check_gain, diagonal_jt_factors, gain_apply
+from .gainlaws import Gain, check_gain, cholesky_whitener, diagonal_jt_factors, gain_apply
 from .rolling import Rolled, roll
 from .sampling import operating_inputs
 
@@ -513,7 +513,7 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     (J_z = ∂G/∂z, z = (x̄, S_dep(x̄)), T = [I; ∂S_dep/∂x̄] passed in from the pre-step) by
     forward mode along T's n_x columns, and from them its share of J_hᵀ(w e) and of the
     information Γ̄ = J_hᵀ diag(w) J_h (the upper triangle appended, summed with it); the
-    post-step forms W̄ = R̄⁻ᵀ, Γ̄ = R̄ᵀR̄ (:func:`~workbench.gainlaws.information_whitener`'s
+    post-step forms W̄ = R̄⁻ᵀ, Γ̄ = R̄ᵀR̄ (:func:`~workbench.gainlaws.cholesky_whitener`'s
     formula). Forward mode along 2 directions costs less than the reverse sweep plus the
     Jacobian by z (n_x + n_dep columns) it replaces.
     Γ̄ is taken over every output, valid or not: it is part of the gain L(x̄), a function of
@@ -608,7 +608,7 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
         Gam = ca.SX.zeros(nx, nx)
         for g_ij, (i, j) in zip(ca.vertsplit(jtp[nx:]), upper, strict=True):
             Gam[i, j] = Gam[j, i] = g_ij
-        jx = ca.inv(ca.chol(Gam).T) @ jtp[:nx]
+        jx = cholesky_whitener(Gam) @ jtp[:nx]
     else:
         jtp = ca.SX.sym("jt", nx + nd)
         jx = jtp[:nx] + dsb.T @ jtp[nx:]

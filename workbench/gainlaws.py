@@ -45,7 +45,14 @@ def information_whitener(J, w):
     root of the output information (1 / state unit → state unit). ``J`` (n_y, n_x) SX,
     ``w`` the output weights Σ⁻¹ as a vector (n_y)."""
     Gam = J.T @ ca.diag(ca.DM(np.asarray(w, float))) @ J
-    return ca.inv(ca.chol((Gam + Gam.T) / 2).T)
+    return cholesky_whitener((Gam + Gam.T) / 2)
+
+
+def cholesky_whitener(Gam):
+    """R̄⁻ᵀ for a symmetric positive definite Γ̄ = R̄ᵀR̄ (SX): the one formula of W̄, for
+    :func:`information_whitener` and for callers that already hold Γ̄ (the design data,
+    the rolled C step)."""
+    return ca.inv(ca.chol(Gam).T)
 
 
 def gain_function(model, structure: Structure, gain: np.ndarray) -> ca.Function:

@@ -62,8 +62,8 @@ from .gainlaws import (
     Gain,
     Structure,
     _check_structure,
+    cholesky_whitener,
     gain_function,
-    information_whitener,
 )
 from .sampling import ScenarioSet, evaluate_scenarios, refined_scenarios, scenario_grid
 
@@ -97,18 +97,18 @@ def _design_function(model, structure: Structure) -> ca.Function:
 
     A = ∂f/∂x at the plant; G the matrix with A_cl = A − gain·G: ∂h/∂x of the selected
     outputs for ``diagonal`` and ``full``, Jᵀ Σ⁻¹ ∂h/∂x for ``diagonal-jt`` (J at the
-    observer's ū, θ̄), W̄ times that for ``whitened-jt``
-    (:func:`~workbench.gainlaws.information_whitener`); Γ the Gram matrix of the injected
-    noise, L Σ Lᵀ = Λ Γ Λ (Jᵀ Σ⁻¹ J; W̄ Jᵀ Σ⁻¹ J W̄ᵀ = I for ``whitened-jt``); CᵀΣ⁻¹C the
-    plant-side output Gram
-    (the check's, so that the design check reuses these evaluations).
+    observer's ū, θ̄), W̄ times that for ``whitened-jt`` (W̄ the
+    :func:`~workbench.gainlaws.cholesky_whitener` of Jᵀ Σ⁻¹ J); Γ the Gram matrix of the
+    injected noise, L Σ Lᵀ = Λ Γ Λ (Jᵀ Σ⁻¹ J; W̄ Jᵀ Σ⁻¹ J W̄ᵀ = I for ``whitened-jt``);
+    CᵀΣ⁻¹C the plant-side output Gram (the check's, so that the design check reuses these
+    evaluations).
     """
     x, r, tk, th, ub, A, C, W = _scenario_symbols(model)
     J = _partials(model)[1](x, ub, th)
     G = J.T @ W @ C if structure in JT_STRUCTURES else C
     Gam = J.T @ W @ J
     if structure == "whitened-jt":
-        Wh = information_whitener(J, 1.0 / np.asarray(model.noise_std, float) ** 2)
+        Wh = cholesky_whitener((Gam + Gam.T) / 2)
         G, Gam = Wh @ G, Wh @ Gam @ Wh.T
     return ca.Function("design_data", [x, r, tk, th], [A, G, Gam, C.T @ W @ C])
 
