@@ -57,27 +57,16 @@ def _given(value) -> bool:
     return value is not None and not isinstance(value, _Float | _Int | _Str)
 
 
-def _floats_positive(text: str, key: str) -> float:
-    """argparse type: a finite number > 0 (an ArgumentTypeError names the expectation)."""
+def _finite_float(text: str, zero_ok: bool = False) -> float:
+    """argparse type: a finite number > 0 (>= 0 with ``zero_ok``); an ArgumentTypeError
+    names the expectation."""
     try:
         v = float(text)
     except ValueError:
         v = float("nan")
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0; instead received "
-                                         f"{text!r}")
-    return v
-
-
-def _nonnegative_float(text: str) -> float:
-    """argparse type: a finite number >= 0."""
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0; instead received "
-                                         f"{text!r}")
+    if not (math.isfinite(v) and (v >= 0 if zero_ok else v > 0)):
+        raise argparse.ArgumentTypeError(f"expected a finite number {'>=' if zero_ok else '>'}"
+                                         f" 0; instead received {text!r}")
     return v
 
 
@@ -224,17 +213,17 @@ def add_command(sub) -> None:
     p.add_argument("--vary", default=None, metavar="NAME,...",
                    help="parameters given +-delta, all 2^k corners plus nominal; '' for none "
                         "(default: the model's uncertain parameters, `workbench model show`)")
-    p.add_argument("--gain-bound", type=lambda s: _floats_positive(s, "--gain-bound"),
+    p.add_argument("--gain-bound", type=_finite_float,
                    default=_default(DEFAULTS.gain_bound_m_s * MM), metavar="MM_PER_S",
                    help="bound on the std of sensor noise the gain injects into each state "
                         "rate, ||row_i(L Sigma^1/2)||, in mm/s (state unit 1e-3/s) "
                         "(default: %(default)s)")
-    p.add_argument("--min-alpha", type=lambda s: _floats_positive(s, "--min-alpha"),
+    p.add_argument("--min-alpha", type=_finite_float,
                    default=_default(DEFAULTS.min_alpha_per_s), metavar="PER_S",
                    help="smallest certified decay rate accepted as feasible, 1/s; with "
                         "--objective noise the rate the design must certify "
                         "(default: %(default)s)")
-    p.add_argument("--velocity-std", type=_nonnegative_float,
+    p.add_argument("--velocity-std", type=lambda s: _finite_float(s, zero_ok=True),
                    default=_default(DEFAULTS.velocity_std_m_s * MM), metavar="MM_PER_S",
                    help="--objective noise: std of the velocity the model does not predict, "
                         "mm/s, white per sample like the EKF's process noise; with it the "
