@@ -1129,13 +1129,22 @@ def noise_factors(Acl: np.ndarray, Q: np.ndarray, X: np.ndarray, Ts: float,
     σ_v adds the unmodelled motion, Q + σ_v² I (eq. (N2)).
     ``discrete=False`` drops the T_s A X Aᵀ term (the continuous bound (N3) the LMI uses).
     """
+    return _noise_factor(*_noise_whitening(Acl, X, Ts, discrete), Q, Ts, velocity_std)
+
+
+def _noise_whitening(Acl, X, Ts, discrete=True):
+    """``(ok, W)`` of :func:`noise_factors`: (−S_k)^(-½) as W_k and where −S_k ≻ 0 (the
+    per-scenario eigendecomposition, shared by every Q checked against the same X)."""
     AX = Acl @ X[None]
     S = AX + AX.transpose(0, 2, 1)
     if discrete:
         S = S + Ts * AX @ Acl.transpose(0, 2, 1)
     w, V = np.linalg.eigh(-(S + S.transpose(0, 2, 1)) / 2)
-    ok = w[:, 0] > 0
-    Wi = V / np.sqrt(np.where(w > 0, w, 1.0))[:, None, :]
+    return w[:, 0] > 0, V / np.sqrt(np.where(w > 0, w, 1.0))[:, None, :]
+
+
+def _noise_factor(ok, Wi, Q, Ts, velocity_std=0.0):
+    """c_k = λ_max(W_k T_s (Q_k + σ_v² I) W_kᵀ) where ok, inf elsewhere."""
     if velocity_std:
         Q = Q + velocity_std ** 2 * np.eye(Q.shape[-1])[None]
     M = Wi.transpose(0, 2, 1) @ (Ts * Q) @ Wi
@@ -1183,9 +1192,9 @@ def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *
     nf = nfs = None
     if noise is not None:
         X, Ts, sv = (*noise, 0.0)[:3]
-        X = np.asarray(X, float)
-        nf = noise_factors(Acl, Q, X, float(Ts), velocity_std=float(sv))
-        nfs = noise_factors(Acl, Q, X, float(Ts)) if sv else None
+        whitening = _noise_whitening(Acl, np.asarray(X, float), float(Ts))
+        nf = _noise_factor(*whitening, Q, float(Ts), float(sv))
+        nfs = _noise_factor(*whitening, Q, float(Ts)) if sv else None
     return ScenarioCheck(scenarios, max_re, al, smin, inj[:, :, 0], nf, nfs)
 
 
