@@ -25,21 +25,20 @@ import argparse
 import time
 from dataclasses import replace
 
-import numpy as np
-
 import workbench as wb
 from workbench import augment as ag
 from workbench import gains as gn
 from workbench import simulation as sm
 from workbench.gainlaws import STRUCTURES
 from workbench.sampling import refined_scenarios, scenario_grid
+from workbench.tradeoff import steady_mae
 
 
 def second_half_mae(res: sm.SimulationResult) -> float:
-    """Mean position error over the second half of the run, mean over seeds, m."""
-    K = len(res.plant.t)
-    X = res.estimates["observer"][:, K // 2:, :2]
-    return float(np.linalg.norm(X - res.plant.x[None, K // 2:, :2], axis=2).mean())
+    """Mean position error over the second half of the run, mean over seeds, m (the
+    trade-off's steady state on the two position states)."""
+    return steady_mae(res.estimates["observer"][..., :2], res.plant.x[:, :2],
+                      len(res.plant.t) // 2)
 
 
 def main() -> None:

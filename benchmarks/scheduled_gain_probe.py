@@ -147,13 +147,8 @@ def main() -> None:
                 tuple(m.output_names), "scheduled probe")
     to = td.TradeoffOptions(alphas_per_s=(A,), sigmas_T=(a.sigma,), scenarios=("circle", "square"))
     ref: dict = {}
-
-    class _Design:
-        def to_gain(self):
-            return gain
-
-    runs = td._runs(m, _Design(), a.sigma, to, sm.SimulationOptions(), {}, ref,
-                    lambda *_: None, "probe")
+    runs = td._runs(m, gain, a.sigma, to, sm.SimulationOptions(), {}, ref, lambda *_: None,
+                    "probe")
     for sc, r in runs.items():
         e = ref[sc]["ekf"]
         print(f"{sc}: observer {r['ss_mae_m'] * 1e3:.4f} mm, EKF {e['ss_mae_m'] * 1e3:.4f} mm, "

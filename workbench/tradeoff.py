@@ -257,7 +257,7 @@ def sweep(model, gain_options: gn.GainOptions | None = None,
                     for _ in to.scenarios:
                         bar("infeasible")
                     continue
-                pt["runs"][sigma] = _runs(m_s, design, sigma, to, base, plants,
+                pt["runs"][sigma] = _runs(m_s, design.to_gain(), sigma, to, base, plants,
                                           reference[sigma], bar, label)
             points.append(pt)
     Ts = next(iter(plants.values())).Ts if plants else 1.0 / base.for_model(
@@ -272,10 +272,9 @@ def steady_mae(estimates: np.ndarray, x_true: np.ndarray, start: int) -> float:
     return float(np.linalg.norm(e, axis=2).mean())
 
 
-def _runs(model, design, sigma, to, base, plants, reference, bar, label) -> dict:
-    """The design's runs at noise ``sigma`` on every scenario of ``to`` (and the EKF's
+def _runs(model, gain, sigma, to, base, plants, reference, bar, label) -> dict:
+    """The runs of ``gain`` at noise ``sigma`` on every scenario of ``to`` (and the EKF's
     reference the first time a scenario is run at that σ)."""
-    gain = design.to_gain()
     sel = check_gain(model, gain)
     est, out = None, {}
     for sc in to.scenarios:
