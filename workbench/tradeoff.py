@@ -130,7 +130,8 @@ class Tradeoff:
     points : tuple of dict
         One per design rule (an A, or a σ_v): ``label``, ``objective``, ``A`` (requested
         rate, 1/s, None for ``rate``), ``velocity_std`` (σ_v, m/s), ``alpha``, ``verdict``,
-        ``gain`` (the design at the model's own noise), ``chosen`` (the design run's own
+        ``gain`` (of the design at the model's own noise, or at the first σ when that is not
+        swept), ``chosen`` (the design run's own
         rule), ``designs`` (σ -> the design made for σ: ``alpha`` certified 1/s,
         ``verdict``, ``gain`` list), ``bound_m`` (σ -> its
         certified RMS bound, m, sensor noise and unmodelled motion), ``sensor_bound_m``
