@@ -135,6 +135,54 @@ def test_usage_errors():
     assert main(["gains", "--model", str(LINEAR), "--grid", "1", "--out", "/nonexistent/x"]) == 2
 
 
+def test_envelope_keeps_exactly_the_scenarios_whose_plants_roll_synchronously():
+    """within_envelope drops the scenarios where the plant's k_sync (the torque factor of
+    full synchronism, checked against an independent solve in test_model) exceeds the
+    bound, evaluated here one scenario at a time rather than by the bulk evaluator; the
+    nominal plant lies inside everywhere; a refined (subset) set is restricted the same."""
+    m = wb.load_model("milliroller")
+    S = sampling.scenario_grid(m, 3, [2, 4, 2], 0.2, ["eta", "R", "m_r", "m_a"])
+    V = sampling.refined_scenarios(S, 2, samples=300, seed=1)
+
+    def k_sync(sset):
+        out = []
+        for k in range(sset.n):
+            x, r, th = (a[:, 0] for a in sset.arrays([k]))
+            out.append(float(m.extras["k_sync"](x, m.U(x, r, th), th)))
+        return np.array(out)
+
+    for sset in (S, V):
+        ks = k_sync(sset)
+        E = sampling.within_envelope(m, sset, {"k_sync": 0.95})
+        full = np.arange(sset.n) if sset.subset is None else sset.subset
+        np.testing.assert_array_equal(E.subset, full[ks <= 0.95])
+        assert 0 < E.definition["n_outside_envelope"] == sset.n - E.n
+        assert E.definition["envelope"] == {"k_sync": 0.95}
+        assert np.all(ks[sset.unravel(np.arange(sset.n))[2] == 0] <= 0.92)
+    assert sampling.within_envelope(m, S, {}) is S
+
+
+def test_envelope_errors_name_the_key_and_the_expectation(tmp_path, capsys):
+    m = wb.load_model("milliroller")
+    S = sampling.scenario_grid(m, 2, [2, 2, 2], 0.0, [])
+    with pytest.raises(ParameterError, match="envelope key.*k_sync.*'nope'"):
+        sampling.within_envelope(m, S, {"nope": 1.0})
+    with pytest.raises(ParameterError, match="envelope.k_sync"):
+        sampling.within_envelope(m, S, {"k_sync": float("nan")})
+    with pytest.raises(ParameterError, match="keep some"):
+        sampling.within_envelope(m, S, {"k_sync": 0.0})
+    with pytest.raises(ParameterError, match="envelope"):
+        g.GainOptions(envelope={"k_sync": "high"})
+    lin = wb.load_model(LINEAR)  # a model without state extras
+    with pytest.raises(ParameterError, match="it has none"):
+        g.run(lin, g.GainOptions(envelope={"k_sync": 1.0}, grid=3, r_points=(4,)))
+    for flag in ("nope=1", "k_sync", "k_sync=inf"):
+        out = tmp_path / flag.replace("=", "_")
+        assert main(["gains", "--envelope", flag, "--grid", "2", "--out", str(out)]) == 2
+        assert "envelope" in capsys.readouterr().err
+        assert not out.exists()
+
+
 # --------------------------------------------------------------------------- the stage API
 def _gains_parser():
     parser = argparse.ArgumentParser()

@@ -234,7 +234,8 @@ def reference_rolling(th, x, u):
     (e_1, e_2) an orthonormal basis of the plane normal to B̂; the 5 x 5 system is solved
     with numpy, ω_B = B × Ḃ / |B|² from Magpylib's field of m_a and of Ω × m_a, and the slip
     s from the locked/slipping law of docs/model.md written directly (1 - sqrt(1 - 1/k²)
-    past step-out) with its smoothing. Returns v (2), ω (3), k.
+    past step-out) with its smoothing. Returns v (2), ω (3), k and k_sync (the torque
+    factor of full synchronism, s = 1).
     """
     R, eta = th["R"], th["eta"]
     N = np.array([0.0, 0.0, 1.0])
@@ -284,19 +285,22 @@ def reference_rolling(th, x, u):
     eps = th["eps_so"]
     d_pos = (d + math.sqrt(d * d + eps**2)) / 2         # smooth max(d, 0)
     v, om, T = solve(1 - math.sqrt(d_pos))
-    return v, om, np.linalg.norm(T) / (th["m_r"] * Bn)
+    return v, om, np.linalg.norm(T) / (th["m_r"] * Bn), k1
 
 
 def test_balances_solved_in_closed_form_equal_a_numerical_solve(model):
-    """f, the spin and k of the model (closed form) against the independent 5 x 5 solve."""
+    """f, the spin, k and k_sync of the model (closed form) against the independent 5 x 5
+    solve."""
     rng = np.random.default_rng(6)
     th = model.theta_dict()
     for i in range(30):
         x, u = rng.uniform(-0.025, 0.025, 2), random_input(rng)
         if i % 3 == 0:
             u[6] *= 10            # past step-out too (10-50 Hz)
-        v, om, k = reference_rolling(th, x, u)
+        v, om, k, k_sync = reference_rolling(th, x, u)
         np.testing.assert_allclose(speed(model, x, u), v, rtol=1e-6, atol=1e-12)
+        assert ev(model.extras["k_sync"], x, u, model.theta_nominal)[0] == pytest.approx(
+            k_sync, rel=1e-6)
         np.testing.assert_allclose(ev(model.extras["omega"], x, u, model.theta_nominal), om,
                                    rtol=1e-6, atol=1e-9 * np.linalg.norm(om))
         assert ev(model.extras["k"], x, u, model.theta_nominal)[0] == pytest.approx(k, rel=1e-6)
@@ -408,7 +412,7 @@ def test_lagging_dipole_gives_the_torque(model):
     thd = model.theta_dict()
     for _ in range(10):
         x, u = rng.uniform(-0.025, 0.025, 2), random_input(rng)
-        v, om, k = reference_rolling(thd, x, u)
+        v, om, k, _ = reference_rolling(thd, x, u)
         y_lag = ev(model.extras["y_lag"], x, u, th).reshape(-1, 3)
         p = np.array([*x, thd["z_r"]])
         B = mp.misc.Dipole(position=(0, 0, 0), moment=u[:3]).getB(p)

@@ -210,3 +210,27 @@ def test_failed_validation_scenarios_join_the_design_and_a_fresh_sample_checks_i
     assert not np.intersect1d(d.validation.scenarios.subset, d.added.scenarios.subset).size
     assert d.validation.scenarios.definition["seed"] != 0           # a fresh sample
     assert d.to_json()["added_check"]["n_scenarios"] == d.added.scenarios.n
+
+
+def test_default_design_at_80_uT_is_within_1p6x_of_the_ekf_on_the_square():
+    """Issue #13's 80 µT criterion on its harder path: the model's default design
+    (design.toml: whitened-jt, noise objective, the synchronous operating envelope) made
+    for 80 µT, on the square from I.C.2 (nominal plant, second-half steady state), against
+    the EKF on the same runs. Without the envelope the certified gain must also make the
+    plants that step out at the Δ vertices decay, and this ratio is 3.7 (docs/gains.md)."""
+    from workbench import simulation as sm
+
+    base = wb.load_model("milliroller")
+    m = base.with_noise(80e-6)
+    go = pipeline.load_config(None, base).gains
+    assert go.envelope == {"k_sync": 0.95}
+    d = g.run(m, go)
+    assert d.feasible and d.alpha >= go.min_alpha_per_s
+    assert d.design.scenarios.definition["n_outside_envelope"] > 0
+    to = tradeoff.TradeoffOptions(alphas_per_s=(go.min_alpha_per_s,), sigmas_T=(80e-6,),
+                                  scenarios=("square",))
+    ref: dict = {}
+    runs = tradeoff._runs(m, d.to_gain(), 80e-6, to, sm.SimulationOptions(), {}, ref,
+                          lambda *_: None, "default")
+    obs, ekf = runs["square"]["ss_mae_m"], ref["square"]["ekf"]["ss_mae_m"]
+    assert obs <= 1.6 * ekf, (obs, ekf)

@@ -48,7 +48,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -65,7 +65,13 @@ from .gainlaws import (
     cholesky_whitener,
     gain_function,
 )
-from .sampling import ScenarioSet, evaluate_scenarios, refined_scenarios, scenario_grid
+from .sampling import (
+    ScenarioSet,
+    evaluate_scenarios,
+    refined_scenarios,
+    scenario_grid,
+    within_envelope,
+)
 
 
 def _partials(model) -> tuple[ca.Function, ca.Function]:
@@ -216,6 +222,12 @@ class GainOptions:
         per sample (docs/gains.md eq. (N2)). 0: sensor noise only, the slowest gain
         allowed is the best; > 0: the bound has an optimum bandwidth (a Kalman filter's
         trade-off) and ``min_alpha_per_s`` is a floor. >= 0.
+    envelope : dict or None
+        Operating envelope ``{extra name: upper bound}``: only the scenarios whose plant
+        keeps every named scalar state extra of the model at or below its bound are
+        designed for and checked (:func:`workbench.sampling.within_envelope`; the reports
+        say how many fell outside). Milli-roller: ``{"k_sync": 0.95}``, every plant vertex
+        rolls synchronously with a 5 % torque margin to step-out. None: every scenario.
     validation_factor : int
         Validation set: the design grid refined K-fold in every coordinate, design (x, r)
         pairs removed (:func:`workbench.sampling.refined_scenarios`); 1: no validation.
@@ -242,6 +254,7 @@ class GainOptions:
     alpha_margin: float = 0.2
     sensing_rate_hz: float = 940.0
     velocity_std_m_s: float = 0.0
+    envelope: dict[str, float] | None = None
     validation_factor: int = 2
     validation_samples: int | None = 400_000
     seed: int = 0
@@ -278,6 +291,14 @@ class GainOptions:
                 "a positive finite rate in Hz")
         _number("velocity_std_m_s", self.velocity_std_m_s, lambda v: v >= 0,
                 "a velocity std >= 0 in m/s")
+        if self.envelope is not None:
+            env = self.envelope
+            if not isinstance(env, Mapping) or not all(
+                    isinstance(k, str) and not isinstance(v, bool) and isinstance(v, int | float)
+                    and math.isfinite(v) for k, v in env.items()):
+                raise ParameterError(received("envelope", env, "a table {extra name = finite "
+                                              "upper bound}, or None"))
+            object.__setattr__(self, "envelope", {k: float(v) for k, v in env.items()} or None)
         _integer("validation_factor", self.validation_factor, 1)
         if self.validation_samples is not None:
             _integer("validation_samples", self.validation_samples, 1)
@@ -970,6 +991,10 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         reason = (f"common Lyapunov certificate with decay rate {alpha:.4g} 1/s >= "
                   f"{min_alpha:g} 1/s on all {sum(c.scenarios.n for c in checks)} checked "
                   "scenarios; eq. (15) holds at every one")
+        env = scenarios.definition.get("envelope")
+        if env:
+            reason += (" (the scenarios inside the operating envelope "
+                       + ", ".join(f"{k} <= {v:g}" for k, v in env.items()) + ")")
         if objective == "noise":
             rms = math.sqrt(np.trace(noise_cov))
             reason += f"; steady-state noise error bound {1e3 * rms:.4g} (RMS, 1e-3 state units)"
@@ -1286,7 +1311,8 @@ def run(model, options: GainOptions | None = None, *, progress: bool = False) ->
     What ``workbench gains`` does, minus the files: the design set
     (:func:`workbench.sampling.scenario_grid` on ``options.grid``, or :func:`default_grid`),
     the validation set (:func:`workbench.sampling.refined_scenarios`, unless
-    ``validation_factor`` is 1), for ``diagonal`` on more than n_x outputs the outputs of
+    ``validation_factor`` is 1), both restricted to ``options.envelope``
+    (:func:`workbench.sampling.within_envelope`), for ``diagonal`` on more than n_x outputs the outputs of
     :func:`default_diagonal_outputs` (said in ``GainDesign.note``), then
     :func:`synthesize_gains`.
 
@@ -1311,11 +1337,13 @@ def run(model, options: GainOptions | None = None, *, progress: bool = False) ->
     grid = default_grid(model.n_x) if o.grid is None else o.grid
     vary = list(model.definition.uncertain) if o.vary is None else list(o.vary)
     r_points = None if o.r_points is None else list(o.r_points)
-    design_set = scenario_grid(model, grid, r_points, o.delta, vary)
+    envelope = o.envelope or {}
+    design_set = within_envelope(model, scenario_grid(model, grid, r_points, o.delta, vary),
+                                 envelope, progress)
     validation = None
     if o.validation_factor > 1:
-        validation = refined_scenarios(design_set, o.validation_factor, o.validation_samples,
-                                       o.seed)
+        validation = within_envelope(model, refined_scenarios(
+            design_set, o.validation_factor, o.validation_samples, o.seed), envelope, progress)
     note = None
     if o.structure == "diagonal" and model.n_y != model.n_x:
         outputs = default_diagonal_outputs(model, design_set)
@@ -1350,8 +1378,9 @@ def run(model, options: GainOptions | None = None, *, progress: bool = False) ->
             if extra is not None:
                 idx = np.union1d(extra.subset, idx)
             extra = replace(vs, subset=np.unique(idx))
-            validation = refined_scenarios(design_set, o.validation_factor,
-                                           o.validation_samples, o.seed + attempt + 1)
+            validation = within_envelope(model, refined_scenarios(
+                design_set, o.validation_factor, o.validation_samples, o.seed + attempt + 1),
+                envelope, progress)
             validation = replace(validation, subset=np.setdiff1d(validation.subset,
                                                                  extra.subset))
             retry = (f"noise design: the validation set certified {design.alpha:.4g} < "

@@ -32,6 +32,8 @@ def _describe(tp) -> str:
         return "one of " + ", ".join(repr(a) for a in args)
     if origin in (tuple, list) and args:
         return f"a list (each {_describe(args[0])})"
+    if origin is dict and len(args) == 2:
+        return f"a table (each value {_describe(args[1])})"
     if origin in (typing.Union, types.UnionType):
         return " or ".join(_describe(a) for a in args if a is not type(None))
     return getattr(tp, "__name__", str(tp))
@@ -76,6 +78,12 @@ def _coerce(tp, value):
         inner = args[0] if args else typing.Any
         items = [v if inner is typing.Any else _coerce(inner, v) for v in value]
         return tuple(items) if origin is tuple else items
+    if origin is dict:
+        if not isinstance(value, Mapping):
+            raise ValueError
+        kt, vt = args if len(args) == 2 else (typing.Any, typing.Any)
+        return {(k if kt is typing.Any else _coerce(kt, k)):
+                (v if vt is typing.Any else _coerce(vt, v)) for k, v in value.items()}
     return value
 
 

@@ -489,6 +489,82 @@ def refined_scenarios(design: ScenarioSet, factor: int = 2, samples: int | None 
                        axes, definition, subset=flat)
 
 
+def check_envelope(model, bounds: Mapping[str, float]) -> dict[str, float]:
+    """Validate an operating envelope ``{extra name: upper bound}`` against a model.
+
+    Each name must be a scalar state extra of the model (``ExtraSpec(state=True)``, a
+    function of (x, u, θ) with one output), each bound a finite number. Returns the
+    envelope as a plain dict.
+
+    Raises
+    ------
+    ParameterError
+        Naming the offending key or value and what was expected.
+    """
+    if not isinstance(bounds, Mapping):
+        raise ParameterError(received("envelope", bounds,
+                                      "a table {extra name = upper bound}"))
+    usable = sorted(k for k, f in model.extras.items() if not k.startswith("_")
+                    and f.n_in() == 3 and f.numel_out(0) == 1)
+    out = {}
+    for name, v in bounds.items():
+        if name not in usable:
+            raise ParameterError(received(
+                "envelope key", name, "a scalar state extra of model "
+                f"{model.name!r}: " + (", ".join(usable) or "it has none")))
+        if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
+            raise ParameterError(received(f"envelope.{name}", v, "a finite upper bound"))
+        out[str(name)] = float(v)
+    return out
+
+
+def within_envelope(model, scenarios: ScenarioSet, bounds: Mapping[str, float],
+                    progress: bool = False) -> ScenarioSet:
+    """The scenarios inside an operating envelope: each extra ≤ its bound at the plant.
+
+    ``bounds`` maps scalar state extras of the model to upper bounds
+    (:func:`check_envelope`); each is evaluated at the plant of every scenario, (x,
+    u_k = U(x, r, θ_k), θ_k), and the scenarios where any exceeds its bound are dropped.
+    For the milli-roller ``{"k_sync": 0.95}`` keeps the scenarios whose plant (every
+    modelling-error vertex) rolls synchronously with a 5 % torque margin to step-out
+    (docs/gains.md, "Operating envelope"). An empty ``bounds`` returns ``scenarios``.
+
+    The result is a subset of the same product (``subset``); its ``definition`` records
+    the envelope and how many scenarios it dropped (``n_outside_envelope``).
+
+    Raises
+    ------
+    ParameterError
+        For an envelope that does not fit the model (:func:`check_envelope`), or one that
+        leaves no scenario.
+    """
+    env = check_envelope(model, bounds)
+    if not env:
+        return scenarios
+    fns = [model.extras[k] for k in env]
+    x, r, th = ca.SX.sym("x", model.n_x), ca.SX.sym("r", model.U.size1_in(1)), \
+        ca.SX.sym("theta_k", model.n_theta)
+    u = model.U(x, r, th)
+    th0 = ca.SX.sym("theta", model.n_theta)
+    fn = ca.Function("envelope", [x, r, th, th0],
+                     [ca.vertcat(*[f(x, u, th) - b for f, b in zip(fns, env.values(),
+                                                                     strict=True)])])
+    (excess,) = evaluate_scenarios(fn, scenarios, progress=progress, desc="envelope")
+    inside = np.all(excess[:, :, 0] <= 0, axis=1)
+    if not inside.any():
+        raise ParameterError(received(
+            "envelope", env, f"bounds that keep some of the {scenarios.n} scenarios (none "
+            "lies inside)"))
+    index = np.flatnonzero(inside)
+    subset = index if scenarios.subset is None else scenarios.subset[index]
+    definition = {**scenarios.definition, "envelope": env,
+                  "n_outside_envelope": int(scenarios.n - len(index)),
+                  "n_scenarios": int(len(index))}
+    return ScenarioSet(scenarios.positions, scenarios.r, scenarios.thetas,
+                       scenarios.vertex_labels, scenarios.theta_nominal, scenarios.axes,
+                       definition, subset=subset)
+
+
 # --------------------------------------------------------------------------- bulk evaluation
 def evaluate_scenarios(fn: ca.Function, scenarios: ScenarioSet, index: np.ndarray | None = None,
               progress: bool = False, desc: str = "") -> list[np.ndarray]:

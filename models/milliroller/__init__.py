@@ -174,6 +174,7 @@ def equations(ops, x, u, th, structure):
     _, _, T_sync = rolling(1)
     a = ops.dot(T_sync, T_sync) + (1e-6 * th["m_r"] * B_norm) ** 2
     b = (th["m_r"] * B_norm) ** 2
+    k_sync = d("k_sync", ops.sqrt(a / b), "(8)", "torque factor of full synchronism, > 1 past step-out")
     eps = th["eps_so"]
     d_pos = eps**2 * a / (2 * (ops.sqrt((a - b) ** 2 + eps**2 * a**2) + b - a))
     slip = d("s", 1 - ops.sqrt(d_pos), "(8)", "slip factor: 1 synchronous, < 1 past step-out")
@@ -208,6 +209,7 @@ def equations(ops, x, u, th, structure):
         "y_lag": ops.stack(y_lag),
         "omega": omega,
         "k": k,
+        "k_sync": k_sync,
         "b_act": ops.stack(b_act),
         "sensor_positions": ops.stack(p_s),
     }
@@ -278,6 +280,9 @@ def definition() -> ModelDefinition:
                           "actuator field at every sensor (the pre-calculated map, eq. (1))"),
                 ExtraSpec("omega", "omega", "rad/s", "roller angular velocity", state=True),
                 ExtraSpec("k", "k", "1", "torque factor |T_m|/(m_r|B|), 1 at step-out",
+                          state=True),
+                ExtraSpec("k_sync", "k_sync", "1", "torque factor of full synchronism "
+                          "|T_m(s = 1)|/(m_r|B|): the roller steps out where it exceeds 1",
                           state=True),
                 ExtraSpec("y_lag", "y", "T", "the outputs with the roller's dipole lagging "
                           "B by the angle its torque implies (sin psi = k): a plant-side "

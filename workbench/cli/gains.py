@@ -83,16 +83,37 @@ def options_from_args(args, base: GainOptions | None = None) -> GainOptions:
         r_points=None if r_points is None else tuple(r_points), delta=args.delta,
         vary=None if vary is None else tuple(vary), gain_bound_m_s=args.gain_bound / MM,
         min_alpha_per_s=args.min_alpha, velocity_std_m_s=args.velocity_std / MM,
-        validation_factor=args.validation_factor,
+        envelope=_envelope(args.envelope), validation_factor=args.validation_factor,
         validation_samples=args.validation_samples or None, seed=args.seed)
     if base is None:
         return GainOptions(**flags)
     raw = dict(structure=args.structure, objective=args.objective, grid=args.grid,
                r_points=args.r_points, delta=args.delta, vary=args.vary,
                gain_bound_m_s=args.gain_bound, min_alpha_per_s=args.min_alpha,
-               velocity_std_m_s=args.velocity_std, validation_factor=args.validation_factor,
+               velocity_std_m_s=args.velocity_std, envelope=args.envelope,
+               validation_factor=args.validation_factor,
                validation_samples=args.validation_samples, seed=args.seed)
     return dataclasses.replace(base, **{k: v for k, v in flags.items() if _given(raw[k])})
+
+
+def _envelope(text):
+    """``--envelope NAME=MAX,...`` as a dict ('' for none: every scenario; None when the flag
+    is not given)."""
+    if text is None or not text.strip():
+        return None
+    from ..errors import ParameterError, received
+    out = {}
+    for item in text.split(","):
+        name, _, value = item.partition("=")
+        try:
+            v = float(value)
+        except ValueError:
+            v = float("nan")
+        if not name.strip() or not math.isfinite(v):
+            raise ParameterError(received("--envelope", item, "NAME=MAX with a model extra "
+                                          "and a finite upper bound (e.g. k_sync=0.95)"))
+        out[name.strip()] = v
+    return out
 
 
 def _tradeoff_options(text):
@@ -230,6 +251,12 @@ def add_command(sub) -> None:
                         "bound has an optimum bandwidth that falls as the sensor noise rises "
                         "(0: sensor noise only, the slowest certified gain is the best) "
                         "(default: %(default)s)")
+    p.add_argument("--envelope", default=None, metavar="NAME=MAX,...",
+                   help="operating envelope: design for and check only the scenarios whose "
+                        "plant keeps each named scalar extra of the model at or below MAX "
+                        "(milli-roller: k_sync=0.95, every modelling-error vertex rolls "
+                        "synchronously with a 5 %% torque margin to step-out); '' for every "
+                        "scenario (default: the model's design.toml, else none)")
     p.add_argument("--validation-factor", type=int,
                    default=_default(DEFAULTS.validation_factor),
                    metavar="K",

@@ -96,6 +96,10 @@ def stage_sentence(stage, result) -> str:
         sc = d.design.scenarios.definition
         err = (f"a ±{sc['delta'] * 100:g} % error on {', '.join(sc['vary'])}"
                if sc.get("vary") and sc.get("delta") else "the nominal parameters")
+        if sc.get("envelope"):
+            err += (" inside the operating envelope "
+                    + ", ".join(f"{k} ≤ {v:g}" for k, v in sc["envelope"].items())
+                    + f" ({sc['n_outside_envelope']} scenarios outside it are not certified)")
         if not d.feasible:
             return (f"Gains: no {d.structure} gain is certified under {err}: {d.reason}.")
         rate = certified_rate_map(d, d.design) if len(d.design.scenarios.axes) == 2 else None

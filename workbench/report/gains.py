@@ -243,6 +243,11 @@ def gain_report(design: GainDesign, vector: str = "png") -> str:
         ("r points over a full turn (" + ", ".join(r_names) + ")", sc["r_points"]),
         ("modelling error Δ on " + ", ".join(sc["vary"]), sc["delta"]),
         ("parameter vertices", f"{len(sc['vertices'])}: " + "; ".join(sc["vertices"])),
+        ("operating envelope (each scenario's plant)",
+         "every scenario" if not sc.get("envelope") else
+         ", ".join(f"{k} ≤ {v:g}" for k, v in sc["envelope"].items())
+         + f": {sc['n_outside_envelope']} design scenarios outside it, neither designed for "
+           "nor certified"),
         ("design scenarios", sc["n_scenarios"]),
         ("validation scenarios (never seen by the solver)",
          "none" if val is None else
