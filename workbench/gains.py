@@ -1312,8 +1312,8 @@ def run(model, options: GainOptions | None = None, *, progress: bool = False) ->
     (:func:`workbench.sampling.scenario_grid` on ``options.grid``, or :func:`default_grid`),
     the validation set (:func:`workbench.sampling.refined_scenarios`, unless
     ``validation_factor`` is 1), both restricted to ``options.envelope``
-    (:func:`workbench.sampling.within_envelope`), for ``diagonal`` on more than n_x outputs the outputs of
-    :func:`default_diagonal_outputs` (said in ``GainDesign.note``), then
+    (:func:`workbench.sampling.within_envelope`), for ``diagonal`` on more than n_x outputs
+    the outputs of :func:`default_diagonal_outputs` (said in ``GainDesign.note``), then
     :func:`synthesize_gains`.
 
     Parameters

@@ -174,7 +174,8 @@ def equations(ops, x, u, th, structure):
     _, _, T_sync = rolling(1)
     a = ops.dot(T_sync, T_sync) + (1e-6 * th["m_r"] * B_norm) ** 2
     b = (th["m_r"] * B_norm) ** 2
-    k_sync = d("k_sync", ops.sqrt(a / b), "(8)", "torque factor of full synchronism, > 1 past step-out")
+    k_sync = d("k_sync", ops.sqrt(a / b), "(8)",
+               "torque factor of full synchronism, > 1 past step-out")
     eps = th["eps_so"]
     d_pos = eps**2 * a / (2 * (ops.sqrt((a - b) ** 2 + eps**2 * a**2) + b - a))
     slip = d("s", 1 - ops.sqrt(d_pos), "(8)", "slip factor: 1 synchronous, < 1 past step-out")
