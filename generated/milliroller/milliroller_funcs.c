@@ -1576,7 +1576,7 @@ static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a00=arg[0]? arg[0][0] : 0;
   a01=arg[1]? arg[1][2] : 0;
   a02=arg[2]? arg[2][0] : 0;
-  a03=2.0003431152218850e-04;
+  a03=1.6245797938340445e-04;
   a04=arg[4]? arg[4][0] : 0;
   a05=arg[4]? arg[4][2] : 0;
   a06=sqrt(a05);
@@ -1590,7 +1590,7 @@ static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a03=(a03<=a06);
   a07=arg[0]? arg[0][1] : 0;
   a08=arg[2]? arg[2][1] : 0;
-  a09=3.2886564316109449e-04;
+  a09=2.5475126775752785e-04;
   a10=arg[4]? arg[4][1] : 0;
   a11=arg[4]? arg[4][4] : 0;
   a12=arg[4]? arg[4][3] : 0;
