@@ -88,7 +88,9 @@ def test_certified_gain_decays_at_least_at_alpha(model, gain_dir):
     """Near convergence log|e| falls at least as fast as the certified rate alpha."""
     sel, gain = gl.load_gain(model, gain_dir)
     assert gain.kind == "design" and gain.alpha is not None and gain.alpha > 0
-    ref = refs.make_reference(sel, "circle", IC2, duration=6.0)
+    # long enough for the slow noise design of design.toml (certified ~0.14 1/s: about 1 1/s
+    # simulated: 0.1 mm at 4.4 s, 0.1 um at 12.3 s from I.C.2)
+    ref = refs.make_reference(sel, "circle", IC2, duration=20.0)
     r = _run(sel, ref, gain, estimators=["observer"], sensors=sim.SensorModel(noise_std=0.0))
     e = np.linalg.norm(r.estimates["observer"][0] - r.plant.x, axis=1)
     t = r.plant.t
