@@ -251,6 +251,25 @@ class CertifiedRegion:
     sensing_period_s: float | None = None
     timing_s: float = 0.0
 
+    def problem(self) -> str | None:
+        """None when the region holds an error; else one line saying that it is empty
+        and where the smallest shell failed (the gain is then certified for no error the
+        sampled observer will meet, however small)."""
+        if self.level > 0:
+            return None
+        f = self.first_failure or {}
+        where = ""
+        if f:
+            x = ", ".join(f"{1e3 * v:.3g}" for v in f["x_m"])
+            where = (f": at x = ({x}) mm, r = ({', '.join(f'{v:.3g}' for v in f['r'])}), "
+                     f"{f['vertex']}, an error of {1e3 * float(np.linalg.norm(f['error_m'])):.3g}"
+                     f" mm gives dV/dt / V = {f['vdot_over_v_per_s']:.3g} 1/s")
+        sampled = (f" for the update sampled every {1e3 * self.sensing_period_s:.3g} ms"
+                   if self.sensing_period_s else "")
+        return (f"the certified region of attraction is empty{sampled}: even the smallest "
+                f"shell ({1e3 * float(self.shells_m[0]):.3g} mm) does not decay by "
+                f"{self.margin_per_s:.3g} 1/s{where}")
+
     def boundary(self, n: int = 64) -> np.ndarray:
         """n points of the boundary eᵀPe = c in the plane of the first two states
         (other states zero), shape (n, 2), m."""
@@ -391,8 +410,9 @@ def certified_region(model, design: GainDesign, options: CertificateOptions | No
     shells = rho_max * np.geomspace(1 / 30, 1, o.shells)
     Ts = None
     if o.discrete:
-        Ts = 1.0 / (model.sensor.sensing_rate_hz if o.sensing_rate_hz is None
-                    else o.sensing_rate_hz)
+        # the period the design was certified for (S1), else the model's
+        Ts = (1.0 / o.sensing_rate_hz if o.sensing_rate_hz is not None
+              else design.sensing_period_s or 1.0 / model.sensor.sensing_rate_hz)
     fn = _rate_ratio(model, design.gain_function, P, o.schedule, Ts)
     nd = dirs.shape[1]
 

@@ -14,7 +14,17 @@ if, for all k,
     A_cl,kᵀ P + P A_cl,k + 2 α P ≺ 0,   P ≻ 0,                              (LMI)
 
 then e(t) decays at least as exp(−α t) in the V-norm along *any* switching between
-the scenarios (a time-varying error, not only a frozen one). The gain structures:
+the scenarios (a time-varying error, not only a frozen one). The observer that runs is
+sampled: its update over one sensing period T_s maps the error by F_k = I + T_s A_cl,k
+(forward Euler; the RK4 polynomial for ``integrator="rk4"``), and what certifies it is
+
+    ‖P^½ F_k P^(-½)‖₂ ≤ e^(−α T_s)   at every scenario k                      (S1)
+
+(V falls by e^(−2αT_s) per period along any switching). The check computes (S1) with
+the update's own map; the synthesis adds its Euler form, an LMI (docs/gains.md eq. (S2),
+:func:`workbench.lmi.sampled_constraints`), at the scenarios where the continuous
+certificate does not imply it. The certified rate of a scenario is the smaller of the
+two. The gain structures:
 
 ``diagonal``      L = diag(l) on n_x selected outputs (the paper's L = diag(l1, l2)).
 ``diagonal-jt``   L(x̄, ū, θ̄) = Λ · J_h(x̄, ū, θ̄)ᵀ · Σ⁻¹, Λ = diag(l), J_h = ∂h/∂x, Σ the
@@ -143,6 +153,10 @@ ADD_FROM_VALIDATION = 4096
 #: The design objectives (see :class:`GainOptions`).
 OBJECTIVES: tuple[str, ...] = ("rate", "noise")
 
+#: The observer updates a design can be certified for (the generated step's integrators,
+#: :class:`workbench.codegen.CodegenOptions`).
+INTEGRATORS: tuple[str, ...] = ("euler", "rk4")
+
 #: Positions of the default design grid, whatever the number of states (11 per axis in 2D).
 DEFAULT_POSITIONS = 121
 
@@ -212,9 +226,14 @@ class GainOptions:
         ``noise``: the design scenarios are asked for (1 + margin)·``min_alpha_per_s``, so
         that the rate the validation set certifies (between the design headings and
         phases the local rate is lower) still reaches ``min_alpha_per_s``; >= 0.
-    sensing_rate_hz : float
-        Rate of the observer's measurement updates, Hz (the noise of each sample enters
-        as T_s·L·n, T_s = 1 / rate; the simulation's default sensing rate).
+    sensing_rate_hz : float or None
+        Rate of the observer's measurement updates, Hz: the sampled certificate (S1)
+        holds for the update at T_s = 1 / rate, and the noise of each sample enters as
+        T_s·L·n. None: the model's sensing rate (``model.sensor.sensing_rate_hz``, the
+        simulation's and the generated loop's).
+    integrator : {"euler", "rk4"}
+        The update the observer runs (the generated step's ``integrator``): its one-step
+        error map is what (S1) checks.
     velocity_std_m_s : float
         ``noise``: std of the velocity f does not model, state unit / s (m/s), white per
         sample as the EKF's process noise (its ``ekf_velocity_std``): each sample moves
@@ -252,7 +271,8 @@ class GainOptions:
     gain_bound_m_s: float = 0.02
     min_alpha_per_s: float = 0.01
     alpha_margin: float = 0.2
-    sensing_rate_hz: float = 940.0
+    sensing_rate_hz: float | None = None
+    integrator: Literal["euler", "rk4"] = "euler"
     velocity_std_m_s: float = 0.0
     envelope: dict[str, float] | None = None
     validation_factor: int = 2
@@ -287,8 +307,12 @@ class GainOptions:
                 "a positive finite rate in 1/s")
         _number("alpha_margin", self.alpha_margin, lambda v: v >= 0,
                 "a relative margin >= 0")
-        _number("sensing_rate_hz", self.sensing_rate_hz, lambda v: v > 0,
-                "a positive finite rate in Hz")
+        if self.sensing_rate_hz is not None:
+            _number("sensing_rate_hz", self.sensing_rate_hz, lambda v: v > 0,
+                    "a positive finite rate in Hz, or None (the model's)")
+        if self.integrator not in INTEGRATORS:
+            raise ParameterError(received("integrator", self.integrator,
+                                          "one of " + ", ".join(INTEGRATORS)))
         _number("velocity_std_m_s", self.velocity_std_m_s, lambda v: v >= 0,
                 "a velocity std >= 0 in m/s")
         if self.envelope is not None:
@@ -323,8 +347,10 @@ class ScenarioCheck:
     max_re : ndarray, shape (N,)
         max Re λ(A_cl,k) of eq. (15), 1/s.
     alpha_local : ndarray, shape (N,)
-        Largest α with A_cl,kᵀP + P A_cl,k + 2αP ⪯ 0, 1/s (the decay rate of
-        V = eᵀPe the scenario guarantees); the LMI margin is ``alpha_local − alpha``.
+        The decay rate of V = eᵀPe the scenario guarantees, 1/s: the largest α with
+        A_cl,kᵀP + P A_cl,k + 2αP ⪯ 0 (``alpha_continuous``) or, when the check was
+        sampled, the smaller of that and the sampled rate −ln ‖P^½ F_k P^(-½)‖₂ / T_s of
+        the update that runs (S1); the margin is ``alpha_local − alpha``.
     sigma_min : ndarray, shape (N,)
         Smallest singular value of Σ^(-1/2) ∂h/∂x at the plant, noise std per state unit
         (0: the selected outputs do not see some direction, eq. (15) cannot hold).
@@ -340,6 +366,16 @@ class ScenarioCheck:
     sensor_noise_factor : ndarray, shape (N,), or None
         The same for the sensor noise alone; None when equal to ``noise_factor`` (no
         unmodelled motion) or not checked.
+    alpha_continuous : ndarray, shape (N,), or None
+        The continuous-time rate alone, 1/s; None when the check was not sampled (then
+        ``alpha_local`` is it).
+    alpha_sampled : ndarray, shape (N,), or None
+        The sampled rate of (S1) alone, 1/s (negative where the update expands V).
+    spectral_radius : ndarray, shape (N,), or None
+        ρ(F_k) of the one-step error map (≥ 1: the sampled observer diverges locally
+        there, whatever P).
+    sampling : dict or None
+        ``{"sensing_period_s", "integrator"}`` of the sampled check.
     """
 
     scenarios: ScenarioSet
@@ -349,6 +385,10 @@ class ScenarioCheck:
     injection: np.ndarray
     noise_factor: np.ndarray | None = None
     sensor_noise_factor: np.ndarray | None = None
+    alpha_continuous: np.ndarray | None = None
+    alpha_sampled: np.ndarray | None = None
+    spectral_radius: np.ndarray | None = None
+    sampling: dict | None = None
 
     @property
     def worst_eig(self) -> int:
@@ -359,9 +399,20 @@ class ScenarioCheck:
         return int(np.argmin(self.alpha_local))
 
     def violations(self, min_alpha: float) -> np.ndarray:
-        """Flat indices where (15) fails or the decay rate falls below ``min_alpha``."""
+        """Flat indices where (15) fails, the sampled update does not contract, or the
+        decay rate falls below ``min_alpha``."""
         bad = (self.max_re >= 0) | (self.alpha_local < min_alpha) | ~np.isfinite(self.alpha_local)
+        if self.spectral_radius is not None:
+            bad |= self.spectral_radius >= 1
         return np.flatnonzero(bad)
+
+    def sampled_binding(self, min_alpha: float) -> np.ndarray:
+        """Flat indices where the continuous certificate holds (rate >= ``min_alpha``) but
+        the sampled update's does not: the sensing period is what fails there."""
+        if self.alpha_sampled is None:
+            return np.zeros(0, int)
+        return np.flatnonzero((self.alpha_continuous >= min_alpha)
+                              & ~(self.alpha_sampled >= min_alpha))
 
     def position_map(self, values: np.ndarray, worst: Literal["max", "min"]) -> np.ndarray:
         """Reduce a per-scenario array over r and vertices: shape (n_p,), NaN where a
@@ -390,6 +441,14 @@ class ScenarioCheck:
             "n_eq15_violations": int(np.sum(self.max_re >= 0)),
             "n_wrong_sign_injection": int(np.sum((self.injection < 0).any(axis=1))),
             "n_unobservable": int(np.sum(self.sigma_min <= 1e-9 * max(self.sigma_min.max(), 1))),
+            **({} if self.alpha_sampled is None else {
+                **self.sampling,
+                "min_alpha_continuous": float(self.alpha_continuous.min()),
+                "min_alpha_sampled": float(self.alpha_sampled.min()),
+                "min_alpha_sampled_at": s.describe(int(np.argmin(self.alpha_sampled))),
+                "max_spectral_radius": float(self.spectral_radius.max()),
+                "n_sampled_unstable": int(np.sum(self.spectral_radius >= 1)),
+                "n_sampled_binding": int(len(self.sampled_binding(min_alpha)))}),
             **({} if self.noise_factor is None else {
                 "max_noise_factor": float(self.noise_factor.max()),
                 "max_noise_factor_at": s.describe(int(np.argmax(self.noise_factor)))}),
@@ -447,7 +506,9 @@ class GainDesign:
         How the outputs were chosen, when :func:`run` chose them.
     objective : {"rate", "noise"}
     sensing_period_s : float or None
-        T_s of the noise bound, s.
+        T_s of the sampled certificate (S1) and of the noise bound, s.
+    integrator : str
+        The update the sampled certificate holds for (``"euler"`` or ``"rk4"``).
     noise_cov : ndarray, shape (n_x, n_x), or None
         Certified bound X on the steady-state covariance of the estimation error from the
         sensor noise and the unmodelled motion ``velocity_std``, SI state units² (E[e eᵀ]
@@ -496,6 +557,7 @@ class GainDesign:
     note: str | None = None
     objective: str = "rate"
     sensing_period_s: float | None = None
+    integrator: str = "euler"
     noise_cov: np.ndarray | None = None
     sensor_noise_cov: np.ndarray | None = None
     velocity_std: float = 0.0
@@ -566,6 +628,11 @@ class GainDesign:
             "injected_noise_std": self.injected_noise_std.tolist(),
             "min_alpha": self.min_alpha,
             "objective": self.objective,
+            "sampled_update": {
+                "sensing_period_s": self.sensing_period_s, "integrator": self.integrator,
+                "meaning": "alpha holds for the observer's update over one sensing period: "
+                           "V(e+) <= exp(-2 alpha Ts) V(e) with e+ = F e, F the one-step "
+                           "error map of the integrator (docs/gains.md eq. (S1))"},
             "noise_bound": None if self.noise_cov is None else {
                 "covariance": self.noise_cov.tolist(),
                 "covariance_unit": "state unit^2",
@@ -736,7 +803,8 @@ def synthesize_gains(model, scenarios: ScenarioSet,
                      p_max: float = 1e3, seed: int = 0,
                      lmi_form: Literal["vectorised", "per-scenario"] = "vectorised",
                      objective: Literal["rate", "noise"] = GainOptions.objective,
-                     sensing_period: float = 1.0 / GainOptions.sensing_rate_hz,
+                     sensing_period: float | None = None,
+                     integrator: Literal["euler", "rk4"] = GainOptions.integrator,
                      alpha_margin: float = GainOptions.alpha_margin,
                      velocity_std: float = GainOptions.velocity_std_m_s,
                      extra: ScenarioSet | None = None,
@@ -785,9 +853,13 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         decay rate ``min_alpha`` at every scenario (``gain_bound`` unused; one convex
         solve per cutting-plane round, docs/gains.md eqs. (N1)–(N7)). Both report the
         certified noise bound (``GainDesign.noise_cov``).
-    sensing_period : float
-        T_s of the observer's measurement updates, s (the noise of a sample enters as
-        T_s·L·n).
+    sensing_period : float or None
+        T_s of the observer's measurement updates, s: the sampled certificate (S1) holds
+        for the update at this period, and the noise of a sample enters as T_s·L·n.
+        None: the model's (1 / ``model.sensor.sensing_rate_hz``).
+    integrator : {"euler", "rk4"}
+        The update the observer runs (its one-step error map is checked; the synthesis
+        imposes the Euler form (S2), which the RK4 map then satisfies too, docs/gains.md).
     alpha_margin : float
         ``noise``: the design scenarios must reach (1 + alpha_margin)·``min_alpha``.
     velocity_std : float
@@ -819,6 +891,11 @@ def synthesize_gains(model, scenarios: ScenarioSet,
                                           + (" > 1" if key == "p_max" else "")))
     if objective not in OBJECTIVES:
         raise ParameterError(received("objective", objective, "one of " + ", ".join(OBJECTIVES)))
+    if integrator not in INTEGRATORS:
+        raise ParameterError(received("integrator", integrator,
+                                      "one of " + ", ".join(INTEGRATORS)))
+    if sensing_period is None:
+        sensing_period = 1.0 / model.sensor.sensing_rate_hz
     if isinstance(sensing_period, bool) or not isinstance(sensing_period, int | float) \
             or not (math.isfinite(sensing_period) and sensing_period > 0):
         raise ParameterError(received("sensing_period", sensing_period, "a period > 0 in s"))
@@ -897,16 +974,19 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     lo, hi = min_alpha * t_scale, 4.0 * max(min_alpha * t_scale, 1.0)
     best = None
     t_lmi = time.perf_counter()
+    Ts_s = sensing_period / t_scale
+    sampled_set = np.zeros(0, int)  # scenarios that carry the sampled certificate (S2)
     if objective == "noise":
         best, rounds, converged = _noise_rounds(
             As, Gs, Gam_s if structure in JT_STRUCTURES else None, structure, active,
-            (1 + alpha_margin) * min_alpha * t_scale, sensing_period / t_scale, solvers, log,
+            (1 + alpha_margin) * min_alpha * t_scale, Ts_s, integrator, solvers, log,
             max_rounds, max_add, t_scale * velocity_std / xs)
     for rnd in range(0 if objective == "noise" else max_rounds):
         # full: Y = P L_s / b (G scaled by b), so the Schur block is [[P, Y], [Yᵀ, I]]
-        Gk = Gs[active] * (fbound if structure == "full" else 1.0)
-        problem = lmi.build_lmi(As[active], Gk, structure, ybound, p_max,
-                                individual=lmi_form == "per-scenario")
+        b = fbound if structure == "full" else 1.0
+        problem = lmi.build_lmi(As[active], Gs[active] * b, structure, ybound, p_max,
+                                individual=lmi_form == "per-scenario",
+                                sampled=(As[sampled_set], Gs[sampled_set] * b, Ts_s))
         best = lmi.bisect_alpha(problem, lo, hi, solvers, log, t_tol)
         if best is None or best[1] is None:
             statuses = sorted({e["status"] for e in log[-5:]})
@@ -916,16 +996,21 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         P_s, Lam_s = lmi.unpack(z, structure, n, Gs.shape[1], fbound)
         Acl = As - _apply(Lam_s, Gs, structure)
         al = _local_alpha(Acl, P_s)
+        als = sampled_alpha(sampled_map(Acl, Ts_s, integrator), P_s, Ts_s)
         tol = 1e-6 + 1e-4 * abs(a_s)
         bad = np.flatnonzero(al < a_s - tol)
         bad = bad[~np.isin(bad, active)]
-        rounds.append({"round": rnd, "n_active": int(len(active)), "alpha_scaled": float(a_s),
-                       "status": status, "n_violated": int(len(bad)),
-                       "min_alpha_local_scaled": float(al.min())})
-        if len(bad) == 0:
+        bad_s = np.flatnonzero(~(als >= a_s - tol))
+        bad_s = bad_s[~np.isin(bad_s, sampled_set)]
+        rounds.append({"round": rnd, "n_active": int(len(active)),
+                       "n_sampled": int(len(sampled_set)), "alpha_scaled": float(a_s),
+                       "status": status, "n_violated": int(len(bad) + len(bad_s)),
+                       "min_alpha_local_scaled": float(al.min()),
+                       "min_alpha_sampled_scaled": float(als.min())})
+        if len(bad) + len(bad_s) == 0:
             break
-        add = bad[np.argsort(al[bad])[:max_add]]
-        active = np.concatenate([active, add])
+        active = np.concatenate([active, bad[np.argsort(al[bad])[:max_add]]])
+        sampled_set = np.concatenate([sampled_set, bad_s[np.argsort(als[bad_s])[:max_add]]])
         hi = a_s + tol  # adding constraints can only lower α*
         lo = min(lo, a_s - max(abs(a_s), 1.0))
     timings["lmi"] = time.perf_counter() - t_lmi
@@ -952,24 +1037,25 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     # -- independent check with the gain function itself
     t_chk = time.perf_counter()
     noise = (X, sensing_period, velocity_std)
+    sampling = (sensing_period, integrator)
     # the design set: A_cl, ... from the design's own Jacobians (L C = diag(Λ) G, L Σ Lᵀ =
     # diag(Λ) Γ diag(Λ) for the *-jt gains, L = diag(l) for diagonal), not evaluated again;
     # full: evaluated with L (L C sums n_y products, another order cancels differently)
     reused = None if structure == "full" else \
         _reused_check_data(structure, gain, A, G, Gam, Gram, sig)
-    design = check_design(model, Lfun, P, scenarios, noise=noise, progress=progress,
-                          desc="design check",
+    design = check_design(model, Lfun, P, scenarios, noise=noise, sampling=sampling,
+                          progress=progress, desc="design check",
                           data=None if reused is None else tuple(a[:n_design] for a in reused))
     added = None
     if N > n_design:
-        added = check_design(model, Lfun, P, extra, noise=noise, progress=progress,
-                             desc="added check",
+        added = check_design(model, Lfun, P, extra, noise=noise, sampling=sampling,
+                             progress=progress, desc="added check",
                              data=None if reused is None else tuple(a[n_design:]
                                                                     for a in reused))
     val = None
     if validation is not None:
-        val = check_design(model, Lfun, P, validation, noise=noise, progress=progress,
-                           desc="validation check")
+        val = check_design(model, Lfun, P, validation, noise=noise, sampling=sampling,
+                           progress=progress, desc="validation check")
     timings["checks"] = time.perf_counter() - t_chk
     checks = [design] + [c for c in (val, added) if c is not None]
     alpha = float(min(c.alpha_local.min() for c in checks))
@@ -990,7 +1076,8 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         verdict = "feasible"
         reason = (f"common Lyapunov certificate with decay rate {alpha:.4g} 1/s >= "
                   f"{min_alpha:g} 1/s on all {sum(c.scenarios.n for c in checks)} checked "
-                  "scenarios; eq. (15) holds at every one")
+                  f"scenarios, for the {integrator} update sampled every "
+                  f"{1e3 * sensing_period:.3g} ms (eq. (S1)); eq. (15) holds at every one")
         env = scenarios.definition.get("envelope")
         if env:
             reason += (" (the scenarios inside the operating envelope "
@@ -1000,16 +1087,10 @@ def synthesize_gains(model, scenarios: ScenarioSet,
             reason += f"; steady-state noise error bound {1e3 * rms:.4g} (RMS, 1e-3 state units)"
     else:
         verdict = "infeasible"
+        n_inf = 0 if noise_ok else sum(int(np.sum(~np.isfinite(c.noise_factor)))
+                                       for c in checks)
         reason = _infeasible_reason(checks, min_alpha, alpha, a_s / t_scale, status, converged,
-                                    structure, gain_bound)
-        if not noise_ok:
-            n_inf = sum(int(np.sum(~np.isfinite(c.noise_factor))) for c in checks)
-            reason += (f"; the noise bound is not certified at {n_inf} of "
-                       f"{sum(c.scenarios.n for c in checks)} checked scenarios: there the "
-                       "sampled error recursion e+ = (I + T_s A_cl) e does not contract in the "
-                       "certificate's norm (the gain's local rate is too high for the sensing "
-                       "period where the outputs are most informative; would help: a higher "
-                       "sensing_rate_hz or a smaller min_alpha_per_s)")
+                                    structure, gain_bound, objective, velocity_std, n_inf)
     solver = {
         "solvers": list(solvers),
         "final_status": status,
@@ -1031,13 +1112,14 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         state_names=tuple(model.state_names), state_units=tuple(model.state_units),
         output_units=tuple(model.output_units),
         noise_std=np.asarray(model.noise_std, float).copy(),
-        objective=objective, sensing_period_s=float(sensing_period), noise_cov=noise_cov,
+        objective=objective, sensing_period_s=float(sensing_period), integrator=integrator,
+        noise_cov=noise_cov,
         sensor_noise_cov=sensor_cov, velocity_std=float(velocity_std),
     )
 
 
-def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, solvers, log, max_rounds,
-                  max_add, velocity_s):
+def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, integrator, solvers, log,
+                  max_rounds, max_add, velocity_s):
     """Cutting plane of the noise objective (scaled units): one convex solve per round.
 
     Solved for P' = T_s P, Y' = T_s Y, i.e. with T_s = 1 in (N4): the gain P⁻¹Y does not
@@ -1045,8 +1127,10 @@ def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, solvers, log, m
     the solver's tolerances mean what they say). Returns ``((alpha_s, z, status), rounds,
     converged)``. A scenario is violated when its local decay rate falls below
     ``alpha_s`` or the continuous H2 inequality (N3) fails there with the round's
-    (P, gain). ``Ts`` (the sensing period, scaled time) is not used by the LMI: the
-    sampled recursion is checked afterwards (eq. (N7)). ``velocity_s`` (n,): σ_v per
+    (P, gain), or the sampled update's rate (S1) falls below ``alpha_s`` (those scenarios
+    get the sampled certificate (S2) in the next round). ``Ts`` (the sensing period,
+    scaled time) enters only (S1)/(S2): the sampled noise recursion is checked afterwards
+    (eq. (N7)). ``velocity_s`` (n,): σ_v per
     scaled state and scaled time (t_scale σ_v / x_scale), the unmodelled motion.
     """
     n = As.shape[1]
@@ -1061,6 +1145,7 @@ def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, solvers, log, m
     openloop = np.linalg.eigvals(As).real.max(axis=1)
     h2 = np.unique(np.concatenate([np.argsort(info)[:H2_INITIAL // 2],
                                    np.argsort(-openloop)[:H2_INITIAL // 2]]))
+    sampled_set = np.zeros(0, int)
     for rnd in range(max_rounds):
         if Gam_s is not None:
             R = lmi.noise_factors(Gam_s[h2])
@@ -1068,7 +1153,8 @@ def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, solvers, log, m
             eye = np.eye(q if structure == "full" else n)  # outputs in noise std: N = I
             R = np.broadcast_to(eye, (len(h2),) + eye.shape)
         problem = lmi.build_noise_lmi(As[active], Gs[active], As[h2], Gs[h2], R, structure,
-                                      alpha_s, 1.0, np.ones(n), velocity=velocity_s)
+                                      alpha_s, 1.0, np.ones(n), velocity=velocity_s,
+                                      sampled=(As[sampled_set], Gs[sampled_set], Ts))
         z, status = lmi.solve_noise(problem, solvers, log)
         if z is None:
             statuses = sorted({e["status"] for e in log[-3:]})
@@ -1086,21 +1172,27 @@ def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, solvers, log, m
             Q = np.broadcast_to(Lm @ Lm.T, Acl.shape)
         Q = Q + np.diag(np.asarray(velocity_s, float) ** 2)[None]
         cf = noise_factors(Acl, Q, np.linalg.inv(P_s), 1.0, discrete=False)
+        als = sampled_alpha(sampled_map(Acl, Ts, integrator), P_s, Ts)
         tol = 1e-6 + 1e-4 * abs(alpha_s)
         bad_a = np.flatnonzero(al < alpha_s - tol)
         bad_a = bad_a[~np.isin(bad_a, active)]
         bad_n = np.flatnonzero(cf > 1 + 1e-4)
         bad_n = bad_n[~np.isin(bad_n, h2)]
+        bad_s = np.flatnonzero(~(als >= alpha_s - tol))
+        bad_s = bad_s[~np.isin(bad_s, sampled_set)]
         rounds.append({"round": rnd, "n_active": int(len(active)), "n_h2": int(len(h2)),
+                       "n_sampled": int(len(sampled_set)),
                        "alpha_scaled": float(alpha_s), "status": status,
-                       "n_violated": int(len(bad_a) + len(bad_n)),
+                       "n_violated": int(len(bad_a) + len(bad_n) + len(bad_s)),
                        "min_alpha_local_scaled": float(al.min()),
+                       "min_alpha_sampled_scaled": float(als.min()),
                        "max_noise_factor": float(cf.max()),
                        "objective": float(problem.problem.value)})
-        if len(bad_a) + len(bad_n) == 0:
+        if len(bad_a) + len(bad_n) + len(bad_s) == 0:
             break
         active = np.concatenate([active, bad_a[np.argsort(al[bad_a])[:max_add]]])
         h2 = np.concatenate([h2, bad_n[np.argsort(-cf[bad_n])[:H2_ADD]]])
+        sampled_set = np.concatenate([sampled_set, bad_s[np.argsort(als[bad_s])[:max_add]]])
     return best, rounds, rounds[-1]["n_violated"] == 0
 
 
@@ -1144,6 +1236,34 @@ def _local_alpha(Acl: np.ndarray, P: np.ndarray) -> np.ndarray:
     return -np.linalg.eigvalsh(S)[:, -1] / 2
 
 
+def sampled_map(Acl: np.ndarray, Ts: float, integrator: str = "euler") -> np.ndarray:
+    """F_k, the one-step map of the linearised error of the update that runs (K, n, n).
+
+    ``"euler"``: I + Z; ``"rk4"``: I + Z + Z²/2 + Z³/6 + Z⁴/24, Z = T_s A_cl,k (the
+    classical Runge–Kutta step of ė = A_cl e with the sample held over the period, as the
+    generated step holds it).
+    """
+    Z = Ts * np.asarray(Acl, float)
+    eye = np.eye(Z.shape[-1])[None]
+    if integrator == "euler":
+        return eye + Z
+    if integrator != "rk4":
+        raise ParameterError(received("integrator", integrator,
+                                      "one of " + ", ".join(INTEGRATORS)))
+    Z2 = Z @ Z
+    return eye + Z + Z2 / 2 + Z2 @ Z / 6 + Z2 @ Z2 / 24
+
+
+def sampled_alpha(F: np.ndarray, P: np.ndarray, Ts: float) -> np.ndarray:
+    """−ln ‖P^½ F_k P^(-½)‖₂ / T_s (K,), 1/s: the decay rate of V = eᵀPe that the
+    one-step maps F (K, n, n) guarantee per sensing period T_s (eq. (S1)); negative where
+    a step can expand V, inf where F_k = 0."""
+    Lc = np.linalg.cholesky(np.asarray(P, float))      # P = Lc Lcᵀ, V = ‖Lcᵀ e‖²
+    M = Lc.T[None] @ F @ np.linalg.inv(Lc.T)[None]
+    with np.errstate(divide="ignore"):
+        return -np.log(np.linalg.norm(M, 2, axis=(1, 2))) / Ts
+
+
 def noise_factors(Acl: np.ndarray, Q: np.ndarray, X: np.ndarray, Ts: float,
                   discrete: bool = True, velocity_std: float = 0.0) -> np.ndarray:
     """c_k, the smallest c with c·X ⪰ F_k (c·X) F_kᵀ + T_s² Q_k, F_k = I + T_s A_cl,k.
@@ -1179,6 +1299,7 @@ def _noise_factor(ok, Wi, Q, Ts, velocity_std=0.0):
 
 def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *,
                  noise: tuple[np.ndarray, float] | None = None,
+                 sampling: tuple[float, str] | None = None,
                  progress: bool = False, desc: str = "check",
                  data: tuple[np.ndarray, ...] | None = None) -> ScenarioCheck:
     """Check a gain function and a Lyapunov matrix at every scenario with numpy.
@@ -1197,6 +1318,10 @@ def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *
         the unmodelled velocity std σ_v (state unit / s, default 0): fills
         ``ScenarioCheck.noise_factor`` (and ``sensor_noise_factor`` when σ_v > 0;
         :func:`noise_factors`).
+    sampling : (T_s, integrator), optional
+        Check the sampled update too (eq. (S1)): the sensing period T_s (s) and the
+        update (``"euler"`` or ``"rk4"``); fills ``alpha_sampled`` and ``spectral_radius``
+        and makes ``alpha_local`` the smaller of the two rates.
     data : (A_cl, CᵀΣ⁻¹C, diag(L C), L Σ Lᵀ), optional
         These at every scenario when already known (the design set, from the design's
         Jacobians); default: evaluated with ``L`` itself.
@@ -1213,6 +1338,15 @@ def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *
         _check_function(model, L), scenarios, progress=progress, desc=desc)
     max_re = np.linalg.eigvals(Acl).real.max(axis=1)
     al = _local_alpha(Acl, P)
+    sampled = {}
+    if sampling is not None:
+        Ts, integrator = float(sampling[0]), str(sampling[1])
+        F = sampled_map(Acl, Ts, integrator)
+        als = sampled_alpha(F, P, Ts)
+        sampled = {"alpha_continuous": al, "alpha_sampled": als,
+                   "spectral_radius": np.abs(np.linalg.eigvals(F)).max(axis=1),
+                   "sampling": {"sensing_period_s": Ts, "integrator": integrator}}
+        al = np.minimum(al, als)
     smin = np.sqrt(np.clip(np.linalg.eigvalsh(Gram)[:, 0], 0, None))
     nf = nfs = None
     if noise is not None:
@@ -1220,7 +1354,7 @@ def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *
         whitening = _noise_whitening(Acl, np.asarray(X, float), float(Ts))
         nf = _noise_factor(*whitening, Q, float(Ts), float(sv))
         nfs = _noise_factor(*whitening, Q, float(Ts)) if sv else None
-    return ScenarioCheck(scenarios, max_re, al, smin, inj[:, :, 0], nf, nfs)
+    return ScenarioCheck(scenarios, max_re, al, smin, inj[:, :, 0], nf, nfs, **sampled)
 
 
 def _injected_std(model, L: ca.Function, scenarios: ScenarioSet) -> np.ndarray:
@@ -1236,8 +1370,13 @@ def _injected_std(model, L: ca.Function, scenarios: ScenarioSet) -> np.ndarray:
     return rows[:, :, 0].max(axis=0)
 
 
-def _binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign, n_unobs) -> str:
-    """Which scenarios bind (the three worst) and which knob of GainOptions would help."""
+def _binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign, n_unobs,
+             objective="rate", velocity_std=0.0, n_noise=0) -> str:
+    """Which scenarios bind (the three worst) and which knobs of GainOptions would help.
+
+    Only knobs of the objective in use: ``gain_bound_m_s`` for ``rate`` (``noise`` does
+    not use it); a smaller ``min_alpha_per_s`` only where the rate floor is what fails.
+    """
     d = checks[0]
     order = np.argsort(d.alpha_local)[:3]
     worst = []
@@ -1245,33 +1384,55 @@ def _binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign, n_u
         sc = d.scenarios.describe(int(k))
         x = ", ".join(f"{v:.3g}" for v in sc["x"])
         r = ", ".join(f"{v:.3g}" for v in sc["r"])
+        sampled = "" if d.alpha_sampled is None or d.alpha_sampled[k] >= d.alpha_continuous[k] \
+            else f" (sampled; continuous {float(d.alpha_continuous[k]):.3g} 1/s)"
         worst.append(f"x = ({x}), r = ({r}), {sc['vertex']}: rate "
-                     f"{float(d.alpha_local[k]):.3g} 1/s")
+                     f"{float(d.alpha_local[k]):.3g} 1/s{sampled}")
     knobs = []
     vertices = [d.scenarios.describe(int(k))["vertex"] for k in d.violations(min_alpha)]
+    n_sampled = sum(len(c.sampled_binding(min_alpha)) for c in checks)
     if n_sign:
         knobs.append("structure = 'diagonal-jt' or 'full', or other outputs (sensors/"
                      "components) whose Jacobian keeps its sign")
     if n_unobs:
         knobs.append("other or more outputs (sensors), or a workspace the outputs observe")
+    if n_sampled:
+        ts = d.sampling["sensing_period_s"]
+        knobs.append(f"a higher sensing rate (the model's sensor.sensing_rate_hz, now "
+                     f"{1 / ts:.4g} Hz: at {n_sampled} scenarios the continuous certificate "
+                     "holds but one sensing period of the update overshoots)"
+                     + (f", or a smaller gain_bound_m_s (now {gain_bound:g}: a slower gain "
+                        "where the outputs are most informative)" if objective == "rate" else
+                        f", or a smaller min_alpha_per_s (now {min_alpha:g}: the floor forces "
+                        "the fast gain)"))
     if vertices and all(v != "nominal" for v in vertices):
         knobs.append("a smaller delta or fewer parameters in vary (every failing scenario is "
                      "a modelling-error vertex, none is nominal)")
-    if alpha_solver < min_alpha and gain_bound is not None and not (n_sign or n_unobs):
+    if objective == "rate" and alpha_solver < min_alpha and not (n_sign or n_unobs):
         knobs.append(f"a larger gain_bound_m_s (now {gain_bound:g}; the certified rate grows "
                      "with the sensor noise the gain may inject)")
+    if objective == "noise" and n_noise:
+        knobs.append(f"a smaller velocity_std_m_s (now {velocity_std:g})" if velocity_std else
+                     "a higher sensing rate (the noise of each sample enters as T_s L n)")
+    if objective == "noise" and alpha_solver < min_alpha and not (n_sign or n_unobs):
+        knobs.append(f"a smaller min_alpha_per_s (now {min_alpha:g}; no gain of this "
+                     "structure reaches it at every scenario)")
     if len(checks) > 1 and not len(d.violations(min_alpha)) \
             and len(checks[1].violations(min_alpha)):
         knobs.append("a finer design grid (grid, r_points): the validation's failing "
                      "scenarios lie between the design points")
     if not knobs:
-        knobs.append(f"a larger gain_bound_m_s (now {gain_bound:g}), a smaller delta, or "
-                     "other outputs")
+        knobs.append(("a larger gain_bound_m_s (now " + f"{gain_bound:g}), "
+                      if objective == "rate" else "")
+                     + "a smaller delta, or other outputs")
     return "binding: " + "; ".join(worst) + ". Would help: " + "; or ".join(knobs)
 
 
 def _infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged,
-                       structure, gain_bound=None) -> str:
+                       structure, gain_bound=None, objective="rate", velocity_std=0.0,
+                       n_noise=0) -> str:
+    """One sentence: every condition that failed, with counts that add up to the verdict,
+    then :func:`_binding`."""
     if not lmi.status_ok(status):
         return (f"the solver did not return an optimal solution (status {status}); would "
                 "help: other solvers (solvers), a coarser grid, or a smaller delta")
@@ -1283,8 +1444,23 @@ def _infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged
         parts.append("the cutting plane did not converge within max_rounds")
     d = checks[0]
     s = d.summary(min_alpha)
-    n_eq = s["n_eq15_violations"]
-    parts.append(f"eq. (15) fails at {n_eq} of {d.scenarios.n} design scenarios with the best gain")
+    total = sum(c.scenarios.n for c in checks)
+    n_viol = sum(len(c.violations(min_alpha)) for c in checks)
+    if n_viol:
+        parts.append(f"the certificate fails at {n_viol} of {total} checked scenarios")
+    n_eq = sum(int(np.sum(c.max_re >= 0)) for c in checks)
+    if n_eq:
+        parts.append(f"eq. (15) itself fails at {n_eq} of them")
+    n_unst = sum(int(np.sum(c.spectral_radius >= 1)) for c in checks
+                 if c.spectral_radius is not None)
+    n_samp = sum(len(c.sampled_binding(min_alpha)) for c in checks)
+    if n_samp:
+        ts = d.sampling["sensing_period_s"]
+        parts.append(f"at {n_samp} the continuous certificate holds but the "
+                     f"{d.sampling['integrator']} update sampled every {1e3 * ts:.3g} ms "
+                     "does not (eq. (S1))"
+                     + (f"; at {n_unst} it diverges locally (one-step spectral radius >= 1)"
+                        if n_unst else ""))
     n_sign = s["n_wrong_sign_injection"]
     if n_sign:
         why = ("a constant gain sign cannot follow the output Jacobian, whose sign changes "
@@ -1299,8 +1475,12 @@ def _infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged
         if v["n_violations"]:
             parts.append(f"validation: {v['n_violations']} of {checks[1].scenarios.n} "
                          f"scenarios below {min_alpha:g} 1/s")
+    if n_noise:
+        parts.append(f"the noise bound is not certified at {n_noise} of {total} checked "
+                     "scenarios (the sampled error recursion of eq. (N7) does not contract "
+                     "in the certificate's norm there)")
     parts.append(_binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign,
-                          s["n_unobservable"]))
+                          s["n_unobservable"], objective, velocity_std, n_noise))
     return "; ".join(parts)
 
 
@@ -1358,7 +1538,9 @@ def run(model, options: GainOptions | None = None, *, progress: bool = False) ->
             model, design_set, o.structure, gain_bound=o.gain_bound_m_s,
             min_alpha=o.min_alpha_per_s, validation=validation, initial=o.initial,
             max_add=o.max_add, max_rounds=o.max_rounds, solvers=o.solvers, seed=o.seed,
-            objective=o.objective, sensing_period=1.0 / o.sensing_rate_hz,
+            objective=o.objective,
+            sensing_period=None if o.sensing_rate_hz is None else 1.0 / o.sensing_rate_hz,
+            integrator=o.integrator,
             alpha_margin=margin, velocity_std=o.velocity_std_m_s, extra=extra,
             progress=progress)
         short = o.min_alpha_per_s - design.alpha

@@ -5,10 +5,20 @@ For a fixed decay rate α the certificate of :mod:`workbench.gains`,
     He(P A_k) − He(Y G_k) + 2 α P + t I ⪯ 0   for every active scenario k,
 
 is linear in z = (P, Y, t) (Y = P·Λ for the diagonal structures, Y = P·L for ``full``).
+The observer runs sampled, e⁺ = (I + T_s A_cl,k) e (its forward-Euler update); the
+sampled certificate (docs/gains.md eq. (S2)) at the scenarios where the continuous one is
+not enough,
+
+    [[e^(−2αT_s) P − T_s t I,  (P + T_s (P A_k − Y G_k))ᵀ],
+     [P + T_s (P A_k − Y G_k), P                         ]] ⪰ 0,
+
+is linear in z too (:func:`sampled_constraints`): it says (I + T_s A_cl)ᵀ P (I + T_s A_cl)
+⪯ e^(−2αT_s) P − T_s t I, i.e. V falls by e^(−2αT_s) per sensing period.
 :func:`build_lmi` compiles it once per scenario subset with α a cvxpy ``Parameter``
-(DPP); :func:`bisect_alpha` finds the largest α with t* > 0, :func:`solve_at` tries the
-solvers in order, :func:`unpack` turns the solution back into (P, gain). Everything here
-works in the scaled units the synthesis chooses; nothing here knows SI.
+(DPP, e^(−2αT_s) a second one set with it); :func:`bisect_alpha` finds the largest α with t* > 0,
+:func:`solve_at` tries the solvers in order, :func:`unpack` turns the solution back into
+(P, gain). Everything here works in the scaled units the synthesis chooses; nothing here
+knows SI.
 
 cvxpy is imported when the first problem is built, not with the module: the CLI reads
 :class:`workbench.gains.GainOptions` for its ``--help`` without loading the solver stack.
@@ -74,13 +84,21 @@ def lmi_coefficients(A: np.ndarray, G: np.ndarray, EP: np.ndarray, EY: np.ndarra
 
 @dataclass
 class Lmi:
-    """A compiled LMI problem over a scenario subset; α is a cvxpy Parameter (DPP)."""
+    """A compiled LMI problem over a scenario subset; α is a cvxpy Parameter (DPP), and
+    with sampled constraints the per-period decay c = e^(−2αT_s) another (``decay``)."""
 
     problem: cp.Problem
     alpha: cp.Parameter
     z: cp.Variable
     t: cp.Expression
     n_p: int
+    decay: cp.Parameter | None = None
+    Ts: float | None = None
+
+    def set_alpha(self, alpha: float) -> None:
+        self.alpha.value = alpha
+        if self.decay is not None:
+            self.decay.value = math.exp(-2.0 * alpha * self.Ts)
 
 
 def row_scales(F: np.ndarray) -> np.ndarray:
@@ -122,7 +140,37 @@ def decay_constraints(F, z, P, alpha, soc: bool, scale: np.ndarray | None = None
     return out
 
 
-def build_lmi(A, G, structure, ybound, p_max, individual=False) -> Lmi:
+def sampled_constraints(A, G, EP, EY, z, P, decay, Ts: float, with_t: bool) -> list:
+    """The sampled certificate (S2) at every scenario of (A, G) (K, n, n)/(K, ·, ·).
+
+    ``[[c P (− T_s t I), F_kᵀ], [F_k, P]] ⪰ 0`` with PF_k = P + T_s (P A_k − Y G_k) (the
+    columns of F_k here are P times the Euler map I + T_s A_cl,k), the Schur form of
+    (I + T_s A_cl)ᵀ P (I + T_s A_cl) ⪯ c P (− T_s t I), c = e^(−2αT_s): V falls by c per
+    sensing period. ``decay``: c (a cvxpy Parameter or a number); ``with_t``: z ends with
+    the margin t (:func:`build_lmi`; T_s t I is its continuous counterpart t I to first
+    order in T_s).
+
+    This form has entries of order P where it is used: the sampled certificate binds only
+    where T_s ‖A_cl‖ is of order one (as T_s ‖A_cl‖ → 0 it follows from the continuous
+    one); the κ-form He(P A_cl) + κP + T_s A_clᵀPA_cl ⪯ 0, equivalent, made Clarabel fail
+    on the coils model at 200 Hz.
+    """
+    import cvxpy as cp
+
+    n = A.shape[1]
+    PA = np.einsum("aij,kjl->kila", EP, A)
+    YG = np.einsum("bij,kjl->kilb", EY, G)
+    Bc = np.concatenate([EP.transpose(1, 2, 0)[None] + Ts * PA, -Ts * YG]
+                        + ([np.zeros(PA.shape[:3] + (1,))] if with_t else []), axis=3)
+    slack = Ts * z[-1] * np.eye(n) if with_t else 0
+    out = []
+    for k in range(len(A)):
+        Mk = cp.reshape(Bc[k].reshape(n * n, -1) @ z, (n, n), order="C")
+        out.append(cp.bmat([[decay * P - slack, Mk.T], [Mk, P]]) >> 0)
+    return out
+
+
+def build_lmi(A, G, structure, ybound, p_max, individual=False, sampled=None) -> Lmi:
     """max t s.t. He(PA_k) − He(YG_k) + 2αP + tI ⪯ 0 ∀k, P normalised, gain bound.
 
     Diagonal structures: trace P = n_x, P ⪰ I / p_max. ``full``: I ⪯ P ⪯ p_max I (the
@@ -154,9 +202,14 @@ def build_lmi(A, G, structure, ybound, p_max, individual=False) -> Lmi:
         p, y = z[:n], z[n:2 * n]
         cons += [cp.sum(p) == n, p >= 1.0 / p_max, cp.abs(y) <= cp.multiply(ybound, p)]
     cons += decay_constraints(F, z, P, alpha, soc=not individual)
+    decay, Ts = None, None
+    if sampled is not None and len(sampled[0]):
+        A2, G2, Ts = sampled
+        decay = cp.Parameter(name="decay", nonneg=True)
+        cons += sampled_constraints(A2, G2, EP, EY, z, P, decay, float(Ts), with_t=True)
     if structure == "full":
         cons.append(t <= p_max)
-    return Lmi(cp.Problem(cp.Maximize(t), cons), alpha, z, t, nP)
+    return Lmi(cp.Problem(cp.Maximize(t), cons), alpha, z, t, nP, decay, Ts)
 
 
 def status_ok(status: str) -> bool:
@@ -168,7 +221,7 @@ def solve_at(lmi: Lmi, alpha: float, solvers: Sequence[str], log: list) -> tuple
     """Solve at α; first solver in ``solvers`` that returns a solution. Returns (t*, status)."""
     import cvxpy as cp
 
-    lmi.alpha.value = alpha
+    lmi.set_alpha(alpha)
     status = "not solved"
     for name in solvers:
         t0 = time.perf_counter()
@@ -270,7 +323,7 @@ class NoiseLmi:
 
 
 def build_noise_lmi(A, G, A2, G2, R, structure, alpha, Ts, weights, p_max=1e6,
-                    velocity=None) -> NoiseLmi:
+                    velocity=None, sampled=None) -> NoiseLmi:
     """min tr(W P⁻¹) s.t. the decay LMI at ``alpha`` on (A, G) and the H2 LMI on (A2, G2, R).
 
     With Y = P·Λ (diagonal structures) or Y = P·L (``full``) and the noise Gram
@@ -289,7 +342,9 @@ def build_noise_lmi(A, G, A2, G2, R, structure, alpha, Ts, weights, p_max=1e6,
     Every scenario's inequality is multiplied by s_k = 1/‖its coefficients‖
     (:func:`row_scales`; the same feasible set). P ⪯ p_max I bounds the problem;
     tr(W P⁻¹) is ``sum(w / p)`` for a diagonal P, tr(W Z) with [[Z, I], [I, P]] ⪰ 0 for
-    a full one.
+    a full one. ``sampled``: ``(A3, G3, T_s)``, scenarios that also get the sampled
+    certificate at ``alpha`` (:func:`sampled_constraints`; T_s the real sensing period in
+    the scaled time unit, not the unit ``Ts`` of the H2 blocks).
     """
     import cvxpy as cp
 
@@ -328,6 +383,10 @@ def build_noise_lmi(A, G, A2, G2, R, structure, alpha, Ts, weights, p_max=1e6,
         if sv is not None:  # the unmodelled motion: T_s P diag(σ_v²) P, one more block
             Bk = cp.hstack([Bk, P @ np.diag(s2[k] * sv)])
         cons.append(cp.bmat([[Mk, Bk], [Bk.T, -(s2[k] / Ts) * np.eye(Bk.shape[1])]]) << 0)
+    if sampled is not None and len(sampled[0]):
+        A3, G3, Ts3 = sampled
+        cons += sampled_constraints(A3, G3, EP, EY, z, P, math.exp(-2 * alpha * float(Ts3)),
+                                    float(Ts3), with_t=False)
     return NoiseLmi(cp.Problem(cp.Minimize(objective), cons), z, nP)
 
 

@@ -153,9 +153,9 @@ def parse_config(raw: Mapping, model: Model, source: str = "") -> DesignConfig:
     return DesignConfig(
         observability=from_mapping(ob.ObservabilityOptions, tables["observability"],
                                    "observability"),
-        # the noise objective's sampling period: the model's sensing rate unless chosen
-        gains=from_mapping(gn.GainOptions, {"sensing_rate_hz": model.sensor.sensing_rate_hz,
-                                            **gain_entries}, "gains"),
+        # the sampled certificate holds for the update the generated code runs
+        gains=from_mapping(gn.GainOptions, {"integrator": cg_entries.get(
+            "integrator", cg.CodegenOptions.integrator), **gain_entries}, "gains"),
         certificate=from_mapping(cf.CertificateOptions, tables["certificate"], "certificate"),
         simulation=from_mapping(sm.SimulationOptions, sim_entries, "simulation"),
         codegen=cg_entries, simulation_gate=gate, codegen_check=check,
@@ -245,6 +245,9 @@ def _gains(model, cfg, progress):
                f"{design.alpha:.3g} 1/s")
     if not design.feasible:
         return "failed", f"{verdict}: {design.reason}", summary, design
+    empty = None if design.certificate is None else design.certificate.region.problem()
+    if empty is not None:  # certified for no error the sampled observer will meet
+        return "failed", f"{verdict}, but {empty}", summary, design
     if cfg.tradeoff is not None:  # opt-in: designs and simulates every A of the sweep
         t = td.sweep(model, cfg.gains, cfg.tradeoff, chosen=design, simulation=cfg.simulation,
                      progress=progress)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from .. import io
 from ..gainlaws import STRUCTURES
-from ..gains import GainOptions
+from ..gains import INTEGRATORS, GainOptions
 from .common import (
     add_figures_option,
     add_model_options,
@@ -84,7 +84,8 @@ def options_from_args(args, base: GainOptions | None = None) -> GainOptions:
         vary=None if vary is None else tuple(vary), gain_bound_m_s=args.gain_bound / MM,
         min_alpha_per_s=args.min_alpha, velocity_std_m_s=args.velocity_std / MM,
         envelope=_envelope(args.envelope), validation_factor=args.validation_factor,
-        validation_samples=args.validation_samples or None, seed=args.seed)
+        validation_samples=args.validation_samples or None, seed=args.seed,
+        integrator=args.integrator)
     if base is None:
         return GainOptions(**flags)
     raw = dict(structure=args.structure, objective=args.objective, grid=args.grid,
@@ -92,7 +93,8 @@ def options_from_args(args, base: GainOptions | None = None) -> GainOptions:
                gain_bound_m_s=args.gain_bound, min_alpha_per_s=args.min_alpha,
                velocity_std_m_s=args.velocity_std, envelope=args.envelope,
                validation_factor=args.validation_factor,
-               validation_samples=args.validation_samples, seed=args.seed)
+               validation_samples=args.validation_samples, seed=args.seed,
+               integrator=args.integrator)
     return dataclasses.replace(base, **{k: v for k, v in flags.items() if _given(raw[k])})
 
 
@@ -180,6 +182,9 @@ def cmd_gains(args) -> int:
     if not design.feasible:
         print(f"workbench gains: infeasible: {design.reason}", file=sys.stderr)
         return 1
+    if cert is not None and cert.region.level <= 0:
+        print(f"workbench gains: FAILED: {cert.region.problem()}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -251,6 +256,11 @@ def add_command(sub) -> None:
                         "bound has an optimum bandwidth that falls as the sensor noise rises "
                         "(0: sensor noise only, the slowest certified gain is the best) "
                         "(default: %(default)s)")
+    p.add_argument("--integrator", choices=list(INTEGRATORS),
+                   default=_default(DEFAULTS.integrator),
+                   help="the observer update the sampled certificate holds for, at the "
+                        "model's sensing rate: the generated step's --integrator (default: "
+                        "%(default)s)")
     p.add_argument("--envelope", default=None, metavar="NAME=MAX,...",
                    help="operating envelope: design for and check only the scenarios whose "
                         "plant keeps each named scalar extra of the model at or below MAX "
