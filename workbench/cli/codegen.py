@@ -2,16 +2,27 @@
 
 parse -> :class:`~workbench.codegen.CodegenOptions` (the model's hardware facts, the flags
 as overrides) -> :func:`~workbench.codegen.generate_c` (which writes the output directory
-through :class:`workbench.io.OutputDir`) -> one summary line.
+through :class:`workbench.io.OutputDir` and, unless ``--no-check``, compiles the build and
+compares it with CasADi: :func:`~workbench.codegen.check_c`) -> one summary line and the
+check's verdict line (FAILED: exit 1).
 """
 
 from __future__ import annotations
 
 import argparse
 import shlex
+import sys
 from pathlib import Path
 
-from ..codegen import CodegenOptions, CoilLaw, SensorInterface, generate_c
+from ..codegen import (
+    CHECKS,
+    DOUBLE_RTOL,
+    CodegenOptions,
+    CoilLaw,
+    SensorInterface,
+    check_verdict,
+    generate_c,
+)
 from ..errors import ParameterError, received
 from ..gainlaws import load_gain
 from .common import add_model_options, add_selection_options, model_from_args, parse_int_list
@@ -69,11 +80,20 @@ def cmd_codegen(args) -> int:
     options = options_from_args(args, model)
     command = args.record_command or canonical_command(args)
     code = generate_c(model, gain, args.out, options, command=command,
-                      gain_command=args.gain_command or "")
+                      gain_command=args.gain_command or "",
+                      check=0 if args.no_check else CHECKS)
     m = code.manifest
     print(f"wrote {len(code.files)} files to {code.out} (prefix {code.prefix}, "
           f"casadi_real {m['real']}, {options.integrator}, {model.n_y} outputs, "
           f"gain {m['gain']['hash']})")
+    if code.check is None:
+        print(f"check: skipped ({'--no-check' if args.no_check else m['check']['why']})")
+    elif code.check["ok"]:
+        print(f"check: ok {check_verdict(code.check)}")
+    else:
+        print(f"check: FAILED {check_verdict(code.check)} (recorded in "
+              f"{code.out / 'manifest.json'})", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -89,7 +109,8 @@ _FLAGS = [
     ("--actuator-mass", "actuator_mass", None), ("--actuator-radius", "actuator_radius", None),
     ("--phase", "phase", None), ("--clamp-margin", "clamp_margin", DEFAULTS.clamp_margin),
     ("--loc-rate", "loc_rate", None), ("--act-rate", "act_rate", None),
-    ("--roll", "roll", DEFAULTS.roll), ("--out", "out", None),
+    ("--roll", "roll", DEFAULTS.roll), ("--no-check", "no_check", False),
+    ("--out", "out", None),
 ]
 
 
@@ -100,7 +121,7 @@ def canonical_command(args) -> str:
         v = getattr(args, attr, None)
         if v is None or v == default:
             continue
-        words += [flag, str(v)]
+        words += [flag] if v is True else [flag, str(v)]
     for item in args.overrides:
         words += ["--set", item]
     return " ".join(shlex.quote(w) for w in words)
@@ -116,6 +137,8 @@ def add_command(sub) -> None:
                     "written hardware-loop runtime, a header, manifest.json and a .casadi "
                     "twin of every generated function. The actuator field, the coil law and "
                     "the phase coordinate are the model's hardware facts unless overridden. "
+                    "The build is then compiled strictly and every function compared with "
+                    "CasADi (--no-check skips it); exit 1 if that check fails. "
                     "See docs/codegen.md.",
         epilog="Example, the committed milli-roller build: workbench codegen --gain "
                "build/gains/milliroller --out generated/milliroller")
@@ -171,5 +194,11 @@ def add_command(sub) -> None:
                         "observer step with a diagonal-jt gain as one C function called per "
                         "block of N sensors (smaller flash and stack); 0 writes every "
                         "sensor out (default: %(default)s); see docs/codegen.md")
+    p.add_argument("--no-check", action="store_true",
+                   help=f"do not compile the build and compare it with CasADi (default: "
+                        f"strict gcc build, {CHECKS} inputs per function in the operating "
+                        f"envelope, double within {DOUBLE_RTOL:g} relative, float within "
+                        f"the derived float bound; the verdict is printed and recorded in "
+                        f"manifest.json, a failed check exits 1); see docs/codegen.md")
     p.add_argument("--record-command", default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_codegen)
