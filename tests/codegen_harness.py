@@ -2,7 +2,8 @@
 
 Random and singular inputs for the generated functions, a ctypes caller for any
 generated function in float or double, the ctypes view of the runtime's HAL struct,
-C harness sources (sanitizer run, Cortex-M4 run) and the float error bound.
+C harness sources (sanitizer run, Cortex-M4 run); the ctypes caller and the float error
+bound are workbench.codegen's (c_function, float_bound), which its check uses.
 """
 
 from __future__ import annotations
@@ -18,9 +19,7 @@ import numpy as np
 from workbench import codegen as cg
 
 ROOT = Path(__file__).resolve().parent.parent
-EPS_FLOAT = 2.0**-24  # unit roundoff of IEEE binary32
-#: Safety factor on the first-order float error estimate (see float_bound).
-FLOAT_FACTOR = 64.0
+EPS_FLOAT = cg.FLOAT_EPS  # unit roundoff of IEEE binary32
 
 
 def default_options(real="double", integrator="euler") -> cg.CodegenOptions:
@@ -104,54 +103,15 @@ def singular_inputs(model, fn_name: str, rng: np.random.Generator, n: int) -> li
 
 # --------------------------------------------------------------------------- ctypes
 def load_c_function(lib: ctypes.CDLL, symbol: str, fn: ca.Function, real: str):
-    """Return ``call(*inputs) -> list of outputs`` for a generated function in ``lib``.
-
-    Works for float and double builds (casadi.external needs double).
-    """
-    dt = np.float32 if real == "float" else np.float64
-    cfun = getattr(lib, symbol)
-    cfun.restype = ctypes.c_int
-    w = np.zeros(max(fn.sz_w(), 1), dt)
-    iw = np.zeros(max(fn.sz_iw(), 1), np.int64)
-    sizes_out = [fn.numel_out(i) for i in range(fn.n_out())]
-
-    def call(*inputs):
-        ins = [np.ascontiguousarray(np.asarray(v, float).ravel(order="F"), dtype=dt)
-               for v in inputs]
-        outs = [np.zeros(s, dt) for s in sizes_out]
-        arg = (ctypes.c_void_p * max(fn.sz_arg(), 1))(*[a.ctypes.data for a in ins])
-        res = (ctypes.c_void_p * max(fn.sz_res(), 1))(*[o.ctypes.data for o in outs])
-        rc = cfun(arg, res, iw.ctypes.data_as(ctypes.c_void_p),
-                  w.ctypes.data_as(ctypes.c_void_p), 0)
-        if rc != 0:
-            raise RuntimeError(f"{symbol} returned {rc}")
-        return [o.astype(float) for o in outs]
-
-    return call
+    """``call(*inputs) -> list of outputs`` for a generated function in ``lib``, float or
+    double buffers (casadi.external needs double): :func:`workbench.codegen.c_function`,
+    each output flattened (column-major)."""
+    call = cg.c_function(lib, symbol, fn, real)
+    return lambda *inputs: [o.ravel(order="F") for o in call(*inputs)]
 
 
-def float_bound(fn: ca.Function, inputs: list[np.ndarray]) -> list[np.ndarray]:
-    """Bound on |C float − CasADi double| per output entry and sample.
-
-    First-order rounding analysis: rounding every input z_j to float perturbs it by at most
-    ε|z_j| (ε = 2⁻²⁴), which moves output i by at most ε Σ_j |∂F_i/∂z_j| |z_j|; every
-    internal operation adds a rounding of the same kind, at most ε times the magnitude of
-    the intermediate it rounds, propagated by the same sensitivities. We bound the sum by
-    FLOAT_FACTOR (64, the depth of the longest chain that is not a plain sum is ~40)
-    times (ε Σ_j |J_ij||z_j| + ε |F_i|), and add float's smallest normal number.
-    """
-    # an MX step (calls of SX functions) has the same operations as its expansion
-    sx = fn if fn.is_a("SXFunction") else fn.expand()
-    args = sx.sx_in()
-    outs = sx.call(args)
-    n = inputs[0].shape[1]
-    z = ca.vertcat(*[ca.vec(a) for a in args])
-    sens = ca.Function("sens", args, [ca.mtimes(ca.fabs(ca.jacobian(o, z)), ca.fabs(z))
-                                      for o in outs]).map(n)
-    Fm = fn.map(n)
-    S = [np.array(s) for s in sens(*inputs)]
-    F = [np.array(v) for v in Fm(*inputs)]
-    return [FLOAT_FACTOR * EPS_FLOAT * (s + np.abs(f)) + 1.2e-38 for s, f in zip(S, F, strict=True)]
+#: The float bound of the check (one home: workbench.codegen.float_bound).
+float_bound = cg.float_bound
 
 
 class HAL(ctypes.Structure):

@@ -573,9 +573,11 @@ def test_generic_second_model_compiles_and_matches(tmp_path):
     assert code.manifest["functions"]["actuate"]["status_bits"]["NO_COIL_LAW"] == 4
     # the pipeline's check: strict build through build_shared, C == CasADi near the envelope
     chk = cg.check_c(code, m, checks=20)
-    assert set(chk) == {"compile", "max_rel_error", "checks", "inputs"}
+    assert set(chk) == {"ok", "real", "bound", "compile", "max_rel_error",
+                        "max_error_to_bound", "outputs", "checks", "inputs"}
     assert set(chk["max_rel_error"]) == {"actuate", "obs_step", "preprocess"}
     assert max(chk["max_rel_error"].values()) < 1e-9 and chk["checks"] == 20
+    assert chk["ok"] and chk["real"] == "double"
     assert chk["compile"].startswith("gcc -std=c99 -Wall")
     with pytest.raises(wb.WorkbenchError, match="strict compile failed"):
         cg.check_c(code, m, checks=1, cc="false")

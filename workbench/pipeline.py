@@ -297,19 +297,20 @@ def _codegen(model, gain, cfg, work: Path):
     n = len(man["functions"])
     check = cfg.codegen_check
     if not check.compile:
+        code = cg.record_check(code, None, "compile check off (codegen.compile = false)")
         return "ok", f"{n} functions ({man['real']}); compile check off", summary, code
     if shutil.which("gcc") is None:
+        code = cg.record_check(code, None, "no C compiler (gcc)")
         return ("ok", f"{n} functions ({man['real']}); no C compiler: compile check skipped",
                 summary, code)
     chk = cg.check_c(code, sel, checks=check.checks, rng=np.random.default_rng(0))
+    code = cg.record_check(code, chk)
     summary["check"] = chk
     summary.update(_host_memory(code))
-    bound = 1e-9 if man["real"] == "double" else 1e-3
-    worst = max(chk["max_rel_error"].values())
-    if worst > bound:
-        return "failed", f"C differs from CasADi: max rel error {worst:.3g}", summary, code
-    return ("ok", f"{n} functions, strict {man['real']} build, C == CasADi on {chk['checks']} "
-                  f"inputs in the operating envelope (max rel error {worst:.2g})", summary, code)
+    # the criterion (double: 1e-9 relative, float: the derived float bound) is check_c's
+    verdict = cg.check_verdict(chk)
+    return ("ok" if chk["ok"] else "failed",
+            verdict if not chk["ok"] else f"{n} functions, {verdict}", summary, code)
 
 
 def _host_memory(code) -> dict:
