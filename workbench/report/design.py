@@ -150,9 +150,14 @@ def stage_sentence(stage, result) -> str:
         ins = s.get("instructions", {})
         chk = s.get("check")
         worst = max(chk["max_rel_error"].values()) if chk else None
+        bound = max(chk.get("max_error_to_bound", {}).values(), default=None) if chk else None
+        within = (f", within the float bound (at most {bound:.2g} of it)"
+                  if chk and chk.get("real") == "float" and chk.get("ok") else "")
         tail = ("was not compiled (no C compiler)" if chk is None else
+                f"differs from CasADi beyond the {chk.get('real')} bound on {chk['checks']} "
+                f"inputs" if not chk.get("ok", True) else
                 f"matches CasADi {'exactly' if worst == 0 else f'to {worst:.1g} (relative)'} "
-                f"on {chk['checks']} inputs")
+                f"on {chk['checks']} inputs{within}")
         mem = (f"; {s['flash_bytes'] / 1024:.0f} kB flash and {s['stack_bytes']} B of stack "
                f"(host build)" if "flash_bytes" in s else "")
         return (f"C code: {len(ins)} functions ({s.get('real')}), {sum(ins.values())} CasADi "
@@ -323,9 +328,12 @@ def _codegen_tables(stage) -> str:
         return ""
     chk = s.get("check") or {}
     errs = chk.get("max_rel_error", {})
+    ratio = chk.get("max_error_to_bound", {})
     nochk = Missing("not compiled: no C compiler" if "check" not in s else "not checked")
-    fun = html_table([[n, k, errs.get(n, nochk)] for n, k in s.get("instructions", {}).items()],
-                     ["function", "CasADi operations", "max rel. error C vs CasADi [-]"])
+    fun = html_table([[n, k, errs.get(n, nochk), ratio.get(n, nochk)]
+                      for n, k in s.get("instructions", {}).items()],
+                     ["function", "CasADi operations", "max rel. error C vs CasADi [-]",
+                      f"max error / {s.get('real', '')} bound [-]"])
     why = Missing("not measured: no C compiler")
     mem = kv_table([
         ("real type", s.get("real")),
