@@ -35,9 +35,12 @@ milli-roller: 2 kHz and 0.94 kHz) with user HAL hooks.
 Collect, then emit: :func:`write_c` writes into an existing empty directory (a pipeline's
 staging directory), :func:`generate_c` into an output directory of its own
 (:class:`workbench.io.OutputDir`); :func:`build_shared` compiles the result and
-:func:`check_c` compares the compiled C with CasADi. Generation is deterministic: the same
-model, gain and options give byte-identical files (no time stamps, no absolute paths), so
-``generated/`` is checked for drift by a test.
+:func:`check_c` compares the compiled C with CasADi (a double build through
+``casadi.external``, a float build through its own C API with float buffers,
+:func:`c_function`, within :func:`float_bound`), :func:`record_check` writes the verdict
+into ``manifest.json`` (what ``workbench codegen`` does unless ``--no-check``). Generation
+is deterministic: the same model, gain and options give byte-identical files (no time
+stamps, no absolute paths), so ``generated/`` is checked for drift by a test.
 """
 
 from __future__ import annotations
