@@ -67,7 +67,7 @@ class CodegenCheck:
     """Design gate on the generated C: strict compile and ``checks`` C-vs-CasADi inputs."""
 
     compile: bool = True
-    checks: int = 200
+    checks: int = cg.CHECKS
 
     def __post_init__(self):
         if isinstance(self.checks, bool) or not isinstance(self.checks, int) \
