@@ -58,6 +58,7 @@ import numpy as np
 from . import io
 from .errors import ModelError, ParameterError, WorkbenchError, received
 from .gainlaws import Gain, check_gain, cholesky_whitener, diagonal_jt_factors, gain_apply
+from .model import saturation_counts
 from .rolling import Rolled, roll
 from .sampling import operating_inputs
 
@@ -94,6 +95,10 @@ STATUS_BITS = {
 BIG = 1e30
 
 
+#: Largest count magnitude of the signed 16-bit readings the generated preprocess takes.
+INT16_MAX = 32767
+
+
 @dataclass(frozen=True)
 class SensorInterface:
     """How raw sensor counts map to the model's outputs.
@@ -105,33 +110,50 @@ class SensorInterface:
         paper's MLX90393, 0.16 uT).
     full_scale : float
         Largest field the sensor measures, T (model default: ``model.sensor.range_T``;
-        milli-roller: 5 mT); ``|counts| * lsb >= full_scale``
-        or an int16 extreme counts as saturated.
+        milli-roller: 5 mT). An axis whose ``|counts|`` reaches
+        :func:`~workbench.model.saturation_counts` (full_scale, lsb) is saturated (the
+        threshold the simulation masks with, :func:`workbench.model.saturated`); a full
+        scale beyond what the int16 counts hold at this lsb (more than :data:`INT16_MAX`
+        counts, or none) is refused.
     """
 
     lsb: float = 0.16e-6
     full_scale: float = 5e-3
 
     def __post_init__(self):
-        for key in ("lsb", "full_scale"):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
-                    or v <= 0:
-                raise ParameterError(received(f"sensors.{key}", v, "a positive number (T)"))
+        v = self.lsb
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
+                or v <= 0:
+            raise ParameterError(received("sensors.lsb", v, "a positive number (T)"))
+        v = self.full_scale
+        if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v) or v <= 0:
+            raise ParameterError(received("sensors.full_scale", v, "a positive number (T)"))
+        n = saturation_counts(self.full_scale, self.lsb)
+        if n > INT16_MAX:
+            have = "no range" if math.isinf(n) else f"{n:.0f} counts"
+            raise ParameterError(received(
+                "sensors.full_scale", f"{v * 1e3:g} mT",
+                f"a full scale the int16 counts hold at lsb {self.lsb * 1e6:g} uT, at most "
+                f"{INT16_MAX} x {self.lsb * 1e6:g} uT = {INT16_MAX * self.lsb * 1e3:.4g} mT "
+                f"({have}): lower the range or raise the lsb (--range-mT, --lsb-uT; the "
+                "model's SensorFacts range_T, quantum_T)"))
 
     @classmethod
-    def for_model(cls, model) -> SensorInterface:
+    def for_model(cls, model, *, lsb: float | None = None,
+                  full_scale: float | None = None) -> SensorInterface:
         """The model's sensor (``model.sensor``): field per count its quantum (the default
-        when it states none, 0), full scale its range (32767 counts when unlimited)."""
+        when it states none, 0), full scale its range; ``lsb``, ``full_scale`` (T) replace
+        either. A range the int16 counts cannot hold at that lsb is refused."""
         facts = model.sensor
-        lsb = facts.quantum_T if facts.quantum_T > 0 else cls.lsb
-        full = facts.range_T if math.isfinite(facts.range_T) else 32767 * lsb
-        return cls(lsb=lsb, full_scale=full)
+        if lsb is None:
+            lsb = facts.quantum_T if facts.quantum_T > 0 else cls.lsb
+        return cls(lsb=lsb, full_scale=facts.range_T if full_scale is None else full_scale)
 
     @property
     def saturation_counts(self) -> float:
-        """Counts at or beyond which an axis is saturated (at most the int16 limit)."""
-        return float(min(math.floor(self.full_scale / self.lsb), 32767))
+        """Counts at or beyond which an axis is saturated
+        (:func:`workbench.model.saturation_counts`; at most :data:`INT16_MAX`)."""
+        return saturation_counts(self.full_scale, self.lsb)
 
 
 @dataclass(frozen=True)
@@ -322,7 +344,10 @@ class CodegenOptions:
         facts = {"actuator_field": model.hardware.actuator_field,
                  "coil_law": CoilLaw.for_model(model),
                  "phase": None if i is None else model.scenario[i].name,
-                 "sensors": SensorInterface.for_model(model),
+                 # only when not given: a model range the int16 counts cannot hold is
+                 # refused unless the caller states another full scale
+                 "sensors": overrides["sensors"] if "sensors" in overrides
+                 else SensorInterface.for_model(model),
                  "loc_rate": float(model.sensor.sensing_rate_hz),
                  "act_rate": float(model.sensor.actuation_rate_hz)}
         return cls(**{**facts, **overrides})

@@ -6,7 +6,9 @@ and evaluated over a whole horizon with ``mapaccum`` in chunks of :data:`CHUNK` 
 (:func:`horizons`), so that no Python loop runs per sample (:func:`run_estimator`). All
 three see the same measurements z_k (the readings minus the actuator map and the Earth
 calibration, :func:`workbench.simulation.measure`) and predict with the same
-discretisation of f (:class:`EstimatorOptions`).
+discretisation of f (:class:`EstimatorOptions`). A non-finite entry of z_k (a saturated
+reading, masked) is left out of that sample's update by all three (:func:`_valid`), as the
+generated ``obs_step`` leaves out the outputs its preprocess marks invalid.
 """
 
 from __future__ import annotations
@@ -106,6 +108,18 @@ def _seg_symbols(model: Model, n_seg: int):
     return ca.SX.sym("useg", model.n_u, n_seg), ca.SX.sym("dtseg", n_seg)
 
 
+#: Magnitudes above this count as non-finite (|v| <= BIG is false for NaN and ±inf; the
+#: generated code's test, ``workbench.codegen.BIG``).
+BIG = 1e30
+
+
+def _valid(z):
+    """(w, z0): w = 1 where z is finite, else 0; z0 = z there, else 0 (no NaN arithmetic:
+    a masked output's residual is 0 and its rows of the Jacobian drop out with w)."""
+    ok = ca.fabs(z) <= BIG
+    return ca.if_else(ok, 1, 0), ca.if_else(ok, z, 0)
+
+
 
 def observer_step(model: Model, gain: Gain, Ts: float, n_seg: int,
                   integrator: str = "zoh", schedule: str = "reference") -> ca.Function:
@@ -113,13 +127,15 @@ def observer_step(model: Model, gain: Gain, Ts: float, n_seg: int,
 
     x̂⁺ = Φ(x̂; ū segments) + T_s · L(x̄, ū, θ)·(z − h(x̂, ū, θ)) with Φ the prediction
     (per actuation segment, or one forward-Euler step); ``schedule="estimate"``
-    evaluates L at x̂ instead of x̄. Inputs (xhat, z, u, xbar, useg, dtseg, theta).
+    evaluates L at x̂ instead of x̄. Inputs (xhat, z, u, xbar, useg, dtseg, theta); a
+    non-finite z entry (masked) does not enter the innovation.
     """
     x, u, th = model.x, model.u, model.theta
     z = ca.SX.sym("z", model.n_y)
     xbar = ca.SX.sym("xbar", model.n_x)
     useg, dtseg = _seg_symbols(model, n_seg)
-    innov = z - model.h(x, u, th)
+    w, z0 = _valid(z)
+    innov = w * (z0 - model.h(x, u, th))
     at = xbar if schedule == "reference" else x
     xn = _prediction(model, x, useg, dtseg, u, Ts, integrator) + Ts * gain.L(at, u, th) @ innov
     return ca.Function("observer_step", [x, z, u, xbar, useg, dtseg, th], [xn],
@@ -132,7 +148,7 @@ def ekf_step(model: Model, Ts: float, n_seg: int, noise_var: float, q_var: float
 
     State s = (x⁻, vec P⁻) (the prior); output (s_next, x⁺) with x⁺ the posterior
     estimate at k. Information form of the update (R = noise_var·I), so only
-    n_x x n_x matrices are inverted.
+    n_x x n_x matrices are inverted; a non-finite z entry (masked) has no row in it.
     """
     n = model.n_x
     x, u, th = model.x, model.u, model.theta
@@ -142,8 +158,9 @@ def ekf_step(model: Model, Ts: float, n_seg: int, noise_var: float, q_var: float
     useg, dtseg = _seg_symbols(model, n_seg)
     H = ca.jacobian(model.h(x, u, th), x)
     Hf = ca.Function("H", [x, u, th], [H])
-    Hk = Hf(xm, u, th)
-    r = z - model.h(xm, u, th)
+    w, z0 = _valid(z)
+    Hk = ca.repmat(w, 1, n) * Hf(xm, u, th)      # a masked output's row is zero
+    r = w * (z0 - model.h(xm, u, th))
     Pp = ca.inv(ca.inv(Pm) + Hk.T @ Hk / noise_var)
     Pp = (Pp + Pp.T) / 2
     xp = xm + Pp @ Hk.T @ r / noise_var
@@ -161,21 +178,24 @@ def lm_step(model: Model, iterations: int) -> ca.Function:
     """Levenberg-Marquardt inversion of h for one sample, warm-started.
 
     State s = (x, λ); ``iterations`` damped Gauss-Newton steps on |z − h(x, ū, θ)|²,
-    each accepted only if it lowers the cost (λ/10 then, else λ·10, λ in [1e-9, 1e9]).
+    each accepted only if it lowers the cost (λ/10 then, else λ·10, λ in [1e-9, 1e9]). A
+    non-finite z entry (masked) has no residual and no row of J.
     """
     n = model.n_x
     x, u, th = model.x, model.u, model.theta
     s = ca.SX.sym("s", n + 1)
     z = ca.SX.sym("z", model.n_y)
     hf = ca.Function("hh", [x, u, th], [model.h(x, u, th), ca.jacobian(model.h(x, u, th), x)])
+    w, z0 = _valid(z)
     xi, lam = s[:n], s[n]
     for _ in range(iterations):
         hx, J = hf(xi, u, th)
-        rr = z - hx
+        rr = w * (z0 - hx)
+        J = ca.repmat(w, 1, n) * J
         A = J.T @ J
         dx = ca.solve(A + lam * ca.diag(ca.diag(A)) + 1e-30 * ca.DM.eye(n), J.T @ rr)
         hn, _ = hf(xi + dx, u, th)
-        better = ca.sumsqr(z - hn) < ca.sumsqr(rr)
+        better = ca.sumsqr(w * (z0 - hn)) < ca.sumsqr(rr)
         xi = ca.if_else(better, xi + dx, xi)
         lam = ca.if_else(better, ca.fmax(lam / 10, 1e-9), ca.fmin(lam * 10, 1e9))
     return ca.Function("lm_step", [s, z, u, th], [ca.vertcat(xi, lam)],

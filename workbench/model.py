@@ -176,6 +176,59 @@ class SensorFacts:
         return {k: (v if math.isfinite(v) else None) for k, v in self.__dict__.items()}
 
 
+# The one saturation threshold: the simulation's sensors (workbench.simulation.measure),
+# the observability map's range check and the generated preprocess (workbench.codegen)
+# all decide "saturated" with these two functions.
+def saturation_counts(range_T: float, lsb_T: float) -> float:
+    """Counts at or beyond which a reading of a sensor with range ±``range_T`` is saturated.
+
+    Parameters
+    ----------
+    range_T : float
+        Sensor range ±, T (> 0; inf: none).
+    lsb_T : float
+        Field per count, T (> 0).
+
+    Returns
+    -------
+    float
+        floor(range_T / lsb_T) (a relative 1e-12 absorbs the rounding of the division, so
+        5 mT at 0.16 µT is 31 250 counts), inf for no range.
+    """
+    if not math.isfinite(range_T):
+        return math.inf
+    return float(math.floor(range_T / lsb_T * (1 + 1e-12)))
+
+
+def saturated(reading_T, range_T: float, lsb_T: float = 0.0) -> np.ndarray:
+    """Which readings the sensor reports as saturated (at or beyond its range).
+
+    With a count size ``lsb_T`` > 0 a reading is ``counts = rint(reading_T / lsb_T)`` and is
+    saturated when ``|counts| >= saturation_counts(range_T, lsb_T)``: exactly the test of
+    the generated preprocess, which masks these samples. Without one (``lsb_T = 0``, an
+    unquantised simulation) when ``|reading_T| >= range_T``.
+
+    Parameters
+    ----------
+    reading_T : array_like
+        Readings, T (any shape).
+    range_T : float
+        Sensor range ±, T (inf: nothing saturates).
+    lsb_T : float
+        Field per count, T (0: no counts).
+
+    Returns
+    -------
+    ndarray of bool, the shape of ``reading_T``
+    """
+    r = np.asarray(reading_T, float)
+    if not math.isfinite(range_T):
+        return np.zeros(r.shape, bool)
+    if lsb_T > 0:
+        return np.abs(np.rint(r / lsb_T)) >= saturation_counts(range_T, lsb_T)
+    return np.abs(r) >= range_T
+
+
 @dataclass(frozen=True)
 class ParameterSpec:
     """One scalar entry of the parameter vector ``theta``.

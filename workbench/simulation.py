@@ -5,8 +5,9 @@ Data flow of one run (docs/simulation.md states every choice)::
     Reference (actuation rate)  --U(x̄, r, θ_plant)-->  plant ẋ = f(x, u, θ_plant)   (ZOH, RK2)
                                 --U(x̄, r, θ_obs)---->  ū for the estimators
     plant state at the sensing instants --> field h + actuator map + Earth + noise,
-        quantised and saturated --> the estimator subtracts its actuator map and its
-        Earth calibration --> z_k --> observer (13) | EKF | Levenberg-Marquardt
+        quantised --> saturated readings masked (NaN: no estimator uses them, as the
+        generated preprocess masks them) --> the estimator subtracts its actuator map and
+        its Earth calibration --> z_k --> observer (13) | EKF | Levenberg-Marquardt
 
 The references come from :mod:`workbench.references`, the estimators from
 :mod:`workbench.estimators`, the gain from :mod:`workbench.gainlaws` (checked against the
@@ -57,7 +58,7 @@ from .estimators import (
 )
 from .gainlaws import Gain, check_gain, pinv_gain
 from .io import jsonable, read_toml
-from .model import Model, SensorFacts
+from .model import Model, SensorFacts, saturated
 from .references import (
     FREQUENCY_HZ,
     LOOKAHEAD,
@@ -91,7 +92,9 @@ class SensorModel:
     quantum : float
         Quantisation step of the readings, T (0: none).
     saturation : float
-        Readings are clipped to ±saturation, T (inf: none).
+        Sensor range ±, T (inf: none). A reading at or beyond it (in counts of
+        ``quantum`` when that is > 0, :func:`workbench.model.saturated`, the threshold of
+        the generated preprocess) is saturated: masked, no estimator uses it.
     earth_field : tuple of float
         Uniform background field (x, y, z) added at every sensor, T; mapped onto the
         outputs by their ``component`` letter.
@@ -518,19 +521,51 @@ def _augmented_plant(model, reference, x0, theta_plant, theta_obs, sensors, sens
         x_act=ag.true_state(model, run.x_act, thp), theta_obs=tho, reference=reference)
 
 
-def measure(plant: PlantRun, sensors: SensorModel, seed: int) -> np.ndarray:
-    """The estimators' input z_k, shape (K, n_y), T: readings minus map and calibration.
-
-    Readings = clean field + N(0, σ²) noise, quantised to ``sensors.quantum`` and
-    clipped to ±``sensors.saturation``. Deterministic for a given ``seed``.
-    """
+def readings(plant: PlantRun, sensors: SensorModel, seed: int) -> np.ndarray:
+    """What the sensors read, shape (K, n_y), T: clean field + N(0, σ²) noise, quantised
+    to ``sensors.quantum`` (so ``readings / quantum`` are the counts the generated
+    preprocess takes). Deterministic for a given ``seed``; saturated ones are not clipped
+    (:func:`saturation_mask` says which)."""
     rng = np.random.default_rng(seed)
     raw = plant.y_clean + sensors.noise_std * rng.standard_normal(plant.y_clean.shape)
     if sensors.quantum > 0:
         raw = sensors.quantum * np.round(raw / sensors.quantum)
-    if math.isfinite(sensors.saturation):
-        raw = np.clip(raw, -sensors.saturation, sensors.saturation)
-    return raw - plant.b_sub
+    return raw
+
+
+def saturation_mask(raw: np.ndarray, sensors: SensorModel) -> np.ndarray:
+    """Which readings (K, n_y) are saturated, shape (K, n_y) bool: the threshold of the
+    generated preprocess (:func:`workbench.model.saturated` at ``sensors.saturation`` and,
+    as its count size, ``sensors.quantum``)."""
+    return saturated(raw, sensors.saturation, sensors.quantum)
+
+
+def measure(plant: PlantRun, sensors: SensorModel, seed: int) -> np.ndarray:
+    """The estimators' input z_k, shape (K, n_y), T: readings minus map and calibration.
+
+    Readings: :func:`readings`. A saturated one (:func:`saturation_mask`) is NaN in z:
+    every estimator leaves a non-finite output out of its update for that sample (the
+    observer's innovation, the EKF's update, the LM's residual), as the generated
+    ``obs_step`` does with the outputs its preprocess marks invalid.
+    """
+    raw = readings(plant, sensors, seed)
+    z = raw - plant.b_sub
+    z[saturation_mask(raw, sensors)] = np.nan
+    return z
+
+
+def masked_counts(model: Model, z: np.ndarray) -> dict:
+    """Masked (non-finite) samples of z (K, n_y) per sensor: ``{"outputs": {name: n},
+    "sensors": {sensor: n of samples with any of its outputs masked}}``, only those with
+    n > 0."""
+    bad = ~np.isfinite(z)
+    per_out = bad.sum(axis=0)
+    sens: dict[int, np.ndarray] = {}
+    for i, s in enumerate(model.output_sensors):
+        if s is not None:
+            sens[s] = sens.get(s, np.zeros(len(z), bool)) | bad[:, i]
+    return {"outputs": {model.output_names[i]: int(n) for i, n in enumerate(per_out) if n},
+            "sensors": {int(s): int(m.sum()) for s, m in sorted(sens.items()) if m.any()}}
 
 
 # =========================================================================== one study
@@ -550,6 +585,9 @@ class SimulationResult:
         Everything needed to repeat the run (JSON-ready).
     timing_s : float or None
         Wall time of the run, s (set by :func:`run`).
+    masked : tuple of dict
+        Per seed, the samples masked as saturated (:func:`masked_counts`: per output and
+        per sensor; empty dicts when none).
     """
 
     plant: PlantRun
@@ -558,6 +596,44 @@ class SimulationResult:
     seeds: tuple[int, ...]
     config: dict
     timing_s: float | None = None
+    masked: tuple = ()
+
+    def saturation(self) -> dict:
+        """The masked (saturated) samples over the run: the range, the samples per seed,
+        and per sensor and output the most masked in any seed (JSON-ready; ``metrics.json``
+        ``saturation``)."""
+        rng = self.config.get("sensors", {}).get("saturation_T")
+        K = len(self.plant.t)
+        per_sensor: dict[str, int] = {}
+        per_output: dict[str, int] = {}
+        for m in self.masked:
+            for k, n in m.get("sensors", {}).items():
+                per_sensor[str(k)] = max(per_sensor.get(str(k), 0), n)
+            for k, n in m.get("outputs", {}).items():
+                per_output[k] = max(per_output.get(k, 0), n)
+        return {"range_T": rng, "samples_per_seed": K,
+                "masked_samples_per_sensor": per_sensor,
+                "masked_samples_per_output": per_output,
+                "masked_fraction_per_sensor": {k: v / K for k, v in per_sensor.items()},
+                "rule": "a reading with |counts| >= floor(range / quantum) (|reading| >= "
+                        "range without a quantum) is masked: no estimator uses it, as the "
+                        "generated preprocess (workbench.model.saturated)"}
+
+    @property
+    def notes(self) -> list[str]:
+        """One sentence per thing the metrics alone would not say but that is no failure:
+        saturated readings masked (which sensors, how many samples). Empty when none."""
+        sat = self.saturation()
+        per = sat["masked_samples_per_sensor"]
+        if not per:
+            return []
+        K = sat["samples_per_seed"]
+        worst = ", ".join(f"sensor {k}: {n} ({n / K * 100:.2g} %)" for k, n in
+                          sorted(per.items(), key=lambda kv: -kv[1]))
+        rng = sat["range_T"]
+        return [f"{len(per)} sensor(s) read at or beyond their ±{rng * 1e3:g} mT range: those "
+                f"samples were masked (left out by every estimator, as the generated C "
+                f"does), most in one seed of {K}: {worst}"]
 
     @property
     def problems(self) -> list[str]:
@@ -590,6 +666,8 @@ class SimulationResult:
         return {
             "config": self.config,
             "problems": self.problems,
+            "notes": self.notes,
+            "saturation": self.saturation(),
             "reference": None if to_path is None else {
                 "name": ref.name,
                 "mean_distance_to_path_mm": float(to_path.mean() * 1e3),
@@ -658,8 +736,10 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
     nm = ag.plant_model(model).n_x
     estimates = {n: [] for n in names}
     metrics = {n: [] for n in names}
+    masked = []
     for s in seeds:
         z = measure(plant, sensors, s)
+        masked.append(masked_counts(model, z))
         for n in names:
             X = run_estimator(est, n, plant, z, xh0, var)
             estimates[n].append(X)
@@ -695,7 +775,7 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
     estimates = {k: np.array(v) for k, v in estimates.items()}
     if ag.is_augmented(model):
         config["augmented"] = parameter_estimates(model, plant, estimates, metrics)
-    return SimulationResult(plant, estimates, metrics, seeds, config)
+    return SimulationResult(plant, estimates, metrics, seeds, config, masked=tuple(masked))
 
 
 def parameter_estimates(model: Model, plant: PlantRun, estimates: Mapping[str, np.ndarray],

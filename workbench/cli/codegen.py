@@ -52,10 +52,9 @@ def options_from_args(args, model) -> CodegenOptions:
         idx = parse_int_list(args.dipole_inputs, "--dipole-inputs")
         over["coil_law"] = CoilLaw(tuple(idx), args.actuator_mass, args.actuator_radius)
     if args.lsb_uT is not None or args.range_mT is not None:
-        base = SensorInterface.for_model(model)
-        over["sensors"] = SensorInterface(
-            lsb=base.lsb if args.lsb_uT is None else args.lsb_uT * 1e-6,
-            full_scale=base.full_scale if args.range_mT is None else args.range_mT * 1e-3)
+        over["sensors"] = SensorInterface.for_model(
+            model, lsb=None if args.lsb_uT is None else args.lsb_uT * 1e-6,
+            full_scale=None if args.range_mT is None else args.range_mT * 1e-3)
     for key in ("loc_rate", "act_rate"):
         if getattr(args, key) is not None:
             over[key] = getattr(args, key)
