@@ -47,6 +47,7 @@ import numpy as np
 
 from .errors import ParameterError, SelectionError, check_cost, received
 from .io import jsonable
+from .model import saturated
 from .sampling import (
     Grid,
     InputSet,
@@ -454,6 +455,113 @@ def analyse(model, x, u=None, theta=None, *, order: int | None = None, scaling: 
                                  tuple(model.output_names))
 
 
+# --------------------------------------------------------------------------- sensor range
+@dataclass(frozen=True)
+class RangeCheck:
+    """Where the noiseless sensor readings reach the sensor range over a workspace grid.
+
+    A reading is the model's output plus the actuator's field at that output (the model
+    extra ``hardware.actuator_field``), without noise or an Earth field; it is saturated
+    by :func:`workbench.model.saturated` at the model's ``sensor.range_T`` and
+    ``sensor.quantum_T``, the threshold the simulation masks with and the generated
+    preprocess flags. Such a sample is masked: near those points the outputs that the
+    observability map counts are not all measured.
+
+    Attributes
+    ----------
+    range_T, quantum_T : float
+        The sensor range ±, T (inf: none), and count size, T.
+    saturated : ndarray of bool, shape of the grid
+        Some output reaches the range for some input sample at that point.
+    sensor_fraction : dict int -> float
+        Per sensor with any, the fraction of grid points at which one of its outputs
+        reaches the range for some input sample.
+    max_reading_T : float
+        Largest |reading| over grid, inputs and outputs, T.
+    actuator_field : str or None
+        The model extra added as the actuator's field (None: none).
+    """
+
+    range_T: float
+    quantum_T: float
+    saturated: np.ndarray
+    sensor_fraction: dict
+    max_reading_T: float
+    actuator_field: str | None = None
+
+    @property
+    def fraction(self) -> float:
+        """Fraction of the grid points at which some output reaches the range."""
+        return float(self.saturated.mean()) if self.saturated.size else 0.0
+
+    def summary(self) -> dict:
+        """JSON-safe figures: range, fraction of the workspace, the sensors, peak reading."""
+        return jsonable({
+            "range_T": self.range_T, "max_reading_T": self.max_reading_T,
+            "saturated_fraction": self.fraction,
+            "saturated_points": int(self.saturated.sum()),
+            "saturated_sensors": {str(k): v for k, v in self.sensor_fraction.items()},
+            "reading": "noiseless output + actuator field ("
+                       f"{self.actuator_field or 'none'}), no Earth field; saturated: "
+                       "|counts| >= floor(range / quantum) for some input sample "
+                       "(workbench.model.saturated)"})
+
+
+def reading_function(model, input_law: bool) -> ca.Function:
+    """The noiseless field the sensors read at the model's outputs, T: ``h`` plus the
+    actuator's field (the model extra ``hardware.actuator_field``, when it has one).
+
+    ``input_law``: ``(x, r, theta)`` with u = U(x, r, theta); else ``(x, u, theta)``.
+    """
+    x, th = model.x, model.theta
+    r = ca.SX.sym("r", model.U.size1_in(1)) if input_law else None
+    u = model.U(x, r, th) if input_law else model.u
+    y = model.h(x, u, th)
+    amap = model.hardware.actuator_field
+    fn = model.extras.get(amap) if amap else None
+    if fn is not None:
+        y = y + fn(u, th)[list(model.output_index)]
+    return ca.Function("reading", [x, r if input_law else model.u, th], [y])
+
+
+def _saturated_outputs(model, grid: Grid, inputs: InputSet, theta=None,
+                       backend: Backend = "numpy") -> tuple[np.ndarray, np.ndarray]:
+    """Per grid point and output, whether the reading reaches the range for some input
+    sample, shape (N, n_y) bool; and the largest |reading| per output, shape (n_y,), T."""
+    facts = model.sensor
+    pts = grid.points()
+    N = pts.shape[1]
+    th = model.theta_nominal if theta is None else np.asarray(theta, float)
+    scen = inputs.kind == "scenario"
+    run = _bulk(reading_function(model, scen), backend, {})
+    hit = np.zeros((N, model.n_y), bool)
+    peak = np.zeros(model.n_y)
+    for s in (inputs.r if scen else [inputs.u]):
+        y = run(pts, np.asarray(s, float), th)[:, :, 0]                   # (N, n_y)
+        hit |= saturated(y, facts.range_T, facts.quantum_T)
+        peak = np.maximum(peak, np.abs(y).max(axis=0))
+    return hit, peak
+
+
+def _range_check(model, grid: Grid, hit: np.ndarray, peak: np.ndarray, outputs
+                 ) -> RangeCheck:
+    """:class:`RangeCheck` of the outputs ``outputs`` from :func:`_saturated_outputs`."""
+    idx = list(outputs)
+    frac = {}
+    for s in sorted({model.output_sensors[i] for i in idx
+                     if model.output_sensors[i] is not None}):
+        mine = [i for i in idx if model.output_sensors[i] == s]
+        f = float(hit[:, mine].any(axis=1).mean())
+        if f > 0:
+            frac[int(s)] = f
+    return RangeCheck(range_T=float(model.sensor.range_T),
+                      quantum_T=float(model.sensor.quantum_T),
+                      saturated=hit[:, idx].any(axis=1).reshape(grid.shape),
+                      sensor_fraction=frac,
+                      max_reading_T=float(peak[idx].max()) if idx else 0.0,
+                      actuator_field=model.hardware.actuator_field)
+
+
 # --------------------------------------------------------------------------- maps
 @dataclass(frozen=True)
 class ObservabilityMap:
@@ -484,6 +592,8 @@ class ObservabilityMap:
         Model identity (``model.identity``) with the outputs used.
     theta : ndarray, shape (n_theta,)
     state_names, state_units : tuple of str
+    range_check : RangeCheck or None
+        Where the readings of these outputs reach the sensor range (None: not checked).
     """
 
     grid: Grid
@@ -506,11 +616,32 @@ class ObservabilityMap:
     state_units: tuple[str, ...]
     label: str = ""
     extra: dict = field(default_factory=dict)
+    range_check: RangeCheck | None = None
 
     @property
     def m(self) -> int:
         """Number of measurements (outputs) used."""
         return len(self.outputs)
+
+    def saturation_text(self, most: int = 4) -> str:
+        """One sentence on where the readings reach the sensor range ("" when nowhere or
+        not checked): the fraction of the workspace, the sensors (largest share first,
+        at most ``most`` named with their in-plane position, mm) and the peak reading."""
+        rc = self.range_check
+        if rc is None or not rc.saturated.any():
+            return ""
+        order = sorted(rc.sensor_fraction.items(), key=lambda kv: -kv[1])
+        ps = self.sensor_positions
+
+        def at(k):
+            return (f" at ({ps[k][0] * 1e3:.3g}, {ps[k][1] * 1e3:.3g}) mm"
+                    if 0 <= k < len(ps) else "")
+        named = ", ".join(f"{k}{at(k)} ({f * 100:.2g} %)" for k, f in order[:most])
+        more = f" and {len(order) - most} more" if len(order) > most else ""
+        return (f"the readings reach the ±{rc.range_T * 1e3:g} mT sensor range at "
+                f"{rc.fraction * 100:.3g} % of the workspace grid (peak "
+                f"{rc.max_reading_T * 1e3:.3g} mT), near sensor(s) {named}{more}: there "
+                "those samples are masked and the map's outputs are not all measured")
 
     @property
     def unobservable_any(self) -> np.ndarray:
@@ -541,6 +672,7 @@ class ObservabilityMap:
             "note": ("statistics of N_c over observable points only; "
                      f"{int(self.unobservable_any.sum())} rank-deficient points are excluded "
                      "and flagged in 'unobservable'") if not ok.all() else "",
+            "sensor_range": None if self.range_check is None else self.range_check.summary(),
         }
 
     def to_json(self) -> dict:
@@ -575,6 +707,8 @@ class ObservabilityMap:
                 "sigma_min_worst": np.asarray(self.sigma_min_worst, float),
                 "deficient_samples": self.deficient.astype(int).tolist(),
                 "unobservable": self.unobservable_any.astype(int).tolist(),
+                **({} if self.range_check is None else {
+                    "saturated": self.range_check.saturated.astype(int).tolist()}),
             },
             **self.extra,
         })
@@ -668,7 +802,7 @@ def output_rows(n_y: int, order: int, outputs: Sequence[int]) -> np.ndarray:
 
 
 def _map_from_sweep(model, grid, sw: Sweep, inputs, outputs, theta, rtol, label="",
-                    ) -> ObservabilityMap:
+                    reach: tuple[np.ndarray, np.ndarray] | None = None) -> ObservabilityMap:
     rows = output_rows(model.n_y, sw.order, outputs)
     rtol = _check_rtol(rtol, rows.size, model.n_x)
     nc, sm, deficient = [], [], 0
@@ -696,7 +830,8 @@ def _map_from_sweep(model, grid, sw: Sweep, inputs, outputs, theta, rtol, label=
         sensors=sensors, sensor_positions=model.sensor_positions_at(
             model.theta_nominal if theta is None else np.asarray(theta, float)),
         identity=ident, theta=np.asarray(model.theta_nominal if theta is None else theta, float),
-        state_names=tuple(model.state_names), state_units=tuple(model.state_units), label=label)
+        state_names=tuple(model.state_names), state_units=tuple(model.state_units), label=label,
+        range_check=None if reach is None else _range_check(model, grid, *reach, outputs))
 
 
 def observability_maps(model, subsets: Mapping[str, Sequence[int]] | None = None, *,
@@ -726,7 +861,8 @@ def observability_maps(model, subsets: Mapping[str, Sequence[int]] | None = None
     g = grid if isinstance(grid, Grid) else workspace_grid(model, grid)
     inputs = default_inputs(model) if inputs is None else inputs
     sw = sweep(model, g, order, scaling, inputs, theta, backend, progress)
-    return {k: _map_from_sweep(model, g, sw, inputs, v, theta, rtol, label=k)
+    reach = _saturated_outputs(model, g, inputs, theta, backend)
+    return {k: _map_from_sweep(model, g, sw, inputs, v, theta, rtol, label=k, reach=reach)
             for k, v in checked.items()}
 
 

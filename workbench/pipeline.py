@@ -232,6 +232,9 @@ def _observability(model, cfg, progress):
     verdict = (f"observable everywhere; N_c mean {s['condition_mean_over_workspace']:.3g}, "
                f"worst {s['condition_worst']:.3g}" if s["observable_everywhere"] else
                f"rank-deficient at {s['n_unobservable_any_input']} of {s['n_points']} points")
+    sat = omap.saturation_text()
+    if sat:
+        verdict += "; " + sat
     return "ok", verdict, s, omap
 
 
@@ -276,6 +279,8 @@ def _simulation(model, gain, cfg, progress):
         return "failed", "; ".join(problems) + f" ({verdict})", rows, res
     if problems:
         verdict += "; " + "; ".join(problems)
+    if res.notes:   # e.g. saturated readings masked: not a failure, but said
+        verdict += "; " + "; ".join(res.notes)
     limit = cfg.simulation_gate.max_mae_mm
     obs = rows.get("observer", {}).get("mae_mm")
     if isinstance(obs, float) and not obs <= limit:

@@ -64,8 +64,9 @@ def options_from_args(args, model) -> CodegenOptions:
 
 
 def cmd_codegen(args) -> int:
-    model, gain = load_gain(model_from_args(args), args.gain)
-    options = options_from_args(args, model)
+    model = model_from_args(args)
+    options = options_from_args(args, model)   # bad flags refused before the gain is read
+    model, gain = load_gain(model, args.gain)
     command = args.record_command or canonical_command(args)
     code = generate_c(model, gain, args.out, options, command=command,
                       gain_command=args.gain_command or "")

@@ -99,6 +99,11 @@ def cmd_observability(args) -> int:
     print(f"N_c mean over workspace {_f(s['condition_mean_over_workspace'])}, "
           f"worst {_f(s['condition_worst'])}; sigma_min worst {s['sigma_min_worst']:.4g} "
           f"[{omap.sigma_unit}]; rank-deficient points: {s['n_unobservable_any_input']}")
+    rc = s.get("sensor_range") or {}
+    sat = omap.saturation_text()
+    print(f"sensor range: {sat}" if sat else
+          f"sensor range: no reading reaches it (peak {rc.get('max_reading_T', 0) * 1e3:.3g} "
+          f"mT of ±{(rc.get('range_T') or float('inf')) * 1e3:g} mT)")
     print(f"wrote {args.out}/observability.json and PNG maps")
     return 0
 

@@ -144,6 +144,8 @@ def cmd(args) -> int:
         _summary(result)
         print(f"-> {args.out}" + (f" ({result.timing_s:.0f} s)" if args.mode == "section3"
                                   else ""))
+    for n in getattr(result, "notes", []):
+        print(f"note: {n}", file=sys.stderr)
     problems = getattr(result, "problems", [])
     for p in problems:
         print(f"FAILED: {p}", file=sys.stderr)

@@ -88,9 +88,11 @@ def stage_sentence(stage, result) -> str:
             if r.condition_worst.ndim == 2 else None
         where = f", worst near ({at[0]:.0f}, {at[1]:.0f}) {unit}" if at else ""
         mean = s["condition_mean_over_workspace"]
+        sat = r.saturation_text()
         return (f"Observability: the state is observable everywhere in the workspace from "
                 f"{r.m} outputs; the condition number N_c is {mean:.2f} on average "
-                f"and at most {s['condition_worst']:.2f}{where} (1 is ideal).")
+                f"and at most {s['condition_worst']:.2f}{where} (1 is ideal)"
+                + (f"; but {sat}." if sat else "."))
     if stage.name == "gains":
         d = r
         sc = d.design.scenarios.definition
@@ -145,7 +147,8 @@ def stage_sentence(stage, result) -> str:
                         f"the {n.upper()} is as good")
         if stage.status == "failed":
             txt += f"; the design gate fails: {stage.verdict}"
-        return head + txt + ("; " + ", ".join(comp) if comp else "") + "."
+        notes = "".join(f"; {n}" for n in getattr(r, "notes", ()))
+        return head + txt + ("; " + ", ".join(comp) if comp else "") + notes + "."
     if stage.name == "codegen":
         ins = s.get("instructions", {})
         chk = s.get("check")
@@ -271,6 +274,15 @@ def _obs_table(stage) -> str:
                                               "rank deficient everywhere")),
             (f"worst σ_min [{unit}]", s.get("sigma_min_worst")),
             ("rank-deficient points (any input)", s.get("n_unobservable_any_input"))]
+    rc = s.get("sensor_range")
+    if rc:
+        sens = rc.get("saturated_sensors") or {}
+        rows += [(f"workspace where a reading reaches the ±{rc['range_T'] * 1e3:g} mT range "
+                  "[%]" if rc.get("range_T") is not None else "workspace where a reading "
+                  "reaches the sensor range [%]", rc["saturated_fraction"] * 100),
+                 ("largest reading (output + actuator field) [mT]", rc["max_reading_T"] * 1e3),
+                 ("sensors reaching it (share of the workspace)",
+                  ", ".join(f"{k} ({v * 100:.2g} %)" for k, v in sens.items()) or "none")]
     if r is not None:
         rows[1:1] = [("Lie order", r.order), ("scaling", r.scaling)]
     return kv_table(rows)

@@ -73,6 +73,13 @@ def plot_map(omap: ObservabilityMap, quantity: str = "condition_mean", ax=None, 
         style.draw_sensors(ax, ps[:, :2] * 1e3, used=list(omap.sensors))
     if bad.any():
         ax.plot([], [], "s", color=style.BAD_COLOUR, label=f"rank deficient ({int(bad.sum())} pts)")
+    rc = omap.range_check
+    if rc is not None and rc.saturated.any() and 0 < rc.saturated.sum() < rc.saturated.size:
+        # where some reading reaches the sensor range (those samples are masked)
+        ax.contour(g.x_axis * to_mm[0], g.y_axis * to_mm[1], rc.saturated.astype(float),
+                   levels=[0.5], colors="k", linewidths=0.9, linestyles="--")
+        ax.plot([], [], "k--", lw=0.9, label=f"reading ≥ ±{rc.range_T * 1e3:g} mT "
+                                             f"({rc.fraction * 100:.2g} % of points)")
     if legend:
         style.legend(ax)
     ax.set_xlabel(names[0])
