@@ -173,9 +173,14 @@ def test_sensor_quantisation_saturation_and_subtraction(model):
     sensors = sim.SensorModel(noise_std=5e-6, quantum=q, saturation=sat, earth_field=EARTH)
     p = sim.simulate_plant(model, ref, IC2, sensors=sensors)
     z = sim.measure(p, sensors, seed=0)
-    raw = z + p.b_sub
+    raw = sim.readings(p, sensors, seed=0)
     np.testing.assert_allclose(raw / q, np.round(raw / q), atol=1e-6)   # on the 0.16 uT grid
-    assert np.abs(raw).max() <= sat + 1e-15 and np.isclose(np.abs(raw).max(), sat)
+    # a reading at or beyond the 1 mT range (6250 counts) is masked (NaN), the rest is
+    # the reading minus the subtracted map
+    over = np.abs(np.rint(raw / q)) >= 6250
+    assert over.any() and not over.all()
+    np.testing.assert_array_equal(np.isnan(z), over)
+    np.testing.assert_allclose(z[~over], (raw - p.b_sub)[~over], rtol=0, atol=1e-15)
     # without noise, quantisation or saturation z is exactly the roller field h
     clean = sim.SensorModel(noise_std=0.0, earth_field=EARTH)
     p0 = sim.simulate_plant(model, ref, IC2, sensors=clean)

@@ -79,9 +79,9 @@ def plot_map(omap: ObservabilityMap, quantity: str = "condition_mean", ax=None, 
         ax.contour(g.x_axis * to_mm[0], g.y_axis * to_mm[1], rc.saturated.astype(float),
                    levels=[0.5], colors="k", linewidths=0.9, linestyles="--")
         ax.plot([], [], "k--", lw=0.9, label=f"reading ≥ ±{rc.range_T * 1e3:g} mT "
-                                             f"({rc.fraction * 100:.2g} % of points)")
+                                             f"({rc.fraction * 100:.2g} %)")
     if legend:
-        style.legend(ax)
+        style.legend(ax, ncol=1 if len(ax.get_legend_handles_labels()[0]) > 1 else None)
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
     note = " (rank deficient everywhere)" if omap.unobservable_all.all() else ""
