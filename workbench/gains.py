@@ -1156,6 +1156,16 @@ def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, integrator, sol
                                       alpha_s, 1.0, np.ones(n), velocity=velocity_s,
                                       sampled=(As[sampled_set], Gs[sampled_set], Ts))
         z, status = lmi.solve_noise(problem, solvers, log)
+        if z is not None and not _positive_definite(lmi.unpack(z, structure, n, q, 1.0)[0]):
+            z, status = None, f"{status} (P not positive definite)"
+        if z is None and best is not None and len(sampled_set):
+            # the rate floor cannot hold for the sampled update at the added scenarios:
+            # stop with the last round's gain, whose check shows where (S1) fails
+            rounds.append({"round": rnd, "n_active": int(len(active)), "n_h2": int(len(h2)),
+                           "n_sampled": int(len(sampled_set)), "status": status,
+                           "n_violated": None, "note": "no solution with the sampled "
+                           "certificate at these scenarios"})
+            return best, rounds, False
         if z is None:
             statuses = sorted({e["status"] for e in log[-3:]})
             raise SolverError(received("noise LMI solve", statuses,
@@ -1210,6 +1220,10 @@ def _reused_check_data(structure, gain, A, G, Gam, Gram, sig):
         LC = gain[None, :, None] * G
         Q = np.broadcast_to(np.diag(gain ** 2 * sig ** 2), (len(A), n, n))
     return A - LC, Gram, LC[:, np.arange(n), np.arange(n)][:, :, None], Q
+
+
+def _positive_definite(P) -> bool:
+    return bool(np.all(np.isfinite(P)) and np.linalg.eigvalsh((P + P.T) / 2)[0] > 0)
 
 
 def _apply(Lam_s, Gs, structure):
@@ -1411,7 +1425,7 @@ def _binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign, n_u
     if objective == "rate" and alpha_solver < min_alpha and not (n_sign or n_unobs):
         knobs.append(f"a larger gain_bound_m_s (now {gain_bound:g}; the certified rate grows "
                      "with the sensor noise the gain may inject)")
-    if objective == "noise" and n_noise:
+    if objective == "noise" and n_noise and (velocity_std or not n_sampled):
         knobs.append(f"a smaller velocity_std_m_s (now {velocity_std:g})" if velocity_std else
                      "a higher sensing rate (the noise of each sample enters as T_s L n)")
     if objective == "noise" and alpha_solver < min_alpha and not (n_sign or n_unobs):

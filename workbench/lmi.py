@@ -43,6 +43,10 @@ if TYPE_CHECKING:
 #: cvxpy statuses that carry a usable solution.
 OK_STATUSES = ("optimal", "optimal_inaccurate")
 
+#: Per-solver settings: SCS, the fallback, stops after 30 s (on an infeasible sampled
+#: problem that Clarabel gave up on it ran for minutes; its answer is re-checked anyway).
+SOLVER_SETTINGS = {"SCS": {"time_limit_secs": 30.0}}
+
 
 def basis(structure: Structure, n: int, q: int) -> tuple[np.ndarray, np.ndarray]:
     """Basis matrices of P and Y for the structure.
@@ -228,7 +232,7 @@ def solve_at(lmi: Lmi, alpha: float, solvers: Sequence[str], log: list) -> tuple
         try:
             with warnings.catch_warnings():  # cvxpy warns on inaccurate solutions; we log them
                 warnings.simplefilter("ignore")
-                lmi.problem.solve(solver=name)
+                lmi.problem.solve(solver=name, **SOLVER_SETTINGS.get(name, {}))
             status = str(lmi.problem.status)
         except cp.error.SolverError as exc:
             status = f"solver_error: {str(exc).splitlines()[0][:80]}"
@@ -400,7 +404,7 @@ def solve_noise(lmi: NoiseLmi, solvers: Sequence[str], log: list) -> tuple[np.nd
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                lmi.problem.solve(solver=name)
+                lmi.problem.solve(solver=name, **SOLVER_SETTINGS.get(name, {}))
             status = str(lmi.problem.status)
         except cp.error.SolverError as exc:
             status = f"solver_error: {str(exc).splitlines()[0][:80]}"
