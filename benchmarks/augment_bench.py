@@ -31,14 +31,12 @@ from workbench import gains as gn
 from workbench import simulation as sm
 from workbench.gainlaws import STRUCTURES
 from workbench.sampling import refined_scenarios, scenario_grid
-from workbench.tradeoff import steady_mae
 
 
 def second_half_mae(res: sm.SimulationResult) -> float:
-    """Mean position error over the second half of the run, mean over seeds, m (the
-    trade-off's steady state on the two position states)."""
-    return steady_mae(res.estimates["observer"][..., :2], res.plant.x[:, :2],
-                      len(res.plant.t) // 2)
+    """The observer's ``Metrics.ss_mae`` (mean position error over the second half of the
+    run, :func:`workbench.simulation.steady_mae`), mean over seeds, m."""
+    return sum(m.ss_mae for m in res.metrics["observer"]) / len(res.metrics["observer"])
 
 
 def main() -> None:

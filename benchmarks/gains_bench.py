@@ -99,7 +99,7 @@ def tradeoff(sigmas, alphas, velocity_stds, figure: str | None) -> None:
                  chosen=chosen, simulation=cfg.simulation, progress=True)
     head = ["design", "verdict", "alpha", "sigma_uT", "reference", "bound_mm",
             "sensor_bound_mm", "ss_mae_mm",
-            "bandwidth_per_s", "ratio_noise_limit", "ratio_ekf"]
+            "bandwidth_per_s", "noise_floor_mm", "ratio_noise_floor", "ratio_ekf"]
     for row in tradeoff_rows(t):
         print(json.dumps(dict(zip(head, row, strict=True))), flush=True)
     for s, by in t.reference.items():

@@ -270,12 +270,11 @@ def _simulation(model, gain, cfg, progress):
                       "n_seeds": agg.get("n_seeds")}
     verdict = "; ".join(f"{n} MAE {r['mae_mm']:.3g} mm" for n, r in rows.items()
                         if isinstance(r["mae_mm"], float))
+    # ok only when every requested estimator converged and stayed converged and none
+    # diverged or ended far from the truth, on a plant that stayed in the workspace
     problems = res.problems
-    if res.plant.left_workspace is not None or any(m.diverged for m in res.metrics.get(
-            "observer", ())):
-        return "failed", "; ".join(problems) + f" ({verdict})", rows, res
     if problems:
-        verdict += "; " + "; ".join(problems)
+        return "failed", "; ".join(problems) + f" ({verdict})", rows, res
     limit = cfg.simulation_gate.max_mae_mm
     obs = rows.get("observer", {}).get("mae_mm")
     if isinstance(obs, float) and not obs <= limit:

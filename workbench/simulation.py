@@ -52,6 +52,7 @@ from .estimators import (
     build_estimators,
     check_estimators,
     horizons,
+    mean_norm,
     noise_bound,
     run_estimator,
 )
@@ -143,26 +144,62 @@ class SensorModel:
         return self.actuator_map
 
 
+#: ``Metrics.ss_mae`` is the mean ‖e‖ from this fraction of the run on: the steady state
+#: after the transient (docs/simulation.md, "Metrics").
+STEADY_FROM = 0.5
+#: An estimate *ends far from the truth* when the mean ‖e‖ over the run's final window
+#: exceeds this many times the larger of its noise floor and the convergence threshold
+#: (:func:`far_limit`; why 5: docs/simulation.md, "Metrics").
+FAR_FACTOR = 5.0
+
+
 @dataclass(frozen=True)
 class MetricOptions:
-    """Convergence: the trailing ``window`` s mean of |e| stays below ``threshold`` m.
+    """Convergence and the steady-state window of the metrics.
 
-    It must stay there for at least ``min_hold`` of the run (fraction), so that a
-    wandering error that dips below the threshold just before the end does not count.
+    Attributes
+    ----------
+    threshold : float
+        Converged: the trailing ``window`` mean of ‖e‖ stays below this, m ...
+    window : float
+        ... over this many seconds ...
+    min_hold : float
+        ... to the end of the run, for at least this fraction of it (so that a wandering
+        error that dips below the threshold just before the end does not count).
+    steady_from : float
+        ``ss_mae`` averages ‖e‖ from this fraction of the run on (0 < f < 1).
     """
 
     threshold: float = 1e-3
     window: float = 0.5
     min_hold: float = 0.1
+    steady_from: float = STEADY_FROM
+
+    def __post_init__(self):
+        def number(v):
+            return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        for key, unit in (("threshold", "m"), ("window", "s")):
+            v = getattr(self, key)
+            if not (number(v) and v > 0):
+                raise ParameterError(received(key, v, f"a number > 0 in {unit}"))
+        if not (number(self.min_hold) and 0 <= self.min_hold < 1):
+            raise ParameterError(received("min_hold", self.min_hold, "a fraction 0 <= f < 1"))
+        if not (number(self.steady_from) and 0 < self.steady_from < 1):
+            raise ParameterError(received("steady_from", self.steady_from,
+                                          "a fraction 0 < f < 1 of the run"))
 
 
 @dataclass(frozen=True)
 class Metrics:
     """Errors of one estimate against the truth (SI: m, s).
 
-    ``mae`` is the paper's MAE = mean |e| (Euclidean); ``mae_xy`` the mean |e_i| per
-    state and ``std_xy`` the standard deviation of e_i; ``ss_mae`` the MAE after
-    convergence (nan if never converged); ``convergence_s`` the convergence time.
+    ``mae`` is the paper's MAE = mean ‖e‖ (Euclidean) over the whole run; ``mae_xy`` the
+    mean |e_i| per state and ``std_xy`` the standard deviation of e_i; ``ss_mae`` the
+    steady-state error, mean ‖e‖ over the run from ``MetricOptions.steady_from`` (the
+    second half; :func:`steady_mae`), whether or not the estimate converged;
+    ``convergence_s`` the convergence time (nan if it never converged) and ``converged``
+    whether it did; ``final_window_error`` the mean ‖e‖ over the final
+    ``MetricOptions.window`` (what :data:`FAR_FACTOR` is checked on).
     ``diverged_s`` is the first instant the estimate was non-finite or far outside the
     workspace (:func:`departure`, margin :data:`ESTIMATE_MARGIN`), nan if never;
     ``diverged_at`` the last finite estimate there (m).
@@ -178,6 +215,7 @@ class Metrics:
     final_error: float
     diverged_s: float = math.nan
     diverged_at: tuple[float, ...] | None = None
+    final_window_error: float = math.nan
 
     @property
     def diverged(self) -> bool:
@@ -198,7 +236,32 @@ class Metrics:
             "converged": self.converged,
             "max_error_mm": self.max_error * 1e3,
             "final_error_mm": self.final_error * 1e3,
+            "final_window_error_mm": self.final_window_error * 1e3,
         })
+
+
+def steady_start(n_samples: int, fraction: float = STEADY_FROM) -> int:
+    """Index of the first sample of the steady-state window: round(fraction · K)."""
+    return min(int(round(fraction * n_samples)), max(n_samples - 1, 0))
+
+
+def steady_mae(x_true: np.ndarray, x_hat: np.ndarray, fraction: float = STEADY_FROM) -> float:
+    """The steady-state error: mean ‖x − x̂‖ over the samples from ``fraction`` of the run
+    on (:func:`steady_start`) and over any leading axes of ``x_hat`` (seeds), m.
+
+    This is ``Metrics.ss_mae``, the one definition every report, table and the trade-off
+    use (docs/simulation.md, "Metrics").
+
+    Parameters
+    ----------
+    x_true : ndarray, shape (K, n_x)
+        True states, state units (m).
+    x_hat : ndarray, shape (..., K, n_x)
+        Estimates, e.g. (n_seeds, K, n_x).
+    """
+    x_true, x_hat = np.asarray(x_true, float), np.asarray(x_hat, float)
+    k0 = steady_start(x_true.shape[0], fraction)
+    return float(np.linalg.norm(x_hat[..., k0:, :] - x_true[k0:], axis=-1).mean())
 
 
 def convergence_index(err: np.ndarray, rate: float, options: MetricOptions = MetricOptions()
@@ -262,23 +325,26 @@ def error_metrics(x_true: np.ndarray, x_hat: np.ndarray, rate: float,
     k = int(convergence_index(en, rate, options))
     K = len(en)
     conv = k < K and (K - k) >= options.min_hold * K
+    w = min(max(int(round(options.window * rate)), 1), K)
     return Metrics(
         mae=float(en.mean()), mae_xy=tuple(map(float, np.abs(e).mean(axis=0))),
         std_xy=tuple(map(float, e.std(axis=0))),
-        ss_mae=float(en[k:].mean()) if conv else math.nan,
+        ss_mae=steady_mae(x_true, x_hat, options.steady_from),
         convergence_s=k / rate if conv else math.nan, converged=bool(conv),
         max_error=float(en.max()), final_error=float(en[-1]),
         diverged_s=math.nan if kd is None else kd / rate,
-        diverged_at=None if kd is None else _last_finite(x_hat, kd))
+        diverged_at=None if kd is None else _last_finite(x_hat, kd),
+        final_window_error=float(en[-w:].mean()))
 
 
 def aggregate(metrics: Sequence[Metrics]) -> dict:
-    """Mean and standard deviation over seeds (nan-aware for ss_mae and convergence)."""
+    """Mean and standard deviation over seeds (nan-aware: a seed without a convergence
+    time, or with a non-finite error, is left out of that key's mean)."""
     js = [m.to_json() for m in metrics]
     out = {"n_seeds": len(js), "converged_fraction": float(np.mean([m.converged for m in metrics])),
            "diverged_fraction": float(np.mean([m.diverged for m in metrics]))}
     for key in ("mae_mm", "mae_xy_mm", "std_xy_mm", "ss_mae_mm", "convergence_s",
-                "max_error_mm", "final_error_mm"):
+                "max_error_mm", "final_error_mm", "final_window_error_mm"):
         a = np.array([np.nan if j[key] is None else j[key] for j in js], float)
         ok = ~np.isnan(a).any(axis=tuple(range(1, a.ndim))) if a.ndim > 1 else ~np.isnan(a)
         if not ok.any():
@@ -287,6 +353,155 @@ def aggregate(metrics: Sequence[Metrics]) -> dict:
         mean, std = a[ok].mean(axis=0), a[ok].std(axis=0)
         out[key] = {"mean": mean.tolist(), "std": std.tolist()}
     return out
+
+
+def _noise_covariance_step(est: EstimatorSet) -> ca.Function:
+    """``(vec P_k, x_k, ū_k, x̄_k, ū segments, dt segments, θ, r) -> vec P_{k+1}``:
+    P⁺ = M P Mᵀ + r G Gᵀ with M = ∂x̂⁺/∂x̂ and G = ∂x̂⁺/∂z of the observer's own step
+    (:func:`~workbench.estimators.observer_step`) at x̂ = x_k, z = h(x_k, ū_k, θ)."""
+    model = est.model
+    n, ny = model.n_x, model.n_y
+    xh, z, x = ca.SX.sym("xhat", n), ca.SX.sym("z", ny), ca.SX.sym("x", n)
+    u, xbar = ca.SX.sym("u", model.n_u), ca.SX.sym("xbar", n)
+    useg, dtseg = ca.SX.sym("useg", model.n_u, est.n_seg), ca.SX.sym("dtseg", est.n_seg)
+    th, r, P = ca.SX.sym("theta", model.n_theta), ca.SX.sym("r"), ca.SX.sym("P", n * n)
+    xn = est.observer(xh, z, u, xbar, useg, dtseg, th)
+    M, G = ca.substitute([ca.jacobian(xn, xh), ca.jacobian(xn, z)], [xh, z],
+                         [x, model.h(x, u, th)])
+    Pm = ca.reshape(P, n, n)
+    Pn = M @ Pm @ M.T + r * (G @ G.T)
+    return ca.Function("noise_cov_step", [P, x, u, xbar, useg, dtseg, th, r],
+                       [ca.vec((Pn + Pn.T) / 2)])
+
+
+def observer_noise_covariance(est: EstimatorSet, plant: PlantRun, noise_var: float
+                              ) -> np.ndarray:
+    """Covariance of the observer's error from the sensor noise alone, at every sample.
+
+    The observer's step linearised at the true state, e_{k+1} = M_k e_k + G_k n_k with
+    M_k = ∂x̂⁺/∂x̂ and G_k = ∂x̂⁺/∂z (= T_s L_k) of the step that runs, n_k white with
+    variance ``noise_var`` per output, gives P_{k+1} = M_k P_k M_kᵀ + r G_k G_kᵀ from a
+    known start, P_0 = 0: exact for the linearised sampled error, along this run
+    (no frozen or averaged rate). One CasADi ``mapaccum`` over the run (no Python loop).
+
+    Parameters
+    ----------
+    est : EstimatorSet
+    plant : PlantRun
+    noise_var : float
+        Variance of the white noise on every output, T².
+
+    Returns
+    -------
+    ndarray, shape (K, n_x, n_x)
+        P_k of the estimate at t_k (before z_k is used), state units².
+    """
+    K, n = len(plant.t), est.model.n_x
+    key = "noise_cov"
+    if key not in est.cache:
+        est.cache[key] = _noise_covariance_step(est)
+    useg = np.ascontiguousarray(
+        plant.seg_u.transpose(2, 1, 0).reshape(est.model.n_u, -1, order="F"))
+    out = horizons(est.cache, key, est.cache[key], 1, K, 1, np.zeros((n * n, 1)),
+                   [plant.x.T, plant.u_obs.T, plant.xbar.T, useg, plant.seg_dt.T],
+                   [plant.theta_obs, float(noise_var)])[0]
+    P = out.T.reshape(K, n, n).transpose(0, 2, 1)   # column-major vec -> (K, n, n)
+    return np.concatenate([np.zeros((1, n, n)), P[:-1]], axis=0)
+
+
+def mean_error_norm(cov: np.ndarray, max_points: int = 2000) -> float:
+    """Mean over samples of E‖e_k‖, e_k ~ N(0, cov_k), cov (K, n, n); exact per sample for
+    n ≤ 2 (:func:`~workbench.estimators.mean_norm`), on ≤ ``max_points`` evenly spaced
+    samples for n > 2 (its Monte Carlo form is memory-bound)."""
+    cov = np.asarray(cov, float)
+    if cov.shape[1] > 2 and len(cov) > max_points:
+        cov = cov[np.unique(np.linspace(0, len(cov) - 1, max_points).astype(int))]
+    return float(np.mean(np.concatenate([mean_norm(c) for c in
+                                         np.array_split(cov, max(1, len(cov) // 200))])))
+
+
+def noise_floors(est: EstimatorSet, plant: PlantRun, noise_var: float,
+                 names: Sequence[str], fraction: float = STEADY_FROM,
+                 n_states: int | None = None) -> dict[str, float]:
+    """The noise floor of each estimator: E‖e‖ the sensor noise alone leaves it, m.
+
+    * observer: the mean over the steady-state window (from ``fraction`` of the run,
+      the samples ``ss_mae`` averages) of E‖e_k‖ under the exact linearised covariance
+      of :func:`observer_noise_covariance`. With e = b + n, b the deterministic part
+      (transient, modelling error) and n the symmetric noise part, ‖b + n‖ + ‖b − n‖ ≥
+      2‖n‖ gives E‖e‖ ≥ E‖n‖: a lower bound of the expected ``ss_mae`` of that gain on
+      that run (to first order in the error; the quantisation, white only where the noise
+      dithers it, is left out).
+    * ekf, lm: :func:`~workbench.estimators.noise_bound` (the EKF's steady Riccati error
+      at the run's mean information; the LM's per-sample Cramér–Rao covariance), means
+      over the run: estimates, not bounds.
+
+    ``n_states``: the error is taken over the first n states (the true model's, for
+    parameters as states); default all.
+    """
+    names = check_estimators(names)
+    out: dict[str, float] = {}
+    if noise_var <= 0:
+        return {n: 0.0 for n in names}
+    m = est.model.n_x if n_states is None else n_states
+    if "observer" in names:
+        P = observer_noise_covariance(est, plant, noise_var)
+        k0 = steady_start(len(P), fraction)
+        out["observer"] = mean_error_norm(P[k0:, :m, :m])
+    rest = [n for n in names if n != "observer"]
+    if rest:
+        nb = noise_bound(est, plant, noise_var)
+        out.update({n: float(nb[n]["mae_m"]) for n in rest})
+    return out
+
+
+def far_limit(noise_floor: float | None, threshold: float) -> float:
+    """Final-window error above which an estimate *ends far from the truth*, m:
+    :data:`FAR_FACTOR` × max(noise floor, convergence threshold)."""
+    floor = 0.0 if noise_floor is None or not math.isfinite(noise_floor) else noise_floor
+    return FAR_FACTOR * max(floor, threshold)
+
+
+def estimate_problem(name: str, seeds: Sequence[int], metrics: Sequence[Metrics],
+                     options: MetricOptions, noise_floor: float | None = None) -> str | None:
+    """One sentence on what is wrong with an estimator's seeds, or None.
+
+    In order: it diverged (:data:`ESTIMATE_MARGIN`); it ends far from the truth (the
+    final-window mean ‖e‖ above :func:`far_limit`); it did not converge (the trailing
+    mean did not stay below the threshold to the end for ``min_hold`` of the run). The
+    first that applies to any seed is reported, with the seed count and the first seed.
+    """
+    pairs = list(zip(seeds, metrics, strict=True))
+    n = len(pairs)
+    bad = [(s, m) for s, m in pairs if m.diverged]
+    if bad:
+        s, m = bad[0]
+        x = ", ".join(f"{v * 1e3:.3g}" for v in m.diverged_at)
+        return (f"the {name} estimate diverged (non-finite or far outside the workspace) in "
+                f"{len(bad)} of {n} seeds, first at t = {m.diverged_s:.3g} s near ({x}) mm "
+                f"(seed {s})")
+    thr, w = options.threshold, options.window
+    fl = "" if noise_floor is None else f"its noise floor {noise_floor * 1e3:.3g} mm, "
+    limit = far_limit(noise_floor, thr)
+    bad = [(s, m) for s, m in pairs if not m.final_window_error <= limit]
+    if bad:
+        s, m = bad[0]
+        return (f"the {name} estimate ends far from the truth in {len(bad)} of {n} seeds: "
+                f"mean error {m.final_window_error * 1e3:.3g} mm over the final {w:g} s "
+                f"(seed {s}), above {FAR_FACTOR:g} x max({fl or 'noise floor, '}"
+                f"threshold {thr * 1e3:g} mm) = {limit * 1e3:.3g} mm: it settled on a wrong "
+                "solution or never converged")
+    bad = [(s, m) for s, m in pairs if not m.converged]
+    if bad:
+        s, m = bad[0]
+        hint = ("; the noise floor is near the threshold: raise the threshold (threshold_m, "
+                "--threshold)") if noise_floor is not None and noise_floor > thr / 2 else ""
+        return (f"the {name} estimate did not converge in {len(bad)} of {n} seeds (the "
+                f"trailing {w:g}-s mean error must stay below {thr * 1e3:g} mm to the end, "
+                f"for at least {options.min_hold:.0%} of the run): "
+                f"{m.final_window_error * 1e3:.3g} mm over the final {w:g} s (seed {s}"
+                + (f", {fl[:-2]}" if fl else "") + ")" + hint)
+    return None
 
 
 # =========================================================================== plant
@@ -558,11 +773,19 @@ class SimulationResult:
     seeds: tuple[int, ...]
     config: dict
     timing_s: float | None = None
+    metric_options: MetricOptions = MetricOptions()
+    noise_floor: dict = field(default_factory=dict)
 
     @property
     def problems(self) -> list[str]:
-        """One sentence per failure the numbers alone would hide: the plant left the
-        workspace (the run was stopped there), an estimator diverged. Empty when none."""
+        """One sentence per failure the numbers alone would hide; empty when none.
+
+        The plant left the workspace (the run was stopped there; then only divergence is
+        judged, the truncated run says nothing about convergence), or an estimator
+        diverged, ends far from the truth or did not converge in some seed
+        (:func:`estimate_problem`). The simulation is ok only when this is empty: every
+        requested estimator converged and stayed converged (docs/simulation.md).
+        """
         out = []
         left = self.plant.left_workspace
         if left is not None:
@@ -571,14 +794,22 @@ class SimulationResult:
                        f"(open-loop unstable or a bad input law); the run was stopped there: "
                        f"{left['duration_s']:.3g} of {left['requested_s']:.3g} s simulated")
         for name, ms in self.metrics.items():
-            bad = [(s, m) for s, m in zip(self.seeds, ms, strict=True) if m.diverged]
-            if bad:
-                s, m = bad[0]
-                x = ", ".join(f"{v * 1e3:.3g}" for v in m.diverged_at)
-                out.append(f"the {name} estimate diverged (non-finite or far outside the "
-                           f"workspace) in {len(bad)} of {len(ms)} seeds, first at "
-                           f"t = {m.diverged_s:.3g} s near ({x}) mm (seed {s})")
+            if left is not None:
+                ms = [m for m in ms if m.diverged]
+                seeds = [s for s, m in zip(self.seeds, self.metrics[name], strict=True)
+                         if m.diverged]
+            else:
+                seeds = self.seeds
+            p = estimate_problem(name, seeds, ms, self.metric_options,
+                                 self.noise_floor.get(name)) if ms else None
+            if p is not None:
+                out.append(p)
         return out
+
+    @property
+    def ok(self) -> bool:
+        """The simulation verdict: no :attr:`problems`."""
+        return not self.problems
 
     def to_json(self) -> dict:
         """Configuration, the plant's deviation from the reference and the metrics of every
@@ -603,6 +834,7 @@ class SimulationResult:
                        "per_seed": [{"seed": s, **m.to_json()}
                                     for s, m in zip(self.seeds, ms, strict=True)]}
                 for name, ms in self.metrics.items()},
+            "noise_floor_mm": {k: v * 1e3 for k, v in self.noise_floor.items()},
         }
 
 
@@ -651,7 +883,7 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
                                sensors=sensors, sensing_rate=sensing_rate)
     est = estimator_set or build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1],
                                             options)
-    xh0 = model.workspace.mean(axis=1) if xhat0 is None else np.asarray(xhat0, float)
+    xh0 = workspace_centre(model) if xhat0 is None else np.asarray(xhat0, float)
     var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
     # the metrics are the true model's states; an augmented parameter's error is reported
     # on its own (config["augmented"]), in its unit
@@ -690,12 +922,18 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
                               "lm_iterations": options.lm_iterations},
         "metric_options": {"threshold_m": metric_options.threshold,
                            "window_s": metric_options.window,
-                           "min_hold_fraction": metric_options.min_hold},
+                           "min_hold_fraction": metric_options.min_hold,
+                           "steady_from": metric_options.steady_from,
+                           "far_factor": FAR_FACTOR},
     }
     estimates = {k: np.array(v) for k, v in estimates.items()}
     if ag.is_augmented(model):
         config["augmented"] = parameter_estimates(model, plant, estimates, metrics)
-    return SimulationResult(plant, estimates, metrics, seeds, config)
+    # what the Gaussian sensor noise alone leaves each estimator (the far-from-truth check)
+    floors = noise_floors(est, plant, sensors.noise_std ** 2, names,
+                          metric_options.steady_from, nm)
+    return SimulationResult(plant, estimates, metrics, seeds, config,
+                            metric_options=metric_options, noise_floor=floors)
 
 
 def parameter_estimates(model: Model, plant: PlantRun, estimates: Mapping[str, np.ndarray],
@@ -855,8 +1093,10 @@ class SimulationOptions:
     ic_m : tuple of float or None
         True initial position (x, y) of a built-in reference, m; None:
         :data:`DEFAULT_IC_M`. A CSV reference starts at its first point (no ``ic_m``).
-    xhat0_m : tuple of float
-        Initial estimate (x, y) of every estimator, m (further states mid-workspace).
+    xhat0_m : tuple of float or None
+        Initial estimate (x, y) of every estimator, m (further states mid-workspace);
+        None: :func:`default_xhat0` (the workspace centre, moved onto the gain's
+        certified region of attraction when the start lies outside it).
     duration_s : float
         Run length, s.
     frequency_hz : float
@@ -908,7 +1148,7 @@ class SimulationOptions:
 
     scenario: str = "circle"
     ic_m: tuple[float, ...] | None = None
-    xhat0_m: tuple[float, ...] = (0.0, 0.0)
+    xhat0_m: tuple[float, ...] | None = None
     duration_s: float = 60.0
     frequency_hz: float = FREQUENCY_HZ
     lookahead_m: float = LOOKAHEAD
@@ -949,7 +1189,8 @@ class SimulationOptions:
                 raise ParameterError(received("ic_m", self.ic_m, "no initial position with a "
                                               "CSV reference (the plant starts at its first "
                                               "point)"))
-        _pair("xhat0_m", self.xhat0_m, "m")
+        if self.xhat0_m is not None:
+            _pair("xhat0_m", self.xhat0_m, "m")
         positive = {"duration_s": "s", "gain_rate_per_s": "1/s", "ekf_velocity_std_m_s": "m/s",
                     "ekf_p0_std_m": "m", "threshold_m": "m", "window_s": "s",
                     "lookahead_m": "m"}
@@ -1191,6 +1432,64 @@ def _gain_for(model: Model, gain: Gain | None, options: SimulationOptions):
     return check_gain(model, gain), gain
 
 
+def workspace_centre(model: Model) -> np.ndarray:
+    """The middle of the model's workspace range in every state, (n_x,), state units."""
+    return np.asarray(model.workspace, float).mean(axis=1)
+
+
+def certified_region_of(gain: Gain, n_x: int) -> tuple[np.ndarray, float] | None:
+    """(P, c) of the certified region of attraction {e : eᵀPe ≤ c} that ``gain`` carries
+    (``gains.json`` → ``certificate.region``, :mod:`workbench.certificate`), or None when
+    it carries none, an empty one (c = 0) or one for another state dimension."""
+    info = gain.info if isinstance(gain.info, Mapping) else {}
+    cert = info.get("certificate")
+    region = cert.get("region") if isinstance(cert, Mapping) else None
+    if not isinstance(region, Mapping):
+        return None
+    try:
+        P = np.asarray(region.get("P"), float)
+        c = float(region.get("level"))
+    except (TypeError, ValueError):
+        return None
+    if P.shape != (n_x, n_x) or not (math.isfinite(c) and c > 0) or not np.isfinite(P).all():
+        return None
+    return P, c
+
+
+def default_xhat0(model: Model, gain: Gain, x0: Sequence[float]) -> tuple[np.ndarray, str]:
+    """The initial estimate when none is given, and the rule that chose it.
+
+    The workspace centre (:func:`workspace_centre`: what an estimator knows before the
+    first reading). When ``gain`` carries a certified region of attraction
+    (:func:`certified_region_of`) and the centre lies outside it around the true start
+    ``x0``, the estimate starts instead on the region's boundary on the way from ``x0``
+    to the centre, x̂0 = x0 + s·(centre − x0) with s = √(c / dᵀPd): the largest initial
+    error toward the centre that the certificate covers. A run from that default tests
+    what the gain certifies; a start beyond it is the user's to give (``xhat0_m``).
+
+    Returns
+    -------
+    xhat0 : ndarray, shape (n_x,)
+        State units (m).
+    rule : str
+        Which rule applied (recorded as ``config["xhat0_rule"]``).
+    """
+    x0 = np.asarray(x0, float).ravel()
+    centre = workspace_centre(model)
+    region = certified_region_of(gain, model.n_x)
+    if region is None:
+        return centre, "workspace centre"
+    P, c = region
+    d = centre - x0
+    v = float(d @ P @ d)
+    if v <= c:
+        return centre, "workspace centre (inside the gain's certified region around the start)"
+    s = math.sqrt(c / v)
+    return x0 + s * d, (f"the gain's certified region boundary toward the workspace centre "
+                        f"({s * math.sqrt(float(d @ d)) * 1e3:.3g} of "
+                        f"{math.sqrt(float(d @ d)) * 1e3:.3g} mm from the start)")
+
+
 # =========================================================================== entry points
 def run(model: Model, gain: Gain | None = None, options: SimulationOptions = SimulationOptions(),
         *, progress: bool = False) -> SimulationResult:
@@ -1218,7 +1517,10 @@ def run(model: Model, gain: Gain | None = None, options: SimulationOptions = Sim
     model, gain = _gain_for(model, gain, options)
     ref = build_reference(model, options)
     x0 = ref.xbar[0]  # every reference starts at its first point (the IC for built-in shapes)
-    xhat0 = planar_state(model, options.xhat0_m)[0]
+    if options.xhat0_m is None:
+        xhat0, rule = default_xhat0(model, gain, x0)
+    else:
+        xhat0, rule = planar_state(model, options.xhat0_m)[0], "given (xhat0_m)"
     with _Bar(progress, options.seeds * len(options.estimators), "simulate") as bar:
         res = simulate(model, ref, gain, x0=x0, xhat0=xhat0, estimators=options.estimators,
                        seeds=options.seed_list, delta=options.delta,
@@ -1226,7 +1528,7 @@ def run(model: Model, gain: Gain | None = None, options: SimulationOptions = Sim
                        sensing_rate=options.sensing_rate_hz, options=options.estimator_options,
                        metric_options=options.metric_options, progress=bar)
     config = {**res.config, "scenario_arg": options.scenario,
-              "frequency_hz": options.frequency_hz}
+              "frequency_hz": options.frequency_hz, "xhat0_rule": rule}
     return dataclasses.replace(res, config=config, timing_s=time.perf_counter() - t0)
 
 
@@ -1410,7 +1712,8 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
 
     Every case runs the observer (all of ``options.estimators`` where the case says
     ``all_estimators``) on ``options.seeds`` seeds (the first only where it says
-    ``first_seed_only``), estimators starting at ``options.xhat0_m``. Cases that share
+    ``first_seed_only``), estimators starting at ``options.xhat0_m`` (default the
+    workspace centre, as the paper's (0, 0)). Cases that share
     a trajectory, initial position and modelling error share the plant; cases that also
     share the noise share the results. Each row also carries the noise-limited bound of
     every estimator it ran (:func:`~workbench.estimators.noise_bound`, on the case's
@@ -1425,7 +1728,8 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
     sensors0 = options.sensors
     opts = options.estimator_options
     dparams = options.delta_params_for(model)
-    xhat0 = planar_state(model, options.xhat0_m)[0]
+    xhat0 = workspace_centre(model) if options.xhat0_m is None else \
+        planar_state(model, options.xhat0_m)[0]
     mopts = options.metric_options
     plants: dict = {}
     done: dict = {}

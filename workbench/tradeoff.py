@@ -3,8 +3,8 @@
 A sweep of the decay rate A the ``noise`` objective must certify: per design the
 certified α, the certified steady-state noise bound (docs/gains.md eq. (N7)), and the
 simulated steady-state error on the model's built-in references at each sensor-noise
-level, beside the noise-limited (Cramér–Rao) error at the same bandwidth and the EKF's
-point (:func:`sweep` -> :class:`Tradeoff`; figure and HTML in
+level, beside each gain's noise floor on the same run (a lower bound of its steady
+state) and the EKF's point (:func:`sweep` -> :class:`Tradeoff`; figure and HTML in
 :mod:`workbench.report.tradeoff`).
 
 Each design is made for the noise level of its runs (:meth:`workbench.model.Model.with_noise`):
@@ -14,18 +14,20 @@ does not: the noise LMI (N4) is homogeneous, σ -> cσ maps (P, Λ) to (P / c²,
 ``diagonal-jt`` and L, α are unchanged (``tests/test_tradeoff.py`` checks it), so the
 per-σ designs are then one design and its bound scaled by c (:func:`scaled_bound`).
 
-The simulated error is the steady state: the mean ‖e‖ over the second half of each run
-(``TradeoffOptions.steady_from``), for the observer and the EKF alike. ``Metrics.ss_mae``
-(from the first time the error stays below 1 mm) would count the exponential tail of a
-slow observer's transient: at a bandwidth of 0.7 1/s the error takes ~4 s from 1 mm to
-the noise floor, and its tail doubled the 80 µT mean of a design that sits within 3 % of
-the EKF in the second half (docs/gains.md).
+The simulated error is the steady state, ``Metrics.ss_mae``: the mean ‖e‖ over the second
+half of each run (``TradeoffOptions.steady_from``; :func:`workbench.simulation.steady_mae`,
+the one definition), for the observer and the EKF alike. (Counted from the first time the
+error stays below 1 mm, as ``ss_mae`` was before issue #23, it took in the exponential
+tail of a slow observer's transient and reversed the ranking against the EKF;
+docs/gains.md.)
 
-The noise-limited curve: with J_k = H_kᵀH_k / r the Fisher information of one sample
-(r the noise variance incl. quantisation), an estimator of bandwidth λ averages
-N_eff = (2 − λT_s)/(λT_s) samples, so its error covariance is at best
-C_k λT_s / (2 − λT_s), C_k = J_k⁻¹ (:func:`workbench.estimators.noise_bound`); the curve
-is E‖e‖ of that Gaussian, averaged over the run (:meth:`Tradeoff.noise_limited`).
+The lower line is each gain's own noise floor on the run
+(:func:`workbench.simulation.noise_floors`): the exact covariance of the observer's
+sampled error map linearised at the truth, e⁺ = M_k e + G_k n with M_k, G_k the
+Jacobians of the step that runs, P_{k+1} = M_k P_k M_kᵀ + r G_k G_kᵀ along the run,
+turned into E‖e‖ of that Gaussian and averaged over the same steady window. With e = b + n
+(b deterministic: transient, discretisation) E‖e‖ ≥ E‖n‖, so it is a lower bound of the
+expected simulated steady state of that gain (docs/gains.md, "The trade-off, measured").
 """
 
 from __future__ import annotations
@@ -136,13 +138,14 @@ class Tradeoff:
         ``verdict``, ``gain`` list), ``bound_m`` (σ -> its
         certified RMS bound, m, sensor noise and unmodelled motion), ``sensor_bound_m``
         (σ -> the sensor noise alone) and ``runs`` (σ -> scenario -> ``ss_mae_m``
-        simulated steady-state mean ‖e‖ over seeds, ``rate_per_s`` the observer's mean
-        slowest decay rate on the run, ``limit_m`` the noise-limited E‖e‖ at that rate);
-        no ``runs`` at a σ whose design is infeasible.
+        simulated steady-state mean ‖e‖ over seeds (``Metrics.ss_mae``), ``rate_per_s``
+        the observer's mean slowest decay rate on the run, ``floor_m`` the gain's noise
+        floor over the same window, a lower bound of the expected ``ss_mae_m``,
+        :func:`workbench.simulation.noise_floors`); no ``runs`` at a σ whose design is
+        infeasible.
     reference : dict
         σ -> scenario -> ``ekf`` {ss_mae_m (the same steady state), rate_per_s
-        (bandwidth 2 / (T_s (N_eff + 1)))},
-        ``per_sample_m`` (E‖e‖ of one sample's Cramér–Rao covariance, mean over the run).
+        (bandwidth 2 / (T_s (N_eff + 1)))}.
     sensing_period_s : float
     options : TradeoffOptions
     seconds : float
@@ -153,11 +156,6 @@ class Tradeoff:
     sensing_period_s: float
     options: TradeoffOptions
     seconds: float
-
-    def noise_limited(self, sigma: float, scenario: str, rate) -> np.ndarray:
-        """Noise-limited mean error E‖e‖ at bandwidth ``rate`` (1/s, array), m."""
-        lam = np.asarray(rate, float) * self.sensing_period_s
-        return self.reference[sigma][scenario]["per_sample_m"] * np.sqrt(lam / (2 - lam))
 
     @property
     def chosen(self) -> dict | None:
@@ -177,7 +175,9 @@ class Tradeoff:
             "seconds": self.seconds,
             "meaning": "ss_mae_m: simulated steady-state mean |e| (m, the mean over the "
                        "second part of each run, from steady_from of its duration); "
-                       "limit_m: noise-limited mean |e| at the observer's own rate; "
+                       "floor_m: the gain's noise floor over the same samples, E|e| of the "
+                       "exact covariance of its linearised sampled error from the sensor "
+                       "noise (a lower bound of the expected ss_mae_m); "
                        "bound_m: certified RMS bound (sensor noise and unmodelled motion), "
                        "sensor_bound_m: the sensor noise alone; designs: the design made "
                        "for each noise level",
@@ -266,13 +266,6 @@ def sweep(model, gain_options: gn.GainOptions | None = None,
     return Tradeoff(tuple(points), reference, float(Ts), to, time.perf_counter() - t0)
 
 
-def steady_mae(estimates: np.ndarray, x_true: np.ndarray, start: int) -> float:
-    """Mean ‖e‖ over seeds and the samples from ``start`` on: the steady-state error, m.
-    ``estimates`` (n_seeds, K, n_x), ``x_true`` (K, n_x)."""
-    e = np.asarray(estimates, float)[:, start:] - np.asarray(x_true, float)[None, start:]
-    return float(np.linalg.norm(e, axis=2).mean())
-
-
 def _runs(model, gain, sigma, to, base, plants, reference, bar, label) -> dict:
     """The runs of ``gain`` at noise ``sigma`` on every scenario of ``to`` (and the EKF's
     reference the first time a scenario is run at that σ)."""
@@ -291,22 +284,23 @@ def _runs(model, gain, sigma, to, base, plants, reference, bar, label) -> dict:
             est = build_estimators(sel, gain, plant.Ts, plant.seg_dt.shape[1],
                                    so.estimator_options)
         need_ekf = sc not in reference
+        xhat0 = sm.workspace_centre(sel) if so.xhat0_m is None else \
+            sm.planar_state(sel, so.xhat0_m)[0]
         res = sm.simulate(
-            sel, ref, gain, x0=ref.xbar[0], xhat0=sm.planar_state(sel, so.xhat0_m)[0],
+            sel, ref, gain, x0=ref.xbar[0], xhat0=xhat0,
             estimators=("observer", "ekf") if need_ekf else ("observer",),
             seeds=so.seed_list, sensors=so.sensors, sensing_rate=so.sensing_rate_hz,
-            options=so.estimator_options, metric_options=so.metric_options,
+            options=so.estimator_options,
+            metric_options=dataclasses.replace(so.metric_options, steady_from=to.steady_from),
             estimator_set=est, plant=plant)
         var = so.sensors.noise_std ** 2 + so.sensors.quantum ** 2 / 12
         nb = noise_bound(est, res.plant, var)
-        k0 = int(round(to.steady_from * len(res.plant.t)))
-        ss = {k: steady_mae(v, res.plant.x, k0) for k, v in res.estimates.items()}
+        ss = {k: float(np.mean([m.ss_mae for m in ms])) for k, ms in res.metrics.items()}
         if need_ekf:
             ne = nb["ekf"]["n_eff"]
             reference[sc] = {"ekf": {"ss_mae_m": ss["ekf"],
-                                     "rate_per_s": 2.0 / (res.plant.Ts * (ne + 1.0))},
-                             "per_sample_m": nb["lm"]["mae_m"]}
+                                     "rate_per_s": 2.0 / (res.plant.Ts * (ne + 1.0))}}
         out[sc] = {"ss_mae_m": ss["observer"], "rate_per_s": nb["observer"]["rate_per_s"],
-                   "limit_m": nb["observer"]["mae_m"]}
+                   "floor_m": res.noise_floor["observer"]}
         bar(f"{label} {sc} {sigma * 1e6:g} uT")
     return out

@@ -10,6 +10,11 @@ The defaults are those of workbench.simulation.SimulationOptions: the model's ow
 noise ([noise] std of its parameter file), sensor quantum, range and loop rates (its
 SensorFacts, `workbench model show`), modelling error on the model's uncertain parameters.
 The section3 cases come from the model package (section3.toml beside its params.toml).
+
+Exit status of a run: 0 every requested estimator converged and stayed converged; 1 a
+FAILED line on stderr (the plant left the workspace, or an estimator diverged, ended far
+from the truth or did not converge; metrics.json lists them under "problems"; the results
+are written either way); 2 bad input (nothing is written).
 """
 
 from __future__ import annotations
@@ -144,12 +149,13 @@ def cmd(args) -> int:
         _summary(result)
         print(f"-> {args.out}" + (f" ({result.timing_s:.0f} s)" if args.mode == "section3"
                                   else ""))
+    # the verdict (results written either way): every problem is one FAILED line, and any
+    # FAILED line means exit 1 (the plant left the workspace, an estimator diverged, ended
+    # far from the truth or did not converge; docs/simulation.md)
     problems = getattr(result, "problems", [])
     for p in problems:
         print(f"FAILED: {p}", file=sys.stderr)
-    # a plant that left the workspace gives no meaningful metrics: exit 1 (results written)
-    return 1 if isinstance(result, sim.SimulationResult) and \
-        result.plant.left_workspace is not None else 0
+    return 1 if problems else 0
 
 
 def _summary(result) -> None:
@@ -193,8 +199,10 @@ def add_command(sub) -> None:
                    help=f"true initial position, mm (default: {ic} = the paper's I.C.2; a CSV "
                         "reference starts at its first point)")
     g.add_argument("--xhat0", default=None, metavar="X,Y",
-                   help="initial estimate of every estimator, mm (default: "
-                        f"{_csv(D.xhat0_m, 1e3)})")
+                   help="initial estimate of every estimator, mm (default: the workspace "
+                        "centre; with a gain whose gains.json carries a certified region of "
+                        "attraction, the point of its boundary toward the centre when the "
+                        "centre lies outside it; section3: the workspace centre)")
     g.add_argument("--duration", type=float, default=D.duration_s,
                    help="run length, s (default: %(default)g)")
     g.add_argument("--frequency", type=float, default=D.frequency_hz,

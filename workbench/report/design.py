@@ -313,7 +313,7 @@ def _sim_table(stage) -> str:
                      v["max_error_mm"], v["final_error_mm"],
                      f"{(v['converged_fraction'] or 0) * 100:.0f} % of {v['n_seeds']}"])
     return html_table(rows, ["estimator", "MAE |e| [mm]", "MAE (x, y) [mm]",
-                             "steady-state MAE [mm]", "convergence time [s]",
+                             "steady-state MAE, 2nd half [mm]", "convergence time [s]",
                              "max |e| [mm]", "final |e| [mm]", "seeds converged"])
 
 

@@ -181,7 +181,8 @@ def section3_table(rows: list[dict], estimators: list[str]) -> str:
     and the noise-limited bound of each (``bound`` of a row, see
     :func:`workbench.estimators.noise_bound`)."""
     head = ["case", "fig.", "traj.", "IC (mm)", "σ (µT)", "Δ", "paper MAE (x, y) mm",
-            "observer MAE (x, y) ± std mm", "observer ‖e‖ MAE mm", "SS-MAE mm", "conv. s",
+            "observer MAE (x, y) ± std mm", "observer ‖e‖ MAE mm",
+            "SS-MAE (2nd half) mm", "conv. s",
             "final ‖e‖ mm", "seeds"]
     extra = [e for e in estimators if e != "observer"]
     head += [f"{e} MAE (x, y) ± std mm" for e in extra]
@@ -206,8 +207,8 @@ def section3_table(rows: list[dict], estimators: list[str]) -> str:
                  if r["delta"] else "0 %", paper,
                  _fmt_pair(agg["mae_xy_mm"]["mean"], agg["std_xy_mm"]["mean"]),
                  f"{agg['mae_mm']['mean']:.3f}",
-                 "never < thr." if ss is None else f"{ss:.3f}",
-                 "-" if cv is None else f"{cv:.2f}",
+                 "-" if ss is None else f"{ss:.3g}",
+                 "never < thr." if cv is None else f"{cv:.2f}",
                  f"{agg['final_error_mm']['mean']:.3g}", f"{agg['n_seeds']}"]
         for e in extra:
             a = (r["ours"].get(e) or {}).get("aggregate")
@@ -230,12 +231,14 @@ def section3_markdown(result: Section3Result) -> str:
           f"{g['kind']} ({g['source']}), {o.seeds} seeds, {o.duration_s:g} s per run, rotation "
           f"{o.frequency_hz:g} Hz, sensing {o.sensing_rate_hz:g} Hz, actuation "
           f"{o.actuation_rate_hz:g} Hz. Paper numbers are per-axis MAE (x, y) in mm (± the std "
-          "of the error, Fig. 4); ours are means over seeds. `never < thr.`: the error never "
-          f"settled below the convergence threshold ({o.threshold_m * 1e3:g} mm, "
-          f"{o.window_s:g} s window). Δ (h) / (f): the error only on the parameters the "
-          "measurement depends on / on the others. Noise bound: the per-axis MAE the sensor "
-          "noise alone leaves each estimator, √(2/π)·√P_ii with P the per-sample bound "
-          "(HᵀH/r)⁻¹ averaged over the estimator's effective number of samples "
+          "of the error, Fig. 4); ours are means over seeds. SS-MAE: the mean ‖e‖ over the "
+          "second half of each run (the steady state, whether or not it converged). "
+          "`never < thr.`: the error never settled below the convergence threshold "
+          f"({o.threshold_m * 1e3:g} mm, {o.window_s:g} s window). Δ (h) / (f): the error "
+          "only on the parameters the measurement depends on / on the others. Noise bound: "
+          "the per-axis MAE the sensor noise alone leaves each estimator, √(2/π)·√P_ii with "
+          "P the per-sample bound (HᵀH/r)⁻¹ averaged over the estimator's effective number "
+          "of samples "
           "(workbench.estimators.noise_bound; docs/simulation.md). "
           f"Run time {result.timing_s:.0f} s.", "", table, ""]
     return "\n".join(md)

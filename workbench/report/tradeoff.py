@@ -2,7 +2,8 @@
 
 :func:`tradeoff_figure` draws (a) the certified noise bound and the simulated
 steady-state error against the certified decay rate, (b) the simulated error against
-the observer's own bandwidth with the noise-limited (Cramér–Rao) curve and the EKF's
+the observer's own bandwidth with each gain's noise floor on the same run (a lower bound
+of its expected steady state, :func:`workbench.simulation.noise_floors`) and the EKF's
 point, the chosen design ringed; :func:`tradeoff_section` wraps it with a table for the
 gains and design reports. Lengths in mm at this edge.
 """
@@ -45,11 +46,11 @@ def tradeoff_figure(t: Tradeoff):
             ax2.plot(lam, [p["runs"][s][sc]["ss_mae_m"] * MM for p in pts], mk, color=c,
                      mfc="none", label=f"observer, {sc}, {su}")
             ref = t.reference[s][sc]
-            lo = min([ref["ekf"]["rate_per_s"], *lam]) / 2
-            hi = max([ref["ekf"]["rate_per_s"], *lam]) * 2
-            grid = np.geomspace(lo, hi, 60)
-            ax2.plot(grid, t.noise_limited(s, sc, grid) * MM, "-" if sc == "circle" else ":",
-                     color=c, lw=1, label=f"noise limit (Cramér–Rao), {sc}, {su}")
+            order = np.argsort(lam)
+            floor = np.array([p["runs"][s][sc]["floor_m"] for p in pts]) * MM
+            ax2.plot(lam[order], floor[order], ("-" if sc == "circle" else ":") + mk,
+                     color=c, lw=1, ms=3,
+                     label=f"noise floor of each gain (lower bound), {sc}, {su}")
             ax2.plot(ref["ekf"]["rate_per_s"], ref["ekf"]["ss_mae_m"] * MM, "x", color=c,
                      ms=8, mew=2, label=f"EKF, {sc}, {su}")
     ch = t.chosen
@@ -70,7 +71,7 @@ def tradeoff_figure(t: Tradeoff):
     ax1.set_xlabel("certified decay rate α [1/s]")
     ax2.set_xlabel("observer bandwidth on the run (mean slowest rate) [1/s]")
     style.title(ax1, "(a) certified bound and simulated mean |e| vs certified α")
-    style.title(ax2, "(b) simulated mean |e| vs bandwidth, with the noise limit and the EKF")
+    style.title(ax2, "(b) simulated mean |e| vs bandwidth, each gain's noise floor, the EKF")
     style.legend(ax1, ncol=2)
     style.legend(ax2, ncol=2)
     return fig
@@ -90,8 +91,8 @@ def tradeoff_rows(t: Tradeoff) -> list[list]:
                     p["sensor_bound_m"][s] * MM,
                     None if r is None else r["ss_mae_m"] * MM,
                     None if r is None else r["rate_per_s"],
-                    None if r is None else
-                    r["ss_mae_m"] / float(t.noise_limited(s, sc, r["rate_per_s"])),
+                    None if r is None else r["floor_m"] * MM,
+                    None if r is None else r["ss_mae_m"] / r["floor_m"],
                     None if r is None or ref is None else r["ss_mae_m"] / ref["ekf"]["ss_mae_m"]])
     return rows
 
@@ -101,8 +102,8 @@ def tradeoff_section(t: Tradeoff, vector: str = "png") -> str:
     header = ["design", "verdict", "certified α (1/s)", "σ (µT)", "reference",
               "certified bound (mm RMS)", "of it sensor noise (mm RMS)",
               "simulated ss mean |e| (mm)",
-              "observer bandwidth (1/s)", "ratio to the noise limit (Cramér–Rao) at that bandwidth",
-              "ratio to the EKF"]
+              "observer bandwidth (1/s)", "noise floor of the gain (mm, lower bound)",
+              "ratio to the noise floor (≥ 1 in expectation)", "ratio to the EKF"]
     o = t.options
     return section(
         "Trade-off: accuracy against certified rate",
@@ -114,7 +115,10 @@ def tradeoff_section(t: Tradeoff, vector: str = "png") -> str:
                   f"{o.seeds} seeds, nominal plant, at σ = "
                   f"{', '.join(f'{s * 1e6:g}' for s in o.sigmas_T)} µT, each with the "
                   "design made for that σ; steady state = the mean |e| from "
-                  f"{o.steady_from:.0%} of each run on (observer and EKF alike). "
+                  f"{o.steady_from:.0%} of each run on (observer and EKF alike). Noise floor: "
+                  "E|e| of the exact covariance of the gain's linearised sampled error from "
+                  "the sensor noise over the same samples, a lower bound of the expected "
+                  "steady state (its ratio scatters about 1 with the seeds' noise). "
                   f"Data: {FILE}; {t.seconds:.0f} s."),
         figure_html(tradeoff_figure(t), "trade-off",
                     links=[f"tradeoff.{vector}"] if vector != "png" else ()),
