@@ -25,7 +25,6 @@ from workbench.cli import main as cli_main
 from workbench.errors import ParameterError
 from workbench.gainlaws import check_gain
 from workbench.pipeline import parse_config
-from workbench.references import planar_state
 from workbench.sampling import workspace_grid
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -212,10 +211,9 @@ def test_augmented_design_removes_the_m_r_bias(model, aug, designs):
     ss = {}
     for key, m in (("base", model), ("augmented", aug)):
         res = sm.run(m, designs[key].to_gain(), RUN)
-        X, K = res.estimates["observer"][0], len(res.plant.t)
-        # steady state: the second half of the run (both have converged by then: 1/α
-        # of the position modes is < 0.1 s; the bias is what stays)
-        ss[key] = np.linalg.norm(X[K // 2:, :2] - res.plant.x[K // 2:, :2], axis=1).mean()
+        # steady state: ss_mae, the second half of the run (both have converged by then:
+        # 1/α of the position modes is < 0.1 s; the bias is what stays)
+        ss[key] = res.metrics["observer"][0].ss_mae
         if key == "augmented":
             rel = res.config["augmented"]["estimators"]["observer"]["relative_error"][0]
             assert abs(rel) < 0.005
@@ -241,7 +239,7 @@ def test_codegen_on_the_augmented_model_compiles_and_matches(aug, designs, tmp_p
     p = res.plant
     z = sm.measure(p, RUN.for_model(sel).sensors, RUN.seed0)
     th, dt, valid = sel.theta_nominal, p.Ts, np.ones(sel.n_y)
-    x_c = x_p = planar_state(sel, RUN.xhat0_m)[0]
+    x_c = x_p = np.array(res.config["xhat0_mm"]) * 1e-3   # the start the run used
     worst = 0.0
     for k in range(len(p.t)):
         args = (p.xbar[k], p.u_obs[k], z[k], valid, th, dt)

@@ -220,7 +220,138 @@ def test_metrics_on_a_known_error():
     assert m.convergence_s == pytest.approx(t[339])
     assert m.ss_mae == 0.0 and m.converged
     never = sim.error_metrics(x, xh + 2e-3, rate=100.0)
-    assert not never.converged and math.isnan(never.ss_mae)
+    # the steady state is defined whether or not the error converged
+    assert not never.converged and math.isnan(never.convergence_s)
+    assert never.ss_mae == pytest.approx(math.hypot(2e-3, 2e-3))
+    assert never.final_window_error == pytest.approx(math.hypot(2e-3, 2e-3))
+
+
+def test_ss_mae_is_the_second_half_not_the_transient_tail():
+    """Issue #23: ss_mae is the mean ‖e‖ over the second half of the run, whatever the
+    convergence time. A slow error decay e(t) = 5 mm·exp(−t/τ) plus a 0.01 mm floor
+    crosses the 1 mm threshold early; the mean from the crossing on would count the
+    tail (the old ss_mae), the second half does not. Expected values by the integral of
+    the exponential, sampled as the metric samples it."""
+    rate, K, tau = 100.0, 2000, 1.5
+    t = np.arange(K) / rate
+    x = np.zeros((K, 2))
+    en = 5e-3 * np.exp(-t / tau) + 1e-5
+    xh = np.stack([en, np.zeros(K)], axis=1)
+    m = sim.error_metrics(x, xh, rate)
+    k0 = K // 2                                   # round(0.5 K): the second half
+    q = math.exp(-1 / (rate * tau))               # geometric sum of the sampled exponential
+    tail = 5e-3 * math.exp(-t[k0] / tau) * (1 - q ** (K - k0)) / (1 - q) / (K - k0)
+    assert m.ss_mae == pytest.approx(1e-5 + tail, rel=1e-9)
+    assert m.converged and m.convergence_s < 10.0
+    kc = int(round(m.convergence_s * rate))
+    assert en[kc:].mean() > 3 * m.ss_mae          # what counting from convergence gave
+    # one function for one or many seeds; a later steady window when asked
+    X = np.stack([xh, xh + [0.0, 3e-5]])
+    assert sim.steady_mae(x, X) == pytest.approx(np.mean(
+        [sim.error_metrics(x, xi, rate).ss_mae for xi in X]), rel=1e-12)
+    late = sim.error_metrics(x, xh, rate, sim.MetricOptions(steady_from=0.75))
+    assert late.ss_mae == pytest.approx(en[1500:].mean(), rel=1e-12)
+    with pytest.raises(wb.ParameterError, match="steady_from"):
+        sim.MetricOptions(steady_from=1.0)
+
+
+def test_estimate_problems_name_divergence_far_and_unconverged():
+    """The verdict per estimator: far = final-window mean ‖e‖ above FAR_FACTOR x max(noise
+    floor, threshold); not converged = the trailing mean did not stay below the threshold;
+    none = converged and near its floor."""
+    rate, K = 100.0, 1000
+    x = np.zeros((K, 2))
+
+    def metrics(level):
+        xh = np.zeros((K, 2))
+        xh[:, 0] = level
+        xh[:100, 0] = 7e-3                        # a transient, then the level
+        return sim.error_metrics(x, xh, rate)
+
+    o = sim.MetricOptions()
+    assert sim.far_limit(1e-5, 1e-3) == pytest.approx(sim.FAR_FACTOR * 1e-3)
+    assert sim.far_limit(2e-3, 1e-3) == pytest.approx(sim.FAR_FACTOR * 2e-3)
+    assert sim.estimate_problem("observer", [0], [metrics(1e-5)], o, 1e-5) is None
+    far = sim.estimate_problem("observer", [0, 1], [metrics(1e-5), metrics(37e-3)], o, 1e-5)
+    assert far.startswith("the observer estimate ends far from the truth in 1 of 2 seeds")
+    assert "37 mm" in far and "(seed 1)" in far
+    slow = sim.estimate_problem("lm", [0], [metrics(3e-3)], o, 0.2e-3)
+    assert slow.startswith("the lm estimate did not converge in 1 of 1 seeds")
+    assert "does not allow the threshold" not in slow
+    # above the threshold but within 5x of a floor that is itself above it: not far, not
+    # converged, and the sentence says the threshold is the problem
+    noisy = sim.estimate_problem("lm", [0], [metrics(6e-3)], o, 2e-3)
+    assert "did not converge" in noisy and "does not allow the threshold" in noisy
+
+
+def test_noise_floor_is_a_lower_bound_of_the_simulated_steady_state(model, pinv):
+    """The observer's noise floor (exact covariance of its linearised sampled error along
+    the run) against the simulated ss_mae on the nominal plant, started at the truth
+    (no transient): the floor is the expected value up to first-order terms, so the
+    simulation over 8 seeds sits at it. Tolerance from the seeds: with the pinv gain at
+    5 1/s ‖e‖ decorrelates in ~1/(2λ) = 0.1 s, so 8 seeds x 1.5 s hold ~120 independent
+    samples of a Rayleigh-like ‖e‖ (relative std 0.52): 5 % std of the mean, 15 % = 3σ."""
+    ref = refs.make_reference(model, "circle", IC2, duration=3.0)
+    r = _run(model, ref, pinv, xhat0=ref.xbar[0], estimators=["observer"],
+             seeds=range(8), sensors=sim.SensorModel(noise_std=10e-6, quantum=0.16e-6))
+    floor = r.noise_floor["observer"]
+    ss = float(np.mean([m.ss_mae for m in r.metrics["observer"]]))
+    assert floor <= 1.15 * ss and ss <= 1.15 * floor, (floor, ss)
+    # linear in the noise std for a fixed gain, zero without noise
+    est = es.build_estimators(model, pinv, r.plant.Ts, r.plant.seg_dt.shape[1])
+    f4 = sim.noise_floors(est, r.plant, (40e-6) ** 2, ["observer"])["observer"]
+    assert f4 == pytest.approx(4 * floor, rel=1e-9)
+    assert sim.noise_floors(est, r.plant, 0.0, ["observer"]) == {"observer": 0.0}
+    # the covariance starts at zero (a known start) and is symmetric positive semidefinite
+    P = sim.observer_noise_covariance(est, r.plant, 1e-10)
+    assert np.all(P[0] == 0) and np.allclose(P, P.transpose(0, 2, 1), rtol=0, atol=1e-30)
+    assert np.linalg.eigvalsh(P[1:]).min() >= 0
+
+
+def test_ss_mae_ranks_observer_and_ekf_as_their_second_half_does(model):
+    """Issue #23's case: the committed design (generated/milliroller/gain), square from
+    I.C.3 at 10 µT. The observer is slow to converge and quiet afterwards; the reported
+    ss_mae must rank the two estimators as their second-half errors, computed here from the
+    estimates, do (it is that number), and be unaffected by the convergence time."""
+    gain_dir = Path(__file__).resolve().parents[1] / "generated" / "milliroller" / "gain"
+    m, gain = gl.load_gain(model, gain_dir)
+    r = sim.run(m, gain, sim.SimulationOptions(
+        scenario="square", ic_m=(-9e-3, 9e-3), duration_s=20.0, seeds=2, noise_std_T=10e-6,
+        estimators=("observer", "ekf")))
+    K = len(r.plant.t)
+    half = {n: float(np.linalg.norm(X[:, K // 2:] - r.plant.x[None, K // 2:], axis=2).mean())
+            for n, X in r.estimates.items()}
+    ss = {n: float(np.mean([x.ss_mae for x in ms])) for n, ms in r.metrics.items()}
+    assert ss == pytest.approx(half, rel=1e-12)
+    assert (ss["observer"] < ss["ekf"]) == (half["observer"] < half["ekf"])
+    conv = {n: max(x.convergence_s for x in ms) for n, ms in r.metrics.items()}
+    assert conv["observer"] > conv["ekf"]   # the slow one: its transient is not in ss_mae
+    assert r.problems == [] and r.ok
+
+
+def test_default_start_comes_from_the_workspace_and_the_certified_region(model, pinv):
+    """x̂0 by default: the workspace centre; with a certified region {e: eᵀPe ≤ c} that
+    does not reach the centre from the start, the region's boundary toward the centre."""
+    x0 = np.array([-9e-3, 9e-3])
+    centre = np.asarray(model.workspace, float).mean(axis=1)
+    xh, rule = sim.default_xhat0(model, pinv, x0)
+    assert np.array_equal(xh, centre) and rule == "workspace centre"
+    for radius, inside in ((5e-3, False), (20e-3, True)):
+        region = {"P": (np.eye(2) / radius ** 2).tolist(), "level": 1.0}
+        g = dataclasses.replace(pinv, info={"certificate": {"region": region}})
+        xh, rule = sim.default_xhat0(model, g, x0)
+        if inside:
+            assert np.array_equal(xh, centre) and "inside" in rule
+        else:   # on the boundary, on the segment from the start to the centre
+            assert np.linalg.norm(xh - x0) == pytest.approx(radius, rel=1e-12)
+            d = (centre - x0) / np.linalg.norm(centre - x0)
+            np.testing.assert_allclose((xh - x0) / radius, d, rtol=1e-12)
+            assert "boundary" in rule
+    # an empty region (c = 0) or one of another dimension says nothing: the centre
+    for region in ({"P": np.eye(2).tolist(), "level": 0.0}, {"P": np.eye(3).tolist(),
+                                                             "level": 1.0}):
+        g = dataclasses.replace(pinv, info={"certificate": {"region": region}})
+        assert np.array_equal(sim.default_xhat0(model, g, x0)[0], centre)
 
 
 def test_region_of_attraction_small_grid(model, pinv):
@@ -248,6 +379,24 @@ def test_cli_run_writes_metrics_and_plots(tmp_path, capsys):
         assert len(data["estimators"][n]["per_seed"]) == 2
     assert (out / "paths.png").stat().st_size > 0 and (out / "errors.png").stat().st_size > 0
     assert not list(tmp_path.glob(".run.tmp*"))
+
+
+def test_cli_exits_1_on_every_failed_line(tmp_path, capsys):
+    """A FAILED line means exit 1, the results written with the problem in metrics.json:
+    an observer started 47 mm off on the square settles on a wrong solution (ends far from
+    the truth); the least-squares gain at 0.05 1/s does not converge in 3 s."""
+    cases = ((["--scenario", "square", "--ic", "-9,9", "--xhat0", "24,-24"], "ends far"),
+             (["--gain-rate", "0.05"], "did not converge"))
+    for extra, what in cases:
+        out = tmp_path / what.replace(" ", "_")
+        rc = main(["simulate", *extra, "--duration", "3", "--seeds", "1", "--estimators",
+                   "observer", "--no-plots", "--quiet", "--out", str(out)])
+        err = capsys.readouterr().err
+        assert rc == 1, err
+        assert f"FAILED: the observer estimate {what}" in err
+        data = json.loads((out / "metrics.json").read_text())
+        assert len(data["problems"]) == 1 and what in data["problems"][0]
+        assert data["noise_floor_mm"]["observer"] > 0
 
 
 @pytest.mark.parametrize("csv, extra, message", [
@@ -395,8 +544,9 @@ def test_simulate_refuses_a_gain_for_other_parameters(model, pinv, circle6):
 
 
 def test_cli_reruns_into_its_own_output_but_not_a_foreign_folder(tmp_path, capsys):
+    # started at the true start (I.C.2), so that 0.3 s is a converged run (exit 0)
     args = ["simulate", "--duration", "0.3", "--seeds", "1", "--estimators", "observer",
-            "--quiet", "--no-plots", "--out"]
+            "--xhat0", "-5,5", "--quiet", "--no-plots", "--out"]
     out = tmp_path / "run"
     assert main(args + [str(out)]) == 0
     assert main(args + [str(out)]) == 0 and (out / "metrics.json").is_file()
@@ -484,8 +634,10 @@ def test_cli_reports_both_distances_and_the_delta_side(tmp_path, capsys):
     out = tmp_path / "run"
     rc = main(["simulate", "--duration", "1", "--seeds", "1", "--estimators", "observer",
                "--delta", "0.2", "--delta-on", "h", "--quiet", "--no-plots", "--out", str(out)])
-    assert rc == 0
     js = json.loads((out / "metrics.json").read_text())
+    # +20 % on m_r leaves a bias above the 1 mm threshold (1.3 mm, docs/simulation.md):
+    # written, and a failed verdict
+    assert rc == 1 and "did not converge" in js["problems"][0]
     assert js["config"]["delta_params"] == ["m_r"]
     assert 0 < js["reference"]["max_distance_to_path_mm"] < 0.25
     assert js["plant"]["mean_deviation_from_reference_mm"] >= 0

@@ -81,15 +81,19 @@ def test_tradeoff_sweep_orders_designs_and_stays_under_its_bounds(tmp_path):
             # docs/gains.md)
             if s == 80e-6:
                 assert r["ss_mae_m"] < p["bound_m"][s]
-            # and no estimator beats the noise limit at its own bandwidth by much
-            assert r["ss_mae_m"] > 0.5 * float(t.noise_limited(s, "circle", r["rate_per_s"]))
+            # the gain's noise floor on the same run is a lower bound (one seed: up to its
+            # scatter), and tight at 80 µT where the noise dominates
+            assert 0 < r["floor_m"] < 1.3 * r["ss_mae_m"]
+            if s == 80e-6:
+                assert r["ss_mae_m"] < 1.5 * r["floor_m"]
         ekf = t.reference[s]["circle"]["ekf"]
         assert 0 < ekf["rate_per_s"] < 1 / t.sensing_period_s
     big = [p["runs"][80e-6]["circle"]["ss_mae_m"] for p in t.points]
     assert big[1] > 1.5 * big[0]
-    # the noise limit grows with σ in proportion
-    assert t.noise_limited(80e-6, "circle", 1.0) == pytest.approx(
-        8 * t.noise_limited(10e-6, "circle", 1.0), rel=0.05)
+    # the floor grows with σ in proportion (σ_v = 0: the same gain at both σ)
+    for p in t.points:
+        assert p["runs"][80e-6]["circle"]["floor_m"] == pytest.approx(
+            8 * p["runs"][10e-6]["circle"]["floor_m"], rel=0.02)
     # saved and reported with the design
     save(replace(chosen, tradeoff=t), tmp_path / "out")
     html = (tmp_path / "out" / "report.html").read_text()

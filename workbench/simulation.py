@@ -430,8 +430,12 @@ def noise_floors(est: EstimatorSet, plant: PlantRun, noise_var: float,
       of :func:`observer_noise_covariance`. With e = b + n, b the deterministic part
       (transient, modelling error) and n the symmetric noise part, ‖b + n‖ + ‖b − n‖ ≥
       2‖n‖ gives E‖e‖ ≥ E‖n‖: a lower bound of the expected ``ss_mae`` of that gain on
-      that run (to first order in the error; the quantisation, white only where the noise
-      dithers it, is left out).
+      that run, to first order in the error: valid while the sampled error map contracts
+      along the run (what a sampled-time certificate guarantees). Where the one-step map
+      expands, the linear covariance grows where the nonlinear error saturates, and the
+      floor can exceed the simulation (the coils' 159 1/s gain at 200 Hz: 1.0 mm against
+      a simulated 0.34 mm, issue #23 item 1). The quantisation, white only where the noise
+      dithers it, is left out.
     * ekf, lm: :func:`~workbench.estimators.noise_bound` (the EKF's steady Riccati error
       at the run's mean information; the LM's per-sample Cramér–Rao covariance), means
       over the run: estimates, not bounds.
@@ -494,8 +498,10 @@ def estimate_problem(name: str, seeds: Sequence[int], metrics: Sequence[Metrics]
     bad = [(s, m) for s, m in pairs if not m.converged]
     if bad:
         s, m = bad[0]
-        hint = ("; the noise floor is near the threshold: raise the threshold (threshold_m, "
-                "--threshold)") if noise_floor is not None and noise_floor > thr / 2 else ""
+        hint = ("; its noise floor is above half the threshold: the noise this estimator "
+                "passes on this run does not allow the threshold (a quieter gain or sensor, "
+                "or a larger threshold_m, --threshold)"
+                ) if noise_floor is not None and noise_floor > thr / 2 else ""
         return (f"the {name} estimate did not converge in {len(bad)} of {n} seeds (the "
                 f"trailing {w:g}-s mean error must stay below {thr * 1e3:g} mm to the end, "
                 f"for at least {options.min_hold:.0%} of the run): "
