@@ -276,12 +276,11 @@ def _simulation(model, gain, cfg, progress):
                       "n_seeds": agg.get("n_seeds")}
     verdict = "; ".join(f"{n} MAE {r['mae_mm']:.3g} mm" for n, r in rows.items()
                         if isinstance(r["mae_mm"], float))
+    # ok only when every requested estimator converged and stayed converged and none
+    # diverged or ended far from the truth, on a plant that stayed in the workspace
     problems = res.problems
-    if res.plant.left_workspace is not None or any(m.diverged for m in res.metrics.get(
-            "observer", ())):
-        return "failed", "; ".join(problems) + f" ({verdict})", rows, res
     if problems:
-        verdict += "; " + "; ".join(problems)
+        return "failed", "; ".join(problems) + f" ({verdict})", rows, res
     if res.notes:   # e.g. saturated readings masked: not a failure, but said
         verdict += "; " + "; ".join(res.notes)
     limit = cfg.simulation_gate.max_mae_mm
