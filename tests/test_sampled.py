@@ -184,3 +184,16 @@ def test_the_milliroller_certificate_is_unchanged_by_sampling():
     assert s["min_alpha_sampled"] >= s["min_alpha_continuous"]
     assert all(r.get("n_sampled", 0) == 0 for r in d.solver["rounds"])
     assert s["max_spectral_radius"] < 1
+
+
+def test_codegen_refuses_a_loop_slower_than_the_certified_rate(coils, design, tmp_path):
+    """The generated loop at 100 Hz for a gain certified at 200 Hz: one line naming
+    loc_rate and the certified rate; at 200 Hz it builds."""
+    from workbench import codegen as cg
+    from workbench.errors import ParameterError
+
+    gain = design.to_gain()
+    with pytest.raises(ParameterError, match=r"loc_rate: expected at least 200 Hz"):
+        cg.write_c(coils, gain, tmp_path, cg.CodegenOptions.for_model(coils, loc_rate=100.0))
+    code = cg.write_c(coils, gain, tmp_path, cg.CodegenOptions.for_model(coils))
+    assert code.files

@@ -1025,6 +1025,7 @@ def write_c(model, gain: Gain, directory: str | Path, options: CodegenOptions | 
     if not isinstance(options, CodegenOptions):
         raise ParameterError(received("options", options, "a CodegenOptions"))
     model = check_gain(model, gain)
+    _check_certified_rate(gain, options)
     prefix = options.prefix or f"{model.name}_"
     if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", prefix):
         raise ParameterError(received("prefix", prefix, "a C identifier prefix"))
@@ -1035,6 +1036,24 @@ def write_c(model, gain: Gain, directory: str | Path, options: CodegenOptions | 
                             gain_command)
     return GeneratedCode(out=d, files=tuple(files), functions=fns, manifest=manifest,
                          prefix=prefix)
+
+
+def _check_certified_rate(gain: Gain, options: CodegenOptions) -> None:
+    """Refuse a loop slower than the sensing rate the gain's sampled certificate holds for.
+
+    A designed gain records the period T_s of its sampled certificate (gains.json
+    ``sampled_update``, docs/gains.md eq. (S1)); an Euler step of any dt <= T_s contracts
+    too (I + dt A_cl is a convex combination of I and I + T_s A_cl), a longer one may
+    not. Gains without that record (hand-written, older) are not checked.
+    """
+    rec = (gain.info or {}).get("sampled_update") if isinstance(gain.info, dict) else None
+    ts = rec.get("sensing_period_s") if isinstance(rec, dict) else None
+    if isinstance(ts, int | float) and ts > 0 and 1.0 / options.loc_rate > ts * (1 + 1e-9):
+        raise ParameterError(received(
+            "loc_rate", options.loc_rate,
+            f"at least {1 / ts:g} Hz, the sensing rate the gain's sampled certificate holds "
+            f"for (gains.json sampled_update; a slower loop is not certified: redesign the "
+            f"gain at this rate)"))
 
 
 def generate_c(model, gain: Gain, out: str | Path, options: CodegenOptions | None = None,
