@@ -263,16 +263,20 @@ def test_actuation_law_contract():
 
 
 def test_design_config_takes_the_models_sensing_rate():
-    """The gain design's sampling period (noise objective) is the model's sensing rate
-    unless design.toml chooses one; the simulation's sensor values stay the model's."""
+    """The gain design's sampling period (sampled certificate (S1), noise objective) is the
+    model's sensing rate unless design.toml chooses one (None in the options: filled by
+    the stage from the model, tests/test_sampled.py checks the design's period); the
+    simulation's sensor values stay the model's; the integrator is codegen's."""
     from workbench import pipeline
     coils = wb.load_model("coils")
     cfg = pipeline.load_config(None, coils)
-    assert cfg.gains.sensing_rate_hz == 200.0
+    assert cfg.gains.sensing_rate_hz is None
+    assert cfg.gains.integrator == "euler"
     assert cfg.simulation.for_model(coils).noise_std_T == 2e-6
-    chosen = pipeline.parse_config({"gains": {"sensing_rate_hz": 500.0}}, coils)
+    chosen = pipeline.parse_config({"gains": {"sensing_rate_hz": 500.0},
+                                    "codegen": {"integrator": "rk4"}}, coils)
     assert chosen.gains.sensing_rate_hz == 500.0
-    assert pipeline.load_config(None, wb.load_model("milliroller")).gains.sensing_rate_hz == 940.0
+    assert chosen.gains.integrator == "rk4"
 
 
 def test_model_show_states_the_sensor_loop_and_commands(capsys):

@@ -146,6 +146,11 @@ def parse_config(raw: Mapping, model: Model, source: str = "") -> DesignConfig:
     if trade is not None:
         trade = from_mapping(td.TradeoffOptions, trade, "gains.tradeoff")
     cg_entries, check = split("codegen", CodegenCheck)
+    runs = cg_entries.get("integrator", cg.CodegenOptions.integrator)
+    if gain_entries.get("integrator", runs) != runs:
+        raise ParameterError(received("gains.integrator", gain_entries["integrator"],
+                                      f"the update the generated code runs, codegen.integrator "
+                                      f"= {runs!r} (the sampled certificate holds for it)"))
     try:
         cg.CodegenOptions.for_model(model, **cg_entries)
     except WorkbenchError as exc:
@@ -154,8 +159,7 @@ def parse_config(raw: Mapping, model: Model, source: str = "") -> DesignConfig:
         observability=from_mapping(ob.ObservabilityOptions, tables["observability"],
                                    "observability"),
         # the sampled certificate holds for the update the generated code runs
-        gains=from_mapping(gn.GainOptions, {"integrator": cg_entries.get(
-            "integrator", cg.CodegenOptions.integrator), **gain_entries}, "gains"),
+        gains=from_mapping(gn.GainOptions, {"integrator": runs, **gain_entries}, "gains"),
         certificate=from_mapping(cf.CertificateOptions, tables["certificate"], "certificate"),
         simulation=from_mapping(sm.SimulationOptions, sim_entries, "simulation"),
         codegen=cg_entries, simulation_gate=gate, codegen_check=check,
