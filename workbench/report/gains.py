@@ -188,6 +188,15 @@ def _summary_table(check: ScenarioCheck, min_alpha: float, state_units) -> str:
         ("  of them eq. (15) violated", s["n_eq15_violations"]),
         ("scenarios with diag(L ∂h/∂x) < 0 (wrong-sign injection)", s["n_wrong_sign_injection"]),
         ("scenarios with rank-deficient ∂h/∂x", s["n_unobservable"]),
+        *([] if "min_alpha_sampled" not in s else [
+            (f"sampled update ({s['integrator']}, T_s = {s['sensing_period_s'] * 1e3:.4g} ms): "
+             "smallest rate −ln‖P^½FP^-½‖/T_s (1/s), eq. (S1)", s["min_alpha_sampled"]),
+            ("  at", loc(s["min_alpha_sampled_at"])),
+            ("  continuous-time rate alone, smallest (1/s)", s["min_alpha_continuous"]),
+            ("  largest one-step spectral radius ρ(F)", s["max_spectral_radius"]),
+            ("  scenarios with ρ(F) ≥ 1 (the sampled observer diverges there)",
+             s["n_sampled_unstable"]),
+            ("  scenarios where only the sampled certificate fails", s["n_sampled_binding"])]),
     ])
 
 
