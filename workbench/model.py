@@ -27,7 +27,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from .errors import ModelError, ParameterError, SelectionError, WorkbenchError, received
+from .errors import ModelError, ParameterError, SelectionError, received
+from .guard import code_location, model_code, package_of, place
 from .io import read_toml
 from .symbolic import CasadiOps, DisplayOps, Equation, SympyOps, sp
 
@@ -342,6 +343,10 @@ class ModelDefinition:
     check_inputs : callable
         ``check_inputs(values)`` raises :class:`ParameterError` for an input vector
         that breaks the model's assumptions (e.g. a non-unit rotation axis).
+    package : Path or None
+        Directory of the package that stated the definition (:func:`load_model` sets
+        it): the place a bug in the package's own code is reported at
+        (:mod:`workbench.guard`).
     """
 
     name: str
@@ -363,6 +368,7 @@ class ModelDefinition:
     hardware: Hardware = field(default_factory=Hardware)
     sensor: SensorFacts = field(default_factory=SensorFacts)
     actuation: ActuationLaw | None = None
+    package: Path | None = field(default=None, compare=False)
 
     def __post_init__(self):
         if self.actuation is not None and not isinstance(self.actuation, ActuationLaw):
@@ -392,10 +398,24 @@ class ModelDefinition:
             n = len(inspect.signature(self.check).parameters)
         except (TypeError, ValueError):
             n = 2
-        if n >= 3:
-            self.check(values, structure, np.asarray(workspace, float))
-        else:
-            self.check(values, structure)
+        with self.guard("check()", self.check):
+            if n >= 3:
+                self.check(values, structure, np.asarray(workspace, float))
+            else:
+                self.check(values, structure)
+
+    def guard(self, function: str, fn: Callable | None = None):
+        """The guard (:func:`workbench.guard.model_code`) around a call of this package's
+        ``function`` (its bug becomes one ModelError line naming the file and line)."""
+        return model_code(self.name, function, self.package, fn)
+
+    def signals_out(self, structure: Mapping[str, int]) -> tuple[Signal, ...]:
+        """``outputs(structure)``, called through the guard and validated (names, types)."""
+        with self.guard("outputs()", self.outputs):
+            outputs = self.outputs(structure)
+            outputs = tuple(outputs)
+        _check_signals(self, "outputs()", self.outputs, outputs, "output")
+        return outputs
 
 
 class CheckedFunction(ca.Function):
@@ -506,7 +526,7 @@ def validate_config(
     ispecs = {s.name: ParameterSpec(s.name, s.unit, s.description) for s in definition.inputs}
     inputs = {k: ispecs[k].check(f"inputs.{k}", raw["inputs"][k]) for k in inames}
 
-    n_out = len(tuple(definition.outputs(structure)))
+    n_out = len(definition.signals_out(structure))
     if n_out > MAX_OUTPUTS:
         raise ParameterError(received(
             "structure", dict(raw["structure"]),
@@ -519,7 +539,8 @@ def validate_config(
             raise
         given = ", ".join(f"{k}={v!r}" for k, v in overrides.items())
         raise ParameterError(f"{exc} (with the override {given})") from None
-    definition.check_inputs(inputs)
+    with definition.guard("check_inputs()", definition.check_inputs):
+        definition.check_inputs(inputs)
     return values, structure, workspace, noise, np.array([inputs[k] for k in inames])
 
 
@@ -792,10 +813,14 @@ class Model:
         xs = sp.Matrix(sp.symbols(f"x0:{self.n_x}", real=True))
         us = sp.Matrix(sp.symbols(f"u0:{self.n_u}", real=True))
         ths = sp.Matrix(sp.symbols(self.parameter_names, real=True))
-        out = d.equations(SympyOps, xs, us, dict(zip(self.parameter_names, ths, strict=True)),
-                          self.structure)
-        y = sp.Matrix(out["y"])[list(self.output_index), :]
-        return {"x": xs, "u": us, "theta": ths, "xdot": sp.Matrix(out["xdot"]), "y": y}
+        with d.guard("equations(ops=sympy)", d.equations):
+            out = d.equations(SympyOps, xs, us,
+                              dict(zip(self.parameter_names, ths, strict=True)), self.structure)
+        _check_out(d, "equations(ops=sympy)", out, ("xdot", "y"))
+        with d.guard("equations(ops=sympy)", d.equations):
+            y, xdot = sp.Matrix(out["y"]), sp.Matrix(out["xdot"])
+        return {"x": xs, "u": us, "theta": ths, "xdot": xdot,
+                "y": y[list(self.output_index), :]}
 
     def equations(self) -> list[Equation]:
         """The model's named definitions in order, as sympy equations (for display)."""
@@ -804,7 +829,8 @@ class Model:
         xs = sp.Matrix([sp.Symbol(n) for n in self.state_names])
         us = sp.Matrix([sp.Symbol(n) for n in self.input_names])
         th = {p.name: sp.Symbol(p.name) for p in self.parameters}
-        d.equations(ops, xs, us, th, self.structure)
+        with d.guard("equations(ops=display)", d.equations):
+            d.equations(ops, xs, us, th, self.structure)
         return ops.equations
 
     def describe(self) -> dict:
@@ -871,11 +897,11 @@ def _resolve(name_or_path: str | Path):
         # the package is the user's folder: importing it writes no __pycache__ into it
         dont_write, sys.dont_write_bytecode = sys.dont_write_bytecode, True
         try:
-            spec.loader.exec_module(module)
-        except Exception as exc:  # a broken user package: one line naming it, not our trace
+            with model_code(str(name_or_path), "import", init.parent):
+                spec.loader.exec_module(module)
+        except ModelError:  # a broken user package: one line naming it, not our trace
             sys.modules.pop(mod_name, None)
-            raise ModelError(received("model", str(name_or_path), "a model package that "
-                                      f"imports ({type(exc).__name__}: {exc})")) from None
+            raise
         finally:
             sys.dont_write_bytecode = dont_write
         return module
@@ -883,7 +909,102 @@ def _resolve(name_or_path: str | Path):
     if str(name_or_path) not in found:
         raise _unknown(str(name_or_path), list(found), "", "model name (or a model directory)",
                        ModelError)
-    return importlib.import_module(found[str(name_or_path)].value)
+    target = found[str(name_or_path)].value
+    package = None
+    try:
+        spec = importlib.util.find_spec(target)
+        if spec is not None and spec.origin:
+            package = Path(spec.origin).resolve().parent
+    except (ImportError, ValueError):
+        pass  # the import below reports it
+    with model_code(str(name_or_path), "import", package):
+        return importlib.import_module(target)
+
+
+def _check_signals(d: ModelDefinition, function: str, fn, signals, what: str,
+                   kind: type = Signal) -> None:
+    """Each of ``signals`` a ``kind`` with a non-empty name, no name twice."""
+    where = place(d.name, function, code_location(fn))
+    if isinstance(signals, str | bytes) or not isinstance(signals, Sequence):
+        raise ModelError(received(f"{where}: {what}s", signals,
+                                  f"a tuple of {kind.__name__}"))
+    names = []
+    for s in signals:
+        if not isinstance(s, kind):
+            raise ModelError(received(f"{where}: {what}s", s, f"a {kind.__name__} per {what}"))
+        if not isinstance(s.name, str) or not s.name.strip() or s.name != s.name.strip():
+            raise ModelError(received(f"{where}: {what} name", s.name,
+                                      "a non-empty name without surrounding spaces"))
+        names.append(s.name)
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ModelError(received(f"{where}: {what} names", names,
+                                  f"each name once ({', '.join(twice)} given twice)"))
+
+
+def check_definition(d: ModelDefinition, fn: Callable | None = None) -> None:
+    """Validate what a definition names, right after ``definition()``: a non-empty model
+    name, and states, inputs, parameters, structure, scenario and extras each with
+    non-empty, distinct names (``fn``, the package's ``definition``, is the place named).
+
+    Raises
+    ------
+    ModelError
+        ``model NAME: definition() at FILE:LINE: <key>: expected ...; instead received ...``
+    """
+    if not isinstance(d.name, str) or not d.name.strip():
+        raise ModelError(received(place(str(d.package or "?"), "definition()",
+                                        code_location(fn)) + ": name", d.name,
+                                  "a non-empty model name"))
+    fn = fn if fn is not None else d.equations
+    for what, signals, kind in (("state", d.states, Signal), ("input", d.inputs, Signal),
+                                ("parameter", d.parameters, ParameterSpec),
+                                ("structure entry", d.structure, StructureSpec),
+                                ("scenario coordinate", d.scenario, Signal),
+                                ("extra", d.extras, ExtraSpec)):
+        _check_signals(d, "definition()", fn, signals, what, kind)
+    if not d.states:
+        raise ModelError(received(place(d.name, "definition()", code_location(fn)) + ": states",
+                                  d.states, "at least one state"))
+    where = place(d.name, "definition()", code_location(fn))
+    for e in d.extras:
+        if e.name in ("xdot", "y", "sensor_positions") or e.name.startswith("_"):
+            raise ModelError(received(f"{where}: extra name", e.name,
+                                      "a name other than xdot, y, sensor_positions that does "
+                                      "not start with _"))
+    for key in ("equations", "outputs", "check", "check_inputs"):
+        if not callable(getattr(d, key)):
+            raise ModelError(received(f"{where}: {key}", getattr(d, key), "a function"))
+    if d.feedforward is not None and not callable(d.feedforward):
+        raise ModelError(received(f"{where}: feedforward", d.feedforward, "a function or None"))
+
+
+def _check_out(d: ModelDefinition, function: str, out, keys: Sequence[str]) -> None:
+    """What ``equations`` returned is a dict with every key the definition promises."""
+    where = place(d.name, function, code_location(d.equations))
+    if not isinstance(out, Mapping):
+        raise ModelError(received(f"{where}: return value", type(out).__name__,
+                                  "a dict with keys " + ", ".join(keys)))
+    missing = [k for k in keys if k not in out]
+    if missing:
+        raise ModelError(received(f"{where}: return value keys", sorted(map(str, out)),
+                                  "the keys " + ", ".join(keys) + f" ({', '.join(missing)} "
+                                  "missing)"))
+
+
+def _column(d: ModelDefinition, function: str, key: str, value, fn=None) -> ca.SX:
+    """One entry of ``equations``' result as a CasADi column (a row or a matrix is not a
+    column: refused, so no layout is guessed)."""
+    where = place(d.name, function, code_location(fn or d.equations))
+    try:
+        v = ca.SX(value) if not isinstance(value, ca.SX) else value
+    except Exception:  # noqa: BLE001 - whatever it is, it is not an expression
+        v = None
+    if v is None or (v.size2() != 1 and v.numel() > 0):
+        raise ModelError(received(f"{where}: {key}", type(value).__name__ if v is None
+                                  else f"a {v.size1()}x{v.size2()} matrix",
+                                  "a column (ops.vec(...) or ops.stack([...]))"))
+    return v
 
 
 def entry_points(group: str):
@@ -916,19 +1037,20 @@ def load_model(name_or_path: str | Path = "milliroller", *, params: str | Path |
     ModelError, ParameterError
     """
     module = _resolve(name_or_path)
-    if not hasattr(module, "definition"):
-        raise ModelError(received("model", str(name_or_path), "a package defining definition()"))
-    try:
-        d: ModelDefinition = module.definition()
-    except WorkbenchError:
-        raise
-    except Exception as exc:  # the package's own bug: say where, in one line
-        raise ModelError(received(f"model {name_or_path}: definition()",
-                                  f"{type(exc).__name__}: {exc}",
-                                  "a ModelDefinition")) from None
+    package = package_of(module)
+    definition = getattr(module, "definition", None)
+    if not callable(definition):
+        raise ModelError(received(f"model {name_or_path}",
+                                  getattr(module, "__file__", str(name_or_path)),
+                                  "a package defining definition()"))
+    with model_code(str(name_or_path), "definition()", package, definition):
+        d: ModelDefinition = definition()
     if not isinstance(d, ModelDefinition):
-        raise ModelError(received(f"model {name_or_path}: definition()", type(d).__name__,
-                                  "a ModelDefinition"))
+        raise ModelError(received(
+            place(str(name_or_path), "definition()", code_location(definition)),
+            type(d).__name__, "a ModelDefinition"))
+    d = replace(d, package=package)
+    check_definition(d, definition)
     if overrides is not None and not isinstance(overrides, Mapping):
         raise ParameterError(received("overrides", overrides,
                                       "a mapping of parameter name to value, e.g. {'eta': 0.9}"))
@@ -942,35 +1064,58 @@ def build_model(d: ModelDefinition, values: Mapping[str, float], structure: Mapp
                 workspace: np.ndarray, noise: float, u_nominal: np.ndarray,
                 source: str = "") -> Model:
     """Build the CasADi functions of a definition (values already validated)."""
+    check_definition(d)
     names = [p.name for p in d.parameters]
     x = ca.SX.sym("x", len(d.states))
     u = ca.SX.sym("u", len(d.inputs))
     theta = ca.SX.sym("theta", len(names))
     th = {n: theta[i] for i, n in enumerate(names)}
-    out = d.equations(CasadiOps, x, u, th, structure)
-    outputs = tuple(d.outputs(structure))
+    eqs = "equations(ops=casadi)"
+    with d.guard(eqs, d.equations):
+        out = d.equations(CasadiOps, x, u, th, structure)
+    outputs = d.signals_out(structure)
+    _check_out(d, eqs, out, ("xdot", "y", "sensor_positions", *(e.name for e in d.extras)))
+    out = {k: _column(d, eqs, k, out[k]) for k in
+           ("xdot", "y", "sensor_positions", *(e.name for e in d.extras))}
     y = out["y"]
     if y.numel() != len(outputs) or out["xdot"].numel() != len(d.states):
         raise ModelError(
-            f"model {d.name}: equations give {out['xdot'].numel()} state derivatives and "
-            f"{y.numel()} outputs; the definition names {len(d.states)} and {len(outputs)}")
-    f = CheckedFunction(ca.Function("f", [x, u, theta], [out["xdot"]], ["x", "u", "theta"],
-                                    ["xdot"]))
-    h = CheckedFunction(ca.Function("h", [x, u, theta], [y], ["x", "u", "theta"], ["y"]))
-    extras = {"_y_full": ca.Function("y_full", [x, u, theta], [y])}
-    for e in d.extras:
-        args = ([x, u, theta], ["x", "u", "theta"]) if e.state else ([u, theta], ["u", "theta"])
-        extras[e.name] = ca.Function(e.name, args[0], [out[e.name]], args[1], [e.output])
+            f"{place(d.name, eqs, code_location(d.equations))}: equations give "
+            f"{out['xdot'].numel()} state derivatives and {y.numel()} outputs; the definition "
+            f"names {len(d.states)} and {len(outputs)}")
+    if out["sensor_positions"].numel() % 3:
+        raise ModelError(received(f"{place(d.name, eqs, code_location(d.equations))}: "
+                                  "sensor_positions", out["sensor_positions"].numel(),
+                                  "3 entries per sensor (x, y, z, sensor-major)"))
+    with d.guard(eqs, d.equations):  # e.g. a symbol of its own: CasADi's free variables
+        f = CheckedFunction(ca.Function("f", [x, u, theta], [out["xdot"]], ["x", "u", "theta"],
+                                        ["xdot"]))
+        h = CheckedFunction(ca.Function("h", [x, u, theta], [y], ["x", "u", "theta"], ["y"]))
+        extras = {"_y_full": ca.Function("y_full", [x, u, theta], [y])}
+        for e in d.extras:
+            args = ([x, u, theta], ["x", "u", "theta"]) if e.state else ([u, theta],
+                                                                         ["u", "theta"])
+            extras[e.name] = ca.Function(e.name, args[0], [out[e.name]], args[1], [e.output])
+        sensors = ca.Function("sensor_positions", [theta], [out["sensor_positions"]],
+                              ["theta"], ["p_s"])
     U = None
     if d.feedforward is not None:
         r = ca.SX.sym("r", len(d.scenario))
-        U = CheckedFunction(ca.Function("U", [x, r, theta], [d.feedforward(CasadiOps, x, r, th)],
-                                        ["x", "r", "theta"], ["u"]))
-    sensors = ca.Function("sensor_positions", [theta], [out["sensor_positions"]],
-                          ["theta"], ["p_s"])
+        ff = "feedforward(ops=casadi)"
+        with d.guard(ff, d.feedforward):
+            u_ff = d.feedforward(CasadiOps, x, r, th)
+        u_ff = _column(d, ff, "u", u_ff, d.feedforward)
+        if u_ff.numel() != len(d.inputs):
+            raise ModelError(received(
+                f"{place(d.name, ff, code_location(d.feedforward))}: u", f"{u_ff.numel()} entries",
+                f"{len(d.inputs)} (one per input: {', '.join(s.name for s in d.inputs)})"))
+        with d.guard(ff, d.feedforward):
+            U = CheckedFunction(ca.Function("U", [x, r, theta], [u_ff], ["x", "r", "theta"],
+                                            ["u"]))
     act = None
     if d.actuation is not None:
-        cmd = ca.vertcat(d.actuation.law(CasadiOps, u, th))
+        with d.guard("actuation.law(ops=casadi)", d.actuation.law):
+            cmd = ca.vertcat(d.actuation.law(CasadiOps, u, th))
         if cmd.numel() != len(d.actuation.commands):
             raise ModelError(
                 f"model {d.name}: the actuation law gives {cmd.numel()} commands; the "
