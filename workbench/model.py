@@ -1057,7 +1057,62 @@ def load_model(name_or_path: str | Path = "milliroller", *, params: str | Path |
     path = Path(params) if params is not None else d.params_file
     raw = read_toml(path, "params")
     values, structure, workspace, noise, u_nominal = validate_config(d, raw, overrides)
-    return build_model(d, values, structure, workspace, noise, u_nominal, str(path))
+    model = build_model(d, values, structure, workspace, noise, u_nominal, str(path))
+    check_outputs(model)
+    return model
+
+
+#: How many workspace points :func:`check_outputs` probes (the centre first).
+PROBE_POINTS = 5
+
+
+def probe_points(workspace: np.ndarray, n: int = PROBE_POINTS) -> np.ndarray:
+    """``n`` fixed points inside the workspace, shape (n_x, n), SI: the centre, then points
+    that step each state by a different golden-ratio fraction (not all on one diagonal)."""
+    ws = np.asarray(workspace, float)
+    k = np.arange(n)[None, :]
+    i = np.arange(len(ws))[:, None]
+    frac = np.clip((0.5 + 0.381966 * k * (i + 1)) % 1.0, 0.05, 0.95)
+    return ws[:, :1] + frac * (ws[:, 1:] - ws[:, :1])
+
+
+def check_outputs(model: Model, n: int = PROBE_POINTS) -> None:
+    """Refuse an output map ``h`` that no observer can use, before any stage solves:
+    non-finite at a workspace point, or not depending on the state at all (dh/dx = 0 at
+    every point probed: a constant h). A few points (:func:`probe_points`) at the nominal
+    parameters and input keep it cheap.
+
+    Raises
+    ------
+    ModelError
+        Naming the model, the equations' place, the output and the point (SI).
+    """
+    d = model.definition
+    where = place(d.name, "equations(ops=casadi)", code_location(d.equations))
+    pts = probe_points(model.workspace, n)
+    probe = ca.Function("probe", [model.x, model.u, model.theta],
+                        [model.y, ca.jacobian(model.y, model.x)])
+    y, J = probe.map(n)(pts, model.u_nominal, model.theta_nominal)
+    y = np.asarray(y, float)                                   # (n_y, n)
+    J = np.asarray(J, float).reshape(model.n_y, n, model.n_x)  # (n_y, n, n_x)
+
+    def at(j):
+        return "x = (" + ", ".join(f"{s}={v:.6g}" for s, v in
+                                   zip(model.state_names, pts[:, j], strict=True)) + ") SI"
+
+    for what, values in (("h", y), ("dh/dx", J.reshape(model.n_y, n, -1))):
+        bad = np.argwhere(~np.isfinite(values))
+        if bad.size:
+            row, j = int(bad[0][0]), int(bad[0][1])
+            raise ModelError(received(
+                f"{where}: {what} of output {model.output_names[row]}",
+                float(values[row, j].ravel()[~np.isfinite(values[row, j].ravel())][0]),
+                f"a finite value at {at(j)} (the nominal parameters and input)"))
+    if not np.any(J):
+        raise ModelError(received(
+            f"{where}: h", "dh/dx = 0 at every point probed",
+            f"outputs that depend on the state (a constant h is not observable; probed at "
+            f"{n} workspace points, e.g. {at(0)})"))
 
 
 def build_model(d: ModelDefinition, values: Mapping[str, float], structure: Mapping[str, int],

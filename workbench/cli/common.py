@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..augment import DEFAULT_SPREAD, augment, check_spread
 from ..errors import ParameterError, SelectionError, received
-from ..model import load_model
+from ..model import check_outputs, load_model
 
 
 # --------------------------------------------------------------------------- shared options
@@ -92,4 +92,6 @@ def model_from_args(args) -> object:
     spread = check_spread(getattr(args, "augment_spread", DEFAULT_SPREAD), "--augment-spread")
     if names is not None:
         model = augment(model, names, spread=spread)
+    if names is not None or sensors is not None or components is not None:
+        check_outputs(model)  # the selected (or augmented) h: NaN or constant, named here
     return model
