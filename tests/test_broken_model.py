@@ -46,7 +46,8 @@ BROKEN = {
     "feedforward-raise": (FF, '    raise RuntimeError("no law yet")\n',
                           ["feedforward", "RuntimeError", "no law yet"], True),
     "feedforward-size": (FF, FF.replace("ops.vec(", "ops.vec(0, "),
-                         ["feedforward", "3 entries", "2 (one per input: v_x, v_y)"], False),
+                         ["feedforward", "u entries", "instead received 3",
+                          "2 (one per input: v_x, v_y)"], False),
     "check-raise": (CHECK, CHECK.replace("/ 5", "/ 0"), ["check()", "ZeroDivisionError"],
                     True),
     "exit-in-definition": (DEFN, DEFN + "    import sys\n    sys.exit(3)\n",
@@ -177,3 +178,37 @@ def test_an_error_of_sympy_and_display_backends_names_the_package(tmp_path):
         with pytest.raises(ModelError, match=f"equations\\(ops={backend}\\) at .*__init__.py:"
                                              f"{edited_line(pkg, new)} raised ValueError"):
             call()
+
+
+DEF_LINE = "        check=check, feedforward=feedforward,\n"
+LIBRARY = {  # id -> (old, new, words of the ModelError; True: the edited line is named)
+    "check-inputs-raise": (DEF_LINE, DEF_LINE.replace(
+        "feedforward,", "feedforward, check_inputs=lambda v: v['no_input'],"),
+        ["check_inputs()", "KeyError", "no_input"], True),
+    "extra-not-returned": (DEF_LINE, DEF_LINE.replace(
+        "feedforward,", "feedforward, extras=(ExtraSpec('b_a', 'b', 'T', 'field'),),"),
+        ["equations(ops=casadi)", "sensor_positions, b_a", "b_a missing"], False),
+    "own-symbol": (EQ_LINE, EQ_LINE + "    import casadi\n    p = p + casadi.SX.sym('q')\n",
+                   ["equations(ops=casadi)", "RuntimeError", "variables [q] are free"], False),
+    "jacobian-of-a-number": (EQ_LINE, EQ_LINE + "    ops.jacobian(p, ops.vec(x[0], 2 * x[1]))\n",
+                             ["equations(ops=casadi) at", "entry 1", "not a symbol"], True),
+}
+
+
+@pytest.mark.parametrize("case", LIBRARY)
+def test_more_package_bugs_are_one_model_error(case, tmp_path):
+    """check_inputs, an extra the equations forget, a CasADi symbol of the package's own and
+    a workbench ModelError raised inside the package (the place is added to it)."""
+    old, new, words, line = LIBRARY[case]
+    pkg = write_package(tmp_path / "p", old, new)
+    init = pkg / "__init__.py"
+    init.write_text(init.read_text().replace("import ModelDefinition,",
+                                             "import ExtraSpec, ModelDefinition,"))
+    with pytest.raises(ModelError) as info:
+        wb.load_model(pkg)
+    text = str(info.value)
+    assert "\n" not in text and str(init) in text, text
+    if line:
+        assert f"{init}:{edited_line(pkg, new)}" in text, text
+    for w in words:
+        assert w in text, (w, text)

@@ -13,6 +13,7 @@ the place added.
 
 from __future__ import annotations
 
+import re
 import sysconfig
 import traceback
 from collections.abc import Callable, Iterator
@@ -24,6 +25,7 @@ from .errors import ModelError, WorkbenchError
 _WORKBENCH = Path(__file__).resolve().parent
 _LIBRARIES = tuple(Path(p).resolve() for p in {
     sysconfig.get_paths()[k] for k in ("stdlib", "platstdlib", "purelib", "platlib")})
+_CPP_PLACE = re.compile(r"(?: at)?\s*\S+\.(?:cpp|hpp|h):\d+:")
 #: Longest original message kept (CasADi's run to many lines).
 MAX_MESSAGE = 300
 
@@ -66,7 +68,8 @@ def raise_location(exc: BaseException, package: Path | None, fn: Callable | None
 
 def one_line(exc: BaseException) -> str:
     """``Type: message`` on one line, cut at :data:`MAX_MESSAGE` characters."""
-    text = " ".join(str(exc).split())
+    # CasADi's messages carry the C++ source places of the error: not the package's
+    text = " ".join(_CPP_PLACE.sub("", str(exc)).split())
     if isinstance(exc, SystemExit):
         text = f"sys.exit({exc.code!r})" if exc.code is not None else "sys.exit()"
     if len(text) > MAX_MESSAGE:

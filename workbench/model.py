@@ -1162,7 +1162,7 @@ def build_model(d: ModelDefinition, values: Mapping[str, float], structure: Mapp
         u_ff = _column(d, ff, "u", u_ff, d.feedforward)
         if u_ff.numel() != len(d.inputs):
             raise ModelError(received(
-                f"{place(d.name, ff, code_location(d.feedforward))}: u", f"{u_ff.numel()} entries",
+                f"{place(d.name, ff, code_location(d.feedforward))}: u entries", u_ff.numel(),
                 f"{len(d.inputs)} (one per input: {', '.join(s.name for s in d.inputs)})"))
         with d.guard(ff, d.feedforward):
             U = CheckedFunction(ca.Function("U", [x, r, theta], [u_ff], ["x", "r", "theta"],
