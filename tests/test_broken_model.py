@@ -192,6 +192,8 @@ LIBRARY = {  # id -> (old, new, words of the ModelError; True: the edited line i
                    ["equations(ops=casadi)", "RuntimeError", "variables [q] are free"], False),
     "jacobian-of-a-number": (EQ_LINE, EQ_LINE + "    ops.jacobian(p, ops.vec(x[0], 2 * x[1]))\n",
                              ["equations(ops=casadi) at", "entry 1", "not a symbol"], True),
+    "signal-role": ('role="heading"', 'role="headng"',
+                    ["definition() at", "signal heading role", "'headng'"], False),
 }
 
 

@@ -108,17 +108,27 @@ def model_code(model: str, function: str, package: Path | str | None = None,
     try:
         yield
     except ModelError as exc:
-        text = str(exc)
-        if text.startswith(f"model {model}:") or f"model {model} " in text:
+        if getattr(exc, "placed", False):  # from a guard further in: it names the place
             raise
-        raise ModelError(f"{place(model, function, raise_location(exc, pkg, fn))}: "
-                         f"{text}") from None
+        # a ModelError the workbench raised inside the package's code (ops.jacobian, a
+        # Signal's check): the same message with the place in front
+        text = str(exc)
+        if text.startswith(f"model {model}"):
+            text = text[len(f"model {model}"):].lstrip(" :")
+        raise _placed(f"{place(model, function, raise_location(exc, pkg, fn))}: "
+                      f"{text}") from None
     except WorkbenchError:
         raise
     except (Exception, SystemExit) as exc:  # noqa: BLE001 - the package's own bug, any kind
         where = raise_location(exc, pkg, fn)
-        raise ModelError(f"{place(model, function, where)} raised {one_line(exc)} (the "
-                         "model package's own code)") from None
+        raise _placed(f"{place(model, function, where)} raised {one_line(exc)} (the "
+                      "model package's own code)") from None
+
+
+def _placed(message: str) -> ModelError:
+    error = ModelError(message)
+    error.placed = True
+    return error
 
 
 def package_of(module) -> Path | None:
