@@ -63,6 +63,7 @@ from . import io
 from .errors import ModelError, ParameterError, WorkbenchError, received
 from .gainlaws import Gain, check_gain, cholesky_whitener, diagonal_jt_factors, gain_apply
 from .model import saturation_counts
+from .options import check_ranges, ranged
 from .rolling import Rolled, roll
 from .sampling import operating_inputs
 
@@ -267,21 +268,23 @@ class CodegenOptions:
 
     real: Literal["double", "float"] = "double"
     integrator: Literal["euler", "rk4"] = "euler"
-    prefix: str | None = None
+    prefix: str | None = ranged(None, length=(1, 32),
+                                why="a C symbol prefix; file names and symbols carry it")
     sensors: SensorInterface = field(default_factory=SensorInterface)
     actuator_field: str | None = None
     coil_law: CoilLaw | None = None
     phase: str | None = None
-    clamp_margin: float = 0.5
+    clamp_margin: float = ranged(0.5, 0, 100, "1", why="fraction of the workspace width")
     dt_max: float = 0.1
     rate_max: float = 1e4
     loc_rate: float = 940.0
     act_rate: float = 2000.0
     coil_map: tuple[float, ...] = (1e-3, 0, 0, 0, 1e-3, 0, 0, 0, 1e-3)
     avoid_stack: bool = False
-    roll: int = 4
+    roll: int = ranged(4, 0, 4096)
 
     def __post_init__(self):
+        check_ranges(self)
         if self.real not in ("double", "float"):
             raise ParameterError(received("real", self.real, "'double' or 'float'"))
         if self.integrator not in ("euler", "rk4"):

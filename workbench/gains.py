@@ -75,6 +75,7 @@ from .gainlaws import (
     cholesky_whitener,
     gain_function,
 )
+from .options import check_ranges, ranged
 from .sampling import (
     ScenarioSet,
     evaluate_scenarios,
@@ -189,6 +190,11 @@ def _names(key: str, v, expected: str) -> tuple[str, ...]:
     return tuple(v)
 
 
+#: The LMI solvers a design may name (``GainOptions.solvers``): the cvxpy SDP solvers the
+#: workbench installs with it (pyproject.toml) and runs its LMIs with.
+SOLVERS = ("CLARABEL", "SCS")
+
+
 @dataclass(frozen=True)
 class GainOptions:
     """Everything ``workbench gains`` chooses, with its defaults (THE defaults).
@@ -266,24 +272,26 @@ class GainOptions:
     objective: Literal["rate", "noise"] = "rate"
     grid: int | None = None
     r_points: tuple[int, ...] | None = None
-    delta: float = 0.2
+    delta: float = ranged(0.2, 0, 1, "1")
     vary: tuple[str, ...] | None = None
-    gain_bound_m_s: float = 0.02
-    min_alpha_per_s: float = 0.01
-    alpha_margin: float = 0.2
-    sensing_rate_hz: float | None = None
+    gain_bound_m_s: float = ranged(0.02, 0, 1e3, "m/s")
+    min_alpha_per_s: float = ranged(0.01, 0, 1e3, "1/s")
+    alpha_margin: float = ranged(0.2, 0, 10, "1")
+    sensing_rate_hz: float | None = ranged(None, 1, 1e6, "Hz")
     integrator: Literal["euler", "rk4"] = "euler"
-    velocity_std_m_s: float = 0.0
+    velocity_std_m_s: float = ranged(0.0, 0, 100, "m/s")
     envelope: dict[str, float] | None = None
-    validation_factor: int = 2
-    validation_samples: int | None = 400_000
-    seed: int = 0
-    initial: int = 256
-    max_add: int = 256
-    max_rounds: int = 30
-    solvers: tuple[str, ...] = ("CLARABEL", "SCS")
+    validation_factor: int = ranged(2, 1, 100)
+    validation_samples: int | None = ranged(400_000, 1, 10_000_000)
+    seed: int = ranged(0, 0, 2**32 - 1)
+    initial: int = ranged(256, 1, 1_000_000)
+    max_add: int = ranged(256, 1, 1_000_000)
+    max_rounds: int = ranged(30, 1, 1000)
+    solvers: tuple[str, ...] = ranged(("CLARABEL", "SCS"), choices=SOLVERS, unique=True,
+                                      why="the cvxpy SDP solvers installed with the workbench")
 
     def __post_init__(self):
+        check_ranges(self)
         _check_structure(self.structure)
         if self.objective not in OBJECTIVES:
             raise ParameterError(received("objective", self.objective,

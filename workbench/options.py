@@ -4,6 +4,12 @@ A design config (TOML) and any other mapping of option values is turned into a s
 options dataclass by :func:`from_mapping`: unknown keys are refused with a suggestion, each
 value is checked against the field's annotated type (one :class:`ParameterError` naming
 ``table.key``), and the dataclass's own ``__post_init__`` checks ranges.
+
+The physical range of every numeric option is stated once, as metadata of its dataclass field
+(:func:`ranged`: ``field(default=..., metadata={"range": (lo, hi), "unit": ...})``), and
+checked by one validator, :func:`check_ranges`, that each options dataclass calls first in its
+``__post_init__``; the same metadata can say ``"unique"`` (no value twice in a list),
+``"choices"`` (every value one of these) and ``"length"`` (characters of a string).
 """
 
 from __future__ import annotations
@@ -16,6 +22,87 @@ from collections.abc import Mapping
 
 from .errors import ParameterError, WorkbenchError, received
 from .model import _unknown
+
+
+def ranged(default, lo=None, hi=None, unit: str = "", **meta):
+    """A dataclass field with ``default`` whose value must lie in [lo, hi] (``unit``).
+
+    Extra keywords go into the metadata too: ``unique=True`` (a list with no value twice),
+    ``choices=(...)`` (every value one of these), ``length=(min, max)`` (a string's
+    characters), ``why="..."`` (a reason appended to the message).
+    """
+    metadata = dict(meta, unit=unit)
+    if lo is not None or hi is not None:
+        metadata["range"] = (lo, hi)
+    if isinstance(default, list | dict | set):
+        raise TypeError("use a tuple default")
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def _range_text(lo, hi, unit: str) -> str:
+    u = f" {unit}" if unit and unit != "1" else ""
+    if lo is not None and hi is not None:
+        return f"a number from {lo:g} to {hi:g}{u}"
+    if lo is not None:
+        return f"a number >= {lo:g}{u}"
+    return f"a number <= {hi:g}{u}"
+
+
+def field_range(cls, name: str) -> str:
+    """The stated range of field ``name`` of ``cls`` as text (for --help and messages)."""
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    lo, hi = f.metadata.get("range", (None, None))
+    return _range_text(lo, hi, f.metadata.get("unit", ""))
+
+
+def check_ranges(options, where: str = "") -> None:
+    """Refuse a field value outside the range its metadata states (see :func:`ranged`).
+
+    Values that are None, strings where a number is stated, or of another type are left to
+    the dataclass's own checks; numbers (and each number of a list) must be finite and in
+    range. Called first in every options dataclass's ``__post_init__``.
+
+    Raises
+    ------
+    ParameterError
+        Naming ``where + field``, the value received and the range with its unit.
+    """
+    for f in dataclasses.fields(options):
+        meta = f.metadata
+        if not meta:
+            continue
+        key, value = where + f.name, getattr(options, f.name)
+        if value is None:
+            continue
+        items = list(value) if isinstance(value, tuple | list) else [value]
+        why = f" ({meta['why']})" if "why" in meta else ""
+        if "range" in meta:
+            lo, hi = meta["range"]
+            for v in items:
+                if isinstance(v, bool) or not isinstance(v, int | float):
+                    continue
+                if not (math.isfinite(v) and (lo is None or v >= lo)
+                        and (hi is None or v <= hi)):
+                    raise ParameterError(received(
+                        key, value, _range_text(lo, hi, meta.get("unit", "")) + why))
+        if "length" in meta and isinstance(value, str):
+            lo, hi = meta["length"]
+            if not lo <= len(value) <= hi:
+                raise ParameterError(received(
+                    key, value if len(value) <= 40 else value[:40] + "...",
+                    f"{lo} to {hi} characters{why} (this one has {len(value)})"))
+        if "choices" in meta and isinstance(value, tuple | list):
+            bad = [v for v in items if v not in meta["choices"]]
+            if bad:
+                raise ParameterError(received(key, bad[0], "one of " + ", ".join(
+                    str(c) for c in meta["choices"]) + why))
+        if meta.get("unique") and isinstance(value, tuple | list):
+            seen = set()
+            for v in items:
+                if v in seen:
+                    raise ParameterError(received(key, value, f"each value once ({v!r} is "
+                                                  "given twice)"))
+                seen.add(v)
 
 
 def _describe(tp) -> str:

@@ -60,6 +60,7 @@ from .estimators import (
 from .gainlaws import Gain, check_gain, pinv_gain
 from .io import jsonable, read_toml
 from .model import Model, SensorFacts, saturated
+from .options import check_ranges, ranged
 from .references import (
     FREQUENCY_HZ,
     LOOKAHEAD,
@@ -1235,35 +1236,36 @@ class SimulationOptions:
     scenario: str = "circle"
     ic_m: tuple[float, ...] | None = None
     xhat0_m: tuple[float, ...] | None = None
-    duration_s: float = 60.0
-    frequency_hz: float = FREQUENCY_HZ
-    lookahead_m: float = LOOKAHEAD
-    size_m: float | None = None
-    delta: float = 0.0
+    duration_s: float = ranged(60.0, 0, 1e6, "s")
+    frequency_hz: float = ranged(FREQUENCY_HZ, 0, 1e4, "Hz")
+    lookahead_m: float = ranged(LOOKAHEAD, 0, 1.0, "m")
+    size_m: float | None = ranged(None, 0, 1.0, "m")
+    delta: float = ranged(0.0, -1, 10, "1")
     delta_params: tuple[str, ...] | None = None
     delta_on: Literal["all", "h", "f"] = "all"
-    seeds: int = 5
-    seed0: int = 0
-    noise_std_T: float | None = None
-    quantum_T: float | None = None
-    saturation_T: float | str | None = "model"
-    earth_field_T: tuple[float, ...] = (0.0, 20 * UT, -44 * UT)
-    earth_calibration_error_T: tuple[float, ...] = (0.0, 0.0, 0.0)
-    map_error: float = 0.0
+    seeds: int = ranged(5, 1, 100_000)
+    seed0: int = ranged(0, 0, 2**32 - 1)
+    noise_std_T: float | None = ranged(None, 0, 0.1, "T")
+    quantum_T: float | None = ranged(None, 0, 0.1, "T")
+    saturation_T: float | str | None = ranged("model", 0, 100, "T")
+    earth_field_T: tuple[float, ...] = ranged((0.0, 20 * UT, -44 * UT), -1e-3, 1e-3, "T")
+    earth_calibration_error_T: tuple[float, ...] = ranged((0.0, 0.0, 0.0), -1e-3, 1e-3, "T")
+    map_error: float = ranged(0.0, -1, 10, "1")
     plant_output: str | None = None
-    sensing_rate_hz: float | None = None
-    actuation_rate_hz: float | None = None
-    estimators: tuple[str, ...] = ESTIMATORS
-    gain_rate_per_s: float = 5.0
+    sensing_rate_hz: float | None = ranged(None, 1, 1e6, "Hz")
+    actuation_rate_hz: float | None = ranged(None, 1, 1e6, "Hz")
+    estimators: tuple[str, ...] = ranged(ESTIMATORS, unique=True)
+    gain_rate_per_s: float = ranged(5.0, 0, 1e6, "1/s")
     integrator: Literal["zoh", "euler"] = "zoh"
     schedule: Literal["reference", "estimate"] = "reference"
-    ekf_velocity_std_m_s: float = 1e-3
-    ekf_p0_std_m: float = 10e-3
-    lm_iterations: int = 4
-    threshold_m: float = 1e-3
-    window_s: float = 0.5
+    ekf_velocity_std_m_s: float = ranged(1e-3, 0, 100, "m/s")
+    ekf_p0_std_m: float = ranged(10e-3, 0, 10, "m")
+    lm_iterations: int = ranged(4, 1, 1000)
+    threshold_m: float = ranged(1e-3, 0, 1, "m")
+    window_s: float = ranged(0.5, 0, 1e6, "s")
 
     def __post_init__(self):
+        check_ranges(self)
         if not isinstance(self.scenario, str) or not (
                 self.scenario in SCENARIOS or self.scenario.lower().endswith(".csv")
                 or Path(self.scenario).is_file()):
@@ -1425,9 +1427,9 @@ class RoaOptions(SimulationOptions):
         Grid points per axis (≥ 2).
     """
 
-    duration_s: float = 15.0
-    extent_m: float = 25e-3
-    grid: int = 9
+    duration_s: float = ranged(15.0, 0, 1e6, "s")
+    extent_m: float = ranged(25e-3, 0, 1, "m")
+    grid: int = ranged(9, 2, 1000)
 
     def __post_init__(self):
         super().__post_init__()
@@ -1456,7 +1458,7 @@ class Section3Options(SimulationOptions):
         Skip the cases marked ``optional`` (the milli-roller's Fig. 3(e) noise sweep).
     """
 
-    seeds: int = 2
+    seeds: int = ranged(2, 1, 100_000)
     quick: bool = False
 
     def __post_init__(self):

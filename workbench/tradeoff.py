@@ -45,6 +45,7 @@ from . import simulation as sm
 from .errors import ParameterError, received
 from .estimators import build_estimators, noise_bound
 from .gainlaws import check_gain
+from .options import check_ranges, ranged
 
 
 def _positive_tuple(key: str, v, expected: str) -> tuple:
@@ -80,15 +81,18 @@ class TradeoffOptions:
         The steady state of a run starts at this fraction of its duration (0 < f < 1).
     """
 
-    alphas_per_s: tuple[float, ...] = (0.03, 0.05, 0.1, 0.3, 1.0)
-    velocity_stds_m_s: tuple[float, ...] = (0.25e-3, 1e-3, 4e-3)
-    sigmas_T: tuple[float, ...] = (10e-6, 80e-6)
-    scenarios: tuple[str, ...] = ("circle", "square")
-    duration_s: float = 30.0
-    seeds: int = 2
+    alphas_per_s: tuple[float, ...] = ranged((0.03, 0.05, 0.1, 0.3, 1.0), 0, 1e3, "1/s",
+                                             unique=True)
+    velocity_stds_m_s: tuple[float, ...] = ranged((0.25e-3, 1e-3, 4e-3), 0, 100, "m/s",
+                                                  unique=True)
+    sigmas_T: tuple[float, ...] = ranged((10e-6, 80e-6), 0, 0.1, "T", unique=True)
+    scenarios: tuple[str, ...] = ranged(("circle", "square"), unique=True)
+    duration_s: float = ranged(30.0, 0, 1e4, "s")
+    seeds: int = ranged(2, 1, 1000)
     steady_from: float = 0.5
 
     def __post_init__(self):
+        check_ranges(self)
         object.__setattr__(self, "alphas_per_s", _positive_tuple(
             "alphas_per_s", self.alphas_per_s, "a non-empty list of rates > 0 in 1/s"))
         sv = self.velocity_stds_m_s
