@@ -20,7 +20,7 @@ import types
 import typing
 from collections.abc import Mapping
 
-from .errors import ParameterError, WorkbenchError, received
+from .errors import ParameterError, WorkbenchError, check_cost, received
 from .model import _unknown
 
 
@@ -84,7 +84,8 @@ def check_ranges(options, where: str = "") -> None:
                 if not (math.isfinite(v) and (lo is None or v >= lo)
                         and (hi is None or v <= hi)):
                     raise ParameterError(received(
-                        key, value, _range_text(lo, hi, meta.get("unit", "")) + why))
+                        key, v if len(items) > 1 or value is not v else value,
+                        _range_text(lo, hi, meta.get("unit", "")) + why))
         if "length" in meta and isinstance(value, str):
             lo, hi = meta["length"]
             if not lo <= len(value) <= hi:
@@ -100,7 +101,7 @@ def check_ranges(options, where: str = "") -> None:
             seen = set()
             for v in items:
                 if v in seen:
-                    raise ParameterError(received(key, value, f"each value once ({v!r} is "
+                    raise ParameterError(received(key, v, "each value once (this one is "
                                                   "given twice)"))
                 seen.add(v)
 
@@ -223,3 +224,34 @@ def to_mapping(options) -> dict:
         v = getattr(options, f.name)
         out[f.name] = list(v) if isinstance(v, tuple) else v
     return out
+
+
+# --------------------------------------------------------------------------- work estimates
+#: Longest request a command starts: its estimated work on the shared 2 cores, s.
+MAX_WORK_S = 3600.0
+#: One actuation step of a simulation seed with the three estimators, s
+#: (``workbench simulate --duration 200 --seeds 1``: about 35 s for 400 000 steps).
+STEP_S = 9e-5
+#: Set-up and metrics of one simulation seed, s (``workbench simulate --duration 0.001
+#: --seeds 2001 --no-plots``: 19.4 s, against 4.5 s for one seed: 7.5 ms per seed).
+SEED_S = 7.5e-3
+#: One gain design at the default options, s (``workbench gains --objective noise
+#: --min-alpha 0.1 --no-report``).
+DESIGN_S = 8.0
+
+
+def simulation_work_s(duration_s: float, rate_hz: float, seeds: int, runs: int = 1) -> float:
+    """Estimated work of ``runs`` simulations of ``seeds`` seeds each, s: per seed its set-up
+    (:data:`SEED_S`) and ``duration_s x rate_hz`` steps (:data:`STEP_S`)."""
+    return runs * seeds * (SEED_S + duration_s * rate_hz * STEP_S)
+
+
+def check_work(key, value, estimate_s: float, what: str, hint: str = "") -> None:
+    """Refuse a request whose estimated work exceeds :data:`MAX_WORK_S`, before any work.
+
+    Raises
+    ------
+    ParameterError
+        Naming ``key``, the value, the limit and the estimate (``what`` says what it counts).
+    """
+    check_cost(key, value, estimate_s, MAX_WORK_S, f"s of work ({what})", hint)

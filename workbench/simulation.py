@@ -60,7 +60,7 @@ from .estimators import (
 from .gainlaws import Gain, check_gain, pinv_gain
 from .io import jsonable, read_toml
 from .model import Model, SensorFacts, saturated
-from .options import check_ranges, ranged
+from .options import check_ranges, check_work, ranged, simulation_work_s
 from .references import (
     FREQUENCY_HZ,
     LOOKAHEAD,
@@ -1243,7 +1243,7 @@ class SimulationOptions:
     delta: float = ranged(0.0, -1, 10, "1")
     delta_params: tuple[str, ...] | None = None
     delta_on: Literal["all", "h", "f"] = "all"
-    seeds: int = ranged(5, 1, 100_000)
+    seeds: int = ranged(5, 1)
     seed0: int = ranged(0, 0, 2**32 - 1)
     noise_std_T: float | None = ranged(None, 0, 0.1, "T")
     quantum_T: float | None = ranged(None, 0, 0.1, "T")
@@ -1329,6 +1329,9 @@ class SimulationOptions:
                    "simulation steps over all seeds", "use fewer seeds or a shorter run")
         check_cost("lm_iterations", self.lm_iterations, self.lm_iterations, 1000,
                    "iterations per sample")
+        check_work("seeds", self.seeds, simulation_work_s(
+            self.duration_s, max(*self._rates), self.seeds), "seeds x (set-up + steps)",
+            "use fewer seeds or a shorter run")
         if isinstance(self.estimators, str):
             raise ParameterError(received("estimators", self.estimators, "a list of names"))
         object.__setattr__(self, "estimators", check_estimators(self.estimators))
@@ -1440,6 +1443,9 @@ class RoaOptions(SimulationOptions):
         steps = self.duration_s * max(*self._rates)
         check_cost("grid", self.grid, steps * self.grid ** 2, MAX_STEPS * 10,
                    "simulation steps over the grid (grid^2 runs)", "use a coarser grid")
+        check_work("grid", self.grid, simulation_work_s(
+            self.duration_s, max(*self._rates), 1, self.grid ** 2), "grid^2 runs",
+            "use a coarser grid")
 
 
 @dataclass(frozen=True)
@@ -1458,7 +1464,7 @@ class Section3Options(SimulationOptions):
         Skip the cases marked ``optional`` (the milli-roller's Fig. 3(e) noise sweep).
     """
 
-    seeds: int = ranged(2, 1, 100_000)
+    seeds: int = ranged(2, 1)
     quick: bool = False
 
     def __post_init__(self):

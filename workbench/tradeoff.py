@@ -45,7 +45,7 @@ from . import simulation as sm
 from .errors import ParameterError, received
 from .estimators import build_estimators, noise_bound
 from .gainlaws import check_gain
-from .options import check_ranges, ranged
+from .options import DESIGN_S, check_ranges, check_work, ranged, simulation_work_s
 
 
 def _positive_tuple(key: str, v, expected: str) -> tuple:
@@ -119,6 +119,13 @@ class TradeoffOptions:
         f = self.steady_from
         if isinstance(f, bool) or not isinstance(f, int | float) or not 0 < f < 1:
             raise ParameterError(received("steady_from", f, "a fraction 0 < f < 1 of the run"))
+        # per trade-off point: one noise design per sensor noise, and its simulations
+        designs = (len(self.alphas_per_s) + len(self.velocity_stds_m_s)) * len(self.sigmas_T)
+        check_work("alphas_per_s", f"{len(self.alphas_per_s)} rates", designs * DESIGN_S + simulation_work_s(
+            self.duration_s, sm.SensorFacts.actuation_rate_hz, self.seeds,
+            designs * len(self.scenarios)), f"{designs} designs and "
+            f"{designs * len(self.scenarios)} simulations of {self.seeds} seeds",
+            "fewer rates, noise levels, scenarios or seeds, or a shorter duration_s")
 
 
 def scaled_bound(design: gn.GainDesign, sigma: float) -> float:
