@@ -84,7 +84,7 @@ def check_ranges(options, where: str = "") -> None:
                 if not (math.isfinite(v) and (lo is None or v >= lo)
                         and (hi is None or v <= hi)):
                     raise ParameterError(received(
-                        key, v if len(items) > 1 or value is not v else value,
+                        key, v,
                         _range_text(lo, hi, meta.get("unit", "")) + why))
         if "length" in meta and isinstance(value, str):
             lo, hi = meta["length"]
@@ -235,9 +235,10 @@ STEP_S = 9e-5
 #: Set-up and metrics of one simulation seed, s (``workbench simulate --duration 0.001
 #: --seeds 2001 --no-plots``: 19.4 s, against 4.5 s for one seed: 7.5 ms per seed).
 SEED_S = 7.5e-3
-#: One gain design at the default options, s (``workbench gains --objective noise
-#: --min-alpha 0.1 --no-report``).
-DESIGN_S = 8.0
+#: One gain design, s: the milli-roller's design.toml noise design (whitened-jt, 248 752
+#: design + 379 443 validation scenarios) took 68.5 s on the shared cores (``workbench gains
+#: --objective noise --min-alpha 0.1 --no-report``); the trade-off sweep runs such designs.
+DESIGN_S = 60.0
 
 
 def simulation_work_s(duration_s: float, rate_hz: float, seeds: int, runs: int = 1) -> float:

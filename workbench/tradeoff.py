@@ -121,11 +121,13 @@ class TradeoffOptions:
             raise ParameterError(received("steady_from", f, "a fraction 0 < f < 1 of the run"))
         # per trade-off point: one noise design per sensor noise, and its simulations
         designs = (len(self.alphas_per_s) + len(self.velocity_stds_m_s)) * len(self.sigmas_T)
-        check_work("alphas_per_s", f"{len(self.alphas_per_s)} rates", designs * DESIGN_S + simulation_work_s(
+        work = designs * DESIGN_S + simulation_work_s(
             self.duration_s, sm.SensorFacts.actuation_rate_hz, self.seeds,
-            designs * len(self.scenarios)), f"{designs} designs and "
-            f"{designs * len(self.scenarios)} simulations of {self.seeds} seeds",
-            "fewer rates, noise levels, scenarios or seeds, or a shorter duration_s")
+            designs * len(self.scenarios))
+        check_work("alphas_per_s", f"{len(self.alphas_per_s)} rates", work,
+                   f"{designs} designs and {designs * len(self.scenarios)} simulations of "
+                   f"{self.seeds} seeds", "fewer rates, noise levels, scenarios or seeds, or "
+                   "a shorter duration_s")
 
 
 def scaled_bound(design: gn.GainDesign, sigma: float) -> float:

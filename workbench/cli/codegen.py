@@ -69,9 +69,49 @@ def options_from_args(args, model) -> CodegenOptions:
     for key in ("loc_rate", "act_rate"):
         if getattr(args, key) is not None:
             over[key] = getattr(args, key)
-    return CodegenOptions.for_model(
+    if over.get("actuator_field") is not None:
+        _check_actuator_field(model, over["actuator_field"])
+    options = CodegenOptions.for_model(
         model, real=args.real, integrator=args.integrator, prefix=args.prefix,
         clamp_margin=args.clamp_margin, roll=args.roll, **over)
+    _check_float_range(model, options)
+    return options
+
+
+def _check_actuator_field(model, name: str) -> None:
+    """``--actuator-field``: an extra of ``(u, theta)`` with one value per model output."""
+    fn = model.extras.get(name)
+    n_out = len(model.all_outputs)
+    ok = [k for k, f in model.extras.items() if not k.startswith("_") and f.n_in() == 2
+          and f.numel_out(0) == n_out]
+    if fn is None or name.startswith("_") or fn.n_in() != 2 or fn.numel_out(0) != n_out:
+        what = ("not an extra of the model" if fn is None or name.startswith("_") else
+                "state-dependent (an extra of x, u, theta)" if fn.n_in() != 2 else
+                f"{fn.numel_out(0)} values, not one per model output ({n_out})")
+        raise ParameterError(received(
+            "--actuator-field", name, f"a model extra of (u, theta) with one field value per "
+            f"output: {', '.join(ok) or 'none in this model'}, or 'none' ({name} is {what})"))
+
+
+#: Largest finite float32 (FLT_MAX).
+FLT_MAX = 3.4028234663852886e38
+
+
+def _check_float_range(model, options: CodegenOptions) -> None:
+    """With ``--real float`` every emitted clamp constant must be a finite float32."""
+    if options.real != "float":
+        return
+    import numpy as np
+
+    ws = np.asarray(model.workspace, dtype=float)
+    width = ws[:, 1] - ws[:, 0]
+    box = np.concatenate([ws[:, 0] - options.clamp_margin * width,
+                          ws[:, 1] + options.clamp_margin * width])
+    if not np.all(np.abs(box) < FLT_MAX):
+        raise ParameterError(received(
+            "--clamp-margin", options.clamp_margin, f"a margin whose clamp box fits in float "
+            f"(|bound| < FLT_MAX = {FLT_MAX:.6g}) with --real float; this one reaches "
+            f"{float(np.max(np.abs(box))):.3g}"))
 
 
 def cmd_codegen(args) -> int:

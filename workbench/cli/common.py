@@ -69,6 +69,9 @@ def parse_overrides(items) -> dict[str, float]:
         key, sep, value = item.partition("=")
         if not sep:
             raise ParameterError(received("--set", item, "KEY=VALUE"))
+        if key.strip() in overrides:
+            raise ParameterError(received("--set", item, f"each parameter once ({key.strip()} "
+                                          "is set twice)"))
         try:
             overrides[key.strip()] = float(value)
         except ValueError:
@@ -79,6 +82,11 @@ def parse_overrides(items) -> dict[str, float]:
 def model_from_args(args) -> object:
     """Load the model named by ``args`` with overrides, output selection and ``--augment``
     (parameters as states, :func:`workbench.augment.augment`) applied."""
+    names = getattr(args, "augment", None)
+    spread = check_spread(getattr(args, "augment_spread", DEFAULT_SPREAD), "--augment-spread")
+    if names is None and spread != DEFAULT_SPREAD:   # checked before the model is built
+        raise ParameterError(received("--augment-spread", spread, "to be given only with "
+                                      "--augment NAME (it sets an augmented state's workspace)"))
     model = load_model(args.model, params=args.params, overrides=parse_overrides(args.overrides))
     sensors = parse_int_list(getattr(args, "sensors", None), "--sensors")
     comps = getattr(args, "components", None)
@@ -88,8 +96,6 @@ def model_from_args(args) -> object:
                       for c in comps.split(",") if c.strip()]
     if sensors is not None or components is not None:
         model = model.select(sensors=sensors, components=components)
-    names = getattr(args, "augment", None)
-    spread = check_spread(getattr(args, "augment_spread", DEFAULT_SPREAD), "--augment-spread")
     if names is not None:
         model = augment(model, names, spread=spread)
     return model

@@ -114,6 +114,9 @@ def _envelope(text):
         if not name.strip() or not math.isfinite(v):
             raise ParameterError(received("--envelope", item, "NAME=MAX with a model extra "
                                           "and a finite upper bound (e.g. k_sync=0.95)"))
+        if name.strip() in out:
+            raise ParameterError(received("--envelope", item, f"each extra once "
+                                          f"({name.strip()} is bounded twice)"))
         out[name.strip()] = v
     return out
 
@@ -129,10 +132,15 @@ def _tradeoff_options(text):
     from ..errors import ParameterError, received
     try:
         alphas = tuple(float(v) for v in text.split(",") if v.strip())
-        return TradeoffOptions(alphas_per_s=alphas)
-    except (ValueError, ParameterError):
+    except ValueError:
+        alphas = ()
+    if not alphas:
         raise ParameterError(received("--tradeoff", text, "comma-separated decay rates > 0 "
-                                      "in 1/s (e.g. 0.03,0.1,0.3)")) from None
+                                      "in 1/s (e.g. 0.03,0.1,0.3)"))
+    try:   # the rates' range, duplicates and the sweep's work, before any design
+        return TradeoffOptions(alphas_per_s=alphas)
+    except ParameterError as exc:
+        raise ParameterError(f"--tradeoff: {exc}") from None
 
 
 def cmd_gains(args) -> int:

@@ -74,13 +74,29 @@ def options_from_args(args, cls: type[SweepOptions] = ObservabilityOptions) -> S
              "curve_order": None if curve is None else tuple(curve),
              "relaxation_k": None if relax is None else tuple(relax)}
     names = {f.name for f in fields(cls)}
+    action = {ObservabilityOptions: "map", Fig2Options: "fig2",
+              SelectionOptions: "select"}.get(cls, cls.__name__)
+    for key, flag in _ACTION_FLAGS.items():   # a flag of another action is never ignored
+        if given[key] is not None and key not in names:
+            users = [a for a, c in (("map", ObservabilityOptions), ("fig2", Fig2Options),
+                                    ("select", SelectionOptions))
+                     if key in {f.name for f in fields(c)}]
+            raise ParameterError(received(flag, getattr(args, flag[2:].replace("-", "_")),
+                                          f"to be given only with 'workbench observability "
+                                          f"{' or '.join(users)}' (not {action})"))
     return cls(**{k: v for k, v in given.items() if k in names and v is not None})
 
 
+#: Option field -> the flag that sets it, for the flags whose default is None (not given).
+_ACTION_FLAGS = {"grid": "--grid", "scaling": "--scaling", "samples": "--samples",
+                 "panel_sensors": "--panel-sensors", "curve_order": "--curve-order",
+                 "relaxation_k": "--relax", "rtol": "--rtol"}
+
+
 def cmd_observability(args) -> int:
-    model = model_from_args(args)
     cls = {"map": ObservabilityOptions, "fig2": Fig2Options, "select": SelectionOptions}
-    options = options_from_args(args, cls[args.action])
+    options = options_from_args(args, cls[args.action])   # bad flags before the model
+    model = model_from_args(args)
     command = "observability" if args.action == "map" else f"observability {args.action}"
     output = io.OutputDir(args.out, command)  # checked before the long run
     if args.action == "fig2":

@@ -116,6 +116,17 @@ def _options(args, cls):
     return cls(**kw)
 
 
+def _check_nyquist(options, model) -> None:
+    """``--frequency`` below half the actuation rate: the actuation samples the rotating
+    field once per period of that rate, and a faster rotation aliases onto a slower one."""
+    act = options.actuation_rate_hz or model.sensor.actuation_rate_hz
+    if options.frequency_hz >= act / 2:
+        raise ParameterError(received(
+            "--frequency", options.frequency_hz,
+            f"a rotation frequency below the actuation's Nyquist frequency {act / 2:g} Hz "
+            f"(half the actuation rate {act:g} Hz; faster rotations alias)"))
+
+
 def _gain(args, model):
     """The Gain from --gain / --diag-gain, or None (the least-squares gain at --gain-rate)."""
     if args.gain is not None and args.diag_gain is not None:
@@ -135,6 +146,7 @@ def cmd(args) -> int:
     options = _options(args, cls)
     out = io.OutputDir(args.out, "simulate")    # refuses a bad --out before the run
     model = model_from_args(args)
+    _check_nyquist(options, model)
     gain = _gain(args, model)
     if args.mode == "run":
         result = sim.run(model, gain, options, progress=not args.quiet)
