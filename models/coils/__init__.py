@@ -46,26 +46,30 @@ STATES = (
 INPUTS = tuple(Signal(f"I_{k}", "A", f"current of coil {k} (azimuth {90 * k} deg)")
                for k in range(N_COILS))
 
+# Upper bounds: generous physical limits (densities below osmium's 22.6 t/m^3, lengths
+# within 10 m, viscosities within 1e4 Pa*s), so that a typo such as --set eta=1e300 is
+# refused naming the key before any stage runs.
 PARAMETERS = (
-    ParameterSpec("m_m", "A*m^2", "magnet dipole magnitude", gt=0,
+    ParameterSpec("m_m", "A*m^2", "magnet dipole magnitude", gt=0, le=1e3,
                   source="chosen: 3 mm N40 sphere, B_r V / mu0 = 0.0142"),
-    ParameterSpec("R_m", "m", "magnet radius", gt=0, source="chosen: 1.5 mm"),
-    ParameterSpec("eta", "Pa*s", "fluid viscosity", gt=0, source="chosen: 1 Pa.s silicone oil"),
-    ParameterSpec("n_c", "1", "turns per coil", gt=0, source="chosen: 400"),
-    ParameterSpec("a_c", "m", "mean coil radius", gt=0, source="chosen: 12 mm"),
-    ParameterSpec("d_c", "m", "distance of each coil axis from the z axis", gt=0,
+    ParameterSpec("R_m", "m", "magnet radius", gt=0, le=0.05, source="chosen: 1.5 mm"),
+    ParameterSpec("eta", "Pa*s", "fluid viscosity", gt=0, le=1e4,
+                  source="chosen: 1 Pa.s silicone oil"),
+    ParameterSpec("n_c", "1", "turns per coil", gt=0, le=1e5, source="chosen: 400"),
+    ParameterSpec("a_c", "m", "mean coil radius", gt=0, le=1, source="chosen: 12 mm"),
+    ParameterSpec("d_c", "m", "distance of each coil axis from the z axis", gt=0, le=1,
                   source="chosen: 30 mm"),
     ParameterSpec("z_m", "m", "height of the magnet centre (fluid surface) above the coils",
-                  gt=0, source="chosen: 70 mm (the trap needs z_m > 1.9 d_c)"),
-    ParameterSpec("z_s", "m", "height of the sensor plane above the coils", gt=0,
+                  gt=0, le=10, source="chosen: 70 mm (the trap needs z_m > 1.9 d_c)"),
+    ParameterSpec("z_s", "m", "height of the sensor plane above the coils", gt=0, le=10,
                   source="chosen: 50 mm, 20 mm below the magnet"),
-    ParameterSpec("pitch_x", "m", "sensor pitch along x", gt=0, source="chosen: 12 mm"),
-    ParameterSpec("pitch_y", "m", "sensor pitch along y", gt=0, source="chosen: 12 mm"),
-    ParameterSpec("I_bias", "A", "bias current of the feed-forward law", gt=0,
+    ParameterSpec("pitch_x", "m", "sensor pitch along x", gt=0, le=1, source="chosen: 12 mm"),
+    ParameterSpec("pitch_y", "m", "sensor pitch along y", gt=0, le=1, source="chosen: 12 mm"),
+    ParameterSpec("I_bias", "A", "bias current of the feed-forward law", gt=0, le=1e3,
                   source="chosen: 1 A"),
     ParameterSpec("steer", "1", "steering fraction of the feed-forward law", gt=0, le=1,
                   source="chosen: 0.8"),
-    ParameterSpec("mu0", "T*m/A", "vacuum permeability", gt=0, source="CODATA 2022"),
+    ParameterSpec("mu0", "T*m/A", "vacuum permeability", gt=0, le=1e-5, source="CODATA 2022"),
 )
 
 STRUCTURE = SENSOR_ARRAY

@@ -44,27 +44,31 @@ STATES = (
 
 INPUTS = (*ACTUATOR_INPUTS, Signal("f_rot", "Hz", "actuator rotation frequency"))
 
+# Upper bounds: generous physical limits (densities below osmium's 22.6 t/m^3, lengths
+# within 10 m, viscosities within 1e4 Pa*s), so that a typo such as --set eta=1e300 is
+# refused naming the key before any stage runs.
 PARAMETERS = (
-    ParameterSpec("R_s", "m", "hydrodynamic radius of the swimmer (Stokes sphere)", gt=0,
+    ParameterSpec("R_s", "m", "hydrodynamic radius of the swimmer (Stokes sphere)", gt=0, le=0.05,
                   source="chosen: 2 mm (a 4 mm x 10 mm helix)"),
-    ParameterSpec("m_s", "A*m^2", "swimmer dipole magnitude", gt=0,
+    ParameterSpec("m_s", "A*m^2", "swimmer dipole magnitude", gt=0, le=1e3,
                   source="chosen: ~2 mm^3 NdFeB core"),
-    ParameterSpec("m_a", "A*m^2", "actuator dipole magnitude", gt=0, source="as the milli-roller"),
-    ParameterSpec("R_a", "m", "actuator magnet radius", gt=0, source="as the milli-roller"),
-    ParameterSpec("eta", "Pa*s", "fluid viscosity", gt=0, source="as the milli-roller"),
+    ParameterSpec("m_a", "A*m^2", "actuator dipole magnitude", gt=0, le=1e5,
+                  source="as the milli-roller"),
+    ParameterSpec("R_a", "m", "actuator magnet radius", gt=0, le=1, source="as the milli-roller"),
+    ParameterSpec("eta", "Pa*s", "fluid viscosity", gt=0, le=1e4, source="as the milli-roller"),
     ParameterSpec("kappa", "m", "propulsion per revolution (helix pitch x efficiency)", gt=0,
-                  source="chosen: 4 mm pitch at 50 % slip"),
+                  le=0.1, source="chosen: 4 mm pitch at 50 % slip"),
     ParameterSpec("f_nom", "Hz", "rotation frequency of the feed-forward law", gt=0, le=20,
                   source="chosen: 2 Hz"),
-    ParameterSpec("rho_s", "kg/m^3", "mean swimmer density", gt=0,
+    ParameterSpec("rho_s", "kg/m^3", "mean swimmer density", gt=0, le=25e3,
                   source="chosen: hovers at the workspace centre"),
-    ParameterSpec("rho_f", "kg/m^3", "fluid density", ge=0, source="as the milli-roller"),
-    ParameterSpec("g", "m/s^2", "gravitational acceleration", gt=0, source="standard"),
-    ParameterSpec("z_s", "m", "height of the sensor plane above the magnet centre", gt=0,
+    ParameterSpec("rho_f", "kg/m^3", "fluid density", ge=0, le=25e3, source="as the milli-roller"),
+    ParameterSpec("g", "m/s^2", "gravitational acceleration", gt=0, le=100, source="standard"),
+    ParameterSpec("z_s", "m", "height of the sensor plane above the magnet centre", gt=0, le=10,
                   source="chosen: 120 mm"),
-    ParameterSpec("pitch_x", "m", "sensor pitch along x", gt=0, source="chosen: 12 mm"),
-    ParameterSpec("pitch_y", "m", "sensor pitch along y", gt=0, source="chosen: 12 mm"),
-    ParameterSpec("mu0", "T*m/A", "vacuum permeability", gt=0, source="CODATA 2022"),
+    ParameterSpec("pitch_x", "m", "sensor pitch along x", gt=0, le=1, source="chosen: 12 mm"),
+    ParameterSpec("pitch_y", "m", "sensor pitch along y", gt=0, le=1, source="chosen: 12 mm"),
+    ParameterSpec("mu0", "T*m/A", "vacuum permeability", gt=0, le=1e-5, source="CODATA 2022"),
 )
 
 STRUCTURE = SENSOR_ARRAY

@@ -50,37 +50,43 @@ INPUTS = (*ACTUATOR_INPUTS,
 #: from 0.2 Hz (slower rolling is dominated by the magnetic-force drift).
 RATE_RANGE = (2 * float(np.pi) * 0.2, 2 * float(np.pi) * 5.0)
 
+# Upper bounds: generous physical limits (densities below osmium's 22.6 t/m^3, lengths
+# within 10 m, viscosities within 1e4 Pa*s), so that a typo such as --set eta=1e300 is
+# refused naming the key before any stage runs.
 PARAMETERS = (
-    ParameterSpec("R", "m", "roller radius", gt=0, source="paper: 5 mm diameter"),
-    ParameterSpec("m_r", "A*m^2", "roller dipole magnitude |m|", gt=0, source="paper: 0.07"),
+    ParameterSpec("R", "m", "roller radius", gt=0, le=0.05, source="paper: 5 mm diameter"),
+    ParameterSpec("m_r", "A*m^2", "roller dipole magnitude |m|", gt=0, le=1e3,
+                  source="paper: 0.07"),
     ParameterSpec("m_a", "A*m^2", "actuator dipole magnitude |m_a| (feed-forward, eq. (19))",
-                  gt=0, source="paper: 28.6"),
-    ParameterSpec("R_a", "m", "actuator magnet radius", gt=0, source="paper: 38 mm diameter"),
-    ParameterSpec("M_a", "kg", "actuator magnet mass (eq. (19))", gt=0,
+                  gt=0, le=1e5, source="paper: 28.6"),
+    ParameterSpec("R_a", "m", "actuator magnet radius", gt=0, le=1, source="paper: 38 mm diameter"),
+    ParameterSpec("M_a", "kg", "actuator magnet mass (eq. (19))", gt=0, le=1e4,
                   source="chosen: N40 density 7500 kg/m^3 x sphere volume"),
-    ParameterSpec("eta", "Pa*s", "fluid viscosity", gt=0, source="paper: 1 Pa.s silicone oil"),
-    ParameterSpec("delta", "m", "liquid film height between roller and surface", gt=0,
+    ParameterSpec("eta", "Pa*s", "fluid viscosity", gt=0, le=1e4,
+                  source="paper: 1 Pa.s silicone oil"),
+    ParameterSpec("delta", "m", "liquid film height between roller and surface", gt=0, le=0.01,
                   source="chosen: 25 um = 0.01 R, see docs/model.md"),
     ParameterSpec("mu_f", "1", "dynamic friction coefficient", ge=0, le=0.013,
                   source="chosen: 0.01, lubricated; (6) overturns the drive above 0.013 "
                          "(docs/model.md), so larger values are refused"),
-    ParameterSpec("rho_r", "kg/m^3", "roller density", gt=0, source="chosen: sintered NdFeB"),
-    ParameterSpec("rho_f", "kg/m^3", "fluid density", ge=0,
+    ParameterSpec("rho_r", "kg/m^3", "roller density", gt=0, le=25e3,
+                  source="chosen: sintered NdFeB"),
+    ParameterSpec("rho_f", "kg/m^3", "fluid density", ge=0, le=25e3,
                   source="chosen: PDMS oil of 1 Pa.s (~1000 cSt)"),
-    ParameterSpec("g", "m/s^2", "gravitational acceleration", gt=0, source="standard"),
+    ParameterSpec("g", "m/s^2", "gravitational acceleration", gt=0, le=100, source="standard"),
     ParameterSpec("eps_so", "1", "smoothing width of the step-out transition (slip factor)",
                   gt=0, le=0.1, source="chosen: 0.01, see docs/model.md"),
-    ParameterSpec("z_r", "m", "height of the roller centre above the magnet centre", gt=0,
+    ParameterSpec("z_r", "m", "height of the roller centre above the magnet centre", gt=0, le=10,
                   source="paper: sensors 120 mm above magnet, 30 mm below roller"),
-    ParameterSpec("z_s", "m", "height of the sensor plane above the magnet centre", gt=0,
+    ParameterSpec("z_s", "m", "height of the sensor plane above the magnet centre", gt=0, le=10,
                   source="paper: 12 cm"),
-    ParameterSpec("pitch_x", "m", "sensor centre-to-centre distance along x", gt=0,
+    ParameterSpec("pitch_x", "m", "sensor centre-to-centre distance along x", gt=0, le=1,
                   source="paper: 7 mm"),
-    ParameterSpec("pitch_y", "m", "sensor centre-to-centre distance along y", gt=0,
+    ParameterSpec("pitch_y", "m", "sensor centre-to-centre distance along y", gt=0, le=1,
                   source="paper: 14 mm"),
     ParameterSpec("eps_v", "1", "smoothing of the unit velocity in eq. (6)", gt=0, lt=1,
                   source="chosen: 1e-3"),
-    ParameterSpec("mu0", "T*m/A", "vacuum permeability", gt=0, source="CODATA 2022"),
+    ParameterSpec("mu0", "T*m/A", "vacuum permeability", gt=0, le=1e-5, source="CODATA 2022"),
 )
 
 STRUCTURE = SENSOR_ARRAY
