@@ -29,7 +29,7 @@ import numpy as np
 
 from .. import io
 from .. import simulation as sim
-from ..errors import ParameterError, received
+from ..errors import ParameterError, check_cost, received
 from ..gainlaws import diagonal_gain, load_gain
 from ..report import simulation as report
 from .common import (
@@ -116,6 +116,24 @@ def _options(args, cls):
     return cls(**kw)
 
 
+#: Most rows (path points) of a scenario CSV: the reference's pursuit step evaluates every
+#: segment of the path at every actuation tick (``workbench simulate --scenario P.csv
+#: --duration 1 --seeds 1 --estimators observer``: 3.9 s with 1 000 rows, 6.3 s with 10 000;
+#: 100 000 rows did not finish in minutes).
+MAX_CSV_ROWS = 10_000
+
+
+def _check_csv_rows(scenario: str) -> None:
+    """Refuse a scenario CSV of more than :data:`MAX_CSV_ROWS` rows before reading it."""
+    path = Path(scenario)
+    if scenario in sim.SCENARIOS or not path.is_file():
+        return
+    with path.open("rb") as fh:
+        rows = sum(chunk.count(b"\n") for chunk in iter(lambda: fh.read(1 << 20), b""))
+    check_cost("--scenario", str(path), rows - 1, MAX_CSV_ROWS, "path points (CSV rows)",
+               "resample the path more coarsely; the run follows it by pursuit anyway")
+
+
 def _check_nyquist(options, model) -> None:
     """``--frequency`` below half the actuation rate: the actuation samples the rotating
     field once per period of that rate, and a faster rotation aliases onto a slower one."""
@@ -144,6 +162,7 @@ def cmd(args) -> int:
     cls = {"run": sim.SimulationOptions, "section3": sim.Section3Options,
            "roa": sim.RoaOptions}[args.mode]
     options = _options(args, cls)
+    _check_csv_rows(options.scenario)
     out = io.OutputDir(args.out, "simulate")    # refuses a bad --out before the run
     model = model_from_args(args)
     _check_nyquist(options, model)
