@@ -60,9 +60,12 @@ def home(tmp_path_factory):
     noimport = h / "noimport_model"           # a model package that does not import
     noimport.mkdir()
     (noimport / "__init__.py").write_text("import no_such_module_anywhere\n")
+    (h / "rows_10001.csv").write_text(     # one row more than a scenario CSV may have
+        "t,x,y\n" + "".join(f"{i * 1e-3:.3f},{(i % 20) * 0.5:.1f},0\n" for i in range(10_001)))
     for name, toml in {"grid1": "[observability]\ngrid = 1\n",
                        "bogus": "[gains]\nstructure = \"bogus\"\n",
-                       "unknown": "[simulation]\nduraton_s = 3.0\n"}.items():
+                       "unknown": "[simulation]\nduraton_s = 3.0\n",
+                       "solver": "[gains]\nsolvers = [\"CLARABEL\", \"MOSEK_TYPO\"]\n"}.items():
         (h / f"{name}.toml").write_text(toml)
     for command in COMMANDS:                  # an earlier output of each command
         with io.OutputDir(h / f"prev_{command}", command) as tmp:
@@ -157,8 +160,8 @@ CASES = [
     # messages that used to mislead
     ("gain-bound-negative", ["gains", "--gain-bound", "-3", "--out", "{h}/prev_gains"],
      ["--gain-bound", "> 0", "'-3'"]),
-    ("override-names-itself", ["observability", "--set", "R=1e300", "--out",
-                               "{h}/prev_observability"], ["override R=1e+300"]),
+    ("override-names-itself", ["observability", "--set", "R=1e-4", "--out",
+                               "{h}/prev_observability"], ["override R=0.0001"]),
     ("delta-vertex", ["gains", "--delta", "0.99", "--out", "{h}/prev_gains"],
      ["parameter vertex", "0.99", "modelling-error vertex", "--delta", "reduce delta"]),
     ("duplicate-sensors", ["observability", "--sensors", "1,1,2", "--out",
@@ -174,6 +177,64 @@ CASES = [
                                 "{h}/prev_design"], ["gains.structure", "bogus"]),
     ("config-unknown-key", ["design", "--config", "{h}/unknown.toml", "--out",
                             "{h}/prev_design"], ["duraton_s", "duration_s"]),
+    # issue 24: every numeric option in its stated range (options.ranged), naming the key
+    ("min-alpha-1e300", ["gains", "--min-alpha", "1e300", "--out", "{h}/prev_gains"],
+     ["min_alpha_per_s", "1e+300", "0 to 1000 1/s"]),
+    ("noise-1e300", ["simulate", "--noise", "1e300", "--out", "{h}/prev_simulate"],
+     ["noise_std_T", "1e+300", "0 to 0.1 T"]),
+    ("quantum-huge", ["simulate", "--quantum", "1e300", "--out", "{h}/prev_simulate"],
+     ["quantum_T", "0 to 0.1 T"]),
+    ("sensing-rate-tiny", ["simulate", "--sensing-rate", "1e-6", "--out", "{h}/prev_simulate"],
+     ["sensing_rate_hz", "1e-06", "1 to 1e+06 Hz"]),
+    ("prefix-200-characters", ["codegen", "--gain", "{h}/gain", "--prefix", "p" * 200, "--out",
+                               "{h}/prev_codegen"], ["prefix", "1 to 32 characters", "200"]),
+    ("clamp-margin-float", ["codegen", "--gain", "{h}/gain", "--real", "float",
+                            "--clamp-margin", "1e300", "--out", "{h}/prev_codegen"],
+     ["clamp_margin", "0 to 100"]),
+    ("set-m_r-1e300", ["simulate", "--set", "m_r=1e300", "--duration", "1", "--out",
+                       "{h}/prev_simulate"], ["parameters.m_r", "<= 1000", "1e+300"]),
+    ("frequency-above-nyquist", ["simulate", "--frequency", "1500", "--duration", "1", "--out",
+                                 "{h}/prev_simulate"], ["--frequency", "Nyquist", "1000 Hz"]),
+    ("frequency-1e6", ["simulate", "--frequency", "1e6", "--duration", "1", "--out",
+                       "{h}/prev_simulate"], ["frequency_hz", "0 to 10000 Hz"]),
+    ("actuator-field-scalar", ["codegen", "--gain", "{h}/gain", "--actuator-field", "k_sync",
+                               "--out", "{h}/prev_codegen"],
+     ["--actuator-field", "k_sync", "b_act"]),
+    ("actuator-field-state-extra", ["codegen", "--gain", "{h}/gain", "--actuator-field",
+                                    "y_lag", "--out", "{h}/prev_codegen"],
+     ["--actuator-field", "y_lag", "state-dependent"]),
+    ("unknown-solver-in-config", ["design", "--config", "{h}/solver.toml", "--out",
+                                  "{h}/prev_design"], ["gains.solvers", "MOSEK_TYPO",
+                                                       "CLARABEL, SCS"]),
+    ("csv-too-many-rows", ["simulate", "--scenario", "{h}/rows_10001.csv", "--out",
+                           "{h}/prev_simulate"], ["--scenario", "rows_10001.csv", "CSV rows",
+                                                  "1e+04"]),
+    # options the chosen mode ignores
+    ("augment-spread-without-augment", ["observability", "--augment-spread", "0.3", "--out",
+                                        "{h}/prev_observability"],
+     ["--augment-spread", "--augment"]),
+    ("relax-on-a-map", ["observability", "--relax", "2", "--out", "{h}/prev_observability"],
+     ["--relax", "observability select", "not map"]),
+    ("panel-sensors-on-a-map", ["observability", "--panel-sensors", "5", "--out",
+                                "{h}/prev_observability"],
+     ["--panel-sensors", "observability fig2", "not map"]),
+    # duplicates
+    ("duplicate-estimators", ["simulate", "--estimators", "ekf,observer,ekf", "--out",
+                              "{h}/prev_simulate"], ["estimators", "'ekf'", "twice"]),
+    ("duplicate-envelope-keys", ["gains", "--envelope", "k_sync=0.9,k_sync=0.95", "--out",
+                                 "{h}/prev_gains"], ["--envelope", "k_sync", "twice"]),
+    ("duplicate-tradeoff-values", ["gains", "--tradeoff", "0.1,0.3,0.1", "--out",
+                                   "{h}/prev_gains"], ["--tradeoff", "alphas_per_s", "twice"]),
+    ("duplicate-set-keys", ["observability", "--set", "eta=0.9", "--set", "eta=0.8", "--out",
+                            "{h}/prev_observability"], ["--set", "eta", "twice"]),
+    # work estimates: per seed, per trade-off point (designs + simulations), before any work
+    ("tradeoff-201-values", ["gains", "--tradeoff", ",".join(f"{0.01 * (i + 1):g}"
+                                                             for i in range(201)),
+                             "--out", "{h}/prev_gains"],
+     ["--tradeoff", "alphas_per_s", "408 designs", "needs about", "201 rates"]),
+    ("seeds-1e6-short-run", ["simulate", "--seeds", "1000000", "--duration", "0.001", "--out",
+                             "{h}/prev_simulate"], ["seeds", "set-up", "needs about",
+                                                    "1000000"]),
     # outputs that are not the command's own
     ("out-is-another-commands-output", ["gains", "--out", "{h}/prev_simulate"],
      ["--out", "workbench simulate"]),
@@ -199,6 +260,16 @@ def test_bad_input_is_one_line_exit_2_and_touches_nothing(argv, words, home, cap
     assert tree(home) == before
     assert sorted(os.listdir(home)) == entries       # no new output, no staging left
     assert not litter(home)
+
+
+@pytest.mark.parametrize("name", ["milliroller", "coils", "helical"])
+def test_every_parameter_has_a_finite_physical_range(name):
+    """--set KEY=1e300 is refused at load naming parameters.KEY, for every parameter."""
+    model = wb.load_model(name)
+    for spec in model.definition.parameters:
+        with pytest.raises(ParameterError) as info:
+            wb.load_model(name, overrides={spec.name: 1e300})
+        assert f"parameters.{spec.name}" in str(info.value), str(info.value)
 
 
 # --------------------------------------------------------------------------- library API
