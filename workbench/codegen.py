@@ -122,10 +122,11 @@ class SensorInterface:
         counts, or none) is refused.
     """
 
-    lsb: float = 0.16e-6
-    full_scale: float = 5e-3
+    lsb: float = ranged(0.16e-6, 0, 0.1, "T")
+    full_scale: float = ranged(5e-3, 0, 100, "T")
 
     def __post_init__(self):
+        check_ranges(self, "sensors.")
         v = self.lsb
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
                 or v <= 0:
