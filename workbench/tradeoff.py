@@ -45,6 +45,7 @@ from . import simulation as sm
 from .errors import ParameterError, received
 from .estimators import build_estimators, noise_bound
 from .gainlaws import check_gain
+from .options import DESIGN_S, check_ranges, check_work, ranged, simulation_work_s
 
 
 def _positive_tuple(key: str, v, expected: str) -> tuple:
@@ -80,15 +81,18 @@ class TradeoffOptions:
         The steady state of a run starts at this fraction of its duration (0 < f < 1).
     """
 
-    alphas_per_s: tuple[float, ...] = (0.03, 0.05, 0.1, 0.3, 1.0)
-    velocity_stds_m_s: tuple[float, ...] = (0.25e-3, 1e-3, 4e-3)
-    sigmas_T: tuple[float, ...] = (10e-6, 80e-6)
-    scenarios: tuple[str, ...] = ("circle", "square")
-    duration_s: float = 30.0
-    seeds: int = 2
+    alphas_per_s: tuple[float, ...] = ranged((0.03, 0.05, 0.1, 0.3, 1.0), 0, 1e3, "1/s",
+                                             unique=True)
+    velocity_stds_m_s: tuple[float, ...] = ranged((0.25e-3, 1e-3, 4e-3), 0, 100, "m/s",
+                                                  unique=True)
+    sigmas_T: tuple[float, ...] = ranged((10e-6, 80e-6), 0, 0.1, "T", unique=True)
+    scenarios: tuple[str, ...] = ranged(("circle", "square"), unique=True)
+    duration_s: float = ranged(30.0, 0, 1e4, "s")
+    seeds: int = ranged(2, 1, 1000)
     steady_from: float = 0.5
 
     def __post_init__(self):
+        check_ranges(self)
         object.__setattr__(self, "alphas_per_s", _positive_tuple(
             "alphas_per_s", self.alphas_per_s, "a non-empty list of rates > 0 in 1/s"))
         sv = self.velocity_stds_m_s
@@ -115,6 +119,15 @@ class TradeoffOptions:
         f = self.steady_from
         if isinstance(f, bool) or not isinstance(f, int | float) or not 0 < f < 1:
             raise ParameterError(received("steady_from", f, "a fraction 0 < f < 1 of the run"))
+        # per trade-off point: one noise design per sensor noise, and its simulations
+        designs = (len(self.alphas_per_s) + len(self.velocity_stds_m_s)) * len(self.sigmas_T)
+        work = designs * DESIGN_S + simulation_work_s(
+            self.duration_s, sm.SensorFacts.actuation_rate_hz, self.seeds,
+            designs * len(self.scenarios))
+        check_work("alphas_per_s", f"{len(self.alphas_per_s)} rates", work,
+                   f"{designs} designs and {designs * len(self.scenarios)} simulations of "
+                   f"{self.seeds} seeds", "fewer rates, noise levels, scenarios or seeds, or "
+                   "a shorter duration_s")
 
 
 def scaled_bound(design: gn.GainDesign, sigma: float) -> float:

@@ -29,7 +29,7 @@ import numpy as np
 
 from .. import io
 from .. import simulation as sim
-from ..errors import ParameterError, received
+from ..errors import ParameterError, check_cost, received
 from ..gainlaws import diagonal_gain, load_gain
 from ..report import simulation as report
 from .common import (
@@ -116,6 +116,35 @@ def _options(args, cls):
     return cls(**kw)
 
 
+#: Most rows (path points) of a scenario CSV: the reference's pursuit step evaluates every
+#: segment of the path at every actuation tick (``workbench simulate --scenario P.csv
+#: --duration 1 --seeds 1 --estimators observer``: 3.9 s with 1 000 rows, 6.3 s with 10 000;
+#: 100 000 rows did not finish in minutes).
+MAX_CSV_ROWS = 10_000
+
+
+def _check_csv_rows(scenario: str) -> None:
+    """Refuse a scenario CSV of more than :data:`MAX_CSV_ROWS` rows before reading it."""
+    path = Path(scenario)
+    if scenario in sim.SCENARIOS or not path.is_file():
+        return
+    with path.open("rb") as fh:
+        rows = sum(chunk.count(b"\n") for chunk in iter(lambda: fh.read(1 << 20), b""))
+    check_cost("--scenario", str(path), rows - 1, MAX_CSV_ROWS, "path points (CSV rows)",
+               "resample the path more coarsely; the run follows it by pursuit anyway")
+
+
+def _check_nyquist(options, model) -> None:
+    """``--frequency`` below half the actuation rate: the actuation samples the rotating
+    field once per period of that rate, and a faster rotation aliases onto a slower one."""
+    act = options.actuation_rate_hz or model.sensor.actuation_rate_hz
+    if options.frequency_hz >= act / 2:
+        raise ParameterError(received(
+            "--frequency", options.frequency_hz,
+            f"a rotation frequency below the actuation's Nyquist frequency {act / 2:g} Hz "
+            f"(half the actuation rate {act:g} Hz; faster rotations alias)"))
+
+
 def _gain(args, model):
     """The Gain from --gain / --diag-gain, or None (the least-squares gain at --gain-rate)."""
     if args.gain is not None and args.diag_gain is not None:
@@ -133,8 +162,10 @@ def cmd(args) -> int:
     cls = {"run": sim.SimulationOptions, "section3": sim.Section3Options,
            "roa": sim.RoaOptions}[args.mode]
     options = _options(args, cls)
+    _check_csv_rows(options.scenario)
     out = io.OutputDir(args.out, "simulate")    # refuses a bad --out before the run
     model = model_from_args(args)
+    _check_nyquist(options, model)
     gain = _gain(args, model)
     if args.mode == "run":
         result = sim.run(model, gain, options, progress=not args.quiet)
