@@ -1008,7 +1008,10 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         tol = 1e-6 + 1e-4 * abs(a_s)
         bad = np.flatnonzero(al < a_s - tol)
         bad = bad[~np.isin(bad, active)]
-        bad_s = np.flatnonzero(~(als >= a_s - tol))
+        # (S2) only where the continuous certificate holds and the sampled one does not:
+        # where both fail the continuous LMI is added first (there T_s‖A_cl‖ is small
+        # and (S2) is nearly singular, docs/gains.md)
+        bad_s = np.flatnonzero(~(als >= a_s - tol) & (al >= a_s - tol))
         bad_s = bad_s[~np.isin(bad_s, sampled_set)]
         rounds.append({"round": rnd, "n_active": int(len(active)),
                        "n_sampled": int(len(sampled_set)), "alpha_scaled": float(a_s),
@@ -1196,7 +1199,7 @@ def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, integrator, sol
         bad_a = bad_a[~np.isin(bad_a, active)]
         bad_n = np.flatnonzero(cf > 1 + 1e-4)
         bad_n = bad_n[~np.isin(bad_n, h2)]
-        bad_s = np.flatnonzero(~(als >= alpha_s - tol))
+        bad_s = np.flatnonzero(~(als >= alpha_s - tol) & (al >= alpha_s - tol))
         bad_s = bad_s[~np.isin(bad_s, sampled_set)]
         rounds.append({"round": rnd, "n_active": int(len(active)), "n_h2": int(len(h2)),
                        "n_sampled": int(len(sampled_set)),
