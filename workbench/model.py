@@ -29,7 +29,7 @@ import numpy as np
 
 from .errors import ModelError, ParameterError, SelectionError, WorkbenchError, received
 from .io import read_toml
-from .symbolic import CasadiOps, DisplayOps, Equation, SympyOps, sp
+from .symbolic import CasadiOps, DisplayOps, Equation, SympyOps, call, sp
 
 ENTRY_POINT_GROUP = "workbench.models"
 
@@ -739,8 +739,9 @@ class Model:
         xs = sp.Matrix(sp.symbols(f"x0:{self.n_x}", real=True))
         us = sp.Matrix(sp.symbols(f"u0:{self.n_u}", real=True))
         ths = sp.Matrix(sp.symbols(self.parameter_names, real=True))
-        out = d.equations(SympyOps, xs, us, dict(zip(self.parameter_names, ths, strict=True)),
-                          self.structure)
+        out = call(d.equations, SympyOps, xs, us,
+                   dict(zip(self.parameter_names, ths, strict=True)), self.structure,
+                   model=self.name, what="equations")
         y = sp.Matrix(out["y"])[list(self.output_index), :]
         return {"x": xs, "u": us, "theta": ths, "xdot": sp.Matrix(out["xdot"]), "y": y}
 
@@ -751,7 +752,7 @@ class Model:
         xs = sp.Matrix([sp.Symbol(n) for n in self.state_names])
         us = sp.Matrix([sp.Symbol(n) for n in self.input_names])
         th = {p.name: sp.Symbol(p.name) for p in self.parameters}
-        d.equations(ops, xs, us, th, self.structure)
+        call(d.equations, ops, xs, us, th, self.structure, model=self.name, what="equations")
         return ops.equations
 
     def describe(self) -> dict:
@@ -894,7 +895,7 @@ def build_model(d: ModelDefinition, values: Mapping[str, float], structure: Mapp
     u = ca.SX.sym("u", len(d.inputs))
     theta = ca.SX.sym("theta", len(names))
     th = {n: theta[i] for i, n in enumerate(names)}
-    out = d.equations(CasadiOps, x, u, th, structure)
+    out = call(d.equations, CasadiOps, x, u, th, structure, model=d.name, what="equations")
     outputs = tuple(d.outputs(structure))
     y = out["y"]
     if y.numel() != len(outputs) or out["xdot"].numel() != len(d.states):
@@ -911,13 +912,14 @@ def build_model(d: ModelDefinition, values: Mapping[str, float], structure: Mapp
     U = None
     if d.feedforward is not None:
         r = ca.SX.sym("r", len(d.scenario))
-        U = CheckedFunction(ca.Function("U", [x, r, theta], [d.feedforward(CasadiOps, x, r, th)],
-                                        ["x", "r", "theta"], ["u"]))
+        u_ff = call(d.feedforward, CasadiOps, x, r, th, model=d.name, what="feedforward")
+        U = CheckedFunction(ca.Function("U", [x, r, theta], [u_ff], ["x", "r", "theta"], ["u"]))
     sensors = ca.Function("sensor_positions", [theta], [out["sensor_positions"]],
                           ["theta"], ["p_s"])
     act = None
     if d.actuation is not None:
-        cmd = ca.vertcat(d.actuation.law(CasadiOps, u, th))
+        cmd = ca.vertcat(call(d.actuation.law, CasadiOps, u, th, model=d.name,
+                              what="actuation law"))
         if cmd.numel() != len(d.actuation.commands):
             raise ModelError(
                 f"model {d.name}: the actuation law gives {cmd.numel()} commands; the "
