@@ -324,8 +324,8 @@ def _operation(frame) -> str:
         for n in (name, name[1:] if name.startswith("r") else name):
             if n in _OPERATORS:
                 return f"operator {_OPERATORS[n]}"
-    if frame.filename == __file__:
-        return f"ops.{frame.name}" if not frame.name.startswith("_") else frame.name
+    if frame.name in vars(CasadiOps) or frame.name in vars(SympyOps):
+        return f"ops.{frame.name}"             # (CasADi's own dot, cross, ... included)
     return frame.name
 
 
@@ -377,7 +377,12 @@ def _locate(exc):
     line = (f.line or "").strip()
     line = line if len(line) <= 80 else line[:77] + "..."
     where = f" at {'/'.join(Path(f.filename).parts[-2:])}:{f.lineno} (`{line}`)"
-    op = _operation(frames[k + 1]) if k + 1 < len(frames) else type(exc).__name__
+    if k + 1 < len(frames):
+        op = _operation(frames[k + 1])
+    elif isinstance(exc, AttributeError) and getattr(exc, "name", None):
+        op = f"attribute .{exc.name} of a {type(exc.obj).__name__}"
+    else:
+        op = "an operation"
     return where, op
 
 
