@@ -58,13 +58,23 @@ def test_bad_name_and_foreign_folder_refused(tmp_path):
 
 
 def test_docs_models_states_every_contract():
-    """Item 9: docs/models.md names every field a model or a design.toml can set, so that
-    a contract added to the code without its documentation fails here."""
+    """Item 9 (and issue #23 item 6): docs/models.md names every field a model or a
+    design.toml can set, so that a contract added to the code without its documentation
+    fails here."""
     import dataclasses
+    import re
     from pathlib import Path
 
     from workbench import codegen, gains, observability, simulation
-    from workbench.model import _TABLES, SCENARIO_ROLES, Hardware, ModelDefinition
+    from workbench.model import (
+        _TABLES,
+        SCENARIO_ROLES,
+        ActuationLaw,
+        ExtraSpec,
+        Hardware,
+        ModelDefinition,
+        SensorFacts,
+    )
     from workbench.pipeline import CodegenCheck, SimulationGate
     from workbench.symbolic import CasadiOps, DisplayOps, SympyOps
 
@@ -78,6 +88,21 @@ def test_docs_models_states_every_contract():
     fields += ["xdot", "y", "sensor_positions", "sensor=", "component=", "role"]
     missing = [f for f in fields if f not in text]
     assert not missing, missing
+    # each field of the model's fact classes has its own row in the class's field table
+    # (header "| `Class` field | ..."), not merely its name somewhere on the page
+    lines = text.splitlines()
+    for cls in (ExtraSpec, Hardware, SensorFacts, ActuationLaw):
+        head = [i for i, line in enumerate(lines) if line.startswith(f"| `{cls.__name__}` field")]
+        assert len(head) == 1, (cls.__name__, "one field table expected")
+        rows = []
+        for line in lines[head[0] + 2:]:
+            if not line.startswith("|"):
+                break
+            rows.append(line.split("|")[1:3])               # field cell, meaning cell
+        documented = {n for field, meaning in rows if meaning.strip()
+                      for n in re.findall(r"`(\w+)`", field)}
+        missing = [f.name for f in dataclasses.fields(cls) if f.name not in documented]
+        assert not missing, (cls.__name__, missing)
     assert all(f'"{r}"' in text for r in SCENARIO_ROLES)
     assert all(f"[{t}]" in text for t in _TABLES)
     ops = {n for cls in (CasadiOps, SympyOps, DisplayOps) for n in vars(cls)

@@ -236,7 +236,23 @@ class StructureSpec:
 class ExtraSpec:
     """A further function a model offers beside ``f`` and ``h``: of ``(u, theta)``
     (``state=False``, e.g. the actuator's own field at the sensors) or of
-    ``(x, u, theta)`` (``state=True``, e.g. a diagnostic such as the roller's spin)."""
+    ``(x, u, theta)`` (``state=True``, e.g. a diagnostic such as the roller's spin).
+
+    Attributes
+    ----------
+    name : str
+        Key of the value in the dict ``equations`` returns, and the function's name in
+        :attr:`Model.extras` (what ``--plant-output``, ``[gains] envelope`` and
+        :attr:`Hardware.actuator_field` name).
+    output : str
+        Name of the function's one output (``Model.extras[name].name_out(0)``).
+    unit : str
+        SI unit of the value, for the reader (no stage converts it).
+    description : str
+        One line for the reader.
+    state : bool
+        True: a function of ``(x, u, theta)``; False: of ``(u, theta)``.
+    """
 
     name: str
     output: str

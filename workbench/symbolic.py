@@ -399,9 +399,10 @@ class CasadiOps:
     @staticmethod
     def rows(v, start, stop):
         """Rows ``start:stop`` of ``v`` (of a column: its entries; of a matrix: its rows)."""
-        v = ca.SX(v)
+        if not isinstance(v, ca.SX | ca.MX | ca.DM):
+            v = ca.SX(v)
         r = _rows_range("ops.rows", v.size1(), start, stop)
-        return v[r.start:r.stop, :] if len(r) else ca.SX(0, v.size2())
+        return v[r.start:r.stop, :]
 
     @staticmethod
     def stack(vectors):
