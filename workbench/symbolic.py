@@ -192,11 +192,6 @@ def _flat(a):
     return [a[i, j] for j in range(a.cols) for i in range(a.rows)]
 
 
-def _sympy_elementwise(fn, *args):
-    """Apply a scalar sympy function element-wise; scalars broadcast against matrices."""
-    return _elementwise(f"ops.{getattr(fn, '__name__', 'function')}", fn, *args)
-
-
 def _sympy_if_else(cond, a, b):
     if isinstance(cond, bool) or (isinstance(cond, sp.Basic) and cond.is_number):
         cond = bool(cond) if isinstance(cond, bool) else bool(cond != 0)
@@ -213,9 +208,11 @@ def _not_a_condition(cond):
                                "sympy; a number or an expression is no condition)"))
 
 
-_OPERATORS = {"add": "+", "sub": "-", "mul": "*", "truediv": "/", "pow": "**", "mod": "%",
-              "floordiv": "//", "matmul": "@", "lt": "<", "le": "<=", "gt": ">", "ge": ">=",
-              "neg": "unary -", "getitem": "indexing []", "setitem": "item assignment"}
+#: What a failing dunder method of a matrix is, in the model's terms.
+_OPERATORS = {n: f"operator {o}" for n, o in (
+    ("add", "+"), ("sub", "-"), ("mul", "*"), ("truediv", "/"), ("pow", "**"), ("mod", "%"),
+    ("floordiv", "//"), ("matmul", "@"), ("lt", "<"), ("le", "<="), ("gt", ">"), ("ge", ">="),
+    ("neg", "unary -"))} | {"getitem": "indexing", "setitem": "item assignment"}
 
 
 @functools.cache
@@ -297,9 +294,10 @@ def sympy_matrix(*args):
 
 def _matmul(a, b):
     if _shape(a) in (None, (1, 1)) or _shape(b) in (None, (1, 1)):
-        return _elementwise("@", operator.mul, a, b)
+        return _elementwise(_OPERATORS["matmul"], operator.mul, a, b)
     if a.cols != b.rows:
-        raise ModelError(received("@", f"{a.rows} x {a.cols} @ {b.rows} x {b.cols}",
+        raise ModelError(received(_OPERATORS["matmul"],
+                                  f"{a.rows} x {a.cols} @ {b.rows} x {b.cols}",
                                   "the columns of the left = the rows of the right"))
     return sympy_matrix(sp.Matrix(a) * sp.Matrix(b))
 
@@ -323,7 +321,7 @@ def _operation(frame) -> str:
     if frame.name.startswith("__"):
         for n in (name, name[1:] if name.startswith("r") else name):
             if n in _OPERATORS:
-                return f"operator {_OPERATORS[n]}"
+                return _OPERATORS[n]
     if frame.name in vars(CasadiOps) or frame.name in vars(SympyOps):
         return f"ops.{frame.name}"             # (CasADi's own dot, cross, ... included)
     return frame.name

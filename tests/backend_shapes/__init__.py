@@ -1,13 +1,14 @@
 """A test model whose equations use the shapes the ops backends once disagreed on.
 
-    F = (k p, k q, w p),   s = c q + F[2:3]            (ops.rows(F, 2, 3) in a scalar sum)
-    ṗ = -p + s − tanh-like damping,   q̇ = -q + ...
+    F = (k p, k q, w p),   s = c q + F[2:3]        (ops.rows(F, 2, 3) in a scalar sum)
+    ṗ = s − p − d(p),   q̇ = 0.1 (q + 2p) − q − d(q),   d(v) = 0.1 v if v > 0 else −0.2 v
 
-Its physics is arbitrary; what it exercises is the contract of docs/models.md §2: a 1 x 1
-row slice in a scalar sum, Python sums of columns, a scalar plus a column, element-wise
-``*``, ``/``, ``**`` on columns, a column broadcast against a matrix, column-major flat
-indexing of a matrix, a vector condition of ``if_else``, ``dot`` and ``norm`` of a row.
-Used by tests/test_symbolic.py, which runs every model through all three backends.
+No physics: what it exercises is the contract of docs/models.md §2: a 1 x 1 row slice in a
+scalar sum, a Python sum of 1 x 1s, element-wise ``*``, ``/``, ``**`` on a column, a column
+broadcast against a matrix, column-major flat indexing of a matrix, an ``if_else`` on a
+vector condition, ``dot`` and ``norm`` of a row, a scalar state extra, a feed-forward and an
+actuation law. tests/test_symbolic.py runs it (with every other model) through all three
+backends.
 """
 
 from pathlib import Path
