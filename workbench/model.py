@@ -30,7 +30,7 @@ import numpy as np
 from .errors import ModelError, ParameterError, SelectionError, received
 from .guard import code_location, model_code, package_of, place
 from .io import read_toml
-from .symbolic import CasadiOps, DisplayOps, Equation, SympyOps, sp
+from .symbolic import CasadiOps, DisplayOps, Equation, SympyOps, sp, sympy_matrix
 
 ENTRY_POINT_GROUP = "workbench.models"
 
@@ -290,7 +290,23 @@ class StructureSpec:
 class ExtraSpec:
     """A further function a model offers beside ``f`` and ``h``: of ``(u, theta)``
     (``state=False``, e.g. the actuator's own field at the sensors) or of
-    ``(x, u, theta)`` (``state=True``, e.g. a diagnostic such as the roller's spin)."""
+    ``(x, u, theta)`` (``state=True``, e.g. a diagnostic such as the roller's spin).
+
+    Attributes
+    ----------
+    name : str
+        Key of the value in the dict ``equations`` returns, and the function's name in
+        :attr:`Model.extras` (what ``--plant-output``, ``[gains] envelope`` and
+        :attr:`Hardware.actuator_field` name).
+    output : str
+        Name of the function's one output (``Model.extras[name].name_out(0)``).
+    unit : str
+        SI unit of the value, for the reader (no stage converts it).
+    description : str
+        One line for the reader.
+    state : bool
+        True: a function of ``(x, u, theta)``; False: of ``(u, theta)``.
+    """
 
     name: str
     output: str
@@ -814,7 +830,7 @@ class Model:
         us = sp.Matrix(sp.symbols(f"u0:{self.n_u}", real=True))
         ths = sp.Matrix(sp.symbols(self.parameter_names, real=True))
         with d.guard("equations(ops=sympy)", d.equations):
-            out = d.equations(SympyOps, xs, us,
+            out = d.equations(SympyOps, sympy_matrix(xs), sympy_matrix(us),
                               dict(zip(self.parameter_names, ths, strict=True)), self.structure)
         _check_out(d, "equations(ops=sympy)", out, ("xdot", "y"))
         with d.guard("equations(ops=sympy)", d.equations):
@@ -830,7 +846,7 @@ class Model:
         us = sp.Matrix([sp.Symbol(n) for n in self.input_names])
         th = {p.name: sp.Symbol(p.name) for p in self.parameters}
         with d.guard("equations(ops=display)", d.equations):
-            d.equations(ops, xs, us, th, self.structure)
+            d.equations(ops, sympy_matrix(xs), sympy_matrix(us), th, self.structure)
         return ops.equations
 
     def describe(self) -> dict:
