@@ -266,7 +266,10 @@ def _install(out: str, who: int, barrier) -> None:
 
 
 @pytest.mark.parametrize("trial", range(10))
-def test_three_concurrent_installs_all_succeed(trial, tmp_path):
+def test_three_concurrent_installs_one_wins_none_removed(trial, tmp_path):
+    # all three start on a new folder; the first to install wins, the other two find it
+    # created during their run and refuse (OutputError: exit 1 here, uncaught; 2 from the
+    # command line) rather than remove it (io.install_dir)
     out = tmp_path / "out"
     ctx = multiprocessing.get_context("fork")
     barrier = ctx.Barrier(3)
@@ -275,8 +278,9 @@ def test_three_concurrent_installs_all_succeed(trial, tmp_path):
         p.start()
     for p in procs:
         p.join(60)
-    assert [p.exitcode for p in procs] == [0, 0, 0]
-    assert (out / "who").read_text() in {"0", "1", "2"}   # one complete run won
+    assert sorted(p.exitcode for p in procs) == [0, 1, 1]
+    winner = [i for i, p in enumerate(procs) if p.exitcode == 0][0]
+    assert (out / "who").read_text() == str(winner)        # the winner's output stands
     assert (out / "payload").stat().st_size == 100_000
     assert io.read_marker(out)["command"] == "concurrency-test"
     assert sorted(os.listdir(tmp_path)) == ["out"]

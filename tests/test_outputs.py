@@ -154,3 +154,160 @@ def test_signal_leaves_previous_output_byte_identical(command, marker, sig, code
     assert tree(out) == before
     assert not litter(tmp_path)
     assert sorted(os.listdir(tmp_path)) == ["out", "small.toml"]
+
+
+# --------------------------------------------------------------------------- ownership at install
+def _stage(out: Path, command: str, payload: str) -> io.OutputDir:
+    """An OutputDir of ``command`` checked and entered (the run is under way)."""
+    output = io.OutputDir(out, command)
+    tmp = output.__enter__()
+    (tmp / "payload").write_text(payload)
+    return output
+
+
+def _install(out: Path, command: str, payload: str) -> None:
+    with io.OutputDir(out, command) as tmp:
+        (tmp / "payload").write_text(payload)
+
+
+@pytest.mark.parametrize("first,second", [("gains", "simulate"), ("gains", "gains")])
+def test_an_output_installed_during_the_run_is_never_removed(first, second, tmp_path):
+    # a `first` run starts (its check passes: the folder is new), a `second` run into the
+    # same folder starts and installs meanwhile; the first run's install must refuse
+    out = tmp_path / "out"
+    running = _stage(out, first, "first")
+    _install(out, second, "second")
+    before = tree(out)
+    with pytest.raises(io.OutputError, match="during the run") as err:
+        running.__exit__(None, None, None)
+    assert "\n" not in str(err.value) and str(out) in str(err.value)
+    assert tree(out) == before and (out / "payload").read_text() == "second"
+    assert sorted(os.listdir(tmp_path)) == ["out"]          # the new output discarded
+
+
+def test_an_earlier_output_replaced_during_the_run_is_kept(tmp_path):
+    # the folder is an earlier gains output at the start of two gains runs; the second
+    # installs first, and the first run's install must not remove the second's output
+    out = tmp_path / "out"
+    _install(out, "gains", "earliest")
+    running = _stage(out, "gains", "first")
+    _install(out, "gains", "second")
+    with pytest.raises(io.OutputError, match="replaced during the run"):
+        running.__exit__(None, None, None)
+    assert (out / "payload").read_text() == "second"
+    assert sorted(os.listdir(tmp_path)) == ["out"]
+
+
+@pytest.mark.parametrize("empty_at_start", [False, True])
+def test_a_user_folder_created_during_the_run_is_kept(empty_at_start, tmp_path):
+    out = tmp_path / "out"
+    if empty_at_start:
+        out.mkdir()
+    running = _stage(out, "simulate", "run")
+    out.mkdir(exist_ok=True)
+    (out / "thesis.tex").write_text("my work")               # the user's, mid-run
+    before = tree(out)
+    with pytest.raises(io.OutputError, match="did not write"):
+        running.__exit__(None, None, None)
+    assert tree(out) == before
+    assert sorted(os.listdir(tmp_path)) == ["out"]
+
+
+def test_an_edit_inside_an_own_output_during_the_run_is_kept(tmp_path):
+    out = tmp_path / "out"
+    _install(out, "gains", "earlier")
+    running = _stage(out, "gains", "new")
+    (out / "notes.txt").write_text("annotated by hand")      # written into the old output
+    before = tree(out)
+    with pytest.raises(io.OutputError, match="changed during the run"):
+        running.__exit__(None, None, None)
+    assert tree(out) == before
+
+
+def test_an_empty_folder_created_during_the_run_is_replaced(tmp_path):
+    out = tmp_path / "out"
+    running = _stage(out, "gains", "new")
+    out.mkdir()                                              # empty: nothing to lose
+    running.__exit__(None, None, None)
+    assert (out / "payload").read_text() == "new"
+    assert sorted(os.listdir(tmp_path)) == ["out"]
+
+
+# --------------------------------------------------------------------------- model new
+def test_model_new_replaces_only_its_own_unedited_package(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["model", "new", "mymodel"]) == 0
+    mark = io.read_marker(tmp_path / "mymodel")
+    files = {p.name for p in (tmp_path / "mymodel").iterdir()} - {io.MARKER}
+    assert set(mark["files"]) == files and mark["files"] == io.file_hashes(tmp_path / "mymodel")
+    assert main(["model", "new", "mymodel"]) == 0          # unedited: written again
+    capsys.readouterr()
+    for edit in ("params.toml", "extra.py"):
+        pkg = tmp_path / "mymodel"
+        with open(pkg / edit, "a") as fh:
+            fh.write("\n# the researcher's own line\n")
+        before = tree(pkg)
+        assert main(["model", "new", "mymodel"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and edit in err and "edited" in err
+        assert tree(pkg) == before
+        (pkg / edit).unlink() if edit == "extra.py" else None
+    assert sorted(os.listdir(tmp_path)) == ["mymodel"]
+
+
+def test_model_new_refuses_a_package_whose_marker_has_no_hashes(tmp_path, capsys):
+    # a package written before the hashes were recorded: edits cannot be ruled out
+    pkg = tmp_path / "old"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("# edited since\n")
+    (pkg / io.MARKER).write_text(json.dumps({"command": "model new", "format": 1,
+                                             "model": "old"}))
+    before = tree(pkg)
+    assert main(["model", "new", "old", "--out", str(pkg)]) == 2
+    assert "no file hashes" in capsys.readouterr().err
+    assert tree(pkg) == before
+
+
+# --------------------------------------------------------------------------- signals at install
+def _run_with_signals(argv, delay_s, repeat_s):
+    """``main(argv)`` with SIGTERM sent to this process ``delay_s`` after the start and
+    then every ``repeat_s`` (a signal sequence), from a real interval timer."""
+    # outside main (which installs its own handler) a stray SIGTERM is ignored, not fatal
+    prev_term = signal.signal(signal.SIGTERM, lambda s, f: None)
+    prev = signal.signal(signal.SIGALRM, lambda s, f: os.kill(os.getpid(), signal.SIGTERM))
+    signal.setitimer(signal.ITIMER_REAL, delay_s, repeat_s)
+    try:
+        return main(argv)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, prev)
+        signal.signal(signal.SIGTERM, prev_term)
+
+
+@pytest.mark.skipif(threading.current_thread() is not threading.main_thread(),
+                    reason="signals are delivered to the main thread")
+@pytest.mark.parametrize("repeat_s", [0.0, 0.0002])
+def test_a_signal_at_any_point_never_installs_and_fails(repeat_s, tmp_path, capsys):
+    # the whole command, swept by a signal (or a signal sequence) from before the staging
+    # to after the summary line: either it finished (exit 0, the package complete) or it
+    # was stopped (exit 143, nothing installed); never "installed and killed", no staging
+    for probe in ("probe0", "probe1"):                       # the second one warm
+        t0 = time.perf_counter()
+        assert main(["model", "new", "probe", "--out", str(tmp_path / probe)]) == 0
+        span = time.perf_counter() - t0
+    outcomes = set()
+    for i in range(120):
+        trial = tmp_path / f"t{i}"
+        trial.mkdir()
+        out = trial / "pkg"
+        code = _run_with_signals(["model", "new", "pkg", "--out", str(out)],
+                                 1e-6 + 1.3 * span * i / 120, repeat_s)
+        capsys.readouterr()
+        assert sorted(p.name for p in trial.iterdir()) == (["pkg"] if out.exists() else [])
+        if code == 0:
+            assert io.read_marker(out)["files"] == io.file_hashes(out)
+        else:
+            assert code == 143 and not out.exists(), (i, code)   # never both
+        outcomes.add(code)
+    capsys.readouterr()
+    assert outcomes == {0, 143}                  # the sweep reached both sides

@@ -7,6 +7,17 @@ The output is filled in a hidden staging sibling and renamed into place only whe
 complete, so an interrupted or failed run leaves the previous output untouched and no
 staging behind.
 
+Ownership is checked twice: when the command starts (:func:`check_output_dir`, before any
+work) and again at the install (:meth:`OutputDir.__exit__`), under a lock on the parent
+directory, against a snapshot of the target taken at the start (its identity, its marker
+and its listing). A target that changed in the meantime (another command installed into it,
+a user created or edited it) is never removed: the install is refused with one line (exit
+2) and the new output is discarded. An output that records the hashes of its files
+(``OutputDir(..., hashes=True)``, used by ``workbench model new``) is replaced only while
+every file is exactly as written. Signals are deferred during the install: a signal before
+it stops the run with nothing installed, one after it lets the command finish (exit 0, the
+output in place); never both, and no staging or ``.old`` directory is left.
+
 JSON is written with NaN and ±inf as ``null`` (:func:`jsonable`): a missing value is
 ``null``, never the non-standard ``NaN``.
 
@@ -19,11 +30,15 @@ identity and ``verdict`` (:func:`read_gain_dir`, :func:`write_gain_dir`).
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import fcntl
+import hashlib
 import json
 import math
 import os
 import shutil
+import stat
 import tempfile
 import tomllib
 from collections.abc import Mapping
@@ -119,17 +134,54 @@ def read_marker(path: Path) -> dict | None:
     return data if isinstance(data, dict) and "command" in data else None
 
 
-def check_output_dir(out, command: str) -> Path:
+#: Files that a hashed output may gain without being "edited": Python's byte-code cache.
+_DERIVED = ("__pycache__",)
+
+
+def file_hashes(path: Path) -> dict[str, str]:
+    """Relative path -> sha256 of every file under ``path``, except the marker and
+    Python's byte-code cache (:data:`_DERIVED`); a symlink counts as a file (its target)."""
+    out = {}
+    for root, dirs, files in os.walk(path):
+        dirs[:] = sorted(d for d in dirs if d not in _DERIVED)
+        for name in files:
+            f = Path(root) / name
+            rel = str(f.relative_to(path))
+            if rel == MARKER:
+                continue
+            try:
+                out[rel] = hashlib.sha256(f.read_bytes()).hexdigest()
+            except OSError:
+                out[rel] = "unreadable"
+    return dict(sorted(out.items()))
+
+
+def _edited(path: Path, mark: dict) -> str:
+    """Why the hashed output ``path`` is not as its marker records it ('' when it is)."""
+    recorded = mark.get("files")
+    if not isinstance(recorded, dict):
+        return "its marker records no file hashes, so edits cannot be ruled out"
+    now = file_hashes(path)
+    changed = sorted(k for k in recorded.keys() | now.keys() if recorded.get(k) != now.get(k))
+    if not changed:
+        return ""
+    more = f" and {len(changed) - 3} more" if len(changed) > 3 else ""
+    return f"files changed since it was written: {', '.join(changed[:3])}{more}"
+
+
+def check_output_dir(out, command: str, hashes: bool = False) -> Path:
     """Resolve ``out`` and refuse every directory that ``command`` may not replace.
 
     ``out`` may be new, an empty directory, or an earlier output of ``command`` (its
-    marker names ``command``).
+    marker names ``command``); with ``hashes`` (an output whose files a user edits, e.g. a
+    model package) only while every file matches the hashes its marker records.
 
     Raises
     ------
     ParameterError
         ``out`` is the working directory or one of its parents, a file, a non-empty
-        directory without the marker of ``command``, or its parent is not writable.
+        directory without the marker of ``command``, an edited hashed output, or its
+        parent is not writable.
     """
     path = Path(out).expanduser().resolve()
     cwd = Path.cwd().resolve()
@@ -148,12 +200,44 @@ def check_output_dir(out, command: str) -> Path:
                 "--out", str(out),
                 f"a new or empty directory, or an earlier 'workbench {command}' output (this "
                 f"one holds other files: {owner}; choose a new path)"))
+        why = _edited(path, mark) if hashes else ""
+        if why:
+            raise ParameterError(received(
+                "--out", str(out), f"a new or empty directory, or an unedited 'workbench "
+                f"{command}' output (this one was edited: {why}; it is kept as it is)"))
     parent = path.parent
     while not parent.exists():
         parent = parent.parent
     if not os.access(parent, os.W_OK):
         raise ParameterError(received("--out", str(out), "a path in a writable directory"))
     return path
+
+
+def snapshot(path: Path):
+    """What stands at ``path``: None (nothing), or (device, inode, marker bytes, listing)
+    with the listing every entry's relative path, type, size and mtime (ns).
+
+    Two snapshots are equal only when no one created, replaced, installed into or edited
+    ``path`` in between (an empty directory is recorded as such: it may be replaced)."""
+    try:
+        st = path.lstat()
+    except FileNotFoundError:
+        return None
+    try:
+        marker = (path / MARKER).read_bytes()
+    except OSError:
+        marker = None
+    listing = []
+    for root, dirs, files in os.walk(path):
+        dirs.sort()
+        for name in sorted(files) + dirs:
+            try:
+                e = (Path(root) / name).lstat()
+            except OSError:
+                continue
+            listing.append((str(Path(root, name).relative_to(path)), e.st_mode, e.st_size,
+                            e.st_mtime_ns))
+    return (st.st_dev, st.st_ino, st.st_mode, marker, tuple(sorted(listing)))
 
 
 def staging_dir(out: Path) -> Path:
@@ -164,26 +248,79 @@ def staging_dir(out: Path) -> Path:
     return tmp
 
 
-def install_dir(tmp: Path, out: Path) -> None:
+@contextlib.contextmanager
+def _parent_locked(out: Path):
+    """An exclusive ``flock`` on ``out``'s parent directory: the re-check and the swap of
+    two workbench installs into the same parent never interleave."""
+    fd = os.open(out.parent, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)                                 # closing releases the lock
+
+
+def _changed(out: Path, before) -> str:
+    """How ``out`` changed since the snapshot ``before`` ('' when it did not, or when
+    only an empty directory stands there now)."""
+    now = snapshot(out)
+    if now == before:
+        return ""
+    if now is None:
+        return ""                                    # removed meanwhile: nothing to lose
+    if now[2] is not None and stat.S_ISDIR(now[2]) and not now[4]:
+        return ""                                    # an empty directory: replaceable
+    mark = read_marker(out)
+    if before is None or not before[4]:
+        what = "created during the run"
+    elif now[1] != before[1]:
+        what = "replaced during the run"
+    else:
+        what = "its files changed during the run"
+    owner = (f"now the output of 'workbench {mark['command']}'" if mark else
+             "now holding files the workbench did not write")
+    return f"{what} ({owner})"
+
+
+def install_dir(tmp: Path, out: Path, before=False) -> None:
     """Swap the completed ``tmp`` in as ``out``; the previous ``out`` is removed only after.
 
-    Concurrent installs of the same ``out`` each move what stands there to a private
-    trash directory first, so none of them fails; the last rename wins.
+    Under :func:`_parent_locked`, ``out`` is first compared with ``before`` (its
+    :func:`snapshot` when the command started; ``False`` skips the comparison): a target
+    that another command or a user created, installed into or edited in the meantime is
+    never removed. An empty directory is replaced by an atomic rename (which fails, and is
+    refused, if a file appears in it at that instant).
+
+    Raises
+    ------
+    OutputError
+        ``out`` changed since ``before``; ``out`` is left as it is (``tmp`` is not removed
+        here: the caller discards it).
     """
-    trash = Path(tempfile.mkdtemp(prefix=f".{out.name}-", suffix=".old", dir=out.parent))
-    try:
-        for attempt in range(16):
-            try:
-                out.rename(trash / str(attempt))
-            except FileNotFoundError:
-                pass
-            try:
-                tmp.rename(out)
-                return
-            except OSError:  # another run installed in between: move that one away too
-                continue
-        raise OSError(f"could not install {out}: other runs keep writing it")
-    finally:
+    with _parent_locked(out):
+        why = _changed(out, before) if before is not False else ""
+        if why:
+            raise OutputError(f"--out {out}: {why}; it is left as it is and the new output "
+                              "was discarded (choose a new path, or rerun)")
+        trash = None
+        if snapshot(out) is not None and (out.is_symlink() or not out.is_dir()
+                                          or any(out.iterdir())):
+            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}-", suffix=".old",
+                                          dir=out.parent))
+            out.rename(trash / "previous")
+        try:
+            tmp.rename(out)
+        except OSError as exc:
+            if trash is not None:
+                (trash / "previous").rename(out)     # put the previous output back
+                trash.rmdir()
+            if exc.errno in (errno.ENOTEMPTY, errno.EEXIST, errno.ENOTDIR, errno.EISDIR):
+                raise OutputError(f"--out {out}: created during the run (now holding files "
+                                  "the workbench did not write); it is left as it is and the "
+                                  "new output was discarded (choose a new path, or "
+                                  "rerun)") from None
+            raise
+    if trash is not None:
         shutil.rmtree(trash, ignore_errors=True)
 
 
@@ -203,6 +340,51 @@ def _write_failure(exc, tmp: Path) -> bool:
 #: Signals received by the command line (set by ``workbench.cli``): an interrupt that Python
 #: swallowed (raised inside a finaliser, say) still stops every install.
 PENDING_SIGNALS: list[int] = []
+#: Output directories installed by this command (set at the rename): once one is, a signal
+#: no longer stops the command (it finishes and reports its result, exit 0).
+INSTALLED: list[Path] = []
+#: Depth of :func:`signals_deferred` sections (a list: mutable without ``global``).
+_DEFERRED: list[int] = [0]
+
+
+@contextlib.contextmanager
+def signals_deferred():
+    """A critical section (staging, install, clean-up): the command line's signal handler
+    only records a signal that arrives inside it (:func:`signal_may_raise`); the caller
+    acts on :data:`PENDING_SIGNALS` when the section ends."""
+    _DEFERRED[0] += 1
+    try:
+        yield
+    finally:
+        _DEFERRED[0] -= 1
+
+
+#: Every staging directory of this command: :func:`remove_staging` (the command line's last
+#: step) removes any that a signal sequence left behind.
+STAGED: list[Path] = []
+
+
+def remove_staging() -> None:
+    """Remove every staging directory of this command still on disk (signals deferred)."""
+    with signals_deferred():
+        for tmp in STAGED:
+            shutil.rmtree(tmp, ignore_errors=True)
+        STAGED.clear()
+
+
+def reset_signals() -> None:
+    """Forget the signals, installs and staging of a previous command (the command line
+    calls it first: tests run several commands in one process)."""
+    PENDING_SIGNALS.clear()
+    INSTALLED.clear()
+    STAGED.clear()
+    _DEFERRED[0] = 0
+
+
+def signal_may_raise() -> bool:
+    """True when a signal handler may raise now: outside every deferred section and
+    before any output was installed."""
+    return _DEFERRED[0] == 0 and not INSTALLED
 
 
 class Interrupted(BaseException):
@@ -214,8 +396,9 @@ class Interrupted(BaseException):
 
 
 def check_interrupt() -> None:
-    """Raise :class:`Interrupted` if a signal arrived (see :data:`PENDING_SIGNALS`)."""
-    if PENDING_SIGNALS:
+    """Raise :class:`Interrupted` if a signal arrived (see :data:`PENDING_SIGNALS`) and no
+    output was installed yet (after the install the command finishes)."""
+    if PENDING_SIGNALS and not INSTALLED:
         raise Interrupted(PENDING_SIGNALS[0])
 
 
@@ -225,42 +408,61 @@ class OutputDir:
     >>> with OutputDir(args.out, "gains") as tmp:   # doctest: +SKIP
     ...     io.write_json(tmp / "gains.json", data)
 
-    On entry ``out`` is checked (:func:`check_output_dir`) and a staging directory is
-    returned; on a normal exit the ownership marker is written and the staging directory
-    replaces ``out``; on any exception (including KeyboardInterrupt) the staging
-    directory is removed and ``out`` is left as it was.
+    On construction ``out`` is checked (:func:`check_output_dir`) and its
+    :func:`snapshot` taken; on entry a staging directory is returned; on a normal exit the
+    ownership marker is written (with ``hashes``, the sha256 of every file, see
+    :func:`file_hashes`) and the staging directory replaces ``out`` if ``out`` is still
+    as it was at construction (:func:`install_dir`); on any exception (including
+    KeyboardInterrupt) or a refused install the staging directory is removed and ``out``
+    is left as it is. Staging, install and clean-up run with signals deferred
+    (:func:`signals_deferred`).
     """
 
-    def __init__(self, out, command: str, details: Mapping | None = None):
+    def __init__(self, out, command: str, details: Mapping | None = None,
+                 hashes: bool = False):
         self.command = command
         self.details = dict(details or {})
-        self.out = check_output_dir(out, command)
+        self.hashes = hashes
+        self.out = check_output_dir(out, command, hashes=hashes)
+        self.before = snapshot(self.out)
         self.tmp: Path | None = None
 
     def __enter__(self) -> Path:
-        self.tmp = staging_dir(self.out)
+        with signals_deferred():
+            self.tmp = staging_dir(self.out)
+            STAGED.append(self.tmp)
+            if PENDING_SIGNALS and not INSTALLED:    # a signal while staging: clean up
+                shutil.rmtree(self.tmp, ignore_errors=True)
+                check_interrupt()
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb):
         assert self.tmp is not None
+        with signals_deferred():
+            try:
+                return self._finish(exc_type, exc)
+            finally:
+                shutil.rmtree(self.tmp, ignore_errors=True)  # gone already once installed
+                if not INSTALLED:
+                    check_interrupt()                # deferred signal: stop, nothing installed
+
+    def _finish(self, exc_type, exc):
         if exc_type is not None:
-            shutil.rmtree(self.tmp, ignore_errors=True)
             if _write_failure(exc, self.tmp):
                 raise self._failed(exc) from None
             return False
         try:
             check_interrupt()  # never install the output of an interrupted run
-            write_json(self.tmp / MARKER, {"command": self.command, "format": FORMAT_VERSION,
-                                           **self.details})
-            install_dir(self.tmp, self.out)
+            mark = {"command": self.command, "format": FORMAT_VERSION, **self.details}
+            if self.hashes:
+                mark["files"] = file_hashes(self.tmp)
+            write_json(self.tmp / MARKER, mark)
+            install_dir(self.tmp, self.out, self.before)
+            INSTALLED.append(self.out)
         except OSError as exc:
-            shutil.rmtree(self.tmp, ignore_errors=True)
             if isinstance(exc, WorkbenchError):
                 raise
             raise self._failed(exc) from None
-        except BaseException:
-            shutil.rmtree(self.tmp, ignore_errors=True)
-            raise
         return False
 
     def _failed(self, exc: OSError) -> OutputError:

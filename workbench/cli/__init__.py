@@ -48,24 +48,36 @@ class Terminated(BaseException):
 
 def _on_signal(signum, frame):
     # remembered as well as raised: an exception raised inside a finaliser is swallowed by
-    # Python, and io.OutputDir refuses to install while a signal is pending
+    # Python, and io.OutputDir refuses to install while a signal is pending. Only the first
+    # signal raises, and only outside the install's critical section and before the
+    # install (io.signal_may_raise): later signals cannot interrupt the clean-up, and a
+    # command whose output is installed finishes with its result
+    first = not io.PENDING_SIGNALS
     io.PENDING_SIGNALS.append(signum)
-    raise KeyboardInterrupt if signum == signal.SIGINT else Terminated
+    if first and io.signal_may_raise():
+        raise KeyboardInterrupt if signum == signal.SIGINT else Terminated
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run one command. Exit 0 done, 1 a design verdict failed, 2 bad input, 130 SIGINT,
-    143 SIGTERM (an interrupted command leaves its previous output untouched)."""
+    143 SIGTERM (an interrupted command leaves its previous output untouched; a signal
+    that arrives once the output is installed lets the command finish with its status)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     in_main = threading.current_thread() is threading.main_thread()
     handlers = (signal.SIGINT, signal.SIGTERM) if in_main else ()
-    previous = {s: signal.signal(s, _on_signal) for s in handlers
-                if signal.getsignal(s) is not signal.SIG_IGN}
-    io.PENDING_SIGNALS.clear()
+    io.reset_signals()
+    previous = {}
     try:
+        for s in handlers:                       # inside the try: a signal from here on
+            if signal.getsignal(s) is not signal.SIG_IGN:   # ends as 130/143, one line
+                previous[s] = signal.getsignal(s)
+                signal.signal(s, _on_signal)
         code = int(args.func(args) or 0)
         io.check_interrupt()  # a signal swallowed during the run still ends it as interrupted
+        if io.PENDING_SIGNALS:                   # only after the install: the result stands
+            print(f"workbench: signal {io.PENDING_SIGNALS[0]} arrived after {io.INSTALLED[0]} "
+                  "was installed; the command finished", file=sys.stderr)
         return code
     except WorkbenchError as exc:
         print(f"workbench: error: {exc}", file=sys.stderr)
@@ -79,5 +91,6 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.close()
         return 0
     finally:
+        io.remove_staging()                      # whatever a signal sequence left behind
         for s, h in previous.items():
             signal.signal(s, h)

@@ -14,9 +14,9 @@ def cmd_design(args) -> int:
 
     model = model_from_args(args)
     config = load_config(args.config, model)       # every key checked before any work
-    io.check_output_dir(args.out, "design")        # refuse a foreign folder before any work
+    output = io.OutputDir(args.out, "design")      # refuse a foreign folder before any work
     result = run_design(model, config, progress=not args.quiet)
-    with io.OutputDir(args.out, "design") as tmp:
+    with output as tmp:
         save_design(result, tmp, figures=args.figures)
     status = "complete" if result.ok else "FAILED"
     print(f"design {status}: {Path(args.out) / 'report.html'}")

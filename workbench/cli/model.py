@@ -204,7 +204,7 @@ def cmd_model_new(args) -> int:
     out = Path(args.out) if args.out is not None else Path(name)
     files = {"__init__.py": SKELETON_INIT, "params.toml": SKELETON_PARAMS,
              "design.toml": SKELETON_DESIGN, "notes.md": SKELETON_NOTES}
-    output = io.OutputDir(out, "model new", {"model": name})
+    output = io.OutputDir(out, "model new", {"model": name}, hashes=True)
     with output as tmp:
         for fname, text in files.items():
             (tmp / fname).write_text(text.format(name=name), encoding="utf-8")
