@@ -101,6 +101,35 @@ def singular_inputs(model, fn_name: str, rng: np.random.Generator, n: int) -> li
     return cols
 
 
+def extreme_inputs(model, fn_name: str, rng: np.random.Generator, n: int,
+                   box: np.ndarray) -> list[np.ndarray]:
+    """Inputs at the edges of what the generated code accepts: finite values beyond the
+    1e30 finiteness bound, tiny and denormal values, negative magnet facts, states outside
+    the clamp box ``box`` (n_x, 2) or exactly on its edge, dt at and beyond its bounds;
+    shape (size, n)."""
+    cols = random_inputs(model, fn_name, n, rng)
+    edge = np.array([1.0000001e30, -1.0000001e30, 1e31, -1e31, 1e30, 1e-30, 9.9e-31, 1e-310,
+                     -1e-310, -0.0, -1.0])
+    for j in range(n):
+        if j % 4 == 0:  # one entry at an edge
+            k = rng.integers(len(cols))
+            cols[k][rng.integers(cols[k].shape[0]), j] = edge[rng.integers(len(edge))]
+        elif j % 4 == 1 and fn_name != "preprocess":  # a physical parameter scaled or flipped
+            k = rng.integers(model.n_theta)
+            it = len(cols) - 1 if fn_name == "actuate" else 5
+            cols[it][k, j] *= rng.choice([-1.0, 0.0, 1e-310, 1e-29, 1e29])
+    if fn_name == "obs_step":
+        lo, hi = box[:, :1], box[:, 1:]
+        w = hi - lo
+        out = lo + w * rng.uniform(-1.0, 2.0, (model.n_x, n))      # inside and outside
+        cols[0][:, 2::4] = out[:, 2::4]
+        on = np.where(rng.uniform(0, 1, (model.n_x, n)) < 0.5, lo, hi)  # on the edge
+        cols[0][:, 3::8] = on[:, 3::8]
+        cols[6][0, 3::4] = rng.choice([5e-324, 1e-31, 1e-30, 0.1, 0.1000001, -0.0],
+                                      size=len(range(3, n, 4)))
+    return cols
+
+
 # --------------------------------------------------------------------------- ctypes
 def load_c_function(lib: ctypes.CDLL, symbol: str, fn: ca.Function, real: str):
     """``call(*inputs) -> list of outputs`` for a generated function in ``lib``, float or
@@ -137,8 +166,10 @@ def write_currents_type(real: str):
 SANITIZER_MAIN = r"""
 /* Sanitizer harness: reads samples of the three functions' inputs (doubles, one sample
  * after the other) from argv[1..3], runs every function with heap work arrays of exactly
- * the size it reports, checks every output is finite, then drives the runtime ticks with
- * a HAL that returns random counts including the int16 extremes. */
+ * the size it reports, checks every output is finite (and, given argv[4..6], writes every
+ * output there as doubles, one sample after the other, for the status-bit rules), then
+ * drives the runtime ticks with a HAL that returns random counts including the int16
+ * extremes. */
 #include <math.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -150,12 +181,13 @@ typedef int (*work_t)(casadi_int*, casadi_int*, casadi_int*, casadi_int*);
 typedef const casadi_int* (*sp_t)(casadi_int);
 typedef casadi_int (*n_t)(void);
 
-static long run(const char* path, fn_t f, work_t work, sp_t sp_in, sp_t sp_out, n_t n_in,
-                n_t n_out) {
+static long run(const char* path, const char* out_path, fn_t f, work_t work, sp_t sp_in,
+                sp_t sp_out, n_t n_in, n_t n_out) {
   casadi_int sz_arg, sz_res, sz_iw, sz_w, i, k;
   casadi_int nin = n_in(), nout = n_out(), width = 0;
   long bad = 0, samples = 0;
   FILE* fp = fopen(path, "rb");
+  FILE* fo = out_path ? fopen(out_path, "wb") : NULL;
   double* buf;
   casadi_real** in;
   casadi_real** out;
@@ -194,10 +226,15 @@ static long run(const char* path, fn_t f, work_t work, sp_t sp_in, sp_t sp_out, 
     for (i = 0; i < nout; ++i) {
       casadi_int nnz = sp_out(i)[0] * sp_out(i)[1];
       for (k = 0; k < nnz; ++k) if (!isfinite(out[i][k])) { bad++; break; }
+      for (k = 0; k < nnz && fo; ++k) {
+        double v = (double)out[i][k];
+        fwrite(&v, sizeof(double), 1, fo);
+      }
     }
     samples++;
   }
   fclose(fp);
+  if (fo) fclose(fo);
   for (i = 0; i < nin; ++i) free(in[i]);
   for (i = 0; i < nout; ++i) free(out[i]);
   free(in); free(out); free(arg); free(res); free(iw); free(w); free(buf);
@@ -229,12 +266,15 @@ int main(int argc, char** argv) {
   @P@hal_t hal;
   casadi_real r[@PU@NR > 0 ? @PU@NR : 1] = {0};
   if (argc < 4) return 2;
-  bad += run(argv[1], @P@obs_step, @P@obs_step_work, @P@obs_step_sparsity_in,
-             @P@obs_step_sparsity_out, @P@obs_step_n_in, @P@obs_step_n_out);
-  bad += run(argv[2], @P@preprocess, @P@preprocess_work, @P@preprocess_sparsity_in,
-             @P@preprocess_sparsity_out, @P@preprocess_n_in, @P@preprocess_n_out);
-  bad += run(argv[3], @P@actuate, @P@actuate_work, @P@actuate_sparsity_in,
-             @P@actuate_sparsity_out, @P@actuate_n_in, @P@actuate_n_out);
+  bad += run(argv[1], argc > 6 ? argv[4] : 0, @P@obs_step, @P@obs_step_work,
+             @P@obs_step_sparsity_in, @P@obs_step_sparsity_out, @P@obs_step_n_in,
+             @P@obs_step_n_out);
+  bad += run(argv[2], argc > 6 ? argv[5] : 0, @P@preprocess, @P@preprocess_work,
+             @P@preprocess_sparsity_in, @P@preprocess_sparsity_out, @P@preprocess_n_in,
+             @P@preprocess_n_out);
+  bad += run(argv[3], argc > 6 ? argv[6] : 0, @P@actuate, @P@actuate_work,
+             @P@actuate_sparsity_in, @P@actuate_sparsity_out, @P@actuate_n_in,
+             @P@actuate_n_out);
   s = malloc(sizeof(*s));
   hal.read_counts = read_counts; hal.write_currents = write_currents; hal.time_us = time_us;
   hal.critical_enter = 0; hal.critical_exit = 0; hal.ctx = 0;

@@ -26,6 +26,7 @@ from codegen_harness import (
     SANITIZER_MAIN,
     build_and_run_m4,
     default_options,
+    extreme_inputs,
     float_bound,
     load_c_function,
     random_inputs,
@@ -225,20 +226,94 @@ def test_actuation_is_feedforward_and_eq19(model, builds):
         assert int(st) == 0
 
 
-def test_sanitizers_random_and_singular(model, builds, tmp_path):
+def _status_bits(code, name):
+    return code.manifest["functions"][name]["status_bits"]
+
+
+def _check_obs_step_bits(model, code, inputs, outputs):
+    """Every obs_step status-bit rule (docs/codegen.md) on the C outputs of ``inputs``."""
+    bits = _status_bits(code, "obs_step")
+    nx, ny = model.n_x, model.n_y
+    xh, xb, u, y, valid, th, dt = inputs
+    xn, st = outputs[:, :nx].T, outputs[:, nx + ny].astype(np.int64)
+    has = {k: (st & v) != 0 for k, v in bits.items()}
+    opts = code.manifest["options"]
+    box = cg.clamp_box(model, opts["clamp_margin"])
+    lo, hi = box[:, :1], box[:, 1:]
+    fin = lambda v: np.all(np.abs(v) <= cg.BIG, axis=0)          # noqa: E731
+    x_ok, in_ok = fin(xh), fin(np.vstack([xb, u, th]))
+    dt_ok = (dt[0] >= cg.TINY) & (dt[0] <= opts["dt_max"])
+    assert np.array_equal(has["BAD_STATE"], ~x_ok)
+    assert np.array_equal(has["BAD_INPUT"], ~in_ok)
+    assert np.array_equal(has["BAD_DT"], ~dt_ok)
+    assert np.array_equal(has["HELD"], ~dt_ok | ~in_ok | has["NONFINITE"])
+    assert not np.any(has["NONFINITE"] & ~in_ok)
+    with np.errstate(invalid="ignore"):
+        x0 = np.where(x_ok, np.clip(xh, lo, hi), box.mean(axis=1, keepdims=True))
+        outside_in = x_ok & np.any((xh < lo) | (xh > hi), axis=0)
+    held = has["HELD"]
+    # a held step returns the guarded incoming state, exactly
+    assert np.array_equal(xn[:, held], x0[:, held])
+    # the unclamped update: the same step in a box so wide that nothing is clamped, from
+    # the incoming state as the step sees it (clamped into the box)
+    m, gain = gainlaws.load_gain(model, code.out / "gain")
+    wide = dataclasses.replace(default_options(code.manifest["real"],
+                                               code.manifest["options"]["integrator"]),
+                               clamp_margin=1e6)
+    step = cg.observer_step_function(m, gain.L, wide, gainlaws.gain_apply(m, gain))
+    n = xh.shape[1]
+    x1 = np.array(step.map(n)(np.where(x_ok, x0, xh), xb, u, y, valid, th, dt)[0])
+    taken = ~held
+    with np.errstate(invalid="ignore"):
+        outside_step = taken & np.any((x1 < lo) | (x1 > hi), axis=0)
+    # CLAMPED exactly when x_next differs from the unclamped update
+    assert np.array_equal(has["CLAMPED"], outside_in | outside_step)
+    free = taken & ~has["CLAMPED"]
+    np.testing.assert_allclose(xn[:, free], x1[:, free], rtol=1e-9, atol=1e-15)
+    assert np.all((xn >= lo) & (xn <= hi))
+    return {k: int(v.sum()) for k, v in has.items()}
+
+
+def _check_actuate_bits(model, code, inputs, outputs):
+    """actuate's BAD_MAGNET rule and 'zero currents only with a bit' on the C outputs."""
+    bits = _status_bits(code, "actuate")
+    x, r, rate, cmap, th = inputs
+    nu = model.n_u
+    u, cur, st = outputs[:, :nu].T, outputs[:, nu:nu + 3].T, outputs[:, nu + 3].astype(np.int64)
+    law = code.manifest["options"]["coil_law"]
+    mass = th[model.parameter_index(law["mass"])]
+    radius = th[model.parameter_index(law["radius"])]
+    dip = np.linalg.norm(u[list(law["dipole_inputs"])], axis=0)
+    facts = np.vstack([mass, radius, dip])
+    bad = ~np.all((facts >= cg.TINY) & (facts <= cg.BIG), axis=0)
+    has_bad = (st & bits["BAD_MAGNET"]) != 0
+    assert np.array_equal(has_bad, bad)
+    assert np.all(cur[:, has_bad] == 0)
+    # zero currents at a non-zero rate only with a bit
+    moving = np.abs(rate[0]) >= 1e-3
+    assert not np.any((st == 0) & moving & np.all(cur == 0, axis=0))
+    return int(bad.sum())
+
+
+def test_sanitizers_random_extreme_and_singular(model, builds, tmp_path):
+    """ASan/UBSan on 10^4 random, extreme and singular samples of each function, and
+    every status-bit rule asserted on the sanitized build's outputs."""
     code, _ = builds["double", "euler"]
     P = code.prefix
     rng = np.random.default_rng(5)
-    files = []
+    box = cg.clamp_box(model, code.manifest["options"]["clamp_margin"])
+    files, outs, samples = [], [], {}
     for name in ("obs_step", "preprocess", "actuate"):
-        n_rand, n_sing = 5000, 5000
-        cols = [np.hstack([a, b]) for a, b in zip(random_inputs(model, name, n_rand, rng),
-                                                   singular_inputs(model, name, rng, n_sing),
-                                                   strict=True)]
+        parts = [random_inputs(model, name, 4000, rng),
+                 singular_inputs(model, name, rng, 3000),
+                 extreme_inputs(model, name, rng, 3000, box)]
+        cols = [np.hstack(c) for c in zip(*parts, strict=True)]
+        samples[name] = cols
         data = np.vstack(cols).T.astype(np.float64)  # one sample per row
         path = tmp_path / f"{name}.bin"
         data.tofile(path)
         files.append(path)
+        outs.append(tmp_path / f"{name}.out")
     (tmp_path / "san_main.c").write_text(SANITIZER_MAIN.replace("@PU@", P.upper())
                                          .replace("@P@", P))
     exe = tmp_path / "san"
@@ -251,11 +326,22 @@ def test_sanitizers_random_and_singular(model, builds, tmp_path):
                        capture_output=True)
     subprocess.run(["gcc", *SANITIZE, *map(str, objs), "-o", str(exe), "-lm"], check=True,
                    capture_output=True)
-    res = subprocess.run([str(exe), *map(str, files)], capture_output=True, text=True,
-                         timeout=120)
+    res = subprocess.run([str(exe), *map(str, files), *map(str, outs)], capture_output=True,
+                         text=True, timeout=120)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "runtime error" not in res.stderr and "AddressSanitizer" not in res.stderr
     assert res.stdout.count("10000 samples, 0 non-finite") == 3, res.stdout
+    fns = code.functions
+    got = {}
+    for name, path in zip(("obs_step", "preprocess", "actuate"), outs, strict=True):
+        width = sum(fns[name].numel_out(k) for k in range(fns[name].n_out()))
+        got[name] = np.fromfile(path, np.float64).reshape(-1, width)
+        assert got[name].shape[0] == 10_000
+    counts = _check_obs_step_bits(model, code, samples["obs_step"], got["obs_step"])
+    # every rule was exercised, not vacuously true
+    for k in ("CLAMPED", "HELD", "BAD_INPUT", "BAD_DT", "BAD_STATE", "NONFINITE"):
+        assert counts[k] > 0, (k, counts)
+    assert _check_actuate_bits(model, code, samples["actuate"], got["actuate"]) > 0
 
 
 # --------------------------------------------------------------------------- SIL
@@ -665,6 +751,57 @@ def test_every_degraded_actuation_sets_a_status_bit(model, builds):
         th_bad[mass] = bad
         _, cur, st = act(x, r, 2 * np.pi * 3, cmap, th_bad)
         assert int(st) & bits["BAD_MAGNET"] and np.all(np.array(cur) == 0), bad
+
+
+def test_actuate_refuses_non_physical_magnet_facts(model, builds):
+    """A negative, zero, denormal or beyond-1e30 magnet mass or radius, and a zero or
+    denormal dipole, give BAD_MAGNET and zero currents; the nominal facts give status 0."""
+    code, lib = builds["double", "euler"]
+    bits = code.manifest["functions"]["actuate"]["status_bits"]
+    act = ca.external(code.prefix + "actuate", str(lib))
+    th = model.theta_nominal.copy()
+    x, r, cmap = [0.0, 0.0], [0.3, 0.0, 0.0], list(code.manifest["options"]["coil_map"])
+    law = code.manifest["options"]["coil_law"]
+    for key in (law["mass"], law["radius"]):
+        for bad in (-th[model.parameter_index(key)], 0.0, 5e-324, 1e-310, 2e30):
+            th_bad = th.copy()
+            th_bad[model.parameter_index(key)] = bad
+            _, cur, st = act(x, r, 2 * np.pi * 3, cmap, th_bad)
+            assert int(st) & bits["BAD_MAGNET"] and np.all(np.array(cur) == 0), (key, bad)
+    # the dipole: the inputs U gives; scale every theta entry the dipole is made of down
+    # to a denormal (found as the entries that change u[dipole_inputs])
+    u0 = np.array(model.U(x, [0.3, 0.0, 2 * np.pi * 3], th)).ravel()[law["dipole_inputs"]]
+    for k in range(model.n_theta):
+        th_k = th.copy()
+        th_k[k] = 1e-310
+        u_k = np.array(model.U(x, [0.3, 0.0, 2 * np.pi * 3], th_k)).ravel()
+        if np.linalg.norm(u_k[law["dipole_inputs"]]) < 1e-300 < np.linalg.norm(u0):
+            _, cur, st = act(x, r, 2 * np.pi * 3, cmap, th_k)
+            assert int(st) & bits["BAD_MAGNET"] and np.all(np.array(cur) == 0), k
+
+
+def test_set_estimate_refuses_a_state_outside_the_box(model, builds):
+    """hw_set_estimate returns EST_NONFINITE (NaN, beyond 1e30) or EST_OUTSIDE (outside
+    obs_step's clamp box) and keeps the estimate; a state in the box (edges included) is
+    taken with 0."""
+    code, lib = builds["double", "euler"]
+    loop = Loop(model, code, lib)
+    loop._fn("hw_set_estimate").restype = ctypes.c_uint32
+    loop.init(np.zeros(model.n_x))
+    box = cg.clamp_box(model, code.manifest["options"]["clamp_margin"])
+    x_in = box.mean(axis=1) + 0.25 * (box[:, 1] - box[:, 0])
+    assert loop.hw_set_estimate(loop.arr(x_in)) == 0
+    assert np.array_equal(loop.get("x_hat", model.n_x), x_in)
+    assert loop.hw_set_estimate(loop.arr(box[:, 1])) == 0             # on the edge
+    assert loop.hw_set_estimate(loop.arr(x_in)) == 0
+    for bad, want in ((np.nan, 1), (1e31, 1), (-np.inf, 1)):
+        assert loop.hw_set_estimate(loop.arr([bad, *x_in[1:]])) == want
+    for k in range(model.n_x):
+        for side, sign in ((1, 1), (0, -1)):
+            x = x_in.copy()
+            x[k] = box[k, side] + sign * 1e-9
+            assert loop.hw_set_estimate(loop.arr(x)) == 2, (k, side)
+    assert np.array_equal(loop.get("x_hat", model.n_x), x_in)          # kept
 
 
 def test_set_command_rejects_out_of_range_rates(model, builds):

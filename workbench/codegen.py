@@ -72,11 +72,16 @@ TEMPLATES = Path(__file__).parent / "templates"
 STATUS_BITS = {
     "obs_step": {
         "NONFINITE": (1, "the step gave a non-finite state; the previous state is kept"),
-        "CLAMPED": (2, "the state was clamped to the clamp box"),
+        "CLAMPED": (2, "x_next differs from the unclamped update: the incoming state or the "
+                       "step's result was outside the clamp box"),
         "MASKED": (4, "some outputs were invalid (saturated, non-finite) and left out"),
         "NO_MEASUREMENT": (8, "every output invalid: prediction only"),
         "BAD_STATE": (16, "the incoming state was non-finite; reset to the box centre"),
-        "BAD_DT": (32, "dt not in (0, dt_max]; the state is held"),
+        "BAD_DT": (32, "dt not in [1e-30, dt_max] (non-finite, <= 0, denormal or too "
+                       "large); the state is held"),
+        "BAD_INPUT": (64, "x_bar, u or theta non-finite or beyond +-1e30; the state is held"),
+        "HELD": (128, "the step was not taken (NONFINITE, BAD_DT or BAD_INPUT): x_next is the "
+                      "incoming state (clamped, or the box centre)"),
     },
     "preprocess": {
         "SATURATED": (1, "at least one count at or beyond the sensor range"),
@@ -88,7 +93,8 @@ STATUS_BITS = {
         "NO_COIL_LAW": (4, "no actuation law (coil law or the model's own); commands zero"),
         "BAD_RATE": (8, "rate non-finite or |rate| > rate_max (its square would overflow); "
                         "currents zero"),
-        "BAD_MAGNET": (16, "magnet mass or radius in theta non-finite; currents zero"),
+        "BAD_MAGNET": (16, "magnet mass or radius in theta, or the dipole |m_a| from u, not "
+                       "in [1e-30, 1e30] (<= 0, denormal, non-finite); currents zero"),
         "BAD_CURRENT": (32, "the coil law (or the model's actuation law) gave non-finite "
                             "commands; commands zero"),
     },
@@ -97,6 +103,9 @@ STATUS_BITS = {
 # Magnitudes above this count as non-finite: the test |v| <= BIG is false for NaN and
 # +-inf, and CasADi does not simplify it away (unlike v - v == 0). Below FLT_MAX.
 BIG = 1e30
+#: Smallest magnitude taken as a physical value (dt, magnet mass, radius, dipole): 1/BIG,
+#: a normal number in float and double (a denormal or zero is refused).
+TINY = 1 / BIG
 
 
 #: Largest count magnitude of the signed 16-bit readings the generated preprocess takes.
@@ -464,11 +473,13 @@ def observer_step_function(model, L: ca.Function, options: CodegenOptions,
     centre = ca.DM(box.mean(axis=1))
     x_ok = _all(_finite(xh))
     x0 = ca.if_else(x_ok, _clamp(xh, lo, hi), centre)
+    in_clamped = ca.logic_and(x_ok, _any(ca.logic_or(xh < lo, xh > hi)))
+    in_ok = _all(_finite(ca.vertcat(xb, u, th)))
 
     mask = ca.logic_and(valid > 0.5, _finite(y))
     y0 = ca.if_else(mask, y, 0)
-    dt_ok = ca.logic_and(dt > 0, dt <= options.dt_max)
-    dt0 = ca.if_else(dt_ok, dt, 0)
+    dt_ok = ca.logic_and(dt >= TINY, dt <= options.dt_max)
+    dt0 = ca.if_else(ca.logic_and(dt_ok, in_ok), dt, 0)
     use_apply = apply is not None and options.integrator == "euler"
     Lv = None if use_apply else L(xb, u, th)
 
@@ -485,18 +496,21 @@ def observer_step_function(model, L: ca.Function, options: CodegenOptions,
         k4 = rhs(x0 + dt0 * k3)
         x1 = x0 + dt0 / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     step_ok = _all(_finite(x1))
-    x2 = ca.if_else(step_ok, x1, x0)
+    taken = ca.logic_and(ca.logic_and(step_ok, in_ok), dt_ok)
+    x2 = ca.if_else(taken, x1, x0)
     x_next = _clamp(x2, lo, hi)
-    clamped = _any(ca.logic_or(x2 < lo, x2 > hi))
+    clamped = ca.logic_or(in_clamped, _any(ca.logic_or(x2 < lo, x2 > hi)))
     yh = model.h(x0, u, th)
     y_hat = ca.if_else(_finite(yh), yh, 0)
     n_valid = ca.sum1(ca.if_else(mask, 1, 0))
-    status = (bits["NONFINITE"] * ca.logic_not(step_ok)
+    status = (bits["NONFINITE"] * ca.logic_and(in_ok, ca.logic_not(step_ok))
               + bits["CLAMPED"] * clamped
               + bits["MASKED"] * (n_valid < ny)
               + bits["NO_MEASUREMENT"] * (n_valid < 0.5)
               + bits["BAD_STATE"] * ca.logic_not(x_ok)
-              + bits["BAD_DT"] * ca.logic_not(dt_ok))
+              + bits["BAD_DT"] * ca.logic_not(dt_ok)
+              + bits["BAD_INPUT"] * ca.logic_not(in_ok)
+              + bits["HELD"] * ca.logic_not(taken))
     return ca.Function("obs_step", [xh, xb, u, y, valid, th, dt], [x_next, y_hat, status],
                        ["x_hat", "x_bar", "u", "y", "valid", "theta", "dt"],
                        ["x_next", "y_hat", "status"])
@@ -585,14 +599,17 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     dt = ca.SX.sym("dt")
     x_ok = _all(_finite(xh))
     x0 = ca.if_else(x_ok, _clamp(xh, lo, hi), centre)
-    dt_ok = ca.logic_and(dt > 0, dt <= options.dt_max)
-    dt0 = ca.if_else(dt_ok, dt, 0)
+    in_clamped = ca.logic_and(x_ok, _any(ca.logic_or(xh < lo, xh > hi)))
+    in_ok = _all(_finite(ca.vertcat(xb, u, th)))
+    dt_ok = ca.logic_and(dt >= TINY, dt <= options.dt_max)
+    dt0 = ca.if_else(ca.logic_and(dt_ok, in_ok), dt, 0)
     sb = S(xb, u, th)
     # only the shared values that depend on the state carry an adjoint back to x_bar
     dep = sorted(set(ca.jacobian(sb, xb).sparsity().row()))
     nd = len(dep)
     pre = ca.Function("obs_pre", [xh, xb, u, th, dt],
-                      [x0, ca.vertcat(x_ok, dt_ok, dt0), model.f(x0, u, th), S(x0, u, th),
+                      [x0, ca.vertcat(x_ok, dt_ok, dt0, in_ok, in_clamped),
+                       model.f(x0, u, th), S(x0, u, th),
                        sb, ca.jacobian(sb[dep], xb)],
                       ["x_hat", "x_bar", "u", "theta", "dt"],
                       ["x0", "flags", "f0", "s0", "sb", "dsb"], {"cse": True})
@@ -634,7 +651,7 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
                       ["y_hat", "jt", "n_valid"], {"cse": True})
 
     # post: Euler step, guards, clamp, status
-    x0p, fl, f0 = ca.SX.sym("x0", nx), ca.SX.sym("flags", 3), ca.SX.sym("f0", nx)
+    x0p, fl, f0 = ca.SX.sym("x0", nx), ca.SX.sym("flags", 5), ca.SX.sym("f0", nx)
     dsb, nv = ca.SX.sym("dsb", nd, nx), ca.SX.sym("n_valid")
     if whitened:
         jtp = ca.SX.sym("jt", nx + len(upper))
@@ -648,14 +665,17 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     Le = ca.DM(lam) * jx
     x1 = x0p + fl[2] * (f0 + Le)
     step_ok = _all(_finite(x1))
-    x2 = ca.if_else(step_ok, x1, x0p)
-    clamped = _any(ca.logic_or(x2 < lo, x2 > hi))
-    status = (bits["NONFINITE"] * ca.logic_not(step_ok)
+    taken = ca.logic_and(ca.logic_and(step_ok, fl[3]), fl[1])
+    x2 = ca.if_else(taken, x1, x0p)
+    clamped = ca.logic_or(fl[4], _any(ca.logic_or(x2 < lo, x2 > hi)))
+    status = (bits["NONFINITE"] * ca.logic_and(fl[3], ca.logic_not(step_ok))
               + bits["CLAMPED"] * clamped
               + bits["MASKED"] * (nv < ny)
               + bits["NO_MEASUREMENT"] * (nv < 0.5)
               + bits["BAD_STATE"] * ca.logic_not(fl[0])
-              + bits["BAD_DT"] * ca.logic_not(fl[1]))
+              + bits["BAD_DT"] * ca.logic_not(fl[1])
+              + bits["BAD_INPUT"] * ca.logic_not(fl[3])
+              + bits["HELD"] * ca.logic_not(taken))
     post = ca.Function("obs_post", [x0p, fl, f0, dsb, jtp, nv],
                        [_clamp(x2, lo, hi), status],
                        ["x0", "flags", "f0", "dsb", "jt", "n_valid"], ["x_next", "status"],
@@ -787,10 +807,12 @@ def actuation_function(model, options: CodegenOptions) -> ca.Function:
                                           f"three input indices in 0..{model.n_u - 1}"))
         Ma = th[model.parameter_index(law.mass)]
         Ra = th[model.parameter_index(law.radius)]
-        mag_ok = ca.logic_and(ca.fabs(Ma) <= BIG, ca.fabs(Ra) <= BIG)
-        rate_ok = ca.fabs(rate) <= options.rate_max       # false for NaN and +-inf
         m_a = u[idx]
         m_norm = ca.norm_2(m_a)
+        # physical magnet facts: positive normal numbers below BIG (false for NaN)
+        mag_ok = _all(ca.logic_and(ca.vertcat(Ma, Ra, m_norm) >= TINY,
+                                   ca.vertcat(Ma, Ra, m_norm) <= BIG))
+        rate_ok = ca.fabs(rate) <= options.rate_max       # false for NaN and +-inf
         m_ok = m_norm > 0
         m_safe = ca.if_else(m_ok, m_norm, 1)
         # eq. (19): I = B^-1 (2 M_a R_a^2 |Omega|^2 / (5 |m_a|)) m_hat_d, m_hat_d = m_a/|m_a|
@@ -805,7 +827,7 @@ def actuation_function(model, options: CodegenOptions) -> ca.Function:
         I_fin = _all(_finite(I_raw))
         current = ca.if_else(ca.logic_and(ca.logic_and(I_fin, inputs_ok), B_ok), I_raw, 0)
         # every way the currents are zeroed sets a bit (BAD_CURRENT: none of the others)
-        status = (bits["NONFINITE"] * ca.logic_not(ca.logic_and(u_ok, m_ok))
+        status = (bits["NONFINITE"] * ca.logic_not(u_ok)
                   + bits["SINGULAR_COIL_MAP"] * ca.logic_not(B_ok)
                   + bits["BAD_RATE"] * ca.logic_not(rate_ok)
                   + bits["BAD_MAGNET"] * ca.logic_not(mag_ok)
@@ -1148,6 +1170,8 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
         "rate_max": repr(float(options.rate_max)),
         "theta_nominal": _c_array(model.theta_nominal),
         "x_init": _c_array(x0),
+        "x_lo": _c_array(clamp_box(model, options.clamp_margin)[:, 0]),
+        "x_hi": _c_array(clamp_box(model, options.clamp_margin)[:, 1]),
         "coil_map": _c_array(options.coil_map),
         "state_doc": ", ".join(f"{n} [{u}]" for n, u in zip(model.state_names,
                                                              model.state_units, strict=True)),

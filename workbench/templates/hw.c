@@ -8,6 +8,9 @@
 
 static const casadi_real ${prefix}theta_nominal[${P}NTHETA] = ${theta_nominal};
 static const casadi_real ${prefix}x_init[${P}NX] = ${x_init};
+/* the clamp box of obs_step, m: hw_set_estimate refuses a state outside it */
+static const casadi_real ${prefix}x_lo[${P}NX] = ${x_lo};
+static const casadi_real ${prefix}x_hi[${P}NX] = ${x_hi};
 static const casadi_real ${prefix}coil_map_default[9] = ${coil_map};
 
 #define ${P}TWO_PI ((casadi_real)6.283185307179586)
@@ -204,8 +207,14 @@ void ${prefix}hw_set_earth_field(${prefix}hw_t* s, const casadi_real* b_earth) {
   if (${prefix}all_finite(b_earth, ${P}NY)) ${prefix}copy(s->b_earth, b_earth, ${P}NY);
 }
 
-void ${prefix}hw_set_estimate(${prefix}hw_t* s, const casadi_real* x_hat) {
-  if (${prefix}all_finite(x_hat, ${P}NX)) ${prefix}copy(s->x_hat, x_hat, ${P}NX);
+uint32_t ${prefix}hw_set_estimate(${prefix}hw_t* s, const casadi_real* x_hat) {
+  int i;
+  if (!${prefix}all_finite(x_hat, ${P}NX)) return ${P}EST_NONFINITE;
+  for (i = 0; i < ${P}NX; ++i) {
+    if (!(x_hat[i] >= ${prefix}x_lo[i] && x_hat[i] <= ${prefix}x_hi[i])) return ${P}EST_OUTSIDE;
+  }
+  ${prefix}copy(s->x_hat, x_hat, ${P}NX);
+  return 0u;
 }
 
 uint32_t ${prefix}hw_sizeof(void) { return (uint32_t)sizeof(${prefix}hw_t); }

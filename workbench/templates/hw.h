@@ -70,6 +70,8 @@ ${status_defines}
 #define ${P}CMD_BAD_X_REF 1u  /* x_ref non-finite */
 #define ${P}CMD_BAD_R 2u      /* r non-finite */
 #define ${P}CMD_BAD_RATE 4u   /* rate non-finite or |rate| > RATE_MAX */
+#define ${P}EST_NONFINITE 1u  /* hw_set_estimate: x_hat non-finite or beyond +-1e30 */
+#define ${P}EST_OUTSIDE 2u    /* hw_set_estimate: x_hat outside obs_step's clamp box */
 
 /* HAL hooks the user implements. ctx is passed through unchanged. */
 typedef struct {
@@ -147,7 +149,8 @@ uint32_t ${prefix}hw_set_command(${prefix}hw_t* s, const casadi_real* x_ref,
 void ${prefix}hw_set_theta(${prefix}hw_t* s, const casadi_real* theta);
 void ${prefix}hw_set_coil_map(${prefix}hw_t* s, const casadi_real* coil_map);
 void ${prefix}hw_set_earth_field(${prefix}hw_t* s, const casadi_real* b_earth);
-void ${prefix}hw_set_estimate(${prefix}hw_t* s, const casadi_real* x_hat);
+/* Returns 0 (x_hat taken), or EST_NONFINITE / EST_OUTSIDE (refused, the estimate kept). */
+uint32_t ${prefix}hw_set_estimate(${prefix}hw_t* s, const casadi_real* x_hat);
 /* sizeof(${prefix}hw_t), for callers that allocate the struct themselves (e.g. Python). */
 uint32_t ${prefix}hw_sizeof(void);
 /* Read-only views of the loop state. */
