@@ -11,6 +11,7 @@ import casadi as ca
 import magpylib as mp
 import numpy as np
 import pytest
+import scipy.optimize
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -227,15 +228,18 @@ def test_printed_eq11_denominator_is_negative_with_paper_values(model):
     assert f_t * T_r - f_r * T_t > 0
 
 
-def reference_rolling(th, x, u):
-    """Independent numpy solution of the balances (2), (7) for synchronous rolling.
+def reference_rolling(th, x, u, full=False):
+    """Independent numpy solution of the balances (2), (7) with the friction law (6).
 
     Unknowns (v_x, v_y, c, t_1, t_2): ω = s ω_B + c B̂, T_m = t_1 e_1 + t_2 e_2 with
-    (e_1, e_2) an orthonormal basis of the plane normal to B̂; the 5 x 5 system is solved
-    with numpy, ω_B = B × Ḃ / |B|² from Magpylib's field of m_a and of Ω × m_a, and the slip
-    s from the locked/slipping law of docs/model.md written directly (1 - sqrt(1 - 1/k²)
-    past step-out) with its smoothing. Returns v (2), ω (3), k and k_sync (the torque
-    factor of full synchronism, s = 1).
+    (e_1, e_2) an orthonormal basis of the plane normal to B̂; for a given contact force
+    F_c the 5 x 5 system is solved with numpy, and F_c itself is the root (scipy's hybrid
+    Powell method, to 1e-14) of F_c + μ_f W σ/√(|σ|² + v_eps²) with σ = v − R ω × N the slip
+    of that solve: no mobility matrix, no scalar reduction, no Newton steps of the model.
+    ω_B = B × Ḃ / |B|² from Magpylib's field of m_a and of Ω × m_a, and the slip factor s from
+    the locked/slipping law of docs/model.md written directly (1 - sqrt(1 - 1/k²) past
+    step-out) with its smoothing, k_sync from the balances at s = 1 without friction.
+    Returns v (2), ω (3), k and k_sync (and, with ``full``, the slip σ (2) and F_c (2)).
     """
     R, eta = th["R"], th["eta"]
     N = np.array([0.0, 0.0, 1.0])
@@ -247,45 +251,58 @@ def reference_rolling(th, x, u):
     B_dot = mp.misc.Dipole(position=(0, 0, 0), moment=np.cross(u[6] * u[3:6], u[:3])).getB(p)
     w_B = np.cross(B, B_dot) / Bn**2
     m = th["m_r"] * Bh
-    h = 1e-7  # (m . grad) B by central differences, m held fixed
-    F_m = sum(m[j] * (dip.getB(p + h * e) - dip.getB(p - h * e)) / (2 * h)
-              for j, e in enumerate(np.eye(3)))
+    # (m . grad) B: the textbook force between two dipoles (∇(m · B), curl B = 0)
+    rn, ma = np.linalg.norm(p), u[:3]
+    F_m = 3 * MU0 / (4 * math.pi * rn**5) * ((ma @ p) * m + (m @ p) * ma + (ma @ m) * p
+                                             - 5 * (ma @ p) * (m @ p) * p / rn**2)
     L = math.log(th["delta"] / R)
     f_t, f_r = 8 / 15 * L - 0.9588, -2 / 15 * L - 0.2526
     T_t, T_r = -1 / 10 * L - 0.189, 2 / 5 * L - 0.3817
-    P = p / np.linalg.norm(p)
-    Hinv = (3 * np.outer(P, P) - 2 * np.eye(3)) / 2
-    w = unit(Hinv @ u[3:6])
-    W = (th["rho_r"] - th["rho_f"]) * 4 / 3 * math.pi * R**3 * th["g"]
-    s_ = np.cross(w, N)
-    F_c = -th["mu_f"] * W * s_ / math.sqrt(s_ @ s_ + th["eps_v"] ** 2)
-    F = np.array([F_m[0], F_m[1], 0.0]) + F_c
-    T_c = np.cross(-R * N, F_c)
+    muW = th["mu_f"] * (th["rho_r"] - th["rho_f"]) * 4 / 3 * math.pi * R**3 * th["g"]
     cf, ct = 6 * math.pi * eta * R, 8 * math.pi * eta * R**2
     e1 = unit(np.cross(Bh, [0.3, -0.7, 0.2]))          # any basis normal to B̂
     e2 = np.cross(Bh, e1)
 
-    def solve(spin):
-        # rows: force x, y (drag F_d = cf (f_t v + f_r R ω × N)); torque x, y, z
-        # (T_d = ct (T_t N × v + T_r R ω)); q = (v_x, v_y, c, t1, t2)
-        def rows(v, om, T):
-            Fd = cf * (f_t * np.array([v[0], v[1], 0]) + f_r * R * np.cross(om, N))
-            Td = ct * (T_t * np.cross(N, [v[0], v[1], 0]) + T_r * R * om)
-            return np.concatenate([Fd[:2], Td + T])
-        A = np.column_stack([rows([1, 0], np.zeros(3), 0), rows([0, 1], np.zeros(3), 0),
-                             rows([0, 0], Bh, 0), rows([0, 0], np.zeros(3), e1),
-                             rows([0, 0], np.zeros(3), e2)])
-        b = -np.concatenate([F[:2], T_c]) - rows([0, 0], spin * w_B, 0)
-        q = np.linalg.solve(A, b)
-        return q[:2], spin * w_B + q[2] * Bh, q[3] * e1 + q[4] * e2
+    def rows(v, om, T):
+        # force x, y (drag F_d = cf (f_t v + f_r R ω × N)); torque x, y, z
+        # (T_d = ct (T_t N × v + T_r R ω))
+        Fd = cf * (f_t * np.array([v[0], v[1], 0]) + f_r * R * np.cross(om, N))
+        Td = ct * (T_t * np.cross(N, [v[0], v[1], 0]) + T_r * R * om)
+        return np.concatenate([Fd[:2], Td + T])
 
-    _, _, T1 = solve(1.0)
+    A = np.column_stack([rows([1, 0], np.zeros(3), 0), rows([0, 1], np.zeros(3), 0),
+                         rows([0, 0], Bh, 0), rows([0, 0], np.zeros(3), e1),
+                         rows([0, 0], np.zeros(3), e2)])
+
+    def solve(spin, F_c):
+        F_c = np.array([F_c[0], F_c[1], 0.0])
+        F = np.array([F_m[0], F_m[1], 0.0]) + F_c
+        b = -np.concatenate([F[:2], np.cross(-R * N, F_c)]) - rows([0, 0], spin * w_B, 0)
+        q = np.linalg.solve(A, b)
+        om = spin * w_B + q[2] * Bh
+        return q[:2], om, q[3] * e1 + q[4] * e2, q[:2] - R * np.cross(om, N)[:2]
+
+    def friction(spin):
+        def residual(F_c):
+            sig = solve(spin, F_c)[3]
+            return (F_c + muW * sig / math.sqrt(sig @ sig + th["v_eps"] ** 2)) / max(muW, 1e-300)
+        sig0 = solve(spin, [0.0, 0.0])[3]
+        guess = -muW * sig0 / math.sqrt(sig0 @ sig0 + th["v_eps"] ** 2)
+        sol = scipy.optimize.root(residual, guess, method="hybr", tol=1e-14)
+        assert np.abs(residual(sol.x)).max() < 1e-10, sol.message
+        return sol.x
+
+    T1 = solve(1.0, [0.0, 0.0])[2]
     k1 = math.sqrt(T1 @ T1 + (1e-6 * th["m_r"] * Bn) ** 2) / (th["m_r"] * Bn)
     d = 1 - 1 / k1**2                                   # < 0 locked, > 0 slipping
     eps = th["eps_so"]
-    d_pos = (d + math.sqrt(d * d + eps**2)) / 2         # smooth max(d, 0)
-    v, om, T = solve(1 - math.sqrt(d_pos))
-    return v, om, np.linalg.norm(T) / (th["m_r"] * Bn), k1
+    root = math.sqrt(d * d + eps**2)                    # smooth max(d, 0), both signs exact
+    d_pos = (d + root) / 2 if d >= 0 else eps**2 / (2 * (root - d))
+    spin = 1 - math.sqrt(d_pos)
+    F_c = friction(spin)
+    v, om, T, sig = solve(spin, F_c)
+    out = v, om, np.linalg.norm(T) / (th["m_r"] * Bn), k1
+    return (*out, sig, F_c) if full else out
 
 
 def test_balances_solved_in_closed_form_equal_a_numerical_solve(model):

@@ -21,7 +21,6 @@ from workbench.magnetics import (
     check_actuator_inputs,
     check_sensors_outside_magnet,
     dipole_field,
-    field_map,
     field_rotation_rate,
     rotating_actuator_input,
     sensor_array_outputs,
@@ -61,9 +60,9 @@ PARAMETERS = (
     ParameterSpec("eta", "Pa*s", "fluid viscosity", gt=0, source="paper: 1 Pa.s silicone oil"),
     ParameterSpec("delta", "m", "liquid film height between roller and surface", gt=0,
                   source="chosen: 25 um = 0.01 R, see docs/model.md"),
-    ParameterSpec("mu_f", "1", "dynamic friction coefficient", ge=0, le=0.013,
-                  source="chosen: 0.01, lubricated; (6) overturns the drive above 0.013 "
-                         "(docs/model.md), so larger values are refused"),
+    ParameterSpec("mu_f", "1", "dynamic friction coefficient", ge=0, le=1,
+                  source="chosen: 0.01, a lubricated contact; at most 1 (a sliding contact "
+                         "of a magnet on a polymer or glass floor)"),
     ParameterSpec("rho_r", "kg/m^3", "roller density", gt=0, source="chosen: sintered NdFeB"),
     ParameterSpec("rho_f", "kg/m^3", "fluid density", ge=0,
                   source="chosen: PDMS oil of 1 Pa.s (~1000 cSt)"),
@@ -78,8 +77,9 @@ PARAMETERS = (
                   source="paper: 7 mm"),
     ParameterSpec("pitch_y", "m", "sensor centre-to-centre distance along y", gt=0,
                   source="paper: 14 mm"),
-    ParameterSpec("eps_v", "1", "smoothing of the unit velocity in eq. (6)", gt=0, lt=1,
-                  source="chosen: 1e-3"),
+    ParameterSpec("v_eps", "m/s", "slip speed of the regularised Coulomb friction (6): below "
+                  "it the contact creeps viscously", gt=0, le=1e-3,
+                  source="chosen: 10 um/s, see docs/model.md (at least 0.01 v_mu, checked)"),
     ParameterSpec("mu0", "T*m/A", "vacuum permeability", gt=0, source="CODATA 2022"),
 )
 
@@ -88,6 +88,72 @@ STRUCTURE = SENSOR_ARRAY
 # Largest film height at which the near-wall couplings (5), (10) keep their physical
 # sign: f_r > 0 and T_t > 0 need ln(δ/R) < -1.894, i.e. δ/R < 0.150.
 DELTA_OVER_R_MAX = 0.15
+
+#: Newton steps of the friction solve (:func:`contact_friction`): from its lower bound the
+#: iteration climbs monotonically to the root; 6 steps leave a relative error < 1e-13 in
+#: the friction's magnitude wherever v_eps >= V_EPS_MIN_RATIO v_mu (docs/model.md, eq. (6);
+#: tests/test_model.py::test_friction_newton_converges_in_its_steps).
+FRICTION_NEWTON_STEPS = 6
+V_EPS_MIN_RATIO = 0.015
+
+
+def contact_friction(ops, sigma0, e, v_mu, w_b, mu_W, v_eps, steps=FRICTION_NEWTON_STEPS):
+    """Regularised Coulomb friction (6) on a contact whose slip responds linearly to it.
+
+    The contact's slip is σ = σ0 + M F_c with M = (v_mu I + w_b e eᵀ)/(μW), symmetric
+    positive definite (the balances (2), (7) solved for a contact force, docs/model.md),
+    and the law is F_c = −μW σ/√(|σ|² + v_eps²). With r = √(|σ|² + v_eps²) that is
+    F_c = −μW (r I + P)⁻¹ σ0, P = v_mu I + w_b e eᵀ, and r the root of
+    g(r) = r/√(|r (rI + P)⁻¹ σ0|² + v_eps²) − 1, concave and increasing in r; Newton's
+    method from a lower bound of the root climbs to it monotonically.
+
+    Parameters
+    ----------
+    sigma0 : column of 2, m/s
+        Slip without friction.
+    e : column of 2
+        The rank-one direction of the mobility (not unit).
+    v_mu, w_b : scalars, m/s
+        μW times the isotropic and the rank-one mobility.
+    mu_W : scalar, N
+        Coulomb force μ_f W.
+    v_eps : scalar, m/s
+        Regularisation speed (> 0).
+
+    Returns
+    -------
+    F_c : column of 2, N
+        The friction force; F_c · σ ≤ 0 for every r > 0.
+    r : scalar, m/s
+        √(|σ|² + v_eps²) at the last step.
+    """
+    ee, es, ss = ops.dot(e, e), ops.dot(e, sigma0), ops.dot(sigma0, sigma0)
+
+    def inverse(r, x, ex):
+        """(r I + P)⁻¹ x by Sherman-Morrison, ex = e · x."""
+        d1 = r + v_mu
+        return (x - (w_b * ex / (d1 + w_b * ee)) * e) / d1, d1 + w_b * ee
+
+    # Start: P's Rayleigh quotient w_e at σ0 (Jensen: |(rI + P)⁻¹σ0| >= |σ0|/(r + w_e)) and
+    # a + b <= √2 √(a² + b²) make r0, the root of |σ0|/(w_e + r) + v_eps/r = √2, a lower
+    # bound of the root. tau keeps |σ0| differentiable at σ0 = 0 and only raises w_e.
+    tau = (1e-3 * v_eps) ** 2
+    w_e = v_mu + w_b * (es * es + tau * ee) / (ss + tau)
+    s2 = float(np.sqrt(2.0))
+    bq = s2 * w_e - ops.sqrt(ss + tau) - v_eps
+    d = ops.define            # names every iterate: the display backend prints no sharing
+    r = d("r_0", (ops.sqrt(bq * bq + 4 * s2 * v_eps * w_e) - bq) / (2 * s2), "(6)",
+          "friction solve: lower bound of the regularised slip speed")
+    for i in range(steps):
+        q, d2 = inverse(r, sigma0, es)
+        eq, qq = ops.dot(e, q), ops.dot(q, q)
+        t = (qq - w_b * eq * eq / d2) / (r + v_mu)          # qᵀ (rI + P)⁻¹ q
+        S2 = r * r * qq + v_eps**2                          # |σ|² + v_eps², σ = r q
+        S = ops.sqrt(S2)
+        r = d(f"r_{i + 1}", r + S2 * (S - r) / (v_eps**2 + r * r * r * t), "(6)",
+              f"friction solve: Newton step {i + 1} on g(r) = r/S(r) - 1")
+    q, _ = inverse(r, sigma0, es)
+    return -mu_W * q, r
 
 
 def outputs(structure):
@@ -122,19 +188,6 @@ def equations(ops, x, u, th, structure):
     T_t = d("T_t", -1 / 10 * ln_dr - 0.189, "(10)", "near-wall translational torque")
     T_r = d("T_r", 2 / 5 * ln_dr - 0.3817, "(10)", "near-wall rotational torque")
 
-    # Roller rotation axis from the actuator axis, eq. (8): ω̂ ∥ H⁻¹ Ω̂, H⁻¹ = (H - I)/2.
-    H = d("H", field_map(ops, p), "(8)", "position-dependent field map")
-    w = (H - ops.eye(3)) / 2 @ Omega_hat
-    omega_hat = d("omega_hat", w / ops.norm(w), "(8)", "roller rotation axis (unit)")
-
-    # Contact force (6); its unit velocity made explicit along the rolling direction.
-    V = 4 / 3 * pi * R**3
-    W = d("W", (th["rho_r"] - th["rho_f"]) * V * th["g"], "(6)", "weight minus buoyancy")
-    s = ops.cross(omega_hat, N)
-    v_hat = d("v_hat", s / ops.sqrt(ops.dot(s, s) + th["eps_v"] ** 2), "(6)",
-              "smooth unit velocity along the rolling direction")
-    F_c = d("F_c", -th["mu_f"] * W * v_hat, "(6)", "contact (friction) force")
-
     # Synchronous rolling (deviation from (8), docs/model.md "Rolling that obeys its field"):
     # the roller's dipole follows B, so below step-out the roller turns with the field
     # direction, ω = s ω_B + c B̂, where ω_B = B × Ḃ / |B|² is the rotation rate of B̂ at p
@@ -148,22 +201,26 @@ def equations(ops, x, u, th, structure):
     B_hat = B / B_norm
     omega_B = d("omega_B", field_rotation_rate(ops, p, m_a, u[6] * Omega_hat, th["mu0"]),
                 "(1)", "rotation rate of the field direction at the roller")
-    T_c = d("T_c", ops.cross(-R * N, F_c), "(7)", "moment of the contact force")
-    F = d("F", F_m_plane + F_c, "(11)", "in-plane non-hydrodynamic force")
 
     def planar(a):
         return ops.vec(a[0], a[1], 0)
 
-    def rolling(spin):
-        """(v, ω, T_m) for ω = spin·ω_B + c B̂ from the balances (2), (7)."""
+    e3 = planar(ops.cross(B_hat, N))           # (B̂ × N): where the free spin c rolls
+    c_den = ct * R * (T_r - T_t * f_r * ops.dot(e3, e3) / f_t)   # < 0 for δ < 0.15 R
+
+    def rolling(spin, F_c):
+        """(v, ω, T_m, slip) for ω = spin·ω_B + c B̂ and an in-plane contact force F_c
+        (column of 3) from the balances (2), (7); the slip v + ω × (−R N) is the velocity
+        of the roller's contact point over the surface."""
+        T_c = ops.cross(-R * N, F_c)
+        F = F_m_plane + F_c
         v0 = -(F + cf * f_r * R * planar(ops.cross(spin * omega_B, N))) / (cf * f_t)
-        v_c = -(f_r * R / f_t) * planar(ops.cross(B_hat, N))
-        c = -(ops.dot(T_c, B_hat) + ct * T_t * ops.dot(ops.cross(N, v0), B_hat)) / (
-            ct * (T_t * ops.dot(ops.cross(N, v_c), B_hat) + T_r * R))
+        v_c = -(f_r * R / f_t) * e3
+        c = -(ops.dot(T_c, B_hat) + ct * T_t * ops.dot(ops.cross(N, v0), B_hat)) / c_den
         v = v0 + c * v_c
         omega = spin * omega_B + c * B_hat
         T_m = -T_c - ct * T_t * ops.cross(N, v) - ct * T_r * R * omega
-        return v, omega, T_m
+        return v, omega, T_m, v - R * planar(ops.cross(omega, N))
 
     # Step-out: the torque of full synchronism against the largest, m_r |B| (k = 1). The
     # lag ψ of the overdamped roller obeys ψ' = ω_s - ω_c sin ψ: locked (sin ψ = k) for
@@ -171,7 +228,10 @@ def equations(ops, x, u, th, structure):
     # over a width eps_so of d = 1 - 1/k² (stable form, s < 1 everywhere, C^∞):
     #   s = 1 - sqrt(d⁺),  d⁺ = ε² a / (2 (sqrt((a - b)² + ε² a²) + b - a)),
     #   a = |T_m(s=1)|², b = (m_r |B|)².
-    _, _, T_sync = rolling(1)
+    # T_m(s=1) without the friction: its moment and drag change k_sync by < 0.002 (measured,
+    # docs/model.md), inside the smoothing, and a second friction solve would double its cost.
+    zero = ops.vec(0, 0, 0)
+    T_sync = rolling(1, zero)[2]
     a = ops.dot(T_sync, T_sync) + (1e-6 * th["m_r"] * B_norm) ** 2
     b = (th["m_r"] * B_norm) ** 2
     k_sync = d("k_sync", ops.sqrt(a / b), "(8)",
@@ -179,7 +239,27 @@ def equations(ops, x, u, th, structure):
     eps = th["eps_so"]
     d_pos = eps**2 * a / (2 * (ops.sqrt((a - b) ** 2 + eps**2 * a**2) + b - a))
     slip = d("s", 1 - ops.sqrt(d_pos), "(8)", "slip factor: 1 synchronous, < 1 past step-out")
-    v, omega, T_m = rolling(slip)
+
+    # Contact force (6) as a regularised Coulomb law on the contact's slip σ (deviation,
+    # docs/model.md "Friction on the contact's slip"): F_c = -μ_f W σ/√(|σ|² + v_eps²), so
+    # F_c · σ ≤ 0. For a given spin the slip is affine in F_c, σ = σ0 + M F_c with
+    # M = a I + b e eᵀ (a = -1/(c_f f_t), b = -R² g_1 g_2/c_den, g_1 = 1 + f_r/f_t,
+    # g_2 = 1 + 4 T_t/(3 f_t); e = (B̂ × N)_xy), and the law reduces to one scalar
+    # equation, solved by a fixed number of monotone Newton steps (contact_friction).
+    V = 4 / 3 * pi * R**3
+    W = d("W", (th["rho_r"] - th["rho_f"]) * V * th["g"], "(6)", "weight minus buoyancy")
+    mu_W = th["mu_f"] * W
+    e2 = ops.rows(e3, 0, 2)
+    mob_a = -1 / (cf * f_t)
+    mob_b = -(R * R) * (1 + f_r / f_t) * (1 + 4 * T_t / (3 * f_t)) / c_den
+    slip0 = d("sigma_0", ops.rows(rolling(slip, zero)[3], 0, 2), "(6)",
+              "slip of the contact point without friction")
+    v_mu = d("v_mu", mu_W * mob_a, "(6)", "mu_f W times the isotropic slip mobility")
+    w_b = d("w_b", mu_W * mob_b, "(6)", "mu_f W times the slip mobility along (B x N)_xy")
+    F_c2, _ = contact_friction(ops, slip0, e2, v_mu, w_b, mu_W, th["v_eps"])
+    v, omega, T_m, sigma = rolling(slip, ops.vec(F_c2[0], F_c2[1], 0))
+    F_c = d("F_c", F_c2, "(6)", "contact friction, regularised Coulomb on the slip")
+    sigma = d("sigma", sigma, "(6)", "slip of the contact point over the surface")
     omega = d("omega", omega, "(7)", "roller angular velocity")
     T_m = d("T_m", T_m, "(8)", "magnetic torque the balances require")
     k = d("k", ops.norm(T_m) / (th["m_r"] * B_norm), "(8)", "torque factor |T_m|/(m_r|B|)")
@@ -211,6 +291,8 @@ def equations(ops, x, u, th, structure):
         "omega": omega,
         "k": k,
         "k_sync": k_sync,
+        "slip": ops.rows(sigma, 0, 2),
+        "F_c": F_c,
         "b_act": ops.stack(b_act),
         "sensor_positions": ops.stack(p_s),
     }
@@ -256,6 +338,22 @@ def check(v, structure):
     grid = np.array(sensor_grid(v["pitch_x"], v["pitch_y"], v["z_s"],
                                 structure["sensor_rows"], structure["sensor_cols"]))
     check_sensors_outside_magnet(grid, v["R_a"], value=v["z_s"])
+    v_mu = friction_speed(v)
+    if not v["v_eps"] >= V_EPS_MIN_RATIO * v_mu:
+        raise ParameterError(received(
+            "parameters.v_eps", v["v_eps"],
+            f">= {V_EPS_MIN_RATIO:g} v_mu = {V_EPS_MIN_RATIO * v_mu:.3g} m/s, v_mu = mu_f W/"
+            "(6 pi eta R |f_t|) the speed the full friction force gives: the friction solve's "
+            f"{FRICTION_NEWTON_STEPS} Newton steps converge only above (docs/model.md, (6))"))
+
+
+def friction_speed(v) -> float:
+    """v_mu = μ_f W / (6πηR |f_t|), m/s: the speed at which the full Coulomb force μ_f W
+    drags the roller through the fluid (``v`` maps parameter names to numbers)."""
+    R = v["R"]
+    W = (v["rho_r"] - v["rho_f"]) * 4 / 3 * np.pi * R**3 * v["g"]
+    f_t = 8 / 15 * np.log(v["delta"] / R) - 0.9588
+    return v["mu_f"] * W / (6 * np.pi * v["eta"] * R * abs(f_t))
 
 
 def definition() -> ModelDefinition:
@@ -285,6 +383,10 @@ def definition() -> ModelDefinition:
                 ExtraSpec("k_sync", "k_sync", "1", "torque factor of full synchronism "
                           "|T_m(s = 1)|/(m_r|B|): the roller steps out where it exceeds 1",
                           state=True),
+                ExtraSpec("slip", "slip", "m/s", "velocity of the roller's contact point "
+                          "over the surface (in plane)", state=True),
+                ExtraSpec("F_c", "F_c", "N", "contact friction force (6), regularised "
+                          "Coulomb on the slip (in plane)", state=True),
                 ExtraSpec("y_lag", "y", "T", "the outputs with the roller's dipole lagging "
                           "B by the angle its torque implies (sin psi = k): a plant-side "
                           "modelling error", state=True)),
