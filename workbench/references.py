@@ -417,8 +417,11 @@ class SpeedSweep:
     drift : (P,) m/s
         The same at |Ω| = 0: what the forces alone do (magnetic-force pull, friction).
     step_out_hz : (P,) Hz
-        First frequency at which the rolling part ``speed - drift`` per Hz falls below
-        95 % of its value at the lowest frequency (NaN: not within the sweep).
+        First frequency at which the speed's slope from the frequency before it falls
+        below 95 % of its median below the peak speed (the linear rise of
+        rolling below step-out; NaN: not within the sweep). A slope rather than the speed
+        per Hz: the forces' drift at |Ω| = 0 need not add to the rolling (friction on the
+        slip changes direction once the roller rolls).
     heading : float
         Rolling direction, rad.
     """
@@ -454,7 +457,11 @@ def speed_sweep(model: Model, frequencies_hz: Sequence[float], positions: Sequen
     pos = np.asarray(positions, float).reshape(-1, 2)
     speed = np.array([[nominal_speed(model, p, heading, theta, n, f) for f in fr] for p in pos])
     drift = np.array([nominal_speed(model, p, heading, theta, n, 0.0) for p in pos])
-    per_hz = (speed - drift[:, None]) / fr[None, :]
-    below = per_hz < 0.95 * per_hz[:, :1]
-    step = np.array([fr[np.argmax(b)] if b.any() else np.nan for b in below])
+    slope = np.diff(speed, axis=1) / np.diff(fr)[None, :]
+    step = np.full(len(pos), np.nan)
+    for i, sl in enumerate(slope):
+        rise = sl[:max(int(np.argmax(speed[i])), 1)]
+        below = np.flatnonzero(sl < 0.95 * np.median(rise))
+        if below.size:
+            step[i] = fr[below[0] + 1]
     return SpeedSweep(fr, pos, speed, drift, step, float(heading))

@@ -18,7 +18,7 @@ def plot_speed_sweep(sweep: SpeedSweep):
                         label=f"({p[0] * 1e3:+.0f}, {p[1] * 1e3:+.0f}) mm")
         if np.isfinite(sweep.step_out_hz[i]):
             ax.axvline(sweep.step_out_hz[i], color=line.get_color(), ls=":", lw=1)
-    ax.plot([], [], color="0.4", ls=":", label="step-out (rolling per Hz < 95 %)")
+    ax.plot([], [], color="0.4", ls=":", label="step-out (slope < 95 % of its rise)")
     ax.set_xscale("log")
     ax.set_xlabel("actuator frequency |Ω|/2π [Hz]")
     ax.set_ylabel("mean speed along the heading [mm/s]")
