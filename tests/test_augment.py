@@ -117,9 +117,9 @@ def test_bad_augment_inputs_name_the_key_and_the_choices(model):
         ag.augment(model, "M_a")
     with pytest.raises(ParameterError, match="augment_spread.*0 < spread < 1"):
         ag.augment(model, "m_r", spread=1.0)
-    # mu_f <= 0.013: 0.01 x 1.5 is outside its bounds
-    with pytest.raises(ParameterError, match="augment range mu_f.*<= 0.013"):
-        ag.augment(model, "mu_f")
+    # mu_f <= 1: a range up to 2 is outside its bounds
+    with pytest.raises(ParameterError, match="augment range mu_f.*<= 1"):
+        ag.augment(model, "mu_f", ranges={"mu_f": [0.005, 2.0]})
     with pytest.raises(ParameterError, match="already is"):
         ag.augment(ag.augment(model, "m_r"), "m_r")
 

@@ -74,8 +74,8 @@ def home(tmp_path_factory):
 # --out is an earlier output of the same command (it must stay byte-identical) or a new path
 CASES = [
     # accepted silently before: a parameter outside the model's validity, a flag of another mode
-    ("friction-overturns-drive", ["simulate", "--set", "mu_f=1e6", "--duration", "1", "--out",
-                                  "{h}/prev_simulate"], ["mu_f", "0.013"]),
+    ("friction-out-of-bounds", ["simulate", "--set", "mu_f=1e6", "--duration", "1", "--out",
+                                "{h}/prev_simulate"], ["mu_f", "<= 1"]),
     ("roa-flag-in-run-mode", ["simulate", "--roa-extent", "-1", "--duration", "1", "--seeds",
                               "1", "--out", "{h}/prev_simulate"], ["--roa-extent", "roa"]),
     ("section3-flag-in-run-mode", ["simulate", "--quick", "--duration", "1", "--out",

@@ -14,8 +14,14 @@ import pytest
 import scipy.optimize
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from workbench_models.milliroller import (
+    EPS_F_MIN,
+    FRICTION_NEWTON_STEPS,
+    contact_friction,
+)
 
 import workbench as wb
+from workbench.symbolic import CasadiOps
 
 MU0 = 1.25663706127e-6
 
@@ -177,9 +183,10 @@ def test_velocity_field_equivariant_under_rotation_about_z(model, phi, seed):
 def test_viscosity_scales_the_drift_and_the_torque_not_the_rolling(model):
     """Below step-out the spin is the field's, so the rolling velocity (v - v at |Ω| = 0)
     does not depend on η, while the drift the forces cause (v at |Ω| = 0) scales as 1/η
-    and the torque the rolling needs (k) as η."""
+    and the torque the rolling needs (k) as η. Without friction: its regularised law has a
+    speed of its own (v_eps), so the velocity it causes does not scale exactly as 1/η."""
     rng = np.random.default_rng(4)
-    th1, th3 = model.theta_vector(eta=1.0), model.theta_vector(eta=3.0)
+    th1, th3 = model.theta_vector(eta=1.0, mu_f=0.0), model.theta_vector(eta=3.0, mu_f=0.0)
     for _ in range(10):
         x, u = rng.uniform(-0.025, 0.025, 2), random_input(rng)
         u[6] = 2 * np.pi * rng.uniform(0.2, 1.5)        # step-out > 5 Hz at eta = 1 ...
@@ -191,7 +198,7 @@ def test_viscosity_scales_the_drift_and_the_torque_not_the_rolling(model):
         roll1, roll3 = speed(model, x, u, th1) - drift1, speed(model, x, u, th3) - drift3
         # equal up to the slip factor's smoothing (1 - s ~ eps_so k / 2: 0.1 % at k < 0.4)
         np.testing.assert_allclose(roll3, roll1, rtol=0, atol=2e-3 * np.linalg.norm(roll1))
-        # the drag torque scales with η, the friction and force moments do not
+        # the drag torque scales with η, the force's moment does not
         k1 = ev(model.extras["k"], x, u, th1)[0]     # ... so < 1.7 Hz at eta = 3
         k3 = ev(model.extras["k"], x, u, th3)[0]
         assert k1 < 0.4 and 2 < k3 / k1 < 4
@@ -260,6 +267,7 @@ def reference_rolling(th, x, u, full=False):
     T_t, T_r = -1 / 10 * L - 0.189, 2 / 5 * L - 0.3817
     muW = th["mu_f"] * (th["rho_r"] - th["rho_f"]) * 4 / 3 * math.pi * R**3 * th["g"]
     cf, ct = 6 * math.pi * eta * R, 8 * math.pi * eta * R**2
+    v_eps = th["eps_f"] * muW / (cf * abs(f_t)) + 1e-15   # eps_f v_mu, floor for μ_f = 0
     e1 = unit(np.cross(Bh, [0.3, -0.7, 0.2]))          # any basis normal to B̂
     e2 = np.cross(Bh, e1)
 
@@ -285,9 +293,9 @@ def reference_rolling(th, x, u, full=False):
     def friction(spin):
         def residual(F_c):
             sig = solve(spin, F_c)[3]
-            return (F_c + muW * sig / math.sqrt(sig @ sig + th["v_eps"] ** 2)) / max(muW, 1e-300)
+            return (F_c + muW * sig / math.sqrt(sig @ sig + v_eps**2)) / max(muW, 1e-300)
         sig0 = solve(spin, [0.0, 0.0])[3]
-        guess = -muW * sig0 / math.sqrt(sig0 @ sig0 + th["v_eps"] ** 2)
+        guess = -muW * sig0 / math.sqrt(sig0 @ sig0 + v_eps**2)
         sol = scipy.optimize.root(residual, guess, method="hybr", tol=1e-14)
         assert np.abs(residual(sol.x)).max() < 1e-10, sol.message
         return sol.x
@@ -305,22 +313,185 @@ def reference_rolling(th, x, u, full=False):
     return (*out, sig, F_c) if full else out
 
 
+def friction_speed(d) -> float:
+    """v_mu = μ_f W / (6πηR |f_t|), m/s, from the parameter dict ``d``."""
+    R = d["R"]
+    W = (d["rho_r"] - d["rho_f"]) * 4 / 3 * np.pi * R**3 * d["g"]
+    f_t = 8 / 15 * np.log(d["delta"] / R) - 0.9588
+    return d["mu_f"] * W / (6 * np.pi * d["eta"] * R * abs(f_t))
+
+
+def _strong_friction(model, mu_f=0.3, eps_f=0.04):
+    """θ with friction coefficient ``mu_f`` and regularisation ``eps_f``."""
+    return model.theta_vector(mu_f=mu_f, eps_f=eps_f)
+
+
 def test_balances_solved_in_closed_form_equal_a_numerical_solve(model):
-    """f, the spin, k and k_sync of the model (closed form) against the independent 5 x 5
-    solve."""
+    """f, the spin, k, k_sync, the slip and the friction of the model (closed form per
+    contact force, Newton steps for the friction's scalar) against the independent solve
+    (5 x 5 systems inside scipy's root of the friction law): 0.2-5 Hz, past step-out,
+    creeping (0.002-0.05 Hz), at rest, and with a friction strong enough to hold the roller."""
     rng = np.random.default_rng(6)
-    th = model.theta_dict()
-    for i in range(30):
-        x, u = rng.uniform(-0.025, 0.025, 2), random_input(rng)
-        if i % 3 == 0:
-            u[6] *= 10            # past step-out too (10-50 Hz)
-        v, om, k, k_sync = reference_rolling(th, x, u)
-        np.testing.assert_allclose(speed(model, x, u), v, rtol=1e-6, atol=1e-12)
-        assert ev(model.extras["k_sync"], x, u, model.theta_nominal)[0] == pytest.approx(
-            k_sync, rel=1e-6)
-        np.testing.assert_allclose(ev(model.extras["omega"], x, u, model.theta_nominal), om,
-                                   rtol=1e-6, atol=1e-9 * np.linalg.norm(om))
-        assert ev(model.extras["k"], x, u, model.theta_nominal)[0] == pytest.approx(k, rel=1e-6)
+    cases = [(model.theta_nominal, s) for s in (1.0, 10.0, 0.01, 0.0)]
+    cases.append((_strong_friction(model), 0.05))
+    for th, scale in cases:
+        thd = dict(zip(model.parameter_names, th, strict=True))
+        for _ in range(8):
+            x, u = rng.uniform(-0.025, 0.025, 2), random_input(rng)
+            u[6] *= scale
+            v, om, k, k_sync, sig, F_c = reference_rolling(thd, x, u, full=True)
+            tol = dict(rtol=1e-8, atol=1e-14 * np.abs(v).max())
+            np.testing.assert_allclose(speed(model, x, u, th), v, **tol)
+            np.testing.assert_allclose(ev(model.extras["slip"], x, u, th), sig, rtol=1e-8,
+                                       atol=1e-12 * np.abs(v).max())
+            np.testing.assert_allclose(ev(model.extras["F_c"], x, u, th), F_c, rtol=1e-8,
+                                       atol=1e-12 * max(np.abs(F_c).max(), 1e-300))
+            assert ev(model.extras["k_sync"], x, u, th)[0] == pytest.approx(k_sync, rel=1e-8)
+            np.testing.assert_allclose(ev(model.extras["omega"], x, u, th), om,
+                                       rtol=1e-8, atol=1e-9 * np.linalg.norm(om))
+            assert ev(model.extras["k"], x, u, th)[0] == pytest.approx(k, rel=1e-8)
+
+
+def _bisect_root(sigma0, e, v_mu, w_b, v_eps, n=200):
+    """Root r of r = √(|r (rI + P)⁻¹ σ0|² + v_eps²), P = v_mu I + w_b e eᵀ, by bisection in
+    log r on [v_eps, √(|σ0|² + v_eps²)] (numpy, rows of samples; the law's own fixed
+    point, no Newton step)."""
+    def excess(r):
+        P = (v_mu * np.eye(2)[None] + w_b[:, None, None] * np.einsum("ni,nj->nij", e, e))
+        q = np.linalg.solve(r[:, None, None] * np.eye(2)[None] + P, sigma0[..., None])[..., 0]
+        return np.sqrt(r**2 * np.sum(q * q, axis=1) + v_eps**2) - r   # > 0 below the root
+    lo, hi = np.log(v_eps), np.log(np.sqrt(np.sum(sigma0**2, axis=1) + v_eps**2))
+    for _ in range(n):
+        mid = (lo + hi) / 2
+        up = excess(np.exp(mid)) > 0
+        lo, hi = np.where(up, mid, lo), np.where(up, hi, mid)
+    return np.exp((lo + hi) / 2)
+
+
+def test_friction_newton_converges_in_its_steps():
+    """The friction solve (contact_friction, CasADi) in units of v_mu and μ_f W over its
+    whole domain: slips 1e-4-1e4 v_mu in every direction (and none), mobility anisotropy
+    w_b|e|²/v_mu up to 1.5 (the model's is < 1.3 for 0 < δ < 0.15 R), v_eps from the
+    smallest the model accepts (EPS_F_MIN v_mu) to 10 v_mu. Against the root by
+    bisection: the iterates climb monotonically (each step at most the root) and after
+    FRICTION_NEWTON_STEPS steps r, and so |F_c| = |μW (rI + P)⁻¹σ0|, is within 1e-12."""
+    rng = np.random.default_rng(12)
+    n = 20000
+    mag = np.concatenate([[0.0], 10 ** rng.uniform(-4, 4, n - 1)])
+    ang = rng.uniform(0, 2 * np.pi, n)
+    sigma0 = mag[:, None] * np.column_stack([np.cos(ang), np.sin(ang)])
+    e_len = rng.uniform(0.05, 1.0, n)
+    e_ang = rng.uniform(0, 2 * np.pi, n)
+    e = e_len[:, None] * np.column_stack([np.cos(e_ang), np.sin(e_ang)])
+    w_b = rng.uniform(0, 1.5, n) / e_len**2
+    v_eps = np.exp(rng.uniform(np.log(EPS_F_MIN), np.log(10.0), n))
+    sym = [ca.SX.sym(k, m) for k, m in (("s", 2), ("e", 2), ("w_b", 1), ("v_eps", 1))]
+    root = _bisect_root(sigma0, e, 1.0, w_b, v_eps)
+    prev = np.zeros(n)
+    for steps in range(FRICTION_NEWTON_STEPS + 1):
+        F, r = contact_friction(CasadiOps, sym[0], sym[1], 1.0, sym[2], 1.0, sym[3], steps)
+        fn = ca.Function("fric", sym, [F, r]).map(n)
+        F, r = (np.array(a) for a in fn(sigma0.T, e.T, w_b, v_eps))
+        r = r.ravel()
+        assert np.all(r <= root * (1 + 1e-12)) and np.all(r >= prev * (1 - 1e-12))
+        prev = r
+    assert np.abs(r / root - 1).max() < 1e-12
+    # the force of the root (independent: a linear solve) and the law on its own slip
+    P = np.eye(2)[None] + w_b[:, None, None] * np.einsum("ni,nj->nij", e, e)
+    F_root = -np.linalg.solve(root[:, None, None] * np.eye(2)[None] + P, sigma0[..., None])[..., 0]
+    np.testing.assert_allclose(F.T, F_root, rtol=0, atol=1e-12)
+    slip = sigma0 + np.einsum("nij,nj->ni", P, F.T)                  # σ = σ0 + M F, μW = 1
+    law = -slip / np.sqrt(np.sum(slip**2, axis=1) + v_eps**2)[:, None]
+    np.testing.assert_allclose(F.T, law, rtol=0, atol=1e-12)
+
+
+def _grid(model, th, rates_hz, n=11, headings=8, phases=8):
+    """x (2, N), headings (N,), u (7, N) over a workspace grid x headings x phases x rates."""
+    g = np.linspace(-0.025, 0.025, n)
+    a = np.linspace(0, 2 * np.pi, headings, endpoint=False)
+    b = np.linspace(0, 2 * np.pi, phases, endpoint=False)
+    X, Y, PSI, PH, W = (v.ravel() for v in np.meshgrid(
+        g, g, a, b, 2 * np.pi * np.asarray(rates_hz, float), indexing="ij"))
+    xs = np.vstack([X, Y])
+    return xs, PSI, np.array(model.U.map(xs.shape[1])(xs, np.vstack([PSI, PH, W]), th))
+
+
+def _extra(model, name, xs, us, th):
+    return np.array(model.extras[name].map(xs.shape[1])(xs, us, th))
+
+
+def test_friction_dissipates_on_the_contact_slip(model):
+    """Friction (6) on the slip σ of the contact point: F_c · σ ≤ 0 at every sample
+    (workspace x 8 headings x 8 phases x at rest, creeping 0.01-0.05 Hz, 0.2-1 Hz of the
+    audit, 2-30 Hz; nominal and a friction that holds the roller), |F_c| ≤ μ_f W, and F_c
+    is the law of its own slip. Friction never increases the slip (|σ| ≤ |σ0|, σ0 the slip
+    without friction: the same spin, k_sync is friction-free) nor turns it over (σ·σ0 ≥ 0)."""
+    rates = (0.0, 0.01, 0.05, 0.2, 0.5, 1.0, 2.0, 5.0, 30.0)
+    for th in (model.theta_nominal, _strong_friction(model)):
+        d = dict(zip(model.parameter_names, th, strict=True))
+        muW = d["mu_f"] * (d["rho_r"] - d["rho_f"]) * 4 / 3 * np.pi * d["R"] ** 3 * d["g"]
+        xs, _, us = _grid(model, th, rates)
+        F = _extra(model, "F_c", xs, us, th)
+        sig = _extra(model, "slip", xs, us, th)
+        sig0 = _extra(model, "slip", xs, us, model.theta_vector(
+            **{**dict(zip(model.parameter_names, th, strict=True)), "mu_f": 0.0}))
+        power = np.sum(F * sig, axis=0)
+        assert power.max() <= 0 and np.mean(power < 0) > 0.99
+        assert np.linalg.norm(F, axis=0).max() <= muW
+        v_eps = d["eps_f"] * friction_speed(d) + 1e-15      # the model's floor (μ_f = 0)
+        law = -muW * sig / np.sqrt(np.sum(sig * sig, axis=0) + v_eps**2)
+        np.testing.assert_allclose(F, law, rtol=0, atol=1e-12 * muW)
+        n0 = np.linalg.norm(sig0, axis=0)
+        assert np.all(np.linalg.norm(sig, axis=0) <= n0 * (1 + 1e-12) + 1e-18)
+        assert np.all(np.sum(sig * sig0, axis=0) >= -1e-12 * n0**2)
+
+
+def test_no_drive_no_motion_and_held_rolling_and_no_overtaking(model):
+    """Limits. No drive, no motion: a field at rest pulling only along N (actuator dipole
+    along z, roller on the axis) leaves the roller at rest. Friction that holds: with
+    μ_f = 1 and eps_f = 0.015 at 0.05 Hz the contact barely slips (|σ| ≤ 2 eps_f |σ0|) and
+    the roller rolls with its field, mean speed R|Ω| within 3 %. No overtaking: at the
+    centre the mean speed over a turn grows with μ_f (0 ... 1) from the frictionless
+    rolling toward R|Ω| and never passes it (0.05-5 Hz)."""
+    th = model.theta_nominal
+    u = np.array([0, 0, 28.6, 0, 1, 0, 0.0])                  # dipole along z, at rest
+    assert np.abs(speed(model, [0, 0], u, th)).max() == 0
+    assert np.abs(ev(model.extras["F_c"], [0, 0], u, th)).max() == 0
+    R = model.theta_dict()["R"]
+    ph = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    n = ph.size
+    for f in (0.05, 0.2, 1.0, 5.0):
+        rs = np.vstack([np.zeros(n), ph, np.full(n, 2 * np.pi * f)])
+        X = np.zeros((2, n))
+        means = []
+        for mu in (0.0, 0.01, 0.03, 0.1, 0.3, 1.0):
+            t = model.theta_vector(mu_f=0.0) if mu == 0 else _strong_friction(model, mu, 0.015)
+            us = np.array(model.U.map(n)(X, rs, t))
+            means.append(np.array(model.f.map(n)(X, us, t))[0].mean())
+            if mu == 1.0 and f == 0.05:
+                sig = _extra(model, "slip", X, us, t)
+                sig0 = _extra(model, "slip", X, us, model.theta_vector(mu_f=0.0))
+                assert np.all(np.linalg.norm(sig, axis=0)
+                              <= 2 * 0.015 * np.linalg.norm(sig0, axis=0))
+                assert means[-1] == pytest.approx(R * 2 * np.pi * f, rel=0.03)
+        assert np.all(np.diff(means) > 0)
+        assert means[-1] <= R * 2 * np.pi * f
+
+
+def test_roller_follows_its_heading_over_the_rate_range(model):
+    """Over the rate range of the scenario coordinates (the design's) the roller moves
+    forward along its commanded heading on average over a turn at every position (11 x 11,
+    corners included: the magnetic force pulls hardest against an outward heading there)
+    and heading (16); 0.1 Hz below the range's start some pair moves backward, so the range
+    starts where following does (docs/model.md)."""
+    th = model.theta_nominal
+    lo, hi = next(s.range for s in model.scenario if s.role == "rate")
+    f_lo, f_hi = lo / (2 * np.pi), hi / (2 * np.pi)
+    for f, follows in ((f_lo - 0.1, False), (f_lo, True), (2.0, True), (f_hi, True)):
+        xs, psi, us = _grid(model, th, [f], n=11, headings=16, phases=16)
+        v = np.array(model.f.map(xs.shape[1])(xs, us, th))
+        fwd = (v[0] * np.cos(psi) + v[1] * np.sin(psi)).reshape(-1, 16).mean(axis=1)
+        assert (fwd.min() > 0) == follows, (f, fwd.min())
 
 
 def _sweep(model, th, n=9, headings=8, phases=8, hz=(0.2, 0.5, 1.0, 2.0, 3.0, 5.0)):
@@ -347,7 +518,9 @@ def test_roller_never_spins_faster_than_its_field(model):
     direction, never faster. Over the workspace, 8 headings, 8 phases and 0.2-5 Hz: the
     rotation of the roller's axis (ω normal to B̂) equals ω_B (independent: the numpy dipole
     field of m_a and of Ω × m_a) up to the slip factor, the whole spin (with the free spin about
-    B̂) exceeds |ω_B| by < 0.1 %, and over a turn the mean spin is at most |Ω| (1 + 1e-3)."""
+    B̂, which the drag and the friction's moment drive) exceeds |ω_B| by < 0.5 % (0.33 %
+    measured, the free spin up to 0.10 rad/s at 0.2 Hz), and over a turn the mean spin is at
+    most |Ω| (1 + 2e-3)."""
     th = model.theta_nominal
     xs, rs, us = _sweep(model, th)
     n = xs.shape[1]
@@ -363,23 +536,24 @@ def test_roller_never_spins_faster_than_its_field(model):
     # (2 sqrt(1 - k²)): 1.2 % at the k = 0.91 of the weakest phase at 5 Hz)
     assert ratio.max() <= 1.0 and ratio.min() > 0.985
     assert np.linalg.norm(om, axis=1).max() / np.linalg.norm(w_B, axis=1).min() > 0  # finite
-    assert np.all(np.linalg.norm(om, axis=1) <= 1.001 * np.linalg.norm(w_B, axis=1))
+    assert np.all(np.linalg.norm(om, axis=1) <= 1.005 * np.linalg.norm(w_B, axis=1))
     # over a turn (8 phases): the mean spin is at most the mean rate of the field
     # direction (which is |Ω| over a full turn, test_field_direction_turns_once_per_turn)
     def mean_over_phases(a):
         return np.linalg.norm(a, axis=1).reshape(-1, 8, 6).mean(axis=1)
     assert np.all(mean_over_phases(om_perp) <= mean_over_phases(w_B))
-    assert np.all(mean_over_phases(om) <= (1 + 1e-3) * mean_over_phases(w_B))
+    assert np.all(mean_over_phases(om) <= (1 + 2e-3) * mean_over_phases(w_B))
     k = np.array(model.extras["k"].map(n)(xs, us, th)).ravel()
     assert 0 < k.min() and k.max() < 1                     # below step-out over 0.2-5 Hz
 
 
 def test_rolling_velocity_is_proportional_to_the_frequency(model):
-    """Below step-out the velocity is the frequency-independent drift (magnetic force,
-    friction: v at |Ω| = 0) plus a rolling part proportional to |Ω|: doubling the
-    frequency doubles the rolling part within 10 % everywhere (0.2 -> 0.4 ... 2.5 -> 5 Hz),
-    and with no friction the mean speed at the centre doubles within 1 %."""
-    th = model.theta_nominal
+    """Below step-out and without friction the velocity is the frequency-independent drift
+    of the magnetic force (v at |Ω| = 0) plus a rolling part proportional to |Ω|: doubling
+    the frequency doubles the rolling part within 10 % everywhere (0.2 -> 0.4 ... 2.5 ->
+    5 Hz), and the mean speed at the centre doubles within 1 %. (Friction on the slip is
+    not a drift: it pushes a rolling roller forward, test_friction_dissipates_...)"""
+    th = model.theta_vector(mu_f=0.0)
     xs, rs, us = _sweep(model, th, n=7, headings=4, phases=8, hz=(0.2, 0.5, 1.0, 2.5))
     n = xs.shape[1]
 
@@ -440,32 +614,6 @@ def test_lagging_dipole_gives_the_torque(model):
         assert np.linalg.norm(m) == pytest.approx(thd["m_r"], rel=1e-9)
         assert np.linalg.norm(np.cross(m, B)) / (thd["m_r"] * np.linalg.norm(B)) == \
             pytest.approx(k, rel=1e-6)
-
-
-def test_friction_brakes_and_reverses_only_a_creeping_roller(model):
-    """Coulomb friction (6) acts against the rolling direction v̂: it always brakes along the
-    heading, by at most its own velocity scale v_μ = μ_f W / (6πηR |f_t|) (0.26 mm/s), and
-    never overturns a motion faster than that (a known limit of the explicit v̂ of (6):
-    a roller creeping slower than v_μ is pushed back instead of held, docs/model.md)."""
-    th0 = model.theta_vector(mu_f=0.0)
-    th = model.theta_nominal
-    d = model.theta_dict()
-    g = np.linspace(-0.025, 0.025, 11)
-    a = np.linspace(0, 2 * np.pi, 8, endpoint=False)
-    X, Y, PSI, PH = (v.ravel() for v in np.meshgrid(g, g, a, a, indexing="ij"))
-    xs, rs = np.vstack([X, Y]), np.vstack([PSI, PH, np.full(PSI.size, RATE)])
-    n = xs.shape[1]
-    us = np.array(model.U.map(n)(xs, rs, th))
-    heading = np.vstack([np.cos(PSI), np.sin(PSI)])
-    along = lambda t: np.sum(np.array(model.f.map(n)(xs, us, t)) * heading, axis=0)  # noqa: E731
-    free, rubbed = along(th0), along(th)
-    R = d["R"]
-    W = (d["rho_r"] - d["rho_f"]) * 4 / 3 * np.pi * R**3 * d["g"]
-    f_t = 8 / 15 * np.log(d["delta"] / R) - 0.9588
-    v_mu = d["mu_f"] * W / (6 * np.pi * d["eta"] * R * abs(f_t))
-    assert np.all(rubbed < free) and np.all(free - rubbed < 1.05 * v_mu)
-    assert np.all(rubbed[free > v_mu] > 0)
-    assert np.mean(free > v_mu) > 0.8          # 83 % of the samples at 2 Hz
 
 
 # ----------------------------------------------------------------- derivatives three ways

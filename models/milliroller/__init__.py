@@ -46,8 +46,17 @@ INPUTS = (*ACTUATOR_INPUTS,
           Signal("Omega", "rad/s", "actuator rotation rate |Omega| (eq. (19); drives the rolling)"))
 
 #: Operating range of the rotation rate, rad/s: the paper's "frequency range of 0-5 Hz"
-#: from 0.2 Hz (slower rolling is dominated by the magnetic-force drift).
-RATE_RANGE = (2 * float(np.pi) * 0.2, 2 * float(np.pi) * 5.0)
+#: from 1.3 Hz, where the roller follows its heading everywhere (on average over a turn, at
+#: every position and heading: below ~1.25 Hz the magnetic force's pull toward the axis
+#: turns it back near the corners; docs/model.md).
+RATE_RANGE = (2 * float(np.pi) * 1.3, 2 * float(np.pi) * 5.0)
+
+#: Newton steps of the friction solve (:func:`contact_friction`): from its lower bound the
+#: iteration climbs monotonically to the root; 6 steps leave a relative error < 1e-12 in
+#: the friction's magnitude wherever v_eps >= EPS_F_MIN v_mu, i.e. for every accepted
+#: eps_f (docs/model.md, eq. (6); tests/test_model.py::test_friction_newton_converges_...).
+FRICTION_NEWTON_STEPS = 6
+EPS_F_MIN = 0.015
 
 PARAMETERS = (
     ParameterSpec("R", "m", "roller radius", gt=0, source="paper: 5 mm diameter"),
@@ -77,9 +86,10 @@ PARAMETERS = (
                   source="paper: 7 mm"),
     ParameterSpec("pitch_y", "m", "sensor centre-to-centre distance along y", gt=0,
                   source="paper: 14 mm"),
-    ParameterSpec("v_eps", "m/s", "slip speed of the regularised Coulomb friction (6): below "
-                  "it the contact creeps viscously", gt=0, le=1e-3,
-                  source="chosen: 10 um/s, see docs/model.md (at least 0.01 v_mu, checked)"),
+    ParameterSpec("eps_f", "1", "slip speed of the regularised Coulomb friction (6), v_eps, as "
+                  "a fraction of v_mu = mu_f W/(6 pi eta R |f_t|)", ge=EPS_F_MIN, le=1,
+                  source="chosen: 0.04 (v_eps = 10 um/s), see docs/model.md; >= 0.015 for the "
+                         "friction solve's Newton steps"),
     ParameterSpec("mu0", "T*m/A", "vacuum permeability", gt=0, source="CODATA 2022"),
 )
 
@@ -88,13 +98,6 @@ STRUCTURE = SENSOR_ARRAY
 # Largest film height at which the near-wall couplings (5), (10) keep their physical
 # sign: f_r > 0 and T_t > 0 need ln(δ/R) < -1.894, i.e. δ/R < 0.150.
 DELTA_OVER_R_MAX = 0.15
-
-#: Newton steps of the friction solve (:func:`contact_friction`): from its lower bound the
-#: iteration climbs monotonically to the root; 6 steps leave a relative error < 1e-13 in
-#: the friction's magnitude wherever v_eps >= V_EPS_MIN_RATIO v_mu (docs/model.md, eq. (6);
-#: tests/test_model.py::test_friction_newton_converges_in_its_steps).
-FRICTION_NEWTON_STEPS = 6
-V_EPS_MIN_RATIO = 0.015
 
 
 def contact_friction(ops, sigma0, e, v_mu, w_b, mu_W, v_eps, steps=FRICTION_NEWTON_STEPS):
@@ -256,7 +259,9 @@ def equations(ops, x, u, th, structure):
               "slip of the contact point without friction")
     v_mu = d("v_mu", mu_W * mob_a, "(6)", "mu_f W times the isotropic slip mobility")
     w_b = d("w_b", mu_W * mob_b, "(6)", "mu_f W times the slip mobility along (B x N)_xy")
-    F_c2, _ = contact_friction(ops, slip0, e2, v_mu, w_b, mu_W, th["v_eps"])
+    # v_eps = eps_f v_mu (+ 1e-15 m/s: the solve stays finite at mu_f = 0, where F_c = 0)
+    v_eps = d("v_eps", th["eps_f"] * v_mu + 1e-15, "(6)", "slip speed of the regularisation")
+    F_c2, _ = contact_friction(ops, slip0, e2, v_mu, w_b, mu_W, v_eps)
     v, omega, T_m, sigma = rolling(slip, ops.vec(F_c2[0], F_c2[1], 0))
     F_c = d("F_c", F_c2, "(6)", "contact friction, regularised Coulomb on the slip")
     sigma = d("sigma", sigma, "(6)", "slip of the contact point over the surface")
@@ -338,22 +343,6 @@ def check(v, structure):
     grid = np.array(sensor_grid(v["pitch_x"], v["pitch_y"], v["z_s"],
                                 structure["sensor_rows"], structure["sensor_cols"]))
     check_sensors_outside_magnet(grid, v["R_a"], value=v["z_s"])
-    v_mu = friction_speed(v)
-    if not v["v_eps"] >= V_EPS_MIN_RATIO * v_mu:
-        raise ParameterError(received(
-            "parameters.v_eps", v["v_eps"],
-            f">= {V_EPS_MIN_RATIO:g} v_mu = {V_EPS_MIN_RATIO * v_mu:.3g} m/s, v_mu = mu_f W/"
-            "(6 pi eta R |f_t|) the speed the full friction force gives: the friction solve's "
-            f"{FRICTION_NEWTON_STEPS} Newton steps converge only above (docs/model.md, (6))"))
-
-
-def friction_speed(v) -> float:
-    """v_mu = μ_f W / (6πηR |f_t|), m/s: the speed at which the full Coulomb force μ_f W
-    drags the roller through the fluid (``v`` maps parameter names to numbers)."""
-    R = v["R"]
-    W = (v["rho_r"] - v["rho_f"]) * 4 / 3 * np.pi * R**3 * v["g"]
-    f_t = 8 / 15 * np.log(v["delta"] / R) - 0.9588
-    return v["mu_f"] * W / (6 * np.pi * v["eta"] * R * abs(f_t))
 
 
 def definition() -> ModelDefinition:
