@@ -246,7 +246,8 @@ def reference_rolling(th, x, u, full=False):
     ω_B = B × Ḃ / |B|² from Magpylib's field of m_a and of Ω × m_a, and the slip factor s from
     the locked/slipping law of docs/model.md written directly (1 - sqrt(1 - 1/k²) past
     step-out) with its smoothing, k_sync from the balances at s = 1 without friction.
-    Returns v (2), ω (3), k and k_sync (and, with ``full``, the slip σ (2) and F_c (2)).
+    Returns v (2), ω (3), k and k_sync (and, with ``full``, the slip σ (2), F_c (2) and
+    k_sync with the friction solved at s = 1 too).
     """
     R, eta = th["R"], th["eta"]
     N = np.array([0.0, 0.0, 1.0])
@@ -310,7 +311,11 @@ def reference_rolling(th, x, u, full=False):
     F_c = friction(spin)
     v, om, T, sig = solve(spin, F_c)
     out = v, om, np.linalg.norm(T) / (th["m_r"] * Bn), k1
-    return (*out, sig, F_c) if full else out
+    if not full:
+        return out
+    T1f = solve(1.0, friction(1.0))[2]                # k_sync with the friction at s = 1
+    return (*out, sig, F_c, math.sqrt(T1f @ T1f + (1e-6 * th["m_r"] * Bn) ** 2)
+            / (th["m_r"] * Bn))
 
 
 def friction_speed(d) -> float:
@@ -339,7 +344,8 @@ def test_balances_solved_in_closed_form_equal_a_numerical_solve(model):
         for _ in range(8):
             x, u = rng.uniform(-0.025, 0.025, 2), random_input(rng)
             u[6] *= scale
-            v, om, k, k_sync, sig, F_c = reference_rolling(thd, x, u, full=True)
+            v, om, k, k_sync, sig, F_c, k_sync_f = reference_rolling(thd, x, u, full=True)
+            assert abs(k_sync_f - k_sync) < 2e-3          # k_sync leaves the friction out
             tol = dict(rtol=1e-8, atol=1e-14 * np.abs(v).max())
             np.testing.assert_allclose(speed(model, x, u, th), v, **tol)
             np.testing.assert_allclose(ev(model.extras["slip"], x, u, th), sig, rtol=1e-8,
