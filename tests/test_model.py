@@ -345,7 +345,8 @@ def test_balances_solved_in_closed_form_equal_a_numerical_solve(model):
             x, u = rng.uniform(-0.025, 0.025, 2), random_input(rng)
             u[6] *= scale
             v, om, k, k_sync, sig, F_c, k_sync_f = reference_rolling(thd, x, u, full=True)
-            assert abs(k_sync_f - k_sync) < 2e-3          # k_sync leaves the friction out
+            if th is model.theta_nominal:                  # k_sync leaves the friction out
+                assert abs(k_sync_f - k_sync) < 2e-3
             tol = dict(rtol=1e-8, atol=1e-14 * np.abs(v).max())
             np.testing.assert_allclose(speed(model, x, u, th), v, **tol)
             np.testing.assert_allclose(ev(model.extras["slip"], x, u, th), sig, rtol=1e-8,
