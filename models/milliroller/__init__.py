@@ -139,7 +139,8 @@ def contact_friction(ops, sigma0, e, v_mu, w_b, mu_W, v_eps, steps=FRICTION_NEWT
 
     # Start: P's Rayleigh quotient w_e at σ0 (Jensen: |(rI + P)⁻¹σ0| >= |σ0|/(r + w_e)) and
     # a + b <= √2 √(a² + b²) make r0, the root of |σ0|/(w_e + r) + v_eps/r = √2, a lower
-    # bound of the root. tau keeps |σ0| differentiable at σ0 = 0 and only raises w_e.
+    # bound of the root. tau keeps |σ0| differentiable at σ0 = 0 (it may lift r0 by
+    # < 1e-3 v_eps; from just above the root a step of the concave g lands below it).
     tau = (1e-3 * v_eps) ** 2
     w_e = v_mu + w_b * (es * es + tau * ee) / (ss + tau)
     s2 = float(np.sqrt(2.0))
