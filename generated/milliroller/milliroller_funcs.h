@@ -34,7 +34,7 @@ int milliroller_obs_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casa
 #define milliroller_obs_step_SZ_ARG 17
 #define milliroller_obs_step_SZ_RES 9
 #define milliroller_obs_step_SZ_IW 0
-#define milliroller_obs_step_SZ_W 187
+#define milliroller_obs_step_SZ_W 189
 int milliroller_preprocess(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int milliroller_preprocess_checkout(void);
 void milliroller_preprocess_release(int mem);

@@ -6,8 +6,11 @@
 #include <math.h>
 #include <string.h>
 
-static const casadi_real milliroller_theta_nominal[MILLIROLLER_NTHETA] = {0.0025, 0.07, 28.6, 0.019, 0.2155, 1.0, 2.5e-05, 0.01, 7500.0, 970.0, 9.81, 0.01, 0.15, 0.12, 0.007, 0.014, 0.001, 1.25663706127e-06};
+static const casadi_real milliroller_theta_nominal[MILLIROLLER_NTHETA] = {0.0025, 0.07, 28.6, 0.019, 0.2155, 1.0, 2.5e-05, 0.01, 7500.0, 970.0, 9.81, 0.01, 0.15, 0.12, 0.007, 0.014, 0.04, 1.25663706127e-06};
 static const casadi_real milliroller_x_init[MILLIROLLER_NX] = {0.0, 0.0};
+/* the clamp box of obs_step, m: hw_set_estimate refuses a state outside it */
+static const casadi_real milliroller_x_lo[MILLIROLLER_NX] = {-0.05, -0.05};
+static const casadi_real milliroller_x_hi[MILLIROLLER_NX] = {0.05, 0.05};
 static const casadi_real milliroller_coil_map_default[9] = {0.001, 0.0, 0.0, 0.0, 0.001, 0.0, 0.0, 0.0, 0.001};
 
 #define MILLIROLLER_TWO_PI ((casadi_real)6.283185307179586)
@@ -204,8 +207,14 @@ void milliroller_hw_set_earth_field(milliroller_hw_t* s, const casadi_real* b_ea
   if (milliroller_all_finite(b_earth, MILLIROLLER_NY)) milliroller_copy(s->b_earth, b_earth, MILLIROLLER_NY);
 }
 
-void milliroller_hw_set_estimate(milliroller_hw_t* s, const casadi_real* x_hat) {
-  if (milliroller_all_finite(x_hat, MILLIROLLER_NX)) milliroller_copy(s->x_hat, x_hat, MILLIROLLER_NX);
+uint32_t milliroller_hw_set_estimate(milliroller_hw_t* s, const casadi_real* x_hat) {
+  int i;
+  if (!milliroller_all_finite(x_hat, MILLIROLLER_NX)) return MILLIROLLER_EST_NONFINITE;
+  for (i = 0; i < MILLIROLLER_NX; ++i) {
+    if (!(x_hat[i] >= milliroller_x_lo[i] && x_hat[i] <= milliroller_x_hi[i])) return MILLIROLLER_EST_OUTSIDE;
+  }
+  milliroller_copy(s->x_hat, x_hat, MILLIROLLER_NX);
+  return 0u;
 }
 
 uint32_t milliroller_hw_sizeof(void) { return (uint32_t)sizeof(milliroller_hw_t); }

@@ -33,7 +33,7 @@
  *   theta  [MILLIROLLER_NTHETA]  parameters:
  *     R [m], m_r [A*m^2], m_a [A*m^2], R_a [m], M_a [kg], eta [Pa*s], delta [m], mu_f [1],
  *     rho_r [kg/m^3], rho_f [kg/m^3], g [m/s^2], eps_so [1], z_r [m], z_s [m], pitch_x [m],
- *     pitch_y [m], eps_v [1], mu0 [T*m/A]
+ *     pitch_y [m], eps_f [1], mu0 [T*m/A]
  *   current[MILLIROLLER_NCMD]    actuator commands, I_0 [A], I_1 [A], I_2 [A]:
  *     coil currents of eq. (19), A; coil_map[9] T/A, row-major 3x3 (B_c = coil_map I)
  */
@@ -59,22 +59,24 @@ extern "C" {
 #define MILLIROLLER_SZ_ARG 17
 #define MILLIROLLER_SZ_RES 9
 #define MILLIROLLER_SZ_IW 1
-#define MILLIROLLER_SZ_W 88
+#define MILLIROLLER_SZ_W 90
 
 /* Status bits returned by the generated functions (and the ticks, see below). */
 #define MILLIROLLER_OBS_STEP_NONFINITE 1u  /* the step gave a non-finite state; the previous state is kept */
-#define MILLIROLLER_OBS_STEP_CLAMPED 2u  /* the state was clamped to the clamp box */
+#define MILLIROLLER_OBS_STEP_CLAMPED 2u  /* x_next differs from the unclamped update: the incoming state or the step's result was outside the clamp box */
 #define MILLIROLLER_OBS_STEP_MASKED 4u  /* some outputs were invalid (saturated, non-finite) and left out */
 #define MILLIROLLER_OBS_STEP_NO_MEASUREMENT 8u  /* every output invalid: prediction only */
 #define MILLIROLLER_OBS_STEP_BAD_STATE 16u  /* the incoming state was non-finite; reset to the box centre */
-#define MILLIROLLER_OBS_STEP_BAD_DT 32u  /* dt not in (0, dt_max]; the state is held */
+#define MILLIROLLER_OBS_STEP_BAD_DT 32u  /* dt not in [1e-30, dt_max] (non-finite, <= 0, denormal or too large); the state is held */
+#define MILLIROLLER_OBS_STEP_BAD_INPUT 64u  /* x_bar, u or theta non-finite or beyond +-1e30; the state is held */
+#define MILLIROLLER_OBS_STEP_HELD 128u  /* the step was not taken (NONFINITE, BAD_DT or BAD_INPUT): x_next is the incoming state (clamped, or the box centre) */
 #define MILLIROLLER_PREPROCESS_SATURATED 1u  /* at least one count at or beyond the sensor range */
 #define MILLIROLLER_PREPROCESS_NONFINITE 2u  /* a non-finite field (actuator map or calibration); output invalid */
 #define MILLIROLLER_ACTUATE_NONFINITE 1u  /* non-finite input law; u and currents replaced by zeros */
 #define MILLIROLLER_ACTUATE_SINGULAR_COIL_MAP 2u  /* coil map singular or non-finite; currents zero */
 #define MILLIROLLER_ACTUATE_NO_COIL_LAW 4u  /* no actuation law (coil law or the model's own); commands zero */
 #define MILLIROLLER_ACTUATE_BAD_RATE 8u  /* rate non-finite or |rate| > rate_max (its square would overflow); currents zero */
-#define MILLIROLLER_ACTUATE_BAD_MAGNET 16u  /* magnet mass or radius in theta non-finite; currents zero */
+#define MILLIROLLER_ACTUATE_BAD_MAGNET 16u  /* magnet mass or radius in theta, or the dipole |m_a| from u, not in [1e-30, 1e30] (<= 0, denormal, non-finite); currents zero */
 #define MILLIROLLER_ACTUATE_BAD_CURRENT 32u  /* the coil law (or the model's actuation law) gave non-finite commands; commands zero */
 /* Bits added by the runtime ticks. The localization tick returns
  * obs_step status | (preprocess status << 8) | runtime bits; the actuation tick returns
@@ -89,6 +91,8 @@ extern "C" {
 #define MILLIROLLER_CMD_BAD_X_REF 1u  /* x_ref non-finite */
 #define MILLIROLLER_CMD_BAD_R 2u      /* r non-finite */
 #define MILLIROLLER_CMD_BAD_RATE 4u   /* rate non-finite or |rate| > RATE_MAX */
+#define MILLIROLLER_EST_NONFINITE 1u  /* hw_set_estimate: x_hat non-finite or beyond +-1e30 */
+#define MILLIROLLER_EST_OUTSIDE 2u    /* hw_set_estimate: x_hat outside obs_step's clamp box */
 
 /* HAL hooks the user implements. ctx is passed through unchanged. */
 typedef struct {
@@ -166,7 +170,8 @@ uint32_t milliroller_hw_set_command(milliroller_hw_t* s, const casadi_real* x_re
 void milliroller_hw_set_theta(milliroller_hw_t* s, const casadi_real* theta);
 void milliroller_hw_set_coil_map(milliroller_hw_t* s, const casadi_real* coil_map);
 void milliroller_hw_set_earth_field(milliroller_hw_t* s, const casadi_real* b_earth);
-void milliroller_hw_set_estimate(milliroller_hw_t* s, const casadi_real* x_hat);
+/* Returns 0 (x_hat taken), or EST_NONFINITE / EST_OUTSIDE (refused, the estimate kept). */
+uint32_t milliroller_hw_set_estimate(milliroller_hw_t* s, const casadi_real* x_hat);
 /* sizeof(milliroller_hw_t), for callers that allocate the struct themselves (e.g. Python). */
 uint32_t milliroller_hw_sizeof(void);
 /* Read-only views of the loop state. */
