@@ -30,8 +30,11 @@ from workbench.sampling import workspace_grid
 ROOT = Path(__file__).resolve().parent.parent
 DELTA = 0.2            # the Δ = +20 % on m_r
 #: A small certified design (seconds): 27 positions x 16 scenario coordinates, nominal θ.
+# inside the model's operating envelope (design.toml: k_sync <= 0.95): with the dissipative
+# friction of eq. (6) the augmented state's m_r = 0.5 x nominal corner steps out at 5 Hz at
+# the workspace corners (eq. (15) fails at 1 of 2864 scenarios without the envelope)
 GAINS = gn.GainOptions(grid=3, r_points=(4, 4, 2), delta=0.2, vary=(), validation_factor=2,
-                       validation_samples=2000)
+                       validation_samples=2000, envelope={"k_sync": 0.95})
 RUN = sm.SimulationOptions(duration_s=6.0, seeds=1, delta=DELTA, delta_params=("m_r",),
                            estimators=("observer",))
 

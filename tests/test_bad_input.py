@@ -108,11 +108,11 @@ CASES = [
     ("gains-grid-1e5", ["gains", "--grid", "100000", "--out", "{h}/prev_gains"],
      ["grid", "at most", "needs about"]),
     ("simulate-duration-1e9", ["simulate", "--duration", "1e9", "--out", "{h}/prev_simulate"],
-     ["duration_s", "at most", "needs about"]),
+     ["duration_s", "expected a number from 0 to 1e+06 s"]),   # its range (options.ranged)
     ("simulate-seeds", ["simulate", "--duration", "1000", "--seeds", "100", "--out",
                         "{h}/prev_simulate"], ["seeds", "at most"]),
     ("roa-grid", ["simulate", "roa", "--roa-grid", "10000", "--out", "{h}/prev_simulate"],
-     ["grid", "at most"]),
+     ["grid", "expected a number from 2 to 1000"]),
     ("observability-order-99", ["observability", "--order", "99", "--grid", "5", "--out",
                                 "{h}/prev_observability"], ["order", "at most order"]),
     ("sensor-rows-1000", ["observability", "--params", "{h}/rows.toml", "--grid", "5",
@@ -123,7 +123,8 @@ CASES = [
     ("gains-r-points", ["gains", "--r-points", "100000,100000,2", "--out", "{h}/prev_gains"],
      ["r_points", "at most", "needs about"]),
     ("gains-validation-factor", ["gains", "--validation-factor", "1000", "--out",
-                                 "{h}/prev_gains"], ["validation_factor", "at most"]),
+                                 "{h}/prev_gains"],
+     ["validation_factor", "expected a number from 1 to 100"]),
     # numerically hopeless parameters
     ("gains-eta-1e-300", ["gains", *SMALL_GAINS, "--set", "eta=1e-300", "--out",
                           "{h}/prev_gains"], ["finite Jacobians", "parameters"]),

@@ -257,9 +257,10 @@ def _check_obs_step_bits(model, code, inputs, outputs):
     # the unclamped update: the same step in a box so wide that nothing is clamped, from
     # the incoming state as the step sees it (clamped into the box)
     m, gain = gainlaws.load_gain(model, code.out / "gain")
-    wide = dataclasses.replace(default_options(code.manifest["real"],
-                                               code.manifest["options"]["integrator"]),
-                               clamp_margin=1e6)
+    wide = default_options(code.manifest["real"], code.manifest["options"]["integrator"])
+    # a reference only (never emitted): past clamp_margin's user range of 100, so that the
+    # extreme inputs' steps are not clamped at all
+    object.__setattr__(wide, "clamp_margin", 1e6)
     step = cg.observer_step_function(m, gain.L, wide, gainlaws.gain_apply(m, gain))
     n = xh.shape[1]
     x1 = np.array(step.map(n)(np.where(x_ok, x0, xh), xb, u, y, valid, th, dt)[0])

@@ -140,8 +140,8 @@ def test_design_check_reuses_the_design_jacobians(model, structure):
                           strict=True):
         scale = np.abs(a).max(axis=(1, 2), keepdims=True)
         assert np.all(np.abs(a - b) <= 1e-13 * scale), name
-    c = g.check_design(m, d.gain_function, d.P, S)
-    for f in ("max_re", "alpha_local", "sigma_min", "injection"):
+    c = g.check_design(m, d.gain_function, d.P, S, sampling=(d.sensing_period_s, d.integrator))
+    for f in ("max_re", "alpha_local", "alpha_sampled", "sigma_min", "injection"):
         a, b = getattr(c, f), getattr(d.design, f)
         assert np.allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(a).max()), f
 

@@ -187,8 +187,8 @@ def test_codegen_refuses_a_full_scale_int16_cannot_hold():
         cg.SensorInterface(lsb=0.16e-6, full_scale=10e-3)
     msg = str(info.value)
     assert "10 mT" in msg and "0.16 uT" in msg and "32767" in msg and "\n" not in msg
-    with pytest.raises(wb.ParameterError, match="no range"):
-        cg.SensorInterface(full_scale=math.inf)
+    with pytest.raises(wb.ParameterError, match="full_scale: expected a number from 0 to"):
+        cg.SensorInterface(full_scale=math.inf)          # its range (options.ranged) first
     ok = cg.SensorInterface(lsb=0.32e-6, full_scale=10e-3)  # 31 250 counts: fine
     assert ok.saturation_counts == 31250
 

@@ -203,9 +203,12 @@ def test_failed_validation_scenarios_join_the_design_and_a_fresh_sample_checks_i
     # at 80 µT the whitened noise design is slow, and between the coarse grid's points the
     # perturbed open loop diverges at the workspace edge: the validation finds it, run()
     # adds those scenarios to the design set and validates again on a fresh sample
+    # (two headings and two phases: with the dissipative friction of eq. (6) the grid of
+    # COARSE, 4 x 4 x 2, validates at once; 2 x 2 x 2 leaves 212 failing scenarios between
+    # the design points, measured 2026-12-18)
     m = _model_with_noise(tmp_path, 80e-6)
     d = g.run(m, g.GainOptions(structure="whitened-jt", objective="noise", min_alpha_per_s=0.15,
-                               velocity_std_m_s=1e-3, **COARSE))
+                               velocity_std_m_s=1e-3, **{**COARSE, "r_points": (2, 2, 2)}))
     assert d.feasible and d.alpha >= 0.15
     assert d.added is not None and d.added.scenarios.n >= 1
     assert "added to the design set" in d.note and "fresh sample" in d.note
