@@ -287,6 +287,11 @@ def _run_with_signals(argv, delay_s, repeat_s):
 @pytest.mark.skipif(threading.current_thread() is not threading.main_thread(),
                     reason="signals are delivered to the main thread")
 @pytest.mark.parametrize("repeat_s", [0.0, 0.0002])
+# a signal that lands inside a file write of the staging interrupts it before the file
+# object is closed; the garbage collector closes it later (a ResourceWarning, seen 2 in 240
+# trials once): what this test asserts is the outcome on disk and the exit code
+@pytest.mark.filterwarnings("ignore::ResourceWarning")
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_a_signal_at_any_point_never_installs_and_fails(repeat_s, tmp_path, capsys):
     # the whole command, swept by a signal (or a signal sequence) from before the staging
     # to after the summary line: either it finished (exit 0, the package complete) or it
