@@ -5,6 +5,8 @@ expected. The CLI turns any :class:`WorkbenchError` into one line on stderr and 
 non-zero exit.
 """
 
+from collections.abc import Sequence
+
 
 class WorkbenchError(Exception):
     """Base class of all errors the workbench raises on purpose."""
@@ -51,3 +53,12 @@ def check_cost(key, value, estimate: float, limit: float, unit: str, hint: str =
         raise ParameterError(received(
             key, value, f"a request of at most {limit:.3g} {unit} (this one needs about "
                         f"{estimate:.3g}){'; ' + hint if hint else ''}"))
+
+
+def _unknown(key: str, known: Sequence[str], where: str, what: str = "key",
+             cls: type = ParameterError) -> Exception:
+    import difflib
+
+    close = difflib.get_close_matches(key, known, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return cls(f"{where}{key}: unknown {what}{hint}; expected one of {', '.join(sorted(known))}")
