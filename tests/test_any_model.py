@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 
 import workbench as wb
+from workbench.definition import Signal
 from workbench.io import read_toml
-from workbench.model import Signal, build_model, validate_config
+from workbench.model import build_model
 from workbench.observability import ObservabilityOptions, observability_map
+from workbench.params import validate_config
 from workbench.sampling import default_inputs, default_sample_counts
 
 
@@ -58,7 +60,7 @@ def test_dummy_constant_coordinate_is_sampled_once(role):
 
 # --------------------------------------------------------------------------- item 3
 def test_models_declare_their_sensor_and_loop():
-    from workbench.model import SensorFacts
+    from workbench.definition import SensorFacts
     mr, coils = wb.load_model("milliroller"), wb.load_model("coils")
     assert mr.sensor == SensorFacts(0.16e-6, 5e-3, 940.0, 2000.0)  # the paper's
     assert (coils.sensor.sensing_rate_hz, coils.sensor.actuation_rate_hz) == (200.0, 1000.0)
@@ -250,7 +252,7 @@ def test_runtime_is_sized_and_named_from_the_models_actuation(tmp_path):
 
 
 def test_actuation_law_contract():
-    from workbench.model import ActuationLaw
+    from workbench.definition import ActuationLaw
     coils = wb.load_model("coils")
     with pytest.raises(wb.ModelError, match="actuation.commands"):
         ActuationLaw(commands=(), law=lambda ops, u, th: u)

@@ -15,10 +15,11 @@ import pytest
 
 import workbench as wb
 from workbench import pipeline
+from workbench.definition import ModelDefinition
 from workbench.errors import ModelError, ParameterError
 from workbench.io import read_toml
 from workbench.magnetics import dipole_field
-from workbench.model import ModelDefinition, validate_config
+from workbench.params import validate_config
 from workbench.sampling import parameter_vertices
 from workbench.symbolic import CasadiOps
 

@@ -17,7 +17,8 @@ import workbench as wb
 from workbench import observability as ob
 from workbench import sampling, sensors
 from workbench.cli import main
-from workbench.model import ModelDefinition, ParameterSpec, Signal, build_model
+from workbench.definition import ModelDefinition, ParameterSpec, Signal
+from workbench.model import build_model
 
 
 # ----------------------------------------------------------------- small generic models

@@ -66,8 +66,7 @@ def test_docs_models_states_every_contract():
     from pathlib import Path
 
     from workbench import codegen, gains, observability, simulation
-    from workbench.model import (
-        _TABLES,
+    from workbench.definition import (
         SCENARIO_ROLES,
         ActuationLaw,
         ExtraSpec,
@@ -75,6 +74,7 @@ def test_docs_models_states_every_contract():
         ModelDefinition,
         SensorFacts,
     )
+    from workbench.params import PARAMETER_TABLES
     from workbench.pipeline import CodegenCheck, SimulationGate
     from workbench.symbolic import CasadiOps, DisplayOps, SympyOps
 
@@ -104,7 +104,7 @@ def test_docs_models_states_every_contract():
         missing = [f.name for f in dataclasses.fields(cls) if f.name not in documented]
         assert not missing, (cls.__name__, missing)
     assert all(f'"{r}"' in text for r in SCENARIO_ROLES)
-    assert all(f"[{t}]" in text for t in _TABLES)
+    assert all(f"[{t}]" in text for t in PARAMETER_TABLES)
     ops = {n for cls in (CasadiOps, SympyOps, DisplayOps) for n in vars(cls)
            if not n.startswith("_") and n not in ("name", "equations")}
     assert not [n for n in ops if not named(n)], [n for n in ops if not named(n)]

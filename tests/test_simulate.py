@@ -21,7 +21,8 @@ from workbench import references as refs
 from workbench import simulation as sim
 from workbench.cli import build_parser, main
 from workbench.cli.simulate import _options
-from workbench.model import build_model, load_model
+from workbench.model import build_model
+from workbench.registry import load_model
 from workbench.report.simulation import section3_table
 
 IC2 = (-5e-3, 5e-3)

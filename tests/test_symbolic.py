@@ -13,7 +13,7 @@ import sympy as sp
 
 import workbench as wb
 from workbench.errors import ModelError
-from workbench.model import available_models
+from workbench.registry import available_models
 from workbench.symbolic import CasadiOps, DisplayOps, SympyOps
 
 
@@ -427,7 +427,7 @@ def test_every_model_agrees_in_all_three_backends(name, scaffold):
 # --------------------------------------------------------------------------- model show
 _PACKAGE = '''from pathlib import Path
 
-from workbench.model import ModelDefinition, ParameterSpec, Signal
+from workbench.definition import ModelDefinition, ParameterSpec, Signal
 
 
 def equations(ops, x, u, th, structure):

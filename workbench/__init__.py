@@ -11,7 +11,8 @@ The stage functions below are imported on first use, so ``import workbench`` sta
 import importlib
 
 from .errors import ModelError, ParameterError, SelectionError, WorkbenchError
-from .model import Model, available_models, load_model
+from .model import Model
+from .registry import available_models, load_model
 
 _LAZY = {
     "observability_map": "observability", "observability_maps": "observability",

@@ -31,8 +31,9 @@ from dataclasses import dataclass, fields, replace
 import casadi as ca
 import numpy as np
 
-from .errors import ParameterError, received
-from .model import Model, Signal, _unknown, build_model
+from .definition import Signal
+from .errors import ParameterError, received, unknown
+from .model import Model, build_model
 
 #: Default half-width of an augmented state's workspace, relative to the nominal value:
 #: the range is nominal · [1 − 0.5, 1 + 0.5], wide enough for a ±20 % modelling error and
@@ -119,7 +120,7 @@ def _ranges(model: Model, names: Sequence[str], spread: float,
     ranges = dict(ranges or {})
     for key in ranges:
         if key not in names:
-            raise _unknown(key, list(names), "augment range ", "augmented parameter")
+            raise unknown(key, list(names), "augment range ", "augmented parameter")
     out = np.zeros((len(names), 2))
     for k, n in enumerate(names):
         i = model.parameter_index(n)
@@ -191,7 +192,7 @@ def augment(model: Model, names: str | Sequence[str], *, spread: float = DEFAULT
                        ranges={**known, **dict(ranges or {})})
     for n in names:
         if n not in model.parameter_names:
-            raise _unknown(n, model.parameter_names, "augment ", "parameter")
+            raise unknown(n, model.parameter_names, "augment ", "parameter")
     _refuse_theta_only_uses(model, names)
     bounds = _ranges(model, names, spread, ranges)
     d = model.definition

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ModelError, ParameterError, _unknown, received
+from .errors import ModelError, ParameterError, received, unknown
 from .guard import code_location, model_code, place
 
 
@@ -337,7 +337,7 @@ class ModelDefinition:
                 "its equations, choices and deviations somewhere a reader can find them"))
         for name in self.uncertain:
             if name not in [p.name for p in self.parameters]:
-                raise _unknown(name, [p.name for p in self.parameters],
+                raise unknown(name, [p.name for p in self.parameters],
                                f"model {self.name} uncertain ", "parameter", ModelError)
 
     def run_check(self, values: Mapping[str, float], structure: Mapping[str, int],

@@ -55,8 +55,28 @@ def check_cost(key, value, estimate: float, limit: float, unit: str, hint: str =
                         f"{estimate:.3g}){'; ' + hint if hint else ''}"))
 
 
-def _unknown(key: str, known: Sequence[str], where: str, what: str = "key",
-             cls: type = ParameterError) -> Exception:
+def unknown(key: str, known: Sequence[str], where: str, what: str = "key",
+            cls: type = ParameterError) -> Exception:
+    """The error for a name that is not one of ``known``, with the closest as a suggestion.
+
+    Parameters
+    ----------
+    key : str
+        The name received.
+    known : sequence of str
+        The names expected (listed sorted in the message).
+    where : str
+        Prefix of the key in the message (``"gains."`` -> ``gains.grd: unknown key``).
+    what : str
+        What a name is (``"key"``, ``"parameter"``, ``"model name"``).
+    cls : type
+        The exception class returned (:class:`ParameterError` unless told).
+
+    Returns
+    -------
+    Exception
+        ``{where}{key}: unknown {what} (did you mean 'x'?); expected one of ...``, to raise.
+    """
     import difflib
 
     close = difflib.get_close_matches(key, known, n=1)

@@ -5,8 +5,8 @@ Equation numbers refer to Micheal et al., RA-L 2022.
 
 import numpy as np
 
+from .definition import Signal, StructureSpec
 from .errors import ParameterError, received
-from .model import Signal, StructureSpec
 
 #: The inputs of a rotating-permanent-magnet actuator: dipole and unit rotation axis.
 ACTUATOR_INPUTS = (

@@ -1,15 +1,16 @@
-"""The symbolic model container: symbols, ``f``, ``h``, names, units, parameter loading.
+"""The built model: CasADi symbols and functions, names, units and nominal values.
 
-A model package (``models/<name>/``) exposes ``definition() -> ModelDefinition``: plain
-data (names, units, parameter specifications) plus one function that states the
-equations against an ``ops`` backend (:mod:`workbench.symbolic`). :func:`load_model`
-reads and validates the package's parameter file, builds the CasADi functions
+:func:`build_model` turns a :class:`~workbench.definition.ModelDefinition` and its
+validated parameter values (:mod:`workbench.params`) into a frozen :class:`Model` with
+the CasADi functions
 
     f(x, u, theta) -> xdot        eq. (12), first line
     h(x, u, theta) -> y           eq. (12), second line
 
-and returns a frozen :class:`Model`. The parameters ``theta`` are a symbolic input,
-so modelling-error studies and generated code change them without rebuilding.
+The parameters ``theta`` are a symbolic input, so modelling-error studies and generated
+code change them without rebuilding. :func:`saturation_counts` and :func:`saturated` are
+the one saturation threshold of a sensor; :func:`workbench.registry.load_model` finds,
+validates and builds a model package in one call.
 """
 
 from __future__ import annotations
@@ -22,9 +23,16 @@ from dataclasses import dataclass, field, replace
 import casadi as ca
 import numpy as np
 
-from .definition import (SCENARIO_ROLES, Hardware, ModelDefinition, ParameterSpec,
-                         SensorFacts, Signal, check_definition)
-from .errors import ModelError, ParameterError, SelectionError, _unknown, received
+from .definition import (
+    SCENARIO_ROLES,
+    Hardware,
+    ModelDefinition,
+    ParameterSpec,
+    SensorFacts,
+    Signal,
+    check_definition,
+)
+from .errors import ModelError, ParameterError, SelectionError, received, unknown
 from .guard import code_location, place
 from .params import VERTEX
 from .symbolic import CasadiOps, DisplayOps, Equation, SympyOps, sp, sympy_matrix
@@ -237,7 +245,7 @@ class Model:
         th = self.theta_nominal.copy()
         for key, value in overrides.items():
             if key not in specs:
-                raise _unknown(key, list(specs), "override ")
+                raise unknown(key, list(specs), "override ")
             i, spec = specs[key]
             th[i] = spec.check(key, value)
         return th
@@ -281,7 +289,7 @@ class Model:
         try:
             return self.parameter_names.index(name)
         except ValueError:
-            raise _unknown(name, self.parameter_names, "parameter ") from None
+            raise unknown(name, self.parameter_names, "parameter ") from None
 
     @property
     def identity(self) -> dict:

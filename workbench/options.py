@@ -20,8 +20,7 @@ import types
 import typing
 from collections.abc import Mapping
 
-from .errors import ParameterError, WorkbenchError, check_cost, received
-from .model import _unknown
+from .errors import ParameterError, WorkbenchError, check_cost, received, unknown
 
 
 def ranged(default, lo=None, hi=None, unit: str = "", **meta):
@@ -201,7 +200,7 @@ def from_mapping(cls, values: Mapping, where: str, base=None):
     kw = {}
     for key, value in values.items():
         if key not in fields:
-            raise _unknown(key, fields, f"{where}.")
+            raise unknown(key, fields, f"{where}.")
         try:
             kw[key] = _coerce(hints[key], value)
         except ValueError:

@@ -15,11 +15,11 @@ from typing import Any
 import numpy as np
 
 from .definition import ModelDefinition, ParameterSpec
-from .errors import ParameterError, _unknown, received
-
+from .errors import ParameterError, received, unknown
 
 # --------------------------------------------------------------------------- parameter file
-_TABLES = ("parameters", "structure", "workspace", "noise", "inputs")
+#: The tables of a parameter file, each required.
+PARAMETER_TABLES = ("parameters", "structure", "workspace", "noise", "inputs")
 #: What a vertex message says the vertex is (not a value the user set).
 VERTEX = ("the values are a modelling-error vertex (varied parameters x (1 ± Δ), Δ from "
           "--delta / delta), not values you set")
@@ -30,7 +30,7 @@ MAX_OUTPUTS = 1200
 def _check_table(table: Mapping, known: Sequence[str], where: str, required=True) -> None:
     for key in table:
         if key not in known:
-            raise _unknown(key, known, where)
+            raise unknown(key, known, where)
     if required:
         for key in known:
             if key not in table:
@@ -53,15 +53,15 @@ def validate_config(
     """
     if not isinstance(raw, Mapping):
         raise ParameterError(received("parameter file", raw, "a TOML table"))
-    _check_table(raw, _TABLES, "")
-    for t in _TABLES:
+    _check_table(raw, PARAMETER_TABLES, "")
+    for t in PARAMETER_TABLES:
         if not isinstance(raw[t], Mapping):
             raise ParameterError(received(t, raw[t], "a TOML table [" + t + "]"))
     specs = {p.name: p for p in definition.parameters}
     params = dict(raw["parameters"])
     for key, value in (overrides or {}).items():
         if key not in specs:
-            raise _unknown(key, list(specs), "override ")
+            raise unknown(key, list(specs), "override ")
         params[key] = value
     _check_table(params, list(specs), "parameters.")
     values = {k: specs[k].check(f"parameters.{k}", params[k]) for k in specs}

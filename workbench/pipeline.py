@@ -35,10 +35,10 @@ from . import gains as gn
 from . import observability as ob
 from . import simulation as sm
 from . import tradeoff as td
-from .errors import ModelError, ParameterError, SelectionError, WorkbenchError, received
+from .errors import ModelError, ParameterError, SelectionError, WorkbenchError, received, unknown
 from .gainlaws import Gain, check_gain
 from .io import read_toml, write_json
-from .model import Model, _unknown
+from .model import Model
 from .options import from_mapping, to_mapping
 
 STAGES = ("model", "observability", "gains", "simulation", "codegen")
@@ -123,7 +123,7 @@ def parse_config(raw: Mapping, model: Model, source: str = "") -> DesignConfig:
     """
     for table in raw:
         if table not in TABLES + TOP_KEYS:
-            raise _unknown(table, list(TABLES + TOP_KEYS), "")
+            raise unknown(table, list(TABLES + TOP_KEYS), "")
     names = ag.parse_names(raw.get("augment", ()), "augment")
     spread = raw.get("augment_spread", ag.DEFAULT_SPREAD)
     if names or "augment_spread" in raw:   # names and ranges checked now, before any work

@@ -17,12 +17,11 @@ from pathlib import Path
 from typing import Any
 
 from .definition import ModelDefinition, check_definition
-from .errors import ModelError, ParameterError, _unknown, received
+from .errors import ModelError, ParameterError, received, unknown
 from .guard import code_location, model_code, package_of, place
 from .io import read_toml
 from .model import Model, build_model, check_outputs
 from .params import validate_config
-
 
 ENTRY_POINT_GROUP = "workbench.models"
 
@@ -59,7 +58,7 @@ def _resolve(name_or_path: str | Path):
         return module
     found = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
     if str(name_or_path) not in found:
-        raise _unknown(str(name_or_path), list(found), "", "model name (or a model directory)",
+        raise unknown(str(name_or_path), list(found), "", "model name (or a model directory)",
                        ModelError)
     target = found[str(name_or_path)].value
     package = None

@@ -45,6 +45,7 @@ import casadi as ca
 import numpy as np
 
 from . import augment as ag
+from .definition import SensorFacts
 from .errors import ModelError, ParameterError, check_cost, received
 from .estimators import (
     ESTIMATORS,
@@ -59,7 +60,7 @@ from .estimators import (
 )
 from .gainlaws import Gain, check_gain, pinv_gain
 from .io import jsonable, read_toml
-from .model import Model, SensorFacts, saturated
+from .model import Model, saturated
 from .options import check_ranges, check_work, ranged, simulation_work_s
 from .references import (
     FREQUENCY_HZ,

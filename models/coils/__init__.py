@@ -16,6 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.definition import (
+    ActuationLaw,
+    ExtraSpec,
+    Hardware,
+    ModelDefinition,
+    ParameterSpec,
+    SensorFacts,
+    Signal,
+)
 from workbench.errors import ParameterError, received
 from workbench.magnetics import (
     SENSOR_ARRAY,
@@ -24,15 +33,6 @@ from workbench.magnetics import (
     ring_positions,
     sensor_array_outputs,
     sensor_grid,
-)
-from workbench.model import (
-    ActuationLaw,
-    ExtraSpec,
-    Hardware,
-    ModelDefinition,
-    ParameterSpec,
-    SensorFacts,
-    Signal,
 )
 
 HERE = Path(__file__).parent

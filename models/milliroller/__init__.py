@@ -14,6 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.definition import (
+    ExtraSpec,
+    Hardware,
+    ModelDefinition,
+    ParameterSpec,
+    SensorFacts,
+    Signal,
+)
 from workbench.errors import ParameterError, received
 from workbench.magnetics import (
     ACTUATOR_INPUTS,
@@ -25,14 +33,6 @@ from workbench.magnetics import (
     rotating_actuator_input,
     sensor_array_outputs,
     sensor_grid,
-)
-from workbench.model import (
-    ExtraSpec,
-    Hardware,
-    ModelDefinition,
-    ParameterSpec,
-    SensorFacts,
-    Signal,
 )
 
 HERE = Path(__file__).parent

@@ -13,7 +13,7 @@ backends.
 
 from pathlib import Path
 
-from workbench.model import ActuationLaw, ExtraSpec, ModelDefinition, ParameterSpec, Signal
+from workbench.definition import ActuationLaw, ExtraSpec, ModelDefinition, ParameterSpec, Signal
 
 
 def equations(ops, x, u, th, structure):

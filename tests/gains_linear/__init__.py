@@ -9,7 +9,7 @@ changes sign over the turn. Used by tests/test_gains.py only.
 
 from pathlib import Path
 
-from workbench.model import ModelDefinition, ParameterSpec, Signal
+from workbench.definition import ModelDefinition, ParameterSpec, Signal
 
 
 def equations(ops, x, u, th, structure):

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from ..augment import DEFAULT_SPREAD, augment, check_spread
 from ..errors import ParameterError, SelectionError, received
-from ..model import check_outputs, load_model
+from ..model import check_outputs
+from ..registry import load_model
 
 
 # --------------------------------------------------------------------------- shared options

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from .. import io
 from ..errors import ParameterError, received
-from ..model import available_models, model_json
+from ..model import model_json
+from ..registry import available_models
 from .common import add_model_options, add_selection_options, model_from_args
 
 
@@ -71,7 +72,7 @@ from pathlib import Path
 
 from workbench.errors import ParameterError, received
 from workbench.magnetics import SENSOR_ARRAY, dipole_field, sensor_array_outputs, sensor_grid
-from workbench.model import ModelDefinition, ParameterSpec, Signal
+from workbench.definition import ModelDefinition, ParameterSpec, Signal
 
 HERE = Path(__file__).parent
 
