@@ -13,8 +13,9 @@ import sympy as sp
 
 import workbench as wb
 from workbench.errors import ModelError
+from workbench.guard import model_code
 from workbench.registry import available_models
-from workbench.symbolic import CasadiOps, DisplayOps, SympyOps
+from workbench.symbolic import CasadiOps, DisplayOps, SympyOps, sympy_matrix
 
 
 def expressions(ops, x):
@@ -171,15 +172,22 @@ SAME = {
 }
 
 
-def _run(fn, ops, model="toy"):
-    """``fn`` through one backend via symbolic.call (the path every model takes)."""
-    from workbench.symbolic import call
+def _call(fn, ops, *args, model: str, what: str):
+    """``fn(ops, *args)`` the way a model's code is called (:meth:`Model.sympy_model`,
+    :func:`build_model`): sympy arguments as :func:`sympy_matrix`, inside the guard."""
+    if ops.name != "casadi":
+        args = tuple(sympy_matrix(a) if isinstance(a, sp.MatrixBase) else a for a in args)
+    with model_code(model, f"{what}(ops={ops.name})", None, fn):
+        return fn(ops, *args)
 
+
+def _run(fn, ops, model="toy"):
+    """``fn`` through one backend inside the guard (the path every model takes)."""
     if ops is CasadiOps:
         x = ca.SX.sym("x", 3)
     else:
         x = sp.Matrix(sp.symbols("x0:3", real=True))
-    return x, call(lambda o, v: fn(o, v), ops, x, model=model, what="equations")
+    return x, _call(fn, ops, x, model=model, what="equations")
 
 
 def _shape(v):
@@ -221,7 +229,8 @@ REFUSED = {
     "dot of a column and a row": (lambda ops, x: ops.dot(x, x.T), "dot"),
     "row + column": (lambda ops, x: x.T + x, r"\+|x\+y"),
     "column + shorter column": (lambda ops, x: x + ops.rows(x, 0, 2), r"\+|x\+y"),
-    "@ with unequal inner sizes": (lambda ops, x: x @ x, "@|mtimes|Dimension mismatch"),
+    "@ with unequal inner sizes": (lambda ops, x: x @ x,
+                                   "@|mtimes|Dimension mismatch|Matrix product"),
     "if_else on a non-comparison": (lambda ops, x: ops.if_else(x[0], x, -x),
                                     "ops.if_else condition"),
     "cross of 2-vectors": (lambda ops, x: ops.cross(ops.rows(x, 0, 2), ops.rows(x, 1, 3)),
@@ -241,8 +250,8 @@ def test_backends_refuse_the_same_expression(name, backend):
     with pytest.raises(ModelError) as err:
         _run(fn, ops, model="toy")
     msg = str(err.value)
-    assert "\n" not in msg and msg.startswith(f"model toy: equations ({ops.name} backend) at "
-                                              "tests/test_symbolic.py:")
+    assert "\n" not in msg and msg.startswith(f"model toy: equations(ops={ops.name}) at ")
+    assert f"tests/test_symbolic.py:{fn.__code__.co_firstlineno}" in msg, msg
     assert re.search(pattern, msg), msg
 
 
@@ -255,12 +264,14 @@ def test_if_else_refuses_equality_in_casadi():
 def test_an_operation_one_backend_lacks_is_one_line():
     """A scalar has no ``.T`` in sympy (CasADi's 1 x 1 has): the error names the model,
     the backend, the line and the exception, in one line."""
-    _run(lambda ops, x: x[0].T * 2, CasadiOps)
+    fn = lambda ops, x: x[0].T * 2  # noqa: E731 - its line is the place named
+    _run(fn, CasadiOps)
     with pytest.raises(ModelError) as err:
-        _run(lambda ops, x: x[0].T * 2, SympyOps, model="toy")
+        _run(fn, SympyOps, model="toy")
     msg = str(err.value)
-    assert "\n" not in msg and "model toy: equations (sympy backend) at tests/test_symbolic.py:" \
-        in msg and "x[0].T * 2" in msg and "AttributeError" in msg and "docs/models.md" in msg
+    assert "\n" not in msg and msg.startswith("model toy: equations(ops=sympy) at ") \
+        and f"tests/test_symbolic.py:{fn.__code__.co_firstlineno} raised AttributeError" in msg \
+        and "model package's own code" in msg, msg
 
 
 # --------------------------------------------------------------------------- every model
@@ -373,8 +384,6 @@ def test_every_model_agrees_in_all_three_backends(name, scaffold):
     the display: CasADi and sympy agree at random points of the workspace (every return key:
     xdot, y, sensor positions, each extra), the display takes the same code, keeps every
     shape and renders every equation (what ``workbench model show`` prints)."""
-    from workbench.symbolic import call
-
     model = wb.load_model(scaffold) if MODELS[name] is None else MODELS[name]()
     d, rng = model.definition, np.random.default_rng(7)
     th = model.theta_nominal
@@ -390,7 +399,7 @@ def test_every_model_agrees_in_all_three_backends(name, scaffold):
         u = np.array(model.U(x, r, th)).ravel() if model.U is not None else model.u_nominal
         pts.append((x, u, r))
 
-    out = call(d.equations, SympyOps, xs, us, tmap, model.structure, model=name,
+    out = _call(d.equations, SympyOps, xs, us, tmap, model.structure, model=name,
                what="equations")
     xu = [*xs, *us, *ts]
     vals = [[*x, *u, *th] for x, u, _ in pts]
@@ -403,23 +412,23 @@ def test_every_model_agrees_in_all_three_backends(name, scaffold):
         _compare(e.name, out[e.name], xu, vals,
                  [fn(x, u, th) if e.state else fn(u, th) for x, u, _ in pts])
     if d.feedforward is not None:
-        ff = call(d.feedforward, SympyOps, xs, rs, tmap, model=name, what="feedforward")
+        ff = _call(d.feedforward, SympyOps, xs, rs, tmap, model=name, what="feedforward")
         _compare("feedforward", ff, [*xs, *rs, *ts], [[*x, *r, *th] for x, _, r in pts],
                  [model.U(x, r, th) for x, _, r in pts])
     if d.actuation is not None:
-        law = call(d.actuation.law, SympyOps, us, tmap, model=name, what="actuation law")
+        law = _call(d.actuation.law, SympyOps, us, tmap, model=name, what="actuation law")
         _compare("actuation", law, [*us, *ts], [[*u, *th] for _, u, _ in pts],
                  [model.actuation(u, th) for _, u, _ in pts])
 
     ops = DisplayOps()
-    shown = call(d.equations, ops, xs, us, tmap, model.structure, model=name,
+    shown = _call(d.equations, ops, xs, us, tmap, model.structure, model=name,
                  what="equations")
     for key, value in out.items():
         assert _shape(shown[key]) == _shape(value), key
     if d.feedforward is not None:
-        call(d.feedforward, DisplayOps(), xs, rs, tmap, model=name, what="feedforward")
+        _call(d.feedforward, DisplayOps(), xs, rs, tmap, model=name, what="feedforward")
     if d.actuation is not None:
-        call(d.actuation.law, DisplayOps(), us, tmap, model=name, what="actuation law")
+        _call(d.actuation.law, DisplayOps(), us, tmap, model=name, what="actuation law")
     equations = model.equations()
     assert all(e.pretty() and e.latex() for e in equations)
 

@@ -19,23 +19,21 @@ They also accept the same expressions: the sympy backends hand the model matrice
 :func:`sympy_matrix`'s class, whose Python operators follow CasADi's rules (``* / ** % //``
 and comparisons element-wise, ``@`` the matrix product, a 1 x 1 matrix or a scalar
 broadcast against any shape, a column against a matrix with as many rows, ``v[i:j]`` a
-column, ``M[k]`` column-major). :func:`call` runs a model function against a backend and
-turns any failure into one :class:`~workbench.errors.ModelError` line naming the model,
-the backend, the operation and the model's line.
+column, ``M[k]`` column-major). A model function runs against a backend inside
+:func:`workbench.guard.model_code`, which turns any failure into one
+:class:`~workbench.errors.ModelError` line naming the model, the backend, the model's line
+and the message (an operation a backend refuses names itself in it).
 """
 
 from __future__ import annotations
 
 import functools
 import operator
-import re
-import traceback
 from dataclasses import dataclass
-from pathlib import Path
 
 import casadi as ca
 
-from .errors import ModelError, WorkbenchError, received
+from .errors import ModelError, received
 
 
 class _LazySympy:
@@ -300,88 +298,6 @@ def _matmul(a, b):
                                   f"{a.rows} x {a.cols} @ {b.rows} x {b.cols}",
                                   "the columns of the left = the rows of the right"))
     return sympy_matrix(sp.Matrix(a) * sp.Matrix(b))
-
-
-def _wrap(a):
-    """Hand a sympy matrix to model code with CasADi's operator rules."""
-    if isinstance(a, sp.MatrixBase) and not isinstance(a, _matrix_class()):
-        return sympy_matrix(a)
-    return a
-
-
-# --------------------------------------------------------------------------- calling a model
-def _internal(filename: str) -> bool:
-    """Frames of the backends and the libraries under them (not the model's code)."""
-    parts = Path(filename).parts
-    return filename == __file__ or "sympy" in parts or "casadi" in parts
-
-
-def _operation(frame) -> str:
-    name = frame.name.strip("_")
-    if frame.name.startswith("__"):
-        for n in (name, name[1:] if name.startswith("r") else name):
-            if n in _OPERATORS:
-                return _OPERATORS[n]
-    if frame.name in vars(CasadiOps) or frame.name in vars(SympyOps):
-        return f"ops.{frame.name}"             # (CasADi's own dot, cross, ... included)
-    return frame.name
-
-
-def _one_line(text: str) -> str:
-    text = re.sub(r"\S*casadi/core/\S+:\d+: ", "", " ".join(str(text).split()))
-    return text if len(text) <= 300 else text[:297] + "..."
-
-
-def call(fn, ops, *args, model: str, what: str):
-    """``fn(ops, *args)``: a model's ``equations``, ``feedforward`` or actuation law against
-    one backend.
-
-    The sympy backends receive sympy matrices as :func:`sympy_matrix` (CasADi's operator
-    rules). A failure becomes one line.
-
-    Raises
-    ------
-    ModelError
-        Naming the model, ``what``, the backend, the model's line and the operation that
-        failed (a :class:`ModelError` of an operation keeps its text after that prefix);
-        any other :class:`~workbench.errors.WorkbenchError` the model raises passes unchanged.
-    """
-    if ops.name != "casadi":
-        args = tuple(_wrap(a) for a in args)
-    try:
-        return fn(ops, *args)
-    except WorkbenchError as exc:
-        if not isinstance(exc, ModelError):
-            raise
-        where, _ = _locate(exc)
-        raise ModelError(f"model {model}: {what} ({ops.name} backend){where}: {exc}") from None
-    except Exception as exc:  # the model uses an operation this backend lacks, or a bug
-        where, op = _locate(exc)
-        raise ModelError(
-            f"model {model}: {what} ({ops.name} backend){where}: {op} fails "
-            f"({type(exc).__name__}: {_one_line(exc)}); expected only the operations every "
-            "ops backend supports, on compatible shapes (docs/models.md §2)") from None
-
-
-def _locate(exc):
-    """`` at FILE:LINE (`source`)`` of the innermost frame of the model's code, and the
-    operation it called."""
-    frames = traceback.extract_tb(exc.__traceback__)
-    user = [k for k, f in enumerate(frames) if not _internal(f.filename)]
-    if not user:
-        return "", "an operation"
-    k = user[-1]
-    f = frames[k]
-    line = (f.line or "").strip()
-    line = line if len(line) <= 80 else line[:77] + "..."
-    where = f" at {'/'.join(Path(f.filename).parts[-2:])}:{f.lineno} (`{line}`)"
-    if k + 1 < len(frames):
-        op = _operation(frames[k + 1])
-    elif isinstance(exc, AttributeError) and getattr(exc, "name", None):
-        op = f"attribute .{exc.name} of a {type(exc.obj).__name__}"
-    else:
-        op = "an operation"
-    return where, op
 
 
 class CasadiOps:
