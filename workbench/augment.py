@@ -268,3 +268,7 @@ def true_state(model: Model, x_base: np.ndarray, theta_base) -> np.ndarray:
     xa = np.array([th[model.base.parameter_index(n)] for n in model.augmented])
     return np.hstack([x_base, np.broadcast_to(xa, (len(x_base), len(xa)))])
 
+__all__ = [
+    "augment", "AugmentedModel", "DEFAULT_SPREAD", "is_augmented", "parse_names", "check_spread",
+    "plant_model", "base_theta", "true_state",
+]

@@ -21,6 +21,7 @@ import numpy as np
 
 from .errors import ModelError, ParameterError, received, unknown
 from .guard import code_location, model_code, place
+from .options import ranged, validate
 
 
 @dataclass(frozen=True)
@@ -145,21 +146,16 @@ class SensorFacts:
         Actuation rate (inputs held between ticks), Hz.
     """
 
-    quantum_T: float = 0.16e-6
-    range_T: float = 5e-3
-    sensing_rate_hz: float = 940.0
-    actuation_rate_hz: float = 2000.0
+    quantum_T: float = ranged(0.16e-6, 0, None, "T")
+    range_T: float = ranged(5e-3, unit="T", gt=0, finite=False)
+    sensing_rate_hz: float = ranged(940.0, unit="Hz", gt=0)
+    actuation_rate_hz: float = ranged(2000.0, unit="Hz", gt=0)
 
     def __post_init__(self):
-        checks = {"quantum_T": lambda v: v >= 0 and math.isfinite(v),
-                  "range_T": lambda v: v > 0,
-                  "sensing_rate_hz": lambda v: v > 0 and math.isfinite(v),
-                  "actuation_rate_hz": lambda v: v > 0 and math.isfinite(v)}
-        for key, ok in checks.items():
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v) \
-                    or not ok(v):
-                raise ModelError(received(f"sensor.{key}", v, "a positive number (SI)"))
+        try:
+            validate(self, "sensor.")
+        except ParameterError as exc:   # a model package's fact: the model's error
+            raise ModelError(str(exc)) from None
 
     def to_json(self) -> dict:
         return {k: (v if math.isfinite(v) else None) for k, v in self.__dict__.items()}
@@ -425,3 +421,8 @@ def check_definition(d: ModelDefinition, fn: Callable | None = None) -> None:
             raise ModelError(received(f"{where}: {key}", getattr(d, key), "a function"))
     if d.feedforward is not None and not callable(d.feedforward):
         raise ModelError(received(f"{where}: feedforward", d.feedforward, "a function or None"))
+
+__all__ = [
+    "Signal", "SCENARIO_ROLES", "Hardware", "ActuationLaw", "SensorFacts", "ParameterSpec",
+    "StructureSpec", "ExtraSpec", "ModelDefinition", "check_definition",
+]

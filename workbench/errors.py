@@ -82,3 +82,8 @@ def unknown(key: str, known: Sequence[str], where: str, what: str = "key",
     close = difflib.get_close_matches(key, known, n=1)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
     return cls(f"{where}{key}: unknown {what}{hint}; expected one of {', '.join(sorted(known))}")
+
+__all__ = [
+    "WorkbenchError", "ParameterError", "ModelError", "SelectionError", "OutputError",
+    "SolverError", "received", "unknown", "check_cost",
+]

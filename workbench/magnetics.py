@@ -154,3 +154,10 @@ def dipole_array_field(ops, p, sources, moments, mu0):
     for f in fields[1:]:
         total = total + f
     return total
+
+
+__all__ = [
+    "dipole_field", "dipole_array_field", "field_map", "field_rotation_rate",
+    "rotating_actuator_input", "ring_positions", "sensor_grid", "sensor_array_outputs",
+    "check_actuator_inputs", "check_sensors_outside_magnet", "ACTUATOR_INPUTS", "SENSOR_ARRAY",
+]

@@ -634,3 +634,8 @@ def velocity_field(model: Model, r, n: int = 21, theta=None):
 
 def model_json(model: Model) -> str:
     return json.dumps(model.describe(), indent=2)
+
+__all__ = [
+    "Model", "CheckedFunction", "build_model", "check_outputs", "probe_points", "PROBE_POINTS",
+    "saturated", "saturation_counts", "velocity_field", "model_json",
+]

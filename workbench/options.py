@@ -1,24 +1,31 @@
 """Typed options from plain data: one validator for every frozen options dataclass.
 
-A design config (TOML) and any other mapping of option values is turned into a stage's
-options dataclass by :func:`from_mapping`: unknown keys are refused with a suggestion, each
-value is checked against the field's annotated type (one :class:`ParameterError` naming
-``table.key``), and the dataclass's own ``__post_init__`` checks ranges.
-
 The physical range of every numeric option is stated once, as metadata of its dataclass field
-(:func:`ranged`: ``field(default=..., metadata={"range": (lo, hi), "unit": ...})``), and
-checked by one validator, :func:`check_ranges`, that each options dataclass calls first in its
-``__post_init__``; the same metadata can say ``"unique"`` (no value twice in a list),
-``"choices"`` (every value one of these) and ``"length"`` (characters of a string).
+(:func:`ranged`: ``field(default=..., metadata={"range": (lo, hi), "unit": ...})``; also
+``gt``/``lt``, ``choices``, ``unique``, ``length``, ``why``), and its type once, as the field's
+annotation (``int``, ``float``, ``Literal[...]`` for a choice, ``X | None``). One check reads
+both, :func:`check_field`:
+
+* :func:`validate` is what an options dataclass calls first in its ``__post_init__``;
+* :func:`from_mapping` turns a design config (TOML) table into the dataclass: unknown keys
+  refused with a suggestion, each value coerced to its annotation and checked against its
+  metadata (one :class:`ParameterError` naming ``table.key``), then the dataclass built.
+
+:func:`check_ranges` is the metadata part alone, for the classes that still check their
+types by hand.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import numbers
 import types
 import typing
 from collections.abc import Mapping
+
+import numpy as np
 
 from .errors import ParameterError, WorkbenchError, check_cost, received, unknown
 
@@ -26,9 +33,12 @@ from .errors import ParameterError, WorkbenchError, check_cost, received, unknow
 def ranged(default, lo=None, hi=None, unit: str = "", **meta):
     """A dataclass field with ``default`` whose value must lie in [lo, hi] (``unit``).
 
-    Extra keywords go into the metadata too: ``unique=True`` (a list with no value twice),
-    ``choices=(...)`` (every value one of these), ``length=(min, max)`` (a string's
-    characters), ``why="..."`` (a reason appended to the message).
+    Extra keywords go into the metadata too: ``gt=`` / ``lt=`` (strict bounds, JSON-schema
+    naming as :class:`~workbench.definition.ParameterSpec`), ``finite=False`` (±inf allowed
+    within the bounds), ``unique=True`` (a list with no value twice), ``choices=(...)`` (the
+    value, or every value of a list, one of these; a ``Literal`` annotation states them
+    too), ``length=(min, max)`` (a string's characters), ``why="..."`` (a reason appended to
+    the message). :func:`validate` and :func:`from_mapping` read them.
     """
     metadata = dict(meta, unit=unit)
     if lo is not None or hi is not None:
@@ -38,28 +48,203 @@ def ranged(default, lo=None, hi=None, unit: str = "", **meta):
     return dataclasses.field(default=default, metadata=metadata)
 
 
-def _range_text(lo, hi, unit: str) -> str:
+def _range_text(lo, hi, unit: str, gt=None, lt=None) -> str:
     u = f" {unit}" if unit and unit != "1" else ""
+    low = f">= {lo:g}" if lo is not None else (f"> {gt:g}" if gt is not None else None)
+    high = f"<= {hi:g}" if hi is not None else (f"< {lt:g}" if lt is not None else None)
     if lo is not None and hi is not None:
         return f"a number from {lo:g} to {hi:g}{u}"
-    if lo is not None:
-        return f"a number >= {lo:g}{u}"
-    return f"a number <= {hi:g}{u}"
+    if low and high:
+        return f"a number {low} and {high}{u}"
+    if low or high:
+        return f"a number {low or high}{u}"
+    return f"a number{u}"
+
+
+def _meta_range_text(meta) -> str:
+    lo, hi = meta.get("range", (None, None))
+    return _range_text(lo, hi, meta.get("unit", ""), meta.get("gt"), meta.get("lt"))
 
 
 def field_range(cls, name: str) -> str:
     """The stated range of field ``name`` of ``cls`` as text (for --help and messages)."""
     f = {f.name: f for f in dataclasses.fields(cls)}[name]
-    lo, hi = f.metadata.get("range", (None, None))
-    return _range_text(lo, hi, f.metadata.get("unit", ""))
+    return _meta_range_text(f.metadata)
+
+
+def choices_text(choices) -> str:
+    """``'a' or 'b'`` for two choices, ``one of 'a', 'b', 'c'`` for more (the expectation
+    every choice message states)."""
+    quoted = [repr(c) for c in choices]
+    return " or ".join(quoted) if len(quoted) == 2 else "one of " + ", ".join(quoted)
+
+
+@functools.cache
+def _hints(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
+def _literal(tp) -> tuple | None:
+    """The values of a ``Literal`` annotation (also inside ``X | None``), else None."""
+    if typing.get_origin(tp) is typing.Literal:
+        return typing.get_args(tp)
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        found = [_literal(a) for a in typing.get_args(tp)]
+        found = [f for f in found if f is not None]
+        return found[0] if len(found) == 1 else None
+    return None
+
+
+def _optional(tp) -> bool:
+    return tp is typing.Any or (typing.get_origin(tp) in (typing.Union, types.UnionType)
+                                and type(None) in typing.get_args(tp))
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and not (
+        isinstance(v, float) and math.isnan(v))
+
+
+def _conforms(tp, value) -> bool:
+    """``value`` is of annotation ``tp`` (numbers: int for int, any real for float; a
+    type this does not know is taken as it is)."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if tp is typing.Any:
+        return True
+    if origin in (typing.Union, types.UnionType):
+        return any(_conforms(a, value) for a in args)
+    if tp is type(None):
+        return value is None
+    if tp is bool:
+        return isinstance(value, bool | np.bool_)
+    if tp is int:
+        return isinstance(value, numbers.Integral) and not isinstance(value, bool | np.bool_)
+    if tp is float:
+        return _is_number(value)
+    if tp is str:
+        return isinstance(value, str)
+    if origin is typing.Literal:
+        return any(value == a and type(value) is type(a) for a in args)
+    if origin in (tuple, list):
+        if not isinstance(value, tuple | list):
+            return False
+        inner = [a for a in args if a is not Ellipsis]
+        if len(inner) > 1 and Ellipsis not in args:   # tuple[float, float]: fixed length
+            return len(value) == len(inner) and all(
+                _conforms(a, v) for a, v in zip(inner, value, strict=True))
+        return not inner or all(_conforms(inner[0], v) for v in value)
+    if origin is dict:
+        if not isinstance(value, Mapping):
+            return False
+        kt, vt = args if len(args) == 2 else (typing.Any, typing.Any)
+        return all(_conforms(kt, k) and _conforms(vt, v) for k, v in value.items())
+    return True
+
+
+def _expected(tp, meta) -> str:
+    """What a value of annotation ``tp`` with field metadata ``meta`` must be (message text)."""
+    choices = meta.get("choices", _literal(tp))
+    if choices is not None and typing.get_origin(tp) not in (tuple, list):
+        text = choices_text(choices)
+    elif "range" in meta or "gt" in meta or "lt" in meta:
+        text = _meta_range_text(meta)
+        if tp is int or (_optional(tp) and int in typing.get_args(tp)):
+            text = text.replace("a number", "an integer", 1)
+    else:
+        text = _describe(tp)
+    if _optional(tp) and "or None" not in text and tp is not typing.Any:
+        text += ", or None"
+    return text + (f" ({meta['why']})" if "why" in meta else "")
+
+
+def check_field(cls, name: str, value, where: str = "") -> None:
+    """Check one field's ``value`` against its annotation and metadata (see :func:`ranged`).
+
+    The one check behind :func:`validate` and :func:`from_mapping`: the type of the
+    annotation (``int``, ``float``, ``bool``, ``str``, ``Literal``, ``X | None``, tuples,
+    tables), the choices (metadata ``choices`` or the ``Literal``), the range (``range``,
+    ``gt``, ``lt``; finite unless ``finite=False``), ``length`` and ``unique``.
+
+    Raises
+    ------
+    ParameterError
+        Naming ``where + name``, the value received and what was expected (with the unit).
+    """
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    tp, meta, key = _hints(cls).get(name, typing.Any), f.metadata, where + name
+    if value is None:
+        if not _optional(tp):
+            raise ParameterError(received(key, value, _expected(tp, meta)))
+        return
+    if not _conforms(tp, value):
+        shown = value if not isinstance(value, str) or len(value) <= 40 else value[:40] + "..."
+        raise ParameterError(received(key, shown, _expected(tp, meta)))
+    _check_meta(key, value, meta)
+
+
+def _check_meta(key: str, value, meta) -> None:
+    """The metadata checks of one value (numbers in range, length, choices, unique)."""
+    if not meta:
+        return
+    items = list(value) if isinstance(value, tuple | list) else [value]
+    why = f" ({meta['why']})" if "why" in meta else ""
+    if "range" in meta or "gt" in meta or "lt" in meta:
+        lo, hi = meta.get("range", (None, None))
+        gt, lt = meta.get("gt"), meta.get("lt")
+        finite = meta.get("finite", True)
+        for v in items:
+            if isinstance(v, bool) or not isinstance(v, numbers.Real):
+                continue
+            ok = (math.isfinite(v) if finite else not math.isnan(v)) \
+                and (lo is None or v >= lo) and (hi is None or v <= hi) \
+                and (gt is None or v > gt) and (lt is None or v < lt)
+            if not ok:
+                raise ParameterError(received(key, v, _meta_range_text(meta) + why))
+    if "length" in meta and isinstance(value, str):
+        lo, hi = meta["length"]
+        if not lo <= len(value) <= hi:
+            raise ParameterError(received(
+                key, value if len(value) <= 40 else value[:40] + "...",
+                f"{lo} to {hi} characters{why} (this one has {len(value)})"))
+    if "choices" in meta:
+        if isinstance(value, tuple | list):
+            bad = [v for v in items if v not in meta["choices"]]
+            if bad:
+                raise ParameterError(received(key, bad[0], "one of " + ", ".join(
+                    str(c) for c in meta["choices"]) + why))
+        elif value not in meta["choices"]:
+            raise ParameterError(received(key, value, choices_text(meta["choices"]) + why))
+    if meta.get("unique") and isinstance(value, tuple | list):
+        seen = set()
+        for v in items:
+            if v in seen:
+                raise ParameterError(received(key, v, "each value once (this one is "
+                                              "given twice)"))
+            seen.add(v)
+
+
+def validate(options, where: str = "") -> None:
+    """The one ``__post_init__`` check of an options dataclass: every field against its
+    annotation and metadata (:func:`check_field`), in field order.
+
+    Call it first in ``__post_init__``; what stays hand-written there is what no annotation
+    states (a check across fields, a model-dependent one). ``Literal`` fields need no
+    choice check of their own, ``ranged`` fields no type or range check.
+
+    Raises
+    ------
+    ParameterError
+        Naming ``where + field``, the value received and what was expected.
+    """
+    for f in dataclasses.fields(options):
+        check_field(type(options), f.name, getattr(options, f.name), where)
 
 
 def check_ranges(options, where: str = "") -> None:
-    """Refuse a field value outside the range its metadata states (see :func:`ranged`).
-
-    Values that are None, strings where a number is stated, or of another type are left to
-    the dataclass's own checks; numbers (and each number of a list) must be finite and in
-    range. Called first in every options dataclass's ``__post_init__``.
+    """The metadata checks of :func:`validate` alone (range, length, choices, unique), for
+    the options classes that still check their types by hand: values that are None or of
+    another type than the metadata speaks of are left to them. Once every options class
+    calls :func:`validate`, this goes.
 
     Raises
     ------
@@ -67,42 +252,13 @@ def check_ranges(options, where: str = "") -> None:
         Naming ``where + field``, the value received and the range with its unit.
     """
     for f in dataclasses.fields(options):
+        value = getattr(options, f.name)
+        if value is None or not f.metadata:
+            continue
         meta = f.metadata
-        if not meta:
-            continue
-        key, value = where + f.name, getattr(options, f.name)
-        if value is None:
-            continue
-        items = list(value) if isinstance(value, tuple | list) else [value]
-        why = f" ({meta['why']})" if "why" in meta else ""
-        if "range" in meta:
-            lo, hi = meta["range"]
-            for v in items:
-                if isinstance(v, bool) or not isinstance(v, int | float):
-                    continue
-                if not (math.isfinite(v) and (lo is None or v >= lo)
-                        and (hi is None or v <= hi)):
-                    raise ParameterError(received(
-                        key, v,
-                        _range_text(lo, hi, meta.get("unit", "")) + why))
-        if "length" in meta and isinstance(value, str):
-            lo, hi = meta["length"]
-            if not lo <= len(value) <= hi:
-                raise ParameterError(received(
-                    key, value if len(value) <= 40 else value[:40] + "...",
-                    f"{lo} to {hi} characters{why} (this one has {len(value)})"))
-        if "choices" in meta and isinstance(value, tuple | list):
-            bad = [v for v in items if v not in meta["choices"]]
-            if bad:
-                raise ParameterError(received(key, bad[0], "one of " + ", ".join(
-                    str(c) for c in meta["choices"]) + why))
-        if meta.get("unique") and isinstance(value, tuple | list):
-            seen = set()
-            for v in items:
-                if v in seen:
-                    raise ParameterError(received(key, v, "each value once (this one is "
-                                                  "given twice)"))
-                seen.add(v)
+        if "choices" in meta and not isinstance(value, tuple | list):
+            meta = {k: v for k, v in meta.items() if k != "choices"}  # as before: lists only
+        _check_meta(where + f.name, value, meta)
 
 
 def _describe(tp) -> str:
@@ -190,13 +346,15 @@ def from_mapping(cls, values: Mapping, where: str, base=None):
     Raises
     ------
     ParameterError
-        Unknown key (with a suggestion), a value of the wrong type, or a value the
-        dataclass refuses; the message names ``where.key``.
+        Unknown key (with a suggestion), a value of the wrong type or outside its field's
+        metadata (range, choices, length, unique: what :func:`validate` reads), or a value
+        the dataclass refuses; the message names ``where.key``.
     """
     if not isinstance(values, Mapping):
         raise ParameterError(received(where, values, f"a table [{where}]"))
-    hints = typing.get_type_hints(cls)
-    fields = [f.name for f in dataclasses.fields(cls) if f.init]
+    hints = _hints(cls)
+    meta = {f.name: f.metadata for f in dataclasses.fields(cls) if f.init}
+    fields = list(meta)
     kw = {}
     for key, value in values.items():
         if key not in fields:
@@ -205,7 +363,9 @@ def from_mapping(cls, values: Mapping, where: str, base=None):
             kw[key] = _coerce(hints[key], value)
         except ValueError:
             raise ParameterError(received(f"{where}.{key}", value,
-                                          _describe(hints[key]))) from None
+                                          _expected(hints[key], meta[key]))) from None
+        if kw[key] is not None:   # the field's metadata, as validate reads it
+            _check_meta(f"{where}.{key}", kw[key], meta[key])
     try:
         return dataclasses.replace(base if base is not None else cls(), **kw)
     except WorkbenchError as exc:
@@ -255,3 +415,9 @@ def check_work(key, value, estimate_s: float, what: str, hint: str = "") -> None
         Naming ``key``, the value, the limit and the estimate (``what`` says what it counts).
     """
     check_cost(key, value, estimate_s, MAX_WORK_S, f"s of work ({what})", hint)
+
+__all__ = [
+    "ranged", "validate", "check_field", "check_ranges", "choices_text", "field_range",
+    "from_mapping", "to_mapping", "MAX_WORK_S", "STEP_S", "SEED_S", "DESIGN_S",
+    "simulation_work_s", "check_work",
+]

@@ -109,3 +109,7 @@ def validate_config(
     with definition.guard("check_inputs()", definition.check_inputs):
         definition.check_inputs(inputs)
     return values, structure, workspace, noise, np.array([inputs[k] for k in inames])
+
+__all__ = [
+    "validate_config", "PARAMETER_TABLES", "VERTEX", "MAX_OUTPUTS",
+]

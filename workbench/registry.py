@@ -125,3 +125,7 @@ def load_model(name_or_path: str | Path = "milliroller", *, params: str | Path |
     model = build_model(d, values, structure, workspace, noise, u_nominal, str(path))
     check_outputs(model)
     return model
+
+__all__ = [
+    "load_model", "available_models", "entry_points", "ENTRY_POINT_GROUP",
+]

@@ -591,3 +591,7 @@ class DisplayOps(SympyOps):
             len(expr), len(var),
             lambda i, j: sp.Symbol(f"∂{expr[i]}/∂{var[j]}"),
         )
+
+__all__ = [
+    "CasadiOps", "SympyOps", "DisplayOps", "Equation", "sympy_matrix", "sp",
+]

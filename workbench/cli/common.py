@@ -1,14 +1,95 @@
-"""Options and parsers shared by the ``workbench`` subcommands."""
+"""Options and parsers shared by the ``workbench`` subcommands.
+
+:func:`options_from_flags` is the one way a subcommand turns its parsed flags into a stage's
+options dataclass (flag units converted to SI, flags left out keeping the design.toml
+value); :func:`model_from_args` loads the model every subcommand works on.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 from ..augment import DEFAULT_SPREAD, augment, check_spread
 from ..errors import ParameterError, SelectionError, received
 from ..model import check_outputs
 from ..registry import load_model
+
+
+# --------------------------------------------------------------------------- flags -> options
+@dataclasses.dataclass(frozen=True)
+class Flag:
+    """How one command-line flag sets one options field (see :func:`options_from_flags`).
+
+    Attributes
+    ----------
+    dest : str
+        The flag's argparse destination (``args.<dest>``). Its argparse default is None:
+        None means "not given", and the field keeps the base options' value.
+    scale : float
+        Factor from the flag's unit to the field's SI unit (``--gain-bound`` in mm/s:
+        1e-3); applied to a number, or to each number of a list.
+    parse : callable, optional
+        ``parse(value) -> value`` before ``scale`` (e.g. ``"1,2,3"`` -> ``(1, 2, 3)``); its
+        errors are the flag's (raise :class:`~workbench.errors.ParameterError` naming it).
+    """
+
+    dest: str
+    scale: float = 1.0
+    parse: Callable | None = None
+
+
+def options_from_flags(cls, args, flags: Mapping[str, str | Flag], base=None):
+    """The options dataclass ``cls`` from parsed flags: the one flag-to-options pattern of
+    the CLI.
+
+    Each entry of ``flags`` maps an options field to the flag that sets it (its argparse
+    ``dest``, or a :class:`Flag` with a unit factor or a parser). A flag left out (None)
+    keeps the value of ``base`` (the model package's design.toml table, typed, as
+    :func:`workbench.pipeline.load_config` gives it; default ``cls()``), so that every
+    command reads design.toml the same way and a flag given always wins. The options class
+    checks the result (:func:`workbench.options.validate`): its one-line error names the
+    field, with the SI value.
+
+    Parameters
+    ----------
+    cls : dataclass type
+        The options class (``GainOptions``, ``ObservabilityOptions``, ...).
+    args : argparse.Namespace
+        The parsed flags.
+    flags : mapping of str to str or Flag
+        Field name -> flag (``{"grid": "grid", "gain_bound_m_s": Flag("gain_bound", 1e-3)}``).
+    base : cls instance, optional
+        The options a flag left out keeps.
+
+    Returns
+    -------
+    cls instance
+
+    Raises
+    ------
+    ParameterError
+        A value the options refuse, or one a :class:`Flag` ``parse`` refuses.
+    """
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown_fields = sorted(set(flags) - names)
+    if unknown_fields:   # a programming error of the subcommand, not the user's
+        raise TypeError(f"{cls.__name__} has no field {', '.join(unknown_fields)}")
+    given = {}
+    for name, flag in flags.items():
+        flag = Flag(flag) if isinstance(flag, str) else flag
+        value = getattr(args, flag.dest, None)
+        if value is None:
+            continue
+        if flag.parse is not None:
+            value = flag.parse(value)
+        if flag.scale != 1.0 and value is not None:
+            value = (tuple(v * flag.scale for v in value) if isinstance(value, tuple | list)
+                     else value * flag.scale)
+        given[name] = value
+    return dataclasses.replace(base if base is not None else cls(), **given)
 
 
 # --------------------------------------------------------------------------- shared options
@@ -102,3 +183,9 @@ def model_from_args(args) -> object:
     if names is not None or sensors is not None or components is not None:
         check_outputs(model)  # the selected (or augmented) h: NaN or constant, named here
     return model
+
+__all__ = [
+    "Flag", "options_from_flags", "add_model_options", "add_figures_option",
+    "add_selection_options", "parse_int_list", "nonnegative_int", "parse_overrides",
+    "model_from_args",
+]

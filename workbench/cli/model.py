@@ -237,3 +237,7 @@ def add_command(sub) -> None:
     new.add_argument("--out", type=Path, default=None, metavar="DIR",
                      help="package directory: a new or empty one (default: ./NAME)")
     new.set_defaults(func=cmd_model_new)
+
+__all__ = [
+    "add_command", "cmd_model_show", "cmd_model_list", "cmd_model_new",
+]
