@@ -135,3 +135,149 @@ def test_cli_errors_are_one_line_and_exit_nonzero(argv, words):
     assert len(lines) == 1 and lines[0].startswith("workbench: error:")
     for w in words:
         assert w in lines[0]
+
+
+# --------------------------------------------------------------------------- one validator
+def _toy_options():
+    """A frozen options class written the house way: types and ranges stated once."""
+    import dataclasses
+    from typing import Literal
+
+    from workbench.options import ranged, validate
+
+    @dataclasses.dataclass(frozen=True)
+    class Toy:
+        method: Literal["euler", "rk4"] = "euler"
+        mode: Literal["a", "b", "c"] = "a"
+        count: int = ranged(3, 1, 10)
+        rate_hz: float | None = ranged(None, unit="Hz", gt=0)
+        limit_T: float = ranged(1.0, unit="T", gt=0, finite=False)
+        names: tuple[str, ...] = ranged(("x",), choices=("x", "y"), unique=True)
+        flag: bool = False
+
+        def __post_init__(self):
+            validate(self)
+
+    return Toy
+
+
+@pytest.mark.parametrize("kw, words", [
+    ({"method": "rk5"}, "method: expected 'euler' or 'rk4'; instead received 'rk5'"),
+    ({"mode": "d"}, "mode: expected one of 'a', 'b', 'c'; instead received 'd'"),
+    ({"count": 11}, "count: expected a number from 1 to 10; instead received 11"),
+    ({"count": 2.5}, "count: expected an integer from 1 to 10; instead received 2.5"),
+    ({"count": True}, "count: expected an integer from 1 to 10; instead received True"),
+    ({"count": None}, "count: expected an integer from 1 to 10; instead received None"),
+    ({"rate_hz": 0.0}, "rate_hz: expected a number > 0 Hz; instead received 0.0"),
+    ({"rate_hz": float("inf")}, "rate_hz: expected a number > 0 Hz; instead received inf"),
+    ({"rate_hz": "fast"}, "rate_hz: expected a number > 0 Hz, or None; instead received"),
+    ({"limit_T": float("nan")}, "limit_T: expected a number > 0 T; instead received nan"),
+    ({"names": ("x", "z")}, "names: expected one of x, y; instead received 'z'"),
+    ({"names": ("x", "x")}, "names: expected each value once"),
+    ({"flag": 1}, "flag: expected true or false; instead received 1"),
+])
+def test_validate_reads_annotation_and_metadata(kw, words):
+    """One __post_init__ helper refuses every value its field's annotation (type, Literal
+    choices, X | None) and metadata (range, strict bounds, finiteness, choices, unique) rule
+    out, in one line naming the field."""
+    Toy = _toy_options()
+    with pytest.raises(wb.ParameterError) as err:
+        Toy(**kw)
+    assert words in str(err.value) and "\n" not in str(err.value)
+
+
+def test_validate_accepts_what_the_fields_state():
+    import numpy as np
+
+    Toy = _toy_options()
+    t = Toy(method="rk4", mode="c", count=np.int64(10), rate_hz=940, limit_T=float("inf"),
+            names=("y", "x"), flag=True)
+    assert (t.count, t.rate_hz, t.limit_T) == (10, 940, float("inf"))
+    assert Toy(rate_hz=None).rate_hz is None
+
+
+def test_from_mapping_reads_the_same_metadata():
+    """A design-config table is checked against the field metadata itself (choices
+    included), before the class is built: also for a class whose __post_init__ checks
+    nothing, and a type error states the range or the choices."""
+    import dataclasses
+    from typing import Literal
+
+    from workbench.options import from_mapping, ranged
+
+    @dataclasses.dataclass(frozen=True)
+    class Bare:  # no __post_init__: only from_mapping can refuse
+        method: Literal["euler", "rk4"] = "euler"
+        solver: str = ranged("A", choices=("A", "B"))
+        grid: int = ranged(5, 2, 100)
+
+    assert from_mapping(Bare, {"grid": 7, "solver": "B"}, "t") == Bare(grid=7, solver="B")
+    for values, words in (({"grid": 1}, "t.grid: expected a number from 2 to 100; instead "
+                                        "received 1"),
+                          ({"grid": "x"}, "t.grid: expected an integer from 2 to 100"),
+                          ({"solver": "C"}, "t.solver: expected 'A' or 'B'; instead "
+                                            "received 'C'"),
+                          ({"method": "rk5"}, "t.method: expected 'euler' or 'rk4'"),
+                          ({"gird": 5}, "t.gird: unknown key (did you mean 'grid'?)")):
+        with pytest.raises(wb.ParameterError) as err:
+            from_mapping(Bare, values, "t")
+        assert words in str(err.value), str(err.value)
+
+
+def test_check_ranges_keeps_its_scope():
+    """check_ranges (the metadata part alone, for classes that check types by hand) leaves
+    a wrong type and a scalar outside its choices to the class, as before."""
+    import dataclasses
+
+    from workbench.options import check_ranges, ranged
+
+    @dataclasses.dataclass(frozen=True)
+    class Old:
+        grid: int = ranged(5, 2, 100)
+        solver: str = ranged("A", choices=("A", "B"))
+
+    check_ranges(Old(grid="x", solver="C"))   # the class's own checks' business
+    with pytest.raises(wb.ParameterError, match="grid: expected a number from 2 to 100"):
+        check_ranges(Old(grid=101))
+
+
+def test_sensor_facts_are_validated_by_their_metadata():
+    from workbench.definition import SensorFacts
+
+    assert SensorFacts(range_T=float("inf")).range_T == float("inf")   # no range: allowed
+    for kw, words in (({"range_T": 0.0}, "sensor.range_T: expected a number > 0 T"),
+                      ({"quantum_T": -1e-6}, "sensor.quantum_T: expected a number >= 0 T"),
+                      ({"sensing_rate_hz": float("inf")},
+                       "sensor.sensing_rate_hz: expected a number > 0 Hz"),
+                      ({"actuation_rate_hz": "fast"},
+                       "sensor.actuation_rate_hz: expected a number > 0 Hz")):
+        with pytest.raises(wb.ModelError) as err:
+            SensorFacts(**kw)
+        assert words in str(err.value)
+
+
+# --------------------------------------------------------------------------- flags -> options
+def test_options_from_flags_converts_units_and_keeps_the_base():
+    """The CLI's one flag-to-options helper: a flag left out (None) keeps the base (the
+    design.toml table), a given one replaces it in SI, and the options class checks it."""
+    import argparse
+
+    from workbench.cli.common import Flag, options_from_flags
+    from workbench.gains import GainOptions
+
+    flags = {"grid": "grid", "gain_bound_m_s": Flag("gain_bound", scale=1e-3),
+             "r_points": Flag("r_points", parse=lambda t: tuple(int(v) for v in t.split(",")))}
+    base = GainOptions(grid=9, gain_bound_m_s=0.05, r_points=(4, 4))
+    args = argparse.Namespace(grid=None, gain_bound=30.0, r_points=None)
+    o = options_from_flags(GainOptions, args, flags, base)
+    assert (o.grid, o.r_points) == (9, (4, 4))              # kept from the base
+    assert o.gain_bound_m_s == pytest.approx(30.0e-3)       # mm/s -> m/s
+    assert o.delta == base.delta                            # not a flag here: the base's
+    args = argparse.Namespace(grid=11, gain_bound=None, r_points="3,5")
+    o = options_from_flags(GainOptions, args, flags)       # no base: the class defaults
+    assert (o.grid, o.r_points, o.gain_bound_m_s) == (11, (3, 5), GainOptions().gain_bound_m_s)
+    with pytest.raises(wb.ParameterError, match="gain_bound_m_s"):
+        options_from_flags(GainOptions, argparse.Namespace(gain_bound=-3.0),
+                           {"gain_bound_m_s": Flag("gain_bound", scale=1e-3)})
+    with pytest.raises(TypeError, match="no field"):
+        options_from_flags(GainOptions, args, {"gridd": "grid"})
