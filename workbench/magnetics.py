@@ -5,8 +5,8 @@ Equation numbers refer to Micheal et al., RA-L 2022.
 
 import numpy as np
 
+from .definition import Signal, StructureSpec
 from .errors import ParameterError, received
-from .model import Signal, StructureSpec
 
 #: The inputs of a rotating-permanent-magnet actuator: dipole and unit rotation axis.
 ACTUATOR_INPUTS = (
@@ -154,3 +154,10 @@ def dipole_array_field(ops, p, sources, moments, mu0):
     for f in fields[1:]:
         total = total + f
     return total
+
+
+__all__ = [
+    "dipole_field", "dipole_array_field", "field_map", "field_rotation_rate",
+    "rotating_actuator_input", "ring_positions", "sensor_grid", "sensor_array_outputs",
+    "check_actuator_inputs", "check_sensors_outside_magnet", "ACTUATOR_INPUTS", "SENSOR_ARRAY",
+]

@@ -1,180 +1,41 @@
-"""The symbolic model container: symbols, ``f``, ``h``, names, units, parameter loading.
+"""The built model: CasADi symbols and functions, names, units and nominal values.
 
-A model package (``models/<name>/``) exposes ``definition() -> ModelDefinition``: plain
-data (names, units, parameter specifications) plus one function that states the
-equations against an ``ops`` backend (:mod:`workbench.symbolic`). :func:`load_model`
-reads and validates the package's parameter file, builds the CasADi functions
+:func:`build_model` turns a :class:`~workbench.definition.ModelDefinition` and its
+validated parameter values (:mod:`workbench.params`) into a frozen :class:`Model` with
+the CasADi functions
 
     f(x, u, theta) -> xdot        eq. (12), first line
     h(x, u, theta) -> y           eq. (12), second line
 
-and returns a frozen :class:`Model`. The parameters ``theta`` are a symbolic input,
-so modelling-error studies and generated code change them without rebuilding.
+The parameters ``theta`` are a symbolic input, so modelling-error studies and generated
+code change them without rebuilding. :func:`saturation_counts` and :func:`saturated` are
+the one saturation threshold of a sensor; :func:`workbench.registry.load_model` finds,
+validates and builds a model package in one call.
 """
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 import json
 import math
-import sys
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from pathlib import Path
-from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from .errors import ModelError, ParameterError, SelectionError, received
-from .guard import code_location, model_code, package_of, place
-from .io import read_toml
+from .definition import (
+    SCENARIO_ROLES,
+    Hardware,
+    ModelDefinition,
+    ParameterSpec,
+    SensorFacts,
+    Signal,
+    check_definition,
+)
+from .errors import ModelError, ParameterError, SelectionError, received, unknown
+from .guard import code_location, place
+from .params import VERTEX
 from .symbolic import CasadiOps, DisplayOps, Equation, SympyOps, sp, sympy_matrix
-
-ENTRY_POINT_GROUP = "workbench.models"
-
-
-@dataclass(frozen=True)
-class Signal:
-    """A named state, input or output with its SI unit.
-
-    ``sensor`` and ``component`` tie an output to the sensor (index) and axis that
-    measures it; they are ``None`` for states, inputs and sensor-less outputs.
-
-    ``role`` says what a scenario coordinate of the feed-forward law means, so that no
-    stage depends on its name (see :data:`SCENARIO_ROLES`): ``"heading"`` the in-plane
-    direction of motion (rad, from +x toward +y), ``"direction"`` a further direction
-    angle (rad), ``"phase"`` the angle the actuator advances by itself at the loop rate
-    (rad), ``"rate"`` the actuator's rotation rate |Ω| (rad/s; the phase advances at it),
-    ``None`` any other coordinate (sampled from explicit values or its ``range``).
-
-    ``range`` (low, high) is the operating range of a scenario coordinate that is not an
-    angle (SI): the gain design samples it (endpoints included) and the references and the
-    generated runtime check a commanded value against it.
-    """
-
-    name: str
-    unit: str
-    description: str = ""
-    sensor: int | None = None
-    component: str | None = None
-    role: str | None = None
-    range: tuple[float, float] | None = None
-
-    def __post_init__(self):
-        if self.role is not None and self.role not in SCENARIO_ROLES:
-            raise ModelError(received(f"signal {self.name} role", self.role,
-                                      "one of " + ", ".join(SCENARIO_ROLES) + " or None"))
-        if self.range is not None and not (
-                isinstance(self.range, tuple) and len(self.range) == 2
-                and all(isinstance(v, int | float) and math.isfinite(v) for v in self.range)
-                and self.range[0] <= self.range[1]):
-            raise ModelError(received(f"signal {self.name} range", self.range,
-                                      "a tuple (low, high) of finite numbers, low <= high"))
-        if self.role == "rate" and self.range is None:
-            raise ModelError(received(f"signal {self.name} range", None,
-                                      "an operating range (low, high) in rad/s for a "
-                                      "coordinate with role 'rate'"))
-
-
-#: Roles a scenario coordinate may carry (:attr:`Signal.role`).
-SCENARIO_ROLES = ("heading", "direction", "phase", "rate")
-
-
-@dataclass(frozen=True)
-class Hardware:
-    """Hardware facts of a model that the generated runtime needs (all optional).
-
-    Attributes
-    ----------
-    actuator_field : str or None
-        Name of the extra (``ModelDefinition.extras``) that gives the actuator's own field
-        at the sensors (T): the pre-calculated map subtracted on the microcontroller.
-    dipole_inputs : tuple of int
-        Indices in ``u`` of the actuator dipole m_a (A·m²), for a coil law such as the
-        milli-roller's eq. (19); empty when the model has none.
-    magnet_mass, magnet_radius : str or None
-        Parameter names of the actuator magnet's mass (kg) and radius (m) that the coil
-        law of eq. (19) uses.
-    """
-
-    actuator_field: str | None = None
-    dipole_inputs: tuple[int, ...] = ()
-    magnet_mass: str | None = None
-    magnet_radius: str | None = None
-
-
-@dataclass(frozen=True)
-class ActuationLaw:
-    """What the actuator hardware is commanded, as a function of the inputs: the law the
-    generated runtime evaluates on every actuation tick and hands to the HAL.
-
-    Attributes
-    ----------
-    commands : tuple of Signal
-        One per actuator channel (any number), with its unit: e.g. the four coil currents
-        I_0..I_3 in A.
-    law : callable
-        ``law(ops, u, theta) -> column of len(commands)``, written against ``ops`` like
-        ``equations`` (``theta`` a mapping name -> scalar). For inputs that are the
-        commands themselves (coil currents as inputs), ``lambda ops, u, th: u``.
-
-    The milli-roller's coil law of eq. (19) needs the calibrated coil map and the rotation
-    rate at run time; it stays the code generator's built-in law (:class:`Hardware`
-    ``dipole_inputs``, ``magnet_mass``, ``magnet_radius``).
-    """
-
-    commands: tuple[Signal, ...]
-    law: Callable[..., object]
-
-    def __post_init__(self):
-        if not self.commands or not all(isinstance(c, Signal) for c in self.commands):
-            raise ModelError(received("actuation.commands", self.commands,
-                                      "one Signal(name, unit) per actuator channel"))
-        if not callable(self.law):
-            raise ModelError(received("actuation.law", self.law,
-                                      "a function law(ops, u, theta) -> commands"))
-
-
-@dataclass(frozen=True)
-class SensorFacts:
-    """The sensor and loop rates a model's hardware has: every stage's default.
-
-    The sensor noise is the parameter file's ``[noise] std``; these are the rest. The
-    defaults are the MLX90393 array and loop of the milli-roller paper (a model package
-    states its own).
-
-    Attributes
-    ----------
-    quantum_T : float
-        Field per count of the readings (quantisation step), T (>= 0; 0: none).
-    range_T : float
-        Largest field the sensor measures, ±T (> 0; inf: no limit).
-    sensing_rate_hz : float
-        Sensing and estimation rate, Hz.
-    actuation_rate_hz : float
-        Actuation rate (inputs held between ticks), Hz.
-    """
-
-    quantum_T: float = 0.16e-6
-    range_T: float = 5e-3
-    sensing_rate_hz: float = 940.0
-    actuation_rate_hz: float = 2000.0
-
-    def __post_init__(self):
-        checks = {"quantum_T": lambda v: v >= 0 and math.isfinite(v),
-                  "range_T": lambda v: v > 0,
-                  "sensing_rate_hz": lambda v: v > 0 and math.isfinite(v),
-                  "actuation_rate_hz": lambda v: v > 0 and math.isfinite(v)}
-        for key, ok in checks.items():
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v) \
-                    or not ok(v):
-                raise ModelError(received(f"sensor.{key}", v, "a positive number (SI)"))
-
-    def to_json(self) -> dict:
-        return {k: (v if math.isfinite(v) else None) for k, v in self.__dict__.items()}
 
 
 # The one saturation threshold: the simulation's sensors (workbench.simulation.measure),
@@ -230,210 +91,6 @@ def saturated(reading_T, range_T: float, lsb_T: float = 0.0) -> np.ndarray:
     return np.abs(r) >= range_T
 
 
-@dataclass(frozen=True)
-class ParameterSpec:
-    """One scalar entry of the parameter vector ``theta``.
-
-    Bounds follow JSON-schema naming: ``gt``/``ge`` lower, ``lt``/``le`` upper.
-    ``source`` says where the nominal value comes from (paper, datasheet, choice).
-    """
-
-    name: str
-    unit: str
-    description: str
-    gt: float | None = None
-    ge: float | None = None
-    lt: float | None = None
-    le: float | None = None
-    source: str = ""
-
-    def expected(self) -> str:
-        parts = []
-        if self.gt is not None:
-            parts.append(f"> {self.gt:g}")
-        if self.ge is not None:
-            parts.append(f">= {self.ge:g}")
-        if self.lt is not None:
-            parts.append(f"< {self.lt:g}")
-        if self.le is not None:
-            parts.append(f"<= {self.le:g}")
-        bound = " and ".join(parts)
-        return f"a finite number{' ' + bound if bound else ''} (in {self.unit})"
-
-    def check(self, key: str, value: Any) -> float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ParameterError(received(key, value, self.expected()))
-        v = float(value)
-        ok = math.isfinite(v)
-        ok = ok and (self.gt is None or v > self.gt) and (self.ge is None or v >= self.ge)
-        ok = ok and (self.lt is None or v < self.lt) and (self.le is None or v <= self.le)
-        if not ok:
-            raise ParameterError(received(key, value, self.expected()))
-        return v
-
-
-@dataclass(frozen=True)
-class StructureSpec:
-    """An integer that fixes the shape of the model (e.g. sensor rows), not part of theta."""
-
-    name: str
-    description: str
-    minimum: int = 1
-
-    def check(self, key: str, value: Any) -> int:
-        if isinstance(value, bool) or not isinstance(value, int) or value < self.minimum:
-            raise ParameterError(received(key, value, f"an integer >= {self.minimum}"))
-        return int(value)
-
-
-@dataclass(frozen=True)
-class ExtraSpec:
-    """A further function a model offers beside ``f`` and ``h``: of ``(u, theta)``
-    (``state=False``, e.g. the actuator's own field at the sensors) or of
-    ``(x, u, theta)`` (``state=True``, e.g. a diagnostic such as the roller's spin).
-
-    Attributes
-    ----------
-    name : str
-        Key of the value in the dict ``equations`` returns, and the function's name in
-        :attr:`Model.extras` (what ``--plant-output``, ``[gains] envelope`` and
-        :attr:`Hardware.actuator_field` name).
-    output : str
-        Name of the function's one output (``Model.extras[name].name_out(0)``).
-    unit : str
-        SI unit of the value, for the reader (no stage converts it).
-    description : str
-        One line for the reader.
-    state : bool
-        True: a function of ``(x, u, theta)``; False: of ``(u, theta)``.
-    """
-
-    name: str
-    output: str
-    unit: str
-    description: str
-    state: bool = False
-
-
-@dataclass(frozen=True)
-class ModelDefinition:
-    """Everything a model package states; plain data plus the equations.
-
-    Attributes
-    ----------
-    equations : callable
-        ``equations(ops, x, u, theta, structure) -> dict`` with keys ``"xdot"``
-        (n_x column), ``"y"`` (n_y column), ``"sensor_positions"`` (column of 3 n_s
-        entries, sensor-major, m; may be empty) and one key per entry of ``extras``. ``theta`` is a
-        mapping from parameter name to a scalar symbol.
-    outputs : callable
-        ``outputs(structure) -> tuple[Signal, ...]`` in the order of ``y``.
-    check : callable
-        ``check(values, structure, workspace)`` (or ``check(values, structure)``) raises
-        :class:`ParameterError` for constraints across several keys (e.g. film height below
-        the roller radius, coils outside the workspace); ``workspace`` is the (n_x, 2)
-        array of state bounds, SI. It also runs on every parameter vertex of a
-        modelling-error study (:meth:`Model.check_vertex`).
-    params_file : Path
-        The package's validated parameter file.
-    feedforward : callable, optional
-        ``feedforward(ops, x, r, theta) -> u``: the open-loop input law u = U(x̄, r)
-        of eq. (13), where ``r`` holds the scenario coordinates named in ``scenario``
-        (for the milli-roller: rolling heading and actuator phase, rad). Later stages
-        sweep ``r`` to cover "every input the actuator produces".
-    hardware : Hardware
-        Facts the generated runtime needs (actuator field map, actuation inputs, ...).
-    sensor : SensorFacts
-        Sensor quantum and range and the loop rates: the default of every stage
-        (simulation, design, codegen); the noise std is the parameter file's.
-    actuation : ActuationLaw or None
-        Inputs -> actuator commands (any number of channels) for the generated runtime;
-        None: the built-in coil law of eq. (19) if ``hardware`` declares one, else no
-        commands (status NO_COIL_LAW).
-    uncertain : tuple of str
-        Parameters that modelling-error studies vary by default (gain vertices,
-        simulated plant mismatch); for the milli-roller the paper's eta, R, |m|, |m_a|.
-    deviations : str
-        Repository path of the model's notes (equations, deviations, parameters); None
-        when the model states none (test fixtures); an empty string is a ModelError.
-    check_inputs : callable
-        ``check_inputs(values)`` raises :class:`ParameterError` for an input vector
-        that breaks the model's assumptions (e.g. a non-unit rotation axis).
-    package : Path or None
-        Directory of the package that stated the definition (:func:`load_model` sets
-        it): the place a bug in the package's own code is reported at
-        (:mod:`workbench.guard`).
-    """
-
-    name: str
-    description: str
-    states: tuple[Signal, ...]
-    inputs: tuple[Signal, ...]
-    parameters: tuple[ParameterSpec, ...]
-    structure: tuple[StructureSpec, ...]
-    outputs: Callable[[Mapping[str, int]], tuple[Signal, ...]]
-    equations: Callable[..., dict]
-    params_file: Path
-    check: Callable[[Mapping[str, float], Mapping[str, int]], None] = lambda values, s: None
-    check_inputs: Callable[[Mapping[str, float]], None] = lambda values: None
-    extras: tuple[ExtraSpec, ...] = ()
-    feedforward: Callable[..., object] | None = None
-    scenario: tuple[Signal, ...] = ()
-    uncertain: tuple[str, ...] = ()
-    deviations: str | None = None
-    hardware: Hardware = field(default_factory=Hardware)
-    sensor: SensorFacts = field(default_factory=SensorFacts)
-    actuation: ActuationLaw | None = None
-    package: Path | None = field(default=None, compare=False)
-
-    def __post_init__(self):
-        if self.actuation is not None and not isinstance(self.actuation, ActuationLaw):
-            raise ModelError(received(f"model {self.name} actuation", self.actuation,
-                                      "an ActuationLaw(commands, law) or None"))
-        if not isinstance(self.sensor, SensorFacts):
-            raise ModelError(received(f"model {self.name} sensor", self.sensor,
-                                      "a SensorFacts(quantum_T, range_T, sensing_rate_hz, "
-                                      "actuation_rate_hz)"))
-        if self.deviations is not None and (
-                not isinstance(self.deviations, str) or not self.deviations.strip()):
-            raise ModelError(received(
-                f"model {self.name} deviations", self.deviations,
-                "the path of the model's notes (e.g. 'docs/model-NAME.md'): every model states "
-                "its equations, choices and deviations somewhere a reader can find them"))
-        for name in self.uncertain:
-            if name not in [p.name for p in self.parameters]:
-                raise _unknown(name, [p.name for p in self.parameters],
-                               f"model {self.name} uncertain ", "parameter", ModelError)
-
-    def run_check(self, values: Mapping[str, float], structure: Mapping[str, int],
-                  workspace: np.ndarray) -> None:
-        """Call :attr:`check` with the workspace if it takes one (three arguments)."""
-        try:
-            import inspect  # (imported where used: import time)
-
-            n = len(inspect.signature(self.check).parameters)
-        except (TypeError, ValueError):
-            n = 2
-        with self.guard("check()", self.check):
-            if n >= 3:
-                self.check(values, structure, np.asarray(workspace, float))
-            else:
-                self.check(values, structure)
-
-    def guard(self, function: str, fn: Callable | None = None):
-        """The guard (:func:`workbench.guard.model_code`) around a call of this package's
-        ``function`` (its bug becomes one ModelError line naming the file and line)."""
-        return model_code(self.name, function, self.package, fn)
-
-    def signals_out(self, structure: Mapping[str, int]) -> tuple[Signal, ...]:
-        """``outputs(structure)``, called through the guard and validated (names, types)."""
-        with self.guard("outputs()", self.outputs):
-            outputs = self.outputs(structure)
-            outputs = tuple(outputs)
-        _check_signals(self, "outputs()", self.outputs, outputs, "output")
-        return outputs
-
-
 class CheckedFunction(ca.Function):
     """A ``casadi.Function`` that refuses a numeric argument of the wrong size.
 
@@ -456,108 +113,6 @@ class CheckedFunction(ca.Function):
                         f"{self.nnz_in(i)} values (shape {self.size_in(i)}); CasADi would "
                         "broadcast a short argument silently"))
         return super().__call__(*args, **kwargs)
-
-
-# --------------------------------------------------------------------------- parameter file
-_TABLES = ("parameters", "structure", "workspace", "noise", "inputs")
-#: What a vertex message says the vertex is (not a value the user set).
-VERTEX = ("the values are a modelling-error vertex (varied parameters x (1 ± Δ), Δ from "
-          "--delta / delta), not values you set")
-#: Most outputs a model may have (12 000 outputs, e.g. sensor_rows = 1000, build for minutes).
-MAX_OUTPUTS = 1200
-
-
-def _unknown(key: str, known: Sequence[str], where: str, what: str = "key",
-             cls: type = ParameterError) -> Exception:
-    import difflib
-
-    close = difflib.get_close_matches(key, known, n=1)
-    hint = f" (did you mean {close[0]!r}?)" if close else ""
-    return cls(f"{where}{key}: unknown {what}{hint}; expected one of {', '.join(sorted(known))}")
-
-
-def _check_table(table: Mapping, known: Sequence[str], where: str, required=True) -> None:
-    for key in table:
-        if key not in known:
-            raise _unknown(key, known, where)
-    if required:
-        for key in known:
-            if key not in table:
-                raise ParameterError(f"{where}{key}: missing key; expected a value for it")
-
-
-def validate_config(
-    definition: ModelDefinition, raw: Mapping, overrides: Mapping[str, Any] | None = None
-) -> tuple[dict[str, float], dict[str, int], np.ndarray, float, np.ndarray]:
-    """Validate a parameter file's content.
-
-    Returns ``(theta, structure, workspace, noise_std, u_nominal)``: parameter values
-    by name, structural integers, workspace bounds (n_x, 2), the output noise
-    standard deviation and the nominal operating input (n_u,).
-
-    Raises
-    ------
-    ParameterError
-        Naming the first offending key, the value received and what was expected.
-    """
-    if not isinstance(raw, Mapping):
-        raise ParameterError(received("parameter file", raw, "a TOML table"))
-    _check_table(raw, _TABLES, "")
-    for t in _TABLES:
-        if not isinstance(raw[t], Mapping):
-            raise ParameterError(received(t, raw[t], "a TOML table [" + t + "]"))
-    specs = {p.name: p for p in definition.parameters}
-    params = dict(raw["parameters"])
-    for key, value in (overrides or {}).items():
-        if key not in specs:
-            raise _unknown(key, list(specs), "override ")
-        params[key] = value
-    _check_table(params, list(specs), "parameters.")
-    values = {k: specs[k].check(f"parameters.{k}", params[k]) for k in specs}
-
-    sspecs = {s.name: s for s in definition.structure}
-    _check_table(raw["structure"], list(sspecs), "structure.")
-    structure = {k: sspecs[k].check(f"structure.{k}", raw["structure"][k]) for k in sspecs}
-
-    states = [s.name for s in definition.states]
-    _check_table(raw["workspace"], states, "workspace.")
-    workspace = np.zeros((len(states), 2))
-    for i, s in enumerate(states):
-        b = raw["workspace"][s]
-        ok = (
-            isinstance(b, list) and len(b) == 2
-            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in b)
-            and all(math.isfinite(v) for v in b) and b[0] < b[1]
-        )
-        if not ok:
-            raise ParameterError(
-                received(f"workspace.{s}", b, "[low, high] in SI units, low < high"))
-        workspace[i] = b
-
-    _check_table(raw["noise"], ["std"], "noise.")
-    noise = ParameterSpec("std", "output unit", "", gt=0.0).check("noise.std", raw["noise"]["std"])
-
-    inames = [s.name for s in definition.inputs]
-    _check_table(raw["inputs"], inames, "inputs.")
-    ispecs = {s.name: ParameterSpec(s.name, s.unit, s.description) for s in definition.inputs}
-    inputs = {k: ispecs[k].check(f"inputs.{k}", raw["inputs"][k]) for k in inames}
-
-    n_out = len(definition.signals_out(structure))
-    if n_out > MAX_OUTPUTS:
-        raise ParameterError(received(
-            "structure", dict(raw["structure"]),
-            f"a model of at most {MAX_OUTPUTS} outputs (every stage's cost grows with them; "
-            f"this structure gives {n_out})"))
-    try:
-        definition.run_check(values, structure, workspace)
-    except ParameterError as exc:
-        if not overrides:
-            raise
-        given = ", ".join(f"{k}={v!r}" for k, v in overrides.items())
-        raise ParameterError(f"{exc} (with the override {given})") from None
-    with definition.guard("check_inputs()", definition.check_inputs):
-        definition.check_inputs(inputs)
-    return values, structure, workspace, noise, np.array([inputs[k] for k in inames])
 
 
 # --------------------------------------------------------------------------- the model
@@ -690,7 +245,7 @@ class Model:
         th = self.theta_nominal.copy()
         for key, value in overrides.items():
             if key not in specs:
-                raise _unknown(key, list(specs), "override ")
+                raise unknown(key, list(specs), "override ")
             i, spec = specs[key]
             th[i] = spec.check(key, value)
         return th
@@ -734,7 +289,7 @@ class Model:
         try:
             return self.parameter_names.index(name)
         except ValueError:
-            raise _unknown(name, self.parameter_names, "parameter ") from None
+            raise unknown(name, self.parameter_names, "parameter ") from None
 
     @property
     def identity(self) -> dict:
@@ -891,110 +446,6 @@ def _signature(fn: ca.Function) -> dict:
     }
 
 
-# --------------------------------------------------------------------------- loading
-def _resolve(name_or_path: str | Path):
-    """Return the model package module for a registered name or a directory path."""
-    p = Path(name_or_path)
-    if p.is_dir() or str(name_or_path).endswith(".py") or "/" in str(name_or_path):
-        init = p / "__init__.py" if p.is_dir() else p
-        if not init.is_file():
-            raise ModelError(received("model", str(name_or_path),
-                                      "a registered model name or a directory with __init__.py"))
-        import hashlib
-
-        mod_name = f"_workbench_model_{hashlib.sha1(str(init.resolve()).encode()).hexdigest()[:8]}"
-        spec = importlib.util.spec_from_file_location(
-            mod_name, init, submodule_search_locations=[str(init.parent)])
-        if spec is None or spec.loader is None:
-            raise ModelError(received("model", str(name_or_path),
-                                      "a model package directory or a .py file"))
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[mod_name] = module
-        # the package is the user's folder: importing it writes no __pycache__ into it
-        dont_write, sys.dont_write_bytecode = sys.dont_write_bytecode, True
-        try:
-            with model_code(str(name_or_path), "import", init.parent):
-                spec.loader.exec_module(module)
-        except ModelError:  # a broken user package: one line naming it, not our trace
-            sys.modules.pop(mod_name, None)
-            raise
-        finally:
-            sys.dont_write_bytecode = dont_write
-        return module
-    found = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
-    if str(name_or_path) not in found:
-        raise _unknown(str(name_or_path), list(found), "", "model name (or a model directory)",
-                       ModelError)
-    target = found[str(name_or_path)].value
-    package = None
-    try:
-        spec = importlib.util.find_spec(target)
-        if spec is not None and spec.origin:
-            package = Path(spec.origin).resolve().parent
-    except (ImportError, ValueError):
-        pass  # the import below reports it
-    with model_code(str(name_or_path), "import", package):
-        return importlib.import_module(target)
-
-
-def _check_signals(d: ModelDefinition, function: str, fn, signals, what: str,
-                   kind: type = Signal) -> None:
-    """Each of ``signals`` a ``kind`` with a non-empty name, no name twice."""
-    where = place(d.name, function, code_location(fn))
-    if isinstance(signals, str | bytes) or not isinstance(signals, Sequence):
-        raise ModelError(received(f"{where}: {what}s", signals,
-                                  f"a tuple of {kind.__name__}"))
-    names = []
-    for s in signals:
-        if not isinstance(s, kind):
-            raise ModelError(received(f"{where}: {what}s", s, f"a {kind.__name__} per {what}"))
-        if not isinstance(s.name, str) or not s.name.strip() or s.name != s.name.strip():
-            raise ModelError(received(f"{where}: {what} name", s.name,
-                                      "a non-empty name without surrounding spaces"))
-        names.append(s.name)
-    twice = sorted({n for n in names if names.count(n) > 1})
-    if twice:
-        raise ModelError(received(f"{where}: {what} names", names,
-                                  f"each name once ({', '.join(twice)} given twice)"))
-
-
-def check_definition(d: ModelDefinition, fn: Callable | None = None) -> None:
-    """Validate what a definition names, right after ``definition()``: a non-empty model
-    name, and states, inputs, parameters, structure, scenario and extras each with
-    non-empty, distinct names (``fn``, the package's ``definition``, is the place named).
-
-    Raises
-    ------
-    ModelError
-        ``model NAME: definition() at FILE:LINE: <key>: expected ...; instead received ...``
-    """
-    if not isinstance(d.name, str) or not d.name.strip():
-        raise ModelError(received(place(str(d.package or "?"), "definition()",
-                                        code_location(fn)) + ": name", d.name,
-                                  "a non-empty model name"))
-    fn = fn if fn is not None else d.equations
-    for what, signals, kind in (("state", d.states, Signal), ("input", d.inputs, Signal),
-                                ("parameter", d.parameters, ParameterSpec),
-                                ("structure entry", d.structure, StructureSpec),
-                                ("scenario coordinate", d.scenario, Signal),
-                                ("extra", d.extras, ExtraSpec)):
-        _check_signals(d, "definition()", fn, signals, what, kind)
-    if not d.states:
-        raise ModelError(received(place(d.name, "definition()", code_location(fn)) + ": states",
-                                  d.states, "at least one state"))
-    where = place(d.name, "definition()", code_location(fn))
-    for e in d.extras:
-        if e.name in ("xdot", "y", "sensor_positions") or e.name.startswith("_"):
-            raise ModelError(received(f"{where}: extra name", e.name,
-                                      "a name other than xdot, y, sensor_positions that does "
-                                      "not start with _"))
-    for key in ("equations", "outputs", "check", "check_inputs"):
-        if not callable(getattr(d, key)):
-            raise ModelError(received(f"{where}: {key}", getattr(d, key), "a function"))
-    if d.feedforward is not None and not callable(d.feedforward):
-        raise ModelError(received(f"{where}: feedforward", d.feedforward, "a function or None"))
-
-
 def _check_out(d: ModelDefinition, function: str, out, keys: Sequence[str]) -> None:
     """What ``equations`` returned is a dict with every key the definition promises."""
     where = place(d.name, function, code_location(d.equations))
@@ -1021,61 +472,6 @@ def _column(d: ModelDefinition, function: str, key: str, value, fn=None) -> ca.S
                                   else f"a {v.size1()}x{v.size2()} matrix",
                                   "a column (ops.vec(...) or ops.stack([...]))"))
     return v
-
-
-def entry_points(group: str):
-    """``importlib.metadata.entry_points``, imported on first use (import time)."""
-    from importlib.metadata import entry_points as eps
-
-    return eps(group=group)
-
-
-def available_models() -> list[str]:
-    """Names of the models registered under the ``workbench.models`` entry point."""
-    return sorted(ep.name for ep in entry_points(group=ENTRY_POINT_GROUP))
-
-
-def load_model(name_or_path: str | Path = "milliroller", *, params: str | Path | None = None,
-               overrides: Mapping[str, Any] | None = None) -> Model:
-    """Load, validate and build a model.
-
-    Parameters
-    ----------
-    name_or_path : str or Path
-        A registered model name (``"milliroller"``) or the directory of a model package.
-    params : path, optional
-        Parameter file (TOML) to use instead of the package's own.
-    overrides : mapping, optional
-        Parameter values (SI) replacing those of the file, validated like the file.
-
-    Raises
-    ------
-    ModelError, ParameterError
-    """
-    module = _resolve(name_or_path)
-    package = package_of(module)
-    definition = getattr(module, "definition", None)
-    if not callable(definition):
-        raise ModelError(received(f"model {name_or_path}",
-                                  getattr(module, "__file__", str(name_or_path)),
-                                  "a package defining definition()"))
-    with model_code(str(name_or_path), "definition()", package, definition):
-        d: ModelDefinition = definition()
-    if not isinstance(d, ModelDefinition):
-        raise ModelError(received(
-            place(str(name_or_path), "definition()", code_location(definition)),
-            type(d).__name__, "a ModelDefinition"))
-    d = replace(d, package=package)
-    check_definition(d, definition)
-    if overrides is not None and not isinstance(overrides, Mapping):
-        raise ParameterError(received("overrides", overrides,
-                                      "a mapping of parameter name to value, e.g. {'eta': 0.9}"))
-    path = Path(params) if params is not None else d.params_file
-    raw = read_toml(path, "params")
-    values, structure, workspace, noise, u_nominal = validate_config(d, raw, overrides)
-    model = build_model(d, values, structure, workspace, noise, u_nominal, str(path))
-    check_outputs(model)
-    return model
 
 
 #: How many workspace points :func:`check_outputs` probes (the centre first).
@@ -1238,3 +634,8 @@ def velocity_field(model: Model, r, n: int = 21, theta=None):
 
 def model_json(model: Model) -> str:
     return json.dumps(model.describe(), indent=2)
+
+__all__ = [
+    "Model", "CheckedFunction", "build_model", "check_outputs", "probe_points", "PROBE_POINTS",
+    "saturated", "saturation_counts", "velocity_field", "model_json",
+]
