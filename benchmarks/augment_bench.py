@@ -28,6 +28,7 @@ from dataclasses import replace
 import workbench as wb
 from workbench import augment as ag
 from workbench import gains as gn
+from workbench import metrics as mt
 from workbench import simulation as sm
 from workbench.gainlaws import STRUCTURES
 from workbench.sampling import refined_scenarios, scenario_grid
@@ -112,7 +113,7 @@ def designed(model, aug, args) -> None:
             for key, m in (("plain", model), ("augmented", aug)):
                 res = sm.run(m, designs[key].to_gain(), o)
                 row[key] = second_half_mae(res)
-                conv[key] = sm.aggregate(res.metrics["observer"])["convergence_s"]["mean"]
+                conv[key] = mt.aggregate(res.metrics["observer"])["convergence_s"]["mean"]
                 if key == "augmented":
                     rel = res.config["augmented"]["estimators"]["observer"]["relative_error"][0]
                     K = len(res.plant.t)

@@ -18,8 +18,9 @@ import numpy as np
 import workbench as wb
 from workbench import estimators as es
 from workbench import gainlaws as gl
+from workbench import metrics as mt
+from workbench import plant as pl
 from workbench import references as refs
-from workbench import simulation as sim
 
 
 def main() -> None:
@@ -33,7 +34,7 @@ def main() -> None:
         model, gain = gl.load_gain(model, args.gain)
     else:
         gain = gl.pinv_gain(model, 5.0)
-    sensors = sim.SensorModel(noise_std=10e-6, quantum=0.16e-6, saturation=5e-3,
+    sensors = pl.SensorModel(noise_std=10e-6, quantum=0.16e-6, saturation=5e-3,
                               earth_field=(0.0, 20e-6, -44e-6))
     ic = (-5e-3, 5e-3)
     t = {}
@@ -41,11 +42,11 @@ def main() -> None:
     ref = refs.make_reference(model, "circle", ic, duration=args.duration)
     t["reference (nominal model steered along the circle, 2 kHz)"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    plant = sim.simulate_plant(model, ref, ic, sensors=sensors)
+    plant = pl.simulate_plant(model, ref, ic, sensors=sensors)
     t["plant + sensors (2 kHz / 0.94 kHz)"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     est = es.build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1])
-    z = sim.measure(plant, sensors, seed=0)
+    z = pl.measure(plant, sensors, seed=0)
     t["build estimators + noise"] = time.perf_counter() - t0
     var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
     xh0 = np.zeros(model.n_x)
@@ -79,7 +80,7 @@ def main() -> None:
           f"(max |difference| {diff:.2e} m)")
     print(f"  observer alone {'meets' if obs < 2.0 else 'MISSES'} the 2 s target ({obs:.2f} s)")
     for name, X in res.items():
-        m = sim.error_metrics(plant.x, X, plant.sensing_rate)
+        m = mt.error_metrics(plant.x, X, plant.sensing_rate)
         print(f"  {name:8s} MAE {m.mae * 1e3:.3f} mm, SS-MAE {m.ss_mae * 1e3:.3f} mm, "
               f"converged in {m.convergence_s:.2f} s")
 

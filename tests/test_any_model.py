@@ -171,7 +171,7 @@ def test_a_stable_run_has_no_problems():
 
 
 def test_diverged_estimate_is_flagged():
-    from workbench.simulation import ESTIMATE_MARGIN, departure, error_metrics
+    from workbench.metrics import ESTIMATE_MARGIN, departure, error_metrics
     ws = np.array([[-0.015, 0.015], [-0.015, 0.015]])
     t = np.linspace(0, 1, 101)
     x = np.zeros((101, 2))

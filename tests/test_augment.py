@@ -20,6 +20,7 @@ from workbench import augment as ag
 from workbench import codegen as cg
 from workbench import gains as gn
 from workbench import observability as ob
+from workbench import plant as pl
 from workbench import simulation as sm
 from workbench.cli import main as cli_main
 from workbench.errors import ParameterError
@@ -195,7 +196,7 @@ def test_plant_is_the_true_model_and_the_parameter_error_is_reported(model, aug)
     np.testing.assert_allclose(res.plant.x[:, 2], true, rtol=1e-15)
     # the plant's motion is the base model's with the perturbed θ
     ref = sm.build_reference(aug, RUN.for_model(aug))
-    base = sm.simulate_plant(model, ref.__class__(ref.name, ref.t, ref.xbar[:, :2], ref.r),
+    base = pl.simulate_plant(model, ref.__class__(ref.name, ref.t, ref.xbar[:, :2], ref.r),
                              ref.xbar[0, :2], theta_plant=res.plant.theta_plant,
                              sensing_rate=res.plant.sensing_rate)
     np.testing.assert_allclose(res.plant.x[:, :2], base.x, rtol=0, atol=1e-15)
@@ -240,7 +241,7 @@ def test_codegen_on_the_augmented_model_compiles_and_matches(aug, designs, tmp_p
     ext = ca.external(fn.name(), str(lib))
     res = sm.run(sel, gain, RUN)
     p = res.plant
-    z = sm.measure(p, RUN.for_model(sel).sensors, RUN.seed0)
+    z = pl.measure(p, RUN.for_model(sel).sensors, RUN.seed0)
     th, dt, valid = sel.theta_nominal, p.Ts, np.ones(sel.n_y)
     x_c = x_p = np.array(res.config["xhat0_mm"]) * 1e-3   # the start the run used
     worst = 0.0

@@ -550,6 +550,7 @@ def test_rate_map_is_the_worst_local_rate_near_each_position(roller):
 
 def test_certificate_predicts_the_time_and_its_region_attracts(roller, tmp_path):
     from workbench import certificate as cf
+    from workbench import roa as ro
     from workbench import simulation as sim
     from workbench.report import simulation as rsim
 
@@ -595,7 +596,7 @@ def test_certificate_predicts_the_time_and_its_region_attracts(roller, tmp_path)
     # region of attraction, whose starts inside it all converge
     gain = replace(d, certificate=cert).to_gain()
     ref = sim.build_reference(m, sim.SimulationOptions(duration_s=2.0).for_model(m))
-    roa = sim.region_of_attraction(m, ref, gain, x0=ref.xbar[0], n=2,
+    roa = ro.region_of_attraction(m, ref, gain, x0=ref.xbar[0], n=2,
                                    extent=0.65 * reg.radius_min_m, estimators=("observer",))
     assert roa.fraction["observer"] == 1.0
     assert roa.config["gain"]["certified_region"]["level"] == pytest.approx(reg.level)

@@ -22,6 +22,7 @@ from workbench import codegen as cg
 from workbench import estimators as es
 from workbench import gainlaws
 from workbench import observability as ob
+from workbench import plant as pl
 from workbench import simulation as sim
 from workbench.model import saturated, saturation_counts
 from workbench.pipeline import StageResult
@@ -66,8 +67,8 @@ def test_simulation_masks_what_the_generated_preprocess_masks(model, run, tmp_pa
     require_tools("gcc")
     opts, res = run
     plant, sensors = res.plant, opts.sensors
-    raw = sim.readings(plant, sensors, opts.seed0)
-    z = sim.measure(plant, sensors, opts.seed0)
+    raw = pl.readings(plant, sensors, opts.seed0)
+    z = pl.measure(plant, sensors, opts.seed0)
     # the generated C: counts as the int16 sensor reports them, the Earth calibration and
     # the estimators' input, sample by sample through the compiled preprocess
     gain = gainlaws.pinv_gain(model, 5.0)
@@ -77,7 +78,7 @@ def test_simulation_masks_what_the_generated_preprocess_masks(model, run, tmp_pa
     pre = load_c_function(lib, code.prefix + "preprocess", fn, "double")
     lsb = code.manifest["options"]["sensors"]["lsb"]
     counts = np.clip(np.rint(raw / lsb), -32768, 32767)
-    cal = sim._output_layout(model, np.add(sensors.earth_field, sensors.earth_calibration_error))
+    cal = pl._output_layout(model, np.add(sensors.earth_field, sensors.earth_calibration_error))
     valid_c = np.empty(raw.shape, bool)
     y_c = np.empty(raw.shape)
     status = np.empty(len(raw), int)
@@ -105,8 +106,8 @@ def test_simulation_masks_what_the_generated_preprocess_masks(model, run, tmp_pa
 
 def test_saturation_off_masks_nothing(model, run):
     opts, res = run
-    off = sim.SensorModel(noise_std=opts.sensors.noise_std, quantum=opts.sensors.quantum)
-    assert np.isfinite(sim.measure(res.plant, off, opts.seed0)).all()
+    off = pl.SensorModel(noise_std=opts.sensors.noise_std, quantum=opts.sensors.quantum)
+    assert np.isfinite(pl.measure(res.plant, off, opts.seed0)).all()
     res_off = sim.run(model, None, sim.SimulationOptions(duration_s=2.0, seeds=1,
                                                          saturation_T=None))
     assert res_off.notes == [] and res_off.to_json()["saturation"][

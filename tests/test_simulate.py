@@ -17,7 +17,11 @@ import pytest
 import workbench as wb
 from workbench import estimators as es
 from workbench import gainlaws as gl
+from workbench import metrics as mt
+from workbench import plant as pl
 from workbench import references as refs
+from workbench import roa as ro
+from workbench import section3 as s3
 from workbench import simulation as sim
 from workbench.cli import build_parser, main
 from workbench.cli.simulate import _options
@@ -51,7 +55,7 @@ def _run(model, ref, gain, **kw):
 # --------------------------------------------------------------------------- observer
 def test_zero_noise_exact_model_error_below_1um(model, pinv, circle6):
     """No noise, no quantisation, exact parameters: |e| < 1 µm after convergence, for good."""
-    sensors = sim.SensorModel(noise_std=0.0, earth_field=EARTH)   # Earth exactly calibrated
+    sensors = pl.SensorModel(noise_std=0.0, earth_field=EARTH)   # Earth exactly calibrated
     r = _run(model, circle6, pinv, estimators=["observer"], sensors=sensors)
     e = np.linalg.norm(r.estimates["observer"][0] - r.plant.x, axis=1)
     t = r.plant.t
@@ -64,7 +68,7 @@ def test_zero_noise_exact_model_error_below_1um(model, pinv, circle6):
 
 def test_euler_discretisation_error_is_bounded_but_not_zero(model, pinv, circle6):
     """Forward Euler at 0.94 kHz leaves a µm-level floor (the reason zoh is the default)."""
-    sensors = sim.SensorModel(noise_std=0.0)
+    sensors = pl.SensorModel(noise_std=0.0)
     r = _run(model, circle6, pinv, estimators=["observer"], sensors=sensors,
              options=es.EstimatorOptions(integrator="euler"))
     e = np.linalg.norm(r.estimates["observer"][0] - r.plant.x, axis=1)
@@ -91,7 +95,7 @@ def test_certified_gain_decays_at_least_at_alpha(model, gain_dir):
     # long enough for the slow noise design of design.toml (certified ~0.14 1/s: about 1 1/s
     # simulated: 0.1 mm at 4.4 s, 0.1 um at 12.3 s from I.C.2)
     ref = refs.make_reference(sel, "circle", IC2, duration=20.0)
-    r = _run(sel, ref, gain, estimators=["observer"], sensors=sim.SensorModel(noise_std=0.0))
+    r = _run(sel, ref, gain, estimators=["observer"], sensors=pl.SensorModel(noise_std=0.0))
     e = np.linalg.norm(r.estimates["observer"][0] - r.plant.x, axis=1)
     t = r.plant.t
     # linear regime: from the first |e| < 0.1 mm until |e| first reaches 0.1 um (the
@@ -115,7 +119,7 @@ def test_certified_gain_decays_at_least_at_alpha(model, gain_dir):
 # --------------------------------------------------------------------------- baselines
 def test_ekf_and_observer_agree_on_an_easy_case(model, pinv, circle6):
     """Low noise, exact model, small initial error: both settle on the same estimate."""
-    sensors = sim.SensorModel(noise_std=1e-6)
+    sensors = pl.SensorModel(noise_std=1e-6)
     x0 = circle6.xbar[0]
     r = _run(model, circle6, pinv, estimators=["observer", "ekf"], sensors=sensors,
              xhat0=x0 + np.array([1e-3, -1e-3]))
@@ -138,7 +142,7 @@ def test_lm_recovers_static_roller_from_noiseless_data(model):
 
 
 def test_lm_tracks_in_the_simulation(model, pinv, circle6):
-    r = _run(model, circle6, pinv, estimators=["lm"], sensors=sim.SensorModel(noise_std=0.0))
+    r = _run(model, circle6, pinv, estimators=["lm"], sensors=pl.SensorModel(noise_std=0.0))
     e = np.linalg.norm(r.estimates["lm"][0] - r.plant.x, axis=1)
     assert e[r.plant.t >= 0.1].max() < 1e-6
 
@@ -147,7 +151,7 @@ def test_lm_tracks_in_the_simulation(model, pinv, circle6):
 def test_same_seed_same_numbers(model, pinv):
     ref = refs.make_reference(model, "square", (-9e-3, 9e-3), duration=2.0)
     kw = dict(estimators=["observer", "ekf", "lm"], seeds=[3],
-              sensors=sim.SensorModel(noise_std=20e-6, quantum=0.16e-6))
+              sensors=pl.SensorModel(noise_std=20e-6, quantum=0.16e-6))
     a, b = _run(model, ref, pinv, **kw), _run(model, ref, pinv, **kw)
     for n in kw["estimators"]:
         np.testing.assert_array_equal(a.estimates[n], b.estimates[n])
@@ -159,7 +163,7 @@ def test_same_seed_same_numbers(model, pinv):
 # --------------------------------------------------------------------------- plant and sensors
 def test_multirate_timing_and_zoh_segments(model):
     ref = refs.make_reference(model, "sine", (0.0, 0.0), duration=1.0, rate=2000.0)
-    p = sim.simulate_plant(model, ref, ref.xbar[0], sensing_rate=940.0)
+    p = pl.simulate_plant(model, ref, ref.xbar[0], sensing_rate=940.0)
     assert len(ref.t) == 2000 and len(p.t) == 940
     np.testing.assert_allclose(np.diff(p.t), 1 / 940, rtol=1e-12)
     np.testing.assert_allclose(p.seg_dt.sum(axis=1), 1 / 940, rtol=1e-12)
@@ -170,10 +174,10 @@ def test_multirate_timing_and_zoh_segments(model):
 def test_sensor_quantisation_saturation_and_subtraction(model):
     ref = refs.make_reference(model, "circle", IC2, duration=0.2)
     q, sat = 0.16e-6, 1e-3
-    sensors = sim.SensorModel(noise_std=5e-6, quantum=q, saturation=sat, earth_field=EARTH)
-    p = sim.simulate_plant(model, ref, IC2, sensors=sensors)
-    z = sim.measure(p, sensors, seed=0)
-    raw = sim.readings(p, sensors, seed=0)
+    sensors = pl.SensorModel(noise_std=5e-6, quantum=q, saturation=sat, earth_field=EARTH)
+    p = pl.simulate_plant(model, ref, IC2, sensors=sensors)
+    z = pl.measure(p, sensors, seed=0)
+    raw = pl.readings(p, sensors, seed=0)
     np.testing.assert_allclose(raw / q, np.round(raw / q), atol=1e-6)   # on the 0.16 uT grid
     # a reading at or beyond the 1 mT range (6250 counts) is masked (NaN), the rest is
     # the reading minus the subtracted map
@@ -182,9 +186,9 @@ def test_sensor_quantisation_saturation_and_subtraction(model):
     np.testing.assert_array_equal(np.isnan(z), over)
     np.testing.assert_allclose(z[~over], (raw - p.b_sub)[~over], rtol=0, atol=1e-15)
     # without noise, quantisation or saturation z is exactly the roller field h
-    clean = sim.SensorModel(noise_std=0.0, earth_field=EARTH)
-    p0 = sim.simulate_plant(model, ref, IC2, sensors=clean)
-    z0 = sim.measure(p0, clean, seed=0)
+    clean = pl.SensorModel(noise_std=0.0, earth_field=EARTH)
+    p0 = pl.simulate_plant(model, ref, IC2, sensors=clean)
+    z0 = pl.measure(p0, clean, seed=0)
     h = np.array(model.h.map(len(p0.t))(p0.x.T, np.array(model.U.map(len(p0.t))(
         p0.xbar.T, ref.r[np.floor(p0.t * 2000 + 1e-9).astype(int)].T, model.theta_nominal)),
         model.theta_nominal)).T
@@ -192,7 +196,7 @@ def test_sensor_quantisation_saturation_and_subtraction(model):
 
 
 def test_modelling_error_changes_only_the_named_parameters(model):
-    th = sim.perturbed_theta(model, 0.2, ["eta", "m_r"])
+    th = pl.perturbed_theta(model, 0.2, ["eta", "m_r"])
     ratio = th / model.theta_nominal
     for i, n in enumerate(model.parameter_names):
         assert ratio[i] == pytest.approx(1.2 if n in ("eta", "m_r") else 1.0)
@@ -206,7 +210,7 @@ def test_exact_model_plant_follows_straight_csv_reference(model, tmp_path):
     assert ref.duration == pytest.approx(4.0)
     # the heading steers toward the path: 1e-15 m of round-off in y is ~1e-12 rad
     np.testing.assert_allclose(ref.r[:, 0], 0.0, atol=1e-9)
-    p = sim.simulate_plant(model, ref, ref.xbar[0])
+    p = pl.simulate_plant(model, ref, ref.xbar[0])
     assert p.x[-1, 0] - p.x[0, 0] > 5e-3                 # moved along +x
     assert abs(p.x[-1, 1]) < 0.2 * (p.x[-1, 0] - p.x[0, 0])
 
@@ -216,7 +220,7 @@ def test_metrics_on_a_known_error():
     x = np.zeros((1000, 2))
     xh = np.zeros((1000, 2))
     xh[:300] = [3e-3, 4e-3]          # 5 mm for 3 s, then exact
-    m = sim.error_metrics(x, xh, rate=100.0, options=sim.MetricOptions(1.05e-3, 0.5))
+    m = mt.error_metrics(x, xh, rate=100.0, options=mt.MetricOptions(1.05e-3, 0.5))
     assert m.mae == pytest.approx(0.3 * 5e-3)
     assert m.mae_xy == pytest.approx((0.3 * 3e-3, 0.3 * 4e-3))
     assert m.max_error == pytest.approx(5e-3)
@@ -224,7 +228,7 @@ def test_metrics_on_a_known_error():
     # below 1.05 mm from k = 339 on
     assert m.convergence_s == pytest.approx(t[339])
     assert m.ss_mae == 0.0 and m.converged
-    never = sim.error_metrics(x, xh + 2e-3, rate=100.0)
+    never = mt.error_metrics(x, xh + 2e-3, rate=100.0)
     # the steady state is defined whether or not the error converged
     assert not never.converged and math.isnan(never.convergence_s)
     assert never.ss_mae == pytest.approx(math.hypot(2e-3, 2e-3))
@@ -242,7 +246,7 @@ def test_ss_mae_is_the_second_half_not_the_transient_tail():
     x = np.zeros((K, 2))
     en = 5e-3 * np.exp(-t / tau) + 1e-5
     xh = np.stack([en, np.zeros(K)], axis=1)
-    m = sim.error_metrics(x, xh, rate)
+    m = mt.error_metrics(x, xh, rate)
     k0 = K // 2                                   # round(0.5 K): the second half
     q = math.exp(-1 / (rate * tau))               # geometric sum of the sampled exponential
     tail = 5e-3 * math.exp(-t[k0] / tau) * (1 - q ** (K - k0)) / (1 - q) / (K - k0)
@@ -252,12 +256,12 @@ def test_ss_mae_is_the_second_half_not_the_transient_tail():
     assert en[kc:].mean() > 3 * m.ss_mae          # what counting from convergence gave
     # one function for one or many seeds; a later steady window when asked
     X = np.stack([xh, xh + [0.0, 3e-5]])
-    assert sim.steady_mae(x, X) == pytest.approx(np.mean(
-        [sim.error_metrics(x, xi, rate).ss_mae for xi in X]), rel=1e-12)
-    late = sim.error_metrics(x, xh, rate, sim.MetricOptions(steady_from=0.75))
+    assert mt.steady_mae(x, X) == pytest.approx(np.mean(
+        [mt.error_metrics(x, xi, rate).ss_mae for xi in X]), rel=1e-12)
+    late = mt.error_metrics(x, xh, rate, mt.MetricOptions(steady_from=0.75))
     assert late.ss_mae == pytest.approx(en[1500:].mean(), rel=1e-12)
     with pytest.raises(wb.ParameterError, match="steady_from"):
-        sim.MetricOptions(steady_from=1.0)
+        mt.MetricOptions(steady_from=1.0)
 
 
 def test_estimate_problems_name_divergence_far_and_unconverged():
@@ -271,21 +275,21 @@ def test_estimate_problems_name_divergence_far_and_unconverged():
         xh = np.zeros((K, 2))
         xh[:, 0] = level
         xh[:100, 0] = 7e-3                        # a transient, then the level
-        return sim.error_metrics(x, xh, rate)
+        return mt.error_metrics(x, xh, rate)
 
-    o = sim.MetricOptions()
-    assert sim.far_limit(1e-5, 1e-3) == pytest.approx(sim.FAR_FACTOR * 1e-3)
-    assert sim.far_limit(2e-3, 1e-3) == pytest.approx(sim.FAR_FACTOR * 2e-3)
-    assert sim.estimate_problem("observer", [0], [metrics(1e-5)], o, 1e-5) is None
-    far = sim.estimate_problem("observer", [0, 1], [metrics(1e-5), metrics(37e-3)], o, 1e-5)
+    o = mt.MetricOptions()
+    assert mt.far_limit(1e-5, 1e-3) == pytest.approx(mt.FAR_FACTOR * 1e-3)
+    assert mt.far_limit(2e-3, 1e-3) == pytest.approx(mt.FAR_FACTOR * 2e-3)
+    assert mt.estimate_problem("observer", [0], [metrics(1e-5)], o, 1e-5) is None
+    far = mt.estimate_problem("observer", [0, 1], [metrics(1e-5), metrics(37e-3)], o, 1e-5)
     assert far.startswith("the observer estimate ends far from the truth in 1 of 2 seeds")
     assert "37 mm" in far and "(seed 1)" in far
-    slow = sim.estimate_problem("lm", [0], [metrics(3e-3)], o, 0.2e-3)
+    slow = mt.estimate_problem("lm", [0], [metrics(3e-3)], o, 0.2e-3)
     assert slow.startswith("the lm estimate did not converge in 1 of 1 seeds")
     assert "does not allow the threshold" not in slow
     # above the threshold but within 5x of a floor that is itself above it: not far, not
     # converged, and the sentence says the threshold is the problem
-    noisy = sim.estimate_problem("lm", [0], [metrics(6e-3)], o, 2e-3)
+    noisy = mt.estimate_problem("lm", [0], [metrics(6e-3)], o, 2e-3)
     assert "did not converge" in noisy and "does not allow the threshold" in noisy
 
 
@@ -298,17 +302,17 @@ def test_noise_floor_is_a_lower_bound_of_the_simulated_steady_state(model, pinv)
     samples of a Rayleigh-like ‖e‖ (relative std 0.52): 5 % std of the mean, 15 % = 3σ."""
     ref = refs.make_reference(model, "circle", IC2, duration=3.0)
     r = _run(model, ref, pinv, xhat0=ref.xbar[0], estimators=["observer"],
-             seeds=range(8), sensors=sim.SensorModel(noise_std=10e-6, quantum=0.16e-6))
+             seeds=range(8), sensors=pl.SensorModel(noise_std=10e-6, quantum=0.16e-6))
     floor = r.noise_floor["observer"]
     ss = float(np.mean([m.ss_mae for m in r.metrics["observer"]]))
     assert floor <= 1.15 * ss and ss <= 1.15 * floor, (floor, ss)
     # linear in the noise std for a fixed gain, zero without noise
     est = es.build_estimators(model, pinv, r.plant.Ts, r.plant.seg_dt.shape[1])
-    f4 = sim.noise_floors(est, r.plant, (40e-6) ** 2, ["observer"])["observer"]
+    f4 = es.noise_floors(est, r.plant, (40e-6) ** 2, ["observer"])["observer"]
     assert f4 == pytest.approx(4 * floor, rel=1e-9)
-    assert sim.noise_floors(est, r.plant, 0.0, ["observer"]) == {"observer": 0.0}
+    assert es.noise_floors(est, r.plant, 0.0, ["observer"]) == {"observer": 0.0}
     # the covariance starts at zero (a known start) and is symmetric positive semidefinite
-    P = sim.observer_noise_covariance(est, r.plant, 1e-10)
+    P = es.observer_noise_covariance(est, r.plant, 1e-10)
     assert np.all(P[0] == 0) and np.allclose(P, P.transpose(0, 2, 1), rtol=0, atol=1e-30)
     assert np.linalg.eigvalsh(P[1:]).min() >= 0
 
@@ -361,9 +365,9 @@ def test_default_start_comes_from_the_workspace_and_the_certified_region(model, 
 
 def test_region_of_attraction_small_grid(model, pinv):
     ref = refs.make_reference(model, "circle", IC2, duration=3.0)
-    roa = sim.region_of_attraction(model, ref, pinv, x0=IC2, extent=4e-3, n=3,
+    roa = ro.region_of_attraction(model, ref, pinv, x0=IC2, extent=4e-3, n=3,
                                    estimators=["observer", "lm"],
-                                   sensors=sim.SensorModel(noise_std=0.0))
+                                   sensors=pl.SensorModel(noise_std=0.0))
     assert roa.offsets.shape == (3, 3, 2)
     assert roa.converged["observer"][1, 1] and roa.converged["lm"][1, 1]   # zero error
     assert 0 < roa.fraction["observer"] <= 1
@@ -448,8 +452,8 @@ def test_gain_directory_contract_errors(model, tmp_path):
 def test_schedule_at_estimate_equals_reference_when_they_coincide(model, pinv):
     """With x̂ = x̄ at every step the two schedules are the same observer."""
     ref = refs.make_reference(model, "circle", IC2, duration=0.5)
-    p = sim.simulate_plant(model, ref, IC2, sensors=sim.SensorModel(noise_std=0.0))
-    z = sim.measure(p, sim.SensorModel(noise_std=0.0), 0)
+    p = pl.simulate_plant(model, ref, IC2, sensors=pl.SensorModel(noise_std=0.0))
+    z = pl.measure(p, pl.SensorModel(noise_std=0.0), 0)
     out = []
     for sch in ("reference", "estimate"):
         est = es.build_estimators(model, pinv, p.Ts, p.seg_dt.shape[1],
@@ -471,7 +475,7 @@ def test_cli_roa_small(tmp_path):
 
 
 def test_section3_cases_carry_the_papers_numbers(model):
-    cases = sim.section3_cases(model)
+    cases = s3.section3_cases(model)
     ids = {c["id"]: c for c in cases}
     assert ids["fig3a"]["paper"]["mae_xy_mm"] == [2.03, 0.66]
     assert ids["fig4h"]["paper"] == {"mae_xy_mm": [0.97, 0.62], "std_xy_mm": [1.4, 2.57]}
@@ -490,8 +494,8 @@ def test_section3_cases_carry_the_papers_numbers(model):
 # --------------------------------------------------------------------------- options, roles, output
 def test_cli_defaults_are_the_options_defaults(tmp_path):
     """argparse takes its defaults from the dataclasses (mm/uT flags converted at the edge)."""
-    for mode, cls in (("run", sim.SimulationOptions), ("roa", sim.RoaOptions),
-                      ("section3", sim.Section3Options)):
+    for mode, cls in (("run", sim.SimulationOptions), ("roa", ro.RoaOptions),
+                      ("section3", s3.Section3Options)):
         args = build_parser().parse_args(["simulate", mode, "--out", str(tmp_path / "o")])
         assert _options(args, cls) == cls()
     args = build_parser().parse_args(["simulate", "--ic", "-9,9", "--earth", "0,20,-44",
@@ -534,7 +538,7 @@ def test_references_fill_scenario_coordinates_by_role(model, pinv):
     rf = refs.make_reference(flat, "circle", IC2, duration=2.0)
     assert rf.r.shape == (len(rf.t), 1)
     r = _run(flat, rf, gl.pinv_gain(flat, 5.0), estimators=["observer"],
-             sensors=sim.SensorModel(noise_std=0.0))
+             sensors=pl.SensorModel(noise_std=0.0))
     assert np.linalg.norm(r.estimates["observer"][0][-1] - r.plant.x[-1]) < 1e-5
     linear = load_model(Path(__file__).parent / "gains_linear")    # a coordinate with no role
     with pytest.raises(wb.ModelError, match="role"):
@@ -574,7 +578,7 @@ def test_nominal_plant_follows_its_reference_and_the_reference_its_shape(model, 
     plant is on it (only the sensing instant between two ticks separates them, µm), and
     the reference stays within a stated distance of the named shape."""
     ref = refs.make_reference(model, kind, start, duration=20.0)
-    p = sim.simulate_plant(model, ref, ref.xbar[0])
+    p = pl.simulate_plant(model, ref, ref.xbar[0])
     d_tick = np.linalg.norm(p.x_act - ref.xbar, axis=1)
     assert d_tick.max() < 1e-12                        # same f, same integrator, same U
     assert np.linalg.norm(p.x - p.xbar, axis=1).mean() < 0.1e-3
@@ -588,8 +592,8 @@ def test_modelling_error_alone_moves_the_plant_off_the_reference(model):
     ref = refs.make_reference(model, "circle", IC2, duration=20.0)
     off = []
     for d in (0.1, 0.2):
-        p = sim.simulate_plant(model, ref, ref.xbar[0],
-                               theta_plant=sim.perturbed_theta(model, d, ["eta"]))
+        p = pl.simulate_plant(model, ref, ref.xbar[0],
+                               theta_plant=pl.perturbed_theta(model, d, ["eta"]))
         off.append(np.linalg.norm(p.x - p.xbar, axis=1).mean())
     assert 0.1e-3 < off[0] < off[1]
 
@@ -608,12 +612,12 @@ def test_reference_scheduled_observer_holds_under_modelling_error(model, ic, del
 def test_delta_sides_come_from_what_h_depends_on(model):
     """The split is derived from the symbolic h (not from names): the milli-roller's h
     depends on m_r only; a model whose h depends on nothing uncertain has an empty h side."""
-    assert sim.parameter_sides(model, model.definition.uncertain) == {
+    assert pl.parameter_sides(model, model.definition.uncertain) == {
         "h": ["m_r"], "f": ["eta", "R", "m_a"]}
     o = sim.SimulationOptions(delta_on="f")
     assert o.delta_params_for(model) == ["eta", "R", "m_a"]
     helical = wb.load_model("helical")
-    sides = sim.parameter_sides(helical, helical.definition.uncertain)
+    sides = pl.parameter_sides(helical, helical.definition.uncertain)
     assert sorted(sides["h"] + sides["f"]) == sorted(helical.definition.uncertain)
     with pytest.raises(wb.ParameterError, match="delta_on"):
         sim.SimulationOptions(delta_on="g")
@@ -623,7 +627,7 @@ def test_noise_bound_predicts_the_lm_and_the_averaging_count(model, pinv):
     """LM: the per-sample bound (HᵀH/r)⁻¹ is its error (within 10 %); the pinv observer at
     5 1/s averages (2 − λT_s)/(λT_s) = 375 samples at 0.94 kHz."""
     ref = refs.make_reference(model, "circle", IC2, duration=6.0)
-    sensors = sim.SensorModel(noise_std=10e-6, earth_field=EARTH)
+    sensors = pl.SensorModel(noise_std=10e-6, earth_field=EARTH)
     r = _run(model, ref, pinv, estimators=["lm"], sensors=sensors, seeds=(0,))
     est = es.build_estimators(model, pinv, r.plant.Ts, r.plant.seg_dt.shape[1])
     b = es.noise_bound(est, r.plant, sensors.noise_std ** 2 + sensors.quantum ** 2 / 12)
@@ -655,4 +659,4 @@ def test_cli_reports_both_distances_and_the_delta_side(tmp_path, capsys):
                    'scenario = "circle"\nic = "A"\nnoise_T = 1e-5\ndelta = 0.1\n'
                    'delta_on = "both"\n')
     with pytest.raises(wb.ParameterError, match="delta_on"):
-        sim.load_section3_cases(bad)
+        s3.load_section3_cases(bad)

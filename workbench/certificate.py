@@ -586,6 +586,9 @@ def certify(model, design: GainDesign, options: CertificateOptions | None = None
     x̂(0) = x(0) + e_j on the same plant and noise for ``options.boundary_points`` errors
     e_j on V(e) = c (the observer's error, not only the start, must then converge).
     """
+    from . import metrics as mt
+    from . import plant as pl
+    from . import references as refs
     from . import simulation as sim
     from .estimators import build_estimators, run_estimator
 
@@ -601,7 +604,7 @@ def certify(model, design: GainDesign, options: CertificateOptions | None = None
         x0 = sim.build_reference(model, so).xbar[0]
         simulate = o.simulate
     except ModelError as exc:  # no planar reference for this model: predict, do not simulate
-        x0 = sim.planar_state(model, so.ic_m or sim.DEFAULT_IC_M)[0]
+        x0 = refs.planar_state(model, so.ic_m or sim.DEFAULT_IC_M)[0]
         simulate, note = False, f"not simulated: {exc}"
     xh0 = model.workspace.mean(axis=1).copy()
     xh0[:2] = so.xhat0_m
@@ -634,14 +637,14 @@ def certify(model, design: GainDesign, options: CertificateOptions | None = None
             plant = res.plant
             est = build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1],
                                    so.estimator_options)
-            z = sim.measure(plant, so.sensors, so.seed0)
+            z = pl.measure(plant, so.sensors, so.seed0)
             var = so.sensors.noise_std ** 2 + so.sensors.quantum ** 2 / 12
             starts = plant.x[0][:, None] + errs.T
             X = run_estimator(est, "observer", plant, z, starts, var)    # (B, K, n_x)
             E = X - plant.x[None]
             en = np.linalg.norm(E, axis=2)
             last = max(1, en.shape[1] // 10)
-            k = sim.convergence_index(en, plant.sensing_rate, so.metric_options)
+            k = mt.convergence_index(en, plant.sensing_rate, so.metric_options)
             fin = en[:, -last:].mean(axis=1)
             lev = np.einsum("bki,ij,bkj->bk", E, region.P, E).max(axis=1) / region.level
             extra = {"boundary_errors_m": errs, "boundary_converged":

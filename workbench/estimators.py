@@ -16,21 +16,19 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import casadi as ca
 import numpy as np
 
-from .compiled import compiled
 from .errors import ParameterError, received
 from .gainlaws import Gain, check_gain
+from .horizons import horizons
+from .metrics import STEADY_FROM, steady_start
 from .model import Model
-
-if TYPE_CHECKING:  # the plant run is built by workbench.simulation, which imports this module
-    from .simulation import PlantRun
+from .plant import PlantRun
 
 ESTIMATORS: tuple[str, ...] = ("observer", "ekf", "lm")
-CHUNK = 1024  # samples per map/mapaccum call: building one for a whole horizon costs more
 
 
 @dataclass(frozen=True)
@@ -256,40 +254,6 @@ def build_estimators(model: Model, gain: Gain, Ts: float, n_seg: int,
                         lm_step(model, options.lm_iterations), ekf)
 
 
-def horizons(cache: dict, key: str, step: ca.Function, n_accum: int, K: int, G: int,
-             s0: np.ndarray, seq: Sequence[np.ndarray], const: Sequence[np.ndarray]) -> list:
-    """Evaluate ``step`` over K samples with ``mapaccum`` in chunks of :data:`CHUNK`.
-
-    ``cache`` keeps the compiled chunk functions under ``key`` (one per chunk length and
-    G). ``seq`` hold one column per sample (``seq[i]`` shape (rows, K·w_i) with w_i columns
-    per sample), ``const`` are the same at every sample. G > 1 maps the horizon over
-    G initial states ``s0`` (columns). Returns every output, shape (rows, G·K) ordered
-    [g0 samples..., g1 samples...].
-    """
-    widths = [a.shape[1] // K for a in seq]
-    outs: list[list[np.ndarray]] = []
-    state = s0
-    k = 0
-    while k < K:
-        M = min(CHUNK, K - k)
-        fkey = (key, M, G)
-        if fkey not in cache:
-            body = compiled(step).mapaccum(f"{step.name()}_h{M}", M, n_accum)
-            cache[fkey] = body.map(G, "serial") if G > 1 else body
-        fn = cache[fkey]
-        args = [a[:, k * w:(k + M) * w] for a, w in zip(seq, widths, strict=True)]
-        # (with G > 1 the per-sample data of one instance is broadcast to all of them)
-        res = fn(state, *args, *const)
-        res = [np.array(r) for r in (res if isinstance(res, list | tuple) else [res])]
-        # the last accumulated column of each instance is the next chunk's state
-        last = np.arange(1, G + 1) * M - 1
-        state = res[0][:, last]
-        outs.append([r.reshape(r.shape[0], G, M) for r in res])
-        k += M
-    return [np.concatenate([o[i] for o in outs], axis=2).reshape(outs[0][i].shape[0], -1)
-            for i in range(len(outs[0]))]
-
-
 def run_estimator(est: EstimatorSet, name: str, plant: PlantRun, z: np.ndarray,
                   xhat0: np.ndarray, noise_var: float) -> np.ndarray:
     """Run one estimator over the horizon (CasADi ``mapaccum``, no Python loop per sample).
@@ -443,3 +407,109 @@ def noise_bound(est: EstimatorSet, plant: PlantRun, noise_var: float,
                   "mae_m": float(mean_norm(S[None])[0]),
                   "n_eff": float(np.trace(np.linalg.inv(Jm)) / np.trace(S))}
     return {k: {**v, "mae_xy_m": [float(a) for a in v["mae_xy_m"]]} for k, v in out.items()}
+
+
+# =========================================================================== noise floors
+def _noise_covariance_step(est: EstimatorSet) -> ca.Function:
+    """``(vec P_k, x_k, ū_k, x̄_k, ū segments, dt segments, θ, r) -> vec P_{k+1}``:
+    P⁺ = M P Mᵀ + r G Gᵀ with M = ∂x̂⁺/∂x̂ and G = ∂x̂⁺/∂z of the observer's own step
+    (:func:`~workbench.estimators.observer_step`) at x̂ = x_k, z = h(x_k, ū_k, θ)."""
+    model = est.model
+    n, ny = model.n_x, model.n_y
+    xh, z, x = ca.SX.sym("xhat", n), ca.SX.sym("z", ny), ca.SX.sym("x", n)
+    u, xbar = ca.SX.sym("u", model.n_u), ca.SX.sym("xbar", n)
+    useg, dtseg = ca.SX.sym("useg", model.n_u, est.n_seg), ca.SX.sym("dtseg", est.n_seg)
+    th, r, P = ca.SX.sym("theta", model.n_theta), ca.SX.sym("r"), ca.SX.sym("P", n * n)
+    xn = est.observer(xh, z, u, xbar, useg, dtseg, th)
+    M, G = ca.substitute([ca.jacobian(xn, xh), ca.jacobian(xn, z)], [xh, z],
+                         [x, model.h(x, u, th)])
+    Pm = ca.reshape(P, n, n)
+    Pn = M @ Pm @ M.T + r * (G @ G.T)
+    return ca.Function("noise_cov_step", [P, x, u, xbar, useg, dtseg, th, r],
+                       [ca.vec((Pn + Pn.T) / 2)])
+
+
+def observer_noise_covariance(est: EstimatorSet, plant: PlantRun, noise_var: float
+                              ) -> np.ndarray:
+    """Covariance of the observer's error from the sensor noise alone, at every sample.
+
+    The observer's step linearised at the true state, e_{k+1} = M_k e_k + G_k n_k with
+    M_k = ∂x̂⁺/∂x̂ and G_k = ∂x̂⁺/∂z (= T_s L_k) of the step that runs, n_k white with
+    variance ``noise_var`` per output, gives P_{k+1} = M_k P_k M_kᵀ + r G_k G_kᵀ from a
+    known start, P_0 = 0: exact for the linearised sampled error, along this run
+    (no frozen or averaged rate). One CasADi ``mapaccum`` over the run (no Python loop).
+
+    Parameters
+    ----------
+    est : EstimatorSet
+    plant : PlantRun
+    noise_var : float
+        Variance of the white noise on every output, T².
+
+    Returns
+    -------
+    ndarray, shape (K, n_x, n_x)
+        P_k of the estimate at t_k (before z_k is used), state units².
+    """
+    K, n = len(plant.t), est.model.n_x
+    key = "noise_cov"
+    if key not in est.cache:
+        est.cache[key] = _noise_covariance_step(est)
+    useg = np.ascontiguousarray(
+        plant.seg_u.transpose(2, 1, 0).reshape(est.model.n_u, -1, order="F"))
+    out = horizons(est.cache, key, est.cache[key], 1, K, 1, np.zeros((n * n, 1)),
+                   [plant.x.T, plant.u_obs.T, plant.xbar.T, useg, plant.seg_dt.T],
+                   [plant.theta_obs, float(noise_var)])[0]
+    P = out.T.reshape(K, n, n).transpose(0, 2, 1)   # column-major vec -> (K, n, n)
+    return np.concatenate([np.zeros((1, n, n)), P[:-1]], axis=0)
+
+
+def mean_error_norm(cov: np.ndarray, max_points: int = 2000) -> float:
+    """Mean over samples of E‖e_k‖, e_k ~ N(0, cov_k), cov (K, n, n); exact per sample for
+    n ≤ 2 (:func:`~workbench.estimators.mean_norm`), on ≤ ``max_points`` evenly spaced
+    samples for n > 2 (its Monte Carlo form is memory-bound)."""
+    cov = np.asarray(cov, float)
+    if cov.shape[1] > 2 and len(cov) > max_points:
+        cov = cov[np.unique(np.linspace(0, len(cov) - 1, max_points).astype(int))]
+    return float(np.mean(np.concatenate([mean_norm(c) for c in
+                                         np.array_split(cov, max(1, len(cov) // 200))])))
+
+
+def noise_floors(est: EstimatorSet, plant: PlantRun, noise_var: float,
+                 names: Sequence[str], fraction: float = STEADY_FROM,
+                 n_states: int | None = None) -> dict[str, float]:
+    """The noise floor of each estimator: E‖e‖ the sensor noise alone leaves it, m.
+
+    * observer: the mean over the steady-state window (from ``fraction`` of the run,
+      the samples ``ss_mae`` averages) of E‖e_k‖ under the exact linearised covariance
+      of :func:`observer_noise_covariance`. With e = b + n, b the deterministic part
+      (transient, modelling error) and n the symmetric noise part, ‖b + n‖ + ‖b − n‖ ≥
+      2‖n‖ gives E‖e‖ ≥ E‖n‖: a lower bound of the expected ``ss_mae`` of that gain on
+      that run, to first order in the error: valid while the sampled error map contracts
+      along the run (what a sampled-time certificate guarantees). Where the one-step map
+      expands, the linear covariance grows where the nonlinear error saturates, and the
+      floor can exceed the simulation (the coils' 159 1/s gain at 200 Hz: 1.0 mm against
+      a simulated 0.34 mm, issue #23 item 1). The quantisation, white only where the noise
+      dithers it, is left out.
+    * ekf, lm: :func:`~workbench.estimators.noise_bound` (the EKF's steady Riccati error
+      at the run's mean information; the LM's per-sample Cramér–Rao covariance), means
+      over the run: estimates, not bounds.
+
+    ``n_states``: the error is taken over the first n states (the true model's, for
+    parameters as states); default all.
+    """
+    names = check_estimators(names)
+    out: dict[str, float] = {}
+    if noise_var <= 0:
+        return {n: 0.0 for n in names}
+    m = est.model.n_x if n_states is None else n_states
+    if "observer" in names:
+        P = observer_noise_covariance(est, plant, noise_var)
+        k0 = steady_start(len(P), fraction)
+        out["observer"] = mean_error_norm(P[k0:, :m, :m])
+    rest = [n for n in names if n != "observer"]
+    if rest:
+        nb = noise_bound(est, plant, noise_var)
+        out.update({n: float(nb[n]["mae_m"]) for n in rest})
+    return out
+

@@ -26,7 +26,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import ModelError, ParameterError, received
-from .estimators import horizons
+from .horizons import horizons
 from .model import Model
 
 #: Default actuator rotation frequency |Ω|/2π of the references and simulations, Hz: the

@@ -41,6 +41,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import gains as gn
+from . import model as mdl
+from . import plant as pl
+from . import references as refs
 from . import simulation as sm
 from .errors import ParameterError, received
 from .estimators import build_estimators, noise_bound
@@ -106,9 +109,9 @@ class TradeoffOptions:
             "sigmas_T", self.sigmas_T, "a non-empty list of noise stds > 0 in T"))
         sc = self.scenarios
         if isinstance(sc, str) or not isinstance(sc, Sequence) or not sc \
-                or any(s not in sm.SCENARIOS for s in sc):
+                or any(s not in refs.SCENARIOS for s in sc):
             raise ParameterError(received("scenarios", sc, "built-in references, one of "
-                                          + ", ".join(sm.SCENARIOS)))
+                                          + ", ".join(refs.SCENARIOS)))
         object.__setattr__(self, "scenarios", tuple(sc))
         d = self.duration_s
         if isinstance(d, bool) or not isinstance(d, int | float) or not (math.isfinite(d)
@@ -122,7 +125,7 @@ class TradeoffOptions:
         # per trade-off point: one noise design per sensor noise, and its simulations
         designs = (len(self.alphas_per_s) + len(self.velocity_stds_m_s)) * len(self.sigmas_T)
         work = designs * DESIGN_S + simulation_work_s(
-            self.duration_s, sm.SensorFacts.actuation_rate_hz, self.seeds,
+            self.duration_s, mdl.SensorFacts.actuation_rate_hz, self.seeds,
             designs * len(self.scenarios))
         check_work("alphas_per_s", f"{len(self.alphas_per_s)} rates", work,
                    f"{designs} designs and {designs * len(self.scenarios)} simulations of "
@@ -290,7 +293,7 @@ def _runs(model, gain, sigma, to, base, plants, reference, bar, label) -> dict:
                                  delta=0.0).for_model(sel)
         ref = sm.build_reference(sel, so)
         if sc not in plants:  # the plant run does not depend on gain or noise
-            plants[sc] = sm.simulate_plant(sel, ref, ref.xbar[0], sensors=so.sensors,
+            plants[sc] = pl.simulate_plant(sel, ref, ref.xbar[0], sensors=so.sensors,
                                            sensing_rate=so.sensing_rate_hz)
         plant = plants[sc]
         if est is None:
@@ -298,7 +301,7 @@ def _runs(model, gain, sigma, to, base, plants, reference, bar, label) -> dict:
                                    so.estimator_options)
         need_ekf = sc not in reference
         xhat0 = sm.workspace_centre(sel) if so.xhat0_m is None else \
-            sm.planar_state(sel, so.xhat0_m)[0]
+            refs.planar_state(sel, so.xhat0_m)[0]
         res = sm.simulate(
             sel, ref, gain, x0=ref.xbar[0], xhat0=xhat0,
             estimators=("observer", "ekf") if need_ekf else ("observer",),

@@ -28,6 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from .. import io
+from .. import metrics as mt
+from .. import plant as pl
+from .. import references as refs
+from .. import roa as ro
+from .. import section3 as s3
 from .. import simulation as sim
 from ..errors import ParameterError, check_cost, received
 from ..gainlaws import diagonal_gain, load_gain
@@ -42,8 +47,8 @@ from .common import (
 
 MODES = ("run", "section3", "roa")
 D = sim.SimulationOptions()
-R = sim.RoaOptions()
-S3 = sim.Section3Options()
+R = ro.RoaOptions()
+S3 = s3.Section3Options()
 
 
 # --------------------------------------------------------------------------- parsing helpers
@@ -95,23 +100,23 @@ def _options(args, cls):
     if args.seeds is not None:
         kw["seeds"] = args.seeds
     # a flag of another mode is never silently ignored
-    own = {sim.RoaOptions: ("roa_extent", "roa_grid", "roa_duration"),
-           sim.Section3Options: ("quick",)}
-    defaults = {"roa_extent": None, "roa_grid": sim.RoaOptions.grid,
-                "roa_duration": sim.RoaOptions.duration_s, "quick": False}
+    own = {ro.RoaOptions: ("roa_extent", "roa_grid", "roa_duration"),
+           s3.Section3Options: ("quick",)}
+    defaults = {"roa_extent": None, "roa_grid": ro.RoaOptions.grid,
+                "roa_duration": ro.RoaOptions.duration_s, "quick": False}
     for mode_cls, flags in own.items():
         for flag in flags:
             if cls is not mode_cls and getattr(args, flag) != defaults[flag]:
-                mode = "roa" if mode_cls is sim.RoaOptions else "section3"
+                mode = "roa" if mode_cls is ro.RoaOptions else "section3"
                 raise ParameterError(received(
                     "--" + flag.replace("_", "-"), getattr(args, flag),
                     f"to be given only with 'workbench simulate {mode}'"))
-    if cls is sim.RoaOptions:
+    if cls is ro.RoaOptions:
         kw["duration_s"] = args.roa_duration
         kw["grid"] = args.roa_grid
         if args.roa_extent is not None:
             kw["extent_m"] = args.roa_extent * 1e-3
-    elif cls is sim.Section3Options:
+    elif cls is s3.Section3Options:
         kw["quick"] = args.quick
     return cls(**kw)
 
@@ -126,7 +131,7 @@ MAX_CSV_ROWS = 10_000
 def _check_csv_rows(scenario: str) -> None:
     """Refuse a scenario CSV of more than :data:`MAX_CSV_ROWS` rows before reading it."""
     path = Path(scenario)
-    if scenario in sim.SCENARIOS or not path.is_file():
+    if scenario in refs.SCENARIOS or not path.is_file():
         return
     with path.open("rb") as fh:
         rows = sum(chunk.count(b"\n") for chunk in iter(lambda: fh.read(1 << 20), b""))
@@ -159,8 +164,8 @@ def _gain(args, model):
 
 # --------------------------------------------------------------------------- commands
 def cmd(args) -> int:
-    cls = {"run": sim.SimulationOptions, "section3": sim.Section3Options,
-           "roa": sim.RoaOptions}[args.mode]
+    cls = {"run": sim.SimulationOptions, "section3": s3.Section3Options,
+           "roa": ro.RoaOptions}[args.mode]
     options = _options(args, cls)
     _check_csv_rows(options.scenario)
     out = io.OutputDir(args.out, "simulate")    # refuses a bad --out before the run
@@ -170,9 +175,9 @@ def cmd(args) -> int:
     if args.mode == "run":
         result = sim.run(model, gain, options, progress=not args.quiet)
     elif args.mode == "roa":
-        result = sim.run_roa(model, gain, options, progress=not args.quiet)
+        result = ro.run(model, gain, options, progress=not args.quiet)
     else:
-        result = sim.run_section3(model, gain, sim.section3_cases(model), options,
+        result = s3.run(model, gain, s3.section3_cases(model), options,
                                   progress=not args.quiet)
     with out as tmp:
         report.save(result, tmp, figures=not args.no_plots, fmt=args.figures)
@@ -194,12 +199,12 @@ def cmd(args) -> int:
 def _summary(result) -> None:
     if isinstance(result, sim.SimulationResult):
         for n, ms in result.metrics.items():
-            a = sim.aggregate(ms)
+            a = mt.aggregate(ms)
             print(f"{n:8s} MAE {a['mae_mm']['mean']:.3f} +- {a['mae_mm']['std']:.3f} mm, "
                   f"per axis {np.round(a['mae_xy_mm']['mean'], 3).tolist()} mm, "
                   f"converged {a['converged_fraction'] * 100:.0f} % of {len(result.seeds)} "
                   "seeds")
-    elif isinstance(result, sim.RegionOfAttraction):
+    elif isinstance(result, ro.RegionOfAttraction):
         print("converged fraction: " + ", ".join(f"{k} {v * 100:.0f} %"
                                                  for k, v in result.fraction.items()))
     else:
@@ -255,7 +260,7 @@ def add_command(sub) -> None:
     g.add_argument("--delta-params", default=None, metavar="NAME,...",
                    help="parameters carrying the modelling error (default: the model's "
                         "uncertain parameters, `workbench model show`)")
-    g.add_argument("--delta-on", choices=sim.DELTA_SIDES, default=D.delta_on,
+    g.add_argument("--delta-on", choices=pl.DELTA_SIDES, default=D.delta_on,
                    help="which of those carry it: all, only those the measurement h depends "
                         "on (h; milli-roller: m_r) or only the others (f) (default %(default)s)")
     g.add_argument("--seeds", type=int, default=None, help=f"Monte Carlo seeds (default: "

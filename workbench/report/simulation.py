@@ -18,7 +18,9 @@ import matplotlib
 import numpy as np
 
 from ..io import write_atomic, write_json
-from ..simulation import RegionOfAttraction, Section3Result, SimulationResult
+from ..roa import RegionOfAttraction
+from ..section3 import Section3Result
+from ..simulation import SimulationResult
 from . import style
 from .certificate import draw_region_json
 
