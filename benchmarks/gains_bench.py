@@ -78,7 +78,7 @@ def objectives(model, min_alpha: float) -> None:
 
 
 def tradeoff(sigmas, alphas, velocity_stds, figure: str | None) -> None:
-    """:func:`workbench.tradeoff.sweep` on the default design sets: one noise design per A
+    """:func:`workbench.tradeoff.run` on the default design sets: one noise design per A
     and σ (made for that σ, design.toml's structure and σ_v), each simulated on the circle
     and the square from I.C.2 (30 s, 2 seeds, observer + EKF) at each σ; the chosen design
     is the milli-roller's design.toml one. One JSON line per design and σ, the figure
@@ -93,7 +93,7 @@ def tradeoff(sigmas, alphas, velocity_stds, figure: str | None) -> None:
     m = wb.load_model("milliroller")
     cfg = pipeline.load_config(None, m)
     chosen = g.run(m, cfg.gains)
-    t = td.sweep(m, cfg.gains, td.TradeoffOptions(alphas_per_s=tuple(alphas),
+    t = td.run(m, cfg.gains, td.TradeoffOptions(alphas_per_s=tuple(alphas),
                                                   velocity_stds_m_s=tuple(velocity_stds),
                                                   sigmas_T=tuple(sigmas)),
                  chosen=chosen, simulation=cfg.simulation, progress=True)

@@ -34,8 +34,8 @@ def main() -> None:
         model, gain = gl.load_gain(model, args.gain)
     else:
         gain = gl.pinv_gain(model, 5.0)
-    sensors = pl.SensorModel(noise_std=10e-6, quantum=0.16e-6, saturation=5e-3,
-                              earth_field=(0.0, 20e-6, -44e-6))
+    sensors = pl.SensorModel(noise_std_T=10e-6, quantum_T=0.16e-6, saturation_T=5e-3,
+                              earth_field_T=(0.0, 20e-6, -44e-6))
     ic = (-5e-3, 5e-3)
     t = {}
     t0 = time.perf_counter()
@@ -48,7 +48,7 @@ def main() -> None:
     est = es.build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1])
     z = pl.measure(plant, sensors, seed=0)
     t["build estimators + noise"] = time.perf_counter() - t0
-    var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
+    var = sensors.noise_std_T ** 2 + sensors.quantum_T ** 2 / 12
     xh0 = np.zeros(model.n_x)
     res = {}
     for name in ("observer", "ekf", "lm"):

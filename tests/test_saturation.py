@@ -46,9 +46,10 @@ def run(model):
 
 
 def test_threshold_is_the_count_rule():
-    # 5 mT at 0.16 uT is exactly 31 250 counts (the committed build's threshold)
-    assert saturation_counts(5e-3, 0.16e-6) == 31250
-    q = 0.16e-6
+    # 5 mT at 0.16 uT (the milli-roller's MLX90393) is exactly 31 250 counts (the committed
+    # build's threshold)
+    q = wb.load_model("milliroller").sensor.quantum_T
+    assert saturation_counts(5e-3, q) == 31250
     r = np.array([31249, 31250, -31250, -31249, 40000]) * q
     assert saturated(r, 5e-3, q).tolist() == [False, True, True, False, True]
     assert saturated(np.array([4.99e-3, 5e-3, -5.1e-3]), 5e-3).tolist() == [False, True, True]
@@ -78,7 +79,8 @@ def test_simulation_masks_what_the_generated_preprocess_masks(model, run, tmp_pa
     pre = load_c_function(lib, code.prefix + "preprocess", fn, "double")
     lsb = code.manifest["options"]["sensors"]["lsb"]
     counts = np.clip(np.rint(raw / lsb), -32768, 32767)
-    cal = pl._output_layout(model, np.add(sensors.earth_field, sensors.earth_calibration_error))
+    cal = pl.output_layout(model, np.add(sensors.earth_field_T,
+                                         sensors.earth_calibration_error_T))
     valid_c = np.empty(raw.shape, bool)
     y_c = np.empty(raw.shape)
     status = np.empty(len(raw), int)
@@ -106,7 +108,7 @@ def test_simulation_masks_what_the_generated_preprocess_masks(model, run, tmp_pa
 
 def test_saturation_off_masks_nothing(model, run):
     opts, res = run
-    off = pl.SensorModel(noise_std=opts.sensors.noise_std, quantum=opts.sensors.quantum)
+    off = pl.SensorModel(noise_std_T=opts.sensors.noise_std_T, quantum_T=opts.sensors.quantum_T)
     assert np.isfinite(pl.measure(res.plant, off, opts.seed0)).all()
     res_off = sim.run(model, None, sim.SimulationOptions(duration_s=2.0, seeds=1,
                                                          saturation_T=None))
@@ -185,7 +187,8 @@ def test_milliroller_reads_below_its_range():
 def test_codegen_refuses_a_full_scale_int16_cannot_hold():
     # 10 mT at 0.16 uT per count would need 62 500 counts; int16 holds 32 767
     with pytest.raises(wb.ParameterError) as info:
-        cg.SensorInterface(lsb=0.16e-6, full_scale=10e-3)
+        cg.SensorInterface(lsb=wb.load_model("milliroller").sensor.quantum_T,
+                           full_scale=10e-3)
     msg = str(info.value)
     assert "10 mT" in msg and "0.16 uT" in msg and "32767" in msg and "\n" not in msg
     with pytest.raises(wb.ParameterError, match="full_scale: expected a number from 0 to"):

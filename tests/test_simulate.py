@@ -24,7 +24,7 @@ from workbench import roa as ro
 from workbench import section3 as s3
 from workbench import simulation as sim
 from workbench.cli import build_parser, main
-from workbench.cli.simulate import _options
+from workbench.cli.simulate import options_from_args
 from workbench.model import build_model, load_model
 from workbench.report.simulation import section3_table
 
@@ -55,7 +55,7 @@ def _run(model, ref, gain, **kw):
 # --------------------------------------------------------------------------- observer
 def test_zero_noise_exact_model_error_below_1um(model, pinv, circle6):
     """No noise, no quantisation, exact parameters: |e| < 1 µm after convergence, for good."""
-    sensors = pl.SensorModel(noise_std=0.0, earth_field=EARTH)   # Earth exactly calibrated
+    sensors = pl.SensorModel(noise_std_T=0.0, earth_field_T=EARTH)   # Earth exactly calibrated
     r = _run(model, circle6, pinv, estimators=["observer"], sensors=sensors)
     e = np.linalg.norm(r.estimates["observer"][0] - r.plant.x, axis=1)
     t = r.plant.t
@@ -68,7 +68,7 @@ def test_zero_noise_exact_model_error_below_1um(model, pinv, circle6):
 
 def test_euler_discretisation_error_is_bounded_but_not_zero(model, pinv, circle6):
     """Forward Euler at 0.94 kHz leaves a µm-level floor (the reason zoh is the default)."""
-    sensors = pl.SensorModel(noise_std=0.0)
+    sensors = pl.SensorModel(noise_std_T=0.0)
     r = _run(model, circle6, pinv, estimators=["observer"], sensors=sensors,
              options=es.EstimatorOptions(integrator="euler"))
     e = np.linalg.norm(r.estimates["observer"][0] - r.plant.x, axis=1)
@@ -95,7 +95,7 @@ def test_certified_gain_decays_at_least_at_alpha(model, gain_dir):
     # long enough for the slow noise design of design.toml (certified ~0.14 1/s: about 1 1/s
     # simulated: 0.1 mm at 4.4 s, 0.1 um at 12.3 s from I.C.2)
     ref = refs.make_reference(sel, "circle", IC2, duration=20.0)
-    r = _run(sel, ref, gain, estimators=["observer"], sensors=pl.SensorModel(noise_std=0.0))
+    r = _run(sel, ref, gain, estimators=["observer"], sensors=pl.SensorModel(noise_std_T=0.0))
     e = np.linalg.norm(r.estimates["observer"][0] - r.plant.x, axis=1)
     t = r.plant.t
     # linear regime: from the first |e| < 0.1 mm until |e| first reaches 0.1 um (the
@@ -119,7 +119,7 @@ def test_certified_gain_decays_at_least_at_alpha(model, gain_dir):
 # --------------------------------------------------------------------------- baselines
 def test_ekf_and_observer_agree_on_an_easy_case(model, pinv, circle6):
     """Low noise, exact model, small initial error: both settle on the same estimate."""
-    sensors = pl.SensorModel(noise_std=1e-6)
+    sensors = pl.SensorModel(noise_std_T=1e-6)
     x0 = circle6.xbar[0]
     r = _run(model, circle6, pinv, estimators=["observer", "ekf"], sensors=sensors,
              xhat0=x0 + np.array([1e-3, -1e-3]))
@@ -142,7 +142,7 @@ def test_lm_recovers_static_roller_from_noiseless_data(model):
 
 
 def test_lm_tracks_in_the_simulation(model, pinv, circle6):
-    r = _run(model, circle6, pinv, estimators=["lm"], sensors=pl.SensorModel(noise_std=0.0))
+    r = _run(model, circle6, pinv, estimators=["lm"], sensors=pl.SensorModel(noise_std_T=0.0))
     e = np.linalg.norm(r.estimates["lm"][0] - r.plant.x, axis=1)
     assert e[r.plant.t >= 0.1].max() < 1e-6
 
@@ -151,7 +151,7 @@ def test_lm_tracks_in_the_simulation(model, pinv, circle6):
 def test_same_seed_same_numbers(model, pinv):
     ref = refs.make_reference(model, "square", (-9e-3, 9e-3), duration=2.0)
     kw = dict(estimators=["observer", "ekf", "lm"], seeds=[3],
-              sensors=pl.SensorModel(noise_std=20e-6, quantum=0.16e-6))
+              sensors=pl.SensorModel(noise_std_T=20e-6, quantum_T=model.sensor.quantum_T))
     a, b = _run(model, ref, pinv, **kw), _run(model, ref, pinv, **kw)
     for n in kw["estimators"]:
         np.testing.assert_array_equal(a.estimates[n], b.estimates[n])
@@ -162,19 +162,20 @@ def test_same_seed_same_numbers(model, pinv):
 
 # --------------------------------------------------------------------------- plant and sensors
 def test_multirate_timing_and_zoh_segments(model):
-    ref = refs.make_reference(model, "sine", (0.0, 0.0), duration=1.0, rate=2000.0)
-    p = pl.simulate_plant(model, ref, ref.xbar[0], sensing_rate=940.0)
-    assert len(ref.t) == 2000 and len(p.t) == 940
-    np.testing.assert_allclose(np.diff(p.t), 1 / 940, rtol=1e-12)
-    np.testing.assert_allclose(p.seg_dt.sum(axis=1), 1 / 940, rtol=1e-12)
+    fa, fs = model.sensor.actuation_rate_hz, model.sensor.sensing_rate_hz  # 2 and 0.94 kHz
+    ref = refs.make_reference(model, "sine", (0.0, 0.0), duration=1.0, rate=fa)
+    p = pl.simulate_plant(model, ref, ref.xbar[0], sensing_rate=fs)
+    assert len(ref.t) == round(fa) and len(p.t) == round(fs)
+    np.testing.assert_allclose(np.diff(p.t), 1 / fs, rtol=1e-12)
+    np.testing.assert_allclose(p.seg_dt.sum(axis=1), 1 / fs, rtol=1e-12)
     # a 0.94 kHz period spans two or three 2 kHz ticks: at most 4 segments
     assert p.seg_dt.shape[1] == 4 and ((p.seg_dt > 0).sum(axis=1) >= 3).all()
 
 
 def test_sensor_quantisation_saturation_and_subtraction(model):
     ref = refs.make_reference(model, "circle", IC2, duration=0.2)
-    q, sat = 0.16e-6, 1e-3
-    sensors = pl.SensorModel(noise_std=5e-6, quantum=q, saturation=sat, earth_field=EARTH)
+    q, sat = model.sensor.quantum_T, 1e-3
+    sensors = pl.SensorModel(noise_std_T=5e-6, quantum_T=q, saturation_T=sat, earth_field_T=EARTH)
     p = pl.simulate_plant(model, ref, IC2, sensors=sensors)
     z = pl.measure(p, sensors, seed=0)
     raw = pl.readings(p, sensors, seed=0)
@@ -186,7 +187,7 @@ def test_sensor_quantisation_saturation_and_subtraction(model):
     np.testing.assert_array_equal(np.isnan(z), over)
     np.testing.assert_allclose(z[~over], (raw - p.b_sub)[~over], rtol=0, atol=1e-15)
     # without noise, quantisation or saturation z is exactly the roller field h
-    clean = pl.SensorModel(noise_std=0.0, earth_field=EARTH)
+    clean = pl.SensorModel(noise_std_T=0.0, earth_field_T=EARTH)
     p0 = pl.simulate_plant(model, ref, IC2, sensors=clean)
     z0 = pl.measure(p0, clean, seed=0)
     h = np.array(model.h.map(len(p0.t))(p0.x.T, np.array(model.U.map(len(p0.t))(
@@ -302,7 +303,8 @@ def test_noise_floor_is_a_lower_bound_of_the_simulated_steady_state(model, pinv)
     samples of a Rayleigh-like ‖e‖ (relative std 0.52): 5 % std of the mean, 15 % = 3σ."""
     ref = refs.make_reference(model, "circle", IC2, duration=3.0)
     r = _run(model, ref, pinv, xhat0=ref.xbar[0], estimators=["observer"],
-             seeds=range(8), sensors=pl.SensorModel(noise_std=10e-6, quantum=0.16e-6))
+             seeds=range(8),
+             sensors=pl.SensorModel(noise_std_T=10e-6, quantum_T=model.sensor.quantum_T))
     floor = r.noise_floor["observer"]
     ss = float(np.mean([m.ss_mae for m in r.metrics["observer"]]))
     assert floor <= 1.15 * ss and ss <= 1.15 * floor, (floor, ss)
@@ -367,7 +369,7 @@ def test_region_of_attraction_small_grid(model, pinv):
     ref = refs.make_reference(model, "circle", IC2, duration=3.0)
     roa = ro.region_of_attraction(model, ref, pinv, x0=IC2, extent=4e-3, n=3,
                                    estimators=["observer", "lm"],
-                                   sensors=pl.SensorModel(noise_std=0.0))
+                                   sensors=pl.SensorModel(noise_std_T=0.0))
     assert roa.offsets.shape == (3, 3, 2)
     assert roa.converged["observer"][1, 1] and roa.converged["lm"][1, 1]   # zero error
     assert 0 < roa.fraction["observer"] <= 1
@@ -452,8 +454,8 @@ def test_gain_directory_contract_errors(model, tmp_path):
 def test_schedule_at_estimate_equals_reference_when_they_coincide(model, pinv):
     """With x̂ = x̄ at every step the two schedules are the same observer."""
     ref = refs.make_reference(model, "circle", IC2, duration=0.5)
-    p = pl.simulate_plant(model, ref, IC2, sensors=pl.SensorModel(noise_std=0.0))
-    z = pl.measure(p, pl.SensorModel(noise_std=0.0), 0)
+    p = pl.simulate_plant(model, ref, IC2, sensors=pl.SensorModel(noise_std_T=0.0))
+    z = pl.measure(p, pl.SensorModel(noise_std_T=0.0), 0)
     out = []
     for sch in ("reference", "estimate"):
         est = es.build_estimators(model, pinv, p.Ts, p.seg_dt.shape[1],
@@ -497,14 +499,14 @@ def test_cli_defaults_are_the_options_defaults(tmp_path):
     for mode, cls in (("run", sim.SimulationOptions), ("roa", ro.RoaOptions),
                       ("section3", s3.Section3Options)):
         args = build_parser().parse_args(["simulate", mode, "--out", str(tmp_path / "o")])
-        assert _options(args, cls) == cls()
+        assert options_from_args(args, cls) == cls()
     args = build_parser().parse_args(["simulate", "--ic", "-9,9", "--earth", "0,20,-44",
                                       "--saturation", "0", "--out", str(tmp_path / "o")])
-    o = _options(args, sim.SimulationOptions)
+    o = options_from_args(args, sim.SimulationOptions)
     assert o.ic_m == pytest.approx((-9e-3, 9e-3)) and o.saturation_T is None
     m = wb.load_model()
-    assert o.for_model(m).sensors.earth_field == \
-        sim.SimulationOptions().for_model(m).sensors.earth_field
+    assert o.for_model(m).sensors.earth_field_T == \
+        sim.SimulationOptions().for_model(m).sensors.earth_field_T
     with pytest.raises(wb.ParameterError, match="duration_s"):
         sim.SimulationOptions(duration_s=0.0)
     with pytest.raises(wb.ParameterError, match="ic_m"):
@@ -538,7 +540,7 @@ def test_references_fill_scenario_coordinates_by_role(model, pinv):
     rf = refs.make_reference(flat, "circle", IC2, duration=2.0)
     assert rf.r.shape == (len(rf.t), 1)
     r = _run(flat, rf, gl.pinv_gain(flat, 5.0), estimators=["observer"],
-             sensors=pl.SensorModel(noise_std=0.0))
+             sensors=pl.SensorModel(noise_std_T=0.0))
     assert np.linalg.norm(r.estimates["observer"][0][-1] - r.plant.x[-1]) < 1e-5
     linear = load_model(Path(__file__).parent / "gains_linear")    # a coordinate with no role
     with pytest.raises(wb.ModelError, match="role"):
@@ -627,10 +629,10 @@ def test_noise_bound_predicts_the_lm_and_the_averaging_count(model, pinv):
     """LM: the per-sample bound (HᵀH/r)⁻¹ is its error (within 10 %); the pinv observer at
     5 1/s averages (2 − λT_s)/(λT_s) = 375 samples at 0.94 kHz."""
     ref = refs.make_reference(model, "circle", IC2, duration=6.0)
-    sensors = pl.SensorModel(noise_std=10e-6, earth_field=EARTH)
+    sensors = pl.SensorModel(noise_std_T=10e-6, earth_field_T=EARTH)
     r = _run(model, ref, pinv, estimators=["lm"], sensors=sensors, seeds=(0,))
     est = es.build_estimators(model, pinv, r.plant.Ts, r.plant.seg_dt.shape[1])
-    b = es.noise_bound(est, r.plant, sensors.noise_std ** 2 + sensors.quantum ** 2 / 12)
+    b = es.noise_bound(est, r.plant, pl.measurement_variance(sensors))
     lm = r.metrics["lm"][0].mae_xy
     np.testing.assert_allclose(b["lm"]["mae_xy_m"], lm, rtol=0.1)
     assert b["observer"]["rate_per_s"] == pytest.approx(5.0, rel=0.05)

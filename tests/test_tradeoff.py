@@ -65,7 +65,7 @@ def test_tradeoff_sweep_orders_designs_and_stays_under_its_bounds(tmp_path):
     to = tradeoff.TradeoffOptions(alphas_per_s=(0.1, 0.3), velocity_stds_m_s=(),
                                   sigmas_T=(10e-6, 80e-6), scenarios=("circle",),
                                   duration_s=8.0, seeds=1)
-    t = tradeoff.sweep(m, go, to, chosen=chosen)
+    t = tradeoff.run(m, go, to, chosen=chosen)
     assert [p["A"] for p in t.points] == [0.1, 0.3]
     assert t.chosen is t.points[1] and t.points[1]["alpha"] == chosen.alpha
     lo, hi = t.points
@@ -237,7 +237,7 @@ def test_default_design_at_80_uT_is_within_1p6x_of_the_ekf_on_the_square():
     to = tradeoff.TradeoffOptions(alphas_per_s=(go.min_alpha_per_s,), sigmas_T=(80e-6,),
                                   scenarios=("square",))
     ref: dict = {}
-    runs = tradeoff._runs(m, d.to_gain(), 80e-6, to, sm.SimulationOptions(), {}, ref,
-                          lambda *_: None, "default")
+    runs = tradeoff.scenario_runs(m, d.to_gain(), 80e-6, to, sm.SimulationOptions(),
+                                  reference=ref)
     obs, ekf = runs["square"]["ss_mae_m"], ref["square"]["ekf"]["ss_mae_m"]
     assert obs <= 1.6 * ekf, (obs, ekf)

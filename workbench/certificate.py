@@ -638,7 +638,7 @@ def certify(model, design: GainDesign, options: CertificateOptions | None = None
             est = build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1],
                                    so.estimator_options)
             z = pl.measure(plant, so.sensors, so.seed0)
-            var = so.sensors.noise_std ** 2 + so.sensors.quantum ** 2 / 12
+            var = pl.measurement_variance(so.sensors)
             starts = plant.x[0][:, None] + errs.T
             X = run_estimator(est, "observer", plant, z, starts, var)    # (B, K, n_x)
             E = X - plant.x[None]

@@ -2,11 +2,11 @@
 
 Each estimator is one CasADi step function (:func:`observer_step`, :func:`ekf_step`,
 :func:`lm_step`) compiled once per model, gain and sensing rate (:func:`build_estimators`)
-and evaluated over a whole horizon with ``mapaccum`` in chunks of :data:`CHUNK` samples
-(:func:`horizons`), so that no Python loop runs per sample (:func:`run_estimator`). All
-three see the same measurements z_k (the readings minus the actuator map and the Earth
-calibration, :func:`workbench.simulation.measure`) and predict with the same
-discretisation of f (:class:`EstimatorOptions`). A non-finite entry of z_k (a saturated
+and evaluated over a whole horizon with ``mapaccum`` in chunks
+(:func:`workbench.horizons.horizons`), so that no Python loop runs per sample
+(:func:`run_estimator`). All three see the same measurements z_k (the readings minus the
+actuator map and the Earth calibration, :func:`workbench.plant.measure`) and predict with
+the same discretisation of f (:class:`EstimatorOptions`). A non-finite entry of z_k (a saturated
 reading, masked) is left out of that sample's update by all three (:func:`_valid`), as the
 generated ``obs_step`` leaves out the outputs its preprocess marks invalid.
 """
@@ -28,6 +28,11 @@ from .metrics import STEADY_FROM, steady_start
 from .model import Model
 from .plant import PlantRun
 
+__all__ = ["ESTIMATORS", "EstimatorOptions", "EstimatorSet", "build_estimators",
+           "check_estimators", "ekf_step", "lm_solve", "lm_step", "mean_error_norm",
+           "mean_norm", "noise_bound", "noise_floors", "observer_noise_covariance",
+           "observer_step", "run_estimator"]
+
 ESTIMATORS: tuple[str, ...] = ("observer", "ekf", "lm")
 
 
@@ -42,9 +47,9 @@ class EstimatorOptions:
         the period spans (one Euler step per segment with its command; the commands
         are known in advance in open loop); ``"euler"`` is one forward-Euler step with
         the command in force at the sample (what a minimal firmware does).
-    ekf_velocity_std : float
+    ekf_velocity_std_m_s : float
         EKF process noise: std of the unmodelled velocity, m/s (Q = (σ_v T_s)² I).
-    ekf_p0_std : float
+    ekf_p0_std_m : float
         EKF initial covariance std, m.
     lm_iterations : int
         Levenberg-Marquardt iterations per sample.
@@ -56,8 +61,8 @@ class EstimatorOptions:
     """
 
     integrator: Literal["zoh", "euler"] = "zoh"
-    ekf_velocity_std: float = 1e-3
-    ekf_p0_std: float = 10e-3
+    ekf_velocity_std_m_s: float = 1e-3
+    ekf_p0_std_m: float = 10e-3
     lm_iterations: int = 4
     lm_lambda0: float = 1e-2
     schedule: Literal["reference", "estimate"] = "reference"
@@ -68,8 +73,9 @@ class EstimatorOptions:
         if self.schedule not in ("reference", "estimate"):
             raise ParameterError(received("schedule", self.schedule,
                                           "'reference' or 'estimate'"))
-        if not self.ekf_velocity_std > 0 or not self.ekf_p0_std > 0:
-            raise ParameterError(received("ekf stds", (self.ekf_velocity_std, self.ekf_p0_std),
+        if not self.ekf_velocity_std_m_s > 0 or not self.ekf_p0_std_m > 0:
+            raise ParameterError(received("ekf stds", (self.ekf_velocity_std_m_s,
+                                                       self.ekf_p0_std_m),
                                           "positive numbers (m/s, m)"))
         if not (isinstance(self.lm_iterations, int) and self.lm_iterations >= 1):
             raise ParameterError(received("lm_iterations", self.lm_iterations, "an integer >= 1"))
@@ -244,7 +250,7 @@ def build_estimators(model: Model, gain: Gain, Ts: float, n_seg: int,
 
     def ekf(var: float) -> ca.Function:
         if var not in cache:
-            q = (options.ekf_velocity_std * Ts) ** 2
+            q = (options.ekf_velocity_std_m_s * Ts) ** 2
             cache[var] = ekf_step(model, Ts, n_seg, var, q, options.integrator)
         return cache[var]
 
@@ -286,7 +292,7 @@ def run_estimator(est: EstimatorSet, name: str, plant: PlantRun, z: np.ndarray,
         X = res[0]                                   # x̂ after each step = x̂_{k+1}
     elif name == "ekf":
         step = est.ekf_factory(float(max(noise_var, 1e-18)))
-        P0 = (est.options.ekf_p0_std ** 2) * np.eye(n).ravel(order="F")
+        P0 = (est.options.ekf_p0_std_m ** 2) * np.eye(n).ravel(order="F")
         s0 = np.vstack([x0, np.tile(P0[:, None], (1, G))])
         res = horizons(est.cache, f"ekf{noise_var!r}", step, 1, K, G, s0,
                        [Z, Uo, useg, dtseg], [th])
@@ -391,7 +397,7 @@ def noise_bound(est: EstimatorSet, plant: PlantRun, noise_var: float,
                            "n_eff": float("nan"),
                            "rate_per_s": float(lam)}
     Jm = J.mean(axis=0)
-    Q = (est.options.ekf_velocity_std * Ts) ** 2 * np.eye(nx)
+    Q = (est.options.ekf_velocity_std_m_s * Ts) ** 2 * np.eye(nx)
     P = Cm.copy()
     for _ in range(100000):
         Pn = np.linalg.inv(np.linalg.inv(P + Q) + Jm)

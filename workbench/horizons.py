@@ -13,6 +13,8 @@ import numpy as np
 
 from .compiled import compiled
 
+__all__ = ["CHUNK", "horizons"]
+
 CHUNK = 1024  # samples per map/mapaccum call: building one for a whole horizon costs more
 
 

@@ -17,6 +17,9 @@ import numpy as np
 from .errors import ParameterError, received
 from .io import jsonable
 
+__all__ = ["ESTIMATE_MARGIN", "FAR_FACTOR", "PLANT_MARGIN", "STEADY_FROM", "MetricOptions",
+           "Metrics", "aggregate", "convergence_index", "departure", "error_metrics",
+           "estimate_problem", "far_limit", "last_finite", "steady_mae", "steady_start"]
 #: ``Metrics.ss_mae`` is the mean ‖e‖ from this fraction of the run on: the steady state
 #: after the transient (docs/simulation.md, "Metrics").
 STEADY_FROM = 0.5
@@ -32,9 +35,9 @@ class MetricOptions:
 
     Attributes
     ----------
-    threshold : float
-        Converged: the trailing ``window`` mean of ‖e‖ stays below this, m ...
-    window : float
+    threshold_m : float
+        Converged: the trailing ``window_s`` mean of ‖e‖ stays below this, m ...
+    window_s : float
         ... over this many seconds ...
     min_hold : float
         ... to the end of the run, for at least this fraction of it (so that a wandering
@@ -43,15 +46,15 @@ class MetricOptions:
         ``ss_mae`` averages ‖e‖ from this fraction of the run on (0 < f < 1).
     """
 
-    threshold: float = 1e-3
-    window: float = 0.5
+    threshold_m: float = 1e-3
+    window_s: float = 0.5
     min_hold: float = 0.1
     steady_from: float = STEADY_FROM
 
     def __post_init__(self):
         def number(v):
             return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-        for key, unit in (("threshold", "m"), ("window", "s")):
+        for key, unit in (("threshold_m", "m"), ("window_s", "s")):
             v = getattr(self, key)
             if not (number(v) and v > 0):
                 raise ParameterError(received(key, v, f"a number > 0 in {unit}"))
@@ -72,7 +75,7 @@ class Metrics:
     second half; :func:`steady_mae`), whether or not the estimate converged;
     ``convergence_s`` the convergence time (nan if it never converged) and ``converged``
     whether it did; ``final_window_error`` the mean ‖e‖ over the final
-    ``MetricOptions.window`` (what :data:`FAR_FACTOR` is checked on).
+    ``MetricOptions.window_s`` (what :data:`FAR_FACTOR` is checked on).
     ``diverged_s`` is the first instant the estimate was non-finite or far outside the
     workspace (:func:`departure`, margin :data:`ESTIMATE_MARGIN`), nan if never;
     ``diverged_at`` the last finite estimate there (m).
@@ -152,11 +155,11 @@ def convergence_index(err: np.ndarray, rate: float, options: MetricOptions = Met
         Index, or K where it never converges.
     """
     K = err.shape[-1]
-    w = max(int(round(options.window * rate)), 1)
+    w = max(int(round(options.window_s * rate)), 1)
     c = np.cumsum(np.concatenate([np.zeros(err.shape[:-1] + (1,)), err], axis=-1), axis=-1)
     lo = np.maximum(np.arange(1, K + 1) - w, 0)
     mean = (c[..., 1:] - c[..., lo]) / (np.arange(1, K + 1) - lo)
-    above = mean >= options.threshold
+    above = mean >= options.threshold_m
     # last index above threshold, +1; 0 if never above
     last = np.where(above.any(axis=-1), K - np.argmax(above[..., ::-1], axis=-1), 0)
     return last
@@ -180,7 +183,7 @@ def departure(x: np.ndarray, workspace: np.ndarray, margin: float) -> int | None
 
 
 
-def _last_finite(x: np.ndarray, k: int) -> tuple[float, ...]:
+def last_finite(x: np.ndarray, k: int) -> tuple[float, ...]:
     """The state at row k, or the last finite one before it (m)."""
     for i in range(k, -1, -1):
         if np.isfinite(x[i]).all():
@@ -199,7 +202,7 @@ def error_metrics(x_true: np.ndarray, x_hat: np.ndarray, rate: float,
     k = int(convergence_index(en, rate, options))
     K = len(en)
     conv = k < K and (K - k) >= options.min_hold * K
-    w = min(max(int(round(options.window * rate)), 1), K)
+    w = min(max(int(round(options.window_s * rate)), 1), K)
     return Metrics(
         mae=float(en.mean()), mae_xy=tuple(map(float, np.abs(e).mean(axis=0))),
         std_xy=tuple(map(float, e.std(axis=0))),
@@ -207,7 +210,7 @@ def error_metrics(x_true: np.ndarray, x_hat: np.ndarray, rate: float,
         convergence_s=k / rate if conv else math.nan, converged=bool(conv),
         max_error=float(en.max()), final_error=float(en[-1]),
         diverged_s=math.nan if kd is None else kd / rate,
-        diverged_at=None if kd is None else _last_finite(x_hat, kd),
+        diverged_at=None if kd is None else last_finite(x_hat, kd),
         final_window_error=float(en[-w:].mean()))
 
 
@@ -254,7 +257,7 @@ def estimate_problem(name: str, seeds: Sequence[int], metrics: Sequence[Metrics]
         return (f"the {name} estimate diverged (non-finite or far outside the workspace) in "
                 f"{len(bad)} of {n} seeds, first at t = {m.diverged_s:.3g} s near ({x}) mm "
                 f"(seed {s})")
-    thr, w = options.threshold, options.window
+    thr, w = options.threshold_m, options.window_s
     fl = "" if noise_floor is None else f"its noise floor {noise_floor * 1e3:.3g} mm, "
     limit = far_limit(noise_floor, thr)
     bad = [(s, m) for s, m in pairs if not m.final_window_error <= limit]

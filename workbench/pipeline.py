@@ -256,7 +256,7 @@ def _gains(model, cfg, progress):
     if empty is not None:  # certified for no error the sampled observer will meet
         return "failed", f"{verdict}, but {empty}", summary, design
     if cfg.tradeoff is not None:  # opt-in: designs and simulates every A of the sweep
-        t = td.sweep(model, cfg.gains, cfg.tradeoff, chosen=design, simulation=cfg.simulation,
+        t = td.run(model, cfg.gains, cfg.tradeoff, chosen=design, simulation=cfg.simulation,
                      progress=progress)
         design = dataclasses.replace(design, tradeoff=t)
         verdict += f"; trade-off over {len(t.points)} designs ({t.seconds:.0f} s)"

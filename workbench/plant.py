@@ -19,10 +19,15 @@ import numpy as np
 from . import augment as ag
 from .errors import ModelError, ParameterError, received
 from .horizons import horizons
-from .metrics import PLANT_MARGIN, _last_finite, departure
+from .metrics import PLANT_MARGIN, departure, last_finite
 from .model import Model, saturated
 from .references import Reference, check_scenario
 from .sampling import map_columns
+
+__all__ = ["DELTA_SIDES", "HARDWARE", "PlantRun", "SensorModel", "delta_params_on",
+           "masked_counts", "measure", "measurement_variance", "output_layout",
+           "parameter_sides", "perturbed_theta", "readings", "saturation_mask",
+           "simulate_plant"]
 
 #: ``SensorModel.actuator_map`` value that takes the map the model declares
 #: (``model.hardware.actuator_field``).
@@ -35,18 +40,20 @@ class SensorModel:
 
     Attributes
     ----------
-    noise_std : float
-        Standard deviation of the white Gaussian noise on every output, T.
-    quantum : float
+    noise_std_T : float or None
+        Standard deviation of the white Gaussian noise on every output, T; None: the
+        model's (the parameter file's ``[noise] std``, filled by :meth:`for_model`, which
+        every function that takes the model calls).
+    quantum_T : float
         Quantisation step of the readings, T (0: none).
-    saturation : float
+    saturation_T : float
         Sensor range ±, T (inf: none). A reading at or beyond it (in counts of
-        ``quantum`` when that is > 0, :func:`workbench.model.saturated`, the threshold of
+        ``quantum_T`` when that is > 0, :func:`workbench.model.saturated`, the threshold of
         the generated preprocess) is saturated: masked, no estimator uses it.
-    earth_field : tuple of float
+    earth_field_T : tuple of float
         Uniform background field (x, y, z) added at every sensor, T; mapped onto the
         outputs by their ``component`` letter.
-    earth_calibration_error : tuple of float
+    earth_calibration_error_T : tuple of float
         Error of the Earth-field calibration the estimator subtracts, T.
     map_error : float
         Relative error of the estimator's pre-calculated actuator map (the map is
@@ -64,34 +71,56 @@ class SensorModel:
         as eq. (16)); None: the plant measures ``h``.
     """
 
-    noise_std: float = 10e-6
-    quantum: float = 0.0
-    saturation: float = math.inf
-    earth_field: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    earth_calibration_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    noise_std_T: float | None = None
+    quantum_T: float = 0.0
+    saturation_T: float = math.inf
+    earth_field_T: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    earth_calibration_error_T: tuple[float, float, float] = (0.0, 0.0, 0.0)
     map_error: float = 0.0
     actuator_map: str | None = HARDWARE
     plant_output: str | None = None
 
     def __post_init__(self):
-        if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
-            raise ParameterError(received("noise", self.noise_std, "a noise std >= 0 in T"))
-        if not (math.isfinite(self.quantum) and self.quantum >= 0):
-            raise ParameterError(received("quantum", self.quantum, "a step >= 0 in T"))
-        if not self.saturation > 0:
-            raise ParameterError(received("saturation", self.saturation, "a limit > 0 in T"))
-        for key in ("earth_field", "earth_calibration_error"):
+        if self.noise_std_T is not None and not (
+                math.isfinite(self.noise_std_T) and self.noise_std_T >= 0):
+            raise ParameterError(received("noise", self.noise_std_T, "a noise std >= 0 in T"))
+        if not (math.isfinite(self.quantum_T) and self.quantum_T >= 0):
+            raise ParameterError(received("quantum", self.quantum_T, "a step >= 0 in T"))
+        if not self.saturation_T > 0:
+            raise ParameterError(received("saturation", self.saturation_T,
+                                          "a limit > 0 in T"))
+        for key in ("earth_field_T", "earth_calibration_error_T"):
             v = getattr(self, key)
             if len(v) != 3 or not all(math.isfinite(c) for c in v):
                 raise ParameterError(received(key, v, "three finite numbers (x, y, z) in T"))
         if not (math.isfinite(self.map_error) and self.map_error > -1):
             raise ParameterError(received("map_error", self.map_error, "a number > -1"))
 
+    def for_model(self, model: Model) -> SensorModel:
+        """These sensors with the model's noise std where it is left to the model (None)."""
+        if self.noise_std_T is not None:
+            return self
+        return dataclasses.replace(self, noise_std_T=float(model.noise_std[0]))
+
     def actuator_extra(self, model: Model) -> str | None:
         """The model extra that gives the actuator field, or None (see ``actuator_map``)."""
         if self.actuator_map == HARDWARE:
             return model.hardware.actuator_field
         return self.actuator_map
+
+
+def measurement_variance(sensors: SensorModel) -> float:
+    """Variance of one reading's error, T²: the white noise σ² plus the quantisation's
+    q²/12 (uniform rounding error over one step q), what the EKF assumes and the noise
+    bounds take (docs/simulation.md, "Sensors")."""
+    _require_noise(sensors)
+    return sensors.noise_std_T ** 2 + sensors.quantum_T ** 2 / 12
+
+
+def _require_noise(sensors: SensorModel) -> None:
+    if sensors.noise_std_T is None:
+        raise ParameterError(received("sensors.noise_std_T", None, "a noise std in T: "
+                                      "SensorModel.for_model(model) fills the model's"))
 
 
 def perturbed_theta(model: Model, delta: float, names: Sequence[str],
@@ -197,7 +226,7 @@ def _plant_step_function(model: Model) -> ca.Function:
                        ["x", "u", "theta", "dt"], ["x_next"])
 
 
-def _output_layout(model: Model, vec3: Sequence[float]) -> np.ndarray:
+def output_layout(model: Model, vec3: Sequence[float]) -> np.ndarray:
     """A uniform (x, y, z) field mapped onto the selected outputs by component letter."""
     comp = {"x": 0, "y": 1, "z": 2}
     return np.array([vec3[comp[s.component]] if s.component in comp else 0.0
@@ -223,7 +252,7 @@ def _plant_output(model: Model, name: str | None) -> ca.Function:
 
 def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
                    theta_plant: np.ndarray | None = None, theta_obs: np.ndarray | None = None,
-                   sensors: SensorModel = SensorModel(), sensing_rate: float = 940.0
+                   sensors: SensorModel | None = None, sensing_rate: float | None = None
                    ) -> PlantRun:
     """Drive the plant open loop along ``reference`` and sample its noiseless outputs.
 
@@ -235,7 +264,13 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
     ``theta_plant`` (the base model's full θ, default nominal): the augmented states' true
     values are the plant's parameters, and ū is the augmented model's U at x̄ and
     ``theta_obs``.
+
+    ``sensors`` default :class:`SensorModel` ``()`` (the model's noise); ``sensing_rate``
+    (Hz) default the model's ``sensor.sensing_rate_hz``.
     """
+    sensors = (SensorModel() if sensors is None else sensors).for_model(model)
+    if sensing_rate is None:
+        sensing_rate = model.sensor.sensing_rate_hz
     if ag.is_augmented(model):
         return _augmented_plant(model, reference, x0, theta_plant, theta_obs, sensors,
                                 sensing_rate)
@@ -266,7 +301,7 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
     left = None
     if kd is not None:
         K = max(kd, 2)
-        left = {"t_s": float(t[kd]), "x_mm": [v * 1e3 for v in _last_finite(xs.T, kd)],
+        left = {"t_s": float(t[kd]), "x_mm": [v * 1e3 for v in last_finite(xs.T, kd)],
                 "margin": PLANT_MARGIN, "duration_s": float(t[K - 1] + 1.0 / sensing_rate),
                 "requested_s": float(reference.duration)}
         t, j, tau, xs = t[:K], j[:K], tau[:K], xs[:, :K]
@@ -287,8 +322,8 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
             raise ModelError(received(f"extra {amap} size", fn.size_out(0),
                                       f"({n_full}, 1), laid out like the full output vector"))
         b_true = map_columns(fn, K, Ua[:, j], thp)[list(model.output_index)]
-    earth = _output_layout(model, sensors.earth_field)[:, None]
-    cal = earth + _output_layout(model, sensors.earth_calibration_error)[:, None]
+    earth = output_layout(model, sensors.earth_field_T)[:, None]
+    cal = earth + output_layout(model, sensors.earth_calibration_error_T)[:, None]
     # ZOH segments of each sensing period [t_k, t_k + Ts): boundaries at the ticks
     Ts = 1.0 / sensing_rate
     S = int(math.ceil(Ts * fa)) + 1
@@ -332,21 +367,22 @@ def _augmented_plant(model, reference, x0, theta_plant, theta_obs, sensors, sens
 
 def readings(plant: PlantRun, sensors: SensorModel, seed: int) -> np.ndarray:
     """What the sensors read, shape (K, n_y), T: clean field + N(0, σ²) noise, quantised
-    to ``sensors.quantum`` (so ``readings / quantum`` are the counts the generated
+    to ``sensors.quantum_T`` (so ``readings / quantum_T`` are the counts the generated
     preprocess takes). Deterministic for a given ``seed``; saturated ones are not clipped
     (:func:`saturation_mask` says which)."""
+    _require_noise(sensors)
     rng = np.random.default_rng(seed)
-    raw = plant.y_clean + sensors.noise_std * rng.standard_normal(plant.y_clean.shape)
-    if sensors.quantum > 0:
-        raw = sensors.quantum * np.round(raw / sensors.quantum)
+    raw = plant.y_clean + sensors.noise_std_T * rng.standard_normal(plant.y_clean.shape)
+    if sensors.quantum_T > 0:
+        raw = sensors.quantum_T * np.round(raw / sensors.quantum_T)
     return raw
 
 
 def saturation_mask(raw: np.ndarray, sensors: SensorModel) -> np.ndarray:
     """Which readings (K, n_y) are saturated, shape (K, n_y) bool: the threshold of the
-    generated preprocess (:func:`workbench.model.saturated` at ``sensors.saturation`` and,
-    as its count size, ``sensors.quantum``)."""
-    return saturated(raw, sensors.saturation, sensors.quantum)
+    generated preprocess (:func:`workbench.model.saturated` at ``sensors.saturation_T``
+    and, as its count size, ``sensors.quantum_T``)."""
+    return saturated(raw, sensors.saturation_T, sensors.quantum_T)
 
 
 def measure(plant: PlantRun, sensors: SensorModel, seed: int) -> np.ndarray:

@@ -29,6 +29,11 @@ from .errors import ModelError, ParameterError, received
 from .horizons import horizons
 from .model import Model
 
+__all__ = ["FREQUENCY_HZ", "LOOKAHEAD", "PROGRESS_RATE", "SCENARIOS", "Reference",
+           "SpeedSweep", "actuation_rate", "check_scenario", "follow_path", "make_reference",
+           "nominal_speed", "path_distance", "planar_state", "rate_index",
+           "reference_from_csv", "scenario_coordinates", "shape_path", "speed_sweep"]
+
 #: Default actuator rotation frequency |Ω|/2π of the references and simulations, Hz: the
 #: middle of the paper's "0-5 Hz" at which the roller rolls at 3.0 mm/s at the centre.
 FREQUENCY_HZ = 2.0
@@ -302,9 +307,15 @@ def follow_path(model: Model, name: str, path: np.ndarray, t: np.ndarray, *, clo
     return Reference(name, t, xbar, r.T, np.asarray(path, float)[:, :2])
 
 
+def actuation_rate(model: Model, rate: float | None) -> float:
+    """``rate`` (Hz), or the model's actuation rate (``model.sensor.actuation_rate_hz``)
+    when it is None: the one place a reference takes the model's rate."""
+    return model.sensor.actuation_rate_hz if rate is None else rate
+
+
 def make_reference(model: Model, kind: str, start: Sequence[float], *, duration: float = 60.0,
                    size: float | None = None, lookahead: float = LOOKAHEAD,
-                   frequency: float = FREQUENCY_HZ, rate: float = 2000.0) -> Reference:
+                   frequency: float = FREQUENCY_HZ, rate: float | None = None) -> Reference:
     """A built-in shape through ``start``, followed by the nominal model (:func:`follow_path`).
 
     Parameters
@@ -324,10 +335,11 @@ def make_reference(model: Model, kind: str, start: Sequence[float], *, duration:
         Look-ahead distance of the steering along the shape, m.
     frequency : float
         Actuator rotation frequency |Ω|/2π, Hz (phase = 2π·frequency·t).
-    rate : float
-        Actuation rate, Hz.
+    rate : float, optional
+        Actuation rate, Hz; default the model's ``sensor.actuation_rate_hz``.
     """
     check_scenario(model)
+    rate = actuation_rate(model, rate)
     if not (math.isfinite(duration) and duration > 0):
         raise ParameterError(received("duration", duration, "a duration > 0 in s"))
     if not (math.isfinite(frequency) and frequency >= 0):
@@ -348,7 +360,7 @@ def make_reference(model: Model, kind: str, start: Sequence[float], *, duration:
 
 
 def reference_from_csv(model: Model, path: str | Path, *, duration: float | None = None,
-                       frequency: float = FREQUENCY_HZ, rate: float = 2000.0,
+                       frequency: float = FREQUENCY_HZ, rate: float | None = None,
                        lookahead: float = LOOKAHEAD) -> Reference:
     """A reference from a CSV file with a header naming ``t`` (s), ``x`` and ``y`` (mm).
 
@@ -357,6 +369,8 @@ def reference_from_csv(model: Model, path: str | Path, *, duration: float | None
     along the last segment). The run lasts the CSV's span (or ``duration`` s if shorter): the
     times set the length of the run, not the pace (the roller rolls at its own speed).
 
+    ``rate`` (Hz) is the actuation rate, default the model's ``sensor.actuation_rate_hz``.
+
     Raises
     ------
     ParameterError
@@ -364,6 +378,7 @@ def reference_from_csv(model: Model, path: str | Path, *, duration: float | None
         strictly increasing, or points outside the workspace.
     """
     check_scenario(model)
+    rate = actuation_rate(model, rate)
     p = Path(path)
     if not p.is_file():
         raise ParameterError(received("scenario CSV", str(p), "an existing CSV file"))

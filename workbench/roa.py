@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,17 +27,19 @@ from .io import jsonable
 from .metrics import MetricOptions, convergence_index
 from .model import Model
 from .options import check_work, ranged, simulation_work_s
-from .plant import SensorModel, measure, perturbed_theta, simulate_plant
+from .plant import SensorModel, measure, measurement_variance, perturbed_theta, simulate_plant
 from .references import Reference
 from .simulation import (
     ESTIMATOR_DEFAULTS,
     MAX_STEPS,
+    ProgressBar,
     SimulationOptions,
-    _Bar,
-    _finite,
-    _gain_for,
     build_reference,
+    finite_number,
+    gain_for,
 )
+
+__all__ = ["RegionOfAttraction", "RoaOptions", "region_of_attraction", "run"]
 
 
 @dataclass(frozen=True)
@@ -59,9 +61,9 @@ class RegionOfAttraction:
     config : dict
         Everything needed to repeat the map (JSON-ready).
     scenario : str
-        The scenario option it ran (set by :func:`run_roa`).
+        The scenario option it ran (set by :func:`run`).
     timing_s : float or None
-        Wall time, s (set by :func:`run_roa`).
+        Wall time, s (set by :func:`run`).
     """
 
     offsets: np.ndarray
@@ -86,18 +88,22 @@ class RegionOfAttraction:
 def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
                          x0: Sequence[float], extent: float = 25e-3, n: int = 9,
                          estimators: Sequence[str] = ESTIMATORS, seed: int = 0,
-                         sensors: SensorModel = SensorModel(), sensing_rate: float = 940.0,
+                         sensors: SensorModel | None = None,
+                         sensing_rate: float | None = None,
                          options: EstimatorOptions = ESTIMATOR_DEFAULTS,
                          threshold: float = 1e-3, delta: float = 0.0,
                          delta_params: Sequence[str] = (),
-                         progress: Callable[[str], None] | None = None) -> RegionOfAttraction:
+                         bar: ProgressBar | None = None) -> RegionOfAttraction:
     """Run every estimator from an n x n grid of initial errors in [-extent, extent]².
 
     All grid points see the same plant and the same noisy measurements (one ``map``
     over the grid per estimator). Converged: the mean |e| over the final second is
-    below ``threshold`` (m).
+    below ``threshold`` (m). ``sensors`` default ``SensorModel()`` (the model's noise),
+    ``sensing_rate`` (Hz) default the model's ``sensor.sensing_rate_hz``; ``bar`` is
+    advanced after each estimator.
     """
     model = check_gain(model, gain)
+    sensors = (SensorModel() if sensors is None else sensors).for_model(model)
     names = check_estimators(estimators)
     if not (isinstance(n, int) and n >= 2):
         raise ParameterError(received("grid points", n, "an integer >= 2"))
@@ -111,7 +117,7 @@ def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
     off = np.stack(np.meshgrid(g, g, indexing="xy"), axis=-1)          # [iy, ix, :]
     starts = np.repeat(np.asarray(x0, float).reshape(-1, 1), n * n, axis=1)
     starts[:2] += off.reshape(-1, 2).T
-    var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
+    var = measurement_variance(sensors)
     last = max(int(round(plant.sensing_rate)), 1)
     conv, fin, frac, tconv = {}, {}, {}, {}
     K = len(plant.t)
@@ -120,16 +126,18 @@ def region_of_attraction(model: Model, reference: Reference, gain: Gain, *,
         en = np.linalg.norm(X[..., :nm] - plant.x[None, :, :nm], axis=2)  # (G, K)
         fin[name] = en[:, -last:].mean(axis=1).reshape(n, n)
         conv[name] = fin[name] < threshold
-        k = convergence_index(en, plant.sensing_rate, MetricOptions(threshold, 0.5))
+        k = convergence_index(en, plant.sensing_rate,
+                              MetricOptions(threshold_m=threshold, window_s=0.5))
         tconv[name] = np.where((k < K) & conv[name].ravel(), k / plant.sensing_rate,
                                np.nan).reshape(n, n)
         frac[name] = float(conv[name].mean())
-        if progress is not None:
-            progress(name)
+        if bar is not None:
+            bar(name)
     config = {"model": model.identity, "reference": reference.name,
               "duration_s": reference.duration, "x0_mm": (np.asarray(x0) * 1e3).tolist(),
               "extent_mm": extent * 1e3, "grid": n, "seed": seed, "threshold_mm": threshold * 1e3,
-              "noise_std_T": sensors.noise_std, "delta": delta, "delta_params": list(delta_params),
+              "noise_std_T": sensors.noise_std_T, "delta": delta,
+              "delta_params": list(delta_params),
               "schedule": options.schedule,
               "gain": {"kind": gain.kind, "source": gain.source}}
     cert = (gain.info or {}).get("certificate") if isinstance(gain.info, Mapping) else None
@@ -159,7 +167,7 @@ class RoaOptions(SimulationOptions):
 
     def __post_init__(self):
         super().__post_init__()
-        if not (_finite(self.extent_m) and self.extent_m > 0):
+        if not (finite_number(self.extent_m) and self.extent_m > 0):
             raise ParameterError(received("extent_m", self.extent_m, "a number > 0 in m"))
         if isinstance(self.grid, bool) or not isinstance(self.grid, int) or self.grid < 2:
             raise ParameterError(received("grid", self.grid, "an integer >= 2"))
@@ -171,25 +179,25 @@ class RoaOptions(SimulationOptions):
             "use a coarser grid")
 
 
-def run_roa(model: Model, gain: Gain | None = None, options: RoaOptions = RoaOptions(), *,
-            progress: bool = False) -> RegionOfAttraction:
+def run(model: Model, gain: Gain | None = None, options: RoaOptions = RoaOptions(), *,
+        progress: bool = False) -> RegionOfAttraction:
     """The region-of-attraction map as ``workbench simulate roa`` runs it (without writing).
 
     Every estimator starts from an ``options.grid``² grid of initial errors within
     ±``options.extent_m`` around the reference's first point, on one plant and one noise
-    realisation (seed ``options.seed0``); ``gain`` as in :func:`run`.
+    realisation (seed ``options.seed0``); ``gain`` as in :func:`workbench.simulation.run`.
     """
     t0 = time.perf_counter()
     options = options.for_model(model)
-    model, gain = _gain_for(model, gain, options)
+    model, gain = gain_for(model, gain, options)
     ref = build_reference(model, options)
-    with _Bar(progress, len(options.estimators), "region of attraction") as bar:
+    with ProgressBar(progress, len(options.estimators), "region of attraction") as bar:
         roa = region_of_attraction(
             model, ref, gain, x0=ref.xbar[0], extent=options.extent_m, n=options.grid,
             estimators=options.estimators, seed=options.seed0, sensors=options.sensors,
             sensing_rate=options.sensing_rate_hz, options=options.estimator_options,
             threshold=options.threshold_m, delta=options.delta,
-            delta_params=options.delta_params_for(model), progress=bar)
+            delta_params=options.delta_params_for(model), bar=bar)
     return dataclasses.replace(roa, scenario=options.scenario,
                                timing_s=time.perf_counter() - t0)
 

@@ -21,17 +21,26 @@ from .gainlaws import Gain
 from .io import jsonable, read_toml
 from .model import Model
 from .options import ranged
-from .plant import DELTA_SIDES, delta_params_on, perturbed_theta, simulate_plant
+from .plant import (
+    DELTA_SIDES,
+    delta_params_on,
+    measurement_variance,
+    perturbed_theta,
+    simulate_plant,
+)
 from .references import SCENARIOS, make_reference, planar_state
 from .simulation import (
+    ProgressBar,
     SimulationOptions,
-    _Bar,
-    _finite,
-    _gain_for,
-    _pair,
+    check_pair,
+    finite_number,
+    gain_for,
     simulate,
     workspace_centre,
 )
+
+__all__ = ["SECTION3_FILE", "Section3Options", "Section3Result", "load_section3_cases",
+           "run", "section3_cases"]
 
 
 @dataclass(frozen=True)
@@ -101,7 +110,7 @@ def load_section3_cases(path: str | Path) -> list[dict]:
         raise ParameterError(received(f"{p}: initial_conditions", ics,
                                       "a table of name = [x, y] in m"))
     for name, v in ics.items():
-        _pair(f"{p}: initial_conditions.{name}", v, "m")
+        check_pair(f"{p}: initial_conditions.{name}", v, "m")
     cases = raw.get("case")
     if not isinstance(cases, list) or not cases:
         raise ParameterError(received(f"{p}: case", cases, "one [[case]] table per case"))
@@ -122,9 +131,9 @@ def load_section3_cases(path: str | Path) -> list[dict]:
         if c["ic"] not in ics:
             raise ParameterError(received(f"{where}.ic", c["ic"],
                                           f"one of the initial_conditions {list(ics)}"))
-        if not (_finite(c["noise_T"]) and c["noise_T"] >= 0):
+        if not (finite_number(c["noise_T"]) and c["noise_T"] >= 0):
             raise ParameterError(received(f"{where}.noise_T", c["noise_T"], "a std >= 0 in T"))
-        if not (_finite(c["delta"]) and c["delta"] > -1):
+        if not (finite_number(c["delta"]) and c["delta"] > -1):
             raise ParameterError(received(f"{where}.delta", c["delta"], "a number > -1"))
         paper = c.get("paper", {})
         if not isinstance(paper, dict):
@@ -199,20 +208,25 @@ class Section3Result:
     traces: dict = field(default_factory=dict, repr=False, compare=False)
 
     def to_json(self) -> dict:
-        o, s = self.options, self.options.sensors
+        o, s, e = self.options, self.options.sensors, self.options.estimator_options
         return jsonable({
             "model": self.model, "gain": self.gain, "seeds": list(o.seed_list),
             "duration_s": o.duration_s, "frequency_hz": o.frequency_hz,
-            "sensors": {"quantum_T": s.quantum, "saturation_T": s.saturation,
-                        "earth_field_T": list(s.earth_field), "map_error": s.map_error},
+            "sensors": {"quantum_T": s.quantum_T, "saturation_T": s.saturation_T,
+                        "earth_field_T": list(s.earth_field_T), "map_error": s.map_error},
             "delta_params": list(self.delta_params),
-            "estimator_options": dataclasses.asdict(o.estimator_options),
+            # the keys metrics.json has always had (EstimatorOptions' field names before
+            # their units were added)
+            "estimator_options": {
+                "integrator": e.integrator, "ekf_velocity_std": e.ekf_velocity_std_m_s,
+                "ekf_p0_std": e.ekf_p0_std_m, "lm_iterations": e.lm_iterations,
+                "lm_lambda0": e.lm_lambda0, "schedule": e.schedule},
             "timing_s": self.timing_s, "cases": list(self.rows)})
 
 
-def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
-                 options: Section3Options = Section3Options(), *,
-                 progress: bool = False) -> Section3Result:
+def run(model: Model, gain: Gain | None, cases: Sequence[Mapping],
+        options: Section3Options = Section3Options(), *,
+        progress: bool = False) -> Section3Result:
     """Run a grid of paper cases (:func:`load_section3_cases`) with one gain.
 
     Every case runs the observer (all of ``options.estimators`` where the case says
@@ -226,7 +240,7 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
     """
     t0 = time.perf_counter()
     options = options.for_model(model)
-    model, gain = _gain_for(model, gain, options)
+    model, gain = gain_for(model, gain, options)
     names = options.estimators
     cases = [c for c in cases if not (options.quick and c.get("optional", False))]
     seeds = list(options.seed_list)
@@ -244,7 +258,7 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
     n_runs = sum((1 if c.get("first_seed_only") else len(seeds))
                  * (len(names) if c.get("all_estimators") else 1) for c in cases)
     rows = []
-    with _Bar(progress, n_runs, "section III") as bar:
+    with ProgressBar(progress, n_runs, "section III") as bar:
         for c in cases:
             ic = tuple(c["ic"])
             side = c.get("delta_on", "all")
@@ -264,7 +278,7 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
             plant = plants[pkey]
             if est is None:
                 est = build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1], opts)
-            sensors = dataclasses.replace(sensors0, noise_std=c["noise"])
+            sensors = dataclasses.replace(sensors0, noise_std_T=c["noise"])
             todo = [e for e in ests if (key, e) not in done]
             if todo:
                 res = simulate(model, plant.reference, gain, x0=plant.x[0], xhat0=xhat0,
@@ -272,14 +286,14 @@ def run_section3(model: Model, gain: Gain | None, cases: Sequence[Mapping],
                                seeds=seeds[:1] if c.get("first_seed_only") else seeds,
                                delta=c["delta"], delta_params=cparams, sensors=sensors,
                                sensing_rate=options.sensing_rate_hz, options=opts,
-                               metric_options=mopts, progress=bar, estimator_set=est,
+                               metric_options=mopts, bar=bar, estimator_set=est,
                                plant=plant)
                 js = res.to_json()["estimators"]
                 if "observer" in todo:
                     step = max(1, len(res.plant.t) // 2000)
                     traces[key] = (res.plant.t[::step], res.plant.x[::step],
                                    res.estimates["observer"][0][::step])
-                var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
+                var = measurement_variance(sensors)
                 bound = noise_bound(est, plant, var) if var > 0 else {}
                 for e in todo:
                     done[(key, e)] = {**js[e], "bound": bound.get(e)}

@@ -37,7 +37,7 @@ import dataclasses
 import math
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -67,6 +67,7 @@ from .plant import (
     delta_params_on,
     masked_counts,
     measure,
+    measurement_variance,
     perturbed_theta,
     simulate_plant,
 )
@@ -79,6 +80,10 @@ from .references import (
     planar_state,
     reference_from_csv,
 )
+
+__all__ = ["DEFAULT_IC_M", "MODEL", "ProgressBar", "SimulationOptions", "SimulationResult",
+           "build_reference", "certified_region_of", "default_xhat0", "gain_for",
+           "parameter_estimates", "run", "simulate", "workspace_centre"]
 
 UT = 1e-6  # T per µT
 #: ``SimulationOptions.saturation_T`` value that takes the model's sensor range.
@@ -222,10 +227,11 @@ class SimulationResult:
 def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[float],
              xhat0: Sequence[float] | None = None, estimators: Sequence[str] = ESTIMATORS,
              seeds: Sequence[int] = (0,), delta: float = 0.0,
-             delta_params: Sequence[str] = (), sensors: SensorModel = SensorModel(),
-             sensing_rate: float = 940.0, options: EstimatorOptions = ESTIMATOR_DEFAULTS,
-             metric_options: MetricOptions = MetricOptions(),
-             progress: Callable[[str], None] | None = None,
+             delta_params: Sequence[str] = (), sensors: SensorModel | None = None,
+             sensing_rate: float | None = None,
+             options: EstimatorOptions = ESTIMATOR_DEFAULTS,
+             metric_options: MetricOptions | None = None,
+             bar: ProgressBar | None = None,
              estimator_set: EstimatorSet | None = None,
              plant: PlantRun | None = None) -> SimulationResult:
     """Plant, sensors and estimators over seeds: one Monte Carlo study.
@@ -245,8 +251,15 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
         Initial estimate of every estimator; default the workspace centre.
     delta, delta_params
         The plant's parameters ``delta_params`` are (1 + delta) times the observer's.
-    progress : callable, optional
-        Called with a label after each (seed, estimator) run.
+    sensors : SensorModel, optional
+        Default ``SensorModel()`` (the model's noise, no quantisation, no range); a noise
+        left to the model (None) is the model's (:meth:`SensorModel.for_model`).
+    sensing_rate : float, optional
+        Sensing and estimation rate, Hz; default the model's ``sensor.sensing_rate_hz``.
+    metric_options : MetricOptions, optional
+        Default ``MetricOptions()``.
+    bar : ProgressBar, optional
+        Advanced after each (seed, estimator) run.
     estimator_set, plant : optional
         Reuse compiled estimators or a plant run (it must come from the same reference,
         x0, delta and sensor settings other than the noise, which only :func:`measure`
@@ -257,6 +270,10 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
     seeds = tuple(int(s) for s in seeds)
     if not seeds:
         raise ParameterError(received("seeds", seeds, "at least one seed"))
+    sensors = (SensorModel() if sensors is None else sensors).for_model(model)
+    if sensing_rate is None:
+        sensing_rate = model.sensor.sensing_rate_hz
+    metric_options = MetricOptions() if metric_options is None else metric_options
     tho = model.theta_nominal
     thp = perturbed_theta(ag.plant_model(model), delta, delta_params)
     if plant is None:
@@ -265,7 +282,7 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
     est = estimator_set or build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1],
                                             options)
     xh0 = workspace_centre(model) if xhat0 is None else np.asarray(xhat0, float)
-    var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
+    var = measurement_variance(sensors)
     # the metrics are the true model's states; an augmented parameter's error is reported
     # on its own (config["augmented"]), in its unit
     nm = ag.plant_model(model).n_x
@@ -280,8 +297,8 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
             estimates[n].append(X)
             metrics[n].append(error_metrics(plant.x[:, :nm], X[:, :nm], plant.sensing_rate,
                                             metric_options, model.workspace[:nm]))
-            if progress is not None:
-                progress(f"seed {s} {n}")
+            if bar is not None:
+                bar(f"seed {s} {n}")
     config = {
         "model": model.identity, "reference": reference.name,
         "states": [{"name": s.name, "unit": s.unit} for s in model.states],
@@ -290,21 +307,22 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
         "sensing_rate_hz": sensing_rate, "x0_mm": (np.asarray(x0) * 1e3).tolist(),
         "xhat0_mm": (xh0 * 1e3).tolist(), "seeds": list(seeds), "delta": delta,
         "delta_params": list(delta_params),
-        "sensors": {"noise_std_T": sensors.noise_std, "quantum_T": sensors.quantum,
-                    "saturation_T": sensors.saturation if math.isfinite(sensors.saturation)
-                    else None, "earth_field_T": list(sensors.earth_field),
-                    "earth_calibration_error_T": list(sensors.earth_calibration_error),
+        "sensors": {"noise_std_T": sensors.noise_std_T, "quantum_T": sensors.quantum_T,
+                    "saturation_T": sensors.saturation_T
+                    if math.isfinite(sensors.saturation_T) else None,
+                    "earth_field_T": list(sensors.earth_field_T),
+                    "earth_calibration_error_T": list(sensors.earth_calibration_error_T),
                     "map_error": sensors.map_error,
                     "actuator_map": sensors.actuator_extra(model),
                     "plant_output": sensors.plant_output},
         "gain": {"kind": gain.kind, "alpha": gain.alpha, "source": gain.source,
                  "n_outputs": len(gain.outputs)},
         "estimator_options": {"integrator": options.integrator, "schedule": options.schedule,
-                              "ekf_velocity_std_m_s": options.ekf_velocity_std,
-                              "ekf_p0_std_m": options.ekf_p0_std,
+                              "ekf_velocity_std_m_s": options.ekf_velocity_std_m_s,
+                              "ekf_p0_std_m": options.ekf_p0_std_m,
                               "lm_iterations": options.lm_iterations},
-        "metric_options": {"threshold_m": metric_options.threshold,
-                           "window_s": metric_options.window,
+        "metric_options": {"threshold_m": metric_options.threshold_m,
+                           "window_s": metric_options.window_s,
                            "min_hold_fraction": metric_options.min_hold,
                            "steady_from": metric_options.steady_from,
                            "far_factor": FAR_FACTOR},
@@ -313,7 +331,7 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
     if ag.is_augmented(model):
         config["augmented"] = parameter_estimates(model, plant, estimates, metrics)
     # what the Gaussian sensor noise alone leaves each estimator (the far-from-truth check)
-    floors = noise_floors(est, plant, sensors.noise_std ** 2, names,
+    floors = noise_floors(est, plant, sensors.noise_std_T ** 2, names,
                           metric_options.steady_from, nm)
     return SimulationResult(plant, estimates, metrics, seeds, config, masked=tuple(masked),
                             metric_options=metric_options, noise_floor=floors)
@@ -346,12 +364,15 @@ def parameter_estimates(model: Model, plant: PlantRun, estimates: Mapping[str, n
 DEFAULT_IC_M: tuple[float, float] = (-5e-3, 5e-3)
 
 
-def _finite(v) -> bool:
+def finite_number(v) -> bool:
+    """Whether ``v`` is a finite int or float (not a bool)."""
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def _pair(key: str, v, unit: str) -> None:
-    if not (isinstance(v, tuple | list) and len(v) == 2 and all(_finite(c) for c in v)):
+def check_pair(key: str, v, unit: str) -> None:
+    """Refuse ``v`` unless it is two finite numbers (x, y) in ``unit`` (one line naming
+    ``key``)."""
+    if not (isinstance(v, tuple | list) and len(v) == 2 and all(finite_number(c) for c in v)):
         raise ParameterError(received(key, v, f"two finite numbers (x, y) in {unit}"))
 
 
@@ -469,42 +490,43 @@ class SimulationOptions:
             raise ParameterError(received("scenario", self.scenario,
                                           f"one of {', '.join(SCENARIOS)} or a CSV file"))
         if self.ic_m is not None:
-            _pair("ic_m", self.ic_m, "m")
+            check_pair("ic_m", self.ic_m, "m")
             if self.scenario not in SCENARIOS:
                 raise ParameterError(received("ic_m", self.ic_m, "no initial position with a "
                                               "CSV reference (the plant starts at its first "
                                               "point)"))
         if self.xhat0_m is not None:
-            _pair("xhat0_m", self.xhat0_m, "m")
+            check_pair("xhat0_m", self.xhat0_m, "m")
         positive = {"duration_s": "s", "gain_rate_per_s": "1/s", "ekf_velocity_std_m_s": "m/s",
                     "ekf_p0_std_m": "m", "threshold_m": "m", "window_s": "s",
                     "lookahead_m": "m"}
         for key, unit in positive.items():
             v = getattr(self, key)
-            if not (_finite(v) and v > 0):
+            if not (finite_number(v) and v > 0):
                 raise ParameterError(received(key, v, f"a number > 0 in {unit}"))
         for key in ("sensing_rate_hz", "actuation_rate_hz"):
             v = getattr(self, key)
-            if v is not None and not (_finite(v) and v > 0):
+            if v is not None and not (finite_number(v) and v > 0):
                 raise ParameterError(received(key, v, "a number > 0 in Hz, or none for the "
                                               "model's"))
         for key, unit in {"size_m": "m", "saturation_T": "T"}.items():
             v = getattr(self, key)
-            if v is not None and v != MODEL and not (_finite(v) and v > 0):
+            if v is not None and v != MODEL and not (finite_number(v) and v > 0):
                 raise ParameterError(received(key, v, f"a number > 0 in {unit}, or none"))
         for key, unit in {"frequency_hz": "Hz", "noise_std_T": "T", "quantum_T": "T"}.items():
             v = getattr(self, key)
             if key != "frequency_hz" and v is None:
                 continue
-            if not (_finite(v) and v >= 0):
+            if not (finite_number(v) and v >= 0):
                 raise ParameterError(received(key, v, f"a number >= 0 in {unit}"))
         for key in ("delta", "map_error"):
             v = getattr(self, key)
-            if not (_finite(v) and v > -1):
+            if not (finite_number(v) and v > -1):
                 raise ParameterError(received(key, v, "a relative error > -1 (0.1 = 10 %)"))
         for key in ("earth_field_T", "earth_calibration_error_T"):
             v = getattr(self, key)
-            if not (isinstance(v, tuple | list) and len(v) == 3 and all(_finite(c) for c in v)):
+            if not (isinstance(v, tuple | list) and len(v) == 3
+                    and all(finite_number(c) for c in v)):
                 raise ParameterError(received(key, v, "three finite numbers (x, y, z) in T"))
         if self.delta_params is not None and not (
                 isinstance(self.delta_params, tuple | list)
@@ -583,22 +605,22 @@ class SimulationOptions:
         """The :class:`SensorModel` of these options (after :meth:`for_model`)."""
         self._require_resolved("sensors")
         return SensorModel(
-            noise_std=self.noise_std_T, quantum=self.quantum_T,
-            saturation=math.inf if self.saturation_T is None else self.saturation_T,
-            earth_field=tuple(self.earth_field_T),
-            earth_calibration_error=tuple(self.earth_calibration_error_T),
+            noise_std_T=self.noise_std_T, quantum_T=self.quantum_T,
+            saturation_T=math.inf if self.saturation_T is None else self.saturation_T,
+            earth_field_T=tuple(self.earth_field_T),
+            earth_calibration_error_T=tuple(self.earth_calibration_error_T),
             map_error=self.map_error, plant_output=self.plant_output)
 
     @property
     def estimator_options(self) -> EstimatorOptions:
         return EstimatorOptions(integrator=self.integrator,
-                                ekf_velocity_std=self.ekf_velocity_std_m_s,
-                                ekf_p0_std=self.ekf_p0_std_m,
+                                ekf_velocity_std_m_s=self.ekf_velocity_std_m_s,
+                                ekf_p0_std_m=self.ekf_p0_std_m,
                                 lm_iterations=self.lm_iterations, schedule=self.schedule)
 
     @property
     def metric_options(self) -> MetricOptions:
-        return MetricOptions(self.threshold_m, self.window_s)
+        return MetricOptions(threshold_m=self.threshold_m, window_s=self.window_s)
 
     @property
     def seed_list(self) -> tuple[int, ...]:
@@ -627,8 +649,13 @@ def build_reference(model: Model, options: SimulationOptions) -> Reference:
                               lookahead=options.lookahead_m)
 
 
-class _Bar:
-    """A tqdm progress bar on stderr (nothing when disabled), called after each run."""
+class ProgressBar:
+    """A tqdm progress bar on stderr (nothing when disabled), called after each run.
+
+    The one progress convention: every ``run`` takes ``progress: bool`` and opens one of
+    these (``with ProgressBar(progress, total, desc) as bar``); the building blocks it
+    calls advance it (``bar(label)``).
+    """
 
     def __init__(self, enabled: bool, total: int, desc: str):
         self.bar = None
@@ -651,7 +678,7 @@ class _Bar:
         return False
 
 
-def _gain_for(model: Model, gain: Gain | None, options: SimulationOptions):
+def gain_for(model: Model, gain: Gain | None, options: SimulationOptions):
     """(model restricted to the gain's outputs, gain): the identity check, or the
     least-squares gain of ``options`` when ``gain`` is None."""
     if gain is None:
@@ -741,19 +768,19 @@ def run(model: Model, gain: Gain | None = None, options: SimulationOptions = Sim
     """
     t0 = time.perf_counter()
     options = options.for_model(model)
-    model, gain = _gain_for(model, gain, options)
+    model, gain = gain_for(model, gain, options)
     ref = build_reference(model, options)
     x0 = ref.xbar[0]  # every reference starts at its first point (the IC for built-in shapes)
     if options.xhat0_m is None:
         xhat0, rule = default_xhat0(model, gain, x0)
     else:
         xhat0, rule = planar_state(model, options.xhat0_m)[0], "given (xhat0_m)"
-    with _Bar(progress, options.seeds * len(options.estimators), "simulate") as bar:
+    with ProgressBar(progress, options.seeds * len(options.estimators), "simulate") as bar:
         res = simulate(model, ref, gain, x0=x0, xhat0=xhat0, estimators=options.estimators,
                        seeds=options.seed_list, delta=options.delta,
                        delta_params=options.delta_params_for(model), sensors=options.sensors,
                        sensing_rate=options.sensing_rate_hz, options=options.estimator_options,
-                       metric_options=options.metric_options, progress=bar)
+                       metric_options=options.metric_options, bar=bar)
     config = {**res.config, "scenario_arg": options.scenario,
               "frequency_hz": options.frequency_hz, "xhat0_rule": rule}
     return dataclasses.replace(res, config=config, timing_s=time.perf_counter() - t0)

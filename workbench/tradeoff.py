@@ -4,8 +4,8 @@ A sweep of the decay rate A the ``noise`` objective must certify: per design the
 certified α, the certified steady-state noise bound (docs/gains.md eq. (N7)), and the
 simulated steady-state error on the model's built-in references at each sensor-noise
 level, beside each gain's noise floor on the same run (a lower bound of its steady
-state) and the EKF's point (:func:`sweep` -> :class:`Tradeoff`; figure and HTML in
-:mod:`workbench.report.tradeoff`).
+state) and the EKF's point (:class:`TradeoffOptions` -> :func:`run` -> :class:`Tradeoff`;
+figure and HTML in :mod:`workbench.report.tradeoff`).
 
 Each design is made for the noise level of its runs (:meth:`workbench.model.Model.with_noise`):
 with the unmodelled motion σ_v of the bound (``GainOptions.velocity_std_m_s`` > 0) the
@@ -15,14 +15,14 @@ does not: the noise LMI (N4) is homogeneous, σ -> cσ maps (P, Λ) to (P / c²,
 per-σ designs are then one design and its bound scaled by c (:func:`scaled_bound`).
 
 The simulated error is the steady state, ``Metrics.ss_mae``: the mean ‖e‖ over the second
-half of each run (``TradeoffOptions.steady_from``; :func:`workbench.simulation.steady_mae`,
+half of each run (``TradeoffOptions.steady_from``; :func:`workbench.metrics.steady_mae`,
 the one definition), for the observer and the EKF alike. (Counted from the first time the
 error stays below 1 mm, as ``ss_mae`` was before issue #23, it took in the exponential
 tail of a slow observer's transient and reversed the ranking against the EKF;
 docs/gains.md.)
 
 The lower line is each gain's own noise floor on the run
-(:func:`workbench.simulation.noise_floors`): the exact covariance of the observer's
+(:func:`workbench.estimators.noise_floors`): the exact covariance of the observer's
 sampled error map linearised at the truth, e⁺ = M_k e + G_k n with M_k, G_k the
 Jacobians of the step that runs, P_{k+1} = M_k P_k M_kᵀ + r G_k G_kᵀ along the run,
 turned into E‖e‖ of that Gaussian and averaged over the same steady window. With e = b + n
@@ -41,14 +41,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import gains as gn
-from . import model as mdl
-from . import plant as pl
 from . import references as refs
 from . import simulation as sm
 from .errors import ParameterError, received
 from .estimators import build_estimators, noise_bound
 from .gainlaws import check_gain
+from .model import SensorFacts
 from .options import DESIGN_S, check_ranges, check_work, ranged, simulation_work_s
+from .plant import measurement_variance, simulate_plant
+
+__all__ = ["Tradeoff", "TradeoffOptions", "run", "scaled_bound", "scenario_runs"]
 
 
 def _positive_tuple(key: str, v, expected: str) -> tuple:
@@ -125,7 +127,7 @@ class TradeoffOptions:
         # per trade-off point: one noise design per sensor noise, and its simulations
         designs = (len(self.alphas_per_s) + len(self.velocity_stds_m_s)) * len(self.sigmas_T)
         work = designs * DESIGN_S + simulation_work_s(
-            self.duration_s, mdl.SensorFacts.actuation_rate_hz, self.seeds,
+            self.duration_s, SensorFacts.actuation_rate_hz, self.seeds,
             designs * len(self.scenarios))
         check_work("alphas_per_s", f"{len(self.alphas_per_s)} rates", work,
                    f"{designs} designs and {designs * len(self.scenarios)} simulations of "
@@ -157,7 +159,7 @@ class Tradeoff:
         simulated steady-state mean ‖e‖ over seeds (``Metrics.ss_mae``), ``rate_per_s``
         the observer's mean slowest decay rate on the run, ``floor_m`` the gain's noise
         floor over the same window, a lower bound of the expected ``ss_mae_m``,
-        :func:`workbench.simulation.noise_floors`); no ``runs`` at a σ whose design is
+        :func:`workbench.estimators.noise_floors`); no ``runs`` at a σ whose design is
         infeasible.
     reference : dict
         σ -> scenario -> ``ekf`` {ss_mae_m (the same steady state), rate_per_s
@@ -200,10 +202,10 @@ class Tradeoff:
         }
 
 
-def sweep(model, gain_options: gn.GainOptions | None = None,
-          options: TradeoffOptions | None = None, *, chosen: gn.GainDesign | None = None,
-          simulation: sm.SimulationOptions | None = None,
-          progress: bool = False) -> Tradeoff:
+def run(model, gain_options: gn.GainOptions | None = None,
+        options: TradeoffOptions | None = None, *, chosen: gn.GainDesign | None = None,
+        simulation: sm.SimulationOptions | None = None,
+        progress: bool = False) -> Tradeoff:
     """Design the ``noise`` gain at each A of ``options`` for each σ, and simulate it.
 
     Parameters
@@ -253,7 +255,7 @@ def sweep(model, gain_options: gn.GainOptions | None = None,
     n_runs = len(rules) * len(to.sigmas_T) * (1 + len(to.scenarios))
     points, reference = [], {s: {} for s in to.sigmas_T}
     plants = {}
-    with sm._Bar(progress, n_runs, "trade-off") as bar:
+    with sm.ProgressBar(progress, n_runs, "trade-off") as bar:
         for label, a, sv, rule, mine in rules:
             pt = {"label": label, "objective": rule.objective, "A": a, "velocity_std": sv,
                   "chosen": mine is not None, "designs": {}, "bound_m": {},
@@ -274,17 +276,46 @@ def sweep(model, gain_options: gn.GainOptions | None = None,
                     for _ in to.scenarios:
                         bar("infeasible")
                     continue
-                pt["runs"][sigma] = _runs(m_s, design.to_gain(), sigma, to, base, plants,
-                                          reference[sigma], bar, label)
+                pt["runs"][sigma] = scenario_runs(m_s, design.to_gain(), sigma, to, base,
+                                                  plants=plants, reference=reference[sigma],
+                                                  bar=bar, label=label)
             points.append(pt)
     Ts = next(iter(plants.values())).Ts if plants else 1.0 / base.for_model(
         model).sensing_rate_hz
     return Tradeoff(tuple(points), reference, float(Ts), to, time.perf_counter() - t0)
 
 
-def _runs(model, gain, sigma, to, base, plants, reference, bar, label) -> dict:
-    """The runs of ``gain`` at noise ``sigma`` on every scenario of ``to`` (and the EKF's
-    reference the first time a scenario is run at that σ)."""
+def scenario_runs(model, gain, sigma: float, to: TradeoffOptions,
+                  base: sm.SimulationOptions, *, plants: dict | None = None,
+                  reference: dict | None = None, bar: sm.ProgressBar | None = None,
+                  label: str = "") -> dict:
+    """The runs of ``gain`` at sensor noise std ``sigma`` (T) on every scenario of ``to``
+    (and the EKF's reference the first time a scenario is run at that σ).
+
+    Parameters
+    ----------
+    model : Model
+    gain : Gain
+    sigma : float
+        Sensor noise std of the runs, T.
+    to : TradeoffOptions
+        Scenarios, duration, seeds and the steady-state window.
+    base : SimulationOptions
+        Everything else of the runs (estimator options, sensing rate).
+    plants : dict, optional
+        Scenario -> PlantRun, shared between calls (filled here).
+    reference : dict, optional
+        Scenario -> the EKF's point at ``sigma``; filled here for the scenarios it lacks.
+    bar : ProgressBar, optional
+        Advanced after each scenario (labelled with ``label``).
+
+    Returns
+    -------
+    dict
+        Scenario -> ``{"ss_mae_m", "rate_per_s", "floor_m"}`` of the observer (m, 1/s).
+    """
+    plants = {} if plants is None else plants
+    reference = {} if reference is None else reference
     sel = check_gain(model, gain)
     est, out = None, {}
     for sc in to.scenarios:
@@ -293,8 +324,8 @@ def _runs(model, gain, sigma, to, base, plants, reference, bar, label) -> dict:
                                  delta=0.0).for_model(sel)
         ref = sm.build_reference(sel, so)
         if sc not in plants:  # the plant run does not depend on gain or noise
-            plants[sc] = pl.simulate_plant(sel, ref, ref.xbar[0], sensors=so.sensors,
-                                           sensing_rate=so.sensing_rate_hz)
+            plants[sc] = simulate_plant(sel, ref, ref.xbar[0], sensors=so.sensors,
+                                        sensing_rate=so.sensing_rate_hz)
         plant = plants[sc]
         if est is None:
             est = build_estimators(sel, gain, plant.Ts, plant.seg_dt.shape[1],
@@ -309,7 +340,7 @@ def _runs(model, gain, sigma, to, base, plants, reference, bar, label) -> dict:
             options=so.estimator_options,
             metric_options=dataclasses.replace(so.metric_options, steady_from=to.steady_from),
             estimator_set=est, plant=plant)
-        var = so.sensors.noise_std ** 2 + so.sensors.quantum ** 2 / 12
+        var = measurement_variance(so.sensors)
         nb = noise_bound(est, res.plant, var)
         ss = {k: float(np.mean([m.ss_mae for m in ms])) for k, ms in res.metrics.items()}
         if need_ekf:
@@ -318,5 +349,6 @@ def _runs(model, gain, sigma, to, base, plants, reference, bar, label) -> dict:
                                      "rate_per_s": 2.0 / (res.plant.Ts * (ne + 1.0))}}
         out[sc] = {"ss_mae_m": ss["observer"], "rate_per_s": nb["observer"]["rate_per_s"],
                    "floor_m": res.noise_floor["observer"]}
-        bar(f"{label} {sc} {sigma * 1e6:g} uT")
+        if bar is not None:
+            bar(f"{label} {sc} {sigma * 1e6:g} uT")
     return out

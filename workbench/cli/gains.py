@@ -156,10 +156,10 @@ def cmd_gains(args) -> int:
     output = io.OutputDir(args.out, "gains")  # checked before the long run
     design = run(model, options, progress=not args.quiet)
     if trade is not None and design.feasible:
-        from ..tradeoff import sweep
+        from .. import tradeoff as td
         if trade == "config":
             trade = config.tradeoff
-        design = dataclasses.replace(design, tradeoff=sweep(
+        design = dataclasses.replace(design, tradeoff=td.run(
             model, options, trade, chosen=design, simulation=config.simulation,
             progress=not args.quiet))
     if args.certificate:

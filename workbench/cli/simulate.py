@@ -67,8 +67,10 @@ def _csv(values, scale: float = 1.0) -> str:
     return ",".join(f"{v * scale:g}" for v in values)
 
 
-def _options(args, cls):
-    """The options dataclass ``cls`` from the flags (mm, µT and mT converted to SI here)."""
+def options_from_args(args, cls):
+    """The options dataclass ``cls`` (:class:`~workbench.simulation.SimulationOptions`,
+    :class:`~workbench.roa.RoaOptions` or :class:`~workbench.section3.Section3Options`) from
+    the parsed flags ``args`` (mm, µT and mT converted to SI here)."""
     kw = dict(
         scenario=args.scenario, duration_s=args.duration, frequency_hz=args.frequency,
         delta=args.delta, delta_on=args.delta_on, seed0=args.seed0, noise_std_T=args.noise,
@@ -166,7 +168,7 @@ def _gain(args, model):
 def cmd(args) -> int:
     cls = {"run": sim.SimulationOptions, "section3": s3.Section3Options,
            "roa": ro.RoaOptions}[args.mode]
-    options = _options(args, cls)
+    options = options_from_args(args, cls)
     _check_csv_rows(options.scenario)
     out = io.OutputDir(args.out, "simulate")    # refuses a bad --out before the run
     model = model_from_args(args)
