@@ -48,7 +48,7 @@ def main() -> None:
     est = es.build_estimators(model, gain, plant.Ts, plant.seg_dt.shape[1])
     z = pl.measure(plant, sensors, seed=0)
     t["build estimators + noise"] = time.perf_counter() - t0
-    var = sensors.noise_std_T ** 2 + sensors.quantum_T ** 2 / 12
+    var = pl.measurement_variance(sensors)
     xh0 = np.zeros(model.n_x)
     res = {}
     for name in ("observer", "ekf", "lm"):

@@ -172,6 +172,55 @@ def test_multirate_timing_and_zoh_segments(model):
     assert p.seg_dt.shape[1] == 4 and ((p.seg_dt > 0).sum(axis=1) >= 3).all()
 
 
+def test_building_blocks_take_the_models_own_rates_and_noise(model):
+    """Model facts in one place (issue #25 item 1): left out, the reference's actuation rate,
+    the plant's sensing rate and the sensors' noise are the model's own. The coils model
+    acts at 1 kHz and senses at 200 Hz with 2 uT noise (models/coils, SensorFacts), none of
+    them the milli-roller's."""
+    coils = load_model("coils")
+    fa, fs = coils.sensor.actuation_rate_hz, coils.sensor.sensing_rate_hz
+    assert fa != model.sensor.actuation_rate_hz and fs != model.sensor.sensing_rate_hz
+    ref = refs.make_reference(coils, "circle", (-3e-3, 3e-3), duration=0.5, size=10e-3)
+    assert len(ref.t) == round(0.5 * fa) and ref.rate == pytest.approx(fa)
+    p = pl.simulate_plant(coils, ref, ref.xbar[0])
+    assert p.sensing_rate == fs and len(p.t) == math.floor(0.5 * fs - 1e-9) + 1
+    sensors = pl.SensorModel()
+    assert sensors.noise_std_T is None
+    assert sensors.for_model(coils).noise_std_T == float(coils.noise_std[0])
+    # a noise left to the model is refused where no model is at hand, in one line
+    with pytest.raises(wb.ParameterError, match="noise_std_T") as info:
+        pl.measure(p, sensors, 0)
+    assert "\n" not in str(info.value)
+    # one reading's error variance: white noise plus the rounding error, uniform over one
+    # step q (variance q^2 / 12)
+    s, q = 3e-6, 1e-6
+    v = pl.measurement_variance(pl.SensorModel(noise_std_T=s, quantum_T=q))
+    assert v == pytest.approx(s ** 2 + q ** 2 / 12, rel=1e-15)
+    r = pl.readings(p, pl.SensorModel(noise_std_T=0.0, quantum_T=q), 0) - p.y_clean
+    assert float(np.var(r)) == pytest.approx(q ** 2 / 12, rel=0.1)
+
+
+def test_simulation_layer_imports_point_one_way():
+    """No import circle and no upward import among the simulation layer's modules (README's
+    "each module imports only those above it"), and no private name crosses a module."""
+    import ast
+
+    order = ["horizons", "references", "metrics", "plant", "estimators", "simulation",
+             "roa", "section3", "tradeoff"]
+    root = Path(wb.__file__).parent
+    for i, name in enumerate(order):
+        tree = ast.parse((root / f"{name}.py").read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level == 1:
+                mods = [node.module] if node.module else [a.name for a in node.names]
+                for mod in mods:
+                    if mod in order:
+                        assert order.index(mod) < i, f"{name} imports {mod}, below it"
+                if node.module:
+                    private = [a.name for a in node.names if a.name.startswith("_")]
+                    assert not private, f"{name} imports {private} from {node.module}"
+
+
 def test_sensor_quantisation_saturation_and_subtraction(model):
     ref = refs.make_reference(model, "circle", IC2, duration=0.2)
     q, sat = model.sensor.quantum_T, 1e-3
