@@ -36,7 +36,7 @@ from workbench.sampling import refined_scenarios, scenario_grid
 
 def second_half_mae(res: sm.SimulationResult) -> float:
     """The observer's ``Metrics.ss_mae`` (mean position error over the second half of the
-    run, :func:`workbench.simulation.steady_mae`), mean over seeds, m."""
+    run, :func:`workbench.metrics.steady_mae`), mean over seeds, m."""
     return sum(m.ss_mae for m in res.metrics["observer"]) / len(res.metrics["observer"])
 
 

@@ -226,7 +226,7 @@ def _pursuit_step(model: Model, path: np.ndarray, closed: bool, lookahead: float
     State z = (x̄, σ): the reference state and the arc length of its projection on the
     path. The heading ψ points from x̄ toward the path point at σ + ``lookahead``; the
     input u = U(x̄, r(ψ, φ), θ) is held over the tick and x̄ advances by the same
-    explicit midpoint step as the plant (:func:`workbench.simulation.simulate_plant`).
+    explicit midpoint step as the plant (:func:`workbench.plant.simulate_plant`).
     σ advances by the tangential speed plus a correction toward the projection
     (rate :data:`PROGRESS_RATE`). A ``"rate"`` coordinate holds ``omega`` (rad/s).
     """

@@ -9,18 +9,20 @@ Data flow of one run (docs/simulation.md states every choice)::
         generated preprocess masks them) --> the estimator subtracts its actuator map and
         its Earth calibration --> z_k --> observer (13) | EKF | Levenberg-Marquardt
 
-The references come from :mod:`workbench.references`, the estimators from
-:mod:`workbench.estimators`, the gain from :mod:`workbench.gainlaws` (checked against the
-model with :func:`~workbench.gainlaws.check_gain`). The plant runs at the actuation rate
-(inputs held between ticks), the sensors and the estimators at the sensing rate; both
-rates are options. Every kernel is one CasADi function evaluated over the whole horizon
+The references come from :mod:`workbench.references`, the plant and the sensors from
+:mod:`workbench.plant`, the estimators from :mod:`workbench.estimators`, the metrics and
+the verdict from :mod:`workbench.metrics`, the gain from :mod:`workbench.gainlaws`
+(checked against the model with :func:`~workbench.gainlaws.check_gain`). The plant runs
+at the actuation rate (inputs held between ticks), the sensors and the estimators at the
+sensing rate; both rates are options (default the model's). Every kernel is one CasADi function evaluated over the whole horizon
 with ``mapaccum`` (estimators) or ``map`` (measurements), so a 60 s run at 0.94 kHz takes
 about a second.
 
 Entry points: :func:`run` (one Monte Carlo study from :class:`SimulationOptions`),
-:func:`run_roa` (region of attraction, :class:`RoaOptions`) and :func:`run_section3`
-(a grid of paper cases such as the milli-roller's Section III, :class:`Section3Options`);
-:func:`simulate` and :func:`region_of_attraction` are the building blocks they call.
+:func:`workbench.roa.run` (region of attraction, :class:`~workbench.roa.RoaOptions`) and
+:func:`workbench.section3.run` (a grid of paper cases such as the milli-roller's Section
+III, :class:`~workbench.section3.Section3Options`); :func:`simulate` and
+:func:`~workbench.roa.region_of_attraction` are the building blocks they call.
 Saving and figures: :mod:`workbench.report.simulation`.
 
 Nothing here knows the milli-roller: the sensor constants (quantisation step, saturation,

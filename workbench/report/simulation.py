@@ -2,8 +2,8 @@
 
 :func:`save` writes a result into an existing directory (the CLI's or the pipeline's
 staging directory): a :class:`~workbench.simulation.SimulationResult` as ``metrics.json``
-+ ``paths.png`` + ``errors.png``, a :class:`~workbench.simulation.RegionOfAttraction` as
-``roa.json`` + ``roa.png``, a :class:`~workbench.simulation.Section3Result` as
++ ``paths.png`` + ``errors.png``, a :class:`~workbench.roa.RegionOfAttraction` as
+``roa.json`` + ``roa.png``, a :class:`~workbench.section3.Section3Result` as
 ``section3.json`` + ``section3.md`` + ``fig3.png``/``fig4.png`` (the paper's panel
 layouts) + ``section3_noise.png``; ``fmt`` svg|pdf adds a vector file beside each PNG.
 Plots are in mm, in the style of :mod:`workbench.report.style`.

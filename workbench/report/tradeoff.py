@@ -3,7 +3,7 @@
 :func:`tradeoff_figure` draws (a) the certified noise bound and the simulated
 steady-state error against the certified decay rate, (b) the simulated error against
 the observer's own bandwidth with each gain's noise floor on the same run (a lower bound
-of its expected steady state, :func:`workbench.simulation.noise_floors`) and the EKF's
+of its expected steady state, :func:`workbench.estimators.noise_floors`) and the EKF's
 point, the chosen design ringed; :func:`tradeoff_section` wraps it with a table for the
 gains and design reports. Lengths in mm at this edge.
 """
