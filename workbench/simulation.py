@@ -14,9 +14,9 @@ The references come from :mod:`workbench.references`, the plant and the sensors 
 the verdict from :mod:`workbench.metrics`, the gain from :mod:`workbench.gainlaws`
 (checked against the model with :func:`~workbench.gainlaws.check_gain`). The plant runs
 at the actuation rate (inputs held between ticks), the sensors and the estimators at the
-sensing rate; both rates are options (default the model's). Every kernel is one CasADi function evaluated over the whole horizon
-with ``mapaccum`` (estimators) or ``map`` (measurements), so a 60 s run at 0.94 kHz takes
-about a second.
+sensing rate; both rates are options (default the model's). Every kernel is one CasADi
+function evaluated over the whole horizon with ``mapaccum`` (estimators) or ``map``
+(measurements), so a 60 s run at 0.94 kHz takes about a second.
 
 Entry points: :func:`run` (one Monte Carlo study from :class:`SimulationOptions`),
 :func:`workbench.roa.run` (region of attraction, :class:`~workbench.roa.RoaOptions`) and
