@@ -227,7 +227,9 @@ def _plant_step_function(model: Model) -> ca.Function:
 
 
 def output_layout(model: Model, vec3: Sequence[float]) -> np.ndarray:
-    """A uniform (x, y, z) field mapped onto the selected outputs by component letter."""
+    """A uniform field ``vec3`` = (x, y, z) mapped onto the selected outputs by their
+    ``component`` letter, shape (n_y,), the unit of ``vec3`` (T); 0 for an output with no
+    x/y/z component (the Earth field at every sensor, its calibration)."""
     comp = {"x": 0, "y": 1, "z": 2}
     return np.array([vec3[comp[s.component]] if s.component in comp else 0.0
                      for s in model.outputs])
