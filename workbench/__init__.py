@@ -19,8 +19,8 @@ _LAZY = {
     "scenario_grid": "sampling", "synthesize_gains": "gains", "load_gain": "gainlaws",
     "make_reference": "references",
     "simulate": "simulation", "region_of_attraction": "simulation",
-    "generate_c": "codegen", "write_c": "codegen", "check_c": "codegen",
-    "run_design": "pipeline", "save_design": "pipeline", "load_config": "pipeline",
+    "check_c": "codegen",
+    "run_design": "pipeline", "load_config": "pipeline",
 }
 
 

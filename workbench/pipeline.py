@@ -6,7 +6,9 @@ simulation and the code generator). A stage that fails on its own terms (an infe
 gain, an observer above the MAE gate, C that differs from CasADi, a solver failure) stops
 the pipeline and is reported; a bad input (:class:`ParameterError`, :class:`ModelError`,
 :class:`SelectionError`) is raised at once, before any output exists. Nothing is written
-until :func:`save_design`, which the CLI runs inside an :class:`~workbench.io.OutputDir`.
+until :func:`workbench.report.design.save`, which the CLI runs inside an
+:class:`~workbench.io.OutputDir`; the generated C too is held in memory
+(:class:`workbench.codegen.GeneratedCode`) until then.
 
 The design config (:class:`DesignConfig`) holds one typed options object per stage; a
 TOML file (a model package's ``design.toml``, or ``--config``) is validated into it by
@@ -17,12 +19,9 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
-import subprocess
 import sys
-import tempfile
 import time
-import weakref
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,11 +34,19 @@ from . import gains as gn
 from . import observability as ob
 from . import simulation as sm
 from . import tradeoff as td
+from .codegen.emit import record_check
+from .codegen.verify import host_memory
 from .errors import ModelError, ParameterError, SelectionError, WorkbenchError, received
 from .gainlaws import Gain, check_gain
-from .io import read_toml, write_json
+from .io import read_toml
 from .model import Model, _unknown
 from .options import from_mapping, to_mapping
+
+__all__ = [
+    "INPUT_ERRORS", "STAGES", "TABLES", "TOP_KEYS", "CodegenCheck", "DesignConfig",
+    "DesignResult", "SimulationGate", "StageResult", "augmented_for", "load_config",
+    "parse_config", "run_design",
+]
 
 STAGES = ("model", "observability", "gains", "simulation", "codegen")
 #: Tables of a design config, in pipeline order.
@@ -79,9 +86,10 @@ class CodegenCheck:
 class DesignConfig:
     """Every choice of a design run, typed: one options object per stage plus the gates.
 
-    ``codegen`` holds the code-generation choices (real type, integrator, ...); the
-    hardware facts (actuator map, coil law, phase coordinate) come from the model
-    (:meth:`workbench.codegen.CodegenOptions.for_model`). ``augment`` names parameters
+    ``codegen`` holds the code-generation options: :func:`parse_config` builds them for
+    the model (:meth:`workbench.codegen.CodegenOptions.for_model`: the hardware facts,
+    then the table's choices); None (a config made in code) is the model's own, filled
+    by the codegen stage. ``augment`` names parameters
     that every stage estimates as constant states (:func:`workbench.augment.augment`,
     workspace nominal · [1 ∓ ``augment_spread``]); :func:`run_design` applies it.
     """
@@ -90,7 +98,7 @@ class DesignConfig:
     gains: gn.GainOptions = field(default_factory=gn.GainOptions)
     certificate: cf.CertificateOptions = field(default_factory=cf.CertificateOptions)
     simulation: sm.SimulationOptions = field(default_factory=sm.SimulationOptions)
-    codegen: Mapping = field(default_factory=dict)
+    codegen: cg.CodegenOptions | None = None
     simulation_gate: SimulationGate = field(default_factory=SimulationGate)
     codegen_check: CodegenCheck = field(default_factory=CodegenCheck)
     source: str = "defaults"
@@ -108,7 +116,8 @@ class DesignConfig:
                 "tradeoff": to_mapping(self.tradeoff)})},
             "certificate": to_mapping(self.certificate),
             "simulation": {**to_mapping(self.simulation), **to_mapping(self.simulation_gate)},
-            "codegen": {**dict(self.codegen), **to_mapping(self.codegen_check)},
+            "codegen": {**({} if self.codegen is None else self.codegen.to_json()),
+                        **to_mapping(self.codegen_check)},
         }
 
 
@@ -152,7 +161,7 @@ def parse_config(raw: Mapping, model: Model, source: str = "") -> DesignConfig:
                                       f"the update the generated code runs, codegen.integrator "
                                       f"= {runs!r} (the sampled certificate holds for it)"))
     try:
-        cg.CodegenOptions.for_model(model, **cg_entries)
+        codegen = cg.CodegenOptions.for_model(model, **cg_entries)
     except WorkbenchError as exc:
         raise ParameterError(f"codegen: {exc}") from None
     return DesignConfig(
@@ -162,7 +171,7 @@ def parse_config(raw: Mapping, model: Model, source: str = "") -> DesignConfig:
         gains=from_mapping(gn.GainOptions, {"integrator": runs, **gain_entries}, "gains"),
         certificate=from_mapping(cf.CertificateOptions, tables["certificate"], "certificate"),
         simulation=from_mapping(sm.SimulationOptions, sim_entries, "simulation"),
-        codegen=cg_entries, simulation_gate=gate, codegen_check=check,
+        codegen=codegen, simulation_gate=gate, codegen_check=check,
         source=source or "defaults", tradeoff=trade, augment=names,
         augment_spread=float(spread))
 
@@ -213,13 +222,17 @@ class StageResult:
 class DesignResult:
     """The pipeline's outcome: the model, the config, one :class:`StageResult` per stage.
 
-    ``gain`` is the synthesized gain the simulation and the code generator used.
+    ``gain`` is the synthesized gain the simulation and the code generator used;
+    ``certificate`` and ``tradeoff`` the results of those opt-in studies of the gains
+    stage (None when off or not reached).
     """
 
     model: Model
     config: DesignConfig
     stages: tuple[StageResult, ...]
     gain: Gain | None = None
+    certificate: cf.Certificate | None = None
+    tradeoff: td.Tradeoff | None = None
 
     @property
     def ok(self) -> bool:
@@ -295,11 +308,10 @@ def _simulation(model, gain, cfg, progress):
     return "ok", verdict, rows, res
 
 
-def _codegen(model, gain, cfg, work: Path):
+def _codegen(model, gain, cfg, progress):
     sel = check_gain(model, gain)
-    options = cg.CodegenOptions.for_model(sel, **cfg.codegen)
-    work.mkdir(parents=True, exist_ok=True)
-    code = cg.write_c(sel, gain, work, options)
+    options = cg.CodegenOptions.for_model(sel) if cfg.codegen is None else cfg.codegen
+    code = cg.run(sel, gain, options, progress=progress)   # in memory; checked below
     man = code.manifest
     summary = {"sizes": man["sizes"], "real": man["real"],
                "instructions": {k: v.get("n_instructions") for k, v in man["functions"].items()},
@@ -308,44 +320,24 @@ def _codegen(model, gain, cfg, work: Path):
     n = len(man["functions"])
     check = cfg.codegen_check
     if not check.compile:
-        code = cg.record_check(code, None, "compile check off (codegen.compile = false)")
+        code = record_check(code, None, "compile check off (codegen.compile = false)")
         return "ok", f"{n} functions ({man['real']}); compile check off", summary, code
     if shutil.which("gcc") is None:
-        code = cg.record_check(code, None, "no C compiler (gcc)")
+        code = record_check(code, None, "no C compiler (gcc)")
         return ("ok", f"{n} functions ({man['real']}); no C compiler: compile check skipped",
                 summary, code)
     chk = cg.check_c(code, sel, checks=check.checks, rng=np.random.default_rng(0))
-    code = cg.record_check(code, chk)
+    code = record_check(code, chk)
     summary["check"] = chk
-    summary.update(_host_memory(code))
+    summary.update(host_memory(code))
     # the criterion (double: 1e-9 relative, float: the derived float bound) is check_c's
     verdict = cg.check_verdict(chk)
     return ("ok" if chk["ok"] else "failed",
             verdict if not chk["ok"] else f"{n} functions, {verdict}", summary, code)
 
 
-def _host_memory(code) -> dict:
-    """Flash (text + data) and deepest stack frame of the generated C, host gcc -O2 objects."""
-    flags = [*cg.compile_flags(code.manifest["real"]), "-O2", "-fstack-usage", "-c"]
-    with tempfile.TemporaryDirectory(prefix="workbench-size-") as tmp:
-        objs = []
-        for src in code.c_sources():
-            obj = Path(tmp) / (src.stem + ".o")
-            if subprocess.run(["gcc", *flags, str(src), "-o", str(obj)],
-                              capture_output=True).returncode != 0:
-                return {}
-            objs.append(obj)
-        size = subprocess.run(["size", *map(str, objs)], capture_output=True, text=True)
-        if size.returncode != 0:
-            return {}
-        flash = sum(int(r.split()[0]) + int(r.split()[1]) for r in size.stdout.splitlines()[1:])
-        stack = max((int(line.split()[-2]) for su in Path(tmp).glob("*.su")
-                     for line in su.read_text().splitlines() if line.strip()), default=0)
-    return {"flash_bytes": flash, "stack_bytes": stack, "memory_build": "host gcc -O2"}
-
-
 def run_design(model: Model, config: DesignConfig | None = None, *,
-               progress: bool | Callable[[str], None] = True) -> DesignResult:
+               progress: bool = False) -> DesignResult:
     """Run the whole pipeline on ``model`` in memory.
 
     Parameters
@@ -354,14 +346,15 @@ def run_design(model: Model, config: DesignConfig | None = None, *,
         A loaded model (:func:`workbench.load_model`), with any parameter overrides.
     config : DesignConfig, optional
         Default: the model package's ``design.toml`` (:func:`load_config`).
-    progress : bool or callable
-        Print one line per stage to stderr (True), nothing (False), or call it with
-        each line.
+    progress : bool
+        Print one line per stage (and the stages' own progress) to stderr.
 
     Returns
     -------
     DesignResult
-        ``ok`` is False when a stage failed; the stages after it are "skipped".
+        ``ok`` is False when a stage failed; the stages after it are "skipped". Nothing
+        is written (the generated C too is in memory): save it with
+        :func:`workbench.report.design.save`.
 
     Raises
     ------
@@ -373,13 +366,14 @@ def run_design(model: Model, config: DesignConfig | None = None, *,
                                       "a Model (workbench.load_model(...))"))
     cfg = config if config is not None else load_config(None, model)
     model = augmented_for(model, cfg.augment, cfg.augment_spread)
-    say = progress if callable(progress) else (
-        (lambda text: print(text, file=sys.stderr, flush=True)) if progress else
-        (lambda text: None))
-    quiet = not progress
-    work = Path(tempfile.mkdtemp(prefix="workbench-design-"))
+
+    def say(text):
+        if progress:
+            print(text, file=sys.stderr, flush=True)
+
     stages: list[StageResult] = []
     gain: Gain | None = None
+    design = None
 
     def model_stage():
         return ("ok", f"{model.n_x} states, {model.n_u} inputs, {model.n_y} outputs, "
@@ -388,64 +382,32 @@ def run_design(model: Model, config: DesignConfig | None = None, *,
 
     plan = [
         ("model", model_stage),
-        ("observability", lambda: _observability(model, cfg, not quiet)),
-        ("gains", lambda: _gains(model, cfg, not quiet)),
-        ("simulation", lambda: _simulation(model, gain, cfg, not quiet)),
-        ("codegen", lambda: _codegen(model, gain, cfg, work / "generated")),
+        ("observability", lambda: _observability(model, cfg, progress)),
+        ("gains", lambda: _gains(model, cfg, progress)),
+        ("simulation", lambda: _simulation(model, gain, cfg, progress)),
+        ("codegen", lambda: _codegen(model, gain, cfg, progress)),
     ]
-    try:
-        failed = False
-        for i, (name, fn) in enumerate(plan, 1):
-            if failed:
-                stages.append(StageResult(name, "skipped", "an earlier stage failed", 0.0, {}))
-                continue
-            say(f"[{i}/{len(plan)}] {name} ...")
-            t0 = time.perf_counter()
-            try:
-                status, verdict, summary, result = fn()
-            except INPUT_ERRORS:
-                raise
-            except WorkbenchError as exc:
-                status, verdict, summary, result = "failed", str(exc), {}, None
-            res = StageResult(name, status, verdict, time.perf_counter() - t0, summary, result)
-            stages.append(res)
-            say(f"[{i}/{len(plan)}] {name}: {status} ({res.seconds:.1f} s) {verdict}")
-            if name == "gains" and status == "ok":
-                gain = result.to_gain()
-            failed = status != "ok"
-    except BaseException:
-        shutil.rmtree(work, ignore_errors=True)
-        raise
-    out = DesignResult(model, cfg, tuple(stages), gain)
-    weakref.finalize(out, shutil.rmtree, work, True)  # the generated C lives until saved
-    return out
-
-
-# --------------------------------------------------------------------------- save
-def save_design(result: DesignResult, directory: str | Path, *, figures: str = "png") -> Path:
-    """Write every stage's output and ``report.html`` into the existing ``directory``.
-
-    ``figures`` svg or pdf also writes every figure as a vector file beside its PNG.
-
-    Layout: ``model.json``, ``observability/``, ``gains/`` (the gain-directory contract
-    and the gain report), ``simulation/``, ``generated/`` (the C build), ``report.html``.
-    Returns the report's path.
-    """
-    from .report import design as rd
-    from .report import gains as rgn
-    from .report import observability as rob
-    from .report import simulation as rsm
-
-    d = Path(directory)
-    write_json(d / "model.json", result.model.describe())
-    savers = {"observability": rob.save, "gains": rgn.save, "simulation": rsm.save}
-    rd.style.check_format(figures, "figures")
-    for s in result.stages:
-        if s.result is None or s.name == "model":
+    failed = False
+    for i, (name, fn) in enumerate(plan, 1):
+        if failed:
+            stages.append(StageResult(name, "skipped", "an earlier stage failed", 0.0, {}))
             continue
-        if s.name in savers:
-            (d / s.name).mkdir()
-            savers[s.name](s.result, d / s.name, fmt=figures)
-        elif s.name == "codegen":
-            shutil.copytree(s.result.out, d / "generated")
-    return rd.save(result, d, figures)
+        say(f"[{i}/{len(plan)}] {name} ...")
+        t0 = time.perf_counter()
+        try:
+            status, verdict, summary, result = fn()
+        except INPUT_ERRORS:
+            raise
+        except WorkbenchError as exc:
+            status, verdict, summary, result = "failed", str(exc), {}, None
+        res = StageResult(name, status, verdict, time.perf_counter() - t0, summary, result)
+        stages.append(res)
+        say(f"[{i}/{len(plan)}] {name}: {status} ({res.seconds:.1f} s) {verdict}")
+        if name == "gains" and result is not None:
+            design = result
+            if status == "ok":
+                gain = result.to_gain()
+        failed = status != "ok"
+    return DesignResult(model, cfg, tuple(stages), gain,
+                        certificate=getattr(design, "certificate", None),
+                        tradeoff=getattr(design, "tradeoff", None))

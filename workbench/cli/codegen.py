@@ -1,15 +1,15 @@
 """``workbench codegen``: the embedded observer and hardware loop in C (thin shim).
 
 parse -> :class:`~workbench.codegen.CodegenOptions` (the model's hardware facts, the flags
-as overrides) -> :func:`~workbench.codegen.generate_c` (which writes the output directory
-through :class:`workbench.io.OutputDir` and, unless ``--no-check``, compiles the build and
-compares it with CasADi: :func:`~workbench.codegen.check_c`) -> one summary line and the
-check's verdict line (FAILED: exit 1).
+as overrides) -> :func:`~workbench.codegen.run` (in memory; unless ``--no-check`` it
+compiles the build and compares it with CasADi: :func:`~workbench.codegen.check_c`) ->
+:func:`workbench.report.codegen.save` inside :class:`workbench.io.OutputDir` -> one
+summary line and the check's verdict line (FAILED: exit 1; the build is installed too,
+for inspection).
 """
 
 from __future__ import annotations
 
-import argparse
 import shlex
 import sys
 from pathlib import Path
@@ -21,16 +21,19 @@ from ..codegen import (
     CoilLaw,
     SensorInterface,
     check_verdict,
-    generate_c,
+    run,
 )
 from ..errors import ParameterError, received
 from ..gainlaws import load_gain
+from ..io import OutputDir
+from ..report.codegen import save
 from .common import add_model_options, add_selection_options, model_from_args, parse_int_list
 
 #: The defaults of every flag (the model's hardware facts are filled in by for_model).
 DEFAULTS = CodegenOptions()
 #: --lsb-uT, --range-mT, --loc-rate, --act-rate default to the model's sensor facts
-#: (``model.sensor``; None here). Shown and parsed in µT and mT at the edge; SI inside.
+#: (``model.sensor``, filled by CodegenOptions.resolve; None here). Shown and parsed in µT
+#: and mT at the edge; SI inside.
 LSB_UT = None
 RANGE_MT = None
 #: Value of --actuator-field, --phase and --dipole-inputs that switches the model's fact off.
@@ -63,12 +66,12 @@ def options_from_args(args, model) -> CodegenOptions:
         idx = parse_int_list(args.dipole_inputs, "--dipole-inputs")
         over["coil_law"] = CoilLaw(tuple(idx), args.actuator_mass, args.actuator_radius)
     if args.lsb_uT is not None or args.range_mT is not None:
-        over["sensors"] = SensorInterface.for_model(
-            model, lsb=None if args.lsb_uT is None else args.lsb_uT * 1e-6,
-            full_scale=None if args.range_mT is None else args.range_mT * 1e-3)
+        over["sensors"] = SensorInterface(
+            lsb_T=None if args.lsb_uT is None else args.lsb_uT * 1e-6,
+            full_scale_T=None if args.range_mT is None else args.range_mT * 1e-3)
     for key in ("loc_rate", "act_rate"):
         if getattr(args, key) is not None:
-            over[key] = getattr(args, key)
+            over[key + "_hz"] = getattr(args, key)
     if over.get("actuator_field") is not None:
         _check_actuator_field(model, over["actuator_field"])
     options = CodegenOptions.for_model(
@@ -118,12 +121,13 @@ def cmd_codegen(args) -> int:
     model = model_from_args(args)
     options = options_from_args(args, model)   # bad flags refused before the gain is read
     model, gain = load_gain(model, args.gain)
-    command = args.record_command or canonical_command(args)
-    code = generate_c(model, gain, args.out, options, command=command,
-                      gain_command=args.gain_command or "",
-                      check=0 if args.no_check else CHECKS)
+    output = OutputDir(args.out, "codegen")        # refuse a foreign folder before any work
+    code = run(model, gain, options, command=canonical_command(args),
+               gain_command=args.gain_command or "", checks=0 if args.no_check else CHECKS)
+    with output as tmp:
+        save(code, tmp)
     m = code.manifest
-    print(f"wrote {len(code.files)} files to {code.out} (prefix {code.prefix}, "
+    print(f"wrote {len(code.files)} files to {output.out} (prefix {code.prefix}, "
           f"casadi_real {m['real']}, {options.integrator}, {model.n_y} outputs, "
           f"gain {m['gain']['hash']})")
     if code.check is None:
@@ -132,7 +136,7 @@ def cmd_codegen(args) -> int:
         print(f"check: ok {check_verdict(code.check)}")
     else:
         print(f"check: FAILED {check_verdict(code.check)} (recorded in "
-              f"{code.out / 'manifest.json'})", file=sys.stderr)
+              f"{output.out / 'manifest.json'})", file=sys.stderr)
         return 1
     return 0
 
@@ -240,5 +244,4 @@ def add_command(sub) -> None:
                         f"envelope, double within {DOUBLE_RTOL:g} relative, float within "
                         f"the derived float bound; the verdict is printed and recorded in "
                         f"manifest.json, a failed check exits 1); see docs/codegen.md")
-    p.add_argument("--record-command", default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_codegen)

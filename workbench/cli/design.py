@@ -10,14 +10,15 @@ from .common import add_figures_option, add_model_options, model_from_args
 
 def cmd_design(args) -> int:
     from .. import io
-    from ..pipeline import load_config, run_design, save_design
+    from ..pipeline import load_config, run_design
+    from ..report.design import save
 
     model = model_from_args(args)
     config = load_config(args.config, model)       # every key checked before any work
     output = io.OutputDir(args.out, "design")      # refuse a foreign folder before any work
     result = run_design(model, config, progress=not args.quiet)
     with output as tmp:
-        save_design(result, tmp, figures=args.figures)
+        save(result, tmp, fmt=args.figures)
     status = "complete" if result.ok else "FAILED"
     print(f"design {status}: {Path(args.out) / 'report.html'}")
     return 0 if result.ok else 1

@@ -24,27 +24,107 @@ module builds three CasADi functions and writes them as C99 with ``casadi.CodeGe
 
 The hardware facts (actuator field, coil law, phase coordinate) come from the model's
 definition (:class:`~workbench.model.Hardware`, the scenario coordinate with role
-``"phase"``) through :meth:`CodegenOptions.for_model`; nothing here names a model.
+``"phase"``) through :meth:`CodegenOptions.for_model`, the model facts (loop rates, count
+quantum and range) from its :class:`~workbench.model.SensorFacts` through
+:meth:`CodegenOptions.resolve` inside :func:`run`; nothing here names a model.
 
 Every function guards its results: a non-finite or out-of-range value never reaches an
 output; a status bit mask (a real holding an integer, bits in :data:`STATUS_BITS`) says
 what was replaced. Beside them a hand-written runtime (``templates/hw.c``) holds the loop
-state, an actuation tick and a localization tick at the model's loop rates (the
-milli-roller: 2 kHz and 0.94 kHz) with user HAL hooks.
+state, an actuation tick and a localization tick at the model's loop rates with user HAL
+hooks.
 
-Collect, then emit: :func:`write_c` writes into an existing empty directory (a pipeline's
-staging directory), :func:`generate_c` into an output directory of its own
-(:class:`workbench.io.OutputDir`); :func:`build_shared` compiles the result and
-:func:`check_c` compares the compiled C with CasADi (a double build through
-``casadi.external``, a float build through its own C API with float buffers,
-:func:`c_function`, within :func:`float_bound`), :func:`record_check` writes the verdict
-into ``manifest.json`` (what ``workbench codegen`` does unless ``--no-check``). Generation
-is deterministic: the same model, gain and options give byte-identical files (no time
+The stage: :class:`CodegenOptions` -> :func:`run` -> :class:`GeneratedCode` (every file in
+memory: sources, ``.casadi`` twins, the gain copy, ``manifest.json``; nothing written)
+-> :func:`workbench.report.codegen.save` (into a directory). Generation is
+deterministic: the same model, gain and options give byte-identical files (no time
 stamps, no absolute paths), so ``generated/`` is checked for drift by a test.
+
+Modules (collect, then emit):
+
+``options``    :class:`CodegenOptions`, :class:`SensorInterface`, :class:`CoilLaw`
+``functions``  the guarded CasADi functions (observer step, preprocess, actuate), status bits
+``rolled``     the observer step with its per-sensor work in a loop (``roll``)
+``emit``       the functions of a gain, the C text, the runtime, the manifest -> GeneratedCode
+``verify``     strict compile (in a private temporary directory), C vs CasADi
+               (:func:`~workbench.codegen.verify.check_c`), the float bound, sizes
 """
 
-from .emit import *  # noqa: F401,F403  (the move; the next commit names the public API)
-from .functions import *  # noqa: F401,F403
-from .options import *  # noqa: F401,F403
-from .rolled import *  # noqa: F401,F403
-from .verify import *  # noqa: F401,F403
+from __future__ import annotations
+
+import shutil
+import sys
+
+import numpy as np
+
+from ..errors import ParameterError, received
+from ..gainlaws import Gain
+from .emit import GeneratedCode, emit, record_check
+from .functions import STATUS_BITS
+from .options import CodegenOptions, CoilLaw, SensorInterface
+from .verify import CHECKS, DOUBLE_RTOL, build_shared, check_c, check_verdict, compile_flags
+
+__all__ = [
+    "CHECKS", "DOUBLE_RTOL", "STATUS_BITS", "CodegenOptions", "CoilLaw", "GeneratedCode",
+    "SensorInterface", "build_shared", "check_c", "check_verdict", "compile_flags", "run",
+]
+
+
+def run(model, gain: Gain, options: CodegenOptions | None = None, *, checks: int = 0,
+        cc: str = "gcc", command: str = "", gain_command: str = "",
+        progress: bool = False) -> GeneratedCode:
+    """Generate the embedded observer and hardware loop for ``gain``, in memory.
+
+    The options' model facts are filled from ``model`` first
+    (:meth:`CodegenOptions.resolve`), whatever the entry point; then the sources and the
+    manifest are built (:func:`~workbench.codegen.emit.emit`) and, with ``checks``, the
+    build is compiled strictly and compared with CasADi
+    (:func:`~workbench.codegen.verify.check_c`, in a private temporary directory it
+    removes) and the verdict recorded in the manifest. Nothing is written: save the
+    result with :func:`workbench.report.codegen.save`.
+
+    Parameters
+    ----------
+    model : Model
+        The model the gain was made for (restricted to the gain's outputs).
+    gain : Gain
+        ``L(x̄, u, θ)``.
+    options : CodegenOptions, optional
+        Default :meth:`CodegenOptions.for_model` (the model's hardware facts).
+    checks : int
+        Inputs per function of the C-vs-CasADi check (:data:`CHECKS` in ``workbench
+        codegen``); 0 skips it (recorded as skipped, "not requested").
+    cc : str
+        C compiler of the check; when it is not on ``PATH`` the check is recorded as
+        skipped.
+    command, gain_command : str
+        The commands that produced the build and the gain, recorded in the manifest.
+    progress : bool
+        Print a line to stderr before the check.
+
+    Returns
+    -------
+    GeneratedCode
+        ``check`` the check's result (None when skipped); a failed check is returned too,
+        for inspection: ``code.check["ok"]`` says which.
+
+    Raises
+    ------
+    ParameterError, ModelError, SelectionError
+        A bad input, before anything is built.
+    """
+    options = CodegenOptions.for_model(model) if options is None else options
+    if not isinstance(options, CodegenOptions):
+        raise ParameterError(received("options", options, "a CodegenOptions"))
+    options = options.resolve(model)
+    code = emit(model, gain, options, command=command, gain_command=gain_command)
+    if isinstance(checks, bool) or not isinstance(checks, int | np.integer) or checks < 0:
+        raise ParameterError(received("checks", checks, "an integer >= 0 (0: no check)"))
+    if checks == 0:
+        return record_check(code, None, "not requested")
+    if shutil.which(cc) is None:
+        return record_check(code, None, f"no C compiler ({cc})")
+    if progress:
+        print(f"codegen: strict {options.real} build, {int(checks)} inputs per function ...",
+              file=sys.stderr, flush=True)
+    return record_check(code, check_c(code, model, checks=int(checks), cc=cc))

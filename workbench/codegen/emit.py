@@ -4,30 +4,33 @@ from __future__ import annotations
 
 import hashlib
 import re
-import shutil
 import tempfile
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from string import Template
 
 import casadi as ca
-import numpy as np
 
 from .. import io
 from ..errors import ModelError, ParameterError, WorkbenchError, received
 from ..gainlaws import Gain, check_gain, diagonal_jt_factors, gain_apply
 from .functions import (
     STATUS_BITS,
-    _renamed,
     actuation_function,
     actuator_commands,
     clamp_box,
     observer_step_function,
     preprocess_function,
+    renamed,
 )
 from .options import CodegenOptions
 from .rolled import rolled_observer_step_function, rolled_output
-from .verify import check_c, check_record
+from .verify import check_record
+
+__all__ = [
+    "TEMPLATES", "GeneratedCode", "build_functions", "c_work_size", "compact_work", "emit",
+    "manifest_bytes", "polish", "record_check",
+]
 
 TEMPLATES = Path(__file__).resolve().parents[1] / "templates"
 
@@ -35,15 +38,15 @@ TEMPLATES = Path(__file__).resolve().parents[1] / "templates"
 
 @dataclass(frozen=True)
 class GeneratedCode:
-    """What :func:`write_c` / :func:`generate_c` wrote.
+    """The generated build, in memory (:func:`workbench.codegen.run`; written by
+    :func:`workbench.report.codegen.save`).
 
     Attributes
     ----------
-    out : Path
-        Directory holding the files.
-    files : tuple of str
-        File names written, relative to ``out``, sorted (the ownership marker of
-        :class:`workbench.io.OutputDir` is not among them).
+    files : dict of str to bytes
+        Every file of the build by its name relative to the output directory (``gain/``
+        entries with their sub-directory), sorted, ``manifest.json`` included (the
+        ownership marker of :class:`workbench.io.OutputDir` is not among them).
     functions : dict of casadi.Function
         The generated functions by short name (``obs_step``, ``preprocess``, ``actuate``);
         the C symbol is ``prefix + name``.
@@ -52,21 +55,24 @@ class GeneratedCode:
     prefix : str
         C symbol prefix.
     check : dict or None
-        The :func:`check_c` result when the build was checked (:func:`record_check`),
-        else None.
+        The :func:`~workbench.codegen.verify.check_c` result when the build was checked
+        (:func:`record_check`), else None.
     """
 
-    out: Path
-    files: tuple[str, ...]
+    files: dict
     functions: dict
     manifest: dict
     prefix: str
     check: dict | None = None
 
-    def c_sources(self) -> list[Path]:
-        """The C files to compile (generated functions and the runtime)."""
-        return [self.out / f for f in self.files if f.endswith(".c")]
+    @property
+    def c_sources(self) -> tuple[str, ...]:
+        """Names of the C files to compile (generated functions and the runtime)."""
+        return tuple(f for f in self.files if f.endswith(".c"))
 
+    def text(self, name: str) -> str:
+        """The file ``name`` of the build as text (UTF-8)."""
+        return self.files[name].decode("utf-8")
 
 
 def build_functions(model, gain: Gain, options: CodegenOptions) -> dict:
@@ -98,7 +104,7 @@ _SIG_RE = re.compile(r"^(static int casadi_f\d+|int \w+)\(const casadi_real\*\* 
                      r"casadi_real\*\* res, casadi_int\* iw, casadi_real\* w, int mem\) \{$")
 
 
-def _polish(text: str, real: str) -> str:
+def polish(text: str, real: str) -> str:
     """Make CasADi's C clean under -Wall -Wextra -Werror -pedantic (and float-only maths).
 
     Marks unused work arguments ``(void)`` and, for ``float``, calls the C99 float maths
@@ -131,7 +137,7 @@ _ENTRY_RE = re.compile(r"^int (\w+)\(const casadi_real\*\* arg, casadi_real\*\* 
                        r"iw, w, mem\);\n\}", re.M)
 
 
-def _compact_work(text: str) -> str:
+def compact_work(text: str) -> str:
     """Drop the callees' share of a wrapper's work array when no callee uses it.
 
     A CasADi MX function keeps its buffers in ``w`` after room for its callees' own work
@@ -223,12 +229,13 @@ def _phase_index(model, options: CodegenOptions) -> int:
     return names.index(options.phase)
 
 
-def write_c(model, gain: Gain, directory: str | Path, options: CodegenOptions | None = None,
-            *, command: str = "", gain_command: str = "") -> GeneratedCode:
-    """Generate the embedded observer and hardware loop into the existing empty ``directory``.
+def emit(model, gain: Gain, options: CodegenOptions, *, command: str = "",
+         gain_command: str = "") -> GeneratedCode:
+    """The embedded observer and hardware loop as sources in memory (no check recorded).
 
     Everything is checked (the gain against the model, the options against the model)
-    before the first file is written.
+    first; nothing is written (CasADi's code generator and ``Function.save`` write into a
+    private temporary directory, read back and removed at once).
 
     Parameters
     ----------
@@ -237,13 +244,10 @@ def write_c(model, gain: Gain, directory: str | Path, options: CodegenOptions | 
         (:func:`~workbench.gainlaws.check_gain`, which refuses a gain of another model,
         other parameters or another output selection).
     gain : Gain
-        ``L(x̄, u, θ) -> (n_x, n_y)``; ``L`` and its record (``gain.info``) are copied to
+        ``L(x̄, u, θ) -> (n_x, n_y)``; ``L`` and its record (``gain.info``) become
         ``gain/gain.casadi`` and ``gain/gains.json``.
-    directory : path
-        An existing, empty directory (a staging directory of :class:`workbench.io.OutputDir`
-        or of the design pipeline).
-    options : CodegenOptions, optional
-        Default :meth:`CodegenOptions.for_model` (the model's hardware facts).
+    options : CodegenOptions
+        Resolved for the model (:meth:`CodegenOptions.resolve`).
     command : str
         The command that produced the build, recorded in the manifest.
     gain_command : str
@@ -252,30 +256,29 @@ def write_c(model, gain: Gain, directory: str | Path, options: CodegenOptions | 
     Returns
     -------
     GeneratedCode
-        With ``out = directory``.
+        Its manifest without the ``check`` entry (:func:`record_check` adds it).
 
     Raises
     ------
     ParameterError, ModelError, SelectionError
     """
-    d = Path(directory)
-    if not d.is_dir() or any(d.iterdir()):
-        raise ParameterError(received("codegen directory", str(d), "an existing empty directory"))
-    options = CodegenOptions.for_model(model) if options is None else options
     if not isinstance(options, CodegenOptions):
         raise ParameterError(received("options", options, "a CodegenOptions"))
+    if not options.resolved:
+        raise ParameterError(received("options", "unresolved model facts",
+                                      "options resolved for the model "
+                                      "(CodegenOptions.resolve(model))"))
     model = check_gain(model, gain)
     _check_certified_rate(gain, options)
     prefix = options.prefix or f"{model.name}_"
     if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", prefix):
         raise ParameterError(received("prefix", prefix, "a C identifier prefix"))
-    fns = {name: _renamed(fn, prefix + name)
+    fns = {name: renamed(fn, prefix + name)
            for name, fn in build_functions(model, gain, options).items()}
     phase_index = _phase_index(model, options)
-    files, manifest = _emit(model, gain, fns, options, prefix, phase_index, d, command,
+    files, manifest = _emit(model, gain, fns, options, prefix, phase_index, command,
                             gain_command)
-    return GeneratedCode(out=d, files=tuple(files), functions=fns, manifest=manifest,
-                         prefix=prefix)
+    return GeneratedCode(files=files, functions=fns, manifest=manifest, prefix=prefix)
 
 
 def _check_certified_rate(gain: Gain, options: CodegenOptions) -> None:
@@ -288,70 +291,31 @@ def _check_certified_rate(gain: Gain, options: CodegenOptions) -> None:
     """
     rec = (gain.info or {}).get("sampled_update") if isinstance(gain.info, dict) else None
     ts = rec.get("sensing_period_s") if isinstance(rec, dict) else None
-    if isinstance(ts, int | float) and ts > 0 and 1.0 / options.loc_rate > ts * (1 + 1e-9):
+    if isinstance(ts, int | float) and ts > 0 and 1.0 / options.loc_rate_hz > ts * (1 + 1e-9):
         raise ParameterError(received(
-            "loc_rate", options.loc_rate,
+            "loc_rate_hz", options.loc_rate_hz,
             f"at least {1 / ts:g} Hz, the sensing rate the gain's sampled certificate holds "
             f"for (gains.json sampled_update; a slower loop is not certified: redesign the "
             f"gain at this rate)"))
 
 
-def generate_c(model, gain: Gain, out: str | Path, options: CodegenOptions | None = None,
-               *, command: str = "", gain_command: str = "", check: int = 0,
-               cc: str = "gcc") -> GeneratedCode:
-    """Generate the embedded observer and hardware loop into the output directory ``out``.
-
-    :func:`write_c` inside :class:`workbench.io.OutputDir` (command ``"codegen"``): ``out``
-    must be new, empty or an earlier ``workbench codegen`` output; it is replaced whole
-    (with the ownership marker) or, on any error, left as it was. With ``check`` the
-    build is compiled and compared with CasADi (:func:`check_c`, ``check`` inputs per
-    function) before it is installed, and the verdict is recorded in ``manifest.json``
-    (:func:`record_check`; a failed check is recorded and installed too, for inspection:
-    ``code.check["ok"]`` says which).
-
-    Parameters
-    ----------
-    model, gain, options, command, gain_command
-        As in :func:`write_c`.
-    out : path
-        Output directory.
-    check : int
-        Inputs per function of the C-vs-CasADi check (:data:`CHECKS` in ``workbench
-        codegen``); 0 skips it (recorded as skipped, "not requested").
-    cc : str
-        C compiler of the check; when it is not on ``PATH`` the check is recorded as
-        skipped.
-
-    Returns
-    -------
-    GeneratedCode
-        With ``out`` the installed output directory and ``check`` the check's result.
-    """
-    output = io.OutputDir(out, "codegen")
-    with output as tmp:
-        code = write_c(model, gain, tmp, options, command=command, gain_command=gain_command)
-        if isinstance(check, bool) or not isinstance(check, int | np.integer) or check < 0:
-            raise ParameterError(received("check", check, "an integer >= 0 (0: no check)"))
-        if check == 0:
-            code = record_check(code, None, "not requested")
-        elif shutil.which(cc) is None:
-            code = record_check(code, None, f"no C compiler ({cc})")
-        else:
-            code = record_check(code, check_c(code, model, checks=int(check), cc=cc))
-    return replace(code, out=output.out)
+def manifest_bytes(manifest: dict) -> bytes:
+    """``manifest.json`` as :func:`workbench.io.write_json` writes it."""
+    return (io.dumps(manifest) + "\n").encode("utf-8")
 
 
 def record_check(code: GeneratedCode, check: dict | None, why: str = "") -> GeneratedCode:
-    """``code`` with the check recorded in its ``manifest.json`` (key ``check``,
-    :func:`check_record`) and in ``code.check``; ``check=None`` records a skipped check
-    and ``why``."""
+    """``code`` with the check recorded in its manifest (key ``check``,
+    :func:`~workbench.codegen.verify.check_record`; ``manifest.json`` with it) and in
+    ``code.check``; ``check=None`` records a skipped check and ``why``."""
     manifest = _sorted({**code.manifest, "check": check_record(check, why)})
-    io.write_json(code.out / "manifest.json", manifest)
-    return replace(code, manifest=manifest, check=check)
+    files = dict(code.files)
+    files["manifest.json"] = manifest_bytes(manifest)
+    return replace(code, files=files, manifest=manifest, check=check)
 
 
-def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command,
-          gain_command) -> tuple[list[str], dict]:
+def _emit(model, gain: Gain, fns, options, prefix, phase_index, command,
+          gain_command) -> tuple[dict, dict]:
     real = options.real
     base = f"{prefix}funcs"
     cg = ca.CodeGenerator(f"{base}.c", {
@@ -361,25 +325,29 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
     })
     for fn in fns.values():
         cg.add(fn)
-    with tempfile.TemporaryDirectory() as raw:
+    out: dict[str, bytes] = {}
+    gain_info = _gain_record(model, gain)
+    # CasADi writes C and serialised functions only to files: a private directory, read
+    # back into memory and removed here
+    with tempfile.TemporaryDirectory(prefix="workbench-emit-") as raw:
         cg.generate(raw + "/")
         for ext in (".c", ".h"):
             text = (Path(raw) / f"{base}{ext}").read_text()
-            text = _polish(text, real)
-            (d / f"{base}{ext}").write_text(_compact_work(text) if ext == ".c" else text)
-    for name, fn in fns.items():
-        fn.save(str(d / f"{prefix}{name}.casadi"))
-    gain_info = _gain_record(model, gain)
-    gain_sub = d / "gain"
-    gain_sub.mkdir()
-    io.write_gain_dir(gain_sub, gain.L, _sorted(gain_info))
+            text = polish(text, real)
+            out[f"{base}{ext}"] = (compact_work(text) if ext == ".c" else text).encode()
+        for name, fn in fns.items():
+            fn.save(str(Path(raw) / f"{prefix}{name}.casadi"))
+            out[f"{prefix}{name}.casadi"] = (Path(raw) / f"{prefix}{name}.casadi").read_bytes()
+        gain.L.save(str(Path(raw) / io.GAIN_FILE))
+        out[f"gain/{io.GAIN_FILE}"] = (Path(raw) / io.GAIN_FILE).read_bytes()
+    out[f"gain/{io.GAIN_JSON}"] = (io.dumps(_sorted(gain_info)) + "\n").encode()
 
     work = {k: max(int(getattr(fn, k)()) for fn in fns.values())
             for k in ("sz_arg", "sz_res", "sz_iw")}
     # the work array the C uses, as its own <fn>_work states it (an SX function without
     # avoid_stack keeps its temporaries in locals: 0, where Function.sz_w() counts them)
-    c_text = (d / f"{base}.c").read_text()
-    work["sz_w"] = max(_c_work_size(c_text, prefix + name) for name in fns)
+    c_text = out[f"{base}.c"].decode()
+    work["sz_w"] = max(c_work_size(c_text, prefix + name) for name in fns)
     nr = fns["actuate"].size1_in(1)
     commands = actuator_commands(model, options)
     if fns["actuate"].size1_out(1) != len(commands):
@@ -401,10 +369,10 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
         "output_what": "model outputs, actuator map subtracted",
         "sz_arg": work["sz_arg"], "sz_res": work["sz_res"], "sz_iw": max(work["sz_iw"], 1),
         "sz_w": max(work["sz_w"], 1),
-        "loc_period_us": int(round(1e6 / options.loc_rate)),
-        "act_period_us": int(round(1e6 / options.act_rate)),
-        "dt_max": repr(float(options.dt_max)),
-        "rate_max": repr(float(options.rate_max)),
+        "loc_period_us": int(round(1e6 / options.loc_rate_hz)),
+        "act_period_us": int(round(1e6 / options.act_rate_hz)),
+        "dt_max": repr(float(options.dt_max_s)),
+        "rate_max": repr(float(options.rate_max_rad_s)),
         "theta_nominal": _c_array(model.theta_nominal),
         "x_init": _c_array(x0),
         "x_lo": _c_array(clamp_box(model, options.clamp_margin)[:, 0]),
@@ -418,7 +386,7 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
         "theta_doc": _wrap_names([f"{n} [{u}]" for n, u in zip(
             model.parameter_names, model.parameter_units, strict=True)]),
         "scenario_doc": ", ".join(f"{s.name} [{s.unit}]" for s in model.scenario) or "none",
-        "lsb": repr(float(options.sensors.lsb)),
+        "lsb": repr(float(options.sensors.lsb_T)),
         "sat_counts": int(options.sensors.saturation_counts),
         "status_defines": _status_defines(P),
         "integrator": options.integrator,
@@ -428,11 +396,10 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
     }
     for tname in ("hw.h", "hw.c"):
         text = Template((TEMPLATES / tname).read_text()).substitute(subs)
-        (d / f"{prefix}{tname}").write_text(text)
+        out[f"{prefix}{tname}"] = text.encode()
 
-    files = sorted(str(p.relative_to(d)) for p in d.rglob("*") if p.is_file())
-    hashes = {f: _hash_bytes((d / f).read_bytes()) for f in files}
-    gain_bytes = (gain_sub / io.GAIN_FILE).read_bytes()
+    hashes = {f: _hash_bytes(out[f]) for f in sorted(out)}
+    gain_bytes = out[f"gain/{io.GAIN_FILE}"]
     manifest = {
         "generator": "workbench.codegen",
         "command": command,
@@ -447,7 +414,7 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
             "verdict": gain_info.get("verdict"),
             "outputs": list(model.output_names),
         },
-        "options": _options_json(options),
+        "options": options.to_json(),
         "prefix": prefix,
         "real": real,
         "sizes": {"n_x": model.n_x, "n_u": model.n_u, "n_y": model.n_y,
@@ -467,24 +434,16 @@ def _emit(model, gain: Gain, fns, options, prefix, phase_index, d: Path, command
         "files": hashes,
     }
     manifest = _sorted(io.jsonable(manifest))
-    io.write_json(d / "manifest.json", manifest)
-    return sorted([*files, "manifest.json"]), manifest
+    out["manifest.json"] = manifest_bytes(manifest)
+    return {f: out[f] for f in sorted(out)}, manifest
 
 
-def _c_work_size(c_text: str, symbol: str) -> int:
+def c_work_size(c_text: str, symbol: str) -> int:
     """Reals of work array the generated ``symbol`` needs (its ``<symbol>_work``)."""
     m = re.search(r"int " + re.escape(symbol) + r"_work\(.*?\*sz_w = (\d+);", c_text, re.S)
     if m is None:
         raise WorkbenchError(f"generated C without {symbol}_work: cannot size its work array")
     return int(m.group(1))
-
-
-def _options_json(options: CodegenOptions) -> dict:
-    o = asdict(options)
-    o["coil_map"] = [float(v) for v in options.coil_map]
-    if options.coil_law is not None:
-        o["coil_law"]["dipole_inputs"] = list(options.coil_law.dipole_inputs)
-    return o
 
 
 def _wrap_names(names, width=86) -> str:

@@ -8,6 +8,12 @@ import numpy as np
 from ..errors import ModelError, ParameterError, received
 from .options import CodegenOptions
 
+__all__ = [
+    "BIG", "STATUS_BITS", "TINY", "actuation_function", "actuator_commands", "all_of",
+    "any_of", "clamp", "clamp_box", "finite", "observer_step_function",
+    "preprocess_function", "renamed",
+]
+
 #: Bits of the ``status`` output of each generated function.
 STATUS_BITS = {
     "obs_step": {
@@ -49,26 +55,29 @@ TINY = 1 / BIG
 
 
 # --------------------------------------------------------------------------- functions
-def _finite(v):
+def finite(v):
     """1 where |v| <= BIG (false for NaN and inf), elementwise."""
     return ca.fabs(v) <= BIG
 
 
-def _all(c):
+def all_of(c):
+    """Logical AND of the entries of the CasADi column ``c`` (one SX expression)."""
     out = c[0]
     for i in range(1, c.numel()):
         out = ca.logic_and(out, c[i])
     return out
 
 
-def _any(c):
+def any_of(c):
+    """Logical OR of the entries of the CasADi column ``c`` (one SX expression)."""
     out = c[0]
     for i in range(1, c.numel()):
         out = ca.logic_or(out, c[i])
     return out
 
 
-def _clamp(v, lo, hi):
+def clamp(v, lo, hi):
+    """``v`` clamped to [lo, hi] elementwise."""
     return ca.fmin(ca.fmax(v, lo), hi)
 
 
@@ -114,14 +123,14 @@ def observer_step_function(model, L: ca.Function, options: CodegenOptions,
     box = clamp_box(model, options.clamp_margin)
     lo, hi = ca.DM(box[:, 0]), ca.DM(box[:, 1])
     centre = ca.DM(box.mean(axis=1))
-    x_ok = _all(_finite(xh))
-    x0 = ca.if_else(x_ok, _clamp(xh, lo, hi), centre)
-    in_clamped = ca.logic_and(x_ok, _any(ca.logic_or(xh < lo, xh > hi)))
-    in_ok = _all(_finite(ca.vertcat(xb, u, th)))
+    x_ok = all_of(finite(xh))
+    x0 = ca.if_else(x_ok, clamp(xh, lo, hi), centre)
+    in_clamped = ca.logic_and(x_ok, any_of(ca.logic_or(xh < lo, xh > hi)))
+    in_ok = all_of(finite(ca.vertcat(xb, u, th)))
 
-    mask = ca.logic_and(valid > 0.5, _finite(y))
+    mask = ca.logic_and(valid > 0.5, finite(y))
     y0 = ca.if_else(mask, y, 0)
-    dt_ok = ca.logic_and(dt >= TINY, dt <= options.dt_max)
+    dt_ok = ca.logic_and(dt >= TINY, dt <= options.dt_max_s)
     dt0 = ca.if_else(ca.logic_and(dt_ok, in_ok), dt, 0)
     use_apply = apply is not None and options.integrator == "euler"
     Lv = None if use_apply else L(xb, u, th)
@@ -138,13 +147,13 @@ def observer_step_function(model, L: ca.Function, options: CodegenOptions,
         k3 = rhs(x0 + dt0 / 2 * k2)
         k4 = rhs(x0 + dt0 * k3)
         x1 = x0 + dt0 / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    step_ok = _all(_finite(x1))
+    step_ok = all_of(finite(x1))
     taken = ca.logic_and(ca.logic_and(step_ok, in_ok), dt_ok)
     x2 = ca.if_else(taken, x1, x0)
-    x_next = _clamp(x2, lo, hi)
-    clamped = ca.logic_or(in_clamped, _any(ca.logic_or(x2 < lo, x2 > hi)))
+    x_next = clamp(x2, lo, hi)
+    clamped = ca.logic_or(in_clamped, any_of(ca.logic_or(x2 < lo, x2 > hi)))
     yh = model.h(x0, u, th)
-    y_hat = ca.if_else(_finite(yh), yh, 0)
+    y_hat = ca.if_else(finite(yh), yh, 0)
     n_valid = ca.sum1(ca.if_else(mask, 1, 0))
     status = (bits["NONFINITE"] * ca.logic_and(in_ok, ca.logic_not(step_ok))
               + bits["CLAMPED"] * clamped
@@ -193,14 +202,14 @@ def preprocess_function(model, options: CodegenOptions) -> ca.Function:
                 f"it has {full.numel()}"))
         b_act = full[list(model.output_index)]
     sat = options.sensors.saturation_counts
-    field_ = counts * options.sensors.lsb - b_earth - b_act
-    in_range = ca.logic_and(ca.fabs(counts) < sat, _finite(counts))
-    fin = ca.logic_and(_finite(field_), ca.logic_and(_finite(b_act), _finite(b_earth)))
+    field_ = counts * options.sensors.lsb_T - b_earth - b_act
+    in_range = ca.logic_and(ca.fabs(counts) < sat, finite(counts))
+    fin = ca.logic_and(finite(field_), ca.logic_and(finite(b_act), finite(b_earth)))
     ok = ca.logic_and(in_range, fin)
     y = ca.if_else(ok, field_, 0)
     valid = ca.if_else(ok, 1, 0)
-    status = (bits["SATURATED"] * _any(ca.logic_not(in_range))
-              + bits["NONFINITE"] * _any(ca.logic_not(fin)))
+    status = (bits["SATURATED"] * any_of(ca.logic_not(in_range))
+              + bits["NONFINITE"] * any_of(ca.logic_not(fin)))
     return ca.Function("preprocess", [counts, b_earth, u, th], [y, valid, status],
                        ["counts", "b_earth", "u", "theta"], ["y", "valid", "status"])
 
@@ -246,12 +255,12 @@ def actuation_function(model, options: CodegenOptions) -> ca.Function:
     # a "rate" coordinate of U is the commanded rotation rate: its r entry is ignored
     r_u = r if ir is None else ca.vertcat(r[:ir], rate, r[ir + 1:])
     u_raw = model.U(x, r_u, th)
-    u_ok = _all(_finite(u_raw))
+    u_ok = all_of(finite(u_raw))
     u = ca.if_else(u_ok, u_raw, 0)
     law = options.coil_law
     if law is None and model.actuation is not None:
         c_raw = model.actuation(u, th)
-        c_fin = _all(_finite(c_raw))
+        c_fin = all_of(finite(c_raw))
         current = ca.if_else(ca.logic_and(u_ok, c_fin), c_raw, 0)
         status = (bits["NONFINITE"] * ca.logic_not(u_ok)
                   + bits["BAD_CURRENT"] * ca.logic_and(u_ok, ca.logic_not(c_fin)))
@@ -268,21 +277,21 @@ def actuation_function(model, options: CodegenOptions) -> ca.Function:
         m_a = u[idx]
         m_norm = ca.norm_2(m_a)
         # physical magnet facts: positive normal numbers below BIG (false for NaN)
-        mag_ok = _all(ca.logic_and(ca.vertcat(Ma, Ra, m_norm) >= TINY,
+        mag_ok = all_of(ca.logic_and(ca.vertcat(Ma, Ra, m_norm) >= TINY,
                                    ca.vertcat(Ma, Ra, m_norm) <= BIG))
-        rate_ok = ca.fabs(rate) <= options.rate_max       # false for NaN and +-inf
+        rate_ok = ca.fabs(rate) <= options.rate_max_rad_s     # false for NaN and +-inf
         m_ok = m_norm > 0
         m_safe = ca.if_else(m_ok, m_norm, 1)
         # eq. (19): I = B^-1 (2 M_a R_a^2 |Omega|^2 / (5 |m_a|)) m_hat_d, m_hat_d = m_a/|m_a|
         b_c = 2 * Ma * Ra**2 * rate**2 / (5 * m_safe) * (m_a / m_safe)
         det = ca.det(B)
-        B_ok = ca.logic_and(_all(_finite(ca.vec(B))), ca.fabs(det) > 1e-12 * ca.fmax(
+        B_ok = ca.logic_and(all_of(finite(ca.vec(B))), ca.fabs(det) > 1e-12 * ca.fmax(
             ca.mmax(ca.fabs(ca.vec(B))) ** 3, 1e-30))
         det_safe = ca.if_else(B_ok, det, 1)
         adj = _adjugate3(B)
         I_raw = adj @ b_c / det_safe
         inputs_ok = ca.logic_and(ca.logic_and(u_ok, m_ok), ca.logic_and(rate_ok, mag_ok))
-        I_fin = _all(_finite(I_raw))
+        I_fin = all_of(finite(I_raw))
         current = ca.if_else(ca.logic_and(ca.logic_and(I_fin, inputs_ok), B_ok), I_raw, 0)
         # every way the currents are zeroed sets a bit (BAD_CURRENT: none of the others)
         status = (bits["NONFINITE"] * ca.logic_not(u_ok)
@@ -302,7 +311,7 @@ def _adjugate3(B):
     return ca.vertcat(*[ca.horzcat(*[c(j, i) for j in range(3)]) for i in range(3)])
 
 
-def _renamed(fn: ca.Function, name: str) -> ca.Function:
+def renamed(fn: ca.Function, name: str) -> ca.Function:
     """``fn`` under its C name, with common subexpressions merged (~25 % fewer operations
     for the observer step: the gain and the model share subexpressions of ū and θ)."""
     args = fn.sx_in() if fn.is_a("SXFunction") else fn.mx_in()

@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Literal
 
 import numpy as np
 
 from ..errors import ParameterError, received
-from ..model import saturation_counts
+from ..model import SensorFacts, saturation_counts
 from ..options import check_ranges, ranged
+
+__all__ = ["INT16_MAX", "MAX_RATE_HZ", "CodegenOptions", "CoilLaw", "SensorInterface"]
 
 #: Largest count magnitude of the signed 16-bit readings the generated preprocess takes.
 INT16_MAX = 32767
@@ -21,58 +23,73 @@ INT16_MAX = 32767
 class SensorInterface:
     """How raw sensor counts map to the model's outputs.
 
+    Both fields are model facts: None until :meth:`resolve` fills them from the model's
+    :class:`~workbench.model.SensorFacts` (what :func:`workbench.codegen.run` does).
+
     Attributes
     ----------
-    lsb : float
-        Field per count, T (model default: ``model.sensor.quantum_T``; milli-roller: the
-        paper's MLX90393, 0.16 uT).
-    full_scale : float
-        Largest field the sensor measures, T (model default: ``model.sensor.range_T``;
-        milli-roller: 5 mT). An axis whose ``|counts|`` reaches
-        :func:`~workbench.model.saturation_counts` (full_scale, lsb) is saturated (the
-        threshold the simulation masks with, :func:`workbench.model.saturated`); a full
-        scale beyond what the int16 counts hold at this lsb (more than :data:`INT16_MAX`
-        counts, or none) is refused.
+    lsb_T : float or None
+        Field per count, T (model default: ``model.sensor.quantum_T``, or the
+        :class:`~workbench.model.SensorFacts` default when the model states none, 0).
+    full_scale_T : float or None
+        Largest field the sensor measures, T (model default: ``model.sensor.range_T``). An
+        axis whose ``|counts|`` reaches :func:`~workbench.model.saturation_counts`
+        (full_scale_T, lsb_T) is saturated (the threshold the simulation masks with,
+        :func:`workbench.model.saturated`); a full scale beyond what the int16 counts hold
+        at this lsb (more than :data:`INT16_MAX` counts, or none) is refused.
     """
 
-    lsb: float = ranged(0.16e-6, 0, 0.1, "T")
-    full_scale: float = ranged(5e-3, 0, 100, "T")
+    lsb_T: float | None = ranged(None, 0, 0.1, "T")
+    full_scale_T: float | None = ranged(None, 0, 100, "T")
 
     def __post_init__(self):
         check_ranges(self, "sensors.")
-        v = self.lsb
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
-                or v <= 0:
-            raise ParameterError(received("sensors.lsb", v, "a positive number (T)"))
-        v = self.full_scale
-        if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v) or v <= 0:
-            raise ParameterError(received("sensors.full_scale", v, "a positive number (T)"))
-        n = saturation_counts(self.full_scale, self.lsb)
+        v = self.lsb_T
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)
+                              or not math.isfinite(v) or v <= 0):
+            raise ParameterError(received("sensors.lsb_T", v, "a positive number (T)"))
+        v = self.full_scale_T
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)
+                              or math.isnan(v) or v <= 0):
+            raise ParameterError(received("sensors.full_scale_T", v, "a positive number (T)"))
+        if self.lsb_T is None or self.full_scale_T is None:
+            return
+        n = saturation_counts(self.full_scale_T, self.lsb_T)
         if n > INT16_MAX:
             have = "no range" if math.isinf(n) else f"{n:.0f} counts"
+            lsb = self.lsb_T
             raise ParameterError(received(
-                "sensors.full_scale", f"{v * 1e3:g} mT",
-                f"a full scale the int16 counts hold at lsb {self.lsb * 1e6:g} uT, at most "
-                f"{INT16_MAX} x {self.lsb * 1e6:g} uT = {INT16_MAX * self.lsb * 1e3:.4g} mT "
+                "sensors.full_scale_T", f"{v * 1e3:g} mT",
+                f"a full scale the int16 counts hold at lsb {lsb * 1e6:g} uT, at most "
+                f"{INT16_MAX} x {lsb * 1e6:g} uT = {INT16_MAX * lsb * 1e3:.4g} mT "
                 f"({have}): lower the range or raise the lsb (--range-mT, --lsb-uT; the "
                 "model's SensorFacts range_T, quantum_T)"))
 
-    @classmethod
-    def for_model(cls, model, *, lsb: float | None = None,
-                  full_scale: float | None = None) -> SensorInterface:
-        """The model's sensor (``model.sensor``): field per count its quantum (the default
-        when it states none, 0), full scale its range; ``lsb``, ``full_scale`` (T) replace
-        either. A range the int16 counts cannot hold at that lsb is refused."""
+    def resolve(self, model) -> SensorInterface:
+        """These fields with the model's sensor facts (``model.sensor``) where None: field
+        per count its quantum (the :class:`~workbench.model.SensorFacts` default when it
+        states none, 0), full scale its range. A range the int16 counts cannot hold at
+        that lsb is refused."""
         facts = model.sensor
+        lsb = self.lsb_T
         if lsb is None:
-            lsb = facts.quantum_T if facts.quantum_T > 0 else cls.lsb
-        return cls(lsb=lsb, full_scale=facts.range_T if full_scale is None else full_scale)
+            lsb = facts.quantum_T if facts.quantum_T > 0 else SensorFacts.quantum_T
+        full = facts.range_T if self.full_scale_T is None else self.full_scale_T
+        return SensorInterface(lsb_T=lsb, full_scale_T=full)
+
+    @property
+    def resolved(self) -> bool:
+        """Both fields stated (after :meth:`resolve`)."""
+        return self.lsb_T is not None and self.full_scale_T is not None
 
     @property
     def saturation_counts(self) -> float:
         """Counts at or beyond which an axis is saturated
         (:func:`workbench.model.saturation_counts`; at most :data:`INT16_MAX`)."""
-        return saturation_counts(self.full_scale, self.lsb)
+        if not self.resolved:
+            raise ParameterError(received("sensors", self, "resolved sensor facts "
+                                          "(SensorInterface.resolve(model))"))
+        return saturation_counts(self.full_scale_T, self.lsb_T)
 
 
 @dataclass(frozen=True)
@@ -120,11 +137,14 @@ MAX_RATE_HZ = 1e6
 
 @dataclass(frozen=True)
 class CodegenOptions:
-    """Options of :func:`generate_c` (checked at construction).
+    """Options of :func:`workbench.codegen.run` (checked at construction).
 
     The defaults here name no hardware; :meth:`for_model` fills ``actuator_field``,
     ``coil_law`` and ``phase`` from the model's definition (what the CLI and the design
-    pipeline use).
+    pipeline use). The model facts ``loc_rate_hz``, ``act_rate_hz`` and the fields of
+    ``sensors`` are None until :meth:`resolve` fills them from the model's
+    :class:`~workbench.model.SensorFacts` (inside :func:`workbench.codegen.run`, whatever
+    the entry point).
 
     Attributes
     ----------
@@ -135,7 +155,7 @@ class CodegenOptions:
     prefix : str or None
         C symbol prefix; default ``"<model name>_"``.
     sensors : SensorInterface
-        Count conversion and saturation.
+        Count conversion and saturation (model facts: :meth:`SensorInterface.resolve`).
     actuator_field : str or None
         Name of the model extra ``(u, theta) -> field at every output`` (T) subtracted from
         the measurement; None subtracts nothing. Model default:
@@ -150,14 +170,14 @@ class CodegenOptions:
     clamp_margin : float
         The observer state is clamped to the workspace widened by this fraction of its
         width on each side.
-    dt_max : float
+    dt_max_s : float
         Largest accepted sample time, s.
-    rate_max : float
+    rate_max_rad_s : float
         Largest accepted actuator rotation rate |Ω|, rad/s: ``hw_set_command`` refuses a
         larger or non-finite rate and ``actuate`` flags one (status BAD_RATE, currents zero).
-    loc_rate, act_rate : float
-        Nominal localization and actuation rates, Hz. Model default: ``model.sensor``'s
-        sensing and actuation rates (milli-roller: the paper's 0.94 kHz and 2 kHz).
+    loc_rate_hz, act_rate_hz : float or None
+        Nominal localization and actuation rates, Hz. None: the model's
+        ``model.sensor.sensing_rate_hz`` and ``actuation_rate_hz`` (:meth:`resolve`).
     coil_map : tuple of float
         Default coil map 𝓑 (T/A, 3x3 row-major) written by ``init``; replace it with the
         calibrated map of the actuator through ``<prefix>hw_set_coil_map``.
@@ -189,10 +209,10 @@ class CodegenOptions:
     coil_law: CoilLaw | None = None
     phase: str | None = None
     clamp_margin: float = ranged(0.5, 0, 100, "1", why="fraction of the workspace width")
-    dt_max: float = 0.1
-    rate_max: float = 1e4
-    loc_rate: float = 940.0
-    act_rate: float = 2000.0
+    dt_max_s: float = 0.1
+    rate_max_rad_s: float = 1e4
+    loc_rate_hz: float | None = None
+    act_rate_hz: float | None = None
     coil_map: tuple[float, ...] = (1e-3, 0, 0, 0, 1e-3, 0, 0, 0, 1e-3)
     avoid_stack: bool = False
     roll: int = ranged(4, 0, 4096)
@@ -214,17 +234,19 @@ class CodegenOptions:
                 raise ParameterError(received(key, v, "a name or None"))
         if self.coil_law is not None and not isinstance(self.coil_law, CoilLaw):
             raise ParameterError(received("coil_law", self.coil_law, "a CoilLaw or None"))
-        for key in ("dt_max", "loc_rate", "act_rate", "rate_max"):
+        for key in ("dt_max_s", "loc_rate_hz", "act_rate_hz", "rate_max_rad_s"):
             v = getattr(self, key)
+            if v is None and key in ("loc_rate_hz", "act_rate_hz"):
+                continue                       # a model fact, filled by resolve()
             if not (_is_number(v) and math.isfinite(v) and v > 0):
                 raise ParameterError(received(key, v, "a positive number"))
-        for key in ("loc_rate", "act_rate"):
+        for key in ("loc_rate_hz", "act_rate_hz"):
             # the nominal period (whole us, uint32) must be >= 1 us and within dt_max, else
             # every tick would be flagged BAD_DT or the period overflows
             v = getattr(self, key)
-            if not (1.0 / self.dt_max <= v <= MAX_RATE_HZ):
+            if v is not None and not (1.0 / self.dt_max_s <= v <= MAX_RATE_HZ):
                 raise ParameterError(received(key, v, f"a rate in Hz from 1/dt_max = "
-                                              f"{1.0 / self.dt_max:g} to {MAX_RATE_HZ:g} "
+                                              f"{1.0 / self.dt_max_s:g} to {MAX_RATE_HZ:g} "
                                               "(a nominal period of 1 us to dt_max)"))
         if not (_is_number(self.clamp_margin) and math.isfinite(self.clamp_margin)
                 and self.clamp_margin >= 0):
@@ -244,13 +266,13 @@ class CodegenOptions:
 
     @classmethod
     def for_model(cls, model, **overrides) -> CodegenOptions:
-        """The options for ``model``: its hardware facts, then ``overrides``.
+        """The options for ``model``: its hardware facts, then ``overrides``, resolved.
 
         ``actuator_field`` from ``model.hardware.actuator_field``, ``coil_law`` from
         :meth:`CoilLaw.for_model`, ``phase`` the name of the scenario coordinate with role
-        ``"phase"``, ``sensors`` from :meth:`SensorInterface.for_model`, ``loc_rate`` and
-        ``act_rate`` the model's sensing and actuation rates; every other field its
-        default. ``overrides`` are field values (None switches a hardware fact off).
+        ``"phase"``; every other field its default; then the model facts filled by
+        :meth:`resolve`. ``overrides`` are field values (None switches a hardware fact
+        off; a model fact left None is the model's).
 
         Raises
         ------
@@ -264,14 +286,41 @@ class CodegenOptions:
         i = model.scenario_index("phase")
         facts = {"actuator_field": model.hardware.actuator_field,
                  "coil_law": CoilLaw.for_model(model),
-                 "phase": None if i is None else model.scenario[i].name,
-                 # only when not given: a model range the int16 counts cannot hold is
-                 # refused unless the caller states another full scale
-                 "sensors": overrides["sensors"] if "sensors" in overrides
-                 else SensorInterface.for_model(model),
-                 "loc_rate": float(model.sensor.sensing_rate_hz),
-                 "act_rate": float(model.sensor.actuation_rate_hz)}
-        return cls(**{**facts, **overrides})
+                 "phase": None if i is None else model.scenario[i].name}
+        return cls(**{**facts, **overrides}).resolve(model)
+
+    def resolve(self, model) -> CodegenOptions:
+        """These options with every model fact that is None filled from ``model``: the
+        loop rates from ``model.sensor`` (``sensing_rate_hz``, ``actuation_rate_hz``) and
+        the sensor interface (:meth:`SensorInterface.resolve`); checked again.
+
+        Raises
+        ------
+        ParameterError
+            For a model fact the other options refuse (e.g. a sensing rate below
+            1/``dt_max_s``, a range the int16 counts cannot hold).
+        """
+        facts = model.sensor
+        return replace(
+            self, sensors=self.sensors.resolve(model),
+            loc_rate_hz=(float(facts.sensing_rate_hz) if self.loc_rate_hz is None
+                         else self.loc_rate_hz),
+            act_rate_hz=(float(facts.actuation_rate_hz) if self.act_rate_hz is None
+                         else self.act_rate_hz))
+
+    @property
+    def resolved(self) -> bool:
+        """Every model fact stated (after :meth:`resolve`)."""
+        return (self.loc_rate_hz is not None and self.act_rate_hz is not None
+                and self.sensors.resolved)
+
+    def to_json(self) -> dict:
+        """The options as plain data (the manifest's ``options``; tuples as lists)."""
+        o = asdict(self)
+        o["coil_map"] = [float(v) for v in self.coil_map]
+        if self.coil_law is not None:
+            o["coil_law"]["dipole_inputs"] = list(self.coil_law.dipole_inputs)
+        return o
 
 
 def _is_number(v) -> bool:

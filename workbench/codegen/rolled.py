@@ -7,8 +7,10 @@ import numpy as np
 
 from ..gainlaws import cholesky_whitener
 from ..rolling import Rolled, roll
-from .functions import STATUS_BITS, TINY, _all, _any, _clamp, _finite, clamp_box
+from .functions import STATUS_BITS, TINY, all_of, any_of, clamp, clamp_box, finite
 from .options import CodegenOptions
+
+__all__ = ["output_groups", "rolled_observer_step_function", "rolled_output"]
 
 
 def output_groups(model) -> list[list[int]] | None:
@@ -92,11 +94,11 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     u = ca.SX.sym("u", model.n_u)
     th = ca.SX.sym("theta", model.n_theta)
     dt = ca.SX.sym("dt")
-    x_ok = _all(_finite(xh))
-    x0 = ca.if_else(x_ok, _clamp(xh, lo, hi), centre)
-    in_clamped = ca.logic_and(x_ok, _any(ca.logic_or(xh < lo, xh > hi)))
-    in_ok = _all(_finite(ca.vertcat(xb, u, th)))
-    dt_ok = ca.logic_and(dt >= TINY, dt <= options.dt_max)
+    x_ok = all_of(finite(xh))
+    x0 = ca.if_else(x_ok, clamp(xh, lo, hi), centre)
+    in_clamped = ca.logic_and(x_ok, any_of(ca.logic_or(xh < lo, xh > hi)))
+    in_ok = all_of(finite(ca.vertcat(xb, u, th)))
+    dt_ok = ca.logic_and(dt >= TINY, dt <= options.dt_max_s)
     dt0 = ca.if_else(ca.logic_and(dt_ok, in_ok), dt, 0)
     sb = S(xb, u, th)
     # only the shared values that depend on the state carry an adjoint back to x_bar
@@ -118,7 +120,7 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     w = np.asarray(w, float)
     uniform = bool(np.all(w == w[0]))
     weight = ca.DM(w[0]) if uniform else wg
-    mask = ca.logic_and(vg > 0.5, _finite(yg))
+    mask = ca.logic_and(vg > 0.5, finite(yg))
     y0 = ca.if_else(mask, yg, 0)
     yh = ca.vertcat(*[G(x0s, u, th, s0s, cs[j * nc:(j + 1) * nc]) for j in range(b)])
     r = ca.if_else(mask, y0 - yh, 0)
@@ -140,7 +142,7 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
     one = ca.Function("obs_sensors", [x0s, s0s, xb, sbs, u, th, cs, yg, vg,
                                       *([dsbs] if whitened else []),
                                       *([] if uniform else [wg])],
-                      [ca.if_else(_finite(yh), yh, 0), jt, ca.sum1(ca.if_else(mask, 1, 0))],
+                      [ca.if_else(finite(yh), yh, 0), jt, ca.sum1(ca.if_else(mask, 1, 0))],
                       ["x0", "s0", "x_bar", "sb", "u", "theta", "c", "y", "valid",
                        *(["dsb"] if whitened else []), *([] if uniform else ["w"])],
                       ["y_hat", "jt", "n_valid"], {"cse": True})
@@ -159,10 +161,10 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
         jx = jtp[:nx] + dsb.T @ jtp[nx:]
     Le = ca.DM(lam) * jx
     x1 = x0p + fl[2] * (f0 + Le)
-    step_ok = _all(_finite(x1))
+    step_ok = all_of(finite(x1))
     taken = ca.logic_and(ca.logic_and(step_ok, fl[3]), fl[1])
     x2 = ca.if_else(taken, x1, x0p)
-    clamped = ca.logic_or(fl[4], _any(ca.logic_or(x2 < lo, x2 > hi)))
+    clamped = ca.logic_or(fl[4], any_of(ca.logic_or(x2 < lo, x2 > hi)))
     status = (bits["NONFINITE"] * ca.logic_and(fl[3], ca.logic_not(step_ok))
               + bits["CLAMPED"] * clamped
               + bits["MASKED"] * (nv < ny)
@@ -172,7 +174,7 @@ def rolled_observer_step_function(model, options: CodegenOptions, lam, w,
               + bits["BAD_INPUT"] * ca.logic_not(fl[3])
               + bits["HELD"] * ca.logic_not(taken))
     post = ca.Function("obs_post", [x0p, fl, f0, dsb, jtp, nv],
-                       [_clamp(x2, lo, hi), status],
+                       [clamp(x2, lo, hi), status],
                        ["x0", "flags", "f0", "dsb", "jt", "n_valid"], ["x_next", "status"],
                        {"cse": True})
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 import subprocess
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -17,6 +19,13 @@ from ..sampling import operating_inputs
 if TYPE_CHECKING:
     from .emit import GeneratedCode
 
+__all__ = [
+    "CHECKS", "CHECK_BOUNDS", "CHECK_INPUTS", "DISCRETE_OUTPUTS", "DOUBLE_RTOL", "FLOAT_EPS",
+    "FLOAT_FACTOR", "FLT_MIN", "STRICT_FLAGS", "build_shared", "c_function", "check_c",
+    "check_record", "check_verdict", "compile_flags", "float_bound", "host_memory",
+    "sources_on_disk",
+]
+
 # --------------------------------------------------------------------------- build helpers
 STRICT_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
 
@@ -26,22 +35,66 @@ def compile_flags(real: str) -> list[str]:
     return STRICT_FLAGS + (["-Wdouble-promotion"] if real == "float" else [])
 
 
+@contextmanager
+def sources_on_disk(code: GeneratedCode) -> Iterator[Path]:
+    """The build's files in a private temporary directory, removed on exit (what the
+    compiler reads: the build itself lives in memory, :class:`GeneratedCode`).
+
+    Yields
+    ------
+    Path
+        The directory (the C files are ``directory / name`` for ``code.c_sources``).
+    """
+    with tempfile.TemporaryDirectory(prefix="workbench-sources-") as tmp:
+        d = Path(tmp)
+        for name, data in code.files.items():
+            (d / name).parent.mkdir(parents=True, exist_ok=True)
+            (d / name).write_bytes(data)
+        yield d
+
+
 def build_shared(code: GeneratedCode, target: str | Path, *, cc: str = "gcc",
                  extra: tuple[str, ...] = (), opt: str = "-O2") -> Path:
-    """Compile the generated C (functions and runtime) into a shared library.
+    """Compile the generated C (functions and runtime) into the shared library ``target``.
+
+    The sources are written into a private temporary directory for the compiler
+    (:func:`sources_on_disk`) and removed after; only ``target`` stays.
 
     Raises
     ------
     RuntimeError
         With the compiler's output if compilation fails.
     """
-    target = Path(target)
-    cmd = [cc, *compile_flags(code.manifest["real"]), opt, "-fPIC", "-shared",
-           *extra, *map(str, code.c_sources()), "-o", str(target), "-lm"]
-    res = subprocess.run(cmd, capture_output=True, text=True)
+    target = Path(target).resolve()
+    with sources_on_disk(code) as d:
+        cmd = [cc, *compile_flags(code.manifest["real"]), opt, "-fPIC", "-shared",
+               *extra, *[str(d / f) for f in code.c_sources], "-o", str(target), "-lm"]
+        res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)}\n{res.stdout}{res.stderr}")
     return target
+
+
+def host_memory(code: GeneratedCode, cc: str = "gcc") -> dict:
+    """Flash (text + data) and deepest stack frame of the generated C, host ``cc -O2``
+    objects compiled in a private temporary directory; ``{}`` when a step fails."""
+    flags = [*compile_flags(code.manifest["real"]), "-O2", "-fstack-usage", "-c"]
+    with sources_on_disk(code) as d:
+        objs = []
+        for name in code.c_sources:
+            src = d / name
+            obj = d / (src.stem + ".o")
+            if subprocess.run([cc, *flags, str(src), "-o", str(obj)],
+                              capture_output=True).returncode != 0:
+                return {}
+            objs.append(obj)
+        size = subprocess.run(["size", *map(str, objs)], capture_output=True, text=True)
+        if size.returncode != 0:
+            return {}
+        flash = sum(int(r.split()[0]) + int(r.split()[1]) for r in size.stdout.splitlines()[1:])
+        stack = max((int(line.split()[-2]) for su in d.glob("*.su")
+                     for line in su.read_text().splitlines() if line.strip()), default=0)
+    return {"flash_bytes": flash, "stack_bytes": stack, "memory_build": f"host {cc} -O2"}
 
 
 # --------------------------------------------------------------------------- C == CasADi
@@ -219,7 +272,7 @@ def check_c(code: GeneratedCode, model, checks: int = CHECKS, rng=None, *,
     Parameters
     ----------
     code : GeneratedCode
-        From :func:`write_c` or :func:`generate_c` (its files still on disk).
+        From :func:`workbench.codegen.run` (sources in memory).
     model : Model
         The model the code was generated for (restricted here to the gain's outputs).
     checks : int

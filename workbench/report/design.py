@@ -5,8 +5,8 @@ design-at-a-glance figure (:func:`summary_figure`: the observability map, the ce
 map, the estimation error of every estimator, the C budget), then one section per stage
 with its metrics as tables (units in the headers, missing values saying why), the stage's
 figures (the PNGs in its subdirectory, with links to their vector files) and the config.
-:func:`save` writes ``design.png`` (+ ``design.svg|pdf``) and ``report.html``; it runs after
-the stage outputs are saved (:func:`workbench.pipeline.save_design`).
+:func:`save` writes every stage's output (each through its ``report.<stage>.save``), then
+``design.png`` (+ ``design.svg|pdf``) and ``report.html``.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..io import write_json
 from . import (
     Missing,
     bullet_list,
@@ -30,6 +31,9 @@ from . import (
 from .certificate import plot_local_rate, summary_rows
 from .gains import certified_rate_map, plot_rate_map
 from .observability import plot_map
+
+__all__ = ["REPORT_FILE", "STAGE_DIRS", "SUMMARY_STEM", "design_report", "save",
+           "stage_sentence", "summary_figure"]
 
 #: Subdirectory of the design output that holds each stage's files.
 STAGE_DIRS = {"observability": "observability", "gains": "gains", "simulation": "simulation",
@@ -428,14 +432,55 @@ def design_report(result, root: Path, fmt: str = "png", summary=None) -> str:
                      subtitle="model → observability → gains → simulation → codegen")
 
 
-def save(result, root: Path, fmt: str = "png") -> Path:
-    """Write ``design.png`` (+ ``design.<fmt>`` for svg/pdf) and ``report.html`` into the
-    existing ``root`` (the stage outputs already saved there); returns the report's path."""
+def save(result, directory, *, figures: bool = True, fmt: str = "png") -> list[Path]:
+    """Write a :class:`~workbench.pipeline.DesignResult` into the existing ``directory``.
+
+    Layout: ``model.json``, ``observability/``, ``gains/`` (the gain-directory contract
+    and the gain report), ``simulation/``, ``generated/`` (the C build,
+    :func:`workbench.report.codegen.save`), then ``design.png`` (+ ``design.<fmt>``) and
+    ``report.html`` (:func:`design_report`) last. A stage that failed or was skipped
+    writes nothing.
+
+    Parameters
+    ----------
+    result : DesignResult
+    directory : path
+        An existing directory (the CLI's: the staging directory of
+        :class:`workbench.io.OutputDir`).
+    figures : bool
+        Write the figure files (the stages' PNGs and ``design.png``); False writes the
+        data and the page (which still embeds the glance figure).
+    fmt : {"png", "svg", "pdf"}
+        svg or pdf also writes every figure as a vector file beside its PNG.
+
+    Returns
+    -------
+    list of Path
+        The top-level entries written, ``report.html`` last.
+    """
+    from . import codegen as rcg
+    from . import gains as rgn
+    from . import observability as rob
+    from . import simulation as rsm
+
     style.check_format(fmt, "figures")
-    root = Path(root)
-    fig = summary_figure(result)
+    root = Path(directory)
+    written = [write_json(root / "model.json", result.model.describe())]
+    savers = {"observability": rob.save, "gains": rgn.save, "simulation": rsm.save,
+              "codegen": rcg.save}
+    for s in result.stages:
+        if s.result is None or s.name not in savers:
+            continue
+        d = root / STAGE_DIRS[s.name]
+        d.mkdir()
+        if s.name in ("observability", "simulation"):
+            savers[s.name](s.result, d, figures=figures, fmt=fmt)
+        else:
+            savers[s.name](s.result, d, fmt=fmt)
+        written.append(d)
+    fig = summary_figure(result) if figures else None
     if fig is not None:
-        style.save(fig, root, SUMMARY_STEM, fmt)
+        written += style.save(fig, root, SUMMARY_STEM, fmt)
     report = root / REPORT_FILE
     report.write_text(design_report(result, root, fmt, fig), encoding="utf-8")
-    return report
+    return [*written, report]
