@@ -122,7 +122,7 @@ def cmd_codegen(args) -> int:
     options = options_from_args(args, model)   # bad flags refused before the gain is read
     model, gain = load_gain(model, args.gain)
     output = OutputDir(args.out, "codegen")        # refuse a foreign folder before any work
-    code = run(model, gain, options, command=canonical_command(args),
+    code = run(model, gain, options, command=canonical_command(args, model),
                gain_command=args.gain_command or "", checks=0 if args.no_check else CHECKS)
     with output as tmp:
         save(code, tmp)
@@ -158,12 +158,39 @@ _FLAGS = [
 ]
 
 
-def canonical_command(args) -> str:
-    """The command line that reproduces ``args``, flags in a fixed order (deterministic)."""
+def model_defaults(model) -> dict:
+    """The flag values (as parsed) that give the model's own facts: a flag set to one of
+    these changes nothing and is left out of the recorded command."""
+    hw = model.hardware
+    i = model.scenario_index("phase")
+    out = {"actuator_field": hw.actuator_field or NONE,
+           "phase": NONE if i is None else model.scenario[i].name,
+           "loc_rate": float(model.sensor.sensing_rate_hz),
+           "act_rate": float(model.sensor.actuation_rate_hz)}
+    law = CoilLaw.for_model(model)
+    coil = (NONE, None, None) if law is None else (
+        ",".join(str(k) for k in law.dipole_inputs), law.mass, law.radius)
+    return {**out, "dipole_inputs": coil[0], "actuator_mass": coil[1],
+            "actuator_radius": coil[2]}
+
+
+def canonical_command(args, model=None) -> str:
+    """The minimal command line that reproduces ``args``, flags in a fixed order
+    (deterministic): a flag at its default is left out, and with ``model`` so is a flag
+    that states the model's own fact (:func:`model_defaults`; the coil-law flags only
+    all three together)."""
+    same = {}
+    if model is not None:
+        facts = model_defaults(model)
+        same = {k: v for k, v in facts.items() if getattr(args, k, None) == v}
+        coil = ("dipole_inputs", "actuator_mass", "actuator_radius")
+        if not all(k in same for k in coil):
+            for k in coil:
+                same.pop(k, None)
     words = ["workbench", "codegen"]
     for flag, attr, default in _FLAGS:
         v = getattr(args, attr, None)
-        if v is None or v == default:
+        if v is None or v == default or attr in same:
             continue
         words += [flag] if v is True else [flag, str(v)]
     for item in args.overrides:
