@@ -11,21 +11,42 @@ from __future__ import annotations
 import ctypes
 import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from workbench import codegen as cg
+from workbench import gainlaws
+from workbench.codegen import verify
+from workbench.codegen.emit import TEMPLATES
+from workbench.report import codegen as report_codegen
 
 ROOT = Path(__file__).resolve().parent.parent
-EPS_FLOAT = cg.FLOAT_EPS  # unit roundoff of IEEE binary32
+EPS_FLOAT = verify.FLOAT_EPS  # unit roundoff of IEEE binary32
 
 
 def default_options(real="double", integrator="euler") -> cg.CodegenOptions:
     """The milli-roller hardware options of the default build (docs/codegen.md)."""
     return cg.CodegenOptions(real=real, integrator=integrator, actuator_field="b_act",
                              coil_law=cg.CoilLaw((0, 1, 2), "M_a", "R_a"), phase="phase")
+
+
+def save_build(code: cg.GeneratedCode, directory) -> Path:
+    """``code``'s files written into ``directory`` (created;
+    :func:`workbench.report.codegen.save`), for a test that compiles or reads them."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    report_codegen.save(code, d)
+    return d
+
+
+def build_gain(model, code: cg.GeneratedCode):
+    """``(model restricted to the gain's outputs, Gain)`` of the gain copy in ``code``
+    (``gain/``), loaded the way ``workbench codegen --gain`` loads a gain directory."""
+    with tempfile.TemporaryDirectory() as tmp:
+        return gainlaws.load_gain(model, save_build(code, Path(tmp) / "b") / "gain")
 
 
 # --------------------------------------------------------------------------- inputs
@@ -135,12 +156,12 @@ def load_c_function(lib: ctypes.CDLL, symbol: str, fn: ca.Function, real: str):
     """``call(*inputs) -> list of outputs`` for a generated function in ``lib``, float or
     double buffers (casadi.external needs double): :func:`workbench.codegen.c_function`,
     each output flattened (column-major)."""
-    call = cg.c_function(lib, symbol, fn, real)
+    call = verify.c_function(lib, symbol, fn, real)
     return lambda *inputs: [o.ravel(order="F") for o in call(*inputs)]
 
 
 #: The float bound of the check (one home: workbench.codegen.float_bound).
-float_bound = cg.float_bound
+float_bound = verify.float_bound
 
 
 class HAL(ctypes.Structure):
@@ -420,18 +441,19 @@ def build_and_run_m4(code, inputs: list[np.ndarray], work: Path, n_vec: int = 8,
     main = main.replace("@EXTRA_TIMING@", body).replace(
         '#include "m4_vectors.h"', '#include "m4_vectors.h"\n' + decl)
     (work / "m4_main.c").write_text(main)
-    tpl = Path(cg.__file__).parent / "templates"
+    tpl = TEMPLATES
+    src_dir = save_build(code, work / "src")
     objs = []
-    for src in [code.out / f"{P}funcs.c", code.out / f"{P}hw.c"]:
+    for src in [src_dir / f"{P}funcs.c", src_dir / f"{P}hw.c"]:
         obj = work / (src.stem + ".o")
         _run(["arm-none-eabi-gcc", *M4_FLAGS, *cg.compile_flags("float"), opt,
               "-ffunction-sections", "-fdata-sections", "-fstack-usage",
-              "-I", str(code.out), "-c", str(src), "-o", str(obj)], cwd=work)
+              "-I", str(src_dir), "-c", str(src), "-o", str(obj)], cwd=work)
         objs.append(obj)
     elf = work / "m4.elf"
     _run(["arm-none-eabi-gcc", *M4_FLAGS, opt, "-std=c99", "--specs=rdimon.specs",
           "-nostartfiles", "-Wl,--gc-sections", "-T", str(tpl / "mps2_an386.ld"),
-          "-I", str(code.out), "-I", str(work), str(tpl / "m4_startup.c"),
+          "-I", str(src_dir), "-I", str(work), str(tpl / "m4_startup.c"),
           str(work / "m4_main.c"), *map(str, objs), "-lm", "-o", str(elf)], cwd=work)
     size = _run(["arm-none-eabi-size", *map(str, objs)], cwd=work).stdout.splitlines()[1:]
     sizes = {}

@@ -12,8 +12,11 @@ import ctypes
 import dataclasses
 import json
 import shlex
+import shutil
 import subprocess
+import tempfile
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -25,11 +28,13 @@ from codegen_harness import (
     ROOT,
     SANITIZER_MAIN,
     build_and_run_m4,
+    build_gain,
     default_options,
     extreme_inputs,
     float_bound,
     load_c_function,
     random_inputs,
+    save_build,
     singular_inputs,
     write_currents_type,
 )
@@ -39,9 +44,11 @@ import workbench as wb
 from workbench import codegen as cg
 from workbench import gainlaws
 from workbench.cli import main as cli_main
+from workbench.codegen.functions import BIG, TINY, clamp_box, observer_step_function
 from workbench.estimators import observer_step
 from workbench.gainlaws import Gain
-from workbench.io import MARKER, write_gain_dir
+from workbench.io import MARKER, OutputDir, write_gain_dir
+from workbench.report import codegen as report_codegen
 
 N_RANDOM = 1000
 SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer"]
@@ -69,11 +76,12 @@ def builds(model, gain_dir, tmp_path_factory):
     m, gain = gainlaws.load_gain(model, gain_dir)
     codes = {}
     for real, integ in [("double", "euler"), ("float", "euler"), ("double", "rk4")]:
-        d = tmp_path_factory.mktemp(f"gen_{real}_{integ}")
-        codes[real, integ] = cg.generate_c(m, gain, d / "out", default_options(real, integ))
+        codes[real, integ] = cg.run(m, gain, default_options(real, integ))
     with ThreadPoolExecutor(max_workers=2) as pool:  # gcc runs in parallel
         # -O1 halves the compile time; the benchmark measures -O2/-O3
-        libs = {k: pool.submit(cg.build_shared, c, c.out.parent / "lib.so", opt="-O1")
+        libs = {k: pool.submit(cg.build_shared, c,
+                               tmp_path_factory.mktemp(f"lib_{k[0]}_{k[1]}") / "lib.so",
+                               opt="-O1")
                 for k, c in codes.items()}
         return {k: (codes[k], libs[k].result()) for k in codes}
 
@@ -87,7 +95,7 @@ def test_strict_compile_float_and_double(builds):
     for (real, _), (code, lib) in builds.items():
         assert lib.is_file()
         assert code.manifest["real"] == real
-        text = (code.out / f"{code.prefix}funcs.c").read_text()
+        text = code.text(f"{code.prefix}funcs.c")
         assert f"#define casadi_real {real}" in text
         if real == "float":
             # float maths only: nothing in the float build computes in double
@@ -103,8 +111,8 @@ def test_compiles_with_clang(builds, tmp_path):
 
 def test_no_heap_no_mutable_globals(builds):
     for code, _ in builds.values():
-        for f in code.c_sources():
-            text = f.read_text()
+        for f in code.c_sources:
+            text = code.text(f)
             assert "malloc" not in text and "free(" not in text
             for line in text.splitlines():
                 if line.startswith("static ") and "=" in line and "(" not in line.split("=")[0]:
@@ -116,7 +124,7 @@ def test_no_heap_no_mutable_globals(builds):
 def test_external_equals_casadi_double(model, builds, key):
     code, lib = builds[key]
     rng = np.random.default_rng(1)
-    m = gainlaws.load_gain(model, code.out / "gain")[0]
+    m = model.select(components=list(code.manifest["gain"]["outputs"]))
     for name, fn in code.functions.items():
         ext = ca.external(fn.name(), str(lib))
         inputs = random_inputs(m, name, N_RANDOM, rng)
@@ -183,7 +191,7 @@ def test_singular_inputs_give_defined_results_and_flags(model, builds):
     assert np.all(np.isfinite(np.array(yh)))
     # non-finite incoming state: reset to the box centre, then one step from there
     xn, _, st = step(np.array([np.nan, 0.0]), xb, u, y, valid, th, dt)
-    centre = cg.clamp_box(model, 0.5).mean(axis=1)
+    centre = clamp_box(model, 0.5).mean(axis=1)
     assert np.linalg.norm(np.array(xn).ravel() - centre) < 1e-3
     assert int(st) & bits["obs_step"]["BAD_STATE"][0]
     # bad dt: held
@@ -238,11 +246,11 @@ def _check_obs_step_bits(model, code, inputs, outputs):
     xn, st = outputs[:, :nx].T, outputs[:, nx + ny].astype(np.int64)
     has = {k: (st & v) != 0 for k, v in bits.items()}
     opts = code.manifest["options"]
-    box = cg.clamp_box(model, opts["clamp_margin"])
+    box = clamp_box(model, opts["clamp_margin"])
     lo, hi = box[:, :1], box[:, 1:]
-    fin = lambda v: np.all(np.abs(v) <= cg.BIG, axis=0)          # noqa: E731
+    fin = lambda v: np.all(np.abs(v) <= BIG, axis=0)             # noqa: E731
     x_ok, in_ok = fin(xh), fin(np.vstack([xb, u, th]))
-    dt_ok = (dt[0] >= cg.TINY) & (dt[0] <= opts["dt_max"])
+    dt_ok = (dt[0] >= TINY) & (dt[0] <= opts["dt_max_s"])
     assert np.array_equal(has["BAD_STATE"], ~x_ok)
     assert np.array_equal(has["BAD_INPUT"], ~in_ok)
     assert np.array_equal(has["BAD_DT"], ~dt_ok)
@@ -256,12 +264,12 @@ def _check_obs_step_bits(model, code, inputs, outputs):
     assert np.array_equal(xn[:, held], x0[:, held])
     # the unclamped update: the same step in a box so wide that nothing is clamped, from
     # the incoming state as the step sees it (clamped into the box)
-    m, gain = gainlaws.load_gain(model, code.out / "gain")
+    m, gain = build_gain(model, code)
     wide = default_options(code.manifest["real"], code.manifest["options"]["integrator"])
     # a reference only (never emitted): past clamp_margin's user range of 100, so that the
     # extreme inputs' steps are not clamped at all
     object.__setattr__(wide, "clamp_margin", 1e6)
-    step = cg.observer_step_function(m, gain.L, wide, gainlaws.gain_apply(m, gain))
+    step = observer_step_function(m, gain.L, wide, gainlaws.gain_apply(m, gain))
     n = xh.shape[1]
     x1 = np.array(step.map(n)(np.where(x_ok, x0, xh), xb, u, y, valid, th, dt)[0])
     taken = ~held
@@ -286,7 +294,7 @@ def _check_actuate_bits(model, code, inputs, outputs):
     radius = th[model.parameter_index(law["radius"])]
     dip = np.linalg.norm(u[list(law["dipole_inputs"])], axis=0)
     facts = np.vstack([mass, radius, dip])
-    bad = ~np.all((facts >= cg.TINY) & (facts <= cg.BIG), axis=0)
+    bad = ~np.all((facts >= TINY) & (facts <= BIG), axis=0)
     has_bad = (st & bits["BAD_MAGNET"]) != 0
     assert np.array_equal(has_bad, bad)
     assert np.all(cur[:, has_bad] == 0)
@@ -302,7 +310,7 @@ def test_sanitizers_random_extreme_and_singular(model, builds, tmp_path):
     code, _ = builds["double", "euler"]
     P = code.prefix
     rng = np.random.default_rng(5)
-    box = cg.clamp_box(model, code.manifest["options"]["clamp_margin"])
+    box = clamp_box(model, code.manifest["options"]["clamp_margin"])
     files, outs, samples = [], [], {}
     for name in ("obs_step", "preprocess", "actuate"):
         parts = [random_inputs(model, name, 4000, rng),
@@ -319,11 +327,12 @@ def test_sanitizers_random_extreme_and_singular(model, builds, tmp_path):
                                          .replace("@P@", P))
     exe = tmp_path / "san"
     objs = []
-    for src in [tmp_path / "san_main.c", *code.c_sources()]:
+    src_dir = save_build(code, tmp_path / "src")
+    for src in [tmp_path / "san_main.c", *[src_dir / f for f in code.c_sources]]:
         obj = tmp_path / (src.stem + ".o")
         objs.append(obj)
         subprocess.run(["gcc", *cg.compile_flags("double"), "-O0", *SANITIZE, "-I",
-                        str(code.out), "-c", str(src), "-o", str(obj)], check=True,
+                        str(src_dir), "-c", str(src), "-o", str(obj)], check=True,
                        capture_output=True)
     subprocess.run(["gcc", *SANITIZE, *map(str, objs), "-o", str(exe), "-lm"], check=True,
                    capture_output=True)
@@ -414,7 +423,7 @@ def run_sil(model, code, lib, L, T=5.0):
     """
     th = model.theta_nominal
     opts = code.manifest["options"]
-    lsb, full = opts["sensors"]["lsb"], opts["sensors"]["full_scale"]
+    lsb, full = opts["sensors"]["lsb_T"], opts["sensors"]["full_scale_T"]
     sel = list(model.output_index)
     b_act = model.extras["b_act"]
     b_earth = np.resize([20e-6, -5e-6, 45e-6], model.n_y)
@@ -562,6 +571,8 @@ def test_cli_generates_and_reports_errors(gain_dir, tmp_path, capsys):
     man = json.loads((out / "manifest.json").read_text())
     assert man["real"] == "float" and man["options"]["integrator"] == "euler"
     assert "--real float" in man["command"] and str(out) in man["command"]
+    # the minimal command: a flag stating the model's own fact or a default is left out
+    assert "--actuator-field" not in man["command"] and "--integrator" not in man["command"]
     # no coil-law or phase flag: the model's hardware facts
     assert man["options"]["coil_law"] == {"dipole_inputs": [0, 1, 2], "mass": "M_a",
                                           "radius": "R_a"}
@@ -580,52 +591,66 @@ def test_cli_generates_and_reports_errors(gain_dir, tmp_path, capsys):
                      "--sensors", "0,1"]) == 2
 
 
-def test_generation_is_deterministic(model, gain_dir, tmp_path):
+def test_generation_is_deterministic(model, gain_dir):
     m, gain = gainlaws.load_gain(model, gain_dir)
-    a = cg.generate_c(m, gain, tmp_path / "a", default_options("float"))
-    b = cg.generate_c(m, gain, tmp_path / "b", default_options("float"))
-    assert a.files == b.files
-    for f in a.files:
-        assert (a.out / f).read_bytes() == (b.out / f).read_bytes(), f
-        text = (a.out / f).read_bytes()
-        assert str(tmp_path).encode() not in text and b"/work/" not in text
+    a = cg.run(m, gain, default_options("float"))
+    b = cg.run(m, gain, default_options("float"))
+    assert list(a.files) == list(b.files) == sorted(a.files)
+    for f, data in a.files.items():
+        assert data == b.files[f], f
+        assert str(gain_dir).encode() not in data and b"/work/" not in data
 
 
 GENERATED = sorted(p.parent for p in (ROOT / "generated").glob("*/manifest.json"))
 
 
 @pytest.mark.parametrize("build", GENERATED, ids=[p.name for p in GENERATED])
-def test_committed_build_does_not_drift(build, tmp_path):
+def test_committed_build_does_not_drift(build, tmp_path, monkeypatch):
+    """The manifest's own command, run where its relative paths lead to a copy of the
+    committed gain, gives the committed build byte for byte (the recorded command too:
+    it is the minimal canonical form of itself)."""
     man = json.loads((build / "manifest.json").read_text())
     argv = shlex.split(man["command"])[1:]
-    # regenerate from the committed gain copy into a temporary directory
-    for flag, value in (("--gain", str(build / "gain")), ("--out", str(tmp_path / "g"))):
-        argv[argv.index(flag) + 1] = value
-    assert cli_main([*argv, "--record-command", man["command"]]) == 0
+    gain, out = argv[argv.index("--gain") + 1], argv[argv.index("--out") + 1]
+    assert not Path(gain).is_absolute() and not Path(out).is_absolute()
+    shutil.copytree(build / "gain", tmp_path / gain)
+    monkeypatch.chdir(tmp_path)
+    assert cli_main(argv) == 0
     # io's ownership marker is part of every codegen output, committed builds included
-    assert json.loads((tmp_path / "g" / MARKER).read_text()) == {"command": "codegen",
+    assert json.loads((tmp_path / out / MARKER).read_text()) == {"command": "codegen",
                                                                  "format": 1}
     want = sorted(str(p.relative_to(build)) for p in build.rglob("*") if p.is_file())
-    got = sorted(str(p.relative_to(tmp_path / "g")) for p in (tmp_path / "g").rglob("*")
+    got = sorted(str(p.relative_to(tmp_path / out)) for p in (tmp_path / out).rglob("*")
                  if p.is_file())
     assert got == want
     for f in want:
-        assert (tmp_path / "g" / f).read_bytes() == (build / f).read_bytes(), (
+        assert (tmp_path / out / f).read_bytes() == (build / f).read_bytes(), (
             f"{build.name}/{f} differs from what the model and gain give: regenerate with "
             f"{man['gain']['command'] or '(gain)'} && {man['command']}")
 
 
 def test_options_come_from_the_model_hardware(model):
     """CodegenOptions.for_model: the model's hardware facts, overridable; options checked."""
-    assert cg.CodegenOptions.for_model(model) == default_options()
-    assert cg.CodegenOptions.for_model(model, real="float") == default_options("float")
+    assert cg.CodegenOptions.for_model(model) == default_options().resolve(model)
+    assert cg.CodegenOptions.for_model(model, real="float") == \
+        default_options("float").resolve(model)
+    # model facts: None until resolved from the model's SensorFacts, whatever the model
+    plain = cg.CodegenOptions()
+    assert (plain.loc_rate_hz, plain.act_rate_hz, plain.sensors.lsb_T) == (None, None, None)
+    coils = wb.load_model(ROOT / "models" / "coils")
+    facts = coils.sensor
+    got = plain.resolve(coils)
+    assert (got.loc_rate_hz, got.act_rate_hz) == (facts.sensing_rate_hz,
+                                                  facts.actuation_rate_hz)
+    assert (got.sensors.lsb_T, got.sensors.full_scale_T) == (facts.quantum_T, facts.range_T)
+    assert cg.CodegenOptions(loc_rate_hz=400.0).resolve(coils).loc_rate_hz == 400.0
     off = cg.CodegenOptions.for_model(model, phase=None, coil_law=None, actuator_field=None)
     assert (off.phase, off.coil_law, off.actuator_field) == (None, None, None)
     helical = cg.CodegenOptions.for_model(wb.load_model(ROOT / "models" / "helical"))
     assert (helical.actuator_field, helical.coil_law, helical.phase) == ("b_act", None, "phase")
     with pytest.raises(dataclasses.FrozenInstanceError):
         helical.real = "float"
-    for bad in ({"phaze": "phase"}, {"loc_rate": -1.0}, {"real": "half"},
+    for bad in ({"phaze": "phase"}, {"loc_rate_hz": -1.0}, {"real": "half"},
                 {"coil_map": (1.0,) * 8}, {"coil_law": ((0, 1, 2), "M_a", "R_a")},
                 {"avoid_stack": 1}, {"clamp_margin": float("nan")}):
         with pytest.raises(wb.ParameterError, match=next(iter(bad))):
@@ -642,7 +667,7 @@ def test_generic_second_model_compiles_and_matches(tmp_path):
     """workbench.codegen names no milli-roller quantity: any model package works."""
     m = wb.load_model(ROOT / "models" / "helical")
     gain = gainlaws.least_squares_gain(m, 2.0, weights="noise")
-    code = cg.generate_c(m, gain, tmp_path / "out", cg.CodegenOptions())
+    code = cg.run(m, gain, cg.CodegenOptions())
     lib = cg.build_shared(code, tmp_path / "lib.so", opt="-O1")
     fn = code.functions["obs_step"]
     rng = np.random.default_rng(7)
@@ -670,42 +695,51 @@ def test_generic_second_model_compiles_and_matches(tmp_path):
         cg.check_c(code, m, checks=1, cc="false")
 
 
-def test_write_c_and_output_directory_rules(tmp_path):
-    """write_c: an existing empty directory, nothing written on a bad input; generate_c:
-    an output directory of its own with io's ownership marker."""
+def test_run_writes_nothing_and_save_writes_the_build(tmp_path, monkeypatch):
+    """codegen.run: every check before anything is built, the build in memory, no file
+    left anywhere (its private temporary directories removed); report.codegen.save writes
+    exactly its files, inside an output directory of io's (ownership marker)."""
     m = wb.load_model(ROOT / "models" / "helical")
     gain = gainlaws.least_squares_gain(m, 2.0, weights="noise")
-    (tmp_path / "full").mkdir()
-    (tmp_path / "full" / "notes.txt").write_text("mine")
-    with pytest.raises(wb.ParameterError, match="empty directory"):
-        cg.write_c(m, gain, tmp_path / "full")
-    (tmp_path / "empty").mkdir()
+    (tmp_path / "tmp").mkdir()
+    (tmp_path / "cwd").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    monkeypatch.chdir(tmp_path / "cwd")
     with pytest.raises(wb.ParameterError, match="phase"):
-        cg.write_c(m, gain, tmp_path / "empty", cg.CodegenOptions(phase="spin"))
+        cg.run(m, gain, cg.CodegenOptions(phase="spin"))
     other = wb.load_model(ROOT / "models" / "helical", overrides={"eta": 2.0})
     with pytest.raises(wb.ModelError, match="parameter_hash"):
-        cg.write_c(other, gainlaws.Gain(gain.L, "pinv", None, gain.outputs, "test",
-                                        model_identity=m.identity), tmp_path / "empty")
-    assert not any((tmp_path / "empty").iterdir())
-    code = cg.write_c(m, gain, tmp_path / "empty")  # default: the model's hardware facts
-    assert code.out == tmp_path / "empty" and code.manifest["phase_index"] == 2
+        cg.run(other, gainlaws.Gain(gain.L, "pinv", None, gain.outputs, "test",
+                                    model_identity=m.identity))
+    code = cg.run(m, gain, checks=3)  # default: the model's hardware facts; checked
+    assert code.check["ok"] and code.manifest["check"]["status"] == "ok"
+    assert not any((tmp_path / "tmp").iterdir()) and not any((tmp_path / "cwd").iterdir())
+    assert code.manifest["phase_index"] == 2
     assert code.manifest["options"]["actuator_field"] == "b_act"
-    assert json.loads((code.out / "gain" / "gains.json").read_text())["structure"] == \
-        "gauss-newton"
+    assert json.loads(code.files["gain/gains.json"])["structure"] == "gauss-newton"
+    assert json.loads(code.files["manifest.json"]) == code.manifest
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "notes.txt").write_text("mine")
     with pytest.raises(wb.ParameterError, match="did not write"):
-        cg.generate_c(m, gain, tmp_path / "full")
+        OutputDir(tmp_path / "full", "codegen")
     assert (tmp_path / "full" / "notes.txt").read_text() == "mine"
-    out = cg.generate_c(m, gain, tmp_path / "gen")
-    assert out.out == (tmp_path / "gen").resolve() and MARKER not in out.files
-    assert json.loads((out.out / MARKER).read_text())["command"] == "codegen"
-    assert cg.generate_c(m, gain, tmp_path / "gen").files == out.files  # its own: replaced
+    with OutputDir(tmp_path / "gen", "codegen") as tmp:
+        written = report_codegen.save(code, tmp)
+    assert [p.relative_to(tmp).as_posix() for p in written] == list(code.files)
+    assert MARKER not in code.files
+    assert json.loads((tmp_path / "gen" / MARKER).read_text())["command"] == "codegen"
+    on_disk = sorted(p.relative_to(tmp_path / "gen").as_posix()
+                     for p in (tmp_path / "gen").rglob("*") if p.is_file())
+    assert on_disk == sorted([*code.files, MARKER])
+    for f, data in code.files.items():
+        assert (tmp_path / "gen" / f).read_bytes() == data, f
 
 
 def test_runtime_earth_field_calibration(model, builds):
     """calibration_tick/finish: with the roller away, b_earth = mean(counts*lsb - b_act)."""
     code, lib = builds["double", "euler"]
     th = model.theta_nominal
-    lsb = code.manifest["options"]["sensors"]["lsb"]
+    lsb = code.manifest["options"]["sensors"]["lsb_T"]
     b_act = model.extras["b_act"]
     rng = np.random.default_rng(8)
     earth = rng.uniform(-50e-6, 50e-6, model.n_y)
@@ -741,7 +775,7 @@ def test_every_degraded_actuation_sets_a_status_bit(model, builds):
     x, r, cmap = [0.0, 0.0], [0.3, 0.0, 0.0], list(code.manifest["options"]["coil_map"])
     _, cur, st = act(x, r, 2 * np.pi * 3, cmap, th)
     assert int(st) == 0 and np.all(np.isfinite(np.array(cur))) and np.any(np.array(cur) != 0)
-    rate_max = code.manifest["options"]["rate_max"]
+    rate_max = code.manifest["options"]["rate_max_rad_s"]
     for rate in (np.nan, np.inf, -np.inf, 1e200, 1e25, rate_max * 1.01):
         _, cur, st = act(x, r, rate, cmap, th)
         assert int(st) & bits["BAD_RATE"], rate
@@ -789,7 +823,7 @@ def test_set_estimate_refuses_a_state_outside_the_box(model, builds):
     loop = Loop(model, code, lib)
     loop._fn("hw_set_estimate").restype = ctypes.c_uint32
     loop.init(np.zeros(model.n_x))
-    box = cg.clamp_box(model, code.manifest["options"]["clamp_margin"])
+    box = clamp_box(model, code.manifest["options"]["clamp_margin"])
     x_in = box.mean(axis=1) + 0.25 * (box[:, 1] - box[:, 0])
     assert loop.hw_set_estimate(loop.arr(x_in)) == 0
     assert np.array_equal(loop.get("x_hat", model.n_x), x_in)
@@ -818,7 +852,7 @@ def test_set_command_rejects_out_of_range_rates(model, builds):
     loop.t_us = 500
     assert loop.hw_actuation_tick() & 0xFF == 0   # actuate's own bits (first tick: DT_NOMINAL)
     before = loop.get("current", 3)
-    rate_max = code.manifest["options"]["rate_max"]
+    rate_max = code.manifest["options"]["rate_max_rad_s"]
     for rate in (np.nan, np.inf, -np.inf, 1e200, 2 * rate_max):
         assert loop.hw_set_command(None, None, loop.rt(rate)) == 4, rate   # CMD_BAD_RATE
         loop.t_us += 500
