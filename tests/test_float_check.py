@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import ctypes
 import json
-import shutil
 from dataclasses import replace
 
 import casadi as ca
@@ -27,6 +26,7 @@ import workbench as wb
 from workbench import codegen as cg
 from workbench import gainlaws
 from workbench.cli import main as cli_main
+from workbench.codegen import emit, verify
 from workbench.pipeline import load_config, run_design
 from workbench.sampling import operating_inputs
 
@@ -48,9 +48,7 @@ def builds(tmp_path_factory):
         m = _load(name)
         gain = gainlaws.least_squares_gain(m, 5.0, weights="noise")
         for real in ("double", "float"):
-            d = tmp_path_factory.mktemp(f"{name}_{real}") / "out"
-            out[name, real] = (m, cg.generate_c(m, gain, d, cg.CodegenOptions.for_model(
-                m, real=real)))
+            out[name, real] = (m, cg.run(m, gain, cg.CodegenOptions.for_model(m, real=real)))
     return out
 
 
@@ -58,12 +56,12 @@ def builds(tmp_path_factory):
 def test_float_check_within_the_float_bound(builds, name):
     m, code = builds[name, "float"]
     chk = cg.check_c(code, m, checks=100)
-    assert chk["ok"] and chk["real"] == "float" and chk["bound"] == cg.CHECK_BOUNDS["float"]
+    assert chk["ok"] and chk["real"] == "float" and chk["bound"] == verify.CHECK_BOUNDS["float"]
     for fn, outs in chk["outputs"].items():
         assert set(outs) == set(code.functions[fn].name_out())
         for out, v in outs.items():
             assert v["max_error_to_bound"] <= 1.0, (fn, out, v)
-            if out in cg.DISCRETE_OUTPUTS:
+            if out in verify.DISCRETE_OUTPUTS:
                 assert v["max_rel_error"] == 0.0, (fn, out)   # status and flags exact
     x = chk["outputs"]["obs_step"]["x_next"]
     # float really computes in float (not 0), and the state is right to float precision:
@@ -87,7 +85,7 @@ def test_c_function_is_casadi_external_in_double(builds, tmp_path):
     rng = np.random.default_rng(3)
     sel = m.select(components=list(code.manifest["gain"]["outputs"]))
     for fn in code.functions.values():
-        call = cg.c_function(dll, fn.name(), fn, "double")
+        call = verify.c_function(dll, fn.name(), fn, "double")
         ext = ca.external(fn.name(), str(lib))
         for _ in range(5):
             args = operating_inputs(sel, fn, rng)
@@ -95,26 +93,24 @@ def test_c_function_is_casadi_external_in_double(builds, tmp_path):
                 assert np.array_equal(a, np.array(b))
     other = code.functions["preprocess"]
     with pytest.raises(wb.WorkbenchError, match="signature"):
-        cg.c_function(dll, code.functions["obs_step"].name(), other, "double")
+        verify.c_function(dll, code.functions["obs_step"].name(), other, "double")
 
 
 @pytest.mark.parametrize("name", MODELS)
-def test_wrong_float_c_fails_the_check(builds, name, tmp_path):
+def test_wrong_float_c_fails_the_check(builds, name):
     """A float C whose 4π is off by 3e-4 (relative errors below 1e-3) fails the check."""
     m, code = builds[name, "float"]
-    bad = tmp_path / "bad"
-    shutil.copytree(code.out, bad)
-    src = bad / f"{code.prefix}funcs.c"
-    text = src.read_text()
+    src = f"{code.prefix}funcs.c"
+    text = code.text(src)
     assert FOUR_PI in text
-    src.write_text(text.replace(FOUR_PI, f"(casadi_real){4 * np.pi * (1 + 3e-4)!r}"))
-    chk = cg.check_c(replace(code, out=bad), m, checks=20)
+    wrong = text.replace(FOUR_PI, f"(casadi_real){4 * np.pi * (1 + 3e-4)!r}")
+    chk = cg.check_c(replace(code, files={**code.files, src: wrong.encode()}), m, checks=20)
     assert not chk["ok"]
     y_hat = chk["outputs"]["obs_step"]["y_hat"]
     assert y_hat["max_error_to_bound"] > 1.0
     assert y_hat["max_rel_error"] < 1e-3   # the pipeline's former float gate passed this
     assert cg.check_verdict(chk).startswith("C differs from CasADi: ")
-    assert cg.check_record(chk)["status"] == "failed"
+    assert verify.check_record(chk)["status"] == "failed"
 
 
 def test_cli_codegen_runs_prints_and_records_the_check(tmp_path, capsys, monkeypatch):
@@ -131,7 +127,7 @@ def test_cli_codegen_runs_prints_and_records_the_check(tmp_path, capsys, monkeyp
     man = json.loads((out / "manifest.json").read_text())
     rec = man["check"]
     assert rec["status"] == "ok" and rec["real"] == "float" and rec["checks"] == cg.CHECKS
-    assert rec["bound"] == cg.CHECK_BOUNDS["float"]
+    assert rec["bound"] == verify.CHECK_BOUNDS["float"]
     assert set(rec["outputs"]) == {"obs_step", "preprocess", "actuate"}
     assert all(0 <= v["max_error_to_bound"] <= 1 for o in rec["outputs"].values()
                for v in o.values())
@@ -145,12 +141,12 @@ def test_cli_codegen_runs_prints_and_records_the_check(tmp_path, capsys, monkeyp
     assert "--no-check" in man["command"]
 
     # a fault injected into the emitted C: 4π off by 3e-4
-    polish = cg._polish
+    polish = emit.polish
 
     def wrong(text, real):
         return polish(text, real).replace(FOUR_PI, f"(casadi_real){4 * np.pi * (1 + 3e-4)!r}")
 
-    monkeypatch.setattr(cg, "_polish", wrong)
+    monkeypatch.setattr(emit, "polish", wrong)
     bad = tmp_path / "bad"
     assert cli_main(["codegen", "--gain", str(gain), "--real", "float", "--out", str(bad)]) == 1
     err = capsys.readouterr().err
@@ -215,5 +211,4 @@ def test_float_design_passes_its_codegen_stage(tmp_path, name):
     assert chk["real"] == "float" and chk["ok"] and chk["checks"] == 20
     assert "strict float build, C == CasADi on 20 inputs" in stage.verdict
     assert stage.result.manifest["check"]["status"] == "ok"
-    assert json.loads((stage.result.out / "manifest.json").read_text())["check"][
-        "status"] == "ok"
+    assert json.loads(stage.result.files["manifest.json"])["check"]["status"] == "ok"

@@ -23,6 +23,7 @@ from codegen_harness import (
     float_bound,
     load_c_function,
     random_inputs,
+    save_build,
     singular_inputs,
 )
 from tools import require_tools
@@ -30,6 +31,8 @@ from tools import require_tools
 import workbench as wb
 from workbench import codegen as cg
 from workbench import gainlaws
+from workbench.codegen.emit import build_functions, c_work_size
+from workbench.codegen.rolled import output_groups, rolled_output
 from workbench.gainlaws import Gain
 from workbench.rolling import roll
 
@@ -67,7 +70,7 @@ _GAINS = {"diagonal-jt": _jt_gain, "whitened-jt": _whitened_gain}
 
 
 def test_rolled_h_equals_the_models_h_bit_for_bit(model):
-    rolled = cg.rolled_output(model)
+    rolled = rolled_output(model)
     assert rolled is not None
     assert len(rolled.groups) == len(model.selected_sensors) == 16
     assert rolled.table.shape[1] == 16
@@ -101,9 +104,9 @@ def test_models_without_a_rollable_grid_keep_the_unrolled_step():
     # zero offsets away, so the sensors are not one sequence of operations
     for name in ("coils", "helical"):
         m = wb.load_model(name)
-        assert cg.output_groups(m) is not None
-        assert cg.rolled_output(m) is None
-        fns = cg.build_functions(m, _jt_gain(m), cg.CodegenOptions.for_model(m, roll=1))
+        assert output_groups(m) is not None
+        assert rolled_output(m) is None
+        fns = build_functions(m, _jt_gain(m), cg.CodegenOptions.for_model(m, roll=1))
         assert fns["obs_step"].is_a("SXFunction")
 
 
@@ -117,8 +120,8 @@ def rolled_build(request, model, tmp_path_factory):
     structure, per_call = request.param
     gain = _GAINS[structure](model)
     d = tmp_path_factory.mktemp("rolled")
-    code = cg.generate_c(model, gain, d / "out", dataclasses.replace(
-        default_options("double", "euler"), roll=per_call))
+    code = cg.run(model, gain, dataclasses.replace(default_options("double", "euler"),
+                                                   roll=per_call))
     lib = cg.build_shared(code, d / "lib.so", opt="-O1")
     return code, lib, gain
 
@@ -127,7 +130,7 @@ def test_rolled_step_c_equals_casadi_and_the_unrolled_step(model, rolled_build):
     code, lib, gain = rolled_build
     fn = code.functions["obs_step"]
     assert fn.is_a("MXFunction")
-    unrolled = cg.build_functions(model, gain, dataclasses.replace(
+    unrolled = build_functions(model, gain, dataclasses.replace(
         default_options("double", "euler"), roll=0))["obs_step"]
     assert unrolled.is_a("SXFunction")
     rng = np.random.default_rng(11)
@@ -153,8 +156,8 @@ def test_rolled_step_c_equals_casadi_and_the_unrolled_step(model, rolled_build):
         err = np.max(np.abs(np.where(fin, want[k] - ref[k], 0)), axis=0) / scale
         assert err.max() <= 1e-12, (fn.name_out(k), err.max())
     # the work array the runtime allocates is the one the C states (w[] of the wrapper)
-    text = (code.out / f"{code.prefix}funcs.c").read_text()
-    assert code.manifest["sizes"]["sz_w"] == cg._c_work_size(text, code.prefix + "obs_step")
+    text = code.text(f"{code.prefix}funcs.c")
+    assert code.manifest["sizes"]["sz_w"] == c_work_size(text, code.prefix + "obs_step")
     assert code.manifest["sizes"]["sz_w"] < fn.sz_w()
 
 
@@ -173,9 +176,10 @@ def test_rolled_step_under_sanitizers(model, rolled_build, tmp_path):
     (tmp_path / "san_main.c").write_text(SANITIZER_MAIN.replace("@PU@", P.upper())
                                          .replace("@P@", P))
     exe = tmp_path / "san"
-    subprocess.run(["gcc", *cg.compile_flags("double"), "-O0", *SANITIZE, "-I", str(code.out),
-                    str(tmp_path / "san_main.c"), *map(str, code.c_sources()), "-o", str(exe),
-                    "-lm"], check=True, capture_output=True)
+    src = save_build(code, tmp_path / "src")
+    subprocess.run(["gcc", *cg.compile_flags("double"), "-O0", *SANITIZE, "-I", str(src),
+                    str(tmp_path / "san_main.c"), *[str(src / f) for f in code.c_sources],
+                    "-o", str(exe), "-lm"], check=True, capture_output=True)
     res = subprocess.run([str(exe), *map(str, files)], capture_output=True, text=True,
                          timeout=120)
     assert res.returncode == 0, res.stdout + res.stderr
@@ -186,8 +190,7 @@ def test_rolled_step_under_sanitizers(model, rolled_build, tmp_path):
 @pytest.mark.parametrize("structure", list(_GAINS))
 def test_rolled_float_step_on_cortex_m4_matches_host(model, structure, tmp_path):
     require_tools("gcc", *M4_TOOLS)
-    code = cg.generate_c(model, _GAINS[structure](model), tmp_path / "f",
-                         default_options("float", "euler"))
+    code = cg.run(model, _GAINS[structure](model), default_options("float", "euler"))
     fn = code.functions["obs_step"]
     assert fn.is_a("MXFunction")                         # the default rolls
     lib = cg.build_shared(code, tmp_path / "lib.so", opt="-O1")

@@ -59,7 +59,7 @@ import numpy as np
 
 from ..errors import ParameterError, received
 from ..gainlaws import Gain
-from .emit import GeneratedCode, emit, record_check
+from .emit import GeneratedCode, generate, record_check
 from .functions import STATUS_BITS
 from .options import CodegenOptions, CoilLaw, SensorInterface
 from .verify import CHECKS, DOUBLE_RTOL, build_shared, check_c, check_verdict, compile_flags
@@ -77,7 +77,7 @@ def run(model, gain: Gain, options: CodegenOptions | None = None, *, checks: int
 
     The options' model facts are filled from ``model`` first
     (:meth:`CodegenOptions.resolve`), whatever the entry point; then the sources and the
-    manifest are built (:func:`~workbench.codegen.emit.emit`) and, with ``checks``, the
+    manifest are built (:func:`~workbench.codegen.emit.generate`) and, with ``checks``, the
     build is compiled strictly and compared with CasADi
     (:func:`~workbench.codegen.verify.check_c`, in a private temporary directory it
     removes) and the verdict recorded in the manifest. Nothing is written: save the
@@ -117,7 +117,7 @@ def run(model, gain: Gain, options: CodegenOptions | None = None, *, checks: int
     if not isinstance(options, CodegenOptions):
         raise ParameterError(received("options", options, "a CodegenOptions"))
     options = options.resolve(model)
-    code = emit(model, gain, options, command=command, gain_command=gain_command)
+    code = generate(model, gain, options, command=command, gain_command=gain_command)
     if isinstance(checks, bool) or not isinstance(checks, int | np.integer) or checks < 0:
         raise ParameterError(received("checks", checks, "an integer >= 0 (0: no check)"))
     if checks == 0:

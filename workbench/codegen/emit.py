@@ -28,8 +28,8 @@ from .rolled import rolled_observer_step_function, rolled_output
 from .verify import check_record
 
 __all__ = [
-    "TEMPLATES", "GeneratedCode", "build_functions", "c_work_size", "compact_work", "emit",
-    "manifest_bytes", "polish", "record_check",
+    "TEMPLATES", "GeneratedCode", "build_functions", "c_work_size", "compact_work",
+    "generate", "manifest_bytes", "polish", "record_check",
 ]
 
 TEMPLATES = Path(__file__).resolve().parents[1] / "templates"
@@ -78,9 +78,11 @@ class GeneratedCode:
 def build_functions(model, gain: Gain, options: CodegenOptions) -> dict:
     """The three functions of the embedded loop, by short name.
 
-    ``model`` is restricted to the gain's outputs first (:func:`~workbench.gainlaws.check_gain`).
+    ``model`` is restricted to the gain's outputs first (:func:`~workbench.gainlaws.check_gain`),
+    ``options``' model facts filled from it (:meth:`CodegenOptions.resolve`).
     """
     model = check_gain(model, gain)
+    options = options.resolve(model)
     factors = diagonal_jt_factors(model, gain) if options.integrator == "euler" else None
     rolled = None if factors is None or options.roll < 1 else rolled_output(model)
     if rolled is not None:
@@ -229,7 +231,7 @@ def _phase_index(model, options: CodegenOptions) -> int:
     return names.index(options.phase)
 
 
-def emit(model, gain: Gain, options: CodegenOptions, *, command: str = "",
+def generate(model, gain: Gain, options: CodegenOptions, *, command: str = "",
          gain_command: str = "") -> GeneratedCode:
     """The embedded observer and hardware loop as sources in memory (no check recorded).
 
