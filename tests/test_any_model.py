@@ -99,11 +99,12 @@ def test_codegen_takes_the_models_sensor_and_rates():
     from workbench.codegen import CodegenOptions, SensorInterface
     coils = wb.load_model("coils")
     o = CodegenOptions.for_model(coils)
-    assert (o.loc_rate, o.act_rate) == (200.0, 1000.0)
-    assert o.sensors == SensorInterface(lsb=0.16e-6, full_scale=5e-3)
-    assert CodegenOptions.for_model(coils, loc_rate=50.0).loc_rate == 50.0
+    assert (o.loc_rate_hz, o.act_rate_hz) == (200.0, 1000.0)
+    assert o.sensors == SensorInterface(lsb_T=0.16e-6, full_scale_T=5e-3)
+    assert CodegenOptions.for_model(coils, loc_rate_hz=50.0).loc_rate_hz == 50.0
     mr = CodegenOptions.for_model(wb.load_model("milliroller"))
-    assert (mr.loc_rate, mr.act_rate, mr.sensors) == (940.0, 2000.0, SensorInterface())
+    assert (mr.loc_rate_hz, mr.act_rate_hz, mr.sensors) == (
+        940.0, 2000.0, SensorInterface(lsb_T=0.16e-6, full_scale_T=5e-3))
 
 
 def test_cli_codegen_and_simulate_defaults_are_the_models(tmp_path):
@@ -113,11 +114,11 @@ def test_cli_codegen_and_simulate_defaults_are_the_models(tmp_path):
     args = build_parser().parse_args(["codegen", "--model", "coils", "--gain", "g",
                                       "--out", str(tmp_path / "c")])
     o = options_from_args(args, coils)
-    assert (o.loc_rate, o.sensors.lsb) == (200.0, 0.16e-6)
+    assert (o.loc_rate_hz, o.sensors.lsb_T) == (200.0, 0.16e-6)
     args = build_parser().parse_args(["codegen", "--model", "coils", "--gain", "g",
                                       "--lsb-uT", "0.3", "--out", str(tmp_path / "c")])
     o = options_from_args(args, coils)
-    assert (o.sensors.lsb, o.sensors.full_scale) == (pytest.approx(0.3e-6), 5e-3)
+    assert (o.sensors.lsb_T, o.sensors.full_scale_T) == (pytest.approx(0.3e-6), 5e-3)
 
 
 # --------------------------------------------------------------------------- item 2
@@ -227,13 +228,13 @@ def test_runtime_is_sized_and_named_from_the_models_actuation(tmp_path):
     from workbench import gainlaws
     coils = wb.load_model("coils")
     gain = gainlaws.least_squares_gain(coils, 5.0, weights="noise")
-    code = cg.generate_c(coils, gain, tmp_path / "out", cg.CodegenOptions.for_model(coils))
+    code = cg.run(coils, gain, cg.CodegenOptions.for_model(coils))
     assert [c["name"] for c in code.manifest["commands"]] == ["I_0", "I_1", "I_2", "I_3"]
     assert code.manifest["functions"]["actuate"]["outputs"]["current"] == [4, 1]
-    h = (code.out / "coils_hw.h").read_text()
+    h = code.text("coils_hw.h")
     assert "#define COILS_NCMD 4" in h and "casadi_real current[COILS_NCMD];" in h
     assert "I_0 [A], I_1 [A], I_2 [A], I_3 [A]" in h and "roller" not in h
-    assert "current[3]" not in h + (code.out / "coils_hw.c").read_text()
+    assert "current[3]" not in h + code.text("coils_hw.c")
     x, r, th = [2e-3, -1e-3], [0.7], coils.theta_nominal
     u = np.array(coils.U(x, r, th)).ravel()
     bits = code.manifest["functions"]["actuate"]["status_bits"]

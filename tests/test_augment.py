@@ -228,8 +228,7 @@ def test_codegen_on_the_augmented_model_compiles_and_matches(aug, designs, tmp_p
     require_tools("gcc")
     gain = designs["augmented"].to_gain()
     sel = check_gain(aug, gain)
-    (tmp_path / "gen").mkdir()
-    code = cg.write_c(sel, gain, tmp_path / "gen", cg.CodegenOptions.for_model(sel))
+    code = cg.run(sel, gain, cg.CodegenOptions.for_model(sel))
     assert code.manifest["sizes"]["n_x"] == 3 and code.manifest["sizes"]["n_theta"] == 17
     chk = cg.check_c(code, sel, checks=50, rng=np.random.default_rng(0))  # strict build
     assert max(chk["max_rel_error"].values()) < 1e-9

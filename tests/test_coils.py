@@ -276,7 +276,7 @@ def test_generated_runtime_compiles_strictly_and_runs_in_sil(model, tmp_path):
     gain = gainlaws.least_squares_gain(model, 5.0, weights="noise")
     options = cg.CodegenOptions.for_model(model)
     assert (options.phase, options.actuator_field) == (None, "b_act")
-    code = cg.generate_c(model, gain, tmp_path / "out", options)
+    code = cg.run(model, gain, options)
     lib = cg.build_shared(code, tmp_path / "lib.so", opt="-O1")
     log, currents = run_sil(model, code, lib, gain.L, T=5.0)
     assert code.manifest["sizes"]["n_u"] == 4 and len(code.manifest["commands"]) == 4

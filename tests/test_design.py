@@ -3,15 +3,18 @@
 import json
 import subprocess
 import sys
+import tempfile
 
 import pytest
 
 import workbench as wb
 from workbench import io
+from workbench.codegen import GeneratedCode
 from workbench.gainlaws import Gain
 from workbench.gains import GainDesign
 from workbench.observability import ObservabilityMap
-from workbench.pipeline import TABLES, TOP_KEYS, DesignConfig, load_config, run_design, save_design
+from workbench.pipeline import TABLES, TOP_KEYS, DesignConfig, load_config, run_design
+from workbench.report import design as report_design
 from workbench.simulation import SimulationResult
 
 SMALL = """
@@ -50,7 +53,7 @@ def design_to(out, model, config):
     target = io.OutputDir(out, "design")  # checked before the run, as the CLI does
     res = run_design(model, config, progress=False)
     with target as tmp:
-        save_design(res, tmp)
+        report_design.save(res, tmp)
     return res
 
 
@@ -97,13 +100,17 @@ def test_small_design_runs_every_stage(tmp_path, model):
 
 
 @pytest.mark.slow
-def test_run_design_composes_the_stages_in_memory(tmp_path, model):
+def test_run_design_composes_the_stages_in_memory(tmp_path, model, monkeypatch):
     """The result objects go from stage to stage: the simulation and the generated C use
-    the synthesized gain itself, and nothing is written before save_design."""
+    the synthesized gain itself, and nothing is written before report.design.save (the
+    generated C too is in memory; the compile check's temporary directory is gone)."""
     cfg = load_config(write(tmp_path, SMALL), model)
+    (tmp_path / "tmp").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
     before = sorted(p.name for p in tmp_path.iterdir())
     res = run_design(model, cfg, progress=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == before
+    assert not any((tmp_path / "tmp").glob("workbench-*"))
     assert res.ok
     assert isinstance(res.stage("observability").result, ObservabilityMap)
     design = res.stage("gains").result
@@ -116,7 +123,10 @@ def test_run_design_composes_the_stages_in_memory(tmp_path, model):
     assert sim.config["gain"] == {"kind": "design", "alpha": design.alpha,
                                   "source": res.gain.source, "n_outputs": len(design.outputs)}
     code = res.stage("codegen").result
+    assert isinstance(code, GeneratedCode) and "manifest.json" in code.files
     assert code.manifest["gain"]["alpha"] == design.alpha
+    assert json.loads(code.files["manifest.json"])["check"] == code.manifest["check"]
+    assert res.certificate is design.certificate and res.tradeoff is design.tradeoff
     assert res.config.gains.grid == 5 and res.config.simulation.duration_s == 4.0
 
 

@@ -27,7 +27,7 @@ from test_design import SMALL
 from tools import require_tools
 
 import workbench as wb
-from workbench.pipeline import load_config, run_design, save_design
+from workbench.pipeline import load_config, run_design
 from workbench.report import design as rd
 from workbench.report import gains as rgn
 from workbench.report import observability as rob
@@ -91,7 +91,7 @@ def design_dir(tmp_path_factory):
     assert res.ok, [(s.name, s.verdict) for s in res.stages]
     out = d / "design"
     out.mkdir()
-    save_design(res, out, figures="svg")
+    rd.save(res, out, fmt="svg")
     return out, res
 
 

@@ -193,7 +193,7 @@ def test_codegen_refuses_a_loop_slower_than_the_certified_rate(coils, design, tm
     from workbench.errors import ParameterError
 
     gain = design.to_gain()
-    with pytest.raises(ParameterError, match=r"loc_rate: expected at least 200 Hz"):
-        cg.write_c(coils, gain, tmp_path, cg.CodegenOptions.for_model(coils, loc_rate=100.0))
-    code = cg.write_c(coils, gain, tmp_path, cg.CodegenOptions.for_model(coils))
+    with pytest.raises(ParameterError, match=r"loc_rate_hz: expected at least 200 Hz"):
+        cg.run(coils, gain, cg.CodegenOptions.for_model(coils, loc_rate_hz=100.0))
+    code = cg.run(coils, gain, cg.CodegenOptions.for_model(coils))
     assert code.files

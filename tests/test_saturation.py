@@ -71,11 +71,11 @@ def test_simulation_masks_what_the_generated_preprocess_masks(model, run, tmp_pa
     # the generated C: counts as the int16 sensor reports them, the Earth calibration and
     # the estimators' input, sample by sample through the compiled preprocess
     gain = gainlaws.pinv_gain(model, 5.0)
-    code = cg.generate_c(model, gain, tmp_path / "out", cg.CodegenOptions.for_model(model))
+    code = cg.run(model, gain, cg.CodegenOptions.for_model(model))
     lib = ctypes.CDLL(str(cg.build_shared(code, tmp_path / "lib.so", opt="-O1")))
     fn = code.functions["preprocess"]
     pre = load_c_function(lib, code.prefix + "preprocess", fn, "double")
-    lsb = code.manifest["options"]["sensors"]["lsb"]
+    lsb = code.manifest["options"]["sensors"]["lsb_T"]
     counts = np.clip(np.rint(raw / lsb), -32768, 32767)
     cal = sim._output_layout(model, np.add(sensors.earth_field, sensors.earth_calibration_error))
     valid_c = np.empty(raw.shape, bool)
@@ -184,12 +184,12 @@ def test_milliroller_reads_below_its_range():
 def test_codegen_refuses_a_full_scale_int16_cannot_hold():
     # 10 mT at 0.16 uT per count would need 62 500 counts; int16 holds 32 767
     with pytest.raises(wb.ParameterError) as info:
-        cg.SensorInterface(lsb=0.16e-6, full_scale=10e-3)
+        cg.SensorInterface(lsb_T=0.16e-6, full_scale_T=10e-3)
     msg = str(info.value)
     assert "10 mT" in msg and "0.16 uT" in msg and "32767" in msg and "\n" not in msg
-    with pytest.raises(wb.ParameterError, match="full_scale: expected a number from 0 to"):
-        cg.SensorInterface(full_scale=math.inf)          # its range (options.ranged) first
-    ok = cg.SensorInterface(lsb=0.32e-6, full_scale=10e-3)  # 31 250 counts: fine
+    with pytest.raises(wb.ParameterError, match="full_scale_T: expected a number from 0 to"):
+        cg.SensorInterface(full_scale_T=math.inf)        # its range (options.ranged) first
+    ok = cg.SensorInterface(lsb_T=0.32e-6, full_scale_T=10e-3)  # 31 250 counts: fine
     assert ok.saturation_counts == 31250
 
 
