@@ -34,6 +34,7 @@ import numpy as np
 import workbench as wb
 from workbench import codegen as cg
 from workbench import gainlaws
+from workbench.codegen.emit import TEMPLATES, c_work_size, compact_work, polish
 
 ROOT = Path(__file__).resolve().parent.parent
 _spec = importlib.util.spec_from_file_location("codegen_harness",
@@ -105,8 +106,9 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        code = cg.generate_c(m, gain, tmp / "double", dataclasses.replace(
+        code = cg.run(m, gain, dataclasses.replace(
             H.default_options("double", args.integrator), **opts))
+        code_dir = H.save_build(code, tmp / "double")
         print(f"avoid_stack {code.manifest['options']['avoid_stack']}; obs_step "
               f"{code.functions['obs_step'].n_instructions()} operations, work array "
               f"sz_w {code.manifest['sizes']['sz_w']} reals")
@@ -146,8 +148,8 @@ def main(argv=None) -> int:
         exe = tmp / "timing"
         t_c = {}
         for opt in ("-O2", "-O3"):
-            subprocess.run(["gcc", "-std=c99", opt, "-I", str(code.out), str(tmp / "timing.c"),
-                            str(code.out / f"{code.prefix}funcs.c"), "-o", str(exe), "-lm"],
+            subprocess.run(["gcc", "-std=c99", opt, "-I", str(code_dir), str(tmp / "timing.c"),
+                            str(code_dir / f"{code.prefix}funcs.c"), "-o", str(exe), "-lm"],
                            check=True)
             runs = np.array([[float(v) for v in subprocess.run(
                 [str(exe)], capture_output=True, text=True, check=True).stdout.split()]
@@ -166,7 +168,7 @@ def main(argv=None) -> int:
         if reason:
             print(f"Cortex-M4F: skipped ({reason})")
         else:
-            fcode = cg.generate_c(m, gain, tmp / "float", dataclasses.replace(
+            fcode = cg.run(m, gain, dataclasses.replace(
                 H.default_options("float", args.integrator), **opts))
             finputs = [a.astype(np.float32).astype(float) for a in inputs[:]]
             for opt in ("-O2", "-Os"):
@@ -186,7 +188,7 @@ def main(argv=None) -> int:
                                   for k, v in r["insn_per_call"].items()))
 
         if args.sanitize_full:
-            sanitize_full(m, code, tmp)
+            sanitize_full(m, code, code_dir, tmp)
     return 0
 
 
@@ -240,8 +242,9 @@ int main(void) {
 def handwritten_m4(m, gain, inputs, lam, w, tmp: Path, opts=None, n: int = 100) -> None:
     """Instructions per step of both steps on QEMU (float, -O2), as the test harness
     counts them (SysTick under ``-icount shift=0``, calibrated on 20 000 instructions)."""
-    code = cg.generate_c(m, gain, tmp / "f", dataclasses.replace(
-        H.default_options("float", "euler"), **(opts or {})))
+    code = cg.run(m, gain, dataclasses.replace(H.default_options("float", "euler"),
+                                               **(opts or {})))
+    code_dir = H.save_build(code, tmp / "f")
     sz = code.manifest["sizes"]
     (tmp / "m4_vectors.h").write_text(H.m4_vectors_header(inputs, 8))
     main = (M4_REF_MAIN.replace("@P@", code.prefix).replace("@N@", str(n))
@@ -251,13 +254,13 @@ def handwritten_m4(m, gain, inputs, lam, w, tmp: Path, opts=None, n: int = 100) 
             .replace("@NC@", str(len(lam) + len(w))).replace("@OFF@", _offsets(inputs))
             .replace("@NX@", str(m.n_x)).replace("@NY@", str(m.n_y)))
     (tmp / "m4ref.c").write_text(main)
-    tpl = Path(cg.__file__).parent / "templates"
+    tpl = TEMPLATES
     elf = tmp / "m4ref.elf"
     subprocess.run(["arm-none-eabi-gcc", *H.M4_FLAGS, "-O2", "-std=c99", "--specs=rdimon.specs",
                     "-nostartfiles", "-DREAL=float", "-DREF_FLOAT", "-T",
-                    str(tpl / "mps2_an386.ld"), "-I", str(code.out), "-I", str(tmp),
+                    str(tpl / "mps2_an386.ld"), "-I", str(code_dir), "-I", str(tmp),
                     str(tpl / "m4_startup.c"), str(tmp / "m4ref.c"),
-                    str(code.out / f"{code.prefix}funcs.c"),
+                    str(code_dir / f"{code.prefix}funcs.c"),
                     str(ROOT / "benchmarks" / "ref_obs_step.c"), "-lm", "-o", str(elf)],
                    check=True)
     out = subprocess.run(["qemu-system-arm", "-M", "mps2-an386", "-nographic", "-monitor",
@@ -291,8 +294,7 @@ def _offsets(inputs) -> str:
 
 def _c_work(code, name: str) -> int:
     """Reals of work array the generated ``name`` needs (its ``_work`` function in the C)."""
-    text = (code.out / f"{code.prefix}funcs.c").read_text()
-    return cg._c_work_size(text, code.prefix + name)
+    return c_work_size(code.text(f"{code.prefix}funcs.c"), code.prefix + name)
 
 
 def m4_object_footprint(src: Path, work: Path, entry: str, flags=()) -> tuple[int, int]:
@@ -329,8 +331,8 @@ def m4_step_footprint(code, tmp: Path) -> tuple[int, int]:
     gen.generate(str(d) + "/")
     for ext in (".c", ".h"):
         f = d / f"step{ext}"
-        text = cg._polish(f.read_text(), code.manifest["real"])
-        f.write_text(cg._compact_work(text) if ext == ".c" else text)
+        text = polish(f.read_text(), code.manifest["real"])
+        f.write_text(compact_work(text) if ext == ".c" else text)
     return m4_object_footprint(d / "step.c", d, code.prefix + "obs_step")
 
 
@@ -348,15 +350,16 @@ def handwritten(m, gain, opts=None, n_check: int = 5000, blocks: int = 41,
     w = 1.0 / np.asarray(m.noise_std, float) ** 2
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        code = cg.generate_c(m, gain, tmp / "g", dataclasses.replace(
-            H.default_options("double", "euler"), **(opts or {})))
+        code = cg.run(m, gain, dataclasses.replace(H.default_options("double", "euler"),
+                                                   **(opts or {})))
+        code_dir = H.save_build(code, tmp / "g")
         fn = code.functions["obs_step"]
         ins = H.random_inputs(m, "obs_step", n_check, rng)
         want = [np.array(v) for v in fn.map(n_check)(*ins)]
         flat = np.vstack(ins).T.copy()                        # (N, inputs per step)
         flat[:64].tofile(tmp / "in.bin")      # timing: 64 vectors (64 kB, in cache)
         np.concatenate([lam, w]).tofile(tmp / "c.bin")
-        src = [str(code.out / f"{code.prefix}funcs.c"), str(ROOT / "benchmarks" / "ref_obs_step.c")]
+        src = [str(code_dir / f"{code.prefix}funcs.c"), str(ROOT / "benchmarks" / "ref_obs_step.c")]
         lib = tmp / "ref.so"
         subprocess.run(["gcc", *cg.compile_flags("double"), "-O2", "-fPIC", "-shared", src[1],
                         "-o", str(lib), "-lm"], check=True)
@@ -383,7 +386,7 @@ def handwritten(m, gain, opts=None, n_check: int = 5000, blocks: int = 41,
             exe = tmp / f"t{opt}"
             sizes = [f"-DNX={m.n_x}", f"-DNY={m.n_y}", f"-DNIN={flat.shape[1]}",
                      f"-DOFFSETS={_offsets(ins)}"]
-            subprocess.run(["gcc", "-std=c99", opt, *sizes, "-I", str(code.out),
+            subprocess.run(["gcc", "-std=c99", opt, *sizes, "-I", str(code_dir),
                             str(ROOT / "benchmarks" / "ref_timing_main.c"), *src, "-o", str(exe),
                             "-lm"], check=True)
             out = subprocess.run([str(exe), str(tmp / "in.bin"), str(tmp / "c.bin"), str(steps),
@@ -405,7 +408,7 @@ def handwritten(m, gain, opts=None, n_check: int = 5000, blocks: int = 41,
     return 0
 
 
-def sanitize_full(model, code, tmp: Path) -> None:
+def sanitize_full(model, code, code_dir: Path, tmp: Path) -> None:
     rng = np.random.default_rng(5)
     files = []
     for name in ("obs_step", "preprocess", "actuate"):
@@ -420,8 +423,9 @@ def sanitize_full(model, code, tmp: Path) -> None:
                                     .replace("@P@", P))
     t0 = time.perf_counter()
     subprocess.run(["gcc", *cg.compile_flags("double"), "-O0", "-fsanitize=address,undefined",
-                    "-fno-sanitize-recover=all", "-I", str(code.out), str(tmp / "san_main.c"),
-                    *map(str, code.c_sources()), "-o", str(tmp / "san"), "-lm"], check=True)
+                    "-fno-sanitize-recover=all", "-I", str(code_dir), str(tmp / "san_main.c"),
+                    *[str(code_dir / f) for f in code.c_sources], "-o", str(tmp / "san"), "-lm"],
+                   check=True)
     t_build = time.perf_counter() - t0
     res = subprocess.run([str(tmp / "san"), *map(str, files)], capture_output=True, text=True)
     print(f"full ASan+UBSan (built in {t_build:.0f} s): exit {res.returncode}; "
