@@ -49,6 +49,15 @@ import numpy as np
 
 from .errors import OutputError, ParameterError, WorkbenchError, received
 
+__all__ = [
+    "FORMAT_VERSION", "GAIN_FILE", "GAIN_JSON", "INSTALLED", "MARKER",
+    "PENDING_SIGNALS", "STAGED", "Interrupted", "OutputDir", "check_interrupt",
+    "check_output_dir", "dumps", "file_hashes", "install_dir", "jsonable",
+    "read_gain_dir", "read_marker", "read_toml", "remove_staging", "reset_signals",
+    "signal_may_raise", "signals_deferred", "snapshot", "staging_dir", "write_atomic",
+    "write_gain_dir", "write_json",
+]
+
 #: Ownership marker of every workbench output directory.
 MARKER = ".workbench-output.json"
 #: Version of the marker's format (and of the directory layouts it vouches for).

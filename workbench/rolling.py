@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+__all__ = ["Rolled", "roll"]
+
 _LEAF = (ca.OP_INPUT, ca.OP_CONST)
 
 

@@ -17,6 +17,8 @@ import threading
 from .. import io
 from ..errors import WorkbenchError
 
+__all__ = ["COMMANDS", "Parser", "Terminated", "build_parser", "main"]
+
 # Subcommand modules, each defining ``add_command(subparsers)``; imported when the parser is
 # built so that ``workbench --help`` lists every command.
 COMMANDS: list[str] = ["model", "observability", "gains", "simulate", "codegen", "design"]

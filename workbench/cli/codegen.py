@@ -29,6 +29,11 @@ from ..io import OutputDir
 from ..report.codegen import save
 from .common import add_model_options, add_selection_options, model_from_args, parse_int_list
 
+__all__ = [
+    "DEFAULTS", "FLT_MAX", "LSB_UT", "NONE", "RANGE_MT", "add_command",
+    "canonical_command", "cmd_codegen", "model_defaults", "options_from_args",
+]
+
 #: The defaults of every flag (the model's hardware facts are filled in by for_model).
 DEFAULTS = CodegenOptions()
 #: --lsb-uT, --range-mT, --loc-rate, --act-rate default to the model's sensor facts

@@ -7,6 +7,8 @@ from pathlib import Path
 
 from .common import add_figures_option, add_model_options, model_from_args
 
+__all__ = ["add_command", "cmd_design"]
+
 
 def cmd_design(args) -> int:
     from .. import io

@@ -17,6 +17,11 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
+__all__ = [
+    "CSS", "Missing", "bullet_list", "esc", "figure_html", "fmt", "html_img",
+    "html_page", "html_table", "kv_table", "paragraph", "png_data_uri", "section",
+]
+
 CSS = """
 body { font-family: system-ui, sans-serif; max-width: 72em; margin: 2em auto; padding: 0 1em;
        color: #222; line-height: 1.4; }

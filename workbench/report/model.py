@@ -7,6 +7,8 @@ import numpy as np
 from ..references import SpeedSweep
 from . import style
 
+__all__ = ["plot_speed_sweep"]
+
 
 @style.styled
 def plot_speed_sweep(sweep: SpeedSweep):

@@ -29,6 +29,13 @@ from matplotlib.figure import Figure
 
 from ..errors import ParameterError, received
 
+__all__ = [
+    "BAD_COLOUR", "CMAPS", "DPI", "ESTIMATOR_COLOURS", "FONT_PT", "FORMATS",
+    "PAGE_WIDTH_IN", "RC", "SENSOR_STYLE", "SENSOR_USED_STYLE", "caption",
+    "check_format", "cmap", "colorbar", "draw_sensors", "figure", "legend", "norm_for",
+    "save", "save_vector", "styled", "suptitle", "title", "wrap",
+]
+
 #: Figure file formats of ``--figures``: PNG always (the HTML embeds it), plus a vector file.
 FORMATS = ("png", "svg", "pdf")
 DPI = 110
