@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -30,9 +31,9 @@ import numpy as np
 
 from .errors import ModelError, ParameterError, received
 from .gainlaws import check_gain
-from .gains import GainDesign, local_rate, phase_coordinate, predicted_time
+from .gains import GainDesign
 from .io import jsonable
-from .sampling import evaluate_scenarios, map_columns
+from .sampling import evaluate_scenarios, map_columns, phase_coordinate
 
 Schedule = Literal["reference", "estimate"]
 
@@ -171,6 +172,84 @@ class CertificateOptions:
                   sensing_rate_hz=self.sensing_rate_hz)
         kw.update(over)
         return SimulationOptions(**kw)
+
+
+# --------------------------------------------------------------------------- prediction
+def local_rate(design: GainDesign, x: Sequence[float] | np.ndarray, radius: float | None = None,
+               average: int | None = None) -> float | np.ndarray:
+    """The certified local decay rate near x, 1/s.
+
+    The smallest α_local over every checked scenario (design, validation and added: all
+    scenario coordinates and Δ vertices) whose position lies within ``radius`` of x in every state
+    (default: one design-grid step, so that the cell around x is covered by points on
+    both sides). With the common P, V̇ ≤ −2 α_k V at every scenario k, so while the
+    roller stays near x: ‖e(t)‖ ≤ sqrt(κ(P)) e^(−∫α dt) ‖e(0)‖.
+
+    ``average``: index of a scenario coordinate that sweeps uniformly in time (the
+    actuator phase, :func:`phase_coordinate`): the worst over the other coordinates and
+    the vertices at each of its values, then the mean over its values — the rate
+    ∫α dt / t of V over whole turns (the phase is not chosen by an adversary, it
+    advances at the actuator's rate).
+
+    ``x`` of shape (n_x,) gives a float; shape (M, n_x) (e.g. every design-grid position,
+    the map of :func:`workbench.certificate.rate_map`) gives shape (M,), NaN where no
+    checked scenario is near. Vectorised: one reduction per (position, value of the
+    averaged coordinate), then one over the neighbourhood of each point.
+    """
+    pts = np.asarray(x, float)
+    single = pts.ndim == 1
+    pts = np.atleast_2d(pts)
+    checks = [c for c in (design.design, design.validation, design.added) if c is not None]
+    if radius is None:
+        step = [np.diff(a).min() if len(a) > 1 else np.inf for a in design.design.scenarios.axes]
+        near = np.asarray(step, float)
+    else:
+        near = np.full(pts.shape[1], float(radius))
+    worst: dict[float, np.ndarray] = {}
+    for c in checks:
+        s = c.scenarios
+        ip, ir, _ = s.unravel(np.arange(s.n))
+        key = np.zeros(s.n) if average is None else np.round(s.r[ir, average], 9)
+        keys, ik = np.unique(key, return_inverse=True)
+        table = np.full((len(s.positions), len(keys)), np.inf)   # min per (position, key)
+        np.minimum.at(table, (ip, ik), c.alpha_local)
+        close = np.all(np.abs(s.positions[None] - pts[:, None]) <= near * (1 + 1e-9), axis=2)
+        vals = np.where(close[:, :, None], table[None], np.inf).min(axis=1)   # (M, n_keys)
+        for j, v in enumerate(keys):
+            prev = worst.get(float(v), np.full(len(pts), np.inf))
+            worst[float(v)] = np.minimum(prev, vals[:, j])
+    table = np.array(list(worst.values())).T if worst else np.full((len(pts), 1), np.inf)
+    seen = table != np.inf
+    out = np.where(seen.any(axis=1), np.where(seen, table, 0).sum(axis=1)
+                   / np.maximum(seen.sum(axis=1), 1), np.nan)
+    if single:
+        if np.isnan(out[0]):
+            raise ParameterError(received("x", pts[0].tolist(),
+                                          "a state inside the checked scenario set"))
+        return float(out[0])
+    return out
+
+
+
+def predicted_time(design: GainDesign, x: Sequence[float] | np.ndarray, error0: float,
+                   threshold: float = 0.5e-3, average: int | None = None) -> float | np.ndarray:
+    """Time the certificate predicts for ‖e‖ to fall from ``error0`` to ``threshold``, s.
+
+    t = ln(sqrt(κ(P)) · error0 / threshold) / α_loc with α_loc = :func:`local_rate` at x
+    (``average`` as there; 0 when error0·sqrt(κ) is already below the threshold; inf where
+    α_loc ≤ 0: the certificate promises no decay there). Units of ``error0`` and
+    ``threshold``: the state's (m for the milli-roller). ``x`` of shape (M, n_x) gives
+    shape (M,) (NaN where no checked scenario is near).
+    """
+    w = np.linalg.eigvalsh(design.P)
+    ratio = math.sqrt(w[-1] / w[0]) * float(error0) / float(threshold)
+    rate = local_rate(design, x, average=average)
+    if ratio <= 1:
+        return 0.0 if np.ndim(rate) == 0 else np.where(np.isnan(rate), np.nan, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(np.asarray(rate) > 0, math.log(ratio) / np.asarray(rate), np.inf)
+    t = np.where(np.isnan(rate), np.nan, t)
+    return float(t) if np.ndim(rate) == 0 else t
 
 
 # --------------------------------------------------------------------------- the rate map

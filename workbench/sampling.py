@@ -90,7 +90,20 @@ def workspace_grid(model, n: int | Sequence[int] = 101, axes: Sequence[int] = (0
                 fixed)
 
 
-# --------------------------------------------------------------------------- input sets
+#: Positions of the default design grid, whatever the number of states (11 per axis in 2D).
+DEFAULT_POSITIONS = 121
+
+
+
+def default_grid(n_x: int) -> int:
+    """Points per state of the default design grid: about 121 positions, at least 3 per axis.
+
+    11 per axis for a planar state (5 mm steps on the 50 mm milli-roller workspace), 5 per
+    axis for a 3D one, instead of 11^n_x.
+    """
+    return max(3, int(round(DEFAULT_POSITIONS ** (1 / n_x))))
+
+
 # --------------------------------------------------------------------------- input sets
 @dataclass(frozen=True)
 class InputSet:
@@ -252,6 +265,13 @@ def default_inputs(model) -> InputSet:
                                                          for s in model.scenario):
         return scenario_inputs(model, default_sample_counts(model))
     return nominal_inputs(model)
+
+
+def phase_coordinate(model) -> int | None:
+    """Index of the scenario coordinate with role ``"phase"`` (the one the actuator
+    advances by itself), or None for a model without one."""
+    roles = [getattr(sig, "role", None) for sig in model.scenario]
+    return roles.index("phase") if "phase" in roles else None
 
 
 # --------------------------------------------------------------------------- scenarios

@@ -1,0 +1,131 @@
+"""The cutting plane of the gain synthesis, in the solver's scaled units.
+
+A scenario set of 10⁵–10⁶ linearisations is too large for one semidefinite program; the
+cutting plane solves on a subset, checks every scenario with numpy
+(:mod:`workbench.gaincheck`), adds the violated ones and repeats. :func:`noise_rounds` is
+the noise objective's (one convex solve per round, :func:`workbench.lmi.build_noise_lmi`);
+the rate objective's bisects α in each round (:func:`workbench.lmi.bisect_alpha`).
+:func:`workbench.gains.synthesize_gains` scales the data, calls them and undoes the scaling.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import lmi
+from .errors import SolverError, received
+from .gaincheck import _local_alpha, noise_factors, sampled_alpha, sampled_map
+from .gainlaws import JT_STRUCTURES
+
+#: Noise objective: scenarios in the first H2 set and most violated ones added per round.
+H2_INITIAL, H2_ADD = 32, 32
+
+
+
+def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, integrator, solvers, log,
+                  max_rounds, max_add, velocity_s):
+    """Cutting plane of the noise objective (scaled units): one convex solve per round.
+
+    Solved for P' = T_s P, Y' = T_s Y, i.e. with T_s = 1 in (N4): the gain P⁻¹Y does not
+    depend on T_s and the bound is T_s P'⁻¹ (eq. (N6); it keeps P' of order one, where
+    the solver's tolerances mean what they say). Returns ``((alpha_s, z, status), rounds,
+    converged)``. A scenario is violated when its local decay rate falls below
+    ``alpha_s`` or the continuous H2 inequality (N3) fails there with the round's
+    (P, gain), or the sampled update's rate (S1) falls below ``alpha_s`` (those scenarios
+    get the sampled certificate (S2) in the next round). ``Ts`` (the sensing period,
+    scaled time) enters only (S1)/(S2): the sampled noise recursion is checked afterwards
+    (eq. (N7)). ``velocity_s`` (n,): σ_v per
+    scaled state and scaled time (t_scale σ_v / x_scale), the unmodelled motion.
+    """
+    n = As.shape[1]
+    q = Gs.shape[1]
+    rounds, best = [], None
+    # H2 set: few scenarios bind the noise bound; start with the least informative ones
+    # (smallest eigenvalue of the noise Gram) and the least stable open loops
+    if Gam_s is not None:
+        info = np.linalg.eigvalsh(Gam_s)[:, 0]
+    else:
+        info = np.linalg.svd(Gs, compute_uv=False)[:, -1]
+    openloop = np.linalg.eigvals(As).real.max(axis=1)
+    h2 = np.unique(np.concatenate([np.argsort(info)[:H2_INITIAL // 2],
+                                   np.argsort(-openloop)[:H2_INITIAL // 2]]))
+    sampled_set = np.zeros(0, int)
+    for rnd in range(max_rounds):
+        if Gam_s is not None:
+            R = lmi.noise_factors(Gam_s[h2])
+        else:
+            eye = np.eye(q if structure == "full" else n)  # outputs in noise std: N = I
+            R = np.broadcast_to(eye, (len(h2),) + eye.shape)
+        problem = lmi.build_noise_lmi(As[active], Gs[active], As[h2], Gs[h2], R, structure,
+                                      alpha_s, 1.0, np.ones(n), velocity=velocity_s,
+                                      sampled=(As[sampled_set], Gs[sampled_set], Ts))
+        z, status = lmi.solve_noise(problem, solvers, log)
+        if z is not None and not _positive_definite(lmi.unpack(z, structure, n, q, 1.0)[0]):
+            z, status = None, f"{status} (P not positive definite)"
+        if z is None and best is not None and len(sampled_set):
+            # the rate floor cannot hold for the sampled update at the added scenarios:
+            # stop with the last round's gain, whose check shows where (S1) fails
+            rounds.append({"round": rnd, "n_active": int(len(active)), "n_h2": int(len(h2)),
+                           "n_sampled": int(len(sampled_set)), "status": status,
+                           "n_violated": None, "note": "no solution with the sampled "
+                           "certificate at these scenarios"})
+            return best, rounds, False
+        if z is None:
+            statuses = sorted({e["status"] for e in log[-3:]})
+            raise SolverError(received("noise LMI solve", statuses,
+                                       "a solution from one of " + ", ".join(solvers)))
+        best = (alpha_s, z, status)
+        P_s, Lam_s = lmi.unpack(z, structure, n, q, 1.0)
+        Acl = As - _apply(Lam_s, Gs, structure)
+        al = _local_alpha(Acl, P_s)
+        if structure in JT_STRUCTURES:
+            lam = np.diag(Lam_s)
+            Q = lam[None, :, None] * Gam_s * lam[None, None, :]
+        else:
+            Lm = Lam_s if structure == "full" else np.diag(np.diag(Lam_s))
+            Q = np.broadcast_to(Lm @ Lm.T, Acl.shape)
+        Q = Q + np.diag(np.asarray(velocity_s, float) ** 2)[None]
+        cf = noise_factors(Acl, Q, np.linalg.inv(P_s), 1.0, discrete=False)
+        als = sampled_alpha(sampled_map(Acl, Ts, integrator), P_s, Ts)
+        tol = 1e-6 + 1e-4 * abs(alpha_s)
+        bad_a = np.flatnonzero(al < alpha_s - tol)
+        bad_a = bad_a[~np.isin(bad_a, active)]
+        bad_n = np.flatnonzero(cf > 1 + 1e-4)
+        bad_n = bad_n[~np.isin(bad_n, h2)]
+        bad_s = np.flatnonzero(~(als >= alpha_s - tol) & (al >= alpha_s - tol))
+        bad_s = bad_s[~np.isin(bad_s, sampled_set)]
+        rounds.append({"round": rnd, "n_active": int(len(active)), "n_h2": int(len(h2)),
+                       "n_sampled": int(len(sampled_set)),
+                       "alpha_scaled": float(alpha_s), "status": status,
+                       "n_violated": int(len(bad_a) + len(bad_n) + len(bad_s)),
+                       "min_alpha_local_scaled": float(al.min()),
+                       "min_alpha_sampled_scaled": float(als.min()),
+                       "max_noise_factor": float(cf.max()),
+                       "objective": float(problem.problem.value)})
+        if len(bad_a) + len(bad_n) + len(bad_s) == 0:
+            break
+        active = np.concatenate([active, bad_a[np.argsort(al[bad_a])[:max_add]]])
+        h2 = np.concatenate([h2, bad_n[np.argsort(-cf[bad_n])[:H2_ADD]]])
+        sampled_set = np.concatenate([sampled_set, bad_s[np.argsort(als[bad_s])[:max_add]]])
+    return best, rounds, rounds[-1]["n_violated"] == 0
+
+
+
+def _positive_definite(P) -> bool:
+    return bool(np.all(np.isfinite(P)) and np.linalg.eigvalsh((P + P.T) / 2)[0] > 0)
+
+
+
+def _apply(Lam_s, Gs, structure):
+    if structure == "full":
+        return np.einsum("ij,kjl->kil", Lam_s, Gs)
+    return np.diag(Lam_s)[None, :, None] * Gs
+
+
+
+def _count(items):
+    out = {}
+    for it in items:
+        out[it] = out.get(it, 0) + 1
+    return out
+
