@@ -30,7 +30,7 @@ from workbench import augment as ag
 from workbench import gains as gn
 from workbench import simulation as sm
 from workbench.gainlaws import STRUCTURES
-from workbench.sampling import refined_scenarios, scenario_grid
+from workbench.sampling import default_grid, refined_scenarios, scenario_grid
 
 
 def second_half_mae(res: sm.SimulationResult) -> float:
@@ -88,7 +88,7 @@ def designed(model, aug, args) -> None:
         return
 
     # the same design set, m_r unscaled (A*m^2 per solver unit): does the scaling matter?
-    grid = gn.default_grid(aug.n_x) if opts.grid is None else opts.grid
+    grid = default_grid(aug.n_x) if opts.grid is None else opts.grid
     rp = None if opts.r_points is None else list(opts.r_points)
     ds = scenario_grid(aug, grid, rp, opts.delta, list(aug.definition.uncertain))
     val = refined_scenarios(ds, opts.validation_factor, opts.validation_samples, opts.seed)

@@ -39,6 +39,7 @@ import argparse
 import time
 
 import workbench as wb
+from workbench import certificate as cf
 from workbench import gains as g
 from workbench import sampling
 
@@ -125,7 +126,7 @@ def predict(alpha: float) -> None:
     from workbench import simulation as sim
 
     m = wb.load_model("milliroller")
-    ph = g.phase_coordinate(m)
+    ph = sampling.phase_coordinate(m)
     for name, o in (("rate", g.GainOptions()),
                     (f"noise A={alpha:g}", g.GainOptions(objective="noise",
                                                          min_alpha_per_s=alpha))):
@@ -136,12 +137,12 @@ def predict(alpha: float) -> None:
                 scenario="circle", ic_m=ic, duration_s=6.0, seeds=2, threshold_m=0.5e-3,
                 window_s=0.02, estimators=("observer",)))
             ts = float(np.mean([x.convergence_s for x in r.metrics["observer"]]))
-            tp = g.predicted_time(d, ic, e0, average=ph)
+            tp = cf.predicted_time(d, ic, e0, average=ph)
             print(json.dumps({
                 "design": name, "alpha": d.alpha, "ic_mm": [1e3 * c for c in ic],
-                "rate_worst": g.local_rate(d, ic),
-                "rate_phase_mean": g.local_rate(d, ic, average=ph),
-                "pred_worst_s": g.predicted_time(d, ic, e0), "pred_phase_mean_s": tp,
+                "rate_worst": cf.local_rate(d, ic),
+                "rate_phase_mean": cf.local_rate(d, ic, average=ph),
+                "pred_worst_s": cf.predicted_time(d, ic, e0), "pred_phase_mean_s": tp,
                 "simulated_s": ts, "ratio": tp / ts}), flush=True)
 
 

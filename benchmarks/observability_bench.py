@@ -23,8 +23,8 @@ import time
 import numpy as np
 
 import workbench as wb
+from workbench import bulk, sampling
 from workbench import observability as ob
-from workbench import sampling
 
 
 def best_of(fn, repeat):
@@ -71,7 +71,7 @@ def main() -> None:
     for label, ins in cases.items():
         (t_cold, _), _ = best_of(
             lambda ins=ins: ob.observability_map(model, grid=grid, inputs=ins), 1)
-        for backend in ob.BACKENDS:
+        for backend in bulk.BACKENDS:
             (t_bulk, c_bulk), omap = best_of(lambda ins=ins, b=backend: ob.observability_map(
                 model, grid=grid, inputs=ins, backend=b), args.repeat)
             if backend == "numpy":

@@ -10,23 +10,25 @@ import numpy as np
 import pytest
 
 import workbench as wb
+from workbench import bulk
 from workbench import compiled as cm
 from workbench import estimators as es
+from workbench import gaincheck as gc
 from workbench import gainlaws as gl
 from workbench import gains as g
 
-needs_cc = pytest.mark.skipif(cm._compiler() is None, reason="no C compiler")
+needs_cc = pytest.mark.skipif(cm.compiler() is None, reason="no C compiler")
 
 
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    monkeypatch.setattr(cm, "_loaded", {})
-    monkeypatch.setattr(cm, "_noticed", False)
+    cm.reset()
     cm.set_enabled(None)
     monkeypatch.delenv("WORKBENCH_COMPILE", raising=False)
     yield tmp_path / "workbench" / "compiled"
     cm.set_enabled(None)
+    cm.reset()
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +49,7 @@ def _inputs(fn, N, rng, model):
 
 @needs_cc
 def test_design_function_bit_identical_and_cached(cache, model):
-    fn = g._design_function(model, "diagonal-jt")
+    fn = gc.design_function(model, "diagonal-jt")
     fc = cm.compiled(fn)
     assert fc.class_name() != fn.class_name()          # really the external library
     assert [p.name for p in cache.glob("*.so")] and len(list(cache.glob("*.so"))) == 1
@@ -56,7 +58,7 @@ def test_design_function_bit_identical_and_cached(cache, model):
         assert np.array_equal(np.array(a), np.array(b))  # bit-identical, not just close
     lib = next(cache.glob("*.so"))
     mtime = lib.stat().st_mtime_ns
-    cm._loaded.clear()
+    cm.reset()
     cm.compiled(fn)                                    # a second process: the cache hit
     assert lib.stat().st_mtime_ns == mtime and len(list(cache.glob("*.so"))) == 1
 
@@ -84,7 +86,7 @@ def test_estimator_steps_bit_identical_over_a_horizon(cache, model):
 
 
 def test_interpreter_selectable(cache, model, monkeypatch):
-    fn = g._design_function(model, "diagonal-jt")
+    fn = gc.design_function(model, "diagonal-jt")
     monkeypatch.setenv("WORKBENCH_COMPILE", "0")
     assert cm.compiled(fn) is fn and not cache.exists()
     monkeypatch.delenv("WORKBENCH_COMPILE")
@@ -93,8 +95,8 @@ def test_interpreter_selectable(cache, model, monkeypatch):
 
 
 def test_no_compiler_falls_back_with_one_notice(cache, model, monkeypatch, capsys):
-    monkeypatch.setattr(cm, "_compiler", lambda: None)
-    fn = g._design_function(model, "diagonal-jt")
+    monkeypatch.setattr(cm, "compiler", lambda: None)
+    fn = gc.design_function(model, "diagonal-jt")
     assert cm.compiled(fn) is fn
     assert cm.compiled(fn) is fn
     err = capsys.readouterr().err.strip().splitlines()
@@ -132,15 +134,15 @@ def test_design_check_reuses_the_design_jacobians(model, structure):
     if structure == "diagonal":
         m = model.select(components=g.default_diagonal_outputs(model, S))
     d = g.synthesize_gains(m, S, structure)
-    A, G, Gam, Gram = sampling.evaluate_scenarios(g._design_function(m, structure), S)
-    reused = g._reused_check_data(structure, d.gain, A, G, Gam, Gram,
+    A, G, Gam, Gram = bulk.evaluate_scenarios(gc.design_function(m, structure), S)
+    reused = gc.reused_check_data(structure, d.gain, A, G, Gam, Gram,
                                   np.asarray(m.noise_std, float))
-    direct = sampling.evaluate_scenarios(g._check_function(m, d.gain_function), S)
+    direct = bulk.evaluate_scenarios(gc.check_function(m, d.gain_function), S)
     for name, a, b in zip(("A_cl", "Gram", "diag(LC)", "L Sigma L^T"), direct, reused,
                           strict=True):
         scale = np.abs(a).max(axis=(1, 2), keepdims=True)
         assert np.all(np.abs(a - b) <= 1e-13 * scale), name
-    c = g.check_design(m, d.gain_function, d.P, S, sampling=(d.sensing_period_s, d.integrator))
+    c = gc.check_design(m, d.gain_function, d.P, S, sampling=(d.sensing_period_s, d.integrator))
     for f in ("max_re", "alpha_local", "alpha_sampled", "sigma_min", "injection"):
         a, b = getattr(c, f), getattr(d.design, f)
         assert np.allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(a).max()), f
@@ -167,14 +169,14 @@ def test_batch_is_map_bit_for_bit_with_sparse_outputs_and_constants(cache, model
     from workbench import sampling
 
     S = sampling.scenario_grid(model, 3, [2, 2, 2], 0.1, ["eta"])
-    design = g._design_function(model, "diagonal-jt")
-    a = sampling.evaluate_scenarios(design, S)
+    design = gc.design_function(model, "diagonal-jt")
+    a = bulk.evaluate_scenarios(design, S)
     cm.set_enabled(False)
-    b = sampling.evaluate_scenarios(design, S)
+    b = bulk.evaluate_scenarios(design, S)
     Xc = rng.uniform(-5e-3, 5e-3, (model.n_x, 300))
     Uc = np.tile(model.u_nominal[:, None], (1, 300))
-    mi = sampling.map_columns(model.h, 300, Xc, Uc, model.theta_nominal)
+    mi = bulk.map_columns(model.h, 300, Xc, Uc, model.theta_nominal)
     cm.set_enabled(True)
-    mc = sampling.map_columns(model.h, 300, Xc, Uc, model.theta_nominal)
+    mc = bulk.map_columns(model.h, 300, Xc, Uc, model.theta_nominal)
     assert all(np.array_equal(u, v) for u, v in zip(a, b, strict=True))
     assert mc.shape == mi.shape == (model.n_y, 300) and np.array_equal(mc, mi)

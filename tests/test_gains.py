@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 import workbench as wb
-from workbench import gainlaws, sampling
+from workbench import bulk, gaincheck, gainlaws, sampling
+from workbench import certificate as cf
 from workbench import gains as g
 from workbench.cli import gains as gains_cli
 from workbench.cli import main
@@ -196,7 +197,7 @@ def test_options_hold_the_cli_defaults():
                                                                   None)
     assert (o.gain_bound_m_s, o.min_alpha_per_s) == (0.02, 0.01)
     assert (o.validation_factor, o.validation_samples, o.seed) == (2, 400_000, 0)
-    assert g.default_grid(2) == 11 and g.default_grid(3) == 5
+    assert sampling.default_grid(2) == 11 and sampling.default_grid(3) == 5
     # argparse reads its defaults from the options (the gain bound in mm/s at the edge)
     args = _gains_parser().parse_args(["gains", "--out", "x"])
     assert args.gain_bound == 20.0
@@ -443,7 +444,7 @@ def test_noise_bound_is_the_worst_exact_discrete_covariance():
     d = g.synthesize_gains(m, S, "diagonal-jt", min_alpha=0.8, objective="noise",
                            sensing_period=TS)
     assert d.verdict == "feasible"
-    Acl, _, _, Q = sampling.evaluate_scenarios(g._check_function(m, d.gain_function), S)
+    Acl, _, _, Q = bulk.evaluate_scenarios(gaincheck.check_function(m, d.gain_function), S)
     exact = np.array([solve_discrete_lyapunov(np.eye(2) + TS * A, TS ** 2 * q)
                       for A, q in zip(Acl, Q, strict=True)])
     gap = np.linalg.eigvalsh(d.noise_cov[None] - exact)[:, 0]
@@ -498,10 +499,10 @@ def test_milliroller_noise_design_is_validated_beats_rate_bound_and_predicts(rol
     met = res.metrics["observer"][0]
     err = np.linalg.norm(res.estimates["observer"][0] - res.plant.x, axis=1)
     assert met.converged and err[res.plant.t > 5.0].mean() < d.noise_bound_rms
-    t_pred = g.predicted_time(d, ic, math.hypot(*ic), average=g.phase_coordinate(m))
+    t_pred = cf.predicted_time(d, ic, math.hypot(*ic), average=sampling.phase_coordinate(m))
     assert met.convergence_s / 3 <= t_pred <= 3 * met.convergence_s
     # the worst-over-phase rate is a (much) more conservative guarantee
-    assert g.predicted_time(d, ic, math.hypot(*ic)) > t_pred
+    assert cf.predicted_time(d, ic, math.hypot(*ic)) > t_pred
 
 
 # --------------------------------------------------------------------------- what it predicts
@@ -527,7 +528,7 @@ def test_rate_map_is_the_worst_local_rate_near_each_position(roller):
 
     m, S, d = roller
     rm = cf.rate_map(d, m)
-    ph = g.phase_coordinate(m)
+    ph = sampling.phase_coordinate(m)
     assert rm["worst"].shape == (5, 5) and rm["phase_index"] == ph is not None
     # every checked scenario is near a grid position: the map's minimum is the certified α
     assert np.nanmin(rm["worst"]) == pytest.approx(d.alpha, rel=1e-12)

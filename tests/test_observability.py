@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 import workbench as wb
+from workbench import bulk, fig2, sampling, sensors
 from workbench import observability as ob
-from workbench import sampling, sensors
 from workbench.cli import main
 from workbench.model import ModelDefinition, ParameterSpec, Signal, build_model
 
@@ -50,7 +50,7 @@ def numeric_O(fn, x, u, th):
 
 
 # ----------------------------------------------------------------- linear: Kalman matrix
-@pytest.mark.parametrize("backend", ob.BACKENDS)
+@pytest.mark.parametrize("backend", bulk.BACKENDS)
 def test_linear_system_equals_kalman_observability_matrix(backend):
     rng = np.random.default_rng(0)
     A, B, C = rng.normal(size=(3, 3)), rng.normal(size=(3, 1)), rng.normal(size=(2, 3))
@@ -176,7 +176,7 @@ def test_u_held_constant_in_lie_derivative():
 
 
 # ----------------------------------------------------------------- bulk == pointwise
-@pytest.mark.parametrize("backend", ob.BACKENDS)
+@pytest.mark.parametrize("backend", bulk.BACKENDS)
 def test_bulk_map_equals_pointwise_loop(roller, backend):
     m = roller.select(sensors=[5, 10])
     inputs = sampling.scenario_inputs(m, {"heading": 2, "phase": 3})
@@ -204,7 +204,7 @@ def test_vectorized_function_matches_casadi_on_many_ops():
                    ca.if_else(a[0] > b, ca.sqrt(ca.fabs(a[1])), ca.log(1 + b**2)),
                    ca.tanh(a[1]) / (1 + a[0] ** 2), ca.fmax(a[1], 0.2), ca.sign(a[0]) * b**2.5)
     fn = ca.Function("g", [a, b], [e])
-    kern = ob.VectorizedFunction(fn, chunk=7)
+    kern = bulk.VectorizedFunction(fn, chunk=7)
     rng = np.random.default_rng(5)
     A, Bv = rng.uniform(-2, 2, (2, 50)), 0.4
     got = kern(A, np.array([Bv]))[0]
@@ -259,17 +259,17 @@ def test_noise_scaling_weights_outputs_by_their_std():
 # ----------------------------------------------------------------- Fig. 2, curve, selection
 def test_fit_power_law_recovers_known_trend():
     m = np.arange(3, 49, 3)
-    fit = ob.fit_power_law(m, 7.0 * m**-0.4)
+    fit = fig2.fit_power_law(m, 7.0 * m**-0.4)
     assert fit["a"] == pytest.approx(7.0, rel=1e-10) and fit["b"] == pytest.approx(-0.4)
     assert fit["r2"] == pytest.approx(1.0)
 
 
 def test_fig2_panels_and_curve(roller):
     ins = sampling.scenario_inputs(roller, {"heading": 1, "phase": 2})
-    res = ob.fig2(roller, grid=5, inputs=ins)
+    res = fig2.fig2(roller, grid=5, inputs=ins)
     assert [p.m for p in res.panels.values()] == [3, 6, 9, 12]
     # Documented choice: central 2x2 block, diagonal first.
-    assert ob.default_panel_sensors(roller) == {3: (5,), 6: (5, 10), 9: (5, 10, 6),
+    assert fig2.default_panel_sensors(roller) == {3: (5,), 6: (5, 10), 9: (5, 10, 6),
                                                 12: (5, 10, 6, 9)}
     assert [p.sensors for p in res.panels.values()] == [(5,), (5, 10), (5, 6, 10),
                                                          (5, 6, 9, 10)]
@@ -362,7 +362,7 @@ def test_generic_model_without_input_law_or_sensors():
     with pytest.raises(wb.ParameterError, match="input law"):
         sampling.scenario_inputs(m, {"phase": 2})
     with pytest.raises(wb.SelectionError, match="sensor"):
-        ob.fig2(m, grid=3)
+        fig2.fig2(m, grid=3)
     with pytest.raises(wb.SelectionError, match="sensor"):
         sensors.select_sensors(m, grid=3)
 
@@ -382,7 +382,7 @@ def test_options_are_the_cli_defaults():
     from workbench.cli import build_parser
     from workbench.cli.observability import options_from_args
 
-    for action, cls in (("map", ob.ObservabilityOptions), ("fig2", ob.Fig2Options),
+    for action, cls in (("map", ob.ObservabilityOptions), ("fig2", fig2.Fig2Options),
                         ("select", sensors.SelectionOptions)):
         args = build_parser().parse_args(["observability", action, "--out", "x"])
         assert options_from_args(args, cls) == cls()
@@ -401,8 +401,8 @@ def test_options_are_the_cli_defaults():
     (ob.ObservabilityOptions, {"samples": {"phase": 0}}, "samples"),
     (ob.ObservabilityOptions, {"rtol": 2.0}, "rtol"),
     (ob.ObservabilityOptions, {"backend": "gpu"}, "backend"),
-    (ob.Fig2Options, {"panel_sensors": ((),)}, "panel_sensors"),
-    (ob.Fig2Options, {"curve_order": "5,6"}, "curve_order"),
+    (fig2.Fig2Options, {"panel_sensors": ((),)}, "panel_sensors"),
+    (fig2.Fig2Options, {"curve_order": "5,6"}, "curve_order"),
     (sensors.SelectionOptions, {"relaxation_k": (0,)}, "relaxation_k"),
     (sensors.SelectionOptions, {"max_exhaustive": -1}, "max_exhaustive"),
 ])

@@ -4,7 +4,7 @@ that runs (docs/gains.md, "The update that runs").
 The coils model senses at 200 Hz; its diagonal-jt gain is fast enough near the axis that a
 continuous-time certificate (the design before (S1)) left the one-step error map with
 spectral radius up to 1.30. These tests check the sampled design with quantities computed
-here, independently of ``gains.check_design``: Jacobians by central differences of the
+here, independently of ``gaincheck.check_design``: Jacobians by central differences of the
 model's own f and h, the one-step map I + T_s A_cl formed here, and the observer run in
 the simulation.
 """
@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import workbench as wb
-from workbench import gains, lmi, sampling, simulation
+from workbench import gaincheck, gains, lmi, sampling, simulation
 
 FAST = dict(grid=5, r_points=(4,), delta=0.1, validation_factor=1)
 
@@ -91,12 +91,12 @@ def test_sampled_map_and_rate_match_their_definitions():
     normal map is −ln|λ|max / T."""
     A = np.array([[[-40.0, 10.0], [-10.0, -40.0]]])
     Ts = 0.01
-    F = gains.sampled_map(A, Ts, "rk4")
+    F = gaincheck.sampled_map(A, Ts, "rk4")
     w, V = np.linalg.eig(Ts * A[0])
     R = lambda z: 1 + z + z ** 2 / 2 + z ** 3 / 6 + z ** 4 / 24  # noqa: E731
     np.testing.assert_allclose(F[0], (V @ np.diag(R(w)) @ np.linalg.inv(V)).real, atol=1e-14)
-    Fe = gains.sampled_map(A, Ts, "euler")
-    rate = gains.sampled_alpha(Fe, np.eye(2), Ts)[0]
+    Fe = gaincheck.sampled_map(A, Ts, "euler")
+    rate = gaincheck.sampled_alpha(Fe, np.eye(2), Ts)[0]
     assert rate == pytest.approx(-math.log(abs(1 + Ts * (-40 + 10j))) / Ts, rel=1e-12)
 
 

@@ -171,8 +171,8 @@ def test_unmodelled_motion_sets_the_bandwidth_and_its_bound_holds_exactly(tmp_pa
     # slows down as the sensor noise rises; with σ_v = 0 the slowest gain allowed wins.
     from scipy.linalg import solve_discrete_lyapunov
 
-    from workbench.gains import _check_function
-    from workbench.sampling import evaluate_scenarios
+    from workbench.bulk import evaluate_scenarios
+    from workbench.gaincheck import check_function
     sv = 1e-3
     opts = g.GainOptions(structure="whitened-jt", objective="noise", min_alpha_per_s=0.02,
                          velocity_std_m_s=sv, delta=0.0, validation_factor=1, **{
@@ -186,7 +186,7 @@ def test_unmodelled_motion_sets_the_bandwidth_and_its_bound_holds_exactly(tmp_pa
     # recursion e⁺ = (I + T_s A_cl) e − T_s (L n + w) frozen at each design scenario
     # (scipy's discrete Lyapunov solver, not the check's own formula (N7))
     m = _model_with_noise(tmp_path, 10e-6)
-    Acl, _, _, Q = evaluate_scenarios(_check_function(m, a.gain_function), a.design.scenarios,
+    Acl, _, _, Q = evaluate_scenarios(check_function(m, a.gain_function), a.design.scenarios,
                                       index=np.arange(0, a.design.scenarios.n, 97))
     Ts = a.sensing_period_s
     for A_k, Q_k in zip(Acl, Q, strict=True):

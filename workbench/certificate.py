@@ -5,7 +5,7 @@ than its worst-case rate α (docs/gains.md, "A certificate that predicts"):
 
 * :func:`rate_map` — the local certified decay rate at every position of the design grid
   (worst over the scenario coordinates and Δ vertices near it, and its mean over the
-  phase), and :func:`workbench.gains.predicted_time` turns it into the time to reach a
+  phase), and :func:`predicted_time` turns it into the time to reach a
   threshold from an initial error;
 * :func:`certified_region` — the largest level set {e : V(e) ≤ c} on which the
   *nonlinear* error dynamics decrease with a stated margin, V̇ ≤ −m·V, verified on a
@@ -29,11 +29,12 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
+from .bulk import evaluate_scenarios, map_columns
 from .errors import ModelError, ParameterError, received
 from .gainlaws import check_gain
 from .gains import GainDesign
 from .io import jsonable
-from .sampling import evaluate_scenarios, map_columns, phase_coordinate
+from .sampling import phase_coordinate
 
 Schedule = Literal["reference", "estimate"]
 
@@ -186,9 +187,9 @@ def local_rate(design: GainDesign, x: Sequence[float] | np.ndarray, radius: floa
     roller stays near x: ‖e(t)‖ ≤ sqrt(κ(P)) e^(−∫α dt) ‖e(0)‖.
 
     ``average``: index of a scenario coordinate that sweeps uniformly in time (the
-    actuator phase, :func:`phase_coordinate`): the worst over the other coordinates and
-    the vertices at each of its values, then the mean over its values — the rate
-    ∫α dt / t of V over whole turns (the phase is not chosen by an adversary, it
+    actuator phase, :func:`~workbench.sampling.phase_coordinate`): the worst over the
+    other coordinates and the vertices at each of its values, then the mean over its
+    values — the rate ∫α dt / t of V over whole turns (the phase is not chosen by an adversary, it
     advances at the actuator's rate).
 
     ``x`` of shape (n_x,) gives a float; shape (M, n_x) (e.g. every design-grid position,
@@ -258,7 +259,7 @@ def rate_map(design: GainDesign, model=None) -> dict[str, np.ndarray]:
 
     Returns ``{"axes": tuple of the grid axes (m), "worst": (n_1, n_2, ...) worst α_local
     over the scenario coordinates and vertices within one grid step (design and
-    validation scenarios, :func:`workbench.gains.local_rate`), "phase_mean": the same
+    validation scenarios, :func:`local_rate`), "phase_mean": the same
     averaged over the phase coordinate (None for a model without one)}``.
     """
     s = design.design.scenarios
@@ -576,7 +577,7 @@ class Certificate:
     initial_error_m : float
         ‖x̂(0) − x(0)‖, m.
     predicted_s, predicted_worst_s : float
-        Time to ``options.threshold_m`` from :func:`workbench.gains.predicted_time` at the
+        Time to ``options.threshold_m`` from :func:`predicted_time` at the
         start, with the phase-averaged (if the model has a phase) and the worst local rate.
     time_map_s : ndarray
         The predicted time from ``initial_error_m`` at every grid position (phase mean

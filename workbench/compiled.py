@@ -59,7 +59,16 @@ def cache_dir() -> Path:
     return Path(base) / "workbench" / "compiled"
 
 
-def _compiler() -> str | None:
+def reset() -> None:
+    """Forget the libraries loaded and the notice printed in this process: the next
+    :func:`compiled` loads from the disk cache (or compiles) as a new process would."""
+    global _noticed
+    _loaded.clear()
+    _noticed = False
+
+
+def compiler() -> str | None:
+    """The C compiler the bulk stages use (``$CC``, else ``gcc``, else ``cc``), or None."""
     cc = os.environ.get("CC", "gcc")
     return shutil.which(cc) or shutil.which("cc")
 
@@ -96,7 +105,7 @@ int @N@_batch(long n, const casadi_real** a, const long* sa, casadi_real** r,
 def _library(fn: ca.Function) -> tuple[Path, ca.Function] | None:
     """The cached shared library of ``fn`` (and the function it was generated from), or
     None after the one-line notice."""
-    cc = _compiler()
+    cc = compiler()
     if cc is None:
         _notice("no C compiler found (set CC)")
         return None

@@ -14,15 +14,14 @@ import numpy as np
 
 from . import lmi
 from .errors import SolverError, received
-from .gaincheck import _local_alpha, noise_factors, sampled_alpha, sampled_map
+from .gaincheck import local_alpha, noise_factors, sampled_alpha, sampled_map
 from .gainlaws import JT_STRUCTURES
 
 #: Noise objective: scenarios in the first H2 set and most violated ones added per round.
 H2_INITIAL, H2_ADD = 32, 32
 
 
-
-def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, integrator, solvers, log,
+def noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, integrator, solvers, log,
                   max_rounds, max_add, velocity_s):
     """Cutting plane of the noise objective (scaled units): one convex solve per round.
 
@@ -76,8 +75,8 @@ def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, integrator, sol
                                        "a solution from one of " + ", ".join(solvers)))
         best = (alpha_s, z, status)
         P_s, Lam_s = lmi.unpack(z, structure, n, q, 1.0)
-        Acl = As - _apply(Lam_s, Gs, structure)
-        al = _local_alpha(Acl, P_s)
+        Acl = As - apply_gain(Lam_s, Gs, structure)
+        al = local_alpha(Acl, P_s)
         if structure in JT_STRUCTURES:
             lam = np.diag(Lam_s)
             Q = lam[None, :, None] * Gam_s * lam[None, None, :]
@@ -110,22 +109,13 @@ def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, integrator, sol
     return best, rounds, rounds[-1]["n_violated"] == 0
 
 
-
 def _positive_definite(P) -> bool:
     return bool(np.all(np.isfinite(P)) and np.linalg.eigvalsh((P + P.T) / 2)[0] > 0)
 
 
-
-def _apply(Lam_s, Gs, structure):
+def apply_gain(Lam_s, Gs, structure):
     if structure == "full":
         return np.einsum("ij,kjl->kil", Lam_s, Gs)
     return np.diag(Lam_s)[None, :, None] * Gs
 
-
-
-def _count(items):
-    out = {}
-    for it in items:
-        out[it] = out.get(it, 0) + 1
-    return out
 

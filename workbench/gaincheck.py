@@ -19,9 +19,10 @@ import casadi as ca
 import numpy as np
 
 from . import lmi
+from .bulk import evaluate_scenarios
 from .errors import ParameterError, received
 from .gainlaws import JT_STRUCTURES, Structure, cholesky_whitener
-from .sampling import ScenarioSet, evaluate_scenarios
+from .sampling import ScenarioSet
 
 #: The observer updates a design can be certified for (the generated step's integrators,
 #: :class:`workbench.codegen.CodegenOptions`).
@@ -54,7 +55,7 @@ def _scenario_symbols(model):
 
 
 
-def _design_function(model, structure: Structure) -> ca.Function:
+def design_function(model, structure: Structure) -> ca.Function:
     """``(x, r, θ_k, θ̄) -> (A, G, Γ, CᵀΣ⁻¹C)``, all SI.
 
     A = ∂f/∂x at the plant; G the matrix with A_cl = A − gain·G: ∂h/∂x of the selected
@@ -75,7 +76,7 @@ def _design_function(model, structure: Structure) -> ca.Function:
     return ca.Function("design_data", [x, r, tk, th], [A, G, Gam, C.T @ W @ C])
 
 
-def _check_function(model, L: ca.Function) -> ca.Function:
+def check_function(model, L: ca.Function) -> ca.Function:
     """``(x, r, θ_k, θ̄) -> (A_cl, CᵀΣ⁻¹C, diag(L C), L Σ Lᵀ)`` with the gain function ``L``
     itself (L Σ Lᵀ: the covariance rate of the injected sensor noise per unit sensing
     period, state unit² / s²)."""
@@ -207,10 +208,10 @@ class ScenarioCheck:
 
 
 
-def _reused_check_data(structure, gain, A, G, Gam, Gram, sig):
+def reused_check_data(structure, gain, A, G, Gam, Gram, sig):
     """The check's (A_cl, CᵀΣ⁻¹C, diag(L C), L Σ Lᵀ) from the design data (SI).
 
-    Equal to :func:`_check_function` of the gain function up to rounding (products
+    Equal to :func:`check_function` of the gain function up to rounding (products
     associated differently: relative differences of order 1e-16).
     """
     n = A.shape[1]
@@ -224,7 +225,7 @@ def _reused_check_data(structure, gain, A, G, Gam, Gram, sig):
 
 
 
-def _local_alpha(Acl: np.ndarray, P: np.ndarray) -> np.ndarray:
+def local_alpha(Acl: np.ndarray, P: np.ndarray) -> np.ndarray:
     """Largest α_k with Acl_kᵀP + P Acl_k + 2α_k P ⪯ 0, for Acl (K, n, n): −λmax/2."""
     Lc = np.linalg.cholesky(P)
     Wi = np.linalg.inv(Lc)
@@ -339,9 +340,9 @@ def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *
             or np.linalg.eigvalsh(P)[0] <= 0:
         raise ParameterError(received("P", P.tolist(), "a symmetric positive definite matrix"))
     Acl, Gram, inj, Q = data if data is not None else evaluate_scenarios(
-        _check_function(model, L), scenarios, progress=progress, desc=desc)
+        check_function(model, L), scenarios, progress=progress, desc=desc)
     max_re = np.linalg.eigvals(Acl).real.max(axis=1)
-    al = _local_alpha(Acl, P)
+    al = local_alpha(Acl, P)
     sampled = {}
     if sampling is not None:
         Ts, integrator = float(sampling[0]), str(sampling[1])
@@ -362,7 +363,7 @@ def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *
 
 
 
-def _injected_std(model, L: ca.Function, scenarios: ScenarioSet) -> np.ndarray:
+def injected_std(model, L: ca.Function, scenarios: ScenarioSet) -> np.ndarray:
     """max over positions × r of ‖row_i(L Σ^(1/2))‖ at the nominal parameters, per state."""
     x, th = model.x, model.theta
     r = ca.SX.sym("r", model.U.size1_in(1))
@@ -435,7 +436,7 @@ def _binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign, n_u
 
 
 
-def _infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged,
+def infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged,
                        structure, gain_bound=None, objective="rate", velocity_std=0.0,
                        n_noise=0) -> str:
     """One sentence: every condition that failed, with counts that add up to the verdict,

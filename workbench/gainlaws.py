@@ -75,7 +75,7 @@ def gain_function(model, structure: Structure, gain: np.ndarray) -> ca.Function:
         L Σ Lᵀ = diag(Λ²) does not depend on the state);
         ``full``: L, shape (n_x, n_y), state unit / (output unit · s).
     """
-    _check_structure(structure)
+    check_structure(structure)
     x, u, th = model.x, model.u, model.theta
     g = np.asarray(gain, float)
     if structure == "diagonal":
@@ -101,7 +101,7 @@ def gain_function(model, structure: Structure, gain: np.ndarray) -> ca.Function:
     return ca.Function("L", [x, u, th], [L], ["x", "u", "theta"], ["L"])
 
 
-def _check_structure(structure) -> None:
+def check_structure(structure) -> None:
     if structure not in STRUCTURES:
         raise ParameterError(received("structure", structure, "one of " + ", ".join(STRUCTURES)))
 

@@ -47,8 +47,9 @@ the scaling is undone before anything leaves this module.
 
 Where things live: the gain structures and the :class:`~workbench.gainlaws.Gain` type in
 :mod:`workbench.gainlaws`, the scenario sets in :mod:`workbench.sampling`, the LMI and its
-bisection in :mod:`workbench.lmi`; this module synthesises and checks
-(:func:`synthesize_gains`, :func:`check_design` -> :class:`GainDesign`), and :func:`run`
+bisection in :mod:`workbench.lmi`, the cutting plane in :mod:`workbench.cutplane`, the
+independent numpy check and the diagnosis in :mod:`workbench.gaincheck`; this module
+synthesises (:func:`synthesize_gains` -> :class:`GainDesign`), and :func:`run`
 does what ``workbench gains`` does with :class:`GainOptions`. Saving is
 :func:`workbench.report.gains.save`.
 """
@@ -66,17 +67,18 @@ import casadi as ca
 import numpy as np
 
 from . import lmi
-from .cutplane import _apply, _count, _noise_rounds
+from .bulk import evaluate_scenarios
+from .cutplane import apply_gain, noise_rounds
 from .errors import ParameterError, SelectionError, SolverError, received
 from .gaincheck import (
     INTEGRATORS,
     ScenarioCheck,
-    _design_function,
-    _infeasible_reason,
-    _injected_std,
-    _local_alpha,
-    _reused_check_data,
     check_design,
+    design_function,
+    infeasible_reason,
+    injected_std,
+    local_alpha,
+    reused_check_data,
     sampled_alpha,
     sampled_map,
 )
@@ -84,14 +86,13 @@ from .gainlaws import (
     JT_STRUCTURES,
     Gain,
     Structure,
-    _check_structure,
+    check_structure,
     gain_function,
 )
 from .options import check_ranges, ranged
 from .sampling import (
     ScenarioSet,
     default_grid,
-    evaluate_scenarios,
     refined_scenarios,
     scenario_grid,
     within_envelope,
@@ -149,7 +150,7 @@ class GainOptions:
         is not used). docs/gains.md derives both.
     grid : int or None
         Points per state across the workspace bounds, inclusive, >= 2; None:
-        :func:`default_grid` (about 121 positions).
+        :func:`~workbench.sampling.default_grid` (about 121 positions).
     r_points : tuple of int or None
         Points per scenario coordinate of U's r over a full turn (or over its operating
         range, ends included); None: 8 per angle, 2 for a ``"rate"``
@@ -229,7 +230,7 @@ class GainOptions:
 
     def __post_init__(self):
         check_ranges(self)
-        _check_structure(self.structure)
+        check_structure(self.structure)
         if self.objective not in OBJECTIVES:
             raise ParameterError(received("objective", self.objective,
                                           "one of " + ", ".join(OBJECTIVES)))
@@ -510,7 +511,7 @@ def default_diagonal_outputs(model, scenarios: ScenarioSet, quantile: float = 10
         raise SelectionError(received("outputs", model.n_y, f"at least n_x = {n} outputs"))
     nom = ScenarioSet(scenarios.positions, scenarios.r, scenarios.theta_nominal[None],
                       ("nominal",), scenarios.theta_nominal, scenarios.axes)
-    fn = _design_function(model, "diagonal")
+    fn = design_function(model, "diagonal")
     _, C, _, _ = evaluate_scenarios(fn, nom)
     scale = np.diff(np.asarray(model.workspace), axis=1).ravel()
     Cs = C / np.asarray(model.noise_std)[None, :, None] * scale[None, None, :]
@@ -626,7 +627,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     SolverError
         When no solver returns a solution at all.
     """
-    _check_structure(structure)
+    check_structure(structure)
     for key, v, ok in (("gain_bound", gain_bound, lambda v: v > 0),
                        ("min_alpha", min_alpha, lambda v: v > 0),
                        ("t_scale", t_scale, lambda v: v > 0), ("p_max", p_max, lambda v: v > 1)):
@@ -673,7 +674,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     D, Di = np.diag(1 / xs), np.diag(xs)
 
     # -- design data at every scenario (bulk, CasADi map)
-    dfun = _design_function(model, structure)
+    dfun = design_function(model, structure)
     A, G, Gam, Gram = evaluate_scenarios(dfun, scenarios, progress=progress,
                                          desc="design Jacobians")
     n_design = scenarios.n
@@ -722,7 +723,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     Ts_s = sensing_period / t_scale
     sampled_set = np.zeros(0, int)  # scenarios that carry the sampled certificate (S2)
     if objective == "noise":
-        best, rounds, converged = _noise_rounds(
+        best, rounds, converged = noise_rounds(
             As, Gs, Gam_s if structure in JT_STRUCTURES else None, structure, active,
             (1 + alpha_margin) * min_alpha * t_scale, Ts_s, integrator, solvers, log,
             max_rounds, max_add, t_scale * velocity_std / xs)
@@ -739,8 +740,8 @@ def synthesize_gains(model, scenarios: ScenarioSet,
                                        "a solution from one of " + ", ".join(solvers)))
         a_s, z, status = best
         P_s, Lam_s = lmi.unpack(z, structure, n, Gs.shape[1], fbound)
-        Acl = As - _apply(Lam_s, Gs, structure)
-        al = _local_alpha(Acl, P_s)
+        Acl = As - apply_gain(Lam_s, Gs, structure)
+        al = local_alpha(Acl, P_s)
         als = sampled_alpha(sampled_map(Acl, Ts_s, integrator), P_s, Ts_s)
         tol = 1e-6 + 1e-4 * abs(a_s)
         bad = np.flatnonzero(al < a_s - tol)
@@ -790,7 +791,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     # diag(Λ) Γ diag(Λ) for the *-jt gains, L = diag(l) for diagonal), not evaluated again;
     # full: evaluated with L (L C sums n_y products, another order cancels differently)
     reused = None if structure == "full" else \
-        _reused_check_data(structure, gain, A, G, Gam, Gram, sig)
+        reused_check_data(structure, gain, A, G, Gam, Gram, sig)
     design = check_design(model, Lfun, P, scenarios, noise=noise, sampling=sampling,
                           progress=progress, desc="design check",
                           data=None if reused is None else tuple(a[:n_design] for a in reused))
@@ -813,7 +814,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     if velocity_std > 0:
         c_sen = float(max(c.sensor_noise_factor.max() for c in checks))
         sensor_cov = c_sen * X if math.isfinite(c_sen) else np.full_like(X, np.inf)
-    inj = np.max([_injected_std(model, Lfun, c.scenarios) for c in checks], axis=0)
+    inj = np.max([injected_std(model, Lfun, c.scenarios) for c in checks], axis=0)
     timings["total"] = time.perf_counter() - t_start
 
     final_ok = lmi.status_ok(status)
@@ -837,7 +838,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         verdict = "infeasible"
         n_inf = 0 if noise_ok else sum(int(np.sum(~np.isfinite(c.noise_factor)))
                                        for c in checks)
-        reason = _infeasible_reason(checks, min_alpha, alpha, a_s / t_scale, status, converged,
+        reason = infeasible_reason(checks, min_alpha, alpha, a_s / t_scale, status, converged,
                                     structure, gain_bound, objective, velocity_std, n_inf)
     solver = {
         "solvers": list(solvers),
@@ -866,12 +867,20 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     )
 
 
+def _count(items):
+    out = {}
+    for it in items:
+        out[it] = out.get(it, 0) + 1
+    return out
+
+
 # --------------------------------------------------------------------------- the stage
 def run(model, options: GainOptions | None = None, *, progress: bool = False) -> GainDesign:
     """The gains stage: scenario sets from ``options``, synthesis and checks.
 
     What ``workbench gains`` does, minus the files: the design set
-    (:func:`workbench.sampling.scenario_grid` on ``options.grid``, or :func:`default_grid`),
+    (:func:`workbench.sampling.scenario_grid` on ``options.grid``, or
+    :func:`~workbench.sampling.default_grid`),
     the validation set (:func:`workbench.sampling.refined_scenarios`, unless
     ``validation_factor`` is 1), both restricted to ``options.envelope``
     (:func:`workbench.sampling.within_envelope`), for ``diagonal`` on more than n_x outputs

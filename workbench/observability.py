@@ -24,13 +24,14 @@ Scaling is part of the answer (``scaling``):
 
 Grids are evaluated in bulk, never in a Python loop over points: the CasADi SX function
 of O is either mapped (``casadi.Function.map``, ``backend="map"``) or run by
-:class:`VectorizedFunction`, which executes its instruction list once on numpy arrays that
-hold every grid point (``backend="numpy"``, the default, about 4x faster here because
-subexpressions of ``u`` and ``theta`` alone are evaluated once, not once per point).
+:class:`workbench.bulk.VectorizedFunction`, which executes its instruction list once on
+numpy arrays that hold every grid point (``backend="numpy"``, the default, about 4x faster
+here because subexpressions of ``u`` and ``theta`` alone are evaluated once, not once per point).
 
 The stage entry points are :func:`run` (a map with :class:`ObservabilityOptions`, what
-``workbench observability`` computes) and :func:`run_fig2` (Fig. 2 with
-:class:`Fig2Options`). Sensor selection lives in :mod:`workbench.sensors`, the figures and
+``workbench observability`` computes); Fig. 2 is :mod:`workbench.fig2`, the
+sensor readings and their range :mod:`workbench.readings`, the bulk evaluators
+:mod:`workbench.bulk`. Sensor selection lives in :mod:`workbench.sensors`, the figures and
 the saving of these results in :mod:`workbench.report.observability`; grids and input sets
 come from :mod:`workbench.sampling`.
 """
@@ -45,30 +46,28 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
+from .bulk import BACKENDS, Backend, bulk_evaluator
 from .errors import ParameterError, SelectionError, check_cost, received
 from .io import jsonable
-from .model import saturated
+from .readings import RangeCheck, check_range, saturated_outputs
 from .sampling import (
     Grid,
     InputSet,
     default_inputs,
     default_sample_counts,
-    map_columns,
     nominal_inputs,
     scenario_inputs,
     workspace_grid,
 )
 
 Scaling = Literal["raw", "noise"]
-Backend = Literal["numpy", "map"]
 InputKind = Literal["scenario", "nominal"]
 SCALINGS = ("raw", "noise")
-BACKENDS = ("numpy", "map")
 INPUT_KINDS = ("scenario", "nominal")
 
 
 # --------------------------------------------------------------------------- checks
-def _check_order(model, order) -> int:
+def check_order(model, order) -> int:
     if order is None:
         return max(model.n_x - 1, 0)
     return _check_order_value(order)
@@ -80,7 +79,7 @@ def _check_order_value(order) -> int:
     return int(order)
 
 
-def _check_scaling(scaling) -> str:
+def check_scaling(scaling) -> str:
     if scaling not in SCALINGS:
         raise ParameterError(received("scaling", scaling, "one of " + ", ".join(SCALINGS)))
     return scaling
@@ -146,7 +145,7 @@ def lie_derivatives(model, order: int | None = None) -> list[ca.SX]:
 
     ``u`` is a free symbol held constant: L_f^{j+1} h = (d L_f^j h / dx) f(x, u, theta).
     """
-    k = _check_order(model, order)
+    k = check_order(model, order)
     x, u, th = model.x, model.u, model.theta
     fx = model.f(x, u, th)
     out = [model.h(x, u, th)]
@@ -190,130 +189,6 @@ def observability_function(model, order: int | None = None, input_law: bool = Fa
     return ca.Function("O_r", [x, r, th], [Or], ["x", "r", "theta"], ["O"], opts)
 
 
-# --------------------------------------------------------------------------- bulk kernel
-_UNARY = {
-    ca.OP_NEG: np.negative, ca.OP_EXP: np.exp, ca.OP_LOG: np.log, ca.OP_SQRT: np.sqrt,
-    ca.OP_SQ: np.square, ca.OP_SIN: np.sin, ca.OP_COS: np.cos, ca.OP_TAN: np.tan,
-    ca.OP_ASIN: np.arcsin, ca.OP_ACOS: np.arccos, ca.OP_ATAN: np.arctan, ca.OP_SINH: np.sinh,
-    ca.OP_COSH: np.cosh, ca.OP_TANH: np.tanh, ca.OP_ASINH: np.arcsinh,
-    ca.OP_ACOSH: np.arccosh, ca.OP_ATANH: np.arctanh, ca.OP_FABS: np.abs,
-    ca.OP_SIGN: np.sign, ca.OP_INV: np.reciprocal, ca.OP_FLOOR: np.floor, ca.OP_CEIL: np.ceil,
-    ca.OP_LOG1P: np.log1p, ca.OP_EXPM1: np.expm1, ca.OP_TWICE: lambda a: a + a,
-    ca.OP_ASSIGN: lambda a: a, ca.OP_NOT: lambda a: np.logical_not(a) * 1.0,
-}
-_BINARY = {
-    ca.OP_ADD: np.add, ca.OP_SUB: np.subtract, ca.OP_MUL: np.multiply, ca.OP_DIV: np.divide,
-    ca.OP_POW: np.power, ca.OP_CONSTPOW: np.power, ca.OP_ATAN2: np.arctan2,
-    ca.OP_FMIN: np.fmin, ca.OP_FMAX: np.fmax, ca.OP_HYPOT: np.hypot, ca.OP_FMOD: np.fmod,
-    ca.OP_COPYSIGN: np.copysign,
-    ca.OP_LT: lambda a, b: np.less(a, b) * 1.0, ca.OP_LE: lambda a, b: np.less_equal(a, b) * 1.0,
-    ca.OP_EQ: lambda a, b: np.equal(a, b) * 1.0, ca.OP_NE: lambda a, b: np.not_equal(a, b) * 1.0,
-    ca.OP_AND: lambda a, b: np.logical_and(a, b) * 1.0,
-    ca.OP_OR: lambda a, b: np.logical_or(a, b) * 1.0,
-    ca.OP_IF_ELSE_ZERO: lambda c, a: np.where(np.asarray(c) != 0, a, 0.0),
-}
-
-
-class VectorizedFunction:
-    """Run a CasADi SX function on many points at once with numpy.
-
-    The function's instruction list (``Function.instruction_id`` ...) is executed once,
-    each instruction on arrays that hold all points of a chunk (``chunk`` points, to stay
-    in cache); values that depend only on inputs given as single vectors (``u``,
-    ``theta``) stay Python scalars, so they cost one scalar operation per chunk. Ops
-    without a numpy twin raise :class:`NotImplementedError` at construction (then use
-    ``Function.map``).
-
-    Calling it with arrays of shape (n_i,) (shared) or (n_i, N) per input returns one
-    array of shape (nnz_out, N) per output (column-major nonzeros; dense outputs).
-    """
-
-    def __init__(self, fn: ca.Function, chunk: int = 2048):
-        if not fn.is_a("SXFunction"):
-            raise NotImplementedError(f"{fn.name()}: not an SX function")
-        prog = []
-        for k in range(fn.n_instructions()):
-            op, i, o = fn.instruction_id(k), fn.instruction_input(k), fn.instruction_output(k)
-            if op == ca.OP_INPUT:
-                prog.append((0, o[0], i[0], i[1]))
-            elif op == ca.OP_OUTPUT:
-                prog.append((1, i[0], o[0], o[1]))
-            elif op == ca.OP_CONST:
-                prog.append((2, o[0], float(fn.instruction_constant(k)), None))
-            elif op in _UNARY:
-                prog.append((3, o[0], _UNARY[op], i[0]))
-            elif op in _BINARY:
-                prog.append((4, o[0], _BINARY[op], (i[0], i[1])))
-            else:
-                raise NotImplementedError(f"{fn.name()}: CasADi op {op} has no numpy kernel")
-        self.fn, self.prog, self.chunk = fn, prog, int(chunk)
-        self.n_work = fn.sz_w()
-
-    def __call__(self, *args) -> list[np.ndarray]:
-        fn = self.fn
-        if len(args) != fn.n_in():
-            raise ParameterError(received(f"{fn.name()} arguments", len(args), f"{fn.n_in()}"))
-        cols = []
-        for a in args:
-            a = np.asarray(a, dtype=float)
-            cols.append(a.reshape(a.shape[0], -1) if a.ndim else a.reshape(1, 1))
-        n = max(a.shape[1] for a in cols)
-        for j, a in enumerate(cols):
-            if a.shape[0] != fn.nnz_in(j) or a.shape[1] not in (1, n):
-                raise ParameterError(received(
-                    f"{fn.name()} input {fn.name_in(j)} shape", a.shape,
-                    f"({fn.nnz_in(j)},) or ({fn.nnz_in(j)}, {n})"))
-        args = [[row if a.shape[1] > 1 else float(row[0]) for row in a] for a in cols]
-        outs = [np.zeros((fn.nnz_out(j), n)) for j in range(fn.n_out())]
-        with np.errstate(all="ignore"):
-            for s in range(0, n, self.chunk):
-                sl = slice(s, min(n, s + self.chunk))
-                w: list = [0.0] * self.n_work
-                for kind, a, b, c in self.prog:
-                    if kind == 4:
-                        w[a] = b(w[c[0]], w[c[1]])
-                    elif kind == 3:
-                        w[a] = b(w[c])
-                    elif kind == 0:
-                        v = args[b][c]
-                        w[a] = v if isinstance(v, float) else v[sl]
-                    elif kind == 2:
-                        w[a] = b
-                    else:
-                        outs[b][c, sl] = w[a]
-        return outs
-
-
-def _bulk(fn: ca.Function, backend: str, kernel_cache: dict) -> Callable:
-    """A callable ``(*args) -> O array (N, rows, n_x)`` evaluating ``fn`` on many points.
-
-    ``backend="numpy"``: :class:`VectorizedFunction` (falls back to ``"map"`` for an op
-    without a numpy kernel); ``"map"``: :func:`workbench.sampling.map_columns`.
-    """
-    rows, cols = fn.size_out(0)
-
-    def to3(flat: np.ndarray, n: int) -> np.ndarray:
-        # dense column-major nonzeros (rows * cols, N) -> (N, rows, cols)
-        return flat.reshape(cols, rows, n).transpose(2, 1, 0)
-
-    if backend == "numpy":
-        try:
-            kern = kernel_cache.setdefault(fn.name(), VectorizedFunction(fn))
-        except NotImplementedError:
-            backend = "map"
-        else:
-            def run(*args):
-                n = max(np.asarray(a).reshape(np.shape(a)[0], -1).shape[1] for a in args)
-                return to3(kern(*args)[0], n)
-            return run
-
-    def run_map(*args):
-        n = max(np.asarray(a).reshape(np.shape(a)[0], -1).shape[1] for a in args)
-        out = map_columns(fn, n, *args)  # (rows, cols * N), point-major blocks of cols
-        return out.reshape(rows, n, cols).transpose(1, 0, 2)
-    return run_map
-
-
 # --------------------------------------------------------------------------- scaling, SVD
 def scale_factors(model, order: int, scaling: str) -> tuple[np.ndarray, np.ndarray, str]:
     """Row and column scale of O, and the unit of its singular values.
@@ -321,7 +196,7 @@ def scale_factors(model, order: int, scaling: str) -> tuple[np.ndarray, np.ndarr
     Returns ``(row_scale ((k+1) n_y,), col_scale (n_x,), unit)``; scaled O is
     ``row_scale[:, None] * O * col_scale[None, :]``.
     """
-    scaling = _check_scaling(scaling)
+    scaling = check_scaling(scaling)
     if scaling == "raw":
         return (np.ones((order + 1) * model.n_y), np.ones(model.n_x),
                 "SI: output unit / state unit (x 1/s^j in Lie block j)")
@@ -439,7 +314,7 @@ def analyse(model, x, u=None, theta=None, *, order: int | None = None, scaling: 
 
     ``u`` defaults to ``model.u_nominal``, ``theta`` to ``model.theta_nominal``.
     """
-    order = _check_order(model, order)
+    order = check_order(model, order)
     _check_backend(backend)
     x = np.asarray(x, float)
     if x.ndim not in (1, 2) or x.shape[0] != model.n_x:
@@ -448,118 +323,11 @@ def analyse(model, x, u=None, theta=None, *, order: int | None = None, scaling: 
     u = model.u_nominal if u is None else np.asarray(u, float)
     th = model.theta_nominal if theta is None else np.asarray(theta, float)
     fn = observability_function(model, order)
-    O = _bulk(fn, backend, {})(x, u, th)
+    O = bulk_evaluator(fn, backend, {})(x, u, th)
     row, col, _ = scale_factors(model, order, scaling)
     O = row[None, :, None] * O * col[None, None, :]
     return ObservabilityAnalysis(O, singular_value_summary(O, rtol), order, scaling,
                                  tuple(model.output_names))
-
-
-# --------------------------------------------------------------------------- sensor range
-@dataclass(frozen=True)
-class RangeCheck:
-    """Where the noiseless sensor readings reach the sensor range over a workspace grid.
-
-    A reading is the model's output plus the actuator's field at that output (the model
-    extra ``hardware.actuator_field``), without noise or an Earth field; it is saturated
-    by :func:`workbench.model.saturated` at the model's ``sensor.range_T`` and
-    ``sensor.quantum_T``, the threshold the simulation masks with and the generated
-    preprocess flags. Such a sample is masked: near those points the outputs that the
-    observability map counts are not all measured.
-
-    Attributes
-    ----------
-    range_T, quantum_T : float
-        The sensor range ±, T (inf: none), and count size, T.
-    saturated : ndarray of bool, shape of the grid
-        Some output reaches the range for some input sample at that point.
-    sensor_fraction : dict int -> float
-        Per sensor with any, the fraction of grid points at which one of its outputs
-        reaches the range for some input sample.
-    max_reading_T : float
-        Largest |reading| over grid, inputs and outputs, T.
-    actuator_field : str or None
-        The model extra added as the actuator's field (None: none).
-    """
-
-    range_T: float
-    quantum_T: float
-    saturated: np.ndarray
-    sensor_fraction: dict
-    max_reading_T: float
-    actuator_field: str | None = None
-
-    @property
-    def fraction(self) -> float:
-        """Fraction of the grid points at which some output reaches the range."""
-        return float(self.saturated.mean()) if self.saturated.size else 0.0
-
-    def summary(self) -> dict:
-        """JSON-safe figures: range, fraction of the workspace, the sensors, peak reading."""
-        return jsonable({
-            "range_T": self.range_T, "max_reading_T": self.max_reading_T,
-            "saturated_fraction": self.fraction,
-            "saturated_points": int(self.saturated.sum()),
-            "saturated_sensors": {str(k): v for k, v in self.sensor_fraction.items()},
-            "reading": "noiseless output + actuator field ("
-                       f"{self.actuator_field or 'none'}), no Earth field; saturated: "
-                       "|counts| >= floor(range / quantum) for some input sample "
-                       "(workbench.model.saturated)"})
-
-
-def reading_function(model, input_law: bool) -> ca.Function:
-    """The noiseless field the sensors read at the model's outputs, T: ``h`` plus the
-    actuator's field (the model extra ``hardware.actuator_field``, when it has one).
-
-    ``input_law``: ``(x, r, theta)`` with u = U(x, r, theta); else ``(x, u, theta)``.
-    """
-    x, th = model.x, model.theta
-    r = ca.SX.sym("r", model.U.size1_in(1)) if input_law else None
-    u = model.U(x, r, th) if input_law else model.u
-    y = model.h(x, u, th)
-    amap = model.hardware.actuator_field
-    fn = model.extras.get(amap) if amap else None
-    if fn is not None:
-        y = y + fn(u, th)[list(model.output_index)]
-    return ca.Function("reading", [x, r if input_law else model.u, th], [y])
-
-
-def _saturated_outputs(model, grid: Grid, inputs: InputSet, theta=None,
-                       backend: Backend = "numpy") -> tuple[np.ndarray, np.ndarray]:
-    """Per grid point and output, whether the reading reaches the range for some input
-    sample, shape (N, n_y) bool; and the largest |reading| per output, shape (n_y,), T."""
-    facts = model.sensor
-    pts = grid.points()
-    N = pts.shape[1]
-    th = model.theta_nominal if theta is None else np.asarray(theta, float)
-    scen = inputs.kind == "scenario"
-    run = _bulk(reading_function(model, scen), backend, {})
-    hit = np.zeros((N, model.n_y), bool)
-    peak = np.zeros(model.n_y)
-    for s in (inputs.r if scen else [inputs.u]):
-        y = run(pts, np.asarray(s, float), th)[:, :, 0]                   # (N, n_y)
-        hit |= saturated(y, facts.range_T, facts.quantum_T)
-        peak = np.maximum(peak, np.abs(y).max(axis=0))
-    return hit, peak
-
-
-def _range_check(model, grid: Grid, hit: np.ndarray, peak: np.ndarray, outputs
-                 ) -> RangeCheck:
-    """:class:`RangeCheck` of the outputs ``outputs`` from :func:`_saturated_outputs`."""
-    idx = list(outputs)
-    frac = {}
-    for s in sorted({model.output_sensors[i] for i in idx
-                     if model.output_sensors[i] is not None}):
-        mine = [i for i in idx if model.output_sensors[i] == s]
-        f = float(hit[:, mine].any(axis=1).mean())
-        if f > 0:
-            frac[int(s)] = f
-    return RangeCheck(range_T=float(model.sensor.range_T),
-                      quantum_T=float(model.sensor.quantum_T),
-                      saturated=hit[:, idx].any(axis=1).reshape(grid.shape),
-                      sensor_fraction=frac,
-                      max_reading_T=float(peak[idx].max()) if idx else 0.0,
-                      actuator_field=model.hardware.actuator_field)
 
 
 # --------------------------------------------------------------------------- maps
@@ -789,7 +557,7 @@ def _runner(model, order: int, input_law: bool, backend: str) -> Callable:
     hit = _RUNNERS.get(key)
     if hit is None:
         fn = observability_function(model, order, input_law=input_law)
-        hit = (model.f, model.h, model.U, _bulk(fn, backend, {}))
+        hit = (model.f, model.h, model.U, bulk_evaluator(fn, backend, {}))
         if len(_RUNNERS) >= 16:
             _RUNNERS.pop(next(iter(_RUNNERS)))
         _RUNNERS[key] = hit
@@ -831,7 +599,7 @@ def _map_from_sweep(model, grid, sw: Sweep, inputs, outputs, theta, rtol, label=
             model.theta_nominal if theta is None else np.asarray(theta, float)),
         identity=ident, theta=np.asarray(model.theta_nominal if theta is None else theta, float),
         state_names=tuple(model.state_names), state_units=tuple(model.state_units), label=label,
-        range_check=None if reach is None else _range_check(model, grid, *reach, outputs))
+        range_check=None if reach is None else check_range(model, grid, *reach, outputs))
 
 
 def observability_maps(model, subsets: Mapping[str, Sequence[int]] | None = None, *,
@@ -851,8 +619,8 @@ def observability_maps(model, subsets: Mapping[str, Sequence[int]] | None = None
     inputs : InputSet, optional
         Default :func:`default_inputs`.
     """
-    order = _check_order(model, order)
-    scaling = _check_scaling(scaling)
+    order = check_order(model, order)
+    scaling = check_scaling(scaling)
     backend = _check_backend(backend)
     subsets = {"all": tuple(range(model.n_y))} if subsets is None else dict(subsets)
     if not subsets:
@@ -861,7 +629,7 @@ def observability_maps(model, subsets: Mapping[str, Sequence[int]] | None = None
     g = grid if isinstance(grid, Grid) else workspace_grid(model, grid)
     inputs = default_inputs(model) if inputs is None else inputs
     sw = sweep(model, g, order, scaling, inputs, theta, backend, progress)
-    reach = _saturated_outputs(model, g, inputs, theta, backend)
+    reach = saturated_outputs(model, g, inputs, theta, backend)
     return {k: _map_from_sweep(model, g, sw, inputs, v, theta, rtol, label=k, reach=reach)
             for k, v in checked.items()}
 
@@ -888,7 +656,7 @@ def _choice(name: str, value, choices: Sequence[str]) -> None:
         raise ParameterError(received(name, value, "one of " + ", ".join(choices)))
 
 
-def _index_tuple(name: str, value) -> tuple[int, ...]:
+def index_tuple(name: str, value) -> tuple[int, ...]:
     """``value`` as a tuple of integers (sensor indices), else one ParameterError."""
     if isinstance(value, str | bytes) or not isinstance(value, Sequence) or any(
             isinstance(i, bool) or not isinstance(i, int | np.integer) for i in value):
@@ -919,7 +687,7 @@ class SweepOptions:
         overriding :func:`~workbench.sampling.default_sample_counts`; the names are
         checked against the model by :meth:`input_set`.
     backend : {"numpy", "map"}
-        Bulk evaluator: :class:`VectorizedFunction` or ``casadi.Function.map``.
+        Bulk evaluator: :class:`workbench.bulk.VectorizedFunction` or ``casadi.Function.map``.
     """
 
     grid: int = 101
@@ -986,7 +754,7 @@ class ObservabilityOptions(SweepOptions):
             object.__setattr__(self, "rtol", _check_rtol_value(self.rtol))
 
 
-def _options(options, cls):
+def options_or_default(options, cls):
     if options is None:
         return cls()
     if not isinstance(options, cls):
@@ -1001,181 +769,9 @@ def run(model, options: ObservabilityOptions | None = None, *, progress: bool = 
     Select sensors or components with ``model.select(...)`` first. Writes nothing: save
     the map with :func:`workbench.report.observability.save`.
     """
-    o = _options(options, ObservabilityOptions)
+    o = options_or_default(options, ObservabilityOptions)
     return observability_map(model, grid=o.grid, order=o.order, scaling=o.scaling,
                              inputs=o.input_set(model), rtol=o.rtol, backend=o.backend,
                              progress=progress)
 
 
-# --------------------------------------------------------------------------- Fig. 2
-
-
-def sensor_order_by_distance(model) -> tuple[int, ...]:
-    """Sensors sorted by in-plane distance to the workspace centre (ties: by index)."""
-    sensors = sorted({s for s in model.output_sensors if s is not None})
-    c = np.asarray(model.workspace, float).mean(axis=1)[:2]
-    pos = model.sensor_positions[:, :2]
-    return tuple(sorted(sensors, key=lambda s: (round(float(np.linalg.norm(pos[s] - c)), 12), s)))
-
-
-def default_panel_sensors(model, n_panels: int = 4) -> dict[int, tuple[int, ...]]:
-    """Sensors of the Fig. 2 panels (the paper does not say which it used).
-
-    The ``n_panels`` sensors nearest the workspace centre, added farthest-point first
-    (each next sensor the one farthest from those already chosen; ties by index); panel j
-    uses the first j. Keys: number of outputs m. For the milli-roller: 5; 5, 10; 5, 10, 6;
-    5, 10, 6, 9 (m = 3, 6, 9, 12).
-    """
-    central = list(sensor_order_by_distance(model)[:n_panels])
-    pos = model.sensor_positions[:, :2]
-    seq = central[:1]
-    rest = central[1:]
-    while rest:
-        def spread(s):
-            return (round(min(float(np.linalg.norm(pos[s] - pos[c])) for c in seq), 12), -s)
-        nxt = max(rest, key=spread)
-        seq.append(nxt)
-        rest.remove(nxt)
-    return {len(sensor_outputs(model, seq[:j])): tuple(seq[:j]) for j in range(1, len(seq) + 1)}
-
-
-@dataclass(frozen=True)
-class ConditionCurve:
-    """Mean N_c over the workspace (and input set) against the number of measurements m.
-
-    Attributes
-    ----------
-    m : ndarray of int, shape (n,)
-    condition_mean, condition_worst : ndarray, shape (n,)
-        Mean (over observable points) of the input-mean N_c map; max of the worst map.
-    sensors : tuple of tuple of int
-        Sensors used for each m.
-    fit : dict
-        Power-law trend N_c ~ a m^b fitted in log-log by least squares: a, b, r2.
-    """
-
-    m: np.ndarray
-    condition_mean: np.ndarray
-    condition_worst: np.ndarray
-    sensors: tuple
-    fit: dict
-
-    def trend(self, m) -> np.ndarray:
-        return self.fit["a"] * np.asarray(m, float) ** self.fit["b"]
-
-    def to_json(self) -> dict:
-        """JSON-safe dict; N_c of a rank-deficient m (inf) is null."""
-        return jsonable({"m": self.m, "condition_mean": self.condition_mean,
-                         "condition_worst": self.condition_worst,
-                         "sensors": [list(s) for s in self.sensors], "fit": self.fit})
-
-
-def fit_power_law(m, y) -> dict:
-    """Least-squares fit of log y = log a + b log m over finite y; JSON-safe dict."""
-    m, y = np.asarray(m, float), np.asarray(y, float)
-    ok = np.isfinite(y) & (y > 0)
-    if ok.sum() < 2:
-        return {"model": "N_c = a * m**b", "a": None, "b": None, "r2": None, "n": int(ok.sum())}
-    A = np.stack([np.ones(ok.sum()), np.log(m[ok])], axis=1)
-    coef, *_ = np.linalg.lstsq(A, np.log(y[ok]), rcond=None)
-    res = np.log(y[ok]) - A @ coef
-    tot = np.log(y[ok]) - np.log(y[ok]).mean()
-    r2 = 1 - float(res @ res) / float(tot @ tot) if float(tot @ tot) > 0 else 1.0
-    return {"model": "N_c = a * m**b (log-log least squares)", "a": float(np.exp(coef[0])),
-            "b": float(coef[1]), "r2": r2, "n": int(ok.sum())}
-
-
-@dataclass(frozen=True)
-class Fig2Result:
-    """Fig. 2 of the paper: maps for m = 3, 6, 9, 12 and the N_c(m) curve (2e)."""
-
-    panels: dict  # m -> ObservabilityMap
-    curve: ConditionCurve
-
-    def to_json(self) -> dict:
-        return {"panels": {str(k): v.to_json() for k, v in self.panels.items()},
-                "curve": self.curve.to_json()}
-
-
-def fig2(model, *, panel_sensors: Mapping[int, Sequence[int]] | None = None,
-         curve_order: Sequence[int] | None = None, grid: int | Grid = 101,
-         order: int | None = None, scaling: Scaling = "raw", inputs: InputSet | None = None,
-         theta=None, rtol: float | None = None, backend: Backend = "numpy",
-         progress: bool = False) -> Fig2Result:
-    """Reproduce Fig. 2: panels (a)-(d) and the mean-N_c-versus-m curve (e).
-
-    Parameters
-    ----------
-    panel_sensors : mapping label m -> sensors, default :func:`default_panel_sensors`
-    curve_order : sequence of sensors, default :func:`sensor_order_by_distance`
-        The curve uses the first j sensors of this order, j = 1 .. len(order), i.e.
-        m = 3 j for three-axis sensors.
-    """
-    panel_sensors = dict(default_panel_sensors(model) if panel_sensors is None
-                         else panel_sensors)
-    curve_order = tuple(sensor_order_by_distance(model) if curve_order is None else curve_order)
-    if not curve_order or not panel_sensors:
-        raise SelectionError(received("fig2 sensors", list(curve_order),
-                                      "a model with sensor outputs (Signal.sensor set)"))
-    subsets = {f"panel_{k}": sensor_outputs(model, v) for k, v in panel_sensors.items()}
-    for j in range(1, len(curve_order) + 1):
-        subsets[f"curve_{j}"] = sensor_outputs(model, curve_order[:j])
-    maps = observability_maps(model, subsets, grid=grid, order=order, scaling=scaling,
-                              inputs=inputs, theta=theta, rtol=rtol, backend=backend,
-                              progress=progress)
-    panels = {k: maps[f"panel_{k}"] for k in panel_sensors}
-    cm = [maps[f"curve_{j}"] for j in range(1, len(curve_order) + 1)]
-    ms = np.array([c.m for c in cm])
-    mean = np.array([c.summary()["condition_mean_over_workspace"] or np.inf for c in cm])
-    worst = np.array([c.summary()["condition_worst"] or np.inf for c in cm])
-    curve = ConditionCurve(ms, mean, worst, tuple(curve_order[:j] for j in
-                                                  range(1, len(curve_order) + 1)),
-                           fit_power_law(ms, mean))
-    return Fig2Result(panels, curve)
-
-
-@dataclass(frozen=True)
-class Fig2Options(ObservabilityOptions):
-    """Options of Fig. 2 (``workbench observability fig2``), see :class:`ObservabilityOptions`.
-
-    Attributes
-    ----------
-    panel_sensors : tuple of tuple of int, or None
-        The sensor set of each panel, of distinct sizes; None:
-        :func:`default_panel_sensors`.
-    curve_order : tuple of int, or None
-        Order in which the N_c(m) curve adds sensors; None:
-        :func:`sensor_order_by_distance`.
-    """
-
-    panel_sensors: tuple[tuple[int, ...], ...] | None = None
-    curve_order: tuple[int, ...] | None = None
-
-    def __post_init__(self):
-        super().__post_init__()
-        if self.panel_sensors is not None:
-            if isinstance(self.panel_sensors, str) or not isinstance(self.panel_sensors, Sequence):
-                raise ParameterError(received("panel_sensors", self.panel_sensors,
-                                              "sensor sets like ((5,), (5, 10))"))
-            sets = tuple(_index_tuple("panel_sensors", s) for s in self.panel_sensors)
-            if not sets or not all(sets):
-                raise ParameterError(received("panel_sensors", self.panel_sensors,
-                                              "non-empty sensor sets like ((5,), (5, 10))"))
-            object.__setattr__(self, "panel_sensors", sets)
-        if self.curve_order is not None:
-            object.__setattr__(self, "curve_order",
-                               _index_tuple("curve_order", self.curve_order))
-
-
-def run_fig2(model, options: Fig2Options | None = None, *, progress: bool = False) -> Fig2Result:
-    """Fig. 2 of ``model``: ``workbench observability fig2`` (writes nothing)."""
-    o = _options(options, Fig2Options)
-    panels = None
-    if o.panel_sensors is not None:
-        panels = {len(sensor_outputs(model, s)): s for s in o.panel_sensors}
-        if len(panels) != len(o.panel_sensors):
-            raise ParameterError(received("panel_sensors", [list(s) for s in o.panel_sensors],
-                                          "sets of distinct sizes (one panel per m)"))
-    return fig2(model, panel_sensors=panels, curve_order=o.curve_order, grid=o.grid,
-                order=o.order, scaling=o.scaling, inputs=o.input_set(model), rtol=o.rtol,
-                backend=o.backend, progress=progress)

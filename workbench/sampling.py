@@ -18,11 +18,9 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from .compiled import batch
+from .bulk import evaluate_scenarios
 from .errors import ParameterError, check_cost, received
 
-#: Chunk size (scenarios) of one mapped CasADi evaluation.
-CHUNK = 20000
 #: Most grid points / positions and scenarios one request may ask for (the default gain
 #: design has 131 648 scenarios; observability 10 201 points).
 MAX_POINTS = 4_000_000
@@ -92,7 +90,6 @@ def workspace_grid(model, n: int | Sequence[int] = 101, axes: Sequence[int] = (0
 
 #: Positions of the default design grid, whatever the number of states (11 per axis in 2D).
 DEFAULT_POSITIONS = 121
-
 
 
 def default_grid(n_x: int) -> int:
@@ -583,75 +580,6 @@ def within_envelope(model, scenarios: ScenarioSet, bounds: Mapping[str, float],
     return ScenarioSet(scenarios.positions, scenarios.r, scenarios.thetas,
                        scenarios.vertex_labels, scenarios.theta_nominal, scenarios.axes,
                        definition, subset=subset)
-
-
-# --------------------------------------------------------------------------- bulk evaluation
-def evaluate_scenarios(fn: ca.Function, scenarios: ScenarioSet, index: np.ndarray | None = None,
-              progress: bool = False, desc: str = "") -> list[np.ndarray]:
-    """Evaluate ``fn(x, r, theta_v, theta_nom)`` at scenarios, mapped in chunks.
-
-    Returns one array per output, shape (K, rows, cols).
-    """
-    k_all = np.arange(scenarios.n) if index is None else np.asarray(index)
-    K = len(k_all)
-    chunk = min(CHUNK, max(K, 1))
-    fast = batch(fn)  # gcc-compiled, straight on numpy, where a compiler is present
-    mapped = fn.map(chunk) if fast is None else None
-    outs = [np.empty((K, fn.size1_out(i), fn.size2_out(i))) for i in range(fn.n_out())]
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=K, desc=desc, unit="scen", leave=False, mininterval=0.5)
-    th0 = scenarios.theta_nominal
-    for start in range(0, K, chunk):
-        k = k_all[start:start + chunk]
-        n = len(k)
-        xs, rs, ths = scenarios.arrays(k)
-        if fast is not None:
-            for i, arr in enumerate(fast(n, xs, rs, ths, th0)):
-                outs[i][start:start + n] = arr
-            if bar is not None:
-                bar.update(n)
-            continue
-        if n < chunk:  # pad the last chunk: one compiled map size for every call
-            pad = chunk - n
-            xs, rs, ths = (np.pad(a, ((0, 0), (0, pad)), mode="edge") for a in (xs, rs, ths))
-        res = mapped(xs, rs, ths, th0)
-        res = res if isinstance(res, tuple | list) else [res]
-        for i, val in enumerate(res):
-            r1, c1 = fn.size1_out(i), fn.size2_out(i)
-            # a mapped output is (rows, chunk*cols), column-major blocks per scenario
-            arr = np.asarray(val).reshape(r1, chunk, c1).transpose(1, 0, 2)
-            outs[i][start:start + n] = arr[:n]
-        if bar is not None:
-            bar.update(n)
-    if bar is not None:
-        bar.close()
-    return outs
-
-
-def map_columns(fn: ca.Function, N: int, *args, chunk: int = 1024) -> np.ndarray:
-    """``fn`` at N samples (first output, shape (rows, N)), evaluated in chunks.
-
-    2-D array arguments with N columns are per sample; every other argument is the
-    same at all samples. ``Function.map`` is built per chunk size, not for the whole
-    N, whose construction time grows with N.
-    """
-    per = [isinstance(a, np.ndarray) and a.ndim == 2 and a.shape[1] == N for a in args]
-    fast = batch(fn) if N > chunk // 8 else None  # a few samples: not worth a compile
-    if fast is not None:
-        r1, c1 = fn.size1_out(0), fn.size2_out(0)
-        return fast(N, *args)[0].transpose(1, 0, 2).reshape(r1, N * c1)
-    out = []
-    maps: dict[int, ca.Function] = {}
-    fc = fn
-    for k in range(0, N, chunk):
-        M = min(chunk, N - k)
-        if M not in maps:
-            maps[M] = fc.map(M)
-        out.append(np.array(maps[M](*[a[:, k:k + M] if p else a
-                                      for a, p in zip(args, per, strict=True)])))
-    return np.hstack(out)
 
 
 # --------------------------------------------------------------------------- operating points

@@ -17,17 +17,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .bulk import Backend
 from .errors import ParameterError, SelectionError, received
+from .fig2 import default_panel_sensors
 from .io import jsonable
 from .observability import (
-    Backend,
     Scaling,
     Sweep,
     SweepOptions,
-    _check_order,
-    _check_scaling,
-    _options,
-    default_panel_sensors,
+    check_order,
+    check_scaling,
+    options_or_default,
     output_rows,
     sweep,
 )
@@ -147,8 +147,8 @@ def select_sensors(model, *, grid: int | Grid = 21, order: int | None = None,
     ``max_exhaustive`` subsets all are evaluated, so ``best_sets[k-1]`` is then optimal on
     the grid (``exact_k`` lists those k).
     """
-    order = _check_order(model, order)
-    scaling = _check_scaling(scaling)
+    order = check_order(model, order)
+    scaling = check_scaling(scaling)
     sensors = sorted({s for s in model.output_sensors if s is not None})
     if not sensors:
         raise SelectionError(received("model outputs", model.output_names, "outputs of sensors"))
@@ -277,7 +277,7 @@ class SelectionOptions(SweepOptions):
         Evaluate every subset for each k with at most this many subsets (>= 0).
     compare : mapping str -> tuple of int (stored as pairs), or None
         Reference sensor sets, label -> sensors; None: the Fig. 2 panels
-        (:func:`~workbench.observability.default_panel_sensors`) as ``"fig2 m=M"``.
+        (:func:`~workbench.fig2.default_panel_sensors`) as ``"fig2 m=M"``.
     """
 
     grid: int = 21
@@ -318,7 +318,7 @@ def run(model, options: SelectionOptions | None = None, *, progress: bool = Fals
 
     Save the result with :func:`workbench.report.observability.save`.
     """
-    o = _options(options, SelectionOptions)
+    o = options_or_default(options, SelectionOptions)
     compare = ({f"fig2 m={m}": v for m, v in default_panel_sensors(model).items()}
                if o.compare is None else dict(o.compare))
     return select_sensors(model, grid=o.grid, order=o.order, scaling=o.scaling,

@@ -45,6 +45,7 @@ import casadi as ca
 import numpy as np
 
 from . import augment as ag
+from .bulk import map_columns
 from .errors import ModelError, ParameterError, check_cost, received
 from .estimators import (
     ESTIMATORS,
@@ -71,7 +72,6 @@ from .references import (
     planar_state,
     reference_from_csv,
 )
-from .sampling import map_columns
 
 #: ``SensorModel.actuator_map`` value that takes the map the model declares
 #: (``model.hardware.actuator_field``).

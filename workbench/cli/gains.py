@@ -20,8 +20,9 @@ import sys
 from pathlib import Path
 
 from .. import io
+from ..gaincheck import INTEGRATORS
 from ..gainlaws import STRUCTURES
-from ..gains import INTEGRATORS, GainOptions
+from ..gains import GainOptions
 from .common import (
     add_figures_option,
     add_model_options,

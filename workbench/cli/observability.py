@@ -18,12 +18,12 @@ from dataclasses import fields
 from pathlib import Path
 
 from .. import io
+from ..bulk import BACKENDS
 from ..errors import ParameterError, received
+from ..fig2 import Fig2Options
 from ..observability import (
-    BACKENDS,
     INPUT_KINDS,
     SCALINGS,
-    Fig2Options,
     ObservabilityOptions,
     SweepOptions,
 )
@@ -131,7 +131,7 @@ def _f(v):
 def _fig2(args, model, options, output) -> int:
     import numpy as np
 
-    from ..observability import run_fig2
+    from ..fig2 import run_fig2
     from ..report.observability import save
 
     res = run_fig2(model, options, progress=not args.quiet)

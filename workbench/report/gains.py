@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from ..gains import GainDesign, ScenarioCheck
+from ..gaincheck import ScenarioCheck
+from ..gains import GainDesign
 from ..io import jsonable, write_atomic, write_gain_dir
 from . import certificate as certificate_report
 from . import esc, figure_html, html_page, html_table, kv_table, paragraph, section, style
