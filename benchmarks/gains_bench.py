@@ -25,7 +25,7 @@ default design set (grid 11, r 8 x 8, 17 vertices: 131 648 scenarios, and the de
     python benchmarks/gains_bench.py --predict [--min-alpha 0.1]
     python benchmarks/gains_bench.py --certificate [--min-alpha 0.1] [--models milliroller,coils]
 
-``--certificate`` runs :func:`workbench.certificate.certify` (default options) on the
+``--certificate`` runs :func:`workbench.certificate.run` (default options) on the
 default designs of each model (the milli-roller's rate design and its noise design at
 ``--min-alpha``; the other models' design.toml ``[gains]``) and, to show that the sample is
 dense enough, the certified region once more with 4x the scenarios and 2x the directions
@@ -166,7 +166,7 @@ def certificate_table(models: list[str], alpha: float) -> None:
             t0 = time.perf_counter()
             d = g.run(m, o)
             t_design = time.perf_counter() - t0
-            c = cf.certify(m, d, cfg.certificate)
+            c = cf.run(m, d, cfg.certificate)
             co = cfg.certificate
             dense = dataclasses.replace(
                 co, scenario_samples=None if co.scenario_samples is None

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import workbench as wb
-from workbench import bulk
+from workbench import bulk, sensors
 from workbench import compiled as cm
 from workbench import estimators as es
 from workbench import gaincheck as gc
@@ -132,7 +132,7 @@ def test_design_check_reuses_the_design_jacobians(model, structure):
     S = sampling.scenario_grid(model, 4, [4, 4, 2], 0.1, ["eta", "R"])
     m = model
     if structure == "diagonal":
-        m = model.select(components=g.default_diagonal_outputs(model, S))
+        m = model.select(components=sensors.default_diagonal_outputs(model, S))
     d = g.synthesize_gains(m, S, structure)
     A, G, Gam, Gram = bulk.evaluate_scenarios(gc.design_function(m, structure), S)
     reused = gc.reused_check_data(structure, d.gain, A, G, Gam, Gram,

@@ -555,7 +555,7 @@ def test_certificate_predicts_the_time_and_its_region_attracts(roller, tmp_path)
     from workbench.report import simulation as rsim
 
     m, S, d = roller
-    cert = cf.certify(m, d, cf.CertificateOptions(scenario_samples=2000, duration_s=3.0,
+    cert = cf.run(m, d, cf.CertificateOptions(scenario_samples=2000, duration_s=3.0,
                                                   boundary_points=6))
     # (1) the phase-averaged local rate predicts the simulated time to 0.5 mm from I.C.2
     # = (-5, 5) mm with the estimate at (0, 0) within 3x (issue #13; the worst-case α: ~10x)
@@ -637,7 +637,7 @@ def test_linear_error_dynamics_certify_every_shell_unless_the_margin_is_too_larg
     assert cf.certified_region(m, d, ts1).level == 0
     assert cf.certified_region(m, d, replace(ts1, discrete=False)).limited_by_sampling
     # a model without planar references is certified and predicted, not simulated
-    cert = cf.certify(m, d, cf.CertificateOptions(directions=8, shells=4))
+    cert = cf.run(m, d, cf.CertificateOptions(directions=8, shells=4))
     assert cert.simulated_s is None and "heading" in cert.note
     assert cert.predicted_s > 0 and not len(cert.boundary_converged)
 

@@ -11,7 +11,7 @@ than its worst-case rate α (docs/gains.md, "A certificate that predicts"):
   *nonlinear* error dynamics decrease with a stated margin, V̇ ≤ −m·V, verified on a
   dense sample of positions × scenario coordinates × vertices × errors on level-set
   shells (:class:`CertifiedRegion`);
-* :func:`certify` — both, plus simulations with the real observer (:mod:`workbench.simulation`):
+* :func:`run` — both, plus simulations with the real observer (:mod:`workbench.simulation`):
   the simulated convergence time from the start error beside the predicted one, and runs
   started on the boundary of the certified region (:class:`Certificate`).
 
@@ -57,12 +57,12 @@ def _count(key: str, v, lo: int, allow_none: bool = False) -> None:
 
 @dataclass(frozen=True)
 class CertificateOptions:
-    """What :func:`certify` samples and simulates (every default is THE default).
+    """What :func:`run` samples and simulates (every default is THE default).
 
     Attributes
     ----------
     enabled : bool
-        Whether the design pipeline runs :func:`certify` after a feasible gain design
+        Whether the design pipeline runs :func:`run` after a feasible gain design
         (``[certificate] enabled = false`` in a design config skips it).
     margin_per_s : float or None
         The region requires V̇ ≤ −margin·V along the nonlinear error dynamics (sampled:
@@ -650,16 +650,18 @@ class Certificate:
 
 def attach(model, design: GainDesign, options: CertificateOptions | None = None
            ) -> GainDesign:
-    """``design`` with its :class:`Certificate` (:func:`certify`) in ``design.certificate``;
+    """``design`` with its :class:`Certificate` (:func:`run`) in ``design.certificate``;
     an infeasible design is returned as it is (it certifies nothing)."""
     if not design.feasible:
         return design
-    return replace(design, certificate=certify(model, design, options))
+    return replace(design, certificate=run(model, design, options))
 
 
-def certify(model, design: GainDesign, options: CertificateOptions | None = None, *,
-            progress: bool = False) -> Certificate:
-    """The rate map, the predicted vs simulated convergence and the certified region.
+def run(model, design: GainDesign, options: CertificateOptions | None = None, *,
+        progress: bool = False) -> Certificate:
+    """The certificate stage: the rate map, the predicted vs simulated convergence and the
+    certified region of attraction of a feasible ``design`` (a frozen :class:`Certificate`,
+    in memory; :mod:`workbench.report.certificate` draws it).
 
     The convergence run is :func:`workbench.simulation.run` with the observer alone
     (``options.simulation_options()``); the boundary runs start the observer at

@@ -12,6 +12,7 @@ docs/gains.md derives the quantities.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -363,6 +364,50 @@ def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *
 
 
 
+def check_sets(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet,
+               extra: ScenarioSet | None, validation: ScenarioSet | None, *, noise, sampling,
+               reused: tuple[np.ndarray, ...] | None = None, progress: bool = False):
+    """:func:`check_design` on a design's sets: ``(design, added, validation)`` checks.
+
+    ``reused``: the check data of the design scenarios followed by those of ``extra``
+    (:func:`reused_check_data` of the design's Jacobians), split between the two; the
+    validation set is always evaluated with ``L`` itself. ``extra``/``validation`` None:
+    that check is None. ``noise`` and ``sampling`` as in :func:`check_design`.
+    """
+    n_design = scenarios.n
+    design = check_design(model, L, P, scenarios, noise=noise, sampling=sampling,
+                          progress=progress, desc="design check",
+                          data=None if reused is None else tuple(a[:n_design] for a in reused))
+    added = None
+    if extra is not None:
+        added = check_design(model, L, P, extra, noise=noise, sampling=sampling,
+                             progress=progress, desc="added check",
+                             data=None if reused is None else tuple(a[n_design:]
+                                                                    for a in reused))
+    val = None
+    if validation is not None:
+        val = check_design(model, L, P, validation, noise=noise, sampling=sampling,
+                           progress=progress, desc="validation check")
+    return design, added, val
+
+
+def certified_bounds(checks, X: np.ndarray, velocity_std: float):
+    """What the checks certify together: ``(alpha, c_max, noise_cov, sensor_noise_cov)``.
+
+    α (1/s) the smallest local rate of every check, c_max the largest noise factor,
+    ``noise_cov`` = c_max·X (inf where c_max is), ``sensor_noise_cov`` the same for the
+    sensor noise alone when ``velocity_std`` > 0 (else None); SI.
+    """
+    alpha = float(min(c.alpha_local.min() for c in checks))
+    c_max = float(max(c.noise_factor.max() for c in checks))
+    noise_cov = c_max * X if math.isfinite(c_max) else np.full_like(X, np.inf)
+    sensor_cov = None
+    if velocity_std > 0:
+        c_sen = float(max(c.sensor_noise_factor.max() for c in checks))
+        sensor_cov = c_sen * X if math.isfinite(c_sen) else np.full_like(X, np.inf)
+    return alpha, c_max, noise_cov, sensor_cov
+
+
 def injected_std(model, L: ca.Function, scenarios: ScenarioSet) -> np.ndarray:
     """max over positions × r of ‖row_i(L Σ^(1/2))‖ at the nominal parameters, per state."""
     x, th = model.x, model.theta
@@ -491,3 +536,39 @@ def infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged,
                           s["n_unobservable"], objective, velocity_std, n_noise))
     return "; ".join(parts)
 
+
+def design_verdict(checks, alpha, min_alpha, alpha_solver, status, converged, c_max, noise_cov,
+                   *, structure, gain_bound, objective, velocity_std, integrator,
+                   sensing_period, envelope=None) -> tuple[str, str]:
+    """``(verdict, reason)`` of a design from its checks (design, validation, added).
+
+    Feasible when the certified rate ``alpha`` (1/s, the smallest local rate of the
+    checks) reaches ``min_alpha``, the solver's last ``status`` is optimal, the cutting
+    plane ``converged``, no check has a violation and (``noise``) the noise factor
+    ``c_max`` is finite; the reason then states the rate, the sampled update and (``noise``)
+    the RMS of ``noise_cov``; otherwise :func:`infeasible_reason`. ``envelope``: the
+    operating envelope of the scenario set (``ScenarioSet.definition``), said in the reason.
+    """
+    final_ok = lmi.status_ok(status)
+    n_bad = [len(c.violations(min_alpha)) for c in checks]
+    noise_ok = objective == "rate" or math.isfinite(c_max)
+    if alpha >= min_alpha and final_ok and converged and noise_ok \
+            and all(b == 0 for b in n_bad):
+        verdict = "feasible"
+        reason = (f"common Lyapunov certificate with decay rate {alpha:.4g} 1/s >= "
+                  f"{min_alpha:g} 1/s on all {sum(c.scenarios.n for c in checks)} checked "
+                  f"scenarios, for the {integrator} update sampled every "
+                  f"{1e3 * sensing_period:.3g} ms (eq. (S1)); eq. (15) holds at every one")
+        if envelope:
+            reason += (" (the scenarios inside the operating envelope "
+                       + ", ".join(f"{k} <= {v:g}" for k, v in envelope.items()) + ")")
+        if objective == "noise":
+            rms = math.sqrt(np.trace(noise_cov))
+            reason += f"; steady-state noise error bound {1e3 * rms:.4g} (RMS, 1e-3 state units)"
+    else:
+        verdict = "infeasible"
+        n_inf = 0 if noise_ok else sum(int(np.sum(~np.isfinite(c.noise_factor)))
+                                       for c in checks)
+        reason = infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged,
+                                   structure, gain_bound, objective, velocity_std, n_inf)
+    return verdict, reason

@@ -56,7 +56,6 @@ does what ``workbench gains`` does with :class:`GainOptions`. Saving is
 
 from __future__ import annotations
 
-import itertools
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -66,21 +65,18 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from . import lmi
 from .bulk import evaluate_scenarios
-from .cutplane import apply_gain, noise_rounds
-from .errors import ParameterError, SelectionError, SolverError, received
+from .cutplane import cutting_plane, scaled_data, to_si
+from .errors import ParameterError, SelectionError, received
 from .gaincheck import (
     INTEGRATORS,
     ScenarioCheck,
-    check_design,
+    certified_bounds,
+    check_sets,
     design_function,
-    infeasible_reason,
+    design_verdict,
     injected_std,
-    local_alpha,
     reused_check_data,
-    sampled_alpha,
-    sampled_map,
 )
 from .gainlaws import (
     JT_STRUCTURES,
@@ -97,6 +93,7 @@ from .sampling import (
     scenario_grid,
     within_envelope,
 )
+from .sensors import default_diagonal_outputs
 
 # --------------------------------------------------------------------------- options
 
@@ -358,7 +355,7 @@ class GainDesign:
         ``[gains.tradeoff]`` of a design config); saved and reported with the design.
     certificate : workbench.certificate.Certificate or None
         What the certificate predicts (local-rate map, convergence time, certified region
-        of attraction) when :func:`workbench.certificate.certify` was run on this design
+        of attraction) when :func:`workbench.certificate.run` was run on this design
         (the pipeline and ``workbench gains --certificate`` do).
     """
 
@@ -494,48 +491,6 @@ def _rms(cov) -> float:
     return float(np.sqrt(np.trace(cov)))
 
 
-# --------------------------------------------------------------------------- output choice
-def default_diagonal_outputs(model, scenarios: ScenarioSet, quantile: float = 10.0) -> list[str]:
-    """The n_x outputs the ``diagonal`` structure uses by default, one per state.
-
-    Among the model's selected outputs, choose the n_x-subset (assigned to the states)
-    whose noise-scaled Jacobian Σ^(-1/2) ∂h/∂x has the largest ``quantile``-th
-    percentile of |det| over the nominal scenarios: the minimal measurement set that
-    keeps the roller locally observable through eq. (15) in the most scenarios. The
-    assignment to states maximises the same percentile of the diagonal product, so
-    that diag(l) acts on the output each state moves most. Exhaustive up to 20 000
-    subsets, otherwise greedy per state.
-    """
-    n = model.n_x
-    if model.n_y < n:
-        raise SelectionError(received("outputs", model.n_y, f"at least n_x = {n} outputs"))
-    nom = ScenarioSet(scenarios.positions, scenarios.r, scenarios.theta_nominal[None],
-                      ("nominal",), scenarios.theta_nominal, scenarios.axes)
-    fn = design_function(model, "diagonal")
-    _, C, _, _ = evaluate_scenarios(fn, nom)
-    scale = np.diff(np.asarray(model.workspace), axis=1).ravel()
-    Cs = C / np.asarray(model.noise_std)[None, :, None] * scale[None, None, :]
-    if math.comb(model.n_y, n) * math.factorial(n) <= 20000:
-        best, pick = -1.0, None
-        for sub in itertools.permutations(range(model.n_y), n):
-            sel = Cs[:, list(sub), :]
-            d = np.percentile(np.abs(np.linalg.det(sel)), quantile)
-            diag = np.percentile(np.abs(np.prod(sel[:, np.arange(n), np.arange(n)], axis=1)),
-                                 quantile)
-            score = (d, diag)
-            if pick is None or score > best:
-                best, pick = score, sub
-    else:
-        pick, used = [], set()
-        for i in range(n):
-            q = np.percentile(np.abs(Cs[:, :, i]), quantile, axis=0)
-            q[list(used)] = -1
-            j = int(np.argmax(q))
-            pick.append(j)
-            used.add(j)
-    return [model.output_names[j] for j in pick]
-
-
 # --------------------------------------------------------------------------- synthesis
 def synthesize_gains(model, scenarios: ScenarioSet,
                      structure: Structure = GainOptions.structure, *,
@@ -631,10 +586,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     for key, v, ok in (("gain_bound", gain_bound, lambda v: v > 0),
                        ("min_alpha", min_alpha, lambda v: v > 0),
                        ("t_scale", t_scale, lambda v: v > 0), ("p_max", p_max, lambda v: v > 1)):
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
-                or not ok(v):
-            raise ParameterError(received(key, v, "a positive finite number"
-                                          + (" > 1" if key == "p_max" else "")))
+        _number(key, v, ok, "a positive finite number" + (" > 1" if key == "p_max" else ""))
     if objective not in OBJECTIVES:
         raise ParameterError(received("objective", objective, "one of " + ", ".join(OBJECTIVES)))
     if integrator not in INTEGRATORS:
@@ -642,16 +594,9 @@ def synthesize_gains(model, scenarios: ScenarioSet,
                                       "one of " + ", ".join(INTEGRATORS)))
     if sensing_period is None:
         sensing_period = 1.0 / model.sensor.sensing_rate_hz
-    if isinstance(sensing_period, bool) or not isinstance(sensing_period, int | float) \
-            or not (math.isfinite(sensing_period) and sensing_period > 0):
-        raise ParameterError(received("sensing_period", sensing_period, "a period > 0 in s"))
-    if isinstance(alpha_margin, bool) or not isinstance(alpha_margin, int | float) \
-            or not (math.isfinite(alpha_margin) and alpha_margin >= 0):
-        raise ParameterError(received("alpha_margin", alpha_margin, "a relative margin >= 0"))
-    if isinstance(velocity_std, bool) or not isinstance(velocity_std, int | float) \
-            or not (math.isfinite(velocity_std) and velocity_std >= 0):
-        raise ParameterError(received("velocity_std", velocity_std,
-                                      "a velocity std >= 0 in state unit/s"))
+    _number("sensing_period", sensing_period, lambda v: v > 0, "a period > 0 in s")
+    _number("alpha_margin", alpha_margin, lambda v: v >= 0, "a relative margin >= 0")
+    _number("velocity_std", velocity_std, lambda v: v >= 0, "a velocity std >= 0 in state unit/s")
     if lmi_form not in ("vectorised", "per-scenario"):
         raise ParameterError(received("lmi_form", lmi_form, "'vectorised' or 'per-scenario'"))
     for key, v in (("initial", initial), ("max_add", max_add), ("max_rounds", max_rounds)):
@@ -671,7 +616,6 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     xs = (10.0 ** np.floor(np.log10(span)) / 10 if x_scale is None
           else np.asarray(x_scale, float))
     sig = np.asarray(model.noise_std, float)
-    D, Di = np.diag(1 / xs), np.diag(xs)
 
     # -- design data at every scenario (bulk, CasADi map)
     dfun = design_function(model, structure)
@@ -690,156 +634,45 @@ def synthesize_gains(model, scenarios: ScenarioSet,
             else extra.describe(int(bad[0] - n_design)),
             f"finite Jacobians df/dx, dh/dx at every design scenario ({bad.size} of "
             f"{scenarios.n} are not finite; check the parameter values and delta)"))
-    As = t_scale * D @ A @ Di
-    if structure in JT_STRUCTURES:
-        Gs = Di @ G @ Di                       # J_sᵀ C_s (W̄ J_sᵀ C_s), per scaled state²
-    else:
-        Gs = (G / sig[None, :, None]) @ Di     # C_s, noise std per scaled state
-    bound_s = t_scale * gain_bound / xs        # per state, scaled
-    if structure == "diagonal":
-        ybound = bound_s                       # |l_s,i| = ‖row_i(L_s)‖ (one entry per row)
-    elif structure in JT_STRUCTURES:
-        Gam_s = Di @ Gam @ Di
-        colnorm = np.sqrt(np.max(Gam_s[:, np.arange(n), np.arange(n)], axis=0))
-        ybound = bound_s / np.maximum(colnorm, 1e-300)
-    else:
-        ybound = None
-    fbound = float(np.min(bound_s))
+    As, Gs, Gam_s, ybound, fbound = scaled_data(A, G, Gam, structure, xs, sig, t_scale,
+                                                gain_bound)
 
-    # -- cutting plane
-    rng = np.random.default_rng(seed)
-    N = len(As)
-    # first subset: scenarios where the open loop is least stable, plus a random spread
-    openloop = np.linalg.eigvals(As).real.max(axis=1)
-    k0 = min(initial, N)
-    first = np.argsort(-openloop)[: k0 // 4]
-    rest = rng.choice(N, size=min(N, k0), replace=False)
-    active = np.unique(np.concatenate([first, rest]))[: max(k0, len(first))]
-    log, rounds = [], []
-    t_tol = 1e-7
-    lo, hi = min_alpha * t_scale, 4.0 * max(min_alpha * t_scale, 1.0)
-    best = None
+    # -- cutting plane (scaled units)
     t_lmi = time.perf_counter()
-    Ts_s = sensing_period / t_scale
-    sampled_set = np.zeros(0, int)  # scenarios that carry the sampled certificate (S2)
-    if objective == "noise":
-        best, rounds, converged = noise_rounds(
-            As, Gs, Gam_s if structure in JT_STRUCTURES else None, structure, active,
-            (1 + alpha_margin) * min_alpha * t_scale, Ts_s, integrator, solvers, log,
-            max_rounds, max_add, t_scale * velocity_std / xs)
-    for rnd in range(0 if objective == "noise" else max_rounds):
-        # full: Y = P L_s / b (G scaled by b), so the Schur block is [[P, Y], [Yᵀ, I]]
-        b = fbound if structure == "full" else 1.0
-        problem = lmi.build_lmi(As[active], Gs[active] * b, structure, ybound, p_max,
-                                individual=lmi_form == "per-scenario",
-                                sampled=(As[sampled_set], Gs[sampled_set] * b, Ts_s))
-        best = lmi.bisect_alpha(problem, lo, hi, solvers, log, t_tol)
-        if best is None or best[1] is None:
-            statuses = sorted({e["status"] for e in log[-5:]})
-            raise SolverError(received("LMI solve", statuses,
-                                       "a solution from one of " + ", ".join(solvers)))
-        a_s, z, status = best
-        P_s, Lam_s = lmi.unpack(z, structure, n, Gs.shape[1], fbound)
-        Acl = As - apply_gain(Lam_s, Gs, structure)
-        al = local_alpha(Acl, P_s)
-        als = sampled_alpha(sampled_map(Acl, Ts_s, integrator), P_s, Ts_s)
-        tol = 1e-6 + 1e-4 * abs(a_s)
-        bad = np.flatnonzero(al < a_s - tol)
-        bad = bad[~np.isin(bad, active)]
-        # (S2) only where the continuous certificate holds and the sampled one does not:
-        # where both fail the continuous LMI is added first (there T_s‖A_cl‖ is small
-        # and (S2) is nearly singular, docs/gains.md)
-        bad_s = np.flatnonzero(~(als >= a_s - tol) & (al >= a_s - tol))
-        bad_s = bad_s[~np.isin(bad_s, sampled_set)]
-        rounds.append({"round": rnd, "n_active": int(len(active)),
-                       "n_sampled": int(len(sampled_set)), "alpha_scaled": float(a_s),
-                       "status": status, "n_violated": int(len(bad) + len(bad_s)),
-                       "min_alpha_local_scaled": float(al.min()),
-                       "min_alpha_sampled_scaled": float(als.min())})
-        if len(bad) + len(bad_s) == 0:
-            break
-        active = np.concatenate([active, bad[np.argsort(al[bad])[:max_add]]])
-        sampled_set = np.concatenate([sampled_set, bad_s[np.argsort(als[bad_s])[:max_add]]])
-        hi = a_s + tol  # adding constraints can only lower α*
-        lo = min(lo, a_s - max(abs(a_s), 1.0))
+    a_s, z, status, P_s, Lam_s, log, rounds, converged = cutting_plane(
+        As, Gs, Gam_s, structure, ybound, fbound,
+        objective=objective, min_alpha=min_alpha, t_scale=t_scale, alpha_margin=alpha_margin,
+        Ts_s=sensing_period / t_scale, integrator=integrator, solvers=solvers,
+        max_rounds=max_rounds, max_add=max_add, initial=initial, seed=seed, p_max=p_max,
+        individual=lmi_form == "per-scenario", velocity_s=t_scale * velocity_std / xs)
     timings["lmi"] = time.perf_counter() - t_lmi
-    a_s, z, status = best
-    if objective == "noise":
-        fbound = 1.0  # the noise problem is solved for Y = P L itself
-    else:
-        converged = rounds[-1]["n_violated"] == 0
-    P_s, Lam_s = lmi.unpack(z, structure, n, Gs.shape[1], fbound)
 
-    # -- back to SI: L_s = t D L S⁻¹ (diagonal, full); Λ_s = t D Λ D (the *-jt gains)
-    if structure == "diagonal":
-        gain = np.diag(Lam_s) * xs / sig / t_scale
-    elif structure in JT_STRUCTURES:
-        gain = np.diag(Lam_s) * xs ** 2 / t_scale
-    else:
-        gain = Di @ Lam_s / sig[None, :] / t_scale
-    P = D @ P_s @ D
-    X = np.linalg.inv(P)  # the covariance-bound direction (N5): X = P⁻¹ in SI
-    X = (X + X.T) / 2
-    P = P * n / np.trace(P)
+    gain, P, X = to_si(Lam_s, P_s, structure, xs, sig, t_scale)
     Lfun = gain_function(model, structure, gain)
 
     # -- independent check with the gain function itself
     t_chk = time.perf_counter()
-    noise = (X, sensing_period, velocity_std)
-    sampling = (sensing_period, integrator)
     # the design set: A_cl, ... from the design's own Jacobians (L C = diag(Λ) G, L Σ Lᵀ =
     # diag(Λ) Γ diag(Λ) for the *-jt gains, L = diag(l) for diagonal), not evaluated again;
     # full: evaluated with L (L C sums n_y products, another order cancels differently)
     reused = None if structure == "full" else \
         reused_check_data(structure, gain, A, G, Gam, Gram, sig)
-    design = check_design(model, Lfun, P, scenarios, noise=noise, sampling=sampling,
-                          progress=progress, desc="design check",
-                          data=None if reused is None else tuple(a[:n_design] for a in reused))
-    added = None
-    if N > n_design:
-        added = check_design(model, Lfun, P, extra, noise=noise, sampling=sampling,
-                             progress=progress, desc="added check",
-                             data=None if reused is None else tuple(a[n_design:]
-                                                                    for a in reused))
-    val = None
-    if validation is not None:
-        val = check_design(model, Lfun, P, validation, noise=noise, sampling=sampling,
-                           progress=progress, desc="validation check")
+    design, added, val = check_sets(model, Lfun, P, scenarios, extra if len(As) > n_design
+                                    else None, validation, noise=(X, sensing_period,
+                                                                  velocity_std),
+                                    sampling=(sensing_period, integrator), reused=reused,
+                                    progress=progress)
     timings["checks"] = time.perf_counter() - t_chk
     checks = [design] + [c for c in (val, added) if c is not None]
-    alpha = float(min(c.alpha_local.min() for c in checks))
-    c_max = float(max(c.noise_factor.max() for c in checks))
-    noise_cov = c_max * X if math.isfinite(c_max) else np.full_like(X, np.inf)
-    sensor_cov = None
-    if velocity_std > 0:
-        c_sen = float(max(c.sensor_noise_factor.max() for c in checks))
-        sensor_cov = c_sen * X if math.isfinite(c_sen) else np.full_like(X, np.inf)
+    alpha, c_max, noise_cov, sensor_cov = certified_bounds(checks, X, velocity_std)
     inj = np.max([injected_std(model, Lfun, c.scenarios) for c in checks], axis=0)
     timings["total"] = time.perf_counter() - t_start
 
-    final_ok = lmi.status_ok(status)
-    n_bad = [len(c.violations(min_alpha)) for c in checks]
-    noise_ok = objective == "rate" or math.isfinite(c_max)
-    if alpha >= min_alpha and final_ok and converged and noise_ok \
-            and all(b == 0 for b in n_bad):
-        verdict = "feasible"
-        reason = (f"common Lyapunov certificate with decay rate {alpha:.4g} 1/s >= "
-                  f"{min_alpha:g} 1/s on all {sum(c.scenarios.n for c in checks)} checked "
-                  f"scenarios, for the {integrator} update sampled every "
-                  f"{1e3 * sensing_period:.3g} ms (eq. (S1)); eq. (15) holds at every one")
-        env = scenarios.definition.get("envelope")
-        if env:
-            reason += (" (the scenarios inside the operating envelope "
-                       + ", ".join(f"{k} <= {v:g}" for k, v in env.items()) + ")")
-        if objective == "noise":
-            rms = math.sqrt(np.trace(noise_cov))
-            reason += f"; steady-state noise error bound {1e3 * rms:.4g} (RMS, 1e-3 state units)"
-    else:
-        verdict = "infeasible"
-        n_inf = 0 if noise_ok else sum(int(np.sum(~np.isfinite(c.noise_factor)))
-                                       for c in checks)
-        reason = infeasible_reason(checks, min_alpha, alpha, a_s / t_scale, status, converged,
-                                    structure, gain_bound, objective, velocity_std, n_inf)
+    verdict, reason = design_verdict(
+        checks, alpha, min_alpha, a_s / t_scale, status, converged, c_max, noise_cov,
+        structure=structure, gain_bound=gain_bound, objective=objective,
+        velocity_std=velocity_std, integrator=integrator, sensing_period=sensing_period,
+        envelope=scenarios.definition.get("envelope"))
     solver = {
         "solvers": list(solvers),
         "final_status": status,

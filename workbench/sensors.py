@@ -17,9 +17,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .bulk import Backend
+from .bulk import Backend, evaluate_scenarios
 from .errors import ParameterError, SelectionError, received
 from .fig2 import default_panel_sensors
+from .gaincheck import design_function
 from .io import jsonable
 from .observability import (
     Scaling,
@@ -31,7 +32,7 @@ from .observability import (
     output_rows,
     sweep,
 )
-from .sampling import Grid, InputSet, default_inputs, workspace_grid
+from .sampling import Grid, InputSet, ScenarioSet, default_inputs, workspace_grid
 
 
 @dataclass(frozen=True)
@@ -259,6 +260,48 @@ def _relaxation(G: np.ndarray, sensors, k: int) -> dict:
     return {"status": prob.status, "bound_sigma_min": float(math.sqrt(max(t.value, 0) * scale)),
             "weights": wv.round(4).tolist(), "rounded": [sensors[j] for j in top],
             "rounded_sigma_min_worst": _worst_sigma(G[top].sum(axis=0))}
+
+
+# --------------------------------------------------------------------------- gain outputs
+def default_diagonal_outputs(model, scenarios: ScenarioSet, quantile: float = 10.0) -> list[str]:
+    """The n_x outputs the ``diagonal`` structure uses by default, one per state.
+
+    Among the model's selected outputs, choose the n_x-subset (assigned to the states)
+    whose noise-scaled Jacobian Σ^(-1/2) ∂h/∂x has the largest ``quantile``-th
+    percentile of |det| over the nominal scenarios: the minimal measurement set that
+    keeps the roller locally observable through eq. (15) in the most scenarios. The
+    assignment to states maximises the same percentile of the diagonal product, so
+    that diag(l) acts on the output each state moves most. Exhaustive up to 20 000
+    subsets, otherwise greedy per state.
+    """
+    n = model.n_x
+    if model.n_y < n:
+        raise SelectionError(received("outputs", model.n_y, f"at least n_x = {n} outputs"))
+    nom = ScenarioSet(scenarios.positions, scenarios.r, scenarios.theta_nominal[None],
+                      ("nominal",), scenarios.theta_nominal, scenarios.axes)
+    fn = design_function(model, "diagonal")
+    _, C, _, _ = evaluate_scenarios(fn, nom)
+    scale = np.diff(np.asarray(model.workspace), axis=1).ravel()
+    Cs = C / np.asarray(model.noise_std)[None, :, None] * scale[None, None, :]
+    if math.comb(model.n_y, n) * math.factorial(n) <= 20000:
+        best, pick = -1.0, None
+        for sub in itertools.permutations(range(model.n_y), n):
+            sel = Cs[:, list(sub), :]
+            d = np.percentile(np.abs(np.linalg.det(sel)), quantile)
+            diag = np.percentile(np.abs(np.prod(sel[:, np.arange(n), np.arange(n)], axis=1)),
+                                 quantile)
+            score = (d, diag)
+            if pick is None or score > best:
+                best, pick = score, sub
+    else:
+        pick, used = [], set()
+        for i in range(n):
+            q = np.percentile(np.abs(Cs[:, :, i]), quantile, axis=0)
+            q[list(used)] = -1
+            j = int(np.argmax(q))
+            pick.append(j)
+            used.add(j)
+    return [model.output_names[j] for j in pick]
 
 
 # --------------------------------------------------------------------------- stage options
