@@ -442,3 +442,24 @@ def test_cli_rerun_replaces_its_own_output_and_refuses_another(tmp_path, capsys)
     assert json.loads((out / "observability.json").read_text())["order"] == 0
     assert main(["observability", "fig2", *small, "--out", str(out)]) == 2
     assert "--out" in capsys.readouterr().err and (out / "observability.json").exists()
+
+
+def test_cli_map_reads_the_packages_design_toml_and_flags_win(tmp_path):
+    # A copy of the coils package whose design.toml asks for grid 4 and noise scaling: the
+    # map (no --grid, --scaling) is computed on that grid and scaling, as `workbench design`
+    # does; explicit flags override it. The library default (101, raw) is neither.
+    import shutil
+
+    src = Path(wb.load_model("coils").definition.params_file).parent
+    pkg = tmp_path / "coils_copy"
+    shutil.copytree(src, pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    (pkg / "design.toml").write_text('[observability]\ngrid = 4\nscaling = "noise"\n')
+    assert (ob.ObservabilityOptions().grid, ob.ObservabilityOptions().scaling) == (101, "raw")
+    for flags, grid, scaling in (([], 4, "noise"), (["--grid", "3"], 3, "noise"),
+                                 (["--scaling", "raw"], 4, "raw")):
+        out = tmp_path / f"o{len(flags)}{grid}{scaling}"
+        assert main(["observability", "--model", str(pkg), *flags, "--quiet",
+                     "--out", str(out)]) == 0
+        got = json.loads((out / "observability.json").read_text())
+        assert got["scaling"] == scaling
+        assert len(got["grid"]["x_axis_m"]) == grid and len(got["grid"]["y_axis_m"]) == grid

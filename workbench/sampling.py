@@ -22,7 +22,7 @@ from .bulk import evaluate_scenarios
 from .errors import ParameterError, check_cost, received
 
 #: Most grid points / positions and scenarios one request may ask for (the default gain
-#: design has 131 648 scenarios; observability 10 201 points).
+#: design has 263 296 scenarios; observability 10 201 points).
 MAX_POINTS = 4_000_000
 MAX_SCENARIOS = 5_000_000
 #: Most input samples of an observability sweep (the default is 32: 4 headings x 8 phases).
@@ -589,7 +589,8 @@ def operating_inputs(model, fn: ca.Function, rng: np.random.Generator) -> list[n
     States (inputs whose name starts with ``x``) uniform over the workspace, ``u`` from the
     feed-forward law U(x, r, θ) (``model.u_nominal`` without one), ``r`` uniform in
     [0, 2π), ``y`` = h(x + 1 mm noise, u, θ), ``theta`` within 1 % of nominal (normal),
-    ``dt`` the 0.94 kHz period (s), ``valid`` all ones; any other input, or one whose size
+    ``dt`` the model's sensing period (1 / ``model.sensor.sensing_rate_hz``, s), ``valid``
+    all ones; any other input, or one whose size
     does not fit, standard normal. Used to compare generated C with CasADi
     (:func:`workbench.codegen.check_c`).
 
@@ -611,8 +612,8 @@ def operating_inputs(model, fn: ca.Function, rng: np.random.Generator) -> list[n
     r = rng.uniform(0, 2 * np.pi, len(model.scenario)) if model.U is not None else None
     u = np.array(model.U(x, r, th)).ravel() if r is not None else model.u_nominal
     y = np.array(model.h(x + 1e-3 * rng.standard_normal(model.n_x), u, th)).ravel()
-    by_name = {"theta": th, "u": u, "y": y, "dt": np.array([1 / 940]), "r": r,
-               "valid": np.ones(model.n_y)}
+    by_name = {"theta": th, "u": u, "y": y, "r": r, "valid": np.ones(model.n_y),
+               "dt": np.array([1 / model.sensor.sensing_rate_hz])}
     args = []
     for i in range(fn.n_in()):
         name, size = fn.name_in(i), fn.size_in(i)

@@ -215,8 +215,9 @@ def add_command(sub) -> None:
             "Writes DIR/gain.casadi (casadi.Function L(x, u, theta) -> (n_x, n_y_selected),\n"
             "feasible designs only), DIR/gains.json and DIR/report.html.\n"
             "Exit status: 0 feasible, 1 infeasible (report shows the violating scenarios),\n"
-            "2 usage error. The defaults (131 648 design + 400 000 validation scenarios for\n"
-            "the milli-roller) take about 15-45 s on 2 cores; see docs/gains.md.\n"
+            "2 usage error. The defaults (263 296 design + 400 000 validation scenarios for\n"
+            "the milli-roller, 248 752 + 377 571 inside its operating envelope) take about\n"
+            "15-45 s on 2 cores; see docs/gains.md.\n"
             "A flag left out takes the model package's design.toml [gains] value where it\n"
             "sets one, else the default shown."))
     add_model_options(p)

@@ -14,6 +14,7 @@ short summary. Each action owns its output directory (marker ``observability``,
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from dataclasses import fields
 from pathlib import Path
 
@@ -62,8 +63,11 @@ def _panel_sets(text: str | None) -> tuple[tuple[int, ...], ...] | None:
     return tuple(tuple(s) for s in sets)
 
 
-def options_from_args(args, cls: type[SweepOptions] = ObservabilityOptions) -> SweepOptions:
-    """The options of class ``cls`` from the parsed flags; flags not given keep its defaults."""
+def options_from_args(args, cls: type[SweepOptions] = ObservabilityOptions,
+                      base: SweepOptions | None = None) -> SweepOptions:
+    """The options of class ``cls`` from the parsed flags; flags not given keep the values of
+    ``base`` (the map: the model package's design.toml ``[observability]``), else the
+    defaults of ``cls``."""
     if args.grid is not None and args.grid < 2:
         raise ParameterError(received("--grid", args.grid, "an integer >= 2 points per axis"))
     relax = parse_int_list(args.relax, "--relax")
@@ -84,7 +88,8 @@ def options_from_args(args, cls: type[SweepOptions] = ObservabilityOptions) -> S
             raise ParameterError(received(flag, getattr(args, flag[2:].replace("-", "_")),
                                           f"to be given only with 'workbench observability "
                                           f"{' or '.join(users)}' (not {action})"))
-    return cls(**{k: v for k, v in given.items() if k in names and v is not None})
+    chosen = {k: v for k, v in given.items() if k in names and v is not None}
+    return cls(**chosen) if base is None else dataclasses.replace(base, **chosen)
 
 
 #: Option field -> the flag that sets it, for the flags whose default is None (not given).
@@ -97,6 +102,11 @@ def cmd_observability(args) -> int:
     cls = {"map": ObservabilityOptions, "fig2": Fig2Options, "select": SelectionOptions}
     options = options_from_args(args, cls[args.action])   # bad flags before the model
     model = model_from_args(args)
+    if args.action == "map":   # the package's design.toml [observability], else defaults
+        from ..pipeline import load_config
+
+        options = options_from_args(args, ObservabilityOptions,
+                                    load_config(None, model).observability)
     command = "observability" if args.action == "map" else f"observability {args.action}"
     output = io.OutputDir(args.out, command)  # checked before the long run
     if args.action == "fig2":
@@ -198,27 +208,29 @@ def add_command(sub) -> None:
                         "(replaced whole)")
     # Defaults that differ per action are None here and filled from the action's options.
     p.add_argument("--grid", type=int, default=None, metavar="N",
-                   help=f"grid points per axis over the model workspace (>= 2; default "
-                        f"{MAP.grid}, {SELECT.grid} for select)")
-    p.add_argument("--order", type=int, default=MAP.order, metavar="K",
+                   help=f"grid points per axis over the model workspace (>= 2; default: the "
+                        f"model's design.toml [observability] grid, else {MAP.grid}; "
+                        f"{SELECT.grid} for select)")
+    p.add_argument("--order", type=int, default=None, metavar="K",
                    help="highest Lie derivative order k (>= 0; default n_x - 1 as in (17))")
     p.add_argument("--scaling", choices=SCALINGS, default=None,
                    help=f"raw: SI (m, T) as in the paper; noise: outputs / noise std, states "
-                        f"in mm (default {MAP.scaling}; {SELECT.scaling} for select)")
-    p.add_argument("--inputs", choices=INPUT_KINDS, default=MAP.inputs,
+                        f"in mm (default: the model's design.toml [observability] "
+                        f"scaling, else {MAP.scaling}; {SELECT.scaling} for select)")
+    p.add_argument("--inputs", choices=INPUT_KINDS, default=None,
                    help="scenario: input law U(x, r) swept over its coordinates (mean and "
                         "worst); nominal: the parameter file's u everywhere "
-                        "(default %(default)s)")
+                        f"(default {MAP.inputs})")
     p.add_argument("--samples", action="append", default=[], metavar="NAME=COUNT",
                    help="samples of a scenario coordinate over [0, 2 pi) rad (repeatable; "
                         "default 8 for the last coordinate, 4 for the others; milliroller: "
                         "heading=4 phase=8)")
-    p.add_argument("--rtol", type=float, default=MAP.rtol,
+    p.add_argument("--rtol", type=float, default=None,
                    help="relative rank tolerance: rank = #{sigma > rtol sigma_max} "
                         "(default max(rows, n_x) * machine eps)")
-    p.add_argument("--backend", choices=BACKENDS, default=MAP.backend,
+    p.add_argument("--backend", choices=BACKENDS, default=None,
                    help="bulk evaluator: numpy (vectorised SX instructions) or casadi "
-                        "Function.map (default %(default)s)")
+                        f"Function.map (default {MAP.backend})")
     p.add_argument("--panel-sensors", default=None, metavar="I,J;I,J,K;...",
                    help="fig2: sensor sets of the panels, ';'-separated "
                         "(default: the 4 sensors nearest the workspace centre, farthest-point "
