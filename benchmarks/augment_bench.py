@@ -93,7 +93,7 @@ def designed(model, aug, args) -> None:
     ds = scenario_grid(aug, grid, rp, opts.delta, list(aug.definition.uncertain))
     val = refined_scenarios(ds, opts.validation_factor, opts.validation_samples, opts.seed)
     t0 = time.perf_counter()
-    raw = gn.synthesize_gains(aug, ds, opts.structure, gain_bound=opts.gain_bound_m_s,
+    raw = gn.synthesize_gains(aug, ds, opts.structure, gain_bound_m_s=opts.gain_bound_m_s,
                               min_alpha=opts.min_alpha_per_s, validation=val,
                               x_scale=[1e-3, 1e-3, 1.0])
     print(f"augmented, m_r unscaled (x_scale [1e-3, 1e-3, 1]): {raw.verdict}, certified "

@@ -41,7 +41,7 @@ def test_diagonal_recovers_closed_form_gain_interval():
     # has to lie in [(max a_2 + α) / (c_2 (k - 1)), b / σ].
     m = wb.load_model(LINEAR)
     S = sampling.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
-    d = g.synthesize_gains(m, S, "diagonal", gain_bound=BOUND)
+    d = g.synthesize_gains(m, S, "diagonal", gain_bound_m_s=BOUND)
     alphas = [c * (K - 1) * BOUND / SIGMA - worst_a(a) for a, c in ((A1, C1), (A2, C2))]
     expected = min(alphas)
     assert d.verdict == "feasible"
@@ -60,7 +60,7 @@ def test_full_structure_matches_diagonal_optimum_on_decoupled_system():
     # the diagonal optimum (P = I), so the certified rate is the same closed form.
     m = wb.load_model(LINEAR)
     S = sampling.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
-    d = g.synthesize_gains(m, S, "full", gain_bound=BOUND)
+    d = g.synthesize_gains(m, S, "full", gain_bound_m_s=BOUND)
     expected = min(C1 * (K - 1) * BOUND / SIGMA - worst_a(A1),
                    C2 * (K - 1) * BOUND / SIGMA - worst_a(A2))
     assert d.verdict == "feasible"
@@ -75,12 +75,12 @@ def test_sign_change_defeats_constant_gain_but_not_jt_gain():
     # |λ_i| max|J_i| / σ <= b the best rate is min_i (b c_i / (σ √2) - max a_i).
     m = wb.load_model(LINEAR, overrides={"k": 0.0})
     S = sampling.scenario_grid(m, 3, [4], DELTA, ["a1", "a2"], offset=0.5)
-    diag = g.synthesize_gains(m, S, "diagonal", gain_bound=BOUND)
+    diag = g.synthesize_gains(m, S, "diagonal", gain_bound_m_s=BOUND)
     assert diag.verdict == "infeasible"
     assert diag.alpha_solver == pytest.approx(-worst_a(A1), rel=5e-3)
     assert np.all(np.abs(diag.gain) < 1e-6)
     assert "sign" in diag.reason or "(15) fails" in diag.reason
-    jt = g.synthesize_gains(m, S, "diagonal-jt", gain_bound=BOUND)
+    jt = g.synthesize_gains(m, S, "diagonal-jt", gain_bound_m_s=BOUND)
     expected = min(BOUND * c / (SIGMA * math.sqrt(2)) - worst_a(a) for a, c in ((A1, C1), (A2, C2)))
     assert jt.verdict == "feasible"
     assert jt.alpha == pytest.approx(expected, rel=1e-6)
@@ -125,7 +125,7 @@ def test_usage_errors():
     with pytest.raises(ParameterError, match="structure"):
         g.synthesize_gains(m, S, "triangular")
     with pytest.raises(ParameterError, match="gain_bound"):
-        g.synthesize_gains(m, S, "diagonal", gain_bound=-1.0)
+        g.synthesize_gains(m, S, "diagonal", gain_bound_m_s=-1.0)
     with pytest.raises(ParameterError, match="delta"):
         sampling.scenario_grid(m, 3, [4], 1.5, ["a1"])
     with pytest.raises(ParameterError, match="unknown"):
@@ -221,7 +221,7 @@ def test_run_designs_what_synthesize_gains_does_and_hands_its_gain_on(tmp_path):
                          vary=("a1", "a2"), gain_bound_m_s=BOUND, validation_factor=1)
     d = g.run(m, opts)
     ref = g.synthesize_gains(m, sampling.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"]),
-                             "diagonal", gain_bound=BOUND)
+                             "diagonal", gain_bound_m_s=BOUND)
     assert d.verdict == "feasible" and d.validation is None and d.note is None
     assert d.alpha == ref.alpha
     np.testing.assert_array_equal(d.gain, ref.gain)
@@ -278,7 +278,7 @@ def roller():
     m = wb.load_model("milliroller")
     S = sampling.scenario_grid(m, 5, [4, 4, 2], 0.2, ["eta", "R", "m_r", "m_a"])
     V = sampling.refined_scenarios(S, 2, samples=20000, seed=3)
-    d = g.synthesize_gains(m, S, "diagonal-jt", gain_bound=0.02, validation=V, initial=64,
+    d = g.synthesize_gains(m, S, "diagonal-jt", gain_bound_m_s=0.02, validation=V, initial=64,
                            max_add=64)
     return m, S, d
 
@@ -362,7 +362,7 @@ def test_serialised_gain_equals_in_memory_gain(roller, tmp_path):
 
 def test_cutting_plane_matches_one_problem_over_all_scenarios(roller):
     m, S, d = roller
-    full = g.synthesize_gains(m, S, "diagonal-jt", gain_bound=0.02, initial=S.n)
+    full = g.synthesize_gains(m, S, "diagonal-jt", gain_bound_m_s=0.02, initial=S.n)
     assert full.solver["rounds"][0]["n_active"] == S.n
     assert d.solver["rounds"][0]["n_active"] < S.n
     assert d.alpha_solver == pytest.approx(full.alpha_solver, rel=1e-2)
@@ -372,7 +372,7 @@ def test_constant_gain_infeasible_over_full_actuator_turn(roller):
     # the roller's dipole follows the actuator field, so ∂h/∂x flips sign over a turn
     m, S, _ = roller
     m2 = m.select(components=["B_s5_z", "B_s6_z"])
-    d = g.synthesize_gains(m2, S, "diagonal", gain_bound=0.02)
+    d = g.synthesize_gains(m2, S, "diagonal", gain_bound_m_s=0.02)
     assert d.verdict == "infeasible"
     assert d.design.summary(d.min_alpha)["n_wrong_sign_injection"] > 0 or \
         np.all(np.abs(d.gain) < 1e-3 * 0.02 / 1e-5)
@@ -426,7 +426,7 @@ def test_noise_objective_recovers_closed_form_gain_and_bound():
         assert bound <= d.noise_cov[i, i] <= bound * 1.001
     assert d.noise_cov[0, 1] == pytest.approx(0.0, abs=1e-15)
     # the rate design has a larger certified noise bound than the noise design at its α
-    r = g.synthesize_gains(m, S, "diagonal", gain_bound=BOUND, sensing_period=TS)
+    r = g.synthesize_gains(m, S, "diagonal", gain_bound_m_s=BOUND, sensing_period=TS)
     n = g.synthesize_gains(m, S, "diagonal", min_alpha=r.alpha * (1 - 1e-4), alpha_margin=0,
                            objective="noise", sensing_period=TS)
     assert n.alpha >= r.alpha * (1 - 2e-4) and np.trace(r.noise_cov) > np.trace(n.noise_cov)
@@ -612,7 +612,7 @@ def test_linear_error_dynamics_certify_every_shell_unless_the_margin_is_too_larg
 
     m = wb.load_model(LINEAR)
     S = sampling.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
-    d = g.synthesize_gains(m, S, "diagonal", gain_bound=BOUND)
+    d = g.synthesize_gains(m, S, "diagonal", gain_bound_m_s=BOUND)
     reg = cf.certified_region(m, d, cf.CertificateOptions(directions=8, shells=4))
     assert reg.limited_by_sampling and reg.first_failure is None
     assert reg.radius_min_m == pytest.approx(2.0)  # the smallest workspace span

@@ -22,6 +22,11 @@ from .errors import ParameterError, received
 if TYPE_CHECKING:
     from .sampling import ScenarioSet
 
+__all__ = [
+    "Backend", "BACKENDS", "VectorizedFunction", "bulk_evaluator", "CHUNK",
+    "evaluate_scenarios", "map_columns",
+]
+
 #: The bulk evaluators of an SX function (:func:`bulk_evaluator`).
 Backend = Literal["numpy", "map"]
 BACKENDS = ("numpy", "map")

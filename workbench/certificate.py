@@ -34,7 +34,12 @@ from .errors import ModelError, ParameterError, received
 from .gainlaws import check_gain
 from .gains import GainDesign
 from .io import jsonable
-from .sampling import phase_coordinate
+from .sampling import grid_points, phase_coordinate
+
+__all__ = [
+    "Schedule", "CertificateOptions", "local_rate", "predicted_time", "rate_map",
+    "CertifiedRegion", "certified_region", "Certificate", "attach", "run",
+]
 
 Schedule = Literal["reference", "estimate"]
 
@@ -267,7 +272,7 @@ def rate_map(design: GainDesign, model=None) -> dict[str, np.ndarray]:
     if not axes:
         raise ParameterError(received("design scenarios", "scattered positions",
                                       "a design grid (axes) to map"))
-    pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
+    pts = grid_points(axes)
     shape = tuple(len(a) for a in axes)
     ph = _phase(design, model)
     worst = local_rate(design, pts).reshape(shape)
@@ -688,8 +693,7 @@ def run(model, design: GainDesign, options: CertificateOptions | None = None, *,
     xh0 = model.workspace.mean(axis=1).copy()
     xh0[:2] = so.xhat0_m
     e0 = float(np.linalg.norm(xh0 - x0))
-    pts = np.stack(np.meshgrid(*rates["axes"], indexing="ij"), axis=-1).reshape(
-        -1, len(rates["axes"]))
+    pts = grid_points(rates["axes"])
     tmap = predicted_time(design, pts, e0, o.threshold_m, average=ph).reshape(
         rates["worst"].shape)
     pred = predicted_time(design, x0, e0, o.threshold_m, average=ph)

@@ -31,6 +31,11 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+__all__ = [
+    "CFLAGS", "enabled", "set_enabled", "cache_dir", "reset", "compiler", "BATCH_C",
+    "compiled", "Batch", "batch",
+]
+
 #: Compiler flags; part of the cache key.
 CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
 

@@ -17,6 +17,11 @@ from .errors import SolverError, received
 from .gaincheck import local_alpha, noise_factors, sampled_alpha, sampled_map
 from .gainlaws import JT_STRUCTURES
 
+__all__ = [
+    "H2_INITIAL", "H2_ADD", "noise_rounds", "apply_gain", "cutting_plane", "scaled_data",
+    "to_si",
+]
+
 #: Noise objective: scenarios in the first H2 set and most violated ones added per round.
 H2_INITIAL, H2_ADD = 32, 32
 
@@ -114,6 +119,8 @@ def _positive_definite(P) -> bool:
 
 
 def apply_gain(Lam_s, Gs, structure):
+    """The solver's gain times G at every scenario, (K, n, n): ``Lam_s @ G_k`` for ``full``,
+    diag(Λ_s) G_k for the diagonal structures (scaled units)."""
     if structure == "full":
         return np.einsum("ij,kjl->kil", Lam_s, Gs)
     return np.diag(Lam_s)[None, :, None] * Gs
@@ -205,13 +212,13 @@ def cutting_plane(As, Gs, Gam_s, structure, ybound, fbound, *, objective, min_al
     return a_s, z, status, P_s, Lam_s, log, rounds, converged
 
 
-def scaled_data(A, G, Gam, structure, xs, sig, t_scale, gain_bound):
+def scaled_data(A, G, Gam, structure, xs, sig, t_scale, gain_bound_m_s):
     """The design data in the solver's units and the scaled gain bounds.
 
     States in ``xs`` units (state unit per scaled unit, (n,)), outputs in noise standard
     deviations ``sig`` (n_y,), time in ``t_scale`` s: ``A`` (K, n, n), ``G`` and ``Gam``
     of :func:`workbench.gaincheck.design_function` (SI) become ``As``, ``Gs`` and
-    (``*-jt``) ``Gam_s``; ``gain_bound`` (state unit / s) becomes the per-state bound
+    (``*-jt``) ``Gam_s``; ``gain_bound_m_s`` (state unit / s) becomes the per-state bound
     ``ybound`` on the solver's gain variable (None for ``full``) and ``fbound``, the
     smallest scaled bound.
 
@@ -228,7 +235,7 @@ def scaled_data(A, G, Gam, structure, xs, sig, t_scale, gain_bound):
         Gs = Di @ G @ Di                       # J_sᵀ C_s (W̄ J_sᵀ C_s), per scaled state²
     else:
         Gs = (G / sig[None, :, None]) @ Di     # C_s, noise std per scaled state
-    bound_s = t_scale * gain_bound / xs        # per state, scaled
+    bound_s = t_scale * gain_bound_m_s / xs        # per state, scaled
     if structure == "diagonal":
         ybound = bound_s                       # |l_s,i| = ‖row_i(L_s)‖ (one entry per row)
     elif structure in JT_STRUCTURES:

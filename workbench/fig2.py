@@ -27,6 +27,11 @@ from .observability import (
 )
 from .sampling import Grid, InputSet
 
+__all__ = [
+    "sensor_order_by_distance", "default_panel_sensors", "ConditionCurve", "fit_power_law",
+    "Fig2Result", "fig2", "Fig2Options", "run_fig2",
+]
+
 
 def sensor_order_by_distance(model) -> tuple[int, ...]:
     """Sensors sorted by in-plane distance to the workspace centre (ties: by index)."""

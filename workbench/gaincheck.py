@@ -22,8 +22,14 @@ import numpy as np
 from . import lmi
 from .bulk import evaluate_scenarios
 from .errors import ParameterError, received
-from .gainlaws import JT_STRUCTURES, Structure, cholesky_whitener
+from .gainlaws import JT_STRUCTURES, Structure, cholesky_whitener, output_jacobian
 from .sampling import ScenarioSet
+
+__all__ = [
+    "INTEGRATORS", "design_function", "check_function", "ScenarioCheck", "reused_check_data",
+    "local_alpha", "sampled_map", "sampled_alpha", "noise_factors", "check_design",
+    "check_sets", "certified_bounds", "injected_std", "infeasible_reason", "design_verdict",
+]
 
 #: The observer updates a design can be certified for (the generated step's integrators,
 #: :class:`workbench.codegen.CodegenOptions`).
@@ -35,8 +41,7 @@ def _partials(model) -> tuple[ca.Function, ca.Function]:
     the perturbed state: differentiate first, substitute u = U(x, r, θ) afterwards)."""
     x, u, th = model.x, model.u, model.theta
     fx = ca.Function("f_x", [x, u, th], [ca.jacobian(model.f(x, u, th), x)])
-    hx = ca.Function("h_x", [x, u, th], [ca.jacobian(model.h(x, u, th), x)])
-    return fx, hx
+    return fx, output_jacobian(model)
 
 
 
@@ -422,7 +427,7 @@ def injected_std(model, L: ca.Function, scenarios: ScenarioSet) -> np.ndarray:
 
 
 
-def _binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign, n_unobs,
+def _binding(checks, min_alpha, alpha_solver, structure, gain_bound_m_s, n_sign, n_unobs,
              objective="rate", velocity_std=0.0, n_noise=0) -> str:
     """Which scenarios bind (the three worst) and which knobs of GainOptions would help.
 
@@ -453,7 +458,7 @@ def _binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign, n_u
         knobs.append(f"a higher sensing rate (the model's sensor.sensing_rate_hz, now "
                      f"{1 / ts:.4g} Hz: at {n_sampled} scenarios the continuous certificate "
                      "holds but one sensing period of the update overshoots)"
-                     + (f", or a smaller gain_bound_m_s (now {gain_bound:g}: a slower gain "
+                     + (f", or a smaller gain_bound_m_s (now {gain_bound_m_s:g}: a slower gain "
                         "where the outputs are most informative)" if objective == "rate" else
                         f", or a smaller min_alpha_per_s (now {min_alpha:g}: the floor forces "
                         "the fast gain)"))
@@ -461,7 +466,7 @@ def _binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign, n_u
         knobs.append("a smaller delta or fewer parameters in vary (every failing scenario is "
                      "a modelling-error vertex, none is nominal)")
     if objective == "rate" and alpha_solver < min_alpha and not (n_sign or n_unobs):
-        knobs.append(f"a larger gain_bound_m_s (now {gain_bound:g}; the certified rate grows "
+        knobs.append(f"a larger gain_bound_m_s (now {gain_bound_m_s:g}; the certified rate grows "
                      "with the sensor noise the gain may inject)")
     if objective == "noise" and n_noise and (velocity_std or not n_sampled):
         knobs.append(f"a smaller velocity_std_m_s (now {velocity_std:g})" if velocity_std else
@@ -474,7 +479,7 @@ def _binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign, n_u
         knobs.append("a finer design grid (grid, r_points): the validation's failing "
                      "scenarios lie between the design points")
     if not knobs:
-        knobs.append(("a larger gain_bound_m_s (now " + f"{gain_bound:g}), "
+        knobs.append(("a larger gain_bound_m_s (now " + f"{gain_bound_m_s:g}), "
                       if objective == "rate" else "")
                      + "a smaller delta, or other outputs")
     return "binding: " + "; ".join(worst) + ". Would help: " + "; or ".join(knobs)
@@ -482,7 +487,7 @@ def _binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign, n_u
 
 
 def infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged,
-                       structure, gain_bound=None, objective="rate", velocity_std=0.0,
+                       structure, gain_bound_m_s=None, objective="rate", velocity_std=0.0,
                        n_noise=0) -> str:
     """One sentence: every condition that failed, with counts that add up to the verdict,
     then :func:`_binding`."""
@@ -532,13 +537,13 @@ def infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged,
         parts.append(f"the noise bound is not certified at {n_noise} of {total} checked "
                      "scenarios (the sampled error recursion of eq. (N7) does not contract "
                      "in the certificate's norm there)")
-    parts.append(_binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign,
+    parts.append(_binding(checks, min_alpha, alpha_solver, structure, gain_bound_m_s, n_sign,
                           s["n_unobservable"], objective, velocity_std, n_noise))
     return "; ".join(parts)
 
 
 def design_verdict(checks, alpha, min_alpha, alpha_solver, status, converged, c_max, noise_cov,
-                   *, structure, gain_bound, objective, velocity_std, integrator,
+                   *, structure, gain_bound_m_s, objective, velocity_std, integrator,
                    sensing_period, envelope=None) -> tuple[str, str]:
     """``(verdict, reason)`` of a design from its checks (design, validation, added).
 
@@ -570,5 +575,5 @@ def design_verdict(checks, alpha, min_alpha, alpha_solver, status, converged, c_
         n_inf = 0 if noise_ok else sum(int(np.sum(~np.isfinite(c.noise_factor)))
                                        for c in checks)
         reason = infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged,
-                                   structure, gain_bound, objective, velocity_std, n_inf)
+                                   structure, gain_bound_m_s, objective, velocity_std, n_inf)
     return verdict, reason

@@ -23,6 +23,13 @@ import numpy as np
 from .errors import ModelError, ParameterError, SelectionError, received
 from .io import GAIN_FILE, read_gain_dir
 
+__all__ = [
+    "Structure", "STRUCTURES", "JT_STRUCTURES", "output_jacobian", "information_whitener",
+    "cholesky_whitener", "gain_function", "check_structure", "Gain", "check_gain",
+    "gain_apply", "diagonal_jt_factors", "load_gain", "diagonal_gain", "least_squares_gain",
+    "pinv_gain",
+]
+
 Structure = Literal["diagonal", "diagonal-jt", "whitened-jt", "full"]
 STRUCTURES: tuple[str, ...] = get_args(Structure)
 
@@ -102,6 +109,7 @@ def gain_function(model, structure: Structure, gain: np.ndarray) -> ca.Function:
 
 
 def check_structure(structure) -> None:
+    """Refuse a gain structure that is not one of :data:`STRUCTURES` (one ParameterError)."""
     if structure not in STRUCTURES:
         raise ParameterError(received("structure", structure, "one of " + ", ".join(STRUCTURES)))
 

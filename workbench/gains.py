@@ -95,6 +95,11 @@ from .sampling import (
 )
 from .sensors import default_diagonal_outputs
 
+__all__ = [
+    "NOISE_RETRIES", "ADD_FROM_VALIDATION", "OBJECTIVES", "SOLVERS", "GainOptions",
+    "GainDesign", "synthesize_gains", "run",
+]
+
 # --------------------------------------------------------------------------- options
 
 #: Noise objective in :func:`run`: redesigns when validation falls short, each adding at
@@ -306,7 +311,7 @@ class GainDesign:
     verdict : {"feasible", "infeasible"}
     reason : str
         One sentence: why the verdict.
-    gain_bound : float
+    gain_bound_m_s : float
         Bound on the noise std injected into each state rate, state unit / s.
     min_alpha : float
         Smallest decay rate accepted as feasible, 1/s.
@@ -368,7 +373,7 @@ class GainDesign:
     alpha_solver: float
     verdict: str
     reason: str
-    gain_bound: float
+    gain_bound_m_s: float
     min_alpha: float
     design: ScenarioCheck
     validation: ScenarioCheck | None
@@ -450,7 +455,7 @@ class GainDesign:
             }[self.structure],
             "Lambda" if self.structure in JT_STRUCTURES else "L": self.gain.tolist(),
             "P": self.P.tolist(),
-            "gain_bound": self.gain_bound,
+            "gain_bound": self.gain_bound_m_s,
             "gain_bound_unit": "state unit/s (std of L n per state, n the sensor noise)",
             "injected_noise_std": self.injected_noise_std.tolist(),
             "min_alpha": self.min_alpha,
@@ -494,7 +499,7 @@ def _rms(cov) -> float:
 # --------------------------------------------------------------------------- synthesis
 def synthesize_gains(model, scenarios: ScenarioSet,
                      structure: Structure = GainOptions.structure, *,
-                     gain_bound: float = GainOptions.gain_bound_m_s,
+                     gain_bound_m_s: float = GainOptions.gain_bound_m_s,
                      min_alpha: float = GainOptions.min_alpha_per_s,
                      validation: ScenarioSet | None = None,
                      initial: int = GainOptions.initial, max_add: int = GainOptions.max_add,
@@ -520,7 +525,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     scenarios : ScenarioSet
         Design scenarios (see :func:`workbench.sampling.scenario_grid`).
     structure : {"diagonal", "diagonal-jt", "whitened-jt", "full"}
-    gain_bound : float
+    gain_bound_m_s : float
         Upper bound on the std of the sensor noise the gain injects into each state rate,
         ‖row_i(L Σ^(1/2))‖ (state unit / s; 0.02 m/s = 20 mm/s). For the ``*-jt`` gains the
         bound holds at the design scenario where ‖J_h Σ^(-1/2)‖ of that state is largest;
@@ -549,9 +554,9 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         scenarios; ``per-scenario``: one cvxpy PSD constraint per scenario (the naive
         build, kept for benchmarks and for n_x > 2, where it is always used).
     objective : {"rate", "noise"}
-        ``rate``: maximise α under ``gain_bound``; ``noise``: minimise the certified bound
+        ``rate``: maximise α under ``gain_bound_m_s``; ``noise``: minimise the certified bound
         tr X on the steady-state error covariance from the sensor noise subject to the
-        decay rate ``min_alpha`` at every scenario (``gain_bound`` unused; one convex
+        decay rate ``min_alpha`` at every scenario (``gain_bound_m_s`` unused; one convex
         solve per cutting-plane round, docs/gains.md eqs. (N1)–(N7)). Both report the
         certified noise bound (``GainDesign.noise_cov``).
     sensing_period : float or None
@@ -583,7 +588,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         When no solver returns a solution at all.
     """
     check_structure(structure)
-    for key, v, ok in (("gain_bound", gain_bound, lambda v: v > 0),
+    for key, v, ok in (("gain_bound_m_s", gain_bound_m_s, lambda v: v > 0),
                        ("min_alpha", min_alpha, lambda v: v > 0),
                        ("t_scale", t_scale, lambda v: v > 0), ("p_max", p_max, lambda v: v > 1)):
         _number(key, v, ok, "a positive finite number" + (" > 1" if key == "p_max" else ""))
@@ -635,7 +640,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
             f"finite Jacobians df/dx, dh/dx at every design scenario ({bad.size} of "
             f"{scenarios.n} are not finite; check the parameter values and delta)"))
     As, Gs, Gam_s, ybound, fbound = scaled_data(A, G, Gam, structure, xs, sig, t_scale,
-                                                gain_bound)
+                                                gain_bound_m_s)
 
     # -- cutting plane (scaled units)
     t_lmi = time.perf_counter()
@@ -670,7 +675,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
 
     verdict, reason = design_verdict(
         checks, alpha, min_alpha, a_s / t_scale, status, converged, c_max, noise_cov,
-        structure=structure, gain_bound=gain_bound, objective=objective,
+        structure=structure, gain_bound_m_s=gain_bound_m_s, objective=objective,
         velocity_std=velocity_std, integrator=integrator, sensing_period=sensing_period,
         envelope=scenarios.definition.get("envelope"))
     solver = {
@@ -685,7 +690,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     return GainDesign(
         structure=structure, outputs=tuple(model.output_names), gain=gain, gain_function=Lfun,
         P=P, alpha=alpha, alpha_solver=float(a_s / t_scale), verdict=verdict, reason=reason,
-        gain_bound=float(gain_bound), min_alpha=float(min_alpha), design=design,
+        gain_bound_m_s=float(gain_bound_m_s), min_alpha=float(min_alpha), design=design,
         validation=val, solver=solver, added=added,
         scaling={"x_scale": xs.tolist(), "output_scale": "noise std per output",
                  "t_scale_s": t_scale, "p_max": p_max},
@@ -759,7 +764,7 @@ def run(model, options: GainOptions | None = None, *, progress: bool = False) ->
     extra = None
     for attempt in range(1 + (NOISE_RETRIES if o.objective == "noise" else 0)):
         design = synthesize_gains(
-            model, design_set, o.structure, gain_bound=o.gain_bound_m_s,
+            model, design_set, o.structure, gain_bound_m_s=o.gain_bound_m_s,
             min_alpha=o.min_alpha_per_s, validation=validation, initial=o.initial,
             max_add=o.max_add, max_rounds=o.max_rounds, solvers=o.solvers, seed=o.seed,
             objective=o.objective,

@@ -40,6 +40,12 @@ from .gainlaws import Structure
 if TYPE_CHECKING:
     import cvxpy as cp
 
+__all__ = [
+    "OK_STATUSES", "SOLVER_SETTINGS", "basis", "lmi_coefficients", "Lmi", "row_scales",
+    "decay_constraints", "sampled_constraints", "build_lmi", "status_ok", "solve_at",
+    "bisect_alpha", "unpack", "noise_factors", "NoiseLmi", "build_noise_lmi", "solve_noise",
+]
+
 #: cvxpy statuses that carry a usable solution.
 OK_STATUSES = ("optimal", "optimal_inaccurate")
 

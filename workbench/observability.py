@@ -60,6 +60,15 @@ from .sampling import (
     workspace_grid,
 )
 
+__all__ = [
+    "Scaling", "InputKind", "SCALINGS", "INPUT_KINDS", "check_order", "check_scaling",
+    "sensor_outputs", "MAX_LIE_NODES", "MAX_SWEEP_GB", "lie_derivatives", "observability_expr",
+    "observability_function", "scale_factors", "SingularValues", "singular_value_summary",
+    "ObservabilityAnalysis", "analyse", "ObservabilityMap", "SCALING_TEXT", "Sweep", "sweep",
+    "output_rows", "observability_maps", "observability_map", "index_tuple", "SweepOptions",
+    "ObservabilityOptions", "options_or_default", "run",
+]
+
 Scaling = Literal["raw", "noise"]
 InputKind = Literal["scenario", "nominal"]
 SCALINGS = ("raw", "noise")
@@ -68,6 +77,8 @@ INPUT_KINDS = ("scenario", "nominal")
 
 # --------------------------------------------------------------------------- checks
 def check_order(model, order) -> int:
+    """The Lie derivative order k of ``model``: ``order`` checked (an integer >= 0), or
+    n_x - 1 (eq. (17)) for None; else one ParameterError."""
     if order is None:
         return max(model.n_x - 1, 0)
     return _check_order_value(order)
@@ -80,6 +91,7 @@ def _check_order_value(order) -> int:
 
 
 def check_scaling(scaling) -> str:
+    """``scaling`` if it is one of :data:`SCALINGS`, else one ParameterError."""
     if scaling not in SCALINGS:
         raise ParameterError(received("scaling", scaling, "one of " + ", ".join(SCALINGS)))
     return scaling
@@ -755,6 +767,8 @@ class ObservabilityOptions(SweepOptions):
 
 
 def options_or_default(options, cls):
+    """``options`` of the options class ``cls``, or ``cls()`` for None; anything else is
+    one ParameterError naming the class expected."""
     if options is None:
         return cls()
     if not isinstance(options, cls):

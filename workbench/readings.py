@@ -18,6 +18,10 @@ from .io import jsonable
 from .model import saturated
 from .sampling import Grid, InputSet
 
+__all__ = [
+    "RangeCheck", "reading_function", "saturated_outputs", "check_range",
+]
+
 
 @dataclass(frozen=True)
 class RangeCheck:

@@ -21,6 +21,14 @@ import numpy as np
 from .bulk import evaluate_scenarios
 from .errors import ParameterError, check_cost, received
 
+__all__ = [
+    "MAX_POINTS", "MAX_SCENARIOS", "MAX_INPUT_SAMPLES", "Grid", "grid_points", "workspace_grid",
+    "DEFAULT_POSITIONS", "default_grid", "InputSet", "nominal_inputs", "scenario_inputs",
+    "RATE_SAMPLES", "default_sample_counts", "default_inputs", "phase_coordinate",
+    "ScenarioSet", "parameter_vertices", "scenario_grid", "refined_scenarios",
+    "check_envelope", "within_envelope", "operating_inputs",
+]
+
 #: Most grid points / positions and scenarios one request may ask for (the default gain
 #: design has 263 296 scenarios; observability 10 201 points).
 MAX_POINTS = 4_000_000
@@ -59,6 +67,13 @@ class Grid:
         pts[self.axes[0]] = X.ravel()
         pts[self.axes[1]] = Y.ravel()
         return pts
+
+
+def grid_points(axes) -> np.ndarray:
+    """Every point of the product grid of ``axes`` (1-D arrays), shape (N, len(axes)), the
+    last axis fastest (``indexing="ij"``): the one way a product of coordinates is laid
+    out (positions, scenario coordinates, input samples, maps)."""
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
 
 
 def workspace_grid(model, n: int | Sequence[int] = 101, axes: Sequence[int] = (0, 1),
@@ -206,8 +221,7 @@ def scenario_inputs(model, samples: Mapping[str, int] | Sequence[int] | None = N
         axes.append(v)
         parts.append(f"{v.size} {sig.name} ({sig.description}) in "
                      f"[{v.min():.3g}, {v.max():.3g}] {sig.unit}")
-    grids = np.meshgrid(*axes, indexing="ij")
-    r = np.stack([g.ravel() for g in grids], axis=1)
+    r = grid_points(axes)
     desc = ("input law U(x, r, theta), eq. (13), at " + " x ".join(parts)
             + f"; mean and worst over the {r.shape[0]} samples")
     return InputSet("scenario", r=r, description=desc)
@@ -218,9 +232,12 @@ def scenario_inputs(model, samples: Mapping[str, int] | Sequence[int] | None = N
 RATE_SAMPLES = 2
 
 
-def default_sample_counts(model) -> dict[str, int]:
+def default_sample_counts(model, design: bool = False) -> dict[str, int]:
     """Default samples per scenario coordinate, by :attr:`~workbench.model.Signal.role`.
 
+    ``design=True``: the gain design's (``GainOptions.r_points`` None,
+    :func:`scenario_grid`): 8 per coordinate over its turn or range, ``RATE_SAMPLES`` for a
+    ``rate``, whether U depends on it or not. Otherwise the observability sweep's:
     ``phase`` 8 (a full actuator turn in 45 degree steps); ``heading`` 4, or 8 when the law
     has no phase (the heading is then what turns the input); ``rate`` 2 (the ends of its
     range: below step-out the velocity, and so the error dynamics, is affine in the rate,
@@ -230,6 +247,9 @@ def default_sample_counts(model) -> dict[str, int]:
     4 headings x 8 phases x 2 rates; for the helical swimmer 4 azimuths x 4 elevations x
     8 phases.
     """
+    if design:
+        return {s.name: RATE_SAMPLES if getattr(s, "role", None) == "rate" else 8
+                for s in model.scenario}
     used = _used_coordinates(model)
     has_phase = any(s.role == "phase" and u for s, u in zip(model.scenario, used, strict=True))
     counts = {}
@@ -406,8 +426,8 @@ def scenario_grid(model, grid: int | Sequence[int] = 11, r_points: Sequence[int]
     if len(gs) != n_x or any(isinstance(g, bool) or not isinstance(g, int | np.integer) or g < 2
                              for g in gs):
         raise ParameterError(received("grid", grid, f"an integer >= 2 or {n_x} of them"))
-    rp = ([RATE_SAMPLES if getattr(sig, "role", None) == "rate" else 8 for sig in model.scenario]
-          or [8] * n_rc) if r_points is None else list(r_points)
+    rp = (list(default_sample_counts(model, design=True).values()) or [8] * n_rc) \
+        if r_points is None else list(r_points)
     if len(rp) != n_rc or any(isinstance(p, bool) or not isinstance(p, int | np.integer) or p < 1
                               for p in rp):
         raise ParameterError(received("r_points", r_points,
@@ -420,10 +440,10 @@ def scenario_grid(model, grid: int | Sequence[int] = 11, r_points: Sequence[int]
                * n_v, MAX_SCENARIOS, "scenarios (positions x r x parameter vertices)",
                "use a coarser grid, fewer r points or fewer varied parameters")
     axes = tuple(np.linspace(lo, hi, g) for (lo, hi), g in zip(ws, gs, strict=True))
-    positions = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, n_x)
+    positions = grid_points(axes)
     ranges = [getattr(sig, "range", None) for sig in model.scenario] or [None] * n_rc
     r_axes = [_r_axis(p, offset, rng) for p, rng in zip(rp, ranges, strict=True)]
-    r = np.stack(np.meshgrid(*r_axes, indexing="ij"), -1).reshape(-1, n_rc)
+    r = grid_points(r_axes)
     thetas, labels = parameter_vertices(model, vary, delta)
     definition = {
         "grid": gs, "workspace": ws.tolist(), "r_points": rp, "r_offset_steps": offset,
@@ -480,7 +500,7 @@ def refined_scenarios(design: ScenarioSet, factor: int = 2, samples: int | None 
                * len(design.thetas), MAX_SCENARIOS * 20, "refined scenarios",
                "use a smaller validation factor")
     axes = tuple(np.linspace(a[0], a[-1], g) for a, g in zip(design.axes, gs, strict=True))
-    positions = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
+    positions = grid_points(axes)
     ranges = d.get("r_ranges") or [None] * len(d["r_points"])
     # angles: factor x the points over the turn; a range: the design points and
     # factor - 1 between each two (design index i -> refined index factor i)
@@ -488,7 +508,7 @@ def refined_scenarios(design: ScenarioSet, factor: int = 2, samples: int | None 
           for p, rng in zip(d["r_points"], ranges, strict=True)]
     off = d.get("r_offset_steps", 0.0) * factor
     r_axes = [_r_axis(p, off, rng) for p, rng in zip(rp, ranges, strict=True)]
-    r = np.stack(np.meshgrid(*r_axes, indexing="ij"), -1).reshape(-1, len(rp))
+    r = grid_points(r_axes)
     # (x, r) pairs on the design grid: every per-axis index a multiple of factor
     on_p = np.all(np.stack(np.unravel_index(np.arange(len(positions)), gs)) % factor == 0, 0)
     on_r = np.all(np.stack(np.unravel_index(np.arange(len(r)), rp)) % factor == 0, 0)

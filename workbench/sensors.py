@@ -34,6 +34,10 @@ from .observability import (
 )
 from .sampling import Grid, InputSet, ScenarioSet, default_inputs, workspace_grid
 
+__all__ = [
+    "SensorSelection", "select_sensors", "default_diagonal_outputs", "SelectionOptions", "run",
+]
+
 
 @dataclass(frozen=True)
 class SensorSelection:

@@ -232,7 +232,7 @@ def gain_report(design: GainDesign, vector: str = "png") -> str:
               "certificate (common Lyapunov function V = eᵀPe over all scenarios k):\n"
               "           A_cl,kᵀ P + P A_cl,k + 2 α P ≺ 0,   P ≻ 0,   α maximised\n"
               "with u_k = U(x, r, θ_k) the plant input, ū = U(x, r, θ̄) the observer's, θ̄ nominal.\n"
-              f"gain bound: ‖row_i(L Σ^½)‖ ≤ b = {design.gain_bound * k:g} {unit}/s "
+              f"gain bound: ‖row_i(L Σ^½)‖ ≤ b = {design.gain_bound_m_s * k:g} {unit}/s "
               "(noise std injected per state rate)\n"
               f"feasible if certified α ≥ {design.min_alpha:g} 1/s")
         + "</pre>",
@@ -299,7 +299,7 @@ def gain_report(design: GainDesign, vector: str = "png") -> str:
             ("eigenvalues of P", np.linalg.eigvalsh(design.P).tolist()),
             ("injected noise std per state (max over scenarios)",
              f"{np.round(design.injected_noise_std * k, 4).tolist()} {unit}/s "
-             f"(bound {design.gain_bound * k:g} {unit}/s)"),
+             f"(bound {design.gain_bound_m_s * k:g} {unit}/s)"),
             ("gain file", "gain.casadi (L(x, u, theta))" if design.feasible else
              "not written: the design is infeasible"),
         ]))
