@@ -13,7 +13,7 @@ synthesis step and of the whole run. Target (issue #4): the workbench method < 3
 synthesis + validation, and >= 10x faster than the baseline.
 
 ``--objectives`` instead compares the two design objectives in the same run on the
-default design set (grid 11, r 8 x 8, 17 vertices: 131 648 scenarios, and the default
+default design set (grid 11, r 8 x 8 x 2, 17 vertices: 263 296 scenarios, and the default
 400 000-scenario validation sample): ``rate`` (today's design) and ``noise`` at
 ``--min-alpha`` (issue #13). Target: the noise synthesis in under 2x the rate synthesis.
 
