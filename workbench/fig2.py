@@ -3,8 +3,8 @@
 Panels (a)-(d) are :func:`workbench.observability.observability_maps` of growing sensor
 sets (:func:`default_panel_sensors`); panel (e) is the mean condition number over the
 workspace against the number of measurements, with a power-law fit
-(:class:`ConditionCurve`). :func:`run_fig2` is ``workbench observability fig2`` minus the
-files (:func:`workbench.report.observability.save_fig2` writes them).
+(:class:`ConditionCurve`). :func:`run` is ``workbench observability fig2`` minus the
+files (:func:`workbench.report.observability.save` writes them).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from .sampling import Grid, InputSet
 
 __all__ = [
     "sensor_order_by_distance", "default_panel_sensors", "ConditionCurve", "fit_power_law",
-    "Fig2Result", "fig2", "Fig2Options", "run_fig2",
+    "Fig2Result", "fig2", "Fig2Options", "run",
 ]
 
 
@@ -197,7 +197,7 @@ class Fig2Options(ObservabilityOptions):
 
 
 
-def run_fig2(model, options: Fig2Options | None = None, *, progress: bool = False) -> Fig2Result:
+def run(model, options: Fig2Options | None = None, *, progress: bool = False) -> Fig2Result:
     """Fig. 2 of ``model``: ``workbench observability fig2`` (writes nothing)."""
     o = options_or_default(options, Fig2Options)
     panels = None

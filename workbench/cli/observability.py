@@ -141,10 +141,10 @@ def _f(v):
 def _fig2(args, model, options, output) -> int:
     import numpy as np
 
-    from ..fig2 import run_fig2
+    from ..fig2 import run
     from ..report.observability import save
 
-    res = run_fig2(model, options, progress=not args.quiet)
+    res = run(model, options, progress=not args.quiet)
     with output as tmp:
         save(res, tmp, fmt=args.figures)
     fit = res.curve.fit

@@ -1,7 +1,7 @@
 """Figures and files of the observability stage: maps of O (17), Fig. 2, sensor selection.
 
 :func:`save` writes a result of :func:`workbench.observability.run` (``observability.json``
-and PNG maps), :func:`workbench.fig2.run_fig2` (``fig2.json``, ``fig2*.png``) or
+and PNG maps), :func:`workbench.fig2.run` (``fig2.json``, ``fig2*.png``) or
 :func:`workbench.sensors.run` (``selection.json``, ``selection.png``) into an existing
 directory, e.g. the staging directory of :class:`workbench.io.OutputDir`. The ``plot_*``
 functions draw the same figures for notebooks; axes are in mm where the state is in m.
