@@ -126,7 +126,7 @@ def predict(alpha: float) -> None:
     from workbench import simulation as sim
 
     m = wb.load_model("milliroller")
-    ph = sampling.phase_coordinate(m)
+    ph = m.scenario_index("phase")
     for name, o in (("rate", g.GainOptions()),
                     (f"noise A={alpha:g}", g.GainOptions(objective="noise",
                                                          min_alpha_per_s=alpha))):

@@ -499,7 +499,7 @@ def test_milliroller_noise_design_is_validated_beats_rate_bound_and_predicts(rol
     met = res.metrics["observer"][0]
     err = np.linalg.norm(res.estimates["observer"][0] - res.plant.x, axis=1)
     assert met.converged and err[res.plant.t > 5.0].mean() < d.noise_bound_rms
-    t_pred = cf.predicted_time(d, ic, math.hypot(*ic), average=sampling.phase_coordinate(m))
+    t_pred = cf.predicted_time(d, ic, math.hypot(*ic), average=m.scenario_index("phase"))
     assert met.convergence_s / 3 <= t_pred <= 3 * met.convergence_s
     # the worst-over-phase rate is a (much) more conservative guarantee
     assert cf.predicted_time(d, ic, math.hypot(*ic)) > t_pred
@@ -528,7 +528,7 @@ def test_rate_map_is_the_worst_local_rate_near_each_position(roller):
 
     m, S, d = roller
     rm = cf.rate_map(d, m)
-    ph = sampling.phase_coordinate(m)
+    ph = m.scenario_index("phase")
     assert rm["worst"].shape == (5, 5) and rm["phase_index"] == ph is not None
     # every checked scenario is near a grid position: the map's minimum is the certified α
     assert np.nanmin(rm["worst"]) == pytest.approx(d.alpha, rel=1e-12)

@@ -34,7 +34,7 @@ from .errors import ModelError, ParameterError, received
 from .gainlaws import check_gain
 from .gains import GainDesign
 from .io import jsonable
-from .sampling import grid_points, phase_coordinate
+from .sampling import grid_points
 
 __all__ = [
     "Schedule", "CertificateOptions", "local_rate", "predicted_time", "rate_map",
@@ -192,7 +192,7 @@ def local_rate(design: GainDesign, x: Sequence[float] | np.ndarray, radius: floa
     roller stays near x: ‖e(t)‖ ≤ sqrt(κ(P)) e^(−∫α dt) ‖e(0)‖.
 
     ``average``: index of a scenario coordinate that sweeps uniformly in time (the
-    actuator phase, :func:`~workbench.sampling.phase_coordinate`): the worst over the
+    actuator phase, ``model.scenario_index("phase")``): the worst over the
     other coordinates and the vertices at each of its values, then the mean over its
     values — the rate ∫α dt / t of V over whole turns (the phase is not chosen by an adversary, it
     advances at the actuator's rate).
@@ -282,7 +282,7 @@ def rate_map(design: GainDesign, model=None) -> dict[str, np.ndarray]:
 
 def _phase(design: GainDesign, model) -> int | None:
     if model is not None:
-        return phase_coordinate(model)
+        return model.scenario_index("phase")
     names = design.design.scenarios.definition.get("r_roles") or []
     return names.index("phase") if "phase" in names else None
 

@@ -24,7 +24,7 @@ from .errors import ParameterError, check_cost, received
 __all__ = [
     "MAX_POINTS", "MAX_SCENARIOS", "MAX_INPUT_SAMPLES", "Grid", "grid_points", "workspace_grid",
     "DEFAULT_POSITIONS", "default_grid", "InputSet", "nominal_inputs", "scenario_inputs",
-    "RATE_SAMPLES", "default_sample_counts", "default_inputs", "phase_coordinate",
+    "RATE_SAMPLES", "default_sample_counts", "default_inputs",
     "ScenarioSet", "parameter_vertices", "scenario_grid", "refined_scenarios",
     "check_envelope", "within_envelope", "operating_inputs",
 ]
@@ -282,13 +282,6 @@ def default_inputs(model) -> InputSet:
                                                          for s in model.scenario):
         return scenario_inputs(model, default_sample_counts(model))
     return nominal_inputs(model)
-
-
-def phase_coordinate(model) -> int | None:
-    """Index of the scenario coordinate with role ``"phase"`` (the one the actuator
-    advances by itself), or None for a model without one."""
-    roles = [getattr(sig, "role", None) for sig in model.scenario]
-    return roles.index("phase") if "phase" in roles else None
 
 
 # --------------------------------------------------------------------------- scenarios
