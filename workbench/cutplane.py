@@ -1,11 +1,13 @@
-"""The cutting plane of the gain synthesis, in the solver's scaled units.
+"""The gain synthesis in the solver's scaled units: scaling, the cutting plane, back to SI.
 
-A scenario set of 10⁵–10⁶ linearisations is too large for one semidefinite program; the
-cutting plane solves on a subset, checks every scenario with numpy
-(:mod:`workbench.gaincheck`), adds the violated ones and repeats. :func:`noise_rounds` is
-the noise objective's (one convex solve per round, :func:`workbench.lmi.build_noise_lmi`);
-the rate objective's bisects α in each round (:func:`workbench.lmi.bisect_alpha`).
-:func:`workbench.gains.synthesize_gains` scales the data, calls them and undoes the scaling.
+:func:`scaled_data` expresses the design data with states in ``x_scale`` units, outputs in
+noise standard deviations and time in ``t_scale`` (docs/gains.md, "Scaling"). A scenario
+set of 10⁵–10⁶ linearisations is too large for one semidefinite program; the cutting
+plane (:func:`cutting_plane`) solves on a subset, checks every scenario with numpy
+(:mod:`workbench.gaincheck`), adds the violated ones and repeats: the rate objective
+bisects α in each round (:func:`workbench.lmi.bisect_alpha`), the noise objective makes
+one convex solve per round (:func:`noise_rounds`, :func:`workbench.lmi.build_noise_lmi`).
+:func:`to_si` undoes the scaling; :func:`workbench.gains.synthesize_gains` calls the three.
 """
 
 from __future__ import annotations
