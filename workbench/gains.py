@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
@@ -95,10 +96,8 @@ from .sampling import (
 )
 from .sensors import default_diagonal_outputs
 
-__all__ = [
-    "NOISE_RETRIES", "ADD_FROM_VALIDATION", "OBJECTIVES", "SOLVERS", "GainOptions",
-    "GainDesign", "synthesize_gains", "run",
-]
+__all__ = ["NOISE_RETRIES", "ADD_FROM_VALIDATION", "OBJECTIVES", "SOLVERS", "GainOptions",
+           "GainDesign", "synthesize_gains", "run"]
 
 # --------------------------------------------------------------------------- options
 
@@ -662,11 +661,10 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     # full: evaluated with L (L C sums n_y products, another order cancels differently)
     reused = None if structure == "full" else \
         reused_check_data(structure, gain, A, G, Gam, Gram, sig)
-    design, added, val = check_sets(model, Lfun, P, scenarios, extra if len(As) > n_design
-                                    else None, validation, noise=(X, sensing_period,
-                                                                  velocity_std),
-                                    sampling=(sensing_period, integrator), reused=reused,
-                                    progress=progress)
+    design, added, val = check_sets(
+        model, Lfun, P, scenarios, extra if len(As) > n_design else None, validation,
+        noise=(X, sensing_period, velocity_std), sampling=(sensing_period, integrator),
+        reused=reused, progress=progress)
     timings["checks"] = time.perf_counter() - t_chk
     checks = [design] + [c for c in (val, added) if c is not None]
     alpha, c_max, noise_cov, sensor_cov = certified_bounds(checks, X, velocity_std)
@@ -681,7 +679,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     solver = {
         "solvers": list(solvers),
         "final_status": status,
-        "statuses": _count([e["status"] for e in log]),
+        "statuses": dict(Counter(e["status"] for e in log)),
         "n_solves": len(log),
         "rounds": rounds,
         "converged": converged,
@@ -703,13 +701,6 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         noise_cov=noise_cov,
         sensor_noise_cov=sensor_cov, velocity_std=float(velocity_std),
     )
-
-
-def _count(items):
-    out = {}
-    for it in items:
-        out[it] = out.get(it, 0) + 1
-    return out
 
 
 # --------------------------------------------------------------------------- the stage
