@@ -31,7 +31,7 @@ from workbench import gains as gn
 from workbench import metrics as mt
 from workbench import simulation as sm
 from workbench.gainlaws import STRUCTURES
-from workbench.sampling import refined_scenarios, scenario_grid
+from workbench.sampling import default_grid, refined_scenarios, scenario_grid
 
 
 def second_half_mae(res: sm.SimulationResult) -> float:
@@ -89,12 +89,12 @@ def designed(model, aug, args) -> None:
         return
 
     # the same design set, m_r unscaled (A*m^2 per solver unit): does the scaling matter?
-    grid = gn.default_grid(aug.n_x) if opts.grid is None else opts.grid
+    grid = default_grid(aug.n_x) if opts.grid is None else opts.grid
     rp = None if opts.r_points is None else list(opts.r_points)
     ds = scenario_grid(aug, grid, rp, opts.delta, list(aug.definition.uncertain))
     val = refined_scenarios(ds, opts.validation_factor, opts.validation_samples, opts.seed)
     t0 = time.perf_counter()
-    raw = gn.synthesize_gains(aug, ds, opts.structure, gain_bound=opts.gain_bound_m_s,
+    raw = gn.synthesize_gains(aug, ds, opts.structure, gain_bound_m_s=opts.gain_bound_m_s,
                               min_alpha=opts.min_alpha_per_s, validation=val,
                               x_scale=[1e-3, 1e-3, 1.0])
     print(f"augmented, m_r unscaled (x_scale [1e-3, 1e-3, 1]): {raw.verdict}, certified "

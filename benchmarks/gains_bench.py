@@ -13,7 +13,7 @@ synthesis step and of the whole run. Target (issue #4): the workbench method < 3
 synthesis + validation, and >= 10x faster than the baseline.
 
 ``--objectives`` instead compares the two design objectives in the same run on the
-default design set (grid 11, r 8 x 8, 17 vertices: 131 648 scenarios, and the default
+default design set (grid 11, r 8 x 8 x 2, 17 vertices: 263 296 scenarios, and the default
 400 000-scenario validation sample): ``rate`` (today's design) and ``noise`` at
 ``--min-alpha`` (issue #13). Target: the noise synthesis in under 2x the rate synthesis.
 
@@ -25,7 +25,7 @@ default design set (grid 11, r 8 x 8, 17 vertices: 131 648 scenarios, and the de
     python benchmarks/gains_bench.py --predict [--min-alpha 0.1]
     python benchmarks/gains_bench.py --certificate [--min-alpha 0.1] [--models milliroller,coils]
 
-``--certificate`` runs :func:`workbench.certificate.certify` (default options) on the
+``--certificate`` runs :func:`workbench.certificate.run` (default options) on the
 default designs of each model (the milli-roller's rate design and its noise design at
 ``--min-alpha``; the other models' design.toml ``[gains]``) and, to show that the sample is
 dense enough, the certified region once more with 4x the scenarios and 2x the directions
@@ -39,6 +39,7 @@ import argparse
 import time
 
 import workbench as wb
+from workbench import certificate as cf
 from workbench import gains as g
 from workbench import sampling
 
@@ -125,7 +126,7 @@ def predict(alpha: float) -> None:
     from workbench import simulation as sim
 
     m = wb.load_model("milliroller")
-    ph = g.phase_coordinate(m)
+    ph = m.scenario_index("phase")
     for name, o in (("rate", g.GainOptions()),
                     (f"noise A={alpha:g}", g.GainOptions(objective="noise",
                                                          min_alpha_per_s=alpha))):
@@ -136,12 +137,12 @@ def predict(alpha: float) -> None:
                 scenario="circle", ic_m=ic, duration_s=6.0, seeds=2, threshold_m=0.5e-3,
                 window_s=0.02, estimators=("observer",)))
             ts = float(np.mean([x.convergence_s for x in r.metrics["observer"]]))
-            tp = g.predicted_time(d, ic, e0, average=ph)
+            tp = cf.predicted_time(d, ic, e0, average=ph)
             print(json.dumps({
                 "design": name, "alpha": d.alpha, "ic_mm": [1e3 * c for c in ic],
-                "rate_worst": g.local_rate(d, ic),
-                "rate_phase_mean": g.local_rate(d, ic, average=ph),
-                "pred_worst_s": g.predicted_time(d, ic, e0), "pred_phase_mean_s": tp,
+                "rate_worst": cf.local_rate(d, ic),
+                "rate_phase_mean": cf.local_rate(d, ic, average=ph),
+                "pred_worst_s": cf.predicted_time(d, ic, e0), "pred_phase_mean_s": tp,
                 "simulated_s": ts, "ratio": tp / ts}), flush=True)
 
 
@@ -165,7 +166,7 @@ def certificate_table(models: list[str], alpha: float) -> None:
             t0 = time.perf_counter()
             d = g.run(m, o)
             t_design = time.perf_counter() - t0
-            c = cf.certify(m, d, cfg.certificate)
+            c = cf.run(m, d, cfg.certificate)
             co = cfg.certificate
             dense = dataclasses.replace(
                 co, scenario_samples=None if co.scenario_samples is None

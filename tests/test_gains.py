@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 import workbench as wb
-from workbench import gainlaws, sampling
+from workbench import bulk, gaincheck, gainlaws, sampling
+from workbench import certificate as cf
 from workbench import gains as g
 from workbench.cli import gains as gains_cli
 from workbench.cli import main
@@ -40,7 +41,7 @@ def test_diagonal_recovers_closed_form_gain_interval():
     # has to lie in [(max a_2 + α) / (c_2 (k - 1)), b / σ].
     m = wb.load_model(LINEAR)
     S = sampling.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
-    d = g.synthesize_gains(m, S, "diagonal", gain_bound=BOUND)
+    d = g.synthesize_gains(m, S, "diagonal", gain_bound_m_s=BOUND)
     alphas = [c * (K - 1) * BOUND / SIGMA - worst_a(a) for a, c in ((A1, C1), (A2, C2))]
     expected = min(alphas)
     assert d.verdict == "feasible"
@@ -59,7 +60,7 @@ def test_full_structure_matches_diagonal_optimum_on_decoupled_system():
     # the diagonal optimum (P = I), so the certified rate is the same closed form.
     m = wb.load_model(LINEAR)
     S = sampling.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
-    d = g.synthesize_gains(m, S, "full", gain_bound=BOUND)
+    d = g.synthesize_gains(m, S, "full", gain_bound_m_s=BOUND)
     expected = min(C1 * (K - 1) * BOUND / SIGMA - worst_a(A1),
                    C2 * (K - 1) * BOUND / SIGMA - worst_a(A2))
     assert d.verdict == "feasible"
@@ -74,12 +75,12 @@ def test_sign_change_defeats_constant_gain_but_not_jt_gain():
     # |λ_i| max|J_i| / σ <= b the best rate is min_i (b c_i / (σ √2) - max a_i).
     m = wb.load_model(LINEAR, overrides={"k": 0.0})
     S = sampling.scenario_grid(m, 3, [4], DELTA, ["a1", "a2"], offset=0.5)
-    diag = g.synthesize_gains(m, S, "diagonal", gain_bound=BOUND)
+    diag = g.synthesize_gains(m, S, "diagonal", gain_bound_m_s=BOUND)
     assert diag.verdict == "infeasible"
     assert diag.alpha_solver == pytest.approx(-worst_a(A1), rel=5e-3)
     assert np.all(np.abs(diag.gain) < 1e-6)
     assert "sign" in diag.reason or "(15) fails" in diag.reason
-    jt = g.synthesize_gains(m, S, "diagonal-jt", gain_bound=BOUND)
+    jt = g.synthesize_gains(m, S, "diagonal-jt", gain_bound_m_s=BOUND)
     expected = min(BOUND * c / (SIGMA * math.sqrt(2)) - worst_a(a) for a, c in ((A1, C1), (A2, C2)))
     assert jt.verdict == "feasible"
     assert jt.alpha == pytest.approx(expected, rel=1e-6)
@@ -124,7 +125,7 @@ def test_usage_errors():
     with pytest.raises(ParameterError, match="structure"):
         g.synthesize_gains(m, S, "triangular")
     with pytest.raises(ParameterError, match="gain_bound"):
-        g.synthesize_gains(m, S, "diagonal", gain_bound=-1.0)
+        g.synthesize_gains(m, S, "diagonal", gain_bound_m_s=-1.0)
     with pytest.raises(ParameterError, match="delta"):
         sampling.scenario_grid(m, 3, [4], 1.5, ["a1"])
     with pytest.raises(ParameterError, match="unknown"):
@@ -196,7 +197,7 @@ def test_options_hold_the_cli_defaults():
                                                                   None)
     assert (o.gain_bound_m_s, o.min_alpha_per_s) == (0.02, 0.01)
     assert (o.validation_factor, o.validation_samples, o.seed) == (2, 400_000, 0)
-    assert g.default_grid(2) == 11 and g.default_grid(3) == 5
+    assert sampling.default_grid(2) == 11 and sampling.default_grid(3) == 5
     # argparse reads its defaults from the options (the gain bound in mm/s at the edge)
     args = _gains_parser().parse_args(["gains", "--out", "x"])
     assert args.gain_bound == 20.0
@@ -220,7 +221,7 @@ def test_run_designs_what_synthesize_gains_does_and_hands_its_gain_on(tmp_path):
                          vary=("a1", "a2"), gain_bound_m_s=BOUND, validation_factor=1)
     d = g.run(m, opts)
     ref = g.synthesize_gains(m, sampling.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"]),
-                             "diagonal", gain_bound=BOUND)
+                             "diagonal", gain_bound_m_s=BOUND)
     assert d.verdict == "feasible" and d.validation is None and d.note is None
     assert d.alpha == ref.alpha
     np.testing.assert_array_equal(d.gain, ref.gain)
@@ -277,7 +278,7 @@ def roller():
     m = wb.load_model("milliroller")
     S = sampling.scenario_grid(m, 5, [4, 4, 2], 0.2, ["eta", "R", "m_r", "m_a"])
     V = sampling.refined_scenarios(S, 2, samples=20000, seed=3)
-    d = g.synthesize_gains(m, S, "diagonal-jt", gain_bound=0.02, validation=V, initial=64,
+    d = g.synthesize_gains(m, S, "diagonal-jt", gain_bound_m_s=0.02, validation=V, initial=64,
                            max_add=64)
     return m, S, d
 
@@ -361,7 +362,7 @@ def test_serialised_gain_equals_in_memory_gain(roller, tmp_path):
 
 def test_cutting_plane_matches_one_problem_over_all_scenarios(roller):
     m, S, d = roller
-    full = g.synthesize_gains(m, S, "diagonal-jt", gain_bound=0.02, initial=S.n)
+    full = g.synthesize_gains(m, S, "diagonal-jt", gain_bound_m_s=0.02, initial=S.n)
     assert full.solver["rounds"][0]["n_active"] == S.n
     assert d.solver["rounds"][0]["n_active"] < S.n
     assert d.alpha_solver == pytest.approx(full.alpha_solver, rel=1e-2)
@@ -371,7 +372,7 @@ def test_constant_gain_infeasible_over_full_actuator_turn(roller):
     # the roller's dipole follows the actuator field, so ∂h/∂x flips sign over a turn
     m, S, _ = roller
     m2 = m.select(components=["B_s5_z", "B_s6_z"])
-    d = g.synthesize_gains(m2, S, "diagonal", gain_bound=0.02)
+    d = g.synthesize_gains(m2, S, "diagonal", gain_bound_m_s=0.02)
     assert d.verdict == "infeasible"
     assert d.design.summary(d.min_alpha)["n_wrong_sign_injection"] > 0 or \
         np.all(np.abs(d.gain) < 1e-3 * 0.02 / 1e-5)
@@ -425,7 +426,7 @@ def test_noise_objective_recovers_closed_form_gain_and_bound():
         assert bound <= d.noise_cov[i, i] <= bound * 1.001
     assert d.noise_cov[0, 1] == pytest.approx(0.0, abs=1e-15)
     # the rate design has a larger certified noise bound than the noise design at its α
-    r = g.synthesize_gains(m, S, "diagonal", gain_bound=BOUND, sensing_period=TS)
+    r = g.synthesize_gains(m, S, "diagonal", gain_bound_m_s=BOUND, sensing_period=TS)
     n = g.synthesize_gains(m, S, "diagonal", min_alpha=r.alpha * (1 - 1e-4), alpha_margin=0,
                            objective="noise", sensing_period=TS)
     assert n.alpha >= r.alpha * (1 - 2e-4) and np.trace(r.noise_cov) > np.trace(n.noise_cov)
@@ -443,7 +444,7 @@ def test_noise_bound_is_the_worst_exact_discrete_covariance():
     d = g.synthesize_gains(m, S, "diagonal-jt", min_alpha=0.8, objective="noise",
                            sensing_period=TS)
     assert d.verdict == "feasible"
-    Acl, _, _, Q = sampling.evaluate_scenarios(g._check_function(m, d.gain_function), S)
+    Acl, _, _, Q = bulk.evaluate_scenarios(gaincheck.check_function(m, d.gain_function), S)
     exact = np.array([solve_discrete_lyapunov(np.eye(2) + TS * A, TS ** 2 * q)
                       for A, q in zip(Acl, Q, strict=True)])
     gap = np.linalg.eigvalsh(d.noise_cov[None] - exact)[:, 0]
@@ -498,10 +499,10 @@ def test_milliroller_noise_design_is_validated_beats_rate_bound_and_predicts(rol
     met = res.metrics["observer"][0]
     err = np.linalg.norm(res.estimates["observer"][0] - res.plant.x, axis=1)
     assert met.converged and err[res.plant.t > 5.0].mean() < d.noise_bound_rms
-    t_pred = g.predicted_time(d, ic, math.hypot(*ic), average=g.phase_coordinate(m))
+    t_pred = cf.predicted_time(d, ic, math.hypot(*ic), average=m.scenario_index("phase"))
     assert met.convergence_s / 3 <= t_pred <= 3 * met.convergence_s
     # the worst-over-phase rate is a (much) more conservative guarantee
-    assert g.predicted_time(d, ic, math.hypot(*ic)) > t_pred
+    assert cf.predicted_time(d, ic, math.hypot(*ic)) > t_pred
 
 
 # --------------------------------------------------------------------------- what it predicts
@@ -527,7 +528,7 @@ def test_rate_map_is_the_worst_local_rate_near_each_position(roller):
 
     m, S, d = roller
     rm = cf.rate_map(d, m)
-    ph = g.phase_coordinate(m)
+    ph = m.scenario_index("phase")
     assert rm["worst"].shape == (5, 5) and rm["phase_index"] == ph is not None
     # every checked scenario is near a grid position: the map's minimum is the certified α
     assert np.nanmin(rm["worst"]) == pytest.approx(d.alpha, rel=1e-12)
@@ -555,7 +556,7 @@ def test_certificate_predicts_the_time_and_its_region_attracts(roller, tmp_path)
     from workbench.report import simulation as rsim
 
     m, S, d = roller
-    cert = cf.certify(m, d, cf.CertificateOptions(scenario_samples=2000, duration_s=3.0,
+    cert = cf.run(m, d, cf.CertificateOptions(scenario_samples=2000, duration_s=3.0,
                                                   boundary_points=6))
     # (1) the phase-averaged local rate predicts the simulated time to 0.5 mm from I.C.2
     # = (-5, 5) mm with the estimate at (0, 0) within 3x (issue #13; the worst-case α: ~10x)
@@ -612,7 +613,7 @@ def test_linear_error_dynamics_certify_every_shell_unless_the_margin_is_too_larg
 
     m = wb.load_model(LINEAR)
     S = sampling.scenario_grid(m, 3, [8], DELTA, ["a1", "a2"])
-    d = g.synthesize_gains(m, S, "diagonal", gain_bound=BOUND)
+    d = g.synthesize_gains(m, S, "diagonal", gain_bound_m_s=BOUND)
     reg = cf.certified_region(m, d, cf.CertificateOptions(directions=8, shells=4))
     assert reg.limited_by_sampling and reg.first_failure is None
     assert reg.radius_min_m == pytest.approx(2.0)  # the smallest workspace span
@@ -637,7 +638,7 @@ def test_linear_error_dynamics_certify_every_shell_unless_the_margin_is_too_larg
     assert cf.certified_region(m, d, ts1).level == 0
     assert cf.certified_region(m, d, replace(ts1, discrete=False)).limited_by_sampling
     # a model without planar references is certified and predicted, not simulated
-    cert = cf.certify(m, d, cf.CertificateOptions(directions=8, shells=4))
+    cert = cf.run(m, d, cf.CertificateOptions(directions=8, shells=4))
     assert cert.simulated_s is None and "heading" in cert.note
     assert cert.predicted_s > 0 and not len(cert.boundary_converged)
 

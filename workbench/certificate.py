@@ -5,13 +5,13 @@ than its worst-case rate α (docs/gains.md, "A certificate that predicts"):
 
 * :func:`rate_map` — the local certified decay rate at every position of the design grid
   (worst over the scenario coordinates and Δ vertices near it, and its mean over the
-  phase), and :func:`workbench.gains.predicted_time` turns it into the time to reach a
+  phase), and :func:`predicted_time` turns it into the time to reach a
   threshold from an initial error;
 * :func:`certified_region` — the largest level set {e : V(e) ≤ c} on which the
   *nonlinear* error dynamics decrease with a stated margin, V̇ ≤ −m·V, verified on a
   dense sample of positions × scenario coordinates × vertices × errors on level-set
   shells (:class:`CertifiedRegion`);
-* :func:`certify` — both, plus simulations with the real observer (:mod:`workbench.simulation`):
+* :func:`run` — both, plus simulations with the real observer (:mod:`workbench.simulation`):
   the simulated convergence time from the start error beside the predicted one, and runs
   started on the boundary of the certified region (:class:`Certificate`).
 
@@ -22,17 +22,24 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import casadi as ca
 import numpy as np
 
+from .bulk import evaluate_scenarios, map_columns
 from .errors import ModelError, ParameterError, received
 from .gainlaws import check_gain
-from .gains import GainDesign, local_rate, phase_coordinate, predicted_time
+from .gains import GainDesign
 from .io import jsonable
-from .sampling import evaluate_scenarios, map_columns
+from .sampling import grid_points
+
+__all__ = [
+    "Schedule", "CertificateOptions", "local_rate", "predicted_time", "rate_map",
+    "CertifiedRegion", "certified_region", "Certificate", "attach", "run",
+]
 
 Schedule = Literal["reference", "estimate"]
 
@@ -55,12 +62,12 @@ def _count(key: str, v, lo: int, allow_none: bool = False) -> None:
 
 @dataclass(frozen=True)
 class CertificateOptions:
-    """What :func:`certify` samples and simulates (every default is THE default).
+    """What :func:`run` samples and simulates (every default is THE default).
 
     Attributes
     ----------
     enabled : bool
-        Whether the design pipeline runs :func:`certify` after a feasible gain design
+        Whether the design pipeline runs :func:`run` after a feasible gain design
         (``[certificate] enabled = false`` in a design config skips it).
     margin_per_s : float or None
         The region requires V̇ ≤ −margin·V along the nonlinear error dynamics (sampled:
@@ -173,13 +180,91 @@ class CertificateOptions:
         return SimulationOptions(**kw)
 
 
+# --------------------------------------------------------------------------- prediction
+def local_rate(design: GainDesign, x: Sequence[float] | np.ndarray, radius: float | None = None,
+               average: int | None = None) -> float | np.ndarray:
+    """The certified local decay rate near x, 1/s.
+
+    The smallest α_local over every checked scenario (design, validation and added: all
+    scenario coordinates and Δ vertices) whose position lies within ``radius`` of x in every state
+    (default: one design-grid step, so that the cell around x is covered by points on
+    both sides). With the common P, V̇ ≤ −2 α_k V at every scenario k, so while the
+    roller stays near x: ‖e(t)‖ ≤ sqrt(κ(P)) e^(−∫α dt) ‖e(0)‖.
+
+    ``average``: index of a scenario coordinate that sweeps uniformly in time (the
+    actuator phase, ``model.scenario_index("phase")``): the worst over the
+    other coordinates and the vertices at each of its values, then the mean over its
+    values — the rate ∫α dt / t of V over whole turns (the phase is not chosen by an adversary, it
+    advances at the actuator's rate).
+
+    ``x`` of shape (n_x,) gives a float; shape (M, n_x) (e.g. every design-grid position,
+    the map of :func:`workbench.certificate.rate_map`) gives shape (M,), NaN where no
+    checked scenario is near. Vectorised: one reduction per (position, value of the
+    averaged coordinate), then one over the neighbourhood of each point.
+    """
+    pts = np.asarray(x, float)
+    single = pts.ndim == 1
+    pts = np.atleast_2d(pts)
+    checks = [c for c in (design.design, design.validation, design.added) if c is not None]
+    if radius is None:
+        step = [np.diff(a).min() if len(a) > 1 else np.inf for a in design.design.scenarios.axes]
+        near = np.asarray(step, float)
+    else:
+        near = np.full(pts.shape[1], float(radius))
+    worst: dict[float, np.ndarray] = {}
+    for c in checks:
+        s = c.scenarios
+        ip, ir, _ = s.unravel(np.arange(s.n))
+        key = np.zeros(s.n) if average is None else np.round(s.r[ir, average], 9)
+        keys, ik = np.unique(key, return_inverse=True)
+        table = np.full((len(s.positions), len(keys)), np.inf)   # min per (position, key)
+        np.minimum.at(table, (ip, ik), c.alpha_local)
+        close = np.all(np.abs(s.positions[None] - pts[:, None]) <= near * (1 + 1e-9), axis=2)
+        vals = np.where(close[:, :, None], table[None], np.inf).min(axis=1)   # (M, n_keys)
+        for j, v in enumerate(keys):
+            prev = worst.get(float(v), np.full(len(pts), np.inf))
+            worst[float(v)] = np.minimum(prev, vals[:, j])
+    table = np.array(list(worst.values())).T if worst else np.full((len(pts), 1), np.inf)
+    seen = table != np.inf
+    out = np.where(seen.any(axis=1), np.where(seen, table, 0).sum(axis=1)
+                   / np.maximum(seen.sum(axis=1), 1), np.nan)
+    if single:
+        if np.isnan(out[0]):
+            raise ParameterError(received("x", pts[0].tolist(),
+                                          "a state inside the checked scenario set"))
+        return float(out[0])
+    return out
+
+
+
+def predicted_time(design: GainDesign, x: Sequence[float] | np.ndarray, error0: float,
+                   threshold: float = 0.5e-3, average: int | None = None) -> float | np.ndarray:
+    """Time the certificate predicts for ‖e‖ to fall from ``error0`` to ``threshold``, s.
+
+    t = ln(sqrt(κ(P)) · error0 / threshold) / α_loc with α_loc = :func:`local_rate` at x
+    (``average`` as there; 0 when error0·sqrt(κ) is already below the threshold; inf where
+    α_loc ≤ 0: the certificate promises no decay there). Units of ``error0`` and
+    ``threshold``: the state's (m for the milli-roller). ``x`` of shape (M, n_x) gives
+    shape (M,) (NaN where no checked scenario is near).
+    """
+    w = np.linalg.eigvalsh(design.P)
+    ratio = math.sqrt(w[-1] / w[0]) * float(error0) / float(threshold)
+    rate = local_rate(design, x, average=average)
+    if ratio <= 1:
+        return 0.0 if np.ndim(rate) == 0 else np.where(np.isnan(rate), np.nan, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(np.asarray(rate) > 0, math.log(ratio) / np.asarray(rate), np.inf)
+    t = np.where(np.isnan(rate), np.nan, t)
+    return float(t) if np.ndim(rate) == 0 else t
+
+
 # --------------------------------------------------------------------------- the rate map
 def rate_map(design: GainDesign, model=None) -> dict[str, np.ndarray]:
     """The local certified decay rate at every design-grid position, 1/s.
 
     Returns ``{"axes": tuple of the grid axes (m), "worst": (n_1, n_2, ...) worst α_local
     over the scenario coordinates and vertices within one grid step (design and
-    validation scenarios, :func:`workbench.gains.local_rate`), "phase_mean": the same
+    validation scenarios, :func:`local_rate`), "phase_mean": the same
     averaged over the phase coordinate (None for a model without one)}``.
     """
     s = design.design.scenarios
@@ -187,7 +272,7 @@ def rate_map(design: GainDesign, model=None) -> dict[str, np.ndarray]:
     if not axes:
         raise ParameterError(received("design scenarios", "scattered positions",
                                       "a design grid (axes) to map"))
-    pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
+    pts = grid_points(axes)
     shape = tuple(len(a) for a in axes)
     ph = _phase(design, model)
     worst = local_rate(design, pts).reshape(shape)
@@ -197,7 +282,7 @@ def rate_map(design: GainDesign, model=None) -> dict[str, np.ndarray]:
 
 def _phase(design: GainDesign, model) -> int | None:
     if model is not None:
-        return phase_coordinate(model)
+        return model.scenario_index("phase")
     names = design.design.scenarios.definition.get("r_roles") or []
     return names.index("phase") if "phase" in names else None
 
@@ -497,7 +582,7 @@ class Certificate:
     initial_error_m : float
         ‖x̂(0) − x(0)‖, m.
     predicted_s, predicted_worst_s : float
-        Time to ``options.threshold_m`` from :func:`workbench.gains.predicted_time` at the
+        Time to ``options.threshold_m`` from :func:`predicted_time` at the
         start, with the phase-averaged (if the model has a phase) and the worst local rate.
     time_map_s : ndarray
         The predicted time from ``initial_error_m`` at every grid position (phase mean
@@ -570,16 +655,18 @@ class Certificate:
 
 def attach(model, design: GainDesign, options: CertificateOptions | None = None
            ) -> GainDesign:
-    """``design`` with its :class:`Certificate` (:func:`certify`) in ``design.certificate``;
+    """``design`` with its :class:`Certificate` (:func:`run`) in ``design.certificate``;
     an infeasible design is returned as it is (it certifies nothing)."""
     if not design.feasible:
         return design
-    return replace(design, certificate=certify(model, design, options))
+    return replace(design, certificate=run(model, design, options))
 
 
-def certify(model, design: GainDesign, options: CertificateOptions | None = None, *,
-            progress: bool = False) -> Certificate:
-    """The rate map, the predicted vs simulated convergence and the certified region.
+def run(model, design: GainDesign, options: CertificateOptions | None = None, *,
+        progress: bool = False) -> Certificate:
+    """The certificate stage: the rate map, the predicted vs simulated convergence and the
+    certified region of attraction of a feasible ``design`` (a frozen :class:`Certificate`,
+    in memory; :mod:`workbench.report.certificate` draws it).
 
     The convergence run is :func:`workbench.simulation.run` with the observer alone
     (``options.simulation_options()``); the boundary runs start the observer at
@@ -609,8 +696,7 @@ def certify(model, design: GainDesign, options: CertificateOptions | None = None
     xh0 = model.workspace.mean(axis=1).copy()
     xh0[:2] = so.xhat0_m
     e0 = float(np.linalg.norm(xh0 - x0))
-    pts = np.stack(np.meshgrid(*rates["axes"], indexing="ij"), axis=-1).reshape(
-        -1, len(rates["axes"]))
+    pts = grid_points(rates["axes"])
     tmap = predicted_time(design, pts, e0, o.threshold_m, average=ph).reshape(
         rates["worst"].shape)
     pred = predicted_time(design, x0, e0, o.threshold_m, average=ph)

@@ -47,17 +47,18 @@ the scaling is undone before anything leaves this module.
 
 Where things live: the gain structures and the :class:`~workbench.gainlaws.Gain` type in
 :mod:`workbench.gainlaws`, the scenario sets in :mod:`workbench.sampling`, the LMI and its
-bisection in :mod:`workbench.lmi`; this module synthesises and checks
-(:func:`synthesize_gains`, :func:`check_design` -> :class:`GainDesign`), and :func:`run`
+bisection in :mod:`workbench.lmi`, the cutting plane in :mod:`workbench.cutplane`, the
+independent numpy check and the diagnosis in :mod:`workbench.gaincheck`; this module
+synthesises (:func:`synthesize_gains` -> :class:`GainDesign`), and :func:`run`
 does what ``workbench gains`` does with :class:`GainOptions`. Saving is
 :func:`workbench.report.gains.save`.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 import time
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
@@ -65,86 +66,40 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from . import lmi
-from .errors import ParameterError, SelectionError, SolverError, received
+from .bulk import evaluate_scenarios
+from .cutplane import cutting_plane, scaled_data, to_si
+from .errors import ParameterError, SelectionError, received
+from .gaincheck import (
+    INTEGRATORS,
+    ScenarioCheck,
+    certified_bounds,
+    check_sets,
+    design_function,
+    design_verdict,
+    injected_std,
+    reused_check_data,
+)
 from .gainlaws import (
     JT_STRUCTURES,
     Gain,
     Structure,
-    _check_structure,
-    cholesky_whitener,
+    check_structure,
     gain_function,
 )
 from .options import check_ranges, ranged
 from .sampling import (
     ScenarioSet,
-    evaluate_scenarios,
+    default_grid,
     refined_scenarios,
     scenario_grid,
     within_envelope,
 )
+from .sensors import default_diagonal_outputs
 
-
-def _partials(model) -> tuple[ca.Function, ca.Function]:
-    """∂f/∂x and ∂h/∂x at fixed u (the input u = U(x̄, r) follows the reference x̄, not
-    the perturbed state: differentiate first, substitute u = U(x, r, θ) afterwards)."""
-    x, u, th = model.x, model.u, model.theta
-    fx = ca.Function("f_x", [x, u, th], [ca.jacobian(model.f(x, u, th), x)])
-    hx = ca.Function("h_x", [x, u, th], [ca.jacobian(model.h(x, u, th), x)])
-    return fx, hx
-
-
-def _scenario_symbols(model):
-    """Symbols of one scenario and the linearisation there: ``(x, r, θ_k, θ̄, ū, A, C, W)``.
-
-    The plant sees u_k = U(x, r, θ_k), the observer ū = U(x, r, θ̄); A = ∂f/∂x and
-    C = ∂h/∂x at the plant (u held fixed, then substituted); W = Σ⁻¹.
-    """
-    x, th = model.x, model.theta
-    r = ca.SX.sym("r", model.U.size1_in(1))
-    tk = ca.SX.sym("theta_k", model.n_theta)
-    uk, ub = model.U(x, r, tk), model.U(x, r, th)
-    fx, hx = _partials(model)
-    W = ca.diag(ca.DM(1.0 / np.asarray(model.noise_std) ** 2))
-    return x, r, tk, th, ub, fx(x, uk, tk), hx(x, uk, tk), W
-
-
-def _design_function(model, structure: Structure) -> ca.Function:
-    """``(x, r, θ_k, θ̄) -> (A, G, Γ, CᵀΣ⁻¹C)``, all SI.
-
-    A = ∂f/∂x at the plant; G the matrix with A_cl = A − gain·G: ∂h/∂x of the selected
-    outputs for ``diagonal`` and ``full``, Jᵀ Σ⁻¹ ∂h/∂x for ``diagonal-jt`` (J at the
-    observer's ū, θ̄), W̄ times that for ``whitened-jt`` (W̄ the
-    :func:`~workbench.gainlaws.cholesky_whitener` of Jᵀ Σ⁻¹ J); Γ the Gram matrix of the
-    injected noise, L Σ Lᵀ = Λ Γ Λ (Jᵀ Σ⁻¹ J; W̄ Jᵀ Σ⁻¹ J W̄ᵀ = I for ``whitened-jt``);
-    CᵀΣ⁻¹C the plant-side output Gram (the check's, so that the design check reuses these
-    evaluations).
-    """
-    x, r, tk, th, ub, A, C, W = _scenario_symbols(model)
-    J = _partials(model)[1](x, ub, th)
-    G = J.T @ W @ C if structure in JT_STRUCTURES else C
-    Gam = J.T @ W @ J
-    if structure == "whitened-jt":
-        Wh = cholesky_whitener((Gam + Gam.T) / 2)
-        G, Gam = Wh @ G, Wh @ Gam @ Wh.T
-    return ca.Function("design_data", [x, r, tk, th], [A, G, Gam, C.T @ W @ C])
-
-
-def _check_function(model, L: ca.Function) -> ca.Function:
-    """``(x, r, θ_k, θ̄) -> (A_cl, CᵀΣ⁻¹C, diag(L C), L Σ Lᵀ)`` with the gain function ``L``
-    itself (L Σ Lᵀ: the covariance rate of the injected sensor noise per unit sensing
-    period, state unit² / s²)."""
-    x, r, tk, th, ub, A, C, W = _scenario_symbols(model)
-    Lx = L(x, ub, th)
-    LC = Lx @ C
-    Sig = ca.diag(ca.DM(np.asarray(model.noise_std, float) ** 2))
-    return ca.Function("check_data", [x, r, tk, th],
-                       [A - LC, C.T @ W @ C, ca.diag(LC), Lx @ Sig @ Lx.T])
-
+__all__ = ["NOISE_RETRIES", "ADD_FROM_VALIDATION", "OBJECTIVES", "SOLVERS", "GainOptions",
+           "GainDesign", "synthesize_gains", "run"]
 
 # --------------------------------------------------------------------------- options
-#: Noise objective: scenarios in the first H2 set and most violated ones added per round.
-H2_INITIAL, H2_ADD = 32, 32
 
 #: Noise objective in :func:`run`: redesigns when validation falls short, each adding at
 #: most ADD_FROM_VALIDATION of the failing validation scenarios to the design set.
@@ -153,22 +108,6 @@ ADD_FROM_VALIDATION = 4096
 
 #: The design objectives (see :class:`GainOptions`).
 OBJECTIVES: tuple[str, ...] = ("rate", "noise")
-
-#: The observer updates a design can be certified for (the generated step's integrators,
-#: :class:`workbench.codegen.CodegenOptions`).
-INTEGRATORS: tuple[str, ...] = ("euler", "rk4")
-
-#: Positions of the default design grid, whatever the number of states (11 per axis in 2D).
-DEFAULT_POSITIONS = 121
-
-
-def default_grid(n_x: int) -> int:
-    """Points per state of the default design grid: about 121 positions, at least 3 per axis.
-
-    11 per axis for a planar state (5 mm steps on the 50 mm milli-roller workspace), 5 per
-    axis for a 3D one, instead of 11^n_x.
-    """
-    return max(3, int(round(DEFAULT_POSITIONS ** (1 / n_x))))
 
 
 def _number(key: str, v, ok, expected: str) -> None:
@@ -212,7 +151,7 @@ class GainOptions:
         is not used). docs/gains.md derives both.
     grid : int or None
         Points per state across the workspace bounds, inclusive, >= 2; None:
-        :func:`default_grid` (about 121 positions).
+        :func:`~workbench.sampling.default_grid` (about 121 positions).
     r_points : tuple of int or None
         Points per scenario coordinate of U's r over a full turn (or over its operating
         range, ends included); None: 8 per angle, 2 for a ``"rate"``
@@ -292,7 +231,7 @@ class GainOptions:
 
     def __post_init__(self):
         check_ranges(self)
-        _check_structure(self.structure)
+        check_structure(self.structure)
         if self.objective not in OBJECTIVES:
             raise ParameterError(received("objective", self.objective,
                                           "one of " + ", ".join(OBJECTIVES)))
@@ -345,122 +284,6 @@ class GainOptions:
 
 
 # --------------------------------------------------------------------------- results
-@dataclass(frozen=True)
-class ScenarioCheck:
-    """Independent numpy check of a gain and a Lyapunov matrix on a scenario set.
-
-    Attributes
-    ----------
-    scenarios : ScenarioSet
-    max_re : ndarray, shape (N,)
-        max Re λ(A_cl,k) of eq. (15), 1/s.
-    alpha_local : ndarray, shape (N,)
-        The decay rate of V = eᵀPe the scenario guarantees, 1/s: the largest α with
-        A_cl,kᵀP + P A_cl,k + 2αP ⪯ 0 (``alpha_continuous``) or, when the check was
-        sampled, the smaller of that and the sampled rate −ln ‖P^½ F_k P^(-½)‖₂ / T_s of
-        the update that runs (S1); the margin is ``alpha_local − alpha``.
-    sigma_min : ndarray, shape (N,)
-        Smallest singular value of Σ^(-1/2) ∂h/∂x at the plant, noise std per state unit
-        (0: the selected outputs do not see some direction, eq. (15) cannot hold).
-    injection : ndarray, shape (N, n_x)
-        diag(L ∂h/∂x), 1/s; a negative entry drives that state away from the truth
-        (a sign change of the output Jacobian against a fixed gain sign).
-    noise_factor : ndarray, shape (N,), or None
-        Smallest c_k with c_k·X a steady-state covariance bound at scenario k for the
-        checked X and sensing period (eq. (N7) of docs/gains.md: the discrete recursion
-        e⁺ = (I + T_s A_cl) e − T_s L n exactly, plus the unmodelled motion T_s w when
-        checked with a velocity std); inf where X certifies nothing. None when no noise
-        bound was checked.
-    sensor_noise_factor : ndarray, shape (N,), or None
-        The same for the sensor noise alone; None when equal to ``noise_factor`` (no
-        unmodelled motion) or not checked.
-    alpha_continuous : ndarray, shape (N,), or None
-        The continuous-time rate alone, 1/s; None when the check was not sampled (then
-        ``alpha_local`` is it).
-    alpha_sampled : ndarray, shape (N,), or None
-        The sampled rate of (S1) alone, 1/s (negative where the update expands V).
-    spectral_radius : ndarray, shape (N,), or None
-        ρ(F_k) of the one-step error map (≥ 1: the sampled observer diverges locally
-        there, whatever P).
-    sampling : dict or None
-        ``{"sensing_period_s", "integrator"}`` of the sampled check.
-    """
-
-    scenarios: ScenarioSet
-    max_re: np.ndarray
-    alpha_local: np.ndarray
-    sigma_min: np.ndarray
-    injection: np.ndarray
-    noise_factor: np.ndarray | None = None
-    sensor_noise_factor: np.ndarray | None = None
-    alpha_continuous: np.ndarray | None = None
-    alpha_sampled: np.ndarray | None = None
-    spectral_radius: np.ndarray | None = None
-    sampling: dict | None = None
-
-    @property
-    def worst_eig(self) -> int:
-        return int(np.argmax(self.max_re))
-
-    @property
-    def worst_margin(self) -> int:
-        return int(np.argmin(self.alpha_local))
-
-    def violations(self, min_alpha: float) -> np.ndarray:
-        """Flat indices where (15) fails, the sampled update does not contract, or the
-        decay rate falls below ``min_alpha``."""
-        bad = (self.max_re >= 0) | (self.alpha_local < min_alpha) | ~np.isfinite(self.alpha_local)
-        if self.spectral_radius is not None:
-            bad |= self.spectral_radius >= 1
-        return np.flatnonzero(bad)
-
-    def sampled_binding(self, min_alpha: float) -> np.ndarray:
-        """Flat indices where the continuous certificate holds (rate >= ``min_alpha``) but
-        the sampled update's does not: the sensing period is what fails there."""
-        if self.alpha_sampled is None:
-            return np.zeros(0, int)
-        return np.flatnonzero((self.alpha_continuous >= min_alpha)
-                              & ~(self.alpha_sampled >= min_alpha))
-
-    def position_map(self, values: np.ndarray, worst: Literal["max", "min"]) -> np.ndarray:
-        """Reduce a per-scenario array over r and vertices: shape (n_p,), NaN where a
-        (sub-sampled) set has no scenario at a position."""
-        s = self.scenarios
-        v = np.asarray(values, float)
-        if s.subset is None:
-            v = v.reshape(len(s.positions), -1)
-            return v.max(axis=1) if worst == "max" else v.min(axis=1)
-        ip = s.unravel(np.arange(s.n))[0]
-        out = np.full(len(s.positions), -np.inf if worst == "max" else np.inf)
-        (np.maximum if worst == "max" else np.minimum).at(out, ip, v)
-        out[~np.isfinite(out)] = np.nan
-        return out
-
-    def summary(self, min_alpha: float) -> dict:
-        s = self.scenarios
-        bad = self.violations(min_alpha)
-        return {
-            "n_scenarios": int(s.n),
-            "worst_max_re_lambda": float(self.max_re.max()),
-            "worst_max_re_lambda_at": s.describe(self.worst_eig),
-            "min_alpha_local": float(self.alpha_local.min()),
-            "min_alpha_local_at": s.describe(self.worst_margin),
-            "n_violations": int(len(bad)),
-            "n_eq15_violations": int(np.sum(self.max_re >= 0)),
-            "n_wrong_sign_injection": int(np.sum((self.injection < 0).any(axis=1))),
-            "n_unobservable": int(np.sum(self.sigma_min <= 1e-9 * max(self.sigma_min.max(), 1))),
-            **({} if self.alpha_sampled is None else {
-                **self.sampling,
-                "min_alpha_continuous": float(self.alpha_continuous.min()),
-                "min_alpha_sampled": float(self.alpha_sampled.min()),
-                "min_alpha_sampled_at": s.describe(int(np.argmin(self.alpha_sampled))),
-                "max_spectral_radius": float(self.spectral_radius.max()),
-                "n_sampled_unstable": int(np.sum(self.spectral_radius >= 1)),
-                "n_sampled_binding": int(len(self.sampled_binding(min_alpha)))}),
-            **({} if self.noise_factor is None else {
-                "max_noise_factor": float(self.noise_factor.max()),
-                "max_noise_factor_at": s.describe(int(np.argmax(self.noise_factor)))}),
-        }
 
 
 @dataclass(frozen=True)
@@ -487,7 +310,7 @@ class GainDesign:
     verdict : {"feasible", "infeasible"}
     reason : str
         One sentence: why the verdict.
-    gain_bound : float
+    gain_bound_m_s : float
         Bound on the noise std injected into each state rate, state unit / s.
     min_alpha : float
         Smallest decay rate accepted as feasible, 1/s.
@@ -536,7 +359,7 @@ class GainDesign:
         ``[gains.tradeoff]`` of a design config); saved and reported with the design.
     certificate : workbench.certificate.Certificate or None
         What the certificate predicts (local-rate map, convergence time, certified region
-        of attraction) when :func:`workbench.certificate.certify` was run on this design
+        of attraction) when :func:`workbench.certificate.run` was run on this design
         (the pipeline and ``workbench gains --certificate`` do).
     """
 
@@ -549,7 +372,7 @@ class GainDesign:
     alpha_solver: float
     verdict: str
     reason: str
-    gain_bound: float
+    gain_bound_m_s: float
     min_alpha: float
     design: ScenarioCheck
     validation: ScenarioCheck | None
@@ -631,7 +454,7 @@ class GainDesign:
             }[self.structure],
             "Lambda" if self.structure in JT_STRUCTURES else "L": self.gain.tolist(),
             "P": self.P.tolist(),
-            "gain_bound": self.gain_bound,
+            "gain_bound": self.gain_bound_m_s,
             "gain_bound_unit": "state unit/s (std of L n per state, n the sensor noise)",
             "injected_noise_std": self.injected_noise_std.tolist(),
             "min_alpha": self.min_alpha,
@@ -672,136 +495,10 @@ def _rms(cov) -> float:
     return float(np.sqrt(np.trace(cov)))
 
 
-# --------------------------------------------------------------------------- prediction
-def phase_coordinate(model) -> int | None:
-    """Index of the scenario coordinate with role ``"phase"`` (the one the actuator
-    advances by itself), or None for a model without one."""
-    roles = [getattr(sig, "role", None) for sig in model.scenario]
-    return roles.index("phase") if "phase" in roles else None
-
-
-def local_rate(design: GainDesign, x: Sequence[float] | np.ndarray, radius: float | None = None,
-               average: int | None = None) -> float | np.ndarray:
-    """The certified local decay rate near x, 1/s.
-
-    The smallest α_local over every checked scenario (design, validation and added: all
-    scenario coordinates and Δ vertices) whose position lies within ``radius`` of x in every state
-    (default: one design-grid step, so that the cell around x is covered by points on
-    both sides). With the common P, V̇ ≤ −2 α_k V at every scenario k, so while the
-    roller stays near x: ‖e(t)‖ ≤ sqrt(κ(P)) e^(−∫α dt) ‖e(0)‖.
-
-    ``average``: index of a scenario coordinate that sweeps uniformly in time (the
-    actuator phase, :func:`phase_coordinate`): the worst over the other coordinates and
-    the vertices at each of its values, then the mean over its values — the rate
-    ∫α dt / t of V over whole turns (the phase is not chosen by an adversary, it
-    advances at the actuator's rate).
-
-    ``x`` of shape (n_x,) gives a float; shape (M, n_x) (e.g. every design-grid position,
-    the map of :func:`workbench.certificate.rate_map`) gives shape (M,), NaN where no
-    checked scenario is near. Vectorised: one reduction per (position, value of the
-    averaged coordinate), then one over the neighbourhood of each point.
-    """
-    pts = np.asarray(x, float)
-    single = pts.ndim == 1
-    pts = np.atleast_2d(pts)
-    checks = [c for c in (design.design, design.validation, design.added) if c is not None]
-    if radius is None:
-        step = [np.diff(a).min() if len(a) > 1 else np.inf for a in design.design.scenarios.axes]
-        near = np.asarray(step, float)
-    else:
-        near = np.full(pts.shape[1], float(radius))
-    worst: dict[float, np.ndarray] = {}
-    for c in checks:
-        s = c.scenarios
-        ip, ir, _ = s.unravel(np.arange(s.n))
-        key = np.zeros(s.n) if average is None else np.round(s.r[ir, average], 9)
-        keys, ik = np.unique(key, return_inverse=True)
-        table = np.full((len(s.positions), len(keys)), np.inf)   # min per (position, key)
-        np.minimum.at(table, (ip, ik), c.alpha_local)
-        close = np.all(np.abs(s.positions[None] - pts[:, None]) <= near * (1 + 1e-9), axis=2)
-        vals = np.where(close[:, :, None], table[None], np.inf).min(axis=1)   # (M, n_keys)
-        for j, v in enumerate(keys):
-            prev = worst.get(float(v), np.full(len(pts), np.inf))
-            worst[float(v)] = np.minimum(prev, vals[:, j])
-    table = np.array(list(worst.values())).T if worst else np.full((len(pts), 1), np.inf)
-    seen = table != np.inf
-    out = np.where(seen.any(axis=1), np.where(seen, table, 0).sum(axis=1)
-                   / np.maximum(seen.sum(axis=1), 1), np.nan)
-    if single:
-        if np.isnan(out[0]):
-            raise ParameterError(received("x", pts[0].tolist(),
-                                          "a state inside the checked scenario set"))
-        return float(out[0])
-    return out
-
-
-def predicted_time(design: GainDesign, x: Sequence[float] | np.ndarray, error0: float,
-                   threshold: float = 0.5e-3, average: int | None = None) -> float | np.ndarray:
-    """Time the certificate predicts for ‖e‖ to fall from ``error0`` to ``threshold``, s.
-
-    t = ln(sqrt(κ(P)) · error0 / threshold) / α_loc with α_loc = :func:`local_rate` at x
-    (``average`` as there; 0 when error0·sqrt(κ) is already below the threshold; inf where
-    α_loc ≤ 0: the certificate promises no decay there). Units of ``error0`` and
-    ``threshold``: the state's (m for the milli-roller). ``x`` of shape (M, n_x) gives
-    shape (M,) (NaN where no checked scenario is near).
-    """
-    w = np.linalg.eigvalsh(design.P)
-    ratio = math.sqrt(w[-1] / w[0]) * float(error0) / float(threshold)
-    rate = local_rate(design, x, average=average)
-    if ratio <= 1:
-        return 0.0 if np.ndim(rate) == 0 else np.where(np.isnan(rate), np.nan, 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(np.asarray(rate) > 0, math.log(ratio) / np.asarray(rate), np.inf)
-    t = np.where(np.isnan(rate), np.nan, t)
-    return float(t) if np.ndim(rate) == 0 else t
-
-
-# --------------------------------------------------------------------------- output choice
-def default_diagonal_outputs(model, scenarios: ScenarioSet, quantile: float = 10.0) -> list[str]:
-    """The n_x outputs the ``diagonal`` structure uses by default, one per state.
-
-    Among the model's selected outputs, choose the n_x-subset (assigned to the states)
-    whose noise-scaled Jacobian Σ^(-1/2) ∂h/∂x has the largest ``quantile``-th
-    percentile of |det| over the nominal scenarios: the minimal measurement set that
-    keeps the roller locally observable through eq. (15) in the most scenarios. The
-    assignment to states maximises the same percentile of the diagonal product, so
-    that diag(l) acts on the output each state moves most. Exhaustive up to 20 000
-    subsets, otherwise greedy per state.
-    """
-    n = model.n_x
-    if model.n_y < n:
-        raise SelectionError(received("outputs", model.n_y, f"at least n_x = {n} outputs"))
-    nom = ScenarioSet(scenarios.positions, scenarios.r, scenarios.theta_nominal[None],
-                      ("nominal",), scenarios.theta_nominal, scenarios.axes)
-    fn = _design_function(model, "diagonal")
-    _, C, _, _ = evaluate_scenarios(fn, nom)
-    scale = np.diff(np.asarray(model.workspace), axis=1).ravel()
-    Cs = C / np.asarray(model.noise_std)[None, :, None] * scale[None, None, :]
-    if math.comb(model.n_y, n) * math.factorial(n) <= 20000:
-        best, pick = -1.0, None
-        for sub in itertools.permutations(range(model.n_y), n):
-            sel = Cs[:, list(sub), :]
-            d = np.percentile(np.abs(np.linalg.det(sel)), quantile)
-            diag = np.percentile(np.abs(np.prod(sel[:, np.arange(n), np.arange(n)], axis=1)),
-                                 quantile)
-            score = (d, diag)
-            if pick is None or score > best:
-                best, pick = score, sub
-    else:
-        pick, used = [], set()
-        for i in range(n):
-            q = np.percentile(np.abs(Cs[:, :, i]), quantile, axis=0)
-            q[list(used)] = -1
-            j = int(np.argmax(q))
-            pick.append(j)
-            used.add(j)
-    return [model.output_names[j] for j in pick]
-
-
 # --------------------------------------------------------------------------- synthesis
 def synthesize_gains(model, scenarios: ScenarioSet,
                      structure: Structure = GainOptions.structure, *,
-                     gain_bound: float = GainOptions.gain_bound_m_s,
+                     gain_bound_m_s: float = GainOptions.gain_bound_m_s,
                      min_alpha: float = GainOptions.min_alpha_per_s,
                      validation: ScenarioSet | None = None,
                      initial: int = GainOptions.initial, max_add: int = GainOptions.max_add,
@@ -827,7 +524,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     scenarios : ScenarioSet
         Design scenarios (see :func:`workbench.sampling.scenario_grid`).
     structure : {"diagonal", "diagonal-jt", "whitened-jt", "full"}
-    gain_bound : float
+    gain_bound_m_s : float
         Upper bound on the std of the sensor noise the gain injects into each state rate,
         ‖row_i(L Σ^(1/2))‖ (state unit / s; 0.02 m/s = 20 mm/s). For the ``*-jt`` gains the
         bound holds at the design scenario where ‖J_h Σ^(-1/2)‖ of that state is largest;
@@ -856,9 +553,9 @@ def synthesize_gains(model, scenarios: ScenarioSet,
         scenarios; ``per-scenario``: one cvxpy PSD constraint per scenario (the naive
         build, kept for benchmarks and for n_x > 2, where it is always used).
     objective : {"rate", "noise"}
-        ``rate``: maximise α under ``gain_bound``; ``noise``: minimise the certified bound
+        ``rate``: maximise α under ``gain_bound_m_s``; ``noise``: minimise the certified bound
         tr X on the steady-state error covariance from the sensor noise subject to the
-        decay rate ``min_alpha`` at every scenario (``gain_bound`` unused; one convex
+        decay rate ``min_alpha`` at every scenario (``gain_bound_m_s`` unused; one convex
         solve per cutting-plane round, docs/gains.md eqs. (N1)–(N7)). Both report the
         certified noise bound (``GainDesign.noise_cov``).
     sensing_period : float or None
@@ -889,14 +586,11 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     SolverError
         When no solver returns a solution at all.
     """
-    _check_structure(structure)
-    for key, v, ok in (("gain_bound", gain_bound, lambda v: v > 0),
+    check_structure(structure)
+    for key, v, ok in (("gain_bound_m_s", gain_bound_m_s, lambda v: v > 0),
                        ("min_alpha", min_alpha, lambda v: v > 0),
                        ("t_scale", t_scale, lambda v: v > 0), ("p_max", p_max, lambda v: v > 1)):
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
-                or not ok(v):
-            raise ParameterError(received(key, v, "a positive finite number"
-                                          + (" > 1" if key == "p_max" else "")))
+        _number(key, v, ok, "a positive finite number" + (" > 1" if key == "p_max" else ""))
     if objective not in OBJECTIVES:
         raise ParameterError(received("objective", objective, "one of " + ", ".join(OBJECTIVES)))
     if integrator not in INTEGRATORS:
@@ -904,16 +598,9 @@ def synthesize_gains(model, scenarios: ScenarioSet,
                                       "one of " + ", ".join(INTEGRATORS)))
     if sensing_period is None:
         sensing_period = 1.0 / model.sensor.sensing_rate_hz
-    if isinstance(sensing_period, bool) or not isinstance(sensing_period, int | float) \
-            or not (math.isfinite(sensing_period) and sensing_period > 0):
-        raise ParameterError(received("sensing_period", sensing_period, "a period > 0 in s"))
-    if isinstance(alpha_margin, bool) or not isinstance(alpha_margin, int | float) \
-            or not (math.isfinite(alpha_margin) and alpha_margin >= 0):
-        raise ParameterError(received("alpha_margin", alpha_margin, "a relative margin >= 0"))
-    if isinstance(velocity_std, bool) or not isinstance(velocity_std, int | float) \
-            or not (math.isfinite(velocity_std) and velocity_std >= 0):
-        raise ParameterError(received("velocity_std", velocity_std,
-                                      "a velocity std >= 0 in state unit/s"))
+    _number("sensing_period", sensing_period, lambda v: v > 0, "a period > 0 in s")
+    _number("alpha_margin", alpha_margin, lambda v: v >= 0, "a relative margin >= 0")
+    _number("velocity_std", velocity_std, lambda v: v >= 0, "a velocity std >= 0 in state unit/s")
     if lmi_form not in ("vectorised", "per-scenario"):
         raise ParameterError(received("lmi_form", lmi_form, "'vectorised' or 'per-scenario'"))
     for key, v in (("initial", initial), ("max_add", max_add), ("max_rounds", max_rounds)):
@@ -933,10 +620,9 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     xs = (10.0 ** np.floor(np.log10(span)) / 10 if x_scale is None
           else np.asarray(x_scale, float))
     sig = np.asarray(model.noise_std, float)
-    D, Di = np.diag(1 / xs), np.diag(xs)
 
     # -- design data at every scenario (bulk, CasADi map)
-    dfun = _design_function(model, structure)
+    dfun = design_function(model, structure)
     A, G, Gam, Gram = evaluate_scenarios(dfun, scenarios, progress=progress,
                                          desc="design Jacobians")
     n_design = scenarios.n
@@ -952,160 +638,48 @@ def synthesize_gains(model, scenarios: ScenarioSet,
             else extra.describe(int(bad[0] - n_design)),
             f"finite Jacobians df/dx, dh/dx at every design scenario ({bad.size} of "
             f"{scenarios.n} are not finite; check the parameter values and delta)"))
-    As = t_scale * D @ A @ Di
-    if structure in JT_STRUCTURES:
-        Gs = Di @ G @ Di                       # J_sᵀ C_s (W̄ J_sᵀ C_s), per scaled state²
-    else:
-        Gs = (G / sig[None, :, None]) @ Di     # C_s, noise std per scaled state
-    bound_s = t_scale * gain_bound / xs        # per state, scaled
-    if structure == "diagonal":
-        ybound = bound_s                       # |l_s,i| = ‖row_i(L_s)‖ (one entry per row)
-    elif structure in JT_STRUCTURES:
-        Gam_s = Di @ Gam @ Di
-        colnorm = np.sqrt(np.max(Gam_s[:, np.arange(n), np.arange(n)], axis=0))
-        ybound = bound_s / np.maximum(colnorm, 1e-300)
-    else:
-        ybound = None
-    fbound = float(np.min(bound_s))
+    As, Gs, Gam_s, ybound, fbound = scaled_data(A, G, Gam, structure, xs, sig, t_scale,
+                                                gain_bound_m_s)
 
-    # -- cutting plane
-    rng = np.random.default_rng(seed)
-    N = len(As)
-    # first subset: scenarios where the open loop is least stable, plus a random spread
-    openloop = np.linalg.eigvals(As).real.max(axis=1)
-    k0 = min(initial, N)
-    first = np.argsort(-openloop)[: k0 // 4]
-    rest = rng.choice(N, size=min(N, k0), replace=False)
-    active = np.unique(np.concatenate([first, rest]))[: max(k0, len(first))]
-    log, rounds = [], []
-    t_tol = 1e-7
-    lo, hi = min_alpha * t_scale, 4.0 * max(min_alpha * t_scale, 1.0)
-    best = None
+    # -- cutting plane (scaled units)
     t_lmi = time.perf_counter()
-    Ts_s = sensing_period / t_scale
-    sampled_set = np.zeros(0, int)  # scenarios that carry the sampled certificate (S2)
-    if objective == "noise":
-        best, rounds, converged = _noise_rounds(
-            As, Gs, Gam_s if structure in JT_STRUCTURES else None, structure, active,
-            (1 + alpha_margin) * min_alpha * t_scale, Ts_s, integrator, solvers, log,
-            max_rounds, max_add, t_scale * velocity_std / xs)
-    for rnd in range(0 if objective == "noise" else max_rounds):
-        # full: Y = P L_s / b (G scaled by b), so the Schur block is [[P, Y], [Yᵀ, I]]
-        b = fbound if structure == "full" else 1.0
-        problem = lmi.build_lmi(As[active], Gs[active] * b, structure, ybound, p_max,
-                                individual=lmi_form == "per-scenario",
-                                sampled=(As[sampled_set], Gs[sampled_set] * b, Ts_s))
-        best = lmi.bisect_alpha(problem, lo, hi, solvers, log, t_tol)
-        if best is None or best[1] is None:
-            statuses = sorted({e["status"] for e in log[-5:]})
-            raise SolverError(received("LMI solve", statuses,
-                                       "a solution from one of " + ", ".join(solvers)))
-        a_s, z, status = best
-        P_s, Lam_s = lmi.unpack(z, structure, n, Gs.shape[1], fbound)
-        Acl = As - _apply(Lam_s, Gs, structure)
-        al = _local_alpha(Acl, P_s)
-        als = sampled_alpha(sampled_map(Acl, Ts_s, integrator), P_s, Ts_s)
-        tol = 1e-6 + 1e-4 * abs(a_s)
-        bad = np.flatnonzero(al < a_s - tol)
-        bad = bad[~np.isin(bad, active)]
-        # (S2) only where the continuous certificate holds and the sampled one does not:
-        # where both fail the continuous LMI is added first (there T_s‖A_cl‖ is small
-        # and (S2) is nearly singular, docs/gains.md)
-        bad_s = np.flatnonzero(~(als >= a_s - tol) & (al >= a_s - tol))
-        bad_s = bad_s[~np.isin(bad_s, sampled_set)]
-        rounds.append({"round": rnd, "n_active": int(len(active)),
-                       "n_sampled": int(len(sampled_set)), "alpha_scaled": float(a_s),
-                       "status": status, "n_violated": int(len(bad) + len(bad_s)),
-                       "min_alpha_local_scaled": float(al.min()),
-                       "min_alpha_sampled_scaled": float(als.min())})
-        if len(bad) + len(bad_s) == 0:
-            break
-        active = np.concatenate([active, bad[np.argsort(al[bad])[:max_add]]])
-        sampled_set = np.concatenate([sampled_set, bad_s[np.argsort(als[bad_s])[:max_add]]])
-        hi = a_s + tol  # adding constraints can only lower α*
-        lo = min(lo, a_s - max(abs(a_s), 1.0))
+    a_s, z, status, P_s, Lam_s, log, rounds, converged = cutting_plane(
+        As, Gs, Gam_s, structure, ybound, fbound,
+        objective=objective, min_alpha=min_alpha, t_scale=t_scale, alpha_margin=alpha_margin,
+        Ts_s=sensing_period / t_scale, integrator=integrator, solvers=solvers,
+        max_rounds=max_rounds, max_add=max_add, initial=initial, seed=seed, p_max=p_max,
+        individual=lmi_form == "per-scenario", velocity_s=t_scale * velocity_std / xs)
     timings["lmi"] = time.perf_counter() - t_lmi
-    a_s, z, status = best
-    if objective == "noise":
-        fbound = 1.0  # the noise problem is solved for Y = P L itself
-    else:
-        converged = rounds[-1]["n_violated"] == 0
-    P_s, Lam_s = lmi.unpack(z, structure, n, Gs.shape[1], fbound)
 
-    # -- back to SI: L_s = t D L S⁻¹ (diagonal, full); Λ_s = t D Λ D (the *-jt gains)
-    if structure == "diagonal":
-        gain = np.diag(Lam_s) * xs / sig / t_scale
-    elif structure in JT_STRUCTURES:
-        gain = np.diag(Lam_s) * xs ** 2 / t_scale
-    else:
-        gain = Di @ Lam_s / sig[None, :] / t_scale
-    P = D @ P_s @ D
-    X = np.linalg.inv(P)  # the covariance-bound direction (N5): X = P⁻¹ in SI
-    X = (X + X.T) / 2
-    P = P * n / np.trace(P)
+    gain, P, X = to_si(Lam_s, P_s, structure, xs, sig, t_scale)
     Lfun = gain_function(model, structure, gain)
 
     # -- independent check with the gain function itself
     t_chk = time.perf_counter()
-    noise = (X, sensing_period, velocity_std)
-    sampling = (sensing_period, integrator)
     # the design set: A_cl, ... from the design's own Jacobians (L C = diag(Λ) G, L Σ Lᵀ =
     # diag(Λ) Γ diag(Λ) for the *-jt gains, L = diag(l) for diagonal), not evaluated again;
     # full: evaluated with L (L C sums n_y products, another order cancels differently)
     reused = None if structure == "full" else \
-        _reused_check_data(structure, gain, A, G, Gam, Gram, sig)
-    design = check_design(model, Lfun, P, scenarios, noise=noise, sampling=sampling,
-                          progress=progress, desc="design check",
-                          data=None if reused is None else tuple(a[:n_design] for a in reused))
-    added = None
-    if N > n_design:
-        added = check_design(model, Lfun, P, extra, noise=noise, sampling=sampling,
-                             progress=progress, desc="added check",
-                             data=None if reused is None else tuple(a[n_design:]
-                                                                    for a in reused))
-    val = None
-    if validation is not None:
-        val = check_design(model, Lfun, P, validation, noise=noise, sampling=sampling,
-                           progress=progress, desc="validation check")
+        reused_check_data(structure, gain, A, G, Gam, Gram, sig)
+    design, added, val = check_sets(
+        model, Lfun, P, scenarios, extra if len(As) > n_design else None, validation,
+        noise=(X, sensing_period, velocity_std), sampling=(sensing_period, integrator),
+        reused=reused, progress=progress)
     timings["checks"] = time.perf_counter() - t_chk
     checks = [design] + [c for c in (val, added) if c is not None]
-    alpha = float(min(c.alpha_local.min() for c in checks))
-    c_max = float(max(c.noise_factor.max() for c in checks))
-    noise_cov = c_max * X if math.isfinite(c_max) else np.full_like(X, np.inf)
-    sensor_cov = None
-    if velocity_std > 0:
-        c_sen = float(max(c.sensor_noise_factor.max() for c in checks))
-        sensor_cov = c_sen * X if math.isfinite(c_sen) else np.full_like(X, np.inf)
-    inj = np.max([_injected_std(model, Lfun, c.scenarios) for c in checks], axis=0)
+    alpha, c_max, noise_cov, sensor_cov = certified_bounds(checks, X, velocity_std)
+    inj = np.max([injected_std(model, Lfun, c.scenarios) for c in checks], axis=0)
     timings["total"] = time.perf_counter() - t_start
 
-    final_ok = lmi.status_ok(status)
-    n_bad = [len(c.violations(min_alpha)) for c in checks]
-    noise_ok = objective == "rate" or math.isfinite(c_max)
-    if alpha >= min_alpha and final_ok and converged and noise_ok \
-            and all(b == 0 for b in n_bad):
-        verdict = "feasible"
-        reason = (f"common Lyapunov certificate with decay rate {alpha:.4g} 1/s >= "
-                  f"{min_alpha:g} 1/s on all {sum(c.scenarios.n for c in checks)} checked "
-                  f"scenarios, for the {integrator} update sampled every "
-                  f"{1e3 * sensing_period:.3g} ms (eq. (S1)); eq. (15) holds at every one")
-        env = scenarios.definition.get("envelope")
-        if env:
-            reason += (" (the scenarios inside the operating envelope "
-                       + ", ".join(f"{k} <= {v:g}" for k, v in env.items()) + ")")
-        if objective == "noise":
-            rms = math.sqrt(np.trace(noise_cov))
-            reason += f"; steady-state noise error bound {1e3 * rms:.4g} (RMS, 1e-3 state units)"
-    else:
-        verdict = "infeasible"
-        n_inf = 0 if noise_ok else sum(int(np.sum(~np.isfinite(c.noise_factor)))
-                                       for c in checks)
-        reason = _infeasible_reason(checks, min_alpha, alpha, a_s / t_scale, status, converged,
-                                    structure, gain_bound, objective, velocity_std, n_inf)
+    verdict, reason = design_verdict(
+        checks, alpha, min_alpha, a_s / t_scale, status, converged, c_max, noise_cov,
+        structure=structure, gain_bound_m_s=gain_bound_m_s, objective=objective,
+        velocity_std=velocity_std, integrator=integrator, sensing_period=sensing_period,
+        envelope=scenarios.definition.get("envelope"))
     solver = {
         "solvers": list(solvers),
         "final_status": status,
-        "statuses": _count([e["status"] for e in log]),
+        "statuses": dict(Counter(e["status"] for e in log)),
         "n_solves": len(log),
         "rounds": rounds,
         "converged": converged,
@@ -1114,7 +688,7 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     return GainDesign(
         structure=structure, outputs=tuple(model.output_names), gain=gain, gain_function=Lfun,
         P=P, alpha=alpha, alpha_solver=float(a_s / t_scale), verdict=verdict, reason=reason,
-        gain_bound=float(gain_bound), min_alpha=float(min_alpha), design=design,
+        gain_bound_m_s=float(gain_bound_m_s), min_alpha=float(min_alpha), design=design,
         validation=val, solver=solver, added=added,
         scaling={"x_scale": xs.tolist(), "output_scale": "noise std per output",
                  "t_scale_s": t_scale, "p_max": p_max},
@@ -1129,392 +703,13 @@ def synthesize_gains(model, scenarios: ScenarioSet,
     )
 
 
-def _noise_rounds(As, Gs, Gam_s, structure, active, alpha_s, Ts, integrator, solvers, log,
-                  max_rounds, max_add, velocity_s):
-    """Cutting plane of the noise objective (scaled units): one convex solve per round.
-
-    Solved for P' = T_s P, Y' = T_s Y, i.e. with T_s = 1 in (N4): the gain P⁻¹Y does not
-    depend on T_s and the bound is T_s P'⁻¹ (eq. (N6); it keeps P' of order one, where
-    the solver's tolerances mean what they say). Returns ``((alpha_s, z, status), rounds,
-    converged)``. A scenario is violated when its local decay rate falls below
-    ``alpha_s`` or the continuous H2 inequality (N3) fails there with the round's
-    (P, gain), or the sampled update's rate (S1) falls below ``alpha_s`` (those scenarios
-    get the sampled certificate (S2) in the next round). ``Ts`` (the sensing period,
-    scaled time) enters only (S1)/(S2): the sampled noise recursion is checked afterwards
-    (eq. (N7)). ``velocity_s`` (n,): σ_v per
-    scaled state and scaled time (t_scale σ_v / x_scale), the unmodelled motion.
-    """
-    n = As.shape[1]
-    q = Gs.shape[1]
-    rounds, best = [], None
-    # H2 set: few scenarios bind the noise bound; start with the least informative ones
-    # (smallest eigenvalue of the noise Gram) and the least stable open loops
-    if Gam_s is not None:
-        info = np.linalg.eigvalsh(Gam_s)[:, 0]
-    else:
-        info = np.linalg.svd(Gs, compute_uv=False)[:, -1]
-    openloop = np.linalg.eigvals(As).real.max(axis=1)
-    h2 = np.unique(np.concatenate([np.argsort(info)[:H2_INITIAL // 2],
-                                   np.argsort(-openloop)[:H2_INITIAL // 2]]))
-    sampled_set = np.zeros(0, int)
-    for rnd in range(max_rounds):
-        if Gam_s is not None:
-            R = lmi.noise_factors(Gam_s[h2])
-        else:
-            eye = np.eye(q if structure == "full" else n)  # outputs in noise std: N = I
-            R = np.broadcast_to(eye, (len(h2),) + eye.shape)
-        problem = lmi.build_noise_lmi(As[active], Gs[active], As[h2], Gs[h2], R, structure,
-                                      alpha_s, 1.0, np.ones(n), velocity=velocity_s,
-                                      sampled=(As[sampled_set], Gs[sampled_set], Ts))
-        z, status = lmi.solve_noise(problem, solvers, log)
-        if z is not None and not _positive_definite(lmi.unpack(z, structure, n, q, 1.0)[0]):
-            z, status = None, f"{status} (P not positive definite)"
-        if z is None and best is not None and len(sampled_set):
-            # the rate floor cannot hold for the sampled update at the added scenarios:
-            # stop with the last round's gain, whose check shows where (S1) fails
-            rounds.append({"round": rnd, "n_active": int(len(active)), "n_h2": int(len(h2)),
-                           "n_sampled": int(len(sampled_set)), "status": status,
-                           "n_violated": None, "note": "no solution with the sampled "
-                           "certificate at these scenarios"})
-            return best, rounds, False
-        if z is None:
-            statuses = sorted({e["status"] for e in log[-3:]})
-            raise SolverError(received("noise LMI solve", statuses,
-                                       "a solution from one of " + ", ".join(solvers)))
-        best = (alpha_s, z, status)
-        P_s, Lam_s = lmi.unpack(z, structure, n, q, 1.0)
-        Acl = As - _apply(Lam_s, Gs, structure)
-        al = _local_alpha(Acl, P_s)
-        if structure in JT_STRUCTURES:
-            lam = np.diag(Lam_s)
-            Q = lam[None, :, None] * Gam_s * lam[None, None, :]
-        else:
-            Lm = Lam_s if structure == "full" else np.diag(np.diag(Lam_s))
-            Q = np.broadcast_to(Lm @ Lm.T, Acl.shape)
-        Q = Q + np.diag(np.asarray(velocity_s, float) ** 2)[None]
-        cf = noise_factors(Acl, Q, np.linalg.inv(P_s), 1.0, discrete=False)
-        als = sampled_alpha(sampled_map(Acl, Ts, integrator), P_s, Ts)
-        tol = 1e-6 + 1e-4 * abs(alpha_s)
-        bad_a = np.flatnonzero(al < alpha_s - tol)
-        bad_a = bad_a[~np.isin(bad_a, active)]
-        bad_n = np.flatnonzero(cf > 1 + 1e-4)
-        bad_n = bad_n[~np.isin(bad_n, h2)]
-        bad_s = np.flatnonzero(~(als >= alpha_s - tol) & (al >= alpha_s - tol))
-        bad_s = bad_s[~np.isin(bad_s, sampled_set)]
-        rounds.append({"round": rnd, "n_active": int(len(active)), "n_h2": int(len(h2)),
-                       "n_sampled": int(len(sampled_set)),
-                       "alpha_scaled": float(alpha_s), "status": status,
-                       "n_violated": int(len(bad_a) + len(bad_n) + len(bad_s)),
-                       "min_alpha_local_scaled": float(al.min()),
-                       "min_alpha_sampled_scaled": float(als.min()),
-                       "max_noise_factor": float(cf.max()),
-                       "objective": float(problem.problem.value)})
-        if len(bad_a) + len(bad_n) + len(bad_s) == 0:
-            break
-        active = np.concatenate([active, bad_a[np.argsort(al[bad_a])[:max_add]]])
-        h2 = np.concatenate([h2, bad_n[np.argsort(-cf[bad_n])[:H2_ADD]]])
-        sampled_set = np.concatenate([sampled_set, bad_s[np.argsort(als[bad_s])[:max_add]]])
-    return best, rounds, rounds[-1]["n_violated"] == 0
-
-
-def _reused_check_data(structure, gain, A, G, Gam, Gram, sig):
-    """The check's (A_cl, CᵀΣ⁻¹C, diag(L C), L Σ Lᵀ) from the design data (SI).
-
-    Equal to :func:`_check_function` of the gain function up to rounding (products
-    associated differently: relative differences of order 1e-16).
-    """
-    n = A.shape[1]
-    if structure in JT_STRUCTURES:
-        LC = gain[None, :, None] * G
-        Q = gain[None, :, None] * Gam * gain[None, None, :]
-    else:  # diagonal: L = diag(l) on n_x outputs
-        LC = gain[None, :, None] * G
-        Q = np.broadcast_to(np.diag(gain ** 2 * sig ** 2), (len(A), n, n))
-    return A - LC, Gram, LC[:, np.arange(n), np.arange(n)][:, :, None], Q
-
-
-def _positive_definite(P) -> bool:
-    return bool(np.all(np.isfinite(P)) and np.linalg.eigvalsh((P + P.T) / 2)[0] > 0)
-
-
-def _apply(Lam_s, Gs, structure):
-    if structure == "full":
-        return np.einsum("ij,kjl->kil", Lam_s, Gs)
-    return np.diag(Lam_s)[None, :, None] * Gs
-
-
-def _count(items):
-    out = {}
-    for it in items:
-        out[it] = out.get(it, 0) + 1
-    return out
-
-
-# --------------------------------------------------------------------------- checks
-def _local_alpha(Acl: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """Largest α_k with Acl_kᵀP + P Acl_k + 2α_k P ⪯ 0, for Acl (K, n, n): −λmax/2."""
-    Lc = np.linalg.cholesky(P)
-    Wi = np.linalg.inv(Lc)
-    H = np.einsum("ij,kjl->kil", P, Acl)
-    H = H + H.transpose(0, 2, 1)
-    S = Wi[None] @ H @ Wi.T[None]
-    return -np.linalg.eigvalsh(S)[:, -1] / 2
-
-
-def sampled_map(Acl: np.ndarray, Ts: float, integrator: str = "euler") -> np.ndarray:
-    """F_k, the one-step map of the linearised error of the update that runs (K, n, n).
-
-    ``"euler"``: I + Z; ``"rk4"``: I + Z + Z²/2 + Z³/6 + Z⁴/24, Z = T_s A_cl,k (the
-    classical Runge–Kutta step of ė = A_cl e with the sample held over the period, as the
-    generated step holds it).
-    """
-    Z = Ts * np.asarray(Acl, float)
-    eye = np.eye(Z.shape[-1])[None]
-    if integrator == "euler":
-        return eye + Z
-    if integrator != "rk4":
-        raise ParameterError(received("integrator", integrator,
-                                      "one of " + ", ".join(INTEGRATORS)))
-    Z2 = Z @ Z
-    return eye + Z + Z2 / 2 + Z2 @ Z / 6 + Z2 @ Z2 / 24
-
-
-def sampled_alpha(F: np.ndarray, P: np.ndarray, Ts: float) -> np.ndarray:
-    """−ln ‖P^½ F_k P^(-½)‖₂ / T_s (K,), 1/s: the decay rate of V = eᵀPe that the
-    one-step maps F (K, n, n) guarantee per sensing period T_s (eq. (S1)); negative where
-    a step can expand V, inf where F_k = 0."""
-    Lc = np.linalg.cholesky(np.asarray(P, float))      # P = Lc Lcᵀ, V = ‖Lcᵀ e‖²
-    M = Lc.T[None] @ F @ np.linalg.inv(Lc.T)[None]
-    with np.errstate(divide="ignore"):
-        return -np.log(np.linalg.norm(M, 2, axis=(1, 2))) / Ts
-
-
-def noise_factors(Acl: np.ndarray, Q: np.ndarray, X: np.ndarray, Ts: float,
-                  discrete: bool = True, velocity_std: float = 0.0) -> np.ndarray:
-    """c_k, the smallest c with c·X ⪰ F_k (c·X) F_kᵀ + T_s² Q_k, F_k = I + T_s A_cl,k.
-
-    Eq. (N7): with S_k = A_cl,k X + X A_cl,kᵀ + T_s A_cl,k X A_cl,kᵀ ≺ 0,
-    c_k = λ_max((−S_k)^(-½) T_s Q_k (−S_k)^(-½)); inf where −S_k is not positive definite
-    (X then bounds nothing at that scenario). ``Q`` is L Σ Lᵀ (K, n, n); ``velocity_std``
-    σ_v adds the unmodelled motion, Q + σ_v² I (eq. (N2)).
-    ``discrete=False`` drops the T_s A X Aᵀ term (the continuous bound (N3) the LMI uses).
-    """
-    return _noise_factor(*_noise_whitening(Acl, X, Ts, discrete), Q, Ts, velocity_std)
-
-
-def _noise_whitening(Acl, X, Ts, discrete=True):
-    """``(ok, W)`` of :func:`noise_factors`: (−S_k)^(-½) as W_k and where −S_k ≻ 0 (the
-    per-scenario eigendecomposition, shared by every Q checked against the same X)."""
-    AX = Acl @ X[None]
-    S = AX + AX.transpose(0, 2, 1)
-    if discrete:
-        S = S + Ts * AX @ Acl.transpose(0, 2, 1)
-    w, V = np.linalg.eigh(-(S + S.transpose(0, 2, 1)) / 2)
-    return w[:, 0] > 0, V / np.sqrt(np.where(w > 0, w, 1.0))[:, None, :]
-
-
-def _noise_factor(ok, Wi, Q, Ts, velocity_std=0.0):
-    """c_k = λ_max(W_k T_s (Q_k + σ_v² I) W_kᵀ) where ok, inf elsewhere."""
-    if velocity_std:
-        Q = Q + velocity_std ** 2 * np.eye(Q.shape[-1])[None]
-    M = Wi.transpose(0, 2, 1) @ (Ts * Q) @ Wi
-    c = np.linalg.eigvalsh((M + M.transpose(0, 2, 1)) / 2)[:, -1]
-    return np.where(ok, c, np.inf)
-
-
-def check_design(model, L: ca.Function, P: np.ndarray, scenarios: ScenarioSet, *,
-                 noise: tuple[np.ndarray, float] | None = None,
-                 sampling: tuple[float, str] | None = None,
-                 progress: bool = False, desc: str = "check",
-                 data: tuple[np.ndarray, ...] | None = None) -> ScenarioCheck:
-    """Check a gain function and a Lyapunov matrix at every scenario with numpy.
-
-    Parameters
-    ----------
-    model : Model
-        With the output selection of ``L``'s columns.
-    L : casadi.Function
-        ``L(x, u, theta)`` as written to ``gain.casadi``.
-    P : ndarray, shape (n_x, n_x)
-        Lyapunov matrix (SI state units), symmetric positive definite.
-    scenarios : ScenarioSet
-    noise : (X, T_s) or (X, T_s, σ_v), optional
-        A candidate covariance bound X (SI, state units²), the sensing period T_s (s) and
-        the unmodelled velocity std σ_v (state unit / s, default 0): fills
-        ``ScenarioCheck.noise_factor`` (and ``sensor_noise_factor`` when σ_v > 0;
-        :func:`noise_factors`).
-    sampling : (T_s, integrator), optional
-        Check the sampled update too (eq. (S1)): the sensing period T_s (s) and the
-        update (``"euler"`` or ``"rk4"``); fills ``alpha_sampled`` and ``spectral_radius``
-        and makes ``alpha_local`` the smaller of the two rates.
-    data : (A_cl, CᵀΣ⁻¹C, diag(L C), L Σ Lᵀ), optional
-        These at every scenario when already known (the design set, from the design's
-        Jacobians); default: evaluated with ``L`` itself.
-
-    Returns
-    -------
-    ScenarioCheck
-    """
-    P = np.asarray(P, float)
-    if P.shape != (model.n_x, model.n_x) or not np.allclose(P, P.T) \
-            or np.linalg.eigvalsh(P)[0] <= 0:
-        raise ParameterError(received("P", P.tolist(), "a symmetric positive definite matrix"))
-    Acl, Gram, inj, Q = data if data is not None else evaluate_scenarios(
-        _check_function(model, L), scenarios, progress=progress, desc=desc)
-    max_re = np.linalg.eigvals(Acl).real.max(axis=1)
-    al = _local_alpha(Acl, P)
-    sampled = {}
-    if sampling is not None:
-        Ts, integrator = float(sampling[0]), str(sampling[1])
-        F = sampled_map(Acl, Ts, integrator)
-        als = sampled_alpha(F, P, Ts)
-        sampled = {"alpha_continuous": al, "alpha_sampled": als,
-                   "spectral_radius": np.abs(np.linalg.eigvals(F)).max(axis=1),
-                   "sampling": {"sensing_period_s": Ts, "integrator": integrator}}
-        al = np.minimum(al, als)
-    smin = np.sqrt(np.clip(np.linalg.eigvalsh(Gram)[:, 0], 0, None))
-    nf = nfs = None
-    if noise is not None:
-        X, Ts, sv = (*noise, 0.0)[:3]
-        whitening = _noise_whitening(Acl, np.asarray(X, float), float(Ts))
-        nf = _noise_factor(*whitening, Q, float(Ts), float(sv))
-        nfs = _noise_factor(*whitening, Q, float(Ts)) if sv else None
-    return ScenarioCheck(scenarios, max_re, al, smin, inj[:, :, 0], nf, nfs, **sampled)
-
-
-def _injected_std(model, L: ca.Function, scenarios: ScenarioSet) -> np.ndarray:
-    """max over positions × r of ‖row_i(L Σ^(1/2))‖ at the nominal parameters, per state."""
-    x, th = model.x, model.theta
-    r = ca.SX.sym("r", model.U.size1_in(1))
-    tk = ca.SX.sym("theta_k", model.n_theta)
-    Ls = L(x, model.U(x, r, th), th) @ ca.diag(ca.DM(np.asarray(model.noise_std)))
-    fn = ca.Function("inj", [x, r, tk, th], [ca.sqrt(ca.sum2(Ls ** 2))])
-    nom = ScenarioSet(scenarios.positions, scenarios.r, scenarios.theta_nominal[None],
-                      ("nominal",), scenarios.theta_nominal)
-    (rows,) = evaluate_scenarios(fn, nom)
-    return rows[:, :, 0].max(axis=0)
-
-
-def _binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign, n_unobs,
-             objective="rate", velocity_std=0.0, n_noise=0) -> str:
-    """Which scenarios bind (the three worst) and which knobs of GainOptions would help.
-
-    Only knobs of the objective in use: ``gain_bound_m_s`` for ``rate`` (``noise`` does
-    not use it); a smaller ``min_alpha_per_s`` only where the rate floor is what fails.
-    """
-    d = checks[0]
-    order = np.argsort(d.alpha_local)[:3]
-    worst = []
-    for k in order:
-        sc = d.scenarios.describe(int(k))
-        x = ", ".join(f"{v:.3g}" for v in sc["x"])
-        r = ", ".join(f"{v:.3g}" for v in sc["r"])
-        sampled = "" if d.alpha_sampled is None or d.alpha_sampled[k] >= d.alpha_continuous[k] \
-            else f" (sampled; continuous {float(d.alpha_continuous[k]):.3g} 1/s)"
-        worst.append(f"x = ({x}), r = ({r}), {sc['vertex']}: rate "
-                     f"{float(d.alpha_local[k]):.3g} 1/s{sampled}")
-    knobs = []
-    vertices = [d.scenarios.describe(int(k))["vertex"] for k in d.violations(min_alpha)]
-    n_sampled = sum(len(c.sampled_binding(min_alpha)) for c in checks)
-    if n_sign:
-        knobs.append("structure = 'diagonal-jt' or 'full', or other outputs (sensors/"
-                     "components) whose Jacobian keeps its sign")
-    if n_unobs:
-        knobs.append("other or more outputs (sensors), or a workspace the outputs observe")
-    if n_sampled:
-        ts = d.sampling["sensing_period_s"]
-        knobs.append(f"a higher sensing rate (the model's sensor.sensing_rate_hz, now "
-                     f"{1 / ts:.4g} Hz: at {n_sampled} scenarios the continuous certificate "
-                     "holds but one sensing period of the update overshoots)"
-                     + (f", or a smaller gain_bound_m_s (now {gain_bound:g}: a slower gain "
-                        "where the outputs are most informative)" if objective == "rate" else
-                        f", or a smaller min_alpha_per_s (now {min_alpha:g}: the floor forces "
-                        "the fast gain)"))
-    if vertices and all(v != "nominal" for v in vertices):
-        knobs.append("a smaller delta or fewer parameters in vary (every failing scenario is "
-                     "a modelling-error vertex, none is nominal)")
-    if objective == "rate" and alpha_solver < min_alpha and not (n_sign or n_unobs):
-        knobs.append(f"a larger gain_bound_m_s (now {gain_bound:g}; the certified rate grows "
-                     "with the sensor noise the gain may inject)")
-    if objective == "noise" and n_noise and (velocity_std or not n_sampled):
-        knobs.append(f"a smaller velocity_std_m_s (now {velocity_std:g})" if velocity_std else
-                     "a higher sensing rate (the noise of each sample enters as T_s L n)")
-    if objective == "noise" and alpha_solver < min_alpha and not (n_sign or n_unobs):
-        knobs.append(f"a smaller min_alpha_per_s (now {min_alpha:g}; no gain of this "
-                     "structure reaches it at every scenario)")
-    if len(checks) > 1 and not len(d.violations(min_alpha)) \
-            and len(checks[1].violations(min_alpha)):
-        knobs.append("a finer design grid (grid, r_points): the validation's failing "
-                     "scenarios lie between the design points")
-    if not knobs:
-        knobs.append(("a larger gain_bound_m_s (now " + f"{gain_bound:g}), "
-                      if objective == "rate" else "")
-                     + "a smaller delta, or other outputs")
-    return "binding: " + "; ".join(worst) + ". Would help: " + "; or ".join(knobs)
-
-
-def _infeasible_reason(checks, min_alpha, alpha, alpha_solver, status, converged,
-                       structure, gain_bound=None, objective="rate", velocity_std=0.0,
-                       n_noise=0) -> str:
-    """One sentence: every condition that failed, with counts that add up to the verdict,
-    then :func:`_binding`."""
-    if not lmi.status_ok(status):
-        return (f"the solver did not return an optimal solution (status {status}); would "
-                "help: other solvers (solvers), a coarser grid, or a smaller delta")
-    parts = []
-    if alpha_solver < min_alpha:
-        parts.append(f"the best common-Lyapunov decay rate over the design scenarios is "
-                     f"{alpha_solver:.3g} 1/s < the required {min_alpha:g} 1/s")
-    if not converged:
-        parts.append("the cutting plane did not converge within max_rounds")
-    d = checks[0]
-    s = d.summary(min_alpha)
-    total = sum(c.scenarios.n for c in checks)
-    n_viol = sum(len(c.violations(min_alpha)) for c in checks)
-    if n_viol:
-        parts.append(f"the certificate fails at {n_viol} of {total} checked scenarios")
-    n_eq = sum(int(np.sum(c.max_re >= 0)) for c in checks)
-    if n_eq:
-        parts.append(f"eq. (15) itself fails at {n_eq} of them")
-    n_unst = sum(int(np.sum(c.spectral_radius >= 1)) for c in checks
-                 if c.spectral_radius is not None)
-    n_samp = sum(len(c.sampled_binding(min_alpha)) for c in checks)
-    if n_samp:
-        ts = d.sampling["sensing_period_s"]
-        parts.append(f"at {n_samp} the continuous certificate holds but the "
-                     f"{d.sampling['integrator']} update sampled every {1e3 * ts:.3g} ms "
-                     "does not (eq. (S1))"
-                     + (f"; at {n_unst} it diverges locally (one-step spectral radius >= 1)"
-                        if n_unst else ""))
-    n_sign = s["n_wrong_sign_injection"]
-    if n_sign:
-        why = ("a constant gain sign cannot follow the output Jacobian, whose sign changes "
-               "over the scenario set" if structure not in JT_STRUCTURES else
-               "the plant's output Jacobian differs in sign from the observer's")
-        parts.append(f"at {n_sign} scenarios diag(L dh/dx) < 0 ({why})")
-    if s["n_unobservable"]:
-        parts.append(f"at {s['n_unobservable']} scenarios the selected outputs do not see some "
-                     "state direction (dh/dx rank-deficient)")
-    if len(checks) > 1:
-        v = checks[1].summary(min_alpha)
-        if v["n_violations"]:
-            parts.append(f"validation: {v['n_violations']} of {checks[1].scenarios.n} "
-                         f"scenarios below {min_alpha:g} 1/s")
-    if n_noise:
-        parts.append(f"the noise bound is not certified at {n_noise} of {total} checked "
-                     "scenarios (the sampled error recursion of eq. (N7) does not contract "
-                     "in the certificate's norm there)")
-    parts.append(_binding(checks, min_alpha, alpha_solver, structure, gain_bound, n_sign,
-                          s["n_unobservable"], objective, velocity_std, n_noise))
-    return "; ".join(parts)
-
-
 # --------------------------------------------------------------------------- the stage
 def run(model, options: GainOptions | None = None, *, progress: bool = False) -> GainDesign:
     """The gains stage: scenario sets from ``options``, synthesis and checks.
 
     What ``workbench gains`` does, minus the files: the design set
-    (:func:`workbench.sampling.scenario_grid` on ``options.grid``, or :func:`default_grid`),
+    (:func:`workbench.sampling.scenario_grid` on ``options.grid``, or
+    :func:`~workbench.sampling.default_grid`),
     the validation set (:func:`workbench.sampling.refined_scenarios`, unless
     ``validation_factor`` is 1), both restricted to ``options.envelope``
     (:func:`workbench.sampling.within_envelope`), for ``diagonal`` on more than n_x outputs
@@ -1560,7 +755,7 @@ def run(model, options: GainOptions | None = None, *, progress: bool = False) ->
     extra = None
     for attempt in range(1 + (NOISE_RETRIES if o.objective == "noise" else 0)):
         design = synthesize_gains(
-            model, design_set, o.structure, gain_bound=o.gain_bound_m_s,
+            model, design_set, o.structure, gain_bound_m_s=o.gain_bound_m_s,
             min_alpha=o.min_alpha_per_s, validation=validation, initial=o.initial,
             max_add=o.max_add, max_rounds=o.max_rounds, solvers=o.solvers, seed=o.seed,
             objective=o.objective,

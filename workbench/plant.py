@@ -17,12 +17,12 @@ import casadi as ca
 import numpy as np
 
 from . import augment as ag
+from .bulk import map_columns
 from .errors import ModelError, ParameterError, received
 from .horizons import horizons
 from .metrics import PLANT_MARGIN, departure, last_finite
 from .model import Model, saturated
 from .references import Reference, check_scenario
-from .sampling import map_columns
 
 __all__ = ["DELTA_SIDES", "HARDWARE", "PlantRun", "SensorModel", "delta_params_on",
            "masked_counts", "measure", "measurement_variance", "output_layout",

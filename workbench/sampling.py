@@ -18,13 +18,19 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from .compiled import batch
+from .bulk import evaluate_scenarios
 from .errors import ParameterError, check_cost, received
 
-#: Chunk size (scenarios) of one mapped CasADi evaluation.
-CHUNK = 20000
+__all__ = [
+    "MAX_POINTS", "MAX_SCENARIOS", "MAX_INPUT_SAMPLES", "Grid", "grid_points", "workspace_grid",
+    "DEFAULT_POSITIONS", "default_grid", "InputSet", "nominal_inputs", "scenario_inputs",
+    "RATE_SAMPLES", "default_sample_counts", "default_inputs",
+    "ScenarioSet", "parameter_vertices", "scenario_grid", "refined_scenarios",
+    "check_envelope", "within_envelope", "operating_inputs",
+]
+
 #: Most grid points / positions and scenarios one request may ask for (the default gain
-#: design has 131 648 scenarios; observability 10 201 points).
+#: design has 263 296 scenarios; observability 10 201 points).
 MAX_POINTS = 4_000_000
 MAX_SCENARIOS = 5_000_000
 #: Most input samples of an observability sweep (the default is 32: 4 headings x 8 phases).
@@ -63,6 +69,13 @@ class Grid:
         return pts
 
 
+def grid_points(axes) -> np.ndarray:
+    """Every point of the product grid of ``axes`` (1-D arrays), shape (N, len(axes)), the
+    last axis fastest (``indexing="ij"``): the one way a product of coordinates is laid
+    out (positions, scenario coordinates, input samples, maps)."""
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
+
+
 def workspace_grid(model, n: int | Sequence[int] = 101, axes: Sequence[int] = (0, 1),
                    bounds=None) -> Grid:
     """A grid of ``n`` (or ``(n_1, n_2)``) points per axis over ``model.workspace`` (m)."""
@@ -90,7 +103,19 @@ def workspace_grid(model, n: int | Sequence[int] = 101, axes: Sequence[int] = (0
                 fixed)
 
 
-# --------------------------------------------------------------------------- input sets
+#: Positions of the default design grid, whatever the number of states (11 per axis in 2D).
+DEFAULT_POSITIONS = 121
+
+
+def default_grid(n_x: int) -> int:
+    """Points per state of the default design grid: about 121 positions, at least 3 per axis.
+
+    11 per axis for a planar state (5 mm steps on the 50 mm milli-roller workspace), 5 per
+    axis for a 3D one, instead of 11^n_x.
+    """
+    return max(3, int(round(DEFAULT_POSITIONS ** (1 / n_x))))
+
+
 # --------------------------------------------------------------------------- input sets
 @dataclass(frozen=True)
 class InputSet:
@@ -196,8 +221,7 @@ def scenario_inputs(model, samples: Mapping[str, int] | Sequence[int] | None = N
         axes.append(v)
         parts.append(f"{v.size} {sig.name} ({sig.description}) in "
                      f"[{v.min():.3g}, {v.max():.3g}] {sig.unit}")
-    grids = np.meshgrid(*axes, indexing="ij")
-    r = np.stack([g.ravel() for g in grids], axis=1)
+    r = grid_points(axes)
     desc = ("input law U(x, r, theta), eq. (13), at " + " x ".join(parts)
             + f"; mean and worst over the {r.shape[0]} samples")
     return InputSet("scenario", r=r, description=desc)
@@ -208,9 +232,12 @@ def scenario_inputs(model, samples: Mapping[str, int] | Sequence[int] | None = N
 RATE_SAMPLES = 2
 
 
-def default_sample_counts(model) -> dict[str, int]:
+def default_sample_counts(model, design: bool = False) -> dict[str, int]:
     """Default samples per scenario coordinate, by :attr:`~workbench.model.Signal.role`.
 
+    ``design=True``: the gain design's (``GainOptions.r_points`` None,
+    :func:`scenario_grid`): 8 per coordinate over its turn or range, ``RATE_SAMPLES`` for a
+    ``rate``, whether U depends on it or not. Otherwise the observability sweep's:
     ``phase`` 8 (a full actuator turn in 45 degree steps); ``heading`` 4, or 8 when the law
     has no phase (the heading is then what turns the input); ``rate`` 2 (the ends of its
     range: below step-out the velocity, and so the error dynamics, is affine in the rate,
@@ -220,6 +247,9 @@ def default_sample_counts(model) -> dict[str, int]:
     4 headings x 8 phases x 2 rates; for the helical swimmer 4 azimuths x 4 elevations x
     8 phases.
     """
+    if design:
+        return {s.name: RATE_SAMPLES if getattr(s, "role", None) == "rate" else 8
+                for s in model.scenario}
     used = _used_coordinates(model)
     has_phase = any(s.role == "phase" and u for s, u in zip(model.scenario, used, strict=True))
     counts = {}
@@ -389,8 +419,8 @@ def scenario_grid(model, grid: int | Sequence[int] = 11, r_points: Sequence[int]
     if len(gs) != n_x or any(isinstance(g, bool) or not isinstance(g, int | np.integer) or g < 2
                              for g in gs):
         raise ParameterError(received("grid", grid, f"an integer >= 2 or {n_x} of them"))
-    rp = ([RATE_SAMPLES if getattr(sig, "role", None) == "rate" else 8 for sig in model.scenario]
-          or [8] * n_rc) if r_points is None else list(r_points)
+    rp = (list(default_sample_counts(model, design=True).values()) or [8] * n_rc) \
+        if r_points is None else list(r_points)
     if len(rp) != n_rc or any(isinstance(p, bool) or not isinstance(p, int | np.integer) or p < 1
                               for p in rp):
         raise ParameterError(received("r_points", r_points,
@@ -403,10 +433,10 @@ def scenario_grid(model, grid: int | Sequence[int] = 11, r_points: Sequence[int]
                * n_v, MAX_SCENARIOS, "scenarios (positions x r x parameter vertices)",
                "use a coarser grid, fewer r points or fewer varied parameters")
     axes = tuple(np.linspace(lo, hi, g) for (lo, hi), g in zip(ws, gs, strict=True))
-    positions = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, n_x)
+    positions = grid_points(axes)
     ranges = [getattr(sig, "range", None) for sig in model.scenario] or [None] * n_rc
     r_axes = [_r_axis(p, offset, rng) for p, rng in zip(rp, ranges, strict=True)]
-    r = np.stack(np.meshgrid(*r_axes, indexing="ij"), -1).reshape(-1, n_rc)
+    r = grid_points(r_axes)
     thetas, labels = parameter_vertices(model, vary, delta)
     definition = {
         "grid": gs, "workspace": ws.tolist(), "r_points": rp, "r_offset_steps": offset,
@@ -463,7 +493,7 @@ def refined_scenarios(design: ScenarioSet, factor: int = 2, samples: int | None 
                * len(design.thetas), MAX_SCENARIOS * 20, "refined scenarios",
                "use a smaller validation factor")
     axes = tuple(np.linspace(a[0], a[-1], g) for a, g in zip(design.axes, gs, strict=True))
-    positions = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
+    positions = grid_points(axes)
     ranges = d.get("r_ranges") or [None] * len(d["r_points"])
     # angles: factor x the points over the turn; a range: the design points and
     # factor - 1 between each two (design index i -> refined index factor i)
@@ -471,7 +501,7 @@ def refined_scenarios(design: ScenarioSet, factor: int = 2, samples: int | None 
           for p, rng in zip(d["r_points"], ranges, strict=True)]
     off = d.get("r_offset_steps", 0.0) * factor
     r_axes = [_r_axis(p, off, rng) for p, rng in zip(rp, ranges, strict=True)]
-    r = np.stack(np.meshgrid(*r_axes, indexing="ij"), -1).reshape(-1, len(rp))
+    r = grid_points(r_axes)
     # (x, r) pairs on the design grid: every per-axis index a multiple of factor
     on_p = np.all(np.stack(np.unravel_index(np.arange(len(positions)), gs)) % factor == 0, 0)
     on_r = np.all(np.stack(np.unravel_index(np.arange(len(r)), rp)) % factor == 0, 0)
@@ -565,75 +595,6 @@ def within_envelope(model, scenarios: ScenarioSet, bounds: Mapping[str, float],
                        definition, subset=subset)
 
 
-# --------------------------------------------------------------------------- bulk evaluation
-def evaluate_scenarios(fn: ca.Function, scenarios: ScenarioSet, index: np.ndarray | None = None,
-              progress: bool = False, desc: str = "") -> list[np.ndarray]:
-    """Evaluate ``fn(x, r, theta_v, theta_nom)`` at scenarios, mapped in chunks.
-
-    Returns one array per output, shape (K, rows, cols).
-    """
-    k_all = np.arange(scenarios.n) if index is None else np.asarray(index)
-    K = len(k_all)
-    chunk = min(CHUNK, max(K, 1))
-    fast = batch(fn)  # gcc-compiled, straight on numpy, where a compiler is present
-    mapped = fn.map(chunk) if fast is None else None
-    outs = [np.empty((K, fn.size1_out(i), fn.size2_out(i))) for i in range(fn.n_out())]
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=K, desc=desc, unit="scen", leave=False, mininterval=0.5)
-    th0 = scenarios.theta_nominal
-    for start in range(0, K, chunk):
-        k = k_all[start:start + chunk]
-        n = len(k)
-        xs, rs, ths = scenarios.arrays(k)
-        if fast is not None:
-            for i, arr in enumerate(fast(n, xs, rs, ths, th0)):
-                outs[i][start:start + n] = arr
-            if bar is not None:
-                bar.update(n)
-            continue
-        if n < chunk:  # pad the last chunk: one compiled map size for every call
-            pad = chunk - n
-            xs, rs, ths = (np.pad(a, ((0, 0), (0, pad)), mode="edge") for a in (xs, rs, ths))
-        res = mapped(xs, rs, ths, th0)
-        res = res if isinstance(res, tuple | list) else [res]
-        for i, val in enumerate(res):
-            r1, c1 = fn.size1_out(i), fn.size2_out(i)
-            # a mapped output is (rows, chunk*cols), column-major blocks per scenario
-            arr = np.asarray(val).reshape(r1, chunk, c1).transpose(1, 0, 2)
-            outs[i][start:start + n] = arr[:n]
-        if bar is not None:
-            bar.update(n)
-    if bar is not None:
-        bar.close()
-    return outs
-
-
-def map_columns(fn: ca.Function, N: int, *args, chunk: int = 1024) -> np.ndarray:
-    """``fn`` at N samples (first output, shape (rows, N)), evaluated in chunks.
-
-    2-D array arguments with N columns are per sample; every other argument is the
-    same at all samples. ``Function.map`` is built per chunk size, not for the whole
-    N, whose construction time grows with N.
-    """
-    per = [isinstance(a, np.ndarray) and a.ndim == 2 and a.shape[1] == N for a in args]
-    fast = batch(fn) if N > chunk // 8 else None  # a few samples: not worth a compile
-    if fast is not None:
-        r1, c1 = fn.size1_out(0), fn.size2_out(0)
-        return fast(N, *args)[0].transpose(1, 0, 2).reshape(r1, N * c1)
-    out = []
-    maps: dict[int, ca.Function] = {}
-    fc = fn
-    for k in range(0, N, chunk):
-        M = min(chunk, N - k)
-        if M not in maps:
-            maps[M] = fc.map(M)
-        out.append(np.array(maps[M](*[a[:, k:k + M] if p else a
-                                      for a, p in zip(args, per, strict=True)])))
-    return np.hstack(out)
-
-
 # --------------------------------------------------------------------------- operating points
 def operating_inputs(model, fn: ca.Function, rng: np.random.Generator) -> list[np.ndarray]:
     """One set of inputs of a generated function near the operating envelope, by input name.
@@ -641,7 +602,8 @@ def operating_inputs(model, fn: ca.Function, rng: np.random.Generator) -> list[n
     States (inputs whose name starts with ``x``) uniform over the workspace, ``u`` from the
     feed-forward law U(x, r, θ) (``model.u_nominal`` without one), ``r`` uniform in
     [0, 2π), ``y`` = h(x + 1 mm noise, u, θ), ``theta`` within 1 % of nominal (normal),
-    ``dt`` the 0.94 kHz period (s), ``valid`` all ones; any other input, or one whose size
+    ``dt`` the model's sensing period (1 / ``model.sensor.sensing_rate_hz``, s), ``valid``
+    all ones; any other input, or one whose size
     does not fit, standard normal. Used to compare generated C with CasADi
     (:func:`workbench.codegen.check_c`).
 
@@ -663,8 +625,8 @@ def operating_inputs(model, fn: ca.Function, rng: np.random.Generator) -> list[n
     r = rng.uniform(0, 2 * np.pi, len(model.scenario)) if model.U is not None else None
     u = np.array(model.U(x, r, th)).ravel() if r is not None else model.u_nominal
     y = np.array(model.h(x + 1e-3 * rng.standard_normal(model.n_x), u, th)).ravel()
-    by_name = {"theta": th, "u": u, "y": y, "dt": np.array([1 / 940]), "r": r,
-               "valid": np.ones(model.n_y)}
+    by_name = {"theta": th, "u": u, "y": y, "r": r, "valid": np.ones(model.n_y),
+               "dt": np.array([1 / model.sensor.sensing_rate_hz])}
     args = []
     for i in range(fn.n_in()):
         name, size = fn.name_in(i), fn.size_in(i)

@@ -17,21 +17,26 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .bulk import Backend, evaluate_scenarios
 from .errors import ParameterError, SelectionError, received
+from .fig2 import default_panel_sensors
+from .gaincheck import design_function
 from .io import jsonable
 from .observability import (
-    Backend,
     Scaling,
     Sweep,
     SweepOptions,
-    _check_order,
-    _check_scaling,
-    _options,
-    default_panel_sensors,
+    check_order,
+    check_scaling,
+    options_or_default,
     output_rows,
     sweep,
 )
-from .sampling import Grid, InputSet, default_inputs, workspace_grid
+from .sampling import Grid, InputSet, ScenarioSet, default_inputs, workspace_grid
+
+__all__ = [
+    "SensorSelection", "select_sensors", "default_diagonal_outputs", "SelectionOptions", "run",
+]
 
 
 @dataclass(frozen=True)
@@ -147,8 +152,8 @@ def select_sensors(model, *, grid: int | Grid = 21, order: int | None = None,
     ``max_exhaustive`` subsets all are evaluated, so ``best_sets[k-1]`` is then optimal on
     the grid (``exact_k`` lists those k).
     """
-    order = _check_order(model, order)
-    scaling = _check_scaling(scaling)
+    order = check_order(model, order)
+    scaling = check_scaling(scaling)
     sensors = sorted({s for s in model.output_sensors if s is not None})
     if not sensors:
         raise SelectionError(received("model outputs", model.output_names, "outputs of sensors"))
@@ -261,6 +266,48 @@ def _relaxation(G: np.ndarray, sensors, k: int) -> dict:
             "rounded_sigma_min_worst": _worst_sigma(G[top].sum(axis=0))}
 
 
+# --------------------------------------------------------------------------- gain outputs
+def default_diagonal_outputs(model, scenarios: ScenarioSet, quantile: float = 10.0) -> list[str]:
+    """The n_x outputs the ``diagonal`` structure uses by default, one per state.
+
+    Among the model's selected outputs, choose the n_x-subset (assigned to the states)
+    whose noise-scaled Jacobian Σ^(-1/2) ∂h/∂x has the largest ``quantile``-th
+    percentile of |det| over the nominal scenarios: the minimal measurement set that
+    keeps the roller locally observable through eq. (15) in the most scenarios. The
+    assignment to states maximises the same percentile of the diagonal product, so
+    that diag(l) acts on the output each state moves most. Exhaustive up to 20 000
+    subsets, otherwise greedy per state.
+    """
+    n = model.n_x
+    if model.n_y < n:
+        raise SelectionError(received("outputs", model.n_y, f"at least n_x = {n} outputs"))
+    nom = ScenarioSet(scenarios.positions, scenarios.r, scenarios.theta_nominal[None],
+                      ("nominal",), scenarios.theta_nominal, scenarios.axes)
+    fn = design_function(model, "diagonal")
+    _, C, _, _ = evaluate_scenarios(fn, nom)
+    scale = np.diff(np.asarray(model.workspace), axis=1).ravel()
+    Cs = C / np.asarray(model.noise_std)[None, :, None] * scale[None, None, :]
+    if math.comb(model.n_y, n) * math.factorial(n) <= 20000:
+        best, pick = -1.0, None
+        for sub in itertools.permutations(range(model.n_y), n):
+            sel = Cs[:, list(sub), :]
+            d = np.percentile(np.abs(np.linalg.det(sel)), quantile)
+            diag = np.percentile(np.abs(np.prod(sel[:, np.arange(n), np.arange(n)], axis=1)),
+                                 quantile)
+            score = (d, diag)
+            if pick is None or score > best:
+                best, pick = score, sub
+    else:
+        pick, used = [], set()
+        for i in range(n):
+            q = np.percentile(np.abs(Cs[:, :, i]), quantile, axis=0)
+            q[list(used)] = -1
+            j = int(np.argmax(q))
+            pick.append(j)
+            used.add(j)
+    return [model.output_names[j] for j in pick]
+
+
 # --------------------------------------------------------------------------- stage options
 @dataclass(frozen=True)
 class SelectionOptions(SweepOptions):
@@ -277,7 +324,7 @@ class SelectionOptions(SweepOptions):
         Evaluate every subset for each k with at most this many subsets (>= 0).
     compare : mapping str -> tuple of int (stored as pairs), or None
         Reference sensor sets, label -> sensors; None: the Fig. 2 panels
-        (:func:`~workbench.observability.default_panel_sensors`) as ``"fig2 m=M"``.
+        (:func:`~workbench.fig2.default_panel_sensors`) as ``"fig2 m=M"``.
     """
 
     grid: int = 21
@@ -318,7 +365,7 @@ def run(model, options: SelectionOptions | None = None, *, progress: bool = Fals
 
     Save the result with :func:`workbench.report.observability.save`.
     """
-    o = _options(options, SelectionOptions)
+    o = options_or_default(options, SelectionOptions)
     compare = ({f"fig2 m={m}": v for m, v in default_panel_sensors(model).items()}
                if o.compare is None else dict(o.compare))
     return select_sensors(model, grid=o.grid, order=o.order, scaling=o.scaling,
