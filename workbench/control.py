@@ -397,7 +397,9 @@ def _envelope_function(model: Model, env: Mapping[str, float], n: int) -> ca.Fun
     u = model.U(x, r, th)
     one = ca.Function("env1", [x, r, th],
                       [ca.vertcat(*[model.extras[k](x, u, th) - b for k, b in env.items()])])
-    return one.map(n)
+    R = ca.SX.sym("R", r.shape[0], n)
+    out = one.map(n)(ca.repmat(x, 1, n), R, ca.repmat(th, 1, n))
+    return ca.Function("envelope_excess", [x, R, th], [out])
 
 
 class FastFunction:

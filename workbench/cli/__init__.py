@@ -19,7 +19,8 @@ from ..errors import WorkbenchError
 
 # Subcommand modules, each defining ``add_command(subparsers)``; imported when the parser is
 # built so that ``workbench --help`` lists every command.
-COMMANDS: list[str] = ["model", "observability", "gains", "simulate", "codegen", "design"]
+COMMANDS: list[str] = ["model", "observability", "gains", "simulate", "codegen", "design",
+                       "control"]
 
 
 # --------------------------------------------------------------------------- entry point
