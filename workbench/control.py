@@ -440,7 +440,8 @@ class FastFunction:
                 zip(self.cut[:-1], self.cut[1:], self.shapes, strict=True)]
 
 
-def _period_function(model: Model, sensors: sim.SensorModel, S: int) -> ca.Function:
+def _period_function(model: Model, sensors: sim.SensorModel, S: int, m: int | None = None
+                     ) -> ca.Function:
     """One sensing period of the plant, in one call.
 
     Inputs (x_j, up_j, uo_j, new_j, XC (n_x, S), R (n_r, S), tau, θ_plant, θ_obs): the plant
@@ -451,8 +452,10 @@ def _period_function(model: Model, sensors: sim.SensorModel, S: int) -> ca.Funct
     (:func:`_sensor_function`), the plant's and the estimators' inputs of the S ticks
     (U(x_c, r, θ_plant), U(x_c, r, θ_obs); column 0 the stored ones unless ``new_j``), and
     the plant state after each of those ticks (whole midpoint steps, as
-    ``simulation.simulate_plant``).
+    ``simulation.simulate_plant``). Only the first ``m`` (default S) ticks are computed,
+    the others repeat the m-th (segments of zero length, which nothing integrates).
     """
+    m = S if m is None else m
     n, n_r = model.n_x, model.U.size1_in(1)
     xj, up0, uo0 = ca.SX.sym("x_j", n), ca.SX.sym("up_j", model.n_u), ca.SX.sym("uo_j", model.n_u)
     new = ca.SX.sym("new_j")
@@ -463,13 +466,14 @@ def _period_function(model: Model, sensors: sim.SensorModel, S: int) -> ca.Funct
     def step(x, u, dt):
         return x + dt * model.f(x + dt / 2 * model.f(x, u, thp), u, thp)
 
-    Up = [model.U(XC[:, i], R[:, i], thp) for i in range(S)]
-    Uo = [model.U(XC[:, i], R[:, i], tho) for i in range(S)]
+    Up = [model.U(XC[:, i], R[:, i], thp) for i in range(m)]
+    Uo = [model.U(XC[:, i], R[:, i], tho) for i in range(m)]
     Up[0] = ca.if_else(new, Up[0], up0)
     Uo[0] = ca.if_else(new, Uo[0], uo0)
     xs = [step(xj, Up[0], Ta)]
-    for i in range(1, S):
+    for i in range(1, m):
         xs.append(step(xs[-1], Up[i], Ta))
+    Up, Uo, xs = (v + [v[-1]] * (S - m) for v in (Up, Uo, xs))
     xk = step(xj, Up[0], tau)
     y, b = _sensor_function(model, sensors)(xk, Up[0], thp)
     return ca.Function("control_period", [xj, up0, uo0, new, XC, R, tau, Ta, thp, tho],
@@ -546,6 +550,9 @@ class GuidanceLaw:
         self.n_cand = int(rate_steps) if self.ir is not None else 1
         fn = _envelope_function(model, self.envelope, self.n_cand * len(self.phases))
         self.env_fn = None if fn is None else FastFunction(fn)
+        # the wanted rate alone first: the envelope rarely binds, all candidates only then
+        fn1 = _envelope_function(model, self.envelope, len(self.phases))
+        self.env_fn1 = None if fn1 is None else FastFunction(fn1)
         self.theta = model.theta_nominal
         self.state = (0.0, 0)
 
@@ -574,14 +581,18 @@ class GuidanceLaw:
                 r[self.ir] = cands[0]
             return r, np.zeros(0)
         P = len(self.phases)
-        R = np.zeros((self.n_r, len(cands) * P))
-        R[self.ih] = heading
-        if self.ip is not None:
-            R[self.ip] = np.tile(self.phases, len(cands))
-        if self.ir is not None:
-            R[self.ir] = np.repeat(cands, P)
-        ex = self.env_fn(np.asarray(xhat, float), R, self.theta)[0].reshape(
-            len(self.bounds), len(cands), P).max(axis=2)               # (n_env, C)
+        ex = None
+        for fn, cc in ((self.env_fn1, cands[:1]), (self.env_fn, cands)):
+            R = np.zeros((self.n_r, len(cc) * P))
+            R[self.ih] = heading
+            if self.ip is not None:
+                R[self.ip] = np.tile(self.phases, len(cc))
+            if self.ir is not None:
+                R[self.ir] = np.repeat(cc, P)
+            ex = fn(np.asarray(xhat, float), R, self.theta)[0].reshape(
+                len(self.bounds), len(cc), P).max(axis=2)              # (n_env, C)
+            if (ex[:, 0] <= 0).all() or len(cands) == 1:
+                break
         ok = np.flatnonzero((ex <= 0).all(axis=0))
         i = int(ok[0]) if ok.size else len(cands) - 1
         if self.ir is not None:
@@ -643,7 +654,7 @@ def closed_loop(model: Model, estimators: EstimatorSet, estimator: str, *, x0,
     ih, ip = check_scenario(model)
     ir = rate_index(model)
     # compiled once per machine (workbench.compiled: the same values as the interpreter)
-    period = FastFunction(_period_function(model, sensors, S))
+    periods: dict[int, FastFunction] = {}       # by the number of ticks in the period
     noise = np.random.default_rng(seed).standard_normal((K, model.n_y))  # sim.readings' draws
     # per tick: computed once, by the period it falls in, with the command in force then
     Up, Uo = np.zeros((N + S, model.n_u)), np.zeros((N + S, model.n_u))
@@ -651,7 +662,6 @@ def closed_loop(model: Model, estimators: EstimatorSet, estimator: str, *, x0,
     XT = np.zeros((N + S + 1, n))                     # plant state at each tick
     XT[0] = np.asarray(x0, float)
     done = np.zeros(N + S, bool)
-    tick_period = np.floor(np.arange(N + S) * Ta * fs + 1e-9).astype(int)
     free_rate = 2 * math.pi * (law.frequency_hz if law is not None else 0.0)
     cmd = [np.asarray(xhat0, float).copy(), None]           # (x̂ of the command, r)
     env_names = [] if law is None else list(law.envelope)
@@ -663,11 +673,7 @@ def closed_loop(model: Model, estimators: EstimatorSet, estimator: str, *, x0,
     rate = np.full(K, np.nan) if ir is not None else None
     env_est = np.full((K, len(env_names)), np.nan)
     env_true = np.full((K, len(env_names)), np.nan)
-    env_truth_fn = None
-    if env_names:
-        u = ca.SX.sym("u", model.n_u)
-        env_truth_fn = FastFunction(ca.Function("env_true", [model.x, u, model.theta], [ca.vertcat(
-            *[model.extras[k](model.x, u, model.theta) for k in env_names])]))
+    J = np.zeros(K, int)                              # the tick in force at each sample
     var = sensors.noise_std ** 2 + sensors.quantum ** 2 / 12
     if estimator == "observer":
         s_est = np.asarray(xhat0, float).copy()
@@ -712,35 +718,34 @@ def closed_loop(model: Model, estimators: EstimatorSet, estimator: str, *, x0,
                 if done[jt]:
                     xcm[i] = XC[jt]
         new0 = not done[j]
-        xk, y, b, up, uo, xs = period(XT[j], Up[j], Uo[j], float(new0), xcm.T, rm.T,
-                                      t - j * Ta, Ta, thp, tho)
+        # the ZOH segments of [t_k, t_k + Ts), bounded by the ticks (simulate_plant's)
+        edges = (j + np.arange(1, S)) * Ta
+        lo = np.concatenate([[t], np.minimum(edges, t + Ts)])
+        dts = np.clip(np.concatenate([lo[1:], [t + Ts]]) - lo, 0.0, None)
+        mt = int(np.flatnonzero(dts > 0).max()) + 1   # ticks with a segment in this period
+        if mt not in periods:
+            periods[mt] = FastFunction(_period_function(model, sensors, S, mt))
+        xk, y, b, up, uo, xs = periods[mt](XT[j], Up[j], Uo[j], float(new0), xcm.T, rm.T,
+                                           t - j * Ta, Ta, thp, tho)
         x = xk.ravel()
         if not (np.isfinite(x).all() and (x >= lo_ws).all() and (x <= hi_ws).all()):
             left, k_end = t, max(k, 2)
             break
         X[k] = x
         up, uo, xs = up.T, uo.T, xs.T
-        # keep the ticks of this period (and tick j when it was new), their plant states
-        keep = (~done[ticks]) & ((tick_period[ticks] <= k) | (cols == 0))
-        keep[0] = keep[0] and new0
-        if replay is not None:
-            keep = ~done[ticks] & (ticks < N)
-        idx = ticks[keep]
-        Up[idx], Uo[idx], XC[idx], RT[idx] = up[keep], uo[keep], xcm[keep], rm[keep]
+        # keep the ticks of this period not computed before, and the plant states after them
+        act = ticks[:mt]
+        keep = ~done[act]
+        idx = act[keep]
+        Up[idx], Uo[idx], XC[idx], RT[idx] = (v[:mt][keep] for v in (up, uo, xcm, rm))
         done[idx] = True
-        # plant states after the ticks whose inputs are fixed (those up to the next period)
-        fixed = done[ticks] & (ticks < N)
-        last = int(np.flatnonzero(fixed).max())
-        XT[j + 1:j + last + 2] = xs[:last + 1]
+        XT[j + 1:j + mt + 1] = xs[:mt]
+        J[k] = j
         raw = y.ravel() + sensors.noise_std * noise[k]
         if sensors.quantum > 0:
             raw = sensors.quantum * np.round(raw / sensors.quantum)
         z = raw - b.ravel()
         z[sim.saturation_mask(raw, sensors)] = np.nan
-        # the ZOH segments of [t_k, t_k + Ts), bounded by the ticks (simulate_plant's)
-        edges = (j + np.arange(1, S)) * Ta
-        lo = np.concatenate([[t], np.minimum(edges, t + Ts)])
-        dts = np.clip(np.concatenate([lo[1:], [t + Ts]]) - lo, 0.0, None)
         useg = uo.T
         if estimator == "observer":
             XH[k] = s_est
@@ -753,8 +758,6 @@ def closed_loop(model: Model, estimators: EstimatorSet, estimator: str, *, x0,
         else:
             s_est = lm(s_est, z, Uo[j], tho)[0].ravel()
             latest = XH[k] = s_est[:n]
-        if env_truth_fn is not None:
-            env_true[k] = env_truth_fn(x, Up[j], thp)[0].ravel()
         if law is not None:
             xc = latest.copy() if np.isfinite(latest).all() else cmd[0]
             r, e = law(xc)
@@ -765,6 +768,11 @@ def closed_loop(model: Model, estimators: EstimatorSet, estimator: str, *, x0,
             pending[k + latency] = [xc, r]
         if progress is not None and k % 5000 == 0:
             progress(k / K)
+    if env_names and k_end > 0:                      # the extras at the truth, in bulk
+        u = ca.SX.sym("u", model.n_u)
+        fn = ca.Function("env_true", [model.x, u, model.theta], [ca.vertcat(
+            *[model.extras[name](model.x, u, model.theta) for name in env_names])])
+        env_true[:k_end] = np.array(fn.map(k_end)(X[:k_end].T, Up[J[:k_end]].T, thp)).T
     sl = slice(0, k_end)
     return ClosedLoopRun(estimator, int(seed), np.arange(K)[sl] / fs, X[sl], XH[sl],
                          head[sl], None if rate is None else rate[sl], env_est[sl],

@@ -54,7 +54,7 @@ def _waypoints(text: str | None):
 def options_from_args(args) -> ctl.ControlOptions:
     """:class:`~workbench.control.ControlOptions` from the flags (mm and µT -> SI here)."""
     kw = dict(scenario=args.scenario, duration_s=args.duration, frequency_hz=args.frequency,
-              delta=args.delta, seeds=args.seeds, seed0=args.seed0,
+              delta=args.delta, delta_on=args.delta_on, seeds=args.seeds, seed0=args.seed0,
               noise_std_T=args.noise, estimators=tuple(args.estimators.split(",")),
               gain_rate_per_s=args.gain_rate)
     if args.ic is not None:
@@ -146,6 +146,9 @@ def add_command(sub) -> None:
     g.add_argument("--delta-params", default=None, metavar="NAME,...",
                    help="parameters carrying the modelling error (default: the model's "
                         "uncertain ones)")
+    g.add_argument("--delta-on", choices=sim.DELTA_SIDES, default=D.delta_on,
+                   help="which of those carry it: all, only those h depends on (h) or only "
+                        "the others (f) (default %(default)s)")
     g.add_argument("--seeds", type=int, default=D.seeds,
                    help="noise realisations (default: %(default)s)")
     g.add_argument("--seed0", type=nonnegative_int, default=D.seed0,
