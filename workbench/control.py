@@ -126,7 +126,7 @@ class ControlOptions:
 
     simulation: sim.SimulationOptions = sim.SimulationOptions(seeds=1)
     waypoints_m: tuple[tuple[float, float], ...] | None = None
-    lookahead_m: float = ranged(1.0e-3, 1e-6, 0.1, "m")
+    lookahead_m: float = ranged(0.3e-3, 1e-6, 0.1, "m")
     acceptance_m: float = ranged(0.2e-3, 1e-6, 0.1, "m")
     reach_tolerance_m: float = ranged(0.5e-3, 1e-6, 0.1, "m")
     slow_radius_m: float = ranged(2e-3, 0, 0.1, "m")
@@ -941,6 +941,8 @@ def run(model: Model, gain: Gain | None = None, options: ControlOptions = Contro
         p = open_loop.plant
         open_metrics = {
             "left_workspace": p.left_workspace,
+            "mean_deviation_from_reference_mm": float(np.linalg.norm(
+                p.x[:, :2] - p.xbar[:, :2], axis=1).mean() * 1e3),
             **_distances(p.x, guidance, waypoints, p.t, options.reach_tolerance_m),
             "estimation_mae_mm": {n: [m.mae * 1e3 for m in ms]
                                   for n, ms in open_loop.metrics.items()}}
