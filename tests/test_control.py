@@ -18,6 +18,8 @@ import workbench as wb
 from workbench import control
 from workbench import simulation as sim
 from workbench.cli import main
+from workbench.control.guidance import Guidance
+from workbench.control.loop import closed_loop
 from workbench.estimators import ESTIMATORS, build_estimators, run_estimator
 from workbench.gainlaws import check_gain, pinv_gain
 
@@ -45,10 +47,9 @@ def test_replay_reproduces_the_open_loop_plant_sensors_and_estimators(roller):
     var = o.sensors.noise_std ** 2 + o.sensors.quantum ** 2 / 12
     for name in ESTIMATORS:
         X = run_estimator(est, name, plant, z, xh0, var)
-        r = control.closed_loop(m, est, name, x0=ref.xbar[0], xhat0=xh0, duration_s=0.4,
-                                sensing_rate_hz=o.sensing_rate_hz,
-                                actuation_rate_hz=o.actuation_rate_hz, sensors=o.sensors,
-                                seed=7, theta_plant=thp, replay=ref)
+        r = closed_loop(m, est, name, x0=ref.xbar[0], xhat0=xh0, duration_s=0.4,
+                        sensing_rate_hz=o.sensing_rate_hz, actuation_rate_hz=o.actuation_rate_hz,
+                        sensors=o.sensors, seed=7, theta_plant=thp, replay=ref)
         assert r.x.shape == plant.x.shape
         np.testing.assert_allclose(r.x, plant.x, rtol=0, atol=1e-15)      # m
         np.testing.assert_allclose(r.xhat, X, rtol=0, atol=1e-12)         # m
@@ -59,8 +60,8 @@ def test_line_of_sight_heading_on_a_circle():
     atan(e/Δ) for a point e outside it (geometry, independent of the code's projection)."""
     R, L = 10e-3, 1e-3
     a = np.linspace(0, 2 * np.pi, 721)
-    g = control.Guidance.along(np.column_stack([R * np.cos(a), R * np.sin(a)]), True, [],
-                               L, 0.2e-3, 0.0)
+    g = Guidance.along(np.column_stack([R * np.cos(a), R * np.sin(a)]), True, [], L, 0.2e-3,
+                       0.0)
     for phi, e in ((0.3, 0.0), (1.2, 0.4e-3), (2.0, -0.7e-3)):
         xy = (R + e) * np.array([math.cos(phi), math.sin(phi)])
         sigma0 = R * phi - 0.5e-3                        # the previous projection, just behind
