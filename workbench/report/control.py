@@ -43,7 +43,7 @@ def plot_paths(result: ControlResult):
     path = result.guidance.path * 1e3
     for ax, name in zip(axes, names, strict=False):
         r = result.runs[name][0]
-        ax.plot(path[:, 0], path[:, 1], "--", color="0.6", lw=1, label="target path")
+        ax.plot(path[:, 0], path[:, 1], "--", color="0.35", lw=1, zorder=4, label="target path")
         if result.waypoints is not None:
             w = result.waypoints * 1e3
             ax.plot(w[:, 0], w[:, 1], "s", mfc="none", color="0.3", ms=7, label="waypoints")
