@@ -73,9 +73,10 @@ def test_line_of_sight_heading_on_a_circle():
 
 
 def test_rate_stays_inside_the_envelope_and_its_range(roller):
-    """A tight envelope (k_sync <= 0.3, below the 0.37 of 3 Hz) makes the law lower the
-    rate; every command keeps it at the estimate, recomputed here from the model's own
-    extra at the recorded commands, and stays in the rate's declared range."""
+    """A tight envelope (k_sync <= 0.3, below the 0.365 of the 2 Hz circle) makes the law
+    lower the rate from the nominal 3 Hz; every command keeps it at the estimate,
+    recomputed here from the model's own extra at the recorded commands, and stays in the
+    rate's declared range."""
     bound = 0.3
     o = control.ControlOptions(
         simulation=sim.SimulationOptions(duration_s=1.0, seeds=1, frequency_hz=3.0,
