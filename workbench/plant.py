@@ -25,7 +25,7 @@ from .model import Model, saturated
 from .references import Reference, check_scenario
 
 __all__ = ["DELTA_SIDES", "HARDWARE", "PlantRun", "SensorModel", "delta_params_on",
-           "masked_counts", "measure", "measurement_variance", "output_layout",
+           "masked_counts", "measure", "measurement_variance", "midpoint_step", "output_layout",
            "parameter_sides", "perturbed_theta", "readings", "saturation_mask",
            "simulate_plant"]
 
@@ -209,7 +209,7 @@ class PlantRun:
         return 1.0 / self.sensing_rate
 
 
-def _midpoint(f, x, u, th, dt):
+def midpoint_step(f, x, u, th, dt):
     """One explicit midpoint (RK2) step with the input held.
 
     Over a 0.5 ms tick the state moves micrometres while ∂f/∂x is ~0.1 1/s, so the
@@ -222,7 +222,7 @@ def _midpoint(f, x, u, th, dt):
 def _plant_step_function(model: Model) -> ca.Function:
     dt = ca.SX.sym("dt")
     return ca.Function("plant_step", [model.x, model.u, model.theta, dt],
-                       [_midpoint(model.f, model.x, model.u, model.theta, dt)],
+                       [midpoint_step(model.f, model.x, model.u, model.theta, dt)],
                        ["x", "u", "theta", "dt"], ["x_next"])
 
 
