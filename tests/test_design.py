@@ -9,6 +9,7 @@ import pytest
 
 import workbench as wb
 from workbench import io
+from workbench.certificate import Certificate
 from workbench.codegen import GeneratedCode
 from workbench.gainlaws import Gain
 from workbench.gains import GainDesign
@@ -126,7 +127,12 @@ def test_run_design_composes_the_stages_in_memory(tmp_path, model, monkeypatch):
     assert isinstance(code, GeneratedCode) and "manifest.json" in code.files
     assert code.manifest["gain"]["alpha"] == design.alpha
     assert json.loads(code.files["manifest.json"])["check"] == code.manifest["check"]
-    assert res.certificate is design.certificate and res.tradeoff is design.tradeoff
+    # the certificate is its own run on the stage's design; the gain the simulation and
+    # the generated C got carries it (gains.json's record); no trade-off was asked for
+    assert isinstance(res.certificate, Certificate) and res.certificate.design is design
+    assert list(res.gain.info) == [*design.to_json(), "certificate"]
+    assert res.gain.info["certificate"] == res.certificate.to_json()
+    assert res.tradeoff is None
     assert res.config.gains.grid == 5 and res.config.simulation.duration_s == 4.0
 
 

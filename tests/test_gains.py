@@ -296,7 +296,7 @@ def test_milliroller_certificate_rechecked_with_numpy(roller, tmp_path):
     m, S, d = roller
     assert d.verdict == "feasible", d.reason
     assert d.validation is not None and d.validation.scenarios.n > S.n
-    gains_report.save(d, tmp_path, report=False)
+    gains_report.save(d, tmp_path, figures=False)
     L, meta = read_gain_dir(tmp_path)
     assert meta["verdict"] == "feasible" and meta["outputs"] == m.output_names
     assert meta["alpha"] == pytest.approx(d.alpha)
@@ -320,7 +320,7 @@ def test_milliroller_certificate_rechecked_with_numpy(roller, tmp_path):
 def test_lyapunov_matrix_negative_definite_at_every_scenario(roller, tmp_path):
     # rebuilt here from the model's f, h, U and the saved gain only (no gains internals)
     m, S, d = roller
-    gains_report.save(d, tmp_path, report=False)
+    gains_report.save(d, tmp_path, figures=False)
     L = ca.Function.load(str(tmp_path / "gain.casadi"))
     P = np.array(json.loads((tmp_path / "gains.json").read_text())["P"])
     x, u, th = m.x, m.u, m.theta
@@ -595,7 +595,7 @@ def test_certificate_predicts_the_time_and_its_region_attracts(roller, tmp_path)
     assert np.all(cert.boundary_max_level <= 1 + 1e-3)
     # (4) the region travels with the gain (gains.json) and is drawn over the simulated
     # region of attraction, whose starts inside it all converge
-    gain = replace(d, certificate=cert).to_gain()
+    gain = cf.certified_gain(d, cert)
     ref = sim.build_reference(m, sim.SimulationOptions(duration_s=2.0).for_model(m))
     roa = ro.region_of_attraction(m, ref, gain, x0=ref.xbar[0], n=2,
                                    extent=0.65 * reg.radius_min_m, estimators=("observer",))
@@ -603,6 +603,36 @@ def test_certificate_predicts_the_time_and_its_region_attracts(roller, tmp_path)
     assert roa.config["gain"]["certified_region"]["level"] == pytest.approx(reg.level)
     fig = rsim.plot_roa(roa, "roa")
     assert any(line.get_label().startswith("certified region") for line in fig.axes[0].lines)
+
+
+def test_certificate_saved_as_its_own_stage_into_the_gain_directory(roller, tmp_path):
+    # report.certificate.save adds the certificate (from its own run, not from the design)
+    # to the gains.json report.gains.save wrote, after the design's entries, and writes
+    # its vector figures; the gains report draws it when given
+    from workbench import certificate as cf
+    from workbench.report import certificate as rcf
+
+    m, _, d = roller
+    cert = cf.run(m, d, cf.CertificateOptions(scenario_samples=500, simulate=False,
+                                              directions=8, shells=4))
+    assert cert.design is d
+    out = tmp_path / "g"
+    written = gains_report.save(d, out, fmt="svg", certificate=cert)
+    assert written[-1] == out / "gains.json" and all(p.is_file() for p in written)
+    assert "certificate" not in json.loads((out / "gains.json").read_text())
+    assert not (out / "certificate_rates.svg").exists()   # the certificate's own files
+    assert "What the certificate predicts" in (out / "report.html").read_text()
+    cwritten = rcf.save(cert, out, fmt="svg")
+    assert cwritten[-1] == out / "gains.json"
+    assert {p.name for p in cwritten[:-1]} == {"certificate_rates.svg",
+                                               "certificate_region.svg"}
+    data = json.loads((out / "gains.json").read_text())
+    assert list(data) == [*d.to_json(), "certificate"]
+    assert data["certificate"] == json.loads(json.dumps(cert.to_json()))
+    with pytest.raises(ParameterError, match="gains.json"):
+        rcf.save(cert, tmp_path)            # no gain directory there
+    with pytest.raises(ParameterError, match="Certificate"):
+        rcf.save(d, out)
 
 
 def test_linear_error_dynamics_certify_every_shell_unless_the_margin_is_too_large():

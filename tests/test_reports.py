@@ -175,7 +175,8 @@ def test_figures_keep_their_text_on_the_canvas(design_dir):
     sim = res.stage("simulation").result
     title = rsm.run_title(sim)
     figs = {"summary": rd.summary_figure(res), "map": rob.map_figure(omap),
-            "one map": rob.map_figure(omap, ("condition_worst",)), **rgn.figures(design),
+            "one map": rob.map_figure(omap, ("condition_worst",)),
+            **rgn.figures(design, certificate=res.certificate, tradeoff=res.tradeoff),
             "paths": rsm.plot_paths(sim, title), "errors": rsm.plot_errors(sim, title)}
     for name, fig in figs.items():
         clipped = _clipped(fig)

@@ -31,14 +31,14 @@ import numpy as np
 
 from .bulk import evaluate_scenarios, map_columns
 from .errors import ModelError, ParameterError, received
-from .gainlaws import check_gain
+from .gainlaws import Gain, check_gain
 from .gains import GainDesign
 from .io import jsonable
 from .sampling import grid_points
 
 __all__ = [
     "Schedule", "CertificateOptions", "local_rate", "predicted_time", "rate_map",
-    "CertifiedRegion", "certified_region", "Certificate", "attach", "run",
+    "CertifiedRegion", "certified_region", "Certificate", "certified_gain", "run",
 ]
 
 Schedule = Literal["reference", "estimate"]
@@ -601,6 +601,9 @@ class Certificate:
     timings : dict
     note : str or None
         Why the runs were not simulated (a model without a planar reference), if so.
+    design : GainDesign or None
+        The design this certifies (what its figures draw: state names and units, α); not
+        part of :meth:`to_json`.
     """
 
     options: CertificateOptions
@@ -618,6 +621,7 @@ class Certificate:
     boundary_max_level: np.ndarray = field(default_factory=lambda: np.zeros(0))
     timings: dict = field(default_factory=dict)
     note: str | None = None
+    design: GainDesign | None = field(default=None, repr=False, compare=False)
 
     @property
     def prediction_ratio(self) -> float | None:
@@ -651,15 +655,6 @@ class Certificate:
                               "max_level_ratio": self.boundary_max_level},
             "timings_s": self.timings, "note": self.note,
         })
-
-
-def attach(model, design: GainDesign, options: CertificateOptions | None = None
-           ) -> GainDesign:
-    """``design`` with its :class:`Certificate` (:func:`run`) in ``design.certificate``;
-    an infeasible design is returned as it is (it certifies nothing)."""
-    if not design.feasible:
-        return design
-    return replace(design, certificate=run(model, design, options))
 
 
 def run(model, design: GainDesign, options: CertificateOptions | None = None, *,
@@ -739,4 +734,16 @@ def run(model, design: GainDesign, options: CertificateOptions | None = None, *,
         timings["simulation"] = time.perf_counter() - t2
     timings["total"] = time.perf_counter() - t0
     return Certificate(o, rates, np.asarray(x0, float), e0, float(pred), float(pred_w),
-                       tmap, simulated, region, timings=timings, note=note, **extra)
+                       tmap, simulated, region, timings=timings, note=note, design=design,
+                       **extra)
+
+
+def certified_gain(design: GainDesign, certificate: Certificate | None = None) -> Gain:
+    """The gain of a feasible ``design`` (:meth:`GainDesign.to_gain`) whose record also
+    carries ``certificate`` (``info["certificate"]``, as ``gains.json`` does): what
+    :func:`workbench.simulation.certified_region_of` and the generated ``gain/gains.json``
+    read. None: the design's gain as it is."""
+    gain = design.to_gain()
+    if certificate is None:
+        return gain
+    return replace(gain, info={**gain.info, "certificate": certificate.to_json()})

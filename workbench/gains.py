@@ -354,13 +354,6 @@ class GainDesign:
     added : ScenarioCheck or None
         The check of the scenarios added to the design set (``extra`` of
         :func:`synthesize_gains`: :func:`run` adds an earlier validation set's failures).
-    tradeoff : workbench.tradeoff.Tradeoff or None
-        The trade-off sweep run beside this design (opt-in: ``workbench gains --tradeoff``,
-        ``[gains.tradeoff]`` of a design config); saved and reported with the design.
-    certificate : workbench.certificate.Certificate or None
-        What the certificate predicts (local-rate map, convergence time, certified region
-        of attraction) when :func:`workbench.certificate.run` was run on this design
-        (the pipeline and ``workbench gains --certificate`` do).
     """
 
     structure: str
@@ -393,8 +386,6 @@ class GainDesign:
     sensor_noise_cov: np.ndarray | None = None
     velocity_std: float = 0.0
     added: ScenarioCheck | None = None
-    tradeoff: object | None = None
-    certificate: object | None = None
 
     @property
     def feasible(self) -> bool:
@@ -485,7 +476,6 @@ class GainDesign:
             "solver": self.solver,
             "scaling": self.scaling,
             "timings_s": self.timings,
-            **({} if self.certificate is None else {"certificate": self.certificate.to_json()}),
         }
 
 

@@ -17,7 +17,6 @@ TOML file (a model package's ``design.toml``, or ``--config``) is validated into
 
 from __future__ import annotations
 
-import dataclasses
 import shutil
 import sys
 import time
@@ -222,9 +221,11 @@ class StageResult:
 class DesignResult:
     """The pipeline's outcome: the model, the config, one :class:`StageResult` per stage.
 
-    ``gain`` is the synthesized gain the simulation and the code generator used;
-    ``certificate`` and ``tradeoff`` the results of those opt-in studies of the gains
-    stage (None when off or not reached).
+    ``gain`` is the synthesized gain the simulation and the code generator used (its
+    record carries the certificate, :func:`workbench.certificate.certified_gain`);
+    ``certificate`` (:func:`workbench.certificate.run`) and ``tradeoff``
+    (:func:`workbench.tradeoff.run`) the results of those opt-in studies of the gains
+    stage (None when off, not reached or, for the certificate, the design infeasible).
     """
 
     model: Model
@@ -255,23 +256,27 @@ def _observability(model, cfg, progress):
     return "ok", verdict, s, omap
 
 
-def _gains(model, cfg, progress):
+def _gains(model, cfg, progress, studies):
+    """The gains stage with its opt-in studies: the certificate (``cfg.certificate``) and
+    the trade-off sweep (``cfg.tradeoff``), each its own ``run``, their results put in
+    ``studies`` (``"certificate"``, ``"tradeoff"``) for :class:`DesignResult`."""
     design = gn.run(model, cfg.gains, progress=progress)
-    if cfg.certificate.enabled:  # rate map, predicted time, certified region of attraction
-        design = cf.attach(model, design, cfg.certificate)
+    cert = None
+    if cfg.certificate.enabled and design.feasible:  # rate map, predicted time, region
+        cert = studies["certificate"] = cf.run(model, design, cfg.certificate)
     summary = {"structure": design.structure, "alpha": design.alpha, "verdict": design.verdict,
                "reason": design.reason, "outputs": list(design.outputs)}
     verdict = (f"{design.structure}: {design.verdict}, certified decay rate "
                f"{design.alpha:.3g} 1/s")
     if not design.feasible:
         return "failed", f"{verdict}: {design.reason}", summary, design
-    empty = None if design.certificate is None else design.certificate.region.problem()
+    empty = None if cert is None else cert.region.problem()
     if empty is not None:  # certified for no error the sampled observer will meet
         return "failed", f"{verdict}, but {empty}", summary, design
     if cfg.tradeoff is not None:  # opt-in: designs and simulates every A of the sweep
-        t = td.run(model, cfg.gains, cfg.tradeoff, chosen=design, simulation=cfg.simulation,
-                     progress=progress)
-        design = dataclasses.replace(design, tradeoff=t)
+        t = studies["tradeoff"] = td.run(model, cfg.gains, cfg.tradeoff, chosen=design,
+                                         simulation=cfg.simulation, certificate=cert,
+                                         progress=progress)
         verdict += f"; trade-off over {len(t.points)} designs ({t.seconds:.0f} s)"
     return "ok", verdict, summary, design
 
@@ -373,7 +378,7 @@ def run_design(model: Model, config: DesignConfig | None = None, *,
 
     stages: list[StageResult] = []
     gain: Gain | None = None
-    design = None
+    studies: dict = {}   # the gains stage's opt-in studies: "certificate", "tradeoff"
 
     def model_stage():
         return ("ok", f"{model.n_x} states, {model.n_u} inputs, {model.n_y} outputs, "
@@ -383,7 +388,7 @@ def run_design(model: Model, config: DesignConfig | None = None, *,
     plan = [
         ("model", model_stage),
         ("observability", lambda: _observability(model, cfg, progress)),
-        ("gains", lambda: _gains(model, cfg, progress)),
+        ("gains", lambda: _gains(model, cfg, progress, studies)),
         ("simulation", lambda: _simulation(model, gain, cfg, progress)),
         ("codegen", lambda: _codegen(model, gain, cfg, progress)),
     ]
@@ -403,11 +408,10 @@ def run_design(model: Model, config: DesignConfig | None = None, *,
         res = StageResult(name, status, verdict, time.perf_counter() - t0, summary, result)
         stages.append(res)
         say(f"[{i}/{len(plan)}] {name}: {status} ({res.seconds:.1f} s) {verdict}")
-        if name == "gains" and result is not None:
-            design = result
-            if status == "ok":
-                gain = result.to_gain()
+        if name == "gains" and result is not None and status == "ok":
+            # the gain the next stages use carries its certificate (gains.json's record)
+            gain = cf.certified_gain(result, studies.get("certificate"))
         failed = status != "ok"
     return DesignResult(model, cfg, tuple(stages), gain,
-                        certificate=getattr(design, "certificate", None),
-                        tradeoff=getattr(design, "tradeoff", None))
+                        certificate=studies.get("certificate"),
+                        tradeoff=studies.get("tradeoff"))

@@ -43,6 +43,7 @@ import numpy as np
 from . import gains as gn
 from . import references as refs
 from . import simulation as sm
+from .certificate import certified_gain
 from .definition import SensorFacts
 from .errors import ParameterError, received
 from .estimators import build_estimators, noise_bound
@@ -204,7 +205,7 @@ class Tradeoff:
 
 def run(model, gain_options: gn.GainOptions | None = None,
         options: TradeoffOptions | None = None, *, chosen: gn.GainDesign | None = None,
-        simulation: sm.SimulationOptions | None = None,
+        simulation: sm.SimulationOptions | None = None, certificate=None,
         progress: bool = False) -> Tradeoff:
     """Design the ``noise`` gain at each A of ``options`` for each σ, and simulate it.
 
@@ -222,6 +223,11 @@ def run(model, gain_options: gn.GainOptions | None = None,
     simulation : SimulationOptions, optional
         Everything else of the runs (estimator options, sensing rate); the scenario,
         duration, seeds and noise std come from ``options``.
+    certificate : workbench.certificate.Certificate, optional
+        The certificate of ``chosen`` when it was run first (the pipeline runs it before
+        the sweep): the reused chosen design's gain carries it
+        (:func:`workbench.certificate.certified_gain`), as the design's own simulations
+        do, so that its runs start where the certificate puts the default estimate.
     progress : bool
         A progress bar on stderr.
 
@@ -276,7 +282,9 @@ def run(model, gain_options: gn.GainOptions | None = None,
                     for _ in to.scenarios:
                         bar("infeasible")
                     continue
-                pt["runs"][sigma] = scenario_runs(m_s, design.to_gain(), sigma, to, base,
+                gain = (certified_gain(design, certificate) if design is chosen
+                        else design.to_gain())
+                pt["runs"][sigma] = scenario_runs(m_s, gain, sigma, to, base,
                                                   plants=plants, reference=reference[sigma],
                                                   bar=bar, label=label)
             points.append(pt)

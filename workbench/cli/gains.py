@@ -1,8 +1,11 @@
 """``workbench gains``: observer gains satisfying inequality (15), with a certificate.
 
 Thin shim: flags -> :class:`workbench.gains.GainOptions` -> :func:`workbench.gains.run`
--> :func:`workbench.report.gains.save` into a :class:`workbench.io.OutputDir`
-(``DIR/gain.casadi``, ``DIR/gains.json``, ``DIR/report.html``) -> one summary line.
+(with ``--tradeoff`` :func:`workbench.tradeoff.run`, with ``--certificate``
+:func:`workbench.certificate.run`) -> :func:`workbench.report.gains.save` (then
+:func:`workbench.report.tradeoff.save`, :func:`workbench.report.certificate.save`) into a
+:class:`workbench.io.OutputDir` (``DIR/gain.casadi``, ``DIR/gains.json``,
+``DIR/report.html``) -> one summary line.
 Exit code 0 for a feasible design, 1 for an infeasible one (the report and the JSON
 say where and why; no ``gain.casadi`` is written), 2 for a usage error.
 
@@ -147,30 +150,37 @@ def _tradeoff_options(text):
 def cmd_gains(args) -> int:
     from ..gains import run
     from ..pipeline import load_config
+    from ..report import certificate as rcf
+    from ..report import tradeoff as rtd
     from ..report.gains import save
 
     options_from_args(args)  # the flags alone, checked before the model is built
-    trade = _tradeoff_options(args.tradeoff)
+    trade_options = _tradeoff_options(args.tradeoff)
     model = model_from_args(args)
     config = load_config(None, model)  # the package's design.toml, else defaults
     options = options_from_args(args, config.gains)
     output = io.OutputDir(args.out, "gains")  # checked before the long run
     design = run(model, options, progress=not args.quiet)
-    if trade is not None and design.feasible:
+    trade = cert = None
+    if trade_options is not None and design.feasible:
         from .. import tradeoff as td
-        if trade == "config":
-            trade = config.tradeoff
-        design = dataclasses.replace(design, tradeoff=td.run(
-            model, options, trade, chosen=design, simulation=config.simulation,
-            progress=not args.quiet))
-    if args.certificate:
-        from ..certificate import attach
+        if trade_options == "config":
+            trade_options = config.tradeoff
+        trade = td.run(model, options, trade_options, chosen=design,
+                       simulation=config.simulation, progress=not args.quiet)
+    if args.certificate and design.feasible:   # an infeasible design certifies nothing
+        from .. import certificate as cf
 
-        design = attach(model, design, config.certificate)
+        cert = cf.run(model, design, config.certificate)
     if design.note:
         print(f"workbench gains: {design.note}", file=sys.stderr)
+    figures = not args.no_report
     with output as tmp:
-        save(design, tmp, report=not args.no_report, fmt=args.figures)
+        save(design, tmp, figures=figures, fmt=args.figures, certificate=cert, tradeoff=trade)
+        if trade is not None:
+            rtd.save(trade, tmp, figures=figures, fmt=args.figures)
+        if cert is not None:
+            rcf.save(cert, tmp, figures=figures, fmt=args.figures)
     tag = "feasible" if design.feasible else "INFEASIBLE"
     val = design.validation
     print(f"{design.structure}: {tag}, certified alpha = {design.alpha:.4g} 1/s "
@@ -180,7 +190,6 @@ def cmd_gains(args) -> int:
           + (f" (sensor noise alone {design.sensor_noise_bound_rms * MM:.3g})"
              if design.velocity_std else "") + ", "
           f"{design.timings['total']:.1f} s -> {output.out}")
-    cert = design.certificate
     if cert is not None:
         reg = cert.region
         sim = "not simulated" if cert.simulated_s is None else f"simulated {cert.simulated_s:.3g} s"

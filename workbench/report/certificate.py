@@ -4,14 +4,17 @@
 threshold over the workspace), :func:`region_figure` (the certified region of attraction in
 the error plane with the runs started on its boundary), :func:`draw_region` (its outline
 on any error-plane axes, e.g. over the simulated region of attraction of
-:func:`workbench.report.simulation.plot_roa`) and :func:`certificate_section` (the HTML
-section of the gains report). The report hooks in :mod:`workbench.report.gains` and
+:func:`workbench.report.simulation.plot_roa`), :func:`certificate_section` (the HTML
+section of the gains report) and :func:`save` (its entry in ``gains.json`` and its vector
+figures). The report hooks in :mod:`workbench.report.gains` and
 :mod:`workbench.report.design` call these.
 """
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -175,6 +178,9 @@ def figures(cert, design) -> dict[str, Figure]:
     return out
 
 
+_figures = figures  # :func:`save`'s flag ``figures`` shadows the function there
+
+
 def summary_rows(cert, design) -> list[tuple[str, object]]:
     """Key/value rows (mm at the edge) for the gains and the design report."""
     k, unit = _edge(design.state_units)
@@ -253,3 +259,52 @@ def certificate_section(cert, design, vector: str = "png") -> str:
         *(figure_html(fig, stem.replace("_", " "),
                       links=[f"{stem}.{vector}"] if vector != "png" else ())
           for stem, fig in figs.items()))
+
+
+def save(result, directory, *, figures: bool = True, fmt: str = "png") -> list[Path]:
+    """Write a :class:`~workbench.certificate.Certificate` into the gain directory
+    ``directory`` (where :func:`workbench.report.gains.save` wrote its design).
+
+    ``DIR/gains.json`` gets the entry ``certificate``
+    (:meth:`~workbench.certificate.Certificate.to_json`, after the design's own entries);
+    with ``figures`` and ``fmt`` svg or pdf every figure of :func:`figures` is also
+    written as ``DIR/<stem>.<fmt>`` (the gains report embeds the PNGs:
+    :func:`workbench.report.gains.gain_report` with ``certificate``).
+
+    Parameters
+    ----------
+    result : Certificate
+        With its ``design`` (:func:`workbench.certificate.run` sets it).
+    directory : path
+        An existing gain directory (``gains.json`` there).
+    figures : bool
+        Write the vector figure files (``fmt`` svg or pdf).
+    fmt : {"png", "svg", "pdf"}
+
+    Returns
+    -------
+    list of Path
+        The files written, ``gains.json`` last.
+    """
+    from ..certificate import Certificate
+    from ..errors import ParameterError, received
+    from ..io import GAIN_JSON, write_atomic, write_json
+
+    style.check_format(fmt, "fmt")
+    if not isinstance(result, Certificate):
+        raise ParameterError(received("result", type(result).__name__, "a Certificate"))
+    d = Path(directory)
+    data_file = d / GAIN_JSON
+    if not data_file.is_file():
+        raise ParameterError(received("certificate directory", str(d),
+                                      f"a gain directory with {GAIN_JSON} "
+                                      "(workbench.report.gains.save first)"))
+    written = []
+    if figures and fmt != "png":
+        for stem, fig in _figures(result, result.design).items():
+            written.append(write_atomic(d / f"{stem}.{fmt}",
+                                        lambda p, fig=fig: style.save_vector(fig, p, fmt)))
+    data = json.loads(data_file.read_text(encoding="utf-8"))
+    data["certificate"] = result.to_json()
+    written.append(write_json(data_file, data))
+    return written

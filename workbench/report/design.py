@@ -116,7 +116,7 @@ def stage_sentence(stage, result) -> str:
             ax = d.design.scenarios.axes
             slow = (f"; the slowest position is ({ax[0][i[0]] * k:.0f}, {ax[1][i[1]] * k:.0f}) "
                     f"{unit}")
-        cert = d.certificate
+        cert = result.certificate
         pred = "" if cert is None else (
             f"; locally it predicts {cert.predicted_s:.2g} s to "
             f"{cert.options.threshold_m * k:g} {unit} from the start "
@@ -235,7 +235,7 @@ def summary_figure(result):
                  title=f"(a) observability: N_c from {omap.m} outputs (lower is better)")
     else:
         _empty(axs[0], "(a) observability map: not drawn (no 2-D map)")
-    cert = getattr(design, "certificate", None)
+    cert = None if design is None else result.certificate
     if cert is not None and len(cert.rates["axes"]) == 2:  # report/certificate.py
         plot_local_rate(cert, design, axs[1], "rate",
                         f"(b) local certified rate ({design.structure}; worst case α = "
@@ -269,7 +269,7 @@ def _empty(ax, text: str) -> None:
 
 
 # --------------------------------------------------------------------------- stage tables
-def _obs_table(stage) -> str:
+def _obs_table(stage, result=None) -> str:
     s = stage.summary
     r = stage.result
     unit = r.sigma_unit.split(" (")[0] if r is not None else "SI"
@@ -301,7 +301,7 @@ def _val(v, why: str):
     return Missing(why) if v is None else v
 
 
-def _gains_table(stage) -> str:
+def _gains_table(stage, result) -> str:
     d = stage.result
     s = stage.summary
     if d is None:
@@ -318,11 +318,11 @@ def _gains_table(stage) -> str:
         ("validation scenarios", val.scenarios.n if val is not None else Missing("none drawn")),
         ("outputs injected (columns of L)", len(d.outputs)),
         ("synthesis time [s]", d.timings.get("total")),
-        *([] if d.certificate is None else summary_rows(d.certificate, d)),
+        *([] if result.certificate is None else summary_rows(result.certificate, d)),
     ])
 
 
-def _sim_table(stage) -> str:
+def _sim_table(stage, result=None) -> str:
     r = stage.result
     if r is None:
         return ""
@@ -338,7 +338,7 @@ def _sim_table(stage) -> str:
                              "max |e| [mm]", "final |e| [mm]", "seeds converged"])
 
 
-def _codegen_tables(stage) -> str:
+def _codegen_tables(stage, result=None) -> str:
     s = stage.summary
     if not s:
         return ""
@@ -411,10 +411,10 @@ def design_report(result, root: Path, fmt: str = "png", summary=None) -> str:
             continue
         body = [f"<p><b>{esc(s.status)}</b>: {esc(s.verdict)}</p>"]
         if s.name in TABLES and s.status != "skipped":
-            body.append(TABLES[s.name](s))
-        if s.name == "gains" and getattr(s.result, "tradeoff", None) is not None:
+            body.append(TABLES[s.name](s, result))
+        if s.name == "gains" and result.tradeoff is not None:
             from .tradeoff import tradeoff_section
-            body.append(tradeoff_section(s.result.tradeoff, fmt))
+            body.append(tradeoff_section(result.tradeoff, fmt))
         d = root / STAGE_DIRS.get(s.name, "")
         if s.name in STAGE_DIRS and d.is_dir():
             body += _stage_figures(d, s.name)
@@ -458,10 +458,12 @@ def save(result, directory, *, figures: bool = True, fmt: str = "png") -> list[P
     list of Path
         The top-level entries written, ``report.html`` last.
     """
+    from . import certificate as rcf
     from . import codegen as rcg
     from . import gains as rgn
     from . import observability as rob
     from . import simulation as rsm
+    from . import tradeoff as rtd
 
     style.check_format(fmt, "figures")
     root = Path(directory)
@@ -475,6 +477,13 @@ def save(result, directory, *, figures: bool = True, fmt: str = "png") -> list[P
         d.mkdir()
         if s.name in ("observability", "simulation"):
             savers[s.name](s.result, d, figures=figures, fmt=fmt)
+        elif s.name == "gains":   # the design, then its studies into the same directory
+            rgn.save(s.result, d, fmt=fmt, certificate=result.certificate,
+                     tradeoff=result.tradeoff)
+            if result.tradeoff is not None:
+                rtd.save(result.tradeoff, d, fmt=fmt)
+            if result.certificate is not None:
+                rcf.save(result.certificate, d, fmt=fmt)
         else:
             savers[s.name](s.result, d, fmt=fmt)
         written.append(d)

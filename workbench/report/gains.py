@@ -7,7 +7,6 @@ of :mod:`workbench.io` (``gain.casadi`` for a feasible design, ``gains.json``,
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +14,7 @@ from matplotlib.figure import Figure
 
 from ..gaincheck import ScenarioCheck
 from ..gains import GainDesign
-from ..io import jsonable, write_atomic, write_gain_dir
+from ..io import GAIN_FILE, GAIN_JSON, write_atomic, write_gain_dir
 from . import certificate as certificate_report
 from . import esc, figure_html, html_page, html_table, kv_table, paragraph, section, style
 
@@ -128,9 +127,10 @@ def _alpha_hist(design: GainDesign):
     return fig
 
 
-def figures(design: GainDesign) -> dict[str, Figure]:
+def figures(design: GainDesign, *, certificate=None, tradeoff=None) -> dict[str, Figure]:
     """Every figure of the gain report by file stem (``maps_design``, ``maps_validation``,
-    ``alpha_hist``)."""
+    ``alpha_hist``; with a :class:`~workbench.tradeoff.Tradeoff` ``tradeoff``, with a
+    :class:`~workbench.certificate.Certificate` its ``certificate_*``)."""
     out = {}
     for chk, tag, title in ((design.design, "design", "design scenarios"),
                             (design.validation, "validation", "validation scenarios")):
@@ -138,12 +138,15 @@ def figures(design: GainDesign) -> dict[str, Figure]:
         if fig is not None:
             out[f"maps_{tag}"] = fig
     out["alpha_hist"] = _alpha_hist(design)
-    if design.tradeoff is not None:
+    if tradeoff is not None:
         from .tradeoff import tradeoff_figure
-        out["tradeoff"] = tradeoff_figure(design.tradeoff)
-    if design.certificate is not None:  # what the certificate predicts (report/certificate.py)
-        out.update(certificate_report.figures(design.certificate, design))
+        out["tradeoff"] = tradeoff_figure(tradeoff)
+    if certificate is not None:  # what the certificate predicts (report/certificate.py)
+        out.update(certificate_report.figures(certificate, design))
     return out
+
+
+_figures = figures  # :func:`save`'s flag ``figures`` shadows the function there
 
 
 def _worst_rows(check: ScenarioCheck, r_names, state_units, n=N_WORST):
@@ -201,9 +204,12 @@ def _summary_table(check: ScenarioCheck, min_alpha: float, state_units) -> str:
     ])
 
 
-def gain_report(design: GainDesign, vector: str = "png") -> str:
+def gain_report(design: GainDesign, vector: str = "png", *, certificate=None,
+                tradeoff=None) -> str:
     """The gain-feasibility report of ``design`` (HTML string, PNGs embedded; ``vector`` svg
-    or pdf links the vector file of each figure, written by :func:`save`)."""
+    or pdf links the vector file of each figure, written by :func:`save`), with a section
+    for each study run beside it: ``certificate`` (:func:`workbench.certificate.run`) and
+    ``tradeoff`` (:func:`workbench.tradeoff.run`), None when not run."""
     note = design.note
     ident = design.model_identity
     ok = design.feasible
@@ -264,13 +270,13 @@ def gain_report(design: GainDesign, vector: str = "png") -> str:
          _validation_text(val.scenarios)),
     ]))
 
-    figs = figures(design)
+    figs = figures(design, certificate=certificate, tradeoff=tradeoff)
     maps_sec = section("Maps over the workspace", *(
         figure_html(fig, stem.replace("_", " "),
                     links=[f"{stem}.{vector}"] if vector != "png" else ())
         for stem, fig in figs.items() if not stem.startswith("certificate")))
-    if design.certificate is not None:
-        maps_sec += certificate_report.certificate_section(design.certificate, design, vector)
+    if certificate is not None:
+        maps_sec += certificate_report.certificate_section(certificate, design, vector)
 
     gname = {"diagonal-jt": "Λ (m²/s)", "whitened-jt": "Λ (m/s)"}.get(design.structure,
                                                                      "L (SI)")
@@ -332,42 +338,60 @@ def gain_report(design: GainDesign, vector: str = "png") -> str:
     ]), rounds)
 
     trade = []
-    if design.tradeoff is not None:
+    if tradeoff is not None:
         from .tradeoff import tradeoff_section
-        trade = [tradeoff_section(design.tradeoff, vector)]
+        trade = [tradeoff_section(tradeoff, vector)]
     return html_page(f"Gain feasibility: {ident.get('model')} / {design.structure}",
                      [verdict, model_sec, ineq, scen, cert, *trade, maps_sec, *valid, *worst,
                       solver, verdict],
                      subtitle="Observer (13), inequality (15) and a common Lyapunov certificate")
 
 
-def save(design: GainDesign, directory: str | Path, *, report: bool = True,
-         fmt: str = "png") -> Path:
+def save(result: GainDesign, directory: str | Path, *, figures: bool = True,
+         fmt: str = "png", certificate=None, tradeoff=None) -> list[Path]:
     """Write a gain design into the existing ``directory`` (the gain-directory contract).
 
     ``DIR/gain.casadi`` (``casadi.Function`` "L", inputs x, u, theta; written only for a
     feasible design, so that no consumer picks up a gain that fails (15); a stale one is
-    removed), ``DIR/gains.json`` (:meth:`GainDesign.to_json`, written last), with
-    ``report`` ``DIR/report.html`` (:func:`gain_report`) and, with a trade-off sweep,
-    ``DIR/tradeoff.json`` (:meth:`workbench.tradeoff.Tradeoff.to_json`). Each file is
-    written atomically (:func:`workbench.io.write_gain_dir`). With ``report`` and ``fmt``
-    svg or pdf, every figure of the report is also written as ``DIR/<stem>.<fmt>``
+    removed), ``DIR/gains.json`` (:meth:`GainDesign.to_json`, written last) and, with
+    ``figures``, ``DIR/report.html`` (:func:`gain_report`). Each file is written
+    atomically (:func:`workbench.io.write_gain_dir`). With ``figures`` and ``fmt`` svg or
+    pdf, every figure of the design is also written as ``DIR/<stem>.<fmt>``
     (:func:`figures`).
+
+    The studies run beside the design save their own files into the same directory
+    afterwards (:func:`workbench.report.certificate.save`: the ``certificate`` entry of
+    ``gains.json``; :func:`workbench.report.tradeoff.save`: ``tradeoff.json``); given here,
+    the report draws them too.
+
+    Parameters
+    ----------
+    result : GainDesign
+    directory : path
+    figures : bool
+        Write ``report.html`` and the vector figures (``--no-report``: False).
+    fmt : {"png", "svg", "pdf"}
+    certificate : Certificate, optional
+        Its section in ``report.html``.
+    tradeoff : Tradeoff, optional
+        Its section in ``report.html``.
 
     Returns
     -------
-    Path
-        ``directory``.
+    list of Path
+        The files written, ``gains.json`` last.
     """
     style.check_format(fmt, "fmt")
-    if report and fmt != "png":       # before gains.json, which the contract writes last
-        Path(directory).mkdir(parents=True, exist_ok=True)
-        for stem, fig in figures(design).items():
-            write_atomic(Path(directory) / f"{stem}.{fmt}",
-                         lambda p, fig=fig: style.save_vector(fig, p, fmt))
-    files = {REPORT_FILE: gain_report(design, fmt)} if report else {}
-    if design.tradeoff is not None:
-        from .tradeoff import FILE
-        files[FILE] = json.dumps(jsonable(design.tradeoff.to_json()), indent=1)
-    return write_gain_dir(directory, design.gain_function if design.feasible else None,
-                          design.to_json(), files)
+    d = Path(directory)
+    written = []
+    if figures and fmt != "png":      # before gains.json, which the contract writes last
+        d.mkdir(parents=True, exist_ok=True)
+        for stem, fig in _figures(result).items():
+            written.append(write_atomic(d / f"{stem}.{fmt}",
+                                        lambda p, fig=fig: style.save_vector(fig, p, fmt)))
+    files = {REPORT_FILE: gain_report(result, fmt, certificate=certificate,
+                                      tradeoff=tradeoff)} if figures else {}
+    write_gain_dir(d, result.gain_function if result.feasible else None, result.to_json(),
+                   files)
+    return [*written, *([d / GAIN_FILE] if result.feasible else []),
+            *(d / name for name in files), d / GAIN_JSON]

@@ -5,13 +5,19 @@ steady-state error against the certified decay rate, (b) the simulated error aga
 the observer's own bandwidth with each gain's noise floor on the same run (a lower bound
 of its expected steady state, :func:`workbench.estimators.noise_floors`) and the EKF's
 point, the chosen design ringed; :func:`tradeoff_section` wraps it with a table for the
-gains and design reports. Lengths in mm at this edge.
+gains and design reports; :func:`save` writes ``tradeoff.json``. Lengths in mm at this
+edge.
 """
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
+from ..errors import ParameterError, received
+from ..io import jsonable, write_atomic
 from ..tradeoff import Tradeoff
 from . import figure_html, html_table, paragraph, section, style
 
@@ -123,3 +129,33 @@ def tradeoff_section(t: Tradeoff, vector: str = "png") -> str:
         figure_html(tradeoff_figure(t), "trade-off",
                     links=[f"tradeoff.{vector}"] if vector != "png" else ()),
         html_table(tradeoff_rows(t), header))
+
+
+def save(result: Tradeoff, directory, *, figures: bool = True, fmt: str = "png") -> list[Path]:
+    """Write a :class:`~workbench.tradeoff.Tradeoff` into the existing ``directory`` (the
+    gain directory of the design it was run beside).
+
+    ``DIR/tradeoff.json`` (:meth:`~workbench.tradeoff.Tradeoff.to_json`); with ``figures``
+    and ``fmt`` svg or pdf also ``DIR/tradeoff.<fmt>`` (:func:`tradeoff_figure`; the gains
+    report embeds its PNG: :func:`workbench.report.gains.gain_report` with ``tradeoff``).
+
+    Returns
+    -------
+    list of Path
+        The files written.
+    """
+    style.check_format(fmt, "fmt")
+    if not isinstance(result, Tradeoff):
+        raise ParameterError(received("result", type(result).__name__, "a Tradeoff"))
+    d = Path(directory)
+    if not d.is_dir():
+        raise ParameterError(received("tradeoff directory", str(d), "an existing directory"))
+    written = []
+    if figures and fmt != "png":
+        fig = tradeoff_figure(result)
+        written.append(write_atomic(d / f"tradeoff.{fmt}",
+                                    lambda p: style.save_vector(fig, p, fmt)))
+    text = json.dumps(jsonable(result.to_json()), indent=1)
+    written.append(write_atomic(d / FILE,
+                                lambda p: Path(p).write_text(text, encoding="utf-8")))
+    return written
