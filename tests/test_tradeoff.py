@@ -96,7 +96,8 @@ def test_tradeoff_sweep_orders_designs_and_stays_under_its_bounds(tmp_path):
             8 * p["runs"][10e-6]["circle"]["floor_m"], rel=0.02)
     # saved and reported with the design
     written = save(chosen, tmp_path / "out", tradeoff=t)
-    assert rtd.save(t, tmp_path / "out") == [tmp_path / "out" / rtd.FILE]
+    assert [p.name for p in rtd.save(t, tmp_path / "out", fmt="svg")] == ["tradeoff.svg",
+                                                                         rtd.FILE]
     assert written[-1] == tmp_path / "out" / "gains.json" and all(p.is_file() for p in written)
     html = (tmp_path / "out" / "report.html").read_text()
     assert "Trade-off: accuracy against certified rate" in html
