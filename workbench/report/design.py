@@ -436,7 +436,9 @@ def save(result, directory, *, figures: bool = True, fmt: str = "png") -> list[P
     """Write a :class:`~workbench.pipeline.DesignResult` into the existing ``directory``.
 
     Layout: ``model.json``, ``observability/``, ``gains/`` (the gain-directory contract
-    and the gain report), ``simulation/``, ``generated/`` (the C build,
+    and the gain report, then the studies run beside the design: the certificate's entry
+    in ``gains.json``, :func:`workbench.report.certificate.save`, and ``tradeoff.json``,
+    :func:`workbench.report.tradeoff.save`), ``simulation/``, ``generated/`` (the C build,
     :func:`workbench.report.codegen.save`), then ``design.png`` (+ ``design.<fmt>``) and
     ``report.html`` (:func:`design_report`) last. A stage that failed or was skipped
     writes nothing.
