@@ -38,7 +38,7 @@ from .params import VERTEX
 from .symbolic import CasadiOps, DisplayOps, Equation, SympyOps, sp, sympy_matrix
 
 
-# The one saturation threshold: the simulation's sensors (workbench.simulation.measure),
+# The one saturation threshold: the simulation's sensors (workbench.plant.measure),
 # the observability map's range check and the generated preprocess (workbench.codegen)
 # all decide "saturated" with these two functions.
 def saturation_counts(range_T: float, lsb_T: float) -> float:
