@@ -86,7 +86,7 @@ from .gainlaws import (
     check_structure,
     gain_function,
 )
-from .options import check_ranges, ranged
+from .options import ranged, validate
 from .sampling import (
     ScenarioSet,
     default_grid,
@@ -114,12 +114,6 @@ def _number(key: str, v, ok, expected: str) -> None:
     if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
             or not ok(v):
         raise ParameterError(received(key, v, expected))
-
-
-def _integer(key: str, v, lo: int) -> None:
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ParameterError(received(key, v, f"a positive integer >= {lo}" if lo > 0 else
-                                      f"an integer >= {lo}"))
 
 
 def _names(key: str, v, expected: str) -> tuple[str, ...]:
@@ -209,12 +203,12 @@ class GainOptions:
 
     structure: Structure = "diagonal-jt"
     objective: Literal["rate", "noise"] = "rate"
-    grid: int | None = None
-    r_points: tuple[int, ...] | None = None
-    delta: float = ranged(0.2, 0, 1, "1")
+    grid: int | None = ranged(None, 2)
+    r_points: tuple[int, ...] | None = ranged(None, 1)
+    delta: float = ranged(0.2, 0, None, "1", lt=1)
     vary: tuple[str, ...] | None = None
-    gain_bound_m_s: float = ranged(0.02, 0, 1e3, "m/s")
-    min_alpha_per_s: float = ranged(0.01, 0, 1e3, "1/s")
+    gain_bound_m_s: float = ranged(0.02, None, 1e3, "m/s", gt=0)
+    min_alpha_per_s: float = ranged(0.01, None, 1e3, "1/s", gt=0)
     alpha_margin: float = ranged(0.2, 0, 10, "1")
     sensing_rate_hz: float | None = ranged(None, 1, 1e6, "Hz")
     integrator: Literal["euler", "rk4"] = "euler"
@@ -230,52 +224,21 @@ class GainOptions:
                                       why="the cvxpy SDP solvers installed with the workbench")
 
     def __post_init__(self):
-        check_ranges(self)
-        check_structure(self.structure)
-        if self.objective not in OBJECTIVES:
-            raise ParameterError(received("objective", self.objective,
-                                          "one of " + ", ".join(OBJECTIVES)))
-        if self.grid is not None:
-            _integer("grid", self.grid, 2)
+        validate(self)
         if self.r_points is not None:
-            rp = self.r_points
-            if isinstance(rp, str) or not isinstance(rp, Sequence) or not rp or any(
-                    isinstance(p, bool) or not isinstance(p, int) or p < 1 for p in rp):
-                raise ParameterError(received("r_points", rp, "integers >= 1, one per "
-                                              "scenario coordinate, or None"))
-            object.__setattr__(self, "r_points", tuple(rp))
-        _number("delta", self.delta, lambda v: 0 <= v < 1, "a relative error 0 <= delta < 1")
+            if not self.r_points:
+                raise ParameterError(received("r_points", self.r_points, "integers >= 1, one "
+                                              "per scenario coordinate, or None"))
+            object.__setattr__(self, "r_points", tuple(self.r_points))
         if self.vary is not None:
             object.__setattr__(self, "vary", _names("vary", self.vary,
                                                     "a sequence of parameter names, or None"))
-        _number("gain_bound_m_s", self.gain_bound_m_s, lambda v: v > 0,
-                "a positive finite bound in m/s")
-        _number("min_alpha_per_s", self.min_alpha_per_s, lambda v: v > 0,
-                "a positive finite rate in 1/s")
-        _number("alpha_margin", self.alpha_margin, lambda v: v >= 0,
-                "a relative margin >= 0")
-        if self.sensing_rate_hz is not None:
-            _number("sensing_rate_hz", self.sensing_rate_hz, lambda v: v > 0,
-                    "a positive finite rate in Hz, or None (the model's)")
-        if self.integrator not in INTEGRATORS:
-            raise ParameterError(received("integrator", self.integrator,
-                                          "one of " + ", ".join(INTEGRATORS)))
-        _number("velocity_std_m_s", self.velocity_std_m_s, lambda v: v >= 0,
-                "a velocity std >= 0 in m/s")
         if self.envelope is not None:
             env = self.envelope
-            if not isinstance(env, Mapping) or not all(
-                    isinstance(k, str) and not isinstance(v, bool) and isinstance(v, int | float)
-                    and math.isfinite(v) for k, v in env.items()):
+            if not all(math.isfinite(v) for v in env.values()):
                 raise ParameterError(received("envelope", env, "a table {extra name = finite "
                                               "upper bound}, or None"))
             object.__setattr__(self, "envelope", {k: float(v) for k, v in env.items()} or None)
-        _integer("validation_factor", self.validation_factor, 1)
-        if self.validation_samples is not None:
-            _integer("validation_samples", self.validation_samples, 1)
-        _integer("seed", self.seed, 0)
-        for key in ("initial", "max_add", "max_rounds"):
-            _integer(key, getattr(self, key), 1)
         solvers = _names("solvers", self.solvers, "a non-empty sequence of cvxpy solver names")
         if not solvers:
             raise ParameterError(received("solvers", self.solvers,
