@@ -34,6 +34,7 @@ from .errors import ModelError, ParameterError, received
 from .gainlaws import check_gain
 from .gains import GainDesign
 from .io import jsonable
+from .options import ranged, validate
 from .sampling import grid_points
 
 __all__ = [
@@ -42,22 +43,6 @@ __all__ = [
 ]
 
 Schedule = Literal["reference", "estimate"]
-
-
-def _positive(key: str, v, unit: str, allow_none: bool = False) -> None:
-    if v is None and allow_none:
-        return
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
-        raise ParameterError(received(key, v, f"a finite number > 0 in {unit}"
-                                      + (", or none" if allow_none else "")))
-
-
-def _count(key: str, v, lo: int, allow_none: bool = False) -> None:
-    if v is None and allow_none:
-        return
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ParameterError(received(key, v, f"an integer >= {lo}"
-                                      + (", or none" if allow_none else "")))
 
 
 @dataclass(frozen=True)
@@ -121,49 +106,28 @@ class CertificateOptions:
     """
 
     enabled: bool = True
-    margin_per_s: float | None = None
-    directions: int = 16
-    shells: int = 12
-    refine: int = 4
-    max_radius_m: float | None = None
-    scenario_samples: int | None = 8192
+    margin_per_s: float | None = ranged(None, unit="1/s", gt=0)
+    directions: int = ranged(16, 2)
+    shells: int = ranged(12, 2)
+    refine: int = ranged(4, 0)
+    max_radius_m: float | None = ranged(None, unit="m", gt=0)
+    scenario_samples: int | None = ranged(8192, 1)
     discrete: bool = True
-    sensing_rate_hz: float | None = None
+    sensing_rate_hz: float | None = ranged(None, unit="Hz", gt=0)
     schedule: Schedule = "reference"
-    seed: int = 0
+    seed: int = ranged(0, 0)
     simulate: bool = True
     scenario: str = "circle"
     ic_m: tuple[float, ...] | None = None
     xhat0_m: tuple[float, ...] = (0.0, 0.0)
-    duration_s: float = 4.0
-    threshold_m: float = 0.5e-3
-    window_s: float = 0.02
-    boundary_points: int = 8
-    noise_std_T: float | None = None
+    duration_s: float = ranged(4.0, unit="s", gt=0)
+    threshold_m: float = ranged(0.5e-3, unit="m", gt=0)
+    window_s: float = ranged(0.02, unit="s", gt=0)
+    boundary_points: int = ranged(8, 1)
+    noise_std_T: float | None = ranged(None, 0, None, "T")
 
     def __post_init__(self):
-        _positive("margin_per_s", self.margin_per_s, "1/s", allow_none=True)
-        _count("directions", self.directions, 2)
-        _count("shells", self.shells, 2)
-        _count("refine", self.refine, 0)
-        _positive("max_radius_m", self.max_radius_m, "m", allow_none=True)
-        _count("scenario_samples", self.scenario_samples, 1, allow_none=True)
-        if self.schedule not in ("reference", "estimate"):
-            raise ParameterError(received("schedule", self.schedule,
-                                          "'reference' or 'estimate'"))
-        _count("seed", self.seed, 0)
-        _positive("sensing_rate_hz", self.sensing_rate_hz, "Hz", allow_none=True)
-        for key in ("enabled", "simulate", "discrete"):
-            if not isinstance(getattr(self, key), bool):
-                raise ParameterError(received(key, getattr(self, key), "true or false"))
-        for key, unit in (("duration_s", "s"), ("threshold_m", "m"), ("window_s", "s")):
-            _positive(key, getattr(self, key), unit)
-        _count("boundary_points", self.boundary_points, 1)
-        if self.noise_std_T is not None and not (
-                isinstance(self.noise_std_T, int | float) and math.isfinite(self.noise_std_T)
-                and self.noise_std_T >= 0):
-            raise ParameterError(received("noise_std_T", self.noise_std_T,
-                                          "a number >= 0 in T, or none"))
+        validate(self)
         # the simulation options check the scenario and the initial conditions
         self.simulation_options()
 

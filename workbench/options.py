@@ -54,6 +54,7 @@ def _range_text(lo, hi, unit: str, gt=None, lt=None) -> str:
     high = f"<= {hi:g}" if hi is not None else (f"< {lt:g}" if lt is not None else None)
     if lo is not None and hi is not None:
         return f"a number from {lo:g} to {hi:g}{u}"
+    u = f" in {unit}" if u else ""
     if low and high:
         return f"a number {low} and {high}{u}"
     if low or high:
@@ -179,11 +180,20 @@ def check_field(cls, name: str, value, where: str = "") -> None:
     if not _conforms(tp, value):
         shown = value if not isinstance(value, str) or len(value) <= 40 else value[:40] + "..."
         raise ParameterError(received(key, shown, _expected(tp, meta)))
-    _check_meta(key, value, meta)
+    _check_meta(key, value, meta, _integral(tp))
 
 
-def _check_meta(key: str, value, meta) -> None:
-    """The metadata checks of one value (numbers in range, length, choices, unique)."""
+def _integral(tp) -> bool:
+    """Whether annotation ``tp`` speaks of integers (``int``, ``int | None``, tuples of int)."""
+    if tp is int:
+        return True
+    return typing.get_origin(tp) in (typing.Union, types.UnionType, tuple, list) and any(
+        _integral(a) for a in typing.get_args(tp) if a is not Ellipsis)
+
+
+def _check_meta(key: str, value, meta, integer: bool = False) -> None:
+    """The metadata checks of one value (numbers in range, length, choices, unique);
+    ``integer``: the range message says "an integer" (the annotation's)."""
     if not meta:
         return
     items = list(value) if isinstance(value, tuple | list) else [value]
@@ -199,7 +209,10 @@ def _check_meta(key: str, value, meta) -> None:
                 and (lo is None or v >= lo) and (hi is None or v <= hi) \
                 and (gt is None or v > gt) and (lt is None or v < lt)
             if not ok:
-                raise ParameterError(received(key, v, _meta_range_text(meta) + why))
+                text = _meta_range_text(meta)
+                if integer:
+                    text = text.replace("a number", "an integer", 1)
+                raise ParameterError(received(key, v, text + why))
     if "length" in meta and isinstance(value, str):
         lo, hi = meta["length"]
         if not lo <= len(value) <= hi:
@@ -365,7 +378,7 @@ def from_mapping(cls, values: Mapping, where: str, base=None):
             raise ParameterError(received(f"{where}.{key}", value,
                                           _expected(hints[key], meta[key]))) from None
         if kw[key] is not None:   # the field's metadata, as validate reads it
-            _check_meta(f"{where}.{key}", kw[key], meta[key])
+            _check_meta(f"{where}.{key}", kw[key], meta[key], _integral(hints[key]))
     try:
         return dataclasses.replace(base if base is not None else cls(), **kw)
     except WorkbenchError as exc:
