@@ -26,6 +26,7 @@ from .gainlaws import Gain, check_gain
 from .horizons import horizons
 from .metrics import STEADY_FROM, steady_start
 from .model import Model
+from .options import ranged, validate
 from .plant import PlantRun
 
 __all__ = ["ESTIMATORS", "EstimatorOptions", "EstimatorSet", "build_estimators",
@@ -61,25 +62,14 @@ class EstimatorOptions:
     """
 
     integrator: Literal["zoh", "euler"] = "zoh"
-    ekf_velocity_std_m_s: float = 1e-3
-    ekf_p0_std_m: float = 10e-3
-    lm_iterations: int = 4
+    ekf_velocity_std_m_s: float = ranged(1e-3, unit="m/s", gt=0)
+    ekf_p0_std_m: float = ranged(10e-3, unit="m", gt=0)
+    lm_iterations: int = ranged(4, 1)
     lm_lambda0: float = 1e-2
     schedule: Literal["reference", "estimate"] = "reference"
 
     def __post_init__(self):
-        if self.integrator not in ("zoh", "euler"):
-            raise ParameterError(received("integrator", self.integrator, "'zoh' or 'euler'"))
-        if self.schedule not in ("reference", "estimate"):
-            raise ParameterError(received("schedule", self.schedule,
-                                          "'reference' or 'estimate'"))
-        if not self.ekf_velocity_std_m_s > 0 or not self.ekf_p0_std_m > 0:
-            raise ParameterError(received("ekf stds", (self.ekf_velocity_std_m_s,
-                                                       self.ekf_p0_std_m),
-                                          "positive numbers (m/s, m)"))
-        if not (isinstance(self.lm_iterations, int) and self.lm_iterations >= 1):
-            raise ParameterError(received("lm_iterations", self.lm_iterations, "an integer >= 1"))
-
+        validate(self)
 
 
 def check_estimators(names: Sequence[str]) -> tuple[str, ...]:

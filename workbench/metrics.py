@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import ParameterError, received
 from .io import jsonable
+from .options import ranged, validate
 
 __all__ = ["ESTIMATE_MARGIN", "FAR_FACTOR", "PLANT_MARGIN", "STEADY_FROM", "MetricOptions",
            "Metrics", "aggregate", "convergence_index", "departure", "error_metrics",
@@ -46,23 +46,13 @@ class MetricOptions:
         ``ss_mae`` averages ‖e‖ from this fraction of the run on (0 < f < 1).
     """
 
-    threshold_m: float = 1e-3
-    window_s: float = 0.5
-    min_hold: float = 0.1
-    steady_from: float = STEADY_FROM
+    threshold_m: float = ranged(1e-3, unit="m", gt=0)
+    window_s: float = ranged(0.5, unit="s", gt=0)
+    min_hold: float = ranged(0.1, 0, None, "1", lt=1)
+    steady_from: float = ranged(STEADY_FROM, unit="1", gt=0, lt=1)
 
     def __post_init__(self):
-        def number(v):
-            return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-        for key, unit in (("threshold_m", "m"), ("window_s", "s")):
-            v = getattr(self, key)
-            if not (number(v) and v > 0):
-                raise ParameterError(received(key, v, f"a number > 0 in {unit}"))
-        if not (number(self.min_hold) and 0 <= self.min_hold < 1):
-            raise ParameterError(received("min_hold", self.min_hold, "a fraction 0 <= f < 1"))
-        if not (number(self.steady_from) and 0 < self.steady_from < 1):
-            raise ParameterError(received("steady_from", self.steady_from,
-                                          "a fraction 0 < f < 1 of the run"))
+        validate(self)
 
 
 @dataclass(frozen=True)

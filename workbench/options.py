@@ -35,7 +35,8 @@ def ranged(default, lo=None, hi=None, unit: str = "", **meta):
 
     Extra keywords go into the metadata too: ``gt=`` / ``lt=`` (strict bounds, JSON-schema
     naming as :class:`~workbench.definition.ParameterSpec`), ``finite=False`` (±inf allowed
-    within the bounds), ``unique=True`` (a list with no value twice), ``choices=(...)`` (the
+    within the bounds; ``finite=True`` with no bounds: any finite number), ``unique=True``
+    (a list with no value twice), ``choices=(...)`` (the
     value, or every value of a list, one of these; a ``Literal`` annotation states them
     too), ``length=(min, max)`` (a string's characters), ``why="..."`` (a reason appended to
     the message). :func:`validate` and :func:`from_mapping` read them.
@@ -198,7 +199,7 @@ def _check_meta(key: str, value, meta, integer: bool = False) -> None:
         return
     items = list(value) if isinstance(value, tuple | list) else [value]
     why = f" ({meta['why']})" if "why" in meta else ""
-    if "range" in meta or "gt" in meta or "lt" in meta:
+    if "range" in meta or "gt" in meta or "lt" in meta or meta.get("finite") is True:
         lo, hi = meta.get("range", (None, None))
         gt, lt = meta.get("gt"), meta.get("lt")
         finite = meta.get("finite", True)
@@ -286,6 +287,8 @@ def _describe(tp) -> str:
         return "a string"
     if origin is typing.Literal:
         return "one of " + ", ".join(repr(a) for a in args)
+    if origin in (tuple, list) and len(args) > 1 and Ellipsis not in args:
+        return f"a list of {len(args)} (each {_describe(args[0])})"
     if origin in (tuple, list) and args:
         return f"a list (each {_describe(args[0])})"
     if origin is dict and len(args) == 2:

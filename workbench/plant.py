@@ -22,6 +22,7 @@ from .errors import ModelError, ParameterError, received
 from .horizons import horizons
 from .metrics import PLANT_MARGIN, departure, last_finite
 from .model import Model, saturated
+from .options import ranged, validate
 from .references import Reference, check_scenario
 
 __all__ = ["DELTA_SIDES", "HARDWARE", "PlantRun", "SensorModel", "delta_params_on",
@@ -71,30 +72,18 @@ class SensorModel:
         as eq. (16)); None: the plant measures ``h``.
     """
 
-    noise_std_T: float | None = None
-    quantum_T: float = 0.0
-    saturation_T: float = math.inf
-    earth_field_T: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    earth_calibration_error_T: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    map_error: float = 0.0
+    noise_std_T: float | None = ranged(None, 0, None, "T")
+    quantum_T: float = ranged(0.0, 0, None, "T")
+    saturation_T: float = ranged(math.inf, unit="T", gt=0, finite=False)
+    earth_field_T: tuple[float, float, float] = ranged((0.0, 0.0, 0.0), unit="T", finite=True)
+    earth_calibration_error_T: tuple[float, float, float] = ranged((0.0, 0.0, 0.0), unit="T",
+                                                                   finite=True)
+    map_error: float = ranged(0.0, unit="1", gt=-1)
     actuator_map: str | None = HARDWARE
     plant_output: str | None = None
 
     def __post_init__(self):
-        if self.noise_std_T is not None and not (
-                math.isfinite(self.noise_std_T) and self.noise_std_T >= 0):
-            raise ParameterError(received("noise", self.noise_std_T, "a noise std >= 0 in T"))
-        if not (math.isfinite(self.quantum_T) and self.quantum_T >= 0):
-            raise ParameterError(received("quantum", self.quantum_T, "a step >= 0 in T"))
-        if not self.saturation_T > 0:
-            raise ParameterError(received("saturation", self.saturation_T,
-                                          "a limit > 0 in T"))
-        for key in ("earth_field_T", "earth_calibration_error_T"):
-            v = getattr(self, key)
-            if len(v) != 3 or not all(math.isfinite(c) for c in v):
-                raise ParameterError(received(key, v, "three finite numbers (x, y, z) in T"))
-        if not (math.isfinite(self.map_error) and self.map_error > -1):
-            raise ParameterError(received("map_error", self.map_error, "a number > -1"))
+        validate(self)
 
     def for_model(self, model: Model) -> SensorModel:
         """These sensors with the model's noise std where it is left to the model (None)."""
