@@ -146,12 +146,22 @@ def _conforms(tp, value) -> bool:
 def _expected(tp, meta) -> str:
     """What a value of annotation ``tp`` with field metadata ``meta`` must be (message text)."""
     choices = meta.get("choices", _literal(tp))
-    if choices is not None and typing.get_origin(tp) not in (tuple, list):
+    ranges = "range" in meta or "gt" in meta or "lt" in meta
+    if ranges:
+        numbers_text = _meta_range_text(meta)
+        if _integral(tp):
+            numbers_text = numbers_text.replace("a number", "an integer", 1)
+    if typing.get_origin(tp) in (tuple, list) and ranges:
+        args = [a for a in typing.get_args(tp) if a is not Ellipsis]
+        count = f" of {len(args)}" if Ellipsis not in typing.get_args(tp) and len(args) > 1 \
+            else ""
+        text = f"a list{count} (each {numbers_text})"
+    elif choices is not None and typing.get_origin(tp) not in (tuple, list):
         text = choices_text(choices)
-    elif "range" in meta or "gt" in meta or "lt" in meta:
-        text = _meta_range_text(meta)
-        if tp is int or (_optional(tp) and int in typing.get_args(tp)):
-            text = text.replace("a number", "an integer", 1)
+        if ranges and "choices" not in meta:      # float | Literal["model"]: both
+            text = f"{numbers_text} or {choices_text(choices)}"
+    elif ranges:
+        text = numbers_text
     else:
         text = _describe(tp)
     if _optional(tp) and "or None" not in text and tp is not typing.Any:

@@ -62,9 +62,8 @@ from .gainlaws import Gain, check_gain, pinv_gain
 from .io import jsonable
 from .metrics import FAR_FACTOR, MetricOptions, Metrics, aggregate, error_metrics, estimate_problem
 from .model import Model
-from .options import check_ranges, check_work, ranged, simulation_work_s
+from .options import check_work, ranged, simulation_work_s, validate
 from .plant import (
-    DELTA_SIDES,
     PlantRun,
     SensorModel,
     delta_params_on,
@@ -457,37 +456,39 @@ class SimulationOptions:
     scenario: str = "circle"
     ic_m: tuple[float, ...] | None = None
     xhat0_m: tuple[float, ...] | None = None
-    duration_s: float = ranged(60.0, 0, 1e6, "s")
+    duration_s: float = ranged(60.0, None, 1e6, "s", gt=0)
     frequency_hz: float = ranged(FREQUENCY_HZ, 0, 1e4, "Hz")
-    lookahead_m: float = ranged(LOOKAHEAD, 0, 1.0, "m")
-    size_m: float | None = ranged(None, 0, 1.0, "m")
-    delta: float = ranged(0.0, -1, 10, "1")
+    lookahead_m: float = ranged(LOOKAHEAD, None, 1.0, "m", gt=0)
+    size_m: float | None = ranged(None, None, 1.0, "m", gt=0)
+    delta: float = ranged(0.0, None, 10, "1", gt=-1)
     delta_params: tuple[str, ...] | None = None
     delta_on: Literal["all", "h", "f"] = "all"
     seeds: int = ranged(5, 1)
     seed0: int = ranged(0, 0, 2**32 - 1)
     noise_std_T: float | None = ranged(None, 0, 0.1, "T")
     quantum_T: float | None = ranged(None, 0, 0.1, "T")
-    saturation_T: float | str | None = ranged("model", 0, 100, "T")
-    earth_field_T: tuple[float, ...] = ranged((0.0, 20 * UT, -44 * UT), -1e-3, 1e-3, "T")
-    earth_calibration_error_T: tuple[float, ...] = ranged((0.0, 0.0, 0.0), -1e-3, 1e-3, "T")
-    map_error: float = ranged(0.0, -1, 10, "1")
+    saturation_T: float | Literal["model"] | None = ranged("model", None, 100, "T", gt=0)
+    earth_field_T: tuple[float, float, float] = ranged((0.0, 20 * UT, -44 * UT), -1e-3, 1e-3,
+                                                        "T")
+    earth_calibration_error_T: tuple[float, float, float] = ranged((0.0, 0.0, 0.0), -1e-3,
+                                                                   1e-3, "T")
+    map_error: float = ranged(0.0, None, 10, "1", gt=-1)
     plant_output: str | None = None
     sensing_rate_hz: float | None = ranged(None, 1, 1e6, "Hz")
     actuation_rate_hz: float | None = ranged(None, 1, 1e6, "Hz")
     estimators: tuple[str, ...] = ranged(ESTIMATORS, unique=True)
-    gain_rate_per_s: float = ranged(5.0, 0, 1e6, "1/s")
+    gain_rate_per_s: float = ranged(5.0, None, 1e6, "1/s", gt=0)
     integrator: Literal["zoh", "euler"] = "zoh"
     schedule: Literal["reference", "estimate"] = "reference"
-    ekf_velocity_std_m_s: float = ranged(1e-3, 0, 100, "m/s")
-    ekf_p0_std_m: float = ranged(10e-3, 0, 10, "m")
+    ekf_velocity_std_m_s: float = ranged(1e-3, None, 100, "m/s", gt=0)
+    ekf_p0_std_m: float = ranged(10e-3, None, 10, "m", gt=0)
     lm_iterations: int = ranged(4, 1, 1000)
-    threshold_m: float = ranged(1e-3, 0, 1, "m")
-    window_s: float = ranged(0.5, 0, 1e6, "s")
+    threshold_m: float = ranged(1e-3, None, 1, "m", gt=0)
+    window_s: float = ranged(0.5, None, 1e6, "s", gt=0)
 
     def __post_init__(self):
-        check_ranges(self)
-        if not isinstance(self.scenario, str) or not (
+        validate(self)
+        if not (
                 self.scenario in SCENARIOS or self.scenario.lower().endswith(".csv")
                 or Path(self.scenario).is_file()):
             raise ParameterError(received("scenario", self.scenario,
@@ -500,48 +501,6 @@ class SimulationOptions:
                                               "point)"))
         if self.xhat0_m is not None:
             check_pair("xhat0_m", self.xhat0_m, "m")
-        positive = {"duration_s": "s", "gain_rate_per_s": "1/s", "ekf_velocity_std_m_s": "m/s",
-                    "ekf_p0_std_m": "m", "threshold_m": "m", "window_s": "s",
-                    "lookahead_m": "m"}
-        for key, unit in positive.items():
-            v = getattr(self, key)
-            if not (finite_number(v) and v > 0):
-                raise ParameterError(received(key, v, f"a number > 0 in {unit}"))
-        for key in ("sensing_rate_hz", "actuation_rate_hz"):
-            v = getattr(self, key)
-            if v is not None and not (finite_number(v) and v > 0):
-                raise ParameterError(received(key, v, "a number > 0 in Hz, or none for the "
-                                              "model's"))
-        for key, unit in {"size_m": "m", "saturation_T": "T"}.items():
-            v = getattr(self, key)
-            if v is not None and v != MODEL and not (finite_number(v) and v > 0):
-                raise ParameterError(received(key, v, f"a number > 0 in {unit}, or none"))
-        for key, unit in {"frequency_hz": "Hz", "noise_std_T": "T", "quantum_T": "T"}.items():
-            v = getattr(self, key)
-            if key != "frequency_hz" and v is None:
-                continue
-            if not (finite_number(v) and v >= 0):
-                raise ParameterError(received(key, v, f"a number >= 0 in {unit}"))
-        for key in ("delta", "map_error"):
-            v = getattr(self, key)
-            if not (finite_number(v) and v > -1):
-                raise ParameterError(received(key, v, "a relative error > -1 (0.1 = 10 %)"))
-        for key in ("earth_field_T", "earth_calibration_error_T"):
-            v = getattr(self, key)
-            if not (isinstance(v, tuple | list) and len(v) == 3
-                    and all(finite_number(c) for c in v)):
-                raise ParameterError(received(key, v, "three finite numbers (x, y, z) in T"))
-        if self.delta_params is not None and not (
-                isinstance(self.delta_params, tuple | list)
-                and all(isinstance(n, str) for n in self.delta_params)):
-            raise ParameterError(received("delta_params", self.delta_params,
-                                          "parameter names, or none for the model's uncertain"))
-        if self.delta_on not in DELTA_SIDES:
-            raise ParameterError(received("delta_on", self.delta_on, "'all', 'h' or 'f'"))
-        for key, low in (("seeds", 1), ("seed0", 0), ("lm_iterations", 1)):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ParameterError(received(key, v, f"an integer >= {low}"))
         # bound the run before it starts (issue #11): 200 s at 2 kHz, one seed, three
         # estimators take about 35 s and 0.6 GB (workbench simulate --duration 200 --seeds 1)
         steps = self.duration_s * max(*self._rates)
@@ -554,14 +513,7 @@ class SimulationOptions:
         check_work("seeds", self.seeds, simulation_work_s(
             self.duration_s, max(*self._rates), self.seeds), "seeds x (set-up + steps)",
             "use fewer seeds or a shorter run")
-        if isinstance(self.estimators, str):
-            raise ParameterError(received("estimators", self.estimators, "a list of names"))
         object.__setattr__(self, "estimators", check_estimators(self.estimators))
-        if self.integrator not in ("zoh", "euler"):
-            raise ParameterError(received("integrator", self.integrator, "'zoh' or 'euler'"))
-        if self.schedule not in ("reference", "estimate"):
-            raise ParameterError(received("schedule", self.schedule,
-                                          "'reference' or 'estimate'"))
 
     @property
     def _rates(self) -> tuple[float, float]:
