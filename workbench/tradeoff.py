@@ -35,7 +35,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,18 +46,10 @@ from .definition import SensorFacts
 from .errors import ParameterError, received
 from .estimators import build_estimators, noise_bound
 from .gainlaws import check_gain
-from .options import DESIGN_S, check_ranges, check_work, ranged, simulation_work_s
+from .options import DESIGN_S, check_work, ranged, simulation_work_s, validate
 from .plant import measurement_variance, simulate_plant
 
 __all__ = ["Tradeoff", "TradeoffOptions", "run", "scaled_bound", "scenario_runs"]
-
-
-def _positive_tuple(key: str, v, expected: str) -> tuple:
-    if isinstance(v, str) or not isinstance(v, Sequence) or not v or any(
-            isinstance(a, bool) or not isinstance(a, int | float) or not math.isfinite(a)
-            or a <= 0 for a in v):
-        raise ParameterError(received(key, v, expected))
-    return tuple(float(a) for a in v)
 
 
 @dataclass(frozen=True)
@@ -86,44 +77,25 @@ class TradeoffOptions:
         The steady state of a run starts at this fraction of its duration (0 < f < 1).
     """
 
-    alphas_per_s: tuple[float, ...] = ranged((0.03, 0.05, 0.1, 0.3, 1.0), 0, 1e3, "1/s",
-                                             unique=True)
+    alphas_per_s: tuple[float, ...] = ranged((0.03, 0.05, 0.1, 0.3, 1.0), None, 1e3, "1/s",
+                                             gt=0, unique=True)
     velocity_stds_m_s: tuple[float, ...] = ranged((0.25e-3, 1e-3, 4e-3), 0, 100, "m/s",
                                                   unique=True)
-    sigmas_T: tuple[float, ...] = ranged((10e-6, 80e-6), 0, 0.1, "T", unique=True)
-    scenarios: tuple[str, ...] = ranged(("circle", "square"), unique=True)
-    duration_s: float = ranged(30.0, 0, 1e4, "s")
+    sigmas_T: tuple[float, ...] = ranged((10e-6, 80e-6), None, 0.1, "T", gt=0, unique=True)
+    scenarios: tuple[str, ...] = ranged(("circle", "square"), unique=True,
+                                        choices=refs.SCENARIOS)
+    duration_s: float = ranged(30.0, None, 1e4, "s", gt=0)
     seeds: int = ranged(2, 1, 1000)
-    steady_from: float = 0.5
+    steady_from: float = ranged(0.5, unit="1", gt=0, lt=1)
 
     def __post_init__(self):
-        check_ranges(self)
-        object.__setattr__(self, "alphas_per_s", _positive_tuple(
-            "alphas_per_s", self.alphas_per_s, "a non-empty list of rates > 0 in 1/s"))
-        sv = self.velocity_stds_m_s
-        if isinstance(sv, str) or not isinstance(sv, Sequence) or any(
-                isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)
-                or v < 0 for v in sv):
-            raise ParameterError(received("velocity_stds_m_s", sv,
-                                          "a list of velocity stds >= 0 in m/s (may be empty)"))
-        object.__setattr__(self, "velocity_stds_m_s", tuple(float(v) for v in sv))
-        object.__setattr__(self, "sigmas_T", _positive_tuple(
-            "sigmas_T", self.sigmas_T, "a non-empty list of noise stds > 0 in T"))
-        sc = self.scenarios
-        if isinstance(sc, str) or not isinstance(sc, Sequence) or not sc \
-                or any(s not in refs.SCENARIOS for s in sc):
-            raise ParameterError(received("scenarios", sc, "built-in references, one of "
-                                          + ", ".join(refs.SCENARIOS)))
-        object.__setattr__(self, "scenarios", tuple(sc))
-        d = self.duration_s
-        if isinstance(d, bool) or not isinstance(d, int | float) or not (math.isfinite(d)
-                                                                          and d > 0):
-            raise ParameterError(received("duration_s", d, "a duration > 0 in s"))
-        if isinstance(self.seeds, bool) or not isinstance(self.seeds, int) or self.seeds < 1:
-            raise ParameterError(received("seeds", self.seeds, "an integer >= 1"))
-        f = self.steady_from
-        if isinstance(f, bool) or not isinstance(f, int | float) or not 0 < f < 1:
-            raise ParameterError(received("steady_from", f, "a fraction 0 < f < 1 of the run"))
+        validate(self)
+        for key in ("alphas_per_s", "sigmas_T", "scenarios"):
+            if not getattr(self, key):
+                raise ParameterError(received(key, getattr(self, key), "a non-empty list"))
+        for key in ("alphas_per_s", "velocity_stds_m_s", "sigmas_T"):
+            object.__setattr__(self, key, tuple(float(v) for v in getattr(self, key)))
+        object.__setattr__(self, "scenarios", tuple(self.scenarios))
         # per trade-off point: one noise design per sensor noise, and its simulations
         designs = (len(self.alphas_per_s) + len(self.velocity_stds_m_s)) * len(self.sigmas_T)
         work = designs * DESIGN_S + simulation_work_s(
