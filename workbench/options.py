@@ -10,9 +10,6 @@ both, :func:`check_field`:
 * :func:`from_mapping` turns a design config (TOML) table into the dataclass: unknown keys
   refused with a suggestion, each value coerced to its annotation and checked against its
   metadata (one :class:`ParameterError` naming ``table.key``), then the dataclass built.
-
-:func:`check_ranges` is the metadata part alone, for the classes that still check their
-types by hand.
 """
 
 from __future__ import annotations
@@ -264,27 +261,6 @@ def validate(options, where: str = "") -> None:
         check_field(type(options), f.name, getattr(options, f.name), where)
 
 
-def check_ranges(options, where: str = "") -> None:
-    """The metadata checks of :func:`validate` alone (range, length, choices, unique), for
-    the options classes that still check their types by hand: values that are None or of
-    another type than the metadata speaks of are left to them. Once every options class
-    calls :func:`validate`, this goes.
-
-    Raises
-    ------
-    ParameterError
-        Naming ``where + field``, the value received and the range with its unit.
-    """
-    for f in dataclasses.fields(options):
-        value = getattr(options, f.name)
-        if value is None or not f.metadata:
-            continue
-        meta = f.metadata
-        if "choices" in meta and not isinstance(value, tuple | list):
-            meta = {k: v for k, v in meta.items() if k != "choices"}  # as before: lists only
-        _check_meta(where + f.name, value, meta)
-
-
 def _describe(tp) -> str:
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if tp is bool:
@@ -443,7 +419,7 @@ def check_work(key, value, estimate_s: float, what: str, hint: str = "") -> None
     check_cost(key, value, estimate_s, MAX_WORK_S, f"s of work ({what})", hint)
 
 __all__ = [
-    "ranged", "validate", "check_field", "check_ranges", "choices_text", "field_range",
+    "ranged", "validate", "check_field", "choices_text", "field_range",
     "from_mapping", "to_mapping", "MAX_WORK_S", "STEP_S", "SEED_S", "DESIGN_S",
     "simulation_work_s", "check_work",
 ]

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import ParameterError, received
 from ..model import SensorFacts, saturation_counts
-from ..options import check_ranges, ranged
+from ..options import ranged, validate
 
 __all__ = ["INT16_MAX", "MAX_RATE_HZ", "CodegenOptions", "CoilLaw", "SensorInterface"]
 
@@ -39,19 +39,12 @@ class SensorInterface:
         at this lsb (more than :data:`INT16_MAX` counts, or none) is refused.
     """
 
-    lsb_T: float | None = ranged(None, 0, 0.1, "T")
-    full_scale_T: float | None = ranged(None, 0, 100, "T")
+    lsb_T: float | None = ranged(None, None, 0.1, "T", gt=0)
+    full_scale_T: float | None = ranged(None, None, 100, "T", gt=0)
 
     def __post_init__(self):
-        check_ranges(self, "sensors.")
-        v = self.lsb_T
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)
-                              or not math.isfinite(v) or v <= 0):
-            raise ParameterError(received("sensors.lsb_T", v, "a positive number (T)"))
+        validate(self, "sensors.")
         v = self.full_scale_T
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)
-                              or math.isnan(v) or v <= 0):
-            raise ParameterError(received("sensors.full_scale_T", v, "a positive number (T)"))
         if self.lsb_T is None or self.full_scale_T is None:
             return
         n = saturation_counts(self.full_scale_T, self.lsb_T)
@@ -106,21 +99,21 @@ class CoilLaw:
         Name of the parameter holding the actuator magnet's radius R_a (m).
     """
 
-    dipole_inputs: tuple[int, ...]
+    dipole_inputs: tuple[int, ...] = field(metadata={"range": (0, None), "unit": ""})
     mass: str
     radius: str
 
     def __post_init__(self):
+        validate(self, "coil_law.")
         idx = self.dipole_inputs
-        if not isinstance(idx, tuple | list) or len(idx) != 3 or not all(
-                isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in idx):
+        if len(idx) != 3:
             raise ParameterError(received("coil_law.dipole_inputs", idx,
                                           "three input indices >= 0"))
         object.__setattr__(self, "dipole_inputs", tuple(idx))
         for key in ("mass", "radius"):
-            v = getattr(self, key)
-            if not isinstance(v, str) or not v:
-                raise ParameterError(received(f"coil_law.{key}", v, "a parameter name"))
+            if not getattr(self, key):
+                raise ParameterError(received(f"coil_law.{key}", getattr(self, key),
+                                              "a parameter name"))
 
     @classmethod
     def for_model(cls, model) -> CoilLaw | None:
@@ -209,20 +202,17 @@ class CodegenOptions:
     coil_law: CoilLaw | None = None
     phase: str | None = None
     clamp_margin: float = ranged(0.5, 0, 100, "1", why="fraction of the workspace width")
-    dt_max_s: float = 0.1
-    rate_max_rad_s: float = 1e4
-    loc_rate_hz: float | None = None
-    act_rate_hz: float | None = None
-    coil_map: tuple[float, ...] = (1e-3, 0, 0, 0, 1e-3, 0, 0, 0, 1e-3)
+    dt_max_s: float = ranged(0.1, unit="s", gt=0)
+    rate_max_rad_s: float = ranged(1e4, unit="rad/s", gt=0)
+    loc_rate_hz: float | None = ranged(None, unit="Hz", gt=0)
+    act_rate_hz: float | None = ranged(None, unit="Hz", gt=0)
+    coil_map: tuple[float, ...] = ranged((1e-3, 0, 0, 0, 1e-3, 0, 0, 0, 1e-3), unit="T/A",
+                                         finite=True)
     avoid_stack: bool = False
     roll: int = ranged(4, 0, 4096)
 
     def __post_init__(self):
-        check_ranges(self)
-        if self.real not in ("double", "float"):
-            raise ParameterError(received("real", self.real, "'double' or 'float'"))
-        if self.integrator not in ("euler", "rk4"):
-            raise ParameterError(received("integrator", self.integrator, "'euler' or 'rk4'"))
+        validate(self)
         if self.prefix is not None and not (isinstance(self.prefix, str) and re.fullmatch(
                 r"[A-Za-z][A-Za-z0-9_]*", self.prefix)):
             raise ParameterError(received("prefix", self.prefix, "a C identifier prefix"))
@@ -234,12 +224,6 @@ class CodegenOptions:
                 raise ParameterError(received(key, v, "a name or None"))
         if self.coil_law is not None and not isinstance(self.coil_law, CoilLaw):
             raise ParameterError(received("coil_law", self.coil_law, "a CoilLaw or None"))
-        for key in ("dt_max_s", "loc_rate_hz", "act_rate_hz", "rate_max_rad_s"):
-            v = getattr(self, key)
-            if v is None and key in ("loc_rate_hz", "act_rate_hz"):
-                continue                       # a model fact, filled by resolve()
-            if not (_is_number(v) and math.isfinite(v) and v > 0):
-                raise ParameterError(received(key, v, "a positive number"))
         for key in ("loc_rate_hz", "act_rate_hz"):
             # the nominal period (whole us, uint32) must be >= 1 us and within dt_max, else
             # every tick would be flagged BAD_DT or the period overflows
@@ -248,20 +232,9 @@ class CodegenOptions:
                 raise ParameterError(received(key, v, f"a rate in Hz from 1/dt_max = "
                                               f"{1.0 / self.dt_max_s:g} to {MAX_RATE_HZ:g} "
                                               "(a nominal period of 1 us to dt_max)"))
-        if not (_is_number(self.clamp_margin) and math.isfinite(self.clamp_margin)
-                and self.clamp_margin >= 0):
-            raise ParameterError(received("clamp_margin", self.clamp_margin, "a number >= 0"))
-        cm = self.coil_map
-        if not isinstance(cm, tuple | list) or len(cm) != 9 or not all(
-                _is_number(v) and math.isfinite(v) for v in cm):
-            raise ParameterError(received("coil_map", cm, "9 finite numbers (T/A)"))
-        object.__setattr__(self, "coil_map", tuple(cm))
-        if not isinstance(self.avoid_stack, bool):
-            raise ParameterError(received("avoid_stack", self.avoid_stack, "true or false"))
-        if isinstance(self.roll, bool) or not isinstance(self.roll, int | np.integer) \
-                or self.roll < 0:
-            raise ParameterError(received("roll", self.roll, "an integer >= 0 (sensors per "
-                                          "call; 0: every sensor written out)"))
+        if len(self.coil_map) != 9:
+            raise ParameterError(received("coil_map", self.coil_map, "9 finite numbers (T/A)"))
+        object.__setattr__(self, "coil_map", tuple(self.coil_map))
         object.__setattr__(self, "roll", int(self.roll))
 
     @classmethod
