@@ -164,14 +164,14 @@ def _toy_options():
 @pytest.mark.parametrize("kw, words", [
     ({"method": "rk5"}, "method: expected 'euler' or 'rk4'; instead received 'rk5'"),
     ({"mode": "d"}, "mode: expected one of 'a', 'b', 'c'; instead received 'd'"),
-    ({"count": 11}, "count: expected a number from 1 to 10; instead received 11"),
+    ({"count": 11}, "count: expected an integer from 1 to 10; instead received 11"),
     ({"count": 2.5}, "count: expected an integer from 1 to 10; instead received 2.5"),
     ({"count": True}, "count: expected an integer from 1 to 10; instead received True"),
     ({"count": None}, "count: expected an integer from 1 to 10; instead received None"),
-    ({"rate_hz": 0.0}, "rate_hz: expected a number > 0 Hz; instead received 0.0"),
-    ({"rate_hz": float("inf")}, "rate_hz: expected a number > 0 Hz; instead received inf"),
-    ({"rate_hz": "fast"}, "rate_hz: expected a number > 0 Hz, or None; instead received"),
-    ({"limit_T": float("nan")}, "limit_T: expected a number > 0 T; instead received nan"),
+    ({"rate_hz": 0.0}, "rate_hz: expected a number > 0 in Hz; instead received 0.0"),
+    ({"rate_hz": float("inf")}, "rate_hz: expected a number > 0 in Hz; instead received inf"),
+    ({"rate_hz": "fast"}, "rate_hz: expected a number > 0 in Hz, or None; instead received"),
+    ({"limit_T": float("nan")}, "limit_T: expected a number > 0 in T; instead received nan"),
     ({"names": ("x", "z")}, "names: expected one of x, y; instead received 'z'"),
     ({"names": ("x", "x")}, "names: expected each value once"),
     ({"flag": 1}, "flag: expected true or false; instead received 1"),
@@ -212,7 +212,7 @@ def test_from_mapping_reads_the_same_metadata():
         grid: int = ranged(5, 2, 100)
 
     assert from_mapping(Bare, {"grid": 7, "solver": "B"}, "t") == Bare(grid=7, solver="B")
-    for values, words in (({"grid": 1}, "t.grid: expected a number from 2 to 100; instead "
+    for values, words in (({"grid": 1}, "t.grid: expected an integer from 2 to 100; instead "
                                         "received 1"),
                           ({"grid": "x"}, "t.grid: expected an integer from 2 to 100"),
                           ({"solver": "C"}, "t.solver: expected 'A' or 'B'; instead "
@@ -224,33 +224,56 @@ def test_from_mapping_reads_the_same_metadata():
         assert words in str(err.value), str(err.value)
 
 
-def test_check_ranges_keeps_its_scope():
-    """check_ranges (the metadata part alone, for classes that check types by hand) leaves
-    a wrong type and a scalar outside its choices to the class, as before."""
-    import dataclasses
+@pytest.mark.parametrize("cls, key, value, words", [
+    ("workbench.gains.GainOptions", "delta", 1.0, "delta: expected a number >= 0 and < 1"),
+    ("workbench.gains.GainOptions", "objective", "fast", "objective: expected 'rate' or"),
+    ("workbench.certificate.CertificateOptions", "shells", 1.5,
+     "shells: expected an integer >= 2"),
+    ("workbench.certificate.CertificateOptions", "schedule", "x",
+     "schedule: expected 'reference' or 'estimate'"),
+    ("workbench.estimators.EstimatorOptions", "ekf_p0_std_m", 0.0,
+     "ekf_p0_std_m: expected a number > 0 in m"),
+    ("workbench.estimators.EstimatorOptions", "integrator", "rk4",
+     "integrator: expected 'zoh' or 'euler'"),
+    ("workbench.metrics.MetricOptions", "steady_from", 1.0,
+     "steady_from: expected a number > 0 and < 1"),
+    ("workbench.plant.SensorModel", "saturation_T", 0.0,
+     "saturation_T: expected a number > 0 in T"),
+    ("workbench.plant.SensorModel", "earth_field_T", (0.0, 0.0),
+     "earth_field_T: expected a list of 3"),
+    ("workbench.simulation.SimulationOptions", "duration_s", 0.0,
+     "duration_s: expected a number > 0 and <= 1e+06 in s"),
+    ("workbench.simulation.SimulationOptions", "saturation_T", "none",
+     "saturation_T: expected a number > 0 and <= 100 in T or one of 'model', or None"),
+    ("workbench.tradeoff.TradeoffOptions", "scenarios", ("circle", "oval"),
+     "scenarios: expected one of circle, square, sine"),
+    ("workbench.codegen.CodegenOptions", "real", "half", "real: expected 'double' or 'float'"),
+    ("workbench.codegen.CodegenOptions", "dt_max_s", -1.0,
+     "dt_max_s: expected a number > 0 in s"),
+    ("workbench.codegen.SensorInterface", "lsb_T", 0.0,
+     "sensors.lsb_T: expected a number > 0 and <= 0.1 in T"),
+])
+def test_options_classes_validate_from_their_metadata(cls, key, value, words):
+    """Every options class runs options.validate in __post_init__: a value against the
+    field's annotation or ranged(...) metadata gets the one standard line naming the key."""
+    import importlib
 
-    from workbench.options import check_ranges, ranged
-
-    @dataclasses.dataclass(frozen=True)
-    class Old:
-        grid: int = ranged(5, 2, 100)
-        solver: str = ranged("A", choices=("A", "B"))
-
-    check_ranges(Old(grid="x", solver="C"))   # the class's own checks' business
-    with pytest.raises(wb.ParameterError, match="grid: expected a number from 2 to 100"):
-        check_ranges(Old(grid=101))
+    module, name = cls.rsplit(".", 1)
+    with pytest.raises(wb.ParameterError) as err:
+        getattr(importlib.import_module(module), name)(**{key: value})
+    assert words in str(err.value), str(err.value)
 
 
 def test_sensor_facts_are_validated_by_their_metadata():
     from workbench.definition import SensorFacts
 
     assert SensorFacts(range_T=float("inf")).range_T == float("inf")   # no range: allowed
-    for kw, words in (({"range_T": 0.0}, "sensor.range_T: expected a number > 0 T"),
-                      ({"quantum_T": -1e-6}, "sensor.quantum_T: expected a number >= 0 T"),
+    for kw, words in (({"range_T": 0.0}, "sensor.range_T: expected a number > 0 in T"),
+                      ({"quantum_T": -1e-6}, "sensor.quantum_T: expected a number >= 0 in T"),
                       ({"sensing_rate_hz": float("inf")},
-                       "sensor.sensing_rate_hz: expected a number > 0 Hz"),
+                       "sensor.sensing_rate_hz: expected a number > 0 in Hz"),
                       ({"actuation_rate_hz": "fast"},
-                       "sensor.actuation_rate_hz: expected a number > 0 Hz")):
+                       "sensor.actuation_rate_hz: expected a number > 0 in Hz")):
         with pytest.raises(wb.ModelError) as err:
             SensorFacts(**kw)
         assert words in str(err.value)
