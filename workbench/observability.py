@@ -49,6 +49,7 @@ import numpy as np
 from .bulk import BACKENDS, Backend, bulk_evaluator
 from .errors import ParameterError, SelectionError, check_cost, received
 from .io import jsonable
+from .options import ranged, validate
 from .readings import RangeCheck, check_range, saturated_outputs
 from .sampling import (
     Grid,
@@ -663,11 +664,6 @@ def observability_map(model, *, grid: int | Grid = 101, order: int | None = None
 
 
 # --------------------------------------------------------------------------- stage options
-def _choice(name: str, value, choices: Sequence[str]) -> None:
-    if value not in choices:
-        raise ParameterError(received(name, value, "one of " + ", ".join(choices)))
-
-
 def index_tuple(name: str, value) -> tuple[int, ...]:
     """``value`` as a tuple of integers (sensor indices), else one ParameterError."""
     if isinstance(value, str | bytes) or not isinstance(value, Sequence) or any(
@@ -702,23 +698,18 @@ class SweepOptions:
         Bulk evaluator: :class:`workbench.bulk.VectorizedFunction` or ``casadi.Function.map``.
     """
 
-    grid: int = 101
-    order: int | None = None
+    grid: int = ranged(101, 2, why="points per axis")
+    order: int | None = ranged(None, 0, why="the Lie derivative order k")
     scaling: Scaling = "raw"
     inputs: InputKind = "scenario"
     samples: Mapping[str, int] | tuple[tuple[str, int], ...] = ()
     backend: Backend = "numpy"
 
     def __post_init__(self):
-        if isinstance(self.grid, bool) or not isinstance(self.grid, int | np.integer) \
-                or self.grid < 2:
-            raise ParameterError(received("grid", self.grid, "an integer >= 2 points per axis"))
+        validate(self)
         object.__setattr__(self, "grid", int(self.grid))
         if self.order is not None:
-            object.__setattr__(self, "order", _check_order_value(self.order))
-        _choice("scaling", self.scaling, SCALINGS)
-        _choice("inputs", self.inputs, INPUT_KINDS)
-        _choice("backend", self.backend, BACKENDS)
+            object.__setattr__(self, "order", int(self.order))
         items = self.samples.items() if isinstance(self.samples, Mapping) else self.samples
         try:
             pairs = tuple((k, n) for k, n in items)
@@ -758,12 +749,12 @@ class ObservabilityOptions(SweepOptions):
         max(rows, n_x) * machine eps (numpy's ``matrix_rank`` rule).
     """
 
-    rtol: float | None = None
+    rtol: float | None = ranged(None, unit="1", gt=0, lt=1)
 
     def __post_init__(self):
         super().__post_init__()
         if self.rtol is not None:
-            object.__setattr__(self, "rtol", _check_rtol_value(self.rtol))
+            object.__setattr__(self, "rtol", float(self.rtol))
 
 
 def options_or_default(options, cls):

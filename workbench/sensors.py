@@ -32,6 +32,7 @@ from .observability import (
     output_rows,
     sweep,
 )
+from .options import ranged
 from .sampling import Grid, InputSet, ScenarioSet, default_inputs, workspace_grid
 
 __all__ = [
@@ -327,24 +328,17 @@ class SelectionOptions(SweepOptions):
         (:func:`~workbench.fig2.default_panel_sensors`) as ``"fig2 m=M"``.
     """
 
-    grid: int = 21
+    grid: int = ranged(21, 2, why="points per axis")
     scaling: Scaling = "noise"
-    relaxation_k: tuple[int, ...] = ()
-    max_exhaustive: int = 2000
+    relaxation_k: tuple[int, ...] = ranged((), 1)
+    max_exhaustive: int = ranged(2000, 0)
     compare: (Mapping[str, tuple[int, ...]] | tuple[tuple[str, tuple[int, ...]], ...]
               | None) = None
 
     def __post_init__(self):
         super().__post_init__()
-        rk = self.relaxation_k
-        if isinstance(rk, str) or not isinstance(rk, Sequence) or any(
-                isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1 for k in rk):
-            raise ParameterError(received("relaxation_k", rk, "a sequence of integers >= 1"))
-        object.__setattr__(self, "relaxation_k", tuple(int(k) for k in rk))
-        me = self.max_exhaustive
-        if isinstance(me, bool) or not isinstance(me, int | np.integer) or me < 0:
-            raise ParameterError(received("max_exhaustive", me, "an integer >= 0"))
-        object.__setattr__(self, "max_exhaustive", int(me))
+        object.__setattr__(self, "relaxation_k", tuple(int(k) for k in self.relaxation_k))
+        object.__setattr__(self, "max_exhaustive", int(self.max_exhaustive))
         if self.compare is not None:
             items = self.compare.items() if isinstance(self.compare, Mapping) else self.compare
             try:
