@@ -122,8 +122,9 @@ def _conforms(tp, value) -> bool:
         return _is_number(value)
     if tp is str:
         return isinstance(value, str)
-    if origin is typing.Literal:
-        return any(value == a and type(value) is type(a) for a in args)
+    if origin is typing.Literal:   # a str subclass is a str; True is not the choice 1
+        return any(value == a and isinstance(value, type(a))
+                   and isinstance(value, bool) == isinstance(a, bool) for a in args)
     if origin in (tuple, list):
         if not isinstance(value, tuple | list):
             return False
