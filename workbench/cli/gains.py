@@ -24,38 +24,19 @@ from ..gaincheck import INTEGRATORS
 from ..gainlaws import STRUCTURES
 from ..gains import GainOptions
 from .common import (
+    Flag,
     add_figures_option,
     add_model_options,
     add_selection_options,
     model_from_args,
     nonnegative_int,
+    options_from_flags,
     parse_int_list,
 )
 
 #: The options' defaults, shown in --help (the gain bound in mm/s at this edge).
 DEFAULTS = GainOptions()
 MM = 1e3  # mm per m
-
-
-class _Float(float):
-    """An argparse default (not given on the command line)."""
-
-
-class _Int(int):
-    """An argparse default (not given on the command line)."""
-
-
-class _Str(str):
-    """An argparse default (not given on the command line)."""
-
-
-def _default(value):
-    """Mark ``value`` as a default, so that a flag left out can take design.toml's value."""
-    return {float: _Float, int: _Int, str: _Str}[type(value)](value)
-
-
-def _given(value) -> bool:
-    return value is not None and not isinstance(value, _Float | _Int | _Str)
 
 
 def _finite_float(text: str, zero_ok: bool = False) -> float:
@@ -71,32 +52,29 @@ def _finite_float(text: str, zero_ok: bool = False) -> float:
     return v
 
 
+#: Options field -> flag (its unit converted to SI where it has one).
+FLAGS = {
+    "structure": "structure", "objective": "objective", "grid": "grid",
+    "r_points": Flag("r_points", parse=lambda t: tuple(parse_int_list(t, "--r-points"))),
+    "delta": "delta",
+    "vary": Flag("vary", parse=lambda t: tuple(v.strip() for v in t.split(",") if v.strip())),
+    "gain_bound_m_s": Flag("gain_bound", parse=lambda v: v / MM),
+    "min_alpha_per_s": "min_alpha",
+    "velocity_std_m_s": Flag("velocity_std", parse=lambda v: v / MM),
+    "envelope": Flag("envelope", parse=lambda t: _envelope(t)),
+    "validation_factor": "validation_factor",
+    "validation_samples": Flag("validation_samples", parse=lambda n: n or None),
+    "seed": "seed", "integrator": "integrator",
+}
+
+
 def options_from_args(args, base: GainOptions | None = None) -> GainOptions:
     """The :class:`GainOptions` of the parsed flags (``--gain-bound`` mm/s -> m/s).
 
     ``base``: the options a flag left out keeps (the model package's ``[gains]`` design
-    choices); None: every flag's value, given or default.
+    choices); None: the :class:`GainOptions` defaults.
     """
-    vary = None if args.vary is None else [v.strip() for v in args.vary.split(",") if v.strip()]
-    r_points = parse_int_list(args.r_points, "--r-points")
-    flags = dict(
-        structure=args.structure, objective=args.objective, grid=args.grid,
-        r_points=None if r_points is None else tuple(r_points), delta=args.delta,
-        vary=None if vary is None else tuple(vary), gain_bound_m_s=args.gain_bound / MM,
-        min_alpha_per_s=args.min_alpha, velocity_std_m_s=args.velocity_std / MM,
-        envelope=_envelope(args.envelope), validation_factor=args.validation_factor,
-        validation_samples=args.validation_samples or None, seed=args.seed,
-        integrator=args.integrator)
-    if base is None:
-        return GainOptions(**flags)
-    raw = dict(structure=args.structure, objective=args.objective, grid=args.grid,
-               r_points=args.r_points, delta=args.delta, vary=args.vary,
-               gain_bound_m_s=args.gain_bound, min_alpha_per_s=args.min_alpha,
-               velocity_std_m_s=args.velocity_std, envelope=args.envelope,
-               validation_factor=args.validation_factor,
-               validation_samples=args.validation_samples, seed=args.seed,
-               integrator=args.integrator)
-    return dataclasses.replace(base, **{k: v for k, v in flags.items() if _given(raw[k])})
+    return options_from_flags(GainOptions, args, FLAGS, base)
 
 
 def _envelope(text):
@@ -223,19 +201,20 @@ def add_command(sub) -> None:
     add_model_options(p)
     add_selection_options(p)
     p.add_argument("--structure", choices=list(STRUCTURES),
-                   default=_default(DEFAULTS.structure),
+                   default=None,
                    help="diagonal: L = diag(l) on n_x outputs (the paper's; chosen automatically "
                         "when more are selected); diagonal-jt: L = diag(Lambda) J_h^T Sigma^-1, "
                         "state-dependent, local rate proportional to the output information; "
                         "whitened-jt: L = diag(Lambda) R^-T J_h^T Sigma^-1 (R^T R = J_h^T "
                         "Sigma^-1 J_h), local rate proportional to its square root, as a "
-                        "Kalman filter's; full: constant n_x x n_y L (default: %(default)s)")
-    p.add_argument("--objective", choices=["rate", "noise"], default=_default(DEFAULTS.objective),
+                        "Kalman filter's; full: constant n_x x n_y L (default: "
+                        f"{DEFAULTS.structure})")
+    p.add_argument("--objective", choices=["rate", "noise"], default=None,
                    help="rate: maximise the certified decay rate under --gain-bound; noise: "
                         "minimise the certified steady-state error bound from sensor noise "
                         "(and the unmodelled motion --velocity-std) subject to a certified "
                         "decay rate >= --min-alpha at every scenario (--gain-bound unused) "
-                        "(default: %(default)s)")
+                        f"(default: {DEFAULTS.objective})")
     p.add_argument("--grid", type=int, default=None,
                    help="points per state across the workspace bounds, inclusive (default: "
                         "about 121 positions: 11 per axis for 2 states, i.e. 5 mm steps on the "
@@ -243,34 +222,35 @@ def add_command(sub) -> None:
     p.add_argument("--r-points", default=None, metavar="N,M,...",
                    help="points per coordinate of U's r over a full turn [0, 2pi) "
                         "(in the order of the model's scenario coordinates; default: 8 each)")
-    p.add_argument("--delta", type=float, default=_default(DEFAULTS.delta),
+    p.add_argument("--delta", type=float, default=None,
                    help="relative modelling error of the parameter vertices, 0 <= delta < 1 "
-                        "(default: %(default)s = 20 %%; 0 for the nominal model only)")
+                        f"[1] (default: {DEFAULTS.delta:g} = 20 %%; 0 for the nominal model "
+                        "only)")
     p.add_argument("--vary", default=None, metavar="NAME,...",
                    help="parameters given +-delta, all 2^k corners plus nominal; '' for none "
                         "(default: the model's uncertain parameters, `workbench model show`)")
     p.add_argument("--gain-bound", type=_finite_float,
-                   default=_default(DEFAULTS.gain_bound_m_s * MM), metavar="MM_PER_S",
+                   default=None, metavar="MM_PER_S",
                    help="bound on the std of sensor noise the gain injects into each state "
-                        "rate, ||row_i(L Sigma^1/2)||, in mm/s (state unit 1e-3/s) "
-                        "(default: %(default)s)")
+                        "rate, ||row_i(L Sigma^1/2)|| [mm/s] (state unit 1e-3/s) "
+                        f"(default: {DEFAULTS.gain_bound_m_s * MM:g})")
     p.add_argument("--min-alpha", type=_finite_float,
-                   default=_default(DEFAULTS.min_alpha_per_s), metavar="PER_S",
-                   help="smallest certified decay rate accepted as feasible, 1/s; with "
+                   default=None, metavar="PER_S",
+                   help="smallest certified decay rate accepted as feasible [1/s]; with "
                         "--objective noise the rate the design must certify "
-                        "(default: %(default)s)")
+                        f"(default: {DEFAULTS.min_alpha_per_s:g})")
     p.add_argument("--velocity-std", type=lambda s: _finite_float(s, zero_ok=True),
-                   default=_default(DEFAULTS.velocity_std_m_s * MM), metavar="MM_PER_S",
-                   help="--objective noise: std of the velocity the model does not predict, "
-                        "mm/s, white per sample like the EKF's process noise; with it the "
+                   default=None, metavar="MM_PER_S",
+                   help="--objective noise: std of the velocity the model does not predict "
+                        "[mm/s], white per sample like the EKF's process noise; with it the "
                         "bound has an optimum bandwidth that falls as the sensor noise rises "
                         "(0: sensor noise only, the slowest certified gain is the best) "
-                        "(default: %(default)s)")
+                        f"(default: {DEFAULTS.velocity_std_m_s * MM:g})")
     p.add_argument("--integrator", choices=list(INTEGRATORS),
-                   default=_default(DEFAULTS.integrator),
+                   default=None,
                    help="the observer update the sampled certificate holds for, at the "
                         "model's sensing rate: the generated step's --integrator (default: "
-                        "%(default)s)")
+                        f"{DEFAULTS.integrator})")
     p.add_argument("--envelope", default=None, metavar="NAME=MAX,...",
                    help="operating envelope: design for and check only the scenarios whose "
                         "plant keeps each named scalar extra of the model at or below MAX "
@@ -278,19 +258,18 @@ def add_command(sub) -> None:
                         "synchronously with a 5 %% torque margin to step-out); '' for every "
                         "scenario (default: the model's design.toml, else none)")
     p.add_argument("--validation-factor", type=int,
-                   default=_default(DEFAULTS.validation_factor),
-                   metavar="K",
+                   default=None, metavar="K",
                    help="validation grid: design grid refined K-fold in every state and r "
                         "coordinate, design (x, r) pairs removed; 1 disables validation "
-                        "(default: %(default)s)")
+                        f"(default: {DEFAULTS.validation_factor})")
     p.add_argument("--validation-samples", type=int,
-                   default=_default(DEFAULTS.validation_samples or 0),
-                   metavar="N",
+                   default=None, metavar="N",
                    help="check a random subset of N scenarios of the refined grid (seeded by "
-                        "--seed); 0 checks all of it (default: %(default)s)")
-    p.add_argument("--seed", type=nonnegative_int, default=_default(DEFAULTS.seed),
+                        "--seed); 0 checks all of it (default: "
+                        f"{DEFAULTS.validation_samples or 0})")
+    p.add_argument("--seed", type=nonnegative_int, default=None,
                    help="seed of the validation sample and of the first cutting-plane subset "
-                        "(default: %(default)s)")
+                        f"(default: {DEFAULTS.seed})")
     p.add_argument("--tradeoff", nargs="?", const="config", default=None, metavar="A,...",
                    help="also run the trade-off sweep (slow: one noise design per A plus "
                         "simulations at 10 and 80 uT on the circle and the square): the "
