@@ -108,11 +108,11 @@ CASES = [
     ("gains-grid-1e5", ["gains", "--grid", "100000", "--out", "{h}/prev_gains"],
      ["grid", "at most", "needs about"]),
     ("simulate-duration-1e9", ["simulate", "--duration", "1e9", "--out", "{h}/prev_simulate"],
-     ["duration_s", "expected a number from 0 to 1e+06 s"]),   # its range (options.ranged)
+     ["duration_s", "expected a number > 0 and <= 1e+06 in s"]),   # its range (options.ranged)
     ("simulate-seeds", ["simulate", "--duration", "1000", "--seeds", "100", "--out",
                         "{h}/prev_simulate"], ["seeds", "at most"]),
     ("roa-grid", ["simulate", "roa", "--roa-grid", "10000", "--out", "{h}/prev_simulate"],
-     ["grid", "expected a number from 2 to 1000"]),
+     ["grid", "expected an integer from 2 to 1000"]),
     ("observability-order-99", ["observability", "--order", "99", "--grid", "5", "--out",
                                 "{h}/prev_observability"], ["order", "at most order"]),
     ("sensor-rows-1000", ["observability", "--params", "{h}/rows.toml", "--grid", "5",
@@ -124,7 +124,7 @@ CASES = [
      ["r_points", "at most", "needs about"]),
     ("gains-validation-factor", ["gains", "--validation-factor", "1000", "--out",
                                  "{h}/prev_gains"],
-     ["validation_factor", "expected a number from 1 to 100"]),
+     ["validation_factor", "expected an integer from 1 to 100"]),
     # numerically hopeless parameters
     ("gains-eta-1e-300", ["gains", *SMALL_GAINS, "--set", "eta=1e-300", "--out",
                           "{h}/prev_gains"], ["finite Jacobians", "parameters"]),
@@ -157,7 +157,7 @@ CASES = [
     ("codegen-loc-rate-huge", ["codegen", "--gain", "{h}/gain", "--loc-rate", "1e9", "--out",
                                "{h}/prev_codegen"], ["loc_rate", "1 us"]),
     ("codegen-act-rate-zero", ["codegen", "--gain", "{h}/gain", "--act-rate", "0", "--out",
-                               "{h}/prev_codegen"], ["act_rate", "positive"]),
+                               "{h}/prev_codegen"], ["act_rate", "expected a number > 0 in Hz"]),
     # messages that used to mislead
     ("gain-bound-negative", ["gains", "--gain-bound", "-3", "--out", "{h}/prev_gains"],
      ["--gain-bound", "> 0", "'-3'"]),
@@ -180,7 +180,7 @@ CASES = [
                             "{h}/prev_design"], ["duraton_s", "duration_s"]),
     # issue 24: every numeric option in its stated range (options.ranged), naming the key
     ("min-alpha-1e300", ["gains", "--min-alpha", "1e300", "--out", "{h}/prev_gains"],
-     ["min_alpha_per_s", "1e+300", "0 to 1000 1/s"]),
+     ["min_alpha_per_s", "1e+300", "> 0 and <= 1000 in 1/s"]),
     ("noise-1e300", ["simulate", "--noise", "1e300", "--out", "{h}/prev_simulate"],
      ["noise_std_T", "1e+300", "0 to 0.1 T"]),
     ("quantum-huge", ["simulate", "--quantum", "1e300", "--out", "{h}/prev_simulate"],

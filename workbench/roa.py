@@ -35,7 +35,6 @@ from .simulation import (
     ProgressBar,
     SimulationOptions,
     build_reference,
-    finite_number,
     gain_for,
 )
 
@@ -161,16 +160,12 @@ class RoaOptions(SimulationOptions):
         Grid points per axis (≥ 2).
     """
 
-    duration_s: float = ranged(15.0, 0, 1e6, "s")
-    extent_m: float = ranged(25e-3, 0, 1, "m")
+    duration_s: float = ranged(15.0, None, 1e6, "s", gt=0)
+    extent_m: float = ranged(25e-3, None, 1, "m", gt=0)
     grid: int = ranged(9, 2, 1000)
 
     def __post_init__(self):
         super().__post_init__()
-        if not (finite_number(self.extent_m) and self.extent_m > 0):
-            raise ParameterError(received("extent_m", self.extent_m, "a number > 0 in m"))
-        if isinstance(self.grid, bool) or not isinstance(self.grid, int) or self.grid < 2:
-            raise ParameterError(received("grid", self.grid, "an integer >= 2"))
         steps = self.duration_s * max(*self._rates)
         check_cost("grid", self.grid, steps * self.grid ** 2, MAX_STEPS * 10,
                    "simulation steps over the grid (grid^2 runs)", "use a coarser grid")
