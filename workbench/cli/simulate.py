@@ -38,11 +38,13 @@ from ..errors import ParameterError, check_cost, received
 from ..gainlaws import diagonal_gain, load_gain
 from ..report import simulation as report
 from .common import (
+    Flag,
     add_figures_option,
     add_model_options,
     add_selection_options,
     model_from_args,
     nonnegative_int,
+    options_from_flags,
 )
 
 MODES = ("run", "section3", "roa")
@@ -67,40 +69,43 @@ def _csv(values, scale: float = 1.0) -> str:
     return ",".join(f"{v * scale:g}" for v in values)
 
 
+def _saturation(mT: float):
+    """``--saturation`` mT -> T, 0: none (None)."""
+    return mT * 1e-3 if mT != 0 else None
+
+
+#: Options field -> flag: mm, uT and mT converted to SI (``Flag.scale``), lists parsed.
+FLAGS = {
+    "scenario": "scenario", "duration_s": "duration", "frequency_hz": "frequency",
+    "delta": "delta", "delta_on": "delta_on", "seed0": "seed0", "noise_std_T": "noise",
+    "map_error": "map_error", "plant_output": "plant_output",
+    "sensing_rate_hz": "sensing_rate", "actuation_rate_hz": "actuation_rate",
+    "estimators": Flag("estimators", parse=lambda t: tuple(t.split(","))),
+    "gain_rate_per_s": "gain_rate", "integrator": "integrator", "schedule": "schedule",
+    "lm_iterations": "lm_iterations", "window_s": "window",
+    "ic_m": Flag("ic", 1e-3, lambda t: tuple(_floats(t, "--ic", 2))),
+    "xhat0_m": Flag("xhat0", 1e-3, lambda t: tuple(_floats(t, "--xhat0", 2))),
+    "earth_field_T": Flag("earth", 1e-6, lambda t: tuple(_floats(t, "--earth", 3))),
+    "earth_calibration_error_T": Flag("earth_cal_error", 1e-6,
+                                      lambda t: tuple(_floats(t, "--earth-cal-error", 3))),
+    "lookahead_m": Flag("lookahead", 1e-3), "size_m": Flag("size", 1e-3),
+    "quantum_T": Flag("quantum", 1e-6),
+    "ekf_velocity_std_m_s": Flag("ekf_velocity_std", 1e-3),
+    "ekf_p0_std_m": Flag("ekf_p0_std", 1e-3), "threshold_m": Flag("threshold", 1e-3),
+    "saturation_T": Flag("saturation", parse=_saturation),
+    "delta_params": Flag("delta_params", parse=lambda t: tuple(n for n in t.split(",") if n)),
+    "seeds": "seeds",
+}
+#: The flags of ``workbench simulate roa`` only.
+ROA_FLAGS = {"duration_s": "roa_duration", "grid": "roa_grid",
+             "extent_m": Flag("roa_extent", 1e-3)}
+
+
 def options_from_args(args, cls):
     """The options dataclass ``cls`` (:class:`~workbench.simulation.SimulationOptions`,
     :class:`~workbench.roa.RoaOptions` or :class:`~workbench.section3.Section3Options`) from
-    the parsed flags ``args`` (mm, µT and mT converted to SI here)."""
-    kw = dict(
-        scenario=args.scenario, duration_s=args.duration, frequency_hz=args.frequency,
-        delta=args.delta, delta_on=args.delta_on, seed0=args.seed0, noise_std_T=args.noise,
-        map_error=args.map_error, plant_output=args.plant_output,
-        sensing_rate_hz=args.sensing_rate, actuation_rate_hz=args.actuation_rate,
-        estimators=tuple(args.estimators.split(",")), gain_rate_per_s=args.gain_rate,
-        integrator=args.integrator, schedule=args.schedule, lm_iterations=args.lm_iterations,
-        window_s=args.window)
-    mm = {"ic_m": (args.ic, 2, "--ic"), "xhat0_m": (args.xhat0, 2, "--xhat0")}
-    for key, (text, n, flag) in mm.items():
-        if text is not None:
-            kw[key] = tuple(v * 1e-3 for v in _floats(text, flag, n))
-    for key, ut, flag in (("earth_field_T", args.earth, "--earth"),
-                          ("earth_calibration_error_T", args.earth_cal_error,
-                           "--earth-cal-error")):
-        if ut is not None:
-            kw[key] = tuple(v * 1e-6 for v in _floats(ut, flag, 3))
-    scaled = {"lookahead_m": (args.lookahead, 1e-3), "size_m": (args.size, 1e-3),
-              "quantum_T": (args.quantum, 1e-6),
-              "ekf_velocity_std_m_s": (args.ekf_velocity_std, 1e-3),
-              "ekf_p0_std_m": (args.ekf_p0_std, 1e-3), "threshold_m": (args.threshold, 1e-3)}
-    for key, (v, k) in scaled.items():
-        if v is not None:
-            kw[key] = v * k
-    if args.saturation is not None:
-        kw["saturation_T"] = args.saturation * 1e-3 if args.saturation != 0 else None
-    if args.delta_params is not None:
-        kw["delta_params"] = tuple(s for s in args.delta_params.split(",") if s)
-    if args.seeds is not None:
-        kw["seeds"] = args.seeds
+    the parsed flags ``args`` (mm, µT and mT converted to SI here); a flag left out keeps
+    the default of ``cls``."""
     # a flag of another mode is never silently ignored
     own = {ro.RoaOptions: ("roa_extent", "roa_grid", "roa_duration"),
            s3.Section3Options: ("quick",)}
@@ -113,14 +118,12 @@ def options_from_args(args, cls):
                 raise ParameterError(received(
                     "--" + flag.replace("_", "-"), getattr(args, flag),
                     f"to be given only with 'workbench simulate {mode}'"))
+    flags = dict(FLAGS)
     if cls is ro.RoaOptions:
-        kw["duration_s"] = args.roa_duration
-        kw["grid"] = args.roa_grid
-        if args.roa_extent is not None:
-            kw["extent_m"] = args.roa_extent * 1e-3
+        flags.update(ROA_FLAGS)
     elif cls is s3.Section3Options:
-        kw["quick"] = args.quick
-    return cls(**kw)
+        flags["quick"] = "quick"
+    return options_from_flags(cls, args, flags)
 
 
 #: Most rows (path points) of a scenario CSV: the reference's pursuit step evaluates every
@@ -232,104 +235,105 @@ def add_command(sub) -> None:
     add_selection_options(p)
     ic = _csv(sim.DEFAULT_IC_M, 1e3)
     g = p.add_argument_group("scenario")
-    g.add_argument("--scenario", default=D.scenario, metavar="circle|square|sine|PATH.csv",
+    g.add_argument("--scenario", default=None, metavar="circle|square|sine|PATH.csv",
                    help="built-in reference through the initial position, or a CSV with a "
-                        "header t,x,y (s, mm) (default: %(default)s)")
+                        f"header t,x,y (s, mm) (default: {D.scenario})")
     g.add_argument("--ic", default=None, metavar="X,Y",
-                   help=f"true initial position, mm (default: {ic} = the paper's I.C.2; a CSV "
-                        "reference starts at its first point)")
+                   help=f"true initial position [mm] (default: {ic} = the paper's I.C.2; a "
+                        "CSV reference starts at its first point)")
     g.add_argument("--xhat0", default=None, metavar="X,Y",
-                   help="initial estimate of every estimator, mm (default: the workspace "
+                   help="initial estimate of every estimator [mm] (default: the workspace "
                         "centre; with a gain whose gains.json carries a certified region of "
                         "attraction, the point of its boundary toward the centre when the "
                         "centre lies outside it; section3: the workspace centre)")
-    g.add_argument("--duration", type=float, default=D.duration_s,
-                   help="run length, s (default: %(default)g)")
-    g.add_argument("--frequency", type=float, default=D.frequency_hz,
-                   help="actuator rotation frequency |Omega|/2pi, Hz: the rate of the scenario "
+    g.add_argument("--duration", type=float, default=None,
+                   help=f"run length [s] (default: {D.duration_s:g})")
+    g.add_argument("--frequency", type=float, default=None,
+                   help="actuator rotation frequency |Omega|/2pi [Hz]: the rate of the scenario "
                         "coordinate with role 'phase' and the value of one with role 'rate' "
                         "(milli-roller: the speed knob, paper: 0-5 Hz; unused by a model "
-                        "with neither; default %(default)g)")
+                        f"with neither; default {D.frequency_hz:g})")
     g.add_argument("--lookahead", type=float, default=None,
-                   help="look-ahead of the reference's steering along the named path, mm "
+                   help="look-ahead of the reference's steering along the named path [mm] "
                         f"(default {D.lookahead_m * 1e3:g}; the reference is the nominal "
                         "model's own path)")
     g.add_argument("--size", type=float, default=None,
-                   help="circle diameter / square side / sine span, mm (default 20 / 28 / 20)")
-    g.add_argument("--delta", type=float, default=D.delta,
+                   help="circle diameter / square side / sine span [mm] (default 20 / 28 / 20)")
+    g.add_argument("--delta", type=float, default=None,
                    help="modelling error: the plant's --delta-params are (1 + delta) times the "
-                        "observer's (0.1 = 10 %%; default %(default)g)")
+                        f"observer's [1] (0.1 = 10 %%; default {D.delta:g})")
     g.add_argument("--delta-params", default=None, metavar="NAME,...",
                    help="parameters carrying the modelling error (default: the model's "
                         "uncertain parameters, `workbench model show`)")
-    g.add_argument("--delta-on", choices=pl.DELTA_SIDES, default=D.delta_on,
+    g.add_argument("--delta-on", choices=pl.DELTA_SIDES, default=None,
                    help="which of those carry it: all, only those the measurement h depends "
-                        "on (h; milli-roller: m_r) or only the others (f) (default %(default)s)")
+                        f"on (h; milli-roller: m_r) or only the others (f) (default {D.delta_on})")
     g.add_argument("--seeds", type=int, default=None, help=f"Monte Carlo seeds (default: "
                    f"{D.seeds}; section3: {S3.seeds}, its Fig. 3(e) sweep 1)")
-    g.add_argument("--seed0", type=nonnegative_int, default=D.seed0,
-                   help="first seed (default: %(default)s)")
+    g.add_argument("--seed0", type=nonnegative_int, default=None,
+                   help=f"first seed (default: {D.seed0})")
     s = p.add_argument_group("sensors (defaults: the model's, `workbench model show`)")
-    s.add_argument("--noise", type=float, default=D.noise_std_T,
-                   help="Gaussian noise std per output, T (default: the parameter file's "
+    s.add_argument("--noise", type=float, default=None,
+                   help="Gaussian noise std per output [T] (default: the parameter file's "
                         "[noise] std)")
-    s.add_argument("--quantum", type=float, default=None, help="quantisation step, uT "
+    s.add_argument("--quantum", type=float, default=None, help="quantisation step [uT] "
                    "(default: the model's sensor quantum_T; 0: none)")
     s.add_argument("--saturation", type=float, default=None,
-                   help="sensor range +-, mT (default: the model's sensor range_T; 0: none)")
+                   help="sensor range +- [mT] (default: the model's sensor range_T; 0: none)")
     s.add_argument("--earth", default=None, metavar="BX,BY,BZ",
-                   help=f"Earth field at the sensors, uT (default: {_csv(D.earth_field_T, 1e6)})")
+                   help=f"Earth field at the sensors [uT] (default: "
+                        f"{_csv(D.earth_field_T, 1e6)})")
     s.add_argument("--earth-cal-error", default=None, metavar="BX,BY,BZ",
-                   help="error of the Earth-field calibration the estimator subtracts, uT "
+                   help="error of the Earth-field calibration the estimator subtracts [uT] "
                         f"(default: {_csv(D.earth_calibration_error_T, 1e6)})")
-    s.add_argument("--map-error", type=float, default=D.map_error,
-                   help="relative error of the pre-calculated actuator map (0.125 = 0.25 mT at "
-                        "2 mT; default %(default)g)")
+    s.add_argument("--map-error", type=float, default=None,
+                   help="relative error of the pre-calculated actuator map [1] (0.125 = 0.25 mT "
+                        f"at 2 mT; default {D.map_error:g})")
     s.add_argument("--plant-output", default=None, metavar="EXTRA",
                    help="the plant measures this model extra instead of h, a modelling error "
                         "the estimators do not know (milli-roller: y_lag, the roller's dipole "
                         "lagging B by the angle its torque implies; default: h)")
-    s.add_argument("--sensing-rate", type=float, default=D.sensing_rate_hz,
-                   help="sensing/estimation rate, Hz (default: the model's sensing_rate_hz)")
-    s.add_argument("--actuation-rate", type=float, default=D.actuation_rate_hz,
-                   help="actuation/plant rate, Hz (default: the model's actuation_rate_hz)")
+    s.add_argument("--sensing-rate", type=float, default=None,
+                   help="sensing/estimation rate [Hz] (default: the model's sensing_rate_hz)")
+    s.add_argument("--actuation-rate", type=float, default=None,
+                   help="actuation/plant rate [Hz] (default: the model's actuation_rate_hz)")
     e = p.add_argument_group("estimators")
-    e.add_argument("--estimators", default=",".join(D.estimators), metavar="NAME,...",
-                   help="any of observer, ekf, lm (default: %(default)s)")
+    e.add_argument("--estimators", default=None, metavar="NAME,...",
+                   help=f"any of observer, ekf, lm (default: {','.join(D.estimators)})")
     e.add_argument("--gain", type=Path, default=None, metavar="DIR",
                    help="gain directory from `workbench gains` (gain.casadi + gains.json)")
     e.add_argument("--diag-gain", default=None, metavar="L1,L2",
                    help="constant diagonal gain diag(l1, l2) on the first n_x selected outputs, "
-                        "m/(T s) (the paper's form; select outputs with --components)")
-    e.add_argument("--gain-rate", type=float, default=D.gain_rate_per_s,
-                   help="without --gain/--diag-gain: L = rate * pinv(dh/dx) at the reference, "
-                        "1/s (default: %(default)g)")
-    e.add_argument("--integrator", choices=("zoh", "euler"), default=D.integrator,
+                        "[m/(T s)] (the paper's form; select outputs with --components)")
+    e.add_argument("--gain-rate", type=float, default=None,
+                   help="without --gain/--diag-gain: L = rate * pinv(dh/dx) at the reference "
+                        f"[1/s] (default: {D.gain_rate_per_s:g})")
+    e.add_argument("--integrator", choices=("zoh", "euler"), default=None,
                    help="prediction over a sensing period: zoh = follow the actuation "
                         "segments (Euler per segment), euler = one forward-Euler step "
-                        "(default: %(default)s)")
-    e.add_argument("--schedule", choices=("reference", "estimate"), default=D.schedule,
+                        f"(default: {D.integrator})")
+    e.add_argument("--schedule", choices=("reference", "estimate"), default=None,
                    help="evaluate the observer gain L at the reference x̄ (eq. (13), the "
-                        "paper's) or at the estimate x̂ (default: %(default)s)")
+                        f"paper's) or at the estimate x̂ (default: {D.schedule})")
     e.add_argument("--ekf-velocity-std", type=float, default=None,
-                   help="EKF process noise, std of unmodelled velocity, mm/s (default: "
+                   help="EKF process noise, std of unmodelled velocity [mm/s] (default: "
                         f"{D.ekf_velocity_std_m_s * 1e3:g})")
     e.add_argument("--ekf-p0-std", type=float, default=None,
-                   help=f"EKF initial std, mm (default: {D.ekf_p0_std_m * 1e3:g})")
-    e.add_argument("--lm-iterations", type=int, default=D.lm_iterations,
-                   help="Levenberg-Marquardt iterations per sample (default: %(default)s)")
+                   help=f"EKF initial std [mm] (default: {D.ekf_p0_std_m * 1e3:g})")
+    e.add_argument("--lm-iterations", type=int, default=None,
+                   help=f"Levenberg-Marquardt iterations per sample (default: {D.lm_iterations})")
     m = p.add_argument_group("metrics and output")
     m.add_argument("--threshold", type=float, default=None,
-                   help="convergence: trailing-window mean |e| below this, mm (default: "
+                   help="convergence: trailing-window mean |e| below this [mm] (default: "
                         f"{D.threshold_m * 1e3:g})")
-    m.add_argument("--window", type=float, default=D.window_s,
-                   help="convergence window, s (default: %(default)g)")
+    m.add_argument("--window", type=float, default=None,
+                   help=f"convergence window [s] (default: {D.window_s:g})")
     m.add_argument("--roa-extent", type=float, default=None,
-                   help=f"roa: initial errors up to +- this, mm (default: {R.extent_m * 1e3:g})")
+                   help=f"roa: initial errors up to +- this [mm] (default: {R.extent_m * 1e3:g})")
     m.add_argument("--roa-grid", type=int, default=R.grid,
                    help="roa: points per axis (default: %(default)s)")
     m.add_argument("--roa-duration", type=float, default=R.duration_s,
-                   help="roa: run length, s (default: %(default)g)")
+                   help="roa: run length [s] (default: %(default)g)")
     m.add_argument("--quick", action="store_true",
                    help="section3: skip the optional cases (the Fig. 3(e) noise sweep)")
     m.add_argument("--no-plots", action="store_true", help="write JSON (and Markdown) only")
