@@ -329,7 +329,7 @@ def test_bad_sensor_selection_errors(roller):
 
 @pytest.mark.parametrize("argv, needle", [
     (["--sensors", "0,99"], "sensor"), (["--sensors", ","], "at least one"),
-    (["--grid", "1"], "--grid"), (["--order", "-1"], "order"),
+    (["--grid", "1"], "grid: expected an integer >= 2"), (["--order", "-1"], "order"),
     (["--samples", "phase=x"], "--samples"),
 ])
 def test_cli_bad_input_one_line_exit_2(tmp_path, capsys, argv, needle):

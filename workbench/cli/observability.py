@@ -14,7 +14,6 @@ short summary. Each action owns its output directory (marker ``observability``,
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from dataclasses import fields
 from pathlib import Path
 
@@ -30,10 +29,12 @@ from ..observability import (
 )
 from ..sensors import SelectionOptions
 from .common import (
+    Flag,
     add_figures_option,
     add_model_options,
     add_selection_options,
     model_from_args,
+    options_from_flags,
     parse_int_list,
 )
 
@@ -68,28 +69,32 @@ def options_from_args(args, cls: type[SweepOptions] = ObservabilityOptions,
     """The options of class ``cls`` from the parsed flags; flags not given keep the values of
     ``base`` (the map: the model package's design.toml ``[observability]``), else the
     defaults of ``cls``."""
-    if args.grid is not None and args.grid < 2:
-        raise ParameterError(received("--grid", args.grid, "an integer >= 2 points per axis"))
-    relax = parse_int_list(args.relax, "--relax")
-    curve = parse_int_list(args.curve_order, "--curve-order")
-    given = {"grid": args.grid, "order": args.order, "scaling": args.scaling,
-             "inputs": args.inputs, "samples": _samples(args.samples), "rtol": args.rtol,
-             "backend": args.backend, "panel_sensors": _panel_sets(args.panel_sensors),
-             "curve_order": None if curve is None else tuple(curve),
-             "relaxation_k": None if relax is None else tuple(relax)}
+    given = {name: getattr(args, (flag if isinstance(flag, str) else flag.dest)) not in
+             (None, []) for name, flag in FLAGS.items()}
     names = {f.name for f in fields(cls)}
     action = {ObservabilityOptions: "map", Fig2Options: "fig2",
               SelectionOptions: "select"}.get(cls, cls.__name__)
     for key, flag in _ACTION_FLAGS.items():   # a flag of another action is never ignored
-        if given[key] is not None and key not in names:
+        if given[key] and key not in names:
             users = [a for a, c in (("map", ObservabilityOptions), ("fig2", Fig2Options),
                                     ("select", SelectionOptions))
                      if key in {f.name for f in fields(c)}]
             raise ParameterError(received(flag, getattr(args, flag[2:].replace("-", "_")),
                                           f"to be given only with 'workbench observability "
                                           f"{' or '.join(users)}' (not {action})"))
-    chosen = {k: v for k, v in given.items() if k in names and v is not None}
-    return cls(**chosen) if base is None else dataclasses.replace(base, **chosen)
+    return options_from_flags(cls, args, {k: f for k, f in FLAGS.items() if k in names},
+                              base)
+
+
+#: Options field -> flag (lists parsed).
+FLAGS = {
+    "grid": "grid", "order": "order", "scaling": "scaling", "inputs": "inputs",
+    "samples": Flag("samples", parse=lambda items: _samples(items)), "rtol": "rtol",
+    "backend": "backend", "panel_sensors": Flag("panel_sensors", parse=lambda t: _panel_sets(t)),
+    "curve_order": Flag("curve_order",
+                        parse=lambda t: tuple(parse_int_list(t, "--curve-order"))),
+    "relaxation_k": Flag("relax", parse=lambda t: tuple(parse_int_list(t, "--relax"))),
+}
 
 
 #: Option field -> the flag that sets it, for the flags whose default is None (not given).
@@ -208,7 +213,7 @@ def add_command(sub) -> None:
                         "(replaced whole)")
     # Defaults that differ per action are None here and filled from the action's options.
     p.add_argument("--grid", type=int, default=None, metavar="N",
-                   help=f"grid points per axis over the model workspace (>= 2; default: the "
+                   help=f"grid points per axis over the model workspace (>= 2 points; default: the "
                         f"model's design.toml [observability] grid, else {MAP.grid}; "
                         f"{SELECT.grid} for select)")
     p.add_argument("--order", type=int, default=None, metavar="K",
@@ -221,12 +226,12 @@ def add_command(sub) -> None:
                    help="scenario: input law U(x, r) swept over its coordinates (mean and "
                         "worst); nominal: the parameter file's u everywhere "
                         f"(default {MAP.inputs})")
-    p.add_argument("--samples", action="append", default=[], metavar="NAME=COUNT",
+    p.add_argument("--samples", action="append", default=None, metavar="NAME=COUNT",
                    help="samples of a scenario coordinate over [0, 2 pi) rad (repeatable; "
                         "default 8 for the last coordinate, 4 for the others; milliroller: "
                         "heading=4 phase=8)")
     p.add_argument("--rtol", type=float, default=None,
-                   help="relative rank tolerance: rank = #{sigma > rtol sigma_max} "
+                   help="relative rank tolerance [1]: rank = #{sigma > rtol sigma_max} "
                         "(default max(rows, n_x) * machine eps)")
     p.add_argument("--backend", choices=BACKENDS, default=None,
                    help="bulk evaluator: numpy (vectorised SX instructions) or casadi "
