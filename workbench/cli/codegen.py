@@ -27,7 +27,14 @@ from ..errors import ParameterError, received
 from ..gainlaws import load_gain
 from ..io import OutputDir
 from ..report.codegen import save
-from .common import add_model_options, add_selection_options, model_from_args, parse_int_list
+from .common import (
+    Flag,
+    add_model_options,
+    add_selection_options,
+    model_from_args,
+    options_from_flags,
+    parse_int_list,
+)
 
 __all__ = [
     "DEFAULTS", "FLT_MAX", "LSB_UT", "NONE", "RANGE_MT", "add_command",
@@ -71,19 +78,22 @@ def options_from_args(args, model) -> CodegenOptions:
         idx = parse_int_list(args.dipole_inputs, "--dipole-inputs")
         over["coil_law"] = CoilLaw(tuple(idx), args.actuator_mass, args.actuator_radius)
     if args.lsb_uT is not None or args.range_mT is not None:
-        over["sensors"] = SensorInterface(
-            lsb_T=None if args.lsb_uT is None else args.lsb_uT * 1e-6,
-            full_scale_T=None if args.range_mT is None else args.range_mT * 1e-3)
-    for key in ("loc_rate", "act_rate"):
-        if getattr(args, key) is not None:
-            over[key + "_hz"] = getattr(args, key)
+        over["sensors"] = options_from_flags(SensorInterface, args, SENSOR_FLAGS)
     if over.get("actuator_field") is not None:
         _check_actuator_field(model, over["actuator_field"])
-    options = CodegenOptions.for_model(
-        model, real=args.real, integrator=args.integrator, prefix=args.prefix,
-        clamp_margin=args.clamp_margin, roll=args.roll, **over)
+    options = options_from_flags(CodegenOptions, args, FLAGS,
+                                 CodegenOptions.for_model(model, **over))
     _check_float_range(model, options)
     return options
+
+
+#: Options field -> flag, for the flags that set a field as it is (the hardware facts and
+#: the coil law above: their ``none`` and all-three rules).
+FLAGS = {"real": "real", "integrator": "integrator", "prefix": "prefix",
+         "clamp_margin": "clamp_margin", "roll": "roll", "loc_rate_hz": "loc_rate",
+         "act_rate_hz": "act_rate"}
+#: The sensor interface's flags, in uT and mT at this edge.
+SENSOR_FLAGS = {"lsb_T": Flag("lsb_uT", 1e-6), "full_scale_T": Flag("range_mT", 1e-3)}
 
 
 def _check_actuator_field(model, name: str) -> None:
@@ -226,19 +236,20 @@ def add_command(sub) -> None:
                    help="the command that produced --gain, recorded in manifest.json")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
                    help="output directory (new, or an earlier codegen output: replaced whole)")
-    p.add_argument("--real", choices=["double", "float"], default=DEFAULTS.real,
-                   help="C type of casadi_real (default: %(default)s; float for the Cortex-M4F)")
-    p.add_argument("--integrator", choices=["euler", "rk4"], default=DEFAULTS.integrator,
+    p.add_argument("--real", choices=["double", "float"], default=None,
+                   help=f"C type of casadi_real (default: {DEFAULTS.real}; float for the "
+                        "Cortex-M4F)")
+    p.add_argument("--integrator", choices=["euler", "rk4"], default=None,
                    help="discretisation of the observer over one sample: one explicit Euler "
                         "step (default; ~10k instructions per step on the Cortex-M4F for 16 "
                         "sensors) or classical RK4 (~17k); see docs/codegen.md")
     p.add_argument("--prefix", default=DEFAULTS.prefix,
                    help="C symbol prefix (default: '<model>_')")
     p.add_argument("--lsb-uT", dest="lsb_uT", type=float, default=LSB_UT,
-                   help="sensor field per count in uT (default: the model's sensor "
+                   help="sensor field per count [uT] (default: the model's sensor "
                         "quantum_T)")
     p.add_argument("--range-mT", dest="range_mT", type=float, default=RANGE_MT,
-                   help="sensor full scale in mT; at or beyond it an axis is saturated "
+                   help="sensor full scale [mT]; at or beyond it an axis is saturated "
                         "(default: the model's sensor range_T)")
     p.add_argument("--actuator-field", default=None, metavar="EXTRA",
                    help="model extra (u, theta) -> actuator field at every output (T), "
@@ -256,20 +267,20 @@ def add_command(sub) -> None:
                    help="scenario coordinate (rad) that the actuation tick advances at the "
                         "commanded rotation rate (rad/s); default: the model's coordinate "
                         "with role 'phase'; 'none' leaves r as commanded")
-    p.add_argument("--clamp-margin", type=float, default=DEFAULTS.clamp_margin,
+    p.add_argument("--clamp-margin", type=float, default=None,
                    help="clamp the estimate to the workspace widened by this fraction of its "
-                        "width on each side (default: %(default)s)")
+                        f"width on each side [1] (default: {DEFAULTS.clamp_margin})")
     p.add_argument("--loc-rate", type=float, default=None,
-                   help="nominal localization rate in Hz (default: the model's "
+                   help="nominal localization rate [Hz] (default: the model's "
                         "sensing_rate_hz)")
     p.add_argument("--act-rate", type=float, default=None,
-                   help="nominal actuation rate in Hz (default: the model's "
+                   help="nominal actuation rate [Hz] (default: the model's "
                         "actuation_rate_hz)")
-    p.add_argument("--roll", type=int, default=DEFAULTS.roll, metavar="N",
+    p.add_argument("--roll", type=int, default=None, metavar="N",
                    help="sensors per call: N >= 1 evaluates the per-sensor part of an Euler "
                         "observer step with a diagonal-jt gain as one C function called per "
                         "block of N sensors (smaller flash and stack); 0 writes every "
-                        "sensor out (default: %(default)s); see docs/codegen.md")
+                        f"sensor out (default: {DEFAULTS.roll}); see docs/codegen.md")
     p.add_argument("--no-check", action="store_true",
                    help=f"do not compile the build and compare it with CasADi (default: "
                         f"strict gcc build, {CHECKS} inputs per function in the operating "
