@@ -14,6 +14,7 @@ import argparse
 import contextlib
 import io as _io
 import os
+import re
 import signal
 
 import pytest
@@ -117,3 +118,38 @@ def test_random_bad_command_lines_exit_2_in_one_line(argv, gain_dir, tmp_path):
     assert rc == 2, (argv, rc, text)
     assert "Traceback" not in text and text.count("\n") == 1, (argv, text)
     assert not out.exists() and not [p for p in os.listdir(tmp_path) if "never" in p]
+
+
+#: Flags that take a list of physical numbers as text (their type is a string).
+NUMBER_LISTS = {"simulate": ("--ic", "--xhat0", "--earth", "--earth-cal-error", "--diag-gain")}
+
+
+def _real(action) -> bool:
+    """A flag whose value is a real number (a float, not a count)."""
+    try:
+        return action.type is not None and isinstance(action.type("1.5"), float)
+    except (argparse.ArgumentTypeError, ValueError, TypeError):
+        return False
+
+
+def test_every_numeric_flag_states_its_unit():
+    """Every flag of every subcommand that takes a real number (or a list of them) states
+    its unit in its help the one way, ``[unit]`` (``[1]`` for a ratio): ``--noise [T]``
+    beside ``--quantum [uT]`` and ``--saturation [mT]``. Integer flags are counts."""
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    checked, missing = [], []
+    for name, p in sub.choices.items():
+        lists = NUMBER_LISTS.get(name, ())
+        assert set(lists) <= {s for a in p._actions for s in a.option_strings}, name
+        for a in p._actions:
+            if a.option_strings and (_real(a) or a.option_strings[-1] in lists):
+                checked.append(f"{name} {a.option_strings[-1]}")
+                if not re.search(r"\[[^\]\s]+\]", a.help or ""):
+                    missing.append(checked[-1])
+    assert len(checked) >= 30 and "simulate --noise" in checked, checked
+    assert not missing, f"numeric flags whose help states no [unit]: {missing}"
+    helps = {f"{n} {s}": a.help for n, p in sub.choices.items() for a in p._actions
+             for s in a.option_strings}
+    assert "[T]" in helps["simulate --noise"] and "[uT]" in helps["simulate --quantum"]
+    assert "[mT]" in helps["simulate --saturation"] and "[mm/s]" in helps["gains --gain-bound"]

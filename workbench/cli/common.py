@@ -105,7 +105,7 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
                    help="estimate these parameters as constant states (theta_dot = 0), e.g. "
                         "--augment m_r; each state's workspace is nominal x [1 - S, 1 + S]")
     p.add_argument("--augment-spread", type=float, default=DEFAULT_SPREAD, metavar="S",
-                   help="relative half-width S of an augmented state's workspace "
+                   help="relative half-width S of an augmented state's workspace [1] "
                         "(default: %(default)s)")
 
 

@@ -304,7 +304,7 @@ def add_command(sub) -> None:
                    help="gain directory from `workbench gains` (gain.casadi + gains.json)")
     e.add_argument("--diag-gain", default=None, metavar="L1,L2",
                    help="constant diagonal gain diag(l1, l2) on the first n_x selected outputs, "
-                        "[m/(T s)] (the paper's form; select outputs with --components)")
+                        "[m/(T*s)] (the paper's form; select outputs with --components)")
     e.add_argument("--gain-rate", type=float, default=None,
                    help="without --gain/--diag-gain: L = rate * pinv(dh/dx) at the reference "
                         f"[1/s] (default: {D.gain_rate_per_s:g})")
