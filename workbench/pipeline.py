@@ -40,7 +40,7 @@ from .errors import ModelError, ParameterError, SelectionError, WorkbenchError, 
 from .gainlaws import Gain, check_gain
 from .io import read_toml
 from .model import Model
-from .options import from_mapping, to_mapping
+from .options import from_mapping, ranged, to_mapping, validate
 
 __all__ = [
     "INPUT_ERRORS", "STAGES", "TABLES", "TOP_KEYS", "CodegenCheck", "DesignConfig",
@@ -62,11 +62,10 @@ INPUT_ERRORS = (ParameterError, ModelError, SelectionError)
 class SimulationGate:
     """Design gate on the simulation: the observer's mean absolute error, mm."""
 
-    max_mae_mm: float = 5.0
+    max_mae_mm: float = ranged(5.0, unit="mm", gt=0)
 
     def __post_init__(self):
-        if not self.max_mae_mm > 0:
-            raise ParameterError(received("max_mae_mm", self.max_mae_mm, "a number > 0 (mm)"))
+        validate(self)
 
 
 @dataclass(frozen=True)
@@ -74,12 +73,10 @@ class CodegenCheck:
     """Design gate on the generated C: strict compile and ``checks`` C-vs-CasADi inputs."""
 
     compile: bool = True
-    checks: int = cg.CHECKS
+    checks: int = ranged(cg.CHECKS, 1, 100_000)
 
     def __post_init__(self):
-        if isinstance(self.checks, bool) or not isinstance(self.checks, int) \
-                or not 1 <= self.checks <= 100_000:
-            raise ParameterError(received("checks", self.checks, "an integer in 1..100000"))
+        validate(self)
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ import numpy as np
 
 from .bulk import evaluate_scenarios
 from .errors import ParameterError, check_cost, received
+from .options import validate
 
 __all__ = [
     "MAX_POINTS", "MAX_SCENARIOS", "MAX_INPUT_SAMPLES", "Grid", "grid_points", "workspace_grid",
@@ -138,9 +139,7 @@ class InputSet:
     description: str = ""
 
     def __post_init__(self):
-        if self.kind not in ("nominal", "fixed", "scenario"):
-            raise ParameterError(received("InputSet.kind", self.kind,
-                                          "one of nominal, fixed, scenario"))
+        validate(self, "InputSet.")
         if self.kind == "scenario" and (self.r is None or np.ndim(self.r) != 2
                                         or len(self.r) == 0):
             raise ParameterError(received("InputSet.r", self.r, "an array (n_samples, n_r)"))

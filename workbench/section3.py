@@ -62,11 +62,6 @@ class Section3Options(SimulationOptions):
     seeds: int = ranged(2, 1)
     quick: bool = False
 
-    def __post_init__(self):
-        super().__post_init__()
-        if not isinstance(self.quick, bool):
-            raise ParameterError(received("quick", self.quick, "true or false"))
-
 
 
 # =========================================================================== paper cases
