@@ -60,7 +60,7 @@ def design_to(out, model, config):
 @pytest.mark.parametrize("text,words", [
     ("[gains]\ngird = 5\n", ["gains.gird", "unknown key", "did you mean 'grid'"]),
     ("[gainz]\ngrid = 5\n", ["gainz", "unknown key", "did you mean 'gains'"]),
-    ("[gains]\ngrid = -3\n", ["gains.grid", "-3", "positive integer"]),
+    ("[gains]\ngrid = -3\n", ["gains.grid", "-3", "an integer >= 2"]),
     ("[simulation]\nduration_s = 'long'\n", ["simulation.duration", "'long'", "number"]),
     ("[codegen]\ncompile = 1\n", ["codegen.compile", "true or false"]),
     ("[gains\n", ["not valid TOML"]),
