@@ -191,6 +191,12 @@ def _gains_parser():
     return parser
 
 
+def gains_cli_help(flag: str) -> str:
+    """The help text of one flag of ``workbench gains``."""
+    sub = next(a for a in _gains_parser()._actions if a.choices and "gains" in a.choices)
+    return next(a.help for a in sub.choices["gains"]._actions if flag in a.option_strings)
+
+
 def test_options_hold_the_cli_defaults():
     o = g.GainOptions()
     assert (o.structure, o.grid, o.r_points, o.delta, o.vary) == ("diagonal-jt", None, None, 0.2,
@@ -198,9 +204,12 @@ def test_options_hold_the_cli_defaults():
     assert (o.gain_bound_m_s, o.min_alpha_per_s) == (0.02, 0.01)
     assert (o.validation_factor, o.validation_samples, o.seed) == (2, 400_000, 0)
     assert sampling.default_grid(2) == 11 and sampling.default_grid(3) == 5
-    # argparse reads its defaults from the options (the gain bound in mm/s at the edge)
+    # a flag left out is None (it keeps the options' or design.toml's value); --help shows
+    # the options' default (the gain bound in mm/s at the edge)
     args = _gains_parser().parse_args(["gains", "--out", "x"])
-    assert args.gain_bound == 20.0
+    assert args.gain_bound is None
+    assert "[mm/s]" in gains_cli_help("--gain-bound") and "(default: 20)" in gains_cli_help(
+        "--gain-bound")
     assert gains_cli.options_from_args(args) == o
     args = _gains_parser().parse_args(["gains", "--out", "x", "--gain-bound", "100", "--vary",
                                        "", "--r-points", "4,2", "--validation-samples", "0"])

@@ -191,7 +191,8 @@ def test_codegen_refuses_a_full_scale_int16_cannot_hold():
                            full_scale_T=10e-3)
     msg = str(info.value)
     assert "10 mT" in msg and "0.16 uT" in msg and "32767" in msg and "\n" not in msg
-    with pytest.raises(wb.ParameterError, match="full_scale_T: expected a number > 0 and <= 100 in T"):
+    with pytest.raises(wb.ParameterError,
+                       match="full_scale_T: expected a number > 0 and <= 100 in T"):
         cg.SensorInterface(full_scale_T=math.inf)        # its range (options.ranged) first
     ok = cg.SensorInterface(lsb_T=0.32e-6, full_scale_T=10e-3)  # 31 250 counts: fine
     assert ok.saturation_counts == 31250
