@@ -10,9 +10,6 @@ both, :func:`check_field`:
 * :func:`from_mapping` turns a design config (TOML) table into the dataclass: unknown keys
   refused with a suggestion, each value coerced to its annotation and checked against its
   metadata (one :class:`ParameterError` naming ``table.key``), then the dataclass built.
-
-:func:`check_ranges` is the metadata part alone, for the classes that still check their
-types by hand.
 """
 
 from __future__ import annotations
@@ -35,7 +32,8 @@ def ranged(default, lo=None, hi=None, unit: str = "", **meta):
 
     Extra keywords go into the metadata too: ``gt=`` / ``lt=`` (strict bounds, JSON-schema
     naming as :class:`~workbench.definition.ParameterSpec`), ``finite=False`` (±inf allowed
-    within the bounds), ``unique=True`` (a list with no value twice), ``choices=(...)`` (the
+    within the bounds; ``finite=True`` with no bounds: any finite number), ``unique=True``
+    (a list with no value twice), ``choices=(...)`` (the
     value, or every value of a list, one of these; a ``Literal`` annotation states them
     too), ``length=(min, max)`` (a string's characters), ``why="..."`` (a reason appended to
     the message). :func:`validate` and :func:`from_mapping` read them.
@@ -54,6 +52,7 @@ def _range_text(lo, hi, unit: str, gt=None, lt=None) -> str:
     high = f"<= {hi:g}" if hi is not None else (f"< {lt:g}" if lt is not None else None)
     if lo is not None and hi is not None:
         return f"a number from {lo:g} to {hi:g}{u}"
+    u = f" in {unit}" if u else ""
     if low and high:
         return f"a number {low} and {high}{u}"
     if low or high:
@@ -123,8 +122,9 @@ def _conforms(tp, value) -> bool:
         return _is_number(value)
     if tp is str:
         return isinstance(value, str)
-    if origin is typing.Literal:
-        return any(value == a and type(value) is type(a) for a in args)
+    if origin is typing.Literal:   # a str subclass is a str; True is not the choice 1
+        return any(value == a and isinstance(value, type(a))
+                   and isinstance(value, bool) == isinstance(a, bool) for a in args)
     if origin in (tuple, list):
         if not isinstance(value, tuple | list):
             return False
@@ -144,12 +144,22 @@ def _conforms(tp, value) -> bool:
 def _expected(tp, meta) -> str:
     """What a value of annotation ``tp`` with field metadata ``meta`` must be (message text)."""
     choices = meta.get("choices", _literal(tp))
-    if choices is not None and typing.get_origin(tp) not in (tuple, list):
+    ranges = "range" in meta or "gt" in meta or "lt" in meta
+    if ranges:
+        numbers_text = _meta_range_text(meta)
+        if _integral(tp):
+            numbers_text = numbers_text.replace("a number", "an integer", 1)
+    if typing.get_origin(tp) in (tuple, list) and ranges:
+        args = [a for a in typing.get_args(tp) if a is not Ellipsis]
+        count = f" of {len(args)}" if Ellipsis not in typing.get_args(tp) and len(args) > 1 \
+            else ""
+        text = f"a list{count} (each {numbers_text})"
+    elif choices is not None and typing.get_origin(tp) not in (tuple, list):
         text = choices_text(choices)
-    elif "range" in meta or "gt" in meta or "lt" in meta:
-        text = _meta_range_text(meta)
-        if tp is int or (_optional(tp) and int in typing.get_args(tp)):
-            text = text.replace("a number", "an integer", 1)
+        if ranges and "choices" not in meta:      # float | Literal["model"]: both
+            text = f"{numbers_text} or {choices_text(choices)}"
+    elif ranges:
+        text = numbers_text
     else:
         text = _describe(tp)
     if _optional(tp) and "or None" not in text and tp is not typing.Any:
@@ -179,16 +189,25 @@ def check_field(cls, name: str, value, where: str = "") -> None:
     if not _conforms(tp, value):
         shown = value if not isinstance(value, str) or len(value) <= 40 else value[:40] + "..."
         raise ParameterError(received(key, shown, _expected(tp, meta)))
-    _check_meta(key, value, meta)
+    _check_meta(key, value, meta, _integral(tp))
 
 
-def _check_meta(key: str, value, meta) -> None:
-    """The metadata checks of one value (numbers in range, length, choices, unique)."""
+def _integral(tp) -> bool:
+    """Whether annotation ``tp`` speaks of integers (``int``, ``int | None``, tuples of int)."""
+    if tp is int:
+        return True
+    return typing.get_origin(tp) in (typing.Union, types.UnionType, tuple, list) and any(
+        _integral(a) for a in typing.get_args(tp) if a is not Ellipsis)
+
+
+def _check_meta(key: str, value, meta, integer: bool = False) -> None:
+    """The metadata checks of one value (numbers in range, length, choices, unique);
+    ``integer``: the range message says "an integer" (the annotation's)."""
     if not meta:
         return
     items = list(value) if isinstance(value, tuple | list) else [value]
     why = f" ({meta['why']})" if "why" in meta else ""
-    if "range" in meta or "gt" in meta or "lt" in meta:
+    if "range" in meta or "gt" in meta or "lt" in meta or meta.get("finite") is True:
         lo, hi = meta.get("range", (None, None))
         gt, lt = meta.get("gt"), meta.get("lt")
         finite = meta.get("finite", True)
@@ -199,7 +218,10 @@ def _check_meta(key: str, value, meta) -> None:
                 and (lo is None or v >= lo) and (hi is None or v <= hi) \
                 and (gt is None or v > gt) and (lt is None or v < lt)
             if not ok:
-                raise ParameterError(received(key, v, _meta_range_text(meta) + why))
+                text = _meta_range_text(meta)
+                if integer:
+                    text = text.replace("a number", "an integer", 1)
+                raise ParameterError(received(key, v, text + why))
     if "length" in meta and isinstance(value, str):
         lo, hi = meta["length"]
         if not lo <= len(value) <= hi:
@@ -240,27 +262,6 @@ def validate(options, where: str = "") -> None:
         check_field(type(options), f.name, getattr(options, f.name), where)
 
 
-def check_ranges(options, where: str = "") -> None:
-    """The metadata checks of :func:`validate` alone (range, length, choices, unique), for
-    the options classes that still check their types by hand: values that are None or of
-    another type than the metadata speaks of are left to them. Once every options class
-    calls :func:`validate`, this goes.
-
-    Raises
-    ------
-    ParameterError
-        Naming ``where + field``, the value received and the range with its unit.
-    """
-    for f in dataclasses.fields(options):
-        value = getattr(options, f.name)
-        if value is None or not f.metadata:
-            continue
-        meta = f.metadata
-        if "choices" in meta and not isinstance(value, tuple | list):
-            meta = {k: v for k, v in meta.items() if k != "choices"}  # as before: lists only
-        _check_meta(where + f.name, value, meta)
-
-
 def _describe(tp) -> str:
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if tp is bool:
@@ -273,6 +274,8 @@ def _describe(tp) -> str:
         return "a string"
     if origin is typing.Literal:
         return "one of " + ", ".join(repr(a) for a in args)
+    if origin in (tuple, list) and len(args) > 1 and Ellipsis not in args:
+        return f"a list of {len(args)} (each {_describe(args[0])})"
     if origin in (tuple, list) and args:
         return f"a list (each {_describe(args[0])})"
     if origin is dict and len(args) == 2:
@@ -365,7 +368,7 @@ def from_mapping(cls, values: Mapping, where: str, base=None):
             raise ParameterError(received(f"{where}.{key}", value,
                                           _expected(hints[key], meta[key]))) from None
         if kw[key] is not None:   # the field's metadata, as validate reads it
-            _check_meta(f"{where}.{key}", kw[key], meta[key])
+            _check_meta(f"{where}.{key}", kw[key], meta[key], _integral(hints[key]))
     try:
         return dataclasses.replace(base if base is not None else cls(), **kw)
     except WorkbenchError as exc:
@@ -417,7 +420,7 @@ def check_work(key, value, estimate_s: float, what: str, hint: str = "") -> None
     check_cost(key, value, estimate_s, MAX_WORK_S, f"s of work ({what})", hint)
 
 __all__ = [
-    "ranged", "validate", "check_field", "check_ranges", "choices_text", "field_range",
+    "ranged", "validate", "check_field", "choices_text", "field_range",
     "from_mapping", "to_mapping", "MAX_WORK_S", "STEP_S", "SEED_S", "DESIGN_S",
     "simulation_work_s", "check_work",
 ]
