@@ -27,6 +27,7 @@ from ..errors import ParameterError, received
 from ..gainlaws import load_gain
 from ..report import control as report
 from .common import add_figures_option, add_model_options, model_from_args, nonnegative_int
+from .simulate import check_nyquist
 
 C = ctl.ControlOptions()
 D = C.simulation
@@ -94,6 +95,7 @@ def cmd(args) -> int:
     options = options_from_args(args)
     out = io.OutputDir(args.out, "control")        # refuses a bad --out before the run
     model = model_from_args(args)
+    check_nyquist(options.simulation, model)       # --frequency: as workbench simulate
     gain = None if args.gain is None else load_gain(model, args.gain)[1]
     result = ctl.run(model, gain, options, progress=not args.quiet)
     with out as tmp:
@@ -135,15 +137,15 @@ def add_command(sub) -> None:
                    help="initial estimate, mm (default: as workbench simulate: the workspace "
                         "centre, or the gain's certified region boundary toward it)")
     g.add_argument("--size", type=float, default=None,
-                   help="circle diameter / square side / sine span, mm (default 20 / 28 / 20)")
+                   help="circle diameter / square side / sine span [mm] (default 20 / 28 / 20)")
     g.add_argument("--duration", type=float, default=D.duration_s,
-                   help="run length, s (default: %(default)g)")
+                   help="run length [s] (default: %(default)g)")
     g.add_argument("--frequency", type=float, default=D.frequency_hz,
-                   help="nominal actuator rotation |Omega|/2pi, Hz: the rate commanded away "
+                   help="nominal actuator rotation |Omega|/2pi [Hz]: the rate commanded away "
                         "from the final target (default: %(default)g)")
     g.add_argument("--delta", type=float, default=D.delta,
                    help="modelling error: the plant's --delta-params are (1 + delta) times the "
-                        "model's (0.2 = 20 %%; default %(default)g)")
+                        "model's [1] (0.2 = 20 %%; default %(default)g)")
     g.add_argument("--delta-params", default=None, metavar="NAME,...",
                    help="parameters carrying the modelling error (default: the model's "
                         "uncertain ones)")
@@ -156,10 +158,10 @@ def add_command(sub) -> None:
                    help="first seed (default: %(default)s)")
     s = p.add_argument_group("sensors (defaults: the model's)")
     s.add_argument("--noise", type=float, default=D.noise_std_T,
-                   help="Gaussian noise std per output, T (default: the parameter file's)")
-    s.add_argument("--quantum", type=float, default=None, help="quantisation step, uT")
+                   help="Gaussian noise std per output [T] (default: the parameter file's)")
+    s.add_argument("--quantum", type=float, default=None, help="quantisation step [uT]")
     s.add_argument("--saturation", type=float, default=None,
-                   help="sensor range +-, mT (0: none)")
+                   help="sensor range +- [mT] (0: none)")
     e = p.add_argument_group("estimators and gain")
     e.add_argument("--estimators", default=",".join(D.estimators), metavar="NAME,...",
                    help="each in the loop in turn: any of observer, ekf, lm "
@@ -168,20 +170,20 @@ def add_command(sub) -> None:
                    help="gain directory from `workbench gains` (its certified envelope "
                         "bounds the commanded rate)")
     e.add_argument("--gain-rate", type=float, default=D.gain_rate_per_s,
-                   help="without --gain: L = rate * pinv(dh/dx), 1/s (default: %(default)g)")
+                   help="without --gain: L = rate * pinv(dh/dx) [1/s] (default: %(default)g)")
     c = p.add_argument_group("controller")
     c.add_argument("--lookahead", type=float, default=None,
-                   help=f"look-ahead distance of the guidance, mm (default "
+                   help=f"look-ahead distance of the guidance [mm] (default "
                         f"{C.lookahead_m * 1e3:g})")
     c.add_argument("--acceptance", type=float, default=None,
-                   help="a waypoint is passed when the estimate is this close, mm (default "
+                   help="a waypoint is passed when the estimate is this close [mm] (default "
                         f"{C.acceptance_m * 1e3:g})")
     c.add_argument("--reach-tolerance", type=float, default=None,
                    help="metric: a waypoint is reached when the true roller is this close, "
-                        f"mm (default {C.reach_tolerance_m * 1e3:g})")
+                        f"[mm] (default {C.reach_tolerance_m * 1e3:g})")
     c.add_argument("--slow-radius", type=float, default=None,
                    help="the rate falls to its range's low end within this distance of the "
-                        f"final target, mm (default {C.slow_radius_m * 1e3:g})")
+                        f"final target [mm] (default {C.slow_radius_m * 1e3:g})")
     c.add_argument("--envelope", default=None, metavar="NAME=MAX[,...]",
                    help="operating envelope the commanded rate keeps at the estimate "
                         "(default: the gain's certified one, e.g. k_sync=0.95)")

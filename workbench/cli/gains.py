@@ -17,7 +17,6 @@ shown in ``--help``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 from pathlib import Path

@@ -144,7 +144,7 @@ def _check_csv_rows(scenario: str) -> None:
                "resample the path more coarsely; the run follows it by pursuit anyway")
 
 
-def _check_nyquist(options, model) -> None:
+def check_nyquist(options, model) -> None:
     """``--frequency`` below half the actuation rate: the actuation samples the rotating
     field once per period of that rate, and a faster rotation aliases onto a slower one."""
     act = options.actuation_rate_hz or model.sensor.actuation_rate_hz
@@ -175,7 +175,7 @@ def cmd(args) -> int:
     _check_csv_rows(options.scenario)
     out = io.OutputDir(args.out, "simulate")    # refuses a bad --out before the run
     model = model_from_args(args)
-    _check_nyquist(options, model)
+    check_nyquist(options, model)
     gain = _gain(args, model)
     if args.mode == "run":
         result = sim.run(model, gain, options, progress=not args.quiet)

@@ -45,7 +45,7 @@ saturation_mask, simulate, and the options' ``for_model``, ``sensors``,
 Reference, check_scenario, follow_path, path_distance, planar_state, rate_index;
 ``workbench.gainlaws``: Gain, check_gain, pinv_gain; ``workbench.model``: Model;
 ``workbench.sampling``: check_envelope; ``workbench.augment``: is_augmented;
-``workbench.compiled``: batch; ``workbench.options``: check_ranges, ranged.
+``workbench.compiled``: batch; ``workbench.options``: ranged, validate.
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ from ..estimators import build_estimators
 from ..gainlaws import Gain, check_gain, pinv_gain
 from ..io import jsonable
 from ..model import Model
-from ..options import check_ranges, ranged
+from ..options import ranged, validate
 from ..references import Reference, check_scenario, follow_path, path_distance, planar_state
 from ..sampling import check_envelope
 from .guidance import Guidance, GuidanceLaw
@@ -134,16 +134,10 @@ class ControlOptions:
     open_loop: bool = True
 
     def __post_init__(self):
-        check_ranges(self)
+        validate(self)          # types, ranges (options.ranged metadata)
         if not isinstance(self.simulation, sim.SimulationOptions):
             raise ParameterError(received("simulation", type(self.simulation).__name__,
                                           "a SimulationOptions"))
-        for key in ("envelope_phases", "rate_steps", "latency_samples"):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise ParameterError(received(key, v, "an integer"))
-        if not isinstance(self.open_loop, bool):
-            raise ParameterError(received("open_loop", self.open_loop, "true or false"))
         if self.envelope is not None and not isinstance(self.envelope, Mapping):
             raise ParameterError(received("envelope", self.envelope,
                                           "a table {state extra = upper bound}"))
