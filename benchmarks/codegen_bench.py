@@ -35,6 +35,7 @@ import workbench as wb
 from workbench import codegen as cg
 from workbench import gainlaws
 from workbench.codegen.emit import TEMPLATES, c_work_size, compact_work, polish
+from workbench.codegen.functions import clamp_box
 
 ROOT = Path(__file__).resolve().parent.parent
 _spec = importlib.util.spec_from_file_location("codegen_harness",
@@ -82,7 +83,8 @@ def main(argv=None) -> int:
     ap.add_argument("--integrator", choices=["euler", "rk4"], default="euler")
     ap.add_argument("--sanitize-full", action="store_true")
     ap.add_argument("--handwritten", action="store_true",
-                    help="only the generated / hand-written ratio on the host (interleaved)")
+                    help="generated obs_step, preprocess, actuate against their hand-written "
+                         "references: equality, host -O2 (interleaved) and M4F ratios")
     ap.add_argument("--avoid-stack", choices=["true", "false"], default=None,
                     help="override CodegenOptions.avoid_stack (default: the option's default)")
     ap.add_argument("--roll", type=int, default=None, metavar="N",
@@ -192,104 +194,321 @@ def main(argv=None) -> int:
     return 0
 
 
-M4_REF_MAIN = r"""
-/* Cortex-M4F: SysTick ticks of @N@ generated and @N@ hand-written steps (same vectors). */
+#: The hand-written references, ``benchmarks/ref_<name>.c`` (from the model's equations, not
+#: from the generated code): each one's C prototype and its call with the generated
+#: function's inputs ``a`` and outputs ``r`` (the status returned, stored as a real in r[2]).
+REFERENCES = {
+    "obs_step": ("int ref_obs_step(const R*, const R*, const R*, const R*, const R*, const R*, "
+                 "R, const R*, const R*, R*, R*);",
+                 "r[2][0] = (R)ref_obs_step(a[0], a[1], a[2], a[3], a[4], a[5], a[6][0], K_LAM, "
+                 "K_W, r[0], r[1]);"),
+    "preprocess": ("int ref_preprocess(const R*, const R*, const R*, const R*, R*, R*);",
+                   "r[2][0] = (R)ref_preprocess(a[0], a[1], a[2], a[3], r[0], r[1]);"),
+    "actuate": ("int ref_actuate(const R*, const R*, R, const R*, const R*, R*, R*);",
+                "r[2][0] = (R)ref_actuate(a[0], a[1], a[2][0], a[3], a[4], r[0], r[1]);"),
+}
+NAMES = tuple(REFERENCES)
+#: Largest difference, relative to the output's largest magnitude in the sample, between a
+#: hand-written reference and the generated function (double) on in-envelope inputs: both
+#: evaluate the same formulas in another order (a few roundings of 1.1e-16 each).
+REF_TOL = 1e-12
+
+HOST_MAIN = r"""
+/* Generated function and hand-written reference, called alike on rows of input vectors.
+   check K in.bin gen.bin ref.bin: both on every row, outputs written;
+   time BLOCKS in0.bin steps0 in1.bin steps1 in2.bin steps2: interleaved blocks, one line per
+   block: generated and hand-written ns per call (thread CPU time) of each function. */
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+@COMMON@
+static double now(void) {
+  struct timespec t;
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &t);
+  return t.tv_sec * 1e9 + t.tv_nsec;
+}
+static R* load(const char* path, int width, long* n) {
+  FILE* f = fopen(path, "rb");
+  R* v;
+  if (!f) exit(3);
+  fseek(f, 0, SEEK_END); *n = ftell(f) / (width * (long)sizeof(R)); fseek(f, 0, SEEK_SET);
+  v = malloc(*n * width * sizeof(R) + 1);
+  if (fread(v, sizeof(R), *n * width, f) != (size_t)(*n * width)) exit(4);
+  fclose(f);
+  return v;
+}
+int main(int argc, char** argv) {
+  static R out[512];
+  double sink = 0;
+  if (argc == 6 && !strcmp(argv[1], "check")) {
+    int k = atoi(argv[2]);
+    long n, j;
+    R* in = load(argv[3], NIN[k], &n);
+    FILE *fg = fopen(argv[4], "wb"), *fr = fopen(argv[5], "wb");
+    for (j = 0; j < n; ++j) {
+      memset(out, 0, sizeof out);
+      GEN[k](in + j * NIN[k], out);
+      fwrite(out, sizeof(R), NOUT[k], fg);
+      memset(out, 0, sizeof out);
+      REF[k](in + j * NIN[k], out);
+      fwrite(out, sizeof(R), NOUT[k], fr);
+    }
+    fclose(fg); fclose(fr);
+    return 0;
+  }
+  if (argc == 3 + 2 * NFN && !strcmp(argv[1], "time")) {
+    long nb = atol(argv[2]), b, s, n[NFN], steps[NFN];
+    R* in[NFN];
+    int k;
+    for (k = 0; k < NFN; ++k) { in[k] = load(argv[3 + 2 * k], NIN[k], &n[k]);
+                                steps[k] = atol(argv[4 + 2 * k]); }
+    for (b = 0; b < nb; ++b) {
+      for (k = 0; k < NFN; ++k) {
+        double t0 = now(), tg, tr;
+        for (s = 0; s < steps[k]; ++s) { GEN[k](in[k] + (s % n[k]) * NIN[k], out); sink += out[0]; }
+        tg = (now() - t0) / steps[k];
+        t0 = now();
+        for (s = 0; s < steps[k]; ++s) { REF[k](in[k] + (s % n[k]) * NIN[k], out); sink += out[0]; }
+        tr = (now() - t0) / steps[k];
+        printf("%.2f %.2f%s", tg, tr, k + 1 < NFN ? " " : "\n");
+      }
+    }
+    return sink == 12345.0;
+  }
+  return 2;
+}
+"""
+
+M4_MAIN = r"""
+/* Cortex-M4F: SysTick ticks of @N@ calls of each generated function and of its hand-written
+   reference on the same vectors, and of a loop of 20000 instructions (the calibration). */
 #include <stdint.h>
 #include <stdio.h>
-#include "@P@funcs.h"
-#include "m4_vectors.h"
-int ref_obs_step(const float* xh, const float* xb, const float* u, const float* y,
-                 const float* valid, const float* th, float dt, const float* lam,
-                 const float* w, float* x_next, float* y_hat);
-static const float c[@NC@] = {@C@};
-static const int off[7] = @OFF@;
-static casadi_real w[@SZ_W@];
-static const casadi_real* arg[@SZ_ARG@];
-static casadi_real* res[@SZ_RES@];
-static casadi_real x[@NX@], yh[@NY@], st;
+@COMMON@
+@VECTORS@
 int main(void) {
   volatile uint32_t* syst = (volatile uint32_t*)0xE000E010u;
-  uint32_t t0, t1, t2, t3, t4, t5;
-  int k, i;
+  static R out[512];
+  uint32_t t0, t1;
+  int k, s;
   float d = 0;
   syst[1] = 0xFFFFFFu; syst[2] = 0u; syst[0] = 5u;
-  res[0] = x; res[1] = yh; res[2] = &st;
+  for (k = 0; k < NFN; ++k) {
+    unsigned long tg, tr;
+    t0 = syst[2];
+    for (s = 0; s < @N@; ++s) { GEN[k](VEC[k] + (s % NV) * NIN[k], out); d += out[0]; }
+    t1 = syst[2];
+    tg = (t0 - t1) & 0xFFFFFFu;
+    t0 = syst[2];
+    for (s = 0; s < @N@; ++s) { REF[k](VEC[k] + (s % NV) * NIN[k], out); d += out[0]; }
+    t1 = syst[2];
+    tr = (t0 - t1) & 0xFFFFFFu;
+    printf("m4 %d %lu %lu\n", k, tg, tr);
+  }
   t0 = syst[2];
-  for (k = 0; k < @N@; ++k) {
-    int off = 0;
-    for (i = 0; i < 7; ++i) { arg[i] = &vec_in[k % N_VEC][off]; off += vec_in_sizes[i]; }
-    @P@obs_step(arg, res, 0, w, 0);
-  }
-  t1 = syst[2];
-  t2 = syst[2];
-  for (k = 0; k < @N@; ++k) {
-    const float* v = vec_in[k % N_VEC];
-    d += (float)ref_obs_step(v + off[0], v + off[1], v + off[2], v + off[3], v + off[4],
-                             v + off[5], v[off[6]], c, c + @NX@, x, yh);
-  }
-  t3 = syst[2];
-  t4 = syst[2];
   __asm volatile("mov r0, #10000\n1: subs r0, r0, #1\n bne 1b" ::: "r0", "cc");
-  t5 = syst[2];
-  printf("m4 %lu %lu %lu %d\n", (unsigned long)((t0 - t1) & 0xFFFFFFu),
-         (unsigned long)((t2 - t3) & 0xFFFFFFu), (unsigned long)((t4 - t5) & 0xFFFFFFu),
-         (int)d);
+  t1 = syst[2];
+  printf("cal %lu %d\n", (unsigned long)((t0 - t1) & 0xFFFFFFu), (int)d);
   return 0;
 }
 """
 
 
-def handwritten_m4(m, gain, inputs, lam, w, tmp: Path, opts=None, n: int = 100) -> None:
-    """Instructions per step of both steps on QEMU (float, -O2), as the test harness
-    counts them (SysTick under ``-icount shift=0``, calibrated on 20 000 instructions)."""
-    code = cg.run(m, gain, dataclasses.replace(H.default_options("float", "euler"),
-                                               **(opts or {})))
-    code_dir = H.save_build(code, tmp / "f")
-    sz = code.manifest["sizes"]
-    (tmp / "m4_vectors.h").write_text(H.m4_vectors_header(inputs, 8))
-    main = (M4_REF_MAIN.replace("@P@", code.prefix).replace("@N@", str(n))
-            .replace("@SZ_W@", str(max(sz["sz_w"], 1))).replace("@SZ_ARG@", str(sz["sz_arg"]))
-            .replace("@SZ_RES@", str(sz["sz_res"]))
-            .replace("@C@", ", ".join(f"{v:.9e}f" for v in np.concatenate([lam, w])))
-            .replace("@NC@", str(len(lam) + len(w))).replace("@OFF@", _offsets(inputs))
-            .replace("@NX@", str(m.n_x)).replace("@NY@", str(m.n_y)))
-    (tmp / "m4ref.c").write_text(main)
-    tpl = TEMPLATES
-    elf = tmp / "m4ref.elf"
+def _c_list(values, real: str) -> str:
+    """A C initialiser of ``values`` (full precision of ``real``)."""
+    suffix = "f" if real == "float" else ""
+    return "{" + ", ".join(f"{float(v):.17g}{suffix}" for v in np.ravel(values)) + "}"
+
+
+def bench_common(code, lam, w) -> str:
+    """The C shared by the host and M4 mains: each generated function and its hand-written
+    reference behind one signature ``void (const R* in, R* out)`` (inputs and outputs
+    concatenated), tables GEN, REF, NIN, NOUT over :data:`NAMES`."""
+    P, sz, real = code.prefix, code.manifest["sizes"], code.manifest["real"]
+    lines = [f'#include "{P}funcs.h"', "#define R casadi_real", f"#define NFN {len(NAMES)}",
+             f"static const R K_LAM[{len(lam)}] = {_c_list(lam, real)};",
+             f"static const R K_W[{len(w)}] = {_c_list(w, real)};",
+             f"static casadi_real wk[{max(sz['sz_w'], 1)}];",
+             f"static casadi_int iw[{max(sz['sz_iw'], 1)}];",
+             f"static const casadi_real* arg[{sz['sz_arg']}];",
+             f"static casadi_real* res[{sz['sz_res']}];"]
+    nin, nout = [], []
+    for name in NAMES:
+        fn = code.functions[name]
+        si = [fn.numel_in(i) for i in range(fn.n_in())]
+        so = [fn.numel_out(i) for i in range(fn.n_out())]
+        oi, oo = np.cumsum([0] + si[:-1]), np.cumsum([0] + so[:-1])
+        proto, call = REFERENCES[name]
+        lines.append(proto)
+        lines.append(f"static void gen_{name}(const R* in, R* out) {{")
+        lines += [f"  arg[{i}] = in + {o};" for i, o in enumerate(oi)]
+        lines += [f"  res[{i}] = out + {o};" for i, o in enumerate(oo)]
+        lines.append(f"  {P}{name}(arg, res, iw, wk, 0);\n}}")
+        lines.append(f"static void ref_{name}_(const R* in, R* out) {{")
+        lines.append(f"  const R* a[{len(si)}];\n  R* r[{len(so)}];")
+        lines += [f"  a[{i}] = in + {o};" for i, o in enumerate(oi)]
+        lines += [f"  r[{i}] = out + {o};" for i, o in enumerate(oo)]
+        lines.append(f"  {call}\n}}")
+        nin.append(sum(si))
+        nout.append(sum(so))
+    lines.append("typedef void (*fn_t)(const R*, R*);")
+    lines.append("static const fn_t GEN[NFN] = {" + ", ".join(f"gen_{n}" for n in NAMES) + "};")
+    lines.append("static const fn_t REF[NFN] = {" + ", ".join(f"ref_{n}_" for n in NAMES)
+                 + "};")
+    lines.append(f"static const int NIN[NFN] = {{{', '.join(map(str, nin))}}};")
+    lines.append(f"static const int NOUT[NFN] = {{{', '.join(map(str, nout))}}};")
+    return "\n".join(lines)
+
+
+def reference_sources() -> list[str]:
+    """Paths of the hand-written references, in :data:`NAMES` order."""
+    return [str(ROOT / "benchmarks" / f"ref_{name}.c") for name in NAMES]
+
+
+def reference_constants(m, gain) -> tuple[np.ndarray, np.ndarray]:
+    """(Λ, w) of the committed ``whitened-jt`` gain L = diag(Λ) R̄⁻ᵀ J_hᵀ diag(w), w = 1/σ²
+    per output (1/T²), that ``ref_obs_step`` is passed."""
+    if gain.structure != "whitened-jt":
+        raise ValueError(f"hand-written obs_step: whitened-jt gains only (got {gain.structure})")
+    return (np.asarray(gain.info["Lambda"], float),
+            1.0 / np.asarray(m.noise_std, float) ** 2)
+
+
+def build_host(code, lam, w, work: Path, opt: str = "-O2") -> Path:
+    """The host program of :data:`HOST_MAIN` (double): generated functions + references."""
+    work.mkdir(parents=True, exist_ok=True)
+    code_dir = H.save_build(code, work / "g")
+    (work / "main.c").write_text(HOST_MAIN.replace("@COMMON@", bench_common(code, lam, w)))
+    exe = work / f"bench{opt}"
+    subprocess.run(["gcc", "-std=c99", opt, "-I", str(code_dir), str(work / "main.c"),
+                    str(code_dir / f"{code.prefix}funcs.c"), *reference_sources(),
+                    "-o", str(exe), "-lm"], check=True)
+    return exe
+
+
+def _rows(inputs) -> np.ndarray:
+    """Input columns (one array per input, (size, n)) as rows of the concatenated inputs."""
+    return np.ascontiguousarray(np.vstack(inputs).T)
+
+
+def verify_references(m, code, lam, w, work: Path, n_random: int = 5000,
+                      n_singular: int = 60000, seed: int = 7) -> dict:
+    """Each hand-written reference against the generated function (double build ``code``,
+    compiled C): on ``n_random`` in-envelope inputs (:func:`codegen_harness.random_inputs`)
+    the largest difference of each output relative to its largest magnitude in the sample
+    (status exact), and on ``n_singular`` singular inputs (NaN/inf, zero field, masked
+    sensors, bad dt, saturated counts, singular coil maps: ``singular_inputs``) the number
+    of samples whose status differs.
+
+    Returns
+    -------
+    dict
+        name -> {"n_random", "n_singular", "rel_err" (output name -> float),
+        "status_random", "status_singular" (counts of differing statuses), "equal"}.
+    """
+    rng = np.random.default_rng(seed)
+    exe = build_host(code, lam, w, work / "check")
+    out = {}
+    for k, name in enumerate(NAMES):
+        fn = code.functions[name]
+        so = [fn.numel_out(i) for i in range(fn.n_out())]
+        res = {"n_random": n_random, "n_singular": n_singular}
+        for kind, n in (("random", n_random), ("singular", n_singular)):
+            cols = (H.random_inputs(m, name, n, rng) if kind == "random"
+                    else H.singular_inputs(m, name, rng, n))
+            path = work / f"{name}_{kind}.bin"
+            _rows(cols).tofile(path)
+            subprocess.run([str(exe), "check", str(k), str(path), str(path) + ".gen",
+                            str(path) + ".ref"], check=True)
+            g = np.fromfile(str(path) + ".gen").reshape(n, -1)
+            r = np.fromfile(str(path) + ".ref").reshape(n, -1)
+            res[f"status_{kind}"] = int(np.sum(g[:, -1] != r[:, -1]))
+            if kind == "random":
+                errs, off = {}, 0
+                for i, s in enumerate(so[:-1]):
+                    a, b = g[:, off:off + s], r[:, off:off + s]
+                    scale = np.maximum(np.abs(a).max(axis=1), 1e-300)
+                    errs[fn.name_out(i)] = float((np.abs(a - b).max(axis=1) / scale).max())
+                    off += s
+                if name == "obs_step":
+                    # the update itself, x_next - x0 (x0: x_hat clamped to the box), a
+                    # stricter measure of f + L e than x_next (dt (f + L e) << |x0|)
+                    box = clamp_box(m, code.manifest["options"]["clamp_margin"])
+                    x0 = np.clip(cols[0].T, box[:, 0], box[:, 1])
+                    nx = x0.shape[1]
+                    a, b = g[:, :nx] - x0, r[:, :nx] - x0
+                    scale = np.maximum(np.abs(a).max(axis=1), 1e-300)
+                    errs["x_next - x0"] = float((np.abs(a - b).max(axis=1) / scale).max())
+                res["rel_err"] = errs
+        res["equal"] = (max(res["rel_err"].values()) <= REF_TOL and res["status_random"] == 0
+                        and res["status_singular"] == 0)
+        out[name] = res
+    return out
+
+
+def time_host(m, code, lam, w, work: Path, blocks: int = 41, seed: int = 11) -> dict:
+    """Host -O2, thread CPU time: ``blocks`` interleaved blocks (each: every function, its
+    generated then its hand-written call on 64 cached input vectors, ~20 ms each); the
+    first block is a warm-up. Returns name -> (generated, hand-written) ns per call, min and
+    median over the blocks."""
+    rng = np.random.default_rng(seed)
+    exe = build_host(code, lam, w, work / "time")
+    args = [str(exe), "time", str(blocks)]
+    steps = {"obs_step": 20000, "preprocess": 50000, "actuate": 100000}
+    for name in NAMES:
+        path = work / f"time_{name}.bin"
+        _rows(H.random_inputs(m, name, 64, rng)).tofile(path)
+        args += [str(path), str(steps[name])]
+    txt = subprocess.run(args, capture_output=True, text=True, check=True).stdout
+    t = np.array([[float(v) for v in ln.split()] for ln in txt.splitlines() if ln.strip()])[1:]
+    return {name: {"min": t[:, 2 * k:2 * k + 2].min(axis=0),
+                   "median": np.median(t[:, 2 * k:2 * k + 2], axis=0)}
+            for k, name in enumerate(NAMES)}
+
+
+def time_m4(m, fcode, lam, w, work: Path, n: int = 100, n_vec: int = 8, seed: int = 13) -> dict:
+    """Cortex-M4F, float build -O2 on QEMU mps2-an386 (``-icount shift=0``, SysTick, the
+    calibration loop of 20 000 instructions in the same run, as the test harness counts):
+    instructions per call of each generated function and of its reference, ``n`` calls on
+    ``n_vec`` vectors. Returns name -> (generated, hand-written) instructions per call and
+    ``insn_per_tick``."""
+    rng = np.random.default_rng(seed)
+    work.mkdir(parents=True, exist_ok=True)
+    code_dir = H.save_build(fcode, work / "f")
+    vec, decl = [], []
+    for name in NAMES:
+        rows = _rows([a.astype(np.float32).astype(float)
+                      for a in H.random_inputs(m, name, n_vec, rng)])
+        decl.append(f"static const R VEC_{name}[{rows.size}] = {_c_list(rows, 'float')};")
+        vec.append(f"VEC_{name}")
+    decl.append(f"#define NV {n_vec}")
+    decl.append("static const R* const VEC[NFN] = {" + ", ".join(vec) + "};")
+    main = (M4_MAIN.replace("@COMMON@", bench_common(fcode, lam, w))
+            .replace("@VECTORS@", "\n".join(decl)).replace("@N@", str(n)))
+    (work / "m4ref.c").write_text(main)
+    elf = work / "m4ref.elf"
     subprocess.run(["arm-none-eabi-gcc", *H.M4_FLAGS, "-O2", "-std=c99", "--specs=rdimon.specs",
                     "-nostartfiles", "-DREAL=float", "-DREF_FLOAT", "-T",
-                    str(tpl / "mps2_an386.ld"), "-I", str(code_dir), "-I", str(tmp),
-                    str(tpl / "m4_startup.c"), str(tmp / "m4ref.c"),
-                    str(code_dir / f"{code.prefix}funcs.c"),
-                    str(ROOT / "benchmarks" / "ref_obs_step.c"), "-lm", "-o", str(elf)],
-                   check=True)
-    out = subprocess.run(["qemu-system-arm", "-M", "mps2-an386", "-nographic", "-monitor",
+                    str(TEMPLATES / "mps2_an386.ld"), "-I", str(code_dir),
+                    str(TEMPLATES / "m4_startup.c"), str(work / "m4ref.c"),
+                    str(code_dir / f"{fcode.prefix}funcs.c"), *reference_sources(), "-lm",
+                    "-o", str(elf)], check=True)
+    txt = subprocess.run(["qemu-system-arm", "-M", "mps2-an386", "-nographic", "-monitor",
                           "none", "-serial", "none", "-semihosting-config",
                           "enable=on,target=native", "-icount", "shift=0", "-kernel", str(elf)],
                          capture_output=True, text=True, timeout=300).stdout
-    line = next(ln for ln in out.splitlines() if ln.startswith("m4 "))
-    tg, tr, cal = (float(v) for v in line.split()[1:4])
+    lines = [ln.split() for ln in txt.splitlines()]
+    cal = next(float(ln[1]) for ln in lines if ln and ln[0] == "cal")
     per_tick = 20000 / cal
-    g, r = tg * per_tick / n, tr * per_tick / n
-    print(f"Cortex-M4F float -O2 (QEMU icount, {per_tick:.2f} insn per tick): generated "
-          f"{g:.0f} instructions/step, hand-written {r:.0f}; ratio {g / r:.2f} "
-          f"(target <= 1.3)")
-    gt, gs = m4_step_footprint(code, tmp)
-    sz_w = code.manifest["sizes"]["sz_w"]
-    work = _c_work(code, "obs_step") * 4
-    ht, hs = m4_object_footprint(ROOT / "benchmarks" / "ref_obs_step.c", tmp / "ref",
-                                 "ref_obs_step", ["-DREAL=float", "-DREF_FLOAT"])
-    print(f"Cortex-M4F float -O2 obs_step alone: .text generated {gt} B, hand-written {ht} B "
-          f"(target <= 16384: {'met' if gt <= 16384 else 'NOT met'}); stack (entry frame + "
-          f"deepest callee frame, -fstack-usage) generated {gs} B + work array {work} B "
-          f"= {gs + work} B, hand-written {hs} B, no work array (target <= 1024: "
-          f"{'met' if gs + work <= 1024 else 'NOT met'}); runtime sz_w {sz_w}")
-
-
-def _offsets(inputs) -> str:
-    """The offsets of the step's inputs in one flattened input row, as a C initialiser."""
-    return "{" + ", ".join(str(int(v)) for v in np.cumsum([0] + [a.shape[0] for a in
-                                                                 inputs[:-1]])) + "}"
+    out = {"insn_per_tick": per_tick}
+    for ln in lines:
+        if ln and ln[0] == "m4":
+            out[NAMES[int(ln[1])]] = (float(ln[2]) * per_tick / n, float(ln[3]) * per_tick / n)
+    if len(out) != len(NAMES) + 1:
+        raise RuntimeError(f"unexpected QEMU output:\n{txt}")
+    return out
 
 
 def _c_work(code, name: str) -> int:
@@ -336,76 +555,56 @@ def m4_step_footprint(code, tmp: Path) -> tuple[int, int]:
     return m4_object_footprint(d / "step.c", d, code.prefix + "obs_step")
 
 
-def handwritten(m, gain, opts=None, n_check: int = 5000, blocks: int = 41,
-                steps: int = 20000) -> int:
-    """Generated ``obs_step`` (committed build's code regenerated with the default options)
-    against ``benchmarks/ref_obs_step.c``: equal on ``n_check`` in-envelope inputs
-    (relative 1e-11 of the output's magnitude, status bits equal), then ``blocks``
-    interleaved blocks of ``steps`` steps each, host double, -O2 and -O3 (CPU time)."""
-    if gain.structure != "diagonal-jt":
-        print("hand-written reference: diagonal-jt gains only")
-        return 1
-    rng = np.random.default_rng(7)
-    lam = np.asarray(gain.info["Lambda"], float)
-    w = 1.0 / np.asarray(m.noise_std, float) ** 2
+def handwritten(m, gain, opts=None, blocks: int = 41) -> int:
+    """``--handwritten``: the generated ``obs_step``, ``preprocess`` and ``actuate`` (the
+    committed build's options, regenerated) against their hand-written references
+    (:data:`REFERENCES`), in one run: equality (:func:`verify_references`), host -O2
+    interleaved timing (:func:`time_host`) and M4F instructions (:func:`time_m4`), as
+    ratios generated / hand-written."""
+    lam, w = reference_constants(m, gain)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         code = cg.run(m, gain, dataclasses.replace(H.default_options("double", "euler"),
                                                    **(opts or {})))
-        code_dir = H.save_build(code, tmp / "g")
-        fn = code.functions["obs_step"]
-        ins = H.random_inputs(m, "obs_step", n_check, rng)
-        want = [np.array(v) for v in fn.map(n_check)(*ins)]
-        flat = np.vstack(ins).T.copy()                        # (N, inputs per step)
-        flat[:64].tofile(tmp / "in.bin")      # timing: 64 vectors (64 kB, in cache)
-        np.concatenate([lam, w]).tofile(tmp / "c.bin")
-        src = [str(code_dir / f"{code.prefix}funcs.c"), str(ROOT / "benchmarks" / "ref_obs_step.c")]
-        lib = tmp / "ref.so"
-        subprocess.run(["gcc", *cg.compile_flags("double"), "-O2", "-fPIC", "-shared", src[1],
-                        "-o", str(lib), "-lm"], check=True)
-        f = ctypes.CDLL(str(lib)).ref_obs_step
-        D = ctypes.POINTER(ctypes.c_double)
-        err_x = err_y = 0.0
-        bad = 0
-        for k in range(n_check):
-            a = [np.ascontiguousarray(v[:, k]) for v in ins]
-            xn, yh = np.zeros(m.n_x), np.zeros(m.n_y)
-            st = f(*[v.ctypes.data_as(D) for v in a[:6]], ctypes.c_double(a[6][0]),
-                   lam.ctypes.data_as(D), w.ctypes.data_as(D), xn.ctypes.data_as(D),
-                   yh.ctypes.data_as(D))
-            err_x = max(err_x, np.abs(xn - want[0][:, k]).max()
-                        / max(np.abs(want[0][:, k]).max(), 1e-6))
-            err_y = max(err_y, np.abs(yh - want[1][:, k]).max()
-                        / max(np.abs(want[1][:, k]).max(), 1e-30))
-            bad += st != int(want[2][0, k])
-        print(f"hand-written vs generated on {n_check} inputs: x_next {err_x:.1e}, y_hat "
-              f"{err_y:.1e} relative, status bits differ in {bad} "
-              f"({'equal' if max(err_x, err_y) <= 1e-11 and bad == 0 else 'NOT equal'})")
-        print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
-        for opt in ("-O2", "-O3"):
-            exe = tmp / f"t{opt}"
-            sizes = [f"-DNX={m.n_x}", f"-DNY={m.n_y}", f"-DNIN={flat.shape[1]}",
-                     f"-DOFFSETS={_offsets(ins)}"]
-            subprocess.run(["gcc", "-std=c99", opt, *sizes, "-I", str(code_dir),
-                            str(ROOT / "benchmarks" / "ref_timing_main.c"), *src, "-o", str(exe),
-                            "-lm"], check=True)
-            out = subprocess.run([str(exe), str(tmp / "in.bin"), str(tmp / "c.bin"), str(steps),
-                                  str(blocks)], capture_output=True, text=True, check=True)
-            t = np.array([[float(v) for v in line.split()] for line in out.stdout.split("\n")
-                          if line.strip()])[1:]                  # first block: warm-up
-            g_min, r_min = t.min(axis=0)
-            g_med, r_med = np.median(t, axis=0)
-            print(f"host double {opt}: generated {g_min:.0f} ns/step (median {g_med:.0f}), "
-                  f"hand-written {r_min:.0f} (median {r_med:.0f}); ratio min {g_min / r_min:.2f}, "
-                  f"median {g_med / r_med:.2f} (target <= 1.3); {blocks - 1} interleaved blocks "
-                  f"x {steps} steps, CPU time")
+        chk = verify_references(m, code, lam, w, tmp)
+        for name, r in chk.items():
+            errs = ", ".join(f"{k} {v:.1e}" for k, v in r["rel_err"].items())
+            print(f"{name}: hand-written vs generated (double) on {r['n_random']} inputs: "
+                  f"{errs} relative (tolerance {REF_TOL:g}), status differs in "
+                  f"{r['status_random']}; on {r['n_singular']} singular inputs status differs "
+                  f"in {r['status_singular']} ({'equal' if r['equal'] else 'NOT equal'})")
+        print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+        t = time_host(m, code, lam, w, tmp, blocks)
+        targets = {"obs_step": 1.3}
+        for name in NAMES:
+            (g, r), (gm, rm) = t[name]["min"], t[name]["median"]
+            goal = (f" (target <= {targets[name]})" if name in targets else "")
+            print(f"host double -O2 {name}: generated {g:.0f} ns/call (median {gm:.0f}), "
+                  f"hand-written {r:.0f} (median {rm:.0f}); ratio min {g / r:.2f}{goal}, "
+                  f"median {gm / rm:.2f}; {blocks - 1} interleaved blocks, thread CPU time")
+        ok = all(r["equal"] for r in chk.values())
         reason = H.m4_tools()
         if reason:
             print(f"Cortex-M4F: skipped ({reason})")
-        else:
-            handwritten_m4(m, gain, [a.astype(np.float32).astype(float) for a in ins],
-                           lam, w, tmp, opts)
-    return 0
+            return 0 if ok else 1
+        fcode = cg.run(m, gain, dataclasses.replace(H.default_options("float", "euler"),
+                                                    **(opts or {})))
+        q = time_m4(m, fcode, lam, w, tmp / "m4")
+        targets = {"obs_step": 1.3, "preprocess": 1.5, "actuate": 1.5}
+        for name in NAMES:
+            g, r = q[name]
+            print(f"Cortex-M4F float -O2 {name} (QEMU icount, {q['insn_per_tick']:.2f} insn "
+                  f"per tick): generated {g:.0f} instructions/call, hand-written {r:.0f}; "
+                  f"ratio {g / r:.2f} (target <= {targets[name]})")
+        gt, gs = m4_step_footprint(fcode, tmp)
+        work = _c_work(fcode, "obs_step") * 4
+        ht, hs = m4_object_footprint(ROOT / "benchmarks" / "ref_obs_step.c", tmp / "ref",
+                                     "ref_obs_step", ["-DREAL=float", "-DREF_FLOAT"])
+        print(f"Cortex-M4F float -O2 obs_step alone: .text generated {gt} B, hand-written "
+              f"{ht} B; stack (entry frame + deepest callee frame, -fstack-usage) generated "
+              f"{gs} B + work array {work} B = {gs + work} B, hand-written {hs} B, no work "
+              f"array")
+    return 0 if ok else 1
 
 
 def sanitize_full(model, code, code_dir: Path, tmp: Path) -> None:
