@@ -318,8 +318,8 @@ int main(void) {
 
 def _c_list(values, real: str) -> str:
     """A C initialiser of ``values`` (full precision of ``real``)."""
-    suffix = "f" if real == "float" else ""
-    return "{" + ", ".join(f"{float(v):.17g}{suffix}" for v in np.ravel(values)) + "}"
+    fmt = "{:.9e}f" if real == "float" else "{:.17e}"
+    return "{" + ", ".join(fmt.format(float(v)) for v in np.ravel(values)) + "}"
 
 
 def bench_common(code, lam, w) -> str:

@@ -103,7 +103,7 @@ static void velocity(const real* x0, const real* u, const real* th, real kd, rea
   const real rho_r = th[8], rho_f = th[9], g = th[10], eps_so = th[11], eps_f = th[16];
   real p[3], B[3], G[3][3], Bn, bb2, Om[3], md[3], Bd[3], ln, e2, a, b, dpos, s;
   real Ts[3], zero[2] = {0, 0}, s0[2], W, muW, mob_a, mob_b, v_mu, w_b, v_eps;
-  real ee, es, ss, tau, w_e, bq, r, d1, D2, q[2], Fc[2];
+  real ee, es, ss, tau, w_e, bq, r, d1, q[2], Fc[2];
   Bal c;
   int i;
   p[0] = x0[0]; p[1] = x0[1]; p[2] = th[12];
@@ -153,18 +153,19 @@ static void velocity(const real* x0, const real* u, const real* th, real kd, rea
     bq = (real)1.4142135623730951 * w_e - SQRT(ss + tau) - v_eps;
     r = (SQRT(bq * bq + 4 * (real)1.4142135623730951 * v_eps * w_e) - bq)
         / (2 * (real)1.4142135623730951);
-    for (i = 0; i <= NEWTON; ++i) {
-      real k1, eq, qq, t, S2;
+    for (i = 0; i <= NEWTON; ++i) {                /* (rI + P)^-1 s0, Sherman-Morrison */
+      real id1, iD2, k1, eq, qq, t, S2;
       d1 = r + v_mu;
-      D2 = d1 + w_b * ee;
-      k1 = w_b * es / D2;                            /* (rI + P)^-1 s0, Sherman-Morrison */
-      q[0] = (s0[0] - k1 * ex) / d1;
-      q[1] = (s0[1] - k1 * ey) / d1;
+      id1 = 1 / d1;
+      iD2 = 1 / (d1 + w_b * ee);
+      k1 = w_b * es * iD2;
+      q[0] = (s0[0] - k1 * ex) * id1;
+      q[1] = (s0[1] - k1 * ey) * id1;
       if (i == NEWTON) break;
       eq = ex * q[0] + ey * q[1];
       qq = q[0] * q[0] + q[1] * q[1];
-      t = (qq - w_b * eq * eq / D2) / d1;
-      S2 = r * r * qq + v_eps * v_eps;
+      t = (qq - w_b * eq * eq * iD2) * id1;          /* q^T (rI + P)^-1 q */
+      S2 = r * r * qq + v_eps * v_eps;              /* |sigma|^2 + v_eps^2 */
       r = r + S2 * (SQRT(S2) - r) / (v_eps * v_eps + r * r * r * t);
     }
     Fc[0] = -muW * q[0];
@@ -228,24 +229,26 @@ int ref_obs_step(const real* xh, const real* xb, const real* u, const real* y,
       for (i = 0; i < 3; ++i) M[i][j] = (Gb[i][j] - bb[i] * t) * (m_r / Bbn);
     }
     for (s = 0; s < NS; ++s) {
-      real r[3], q, ri, ri2, ri3, ri5, sm, rM0, rM1;
+      /* J_ij = al_j r_i + c5 m_i r_j + c5 sm d_ij - c3 M_ij, al_j = c5 (m_j - t r_j)
+         + 3 c3 ri2 (r . M_j): the dipole gradient at fixed m plus D(r) dm/dp */
+      real r[3], q, ri, ri2, c3, c5, sm, t, al0, al1;
       const real* v = &e[3 * s];
       const real* ws = &w[3 * s];
       r[0] = xb[0] - ((s % 4) - (real)1.5) * px;
       r[1] = xb[1] - ((s / 4) - (real)1.5) * py;
       r[2] = z_r - z_s;
       q = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
-      ri = (real)1 / SQRT(q); ri2 = ri * ri; ri3 = ri2 * ri; ri5 = ri3 * ri2;
+      ri = (real)1 / SQRT(q); ri2 = ri * ri; c3 = kd * ri2 * ri; c5 = 3 * c3 * ri2;
       sm = r[0] * mb[0] + r[1] * mb[1] + r[2] * mb[2];
-      rM0 = r[0] * M[0][0] + r[1] * M[1][0] + r[2] * M[2][0];
-      rM1 = r[0] * M[0][1] + r[1] * M[1][1] + r[2] * M[2][1];
+      t = 5 * ri2 * sm;
+      al0 = c5 * (mb[0] - t * r[0]) + c5 * (r[0] * M[0][0] + r[1] * M[1][0] + r[2] * M[2][0]);
+      al1 = c5 * (mb[1] - t * r[1]) + c5 * (r[0] * M[0][1] + r[1] * M[1][1] + r[2] * M[2][1]);
       for (i = 0; i < 3; ++i) {
-        real J0 = 3 * kd * ri5 * (mb[0] * r[i] + mb[i] * r[0] + (i == 0 ? sm : 0)
-                                  - 5 * ri2 * sm * r[i] * r[0])
-                  + kd * ri3 * (3 * ri2 * rM0 * r[i] - M[i][0]);
-        real J1 = 3 * kd * ri5 * (mb[1] * r[i] + mb[i] * r[1] + (i == 1 ? sm : 0)
-                                  - 5 * ri2 * sm * r[i] * r[1])
-                  + kd * ri3 * (3 * ri2 * rM1 * r[i] - M[i][1]);
+        const real cm = c5 * mb[i];
+        real J0 = al0 * r[i] + cm * r[0] - c3 * M[i][0];
+        real J1 = al1 * r[i] + cm * r[1] - c3 * M[i][1];
+        if (i == 0) J0 += c5 * sm;
+        if (i == 1) J1 += c5 * sm;
         jt[0] += J0 * v[i];
         jt[1] += J1 * v[i];
         g00 += ws[i] * J0 * J0;
