@@ -376,15 +376,17 @@ def reference_constants(m, gain) -> tuple[np.ndarray, np.ndarray]:
             1.0 / np.asarray(m.noise_std, float) ** 2)
 
 
-def build_host(code, lam, w, work: Path, opt: str = "-O2") -> Path:
-    """The host program of :data:`HOST_MAIN` (double): generated functions + references."""
+def build_host(code, lam, w, work: Path, opt: str = "-O2", ref_flags=()) -> Path:
+    """The host program of :data:`HOST_MAIN` (double): generated functions + references
+    (``ref_flags``: extra compiler flags, e.g. ``-DSAT=...`` to override a reference's
+    constant)."""
     work.mkdir(parents=True, exist_ok=True)
     code_dir = H.save_build(code, work / "g")
     (work / "main.c").write_text(HOST_MAIN.replace("@COMMON@", bench_common(code, lam, w)))
     exe = work / f"bench{opt}"
     subprocess.run(["gcc", "-std=c99", opt, "-I", str(code_dir), str(work / "main.c"),
-                    str(code_dir / f"{code.prefix}funcs.c"), *reference_sources(),
-                    "-o", str(exe), "-lm"], check=True)
+                    str(code_dir / f"{code.prefix}funcs.c"), *ref_flags,
+                    *reference_sources(), "-o", str(exe), "-lm"], check=True)
     return exe
 
 
@@ -394,13 +396,14 @@ def _rows(inputs) -> np.ndarray:
 
 
 def verify_references(m, code, lam, w, work: Path, n_random: int = 5000,
-                      n_singular: int = 60000, seed: int = 7) -> dict:
+                      n_singular: int = 60000, seed: int = 7, opt: str = "-O2",
+                      ref_flags=()) -> dict:
     """Each hand-written reference against the generated function (double build ``code``,
     compiled C): on ``n_random`` in-envelope inputs (:func:`codegen_harness.random_inputs`)
     the largest difference of each output relative to its largest magnitude in the sample
     (status exact), and on ``n_singular`` singular inputs (NaN/inf, zero field, masked
     sensors, bad dt, saturated counts, singular coil maps: ``singular_inputs``) the number
-    of samples whose status differs.
+    of samples whose status differs. ``opt``, ``ref_flags``: as :func:`build_host`.
 
     Returns
     -------
@@ -409,7 +412,7 @@ def verify_references(m, code, lam, w, work: Path, n_random: int = 5000,
         "status_random", "status_singular" (counts of differing statuses), "equal"}.
     """
     rng = np.random.default_rng(seed)
-    exe = build_host(code, lam, w, work / "check")
+    exe = build_host(code, lam, w, work / "check", opt, ref_flags)
     out = {}
     for k, name in enumerate(NAMES):
         fn = code.functions[name]

@@ -862,3 +862,54 @@ def test_set_command_rejects_out_of_range_rates(model, builds):
         assert np.linalg.norm(loop.get("current", 3)) == pytest.approx(np.linalg.norm(before))
     assert loop.hw_set_command(loop.arr([np.nan, 0.0]), loop.arr([np.inf, 0.0, 0.0]),
                                loop.rt(good)) == 1 | 2
+
+
+# --------------------------------------------------------------------------- hand-written
+def _codegen_bench():
+    """benchmarks/codegen_bench.py as a module (the references and their check live there)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("codegen_bench",
+                                                  ROOT / "benchmarks" / "codegen_bench.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def committed_double(model):
+    """The committed gain (generated/milliroller/gain, whitened-jt) and its double build
+    regenerated with the default options, for the hand-written references."""
+    require_tools("gcc")
+    m, gain = gainlaws.load_gain(model, ROOT / "generated" / "milliroller" / "gain")
+    return m, gain, cg.run(m, gain, default_options("double", "euler"))
+
+
+def test_handwritten_references_equal_generated(committed_double, tmp_path):
+    """benchmarks/ref_{obs_step,preprocess,actuate}.c, written from the model's equations,
+    give the generated functions' outputs (double, relative to each output's magnitude
+    within codegen_bench.REF_TOL, and the update x_next - x0 too) and the same status on
+    in-envelope inputs, and the same status on singular ones (NaN/inf, zero field, roller
+    on a sensor, masked sensors, bad dt, saturated counts, singular coil maps)."""
+    cb = _codegen_bench()
+    m, gain, code = committed_double
+    lam, w = cb.reference_constants(m, gain)
+    res = cb.verify_references(m, code, lam, w, tmp_path, n_random=2000, n_singular=6000,
+                               opt="-O1")
+    assert set(res) == {"obs_step", "preprocess", "actuate"}
+    for name, r in res.items():
+        assert r["status_random"] == 0 and r["status_singular"] == 0, (name, r)
+        assert max(r["rel_err"].values()) <= cb.REF_TOL, (name, r)
+    assert "x_next - x0" in res["obs_step"]["rel_err"]
+
+
+def test_handwritten_check_detects_a_wrong_reference(committed_double, tmp_path):
+    """The check can fail: a reference whose field per count is off by 1e-9 relative
+    (1.6000000016e-7 T instead of the committed 1.6e-7) is caught on the outputs."""
+    cb = _codegen_bench()
+    m, gain, code = committed_double
+    lam, w = cb.reference_constants(m, gain)
+    res = cb.verify_references(m, code, lam, w, tmp_path, n_random=200, n_singular=600,
+                               opt="-O1", ref_flags=["-DLSB_T=1.6000000016e-07"])
+    assert res["preprocess"]["rel_err"]["y"] > 100 * cb.REF_TOL
+    assert not res["preprocess"]["equal"]
+    assert res["obs_step"]["equal"] and res["actuate"]["equal"]
