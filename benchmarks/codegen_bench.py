@@ -9,9 +9,14 @@ Prints, from one run on this machine:
   calibrated in the same run against a loop of 20000 instructions), flash/RAM of the
   generated objects and the deepest stack frame (-fstack-usage);
 - with ``--sanitize-full``, the sanitizer run of the tests (ASan + every UBSan check on all
-  files, 3 x 10^4 random and singular inputs) standalone.
+  files, 3 x 10^4 random and singular inputs) standalone;
+- with ``--handwritten`` instead: ``obs_step``, ``preprocess`` and ``actuate`` against their
+  hand-written references ``benchmarks/ref_<name>.c`` (committed whitened-jt gain): equal
+  on 5000 random inputs and in status on 60000 singular ones, then host -O2 (thread CPU
+  time, interleaved blocks, min) and M4F (QEMU instructions) ratios generated / hand-written.
 
 Run:  python benchmarks/codegen_bench.py [--gain DIR] [--integrator euler|rk4] [--sanitize-full]
+      python benchmarks/codegen_bench.py --handwritten [--roll N] [--avoid-stack true|false]
 Targets (issue): <= 1 us per step on this machine; <= 20 000 instructions per step on the M4.
 """
 
