@@ -442,13 +442,16 @@ def verify_references(m, code, lam, w, work: Path, n_random: int = 5000,
                     off += s
                 if name == "obs_step":
                     # the update itself, x_next - x0 (x0: x_hat clamped to the box), a
-                    # stricter measure of f + L e than x_next (dt (f + L e) << |x0|)
+                    # stricter measure of f + L e than x_next (dt (f + L e) << |x0|): the
+                    # difference beyond one unit in the last place of x_next (its own
+                    # rounding, which no evaluation order avoids) relative to |x_next - x0|
                     box = clamp_box(m, code.manifest["options"]["clamp_margin"])
                     x0 = np.clip(cols[0].T, box[:, 0], box[:, 1])
                     nx = x0.shape[1]
                     a, b = g[:, :nx] - x0, r[:, :nx] - x0
+                    over = np.maximum(np.abs(a - b) - np.spacing(np.abs(g[:, :nx])), 0)
                     scale = np.maximum(np.abs(a).max(axis=1), 1e-300)
-                    errs["x_next - x0"] = float((np.abs(a - b).max(axis=1) / scale).max())
+                    errs["x_next - x0"] = float((over.max(axis=1) / scale).max())
                 res["rel_err"] = errs
         res["equal"] = (max(res["rel_err"].values()) <= REF_TOL and res["status_random"] == 0
                         and res["status_singular"] == 0)
