@@ -113,6 +113,9 @@ class SimulationResult:
     masked : tuple of dict
         Per seed, the samples masked as saturated (:func:`masked_counts`: per output and
         per sensor; empty dicts when none).
+    valid : tuple of ndarray
+        Per seed, shape (K, n_y) bool: which outputs the estimators used at each sample
+        (False: masked as saturated); empty when not recorded.
     """
 
     plant: PlantRun
@@ -124,6 +127,7 @@ class SimulationResult:
     masked: tuple = ()
     metric_options: MetricOptions = MetricOptions()
     noise_floor: dict = field(default_factory=dict)
+    valid: tuple = ()
 
     def saturation(self) -> dict:
         """The masked (saturated) samples over the run: the range, the samples per seed,
@@ -291,9 +295,11 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
     estimates = {n: [] for n in names}
     metrics = {n: [] for n in names}
     masked = []
+    valid = []
     for s in seeds:
         z = measure(plant, sensors, s)
         masked.append(masked_counts(model, z))
+        valid.append(np.isfinite(z))
         for n in names:
             X = run_estimator(est, n, plant, z, xh0, var)
             estimates[n].append(X)
@@ -304,6 +310,7 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
     config = {
         "model": model.identity, "reference": reference.name,
         "states": [{"name": s.name, "unit": s.unit} for s in model.states],
+        "inputs": [{"name": s.name, "unit": s.unit} for s in model.inputs],
         "duration_s": reference.duration, "actuation_rate_hz": reference.rate,
         "plant_left_workspace": plant.left_workspace,
         "sensing_rate_hz": sensing_rate, "x0_mm": (np.asarray(x0) * 1e3).tolist(),
@@ -336,7 +343,8 @@ def simulate(model: Model, reference: Reference, gain: Gain, *, x0: Sequence[flo
     floors = noise_floors(est, plant, sensors.noise_std_T ** 2, names,
                           metric_options.steady_from, nm)
     return SimulationResult(plant, estimates, metrics, seeds, config, masked=tuple(masked),
-                            metric_options=metric_options, noise_floor=floors)
+                            metric_options=metric_options, noise_floor=floors,
+                            valid=tuple(valid))
 
 
 def parameter_estimates(model: Model, plant: PlantRun, estimates: Mapping[str, np.ndarray],

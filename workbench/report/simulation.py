@@ -2,7 +2,8 @@
 
 :func:`save` writes a result into an existing directory (the CLI's or the pipeline's
 staging directory): a :class:`~workbench.simulation.SimulationResult` as ``metrics.json``
-+ ``paths.png`` + ``errors.png``, a :class:`~workbench.roa.RegionOfAttraction` as
++ ``traces.parquet`` (its time series, :mod:`workbench.traces`) + ``paths.png`` +
+``errors.png`` (drawn from the same trace table), a :class:`~workbench.roa.RegionOfAttraction` as
 ``roa.json`` + ``roa.png``, a :class:`~workbench.section3.Section3Result` as
 ``section3.json`` + ``section3.md`` + ``fig3.png``/``fig4.png`` (the paper's panel
 layouts) + ``section3_noise.png``; ``fmt`` svg|pdf adds a vector file beside each PNG.
@@ -21,6 +22,7 @@ from ..io import write_atomic, write_json
 from ..roa import RegionOfAttraction
 from ..section3 import Section3Result
 from ..simulation import SimulationResult
+from ..traces import DEFAULT_MAX_ROWS, FILE, Traces, from_simulation, write_traces
 from . import style
 from .certificate import draw_region_json
 
@@ -47,21 +49,28 @@ def state_labels(config: dict) -> tuple[str, str]:
 
 
 @style.styled
-def plot_paths(result: SimulationResult, title: str = ""):
-    """True path, reference and each estimator's estimate (first seed), in mm, like Fig. 3."""
-    p = result.plant
+def plot_paths(result: SimulationResult, title: str = "", traces: Traces | None = None):
+    """True path, reference and each estimator's estimate (first seed), in mm, like Fig. 3.
+
+    The time series come from ``traces`` (default :func:`~workbench.traces.from_simulation`
+    of ``result``), the table ``traces.parquet`` holds."""
+    tr = from_simulation(result) if traces is None else traces
+    seed = tr.seeds[0]
+    x = tr.series("true", seed)
     fig = style.figure(0.75, 5.2)
     ax = fig.add_subplot()
-    ref = p.reference.xbar * 1e3
+    ref = tr.series("reference", seed) * 1e3
     ax.plot(ref[:, 0], ref[:, 1], "--", color="0.6", lw=1, label="reference")
-    ax.plot(p.x[:, 0] * 1e3, p.x[:, 1] * 1e3, "k-", lw=1.5, label="true path")
-    for name, X in reversed(list(result.estimates.items())):   # observer drawn last, on top
-        ax.plot(X[0][:, 0] * 1e3, X[0][:, 1] * 1e3, ":", color=COLOURS.get(name), lw=1.2,
+    ax.plot(x[:, 0] * 1e3, x[:, 1] * 1e3, "k-", lw=1.5, label="true path")
+    names = tr.metadata["estimators"]
+    for name in reversed(names):   # observer drawn last, on top
+        X = tr.series(name, seed)
+        ax.plot(X[:, 0] * 1e3, X[:, 1] * 1e3, ":", color=COLOURS.get(name), lw=1.2,
                 alpha=0.5 if name == "lm" else 1.0,
-                label=f"{name} estimate (seed {result.seeds[0]})")
-    ax.plot(*p.x[0, :2] * 1e3, "ko", ms=5, label="true start")
-    for name, X in result.estimates.items():
-        ax.plot(*X[0][0, :2] * 1e3, "s", color=COLOURS.get(name), ms=4)
+                label=f"{name} estimate (seed {seed})")
+    ax.plot(*x[0, :2] * 1e3, "ko", ms=5, label="true start")
+    for name in names:
+        ax.plot(*tr.series(name, seed)[0, :2] * 1e3, "s", color=COLOURS.get(name), ms=4)
     (n0, u0), (n1, u1) = state_labels(result.config)
     ax.set_xlabel(f"{n0} [{u0}]")
     ax.set_ylabel(f"{n1} [{u1}]")
@@ -73,24 +82,31 @@ def plot_paths(result: SimulationResult, title: str = ""):
 
 
 @style.styled
-def plot_errors(result: SimulationResult, title: str = ""):
+def plot_errors(result: SimulationResult, title: str = "", traces: Traces | None = None):
     """Estimation error over time (norm and per axis, mm, first seed), like Fig. 4; with
-    parameters as states (``config["augmented"]``) a last panel of their relative error."""
-    p = result.plant
+    parameters as states (``config["augmented"]``) a last panel of their relative error.
+
+    The time series come from ``traces`` (as :func:`plot_paths`), the convergence times
+    from ``result.metrics``."""
+    tr = from_simulation(result) if traces is None else traces
+    seed = tr.seeds[0]
+    t = tr.time(seed)
+    x = tr.series("true", seed)
     aug = result.config.get("augmented")
     nm = len(next(iter(result.metrics.values()))[0].mae_xy)   # the true model's states
     fig = style.figure(0.8, 6.5 if aug is None else 8.0)
     axs = fig.subplots(3 if aug is None else 4, 1, sharex=True)
-    for name, X in reversed(list(result.estimates.items())):
-        e = (p.x[:, :nm] - X[0][:, :nm]) * 1e3
+    for name in reversed(tr.metadata["estimators"]):
+        X = tr.series(name, seed)
+        e = (x[:, :nm] - X[:, :nm]) * 1e3
         c = COLOURS.get(name)
-        axs[0].plot(p.t, np.linalg.norm(e, axis=1), color=c, lw=0.8, label=name)
-        axs[1].plot(p.t, e[:, 0], color=c, lw=0.8, label=name)
-        axs[2].plot(p.t, e[:, 1], color=c, lw=0.8, label=name)
+        axs[0].plot(t, np.linalg.norm(e, axis=1), color=c, lw=0.8, label=name)
+        axs[1].plot(t, e[:, 0], color=c, lw=0.8, label=name)
+        axs[2].plot(t, e[:, 1], color=c, lw=0.8, label=name)
         if aug is not None:
             for k, n in enumerate(aug["names"]):
-                rel = (X[0][:, nm + k] / p.x[:, nm + k] - 1) * 100
-                axs[3].plot(p.t, rel, color=c, lw=0.8,
+                rel = (X[:, nm + k] / x[:, nm + k] - 1) * 100
+                axs[3].plot(t, rel, color=c, lw=0.8,
                             ls="-" if k == 0 else "--", label=f"{name} {n}")
         conv = result.metrics[name][0].convergence_s
         if math.isfinite(conv):
@@ -347,7 +363,8 @@ def _text(path: Path, text: str) -> None:
     write_atomic(path, lambda p: Path(p).write_text(text, encoding="utf-8"))
 
 
-def save(result, directory, *, figures: bool = True, fmt: str = "png") -> list[Path]:
+def save(result, directory, *, figures: bool = True, fmt: str = "png",
+         trace_rows: int | None = DEFAULT_MAX_ROWS) -> list[Path]:
     """Write a simulation result into the existing ``directory``.
 
     Parameters
@@ -360,6 +377,10 @@ def save(result, directory, *, figures: bool = True, fmt: str = "png") -> list[P
     fmt : {"png", "svg", "pdf"}
         svg or pdf also writes every figure as a vector file beside its PNG
         (a Section III run: ``fig3``, ``fig4``, the paper's panel layouts).
+    trace_rows : int or None
+        A SimulationResult's ``traces.parquet`` holds at most this many rows over all
+        seeds: every sample up to it, else every k-th (:func:`workbench.traces.write_traces`;
+        None: every sample). The figures use every sample either way.
 
     Returns
     -------
@@ -371,10 +392,12 @@ def save(result, directory, *, figures: bool = True, fmt: str = "png") -> list[P
     out: list[Path] = []
     if isinstance(result, SimulationResult):
         out.append(write_json(d / "metrics.json", run_json(result)))
+        traces = from_simulation(result)
+        out.append(write_traces(traces, d / FILE, max_rows=trace_rows))
         if figures:
             title = run_title(result)
-            for fig, name in ((plot_paths(result, title), "paths"),
-                              (plot_errors(result, title), "errors")):
+            for fig, name in ((plot_paths(result, title, traces), "paths"),
+                              (plot_errors(result, title, traces), "errors")):
                 out += style.save(fig, d, name, fmt)
     elif isinstance(result, RegionOfAttraction):
         out.append(write_json(d / "roa.json", roa_json(result)))
