@@ -41,9 +41,10 @@ FILE = "traces.parquet"
 SCHEMA = "workbench.traces"
 SCHEMA_VERSION = 1
 #: Default most rows written (over all seeds): every sample up to this many, else every
-#: k-th (:func:`decimation_step`). 200 000 rows hold a 60 s run at 0.94 kHz for 3 seeds
-#: at full rate.
-DEFAULT_MAX_ROWS = 200_000
+#: k-th (:func:`decimation_step`). 100 000 rows (about 10 MB for the milli-roller's 48
+#: outputs and three estimators, docs/simulation.md "Output") hold a 60 s run at 0.94 kHz
+#: for one seed at full rate; the default 5 seeds are written every 3rd sample.
+DEFAULT_MAX_ROWS = 100_000
 _META = b"workbench"
 
 

@@ -37,6 +37,7 @@ from .. import simulation as sim
 from ..errors import ParameterError, check_cost, received
 from ..gainlaws import diagonal_gain, load_gain
 from ..report import simulation as report
+from ..traces import DEFAULT_MAX_ROWS
 from .common import (
     Flag,
     add_figures_option,
@@ -172,6 +173,9 @@ def cmd(args) -> int:
     cls = {"run": sim.SimulationOptions, "section3": s3.Section3Options,
            "roa": ro.RoaOptions}[args.mode]
     options = options_from_args(args, cls)
+    if args.mode != "run" and args.trace_rows != DEFAULT_MAX_ROWS:
+        raise ParameterError(received("--trace-rows", args.trace_rows,
+                                      "to be given only with 'workbench simulate run'"))
     _check_csv_rows(options.scenario)
     out = io.OutputDir(args.out, "simulate")    # refuses a bad --out before the run
     model = model_from_args(args)
@@ -185,7 +189,8 @@ def cmd(args) -> int:
         result = s3.run(model, gain, s3.section3_cases(model), options,
                                   progress=not args.quiet)
     with out as tmp:
-        report.save(result, tmp, figures=not args.no_plots, fmt=args.figures)
+        report.save(result, tmp, figures=not args.no_plots, fmt=args.figures,
+                    trace_rows=args.trace_rows or None)
     if not args.quiet:
         _summary(result)
         print(f"-> {args.out}" + (f" ({result.timing_s:.0f} s)" if args.mode == "section3"
@@ -338,6 +343,9 @@ def add_command(sub) -> None:
                    help="section3: skip the optional cases (the Fig. 3(e) noise sweep)")
     m.add_argument("--no-plots", action="store_true", help="write JSON (and Markdown) only")
     add_figures_option(m)
+    m.add_argument("--trace-rows", type=nonnegative_int, default=DEFAULT_MAX_ROWS, metavar="N",
+                   help="run: traces.parquet holds at most N rows over all seeds, every k-th "
+                        "sample beyond (0: every sample; default: %(default)s)")
     m.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     m.add_argument("--out", type=Path, required=True, help="output directory")
     p.set_defaults(func=cmd)
