@@ -41,9 +41,8 @@ FILE = "traces.parquet"
 SCHEMA = "workbench.traces"
 SCHEMA_VERSION = 1
 #: Default most rows written (over all seeds): every sample up to this many, else every
-#: k-th (:func:`decimation_step`). 100 000 rows (about 10 MB for the milli-roller's 48
-#: outputs and three estimators, docs/simulation.md "Output") hold a 60 s run at 0.94 kHz
-#: for one seed at full rate; the default 5 seeds are written every 3rd sample.
+#: k-th (:func:`decimation_step`). The default run (60 s at 0.94 kHz, 5 seeds: 282 000
+#: samples) is written every 3rd sample: 94 000 rows, 8.7 MB (docs/simulation.md, "Traces").
 DEFAULT_MAX_ROWS = 100_000
 _META = b"workbench"
 
@@ -151,8 +150,8 @@ def _decimated(traces: Traces, max_rows: int | None) -> Traces:
     K = traces.metadata["samples_per_seed"]
     k = decimation_step(K, len(traces.seeds), max_rows)
     rule = ("every sample (at most max_rows rows)" if k == 1 else
-            f"every {k}-th sample of each seed from the first (more than max_rows rows at "
-            "full rate); metrics.json is computed at full rate")
+            f"every k-th sample of each seed from the first, k = {k} (more than max_rows "
+            "rows at full rate); metrics.json is computed at full rate")
     meta = {**traces.metadata, "decimation": {"every": k, "max_rows": max_rows, "rule": rule}}
     if k == 1:
         return Traces(traces.columns, traces.units, meta)
