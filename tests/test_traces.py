@@ -8,6 +8,7 @@ The recomputation below is written here from the definitions in docs/simulation.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -199,8 +200,8 @@ def test_trace_rows_only_with_run(tmp_path, capsys):
 def test_figures_drawn_from_the_written_table(tmp_path):
     """save() writes the table the figures use: the figures drawn from the file read back
     have the same lines as those drawn from the result, and the file holds the result's
-    arrays exactly."""
-    model = wb.load_model("milliroller")
+    arrays exactly (on models/coils: no rotating magnet, no phase)."""
+    model = wb.load_model("coils")
     res = sim.run(model, options=sim.SimulationOptions(duration_s=1.0, seeds=1,
                                                        estimators=("observer", "ekf")))
     rsm.save(res, tmp_path, figures=False)
@@ -211,6 +212,11 @@ def test_figures_drawn_from_the_written_table(tmp_path):
     assert np.array_equal(back.series("input", seed), res.plant.u_obs)
     for name, X in res.estimates.items():
         assert np.array_equal(back.series(name, seed), X[0])
+    assert np.array_equal(back.series("valid", seed), res.valid[0])
+    assert back.metadata["groups"]["input"] == [s.name for s in model.inputs]
+    # a result that recorded no mask gets no mask columns (rather than an invented one)
+    bare = tr.from_simulation(dataclasses.replace(res, valid=()))
+    assert "valid" not in bare.metadata["groups"] and "n_valid" not in bare.columns
     for plot in (rsm.plot_paths, rsm.plot_errors):
         a, b = plot(res), plot(res, traces=back)
         for ax_a, ax_b in zip(a.axes, b.axes, strict=True):

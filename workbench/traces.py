@@ -93,7 +93,9 @@ class Traces:
 
 
 def from_simulation(result) -> Traces:
-    """The full-rate trace table of a :class:`~workbench.simulation.SimulationResult`."""
+    """The full-rate trace table of a :class:`~workbench.simulation.SimulationResult`
+    (without ``valid.*`` and ``n_valid`` when the result recorded no mask,
+    ``result.valid`` empty)."""
     p = result.plant
     c = result.config
     K = len(p.t)
@@ -119,11 +121,11 @@ def from_simulation(result) -> Traces:
         add(name, states, np.asarray(X, float))
     add("reference", states, np.broadcast_to(p.xbar, (n, *p.xbar.shape)))
     add("input", inputs, np.broadcast_to(p.u_obs, (n, *p.u_obs.shape)))
-    valid = (np.asarray(result.valid, bool) if len(result.valid) else
-             np.ones((n, K, len(outputs)), bool))
-    add("valid", [{"name": o, "unit": "1"} for o in outputs], valid)
-    cols["n_valid"] = valid.sum(axis=2).reshape(-1).astype(np.int64)
-    units["n_valid"] = "1"
+    if len(result.valid):   # not recorded (a result built by hand): no mask columns
+        valid = np.asarray(result.valid, bool)
+        add("valid", [{"name": o, "unit": "1"} for o in outputs], valid)
+        cols["n_valid"] = valid.sum(axis=2).reshape(-1).astype(np.int64)
+        units["n_valid"] = "1"
     meta = {"schema": SCHEMA, "version": SCHEMA_VERSION, "groups": groups,
             "estimators": list(result.estimates), "seeds": seeds,
             "sensing_rate_hz": float(p.sensing_rate), "samples_per_seed": K,
