@@ -1,15 +1,23 @@
-"""Suite-wide policy: under CI (``CI=true``) a skipped test fails the run.
+"""Suite-wide policy and the session fixtures several test files share.
 
-Skips are allowed only for missing external tools (tests/tools.py) and only on a developer's
-machine. In CI the skip is turned into a failure whose message is the skip reason, so the
-summary names the missing tool and README's test command exits non-zero.
+Under CI (``CI=true``) a skipped test fails the run. Skips are allowed only for missing
+external tools (tests/tools.py) and only on a developer's machine. In CI the skip is turned
+into a failure whose message is the skip reason, so the summary names the missing tool and
+README's test command exits non-zero.
+
+The suite runs on every core (pytest-xdist, ``-n auto`` in pyproject.toml): a session
+fixture is built once per worker, in that worker's own temporary directory; the tests that
+use one only read it (copy it to change it), and its teardown fails if one did not.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
+from pathlib import Path
 
 import pytest
+from tools import SMALL_GAINS
 
 CI = os.environ.get("CI", "").strip().lower() in {"1", "true", "yes"}
 
@@ -22,3 +30,21 @@ def pytest_runtest_makereport(item, call):
         reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
         report.outcome = "failed"
         report.longrepr = f"skipped under CI=true (a skip is a failure in CI): {reason}"
+
+
+def _hashes(path: Path) -> dict[str, str]:
+    return {str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="session")
+def small_gains_dir(tmp_path_factory):
+    """``workbench gains`` with :data:`tools.SMALL_GAINS` and ``--no-report``: a feasible
+    gain directory (and the gains command's own output), built once per session."""
+    from workbench.cli import main
+
+    out = tmp_path_factory.mktemp("small_gains") / "gain"
+    assert main(["gains", *SMALL_GAINS, "--no-report", "--out", str(out)]) == 0
+    before = _hashes(out)
+    yield out
+    assert _hashes(out) == before, "a test changed the shared small_gains_dir"

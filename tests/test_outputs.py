@@ -6,22 +6,25 @@ destroy"; workbench/io.py).
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
 
 import pytest
+from tools import SMALL_GAINS
 
 from workbench import io
 from workbench.cli import main
 
-SMALL_GAINS = ["--grid", "5", "--r-points", "4,4,2", "--validation-samples", "500", "--quiet"]
 SMALL_DESIGN = """
 [observability]
 grid = 9
@@ -51,19 +54,12 @@ def litter(parent: Path) -> list[str]:
     return [p.name for p in parent.iterdir() if p.name.endswith((".staging", ".old"))]
 
 
-@pytest.fixture(scope="module")
-def gain_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("g") / "gain"
-    assert main(["gains", *SMALL_GAINS, "--no-report", "--out", str(out)]) == 0
-    return out
-
-
-def test_marker_names_the_command_and_format(gain_dir):
-    mark = json.loads((gain_dir / io.MARKER).read_text())
+def test_marker_names_the_command_and_format(small_gains_dir):
+    mark = json.loads((small_gains_dir / io.MARKER).read_text())
     assert mark == {"command": "gains", "format": io.FORMAT_VERSION}
 
 
-def test_rerun_replaces_its_own_output_whole(gain_dir, tmp_path):
+def test_rerun_replaces_its_own_output_whole(small_gains_dir, tmp_path):
     out = tmp_path / "g"
     assert main(["gains", *SMALL_GAINS, "--out", str(out)]) == 0
     assert (out / "report.html").is_file()
@@ -81,13 +77,13 @@ def test_rerun_replaces_its_own_output_whole(gain_dir, tmp_path):
      {"metrics.json": "{}", "paths.png": "x"}),
     (["observability", "--grid", "5", "--out", "{out}"], {"notes.txt": "keep"}),
 ])
-def test_foreign_folder_is_refused_and_untouched(argv, planted, gain_dir, tmp_path, capsys):
+def test_foreign_folder_is_refused_and_untouched(argv, planted, small_gains_dir, tmp_path, capsys):
     out = tmp_path / "webapp"
     out.mkdir()
     for name, text in planted.items():
         (out / name).write_text(text)
     before = tree(out)
-    argv = [a.format(gain=gain_dir, out=out) for a in argv]
+    argv = [a.format(gain=small_gains_dir, out=out) for a in argv]
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--out" in err and "holds other files" in err
@@ -95,11 +91,11 @@ def test_foreign_folder_is_refused_and_untouched(argv, planted, gain_dir, tmp_pa
     assert not litter(tmp_path)
 
 
-def test_another_commands_output_is_refused(gain_dir, capsys):
-    before = tree(gain_dir)
-    assert main(["design", "--out", str(gain_dir)]) == 2
+def test_another_commands_output_is_refused(small_gains_dir, capsys):
+    before = tree(small_gains_dir)
+    assert main(["design", "--out", str(small_gains_dir)]) == 2
     assert "the output of 'workbench gains'" in capsys.readouterr().err
-    assert tree(gain_dir) == before
+    assert tree(small_gains_dir) == before
 
 
 def _interrupt(argv, sig, marker, cwd):
@@ -128,24 +124,37 @@ def _interrupt(argv, sig, marker, cwd):
     return p.returncode, "".join(seen)
 
 
+@pytest.fixture(scope="module")
+def previous_output(small_gains_dir, tmp_path_factory):
+    """The previous output of each command the signal cases interrupt, built once: the
+    shared small gains directory, and one design run with :data:`SMALL_DESIGN`."""
+    root = tmp_path_factory.mktemp("previous")
+    cfg = root / "small.toml"
+    cfg.write_text(SMALL_DESIGN)
+    assert main(["design", "--config", str(cfg), "--quiet", "--out", str(root / "design")]) == 0
+    return {"gains": small_gains_dir, "design": root / "design"}
+
+
 @pytest.mark.slow
+@pytest.mark.xdist_group("previous_output")     # one worker: the previous outputs built once
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 @pytest.mark.parametrize("command,marker", [
     # early (first Jacobians) and mid-run (the validation check); design in three stages
     ("gains", "design Jacobians"), ("gains", "validation check"),
     ("design", "[2/5] observability ..."), ("design", "[3/5] gains ..."),
     ("design", "[4/5] simulation ...")])
-def test_signal_leaves_previous_output_byte_identical(command, marker, sig, code, tmp_path):
+def test_signal_leaves_previous_output_byte_identical(command, marker, sig, code,
+                                                      previous_output, tmp_path):
     out = tmp_path / "out"
+    shutil.copytree(previous_output[command], out, symlinks=True)
     cfg = tmp_path / "small.toml"
     cfg.write_text(SMALL_DESIGN)
-    small = SMALL_GAINS if command == "gains" else ["--config", str(cfg), "--quiet"]
-    r = subprocess.run([sys.executable, "-m", "workbench.cli", command, *small, "--out",
-                        str(out)], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
     before = tree(out)
-    # the full default run, interrupted inside the stage that ``marker`` announces
-    rc, err = _interrupt([command, "--out", str(out)], sig, marker, tmp_path)
+    # the small run again, with its progress on stderr (a report to write after the
+    # marker: seconds of work left), interrupted inside the stage that ``marker`` announces
+    small = ([a for a in SMALL_GAINS if a != "--quiet"] if command == "gains" else
+             ["--config", str(cfg)])
+    rc, err = _interrupt([command, *small, "--out", str(out)], sig, marker, tmp_path)
     # the shell's status 130/143 either as exit code or as death by the signal itself
     # (Popen: -2/-15; seen once under a cold compile cache, gcc running); both are
     # 128 + signal to the caller
@@ -316,3 +325,77 @@ def test_a_signal_at_any_point_never_installs_and_fails(repeat_s, tmp_path, caps
         outcomes.add(code)
     capsys.readouterr()
     assert outcomes == {0, 143}                  # the sweep reached both sides
+
+
+#: The smallest design that runs every stage (a few seconds of stages, the rest the
+#: report's figures): the signal sweep of ``workbench design`` below.
+SWEEP_DESIGN = """
+[observability]
+grid = 5
+[gains]
+grid = 3
+r_points = [2, 2, 2]
+delta = 0.1
+validation_samples = 100
+[simulation]
+duration_s = 0.5
+seeds = 1
+estimators = ["observer"]
+[codegen]
+compile = false
+checks = 1
+[certificate]
+enabled = false
+"""
+
+
+@pytest.fixture(scope="module")
+def design_probe(tmp_path_factory):
+    """The sweep's design run twice in this process (the second warm): the config, the
+    second output (the previous output of every trial) and its wall time, s."""
+    root = tmp_path_factory.mktemp("sweep")
+    cfg = root / "sweep.toml"
+    cfg.write_text(SWEEP_DESIGN)
+    for probe in ("probe0", "probe1"):
+        t0 = time.perf_counter()
+        assert main(["design", "--config", str(cfg), "--quiet", "--out", str(root / probe)]) == 0
+        span = time.perf_counter() - t0
+    return cfg, root / "probe1", span
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(threading.current_thread() is not threading.main_thread(),
+                    reason="signals are delivered to the main thread")
+@pytest.mark.parametrize("repeat_s", [0.0, 0.0002])
+def test_a_signal_at_every_5_percent_of_a_design_never_installs_and_fails(
+        repeat_s, design_probe, tmp_path, capsys, monkeypatch):
+    # issue 24: SIGTERM (or a signal sequence) at 5 %, 10 %, ... 100 % of a design run and
+    # a little after it, over a previous output: either the run finished (exit 0, the new
+    # output installed whole) or it was stopped (exit 143, the previous output byte for
+    # byte); never both, no staging, .old or temporary directory left behind
+    import matplotlib.pyplot as plt
+    cfg, previous, span = design_probe
+    files = sorted(tree(previous))
+    outcomes = []
+    for i, fraction in enumerate([k / 20 for k in range(1, 21)] + [1.1, 1.3]):
+        trial, scratch = tmp_path / f"t{i}", tmp_path / f"tmp{i}"
+        scratch.mkdir()
+        monkeypatch.setattr(tempfile, "tempdir", str(scratch))   # run_design's work folder
+        out = trial / "design"
+        shutil.copytree(previous, out, symlinks=True)
+        before, inode = tree(out), out.stat().st_ino
+        code = _run_with_signals(["design", "--config", str(cfg), "--quiet", "--out",
+                                  str(out)], fraction * span, repeat_s)
+        capsys.readouterr()
+        plt.close("all")                     # a figure interrupted before its close
+        gc.collect()                         # a result the traceback held
+        assert os.listdir(trial) == ["design"], (fraction, code, os.listdir(trial))
+        assert os.listdir(scratch) == [], (fraction, code)
+        if code == 0:                        # installed: the new output, complete
+            assert out.stat().st_ino != inode and sorted(tree(out)) == files, fraction
+            assert io.read_marker(out)["command"] == "design"
+        else:                                # stopped: the previous output untouched
+            assert code == 143, (fraction, code)
+            assert out.stat().st_ino == inode and tree(out) == before, fraction
+        outcomes.append(code)
+    assert outcomes[0] == 143 and outcomes[-1] == 0, outcomes     # both sides reached
