@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_outputs import SMALL_GAINS, litter, tree
+from test_outputs import litter, tree
+from tools import SMALL_GAINS
 
 import workbench as wb
 from workbench import io, observability, sampling
@@ -33,10 +34,10 @@ COMMANDS = ("observability", "gains", "simulate", "codegen", "design")
 
 
 @pytest.fixture(scope="module")
-def home(tmp_path_factory):
+def home(small_gains_dir, tmp_path_factory):
     """A user's folder: inputs, gain directories and an earlier output of every command."""
     h = tmp_path_factory.mktemp("home")
-    assert main(["gains", *SMALL_GAINS, "--no-report", "--out", str(h / "gain")]) == 0
+    shutil.copytree(small_gains_dir, h / "gain", symlinks=True)
     assert main(["gains", *SMALL_GAINS, "--no-report", "--set", "eta=0.5",
                  "--out", str(h / "gain_eta")]) == 0
     other = h / "gain_other_model"            # the same gain, stamped for another model

@@ -16,10 +16,8 @@ import io as _io
 import os
 import signal
 
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from test_outputs import SMALL_GAINS
 
 import workbench as wb
 from workbench.cli import build_parser, main
@@ -78,13 +76,6 @@ def command_lines(draw):
     return argv
 
 
-@pytest.fixture(scope="module")
-def gain_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("g") / "gain"
-    assert main(["gains", *SMALL_GAINS, "--no-report", "--out", str(out)]) == 0
-    return out
-
-
 class _TooLong(Exception):
     pass
 
@@ -96,11 +87,11 @@ def _alarm(signum, frame):
 @settings(max_examples=150, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(argv=command_lines())
-def test_random_bad_command_lines_exit_2_in_one_line(argv, gain_dir, tmp_path):
+def test_random_bad_command_lines_exit_2_in_one_line(argv, small_gains_dir, tmp_path):
     out = tmp_path / "never"
     argv = [*argv, "--out", str(out)]
     if argv[0] == "codegen":
-        argv += ["--gain", str(gain_dir)]
+        argv += ["--gain", str(small_gains_dir)]
     err = _io.StringIO()
     previous = signal.signal(signal.SIGALRM, _alarm)
     signal.alarm(20)

@@ -643,7 +643,7 @@ def test_linear_error_dynamics_certify_every_shell_unless_the_margin_is_too_larg
 
 @pytest.mark.slow
 def test_gains_cli_certificate_writes_it_into_gains_json_and_the_report(tmp_path):
-    from test_outputs import SMALL_GAINS
+    from tools import SMALL_GAINS
 
     out = tmp_path / "g"
     assert main(["gains", *SMALL_GAINS, "--certificate", "--out", str(out)]) == 0

@@ -351,24 +351,38 @@ enabled = false
 
 @pytest.fixture(scope="module")
 def design_probe(tmp_path_factory):
-    """The sweep's design run twice in this process (the second warm): the config, the
-    second output (the previous output of every trial) and its wall time, s."""
+    """The sweep's design run once in this process: the config, its output (the previous
+    output of every trial) and its wall time, s (the compile cache is on disk: a first
+    run in a process takes as long as the next)."""
     root = tmp_path_factory.mktemp("sweep")
     cfg = root / "sweep.toml"
     cfg.write_text(SWEEP_DESIGN)
-    for probe in ("probe0", "probe1"):
-        t0 = time.perf_counter()
-        assert main(["design", "--config", str(cfg), "--quiet", "--out", str(root / probe)]) == 0
-        span = time.perf_counter() - t0
-    return cfg, root / "probe1", span
+    t0 = time.perf_counter()
+    assert main(["design", "--config", str(cfg), "--quiet", "--out", str(root / "probe")]) == 0
+    return cfg, root / "probe", time.perf_counter() - t0
+
+
+#: The sweep's instants, fractions of the measured run: every 5 % and a little after, in
+#: three parts (the two workers share them), then a signal sequence (a SIGTERM every
+#: millisecond) from the end of the run, where the install and the clean-up are.
+SWEEP = [("single", [k / 20 for k in range(1, 11)], 0.0),
+         ("single", [k / 20 for k in range(11, 18)], 0.0),
+         ("single", [k / 20 for k in range(18, 21)] + [1.1, 1.3], 0.0),
+         ("sequence", [0.9, 0.95, 1.0, 1.1], 0.001)]
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(threading.current_thread() is not threading.main_thread(),
                     reason="signals are delivered to the main thread")
-@pytest.mark.parametrize("repeat_s", [0.0, 0.0002])
+@pytest.mark.parametrize("kind,fractions,repeat_s", SWEEP,
+                         ids=[f"{k}-{f[0]:.2f}-{f[-1]:.2f}" for k, f, _ in SWEEP])
+# a signal that lands inside a figure's file write in the staging (matplotlib's savefig)
+# interrupts it before the file object is closed; the garbage collector closes it later (a
+# ResourceWarning): what this test asserts is the outcome on disk and the exit code
+@pytest.mark.filterwarnings("ignore::ResourceWarning")
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_a_signal_at_every_5_percent_of_a_design_never_installs_and_fails(
-        repeat_s, design_probe, tmp_path, capsys, monkeypatch):
+        kind, fractions, repeat_s, design_probe, tmp_path, capsys, monkeypatch):
     # issue 24: SIGTERM (or a signal sequence) at 5 %, 10 %, ... 100 % of a design run and
     # a little after it, over a previous output: either the run finished (exit 0, the new
     # output installed whole) or it was stopped (exit 143, the previous output byte for
@@ -377,7 +391,7 @@ def test_a_signal_at_every_5_percent_of_a_design_never_installs_and_fails(
     cfg, previous, span = design_probe
     files = sorted(tree(previous))
     outcomes = []
-    for i, fraction in enumerate([k / 20 for k in range(1, 21)] + [1.1, 1.3]):
+    for i, fraction in enumerate(fractions):
         trial, scratch = tmp_path / f"t{i}", tmp_path / f"tmp{i}"
         scratch.mkdir()
         monkeypatch.setattr(tempfile, "tempdir", str(scratch))   # run_design's work folder
@@ -398,4 +412,7 @@ def test_a_signal_at_every_5_percent_of_a_design_never_installs_and_fails(
             assert code == 143, (fraction, code)
             assert out.stat().st_ino == inode and tree(out) == before, fraction
         outcomes.append(code)
-    assert outcomes[0] == 143 and outcomes[-1] == 0, outcomes     # both sides reached
+    if fractions[0] == 0.05:
+        assert outcomes[0] == 143, outcomes  # the sweep reaches both sides
+    if fractions[-1] > 1.2:
+        assert outcomes[-1] == 0, outcomes
