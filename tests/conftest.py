@@ -48,3 +48,24 @@ def small_gains_dir(tmp_path_factory):
     before = _hashes(out)
     yield out
     assert _hashes(out) == before, "a test changed the shared small_gains_dir"
+
+
+@pytest.fixture(scope="session")
+def small_design(tmp_path_factory):
+    """``run_design`` of the milli-roller with ``test_design.SMALL``, in memory (every stage
+    ok), built once per session; nothing is written while it runs (the folder of its config
+    stays as it was: the pipeline composes in memory)."""
+    from test_design import SMALL
+
+    import workbench as wb
+    from workbench.pipeline import load_config, run_design
+
+    model = wb.load_model("milliroller")
+    d = tmp_path_factory.mktemp("small_design")
+    (d / "design.toml").write_text(SMALL)
+    config = load_config(d / "design.toml", model)
+    before = sorted(os.listdir(d))
+    res = run_design(model, config, progress=False)
+    assert sorted(os.listdir(d)) == before
+    assert res.ok, [(s.name, s.verdict) for s in res.stages]
+    return res

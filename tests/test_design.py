@@ -77,9 +77,11 @@ def test_model_packages_ship_valid_design_configs():
 
 
 @pytest.mark.slow
-def test_small_design_runs_every_stage(tmp_path, model):
+def test_small_design_runs_every_stage(tmp_path, small_design):
     out = tmp_path / "design"
-    res = design_to(out, model, load_config(write(tmp_path, SMALL), model))
+    res = small_design                    # conftest.py: run_design with SMALL, once
+    with io.OutputDir(out, "design") as tmp:   # saved the way the CLI does
+        save_design(res, tmp)
     assert res.ok, [(s.name, s.verdict) for s in res.stages]
     assert [s.name for s in res.stages] == ["model", "observability", "gains", "simulation",
                                             "codegen"]
@@ -97,13 +99,11 @@ def test_small_design_runs_every_stage(tmp_path, model):
 
 
 @pytest.mark.slow
-def test_run_design_composes_the_stages_in_memory(tmp_path, model):
+def test_run_design_composes_the_stages_in_memory(small_design):
     """The result objects go from stage to stage: the simulation and the generated C use
-    the synthesized gain itself, and nothing is written before save_design."""
-    cfg = load_config(write(tmp_path, SMALL), model)
-    before = sorted(p.name for p in tmp_path.iterdir())
-    res = run_design(model, cfg, progress=False)
-    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    the synthesized gain itself, and nothing is written before save_design (conftest.py's
+    small_design checks its folder)."""
+    res = small_design
     assert res.ok
     assert isinstance(res.stage("observability").result, ObservabilityMap)
     design = res.stage("gains").result

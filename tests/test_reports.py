@@ -23,11 +23,9 @@ import pytest
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.text import Text
 from PIL import Image
-from test_design import SMALL
 from tools import require_tools
 
-import workbench as wb
-from workbench.pipeline import load_config, run_design, save_design
+from workbench.pipeline import save_design
 from workbench.report import design as rd
 from workbench.report import gains as rgn
 from workbench.report import observability as rob
@@ -83,12 +81,9 @@ def raw_json(cell: str) -> bool:
 
 
 @pytest.fixture(scope="module")
-def design_dir(tmp_path_factory):
-    model = wb.load_model("milliroller")
+def design_dir(small_design, tmp_path_factory):
     d = tmp_path_factory.mktemp("reports")
-    (d / "design.toml").write_text(SMALL)
-    res = run_design(model, load_config(d / "design.toml", model), progress=False)
-    assert res.ok, [(s.name, s.verdict) for s in res.stages]
+    res = small_design                    # conftest.py: run_design with test_design.SMALL
     out = d / "design"
     out.mkdir()
     save_design(res, out, figures="svg")
