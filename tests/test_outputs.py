@@ -362,13 +362,14 @@ def design_probe(tmp_path_factory):
     return cfg, root / "probe", time.perf_counter() - t0
 
 
-#: The sweep's instants, fractions of the measured run: every 5 % and a little after, in
+#: The sweep's instants, fractions of the measured run: every 5 % and after the end (at twice
+#: the run: a trial slower than the probe on a loaded machine still ends unsignalled), in
 #: three parts (the two workers share them), then a signal sequence (a SIGTERM every
 #: millisecond) from the end of the run, where the install and the clean-up are.
 SWEEP = [("single", [k / 20 for k in range(1, 11)], 0.0),
          ("single", [k / 20 for k in range(11, 17)], 0.0),
-         ("single", [k / 20 for k in range(17, 21)] + [1.2], 0.0),
-         ("sequence", [0.95, 1.0, 1.2], 0.001)]
+         ("single", [k / 20 for k in range(17, 21)] + [2.0], 0.0),
+         ("sequence", [0.95, 1.0, 2.0], 0.001)]
 
 
 @pytest.mark.slow
@@ -414,5 +415,5 @@ def test_a_signal_at_every_5_percent_of_a_design_never_installs_and_fails(
         outcomes.append(code)
     if fractions[0] == 0.05:
         assert outcomes[0] == 143, outcomes  # the sweep reaches both sides
-    if fractions[-1] > 1.1:
+    if fractions[-1] > 1:
         assert outcomes[-1] == 0, outcomes
