@@ -364,28 +364,29 @@ def design_probe(tmp_path_factory):
 
 #: The sweep's instants, fractions of the measured run: every 5 % and after the end (at twice
 #: the run: a trial slower than the probe on a loaded machine still ends unsignalled), in
-#: three parts (the two workers share them), then a signal sequence (a SIGTERM every
-#: millisecond) from the end of the run, where the install and the clean-up are.
-SWEEP = [("single", [k / 20 for k in range(1, 11)], 0.0),
-         ("single", [k / 20 for k in range(11, 17)], 0.0),
-         ("single", [k / 20 for k in range(17, 21)] + [2.0], 0.0),
-         ("sequence", [0.95, 1.0, 2.0], 0.001)]
+#: three parts (the two workers share them). Each trial sends a signal sequence: the first
+#: SIGTERM at the instant, then one every millisecond until the command returns. Only the
+#: first signal of a command can raise (workbench.cli: later ones are recorded), so the
+#: first is the single signal at that instant and the rest land in whatever follows it
+#: (the clean-up, the install, the summary): one sweep covers both.
+SWEEP = [[k / 20 for k in range(1, 11)], [k / 20 for k in range(11, 17)],
+         [k / 20 for k in range(17, 21)] + [2.0]]
+REPEAT_S = 0.001
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(threading.current_thread() is not threading.main_thread(),
                     reason="signals are delivered to the main thread")
-@pytest.mark.parametrize("kind,fractions,repeat_s", SWEEP,
-                         ids=[f"{k}-{f[0]:.2f}-{f[-1]:.2f}" for k, f, _ in SWEEP])
+@pytest.mark.parametrize("fractions", SWEEP, ids=[f"{f[0]:.2f}-{f[-1]:.2f}" for f in SWEEP])
 # a signal that lands inside a figure's file write in the staging (matplotlib's savefig)
 # interrupts it before the file object is closed; the garbage collector closes it later (a
 # ResourceWarning): what this test asserts is the outcome on disk and the exit code
 @pytest.mark.filterwarnings("ignore::ResourceWarning")
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_a_signal_at_every_5_percent_of_a_design_never_installs_and_fails(
-        kind, fractions, repeat_s, design_probe, tmp_path, capsys, monkeypatch):
-    # issue 24: SIGTERM (or a signal sequence) at 5 %, 10 %, ... 100 % of a design run and
-    # a little after it, over a previous output: either the run finished (exit 0, the new
+        fractions, design_probe, tmp_path, capsys, monkeypatch):
+    # issue 24: a SIGTERM (and a sequence after it) at 5 %, 10 %, ... 100 % of a design
+    # run and after it, over a previous output: either the run finished (exit 0, the new
     # output installed whole) or it was stopped (exit 143, the previous output byte for
     # byte); never both, no staging, .old or temporary directory left behind
     import matplotlib.pyplot as plt
@@ -400,7 +401,7 @@ def test_a_signal_at_every_5_percent_of_a_design_never_installs_and_fails(
         shutil.copytree(previous, out, symlinks=True)
         before, inode = tree(out), out.stat().st_ino
         code = _run_with_signals(["design", "--config", str(cfg), "--quiet", "--out",
-                                  str(out)], fraction * span, repeat_s)
+                                  str(out)], fraction * span, REPEAT_S)
         capsys.readouterr()
         plt.close("all")                     # a figure interrupted before its close
         gc.collect()                         # a result the traceback held
