@@ -291,6 +291,9 @@ def _run_with_signals(argv, delay_s, repeat_s):
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, prev)
         signal.signal(signal.SIGTERM, prev_term)
+        # main forgets a previous command's signals when it starts, not when it ends: the
+        # later tests of this process (an xdist worker) must not see this one's
+        io.reset_signals()
 
 
 @pytest.mark.skipif(threading.current_thread() is not threading.main_thread(),
@@ -362,15 +365,15 @@ def design_probe(tmp_path_factory):
     return cfg, root / "probe", time.perf_counter() - t0
 
 
-#: The sweep's instants, fractions of the measured run: every 5 % and after the end (at twice
-#: the run: a trial slower than the probe on a loaded machine still ends unsignalled), in
+#: The sweep's instants, fractions of the measured run: every 5 % and after the end (at three
+#: times the run: a trial slower than the probe on a loaded machine still ends unsignalled), in
 #: three parts (the two workers share them). Each trial sends a signal sequence: the first
 #: SIGTERM at the instant, then one every millisecond until the command returns. Only the
 #: first signal of a command can raise (workbench.cli: later ones are recorded), so the
 #: first is the single signal at that instant and the rest land in whatever follows it
 #: (the clean-up, the install, the summary): one sweep covers both.
 SWEEP = [[k / 20 for k in range(1, 11)], [k / 20 for k in range(11, 17)],
-         [k / 20 for k in range(17, 21)] + [2.0]]
+         [k / 20 for k in range(17, 21)] + [3.0]]
 REPEAT_S = 0.001
 
 
