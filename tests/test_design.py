@@ -3,7 +3,6 @@
 import json
 import subprocess
 import sys
-import tempfile
 
 import pytest
 
@@ -81,9 +80,11 @@ def test_model_packages_ship_valid_design_configs():
 
 
 @pytest.mark.slow
-def test_small_design_runs_every_stage(tmp_path, model):
+def test_small_design_runs_every_stage(tmp_path, small_design):
     out = tmp_path / "design"
-    res = design_to(out, model, load_config(write(tmp_path, SMALL), model))
+    res = small_design                    # conftest.py: run_design with SMALL, once
+    with io.OutputDir(out, "design") as tmp:   # saved the way the CLI does
+        report_design.save(res, tmp)
     assert res.ok, [(s.name, s.verdict) for s in res.stages]
     assert [s.name for s in res.stages] == ["model", "observability", "gains", "simulation",
                                             "codegen"]
@@ -101,17 +102,11 @@ def test_small_design_runs_every_stage(tmp_path, model):
 
 
 @pytest.mark.slow
-def test_run_design_composes_the_stages_in_memory(tmp_path, model, monkeypatch):
+def test_run_design_composes_the_stages_in_memory(small_design):
     """The result objects go from stage to stage: the simulation and the generated C use
-    the synthesized gain itself, and nothing is written before report.design.save (the
-    generated C too is in memory; the compile check's temporary directory is gone)."""
-    cfg = load_config(write(tmp_path, SMALL), model)
-    (tmp_path / "tmp").mkdir()
-    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
-    before = sorted(p.name for p in tmp_path.iterdir())
-    res = run_design(model, cfg, progress=False)
-    assert sorted(p.name for p in tmp_path.iterdir()) == before
-    assert not any((tmp_path / "tmp").glob("workbench-*"))
+    the synthesized gain itself, and nothing is written before report.design.save
+    (conftest.py's small_design checks its folder and the temporary directory)."""
+    res = small_design
     assert res.ok
     assert isinstance(res.stage("observability").result, ObservabilityMap)
     design = res.stage("gains").result
