@@ -95,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     finally:
         io.remove_staging()                      # whatever a signal sequence left behind
-        io.reset_signals()                       # main() called again in one process starts clean
         for s, h in previous.items():
             signal.signal(s, h)
+        # after the handlers are back (a signal from here on goes to the caller's handler):
+        # main() called again in one process starts clean
+        io.reset_signals()
