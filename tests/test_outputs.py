@@ -421,3 +421,26 @@ def test_a_signal_at_every_5_percent_of_a_design_never_installs_and_fails(
         assert outcomes[0] == 143, outcomes  # the sweep reaches both sides
     if fractions[-1] > 1:
         assert outcomes[-1] == 0, outcomes
+
+
+@pytest.mark.skipif(threading.current_thread() is not threading.main_thread(),
+                    reason="signals are delivered to the main thread")
+def test_a_signal_inside_a_finaliser_is_one_line_not_a_traceback(monkeypatch, capsys):
+    # the interrupt a signal raises inside a __del__ (a zip or file object being collected,
+    # seen once in the signal cases) is swallowed by Python and printed as "Exception
+    # ignored ... Traceback"; the command must still end as interrupted, in one line
+    import workbench.cli.model as cli_model
+
+    class Finalised:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGINT)       # handled inside this __del__
+
+    def command(args):
+        Finalised()                                    # collected at once
+        time.sleep(0.05)
+        return 0
+
+    monkeypatch.setattr(cli_model, "cmd_model_list", command)
+    assert main(["model", "list"]) == 130
+    err = capsys.readouterr().err
+    assert err == "workbench: interrupted\n"

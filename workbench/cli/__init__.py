@@ -61,6 +61,19 @@ def _on_signal(signum, frame):
         raise KeyboardInterrupt if signum == signal.SIGINT else Terminated
 
 
+def _quiet_unraisable(previous):
+    """``sys.unraisablehook`` for the run: the interrupt a signal raises inside a finaliser
+    (``__del__`` of a file or zip object being collected) is swallowed by Python, which
+    would print it as "Exception ignored ... Traceback"; it is already recorded in
+    :data:`workbench.io.PENDING_SIGNALS`, which ends the run as interrupted, so it is not
+    printed. Every other unraisable exception goes to ``previous``."""
+    def hook(unraisable):
+        if isinstance(unraisable.exc_value, (KeyboardInterrupt, Terminated)):
+            return
+        previous(unraisable)
+    return hook
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command. Exit 0 done, 1 a design verdict failed, 2 bad input, 130 SIGINT,
     143 SIGTERM (an interrupted command leaves its previous output untouched; a signal
@@ -71,7 +84,10 @@ def main(argv: list[str] | None = None) -> int:
     handlers = (signal.SIGINT, signal.SIGTERM) if in_main else ()
     io.reset_signals()
     previous = {}
+    unraisable = sys.unraisablehook
     try:
+        if handlers:
+            sys.unraisablehook = _quiet_unraisable(unraisable)
         for s in handlers:                       # inside the try: a signal from here on
             if signal.getsignal(s) is not signal.SIG_IGN:   # ends as 130/143, one line
                 previous[s] = signal.getsignal(s)
@@ -97,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         io.remove_staging()                      # whatever a signal sequence left behind
         for s, h in previous.items():
             signal.signal(s, h)
+        sys.unraisablehook = unraisable
         # after the handlers are back (a signal from here on goes to the caller's handler):
         # main() called again in one process starts clean
         io.reset_signals()
