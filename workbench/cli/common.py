@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -90,6 +91,41 @@ def options_from_flags(cls, args, flags: Mapping[str, str | Flag], base=None):
                      else value * flag.scale)
         given[name] = value
     return dataclasses.replace(base if base is not None else cls(), **given)
+
+
+# --------------------------------------------------------------------------- flag parsers
+def parse_floats(text: str, key: str, n: int | None = None) -> list[float]:
+    """``"a,b,..."`` as finite floats (exactly ``n`` of them if given), one line naming
+    ``key`` otherwise."""
+    try:
+        vals = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise ParameterError(received(key, text, "comma-separated numbers")) from None
+    if (n is not None and len(vals) != n) or not all(math.isfinite(v) for v in vals):
+        raise ParameterError(received(key, text, f"{n or 'some'} comma-separated finite numbers"))
+    return vals
+
+
+def parse_envelope(text):
+    """``--envelope NAME=MAX,...`` as a dict ('' for none: every scenario; None when the flag
+    is not given); each extra once, each bound finite."""
+    if text is None or not text.strip():
+        return None
+    out = {}
+    for item in text.split(","):
+        name, _, value = item.partition("=")
+        try:
+            v = float(value)
+        except ValueError:
+            v = float("nan")
+        if not name.strip() or not math.isfinite(v):
+            raise ParameterError(received("--envelope", item, "NAME=MAX with a model extra "
+                                          "and a finite upper bound (e.g. k_sync=0.95)"))
+        if name.strip() in out:
+            raise ParameterError(received("--envelope", item, f"each extra once "
+                                          f"({name.strip()} is bounded twice)"))
+        out[name.strip()] = v
+    return out
 
 
 # --------------------------------------------------------------------------- shared options

@@ -14,7 +14,6 @@ workspace; the results are written either way); 2 bad input (nothing written).
 
 from __future__ import annotations
 
-import math
 import re
 import sys
 from pathlib import Path
@@ -26,22 +25,21 @@ from .. import simulation as sim
 from ..errors import ParameterError, received
 from ..gainlaws import load_gain
 from ..report import control as report
-from .common import add_figures_option, add_model_options, model_from_args, nonnegative_int
+from .common import (
+    Flag,
+    add_figures_option,
+    add_model_options,
+    model_from_args,
+    nonnegative_int,
+    options_from_flags,
+    parse_envelope,
+    parse_floats,
+)
+from .simulate import FLAGS as SIMULATE_FLAGS
 from .simulate import check_nyquist
 
 C = ctl.ControlOptions()
 D = C.simulation
-
-
-def _numbers(text: str, key: str, n: int | None = None) -> list[float]:
-    try:
-        vals = [float(t) for t in text.split(",") if t.strip()]
-    except ValueError:
-        raise ParameterError(received(key, text, "comma-separated numbers")) from None
-    if (n is not None and len(vals) != n) or not all(math.isfinite(v) for v in vals):
-        raise ParameterError(received(key, text, f"{n or 'some'} comma-separated finite "
-                                      "numbers"))
-    return vals
 
 
 def _waypoints(text: str | None):
@@ -50,45 +48,36 @@ def _waypoints(text: str | None):
     pts = [p for p in text.split(";") if p.strip()]
     if not pts:
         raise ParameterError(received("--waypoints", text, "X,Y;X,Y;... in mm"))
-    return tuple(tuple(v * 1e-3 for v in _numbers(p, "--waypoints", 2)) for p in pts)
+    return tuple(tuple(v * 1e-3 for v in parse_floats(p, "--waypoints", 2)) for p in pts)
+
+
+def _envelope(text: str):
+    """``--envelope NAME=MAX,...`` (``workbench gains``' parser); an empty one is refused:
+    leaving the flag out is what takes the gain's certified envelope."""
+    if not text.strip():
+        raise ParameterError(received("--envelope", text, "NAME=MAX[,...]"))
+    return parse_envelope(text)
+
+
+#: The plant, sensor and estimator flags this command shares with ``workbench simulate``
+#: (its field -> flag table, units converted there).
+SIMULATION_FIELDS = ("scenario", "duration_s", "frequency_hz", "delta", "delta_on", "seeds",
+                     "seed0", "noise_std_T", "estimators", "gain_rate_per_s", "ic_m",
+                     "xhat0_m", "size_m", "quantum_T", "saturation_T", "delta_params")
+#: The controller's own flags: ControlOptions field -> flag (mm -> m).
+CONTROL_FLAGS = {"lookahead_m": Flag("lookahead", 1e-3), "acceptance_m": Flag("acceptance", 1e-3),
+                 "reach_tolerance_m": Flag("reach_tolerance", 1e-3),
+                 "slow_radius_m": Flag("slow_radius", 1e-3), "latency_samples": "latency",
+                 "envelope": Flag("envelope", parse=_envelope)}
 
 
 def options_from_args(args) -> ctl.ControlOptions:
     """:class:`~workbench.control.ControlOptions` from the flags (mm and µT -> SI here)."""
-    kw = dict(scenario=args.scenario, duration_s=args.duration, frequency_hz=args.frequency,
-              delta=args.delta, delta_on=args.delta_on, seeds=args.seeds, seed0=args.seed0,
-              noise_std_T=args.noise, estimators=tuple(args.estimators.split(",")),
-              gain_rate_per_s=args.gain_rate)
-    if args.ic is not None:
-        kw["ic_m"] = tuple(v * 1e-3 for v in _numbers(args.ic, "--ic", 2))
-    if args.xhat0 is not None:
-        kw["xhat0_m"] = tuple(v * 1e-3 for v in _numbers(args.xhat0, "--xhat0", 2))
-    if args.size is not None:
-        kw["size_m"] = args.size * 1e-3
-    if args.quantum is not None:
-        kw["quantum_T"] = args.quantum * 1e-6
-    if args.saturation is not None:
-        kw["saturation_T"] = args.saturation * 1e-3 if args.saturation != 0 else None
-    if args.delta_params is not None:
-        kw["delta_params"] = tuple(s for s in args.delta_params.split(",") if s)
-    simulation = sim.SimulationOptions(**kw)
-    ckw = dict(simulation=simulation, waypoints_m=_waypoints(args.waypoints),
-               latency_samples=args.latency, open_loop=not args.no_open_loop)
-    for key, flag in (("lookahead_m", "lookahead"), ("acceptance_m", "acceptance"),
-                      ("reach_tolerance_m", "reach_tolerance"),
-                      ("slow_radius_m", "slow_radius")):
-        v = getattr(args, flag)
-        if v is not None:
-            ckw[key] = v * 1e-3
-    if args.envelope is not None:
-        env = {}
-        for item in args.envelope.split(","):
-            name, sep, val = item.partition("=")
-            if not sep:
-                raise ParameterError(received("--envelope", item, "NAME=MAX"))
-            env[name.strip()] = _numbers(val, f"--envelope {name.strip()}", 1)[0]
-        ckw["envelope"] = env
-    return ctl.ControlOptions(**ckw)
+    simulation = options_from_flags(sim.SimulationOptions, args,
+                                    {k: SIMULATE_FLAGS[k] for k in SIMULATION_FIELDS}, base=D)
+    base = ctl.ControlOptions(simulation=simulation, waypoints_m=_waypoints(args.waypoints),
+                              open_loop=not args.no_open_loop)
+    return options_from_flags(ctl.ControlOptions, args, CONTROL_FLAGS, base=base)
 
 
 def cmd(args) -> int:

@@ -33,6 +33,7 @@ from .common import (
     model_from_args,
     nonnegative_int,
     options_from_flags,
+    parse_envelope,
     parse_int_list,
 )
 
@@ -63,7 +64,7 @@ FLAGS = {
     "gain_bound_m_s": Flag("gain_bound", parse=lambda v: v / MM),
     "min_alpha_per_s": "min_alpha",
     "velocity_std_m_s": Flag("velocity_std", parse=lambda v: v / MM),
-    "envelope": Flag("envelope", parse=lambda t: _envelope(t)),
+    "envelope": Flag("envelope", parse=parse_envelope),
     "validation_factor": "validation_factor",
     "validation_samples": Flag("validation_samples", parse=lambda n: n or None),
     "seed": "seed", "integrator": "integrator",
@@ -78,28 +79,6 @@ def options_from_args(args, base: GainOptions | None = None) -> GainOptions:
     """
     return options_from_flags(GainOptions, args, FLAGS, base)
 
-
-def _envelope(text):
-    """``--envelope NAME=MAX,...`` as a dict ('' for none: every scenario; None when the flag
-    is not given)."""
-    if text is None or not text.strip():
-        return None
-    from ..errors import ParameterError, received
-    out = {}
-    for item in text.split(","):
-        name, _, value = item.partition("=")
-        try:
-            v = float(value)
-        except ValueError:
-            v = float("nan")
-        if not name.strip() or not math.isfinite(v):
-            raise ParameterError(received("--envelope", item, "NAME=MAX with a model extra "
-                                          "and a finite upper bound (e.g. k_sync=0.95)"))
-        if name.strip() in out:
-            raise ParameterError(received("--envelope", item, f"each extra once "
-                                          f"({name.strip()} is bounded twice)"))
-        out[name.strip()] = v
-    return out
 
 
 def _tradeoff_options(text):

@@ -20,7 +20,6 @@ are written either way); 2 bad input (nothing is written).
 from __future__ import annotations
 
 import argparse
-import math
 import re
 import sys
 from pathlib import Path
@@ -46,6 +45,7 @@ from .common import (
     model_from_args,
     nonnegative_int,
     options_from_flags,
+    parse_floats,
 )
 
 MODES = ("run", "section3", "roa")
@@ -55,16 +55,6 @@ S3 = s3.Section3Options()
 
 
 # --------------------------------------------------------------------------- parsing helpers
-def _floats(text: str, key: str, n: int | None = None) -> list[float]:
-    try:
-        vals = [float(t) for t in text.split(",") if t.strip()]
-    except ValueError:
-        raise ParameterError(received(key, text, "comma-separated numbers")) from None
-    if (n is not None and len(vals) != n) or not all(math.isfinite(v) for v in vals):
-        raise ParameterError(received(key, text, f"{n or 'some'} comma-separated finite numbers"))
-    return vals
-
-
 def _csv(values, scale: float = 1.0) -> str:
     """A default tuple in the flag's unit, for --help."""
     return ",".join(f"{v * scale:g}" for v in values)
@@ -84,11 +74,11 @@ FLAGS = {
     "estimators": Flag("estimators", parse=lambda t: tuple(t.split(","))),
     "gain_rate_per_s": "gain_rate", "integrator": "integrator", "schedule": "schedule",
     "lm_iterations": "lm_iterations", "window_s": "window",
-    "ic_m": Flag("ic", 1e-3, lambda t: tuple(_floats(t, "--ic", 2))),
-    "xhat0_m": Flag("xhat0", 1e-3, lambda t: tuple(_floats(t, "--xhat0", 2))),
-    "earth_field_T": Flag("earth", 1e-6, lambda t: tuple(_floats(t, "--earth", 3))),
+    "ic_m": Flag("ic", 1e-3, lambda t: tuple(parse_floats(t, "--ic", 2))),
+    "xhat0_m": Flag("xhat0", 1e-3, lambda t: tuple(parse_floats(t, "--xhat0", 2))),
+    "earth_field_T": Flag("earth", 1e-6, lambda t: tuple(parse_floats(t, "--earth", 3))),
     "earth_calibration_error_T": Flag("earth_cal_error", 1e-6,
-                                      lambda t: tuple(_floats(t, "--earth-cal-error", 3))),
+                                      lambda t: tuple(parse_floats(t, "--earth-cal-error", 3))),
     "lookahead_m": Flag("lookahead", 1e-3), "size_m": Flag("size", 1e-3),
     "quantum_T": Flag("quantum", 1e-6),
     "ekf_velocity_std_m_s": Flag("ekf_velocity_std", 1e-3),
@@ -164,7 +154,7 @@ def _gain(args, model):
     if args.gain is not None:
         return load_gain(model, args.gain)[1]
     if args.diag_gain is not None:
-        return diagonal_gain(model, _floats(args.diag_gain, "--diag-gain"))
+        return diagonal_gain(model, parse_floats(args.diag_gain, "--diag-gain"))
     return None
 
 
