@@ -44,13 +44,12 @@ def modules() -> dict[str, Path]:
     return out
 
 
-def imports(module: str, path: Path, mods: dict | None = None
-            ) -> list[tuple[str, list[str], int]]:
+def imports(module: str, path: Path) -> list[tuple[str, list[str], int]]:
     """(imported module, imported names, line) for every ``workbench`` import of ``path``."""
     tree = ast.parse(path.read_text())
     package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
     # an import for type annotations only (``if TYPE_CHECKING:``) is not a runtime edge
-    mods = modules() if mods is None else mods
+    mods = modules()
     typing_only = {id(n) for block in ast.walk(tree) if isinstance(block, ast.If)
                    and isinstance(block.test, ast.Name) and block.test.id == "TYPE_CHECKING"
                    for n in ast.walk(block)}

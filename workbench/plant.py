@@ -25,10 +25,10 @@ from .model import Model, saturated
 from .options import ranged, validate
 from .references import Reference, check_scenario
 
-__all__ = ["DELTA_SIDES", "HARDWARE", "PlantRun", "SensorModel", "delta_params_on",
-           "masked_counts", "measure", "measurement_variance", "midpoint_step", "output_layout",
-           "parameter_sides", "perturbed_theta", "readings", "saturation_mask",
-           "simulate_plant"]
+__all__ = ["DELTA_SIDES", "HARDWARE", "PlantRun", "SensorModel", "actuator_field",
+           "delta_params_on", "masked_counts", "measure", "measurement_variance",
+           "midpoint_step", "output_layout", "parameter_sides", "perturbed_theta",
+           "plant_output", "readings", "saturation_mask", "simulate_plant"]
 
 #: ``SensorModel.actuator_map`` value that takes the map the model declares
 #: (``model.hardware.actuator_field``).
@@ -224,8 +224,9 @@ def output_layout(model: Model, vec3: Sequence[float]) -> np.ndarray:
                      for s in model.outputs])
 
 
-def _plant_output(model: Model, name: str | None) -> ca.Function:
-    """``h``, or the model extra ``name`` restricted to the selected outputs."""
+def plant_output(model: Model, name: str | None) -> ca.Function:
+    """``h``, or the model extra ``name`` restricted to the selected outputs: what the plant
+    measures, ``(x, u, θ) -> y``, T."""
     if name is None:
         return model.h
     fn = model.extras.get(name)
@@ -239,6 +240,23 @@ def _plant_output(model: Model, name: str | None) -> ca.Function:
     x, u, th = (ca.SX.sym(n, fn.size1_in(i)) for i, n in enumerate(("x", "u", "theta")))
     y = fn(x, u, th)[list(model.output_index)]
     return ca.Function("h_plant", [x, u, th], [y], ["x", "u", "theta"], ["y"])
+
+
+def actuator_field(model: Model, sensors: SensorModel) -> ca.Function | None:
+    """The model extra ``(u, θ) -> field at every output`` (T, laid out like the full output
+    vector) that ``sensors`` take as the actuator's field at the sensors, or None (no map)."""
+    amap = sensors.actuator_extra(model)
+    if amap is None:
+        return None
+    if amap not in model.extras:
+        raise ModelError(received("actuator map", amap,
+                                  f"a function among the model extras {list(model.extras)}"))
+    fn = model.extras[amap]
+    n_full = len(model.all_outputs)
+    if fn.size_out(0) != (n_full, 1):
+        raise ModelError(received(f"extra {amap} size", fn.size_out(0),
+                                  f"({n_full}, 1), laid out like the full output vector"))
+    return fn
 
 
 def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
@@ -300,18 +318,10 @@ def simulate_plant(model: Model, reference: Reference, x0: Sequence[float], *,
             raise ModelError(received(
                 "plant state", "non-finite within the first two samples",
                 "a plant that stays finite (check f and the feed-forward law U)"))
-    y_r = map_columns(_plant_output(model, sensors.plant_output), K, xs, Ua[:, j], thp)
+    y_r = map_columns(plant_output(model, sensors.plant_output), K, xs, Ua[:, j], thp)
     b_true = np.zeros_like(y_r)
-    amap = sensors.actuator_extra(model)
-    if amap is not None:
-        if amap not in model.extras:
-            raise ModelError(received("actuator map", amap,
-                                      f"a function among the model extras {list(model.extras)}"))
-        fn = model.extras[amap]
-        n_full = len(model.all_outputs)
-        if fn.size_out(0) != (n_full, 1):
-            raise ModelError(received(f"extra {amap} size", fn.size_out(0),
-                                      f"({n_full}, 1), laid out like the full output vector"))
+    fn = actuator_field(model, sensors)
+    if fn is not None:
         b_true = map_columns(fn, K, Ua[:, j], thp)[list(model.output_index)]
     earth = output_layout(model, sensors.earth_field_T)[:, None]
     cal = earth + output_layout(model, sensors.earth_calibration_error_T)[:, None]

@@ -19,7 +19,7 @@ import numpy as np
 
 from .. import plant as pl
 from ..compiled import batch
-from ..errors import ModelError, ParameterError, received
+from ..errors import ParameterError, received
 from ..estimators import EstimatorSet
 from ..metrics import PLANT_MARGIN
 from ..model import Model
@@ -152,25 +152,12 @@ def _sensor_function(model: Model, sensors: pl.SensorModel) -> ca.Function:
     the open-loop plant's measurement model at one instant."""
     x = model.x
     up, thp = ca.SX.sym("up", model.n_u), ca.SX.sym("thp", model.n_theta)
-    sel = list(model.output_index)
-    if sensors.plant_output is None:
-        y = model.h(x, up, thp)
-    else:
-        fn = model.extras.get(sensors.plant_output)
-        if fn is None or fn.n_in() != 3 or fn.size_out(0) != (len(model.all_outputs), 1):
-            raise ParameterError(received("plant_output", sensors.plant_output,
-                                          "a model extra (x, u, theta) -> all outputs"))
-        y = fn(x, up, thp)[sel]
+    y = pl.plant_output(model, sensors.plant_output)(x, up, thp)
     earth = ca.DM(pl.output_layout(model, sensors.earth_field_T))
     cal = earth + ca.DM(pl.output_layout(model, sensors.earth_calibration_error_T))
-    amap = sensors.actuator_extra(model)
-    if amap is not None:
-        if amap not in model.extras:
-            raise ModelError(received("actuator map", amap,
-                                      f"a function among the model extras {list(model.extras)}"))
-        b_true = model.extras[amap](up, thp)[sel]
-    else:
-        b_true = ca.DM.zeros(model.n_y)
+    amap = pl.actuator_field(model, sensors)
+    b_true = (ca.DM.zeros(model.n_y) if amap is None
+              else amap(up, thp)[list(model.output_index)])
     # what the estimator subtracts: its map, (1 + map_error) times the actuator's field,
     # and its Earth calibration (workbench.plant.simulate_plant's b_sub)
     return ca.Function("sense", [x, up, thp],
